@@ -1,0 +1,1 @@
+"""Importers (one module per source), the sample builder, the dataset and its cache."""

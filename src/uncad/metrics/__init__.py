@@ -1,0 +1,1 @@
+"""Metrics: planning (L2, collision, DACR), map AP, uncertainty calibration, tables."""

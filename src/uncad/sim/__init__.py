@@ -1,0 +1,1 @@
+"""Perception simulation: what a sensor would see (BEV raster + degradations)."""
