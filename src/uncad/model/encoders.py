@@ -8,9 +8,16 @@ interface so the heads never know which sensor fed them.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import torch
+from torch import nn
+
+from ..batch import InputBatch, require_inputs
+from ..errors import ConfigError, ContractError
+from ..scene import ROI_X, ROI_Y
+from .layers import metric_encoding
 
 
 @dataclass(frozen=True)
@@ -64,4 +71,90 @@ def cell_centers(h: int, w: int, extent: tuple, device=None, dtype=torch.float32
     return torch.stack([gx, gy], dim=-1)
 
 
-__all__ = ["SceneFeatures", "cell_centers"]
+class SceneEncoder(nn.Module, ABC):
+    """Interface of every scene encoder: ``forward(inputs: InputBatch) -> SceneFeatures``.
+
+    ``dim`` (the feature width D) and ``extent`` (metres covered by ``bev``) are attributes so the
+    heads can be built without running the encoder.
+    """
+
+    dim: int
+    extent: tuple
+
+    @abstractmethod
+    def forward(self, inputs: InputBatch) -> SceneFeatures:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class RasterEncoderConfig:
+    """Small CNN over the simulated BEV raster (DESIGN.md §5).
+
+    in_channels   raster channels C (``uncad.sim.perception`` layout, 8 by default)
+    dim           output feature width D
+    stages        stride-2 stages; 3 stages turn the 120 x 60 raster (0.5 m) into 15 x 8 tokens
+    roi           ``((xmin, xmax), (ymin, ymax))`` metres covered by the raster
+    raster_x_descending  raster row 0 is the *front* edge (x = xmax), as an image with the car
+                  driving upwards; the encoder flips rows so ``bev`` rows grow with x
+    raster_y_descending  raster column 0 is the *left* edge (y = ymax); flipped likewise
+    groups        GroupNorm groups (GroupNorm, not BatchNorm: batch-1 inference and
+                  deterministic outputs must not depend on batch statistics)
+    """
+
+    in_channels: int = 8
+    dim: int = 64
+    stages: int = 3
+    roi: tuple = (ROI_X, ROI_Y)
+    raster_x_descending: bool = True
+    raster_y_descending: bool = True
+    groups: int = 8
+
+    def __post_init__(self) -> None:
+        if self.dim % self.groups or (self.dim // 2) % self.groups:
+            raise ConfigError(f"RasterEncoderConfig.dim: expected a multiple of 2*groups = {2 * self.groups}, got {self.dim}")
+        if self.stages < 1:
+            raise ConfigError(f"RasterEncoderConfig.stages: expected >= 1, got {self.stages}")
+
+
+def _conv_block(cin: int, cout: int, stride: int, groups: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.GroupNorm(groups, cout), nn.ReLU(inplace=True))
+
+
+class RasterBEVEncoder(SceneEncoder):
+    """Raster ``[B, C, H, W]`` -> :class:`SceneFeatures` with ``bev [B, D, ceil(H/2^s), ceil(W/2^s)]``.
+
+    Each stage is a stride-2 conv followed by a stride-1 conv (GroupNorm + ReLU). Tokens are
+    layer-normalised (attention layers use memory as given) and carry a sine encoding of their
+    metric cell centre as ``pos``.
+    """
+
+    def __init__(self, cfg: RasterEncoderConfig) -> None:
+        super().__init__()
+        self.cfg, self.dim, self.extent = cfg, cfg.dim, tuple(tuple(map(float, r)) for r in cfg.roi)
+        widths = [cfg.dim // 2] + [cfg.dim] * (cfg.stages - 1)
+        blocks, cin = [], cfg.in_channels
+        for w in widths:
+            blocks += [_conv_block(cin, w, 2, cfg.groups), _conv_block(w, w, 1, cfg.groups)]
+            cin = w
+        self.backbone = nn.Sequential(*blocks)
+        self.proj = nn.Conv2d(cin, cfg.dim, 1)
+        self.norm = nn.LayerNorm(cfg.dim)
+
+    def forward(self, inputs: InputBatch) -> SceneFeatures:
+        """``inputs.raster [B, C, H, W]`` -> tokens/pos ``[B, h*w, D]``, bev ``[B, D, h, w]``."""
+        raster = require_inputs(inputs, "RasterBEVEncoder.forward").raster
+        if raster.shape[1] != self.cfg.in_channels:
+            raise ContractError(f"InputBatch.raster: expected {self.cfg.in_channels} channels, got {tuple(raster.shape)}")
+        flips = [d for d, f in ((2, self.cfg.raster_x_descending), (3, self.cfg.raster_y_descending)) if f]
+        if flips:
+            raster = raster.flip(flips)
+        x = self.proj(self.backbone(raster))
+        b, d, h, w = x.shape
+        tokens = self.norm(x.flatten(2).transpose(1, 2))
+        bev = tokens.transpose(1, 2).reshape(b, d, h, w)
+        centres = cell_centers(h, w, self.extent, device=x.device, dtype=x.dtype).reshape(1, h * w, 2)
+        pos = metric_encoding(centres, self.extent, d).expand(b, -1, -1)
+        return SceneFeatures(tokens=tokens, pos=pos, bev=bev, bev_extent=self.extent)
+
+
+__all__ = ["SceneFeatures", "SceneEncoder", "RasterEncoderConfig", "RasterBEVEncoder", "cell_centers"]
