@@ -1,0 +1,421 @@
+"""Simulated perception: a BEV sensor raster rendered from a Scene at one time (DESIGN.md §5).
+
+The raster stands in for cameras so the whole stack trains on a CPU. It shows only what a
+sensor could know at the current frame: the map as perceived (misaligned, faded with range,
+hidden behind agents, dropped out, blurred, cluttered) and agent occupancy at the current and
+two past frames. Future frames are never read.
+
+Layout: ``[C, H, W]`` float32 in ``[0, 1]`` over the 60 x 30 m ROI at 0.5 m -> ``[8, 120, 60]``.
+Channels are indexed by :class:`Channel`. Row ``i`` runs along x (forward): row 0 is the front
+edge (x = +30 m); column ``j`` runs along y (left): column 0 is the left edge (y = +15 m), so
+the image reads like a map with the car driving up. Pixel centres sit at integer (row, col):
+
+    x = x_max - (row + 0.5) * resolution        y = y_max - (col + 0.5) * resolution
+
+(:func:`ego_to_raster` / :func:`raster_to_ego`). The ego is at the raster centre.
+
+Everything is drawn with OpenCV (``cv2.polylines`` / ``cv2.fillPoly`` with sub-pixel shift);
+the degradations are array operations, deterministic for a given ``numpy.random.Generator``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from enum import IntEnum
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from ..errors import ConfigError
+from ..geometry import box_corners, world_to_local
+from ..scene import ROI_X, ROI_Y, MapClass, Scene
+
+# Sub-pixel precision of OpenCV drawing: coordinates are passed as round(p * 2**_SHIFT).
+_SHIFT = 4
+_SCALE = float(1 << _SHIFT)
+
+
+class Channel(IntEnum):
+    """Raster channels. Map layers first, then agent occupancy (now and past), then visibility."""
+
+    DIVIDER = 0
+    PED_CROSSING = 1
+    BOUNDARY = 2
+    DRIVABLE = 3
+    AGENTS_T0 = 4  # occupancy now
+    AGENTS_T05 = 5  # occupancy 0.5 s ago
+    AGENTS_T10 = 6  # occupancy 1.0 s ago
+    VISIBILITY = 7  # 1 where the sensor sees (in range, not in an occlusion shadow)
+
+
+NUM_CHANNELS = len(Channel)
+AGENT_CHANNEL_SECONDS = ((Channel.AGENTS_T0, 0.0), (Channel.AGENTS_T05, 0.5), (Channel.AGENTS_T10, 1.0))
+MAP_CHANNELS = (Channel.DIVIDER, Channel.PED_CROSSING, Channel.BOUNDARY, Channel.DRIVABLE)
+
+# Degradation strength per preset; each value fills the PerceptionConfig field of the same name
+# when that field is left as None. Values grow clear -> rain -> night (tested).
+PRESETS: dict[str, dict[str, float]] = {
+    "clear": dict(shift_std_m=0.15, rot_std_rad=0.004, range_decay_m=150.0, dropout=0.02, blur_sigma_px=0.0, clutter_rate=1.0, noise_std=0.02, agent_miss_prob=0.0),
+    "rain": dict(shift_std_m=0.35, rot_std_rad=0.010, range_decay_m=60.0, dropout=0.12, blur_sigma_px=0.8, clutter_rate=6.0, noise_std=0.06, agent_miss_prob=0.05),
+    "night": dict(shift_std_m=0.5, rot_std_rad=0.015, range_decay_m=30.0, dropout=0.25, blur_sigma_px=1.3, clutter_rate=12.0, noise_std=0.10, agent_miss_prob=0.12),
+}
+_IDEAL = dict(shift_std_m=0.0, rot_std_rad=0.0, range_decay_m=0.0, dropout=0.0, blur_sigma_px=0.0, clutter_rate=0.0, noise_std=0.0, agent_miss_prob=0.0)
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """How the BEV raster is rendered and degraded.
+
+    Degradation fields left as ``None`` take the value of ``preset`` (see :data:`PRESETS`).
+
+    resolution       metres per pixel
+    roi_x, roi_y     raster extent in the ego frame, metres
+    preset           ``clear`` | ``rain`` | ``night``
+    occlusion        cast shadows from agent boxes (hide map and agents behind them)
+    occlusion_range_m only agents closer than this cast shadows
+    line_width_px    thickness of divider/boundary lines
+    shift_std_m      std of the per-sample localization shift of the perceived map (metres, x and y)
+    rot_std_rad      std of its rotation about the ego (radians)
+    range_decay_m    map intensity falls as exp(-r / range_decay_m); 0 disables the fall-off
+    dropout          fraction of dropout_block_px-sized map patches blanked
+    dropout_block_px side of a dropout patch in pixels
+    blur_sigma_px    Gaussian blur of the map layers (pixels); 0 disables
+    clutter_rate     mean number (Poisson) of spurious blobs on divider/boundary layers
+    noise_std        additive Gaussian noise on the map layers
+    agent_miss_prob  probability that an agent is missed in a frame's occupancy channel
+    """
+
+    resolution: float = 0.5
+    roi_x: tuple = ROI_X
+    roi_y: tuple = ROI_Y
+    preset: str = "clear"
+    occlusion: bool = True
+    occlusion_range_m: float = 50.0
+    line_width_px: int = 1
+    dropout_block_px: int = 4
+    shift_std_m: float | None = None
+    rot_std_rad: float | None = None
+    range_decay_m: float | None = None
+    dropout: float | None = None
+    blur_sigma_px: float | None = None
+    clutter_rate: float | None = None
+    noise_std: float | None = None
+    agent_miss_prob: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ConfigError(f"PerceptionConfig.preset: expected one of {sorted(PRESETS)}, got {self.preset!r}")
+        for name, value in PRESETS[self.preset].items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
+        object.__setattr__(self, "roi_x", tuple(float(v) for v in self.roi_x))
+        object.__setattr__(self, "roi_y", tuple(float(v) for v in self.roi_y))
+        if self.resolution <= 0:
+            raise ConfigError(f"PerceptionConfig.resolution: expected > 0 metres, got {self.resolution}")
+        for name in ("roi_x", "roi_y"):
+            lo, hi = getattr(self, name)
+            if not hi > lo:
+                raise ConfigError(f"PerceptionConfig.{name}: expected (min, max) with max > min, got {(lo, hi)}")
+        for name in ("shift_std_m", "rot_std_rad", "range_decay_m", "blur_sigma_px", "clutter_rate", "noise_std"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"PerceptionConfig.{name}: expected >= 0, got {getattr(self, name)}")
+        for name in ("dropout", "agent_miss_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f"PerceptionConfig.{name}: expected a probability in [0, 1], got {getattr(self, name)}")
+        if self.line_width_px < 1 or self.dropout_block_px < 1:
+            raise ConfigError("PerceptionConfig.line_width_px/dropout_block_px: expected >= 1 pixel")
+
+    @classmethod
+    def ideal(cls, **overrides) -> "PerceptionConfig":
+        """A raster without any degradation (exact map, no occlusion): a baseline and test oracle."""
+        return cls(**{**_IDEAL, "occlusion": False, **overrides})
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """``(C, H, W)`` of the raster."""
+        h = int(round((self.roi_x[1] - self.roi_x[0]) / self.resolution))
+        w = int(round((self.roi_y[1] - self.roi_y[0]) / self.resolution))
+        return NUM_CHANNELS, h, w
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def ego_to_raster(xy: np.ndarray, config: PerceptionConfig = PerceptionConfig()) -> np.ndarray:
+    """Ego-frame metres ``[..., 2]`` (x, y) -> continuous raster indices ``[..., 2]`` (row, col).
+
+    Integer values are pixel centres; ``row = (x_max - x) / res - 0.5``, ``col = (y_max - y) / res - 0.5``.
+    """
+    p = np.asarray(xy, dtype=np.float64)
+    res = config.resolution
+    return np.stack([(config.roi_x[1] - p[..., 0]) / res - 0.5, (config.roi_y[1] - p[..., 1]) / res - 0.5], -1)
+
+
+def raster_to_ego(ij: np.ndarray, config: PerceptionConfig = PerceptionConfig()) -> np.ndarray:
+    """Inverse of :func:`ego_to_raster`: (row, col) ``[..., 2]`` -> ego-frame (x, y) metres."""
+    q = np.asarray(ij, dtype=np.float64)
+    res = config.resolution
+    return np.stack([config.roi_x[1] - (q[..., 0] + 0.5) * res, config.roi_y[1] - (q[..., 1] + 0.5) * res], -1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Per-scene preparation: world-frame arrays grouped by layer, built once and reused per frame
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Layer:
+    """Ragged world-frame polylines of one layer: ``points [N, 2]`` holds the elements one after
+    another, element e having ``counts[e]`` points."""
+
+    points: np.ndarray
+    counts: np.ndarray  # [E]
+    bbox: np.ndarray  # [E, 4] (xmin, ymin, xmax, ymax)
+
+
+def _make_layer(arrays: list[np.ndarray]) -> _Layer:
+    if not arrays:
+        z = np.zeros(0, dtype=np.int64)
+        return _Layer(np.zeros((0, 2)), z, np.zeros((0, 4)))
+    counts = np.array([len(a) for a in arrays], dtype=np.int64)
+    pts = np.concatenate(arrays).astype(np.float64)
+    seg = np.repeat(np.arange(len(arrays)), counts)
+    bbox = np.full((len(arrays), 4), np.inf)
+    bbox[:, 2:] = -np.inf
+    np.minimum.at(bbox[:, 0], seg, pts[:, 0])
+    np.minimum.at(bbox[:, 1], seg, pts[:, 1])
+    np.maximum.at(bbox[:, 2], seg, pts[:, 0])
+    np.maximum.at(bbox[:, 3], seg, pts[:, 1])
+    return _Layer(pts, counts, bbox)
+
+
+def _polygon_rings(geom) -> list[np.ndarray]:
+    """Exterior and interior rings of a (Multi)Polygon as ``[N, 2]`` arrays (even-odd fill = holes)."""
+    if geom is None or geom.is_empty:
+        return []
+    polys = geom.geoms if geom.geom_type == "MultiPolygon" else [geom]
+    rings = []
+    for p in polys:
+        rings.append(np.asarray(p.exterior.coords)[:, :2])
+        rings.extend(np.asarray(r.coords)[:, :2] for r in p.interiors)
+    return rings
+
+
+@dataclass(frozen=True)
+class SceneLayers:
+    """A scene's map split into the raster's layers (world frame), ready to draw at any frame."""
+
+    divider: _Layer
+    crossing: _Layer
+    boundary: _Layer
+    drivable: _Layer  # rings of the drivable area, filled even-odd
+
+    @classmethod
+    def from_scene(cls, scene: Scene) -> "SceneLayers":
+        groups: dict[MapClass, list[np.ndarray]] = {c: [] for c in MapClass}
+        for el in scene.map_elements:
+            pts = np.asarray(el.points, dtype=np.float64)
+            if el.closed and el.cls == MapClass.BOUNDARY:
+                pts = np.concatenate([pts, pts[:1]])  # draw a closed boundary as a closed line
+            groups[el.cls].append(pts)
+        drivable_rings = _polygon_rings(scene.drivable)
+        boundary = groups[MapClass.BOUNDARY] or drivable_rings  # outline of the drivable area when not given
+        return cls(_make_layer(groups[MapClass.DIVIDER]), _make_layer(groups[MapClass.PED_CROSSING]), _make_layer(boundary), _make_layer(drivable_rings))
+
+
+# ----------------------------------------------------------------------------------------------
+# Drawing
+# ----------------------------------------------------------------------------------------------
+
+
+def _to_pixels(local_xy: np.ndarray, config: PerceptionConfig) -> np.ndarray:
+    """Ego metres -> OpenCV fixed-point (col, row) int32 coordinates."""
+    rc = ego_to_raster(local_xy, config)
+    return np.round(rc[..., ::-1] * _SCALE).astype(np.int32)
+
+
+def _layer_pixels(layer: _Layer, origin_xy, origin_yaw, misalign: np.ndarray, reach: float, config: PerceptionConfig) -> list[np.ndarray]:
+    """Elements of ``layer`` whose bounding box comes within ``reach`` of the origin, in pixels."""
+    if not len(layer.counts):
+        return []
+    o = np.asarray(origin_xy)
+    near = (layer.bbox[:, 0] <= o[0] + reach) & (layer.bbox[:, 2] >= o[0] - reach) & (layer.bbox[:, 1] <= o[1] + reach) & (layer.bbox[:, 3] >= o[1] - reach)
+    if not near.any():
+        return []
+    idx = np.flatnonzero(near)
+    local = world_to_local(layer.points[np.repeat(near, layer.counts)], o, origin_yaw)
+    c, s = np.cos(misalign[2]), np.sin(misalign[2])
+    local = np.stack([c * local[:, 0] - s * local[:, 1] + misalign[0], s * local[:, 0] + c * local[:, 1] + misalign[1]], -1)
+    pix = _to_pixels(local, config)
+    return np.split(pix, np.cumsum(layer.counts[idx])[:-1])
+
+
+@lru_cache(maxsize=8)
+def _range_map(config: PerceptionConfig) -> np.ndarray:
+    """``[H, W]`` distance of each pixel centre from the ego, metres."""
+    _, h, w = config.shape
+    rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    xy = raster_to_ego(np.stack([rows, cols], -1), config)
+    return np.hypot(xy[..., 0], xy[..., 1]).astype(np.float32)
+
+
+def _shadow_polygons(corners: np.ndarray, far: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Occlusion shadows of boxes seen from the origin.
+
+    corners ``[A, 4, 2]`` ego metres. Returns (quads ``[A, 4, 2]``: the two silhouette corners and
+    their projections to distance ``far``; c_min ``[A, 2]``, c_max ``[A, 2]``: the silhouette corners,
+    counter-clockwise order).
+    """
+    centre = corners.mean(1)
+    rel = np.arctan2(corners[..., 1], corners[..., 0]) - np.arctan2(centre[:, 1], centre[:, 0])[:, None]
+    rel = (rel + np.pi) % (2 * np.pi) - np.pi
+    ar = np.arange(len(corners))
+    c_min = corners[ar, rel.argmin(1)]
+    c_max = corners[ar, rel.argmax(1)]
+    scale = lambda p: p * (far / np.maximum(np.linalg.norm(p, axis=-1, keepdims=True), 1e-6))  # noqa: E731
+    quads = np.stack([c_min, c_max, scale(c_max), scale(c_min)], 1)
+    return quads, c_min, c_max
+
+
+def _occluded(points: np.ndarray, c_min: np.ndarray, c_max: np.ndarray) -> np.ndarray:
+    """``[P, A]`` True where point p lies in the shadow of box a (inside its wedge, beyond its chord)."""
+    cross = lambda a, b: a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]  # noqa: E731
+    p = points[:, None, :]
+    in_wedge = (cross(c_min[None], p) >= 0) & (cross(p, c_max[None]) >= 0)
+    beyond = cross((c_max - c_min)[None], p - c_min[None]) < 0
+    return in_wedge & beyond
+
+
+def render_layers(
+    layers: SceneLayers,
+    origin_xy: np.ndarray,
+    origin_yaw: float,
+    agent_boxes: list[np.ndarray],
+    config: PerceptionConfig,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Render the raster at one ego pose (world frame) from prepared layers.
+
+    agent_boxes: per entry of :data:`AGENT_CHANNEL_SECONDS`, ``[A_t, 5]`` world-frame boxes
+    (x, y, yaw, length, width) of the agents seen at that past time (empty where before the log).
+    Returns ``[C, H, W]`` float32 in [0, 1].
+    """
+    c_, h, w = config.shape
+    out = np.zeros((c_, h, w), dtype=np.float32)
+    reach = float(np.hypot(*np.abs(np.r_[config.roi_x, config.roi_y]).reshape(2, 2).max(1))) + 1.0
+    misalign = np.array([rng.normal(0, config.shift_std_m), rng.normal(0, config.shift_std_m), rng.normal(0, config.rot_std_rad)])
+    thickness = int(config.line_width_px)
+    draws = (
+        (Channel.DIVIDER, layers.divider, "line"),
+        (Channel.BOUNDARY, layers.boundary, "line"),
+        (Channel.PED_CROSSING, layers.crossing, "fill"),
+        (Channel.DRIVABLE, layers.drivable, "fill"),
+    )
+    for ch, layer, mode in draws:
+        # Drivable rings can be far larger than the ROI; cull them by box overlap with a long reach.
+        pix = _layer_pixels(layer, origin_xy, origin_yaw, misalign, reach if ch != Channel.DRIVABLE else 1e9, config)
+        if not pix:
+            continue
+        if mode == "line":
+            cv2.polylines(out[ch], pix, False, 1.0, thickness, cv2.LINE_8, _SHIFT)
+        else:
+            cv2.fillPoly(out[ch], pix, 1.0, cv2.LINE_8, _SHIFT)
+
+    # Agents seen now and in the past, in the current ego frame (never the future).
+    now = np.asarray(agent_boxes[0], dtype=np.float64).reshape(-1, 5)
+    visibility = np.ones((h, w), dtype=np.float32)
+    occluded_now = np.zeros(len(now), dtype=bool)
+    if config.occlusion and len(now):
+        corners = world_to_local(box_corners(*now.T), origin_xy, origin_yaw)  # [A, 4, 2]
+        centre = corners.mean(1)
+        dist = np.linalg.norm(centre, axis=1)
+        half_diag = 0.5 * np.hypot(now[:, 3], now[:, 4])
+        casts = (dist < config.occlusion_range_m) & (dist > half_diag + 0.1)  # the ego is not inside it
+        if casts.any():
+            quads, c_min, c_max = _shadow_polygons(corners[casts], far=4.0 * reach)
+            shadow = np.zeros((h, w), dtype=np.uint8)
+            # One convex fill per box: fillPoly's even-odd rule would cancel overlapping shadows.
+            for poly in _to_pixels(np.concatenate([quads, corners[casts]], 0), config):
+                cv2.fillConvexPoly(shadow, poly, 1, cv2.LINE_8, _SHIFT)
+            visibility[shadow > 0] = 0.0
+            hidden = _occluded(centre, c_min, c_max)  # [A, A_casts]
+            hidden[np.flatnonzero(casts), np.arange(int(casts.sum()))] = False  # a box never hides itself
+            occluded_now = hidden.any(1)
+    for k, (ch, _) in enumerate(AGENT_CHANNEL_SECONDS):
+        boxes = np.asarray(agent_boxes[k], dtype=np.float64).reshape(-1, 5)
+        keep = rng.random(len(boxes)) >= config.agent_miss_prob
+        if k == 0:
+            keep &= ~occluded_now
+        if not keep.any():
+            continue
+        corners = world_to_local(box_corners(*boxes[keep].T), origin_xy, origin_yaw)
+        for poly in _to_pixels(corners, config):
+            cv2.fillConvexPoly(out[ch], poly, 1.0, cv2.LINE_8, _SHIFT)
+
+    # Degradations of the perceived map.
+    maps = out[: len(MAP_CHANNELS)]
+    if config.blur_sigma_px > 0:
+        for ch in MAP_CHANNELS:
+            cv2.GaussianBlur(maps[ch], (0, 0), config.blur_sigma_px, dst=maps[ch])
+        np.clip(maps, 0.0, 1.0, out=maps)
+    if config.range_decay_m > 0:
+        sensed = visibility * np.exp(-_range_map(config) / config.range_decay_m)
+    else:
+        sensed = visibility
+    maps *= sensed[None]
+    if config.dropout > 0:
+        b = config.dropout_block_px
+        cells = rng.random((len(MAP_CHANNELS), -(-h // b), -(-w // b))) >= config.dropout
+        maps *= np.repeat(np.repeat(cells, b, 1), b, 2)[:, :h, :w]
+    n_clutter = int(rng.poisson(config.clutter_rate)) if config.clutter_rate > 0 else 0
+    if n_clutter:
+        centres = rng.uniform([0, 0], [w, h], size=(n_clutter, 2))
+        radii = rng.uniform(0.5, 2.5, n_clutter) * _SCALE
+        chans = rng.choice([int(Channel.DIVIDER), int(Channel.BOUNDARY)], n_clutter)
+        levels = rng.uniform(0.3, 1.0, n_clutter)
+        for (cx, cy), r, ch, v in zip(np.round(centres * _SCALE).astype(int), radii.astype(int), chans, levels):
+            cv2.circle(maps[ch], (int(cx), int(cy)), int(r), float(v), -1, cv2.LINE_8, _SHIFT)
+    if config.noise_std > 0:
+        maps += rng.normal(0.0, config.noise_std, size=maps.shape).astype(np.float32)
+        np.clip(maps, 0.0, 1.0, out=maps)
+    out[Channel.VISIBILITY] = visibility
+    return out
+
+
+def agent_boxes_at(scene: Scene, frame: int, seconds_ago: float) -> np.ndarray:
+    """World boxes ``[A_t, 5]`` of agents valid ``seconds_ago`` before ``frame`` (empty before the log)."""
+    f = frame - int(round(seconds_ago / scene.dt))
+    if f < 0:
+        return np.zeros((0, 5))
+    valid = scene.agent_valid[:, f]
+    return np.concatenate([scene.agent_xy[valid, f], scene.agent_yaw[valid, f, None], scene.agent_size[valid]], 1)
+
+
+def render_raster(scene: Scene, frame: int, config: PerceptionConfig = PerceptionConfig(), rng: np.random.Generator | None = None, layers: SceneLayers | None = None) -> np.ndarray:
+    """Render the BEV sensor raster ``[C, H, W]`` float32 of ``scene`` at ``frame`` (ego frame there).
+
+    Uses the map, the ego pose at ``frame`` and agent boxes at ``frame``, ``frame - 0.5 s`` and
+    ``frame - 1.0 s`` only. ``rng`` drives every random degradation (default: seed 0); pass
+    ``layers`` (from :meth:`SceneLayers.from_scene`) to reuse the per-scene preparation.
+    """
+    if not 0 <= frame < scene.num_frames:
+        raise IndexError(f"render_raster: frame {frame} outside the scene's {scene.num_frames} frames")
+    rng = np.random.default_rng(0) if rng is None else rng
+    layers = SceneLayers.from_scene(scene) if layers is None else layers
+    boxes = [agent_boxes_at(scene, frame, s) for _, s in AGENT_CHANNEL_SECONDS]
+    return render_layers(layers, scene.ego_xy[frame], float(scene.ego_yaw[frame]), boxes, config, rng)
+
+
+__all__ = [
+    "Channel",
+    "NUM_CHANNELS",
+    "PRESETS",
+    "PerceptionConfig",
+    "SceneLayers",
+    "ego_to_raster",
+    "raster_to_ego",
+    "render_layers",
+    "render_raster",
+    "agent_boxes_at",
+]
