@@ -1,0 +1,164 @@
+"""Checkpoint safety: round trips, and one-line CheckpointErrors for every bad file.
+
+Pickles are crafted so that unpickling them would create a marker file: the marker must never
+appear, which proves the file was refused by its bytes, not after loading it.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+from uncad import checkpoint as ck
+from uncad.errors import CheckpointError
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_train import TinyPlanner  # noqa: E402
+
+
+def _ident(m, name="tiny"):
+    return ck.model_identity(m, name, {})
+
+
+def _trained_optimizer(model):
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 ** s)
+    for _ in range(2):
+        opt.zero_grad()
+        sum(p.square().sum() for p in model.parameters()).backward()
+        opt.step()
+        sched.step()
+    return opt, sched
+
+
+def test_round_trip_restores_weights_optimizer_scheduler_and_rng(tmp_path):
+    torch.manual_seed(0)
+    m = TinyPlanner()
+    opt, sched = _trained_optimizer(m)
+    folder = ck.save_checkpoint(tmp_path / "c", m, _ident(m), step=7, epoch=1, metrics={"val/l2": 1.5}, config={"a": 1}, optimizer=opt, scheduler=sched)
+    after_save = torch.rand(3)  # what the RNG yields next after the save point
+    m2 = TinyPlanner()
+    opt2 = torch.optim.AdamW(m2.parameters(), lr=1e-2)
+    sched2 = torch.optim.lr_scheduler.LambdaLR(opt2, lambda s: 0.5 ** s)
+    ck.load_weights(m2, folder)
+    state = ck.load_training_state(folder, opt2, sched2)
+    assert state["step"] == 7 and state["metrics"] == {"val/l2": 1.5} and state["config"] == {"a": 1}
+    assert torch.equal(torch.rand(3), after_save)
+    for k, v in m.state_dict().items():
+        assert torch.equal(v, m2.state_dict()[k])
+    s1, s2 = opt.state_dict(), opt2.state_dict()
+    for i in s1["state"]:
+        for k in s1["state"][i]:
+            assert torch.equal(s1["state"][i][k], s2["state"][i][k])
+    assert sched2.get_last_lr() == sched.get_last_lr() and sched2.last_epoch == 2
+    assert not any(p.suffix in (".pt", ".pth", ".pkl") for p in folder.iterdir())
+
+
+class _Boom:
+    """Unpickling this writes a marker file (what a malicious checkpoint could do)."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+@pytest.mark.parametrize("how", ["torch_save", "raw_pickle", "renamed_safetensors"])
+def test_pickled_checkpoints_are_refused_without_unpickling(tmp_path, how):
+    marker = tmp_path / "UNPICKLED"
+    payload = {"w": _Boom(str(marker))}
+    folder = tmp_path / "c"
+    folder.mkdir()
+    if how == "torch_save":
+        target = folder / "model.pt"
+        torch.save(payload, target)
+    elif how == "raw_pickle":
+        target = folder / "weights.pkl"
+        target.write_bytes(pickle.dumps(payload, protocol=4))
+    else:  # a pickle under the safetensors name, beside a valid state.json
+        m = TinyPlanner()
+        ck.save_checkpoint(folder, m, _ident(m), step=1, epoch=0)
+        target = folder / ck.MODEL_FILE
+        target.write_bytes(pickle.dumps(payload, protocol=4))
+    for arg in (target, folder):
+        with pytest.raises(CheckpointError) as err:
+            ck.load_weights(TinyPlanner(), arg)
+        msg = str(err.value)
+        assert "\n" not in msg and "pickle" in msg and str(folder) in msg
+    assert not marker.exists()
+
+
+def test_truncated_and_corrupt_files_give_one_line_errors(tmp_path):
+    m = TinyPlanner()
+    folder = ck.save_checkpoint(tmp_path / "c", m, _ident(m), step=1, epoch=0, optimizer=_trained_optimizer(m)[0])
+    model_file = folder / ck.MODEL_FILE
+    good = model_file.read_bytes()
+    cases = {
+        "truncated": good[: len(good) // 2],
+        "truncated header": good[:5],
+        "garbage": os.urandom(len(good)),
+        "bad header json": good[:8] + b"{not json" + good[17:],
+    }
+    for name, data in cases.items():
+        model_file.write_bytes(data)
+        with pytest.raises(CheckpointError) as err:
+            ck.load_weights(TinyPlanner(), folder)
+        msg = str(err.value)
+        assert "\n" not in msg and str(model_file) in msg, name
+    model_file.write_bytes(good)
+    (folder / ck.STATE_FILE).write_text('{"format": "uncad-checkpoint/1", "st')
+    with pytest.raises(CheckpointError, match="state.json: corrupt or truncated JSON"):
+        ck.load_weights(TinyPlanner(), folder)
+    with pytest.raises(CheckpointError, match="not found"):
+        ck.load_weights(TinyPlanner(), tmp_path / "missing")
+
+
+def test_wrong_family_and_wrong_shape_are_named(tmp_path):
+    m = TinyPlanner(width=8)
+    folder = ck.save_checkpoint(tmp_path / "c", m, _ident(m), step=1, epoch=0)
+
+    class Other(TinyPlanner):
+        family = "vad"
+
+    with pytest.raises(CheckpointError, match=r"model.family: expected 'vad' .* got 'tiny'"):
+        ck.load_weights(Other(width=8), folder)
+    with pytest.raises(CheckpointError, match=r"conv.0.weight: expected shape \(16, 2, 3, 3\), got \(8, 2, 3, 3\)"):
+        ck.load_weights(TinyPlanner(width=16), folder)
+
+    class Extra(TinyPlanner):
+        def __init__(self):
+            super().__init__(width=8)
+            self.extra = nn.Linear(2, 2)
+
+    with pytest.raises(CheckpointError, match="missing"):
+        ck.load_weights(Extra(), folder)
+
+
+def test_inference_checkpoint_cannot_resume_and_manager_keeps_last_and_best(tmp_path):
+    m = TinyPlanner()
+    folder = ck.save_checkpoint(tmp_path / "inf", m, _ident(m), step=3, epoch=0)
+    with pytest.raises(CheckpointError, match="inference-only"):
+        ck.load_training_state(folder, torch.optim.AdamW(m.parameters()))
+    mgr = ck.CheckpointManager(tmp_path / "run", keep_last=2, keep_best=1, metric="val/l2", mode="min")
+    for step, l2 in [(1, 3.0), (2, 1.0), (3, 2.0), (4, 2.5), (5, 4.0)]:
+        mgr.save(m, _ident(m), step=step, epoch=0, metrics={"val/l2": l2})
+    names = [p.name for p in ck.list_checkpoints(tmp_path / "run")]
+    assert names == ["step-00000002", "step-00000004", "step-00000005"]
+    assert ck.best_checkpoint(tmp_path / "run").name == "step-00000002"
+    assert ck.find_latest(tmp_path / "run").name == "step-00000005"
+    assert ck.resolve(tmp_path / "run").name == "step-00000002"  # a run folder means its best
+    (tmp_path / "run" / ".tmp-step-00000009-1").mkdir()  # left by a killed writer
+    assert ck.find_latest(tmp_path / "run").name == "step-00000005"  # never taken for a checkpoint
+    ck.CheckpointManager(tmp_path / "run", keep_last=2, keep_best=1, metric="val/l2", mode="min")
+    assert not list((tmp_path / "run").glob(".tmp-*"))  # a restarted run clears it
+    mgr2 = ck.CheckpointManager(tmp_path / "run2", keep_last=1, keep_best=0, metric="val/l2", mode="max")
+    mgr2.save(m, _ident(m), step=1, epoch=0)
+    mgr2.save(m, _ident(m), step=1, epoch=0)  # re-saving a step replaces it whole
+    assert [p.name for p in ck.list_checkpoints(tmp_path / "run2")] == ["step-00000001"]
