@@ -42,3 +42,20 @@ def test_raster_encoder_shapes_and_orientation():
     assert diff.argmax() // 8 == 14
     assert diff[11:, 4:].mean() > 2 * diff[:4, :4].mean()
     assert torch.isfinite(f.tokens).all()
+
+
+def test_raster_flip_matches_the_perception_pixel_mapping():
+    """After the encoder's flips, raster pixel (i, j) has the SceneFeatures cell centre of (i, j)."""
+    import numpy as np
+
+    from uncad.model.encoders import cell_centers
+    from uncad.sim.perception import ego_to_raster, raster_to_ego
+
+    cfg = RasterEncoderConfig()
+    assert cfg.raster_x_descending and cfg.raster_y_descending
+    centres = cell_centers(120, 60, cfg.roi).numpy()  # convention after the flips
+    xy = np.array([[25.3, 12.1], [-29.9, -14.9], [0.1, -7.6]])
+    rc = np.floor(ego_to_raster(xy)).astype(int) + (ego_to_raster(xy) % 1 > 0.5)  # nearest pixel
+    flipped = np.stack([119 - rc[:, 0], 59 - rc[:, 1]], -1)
+    np.testing.assert_allclose(centres[flipped[:, 0], flipped[:, 1]], raster_to_ego(rc), atol=1e-5)
+    np.testing.assert_allclose(centres[flipped[:, 0], flipped[:, 1]], xy, atol=0.25 + 1e-6)

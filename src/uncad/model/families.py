@@ -1,0 +1,206 @@
+"""The two planner families of the paper and the switches of its ablation (Table 3).
+
+One :class:`Planner` class wires the pieces; a :class:`PlannerConfig` says which::
+
+    SceneEncoder -> MapDecoder (MUE when mue=True) -> [UncertaintyEncoder when ugpnp=True]
+                 -> AgentDecoder -> MotionHead (cross to Q_m' or Q_m) -> PlanHead -> selection
+
+family "vad"          global attention over the dense BEV tokens (map and agents); without
+                      UGPnP it plans one trajectory per command (N_e = 1) and does no selection.
+family "sparsedrive"  sparse instance queries that sample ``bev`` at their points; multi-modal
+                      plans in every setting; its baseline rescored by agent-only CAS.
+
+switches (Table 3): ``mue`` Laplace map head (scale b); ``ugpnp`` motion and planning
+cross-attend to the uncertainty-fused Q_m' (else to the deterministic Q_m) and, for VAD, plan
+N_e = 6 modes; ``cas`` agent-only collision-aware selection; ``ucas`` full UCAS.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Optional
+
+import torch
+from torch import Tensor, nn
+
+from ..batch import InputBatch, TargetBatch, require_inputs
+from ..errors import ConfigError
+from ..predictions import AgentPrediction, ModelOutput
+from ..scene import FUTURE_STEPS, HISTORY_STEPS, MAP_POINTS, ROI_X, ROI_Y
+from .encoders import RasterBEVEncoder, RasterEncoderConfig
+from .layers import Extent
+from .losses import LossConfig, detection_loss, motion_loss, plan_loss
+from .map_head import MapDecoder, MapHeadConfig
+from .map_loss import MapLossConfig, map_loss
+from .motion import AgentDecoder, AgentHeadConfig, MotionHead, map_query_pos
+from .planning import PlanHead, PlanHeadConfig, agent_pos
+from .uncertainty import UncertaintyConfig, UncertaintyEncoder
+
+FAMILIES = ("vad", "sparsedrive")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Everything that defines a planner; serialisable with ``dataclasses.asdict``.
+
+    family                  "vad" or "sparsedrive"
+    mue / ugpnp / cas / ucas  ablation switches (module docstring); ugpnp and ucas need mue
+    dim / layers / heads / ffn  transformer width, decoder depth, heads, feed-forward width
+    map_queries / map_points   M map instance queries x P points
+    agent_queries           A agent queries
+    motion_modes            K motion modes per agent
+    plan_modes              N_e per command; None = the family default (VAD: 6 with UGPnP, 1
+                            without; SparseDrive: 6)
+    motion_layers / plan_layers  attention rounds of the motion / planning heads
+    in_channels             raster channels
+    unc_hidden              width of the uncertainty encoder's std MLP
+    roi                     metres covered by the map/agent heads and the raster
+    loss / map_loss         loss weights
+    """
+
+    family: str = "vad"
+    mue: bool = False
+    ugpnp: bool = False
+    cas: bool = False
+    ucas: bool = False
+    dim: int = 64
+    layers: int = 2
+    heads: int = 2
+    ffn: int = 128
+    map_queries: int = 50
+    map_points: int = MAP_POINTS
+    agent_queries: int = 30
+    motion_modes: int = 6
+    plan_modes: Optional[int] = None
+    motion_layers: int = 1
+    plan_layers: int = 1
+    steps: int = FUTURE_STEPS
+    history_steps: int = HISTORY_STEPS
+    in_channels: int = 8
+    unc_hidden: int = 64
+    roi: Extent = (ROI_X, ROI_Y)
+    loss: LossConfig = field(default_factory=LossConfig)
+    map_loss: MapLossConfig = field(default_factory=MapLossConfig)
+
+    def __post_init__(self) -> None:
+        if self.family not in FAMILIES:
+            raise ConfigError(f"PlannerConfig.family: expected one of {FAMILIES}, got {self.family!r}")
+        if self.ugpnp and not self.mue:
+            raise ConfigError("PlannerConfig.ugpnp: expected mue=True (UGPnP is guided by the MUE uncertainty), got mue=False")
+        if self.ucas and not self.mue:
+            raise ConfigError("PlannerConfig.ucas: expected mue=True (UCAS needs the Laplace scale b), got mue=False")
+        if self.cas and self.ucas:
+            raise ConfigError("PlannerConfig.cas: expected at most one of cas / ucas, got both")
+        if self.plan_modes is not None and self.plan_modes < 1:
+            raise ConfigError(f"PlannerConfig.plan_modes: expected None or >= 1, got {self.plan_modes}")
+        if tuple(map(tuple, self.map_loss.roi)) != tuple(map(tuple, self.roi)):
+            raise ConfigError(f"PlannerConfig.map_loss.roi: expected the planner roi {self.roi}, got {self.map_loss.roi}")
+
+    @property
+    def num_plan_modes(self) -> int:
+        """N_e after the family default is applied."""
+        if self.plan_modes is not None:
+            return self.plan_modes
+        return 1 if self.family == "vad" and not self.ugpnp else 6
+
+    @property
+    def head_mode(self) -> str:
+        """How the map and agent decoders gather scene features."""
+        return "global" if self.family == "vad" else "sampling"
+
+
+class Planner(nn.Module):
+    """End-to-end planner: ``planner(inputs: InputBatch) -> ModelOutput`` (metres, ego frame).
+
+    out.map    final-layer MapPrediction (scale None without MUE)
+    out.agents AgentPrediction, motion [B, A, K, T, 2]
+    out.plan   PlanCandidates, traj [B, 3, N_e, T, 2], logits [B, 3, N_e]
+    out.aux    {"map_layers": [MapPrediction per layer], "agent_layers": [AgentLayerOutput per layer]}
+    """
+
+    def __init__(self, config: PlannerConfig, name: str = "") -> None:
+        super().__init__()
+        c = config
+        self.config, self.name, self.family = c, name or f"{c.family}_custom", c.family
+        mode = c.head_mode
+        self.encoder = RasterBEVEncoder(RasterEncoderConfig(in_channels=c.in_channels, dim=c.dim, roi=c.roi, groups=min(8, c.dim // 4)))
+        self.map_head = MapDecoder(MapHeadConfig(num_queries=c.map_queries, num_points=c.map_points, dim=c.dim, layers=c.layers, heads=c.heads,
+                                                 ffn=c.ffn, laplace=c.mue, mode=mode, roi=c.roi))
+        self.uncertainty = UncertaintyEncoder(UncertaintyConfig(dim=c.dim, hidden=c.unc_hidden)) if c.ugpnp else None
+        agent_cfg = AgentHeadConfig(num_queries=c.agent_queries, dim=c.dim, layers=c.layers, heads=c.heads, ffn=c.ffn, mode=mode, roi=c.roi,
+                                    motion_modes=c.motion_modes, motion_layers=c.motion_layers, steps=c.steps)
+        self.agent_head = AgentDecoder(agent_cfg)
+        self.motion_head = MotionHead(agent_cfg)
+        self.plan_head = PlanHead(PlanHeadConfig(dim=c.dim, layers=c.plan_layers, heads=c.heads, ffn=c.ffn, modes=c.num_plan_modes,
+                                                 steps=c.steps, history_steps=c.history_steps, roi=c.roi))
+
+    def forward(self, inputs: InputBatch) -> ModelOutput:
+        inputs = require_inputs(inputs, f"{type(self).__name__}.forward")
+        c = self.config
+        feats = self.encoder(inputs)
+        maps = self.map_head(feats)
+        map_pred = maps.final
+        if self.uncertainty is not None:
+            q_point = maps.point_queries if maps.point_queries is not None else maps.queries
+            map_q = self.uncertainty(q_point, map_pred)  # Q_m'
+        else:
+            map_q = maps.queries  # Q_m: the deterministic guidance of the ablation
+        map_pos = map_query_pos(map_pred.points, c.roi, c.dim)
+        det = self.agent_head(feats)
+        boxes, logits = det.final.boxes, det.final.logits
+        motion, motion_logits, agent_q = self.motion_head(det.queries, boxes, map_q, map_pos)
+        plan = self.plan_head(inputs.ego_history, agent_q, agent_pos(boxes, c.roi, c.dim), map_q, map_pos)
+        agents = AgentPrediction(boxes=boxes, logits=logits, motion=motion, motion_logits=motion_logits)
+        return ModelOutput(map=map_pred, agents=agents, plan=plan, aux={"map_layers": maps.layers, "agent_layers": det.layers})
+
+    def loss(self, out: ModelOutput, targets: TargetBatch) -> dict[str, Tensor]:
+        """All loss terms (weighted scalars) and their sum ``"total"``."""
+        if not isinstance(targets, TargetBatch):
+            raise TypeError(f"{type(self).__name__}.loss: expected a TargetBatch, got {type(targets).__name__}")
+        c = self.config
+        terms = dict(map_loss(out.aux["map_layers"], targets, c.map_loss))
+        total = terms["map_total"]
+        match = None
+        for layer in out.aux["agent_layers"]:
+            det, match = detection_loss(layer.boxes, layer.logits, targets, c.roi, c.loss)
+            for k, v in det.items():
+                terms[k] = terms.get(k, 0.0) + v
+        terms.update(motion_loss(out.agents, match, targets, c.loss))
+        terms.update(plan_loss(out.plan, out.map, out.agents, targets, c.loss))
+        for k in ("det_cls", "det_box", "motion_reg", "motion_cls", "plan_reg", "plan_cls", "plan_boundary", "plan_collision", "plan_direction"):
+            total = total + terms[k]
+        terms["total"] = total
+        return terms
+
+    def selection_config(self):
+        """The :class:`uncad.select.UCASConfig` the switches ask for (all checks off = argmax)."""
+        from ..select import UCASConfig
+
+        base = UCASConfig.vad() if self.family == "vad" else UCASConfig.sparsedrive()
+        if self.config.ucas:
+            return base
+        if self.config.cas:
+            return UCASConfig.cas(base)
+        return dataclasses.replace(base, use_uncertainty=False, use_boundary=False, use_agents=False)
+
+    @torch.no_grad()
+    def select(self, out: ModelOutput, command: Tensor):
+        """One trajectory per sample for ``command [B]``: UCAS, CAS or the top-scored plan.
+
+        Returns :class:`uncad.select.Selection` (``traj [B, T, 2]`` plus per-candidate terms).
+        """
+        from ..select import select_plan
+
+        return select_plan(out.plan, command, out.map, out.agents, self.selection_config())
+
+    def set_anchors(self, anchors) -> None:
+        """Planning anchors ``[3, N_e, T, 2]`` metres (array/tensor, or a path from ``uncad anchors``)."""
+        if isinstance(anchors, (str, bytes)) or hasattr(anchors, "__fspath__"):
+            from .anchors import load_anchors
+
+            anchors = load_anchors(anchors)
+        self.plan_head.set_anchors(anchors)
+
+
+__all__ = ["FAMILIES", "PlannerConfig", "Planner"]

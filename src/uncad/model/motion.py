@@ -1,0 +1,221 @@
+"""Agents: detection decoder and uncertainty-guided motion prediction (UGPnP, paper §3C).
+
+``AgentDecoder`` turns A learned agent queries into boxes and class logits, layer by layer,
+gathering scene features either by cross-attention to all BEV tokens (``mode="global"``, VAD)
+or by sampling ``feats.bev`` around each query's current centre (``mode="sampling"``,
+SparseDrive). ``MotionHead`` then follows the paper's equations::
+
+    Q_a'  = SelfAttention(Q_a)
+    Q_a'' = CrossAttention(q=Q_a', k=v=Q_m')        # Q_m' = uncertainty-fused map queries
+    tau_a = MLP(Q_a'' + mode embedding)               # [B, A, K, T, 2] + mode logits [B, A, K]
+
+With ``ugpnp=False`` the caller passes the deterministic map queries Q_m instead of Q_m'.
+Everything leaving this module is in metres in the ego frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..errors import ConfigError, ContractError
+from ..scene import FUTURE_STEPS, ROI_X, ROI_Y, AgentClass
+from .encoders import SceneFeatures
+from .layers import MLP, Attention, DecoderLayer, Extent, FeedForward, denormalise_xy, inverse_sigmoid, metric_encoding
+
+MODES = ("global", "sampling")
+
+
+@dataclass(frozen=True)
+class AgentHeadConfig:
+    """Agent detection + motion configuration (defaults = tiny CPU size).
+
+    num_queries    A agent queries
+    dim / layers / heads / ffn   detection decoder width, depth, heads, feed-forward width
+    num_classes    agent classes (AgentClass order)
+    mode           "global" (cross-attention to BEV tokens) or "sampling" (grid_sample)
+    roi            ((xmin, xmax), (ymin, ymax)) metres; box centres live inside it
+    sample_points  sampling mode: feature samples per agent, offsets learned per query
+    sample_radius  sampling mode: largest sample offset from the centre, metres
+    size_init      initial (length, width) metres of every query's box
+    motion_modes   K motion modes per agent
+    motion_layers  self-attention + map cross-attention rounds of the motion head
+    steps          T_f future steps
+    """
+
+    num_queries: int = 30
+    dim: int = 64
+    layers: int = 2
+    heads: int = 2
+    ffn: int = 128
+    num_classes: int = len(AgentClass)
+    mode: str = "global"
+    roi: Extent = (ROI_X, ROI_Y)
+    sample_points: int = 4
+    sample_radius: float = 3.0
+    size_init: tuple = (4.0, 1.8)
+    motion_modes: int = 6
+    motion_layers: int = 1
+    steps: int = FUTURE_STEPS
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"AgentHeadConfig.mode: expected one of {MODES}, got {self.mode!r}")
+        for name in ("num_queries", "dim", "layers", "heads", "ffn", "num_classes", "sample_points", "motion_modes", "motion_layers", "steps"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"AgentHeadConfig.{name}: expected >= 1, got {getattr(self, name)}")
+        if self.dim % self.heads or self.dim % 4:
+            raise ConfigError(f"AgentHeadConfig.dim: expected a multiple of heads ({self.heads}) and of 4, got {self.dim}")
+
+
+@dataclass(frozen=True)
+class AgentLayerOutput:
+    """One detection layer. boxes [B, A, 5] (x, y, yaw, length, width) metres/radians; logits [B, A, C]."""
+
+    boxes: Tensor
+    logits: Tensor
+
+
+@dataclass(frozen=True)
+class AgentDecoderOutput:
+    """layers: one :class:`AgentLayerOutput` per layer (last = final); queries [B, A, D] Q_a."""
+
+    layers: list
+    queries: Tensor
+
+    @property
+    def final(self) -> AgentLayerOutput:
+        return self.layers[-1]
+
+
+class _BoxHead(nn.Module):
+    """Box refinement (centre delta in logit space, yaw as a unit vector, log size) + class logits."""
+
+    def __init__(self, cfg: AgentHeadConfig) -> None:
+        super().__init__()
+        d = cfg.dim
+        self.reg = MLP(d, d, 6, num_layers=2)  # d_cx, d_cy, sin, cos, d log l, d log w
+        self.cls = nn.Linear(d, cfg.num_classes)
+        # Tiny (not zero, so every layer gets a gradient) initial corrections of the reference box.
+        nn.init.normal_(self.reg.layers[-1].weight, std=1e-3)
+        with torch.no_grad():
+            self.reg.layers[-1].bias.copy_(torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0, 0.0]))
+
+    def forward(self, q: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        r = self.reg(q)
+        return r[..., 0:2], torch.atan2(r[..., 2], r[..., 3]), r[..., 4:6], self.cls(q)
+
+
+class AgentDecoder(nn.Module):
+    """``SceneFeatures -> AgentDecoderOutput``: A queries refine their boxes layer by layer."""
+
+    def __init__(self, cfg: AgentHeadConfig = AgentHeadConfig()) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d, a = cfg.dim, cfg.num_queries
+        self.query = nn.Embedding(a, d)
+        # Initial centres in logit space, spread over the ROI so queries start on distinct places.
+        self.ref = nn.Parameter(inverse_sigmoid(torch.rand(a, 2)))
+        self.log_size = nn.Parameter(torch.tensor(cfg.size_init).log())
+        self.pos_mlp = MLP(d, d, d, num_layers=2)
+        if cfg.mode == "global":
+            self.blocks = nn.ModuleList(DecoderLayer(d, cfg.heads, cfg.ffn) for _ in range(cfg.layers))
+        else:
+            self.self_attn = nn.ModuleList(Attention(d, cfg.heads) for _ in range(cfg.layers))
+            self.offsets = nn.ModuleList(nn.Linear(d, cfg.sample_points * 2) for _ in range(cfg.layers))
+            self.sample_proj = nn.ModuleList(nn.Linear(d, d) for _ in range(cfg.layers))
+            self.sample_norm = nn.ModuleList(nn.LayerNorm(d) for _ in range(cfg.layers))
+            self.ffn = nn.ModuleList(FeedForward(d, cfg.ffn) for _ in range(cfg.layers))
+        self.heads = nn.ModuleList(_BoxHead(cfg) for _ in range(cfg.layers))
+        self.out_norm = nn.LayerNorm(d)
+
+    def _sample(self, feats: SceneFeatures, i: int, q: Tensor, centre: Tensor) -> Tensor:
+        """Mean of BEV features ``[B, A, D]`` sampled at learned offsets around ``centre`` (metres)."""
+        b, a, _ = q.shape
+        off = torch.tanh(self.offsets[i](q)).view(b, a, self.cfg.sample_points, 2) * self.cfg.sample_radius
+        grid = feats.grid_coords(centre.unsqueeze(2) + off)  # [B, A, S, 2]
+        s = F.grid_sample(feats.bev, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        return self.sample_proj[i](s.mean(-1).transpose(1, 2))
+
+    def forward(self, feats: SceneFeatures) -> AgentDecoderOutput:
+        """feats: tokens [B, L, D], bev [B, D, h, w] -> boxes per layer (metres) and Q_a [B, A, D]."""
+        cfg = self.cfg
+        if feats.tokens.shape[-1] != cfg.dim:
+            raise ContractError(f"SceneFeatures.tokens: expected width {cfg.dim} (AgentHeadConfig.dim), got {feats.tokens.shape[-1]}")
+        bsz = feats.tokens.shape[0]
+        q = self.query.weight.unsqueeze(0).expand(bsz, -1, -1)
+        ref_logit = self.ref.unsqueeze(0).expand(bsz, -1, -1)
+        log_size = self.log_size.expand(bsz, cfg.num_queries, 2)
+        layers = []
+        for i in range(cfg.layers):
+            centre = denormalise_xy(ref_logit.sigmoid(), cfg.roi)
+            pos = self.pos_mlp(metric_encoding(centre, cfg.roi, cfg.dim))
+            if cfg.mode == "global":
+                q = self.blocks[i](q, feats.tokens, query_pos=pos, memory_pos=feats.pos)
+            else:
+                q = self.self_attn[i](q, pos)
+                q = self.sample_norm[i](q + self._sample(feats, i, q, centre))
+                q = self.ffn[i](q)
+            qn = self.out_norm(q)
+            d_xy, yaw, d_size, logits = self.heads[i](qn)
+            xy_logit = ref_logit + d_xy
+            size = (log_size + d_size).exp()
+            boxes = torch.cat([denormalise_xy(xy_logit.sigmoid(), cfg.roi), yaw.unsqueeze(-1), size], dim=-1)
+            layers.append(AgentLayerOutput(boxes=boxes, logits=logits))
+            # Refine from detached estimates (deformable-DETR style): each layer learns its own correction.
+            ref_logit, log_size = xy_logit.detach(), (log_size + d_size).detach()
+        return AgentDecoderOutput(layers=layers, queries=qn)
+
+
+def map_query_pos(points: Tensor, extent: Extent, dim: int) -> Tensor:
+    """Positional embedding ``[B, M, D]`` of map elements: sine encoding of their mean point.
+
+    points [B, M, P, 2] metres. Detached: map geometry guides the heads as a position, the map
+    loss alone decides where the elements are.
+    """
+    return metric_encoding(points.detach().mean(dim=2), extent, dim)
+
+
+class MotionHead(nn.Module):
+    """UGPnP motion prediction: agent self-attention, cross-attention to map queries, K modes.
+
+    forward(agent_q [B, A, D], boxes [B, A, 5], map_q [B, M, D], map_pos [B, M, D])
+    -> (motion [B, A, K, T, 2] absolute positions in metres, logits [B, A, K], Q_a'' [B, A, D])
+    """
+
+    def __init__(self, cfg: AgentHeadConfig = AgentHeadConfig()) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.dim
+        self.self_attn = nn.ModuleList(Attention(d, cfg.heads) for _ in range(cfg.motion_layers))
+        self.map_attn = nn.ModuleList(Attention(d, cfg.heads) for _ in range(cfg.motion_layers))
+        self.ffn = nn.ModuleList(FeedForward(d, cfg.ffn) for _ in range(cfg.motion_layers))
+        self.mode_embed = nn.Embedding(cfg.motion_modes, d)
+        self.traj = MLP(d, d, cfg.steps * 2, num_layers=3)
+        # No bias on the last score layer: a bias shared by all modes cancels in the mode softmax.
+        self.score = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 1, bias=False))
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, agent_q: Tensor, boxes: Tensor, map_q: Tensor, map_pos: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        cfg = self.cfg
+        centre = boxes[..., :2].detach()
+        pos = metric_encoding(centre, cfg.roi, cfg.dim)
+        q = agent_q
+        for sa, ca, ffn in zip(self.self_attn, self.map_attn, self.ffn):
+            q = sa(q, pos)
+            q = ca(q, pos, map_q, map_pos)
+            q = ffn(q)
+        q = self.norm(q)
+        b, a, _ = q.shape
+        mq = q.unsqueeze(2) + self.mode_embed.weight  # [B, A, K, D]
+        # Per-step displacements, accumulated from the detected centre (detached so the motion
+        # loss does not move the detection): positions stay absolute, as AgentPrediction wants.
+        steps = self.traj(mq).view(b, a, cfg.motion_modes, cfg.steps, 2).cumsum(dim=3)
+        motion = centre[:, :, None, None, :] + steps
+        return motion, self.score(mq).squeeze(-1), q
+
+
+__all__ = ["AgentHeadConfig", "AgentDecoder", "AgentDecoderOutput", "AgentLayerOutput", "MotionHead", "map_query_pos", "MODES"]

@@ -1,0 +1,120 @@
+"""Uncertainty-guided ego planning (UGPnP, paper §3C).
+
+The ego query comes from the ego history (no ego status, as the paper); mode queries encode the
+K-means anchors ``[3, N_e, T, 2]`` (one set per driving command, see :mod:`.anchors`)::
+
+    Q_e'   = SelfAttention(Q_e + Q_mode)              # 3 * N_e plan queries
+    Q_e''  = CrossAttention(q=Q_e', k=v=Q_a'')        # agents after motion prediction
+    Q_e''' = CrossAttention(q=Q_e'', k=v=Q_m')        # uncertainty-fused map queries
+    tau_e  = anchor + MLP(Q_e''')                      # [B, 3, N_e, T, 2] + scores [B, 3, N_e]
+
+With ``ugpnp=False`` the caller passes the deterministic map queries Q_m instead of Q_m'; the
+VAD baseline uses one anchor per command (``N_e = 1``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from ..errors import ConfigError, ContractError
+from ..predictions import PlanCandidates
+from ..scene import FUTURE_STEPS, HISTORY_STEPS, ROI_X, ROI_Y, Command
+from .anchors import default_anchors
+from .layers import MLP, Attention, Extent, FeedForward, metric_encoding
+
+
+@dataclass(frozen=True)
+class PlanHeadConfig:
+    """Ego planning head configuration (defaults = tiny CPU size).
+
+    dim / layers / heads / ffn   width, rounds of (self, agent, map) attention, heads, FFN width
+    modes          N_e plan modes per command
+    steps          T_f future steps
+    history_steps  past ego positions fed to the ego query
+    motion_scale   metres per unit for the anchor/history MLP inputs (keeps them O(1))
+    roi            extent of the positional encodings of agents (metres)
+    """
+
+    dim: int = 64
+    layers: int = 1
+    heads: int = 2
+    ffn: int = 128
+    modes: int = 6
+    steps: int = FUTURE_STEPS
+    history_steps: int = HISTORY_STEPS
+    motion_scale: float = 10.0
+    roi: Extent = (ROI_X, ROI_Y)
+
+    def __post_init__(self) -> None:
+        for name in ("dim", "layers", "heads", "ffn", "modes", "steps", "history_steps"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"PlanHeadConfig.{name}: expected >= 1, got {getattr(self, name)}")
+        if self.dim % self.heads or self.dim % 4:
+            raise ConfigError(f"PlanHeadConfig.dim: expected a multiple of heads ({self.heads}) and of 4, got {self.dim}")
+        if not self.motion_scale > 0:
+            raise ConfigError(f"PlanHeadConfig.motion_scale: expected > 0 metres, got {self.motion_scale}")
+
+
+class PlanHead(nn.Module):
+    """forward(ego_history [B, H, 2], agent_q [B, A, D], agent_pos [B, A, D], map_q [B, M, D],
+    map_pos [B, M, D]) -> PlanCandidates(traj [B, 3, N_e, T, 2] metres, logits [B, 3, N_e]).
+
+    ``anchors`` is a buffer ``[3, N_e, T, 2]`` (saved with the weights); :meth:`set_anchors`
+    replaces it with fitted anchors.
+    """
+
+    def __init__(self, cfg: PlanHeadConfig = PlanHeadConfig()) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d, c = cfg.dim, len(Command)
+        self.register_buffer("anchors", torch.from_numpy(default_anchors(cfg.modes, cfg.steps)))
+        self.ego_mlp = MLP(cfg.history_steps * 2, d, d, num_layers=2)
+        self.mode_mlp = MLP(cfg.steps * 2, d, d, num_layers=2)
+        self.cmd_embed = nn.Embedding(c, d)
+        self.self_attn = nn.ModuleList(Attention(d, cfg.heads) for _ in range(cfg.layers))
+        self.agent_attn = nn.ModuleList(Attention(d, cfg.heads) for _ in range(cfg.layers))
+        self.map_attn = nn.ModuleList(Attention(d, cfg.heads) for _ in range(cfg.layers))
+        self.ffn = nn.ModuleList(FeedForward(d, cfg.ffn) for _ in range(cfg.layers))
+        self.norm = nn.LayerNorm(d)
+        self.traj = MLP(d, d, cfg.steps * 2, num_layers=3)
+        self.score = MLP(d, d, 1, num_layers=2)
+        # Start close to the anchors: a tiny (not zero, so every layer gets a gradient) residual.
+        nn.init.normal_(self.traj.layers[-1].weight, std=1e-3)
+        nn.init.zeros_(self.traj.layers[-1].bias)
+
+    def set_anchors(self, anchors: Tensor) -> None:
+        """Replace the anchors with ``[3, N_e, T, 2]`` metres (e.g. from :func:`.anchors.fit_anchors`)."""
+        anchors = torch.as_tensor(anchors, dtype=self.anchors.dtype)
+        if anchors.shape != self.anchors.shape or not torch.isfinite(anchors).all():
+            raise ContractError(f"PlanHead.set_anchors: expected finite anchors {tuple(self.anchors.shape)}, got {tuple(anchors.shape)}")
+        self.anchors.copy_(anchors)
+
+    def forward(self, ego_history: Tensor, agent_q: Tensor, agent_pos: Tensor, map_q: Tensor, map_pos: Tensor) -> PlanCandidates:
+        cfg = self.cfg
+        b = ego_history.shape[0]
+        c, n = self.anchors.shape[:2]
+        if ego_history.shape[1:] != (cfg.history_steps, 2):
+            raise ContractError(f"InputBatch.ego_history: expected [B, {cfg.history_steps}, 2], got {tuple(ego_history.shape)}")
+        ego = self.ego_mlp(ego_history.reshape(b, -1) / cfg.motion_scale)  # [B, D]
+        mode = self.mode_mlp(self.anchors.reshape(c, n, -1) / cfg.motion_scale) + self.cmd_embed.weight[:, None]  # [3, N, D]
+        q = ego[:, None, :] + mode.reshape(1, c * n, -1)  # [B, 3N, D]
+        pos = mode.reshape(1, c * n, -1).expand(b, -1, -1)
+        for sa, aa, ma, ffn in zip(self.self_attn, self.agent_attn, self.map_attn, self.ffn):
+            q = sa(q, pos)
+            q = aa(q, pos, agent_q, agent_pos)
+            q = ma(q, pos, map_q, map_pos)
+            q = ffn(q)
+        q = self.norm(q).view(b, c, n, -1)
+        traj = self.anchors + self.traj(q).view(b, c, n, cfg.steps, 2) * cfg.motion_scale
+        return PlanCandidates(traj=traj, logits=self.score(q).squeeze(-1))
+
+
+def agent_pos(boxes: Tensor, extent: Extent, dim: int) -> Tensor:
+    """Positional embedding ``[B, A, D]`` of detected agents (sine encoding of their centres)."""
+    return metric_encoding(boxes[..., :2].detach(), extent, dim)
+
+
+__all__ = ["PlanHeadConfig", "PlanHead", "agent_pos"]

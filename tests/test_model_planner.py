@@ -1,0 +1,87 @@
+"""Every registered planner: forward/backward, gradients everywhere, shapes, determinism, guards."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from uncad.errors import ConfigError
+from uncad.model.registry import create_model, list_models, model_config
+
+from model_fixtures import tiny_batch
+
+TINY = [n for n in list_models() if n.endswith("_tiny")]
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return tiny_batch(3)
+
+
+@pytest.mark.parametrize("name", TINY)
+def test_forward_backward_every_parameter_gets_a_gradient(name, batch):
+    torch.manual_seed(0)
+    inputs, targets = batch
+    model = create_model(name)
+    out = model(inputs)
+    cfg = model.config
+    n_e = 1 if (cfg.family == "vad" and not cfg.ugpnp) else 6
+    b = inputs.batch_size
+    assert out.plan.traj.shape == (b, 3, n_e, 6, 2) and out.plan.logits.shape == (b, 3, n_e)
+    assert out.map.points.shape == (b, cfg.map_queries, 20, 2)
+    assert (out.map.scale is not None) == cfg.mue
+    assert out.agents.boxes.shape == (b, cfg.agent_queries, 5)
+    assert out.agents.motion.shape == (b, cfg.agent_queries, 6, 6, 2)
+    losses = model.loss(out, targets)
+    for k, v in losses.items():
+        assert torch.isfinite(v).all(), k
+    losses["total"].backward()
+    dead = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all() or not p.grad.abs().sum() > 0]
+    assert not dead, dead
+
+
+@pytest.mark.parametrize("name", ["vad_uncad_tiny", "sparsedrive_base_tiny"])
+def test_same_seed_same_outputs(name, batch):
+    inputs, _ = batch
+    outs = []
+    for _ in range(2):
+        torch.manual_seed(3)
+        outs.append(create_model(name)(inputs))
+    torch.testing.assert_close(outs[0].plan.traj, outs[1].plan.traj, rtol=0, atol=0)
+    torch.testing.assert_close(outs[0].map.points, outs[1].map.points, rtol=0, atol=0)
+
+
+def test_model_refuses_ground_truth(batch):
+    inputs, targets = batch
+    model = create_model("vad_base_tiny")
+    with pytest.raises(TypeError, match="InputBatch"):
+        model(targets)
+    with pytest.raises(TypeError, match="TargetBatch"):
+        model.loss(model(inputs), inputs)
+
+
+def test_uncertainty_changes_the_plan(batch):
+    """The b of the map head reaches the plan through Q_m' (UGPnP), and not without UGPnP."""
+    inputs, _ = batch
+    for ugpnp, expect_change in ((True, True), (False, False)):
+        torch.manual_seed(0)
+        model = create_model("vad_tiny", mue=True, ugpnp=ugpnp).eval()
+        base = model(inputs).plan.traj
+        with torch.no_grad():
+            for head in model.map_head.heads:
+                head.scale.bias.add_(1.0)
+        changed = not torch.equal(base, model(inputs).plan.traj)
+        assert changed == expect_change
+
+
+def test_ablation_switches_and_config(batch):
+    cfg = model_config("vad_small", mue=True, ugpnp=True, cas=True)
+    assert cfg.num_plan_modes == 6 and cfg.head_mode == "global"
+    assert model_config("sparsedrive_base_tiny").cas and model_config("sparsedrive_base_tiny").head_mode == "sampling"
+    assert dataclasses.asdict(create_model("vad_uncad_tiny").config)["ucas"] is True
+    with pytest.raises(ConfigError, match="ugpnp"):
+        model_config("vad_small", ugpnp=True)
+    with pytest.raises(ConfigError, match="unknown"):
+        model_config("vad_small", wings=2)
+    with pytest.raises(ConfigError, match="create_model.name"):
+        create_model("vad_huge")
