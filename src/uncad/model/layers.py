@@ -149,14 +149,16 @@ class DecoderLayer(nn.Module):
     """One transformer decoder layer: optional self-attention, cross-attention, feed-forward.
 
     ``x [B, L, D]`` queries, ``memory [B, S, D]``; positions are added to queries / keys only.
-    Pass ``memory=None`` to skip the cross-attention (e.g. a sampling-mode head that gathers its
-    features itself and only needs self-attention + FFN).
+    ``cross_attn=False`` builds a layer without cross-attention (e.g. a sampling-mode head that
+    gathers its features itself); it must then be called with ``memory=None``.
     """
 
-    def __init__(self, dim: int, heads: int, ffn: int, dropout: float = 0.0, self_attn: bool = True) -> None:
+    def __init__(
+        self, dim: int, heads: int, ffn: int, dropout: float = 0.0, self_attn: bool = True, cross_attn: bool = True
+    ) -> None:
         super().__init__()
         self.self_attn = Attention(dim, heads, dropout) if self_attn else None
-        self.cross_attn = Attention(dim, heads, dropout)
+        self.cross_attn = Attention(dim, heads, dropout) if cross_attn else None
         self.ffn = FeedForward(dim, ffn, dropout)
 
     def forward(
@@ -169,7 +171,9 @@ class DecoderLayer(nn.Module):
     ) -> Tensor:
         if self.self_attn is not None:
             x = self.self_attn(x, query_pos)
-        if memory is not None:
+        if (memory is None) != (self.cross_attn is None):
+            raise ValueError("DecoderLayer: memory must be given exactly when the layer has cross-attention")
+        if self.cross_attn is not None:
             x = self.cross_attn(x, query_pos, memory, memory_pos, key_padding_mask)
         return self.ffn(x)
 

@@ -1,0 +1,213 @@
+"""MUE map decoder: vectorised map elements with per-point Laplace uncertainty (UncAD §3.2).
+
+M instance queries, each decoded into P points from ``instance query + point embedding`` (no
+attention over M x P point queries: 3-10x cheaper on CPU, DESIGN.md §10). Every decoder layer
+refines the points in logit space (``mu = sigmoid(logit(ref) + delta)``, normalised ROI units)
+and, with ``laplace=True``, predicts a Laplace scale per coordinate
+``b = clamp(softplus(h), b_min, b_max)``. Outputs are converted to metres in the ego frame.
+
+Two ways to gather scene features, one per model family:
+
+``mode="global"``   (VAD)        instance queries cross-attend to all BEV tokens.
+``mode="sampling"`` (SparseDrive) each instance samples ``feats.bev`` with ``F.grid_sample`` at
+                                 its current points, pools them into the instance query and adds
+                                 the per-point samples to the point features.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..errors import ConfigError, ContractError
+from ..predictions import MapPrediction
+from ..scene import MAP_POINTS, ROI_X, ROI_Y
+from .encoders import SceneFeatures
+from .laplace import inverse_softplus, laplace_scale
+from .layers import MLP, DecoderLayer, Extent, denormalise_xy, inverse_sigmoid, metric_encoding
+
+MODES = ("global", "sampling")
+
+
+@dataclass(frozen=True)
+class MapHeadConfig:
+    """MUE map decoder configuration (defaults = paper size).
+
+    num_queries  M map instance queries
+    num_points   P points per element (must equal the targets' N_p)
+    dim / layers / heads / ffn   transformer width, depth, heads, feed-forward width
+    num_classes  map classes (MapClass order)
+    laplace      predict a Laplace scale b per coordinate (False = deterministic baseline)
+    mode         "global" (cross-attention to BEV tokens) or "sampling" (grid_sample at points)
+    roi          ((xmin, xmax), (ymin, ymax)) metres the normalised coordinates span
+    b_min, b_max clamp range of b in normalised ROI units
+    b_init       initial b (normalised units): a moderate value keeps early NLL gradients on the
+                 means useful instead of flattening them under a huge default scale
+    dropout      attention/FFN dropout; keep 0 on CPU (any dropout selects a ~3x slower kernel)
+    """
+
+    num_queries: int = 100
+    num_points: int = MAP_POINTS
+    dim: int = 256
+    layers: int = 6
+    heads: int = 8
+    ffn: int = 512
+    num_classes: int = 3
+    laplace: bool = True
+    mode: str = "global"
+    roi: Extent = (ROI_X, ROI_Y)
+    b_min: float = 1e-5
+    b_max: float = 10.0
+    b_init: float = 0.02
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"MapHeadConfig.mode: expected one of {MODES}, got {self.mode!r}")
+        for name in ("num_queries", "num_points", "dim", "layers", "heads", "ffn", "num_classes"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"MapHeadConfig.{name}: expected >= 1, got {getattr(self, name)}")
+        if self.num_points < 2:
+            raise ConfigError(f"MapHeadConfig.num_points: expected >= 2, got {self.num_points}")
+        if self.dim % self.heads or self.dim % 4:
+            raise ConfigError(f"MapHeadConfig.dim: expected a multiple of heads ({self.heads}) and of 4, got {self.dim}")
+        if not (0 < self.b_min < self.b_init < self.b_max):
+            raise ConfigError(f"MapHeadConfig.b_init: expected b_min < b_init < b_max, got {self.b_min}, {self.b_init}, {self.b_max}")
+        (x0, x1), (y0, y1) = self.roi
+        if not (x1 > x0 and y1 > y0):
+            raise ConfigError(f"MapHeadConfig.roi: expected ((xmin, xmax), (ymin, ymax)) with max > min, got {self.roi}")
+
+
+@dataclass(frozen=True)
+class MapDecoderOutput:
+    """What the map decoder returns.
+
+    layers        one :class:`MapPrediction` per decoder layer (metres, ego frame); last = final
+    queries       [B, M, D] instance map queries Q_m after the last layer
+    point_queries [B, M, P, D] per-point features the last layer decoded its points from
+    """
+
+    layers: list
+    queries: Tensor
+    point_queries: Optional[Tensor]
+
+    @property
+    def final(self) -> MapPrediction:
+        return self.layers[-1]
+
+
+class _PointHead(nn.Module):
+    """Per-point regression (delta mean logits and optional scale pre-activations) + class head."""
+
+    def __init__(self, cfg: MapHeadConfig) -> None:
+        super().__init__()
+        d = cfg.dim
+        self.trunk = MLP(d, d, d, num_layers=2)
+        self.mean = nn.Linear(d, 2)
+        # The b-head: two outputs per point. It shares the trunk, so MUE adds ~2 (D + 1) params
+        # per layer here (UncAD reports 1.9% overhead in total, most of it the encoder).
+        self.scale = nn.Linear(d, 2) if cfg.laplace else None
+        if self.scale is not None:
+            nn.init.zeros_(self.scale.weight)
+            nn.init.constant_(self.scale.bias, inverse_softplus(cfg.b_init))
+        # Small first offsets: each element starts as (nearly) its smooth anchor polyline.
+        with torch.no_grad():
+            self.mean.weight.mul_(0.1)
+        nn.init.zeros_(self.mean.bias)
+        self.cls = nn.Linear(d, cfg.num_classes)
+
+    def forward(self, point_feats: Tensor, queries: Tensor) -> tuple[Tensor, Optional[Tensor], Tensor]:
+        h = F.relu(self.trunk(point_feats))
+        return self.mean(h), (self.scale(h) if self.scale is not None else None), self.cls(queries)
+
+
+def _segment_anchors(m: int, p: int) -> Tensor:
+    """Initial points ``[m, p, 2]`` (normalised): straight segments at random places and headings.
+
+    Map elements are mostly smooth lines, so a straight anchor is a better start than scattered
+    points; anchors stay inside ``[0.05, 0.95]`` where the sigmoid is far from saturation (a
+    point that starts saturated at the ROI edge barely moves).
+    """
+    centre = 0.15 + 0.7 * torch.rand(m, 1, 2)
+    heading = torch.rand(m, 1) * math.pi
+    half = 0.1 + 0.2 * torch.rand(m, 1)
+    t = torch.linspace(-1.0, 1.0, p).unsqueeze(0)  # [1, p]
+    offset = torch.stack([heading.cos(), heading.sin()], dim=-1) * (half * t).unsqueeze(-1)
+    return (centre + offset).clamp(0.05, 0.95)
+
+
+class MapDecoder(nn.Module):
+    """MUE map decoder: ``SceneFeatures -> MapDecoderOutput`` (see the module docstring)."""
+
+    def __init__(self, cfg: MapHeadConfig = MapHeadConfig()) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d, m, p = cfg.dim, cfg.num_queries, cfg.num_points
+        self.query = nn.Embedding(m, d)
+        self.point_embed = nn.Embedding(p, d)
+        self.anchors = nn.Parameter(inverse_sigmoid(_segment_anchors(m, p)))
+        self.pos_mlp = MLP(d, d, d, num_layers=2)
+        sampling = cfg.mode == "sampling"
+        blocks = (DecoderLayer(d, cfg.heads, cfg.ffn, cfg.dropout, cross_attn=not sampling) for _ in range(cfg.layers))
+        self.blocks = nn.ModuleList(blocks)
+        if sampling:
+            # Sampling mode gathers its features itself: per-point projection, pooled per element.
+            self.sample_proj = nn.ModuleList(nn.Linear(d, d) for _ in range(cfg.layers))
+            self.sample_norm = nn.ModuleList(nn.LayerNorm(d) for _ in range(cfg.layers))
+        self.heads = nn.ModuleList(_PointHead(cfg) for _ in range(cfg.layers))
+        self.out_norm = nn.LayerNorm(d)
+
+    def _query_pos(self, ref_n: Tensor) -> Tensor:
+        """Positional embedding ``[B, M, D]`` of the current points (``ref_n`` [B, M, P, 2] in [0, 1])."""
+        unit = ((0.0, 1.0), (0.0, 1.0))
+        return self.pos_mlp(metric_encoding(ref_n, unit, self.cfg.dim).mean(dim=2))
+
+    def _sample(self, feats: SceneFeatures, ref_n: Tensor) -> Tensor:
+        """BEV features ``[B, M, P, D]`` bilinearly sampled at the current points."""
+        xy = denormalise_xy(ref_n, self.cfg.roi)
+        grid = feats.grid_coords(xy)  # [B, M, P, 2]
+        out = F.grid_sample(feats.bev, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        return out.permute(0, 2, 3, 1)  # [B, D, M, P] -> [B, M, P, D]
+
+    def forward(self, feats: SceneFeatures) -> MapDecoderOutput:
+        """feats: tokens [B, L, D], bev [B, D, h, w]. Returns per-layer predictions in metres."""
+        cfg = self.cfg
+        if feats.tokens.shape[-1] != cfg.dim:
+            raise ContractError(f"SceneFeatures.tokens: expected width {cfg.dim} (MapHeadConfig.dim), got {feats.tokens.shape[-1]}")
+        bsz = feats.tokens.shape[0]
+        q = self.query.weight.unsqueeze(0).expand(bsz, -1, -1)
+        ref_logit = self.anchors.unsqueeze(0).expand(bsz, -1, -1, -1)
+        (x0, x1), (y0, y1) = cfg.roi
+        size = q.new_tensor([x1 - x0, y1 - y0])
+        layers, point_feats = [], None
+        for i, block in enumerate(self.blocks):
+            ref_n = ref_logit.sigmoid()
+            pos = self._query_pos(ref_n)
+            sampled = None
+            if cfg.mode == "global":
+                q = block(q, feats.tokens, query_pos=pos, memory_pos=feats.pos)
+            else:
+                sampled = self.sample_proj[i](self._sample(feats, ref_n))  # [B, M, P, D]
+                q = self.sample_norm[i](q + sampled.max(dim=2).values)
+                q = block(q, None, query_pos=pos)
+            qn = self.out_norm(q)
+            point_feats = qn.unsqueeze(2) + self.point_embed.weight
+            if sampled is not None:
+                point_feats = point_feats + sampled
+            delta, h, logits = self.heads[i](point_feats, qn)
+            mu_logit = ref_logit + delta
+            mu_n = mu_logit.sigmoid()
+            scale = laplace_scale(h, cfg.b_min, cfg.b_max) * size if h is not None else None
+            layers.append(MapPrediction(points=denormalise_xy(mu_n, cfg.roi), logits=logits, scale=scale))
+            # Refine from the detached estimate, as deformable-DETR box refinement does, so each
+            # layer learns its own correction instead of back-propagating through all of them.
+            ref_logit = mu_logit.detach()
+        return MapDecoderOutput(layers=layers, queries=qn, point_queries=point_feats)
+
+
+__all__ = ["MapHeadConfig", "MapDecoder", "MapDecoderOutput", "MODES"]

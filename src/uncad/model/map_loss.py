@@ -1,0 +1,111 @@
+"""Map losses of MUE: focal classification, Laplace NLL (or L1 for the baseline), direction.
+
+Every decoder layer is matched to the GT on its own (permutation-equivalent Hungarian matching,
+:mod:`uncad.model.matching`) and the layer losses are summed. Regression works in normalised ROI
+units, as the authors' code does; each term is divided by the number of matched elements of
+the batch (at least 1, so samples without any map element still give a finite loss that trains
+the class logits towards "no element").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..batch import TargetBatch
+from ..errors import ContractError
+from ..predictions import MapPrediction
+from ..scene import ROI_X, ROI_Y
+from .laplace import laplace_nll
+from .layers import Extent, normalise_xy, sigmoid_focal_loss
+from .matching import MapMatch, MatchConfig, match_map
+
+
+@dataclass(frozen=True)
+class MapLossConfig:
+    """Weights follow the VAD end-to-end configuration (map cls 0.8, points 1.0, direction
+    0.005) and UncAD's NLL weight 0.25.
+
+    roi                 metres the normalised coordinates span (must equal the head's)
+    cls_weight          focal classification loss
+    l1_weight           baseline (deterministic head) L1 on points
+    nll_weight          Laplace NLL on points (laplace head)
+    dir_weight          1 - cosine between predicted and GT segment directions
+    focal_alpha/gamma   focal loss parameters
+    match               matching-cost configuration
+    """
+
+    roi: Extent = (ROI_X, ROI_Y)
+    cls_weight: float = 0.8
+    l1_weight: float = 1.0
+    nll_weight: float = 0.25
+    dir_weight: float = 0.005
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    match: MatchConfig = field(default_factory=MatchConfig)
+
+
+def _roi_size(ref: Tensor, roi: Extent) -> Tensor:
+    (x0, x1), (y0, y1) = roi
+    return ref.new_tensor([x1 - x0, y1 - y0])
+
+
+def layer_map_loss(pred: MapPrediction, targets: TargetBatch, cfg: MapLossConfig) -> tuple[dict[str, Tensor], MapMatch]:
+    """Unweighted per-layer terms ``{"cls", "reg", "dir"}`` (scalars) and the layer's matching.
+
+    ``reg`` is the Laplace NLL when ``pred.scale`` is given, else the L1 distance; both summed
+    over points and coordinates, in normalised ROI units, divided by the matched-element count.
+    """
+    match = match_map(pred.points, pred.logits, targets.map_points, targets.map_cls, targets.map_mask, cfg.roi, cfg.match)
+    num = max(match.num, 1)
+    cls_target = torch.zeros_like(pred.logits)
+    if match.num:
+        cls_target[match.batch, match.pred, targets.map_cls[match.batch, match.gt].long()] = 1.0
+    cls = sigmoid_focal_loss(pred.logits, cls_target, cfg.focal_alpha, cfg.focal_gamma).sum() / num
+    pts = pred.points[match.batch, match.pred]  # [K, P, 2] metres
+    size = _roi_size(pts, cfg.roi)
+    mu_n, gt_n = normalise_xy(pts, cfg.roi), normalise_xy(match.target, cfg.roi)
+    if pred.scale is not None:
+        b_n = pred.scale[match.batch, match.pred] / size
+        reg = laplace_nll(gt_n, mu_n, b_n).sum() / num
+    else:
+        reg = (mu_n - gt_n).abs().sum() / num
+    # Directions in metres: the normalised frame stretches x and y differently.
+    d_pred, d_gt = pts.diff(dim=1), match.target.diff(dim=1)
+    direction = (1.0 - F.cosine_similarity(d_pred, d_gt, dim=-1, eps=1e-6)).sum() / num
+    return {"cls": cls, "reg": reg, "dir": direction}, match
+
+
+def map_loss(layers: list, targets: TargetBatch, cfg: MapLossConfig = MapLossConfig()) -> dict[str, Tensor]:
+    """MUE map loss summed over decoder layers.
+
+    layers: list of :class:`MapPrediction` (one per decoder layer, metres); targets: TargetBatch
+    with ``map_points [B, G, P, 2]``, ``map_cls [B, G]``, ``map_mask [B, G]``.
+    Returns weighted scalars ``map_cls``, ``map_reg`` (``map_nll`` or ``map_l1`` also present, the
+    same value, to name which one ran), ``map_dir`` and their sum ``map_total``.
+    """
+    if not layers:
+        raise ContractError("map_loss.layers: expected at least one MapPrediction, got an empty list")
+    laplace = layers[-1].scale is not None
+    if any((p.scale is not None) != laplace for p in layers):
+        raise ContractError("map_loss.layers: expected every layer with a Laplace scale or none of them, got a mix")
+    totals = {"cls": 0.0, "reg": 0.0, "dir": 0.0}
+    for pred in layers:
+        terms, _ = layer_map_loss(pred, targets, cfg)
+        for k, v in terms.items():
+            totals[k] = totals[k] + v
+    reg_w = cfg.nll_weight if laplace else cfg.l1_weight
+    out = {
+        "map_cls": cfg.cls_weight * totals["cls"],
+        "map_reg": reg_w * totals["reg"],
+        "map_dir": cfg.dir_weight * totals["dir"],
+    }
+    out["map_nll" if laplace else "map_l1"] = out["map_reg"]
+    out["map_total"] = out["map_cls"] + out["map_reg"] + out["map_dir"]
+    return out
+
+
+__all__ = ["MapLossConfig", "map_loss", "layer_map_loss"]

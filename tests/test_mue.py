@@ -1,0 +1,336 @@
+"""MUE: Laplace scale/NLL, map decoder (global and sampling), uncertainty encoder, map losses."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from uncad.batch import collate
+from uncad.errors import ConfigError, ContractError
+from uncad.geometry import resample_polyline
+from uncad.model.encoders import SceneFeatures
+from uncad.model.laplace import inverse_softplus, laplace_nll, laplace_scale
+from uncad.model.layers import sigmoid_focal_loss
+from uncad.model.map_head import MapDecoder, MapHeadConfig
+from uncad.model.map_loss import MapLossConfig, map_loss
+from uncad.model.matching import match_map
+from uncad.model.uncertainty import UncertaintyConfig, UncertaintyEncoder
+from uncad.predictions import MapPrediction
+from uncad.scene import Inputs, MapClass, Sample, SampleMeta, Targets
+
+torch.set_num_threads(1)
+ROI = ((-30.0, 30.0), (-15.0, 15.0))
+P = 20
+
+
+def tiny_cfg(**kw) -> MapHeadConfig:
+    base = dict(num_queries=8, num_points=P, dim=32, layers=2, heads=2, ffn=64)
+    base.update(kw)
+    return MapHeadConfig(**base)
+
+
+def features(b: int, d: int = 32, seed: int = 0) -> SceneFeatures:
+    g = torch.Generator().manual_seed(seed)
+    return SceneFeatures(
+        tokens=torch.randn(b, 120, d, generator=g), pos=torch.randn(b, 120, d, generator=g),
+        bev=torch.randn(b, d, 15, 8, generator=g), bev_extent=ROI,
+    )
+
+
+def line(x0, y0, x1, y1) -> np.ndarray:
+    return resample_polyline(np.array([[x0, y0], [x1, y1]]), P).astype(np.float32)
+
+
+def sample(elements: list[tuple[np.ndarray, MapClass]], i: int = 0) -> Sample:
+    tf, m = 6, len(elements)
+    pts = np.stack([e[0] for e in elements]) if m else np.zeros((0, P, 2), np.float32)
+    targets = Targets(
+        ego_future=np.zeros((tf, 2), np.float32), ego_future_yaw=np.zeros(tf, np.float32), ego_future_mask=np.ones(tf, bool),
+        agent_boxes=np.zeros((0, 5), np.float32), agent_cls=np.zeros(0, np.int64), agent_vel=np.zeros((0, 2), np.float32),
+        agent_future=np.zeros((0, tf, 2), np.float32), agent_future_mask=np.zeros((0, tf), bool),
+        map_points=pts, map_cls=np.array([int(e[1]) for e in elements], np.int64), drivable=None,
+        gt_conflict=np.zeros(tf, bool), obstacle_boxes=np.zeros((tf, 0, 5), np.float32),
+        obstacle_cls=np.zeros((tf, 0), np.int64), obstacle_mask=np.zeros((tf, 0), bool), complete=True,
+    )
+    inputs = Inputs(raster=np.zeros((8, 4, 4), np.float32), ego_history=np.zeros((2, 2), np.float32), command=2)
+    return Sample(inputs, targets, SampleMeta(f"s{i}", "scene", "test", 0, 0.0))
+
+
+DIVIDER = (line(-25, 1.75, 25, 1.75), MapClass.DIVIDER)
+BOUNDARY = (line(-25, -5.0, 25, -5.0), MapClass.BOUNDARY)
+
+
+# ---------------------------------------------------------------------------------------------
+# Laplace scale and NLL
+# ---------------------------------------------------------------------------------------------
+
+
+def test_laplace_nll_equals_torch_log_prob():
+    g = torch.Generator().manual_seed(1)
+    x, mu = torch.randn(4, 7, 2, generator=g), torch.randn(4, 7, 2, generator=g)
+    b = torch.rand(4, 7, 2, generator=g) * 3 + 1e-3
+    ref = -torch.distributions.Laplace(mu, b).log_prob(x)
+    assert torch.allclose(laplace_nll(x, mu, b), ref, atol=1e-5)
+    assert torch.allclose(laplace_nll(x, mu, b).sum(), ref.sum(), rtol=1e-6)
+
+
+def test_scale_is_clamped_and_gradients_finite_at_bounds():
+    b_min, b_max = 1e-5, 10.0
+    h = torch.tensor([-1e30, -1e4, -50.0, inverse_softplus(b_min), 0.0, inverse_softplus(b_max), 50.0, 1e4, 1e30], requires_grad=True)
+    b = laplace_scale(h, b_min, b_max)
+    assert torch.isfinite(b).all() and (b >= b_min).all() and (b <= b_max).all()
+    assert b[0].item() == pytest.approx(b_min) and b[-1].item() == pytest.approx(b_max)
+    nll = laplace_nll(torch.ones_like(b), torch.zeros_like(b), b).sum()
+    nll.backward()
+    assert torch.isfinite(h.grad).all()
+    assert h.grad[4] != 0  # inside the clamp range the scale learns
+    assert inverse_softplus(0.3) == pytest.approx(float(torch.log(torch.expm1(torch.tensor(0.3)))), rel=1e-5)
+
+
+def test_head_gradients_finite_with_extreme_scale_preactivations():
+    for bias in (-1e6, 1e6):
+        dec = MapDecoder(tiny_cfg())
+        for head in dec.heads:
+            torch.nn.init.constant_(head.scale.bias, bias)
+        _, tg = collate([sample([DIVIDER, BOUNDARY])])
+        out = dec(features(1))
+        loss = map_loss(out.layers, tg)["map_total"]
+        loss.backward()
+        assert torch.isfinite(loss)
+        assert all(torch.isfinite(p.grad).all() for p in dec.parameters() if p.grad is not None)
+
+
+def test_focal_loss_reduces_to_bce_without_focusing():
+    g = torch.Generator().manual_seed(2)
+    logits, targets = torch.randn(5, 3, generator=g), (torch.rand(5, 3, generator=g) > 0.5).float()
+    bce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    assert torch.allclose(sigmoid_focal_loss(logits, targets, alpha=-1, gamma=0.0), bce)
+    # Focusing down-weights confident correct predictions more than wrong ones.
+    fl = sigmoid_focal_loss(torch.tensor([4.0, -4.0]), torch.tensor([1.0, 1.0]), alpha=-1, gamma=2.0)
+    ce = F.binary_cross_entropy_with_logits(torch.tensor([4.0, -4.0]), torch.tensor([1.0, 1.0]), reduction="none")
+    assert (fl / ce)[0] < 1e-3 < (fl / ce)[1]
+
+
+# ---------------------------------------------------------------------------------------------
+# Map decoder
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", ["global", "sampling"])
+def test_decoder_forward_backward_every_parameter_learns(mode):
+    torch.manual_seed(0)
+    cfg = tiny_cfg(mode=mode)
+    dec, unc = MapDecoder(cfg), UncertaintyEncoder(UncertaintyConfig(dim=32, hidden=8))
+    _, tg = collate([sample([DIVIDER, BOUNDARY], 0), sample([DIVIDER], 1)])
+    out = dec(features(2))
+    assert len(out.layers) == cfg.layers
+    final = out.final
+    assert final.points.shape == (2, 8, P, 2) and final.scale.shape == (2, 8, P, 2) and final.logits.shape == (2, 8, 3)
+    assert out.queries.shape == (2, 8, 32) and out.point_queries.shape == (2, 8, P, 32)
+    # Means lie inside the ROI (sigmoid of normalised coordinates), scales are positive metres.
+    assert final.points[..., 0].abs().max() <= 30 and final.points[..., 1].abs().max() <= 15
+    assert (final.scale > 0).all()
+    q_prime = unc(out.point_queries, final)
+    loss = map_loss(out.layers, tg)["map_total"] + q_prime.square().mean()
+    loss.backward()
+    for name, p in list(dec.named_parameters()) + list(unc.named_parameters()):
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+        assert p.grad.abs().sum() > 0, name
+
+
+def test_sampling_mode_reads_bev_and_global_mode_reads_tokens():
+    torch.manual_seed(0)
+    f = features(1)
+    for mode, field in (("sampling", "bev"), ("global", "tokens")):
+        dec = MapDecoder(tiny_cfg(mode=mode))
+        a = dec(f).final.points
+        changed = SceneFeatures(**{**f.__dict__, field: getattr(f, field) + 1.0})
+        assert not torch.allclose(a, dec(changed).final.points), mode
+
+
+def test_same_seed_same_outputs():
+    outs = []
+    for _ in range(2):
+        torch.manual_seed(123)
+        dec = MapDecoder(tiny_cfg(mode="sampling"))
+        outs.append(dec(features(2)).final)
+    assert torch.equal(outs[0].points, outs[1].points) and torch.equal(outs[0].scale, outs[1].scale)
+    torch.manual_seed(124)
+    assert not torch.equal(MapDecoder(tiny_cfg(mode="sampling"))(features(2)).final.points, outs[0].points)
+
+
+def test_scale_is_in_metres_by_roi_size():
+    """b = b_init in normalised units at initialisation, i.e. b_init x (60 m, 30 m)."""
+    dec = MapDecoder(tiny_cfg(b_init=0.02))
+    scale = dec(features(1)).final.scale
+    assert torch.allclose(scale[..., 0], torch.full_like(scale[..., 0], 0.02 * 60), rtol=1e-4)
+    assert torch.allclose(scale[..., 1], torch.full_like(scale[..., 1], 0.02 * 30), rtol=1e-4)
+
+
+def test_baseline_head_has_no_scale_and_uses_l1():
+    dec = MapDecoder(tiny_cfg(laplace=False))
+    assert all(h.scale is None for h in dec.heads)
+    out = dec(features(1))
+    assert all(layer.scale is None for layer in out.layers)
+    _, tg = collate([sample([DIVIDER])])
+    losses = map_loss(out.layers, tg)
+    assert "map_l1" in losses and "map_nll" not in losses
+    with pytest.raises(ContractError, match="scale"):
+        UncertaintyEncoder(UncertaintyConfig(dim=32))(out.queries, out.final)
+
+
+def test_bad_config_is_a_config_error():
+    with pytest.raises(ConfigError, match="MapHeadConfig.mode"):
+        MapHeadConfig(mode="dense")
+    with pytest.raises(ConfigError, match="MapHeadConfig.dim"):
+        MapHeadConfig(dim=30, heads=8)
+    with pytest.raises(ContractError, match="MapHeadConfig.dim"):
+        MapDecoder(tiny_cfg())(features(1, d=16))
+
+
+# ---------------------------------------------------------------------------------------------
+# Map loss, with values known by construction
+# ---------------------------------------------------------------------------------------------
+
+
+def _prediction(points: torch.Tensor, classes: list[int], scale: torch.Tensor | None) -> MapPrediction:
+    logits = torch.full((1, points.shape[1], 3), -6.0)
+    for i, c in enumerate(classes):
+        logits[0, i, c] = 6.0
+    return MapPrediction(points=points, logits=logits, scale=scale)
+
+
+def test_l1_and_nll_values_by_construction():
+    gt = torch.from_numpy(DIVIDER[0])
+    pred_pts = (gt + torch.tensor([1.0, 0.0])).unsqueeze(0).unsqueeze(0)  # 1 m forward of the GT
+    _, tg = collate([sample([DIVIDER])])
+    cfg = MapLossConfig(cls_weight=0.0, dir_weight=0.0, l1_weight=1.0, nll_weight=1.0)
+    l1 = map_loss([_prediction(pred_pts, [0], None)], tg, cfg)["map_l1"]
+    assert l1.item() == pytest.approx(P * 1.0 / 60.0, rel=1e-5)  # normalised x error, 1 element
+    b = torch.tensor([0.6, 0.3]).expand(1, 1, P, 2)  # 1% of the ROI along each axis
+    nll = map_loss([_prediction(pred_pts, [0], b)], tg, cfg)["map_nll"]
+    expected = P * ((np.log(2 * 0.01) + (1 / 60) / 0.01) + np.log(2 * 0.01))
+    assert nll.item() == pytest.approx(expected, rel=1e-5)
+    # Per layer the terms add up.
+    two = map_loss([_prediction(pred_pts, [0], b)] * 2, tg, cfg)["map_nll"]
+    assert two.item() == pytest.approx(2 * expected, rel=1e-5)
+
+
+def test_direction_loss_sees_reversed_segments_only_when_not_matched_that_way():
+    gt = torch.from_numpy(DIVIDER[0])
+    _, tg = collate([sample([DIVIDER])])
+    cfg = MapLossConfig(cls_weight=0.0, l1_weight=0.0)
+    # A prediction drawn backwards matches the reversed GT order: no direction penalty.
+    back = map_loss([_prediction(gt.flip(0)[None, None], [0], None)], tg, cfg)["map_dir"]
+    assert back.item() == pytest.approx(0.0, abs=1e-6)
+    # A zig-zag along the GT has perpendicular-ish segments: positive penalty.
+    zig = gt.clone()
+    zig[1::2, 1] += 2.0
+    assert map_loss([_prediction(zig[None, None], [0], None)], tg, cfg)["map_dir"].item() > 0.0
+
+
+def test_classification_loss_prefers_right_class():
+    gt = torch.from_numpy(DIVIDER[0])[None, None]
+    _, tg = collate([sample([DIVIDER])])
+    right = map_loss([_prediction(gt, [0], None)], tg)["map_cls"]
+    wrong = map_loss([_prediction(gt, [2], None)], tg)["map_cls"]
+    assert right < wrong
+
+
+@pytest.mark.parametrize("laplace", [True, False])
+def test_empty_ground_truth_gives_finite_loss_and_class_gradients(laplace):
+    dec = MapDecoder(tiny_cfg(laplace=laplace))
+    for batch in ([sample([], 0), sample([], 1)], [sample([], 0), sample([DIVIDER, BOUNDARY], 1)]):
+        dec.zero_grad()
+        _, tg = collate(batch)
+        out = dec(features(len(batch)))
+        losses = map_loss(out.layers, tg)
+        assert all(torch.isfinite(v) for v in losses.values())
+        losses["map_total"].backward()
+        cls_grad = dec.heads[-1].cls.weight.grad
+        assert cls_grad is not None and cls_grad.abs().sum() > 0
+
+
+def test_mixed_laplace_layers_are_refused():
+    gt = torch.from_numpy(DIVIDER[0])[None, None]
+    _, tg = collate([sample([DIVIDER])])
+    with pytest.raises(ContractError, match="map_loss.layers"):
+        map_loss([_prediction(gt, [0], None), _prediction(gt, [0], torch.ones_like(gt))], tg)
+
+
+# ---------------------------------------------------------------------------------------------
+# Uncertainty encoder
+# ---------------------------------------------------------------------------------------------
+
+
+def test_uncertainty_branch_receives_gradients_through_q_prime():
+    """A loss on Q_m' alone trains the encoder and the b-head: betas are not detached."""
+    torch.manual_seed(0)
+    dec, unc = MapDecoder(tiny_cfg()), UncertaintyEncoder(UncertaintyConfig(dim=32, hidden=8))
+    out = dec(features(2))
+    q_prime = unc(out.point_queries, out.final)
+    assert q_prime.shape == (2, 8, 32)
+    (q_prime * torch.randn_like(q_prime)).sum().backward()
+    for name, p in unc.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+    b_head = dec.heads[-1].scale
+    assert b_head.weight.grad.abs().sum() > 0 and b_head.bias.grad.abs().sum() > 0
+
+
+def test_uncertainty_encoder_output_depends_on_scale_and_accepts_instance_queries():
+    torch.manual_seed(0)
+    unc = UncertaintyEncoder(UncertaintyConfig(dim=32, hidden=8))
+    pts = torch.zeros(1, 3, P, 2)
+    small = MapPrediction(points=pts, logits=torch.zeros(1, 3, 3), scale=torch.full((1, 3, P, 2), 0.1))
+    large = MapPrediction(points=pts, logits=torch.zeros(1, 3, 3), scale=torch.full((1, 3, P, 2), 5.0))
+    q = torch.randn(1, 3, 32)
+    assert not torch.allclose(unc(q, small), unc(q, large))
+    assert torch.allclose(unc(q, small), unc(q.unsqueeze(2).expand(-1, -1, P, -1), small), atol=1e-6)
+    with pytest.raises(ContractError, match="UncertaintyEncoder.queries"):
+        unc(torch.randn(1, 4, 32), small)
+
+
+def test_uncertainty_parameters_are_a_small_fraction_at_paper_size():
+    """b-head + encoder <= 2% of the paper-size map decoder alone (the planner is larger still)."""
+    dec = MapDecoder(MapHeadConfig())
+    unc = UncertaintyEncoder(UncertaintyConfig(dim=256))
+    mue = sum(p.numel() for p in unc.parameters()) + sum(p.numel() for h in dec.heads for p in h.scale.parameters())
+    total = sum(p.numel() for p in dec.parameters()) + sum(p.numel() for p in unc.parameters())
+    assert mue / total <= 0.02
+
+
+# ---------------------------------------------------------------------------------------------
+# Learning: the head can fit a simple map
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", ["global", "sampling"])
+def test_overfits_one_sample_below_one_metre(mode):
+    torch.manual_seed(0)
+    cfg = tiny_cfg(mode=mode, num_queries=6)
+    dec = MapDecoder(cfg)
+    _, tg = collate([sample([DIVIDER, BOUNDARY])])
+    feats = features(1)
+    opt = torch.optim.AdamW(dec.parameters(), lr=3e-3)
+    start = time.perf_counter()
+    for _ in range(200):
+        opt.zero_grad()
+        out = dec(feats)
+        map_loss(out.layers, tg)["map_total"].backward()
+        opt.step()
+    final = dec(feats).final
+    m = match_map(final.points, final.logits, tg.map_points, tg.map_cls, tg.map_mask, ROI)
+    err = (final.points[m.batch, m.pred] - m.target).norm(dim=-1).mean()
+    assert err < 1.0, f"mean matched point error {err:.2f} m"
+    # The matched queries are the confident ones: each beats every unmatched query on its class.
+    scores = final.scores[0]
+    unmatched = torch.ones(cfg.num_queries, dtype=torch.bool)
+    unmatched[m.pred] = False
+    for q, g in zip(m.pred.tolist(), m.gt.tolist()):
+        c = int(tg.map_cls[0, g])
+        assert scores[q, c] > scores[unmatched, c].max()
+    assert time.perf_counter() - start < 20.0
