@@ -34,7 +34,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Point
 
-from ..errors import DataError
+from ..errors import ConfigError, DataError
 from ..scene import MapElement, Scene, SceneMetadata
 
 FORMAT_NAME = "uncad-scene"
@@ -287,6 +287,6 @@ def scene_log(scene: Scene) -> str:
 def load_split(name: str, root: str | Path | None = None) -> list[Scene]:
     """Scenes of the split ``name`` (``real-train`` or ``real-val``), sorted by scene id."""
     if name not in SPLITS:
-        raise DataError(name, "split", f"one of {', '.join(sorted(SPLITS))}", name)
+        raise ConfigError(f"split: expected one of {', '.join(sorted(SPLITS))}, got {name!r}")
     scenes = [load_project_scene(p) for p in list_real_scenes(root)]
     return sorted((s for s in scenes if scene_log(s) in SPLITS[name]), key=lambda s: s.metadata.scene_id)
