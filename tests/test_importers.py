@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute  # noqa: F401  (pa.compute)
 import pyarrow.feather as feather
 import pytest
 import shapely
@@ -453,3 +454,29 @@ def test_track_velocities_by_construction():
     v = track_velocities(xy, valid, t)
     np.testing.assert_allclose(v[0, :3, 0], 2.0)
     assert (v[0, 3] == 0).all() and (v[0, 4] == 0).all()  # invalid, then isolated
+
+
+def test_ego_only_scenario_without_map_round_trips(tmp_path):
+    sd = _description({})
+    sd["tracks"] = {"sdc": sd["tracks"]["sdc"]}
+    s = _load_via_pickle(tmp_path, sd)
+    assert s.num_agents == 0 and s.agent_xy.shape == (0, 4, 2) and s.map_elements == [] and s.drivable is None
+    assert_scenes_equal(real.load_project_scene(real.save_project_scene(s, tmp_path / "empty.json")), s)
+
+
+def test_av2_without_annotated_sweeps_is_refused(tmp_path):
+    log = write_av2_log(tmp_path)
+    table = feather.read_table(log / "annotations.feather")
+    feather.write_feather(table.slice(0, 0), log / "annotations.feather")
+    with pytest.raises(DataError, match=r"annotations\.feather: timestamp_ns: expected at least one row"):
+        load_scene(log)
+
+
+def test_av2_sweeps_with_only_the_ego_give_a_scene_without_agents(tmp_path):
+    log = write_av2_log(tmp_path)
+    table = feather.read_table(log / "annotations.feather")
+    ego_rows = table.filter(pa.compute.equal(table["category"], "EGO_VEHICLE"))
+    feather.write_feather(ego_rows, log / "annotations_with_ego.feather")
+    (log / "annotations.feather").unlink()
+    s = load_scene(log)
+    assert s.num_frames == 5 and s.num_agents == 0 and s.agent_valid.shape == (0, 5)

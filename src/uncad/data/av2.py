@@ -200,10 +200,12 @@ class AV2Importer:
         pq = require_finite(path / POSE_FILE, "qw/qx/qy/qz", np.stack([pose[k] for k in ("qw", "qx", "qy", "qz")], -1)[order])
         pyaw = np.unwrap(quaternion_yaw(*pq.T))
 
+        # The timeline is every annotated sweep, EGO_VEHICLE rows included, so a sweep with no
+        # other road user still counts; the ego rows are then dropped (the pose is the ego).
+        sweeps = np.unique(ann["timestamp_ns"].astype(np.int64))
         keep = ann["category"] != EGO_CATEGORY
         ann = {k: v[keep] for k, v in ann.items()}
-        ts_ns = ann["timestamp_ns"].astype(np.int64)
-        sweeps, frame = np.unique(ts_ns, return_inverse=True)
+        frame = np.searchsorted(sweeps, ann["timestamp_ns"].astype(np.int64))
         if sweeps[0] < pt[0] or sweeps[-1] > pt[-1]:
             raise DataError(path / POSE_FILE, "timestamp_ns", f"poses covering the annotated sweeps {sweeps[0]}..{sweeps[-1]}", f"{pt[0]}..{pt[-1]}")
         # Interpolate relative to the first pose so int64 nanoseconds keep their precision.
