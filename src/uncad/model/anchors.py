@@ -123,7 +123,7 @@ def load_anchors(path: str | Path) -> np.ndarray:
 def _run(args) -> int:
     from ..data.splits import load_samples
 
-    samples = load_samples(args.data)
+    samples, _ = load_samples(args.data, seed=args.seed)
     if not samples:
         raise DataError(args.data, "samples", "at least one sample", 0)
     fut = np.stack([s.targets.ego_future for s in samples])
@@ -145,10 +145,12 @@ def register(subparsers) -> None:
         description="Cluster the complete GT ego futures of each driving command (RIGHT, LEFT, STRAIGHT) "
         "with K-means and write the centres to an .npz file for Planner.set_anchors.",
     )
-    p.add_argument("--data", required=True, help="data spec accepted by uncad.data.splits.load_samples")
+    from ..data.splits import SPEC_HELP
+
+    p.add_argument("--data", required=True, help=f"training data: {SPEC_HELP}")
     p.add_argument("--out", required=True, help="output .npz file")
     p.add_argument("--modes", type=int, default=6, help="anchors per command, N_e (default 6)")
-    p.add_argument("--seed", type=int, default=0, help="k-means++ seed (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="k-means++ and sample-building seed (default 0)")
     p.set_defaults(func=_run)
 
 
