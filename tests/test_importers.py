@@ -480,3 +480,12 @@ def test_av2_sweeps_with_only_the_ego_give_a_scene_without_agents(tmp_path):
     (log / "annotations.feather").unlink()
     s = load_scene(log)
     assert s.num_frames == 5 and s.num_agents == 0 and s.agent_valid.shape == (0, 5)
+
+
+def test_discover_finds_each_shipped_scene_once():
+    from uncad.data.base import discover
+
+    found = discover(real.data_dir())
+    assert found == real.list_real_scenes() and len(found) == 12  # raw excerpts are skipped
+    assert len(discover(EXCERPT)) == 0
+    assert av2.IMPORTER.discover(EXCERPT) == [EXCERPT_AV2]  # but each importer still sees them

@@ -22,6 +22,7 @@ from ..scene import MapClass, MapElement, Scene
 
 # Importer modules, tried in this order by :func:`importer_for`. Each exposes ``IMPORTER``.
 IMPORTER_MODULES = ("uncad.data.real", "uncad.data.av2", "uncad.data.scenarionet")
+IGNORE_MARKER = ".uncad-ignore"
 
 
 @runtime_checkable
@@ -67,12 +68,17 @@ def load_scene(path: str | Path) -> Scene:
 
 
 def discover(root: str | Path) -> list[Path]:
-    """Every log under ``root`` that some importer reads, sorted and without duplicates."""
+    """Every log under ``root`` that some importer reads, sorted and without duplicates.
+
+    Folders that hold an :data:`IGNORE_MARKER` file (test fixtures such as the raw excerpts
+    of ``data/real/raw_excerpt``, which repeat the first seconds of shipped logs) are skipped.
+    """
     root = Path(root)
     found: set[Path] = set()
     for imp in importers():
         found.update(imp.discover(root))
-    return sorted(found)
+    ignored = {m.parent for m in root.rglob(IGNORE_MARKER)} if root.is_dir() else set()
+    return sorted(p for p in found if not any(d == p or d in p.parents for d in ignored))
 
 
 def track_velocities(xy: np.ndarray, valid: np.ndarray, t: np.ndarray) -> np.ndarray:
