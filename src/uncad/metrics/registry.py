@@ -1,0 +1,75 @@
+"""Planning metrics by name, so tables, the CLI and training code ask for them the same way.
+
+Each entry maps a name to a function ``(plans [N, T, 2], PlanningTargets, PlanningMetricConfig)
+-> MetricResult`` plus the label its table row carries. Register new metrics with
+:func:`register_metric`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable
+
+from ..errors import ConfigError
+from . import planning as P
+from .results import MetricResult
+
+
+@dataclass(frozen=True)
+class MetricSpec:
+    """A registered metric: ``fn`` computes it, ``label`` names it in tables (with its unit)."""
+
+    name: str
+    fn: Callable[..., MetricResult]
+    label: str
+    description: str
+    percent: bool  # rates are printed as percentages
+
+
+_REGISTRY: dict[str, MetricSpec] = {}
+
+
+def register_metric(name: str, label: str, description: str, percent: bool = False) -> Callable:
+    """Decorator registering ``fn(plans, targets, cfg) -> MetricResult`` under ``name``."""
+
+    def deco(fn: Callable[..., MetricResult]) -> Callable[..., MetricResult]:
+        if name in _REGISTRY:
+            raise ConfigError(f"metrics registry: name {name!r} is already registered")
+        _REGISTRY[name] = MetricSpec(name, fn, label, description, percent)
+        return fn
+
+    return deco
+
+
+def metric_names() -> list[str]:
+    """Registered metric names, in registration order."""
+    return list(_REGISTRY)
+
+
+def get_metric(name: str) -> MetricSpec:
+    if name not in _REGISTRY:
+        raise ConfigError(f"metrics registry: unknown metric {name!r}; expected one of {', '.join(_REGISTRY)}")
+    return _REGISTRY[name]
+
+
+def compute_metrics(
+    plans: Any, targets: P.PlanningTargets, names: Iterable[str] | None = None, cfg: P.PlanningMetricConfig = P.PlanningMetricConfig()
+) -> dict[str, MetricResult]:
+    """Compute the named metrics (all registered ones by default) on the same plans and targets."""
+    return {n: get_metric(n).fn(plans, targets, cfg) for n in (metric_names() if names is None else list(names))}
+
+
+register_metric("l2", "L2 (m)", "Euclidean distance to the GT waypoint")(lambda p, t, c: P.l2_error(p, t))
+register_metric("collision_grid", "Collision (%) grid/VAD", "ST-P3/VAD occupancy-grid collision, vehicles + pedestrians", True)(
+    lambda p, t, c: P.collision_grid(p, t, c, P.GridVariant.VAD)
+)
+register_metric("collision_grid_uniad", "Collision (%) grid/UniAD", "UniAD's occupancy-grid collision, vehicles only", True)(
+    lambda p, t, c: P.collision_grid(p, t, c, P.GridVariant.UNIAD)
+)
+register_metric("collision_box", "Collision (%) box", "SparseDrive oriented-box collision, all annotated boxes", True)(P.collision_box)
+register_metric("dacr", "DACR (%) axis-aligned", "UncAD drivable-area conflict, axis-aligned footprint (the authors')", True)(
+    lambda p, t, c: P.drivable_conflict(p, t, c, heading_aligned=False)
+)
+register_metric("dacr_heading", "DACR (%) heading-aligned", "drivable-area conflict, footprint rotated with the heading", True)(
+    lambda p, t, c: P.drivable_conflict(p, t, c, heading_aligned=True)
+)
