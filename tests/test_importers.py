@@ -7,6 +7,7 @@ cases are written to ``tmp_path``.
 
 from __future__ import annotations
 
+import io
 import json
 import pickle
 from pathlib import Path
@@ -419,7 +420,7 @@ def test_project_format_bad_inputs(tmp_path, shipped):
     npz.write_bytes(good_npz[: len(good_npz) // 2])
     with pytest.raises(DataError, match=r"s\.npz: npz: expected a complete"):
         real.load_project_scene(js)
-    arrays = dict(np.load(io_bytes(good_npz)))
+    arrays = dict(np.load(io.BytesIO(good_npz)))
     arrays["ego_xy"] = arrays["ego_xy"].copy()
     arrays["ego_xy"][3, 1] = np.nan
     np.savez(npz, **arrays)
@@ -430,13 +431,7 @@ def test_project_format_bad_inputs(tmp_path, shipped):
         real.load_project_scene(js)
 
 
-def io_bytes(data: bytes):
-    import io
-
-    return io.BytesIO(data)
-
-
-def test_crop_keeps_the_map_near_the_ego(shipped):
+def test_crop_keeps_the_map_near_the_ego():
     full = load_scene(EXCERPT_SN)
     cropped = real.crop_scene(full, real.CropConfig(radius_m=30.0))
     region = shapely.LineString(full.ego_xy).buffer(30.0 + 1e-6)
