@@ -1,0 +1,299 @@
+"""Traffic of the procedural world: IDM car following along lane routes, signals, yielding.
+
+Every vehicle (the ego expert is agent 0) drives along a fixed route of lanes at arc position
+``s`` with the Intelligent Driver Model. Its desired speed is capped by a curvature speed limit
+``sqrt(a_lat / kappa)`` that is planned backwards with the comfortable deceleration, so vehicles
+slow down *before* sharp bends. Obstacles are the nearest vehicle ahead on a shared lane, the
+stop line of a red signal and the stop point before a crosswalk a pedestrian is using; the IDM
+interaction term of the most restrictive one applies. All agents advance together: the time loop
+is the only Python loop, every step is vectorised over agents.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import IDMParams, ProceduralConfig
+from .network import RoadNetwork
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One vehicle to simulate.
+
+    ``s0`` is the arc position (m) along the route of its reference point, which lies
+    ``center_offset`` m behind the box centre (0 for traffic; the ego's rear axle is 0.5 m behind
+    its footprint centre). A ``desired_speed`` of 0 makes a vehicle that stays stopped.
+    ``persistent`` vehicles (the ego) never leave the scene at the end of their route.
+    """
+
+    route: tuple[int, ...]
+    s0: float
+    speed0: float
+    desired_speed: float
+    length: float
+    width: float
+    idm: IDMParams = IDMParams()
+    spawn_time: float = 0.0
+    center_offset: float = 0.0
+    persistent: bool = False
+
+
+@dataclass(frozen=True)
+class SignalPlan:
+    """Protected signal phases: arms in ``order`` get green one after another, ``green`` s each,
+    followed by ``all_red`` s of clearance; the first phase starts at ``start`` s."""
+
+    order: tuple[int, ...]
+    start: float
+    green: float
+    all_red: float
+
+    def green_arms(self, t: float, num_arms: int) -> np.ndarray:
+        """``[num_arms]`` bool: which arms have green at time ``t``."""
+        slot = self.green + self.all_red
+        phase = (t - self.start) % (slot * len(self.order))
+        idx = int(phase // slot)
+        out = np.zeros(num_arms, dtype=bool)
+        out[self.order[idx]] = phase - idx * slot < self.green
+        return out
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """Simulated vehicles, ``A`` agents over ``T`` frames.
+
+    s, speed [A, T] arc position (m) and speed (m/s); active [A, T] bool;
+    xy [A, T, 2] reference points (m; the box centre lies ``center_offset`` ahead), yaw [A, T]
+    heading (rad); gap [A, T] bumper gap to the vehicle
+    ahead (m, inf where none).
+    """
+
+    s: np.ndarray
+    speed: np.ndarray
+    active: np.ndarray
+    xy: np.ndarray
+    yaw: np.ndarray
+    gap: np.ndarray
+
+
+@dataclass(frozen=True)
+class Pedestrians:
+    """Pedestrian tracks: xy [P, T, 2] (m), yaw [P], velocity [P, 2] (m/s), valid [P, T]."""
+
+    xy: np.ndarray
+    yaw: np.ndarray
+    velocity: np.ndarray
+    valid: np.ndarray
+
+    @staticmethod
+    def empty(num_frames: int) -> "Pedestrians":
+        return Pedestrians(np.zeros((0, num_frames, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros((0, num_frames), bool))
+
+
+class _Routes:
+    """Routes resampled at exactly ``ds`` metres and packed into padded ``[A, N]`` tables."""
+
+    def __init__(self, net: RoadNetwork, specs: list[VehicleSpec], ds: float):
+        self.ds = ds
+        a = len(specs)
+        per = []
+        self.lane_start = np.full((a, 4), np.inf)
+        self.lane_ids = np.zeros((a, 3), dtype=np.int64)
+        self.lane_offset = np.full((a, len(net.lanes)), np.nan)
+        for i, spec in enumerate(specs):
+            pts = [net.lanes[spec.route[0]].points]
+            for lid in spec.route[1:]:
+                pts.append(net.lanes[lid].points[1:])  # consecutive lanes share their junction point
+            pts = np.concatenate(pts)
+            cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+            n = int(cum[-1] // ds) + 1
+            s = np.arange(n) * ds
+            per.append(np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], -1))
+            start = 0.0
+            for k, lid in enumerate(spec.route):
+                self.lane_start[i, k] = start
+                self.lane_ids[i, k] = lid
+                self.lane_offset[i, lid] = start
+                start += net.lanes[lid].length
+            self.lane_ids[i, len(spec.route):] = spec.route[-1]
+            for k, lid in enumerate(spec.route):
+                for sib in net.siblings.get(lid, []):
+                    if np.isnan(self.lane_offset[i, sib]):
+                        self.lane_offset[i, sib] = self.lane_start[i, k]
+        self.num_points = np.array([len(p) for p in per])
+        self.length = (self.num_points - 1) * ds
+        nmax = int(self.num_points.max())
+        self.xy = np.stack([np.concatenate([p, np.repeat(p[-1:], nmax - len(p), 0)]) for p in per])  # [A, N, 2]
+        d = np.gradient(self.xy, axis=1)
+        self.yaw = np.unwrap(np.arctan2(d[..., 1], d[..., 0]), axis=1)
+        kappa = np.abs(np.gradient(self.yaw, ds, axis=1))
+        # padding repeats the last point: zero tangent there, so reuse the last real heading
+        valid = np.arange(nmax)[None, :] < self.num_points[:, None] - 1
+        last_yaw = np.take_along_axis(self.yaw, (self.num_points - 2)[:, None].clip(0), axis=1)
+        self.yaw = np.where(valid, self.yaw, last_yaw)
+        self.kappa = np.where(valid, kappa, 0.0)
+
+    def index(self, s: np.ndarray):
+        """Segment index ``[...]`` and fraction for arc positions ``s`` ``[A, ...]``."""
+        f = np.clip(s / self.ds, 0.0, (self.num_points - 1).reshape((-1,) + (1,) * (s.ndim - 1)))
+        i = np.minimum(np.floor(f).astype(np.int64), self.xy.shape[1] - 2)
+        return i, f - i
+
+    def lookup(self, s: np.ndarray):
+        """Positions ``[A, T, 2]`` and headings ``[A, T]`` at arc positions ``s`` ``[A, T]``."""
+        i, w = self.index(s)
+        p0 = np.take_along_axis(self.xy, i[..., None], axis=1)
+        p1 = np.take_along_axis(self.xy, i[..., None] + 1, axis=1)
+        y0 = np.take_along_axis(self.yaw, i, axis=1)
+        y1 = np.take_along_axis(self.yaw, i + 1, axis=1)
+        return p0 + w[..., None] * (p1 - p0), y0 + w * (y1 - y0)
+
+
+def _speed_limits(routes: _Routes, specs: list[VehicleSpec]) -> np.ndarray:
+    """``[A, N]`` speed limit along each route: desired speed, curvature limit, planned braking."""
+    a_lat = np.array([sp.idm.lateral_accel for sp in specs])[:, None]
+    b = np.array([sp.idm.comfort_decel for sp in specs])[:, None]
+    v_des = np.array([sp.desired_speed for sp in specs])[:, None]
+    vlim = np.minimum(v_des, np.sqrt(a_lat / np.maximum(routes.kappa, 1e-6)))
+    s = np.arange(vlim.shape[1])[None, :] * routes.ds
+    # v(s)^2 <= min_{s' >= s} vlim(s')^2 + 2 b (s' - s): a reverse running minimum
+    reach = np.minimum.accumulate((vlim**2 + 2 * b * s)[:, ::-1], axis=1)[:, ::-1] - 2 * b * s
+    return np.sqrt(np.maximum(reach, 0.0))
+
+
+def _crosswalk_crossings(net: RoadNetwork, routes: _Routes, spec_idm_margin: float):
+    """Where each route enters each crosswalk: stop arc position ``[A, C]`` (NaN: never) and the
+    crossing centre ``[A, C, 2]`` (m)."""
+    a, c = len(routes.length), len(net.crosswalks)
+    s_stop = np.full((a, c), np.nan)
+    centre = np.zeros((a, c, 2))
+    inside_len = np.arange(routes.xy.shape[1])[None, :] < routes.num_points[:, None]
+    for k, cw in enumerate(net.crosswalks):
+        rel = routes.xy - cw.center
+        along = rel @ cw.walk_dir
+        across = rel @ np.array([-cw.walk_dir[1], cw.walk_dir[0]])
+        inside = (np.abs(along) <= cw.half_length) & (np.abs(across) <= cw.half_depth) & inside_len
+        hit = inside.any(axis=1)
+        first = inside.argmax(axis=1)
+        s_stop[hit, k] = first[hit] * routes.ds - spec_idm_margin
+        w = inside / np.maximum(inside.sum(axis=1, keepdims=True), 1)
+        centre[:, k] = np.einsum("an,anx->ax", w, routes.xy)
+    return s_stop, centre
+
+
+def simulate(
+    net: RoadNetwork,
+    specs: list[VehicleSpec],
+    times: np.ndarray,
+    cfg: ProceduralConfig,
+    peds: Pedestrians | None = None,
+    signals: SignalPlan | None = None,
+) -> Tracks:
+    """Simulate ``specs`` on ``net`` over ``times`` ``[T]`` (s, uniform step); see the module doc."""
+    t_n = len(times)
+    dt = float(times[1] - times[0]) if t_n > 1 else cfg.dt
+    peds = peds if peds is not None else Pedestrians.empty(t_n)
+    routes = _Routes(net, specs, cfg.point_spacing)
+    vlim_table = _speed_limits(routes, specs)
+    a_n = len(specs)
+    ar = np.arange(a_n)
+
+    def col(name):
+        return np.array([getattr(sp.idm, name) for sp in specs])
+
+    a_max, b_comf, b_max = col("max_accel"), col("comfort_decel"), col("max_decel")
+    headway, s_min, delta = col("time_headway"), col("min_gap"), col("delta")
+    v_des = np.array([sp.desired_speed for sp in specs])
+    centre_off = np.array([sp.center_offset for sp in specs])
+    half_len = np.array([sp.length / 2 for sp in specs])
+    front = centre_off + half_len
+    spawn = np.array([sp.spawn_time for sp in specs])
+    persistent = np.array([sp.persistent for sp in specs])
+    sig_arm = np.full(a_n, -1)
+    s_stopline = np.full(a_n, np.nan)
+    for i, sp in enumerate(specs):
+        lane = net.lanes[sp.route[0]]
+        if lane.arm >= 0:
+            sig_arm[i], s_stopline[i] = lane.arm, lane.stop_s
+    cw_stop, cw_centre = _crosswalk_crossings(net, routes, cfg.yield_stop_margin)
+
+    s = np.array([sp.s0 for sp in specs], dtype=np.float64)
+    v = np.array([sp.speed0 for sp in specs], dtype=np.float64)
+    active = spawn <= times[0]
+    done = np.zeros(a_n, dtype=bool)
+    committed = np.zeros(a_n, dtype=bool)
+    out_s, out_v, out_a, out_gap = (np.zeros((a_n, t_n)) for _ in range(4))
+    out_a = out_a.astype(bool)
+    eye = np.eye(a_n, dtype=bool)
+    sqrt_ab = 2.0 * np.sqrt(a_max * b_comf)
+
+    for t in range(t_n):
+        # --- leader on a shared lane: j's position expressed along i's route
+        k = (s[:, None] >= routes.lane_start[:, 1:]).sum(axis=1).clip(0, 2)
+        lane_j = routes.lane_ids[ar, k]
+        sigma_j = s - routes.lane_start[ar, k]
+        pos = routes.lane_offset[:, lane_j] + (sigma_j + centre_off)[None, :]  # [i, j] j's box centre
+        ahead = active[None, :] & ~eye & (pos > (s + centre_off)[:, None])
+        # bumper gap: j's rear (centre - half length) minus i's front
+        gaps = np.where(ahead, pos - half_len[None, :] - (s + front)[:, None], np.inf)
+        lead = gaps.argmin(axis=1)
+        gap = gaps[ar, lead]
+        dv = v - v[lead]
+        # spawns wait until their entry is clear
+        pending = ~active & ~done & (spawn <= times[t])
+        enter = pending & (gap > s_min + v * headway + 5.0)
+        if enter.sum() > 1:  # pending vehicles do not see each other: one entry per lane and step
+            cand = np.flatnonzero(enter)
+            _, first = np.unique(routes.lane_ids[cand, 0], return_index=True)
+            enter[:] = False
+            enter[cand[first]] = True
+        active |= enter
+        out_s[:, t], out_v[:, t], out_a[:, t], out_gap[:, t] = s, v, active, np.where(active, gap, np.inf)
+
+        # --- stationary obstacles: red stop lines and crosswalks in use
+        gap_stop = np.full(a_n, np.inf)
+        if signals is not None:
+            green = signals.green_arms(float(times[t]), max(net.num_arms, 1))
+            has = sig_arm >= 0
+            g_line = s_stopline - (s + front)
+            is_green = has & green[sig_arm.clip(0)]
+            committed |= has & ((g_line < 0) | (is_green & (g_line < np.maximum(v**2 / (2 * b_comf), v * 1.0))))
+            red_block = has & ~is_green & ~committed
+            gap_stop = np.where(red_block, np.maximum(g_line, 0.1), gap_stop)
+        if len(net.crosswalks) and len(peds.xy):
+            on = peds.valid[:, t]
+            if on.any():
+                d = np.linalg.norm(cw_centre[:, :, None, :] - peds.xy[None, None, on, t, :], axis=-1)  # [A, C, P]
+                busy = (d < cfg.ped_yield_radius).any(axis=-1)
+                g_cw = cw_stop - (s + front)[:, None]
+                blocking = busy & (g_cw > -cfg.yield_stop_margin)
+                gap_stop = np.minimum(gap_stop, np.where(blocking, np.maximum(g_cw, 0.1), np.inf).min(axis=1))
+
+        # --- IDM
+        i_idx, w = routes.index(s[:, None])
+        vl = np.take_along_axis(vlim_table, i_idx, axis=1)[:, 0]
+        v0 = np.maximum(vl, 1e-3)
+        free = np.where(v_des > 0, 1.0 - (v / v0) ** delta, 0.0)
+        s_star_lead = s_min + np.maximum(0.0, v * headway + v * dv / sqrt_ab)
+        s_star_stop = s_min + np.maximum(0.0, v * headway + v * v / sqrt_ab)
+        inter = np.maximum(
+            np.where(np.isfinite(gap), (s_star_lead / np.maximum(gap, 0.1)) ** 2, 0.0),
+            np.where(np.isfinite(gap_stop), (s_star_stop / gap_stop) ** 2, 0.0),
+        )
+        acc = a_max * (free - inter)
+        acc = np.where(v_des > 0, acc, np.minimum(acc, -v / dt))
+        acc = np.clip(acc, -b_max, a_max)
+        v_new = np.maximum(v + acc * dt, 0.0)
+        moving = active & ~done
+        s = np.where(moving, s + 0.5 * (v + v_new) * dt, s)
+        v = np.where(moving, v_new, v)
+        s = np.where(persistent, np.minimum(s, routes.length), s)
+        finished = ~persistent & active & (s >= routes.length)
+        done |= finished
+        active &= ~finished
+
+    xy, yaw = routes.lookup(np.minimum(out_s, routes.length[:, None]))
+    return Tracks(out_s, out_v, out_a, xy, yaw, out_gap)
