@@ -57,8 +57,8 @@ MAP_CHANNELS = (Channel.DIVIDER, Channel.PED_CROSSING, Channel.BOUNDARY, Channel
 # when that field is left as None. Values grow clear -> rain -> night (tested).
 PRESETS: dict[str, dict[str, float]] = {
     "clear": dict(shift_std_m=0.15, rot_std_rad=0.004, range_decay_m=150.0, dropout=0.02, blur_sigma_px=0.0, clutter_rate=1.0, noise_std=0.02, agent_miss_prob=0.0),
-    "rain": dict(shift_std_m=0.35, rot_std_rad=0.010, range_decay_m=60.0, dropout=0.12, blur_sigma_px=0.8, clutter_rate=6.0, noise_std=0.06, agent_miss_prob=0.05),
-    "night": dict(shift_std_m=0.5, rot_std_rad=0.015, range_decay_m=30.0, dropout=0.25, blur_sigma_px=1.3, clutter_rate=12.0, noise_std=0.10, agent_miss_prob=0.12),
+    "rain": dict(shift_std_m=0.35, rot_std_rad=0.010, range_decay_m=80.0, dropout=0.12, blur_sigma_px=0.6, clutter_rate=6.0, noise_std=0.06, agent_miss_prob=0.05),
+    "night": dict(shift_std_m=0.5, rot_std_rad=0.015, range_decay_m=50.0, dropout=0.25, blur_sigma_px=0.8, clutter_rate=12.0, noise_std=0.10, agent_miss_prob=0.12),
 }
 _IDEAL = dict(shift_std_m=0.0, rot_std_rad=0.0, range_decay_m=0.0, dropout=0.0, blur_sigma_px=0.0, clutter_rate=0.0, noise_std=0.0, agent_miss_prob=0.0)
 
@@ -252,12 +252,27 @@ def _layer_pixels(layer: _Layer, origin_xy, origin_yaw, misalign: np.ndarray, re
 
 
 @lru_cache(maxsize=8)
-def _range_map(config: PerceptionConfig) -> np.ndarray:
-    """``[H, W]`` distance of each pixel centre from the ego, metres."""
+def _range_gain(config: PerceptionConfig) -> np.ndarray:
+    """``[H, W]`` map intensity left after the range fall-off, ``exp(-r / range_decay_m)``."""
     _, h, w = config.shape
+    if config.range_decay_m <= 0:
+        return np.ones((h, w), dtype=np.float32)
     rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
     xy = raster_to_ego(np.stack([rows, cols], -1), config)
-    return np.hypot(xy[..., 0], xy[..., 1]).astype(np.float32)
+    return np.exp(-np.hypot(xy[..., 0], xy[..., 1]) / config.range_decay_m).astype(np.float32)
+
+
+_NOISE_BANK_FACTOR = 8  # the bank holds this many rasters' worth of unit Gaussian noise
+
+
+@lru_cache(maxsize=8)
+def _noise_bank(size: int) -> np.ndarray:
+    """A fixed bank of unit Gaussian noise; each raster reads a window at a random offset.
+
+    Drawing fresh normals for every pixel costs more than the rest of the rendering; windows of
+    a large bank are, for a network, as good as independent noise.
+    """
+    return np.random.default_rng(0x5EED).standard_normal(size * _NOISE_BANK_FACTOR, dtype=np.float32)
 
 
 def _shadow_polygons(corners: np.ndarray, far: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -285,6 +300,18 @@ def _occluded(points: np.ndarray, c_min: np.ndarray, c_max: np.ndarray) -> np.nd
     in_wedge = (cross(c_min[None], p) >= 0) & (cross(p, c_max[None]) >= 0)
     beyond = cross((c_max - c_min)[None], p - c_min[None]) < 0
     return in_wedge & beyond
+
+
+def _boxes_near_roi(boxes: np.ndarray, origin_xy, origin_yaw, config: PerceptionConfig) -> tuple[np.ndarray, np.ndarray]:
+    """World boxes ``[A, 5]`` -> (those that may overlap the ROI ``[A', 5]``, their ego-frame corners ``[A', 4, 2]``)."""
+    centre = world_to_local(boxes[:, :2], origin_xy, origin_yaw)
+    margin = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
+    near = (
+        (centre[:, 0] >= config.roi_x[0] - margin) & (centre[:, 0] <= config.roi_x[1] + margin)
+        & (centre[:, 1] >= config.roi_y[0] - margin) & (centre[:, 1] <= config.roi_y[1] + margin)
+    )
+    boxes = boxes[near]
+    return boxes, world_to_local(box_corners(*boxes.T), origin_xy, origin_yaw)
 
 
 def render_layers(
@@ -322,35 +349,34 @@ def render_layers(
         else:
             cv2.fillPoly(out[ch], pix, 1.0, cv2.LINE_8, _SHIFT)
 
-    # Agents seen now and in the past, in the current ego frame (never the future).
-    now = np.asarray(agent_boxes[0], dtype=np.float64).reshape(-1, 5)
+    # Agents seen now and in the past, in the current ego frame (never the future). Boxes that
+    # cannot touch the ROI are dropped first: they draw nothing and, as the ROI is convex around
+    # the ego, cannot shadow it either.
+    frames = [_boxes_near_roi(np.asarray(b, dtype=np.float64).reshape(-1, 5), origin_xy, origin_yaw, config) for b in agent_boxes]
+    now, corners_now = frames[0]
     visibility = np.ones((h, w), dtype=np.float32)
     occluded_now = np.zeros(len(now), dtype=bool)
     if config.occlusion and len(now):
-        corners = world_to_local(box_corners(*now.T), origin_xy, origin_yaw)  # [A, 4, 2]
-        centre = corners.mean(1)
+        centre = corners_now.mean(1)
         dist = np.linalg.norm(centre, axis=1)
         half_diag = 0.5 * np.hypot(now[:, 3], now[:, 4])
         casts = (dist < config.occlusion_range_m) & (dist > half_diag + 0.1)  # the ego is not inside it
         if casts.any():
-            quads, c_min, c_max = _shadow_polygons(corners[casts], far=4.0 * reach)
+            quads, c_min, c_max = _shadow_polygons(corners_now[casts], far=4.0 * reach)
             shadow = np.zeros((h, w), dtype=np.uint8)
             # One convex fill per box: fillPoly's even-odd rule would cancel overlapping shadows.
-            for poly in _to_pixels(np.concatenate([quads, corners[casts]], 0), config):
+            for poly in _to_pixels(np.concatenate([quads, corners_now[casts]], 0), config):
                 cv2.fillConvexPoly(shadow, poly, 1, cv2.LINE_8, _SHIFT)
             visibility[shadow > 0] = 0.0
             hidden = _occluded(centre, c_min, c_max)  # [A, A_casts]
             hidden[np.flatnonzero(casts), np.arange(int(casts.sum()))] = False  # a box never hides itself
             occluded_now = hidden.any(1)
     for k, (ch, _) in enumerate(AGENT_CHANNEL_SECONDS):
-        boxes = np.asarray(agent_boxes[k], dtype=np.float64).reshape(-1, 5)
+        boxes, corners = frames[k]
         keep = rng.random(len(boxes)) >= config.agent_miss_prob
         if k == 0:
             keep &= ~occluded_now
-        if not keep.any():
-            continue
-        corners = world_to_local(box_corners(*boxes[keep].T), origin_xy, origin_yaw)
-        for poly in _to_pixels(corners, config):
+        for poly in _to_pixels(corners[keep], config):
             cv2.fillConvexPoly(out[ch], poly, 1.0, cv2.LINE_8, _SHIFT)
 
     # Degradations of the perceived map.
@@ -359,11 +385,7 @@ def render_layers(
         for ch in MAP_CHANNELS:
             cv2.GaussianBlur(maps[ch], (0, 0), config.blur_sigma_px, dst=maps[ch])
         np.clip(maps, 0.0, 1.0, out=maps)
-    if config.range_decay_m > 0:
-        sensed = visibility * np.exp(-_range_map(config) / config.range_decay_m)
-    else:
-        sensed = visibility
-    maps *= sensed[None]
+    maps *= (visibility * _range_gain(config))[None]
     if config.dropout > 0:
         b = config.dropout_block_px
         cells = rng.random((len(MAP_CHANNELS), -(-h // b), -(-w // b))) >= config.dropout
@@ -377,7 +399,9 @@ def render_layers(
         for (cx, cy), r, ch, v in zip(np.round(centres * _SCALE).astype(int), radii.astype(int), chans, levels):
             cv2.circle(maps[ch], (int(cx), int(cy)), int(r), float(v), -1, cv2.LINE_8, _SHIFT)
     if config.noise_std > 0:
-        maps += rng.normal(0.0, config.noise_std, size=maps.shape).astype(np.float32)
+        bank = _noise_bank(maps.size)
+        start = int(rng.integers(0, len(bank) - maps.size + 1))
+        maps += config.noise_std * bank[start : start + maps.size].reshape(maps.shape)
         np.clip(maps, 0.0, 1.0, out=maps)
     out[Channel.VISIBILITY] = visibility
     return out
