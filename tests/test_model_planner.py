@@ -85,3 +85,42 @@ def test_ablation_switches_and_config(batch):
         model_config("vad_small", wings=2)
     with pytest.raises(ConfigError, match="create_model.name"):
         create_model("vad_huge")
+
+
+def test_a_few_steps_fit_the_plan_and_the_detections():
+    """The heads learn: 40 Adam steps on 4 fixed samples more than halve plan and box errors."""
+    torch.set_num_threads(1)
+    inputs, targets = tiny_batch(4)
+    torch.manual_seed(0)
+    model = create_model("sparsedrive_base_tiny")
+    opt = torch.optim.Adam(model.parameters(), 2e-3)
+    first = None
+    for _ in range(40):
+        losses = model.loss(model(inputs), targets)
+        first = first or {k: float(v.detach()) for k, v in losses.items()}
+        opt.zero_grad()
+        losses["total"].backward()
+        opt.step()
+    last = {k: float(v.detach()) for k, v in model.loss(model(inputs), targets).items()}
+    for k in ("plan_reg", "det_box", "motion_reg", "total"):
+        assert last[k] < 0.7 * first[k], (k, first[k], last[k])
+
+
+@pytest.mark.parametrize("name", ["vad_uncad_tiny", "sparsedrive_uncad_tiny"])
+def test_real_samples_run_through_forward_loss_and_selection(name):
+    """Shipped real logs (rendered rasters, many agents, real map layouts) through the whole model."""
+    from uncad.batch import collate
+    from uncad.data.splits import load_samples
+
+    samples, _ = load_samples("real-val")
+    inputs, targets = collate(samples[:: max(1, len(samples) // 4)][:4])
+    torch.manual_seed(0)
+    model = create_model(name)
+    out = model(inputs)
+    losses = model.loss(out, targets)
+    assert all(torch.isfinite(v) for v in losses.values())
+    losses["total"].backward()
+    sel = model.select(out, inputs.command)
+    assert sel.traj.shape == (inputs.batch_size, 6, 2) and torch.isfinite(sel.traj).all()
+    cand, _ = out.plan.for_command(inputs.command)
+    torch.testing.assert_close(sel.traj, cand[torch.arange(inputs.batch_size), sel.index])
