@@ -252,42 +252,69 @@ def _obstacle_vertices(boxes: np.ndarray, cfg: PlanningMetricConfig, rows_backwa
     return np.stack([col, row], -1).astype(np.int64)
 
 
-def _grid_hits(cells: np.ndarray, verts: np.ndarray, active: np.ndarray, cfg: PlanningMetricConfig) -> np.ndarray:
-    """Whether any obstacle polygon paints any ego cell, per sample and step.
+def _near_pairs(trajs: np.ndarray, boxes: np.ndarray, active: np.ndarray, reach_x: float, reach_y: float, offset: float) -> np.ndarray:
+    """Candidate (sample, trajectory, step, obstacle) pairs ``[N, R, T, K]`` for an exact test.
 
-    cells [N, T, P, 2] (row, col); verts [N, T, K, 4, 2] (col, row); active [N, T, K] bool.
-    Only obstacle/step pairs whose vertex bounding box overlaps the ego cells' are tested cell by
-    cell; a polygon that leaves the grid is painted with OpenCV itself, since OpenCV clips its
-    outline at the image border (rare: it needs an obstacle at the +-50 m edge next to the ego).
+    A pair is kept when the obstacle's circumscribed circle reaches within ``reach_x`` / ``reach_y``
+    (metres) of the footprint centre (``offset`` ahead of the waypoint along x) along each axis;
+    the reaches are chosen by the callers to be conservative, so no hit is ever dropped.
     """
-    n_grid = cfg.grid_size
-    hit = np.zeros(active.shape[:2], dtype=bool)
-    rmin, rmax = cells[..., 0].min(-1), cells[..., 0].max(-1)  # [N, T]
-    cmin, cmax = cells[..., 1].min(-1), cells[..., 1].max(-1)
-    vc, vr = verts[..., 0], verts[..., 1]  # [N, T, K, 4]
-    overlap = (
-        active
-        & (vr.min(-1) <= rmax[..., None])
-        & (vr.max(-1) >= rmin[..., None])
-        & (vc.min(-1) <= cmax[..., None])
-        & (vc.max(-1) >= cmin[..., None])
-    )
-    ni, ti, ki = np.nonzero(overlap)
-    if not len(ni):
-        return hit
-    v = verts[ni, ti, ki]  # [C, 4, 2]
-    inside_img = ((v >= 0) & (v < n_grid)).all(axis=(-1, -2))
-    filled = cells_filled(v[inside_img], cells[ni[inside_img], ti[inside_img]]).any(-1)
-    hit[ni[inside_img][filled], ti[inside_img][filled]] = True
-    if not inside_img.all():
-        import cv2  # only for the rare polygons that cross the grid border
+    r_ob = np.hypot(boxes[..., 3], boxes[..., 4])[:, None] / 2.0  # [N, 1, T, K]
+    dx = np.abs(boxes[:, None, :, :, 0] - (trajs[..., 0] + offset)[..., None])
+    dy = np.abs(boxes[:, None, :, :, 1] - trajs[..., 1][..., None])
+    return active[:, None] & (dx <= r_ob + reach_x) & (dy <= r_ob + reach_y)
 
-        for c in np.flatnonzero(~inside_img):
-            img = np.zeros((n_grid, n_grid), np.uint8)
-            cv2.fillPoly(img, [v[c].astype(np.int32)], 1)
-            cc = cells[ni[c], ti[c]]
-            hit[ni[c], ti[c]] |= bool(img[cc[:, 0], cc[:, 1]].any())
+
+def _grid_collision(trajs: np.ndarray, targets: PlanningTargets, variant: "GridVariant", cfg: PlanningMetricConfig) -> np.ndarray:
+    """ST-P3 grid hits ``[N, R, T]`` of the ego box at waypoints ``trajs [N, R, T, 2]``.
+
+    Obstacles are turned into integer polygons only where they come near the ego: the ego cells
+    lie within one cell of the footprint and a painted polygon within half a cell of the box, so a
+    two-cell margin in metres is exact. Waypoints whose cells were clipped at the grid border
+    (the ego beyond +-50 m) test every obstacle. Polygons that leave the grid are painted with
+    OpenCV itself, since OpenCV clips their outline at the image border.
+    """
+    classes = cfg.grid_classes if variant is GridVariant.VAD else cfg.grid_vehicle_classes
+    backward = variant is GridVariant.VAD
+    res, n_grid = cfg.grid_resolution, cfg.grid_size
+    hit = np.zeros(trajs.shape[:3], dtype=bool)
+    for s in range(0, len(trajs), cfg.chunk_samples):
+        sl = slice(s, s + cfg.chunk_samples)
+        tr, ob = trajs[sl], targets.obstacle_boxes[sl]
+        active = targets.obstacle_mask[sl] & np.isin(targets.obstacle_cls[sl], classes)
+        cells = _ego_cells(tr, cfg, backward)  # [n, R, T, P, 2]
+        margin = 2.0 * res + abs(cfg.ego_center_offset)
+        near = _near_pairs(tr, ob, active, cfg.ego_length / 2.0 + margin, cfg.ego_width / 2.0 + margin, cfg.ego_center_offset)
+        border = (cells == 0).any((-1, -2)) | (cells == n_grid - 1).any((-1, -2))  # maybe clipped
+        near |= active[:, None] & border[..., None]
+        ni, ri, ti, ki = np.nonzero(near)
+        if not len(ni):
+            continue
+        verts = _obstacle_vertices(ob[ni, ti, ki], cfg, backward)  # [C, 4, 2] (col, row)
+        c = cells[ni, ri, ti]  # [C, P, 2] (row, col)
+        overlap = (
+            (verts[..., 1].min(-1) <= c[..., 0].max(-1))
+            & (verts[..., 1].max(-1) >= c[..., 0].min(-1))
+            & (verts[..., 0].min(-1) <= c[..., 1].max(-1))
+            & (verts[..., 0].max(-1) >= c[..., 1].min(-1))
+        )
+        in_img = ((verts >= 0) & (verts < n_grid)).all(axis=(-1, -2))
+        fast = overlap & in_img
+        filled = cells_filled(verts[fast], c[fast]).any(-1)
+        sub = hit[sl]
+        sub[ni[fast][filled], ri[fast][filled], ti[fast][filled]] = True
+        for j in np.flatnonzero(overlap & ~in_img):
+            sub[ni[j], ri[j], ti[j]] |= _cv2_cells_filled(verts[j], c[j], n_grid)
     return hit
+
+
+def _cv2_cells_filled(verts: np.ndarray, cells: np.ndarray, n_grid: int) -> bool:
+    """OpenCV's own answer for one polygon that crosses the grid border (rare)."""
+    import cv2
+
+    img = np.zeros((n_grid, n_grid), np.uint8)
+    cv2.fillPoly(img, [verts.astype(np.int32)], 1)
+    return bool(img[cells[:, 0], cells[:, 1]].any())
 
 
 class GridVariant(str, Enum):
@@ -297,19 +324,6 @@ class GridVariant(str, Enum):
 
     VAD = "vad"
     UNIAD = "uniad"
-
-
-def _grid_collision(traj: np.ndarray, targets: PlanningTargets, variant: GridVariant, cfg: PlanningMetricConfig) -> np.ndarray:
-    """ST-P3 grid hit ``[N, T]`` of the ego box at waypoints ``traj [N, T, 2]``."""
-    classes = cfg.grid_classes if variant is GridVariant.VAD else cfg.grid_vehicle_classes
-    backward = variant is GridVariant.VAD
-    out = np.zeros(traj.shape[:2], dtype=bool)
-    for s in range(0, len(traj), cfg.chunk_samples):
-        sl = slice(s, s + cfg.chunk_samples)
-        active = targets.obstacle_mask[sl] & np.isin(targets.obstacle_cls[sl], classes)
-        verts = _obstacle_vertices(targets.obstacle_boxes[sl], cfg, backward)
-        out[sl] = _grid_hits(_ego_cells(traj[sl], cfg, backward), verts, active, cfg)
-    return out
 
 
 def collision_grid(
@@ -324,8 +338,7 @@ def collision_grid(
     """
     variant = GridVariant(variant)
     p = check_plans(plans, targets)
-    gt = _grid_collision(targets.ego_future, targets, variant, cfg)
-    hit = _grid_collision(p, targets, variant, cfg)
+    hit, gt = np.moveaxis(_grid_collision(np.stack([p, targets.ego_future], 1), targets, variant, cfg), 1, 0)
     name = "collision_grid" if variant is GridVariant.VAD else "collision_grid_uniad"
     return MetricResult(
         name, (hit & ~gt).astype(np.float64), targets.ego_future_mask.copy(), np.ones(len(p), bool), targets.complete.copy(), "%", {"gt_collision": gt}
@@ -385,26 +398,25 @@ def _sat_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return ~separated.any(-1)
 
 
-def _box_collision(traj: np.ndarray, targets: PlanningTargets, cfg: PlanningMetricConfig) -> np.ndarray:
-    """SparseDrive oriented-box hit ``[N, T]`` of the ego at ``traj [N, T, 2]``."""
-    yaw = sparsedrive_heading(traj, cfg.box_static_distance, cfg.box_lidar_zero_motion)
-    ego = _ego_boxes(traj, yaw, cfg)  # [N, T, 4, 2]
-    ob = targets.obstacle_boxes
+def _box_collision(trajs: np.ndarray, targets: PlanningTargets, cfg: PlanningMetricConfig) -> np.ndarray:
+    """SparseDrive oriented-box hits ``[N, R, T]`` of the ego at ``trajs [N, R, T, 2]``."""
+    n, r, t, _ = trajs.shape
+    flat = trajs.reshape(n * r, t, 2)
+    yaw = sparsedrive_heading(flat, cfg.box_static_distance, cfg.box_lidar_zero_motion)
+    ego = _ego_boxes(flat, yaw, cfg).reshape(n, r, t, 4, 2)
     active = targets.obstacle_mask
     if cfg.box_classes is not None:
         active = active & np.isin(targets.obstacle_cls, cfg.box_classes)
-    # Cheap circle pre-test: only pairs whose circumscribed circles meet go to the exact test.
-    centre = ego.mean(-2)  # [N, T, 2]
-    r_ego = np.hypot(cfg.ego_length, cfg.ego_width) / 2.0
-    r_ob = np.hypot(ob[..., 3], ob[..., 4]) / 2.0
-    near = active & (np.linalg.norm(ob[..., :2] - centre[:, :, None], axis=-1) <= r_ego + r_ob)
-    ni, ti, ki = np.nonzero(near)
-    hit = np.zeros(traj.shape[:2], dtype=bool)
+    # Circle pre-test around the shifted footprint centre; only pairs that pass get the exact test.
+    reach = np.hypot(cfg.ego_length, cfg.ego_width) / 2.0 + abs(cfg.ego_center_offset)
+    near = _near_pairs(trajs, targets.obstacle_boxes, active, reach, reach, 0.0)
+    ni, ri, ti, ki = np.nonzero(near)
+    hit = np.zeros((n, r, t), dtype=bool)
     if len(ni):
-        o = ob[ni, ti, ki]
+        o = targets.obstacle_boxes[ni, ti, ki]
         corners = box_corners(o[:, 0], o[:, 1], o[:, 2], o[:, 3], o[:, 4])
-        inter = _sat_overlap(ego[ni, ti], corners)
-        hit[ni[inter], ti[inter]] = True
+        inter = _sat_overlap(ego[ni, ri, ti], corners)
+        hit[ni[inter], ri[inter], ti[inter]] = True
     return hit
 
 
@@ -414,8 +426,7 @@ def collision_box(plans: Any, targets: PlanningTargets, cfg: PlanningMetricConfi
     ``extra["gt_collision"]`` holds the same test applied to the GT trajectory.
     """
     p = check_plans(plans, targets)
-    gt = _box_collision(targets.ego_future, targets, cfg)
-    hit = _box_collision(p, targets, cfg)
+    hit, gt = np.moveaxis(_box_collision(np.stack([p, targets.ego_future], 1), targets, cfg), 1, 0)
     return MetricResult(
         "collision_box", (hit & ~gt).astype(np.float64), targets.ego_future_mask.copy(), np.ones(len(p), bool), targets.complete.copy(), "%", {"gt_collision": gt}
     )
