@@ -32,6 +32,8 @@ from .predictions import AgentPrediction, MapPrediction, PlanCandidates
 from .scene import MapClass
 
 _CLEAR_RULES = ("never", "always", "if_agents")
+# Where map points that do not count are parked (metres): far beyond any plan, still exact in float32.
+_FAR = 1e7
 
 
 @dataclass(frozen=True)
@@ -234,37 +236,67 @@ def _boundary_keep(map_pred: MapPrediction, map_mask: Optional[torch.Tensor], co
     return keep
 
 
-def _uncertainty_terms(traj, points, scale, keep):
-    """Min Laplace NLL per candidate ``[B, N]`` (+inf without an inside pair)."""
-    B, N, T, _ = traj.shape
-    M, P = points.shape[1:3]
-    pts = points.reshape(B, 1, 1, M * P, 2)
-    b = scale.reshape(B, 1, 1, M * P, 2)
-    d = traj.unsqueeze(3) - pts  # [B, N, T, MP, 2]
-    inside = ((d.square() / b.square()).sum(-1) <= 1) & keep.repeat_interleave(P, 1).view(B, 1, 1, M * P)
-    # ln(2 b_x) + ln(2 b_y) does not depend on the waypoint: compute it once per point.
-    base = torch.log(2 * b).sum(-1)
-    nll = base + (d.abs() / b).sum(-1)
-    nll = torch.where(inside, nll, torch.full_like(nll, math.inf))
-    return nll.flatten(2).amin(-1)
+def _compact(keep: torch.Tensor, *tensors: torch.Tensor):
+    """Move each sample's kept elements to the front and drop the columns no sample keeps.
+
+    keep [B, M] bool; tensors [B, M, ...]. Returns (keep [B, M'], *tensors [B, M', ...]) with
+    M' = the largest number kept by one sample, so the dense pair tensors below only span
+    elements that can matter. The stable sort keeps the original order (ties in the nearest
+    element then resolve to the lowest original index, as the reference's argmin does).
+    """
+    m = int(keep.sum(-1).max()) if keep.numel() else 0
+    order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :m]
+    out = [keep.gather(1, order)]
+    for t in tensors:
+        idx = order.view(order.shape + (1,) * (t.ndim - 2)).expand(order.shape + t.shape[2:])
+        out.append(t.gather(1, idx))
+    return out
 
 
-def _boundary_terms(traj, points, keep, config):
-    """Per-step distance and crossing collisions ``[B, N, T]`` and min distance ``[B, N]``."""
+def _map_terms(traj, points, scale, keep, config):
+    """Uncertainty and boundary terms against the kept boundary elements.
+
+    traj [B, N, T, 2]; points [B, M, P, 2]; scale [B, M, P, 2] or None; keep [B, M] bool.
+    Returns min_nll [B, N] (+inf without an inside pair), bd_dist [B, N, T], bd_cross [B, N, T],
+    bd_min_dist [B, N] (+inf without boundary).
+    """
     B, N, T, _ = traj.shape
     M, P = points.shape[1:3]
-    d2 = (traj[:, :, :, None, None, :] - points[:, None, None]).square().sum(-1)  # [B, N, T, M, P]
-    d2 = torch.where(keep[:, None, None, :, None], d2, torch.full_like(d2, math.inf))
-    inst_d2 = d2.amin(-1)  # [B, N, T, M]
-    near_d2, near = inst_d2.min(-1)  # first index on ties, as argmin in the reference
-    dist_hit = near_d2 <= config.boundary_distance**2
-    # Crossing is tested against the nearest kept element only (the reference's rule).
-    bidx = torch.arange(B, device=traj.device).view(B, 1, 1)
-    inst = points[bidx, near]  # [B, N, T, P, 2]
-    start = torch.cat([torch.zeros_like(traj[:, :, :1]), traj[:, :, :-1]], 2)
-    cross = _segments_cross(start.unsqueeze(3), traj.unsqueeze(3), inst[..., :-1, :], inst[..., 1:, :]).any(-1)
-    cross = cross & torch.isfinite(near_d2)
-    return dist_hit, cross, near_d2.amin(-1).sqrt()
+    inf = math.inf
+    any_kept = keep.any(-1)  # [B]
+    # Elements not kept are moved out of reach, so the pair distances need no mask pass.
+    pts = torch.where(keep[..., None, None], points, torch.full_like(points, _FAR)).reshape(B, M * P, 2)
+    way = traj.reshape(B, N * T, 2)
+    # One fused pass over [B, N*T, M*P] (the direct kernel, not the matmul expansion, which
+    # loses precision to cancellation); distances, not squares, as the reference compares.
+    dist = torch.cdist(way, pts, compute_mode="donot_use_mm_for_euclid_dist")
+    elem_d = dist.view(B, N * T, M, P).amin(-1)  # [B, N*T, M] distance to each element
+    min_nll = traj.new_full((B, N), inf)
+    if config.use_uncertainty:
+        # An ellipse lies inside the circle of radius max(b_x, b_y): only (waypoint, element)
+        # pairs within an element's largest scale can pass the exact test, and in real maps
+        # they are few. The slack absorbs rounding.
+        reach = torch.maximum(scale[..., 0], scale[..., 1]).amax(-1) * (1 + 1e-6)
+        reach = torch.where(keep, reach, -1.0)  # [B, M]
+        b, w, m = (elem_d <= reach.unsqueeze(1)).nonzero(as_tuple=True)
+        e = way[b, w].unsqueeze(1) - points[b, m]  # [K, P, 2]
+        sc = scale[b, m]  # [K, P, 2]
+        inside = (e.square() / sc.square()).sum(-1) <= 1  # the reference's ellipse test
+        nll = (torch.log(2 * sc) + e.abs() / sc).sum(-1).masked_fill_(~inside, inf).amin(-1)
+        min_nll = min_nll.view(-1).scatter_reduce(0, b * N + w // T, nll, reduce="amin").view(B, N)
+    bd_dist = torch.zeros((B, N, T), dtype=torch.bool, device=traj.device)
+    bd_cross = torch.zeros_like(bd_dist)
+    bd_min = traj.new_full((B, N), inf)
+    if config.use_boundary and P > 1:
+        near_d, near = elem_d.view(B, N, T, M).min(-1)  # nearest element, first index on ties
+        bd_dist = (near_d <= config.boundary_distance) & any_kept.view(B, 1, 1)
+        # Crossing is tested against the nearest kept element only (the reference's rule).
+        inst = points[torch.arange(B, device=traj.device).view(B, 1, 1), near]  # [B, N, T, P, 2]
+        start = torch.cat([torch.zeros_like(traj[:, :, :1]), traj[:, :, :-1]], 2)
+        cross = _segments_cross(start.unsqueeze(3), traj.unsqueeze(3), inst[..., :-1, :], inst[..., 1:, :]).any(-1)
+        bd_cross = cross & any_kept.view(B, 1, 1)
+        bd_min = torch.where(any_kept.view(B, 1), near_d.amin(-1), inf)
+    return min_nll, bd_dist, bd_cross, bd_min
 
 
 def _agent_terms(traj, agents, agent_mask, config):
@@ -278,29 +310,39 @@ def _agent_terms(traj, agents, agent_mask, config):
     if A == 0:
         return traj.new_zeros((B, N, T), dtype=torch.long), valid.any(-1)
     # Top-1 motion mode (first on ties), first T steps, absolute positions.
+    boxes = agents.boxes.to(traj.dtype)
     mode = agents.motion_logits.argmax(-1)  # [B, A]
-    K, Ta = agents.motion.shape[2:4]
+    Ta = agents.motion.shape[3]
     idx = mode.view(B, A, 1, 1, 1).expand(B, A, 1, Ta, 2)
-    future = agents.motion.gather(2, idx).squeeze(2)[:, :, :T]  # [B, A, T, 2]
-    a_track = torch.cat([agents.boxes[:, :, None, :2], future], 2)
-    a_yaw = track_yaw(a_track, agents.boxes[..., 2], config.static_displacement)  # [B, A, T]
-    a_len = agents.boxes[..., 3:4].expand(B, A, T)
-    a_wid = agents.boxes[..., 4:5].expand(B, A, T)
+    future = agents.motion.gather(2, idx).squeeze(2)[:, :, :T].to(traj.dtype)  # [B, A, T, 2]
+    a_track = torch.cat([boxes[:, :, None, :2], future], 2)
+    a_yaw = track_yaw(a_track, boxes[..., 2], config.static_displacement)  # [B, A, T]
+    a_len = boxes[..., 3:4].expand(B, A, T)
+    a_wid = boxes[..., 4:5].expand(B, A, T)
 
     e_track = torch.cat([torch.zeros_like(traj[:, :, :1]), traj], 2)
     e_yaw = track_yaw(e_track, traj.new_zeros((B, N)), config.static_displacement)  # [B, N, T]
     heading = torch.stack([torch.cos(e_yaw), torch.sin(e_yaw)], -1)
     e_center = traj + config.ego_forward_offset * heading  # box centre ahead of the waypoint
-    e_len = traj.new_tensor(config.ego_length * config.ego_scale)
-    e_wid = traj.new_tensor(config.ego_width * config.ego_scale)
 
-    # Broadcast to [B, N, A, T]: ego dims 1 (agent), agent dims 1 (candidate).
-    ec, ey = e_center[:, :, None], e_yaw[:, :, None]
-    ac, ay, al, aw = future[:, None], a_yaw[:, None], a_len[:, None], a_wid[:, None]
+    # Two boxes can only touch when their centres are closer than the sum of their half
+    # diagonals: test that densely over [B, N, A, T], then run the exact corner test on those
+    # pairs only (few in real scenes).
+    r_e = 0.5 * math.hypot(config.ego_length * config.ego_scale, config.ego_width * config.ego_scale)
+    r_a = 0.5 * torch.hypot(a_len, a_wid)  # [B, A, T]
+    gap = (e_center[:, :, None] - future[:, None]).square().sum(-1)  # [B, N, A, T]
+    reach = (r_a[:, None] + r_e) * (1 + 1e-6) + 1e-6  # slack: the exact test decides edge contact
+    near = (gap <= reach.square()) & valid[:, None, :, None]
+    b, n, a, t = near.nonzero(as_tuple=True)
+    ec, ey = e_center[b, n, t], e_yaw[b, n, t]
+    ac, ay, al, aw = future[b, a, t], a_yaw[b, a, t], a_len[b, a, t], a_wid[b, a, t]
+    e_len = ec.new_tensor(config.ego_length * config.ego_scale).expand_as(ey)
+    e_wid = ec.new_tensor(config.ego_width * config.ego_scale).expand_as(ey)
     hit = _corners_inside(_corners(ac, ay, al, aw), ec, ey, e_len, e_wid)
     hit = hit | _corners_inside(_corners(ec, ey, e_len, e_wid), ac, ay, al, aw)
-    hit = hit & valid[:, None, :, None]
-    return hit.sum(2), valid.any(-1)
+    steps = torch.zeros((B, N, T), dtype=torch.long, device=traj.device)
+    steps.index_put_((b, n, t), hit.long(), accumulate=True)
+    return steps, valid.any(-1)
 
 
 def select_trajectory(
@@ -353,17 +395,17 @@ def select_trajectory(
         if M > 0 and P > 0:
             _finite("map_pred.points", map_pred.points)
             keep = _boundary_keep(map_pred, map_mask, config)
-            points = map_pred.points.to(dt)
+            scale = None
             if config.use_uncertainty:
                 if map_pred.scale is None:
                     raise ContractError("select_trajectory.map_pred.scale: expected Laplace scales for use_uncertainty=True, got None (use a config with use_uncertainty=False)")
                 scale = map_pred.scale.to(dt)
-                if not (scale > 0).all():
-                    raise ContractError("select_trajectory.map_pred.scale: expected finite scales > 0")
-                min_nll = _uncertainty_terms(traj, points, scale, keep)
+                if not (scale[keep] > 0).all() or not torch.isfinite(scale[keep]).all():
+                    raise ContractError("select_trajectory.map_pred.scale: expected finite scales > 0 on kept boundary elements")
+            keep, points, *rest = _compact(keep, map_pred.points.to(dt), *([scale] if scale is not None else []))
+            if keep.shape[1] > 0:
+                min_nll, bd_dist, bd_cross, bd_min = _map_terms(traj, points, rest[0] if rest else None, keep, config)
                 unc_raw = min_nll < config.nll_threshold
-            if config.use_boundary and P > 1:
-                bd_dist, bd_cross, bd_min = _boundary_terms(traj, points, keep, config)
 
     agent_steps = torch.zeros((B, N, T), dtype=torch.long, device=dev)
     any_agent = torch.zeros(B, dtype=torch.bool, device=dev)
