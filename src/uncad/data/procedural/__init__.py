@@ -87,6 +87,18 @@ def _place_traffic(
     if len(specs) > cfg.max_vehicles:
         keep = np.sort(rng.choice(len(specs), cfg.max_vehicles, replace=False))
         specs = [specs[i] for i in keep]
+    # A lead vehicle the expert has to follow (and often stop behind at a signal), on its route.
+    lane = net.lanes[ego.route[0]]
+    limit = (lane.stop_s - 2.0) if np.isfinite(lane.stop_s) else lane.length - 10.0
+    s_lead = ego_centre + EGO_LENGTH / 2 + float(rng.uniform(10.0, 35.0))
+    clear = not any(sp.route[0] == ego.route[0] and sp.spawn_time == 0 and ego_centre < sp.s0 < s_lead + 15.0 for sp in specs)
+    if rng.random() < cfg.ego_lead_prob and clear and s_lead + 3.0 < limit:
+        v_des = float(rng.uniform(*cfg.vehicle_speed))
+        v0 = min(ego.speed0, v_des)
+        if np.isfinite(lane.stop_s):
+            v0 = min(v0, float(np.sqrt(2 * idm.comfort_decel * max(lane.stop_s - s_lead - 3.0, 0.0))))
+        length, width = float(rng.uniform(*cfg.vehicle_length)), float(rng.uniform(*cfg.vehicle_width))
+        specs.append(VehicleSpec(ego.route, s_lead + length / 2, v0, v_des, length, width, idm))
     return specs
 
 

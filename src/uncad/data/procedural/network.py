@@ -28,10 +28,10 @@ class Lane:
     width: float
     arm: int = -1
     stop_s: float = float("nan")
+    length: float = field(init=False)  # arc length, m
 
-    @property
-    def length(self) -> float:
-        return float(np.linalg.norm(np.diff(self.points, axis=0), axis=1).sum())
+    def __post_init__(self) -> None:
+        self.length = float(np.linalg.norm(np.diff(self.points, axis=0), axis=1).sum())
 
 
 @dataclass

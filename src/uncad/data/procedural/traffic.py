@@ -220,76 +220,76 @@ def simulate(
             sig_arm[i], s_stopline[i] = lane.arm, lane.stop_s
     cw_stop, cw_centre = _crosswalk_crossings(net, routes, cfg.yield_stop_margin)
 
+    # Obstacles that do not depend on the vehicles, for every frame at once.
+    has_signal = sig_arm >= 0
+    if signals is not None:
+        green = np.stack([signals.green_arms(float(tt), max(net.num_arms, 1)) for tt in times])  # [T, arms]
+        green_at = has_signal[None, :] & green[:, sig_arm.clip(0)]  # [T, A]
+    busy = np.zeros((a_n, len(net.crosswalks), t_n), dtype=bool)  # a pedestrian near the path crossing
+    if len(net.crosswalks) and len(peds.xy):
+        d = np.linalg.norm(cw_centre[:, :, None, None, :] - peds.xy[None, None], axis=-1)  # [A, C, P, T]
+        busy = ((d < cfg.ped_yield_radius) & peds.valid[None, None]).any(axis=2)
+
     s = np.array([sp.s0 for sp in specs], dtype=np.float64)
     v = np.array([sp.speed0 for sp in specs], dtype=np.float64)
     active = spawn <= times[0]
     done = np.zeros(a_n, dtype=bool)
     committed = np.zeros(a_n, dtype=bool)
-    out_s, out_v, out_a, out_gap = (np.zeros((a_n, t_n)) for _ in range(4))
-    out_a = out_a.astype(bool)
-    eye = np.eye(a_n, dtype=bool)
+    out_s, out_v, out_gap = (np.zeros((a_n, t_n)) for _ in range(3))
+    out_a = np.zeros((a_n, t_n), dtype=bool)
+    not_self = ~np.eye(a_n, dtype=bool)
     sqrt_ab = 2.0 * np.sqrt(a_max * b_comf)
+    stops = v_des <= 0
+    last_idx = routes.num_points - 1
+    inf = np.full(a_n, np.inf)
 
     for t in range(t_n):
         # --- leader on a shared lane: j's position expressed along i's route
-        k = (s[:, None] >= routes.lane_start[:, 1:]).sum(axis=1).clip(0, 2)
+        k = (s[:, None] >= routes.lane_start[:, 1:]).sum(axis=1)
         lane_j = routes.lane_ids[ar, k]
         sigma_j = s - routes.lane_start[ar, k]
         pos = routes.lane_offset[:, lane_j] + (sigma_j + centre_off)[None, :]  # [i, j] j's box centre
-        ahead = active[None, :] & ~eye & (pos > (s + centre_off)[:, None])
+        ahead = active[None, :] & not_self & (pos > (s + centre_off)[:, None])
         # bumper gap: j's rear (centre - half length) minus i's front
         gaps = np.where(ahead, pos - half_len[None, :] - (s + front)[:, None], np.inf)
         lead = gaps.argmin(axis=1)
         gap = gaps[ar, lead]
         dv = v - v[lead]
-        # spawns wait until their entry is clear
         pending = ~active & ~done & (spawn <= times[t])
-        enter = pending & (gap > s_min + v * headway + 5.0)
-        if enter.sum() > 1:  # pending vehicles do not see each other: one entry per lane and step
-            cand = np.flatnonzero(enter)
-            _, first = np.unique(routes.lane_ids[cand, 0], return_index=True)
-            enter[:] = False
-            enter[cand[first]] = True
-        active |= enter
+        if pending.any():  # spawns wait until their entry is clear
+            enter = pending & (gap > s_min + v * headway + 5.0)
+            if enter.sum() > 1:  # pending vehicles do not see each other: one entry per lane and step
+                cand = np.flatnonzero(enter)
+                _, first = np.unique(routes.lane_ids[cand, 0], return_index=True)
+                enter[:] = False
+                enter[cand[first]] = True
+            active |= enter
         out_s[:, t], out_v[:, t], out_a[:, t], out_gap[:, t] = s, v, active, np.where(active, gap, np.inf)
 
         # --- stationary obstacles: red stop lines and crosswalks in use
-        gap_stop = np.full(a_n, np.inf)
+        gap_stop = inf
         if signals is not None:
-            green = signals.green_arms(float(times[t]), max(net.num_arms, 1))
-            has = sig_arm >= 0
             g_line = s_stopline - (s + front)
-            is_green = has & green[sig_arm.clip(0)]
-            committed |= has & ((g_line < 0) | (is_green & (g_line < np.maximum(v**2 / (2 * b_comf), v * 1.0))))
-            red_block = has & ~is_green & ~committed
-            gap_stop = np.where(red_block, np.maximum(g_line, 0.1), gap_stop)
-        if len(net.crosswalks) and len(peds.xy):
-            on = peds.valid[:, t]
-            if on.any():
-                d = np.linalg.norm(cw_centre[:, :, None, :] - peds.xy[None, None, on, t, :], axis=-1)  # [A, C, P]
-                busy = (d < cfg.ped_yield_radius).any(axis=-1)
-                g_cw = cw_stop - (s + front)[:, None]
-                blocking = busy & (g_cw > -cfg.yield_stop_margin)
-                gap_stop = np.minimum(gap_stop, np.where(blocking, np.maximum(g_cw, 0.1), np.inf).min(axis=1))
+            is_green = green_at[t]
+            committed |= has_signal & ((g_line < 0) | (is_green & (g_line < np.maximum(v * v / (2 * b_comf), v))))
+            gap_stop = np.where(has_signal & ~is_green & ~committed, np.maximum(g_line, 0.1), inf)
+        if busy.shape[1]:
+            g_cw = cw_stop - (s + front)[:, None]
+            blocking = busy[:, :, t] & (g_cw > -cfg.yield_stop_margin)
+            gap_stop = np.minimum(gap_stop, np.where(blocking, np.maximum(g_cw, 0.1), np.inf).min(axis=1))
 
-        # --- IDM
-        i_idx, w = routes.index(s[:, None])
-        vl = np.take_along_axis(vlim_table, i_idx, axis=1)[:, 0]
-        v0 = np.maximum(vl, 1e-3)
-        free = np.where(v_des > 0, 1.0 - (v / v0) ** delta, 0.0)
+        # --- IDM (x / inf = 0 drops absent obstacles)
+        v0 = np.maximum(vlim_table[ar, np.minimum((s / routes.ds).astype(np.int64), last_idx)], 1e-3)
+        free = 1.0 - (v / v0) ** delta
         s_star_lead = s_min + np.maximum(0.0, v * headway + v * dv / sqrt_ab)
-        s_star_stop = s_min + np.maximum(0.0, v * headway + v * v / sqrt_ab)
-        inter = np.maximum(
-            np.where(np.isfinite(gap), (s_star_lead / np.maximum(gap, 0.1)) ** 2, 0.0),
-            np.where(np.isfinite(gap_stop), (s_star_stop / gap_stop) ** 2, 0.0),
-        )
+        s_star_stop = s_min + v * headway + v * v / sqrt_ab
+        inter = np.maximum((s_star_lead / np.maximum(gap, 0.1)) ** 2, (s_star_stop / gap_stop) ** 2)
         acc = a_max * (free - inter)
-        acc = np.where(v_des > 0, acc, np.minimum(acc, -v / dt))
-        acc = np.clip(acc, -b_max, a_max)
+        acc = np.where(stops, np.minimum(acc, -v / dt), acc)  # a vehicle that wants to stand still
+        acc = np.minimum(np.maximum(acc, -b_max), a_max)
         v_new = np.maximum(v + acc * dt, 0.0)
-        moving = active & ~done
-        s = np.where(moving, s + 0.5 * (v + v_new) * dt, s)
-        v = np.where(moving, v_new, v)
+        s = np.where(active, s + 0.5 * (v + v_new) * dt, s)
+        v = np.where(active, v_new, v)
         s = np.where(persistent, np.minimum(s, routes.length), s)
         finished = ~persistent & active & (s >= routes.length)
         done |= finished
