@@ -235,3 +235,26 @@ def test_real_scene_paths():
     folder = load_scenes(str(data_dir() / "av2"))
     assert len(folder) == 4 and {s.metadata.source for s in folder} == {"av2"}
     assert len(load_scenes("real-all")) == len(load_scenes("real-train")) + len(load_scenes("real-val"))
+
+
+# ---------------------------------------------------------------- the `uncad data` command line
+
+
+def test_cli_inspect_and_render(tmp_path, capsys):
+    from uncad.cli import main
+
+    assert main(["data", "inspect", "real-val"]) == 0
+    out = capsys.readouterr().out
+    assert "3 scenes, 558 frames" in out
+    assert "not enough history: 6" in out and "commands:" in out and "ped_crossing" in out
+    png = tmp_path / "s.png"
+    assert main(["data", "render", "real-val", "--index", "40", "--out", str(png), "--preset", "night"]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size < 300_000
+    assert "scene-0655:00065" in capsys.readouterr().out
+    # Bad input: one line on stderr, exit code 2, nothing written.
+    assert main(["data", "render", "real-val", "--index", "999", "--out", str(tmp_path / "x.png")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--index" in err and "below 105" in err
+    assert not (tmp_path / "x.png").exists()
+    assert main(["data", "inspect", str(tmp_path / "missing")]) == 2
+    assert "data spec" in capsys.readouterr().err

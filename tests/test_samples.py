@@ -237,3 +237,40 @@ def test_no_map_no_agents_no_drivable():
     assert t.map_points.shape == (0, 20, 2) and t.agent_boxes.shape == (0, 5)
     assert t.drivable is None and not t.gt_conflict.any()
     assert t.obstacle_boxes.shape == (6, 0, 5)
+
+
+# ---------------------------------------------------------------- real data (the shipped copies)
+
+
+@pytest.fixture(scope="module")
+def real_val_samples():
+    from uncad.data.splits import load_samples
+
+    return load_samples("real-val", SampleConfig(), PerceptionConfig(), seed=0)
+
+
+def test_real_val_samples_obey_the_contract(real_val_samples):
+    samples, report = real_val_samples
+    assert {s.meta.source for s in samples} == {"av2", "scenarionet-nuscenes"}
+    assert report.counts[SKIP_HISTORY] > 0  # the first second of every log
+    for s in samples:
+        t = s.targets
+        assert s.inputs.raster.shape == (8, 120, 60) and s.inputs.ego_history.shape == (2, 2)
+        assert t.map_points.shape[1:] == (20, 2)
+        assert np.all(np.abs(t.map_points[..., 0]) <= 30 + 1e-3) and np.all(np.abs(t.map_points[..., 1]) <= 15 + 1e-3)
+        assert np.all(np.abs(t.agent_boxes[:, 0]) <= 30) and np.all(np.abs(t.agent_boxes[:, 1]) <= 15)
+        # Ego at the origin with yaw 0: the path passes through the origin between the last
+        # history point and the first future point, heading along +x.
+        if t.ego_future_mask[0] and np.linalg.norm(t.ego_future[0]) > 1.0:
+            h, f = s.inputs.ego_history[-1].astype(float), t.ego_future[0].astype(float)
+            assert np.linalg.norm(h) + np.linalg.norm(f) - np.linalg.norm(f - h) < 0.3
+            assert f[0] > 0 and abs(t.ego_future_yaw[0]) < 0.5
+        if t.drivable is not None and not t.drivable.is_empty:
+            lo = np.array(t.drivable.bounds)
+            assert np.all(np.abs(lo) <= 51.2 + 1e-6)
+    classes = np.concatenate([s.targets.map_cls for s in samples])
+    assert set(np.unique(classes)) == {0, 1, 2}
+    agents = np.concatenate([s.targets.agent_cls for s in samples])
+    assert {int(AgentClass.VEHICLE), int(AgentClass.PEDESTRIAN)} <= set(agents.tolist())
+    assert sum(s.targets.complete for s in samples) > 0.8 * len(samples)
+    assert all(s.targets.obstacle_mask.any() for s in samples if s.meta.source == "av2")
