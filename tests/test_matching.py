@@ -74,12 +74,14 @@ def test_reversed_open_gt_is_matched_in_predicted_order():
 
 @pytest.mark.parametrize("shift", [0, 3, 11, 18])
 @pytest.mark.parametrize("reverse", [False, True])
-def test_cyclically_shifted_crossing_is_matched_in_predicted_order(shift, reverse):
-    ring = _ring(4, -3, 2.5)
-    body = ring[:-1].roll(-shift, 0)
+@pytest.mark.parametrize("repeated", [True, False])
+def test_cyclically_shifted_crossing_is_matched_in_predicted_order(shift, reverse, repeated):
+    """Rings with the first point repeated at the end (P - 1 distinct points) or P distinct."""
+    ring = _ring(4, -3, 2.5) if repeated else _ring(4, -3, 2.5, p=P + 1)[:-1]
+    body = ring[:-1].roll(-shift, 0) if repeated else ring.roll(-shift, 0)
     if reverse:
         body = torch.cat([body[:1], body[1:].flip(0)])
-    gt_ring = torch.cat([body, body[:1]])
+    gt_ring = torch.cat([body, body[:1]]) if repeated else body
     divider = _line(-25, 10, 25, 10)
     pred = torch.stack([divider, ring])
     m = _match_one(pred, [0, 1], torch.stack([gt_ring, divider.flip(0)]), [1, 0])

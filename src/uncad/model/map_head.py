@@ -29,7 +29,7 @@ from ..predictions import MapPrediction
 from ..scene import MAP_POINTS, ROI_X, ROI_Y
 from .encoders import SceneFeatures
 from .laplace import inverse_softplus, laplace_scale
-from .layers import MLP, DecoderLayer, Extent, denormalise_xy, inverse_sigmoid, metric_encoding
+from .layers import MLP, DecoderLayer, Extent, denormalise_xy, inverse_sigmoid
 
 MODES = ("global", "sampling")
 
@@ -89,7 +89,8 @@ class MapDecoderOutput:
 
     layers        one :class:`MapPrediction` per decoder layer (metres, ego frame); last = final
     queries       [B, M, D] instance map queries Q_m after the last layer
-    point_queries [B, M, P, D] per-point features the last layer decoded its points from
+    point_queries [B, M, P, D] per-point map queries of the last layer: ``Q_m + e_k`` (point
+                  embedding), plus the sampled BEV feature in sampling mode
     """
 
     layers: list
@@ -102,28 +103,46 @@ class MapDecoderOutput:
 
 
 class _PointHead(nn.Module):
-    """Per-point regression (delta mean logits and optional scale pre-activations) + class head."""
+    """Per-point regression (mean-logit offsets, optional scale pre-activations) + class head.
+
+    The hidden layer of point ``k`` of element ``m`` is ``ReLU(W_q q_m + W_p e_k + s_mk)``
+    (instance query, point embedding, optional sampled BEV feature). Projecting ``q`` and ``e``
+    before broadcasting costs O((M + P) D^2) instead of O(M P D^2): the per-point work is
+    only additions and the 2- or 4-wide output layers.
+    """
 
     def __init__(self, cfg: MapHeadConfig) -> None:
         super().__init__()
         d = cfg.dim
-        self.trunk = MLP(d, d, d, num_layers=2)
+        self.inst = nn.Linear(d, d)
+        self.point = nn.Linear(d, d, bias=False)
         self.mean = nn.Linear(d, 2)
-        # The b-head: two outputs per point. It shares the trunk, so MUE adds ~2 (D + 1) params
-        # per layer here (UncAD reports 1.9% overhead in total, most of it the encoder).
+        # The b-head: two outputs per point on the shared hidden layer, 2 (D + 1) parameters per
+        # decoder layer; nearly all of MUE's parameter overhead is the uncertainty encoder.
         self.scale = nn.Linear(d, 2) if cfg.laplace else None
         if self.scale is not None:
             nn.init.zeros_(self.scale.weight)
             nn.init.constant_(self.scale.bias, inverse_softplus(cfg.b_init))
-        # Small first offsets: each element starts as (nearly) its smooth anchor polyline.
+        # Small first offsets: each element starts as (nearly) its straight anchor polyline.
         with torch.no_grad():
             self.mean.weight.mul_(0.1)
         nn.init.zeros_(self.mean.bias)
         self.cls = nn.Linear(d, cfg.num_classes)
 
-    def forward(self, point_feats: Tensor, queries: Tensor) -> tuple[Tensor, Optional[Tensor], Tensor]:
-        h = F.relu(self.trunk(point_feats))
-        return self.mean(h), (self.scale(h) if self.scale is not None else None), self.cls(queries)
+    def forward(
+        self, queries: Tensor, point_embed: Tensor, sampled: Optional[Tensor]
+    ) -> tuple[Tensor, Optional[Tensor], Tensor]:
+        """queries [B, M, D], point_embed [P, D], sampled [B, M, P, D] or None ->
+        (mean offsets [B, M, P, 2], scale pre-activations [B, M, P, 2] or None, logits [B, M, C])."""
+        h = self.inst(queries).unsqueeze(2) + self.point(point_embed)
+        if sampled is not None:
+            h = h + sampled
+        h = F.relu(h)
+        if self.scale is None:
+            return self.mean(h), None, self.cls(queries)
+        # One matmul for both outputs: at M * P rows the per-call overhead dominates.
+        out = F.linear(h, torch.cat([self.mean.weight, self.scale.weight]), torch.cat([self.mean.bias, self.scale.bias]))
+        return out[..., :2], out[..., 2:], self.cls(queries)
 
 
 def _segment_anchors(m: int, p: int) -> Tensor:
@@ -151,28 +170,34 @@ class MapDecoder(nn.Module):
         self.query = nn.Embedding(m, d)
         self.point_embed = nn.Embedding(p, d)
         self.anchors = nn.Parameter(inverse_sigmoid(_segment_anchors(m, p)))
-        self.pos_mlp = MLP(d, d, d, num_layers=2)
+        self.pos_mlp = MLP(2 * p, d, d, num_layers=2)
         sampling = cfg.mode == "sampling"
         blocks = (DecoderLayer(d, cfg.heads, cfg.ffn, cfg.dropout, cross_attn=not sampling) for _ in range(cfg.layers))
         self.blocks = nn.ModuleList(blocks)
         if sampling:
-            # Sampling mode gathers its features itself: per-point projection, pooled per element.
-            self.sample_proj = nn.ModuleList(nn.Linear(d, d) for _ in range(cfg.layers))
+            # Sampling mode gathers its features itself. The projection is a 1x1 convolution on
+            # the BEV map before sampling (bilinear sampling is linear, so this equals projecting
+            # every sampled point, up to the bias at the map edge, at h*w instead of M*P positions).
+            self.sample_proj = nn.ModuleList(nn.Conv2d(d, d, 1) for _ in range(cfg.layers))
             self.sample_norm = nn.ModuleList(nn.LayerNorm(d) for _ in range(cfg.layers))
         self.heads = nn.ModuleList(_PointHead(cfg) for _ in range(cfg.layers))
         self.out_norm = nn.LayerNorm(d)
 
     def _query_pos(self, ref_n: Tensor) -> Tensor:
-        """Positional embedding ``[B, M, D]`` of the current points (``ref_n`` [B, M, P, 2] in [0, 1])."""
-        unit = ((0.0, 1.0), (0.0, 1.0))
-        return self.pos_mlp(metric_encoding(ref_n, unit, self.cfg.dim).mean(dim=2))
+        """Positional embedding ``[B, M, D]`` of the current points (``ref_n`` [B, M, P, 2] in [0, 1]).
 
-    def _sample(self, feats: SceneFeatures, ref_n: Tensor) -> Tensor:
-        """BEV features ``[B, M, P, D]`` bilinearly sampled at the current points."""
-        xy = denormalise_xy(ref_n, self.cfg.roi)
-        grid = feats.grid_coords(xy)  # [B, M, P, 2]
-        out = F.grid_sample(feats.bev, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        return out.permute(0, 2, 3, 1)  # [B, D, M, P] -> [B, M, P, D]
+        An MLP on the P centred coordinates keeps the element's shape and place for O(P D) per
+        element; a sine encoding of every point would cost O(P D) trigonometric calls instead.
+        """
+        return self.pos_mlp((ref_n - 0.5).flatten(2))
+
+    def _sample(self, bev: Tensor, feats: SceneFeatures, ref_n: Tensor) -> tuple[Tensor, Tensor]:
+        """Features of ``bev [B, D, h, w]`` bilinearly sampled at the points (zero outside the
+        map): per point ``[B, M, P, D]`` and max-pooled per element ``[B, M, D]``."""
+        grid = feats.grid_coords(denormalise_xy(ref_n, self.cfg.roi))  # [B, M, P, 2]
+        out = F.grid_sample(bev, grid, mode="bilinear", padding_mode="zeros", align_corners=False)  # [B, D, M, P]
+        # Pool and transpose in grid_sample's layout, where P is the contiguous axis.
+        return out.permute(0, 2, 3, 1).contiguous(), out.amax(dim=-1).transpose(1, 2)
 
     def forward(self, feats: SceneFeatures) -> MapDecoderOutput:
         """feats: tokens [B, L, D], bev [B, D, h, w]. Returns per-layer predictions in metres."""
@@ -184,7 +209,7 @@ class MapDecoder(nn.Module):
         ref_logit = self.anchors.unsqueeze(0).expand(bsz, -1, -1, -1)
         (x0, x1), (y0, y1) = cfg.roi
         size = q.new_tensor([x1 - x0, y1 - y0])
-        layers, point_feats = [], None
+        layers = []
         for i, block in enumerate(self.blocks):
             ref_n = ref_logit.sigmoid()
             pos = self._query_pos(ref_n)
@@ -192,14 +217,11 @@ class MapDecoder(nn.Module):
             if cfg.mode == "global":
                 q = block(q, feats.tokens, query_pos=pos, memory_pos=feats.pos)
             else:
-                sampled = self.sample_proj[i](self._sample(feats, ref_n))  # [B, M, P, D]
-                q = self.sample_norm[i](q + sampled.max(dim=2).values)
+                sampled, pooled = self._sample(self.sample_proj[i](feats.bev), feats, ref_n)
+                q = self.sample_norm[i](q + pooled)
                 q = block(q, None, query_pos=pos)
             qn = self.out_norm(q)
-            point_feats = qn.unsqueeze(2) + self.point_embed.weight
-            if sampled is not None:
-                point_feats = point_feats + sampled
-            delta, h, logits = self.heads[i](point_feats, qn)
+            delta, h, logits = self.heads[i](qn, self.point_embed.weight, sampled)
             mu_logit = ref_logit + delta
             mu_n = mu_logit.sigmoid()
             scale = laplace_scale(h, cfg.b_min, cfg.b_max) * size if h is not None else None
@@ -207,7 +229,10 @@ class MapDecoder(nn.Module):
             # Refine from the detached estimate, as deformable-DETR box refinement does, so each
             # layer learns its own correction instead of back-propagating through all of them.
             ref_logit = mu_logit.detach()
-        return MapDecoderOutput(layers=layers, queries=qn, point_queries=point_feats)
+        point_queries = qn.unsqueeze(2) + self.point_embed.weight
+        if sampled is not None:
+            point_queries = point_queries + sampled
+        return MapDecoderOutput(layers=layers, queries=qn, point_queries=point_queries)
 
 
 __all__ = ["MapHeadConfig", "MapDecoder", "MapDecoderOutput", "MODES"]

@@ -135,13 +135,19 @@ def match_map(
     empty = MapMatch(*(torch.zeros(0, dtype=torch.long, device=points.device),) * 3, points.new_zeros(0, p, 2))
     if g == 0 or not bool(gt_mask.any()):
         return empty
-    orders, valid = equivalent_orders(gt_points, gt_cls == int(MapClass.PED_CROSSING), cfg.closed_eps)
-    o = orders.shape[2]
     pred_n = normalise_xy(points, roi).flatten(2)  # [B, Q, 2P]
-    gt_n = normalise_xy(orders, roi).flatten(3).flatten(1, 2)  # [B, G*O, 2P]
-    l1 = torch.cdist(pred_n, gt_n, p=1).view(b, q, g, o)
-    l1 = l1.masked_fill(~valid.unsqueeze(1), float("inf"))
-    l1_min, best_order = l1.min(dim=-1)  # [B, Q, G]
+    # Both directions of every element first; only crossings need all 2P orders, so they are
+    # gathered into their own [R, 2P, P, 2] block instead of padding every element to 2P orders.
+    both = torch.stack([gt_points, gt_points.flip(-2)], dim=2)  # [B, G, 2, P, 2] metres
+    l1_open = torch.cdist(pred_n, normalise_xy(both, roi).flatten(3).flatten(1, 2), p=1).view(b, q, g, 2)
+    l1_min, best_open = l1_open.min(dim=-1)  # [B, Q, G]
+    rb, rg = ((gt_cls == int(MapClass.PED_CROSSING)) & gt_mask).nonzero(as_tuple=True)
+    ring_orders = ring_best = None
+    if rb.numel():
+        ring_orders, ring_valid = equivalent_orders(gt_points[rb, rg], torch.ones_like(rb, dtype=torch.bool), cfg.closed_eps)
+        l1_ring = torch.cdist(pred_n[rb], normalise_xy(ring_orders, roi).flatten(2), p=1)  # [R, Q, 2P]
+        ring_min, ring_best = l1_ring.masked_fill(~ring_valid.unsqueeze(1), float("inf")).min(dim=-1)  # [R, Q]
+        l1_min[rb, :, rg] = ring_min
     cls_cost = focal_cost(logits, cfg.focal_alpha, cfg.focal_gamma)  # [B, Q, C]
     cls_cost = torch.gather(cls_cost, 2, gt_cls.long().clamp_min(0).unsqueeze(1).expand(b, q, g))
     cost = (cfg.cost_cls * cls_cost + cfg.cost_pts * l1_min).cpu().numpy()
@@ -159,7 +165,13 @@ def match_map(
         return empty
     dev = points.device
     bt, pt, gt = (torch.as_tensor(np.concatenate(a), dtype=torch.long, device=dev) for a in (bi, pi, gi))
-    target = orders[bt, gt, best_order[bt, pt, gt]]
+    target = both[bt, gt, best_open[bt, pt, gt]]
+    if ring_orders is not None:
+        ring_index = torch.full((b, g), -1, dtype=torch.long, device=dev)
+        ring_index[rb, rg] = torch.arange(rb.numel(), device=dev)
+        ri = ring_index[bt, gt]
+        rc = ri.clamp_min(0)
+        target = torch.where((ri >= 0).view(-1, 1, 1), ring_orders[rc, ring_best[rc, pt]], target)
     return MapMatch(batch=bt, pred=pt, gt=gt, target=target)
 
 
