@@ -15,8 +15,11 @@ import sys
 COMMAND_MODULES = [
     "uncad.data.cli",
     "uncad.train",
+    "uncad.eval",
+    "uncad.demo",
     "uncad.model.cli",
     "uncad.model.anchors",
+    "uncad.evaluate",
 ]
 
 

@@ -40,10 +40,13 @@ from .errors import ConfigError
 @dataclass(frozen=True)
 class ModelSection:
     """``name``: a registered model (``uncad.model.registry``) or ``package.module:factory``
-    for your own planner; ``overrides``: keyword arguments of the factory (e.g. ``mue: false``)."""
+    for your own planner; ``overrides``: keyword arguments of the factory (e.g. ``mue: false``).
+    ``anchors`` (planners with ``set_anchors``): ``fit`` = K-means over the training GT futures,
+    ``default`` = the planner's built-in arcs, or a path to an ``uncad anchors`` ``.npz``."""
 
     name: str = "vad_uncad_small"
     overrides: dict = field(default_factory=dict)
+    anchors: str = "fit"
 
 
 @dataclass(frozen=True)
@@ -168,11 +171,31 @@ def load_split(spec: str, data: DataSection, seed: int) -> list:
         except (ImportError, AttributeError, ValueError):
             raise ConfigError(f"data: cannot import sample factory {spec!r}") from None
         return list(factory(seed))
-    from .data import splits
+    from .config import from_dict
+    from .data.real import load_split as real_scenes
+    from .data.samples import SampleConfig, build_samples
+    from .sim.perception import PerceptionConfig
 
-    sample_cfg, perception_cfg = splits.make_configs(data.sample, data.perception)
-    samples, _report = splits.load_samples(spec, sample_cfg, perception_cfg, seed)
-    return samples
+    sample_cfg = from_dict(SampleConfig, data.sample, "data.sample")
+    perception_cfg = from_dict(PerceptionConfig, data.perception, "data.perception")
+    return [s for scene in real_scenes(spec) for s in build_samples(scene, sample_cfg, perception_cfg, seed)[0]]
+
+
+def _init_anchors(model: torch.nn.Module, how: str, train_set: Dataset) -> None:
+    """Planning anchors are K-means centres of the training GT futures (DESIGN.md §6): fitted
+    once before the first step, then carried in the weights, so a resumed run keeps them."""
+    if not hasattr(model, "set_anchors") or how == "default":
+        return
+    if how != "fit":
+        model.set_anchors(Path(how))
+        return
+    from .model.anchors import fit_anchors
+
+    samples = [train_set[i] for i in range(len(train_set))]
+    fut = np.stack([s.targets.ego_future for s in samples])
+    mask = np.stack([s.targets.ego_future_mask for s in samples])
+    cmds = np.array([int(s.inputs.command) for s in samples])
+    model.set_anchors(fit_anchors(fut, cmds, model.config.num_plan_modes, mask=mask))
 
 
 class SampleList(Dataset):
@@ -392,7 +415,6 @@ def train(
         val_set = SampleList(load_split(cfg.data.val, cfg.data, cfg.seed))
 
     model = build_model(cfg.model.name, cfg.model.overrides).to(device)
-    fit = getattr(model, "fit_anchors", None)
     identity = ck.model_identity(model, cfg.model.name, cfg.model.overrides)
 
     per_rank = len(train_set) // info.world
@@ -424,10 +446,8 @@ def train(
         ck.load_weights(model, latest)
         state = ck.load_training_state(latest, optimizer, scheduler, scaler)
         step = int(state["step"])
-    elif fit is not None:
-        # Planning anchors are K-means centres of the training GT futures (DESIGN.md §6);
-        # fitted once from the data, then carried in the weights so a resume reuses them.
-        fit([train_set[i] for i in range(len(train_set))])
+    else:
+        _init_anchors(model, cfg.model.anchors, train_set)
 
     manager = None
     logf = tb = None

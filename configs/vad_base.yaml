@@ -1,0 +1,33 @@
+# VAD-style baseline (Table 3 ID-1): deterministic map, one plan per command, no selection.
+# Small CPU size (D=64, 2 layers). Trained by `uncad demo --train` (or `uncad train configs/vad_base.yaml`);
+# the shipped checkpoints/vad_base was trained with exactly this file, seed 0.
+name: vad_base
+out_dir: runs/train
+seed: 0
+threads: 2
+model:
+  name: vad_base
+  overrides: {}
+  anchors: fit
+data:
+  # real-train logs plus procedural scenes for volume; real-val is never trained on.
+  train: [real-train]
+  val: ""
+  batch_size: 16
+optim:
+  lr: 0.001
+  weight_decay: 0.01
+  warmup_steps: 50
+  min_lr_ratio: 0.05
+  grad_clip: 10.0
+schedule:
+  epochs: 0
+  max_steps: 600
+checkpoint:
+  every_steps: 200
+  keep_last: 1
+  keep_best: 0
+log:
+  every_steps: 10
+  tensorboard: true
+  progress: true

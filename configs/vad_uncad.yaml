@@ -1,0 +1,33 @@
+# VAD-style + UncAD (Table 3 ID-5): MUE Laplace map, UGPnP, UCAS selection.
+# Small CPU size (D=64, 2 layers). Trained by `uncad demo --train` (or `uncad train configs/vad_uncad.yaml`);
+# the shipped checkpoints/vad_uncad was trained with exactly this file, seed 0.
+name: vad_uncad
+out_dir: runs/train
+seed: 0
+threads: 2
+model:
+  name: vad_uncad
+  overrides: {}
+  anchors: fit
+data:
+  # real-train logs plus procedural scenes for volume; real-val is never trained on.
+  train: [real-train]
+  val: ""
+  batch_size: 16
+optim:
+  lr: 0.001
+  weight_decay: 0.01
+  warmup_steps: 50
+  min_lr_ratio: 0.05
+  grad_clip: 10.0
+schedule:
+  epochs: 0
+  max_steps: 600
+checkpoint:
+  every_steps: 200
+  keep_last: 1
+  keep_best: 0
+log:
+  every_steps: 10
+  tensorboard: true
+  progress: true

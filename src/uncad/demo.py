@@ -1,0 +1,169 @@
+"""``uncad demo``: the main job. Baseline vs UncAD for both families on the shipped real data.
+
+Fast path (no download, a few minutes on 2 cores): evaluate the shipped checkpoints
+``checkpoints/{vad_base, vad_uncad, sparsedrive_base, sparsedrive_uncad}`` on ``real-val``,
+print the paper's Table 1 layout (all / turning / straight), write Fig. 4-5 style BEV figures
+and the reports into ``runs/demo/``.
+
+``--train`` first retrains those models from scratch with the committed ``configs/*.yaml``
+(one run per model and seed, ``--seeds 0 1 2`` for mean ± spread) and evaluates what it trained
+instead of the shipped weights; ``--export DIR`` also writes the seed-0 weights as inference
+checkpoints (how ``checkpoints/`` was made).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from . import checkpoint as ck
+from .batch import collate
+from .config import load_config
+from .eval import EvalConfig, comparison_table, load_data, load_planner, mean_spread, predict, score, write_report
+
+DEMO_MODELS = ("vad_base", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
+FAMILY_PAIRS = (("vad_base", "vad_uncad"), ("sparsedrive_base", "sparsedrive_uncad"))
+
+
+def repo_root() -> Path:
+    """The folder holding ``configs/`` and ``checkpoints/`` (the source checkout)."""
+    return Path(__file__).resolve().parents[2]
+
+
+def export_checkpoint(run_checkpoint: Path, dest: Path) -> Path:
+    """Copy a training checkpoint's weights as an inference checkpoint (no optimizer state)."""
+    model, state = load_planner(run_checkpoint)
+    ident = ck.ModelIdentity(**state["model"])
+    return ck.save_checkpoint(dest, model, ident, step=state["step"], epoch=state["epoch"], metrics=state["metrics"], config=state["config"],
+                              extra={"exported_from": str(run_checkpoint)})
+
+
+def train_models(names: Sequence[str], seeds: Sequence[int], out_dir: Path, configs: Path) -> dict[str, list[Path]]:
+    """Train each ``configs/{name}.yaml`` once per seed; the final checkpoint of each run."""
+    from .train import TrainConfig, train
+
+    runs: dict[str, list[Path]] = {}
+    for name in names:
+        for seed in seeds:
+            cfg = load_config(configs / f"{name}.yaml", TrainConfig)
+            cfg = replace(cfg, seed=seed, name=f"{name}_seed{seed}", out_dir=str(out_dir))
+            t0 = time.perf_counter()
+            res = train(cfg)
+            print(f"trained {name} seed {seed}: {res.step} steps in {time.perf_counter() - t0:.0f} s")
+            runs.setdefault(name, []).append(ck.find_latest(res.run_dir))
+    return runs
+
+
+def pick_figure_samples(preds: dict, samples: Sequence, count: int) -> list[int]:
+    """Samples where the planners disagree most (UncAD's selection differs from its baseline's),
+    turning samples first: the cases the paper's figures show."""
+    disagree = np.zeros(len(samples))
+    for base, unc in FAMILY_PAIRS:
+        if base in preds and unc in preds:
+            disagree += np.linalg.norm(preds[base].traj[:, -1] - preds[unc].traj[:, -1], axis=-1)
+    turning = np.array([int(s.inputs.command) != 2 for s in samples])
+    order = np.lexsort((-disagree, ~turning))  # turning first, then by disagreement
+    turning_first = [int(i) for i in order if turning[i]][: max(1, count // 3)]
+    rest = [int(i) for i in np.argsort(-disagree) if int(i) not in turning_first]
+    return (turning_first + rest)[:count]
+
+
+@torch.no_grad()
+def write_figures(models: dict, samples: Sequence, indices: Sequence[int], out: Path) -> list[Path]:
+    """One PNG per picked sample: every model's panel side by side (Fig. 4-5 style)."""
+    from .viz_figures import comparison_figure, panels_from_output
+
+    chosen = [samples[i] for i in indices]
+    inputs, _ = collate(chosen)
+    per_model = {}
+    for name, model in models.items():
+        out_ = model(inputs)
+        per_model[name] = panels_from_output(name, out_, model.select(out_, inputs.command), inputs.command)
+    paths = []
+    for j, s in enumerate(chosen):
+        panels = [per_model[name][j] for name in models]
+        paths.append(comparison_figure(s, panels, out / f"fig_{j:02d}_{s.meta.sample_id.replace('/', '_')}.png"))
+    return paths
+
+
+def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: int = 6, threads: int = 2, limit: int = 0) -> dict:
+    """Evaluate each model's checkpoints (one per seed) on ``data``; write reports, tables and
+    figures into ``out``. Returns the summary (per model: mean ± spread report)."""
+    torch.set_num_threads(threads)
+    out.mkdir(parents=True, exist_ok=True)
+    samples = load_data(data, limit=limit)
+    summary, first_models, preds = {}, {}, {}
+    for name, paths in checkpoints.items():
+        reports = []
+        for k, path in enumerate(paths):
+            model, state = load_planner(path)
+            t0 = time.perf_counter()
+            pred = predict(model, samples, EvalConfig().batch_size)
+            rep = score(pred, samples, EvalConfig())
+            rep.update(checkpoint=str(path), model=state["model"], data=data, inference_seconds=time.perf_counter() - t0)
+            write_report(rep, out / name / (f"seed{k}" if len(paths) > 1 else ""), name)
+            reports.append(rep)
+            if k == 0:
+                first_models[name], preds[name] = model, pred
+        summary[name] = mean_spread(reports) if len(reports) > 1 else reports[0]
+    tables = []
+    for subset in ("all", "turning", "straight"):
+        tables.append(f"### real-val, {subset} samples\n\n" + comparison_table(summary, "stp3", subset))
+    tables.append("### real-val, all samples, uniad protocol\n\n" + comparison_table(summary, "uniad", "all"))
+    md = "\n\n".join(tables)
+    seeds = {n: len(p) for n, p in checkpoints.items()}
+    md = f"# uncad demo: baseline vs UncAD on {data}\n\nseeds per model: {seeds}\n\n" + md + "\n"
+    (out / "summary.md").write_text(md)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    figs = write_figures(first_models, samples, pick_figure_samples(preds, samples, figures), out) if figures else []
+    print(md)
+    print(f"wrote {out / 'summary.md'}, {len(figs)} figures in {out}")
+    return summary
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    torch.set_num_threads(max(1, args.threads))
+    root = repo_root()
+    out = Path(args.out)
+    names = tuple(args.models)
+    if args.train:
+        runs = train_models(names, args.seeds, out / "train", Path(args.configs))
+        if args.export:
+            for name, paths in runs.items():
+                export_checkpoint(paths[0], Path(args.export) / name)
+        checkpoints = runs
+    else:
+        ck_root = Path(args.checkpoints) if args.checkpoints else root / "checkpoints"
+        checkpoints = {n: [ck.resolve(ck_root / n)] for n in names}
+    run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit)
+    print(f"demo finished in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="the main job: baseline vs UncAD (both families) on the shipped real data, with figures",
+                       description="Evaluate the shipped checkpoints on real-val (or retrain them first with --train), print the "
+                       "comparison tables and write BEV figures into runs/demo/.")
+    p.add_argument("--train", action="store_true", help="retrain the models from configs/ first (about 30 min on 2 cores)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds with --train (mean ± spread over them)")
+    p.add_argument("--export", default="", help="with --train: write each model's seed-0 weights here (e.g. checkpoints)")
+    p.add_argument("--models", nargs="+", default=list(DEMO_MODELS))
+    p.add_argument("--checkpoints", default="", help="folder of shipped checkpoints (default: the repository's checkpoints/)")
+    p.add_argument("--configs", default=str(repo_root() / "configs"))
+    p.add_argument("--data", default="real-val")
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--figures", type=int, default=6, help="number of BEV figures")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--limit", type=int, default=0, help="evaluate only this many samples, evenly spaced (0 = all)")
+    p.set_defaults(func=_cmd_demo)
+
+
+__all__ = ["run_demo", "train_models", "export_checkpoint", "write_figures", "pick_figure_samples", "DEMO_MODELS"]

@@ -1,0 +1,332 @@
+"""``uncad eval`` and ``uncad ablate``: the paper's tables from a checkpoint and a data split.
+
+``evaluate(planner, samples)`` runs the planner batched, selects one trajectory per sample
+(UCAS, CAS or the top score, as the planner's switches say) and scores it:
+
+* Table 1 layout: DE (L2, m), CR (%), DACR (%) at 1 s / 2 s / 3 s and Avg, under each protocol
+  named in the table (``stp3``: the VAD/SparseDrive/UncAD convention; ``uniad``);
+  CR is the ``grid`` variant (ST-P3/VAD) and DACR the authors' axis-aligned footprint; the
+  ``box`` collision and heading-aligned DACR are in the JSON too;
+* Table 2 / Fig. 3: each metric again over turning (command LEFT/RIGHT) and straight samples;
+* map AP and uncertainty calibration of the map head (where the metrics package has them).
+
+Reports are plain dicts written as ``report.json`` + ``report.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from . import checkpoint as ck
+from .batch import collate
+from .metrics.planning import PlanningMetricConfig, PlanningTargets
+from .metrics.registry import compute_metrics
+from .metrics.results import Aggregate, MetricResult, Protocol, aggregate
+from .metrics.tables import format_table
+from .scene import Command
+
+# Registered planning metrics (uncad.metrics.registry) a report holds, with the paper's short
+# column names and display scale.
+PLANNING_METRICS = {
+    "l2": ("DE (m)", 1.0),
+    "collision_grid": ("CR (%)", 100.0),
+    "collision_box": ("CR box (%)", 100.0),
+    "dacr": ("DACR (%)", 100.0),
+    "dacr_heading": ("DACR heading (%)", 100.0),
+}
+TABLE_METRICS = ("l2", "collision_grid", "dacr")  # the paper's Table 1 columns
+SUBSETS = ("all", "turning", "straight")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """``batch_size`` of inference; ``protocols`` to aggregate under; ``seed`` of the data's
+    perception degradations; ``metrics``: thresholds of the planning metrics."""
+
+    batch_size: int = 16
+    protocols: tuple[str, ...] = ("stp3", "uniad")
+    seed: int = 0
+    metrics: PlanningMetricConfig = PlanningMetricConfig()
+
+
+@dataclass(frozen=True)
+class Predictions:
+    """What a planner produced on N samples (numpy, metres, ego frame).
+
+    traj [N, T, 2] selected plan; top [N, T, 2] the top-scored plan of the command (before any
+    rescoring); command [N]; selected [N] candidate index; changed [N] bool: selection differs
+    from the top score; sample_ids list of N.
+    """
+
+    traj: np.ndarray
+    top: np.ndarray
+    command: np.ndarray
+    selected: np.ndarray
+    changed: np.ndarray
+    sample_ids: list
+
+
+@torch.no_grad()
+def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, device: str | torch.device = "cpu") -> Predictions:
+    """Run ``planner`` over ``samples`` in batches and select one trajectory per sample."""
+    planner.eval()
+    parts: dict[str, list] = {k: [] for k in ("traj", "top", "command", "selected", "changed")}
+    ids: list = []
+    for start in range(0, len(samples), batch_size):
+        inputs, _ = collate(samples[start : start + batch_size])
+        inputs = inputs.to(device)
+        out = planner(inputs)
+        sel = planner.select(out, inputs.command)
+        cand, logits = out.plan.for_command(inputs.command)
+        top_idx = logits.argmax(-1)
+        top = cand[torch.arange(len(top_idx)), top_idx]
+        parts["traj"].append(sel.traj.float().cpu().numpy())
+        parts["top"].append(top.float().cpu().numpy())
+        parts["command"].append(inputs.command.cpu().numpy())
+        parts["selected"].append(sel.index.cpu().numpy())
+        parts["changed"].append((sel.index != top_idx).cpu().numpy())
+        ids.extend(s.meta.sample_id for s in samples[start : start + batch_size])
+    return Predictions(**{k: np.concatenate(v) for k, v in parts.items()}, sample_ids=ids)
+
+
+def _subset(res: MetricResult, keep: np.ndarray) -> MetricResult:
+    return dataclasses.replace(
+        res, value=res.value[keep], valid=res.valid[keep], sample_valid=res.sample_valid[keep], complete=res.complete[keep],
+        extra={k: v[keep] for k, v in res.extra.items() if isinstance(v, np.ndarray) and len(v) == len(keep)},
+    )
+
+
+def planning_results(traj: np.ndarray, targets: PlanningTargets, cfg: PlanningMetricConfig = PlanningMetricConfig()) -> dict[str, MetricResult]:
+    """Per-sample, per-step planning metrics of trajectories ``[N, T, 2]`` (PLANNING_METRICS)."""
+    return compute_metrics(traj, targets, tuple(PLANNING_METRICS), cfg)
+
+
+def planning_tables(results: dict[str, MetricResult], command: np.ndarray, protocols: Sequence[str]) -> dict:
+    """``{protocol: {subset: {metric: Aggregate.to_dict()}}}`` for subsets all/turning/straight."""
+    turning = np.isin(command, [int(Command.LEFT), int(Command.RIGHT)])
+    masks = {"all": np.ones_like(turning), "turning": turning, "straight": ~turning}
+    return {
+        p: {s: {k: aggregate(_subset(r, m), Protocol(p)).to_dict() for k, r in results.items()} for s, m in masks.items()}
+        for p in protocols
+    }
+
+
+def score(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig()) -> dict:
+    """The report dict of predictions on ``samples`` (see the module docstring)."""
+    targets = PlanningTargets.from_targets([s.targets for s in samples], [s.meta.sample_id for s in samples])
+    results = planning_results(pred.traj, targets, cfg.metrics)
+    turning = np.isin(pred.command, [int(Command.LEFT), int(Command.RIGHT)])
+    return {
+        "num_samples": len(samples),
+        "num_turning": int(turning.sum()),
+        "num_straight": int((~turning).sum()),
+        "planning": planning_tables(results, pred.command, cfg.protocols),
+        "selection": {"changed_fraction": float(pred.changed.mean()) if len(pred.changed) else 0.0},
+    }
+
+
+def evaluate(planner: torch.nn.Module, samples: Sequence, cfg: EvalConfig = EvalConfig(), device: str = "cpu") -> dict:
+    """Run ``planner`` on ``samples`` and score it: the report dict (module docstring)."""
+    t0 = time.perf_counter()
+    pred = predict(planner, samples, cfg.batch_size, device)
+    report = score(pred, samples, cfg)
+    report["inference_seconds"] = time.perf_counter() - t0
+    return report
+
+
+# ----------------------------------------------------------------------------------------------
+# Tables
+# ----------------------------------------------------------------------------------------------
+
+
+def _fmt(v: Optional[float], scale: float) -> str:
+    return "–" if v is None else f"{v * scale:.2f}"
+
+
+PROTOCOL_NOTES = {
+    "stp3": "protocol stp3 (ST-P3/VAD/SparseDrive/UncAD): column k s = mean over steps 1..2k, samples without a complete 6-step future skipped",
+    "uniad": "protocol uniad: value at exactly step 2k, masked steps count 0, every sample in the denominator",
+}
+
+
+def comparison_table(rows: dict[str, dict], protocol: str = "stp3", subset: str = "all", metrics: Sequence[str] = TABLE_METRICS) -> str:
+    """Markdown in the paper's Table 1 layout: one row per named report, DE/CR/DACR at 1/2/3 s
+    and Avg. ``rows`` maps a row label to a report (or to a mean/spread report of seeds)."""
+    cols = ["1s", "2s", "3s", "avg"]
+    head = "| Method | " + " | ".join(f"{PLANNING_METRICS[m][0]} {c}" for m in metrics for c in cols) + " |"
+    sep = "|---|" + "---:|" * (len(metrics) * len(cols))
+    lines = [head, sep]
+    for label, rep in rows.items():
+        table = rep["planning"][protocol][subset]
+        cells = []
+        for m in metrics:
+            agg, scale = table[m], PLANNING_METRICS[m][1]
+            spread = agg.get("spread")
+            for c in cols:
+                v = agg["columns"][c]
+                cells.append(_fmt(v, scale) + (f" ± {spread[c] * scale:.2f}" if spread and spread.get(c) is not None else ""))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    n = next(iter(rows.values()))["planning"][protocol][subset][metrics[0]]["num_scored"] if rows else 0
+    lines.append("")
+    lines.append(f"{PROTOCOL_NOTES[protocol]}; subset {subset}, {n} scored samples; CR = grid variant, DACR = axis-aligned footprint.")
+    return "\n".join(lines)
+
+
+def report_markdown(report: dict, title: str) -> str:
+    """A single checkpoint's report: Table 1 rows per protocol and subset, plus extras."""
+    out = [f"# {title}", ""]
+    meta = {k: report[k] for k in ("checkpoint", "model", "data") if k in report}
+    if meta:
+        out += [f"- {k}: `{json.dumps(v) if isinstance(v, dict) else v}`" for k, v in meta.items()] + [""]
+    out.append(f"{report['num_samples']} samples ({report['num_turning']} turning, {report['num_straight']} straight); "
+               f"selection changed the top-scored plan on {100 * report['selection']['changed_fraction']:.1f}% of them.")
+    for subset in SUBSETS:
+        aggs = [
+            Aggregate(a["metric"], Protocol(p), {k: (float("nan") if v is None else v) for k, v in a["columns"].items()},
+                      a["num_scored"], a["num_skipped_incomplete"], a["num_unscorable"], a["unit"])
+            for p, subs in report["planning"].items() for a in subs[subset].values()
+        ]
+        out += ["", f"## {subset} samples", "", format_table(aggs)]
+    return "\n".join(out) + "\n"
+
+
+def mean_spread(reports: Sequence[dict]) -> dict:
+    """Mean over seeds of every planning column, with ``spread`` = (max − min) / 2 per column."""
+    base = json.loads(json.dumps(reports[0]))
+    for p, subs in base["planning"].items():
+        for s, mets in subs.items():
+            for m, agg in mets.items():
+                spread = {}
+                for c in agg["columns"]:
+                    vals = [r["planning"][p][s][m]["columns"][c] for r in reports]
+                    vals = [v for v in vals if v is not None]
+                    agg["columns"][c] = float(np.mean(vals)) if vals else None
+                    spread[c] = float((max(vals) - min(vals)) / 2) if vals else None
+                agg["spread"] = spread
+    base["num_seeds"] = len(reports)
+    return base
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading and the CLI
+# ----------------------------------------------------------------------------------------------
+
+
+def load_planner(path: str | Path, **overrides) -> tuple[torch.nn.Module, dict]:
+    """Build the planner a checkpoint names and load its weights (checked; no pickle).
+
+    ``overrides`` change constructor switches that leave the weights' shapes alone (e.g.
+    ``ucas=True`` to apply UCAS to a model trained without it)."""
+    from .train import build_model
+
+    state = ck.read_state(path)
+    model = build_model(state["model"]["name"], {**state["model"]["overrides"], **overrides})
+    ck.load_weights(model, path)
+    model.eval()
+    return model, state
+
+
+def load_data(spec: str, seed: int = 0, limit: int = 0) -> list:
+    """Samples of a split spec or raw-log folder (as ``uncad train`` reads them); ``limit`` > 0
+    keeps that many, evenly spaced over the split (a quick look that still spans every log)."""
+    from .train import DataSection, load_split
+
+    samples = load_split(spec, DataSection(), seed)
+    if 0 < limit < len(samples):
+        samples = [samples[i] for i in np.linspace(0, len(samples) - 1, limit).round().astype(int)]
+    return samples
+
+
+def write_report(report: dict, out: Path, title: str) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    (out / "report.md").write_text(report_markdown(report, title))
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    torch.set_num_threads(max(1, args.threads))
+    folder = ck.resolve(args.checkpoint)
+    model, state = load_planner(folder)
+    samples = load_data(args.data, args.seed, args.limit)
+    report = evaluate(model, samples, EvalConfig(batch_size=args.batch_size, seed=args.seed))
+    report.update(checkpoint=str(folder), model=state["model"], data=args.data)
+    out = Path(args.out)
+    write_report(report, out, state["model"]["name"])
+    print(comparison_table({state["model"]["name"]: report}))
+    print(f"wrote {out / 'report.json'} and {out / 'report.md'}")
+    return 0
+
+
+# Table 3 rows for the VAD family: (ID, mue, ugpnp, cas, ucas).
+ABLATION_ROWS = ((1, False, False, False, False), (2, True, False, False, False), (3, True, True, False, False),
+                 (4, True, True, True, False), (5, True, True, False, True))
+
+
+def ablation_checkpoints(root: Path) -> dict[int, Path]:
+    """Checkpoint per Table 3 row under ``root``: ID-1 ``vad_base``, ID-2 ``vad_mue``; ID-3..5
+    share ``vad_uncad``'s weights, because CAS and UCAS change only the selection, not the model."""
+    return {1: root / "vad_base", 2: root / "vad_mue", 3: root / "vad_uncad", 4: root / "vad_uncad", 5: root / "vad_uncad"}
+
+
+def _cmd_ablate(args: argparse.Namespace) -> int:
+    torch.set_num_threads(max(1, args.threads))
+    samples = load_data(args.data, args.seed, args.limit)
+    rows, table = {}, []
+    paths = ablation_checkpoints(Path(args.checkpoints))
+    for i, mue, ugpnp, cas, ucas in ABLATION_ROWS:
+        path = paths[i]
+        model, _ = load_planner(path, cas=cas, ucas=ucas)
+        if (model.config.mue, model.config.ugpnp) != (mue, ugpnp):
+            from .errors import CheckpointError
+
+            raise CheckpointError(f"{path}: model: expected mue={mue}, ugpnp={ugpnp} for Table 3 row ID-{i}, got mue={model.config.mue}, ugpnp={model.config.ugpnp}")
+        rep = evaluate(model, samples, EvalConfig(batch_size=args.batch_size, seed=args.seed))
+        rows[f"ID-{i}"] = rep
+        agg = rep["planning"]["stp3"]["all"]
+        tick = lambda b: "✓" if b else ""  # noqa: E731
+        table.append(f"| {i} | {tick(mue)} | {tick(ugpnp)} | {tick(cas)} | {tick(ucas)} | {_fmt(agg['collision_grid']['columns']['avg'], 100)} | {_fmt(agg['dacr']['columns']['avg'], 100)} |")
+    md = "\n".join(["| ID | MUE | UGPnP | CAS | UCAS | CR (%) | DACR (%) |", "|---|---|---|---|---|---:|---:|", *table, "",
+                    f"{PROTOCOL_NOTES['stp3']}; Avg columns; data {args.data}."])
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "ablation.json").write_text(json.dumps(rows, indent=1))
+    (out / "ablation.md").write_text(md + "\n")
+    print(md)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="score a checkpoint: Table 1 layout, turning/straight split, JSON + Markdown",
+                       description="Evaluate a checkpoint (folder, its model.safetensors, or a run folder = its best checkpoint).")
+    p.add_argument("checkpoint")
+    p.add_argument("--data", default="real-val", help="split spec (real-val, real-train, procedural:N:SEED) or a folder of raw logs")
+    p.add_argument("--out", default="runs/eval", help="output folder for report.json / report.md")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0, help="seed of the perception degradations")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
+    p.set_defaults(func=_cmd_eval)
+    a = sub.add_parser("ablate", help="Table 3: the five ablation rows of the VAD family",
+                       description="Table 3 of the paper for the VAD family: checkpoints vad_base (ID-1), vad_mue (ID-2) and "
+                       "vad_uncad (ID-3, and with CAS / UCAS selection ID-4 / ID-5) under --checkpoints.")
+    a.add_argument("--checkpoints", default="checkpoints")
+    a.add_argument("--data", default="real-val")
+    a.add_argument("--out", default="runs/ablate")
+    a.add_argument("--batch-size", type=int, default=16)
+    a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--threads", type=int, default=2)
+    a.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
+    a.set_defaults(func=_cmd_ablate)
+
+
+__all__ = ["EvalConfig", "Predictions", "predict", "evaluate", "planning_results", "planning_tables", "comparison_table", "report_markdown",
+           "mean_spread", "score", "load_planner", "load_data", "ABLATION_ROWS"]

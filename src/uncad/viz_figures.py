@@ -1,0 +1,148 @@
+"""Figures in the style of the paper's Fig. 4-5: bird's-eye views of one sample, one panel per
+planner, so a reader sees where the map is uncertain and which plan each planner picked.
+
+Colours (fixed so figures compare): ego car green, plan candidates blue, the selected plan
+red, the GT future gray; predicted map elements by class with one ellipse per boundary and
+divider point whose semi-axes are the Laplace scale (b_x, b_y), the region UCAS calls
+uncertain. Drawing is in the ego frame with x (forward) pointing up and y (left) to the left.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from .geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH
+from .scene import ROI_X, ROI_Y, MapClass, Sample
+
+EGO_COLOR = "#2ca02c"
+CANDIDATE_COLOR = "#1f77b4"
+SELECTED_COLOR = "#d62728"
+GT_COLOR = "#7f7f7f"
+MAP_COLORS = {int(MapClass.DIVIDER): "#ff7f0e", int(MapClass.PED_CROSSING): "#9467bd", int(MapClass.BOUNDARY): "#8c564b"}
+
+
+@dataclass(frozen=True)
+class FigureConfig:
+    """``score_min``: predicted map elements drawn (max class score, as UCAS's 0.4 for VAD);
+    ``ellipse_classes``: classes whose points get an uncertainty ellipse; ``extent``: metres shown
+    (x range, y range); ``dpi`` of the PNG; ``panel_size`` inches per panel (w, h)."""
+
+    score_min: float = 0.4
+    ellipse_classes: tuple[int, ...] = (int(MapClass.DIVIDER), int(MapClass.BOUNDARY))
+    extent: tuple = (ROI_X, ROI_Y)
+    dpi: int = 110
+    panel_size: tuple = (3.2, 5.6)
+
+
+@dataclass(frozen=True)
+class Panel:
+    """One planner's view of one sample (numpy, metres, ego frame).
+
+    title; map_points [M, P, 2]; map_scores [M, 3]; map_scale [M, P, 2] or None (baseline);
+    candidates [N, T, 2] of the sample's command; selected [T, 2]; agent_boxes [A, 5] predicted
+    boxes with agent_scores [A] (max class score).
+    """
+
+    title: str
+    map_points: np.ndarray
+    map_scores: np.ndarray
+    map_scale: Optional[np.ndarray]
+    candidates: np.ndarray
+    selected: np.ndarray
+    agent_boxes: np.ndarray
+    agent_scores: np.ndarray
+
+
+def _uv(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ego (x fwd, y left) -> plot (u right, v up): u = -y, v = x."""
+    return -xy[..., 1], xy[..., 0]
+
+
+def _box_outline(box: np.ndarray) -> np.ndarray:
+    x, y, yaw, length, width = box
+    c, s = np.cos(yaw), np.sin(yaw)
+    local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1], [1, 1]]) * [length / 2, width / 2]
+    return local @ np.array([[c, s], [-s, c]]) + [x, y]
+
+
+def draw_panel(ax, sample: Sample, panel: Panel, cfg: FigureConfig = FigureConfig()) -> None:
+    """Draw one panel: GT map faint, predicted map with ellipses, agents, plans, ego car."""
+    from matplotlib.patches import Ellipse, Polygon
+
+    tg = sample.targets
+    for pts in tg.map_points:
+        ax.plot(*_uv(pts), color="#d9d9d9", lw=2.5, zorder=1)
+    for box in tg.agent_boxes:
+        ax.plot(*_uv(_box_outline(box)), color="#bdbdbd", lw=0.8, zorder=2)
+    keep = panel.map_scores.max(-1) >= cfg.score_min
+    for m in np.flatnonzero(keep):
+        cls = int(panel.map_scores[m].argmax())
+        pts = panel.map_points[m]
+        ax.plot(*_uv(pts), color=MAP_COLORS[cls], lw=1.0, zorder=3)
+        if panel.map_scale is not None and cls in cfg.ellipse_classes:
+            u, v = _uv(pts)
+            for j in range(len(pts)):
+                # semi-axes b_y (drawn horizontally) and b_x (vertically): the UCAS ellipse
+                ax.add_patch(Ellipse((u[j], v[j]), 2 * panel.map_scale[m, j, 1], 2 * panel.map_scale[m, j, 0],
+                                     fill=False, ec=MAP_COLORS[cls], lw=0.4, alpha=0.6, zorder=3))
+    for box, score in zip(panel.agent_boxes, panel.agent_scores):
+        if score >= cfg.score_min:
+            ax.plot(*_uv(_box_outline(box)), color="#17becf", lw=0.9, zorder=4)
+    origin = np.zeros((1, 2))
+    for cand in panel.candidates:
+        ax.plot(*_uv(np.concatenate([origin, cand])), color=CANDIDATE_COLOR, lw=0.9, alpha=0.7, zorder=5)
+    fut = tg.ego_future[tg.ego_future_mask]
+    ax.plot(*_uv(np.concatenate([origin, fut])), color=GT_COLOR, lw=2.0, ls="--", zorder=6)
+    ax.plot(*_uv(np.concatenate([origin, panel.selected])), color=SELECTED_COLOR, lw=1.8, marker="o", ms=2, zorder=7)
+    ego = np.array([EGO_CENTER_OFFSET, 0.0, 0.0, EGO_LENGTH, EGO_WIDTH])
+    ax.add_patch(Polygon(np.stack(_uv(_box_outline(ego)[:4]), -1), closed=True, fc=EGO_COLOR, ec="k", lw=0.5, zorder=8))
+    (x0, x1), (y0, y1) = cfg.extent
+    ax.set_xlim(-y1, -y0)
+    ax.set_ylim(x0, x1)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(panel.title, fontsize=8)
+
+
+def comparison_figure(sample: Sample, panels: Sequence[Panel], path: str | Path, cfg: FigureConfig = FigureConfig(), note: str = "") -> Path:
+    """Save one sample drawn by several planners side by side as a PNG at ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    w, h = cfg.panel_size
+    fig, axes = plt.subplots(1, len(panels), figsize=(w * len(panels), h), squeeze=False)
+    for ax, panel in zip(axes[0], panels):
+        draw_panel(ax, sample, panel, cfg)
+    fig.suptitle(f"{sample.meta.sample_id}  command {sample.inputs.command}" + (f"\n{note}" if note else ""), fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=cfg.dpi)
+    plt.close(fig)
+    return path
+
+
+def panels_from_output(title: str, out, selection, command) -> list[Panel]:
+    """One :class:`Panel` per sample of a batched ``ModelOutput`` and its ``Selection``."""
+    cand, _ = out.plan.for_command(command)
+    scale = out.map.scale
+    n = out.plan.traj.shape[0]
+
+    def np_(t):
+        return t.detach().float().cpu().numpy()
+
+    pts, scores = np_(out.map.points), np_(out.map.scores)
+    sc = np_(scale) if scale is not None else None
+    boxes, ascore = np_(out.agents.boxes), np_(out.agents.logits.sigmoid().amax(-1))
+    cand, sel = np_(cand), np_(selection.traj)
+    return [Panel(title, pts[i], scores[i], None if sc is None else sc[i], cand[i], sel[i], boxes[i], ascore[i]) for i in range(n)]
+
+
+__all__ = ["FigureConfig", "Panel", "draw_panel", "comparison_figure", "panels_from_output"]

@@ -1,0 +1,141 @@
+"""``uncad eval`` / ``uncad ablate``: hand-built cases with known table values, and the CLIs on
+the shipped real data with tiny planners."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import shapely
+import torch
+
+from uncad import checkpoint as ck
+from uncad.cli import main
+from uncad.eval import comparison_table, mean_spread, planning_results, planning_tables
+from uncad.metrics.planning import PlanningTargets
+from uncad.model.registry import create_model
+from uncad.scene import AgentClass, Command, Targets
+
+T = 6
+GT = np.stack([2.5 * np.arange(1, T + 1), np.zeros(T)], 1)
+
+
+def _targets(drivable, obstacle=None, complete=True) -> Targets:
+    """Straight GT at 5 m/s; ``obstacle`` = (step, x, y) puts one 4 x 2 m vehicle there."""
+    k = 1 if obstacle else 0
+    boxes = np.zeros((T, k, 5), np.float32)
+    mask = np.zeros((T, k), bool)
+    if obstacle:
+        step, x, y = obstacle
+        boxes[step - 1, 0] = (x, y, 0.0, 4.0, 2.0)
+        mask[step - 1, 0] = True
+    fmask = np.ones(T, bool)
+    fmask[-1] = complete
+    return Targets(
+        ego_future=GT.astype(np.float32), ego_future_yaw=np.zeros(T, np.float32), ego_future_mask=fmask,
+        agent_boxes=np.zeros((0, 5), np.float32), agent_cls=np.zeros(0, np.int64), agent_vel=np.zeros((0, 2), np.float32),
+        agent_future=np.zeros((0, T, 2), np.float32), agent_future_mask=np.zeros((0, T), bool),
+        map_points=np.zeros((0, 20, 2), np.float32), map_cls=np.zeros(0, np.int64), drivable=drivable,
+        gt_conflict=np.zeros(T, bool), obstacle_boxes=boxes, obstacle_cls=np.full((T, k), int(AgentClass.VEHICLE), np.int64),
+        obstacle_mask=mask, complete=complete,
+    )
+
+
+def test_tables_split_turning_and_straight_with_known_values():
+    narrow, wide = shapely.box(-50, -3, 50, 3), shapely.box(-50, -10, 50, 10)
+    x3, x4 = GT[2, 0], GT[3, 0]
+    targets = [
+        _targets(narrow),  # A turning: 1 m off every step, leaves the road at step 6
+        _targets(narrow),  # B turning: 1 m off every step
+        _targets(wide, obstacle=(3, x3 + 0.5, 0.0)),  # S1 straight: obstacle on the GT path (GT hits too: not counted)
+        _targets(wide, obstacle=(4, x4 + 0.5, 6.0)),  # S2 straight: swerves into a car at step 4
+        _targets(wide, complete=False),  # incomplete: skipped by stp3
+    ]
+    plans = np.repeat(GT[None], 5, 0).copy()
+    plans[0, :, 1] = 1.0
+    plans[0, 5, 1] = 5.0
+    plans[1, :, 1] = 1.0
+    plans[3, 3, 1] = 6.0
+    plans[4] += 3.0
+    command = np.array([Command.LEFT, Command.RIGHT, Command.STRAIGHT, Command.STRAIGHT, Command.STRAIGHT])
+    res = planning_results(plans, PlanningTargets.from_targets(targets))
+    tab = planning_tables(res, command, ["stp3"])["stp3"]
+
+    def cols(subset, metric):
+        c = tab[subset][metric]["columns"]
+        return [c["1s"], c["2s"], c["3s"], c["avg"]]
+
+    def avg(v):
+        return v + [sum(v) / 3]
+
+    assert cols("turning", "l2") == pytest.approx(avg([1.0, 1.0, 16 / 12]))
+    assert cols("straight", "l2") == pytest.approx(avg([0.0, 6 / 8, 6 / 12]))
+    assert cols("all", "l2") == pytest.approx(avg([2 / 4, 14 / 16, 22 / 24]))
+    assert cols("turning", "dacr") == pytest.approx(avg([0.0, 0.0, 1 / 12]))
+    assert cols("straight", "dacr") == pytest.approx([0.0] * 4)
+    assert cols("straight", "collision_grid") == pytest.approx(avg([0.0, 1 / 8, 1 / 12]))
+    assert cols("straight", "collision_box") == pytest.approx(avg([0.0, 1 / 8, 1 / 12]))
+    assert cols("turning", "collision_grid") == pytest.approx([0.0] * 4)
+    assert tab["straight"]["l2"]["num_scored"] == 2 and tab["straight"]["l2"]["num_skipped_incomplete"] == 1
+    assert tab["all"]["l2"]["num_scored"] == 4 and tab["turning"]["l2"]["num_scored"] == 2
+    md = comparison_table({"hand-built": {"planning": {"stp3": tab}}}, "stp3", "turning")
+    assert "| hand-built | 1.00 | 1.00 | 1.33 | 1.11 | 0.00 |" in md and "protocol stp3" in md and "subset turning, 2 scored" in md
+
+
+def test_mean_spread_over_seeds():
+    def rep(v):
+        return {"planning": {"stp3": {"all": {"l2": {"columns": {"1s": v, "2s": 2 * v, "3s": None, "avg": v}}}}}}
+
+    out = mean_spread([rep(1.0), rep(3.0), rep(2.0)])
+    agg = out["planning"]["stp3"]["all"]["l2"]
+    assert agg["columns"] == {"1s": 2.0, "2s": 4.0, "3s": None, "avg": 2.0}
+    assert agg["spread"]["1s"] == 1.0 and agg["spread"]["2s"] == 2.0 and out["num_seeds"] == 3
+
+
+def _save(model, folder, **overrides):
+    ident = ck.model_identity(model, model.name, overrides)
+    return ck.save_checkpoint(folder, model, ident, step=0, epoch=0)
+
+
+def test_eval_cli_writes_json_and_markdown(tmp_path, capsys):
+    torch.manual_seed(0)
+    folder = _save(create_model("vad_uncad_tiny"), tmp_path / "ck")
+    rc = main(["eval", str(folder), "--data", "real-val", "--limit", "10", "--out", str(tmp_path / "out"), "--threads", "1"])
+    assert rc == 0
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert rep["num_samples"] == 10 and rep["model"]["name"] == "vad_uncad_tiny"
+    assert set(rep["planning"]) == {"stp3", "uniad"} and set(rep["planning"]["stp3"]) == {"all", "turning", "straight"}
+    assert rep["planning"]["stp3"]["all"]["l2"]["num_scored"] > 0
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "L2 (m) [stp3]" in md and "[uniad]" in md and "## turning samples" in md
+    assert "protocol stp3" in capsys.readouterr().out
+
+
+def test_eval_cli_refuses_pickles_in_one_line(tmp_path, capsys):
+    (tmp_path / "model.pt").write_bytes(b"\x80\x04K\x01.")
+    assert main(["eval", str(tmp_path), "--data", "real-val"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "pickle" in err and "model.pt" in err
+
+
+def test_ablate_builds_table3_rows_from_three_models(tmp_path):
+    torch.manual_seed(0)
+    _save(create_model("vad_base_tiny"), tmp_path / "vad_base")
+    _save(create_model("vad_tiny", mue=True), tmp_path / "vad_mue", mue=True)
+    _save(create_model("vad_uncad_tiny"), tmp_path / "vad_uncad")
+    out = tmp_path / "out"
+    assert main(["ablate", "--checkpoints", str(tmp_path), "--data", "real-val", "--limit", "8", "--out", str(out), "--threads", "1"]) == 0
+    rows = json.loads((out / "ablation.json").read_text())
+    assert list(rows) == ["ID-1", "ID-2", "ID-3", "ID-4", "ID-5"]
+    for i in ("ID-1", "ID-2", "ID-3"):  # no selection: the top-scored plan is taken
+        assert rows[i]["selection"]["changed_fraction"] == 0.0
+    md = (out / "ablation.md").read_text().splitlines()
+    assert md[2].startswith("| 1 |  |  |  |  |") and md[6].startswith("| 5 | ✓ | ✓ |  | ✓ |")
+    # a checkpoint in the wrong slot is named, not silently scored
+    _save(create_model("vad_base_tiny"), tmp_path / "vad_mue")
+    with pytest.raises(Exception, match=r"vad_mue: model: expected mue=True, ugpnp=False for Table 3 row ID-2"):
+        from uncad.eval import _cmd_ablate
+        import argparse
+
+        _cmd_ablate(argparse.Namespace(checkpoints=str(tmp_path), data="real-val", limit=4, out=str(out), batch_size=4, seed=0, threads=1))

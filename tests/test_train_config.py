@@ -1,0 +1,89 @@
+"""Typed config loading: YAML -> frozen dataclasses, dotted overrides, one-line errors."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from uncad.config import apply_overrides, dump_yaml, from_dict, load_config, parse_override, to_dict
+from uncad.errors import ConfigError
+from uncad.train import TrainConfig
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def test_yaml_and_overrides_build_the_frozen_config(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("name: x\nmodel:\n  name: vad_base_small\n  overrides: {mue: false}\noptim:\n  lr: 0.002\n  betas: [0.8, 0.9]\n")
+    cfg = load_config(p, TrainConfig, ["optim.lr=3e-4", "data.batch_size=4", "data.train=[real-train, procedural:100:1]", "model.overrides.ugpnp=false"])
+    assert cfg.optim.lr == 3e-4 and isinstance(cfg.optim.lr, float)
+    assert cfg.optim.betas == (0.8, 0.9) and cfg.data.batch_size == 4
+    assert cfg.data.train == ("real-train", "procedural:100:1")
+    assert cfg.model.overrides == {"mue": False, "ugpnp": False}
+    assert cfg.checkpoint.keep_last == TrainConfig().checkpoint.keep_last  # untouched default
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.seed = 3  # type: ignore[misc]
+    out = tmp_path / "resolved.yaml"
+    dump_yaml(cfg, out)
+    assert load_config(out, TrainConfig) == cfg == from_dict(TrainConfig, to_dict(cfg))
+
+
+def test_unknown_keys_list_the_valid_ones(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("optim:\n  learning_rate: 0.1\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(p, TrainConfig)
+    msg = str(err.value)
+    assert msg.startswith(f"{p}: optim.learning_rate: unknown key") and "lr, weight_decay, betas" in msg and "\n" not in msg
+    with pytest.raises(ConfigError, match="unknown key; valid keys of TrainConfig: name, out_dir, seed"):
+        from_dict(TrainConfig, {"sede": 1})
+
+
+@pytest.mark.parametrize(
+    "override, expect",
+    [
+        ("data.batch_size=abc", "data.batch_size: expected an integer, got 'abc'"),
+        ("optim.lr=true", "optim.lr: expected a number, got True"),
+        ("optim.betas=[0.9]", "optim.betas: expected a list of 2 items"),
+        ("log.tensorboard=maybe", "log.tensorboard: expected true or false"),
+        ("device=tpu", "device: expected auto, cpu or cuda"),
+        ("optim=3", "optim: expected a mapping for OptimSection"),
+        ("no-equals-sign", "expected key.sub=value"),
+    ],
+)
+def test_bad_values_name_key_and_expectation(tmp_path, override, expect):
+    p = tmp_path / "c.yaml"
+    p.write_text("name: x\n")
+    with pytest.raises(ConfigError, match=expect.replace("[", r"\[").replace("]", r"\]")):
+        load_config(p, TrainConfig, [override])
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config(tmp_path / "nope.yaml", TrainConfig)
+    p = tmp_path / "bad.yaml"
+    p.write_text("a: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML at line"):
+        load_config(p, TrainConfig)
+    p.write_text("- 1\n- 2\n")
+    with pytest.raises(ConfigError, match="expected a mapping at the top level"):
+        load_config(p, TrainConfig)
+
+
+def test_override_parsing():
+    assert parse_override("a.b=1e-3") == (["a", "b"], 1e-3)
+    assert parse_override("a=[1, 2]") == (["a"], [1, 2])
+    assert parse_override("a=procedural:10:2") == (["a"], "procedural:10:2")
+    assert apply_overrides({"a": {"b": 1}}, ["a.c=2", "d.e=x"]) == {"a": {"b": 1, "c": 2}, "d": {"e": "x"}}
+    with pytest.raises(ConfigError, match="is not a section"):
+        apply_overrides({"a": 1}, ["a.b=2"])
+
+
+def test_shipped_configs_load():
+    files = sorted(CONFIGS.glob("*.yaml"))
+    assert len(files) >= 4
+    for f in files:
+        cfg = load_config(f, TrainConfig)
+        assert cfg.name == f.stem
