@@ -19,7 +19,6 @@ COMMAND_MODULES = [
     "uncad.demo",
     "uncad.model.cli",
     "uncad.model.anchors",
-    "uncad.evaluate",
 ]
 
 
