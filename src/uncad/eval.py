@@ -28,6 +28,8 @@ import torch
 
 from . import checkpoint as ck
 from .batch import collate
+from .metrics.calibration import CalibrationConfig, calibration, match_points
+from .metrics.map import MapAPConfig, map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
 from .metrics.registry import compute_metrics
 from .metrics.results import Aggregate, MetricResult, Protocol, aggregate
@@ -50,12 +52,14 @@ SUBSETS = ("all", "turning", "straight")
 @dataclass(frozen=True)
 class EvalConfig:
     """``batch_size`` of inference; ``protocols`` to aggregate under; ``seed`` of the data's
-    perception degradations; ``metrics``: thresholds of the planning metrics."""
+    perception degradations; thresholds of the planning metrics, map AP and calibration."""
 
     batch_size: int = 16
     protocols: tuple[str, ...] = ("stp3", "uniad")
     seed: int = 0
     metrics: PlanningMetricConfig = PlanningMetricConfig()
+    map_ap: MapAPConfig = MapAPConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
 
 
 @dataclass(frozen=True)
@@ -64,7 +68,8 @@ class Predictions:
 
     traj [N, T, 2] selected plan; top [N, T, 2] the top-scored plan of the command (before any
     rescoring); command [N]; selected [N] candidate index; changed [N] bool: selection differs
-    from the top score; sample_ids list of N.
+    from the top score; map_points [N, M, P, 2], map_scores [N, M, 3], map_scale [N, M, P, 2]
+    or None (deterministic map head); sample_ids list of N.
     """
 
     traj: np.ndarray
@@ -72,6 +77,9 @@ class Predictions:
     command: np.ndarray
     selected: np.ndarray
     changed: np.ndarray
+    map_points: np.ndarray
+    map_scores: np.ndarray
+    map_scale: Optional[np.ndarray]
     sample_ids: list
 
 
@@ -79,7 +87,7 @@ class Predictions:
 def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, device: str | torch.device = "cpu") -> Predictions:
     """Run ``planner`` over ``samples`` in batches and select one trajectory per sample."""
     planner.eval()
-    parts: dict[str, list] = {k: [] for k in ("traj", "top", "command", "selected", "changed")}
+    parts: dict[str, list] = {k: [] for k in ("traj", "top", "command", "selected", "changed", "map_points", "map_scores", "map_scale")}
     ids: list = []
     for start in range(0, len(samples), batch_size):
         inputs, _ = collate(samples[start : start + batch_size])
@@ -94,8 +102,13 @@ def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, d
         parts["command"].append(inputs.command.cpu().numpy())
         parts["selected"].append(sel.index.cpu().numpy())
         parts["changed"].append((sel.index != top_idx).cpu().numpy())
+        parts["map_points"].append(out.map.points.float().cpu().numpy())
+        parts["map_scores"].append(out.map.scores.float().cpu().numpy())
+        if out.map.scale is not None:
+            parts["map_scale"].append(out.map.scale.float().cpu().numpy())
         ids.extend(s.meta.sample_id for s in samples[start : start + batch_size])
-    return Predictions(**{k: np.concatenate(v) for k, v in parts.items()}, sample_ids=ids)
+    arrays = {k: (np.concatenate(v) if v else None) for k, v in parts.items()}
+    return Predictions(**arrays, sample_ids=ids)
 
 
 def _subset(res: MetricResult, keep: np.ndarray) -> MetricResult:
@@ -131,7 +144,19 @@ def score(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig()) 
         "num_straight": int((~turning).sum()),
         "planning": planning_tables(results, pred.command, cfg.protocols),
         "selection": {"changed_fraction": float(pred.changed.mean()) if len(pred.changed) else 0.0},
+        **map_quality(pred, samples, cfg),
     }
+
+
+def map_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig()) -> dict:
+    """Chamfer map AP of the predicted map and, for a Laplace head, the calibration of b."""
+    gt_pts = [s.targets.map_points for s in samples]
+    gt_cls = [s.targets.map_cls for s in samples]
+    out = {"map_ap": map_ap(pred.map_points, pred.map_scores, gt_pts, gt_cls, cfg.map_ap).to_dict()}
+    if pred.map_scale is not None:
+        matched = match_points(pred.map_points, pred.map_scale, pred.map_scores, gt_pts, gt_cls, cfg.calibration)
+        out["calibration"] = calibration(matched, cfg.calibration).to_dict()
+    return out
 
 
 def evaluate(planner: torch.nn.Module, samples: Sequence, cfg: EvalConfig = EvalConfig(), device: str = "cpu") -> dict:
@@ -196,6 +221,20 @@ def report_markdown(report: dict, title: str) -> str:
             for p, subs in report["planning"].items() for a in subs[subset].values()
         ]
         out += ["", f"## {subset} samples", "", format_table(aggs)]
+    ap = report.get("map_ap")
+    if ap:
+        out += ["", "## Map (Chamfer AP, thresholds " + ", ".join(next(iter(ap["ap"].values()), {}).keys()) + " m)", "",
+                "| class | AP | GT elements |", "|---|---:|---:|"]
+        out += [f"| {c} | {_fmt(v, 100)} | {ap['num_gt'].get(c, 0)} |" for c, v in ap["ap_class"].items()]
+        out.append(f"| mean | {_fmt(ap['mean_ap'], 100)} | |")
+    cal = report.get("calibration")
+    if cal:
+        out += ["", "## Uncertainty calibration (matched points; coverage of |error| <= k·b vs nominal 1 - exp(-k))", "",
+                "| class | NLL (nats/coord) | coverage k=1 | k=2 | k=3 | points |", "|---|---:|---:|---:|---:|---:|"]
+        for c, nll in cal["nll"].items():
+            cov = cal["coverage"].get(c, {})
+            cells = [f"{_fmt(cov[k]['empirical'], 100)}% / {100 * cov[k]['nominal']:.0f}%" if k in cov else "–" for k in ("1.0", "2.0", "3.0")]
+            out.append(f"| {c} | {_fmt(nll, 1)} | " + " | ".join(cells) + f" | {cal['num_points'].get(c, 0)} |")
     return "\n".join(out) + "\n"
 
 
