@@ -15,10 +15,9 @@ import sys
 COMMAND_MODULES = [
     "uncad.data.cli",
     "uncad.train",
-    "uncad.eval",
-    "uncad.demo",
     "uncad.model.cli",
     "uncad.model.anchors",
+    "uncad.evaluate",
 ]
 
 

@@ -1,0 +1,232 @@
+"""``uncad evaluate``: score any planner's saved outputs against the samples of a data split.
+
+Researchers run their own model, save its trajectories in the documented file format below, and
+get uncad's planning metrics (and map AP / calibration when map predictions are included) as
+JSON and Markdown, under both protocols.
+
+Prediction file (``.npz``, written e.g. with ``np.savez``)::
+
+    sample_id   [N] str           Sample.meta.sample_id of each row (unique)
+    plan        [N, T, 2] float   planned positions at 0.5 ... 3.0 s, metres
+    frame       () str, optional  "ego" (default: x forward, y left) or "lidar" (nuScenes
+                                  LIDAR_TOP planning frame: x right, y forward)
+    map_points  [N, M, P, 2] float, optional  predicted map polylines (same frame as plan)
+    map_scores  [N, M, 3] float, optional     class probabilities (divider, ped_crossing, boundary)
+    map_scale   [N, M, P, 2] float, optional  Laplace scale b per point, metres (for calibration)
+
+Every sample of the split must have a prediction unless ``--allow-missing`` is given (then the
+missing ones are skipped and counted); a prediction whose id is not in the split is an error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+from .errors import DataError
+from .geometry import lidar_to_ego
+from .metrics.calibration import calibration, match_points, plot_reliability
+from .metrics.map import map_ap
+from .metrics.planning import PlanningMetricConfig, PlanningTargets
+from .metrics.registry import compute_metrics, metric_names
+from .metrics.results import Protocol
+from .metrics.tables import aggregate_all, format_table
+
+FRAMES = ("ego", "lidar")
+
+
+@dataclass(frozen=True)
+class PredictionFile:
+    """A validated prediction file, converted to the ego frame (see the module doc for fields)."""
+
+    path: str
+    sample_id: tuple
+    plan: np.ndarray
+    map_points: Optional[np.ndarray] = None
+    map_scores: Optional[np.ndarray] = None
+    map_scale: Optional[np.ndarray] = None
+
+
+def _field(data, path, name, ndim, last=None, n=None) -> np.ndarray:
+    a = np.asarray(data[name])
+    if a.ndim != ndim or (last is not None and a.shape[-1] != last) or (n is not None and a.shape[0] != n):
+        want = f"{ndim} dims" + (f" ending in {last}" if last is not None else "") + (f" with {n} rows" if n is not None else "")
+        raise DataError(path, name, want, a.shape)
+    if a.dtype.kind not in "fiu":
+        raise DataError(path, name, "a numeric array", a.dtype)
+    a = a.astype(np.float64)
+    if not np.isfinite(a).all():
+        raise DataError(path, name, "finite values", "NaN or inf")
+    return a
+
+
+def load_predictions(path: str | Path) -> PredictionFile:
+    """Read and validate a prediction ``.npz`` (module doc); lidar-frame files become ego frame."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "predictions", "an existing .npz file", "no such file")
+    try:
+        data = np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as exc:  # truncated, not a zip, or holds pickled objects
+        raise DataError(path, "predictions", "an .npz written by numpy without pickled objects", type(exc).__name__) from None
+    with data:
+        for name in ("sample_id", "plan"):
+            if name not in data.files:
+                raise DataError(path, name, "a field of the prediction file", "missing")
+        ids = data["sample_id"]
+        if ids.ndim != 1 or ids.dtype.kind not in "US":
+            raise DataError(path, "sample_id", "a 1-D array of strings", f"{ids.dtype} {ids.shape}")
+        ids = tuple(str(x) for x in ids)
+        if len(set(ids)) != len(ids):
+            dup = next(x for x in ids if ids.count(x) > 1)
+            raise DataError(path, "sample_id", "unique ids", f"{dup!r} twice")
+        n = len(ids)
+        plan = _field(data, path, "plan", 3, 2, n)
+        frame = str(data["frame"]) if "frame" in data.files else "ego"
+        if frame not in FRAMES:
+            raise DataError(path, "frame", "'ego' or 'lidar'", repr(frame))
+        mp = _field(data, path, "map_points", 4, 2, n) if "map_points" in data.files else None
+        ms = _field(data, path, "map_scores", 3, 3, n) if "map_scores" in data.files else None
+        mb = _field(data, path, "map_scale", 4, 2, n) if "map_scale" in data.files else None
+    if (mp is None) != (ms is None):
+        raise DataError(path, "map_points/map_scores", "both or neither", "only one of them")
+    if mp is not None and ms.shape[1] != mp.shape[1]:
+        raise DataError(path, "map_scores", f"{mp.shape[1]} queries like map_points", ms.shape)
+    if mb is not None and (mp is None or mb.shape != mp.shape):
+        raise DataError(path, "map_scale", f"the shape of map_points {None if mp is None else mp.shape}", mb.shape)
+    if mb is not None and not (mb > 0).all():
+        raise DataError(path, "map_scale", "positive Laplace scales (metres)", "values <= 0")
+    if frame == "lidar":
+        plan = lidar_to_ego(plan)
+        if mp is not None:
+            mp = lidar_to_ego(mp)
+        if mb is not None:
+            mb = mb[..., ::-1].copy()  # scales are magnitudes: the axes swap, the sign does not matter
+    return PredictionFile(str(path), ids, plan, mp, ms, mb)
+
+
+def evaluate_predictions(
+    pred: PredictionFile,
+    samples: Sequence,
+    protocols: Sequence[str] = ("stp3", "uniad"),
+    metrics: Sequence[str] | None = None,
+    allow_missing: bool = False,
+    cfg: PlanningMetricConfig = PlanningMetricConfig(),
+) -> tuple[dict, dict]:
+    """Score ``pred`` against ``samples`` (list of :class:`uncad.scene.Sample`).
+
+    Returns ``(report, results)``: a JSON-ready report (aggregates per protocol, counts, map AP
+    and calibration when present) and the per-sample :class:`MetricResult` of each metric.
+    """
+    by_id = {s.meta.sample_id: s for s in samples}
+    unknown = [x for x in pred.sample_id if x not in by_id]
+    if unknown:
+        raise DataError(pred.path, "sample_id", "ids of samples in the data split", f"{len(unknown)} unknown, e.g. {unknown[0]!r}")
+    row = {x: i for i, x in enumerate(pred.sample_id)}
+    kept = [s for s in samples if s.meta.sample_id in row]
+    missing = len(samples) - len(kept)
+    if missing and not allow_missing:
+        first = next(s.meta.sample_id for s in samples if s.meta.sample_id not in row)
+        raise DataError(pred.path, "sample_id", "a prediction for every sample of the split (or --allow-missing)", f"{missing} missing, e.g. {first!r}")
+    if not kept:
+        raise DataError(pred.path, "sample_id", "at least one sample of the split", "none")
+    idx = np.array([row[s.meta.sample_id] for s in kept])
+    targets = PlanningTargets.from_targets([s.targets for s in kept], [s.meta.sample_id for s in kept])
+    if pred.plan.shape[1] != targets.num_steps:
+        raise DataError(pred.path, "plan", f"{targets.num_steps} future steps like the split's samples", pred.plan.shape[1])
+    results = compute_metrics(pred.plan[idx], targets, metrics, cfg)
+    aggs = aggregate_all(results, [Protocol(p) for p in protocols])
+    report: dict = {
+        "predictions": pred.path,
+        "num_samples_in_split": len(samples),
+        "num_predictions": len(pred.sample_id),
+        "num_evaluated": len(kept),
+        "num_missing_predictions": missing,
+        "frame": "ego (x forward, y left, metres)",
+        "metrics": [a.to_dict() for a in aggs],
+    }
+    if pred.map_points is not None:
+        gt_pts = [s.targets.map_points for s in kept]
+        gt_cls = [s.targets.map_cls for s in kept]
+        report["map_ap"] = map_ap(pred.map_points[idx], pred.map_scores[idx], gt_pts, gt_cls).to_dict()
+        if pred.map_scale is not None:
+            cal = calibration(match_points(pred.map_points[idx], pred.map_scale[idx], pred.map_scores[idx], gt_pts, gt_cls))
+            report["calibration"] = cal.to_dict()
+            report["_calibration_object"] = cal
+    report["_aggregates"] = aggs
+    return report, results
+
+
+def write_report(report: dict, out: str | Path) -> list[Path]:
+    """Write ``metrics.json`` and ``metrics.md`` (and ``reliability.png`` with calibration)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    public = {k: v for k, v in report.items() if not k.startswith("_")}
+    (out / "metrics.json").write_text(json.dumps(public, indent=2))
+    written.append(out / "metrics.json")
+    md = [
+        f"# uncad evaluate: {Path(report['predictions']).name}",
+        "",
+        f"Samples scored: {report['num_evaluated']} of {report['num_samples_in_split']} in the split "
+        f"({report['num_missing_predictions']} without a prediction). Frame: ego. Collision `grid` = ST-P3/VAD occupancy grid, "
+        "`box` = SparseDrive oriented boxes; DACR axis-aligned = the UncAD authors' footprint. See docs/metrics.md.",
+        "",
+        format_table(report["_aggregates"]),
+    ]
+    if "map_ap" in report:
+        ap = report["map_ap"]
+        md += ["", "## Map AP (Chamfer, mean over 0.5 / 1.0 / 1.5 m)", "", "| class | AP | GT elements |", "|---|---:|---:|"]
+        pct = lambda v: "n/a" if v is None else f"{100 * v:.1f}"  # noqa: E731
+        md += [f"| {c} | {pct(v)} | {ap['num_gt'][c]} |" for c, v in ap["ap_class"].items()]
+        md += [f"| **mAP** | {pct(ap['mean_ap'])} | |"]
+    if "calibration" in report:
+        cal = report["calibration"]
+        md += ["", "## Uncertainty calibration (matched elements)", "", "| class | points | NLL | cov@1b (0.632) | cov@2b (0.865) | cov@3b (0.950) |", "|---|---:|---:|---:|---:|---:|"]
+        for c, n in cal["num_points"].items():
+            cov = cal["coverage"][c]
+            fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+            md.append(f"| {c} | {n} | {fmt(cal['nll'][c])} | " + " | ".join(fmt(cov[k]["empirical"]) for k in cov) + " |")
+        written.append(plot_reliability(report["_calibration_object"], out / "reliability.png"))
+        md += ["", "![reliability](reliability.png)"]
+    (out / "metrics.md").write_text("\n".join(md) + "\n")
+    written.append(out / "metrics.md")
+    return written
+
+
+def _load_samples(spec: str):
+    """The split's samples (indirection so tests can inject hand-built samples)."""
+    from .data.splits import load_samples
+
+    samples, _ = load_samples(spec)
+    return samples
+
+
+def run(args: argparse.Namespace, loader: Callable[[str], list] | None = None) -> int:
+    pred = load_predictions(args.predictions)
+    samples = (loader or _load_samples)(args.data)
+    report, _ = evaluate_predictions(pred, samples, args.protocol, args.metrics, args.allow_missing)
+    written = write_report(report, args.out)
+    print(format_table(report["_aggregates"], markdown=False))
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="score a planner's saved trajectories against a data split",
+        description=__doc__.split("\n\n")[1] + " File format: see `python -c 'import uncad.evaluate; help(uncad.evaluate)'` or docs/metrics.md.",
+    )
+    p.add_argument("--predictions", required=True, help="prediction .npz (sample_id, plan [N, 6, 2], optional frame / map_*)")
+    p.add_argument("--data", required=True, help="data split spec, as for `uncad train` (e.g. real-val, procedural:50:1)")
+    p.add_argument("--out", required=True, help="folder for metrics.json and metrics.md")
+    p.add_argument("--protocol", nargs="+", choices=[x.value for x in Protocol], default=["stp3", "uniad"], help="aggregation protocols (default: both)")
+    p.add_argument("--metrics", nargs="+", choices=metric_names(), default=None, help="planning metrics (default: all)")
+    p.add_argument("--allow-missing", action="store_true", help="skip split samples without a prediction instead of failing")
+    p.set_defaults(func=run)

@@ -1,0 +1,151 @@
+"""``uncad evaluate`` end to end: a prediction file scored against hand-built samples."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import shapely
+
+from uncad import cli
+from uncad import evaluate as ev
+from uncad.errors import DataError
+from uncad.geometry import ego_to_lidar
+from uncad.scene import Inputs, Sample, SampleMeta, Targets
+
+T = 6
+GT = np.stack([np.arange(1, T + 1) * 2.0, np.zeros(T)], -1).astype(np.float32)
+
+
+def make_sample(sid: str, obstacle_x: float | None = None, complete: bool = True) -> Sample:
+    k = 0 if obstacle_x is None else 1
+    boxes = np.zeros((T, k, 5), np.float32)
+    if k:
+        boxes[:, 0] = [obstacle_x, 3.0, 0.0, 4.0, 1.8]  # a parked car 3 m to the left
+    mask = np.ones(T, bool) if complete else np.array([1, 1, 1, 1, 0, 0], bool)
+    map_points = np.stack([np.stack([np.linspace(-10, 20, 20), np.full(20, y)], -1) for y in (-5.0, 5.0)]).astype(np.float32)
+    targets = Targets(
+        ego_future=GT.copy(),
+        ego_future_yaw=np.zeros(T, np.float32),
+        ego_future_mask=mask,
+        agent_boxes=np.zeros((0, 5), np.float32),
+        agent_cls=np.zeros(0, np.int64),
+        agent_vel=np.zeros((0, 2), np.float32),
+        agent_future=np.zeros((0, T, 2), np.float32),
+        agent_future_mask=np.zeros((0, T), bool),
+        map_points=map_points,
+        map_cls=np.array([0, 2], np.int64),
+        drivable=shapely.box(-51.2, -4.0, 51.2, 51.2),
+        gt_conflict=np.zeros(T, bool),
+        obstacle_boxes=boxes,
+        obstacle_cls=np.zeros((T, k), np.int64),
+        obstacle_mask=np.ones((T, k), bool),
+        complete=complete,
+    )
+    inputs = Inputs(raster=np.zeros((1, 4, 4), np.float32), ego_history=np.zeros((2, 2), np.float32), command=2)
+    return Sample(inputs, targets, SampleMeta(sid, "scene-a", "hand", 0, 0.0))
+
+
+SAMPLES = [make_sample("s0"), make_sample("s1", obstacle_x=8.0), make_sample("s2", complete=False)]
+
+
+def plans():
+    p = np.repeat(GT[None].astype(np.float64), 3, 0)
+    p[1, 3:, 1] = 3.0  # s1 swerves into the parked car from step 4 on
+    p[0, :, 1] = -3.5  # s0 drifts off the road's right edge at y = -4 (corner at -4.425)
+    return p
+
+
+def write(tmp_path, name="pred.npz", **fields):
+    path = tmp_path / name
+    np.savez(path, **fields)
+    return path
+
+
+def run_cli(args, monkeypatch):
+    monkeypatch.setattr(ev, "_load_samples", lambda spec: SAMPLES)
+    return cli.main(args)
+
+
+def test_cli_scores_a_prediction_file_and_writes_json_and_markdown(tmp_path, monkeypatch, capsys):
+    map_pts = np.repeat(SAMPLES[0].targets.map_points[None], 3, 0) + np.array([0.0, 0.3])
+    scores = np.repeat(np.array([[[0.9, 0.0, 0.0], [0.0, 0.0, 0.8]]]), 3, 0)
+    path = write(tmp_path, sample_id=np.array(["s2", "s1", "s0"]), plan=plans()[[2, 1, 0]], map_points=map_pts, map_scores=scores, map_scale=np.full(map_pts.shape, 0.3))
+    assert run_cli(["evaluate", "--predictions", str(path), "--data", "hand", "--out", str(tmp_path / "out")], monkeypatch) == 0
+    report = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    rows = {(m["metric"], m["protocol"]): m for m in report["metrics"]}
+    # stp3 skips the incomplete s2: 2 scored. s1 hits the car at steps 4..6 in the box variant
+    # (footprint x 6.5..10.5 vs car 6..10): 3 of 12 steps at 3 s, 0 at 1 s.
+    box = rows[("collision_box", "stp3")]
+    assert box["num_scored"] == 2 and box["num_skipped_incomplete"] == 1
+    assert box["columns"]["1s"] == 0.0 and box["columns"]["3s"] == pytest.approx(3 / 12)
+    dacr = rows[("dacr", "stp3")]  # s0 is off-road at every step
+    assert dacr["columns"]["1s"] == pytest.approx(0.5) and dacr["columns"]["3s"] == pytest.approx(0.5)
+    assert rows[("l2", "uniad")]["num_scored"] == 3
+    assert report["map_ap"]["mean_ap"] is not None and report["map_ap"]["ap"]["divider"]["0.5"] == 1.0
+    assert report["calibration"]["num_points"]["all"] == 3 * 2 * 20
+    md = (tmp_path / "out" / "metrics.md").read_text()
+    assert "L2 (m) [stp3]" in md and "Collision (%) box [uniad]" in md and "Map AP" in md
+    assert (tmp_path / "out" / "reliability.png").exists()
+    assert "[stp3]" in capsys.readouterr().out
+
+
+def test_lidar_frame_file_scores_identically(tmp_path, monkeypatch):
+    ego = write(tmp_path, "ego.npz", sample_id=np.array(["s0", "s1", "s2"]), plan=plans())
+    lidar = write(tmp_path, "lidar.npz", sample_id=np.array(["s0", "s1", "s2"]), plan=ego_to_lidar(plans()), frame=np.array("lidar"))
+    outs = []
+    for path in (ego, lidar):
+        report, _ = ev.evaluate_predictions(ev.load_predictions(path), SAMPLES)
+        outs.append([m["columns"] for m in report["metrics"]])
+    assert outs[0] == outs[1]
+
+
+def test_missing_unknown_and_malformed_predictions_are_one_line_errors(tmp_path, monkeypatch, capsys):
+    part = write(tmp_path, sample_id=np.array(["s0", "s1"]), plan=plans()[:2])
+    with pytest.raises(DataError, match="1 missing, e.g. 's2'"):
+        ev.evaluate_predictions(ev.load_predictions(part), SAMPLES)
+    report, _ = ev.evaluate_predictions(ev.load_predictions(part), SAMPLES, allow_missing=True)
+    assert report["num_missing_predictions"] == 1 and report["num_evaluated"] == 2
+    unknown = write(tmp_path, "u.npz", sample_id=np.array(["s0", "s1", "zz"]), plan=plans())
+    with pytest.raises(DataError, match="unknown, e.g. 'zz'"):
+        ev.evaluate_predictions(ev.load_predictions(unknown), SAMPLES)
+    bad = plans()
+    bad[0, 0, 0] = np.nan
+    cases = {
+        "nan.npz": (dict(sample_id=np.array(["s0", "s1", "s2"]), plan=bad), "plan: expected finite"),
+        "shape.npz": (dict(sample_id=np.array(["s0", "s1", "s2"]), plan=plans()[:, :, :1]), "plan: expected 3 dims ending in 2"),
+        "dup.npz": (dict(sample_id=np.array(["s0", "s0", "s2"]), plan=plans()), "expected unique ids"),
+        "frame.npz": (dict(sample_id=np.array(["s0", "s1", "s2"]), plan=plans(), frame=np.array("world")), "frame: expected 'ego' or 'lidar'"),
+        "noplan.npz": (dict(sample_id=np.array(["s0"])), "plan: expected a field"),
+    }
+    for name, (fields, msg) in cases.items():
+        path = write(tmp_path, name, **fields)
+        assert run_cli(["evaluate", "--predictions", str(path), "--data", "hand", "--out", str(tmp_path / "o")], monkeypatch) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and str(path) in err and msg in err, err
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    assert run_cli(["evaluate", "--predictions", str(tmp_path / "junk.npz"), "--data", "hand", "--out", str(tmp_path / "o")], monkeypatch) == 2
+    assert "expected an .npz" in capsys.readouterr().err
+
+
+def test_real_split_end_to_end(tmp_path):
+    """On the shipped real validation logs: the GT future scores zero everywhere; standing still
+    scores an L2 equal to the distance driven and never drives off the road."""
+    from uncad.data.splits import load_samples
+
+    samples, _ = load_samples("real-val")
+    ids = np.array([s.meta.sample_id for s in samples])
+    gt = np.stack([s.targets.ego_future for s in samples]).astype(np.float64)
+    report, results = ev.evaluate_predictions(ev.load_predictions(write(tmp_path, "gt.npz", sample_id=ids, plan=gt)), samples)
+    for m in report["metrics"]:
+        assert m["num_scored"] + m["num_skipped_incomplete"] + m["num_unscorable"] == len(samples)
+        if m["metric"] == "l2":
+            assert m["num_scored"] > 50
+        assert all(v == 0.0 for v in m["columns"].values() if v is not None), m
+    still = np.zeros_like(gt)
+    assert cli.main(["evaluate", "--predictions", str(write(tmp_path, "still.npz", sample_id=ids, plan=still)), "--data", "real-val", "--out", str(tmp_path / "o")]) == 0
+    report = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    l2 = next(m for m in report["metrics"] if m["metric"] == "l2" and m["protocol"] == "stp3")
+    keep = np.array([s.targets.complete and s.targets.ego_future_mask.all() for s in samples])
+    assert l2["columns"]["3s"] == pytest.approx(np.linalg.norm(gt[keep], axis=-1).mean(), rel=1e-6)
