@@ -15,6 +15,8 @@ import sys
 COMMAND_MODULES = [
     "uncad.data.cli",
     "uncad.train",
+    "uncad.eval",
+    "uncad.demo",
     "uncad.model.cli",
     "uncad.model.anchors",
     "uncad.evaluate",
