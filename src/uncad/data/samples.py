@@ -282,27 +282,29 @@ def _build_one(scene: Scene, geo: _SceneGeometry, f: int, fidx, fmask, hist_off,
     o, yaw = scene.ego_xy[f], float(scene.ego_yaw[f])
     fi = np.minimum(fidx, scene.num_frames - 1)
     tf = len(fidx)
+    c, s_ = np.cos(yaw), np.sin(yaw)
+    rot = np.array([[c, -s_], [s_, c]])
+    to_ego = lambda p: (p - o) @ rot  # noqa: E731  world -> ego frame now (one matmul: this is the hot loop)
 
-    history = world_to_local(scene.ego_xy[f + hist_off], o, yaw).astype(np.float32)
-    future = np.where(fmask[:, None], world_to_local(scene.ego_xy[fi], o, yaw), 0.0).astype(np.float32)
+    history = to_ego(scene.ego_xy[f + hist_off]).astype(np.float32)
+    future = np.where(fmask[:, None], to_ego(scene.ego_xy[fi]), 0.0).astype(np.float32)
     future_yaw = np.where(fmask, wrap_angle(scene.ego_yaw[fi] - yaw), 0.0).astype(np.float32)
     command = command_from_future(future, fmask)
 
     # Agents inside the ROI now, with their futures.
     valid_now = scene.agent_valid[:, f]
-    xy_now = world_to_local(scene.agent_xy[:, f], o, yaw)
+    xy_now = to_ego(scene.agent_xy[:, f])
     in_roi = valid_now & (xy_now[:, 0] >= cfg.roi_x[0]) & (xy_now[:, 0] <= cfg.roi_x[1]) & (xy_now[:, 1] >= cfg.roi_y[0]) & (xy_now[:, 1] <= cfg.roi_y[1])
     a = np.flatnonzero(in_roi)
-    c, s_ = np.cos(yaw), np.sin(yaw)
     vel = scene.agent_vel[a, f]
     boxes = np.concatenate([xy_now[a], wrap_angle(scene.agent_yaw[a, f] - yaw)[:, None], scene.agent_size[a]], 1).astype(np.float32)
-    agent_vel = np.stack([c * vel[:, 0] + s_ * vel[:, 1], -s_ * vel[:, 0] + c * vel[:, 1]], -1).astype(np.float32)
+    agent_vel = (vel @ rot).astype(np.float32)
     afm = scene.agent_valid[a][:, fi] & fmask[None]
-    afut = np.where(afm[..., None], world_to_local(scene.agent_xy[a][:, fi], o, yaw), 0.0).astype(np.float32)
+    afut = np.where(afm[..., None], to_ego(scene.agent_xy[a][:, fi]), 0.0).astype(np.float32)
 
     # Obstacles: every valid box of each future frame near the ego, packed to the front per step.
     ov = scene.agent_valid[:, fi] & fmask[None]  # [A_all, T_f]
-    oxy = world_to_local(scene.agent_xy[:, fi], o, yaw)  # [A_all, T_f, 2]
+    oxy = to_ego(scene.agent_xy[:, fi])  # [A_all, T_f, 2]
     ov &= (np.abs(oxy) <= cfg.obstacle_half_extent).all(-1)
     k = int(ov.sum(0).max()) if ov.size else 0
     order = np.argsort(~ov, axis=0, kind="stable")[:k].T  # [T_f, K] agent indices, valid first

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from ..errors import ConfigError
-from ..geometry import box_corners, world_to_local
+from ..geometry import box_corners
 from ..scene import ROI_X, ROI_Y, MapClass, Scene
 
 # Sub-pixel precision of OpenCV drawing: coordinates are passed as round(p * 2**_SHIFT).
@@ -160,34 +160,8 @@ def raster_to_ego(ij: np.ndarray, config: PerceptionConfig = PerceptionConfig())
 
 
 # ----------------------------------------------------------------------------------------------
-# Per-scene preparation: world-frame arrays grouped by layer, built once and reused per frame
+# Per-scene preparation: every map element's world points in one array, built once per scene
 # ----------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class _Layer:
-    """Ragged world-frame polylines of one layer: ``points [N, 2]`` holds the elements one after
-    another, element e having ``counts[e]`` points."""
-
-    points: np.ndarray
-    counts: np.ndarray  # [E]
-    bbox: np.ndarray  # [E, 4] (xmin, ymin, xmax, ymax)
-
-
-def _make_layer(arrays: list[np.ndarray]) -> _Layer:
-    if not arrays:
-        z = np.zeros(0, dtype=np.int64)
-        return _Layer(np.zeros((0, 2)), z, np.zeros((0, 4)))
-    counts = np.array([len(a) for a in arrays], dtype=np.int64)
-    pts = np.concatenate(arrays).astype(np.float64)
-    seg = np.repeat(np.arange(len(arrays)), counts)
-    bbox = np.full((len(arrays), 4), np.inf)
-    bbox[:, 2:] = -np.inf
-    np.minimum.at(bbox[:, 0], seg, pts[:, 0])
-    np.minimum.at(bbox[:, 1], seg, pts[:, 1])
-    np.maximum.at(bbox[:, 2], seg, pts[:, 0])
-    np.maximum.at(bbox[:, 3], seg, pts[:, 1])
-    return _Layer(pts, counts, bbox)
 
 
 def _polygon_rings(geom) -> list[np.ndarray]:
@@ -204,24 +178,48 @@ def _polygon_rings(geom) -> list[np.ndarray]:
 
 @dataclass(frozen=True)
 class SceneLayers:
-    """A scene's map split into the raster's layers (world frame), ready to draw at any frame."""
+    """A scene's map as the raster draws it (world frame), ready to render at any frame.
 
-    divider: _Layer
-    crossing: _Layer
-    boundary: _Layer
-    drivable: _Layer  # rings of the drivable area, filled even-odd
+    points [N, 2]  every element's points, one element after another
+    counts [E]     points per element
+    channel [E]    the map :class:`Channel` each element is drawn into
+    bbox [E, 4]    (xmin, ymin, xmax, ymax) per element, for culling
+    Drivable elements are the rings of the drivable area (filled even-odd, so holes stay empty).
+    """
+
+    points: np.ndarray
+    counts: np.ndarray
+    channel: np.ndarray
+    bbox: np.ndarray
 
     @classmethod
     def from_scene(cls, scene: Scene) -> "SceneLayers":
-        groups: dict[MapClass, list[np.ndarray]] = {c: [] for c in MapClass}
+        arrays, chans = [], []
+        has_boundary = False
         for el in scene.map_elements:
             pts = np.asarray(el.points, dtype=np.float64)
             if el.closed and el.cls == MapClass.BOUNDARY:
                 pts = np.concatenate([pts, pts[:1]])  # draw a closed boundary as a closed line
-            groups[el.cls].append(pts)
-        drivable_rings = _polygon_rings(scene.drivable)
-        boundary = groups[MapClass.BOUNDARY] or drivable_rings  # outline of the drivable area when not given
-        return cls(_make_layer(groups[MapClass.DIVIDER]), _make_layer(groups[MapClass.PED_CROSSING]), _make_layer(boundary), _make_layer(drivable_rings))
+            has_boundary |= el.cls == MapClass.BOUNDARY
+            arrays.append(pts)
+            chans.append(int(_MAP_CHANNEL_OF_CLASS[MapClass(int(el.cls))]))
+        rings = _polygon_rings(scene.drivable)
+        arrays += rings
+        chans += [int(Channel.DRIVABLE)] * len(rings)
+        if not has_boundary:  # the outline of the drivable area when the map gives no boundary
+            arrays += rings
+            chans += [int(Channel.BOUNDARY)] * len(rings)
+        if not arrays:
+            return cls(np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4)))
+        counts = np.array([len(a) for a in arrays], dtype=np.int64)
+        pts = np.concatenate(arrays)
+        first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        bbox = np.concatenate([np.minimum.reduceat(pts, first, axis=0), np.maximum.reduceat(pts, first, axis=0)], 1)
+        return cls(pts, counts, np.array(chans, dtype=np.int64), bbox)
+
+
+_MAP_CHANNEL_OF_CLASS = {MapClass.DIVIDER: Channel.DIVIDER, MapClass.PED_CROSSING: Channel.PED_CROSSING, MapClass.BOUNDARY: Channel.BOUNDARY}
+_FILLED = (Channel.PED_CROSSING, Channel.DRIVABLE)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -229,26 +227,30 @@ class SceneLayers:
 # ----------------------------------------------------------------------------------------------
 
 
-def _to_pixels(local_xy: np.ndarray, config: PerceptionConfig) -> np.ndarray:
-    """Ego metres -> OpenCV fixed-point (col, row) int32 coordinates."""
-    rc = ego_to_raster(local_xy, config)
-    return np.round(rc[..., ::-1] * _SCALE).astype(np.int32)
+def _se2(yaw: float, t) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, t[0]], [s, c, t[1]], [0.0, 0.0, 1.0]])
 
 
-def _layer_pixels(layer: _Layer, origin_xy, origin_yaw, misalign: np.ndarray, reach: float, config: PerceptionConfig) -> list[np.ndarray]:
-    """Elements of ``layer`` whose bounding box comes within ``reach`` of the origin, in pixels."""
-    if not len(layer.counts):
-        return []
-    o = np.asarray(origin_xy)
-    near = (layer.bbox[:, 0] <= o[0] + reach) & (layer.bbox[:, 2] >= o[0] - reach) & (layer.bbox[:, 1] <= o[1] + reach) & (layer.bbox[:, 3] >= o[1] - reach)
-    if not near.any():
-        return []
-    idx = np.flatnonzero(near)
-    local = world_to_local(layer.points[np.repeat(near, layer.counts)], o, origin_yaw)
-    c, s = np.cos(misalign[2]), np.sin(misalign[2])
-    local = np.stack([c * local[:, 0] - s * local[:, 1] + misalign[0], s * local[:, 0] + c * local[:, 1] + misalign[1]], -1)
-    pix = _to_pixels(local, config)
-    return np.split(pix, np.cumsum(layer.counts[idx])[:-1])
+def _world_to_ego(origin_xy, origin_yaw: float) -> np.ndarray:
+    """3x3 homogeneous transform of world points into the frame of the pose."""
+    c, s = np.cos(origin_yaw), np.sin(origin_yaw)
+    o = np.asarray(origin_xy, dtype=np.float64)
+    return np.array([[c, s, -(c * o[0] + s * o[1])], [-s, c, s * o[0] - c * o[1]], [0.0, 0.0, 1.0]])
+
+
+def _ego_to_fixed_point(config: PerceptionConfig) -> np.ndarray:
+    """3x3 transform: ego metres -> OpenCV fixed-point (col, row), the affine form of :func:`ego_to_raster`."""
+    k = _SCALE / config.resolution
+    return np.array([[0.0, -k, _SCALE * (config.roi_y[1] / config.resolution - 0.5)], [-k, 0.0, _SCALE * (config.roi_x[1] / config.resolution - 0.5)], [0.0, 0.0, 1.0]])
+
+
+def _apply(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return pts @ m[:2, :2].T + m[:2, 2]
+
+
+def _fixed(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return np.rint(_apply(m, pts)).astype(np.int32)
 
 
 @lru_cache(maxsize=8)
@@ -302,18 +304,6 @@ def _occluded(points: np.ndarray, c_min: np.ndarray, c_max: np.ndarray) -> np.nd
     return in_wedge & beyond
 
 
-def _boxes_near_roi(boxes: np.ndarray, origin_xy, origin_yaw, config: PerceptionConfig) -> tuple[np.ndarray, np.ndarray]:
-    """World boxes ``[A, 5]`` -> (those that may overlap the ROI ``[A', 5]``, their ego-frame corners ``[A', 4, 2]``)."""
-    centre = world_to_local(boxes[:, :2], origin_xy, origin_yaw)
-    margin = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
-    near = (
-        (centre[:, 0] >= config.roi_x[0] - margin) & (centre[:, 0] <= config.roi_x[1] + margin)
-        & (centre[:, 1] >= config.roi_y[0] - margin) & (centre[:, 1] <= config.roi_y[1] + margin)
-    )
-    boxes = boxes[near]
-    return boxes, world_to_local(box_corners(*boxes.T), origin_xy, origin_yaw)
-
-
 def render_layers(
     layers: SceneLayers,
     origin_xy: np.ndarray,
@@ -330,79 +320,88 @@ def render_layers(
     """
     c_, h, w = config.shape
     out = np.zeros((c_, h, w), dtype=np.float32)
-    reach = float(np.hypot(*np.abs(np.r_[config.roi_x, config.roi_y]).reshape(2, 2).max(1))) + 1.0
-    misalign = np.array([rng.normal(0, config.shift_std_m), rng.normal(0, config.shift_std_m), rng.normal(0, config.rot_std_rad)])
-    thickness = int(config.line_width_px)
-    draws = (
-        (Channel.DIVIDER, layers.divider, "line"),
-        (Channel.BOUNDARY, layers.boundary, "line"),
-        (Channel.PED_CROSSING, layers.crossing, "fill"),
-        (Channel.DRIVABLE, layers.drivable, "fill"),
-    )
-    for ch, layer, mode in draws:
-        # Drivable rings can be far larger than the ROI; cull them by box overlap with a long reach.
-        pix = _layer_pixels(layer, origin_xy, origin_yaw, misalign, reach if ch != Channel.DRIVABLE else 1e9, config)
-        if not pix:
-            continue
-        if mode == "line":
-            cv2.polylines(out[ch], pix, False, 1.0, thickness, cv2.LINE_8, _SHIFT)
-        else:
-            cv2.fillPoly(out[ch], pix, 1.0, cv2.LINE_8, _SHIFT)
+    to_ego = _world_to_ego(origin_xy, origin_yaw)
+    to_pix = _ego_to_fixed_point(config)
+    misalign = rng.normal(0.0, [config.shift_std_m, config.shift_std_m, config.rot_std_rad])
+    # The perceived map is the true map moved by one small rigid transform (localization error).
+    map_to_pix = to_pix @ _se2(misalign[2], misalign[:2]) @ to_ego
+
+    # Map layers: cull elements by bounding box (drivable rings always drawn: they are large).
+    if len(layers.counts):
+        o = np.asarray(origin_xy)
+        reach = float(np.hypot(max(map(abs, config.roi_x)), max(map(abs, config.roi_y)))) + 1.0
+        bb = layers.bbox
+        near = (bb[:, 0] <= o[0] + reach) & (bb[:, 2] >= o[0] - reach) & (bb[:, 1] <= o[1] + reach) & (bb[:, 3] >= o[1] - reach)
+        near |= layers.channel == int(Channel.DRIVABLE)
+        if near.any():
+            pix = _fixed(map_to_pix, layers.points[np.repeat(near, layers.counts)])
+            pieces = np.split(pix, np.cumsum(layers.counts[near])[:-1])
+            chans = layers.channel[near]
+            for ch in MAP_CHANNELS:
+                polys = [pieces[i] for i in np.flatnonzero(chans == int(ch))]
+                if not polys:
+                    continue
+                if ch in _FILLED:
+                    cv2.fillPoly(out[ch], polys, 1.0, cv2.LINE_8, _SHIFT)
+                else:
+                    cv2.polylines(out[ch], polys, False, 1.0, int(config.line_width_px), cv2.LINE_8, _SHIFT)
 
     # Agents seen now and in the past, in the current ego frame (never the future). Boxes that
     # cannot touch the ROI are dropped first: they draw nothing and, as the ROI is convex around
     # the ego, cannot shadow it either.
-    frames = [_boxes_near_roi(np.asarray(b, dtype=np.float64).reshape(-1, 5), origin_xy, origin_yaw, config) for b in agent_boxes]
-    now, corners_now = frames[0]
+    boxes = np.concatenate([np.asarray(b, dtype=np.float64).reshape(-1, 5) for b in agent_boxes])
+    frame_of = np.repeat(np.arange(len(agent_boxes)), [len(np.asarray(b).reshape(-1, 5)) for b in agent_boxes])
+    centre = _apply(to_ego, boxes[:, :2])
+    margin = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
+    near = (
+        (centre[:, 0] >= config.roi_x[0] - margin) & (centre[:, 0] <= config.roi_x[1] + margin)
+        & (centre[:, 1] >= config.roi_y[0] - margin) & (centre[:, 1] <= config.roi_y[1] + margin)
+    )
+    boxes, frame_of, centre, margin = boxes[near], frame_of[near], centre[near], margin[near]
+    corners = _apply(to_ego, box_corners(*boxes.T))  # [A, 4, 2] ego metres
+    keep = rng.random(len(boxes)) >= config.agent_miss_prob
     visibility = np.ones((h, w), dtype=np.float32)
-    occluded_now = np.zeros(len(now), dtype=bool)
+    now = np.flatnonzero(frame_of == 0)
     if config.occlusion and len(now):
-        centre = corners_now.mean(1)
-        dist = np.linalg.norm(centre, axis=1)
-        half_diag = 0.5 * np.hypot(now[:, 3], now[:, 4])
-        casts = (dist < config.occlusion_range_m) & (dist > half_diag + 0.1)  # the ego is not inside it
-        if casts.any():
-            quads, c_min, c_max = _shadow_polygons(corners_now[casts], far=4.0 * reach)
+        dist = np.linalg.norm(centre[now], axis=1)
+        casts = now[(dist < config.occlusion_range_m) & (dist > margin[now] + 0.1)]  # the ego is not inside it
+        if len(casts):
+            far = 4.0 * float(np.hypot(np.ptp(config.roi_x), np.ptp(config.roi_y)))
+            quads, c_min, c_max = _shadow_polygons(corners[casts], far)
             shadow = np.zeros((h, w), dtype=np.uint8)
             # One convex fill per box: fillPoly's even-odd rule would cancel overlapping shadows.
-            for poly in _to_pixels(np.concatenate([quads, corners_now[casts]], 0), config):
+            for poly in _fixed(to_pix, np.concatenate([quads, corners[casts]], 0)):
                 cv2.fillConvexPoly(shadow, poly, 1, cv2.LINE_8, _SHIFT)
             visibility[shadow > 0] = 0.0
-            hidden = _occluded(centre, c_min, c_max)  # [A, A_casts]
-            hidden[np.flatnonzero(casts), np.arange(int(casts.sum()))] = False  # a box never hides itself
-            occluded_now = hidden.any(1)
-    for k, (ch, _) in enumerate(AGENT_CHANNEL_SECONDS):
-        boxes, corners = frames[k]
-        keep = rng.random(len(boxes)) >= config.agent_miss_prob
-        if k == 0:
-            keep &= ~occluded_now
-        for poly in _to_pixels(corners[keep], config):
-            cv2.fillConvexPoly(out[ch], poly, 1.0, cv2.LINE_8, _SHIFT)
+            hidden = _occluded(centre[now], c_min, c_max)  # [A_now, A_casts]
+            hidden[np.searchsorted(now, casts), np.arange(len(casts))] = False  # a box never hides itself
+            keep[now[hidden.any(1)]] = False
+    for poly, k in zip(_fixed(to_pix, corners[keep]), frame_of[keep]):
+        cv2.fillConvexPoly(out[AGENT_CHANNEL_SECONDS[k][0]], poly, 1.0, cv2.LINE_8, _SHIFT)
 
     # Degradations of the perceived map.
     maps = out[: len(MAP_CHANNELS)]
     if config.blur_sigma_px > 0:
         for ch in MAP_CHANNELS:
             cv2.GaussianBlur(maps[ch], (0, 0), config.blur_sigma_px, dst=maps[ch])
-        np.clip(maps, 0.0, 1.0, out=maps)
     maps *= (visibility * _range_gain(config))[None]
     if config.dropout > 0:
         b = config.dropout_block_px
-        cells = rng.random((len(MAP_CHANNELS), -(-h // b), -(-w // b))) >= config.dropout
+        cells = (rng.random((len(MAP_CHANNELS), -(-h // b), -(-w // b))) >= config.dropout).astype(np.float32)
         maps *= np.repeat(np.repeat(cells, b, 1), b, 2)[:, :h, :w]
     n_clutter = int(rng.poisson(config.clutter_rate)) if config.clutter_rate > 0 else 0
     if n_clutter:
-        centres = rng.uniform([0, 0], [w, h], size=(n_clutter, 2))
-        radii = rng.uniform(0.5, 2.5, n_clutter) * _SCALE
+        centres = np.round(rng.uniform([0, 0], [w, h], size=(n_clutter, 2)) * _SCALE).astype(int)
+        radii = (rng.uniform(0.5, 2.5, n_clutter) * _SCALE).astype(int)
         chans = rng.choice([int(Channel.DIVIDER), int(Channel.BOUNDARY)], n_clutter)
         levels = rng.uniform(0.3, 1.0, n_clutter)
-        for (cx, cy), r, ch, v in zip(np.round(centres * _SCALE).astype(int), radii.astype(int), chans, levels):
+        for (cx, cy), r, ch, v in zip(centres, radii, chans, levels):
             cv2.circle(maps[ch], (int(cx), int(cy)), int(r), float(v), -1, cv2.LINE_8, _SHIFT)
     if config.noise_std > 0:
         bank = _noise_bank(maps.size)
         start = int(rng.integers(0, len(bank) - maps.size + 1))
         maps += config.noise_std * bank[start : start + maps.size].reshape(maps.shape)
-        np.clip(maps, 0.0, 1.0, out=maps)
+    np.clip(maps, 0.0, 1.0, out=maps)
     out[Channel.VISIBILITY] = visibility
     return out
 
