@@ -193,6 +193,24 @@ def test_confident_boundary_crossing_is_rejected():
     assert not sel.bd_steps.any() and int(sel.index) == 1
 
 
+def test_crossing_ignores_parallel_and_zero_length_segments():
+    traj = straight(1)[None]  # segments along y = 0 from the origin to (12, 0)
+    zero = torch.zeros(1, 1, dtype=torch.float64)
+    cfg = UCASConfig.vad(use_uncertainty=False, boundary_distance=0.0)  # crossing only
+    collinear = map_of([torch.tensor([[3.0, 0.0], [7.0, 0.0]], dtype=torch.float64)])  # overlaps, parallel
+    assert not select_trajectory(traj, zero, collinear, None, cfg).bd_cross_steps.any()
+    dot = map_of([torch.tensor([[3.0, 0.0], [3.0, 0.0]], dtype=torch.float64)])  # zero length, on the path
+    assert not select_trajectory(traj, zero, dot, None, cfg).bd_cross_steps.any()
+    across = map_of([torch.tensor([[3.0, -1.0], [3.0, 1.0]], dtype=torch.float64)])
+    assert select_trajectory(traj, zero, across, None, cfg).bd_cross_steps[0, 0].tolist() == [False, True, False, False, False, False]
+    # Only the element nearest each waypoint is tested: a far crossing wall is shadowed at the
+    # steps where another (non-crossing) boundary is nearer.
+    near_wall = torch.tensor([[4.2, 0.5], [4.2, 0.6]], dtype=torch.float64)  # nearest to waypoint (4, 0)
+    wall = torch.tensor([[3.0, -1.0], [3.0, 1.0]], dtype=torch.float64)
+    sel = select_trajectory(traj, zero, map_of([wall, near_wall]), None, cfg)
+    assert not sel.bd_cross_steps.any()
+
+
 def test_boundary_distance_threshold_is_inclusive_per_step():
     traj = straight(1)[None]  # waypoints (2, 0), (4, 0), ... (12, 0)
     # Boundary points 1.65 m to the left of the 2nd and 5th waypoints only (a 2-point element).
