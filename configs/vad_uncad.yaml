@@ -14,6 +14,8 @@ data:
   train: [real-train]
   val: ""
   batch_size: 16
+  augment: {mirror_prob: 0.5}
+  cache_dir: cache/samples
 optim:
   lr: 0.001
   weight_decay: 0.01

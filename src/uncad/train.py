@@ -53,14 +53,18 @@ class ModelSection:
 class DataSection:
     """``train``: split specs concatenated for training (``real-train``, ``procedural:N:SEED``,
     a folder of raw logs); ``val``: the split scored for keep-best (empty: no validation).
-    ``sample``/``perception``: overrides of the data package's sample and perception configs."""
+    ``sample``/``perception``/``augment``: fields of the data package's SampleConfig,
+    PerceptionConfig and AugmentConfig (training-time mirror/rotation); ``cache_dir``: built
+    samples are cached there (keyed by spec, configs, seed and code version; empty = no cache)."""
 
     train: tuple[str, ...] = ("real-train",)
-    val: str = "real-val"
+    val: str = ""
     batch_size: int = 32
     num_workers: int = 0
     sample: dict = field(default_factory=dict)
     perception: dict = field(default_factory=dict)
+    augment: dict = field(default_factory=dict)
+    cache_dir: str = ""
 
 
 @dataclass(frozen=True)
@@ -171,14 +175,29 @@ def load_split(spec: str, data: DataSection, seed: int) -> list:
         except (ImportError, AttributeError, ValueError):
             raise ConfigError(f"data: cannot import sample factory {spec!r}") from None
         return list(factory(seed))
+    from .data.splits import load_samples
+
+    sample_cfg, perception_cfg = _data_configs(data)
+    samples, _report = load_samples(spec, sample_cfg, perception_cfg, seed, cache_dir=data.cache_dir or None)
+    return samples
+
+
+def _data_configs(data: DataSection):
     from .config import from_dict
-    from .data.real import load_split as real_scenes
-    from .data.samples import SampleConfig, build_samples
+    from .data.samples import SampleConfig
     from .sim.perception import PerceptionConfig
 
-    sample_cfg = from_dict(SampleConfig, data.sample, "data.sample")
-    perception_cfg = from_dict(PerceptionConfig, data.perception, "data.perception")
-    return [s for scene in real_scenes(spec) for s in build_samples(scene, sample_cfg, perception_cfg, seed)[0]]
+    return from_dict(SampleConfig, data.sample, "data.sample"), from_dict(PerceptionConfig, data.perception, "data.perception")
+
+
+def training_dataset(samples: Sequence, data: DataSection, seed: int) -> Dataset:
+    """The training samples with the configured augmentation (deterministic per seed, epoch and
+    index, so a resumed run sees the same augmented samples)."""
+    from .config import from_dict
+    from .data.dataset import AugmentConfig, PlanningDataset
+
+    _, perception_cfg = _data_configs(data)
+    return PlanningDataset(list(samples), from_dict(AugmentConfig, data.augment, "data.augment"), seed, perception_cfg)
 
 
 def _init_anchors(model: torch.nn.Module, how: str, train_set: Dataset) -> None:
@@ -191,7 +210,8 @@ def _init_anchors(model: torch.nn.Module, how: str, train_set: Dataset) -> None:
         return
     from .model.anchors import fit_anchors
 
-    samples = [train_set[i] for i in range(len(train_set))]
+    # the un-augmented samples: anchors describe how the logs drive
+    samples = getattr(train_set, "samples", None) or [train_set[i] for i in range(len(train_set))]
     fut = np.stack([s.targets.ego_future for s in samples])
     mask = np.stack([s.targets.ego_future_mask for s in samples])
     cmds = np.array([int(s.inputs.command) for s in samples])
@@ -410,7 +430,7 @@ def train(
     random.seed(cfg.seed)
 
     if train_set is None:
-        train_set = SampleList([s for spec in cfg.data.train for s in load_split(spec, cfg.data, cfg.seed)])
+        train_set = training_dataset([s for spec in cfg.data.train for s in load_split(spec, cfg.data, cfg.seed)], cfg.data, cfg.seed)
     if val_set is None and cfg.data.val:
         val_set = SampleList(load_split(cfg.data.val, cfg.data, cfg.seed))
 
@@ -482,6 +502,8 @@ def train(
         epoch = step // steps_per_epoch
         sampler = DistributedSampler(train_set, num_replicas=info.world, rank=info.rank, shuffle=True, seed=cfg.seed, drop_last=True)
         sampler.set_epoch(epoch)
+        if hasattr(train_set, "set_epoch"):  # new augmentations each epoch
+            train_set.set_epoch(epoch)
         skip = (step - epoch * steps_per_epoch) * cfg.data.batch_size
         loader = DataLoader(
             train_set,
