@@ -11,8 +11,8 @@ points, BEV 15 x 8 tokens, 1 thread):
 3. ``match_map`` (whole batch, 40 GT elements per sample, a third of them crossings) vs a
    straightforward per-sample, per-element loop building each element's orders.
 
-Run: ``python benchmarks/bench_mue.py`` (about a minute on a 2-core machine). Times are the
-median of several repeats; the machine is shared, so read ratios rather than absolute figures.
+Run: ``python benchmarks/bench_mue.py`` (under a minute on a 2-core machine). Times are the
+median CPU time of several repeats (one thread).
 """
 
 from __future__ import annotations
@@ -38,14 +38,15 @@ P = 20
 
 
 def timed(fn, repeats: int = 7, warmup: int = 2) -> float:
-    """Median wall time of ``fn()`` in milliseconds."""
+    """Median CPU time of ``fn()`` in milliseconds (one thread, so CPU time is compute time;
+    on a shared machine it is far steadier than wall time, which waits for other jobs)."""
     for _ in range(warmup):
         fn()
     runs = []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t = time.process_time()
         fn()
-        runs.append((time.perf_counter() - t) * 1e3)
+        runs.append((time.process_time() - t) * 1e3)
     return statistics.median(runs)
 
 
@@ -178,7 +179,7 @@ def bench_matching() -> None:
 def main() -> None:
     torch.set_num_threads(1)
     np.random.seed(0)
-    print(f"torch {torch.__version__}, 1 thread")
+    print(f"torch {torch.__version__}, 1 thread, median CPU ms")
     bench_decoder()
     bench_point_head()
     bench_matching()

@@ -9,7 +9,7 @@ import torch
 from uncad.errors import ContractError
 from uncad.geometry import resample_polyline
 from uncad.model.matching import MatchConfig, equivalent_orders, match_map
-from uncad.scene import ROI_X, ROI_Y
+from uncad.scene import MapClass, ROI_X, ROI_Y
 
 ROI = (ROI_X, ROI_Y)
 P = 20
@@ -143,3 +143,46 @@ def test_points_cost_weight_is_configurable():
     cfg = MatchConfig(cost_pts=0.0)
     m = match_map(pred[None], logits, torch.stack([a, b])[None], torch.tensor([[0, 2]]), torch.ones(1, 2, dtype=torch.bool), ROI, cfg)
     assert sorted(zip(m.pred.tolist(), m.gt.tolist())) == [(0, 1), (1, 0)]
+
+
+def _real_sample_with_crossings():
+    from uncad.data import real
+    from uncad.data.samples import build_samples
+
+    for path in real.list_real_scenes():
+        samples, _ = build_samples(real.load_project_scene(path))
+        for s in samples:
+            cls = s.targets.map_cls
+            ring = cls == int(MapClass.PED_CROSSING)
+            if ring.sum() >= 2 and (~ring).sum() >= 4:
+                return s
+    raise AssertionError("no shipped real sample has 2 crossings and 4 lines")
+
+
+def test_real_map_elements_are_recovered_from_reordered_noisy_copies():
+    """Real GT (a shipped AV2/nuScenes sample): predictions are its elements in shuffled query
+    slots, each reversed or cyclically shifted and jittered by 5 cm, between distractors."""
+    s = _real_sample_with_crossings()
+    gt = torch.from_numpy(s.targets.map_points)
+    cls = torch.from_numpy(s.targets.map_cls)
+    g = torch.Generator().manual_seed(0)
+    m = len(gt)
+    q = m + 5
+    slots = torch.randperm(q, generator=g)[:m]
+    pred = torch.rand(q, P, 2, generator=g) * torch.tensor([60.0, 30.0]) - torch.tensor([30.0, 15.0])
+    expected = torch.empty(m, P, 2)
+    for i in range(m):
+        el = gt[i].flip(0) if i % 2 else gt[i]
+        if cls[i] == int(MapClass.PED_CROSSING):
+            el = el.roll(-(3 + i), 0)
+        expected[i] = el
+        pred[slots[i]] = el + 0.05 * torch.randn(P, 2, generator=g)
+    logits = torch.full((1, q, 3), -4.0)
+    logits[0, slots, cls] = 4.0
+    match = match_map(pred[None], logits, gt[None], cls[None], torch.ones(1, m, dtype=torch.bool), ROI)
+    assert match.num == m
+    by_gt = dict(zip(match.gt.tolist(), range(m)))
+    for i in range(m):
+        k = by_gt[i]
+        assert int(match.pred[k]) == int(slots[i])
+        assert torch.allclose(match.target[k], expected[i])

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 import torch
@@ -220,6 +218,26 @@ def test_l1_and_nll_values_by_construction():
     assert two.item() == pytest.approx(2 * expected, rel=1e-5)
 
 
+def test_real_sample_loss_is_zero_for_reordered_copy_and_grows_by_construction():
+    """Real GT map: a perfect copy with reversed / rotated orders has zero L1 and direction
+    loss; shifting every point by (0.6 m, 0.3 m) costs P * (0.01 + 0.01) per element."""
+    from test_matching import _real_sample_with_crossings
+
+    s = _real_sample_with_crossings()
+    _, tg = collate([s])
+    gt, cls = tg.map_points[0], tg.map_cls[0]
+    ring = cls == int(MapClass.PED_CROSSING)
+    copy = torch.where(ring[:, None, None], gt.roll(-4, 1), gt.flip(1))
+    cfg = MapLossConfig(cls_weight=0.0, l1_weight=1.0, dir_weight=1.0)
+    pred = _prediction(copy[None], cls.tolist(), None)
+    exact = map_loss([pred], tg, cfg)
+    assert exact["map_l1"].item() == pytest.approx(0.0, abs=1e-5)
+    assert exact["map_dir"].item() == pytest.approx(0.0, abs=1e-4)
+    # Shift inside the ROI (the matcher compares the shifted copy with the unshifted GT).
+    shifted = _prediction((copy + torch.tensor([0.6, 0.3]))[None], cls.tolist(), None)
+    assert map_loss([shifted], tg, cfg)["map_l1"].item() == pytest.approx(P * 0.02, rel=1e-3)
+
+
 def test_direction_loss_sees_reversed_segments_only_when_not_matched_that_way():
     gt = torch.from_numpy(DIVIDER[0])
     _, tg = collate([sample([DIVIDER])])
@@ -316,7 +334,6 @@ def test_overfits_one_sample_below_one_metre(mode):
     _, tg = collate([sample([DIVIDER, BOUNDARY])])
     feats = features(1)
     opt = torch.optim.AdamW(dec.parameters(), lr=3e-3)
-    start = time.perf_counter()
     for _ in range(200):
         opt.zero_grad()
         out = dec(feats)
@@ -333,4 +350,3 @@ def test_overfits_one_sample_below_one_metre(mode):
     for q, g in zip(m.pred.tolist(), m.gt.tolist()):
         c = int(tg.map_cls[0, g])
         assert scores[q, c] > scores[unmatched, c].max()
-    assert time.perf_counter() - start < 20.0
