@@ -259,6 +259,8 @@ def test_all_flagged_clearing_rules():
     assert with_agent.unc_flag_raw.all() and not with_agent.unc_flag.any() and bool(with_agent.unc_cleared)
     no_agent = select_trajectory(traj, logits, mp, None, cfg)  # VAD's map-only path keeps flags
     assert no_agent.unc_flag.all() and not bool(no_agent.unc_cleared)
+    weak_agent = agents_of([[0.0, 40.0, 0.0, 4.0, 2.0]], [[[0.0, 40.0]] * 6], score=0.3)  # filtered: map-only path
+    assert select_trajectory(traj, logits, mp, weak_agent, cfg).unc_flag.all()
     assert select_trajectory(traj, logits, mp, None, replace(cfg, clear_all_flagged="always")).unc_cleared.all()
     sd = select_trajectory(traj, logits, mp, far_agent, UCASConfig.sparsedrive(use_boundary=False))
     assert sd.unc_flag.all()
@@ -268,9 +270,9 @@ def test_all_flagged_clearing_rules():
 
 
 def test_agent_hits_counted_per_step():
-    # Ego drives +x at 2 m/step. An agent parked at (6, 0) overlaps the ego box at steps whose
-    # box (centre 0.4 m ahead, half length 4.084 * 1.05 / 2 = 2.144 m) reaches 6 - 2 = 4 m:
-    # waypoints 2 (centre 2.4 -> front 4.54), 4, 6, 8 (rear 6.26 < 8?) -> steps 1..3 only.
+    # Ego drives +x at 2 m/step; its box (centre 0.4 m ahead, half length 4.084 * 1.05 / 2 =
+    # 2.144 m, half width 0.97 m) and a parked 4 x 2 m agent at (6, 0), i.e. x in [4, 8], lie on
+    # the same line, so they collide exactly when their x intervals overlap: waypoints 2..8.
     traj = straight(1)[None]
     parked = agents_of([[6.0, 0.0, 0.0, 4.0, 2.0]], [[[6.0, 0.0]] * 6])
     sel = select_trajectory(traj, torch.zeros(1, 1, dtype=torch.float64), None, parked, AGENTS_ONLY)

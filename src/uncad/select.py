@@ -22,7 +22,7 @@ tensor is modified. All positions are metres in the ego frame (x forward, y left
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Optional
 
 import torch
@@ -107,8 +107,6 @@ class UCASConfig:
     @classmethod
     def cas(cls, base: Optional["UCASConfig"] = None) -> "UCASConfig":
         """Agent-only collision-aware selection (the SparseDrive baseline, ablation row ID-4)."""
-        from dataclasses import replace
-
         return replace(base or cls.sparsedrive(), use_uncertainty=False, use_boundary=False)
 
 
