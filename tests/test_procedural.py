@@ -9,6 +9,7 @@ import shapely
 from uncad.data.procedural import (
     IDMParams,
     ProceduralConfig,
+    SignalPlan,
     VehicleSpec,
     command_histogram,
     generate_scene,
@@ -17,7 +18,7 @@ from uncad.data.procedural import (
 )
 from uncad.data.procedural.network import Crosswalk, Lane, RoadNetwork, densify
 from uncad.data.procedural.traffic import Pedestrians
-from uncad.errors import ConfigError
+from uncad.errors import ConfigError, ContractError
 from uncad.geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH, box_corners
 from uncad.scene import AgentClass, Command, MapClass, Scene, SceneMetadata
 
@@ -310,6 +311,32 @@ def test_ego_yields_to_a_pedestrian_on_the_crosswalk():
     assert front[valid].max() <= cw.center[0] - cw.half_depth  # stopped before the crossing
     assert tr.speed[0, np.searchsorted(times, 9.5)] < 0.2
     assert front[-1] > cw.center[0] + 5.0  # and drives on afterwards
+
+
+def test_signal_phases_follow_the_plan():
+    plan = SignalPlan(order=(1, 0), start=0.0, green=8.0, all_red=2.0)
+    g = plan.green_arms(np.array([0.0, 7.9, 8.5, 10.0, 17.9, 19.0, 20.0, -1.0]), 2)
+    expected = [[False, True], [False, True], [False, False], [True, False], [True, False], [False, False], [False, True], [False, False]]
+    np.testing.assert_array_equal(g, expected)
+
+
+def test_ego_waits_at_a_red_stop_line_then_goes():
+    net = _one_lane()
+    net.lanes[0].arm, net.lanes[0].stop_s = 0, 60.0
+    net.num_arms = 2
+    plan = SignalPlan(order=(1, 0), start=0.0, green=8.0, all_red=2.0)  # arm 0 green from 10 s
+    times = np.arange(160) * 0.1
+    tr = simulate(net, [_ego(20.0, 8.0)], times, CFG, signals=plan)
+    front = tr.s[0] + EGO_CENTER_OFFSET + EGO_LENGTH / 2
+    red = times < 10.0
+    assert front[red].max() <= 60.0
+    assert tr.speed[0, np.searchsorted(times, 9.9)] < 0.1
+    assert front[-1] > 70.0
+
+
+def test_routes_must_name_lanes_of_the_network():
+    with pytest.raises(ContractError, match="VehicleSpec.route"):
+        simulate(_one_lane(), [VehicleSpec((3,), 0.0, 1.0, 1.0, 4.0, 1.8)], np.arange(5) * 0.1, CFG)
 
 
 def test_bad_config_is_a_one_line_error():

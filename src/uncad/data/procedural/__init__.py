@@ -49,6 +49,12 @@ def _routes_from(net: RoadNetwork, root: int, rng: np.random.Generator) -> tuple
     return tuple(route)
 
 
+def _front_limit(lane) -> float:
+    """How far along ``lane`` a placed vehicle's front may reach: behind its stop line (a car
+    already over the line at red would count as committed and cross into the other phase)."""
+    return lane.stop_s - 0.5 if np.isfinite(lane.stop_s) else lane.length - 10.0
+
+
 def _place_traffic(
     rng: np.random.Generator, net: RoadNetwork, cfg: ProceduralConfig, ego: VehicleSpec, duration: float
 ) -> list[VehicleSpec]:
@@ -62,19 +68,19 @@ def _place_traffic(
     idm = cfg.vehicle_idm
     for root in net.roots:
         lane = net.lanes[root]
-        limit = (lane.stop_s - 2.0) if np.isfinite(lane.stop_s) else lane.length - 10.0
+        limit = _front_limit(lane)
         s = float(rng.uniform(0.0, cfg.vehicle_gap[1]))
         while True:
             length = float(rng.uniform(*cfg.vehicle_length))
             s += length / 2
-            if s > limit:
+            if s + length / 2 > limit:
                 break
             near_ego = root == ego.route[0] and abs(s - ego_centre) < length / 2 + EGO_LENGTH / 2 + 8.0
             if not near_ego:
                 v_des = float(rng.uniform(*cfg.vehicle_speed))
                 v0 = v_des * float(rng.uniform(0.5, 1.0))
                 if np.isfinite(lane.stop_s):
-                    v0 = min(v0, float(np.sqrt(2 * idm.comfort_decel * max(lane.stop_s - s - length / 2 - 1.0, 0.0))))
+                    v0 = min(v0, float(np.sqrt(2 * idm.comfort_decel * max(lane.stop_s - s - length / 2 - 0.5, 0.0))))
                 width = float(rng.uniform(*cfg.vehicle_width))
                 specs.append(VehicleSpec(_routes_from(net, root, rng), s, v0, v_des, length, width, idm))
             s += length / 2 + float(rng.uniform(*cfg.vehicle_gap))
@@ -89,15 +95,14 @@ def _place_traffic(
         specs = [specs[i] for i in keep]
     # A lead vehicle the expert has to follow (and often stop behind at a signal), on its route.
     lane = net.lanes[ego.route[0]]
-    limit = (lane.stop_s - 2.0) if np.isfinite(lane.stop_s) else lane.length - 10.0
-    s_lead = ego_centre + EGO_LENGTH / 2 + float(rng.uniform(10.0, 35.0))
+    s_lead = ego_centre + EGO_LENGTH / 2 + float(rng.uniform(10.0, 35.0))  # its rear bumper
     clear = not any(sp.route[0] == ego.route[0] and sp.spawn_time == 0 and ego_centre < sp.s0 < s_lead + 15.0 for sp in specs)
-    if rng.random() < cfg.ego_lead_prob and clear and s_lead + 3.0 < limit:
+    length, width = float(rng.uniform(*cfg.vehicle_length)), float(rng.uniform(*cfg.vehicle_width))
+    if rng.random() < cfg.ego_lead_prob and clear and s_lead + length < _front_limit(lane):
         v_des = float(rng.uniform(*cfg.vehicle_speed))
         v0 = min(ego.speed0, v_des)
         if np.isfinite(lane.stop_s):
-            v0 = min(v0, float(np.sqrt(2 * idm.comfort_decel * max(lane.stop_s - s_lead - 3.0, 0.0))))
-        length, width = float(rng.uniform(*cfg.vehicle_length)), float(rng.uniform(*cfg.vehicle_width))
+            v0 = min(v0, float(np.sqrt(2 * idm.comfort_decel * max(lane.stop_s - s_lead - length - 1.0, 0.0))))
         specs.append(VehicleSpec(ego.route, s_lead + length / 2, v0, v_des, length, width, idm))
     return specs
 

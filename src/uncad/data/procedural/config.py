@@ -80,16 +80,16 @@ class ProceduralConfig:
     vehicle_speed: Range = (6.0, 14.0)
     vehicle_length: Range = (3.8, 5.2)
     vehicle_width: Range = (1.7, 2.0)
-    vehicle_gap: Range = (8.0, 45.0)  # initial spacing along a lane (centre to centre beyond lengths)
+    vehicle_gap: Range = (6.0, 35.0)  # initial spacing along a lane (centre to centre beyond lengths)
     vehicle_idm: IDMParams = IDMParams()
-    max_vehicles: int = 24
+    max_vehicles: int = 30  # placed at random; the ego's lead vehicle comes on top
     spawn_rate: float = 0.05  # vehicles per second entering each lane at its far end
     ego_lead_prob: float = 0.35  # probability of a vehicle placed just ahead of the ego
     parked_spacing: Range = (6.0, 25.0)  # along a shoulder, beyond the car lengths
     max_parked: int = 10
 
     # Pedestrians
-    pedestrians: tuple[int, int] = (0, 8)
+    pedestrians: tuple[int, int] = (0, 10)
     ped_speed: Range = (0.9, 1.6)
     ped_size: tuple[float, float] = (0.6, 0.6)  # (length, width)
     ped_yield_radius: float = 4.0  # a vehicle yields when a pedestrian is this close to its path crossing

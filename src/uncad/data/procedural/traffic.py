@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...errors import ContractError
 from .config import IDMParams, ProceduralConfig
 from .network import RoadNetwork
 
@@ -51,14 +52,13 @@ class SignalPlan:
     green: float
     all_red: float
 
-    def green_arms(self, t: float, num_arms: int) -> np.ndarray:
-        """``[num_arms]`` bool: which arms have green at time ``t``."""
+    def green_arms(self, times: np.ndarray, num_arms: int) -> np.ndarray:
+        """``[T, num_arms]`` bool: which arms have green at each of ``times`` ``[T]`` (s)."""
         slot = self.green + self.all_red
-        phase = (t - self.start) % (slot * len(self.order))
-        idx = int(phase // slot)
-        out = np.zeros(num_arms, dtype=bool)
-        out[self.order[idx]] = phase - idx * slot < self.green
-        return out
+        phase = (np.asarray(times, dtype=np.float64) - self.start) % (slot * len(self.order))
+        idx = np.minimum((phase // slot).astype(np.int64), len(self.order) - 1)
+        arm = np.asarray(self.order)[idx]
+        return (np.arange(num_arms)[None, :] == arm[:, None]) & (phase - idx * slot < self.green)[:, None]
 
 
 @dataclass(frozen=True)
@@ -100,10 +100,13 @@ class _Routes:
         self.ds = ds
         a = len(specs)
         per = []
-        self.lane_start = np.full((a, 4), np.inf)
-        self.lane_ids = np.zeros((a, 3), dtype=np.int64)
-        self.lane_offset = np.full((a, len(net.lanes)), np.nan)
+        r = max(len(sp.route) for sp in specs)
+        self.lane_start = np.full((a, r + 1), np.inf)  # arc position where each route lane starts
+        self.lane_ids = np.zeros((a, r), dtype=np.int64)
+        self.lane_offset = np.full((a, len(net.lanes)), np.nan)  # [i, lane]: its start along i's route
         for i, spec in enumerate(specs):
+            if not spec.route or not all(0 <= lid < len(net.lanes) for lid in spec.route):
+                raise ContractError(f"VehicleSpec.route: expected lane ids 0..{len(net.lanes) - 1}, got {spec.route} (vehicle {i})")
             pts = [net.lanes[spec.route[0]].points]
             for lid in spec.route[1:]:
                 pts.append(net.lanes[lid].points[1:])  # consecutive lanes share their junction point
@@ -164,9 +167,9 @@ def _speed_limits(routes: _Routes, specs: list[VehicleSpec]) -> np.ndarray:
     return np.sqrt(np.maximum(reach, 0.0))
 
 
-def _crosswalk_crossings(net: RoadNetwork, routes: _Routes, spec_idm_margin: float):
-    """Where each route enters each crosswalk: stop arc position ``[A, C]`` (NaN: never) and the
-    crossing centre ``[A, C, 2]`` (m)."""
+def _crosswalk_crossings(net: RoadNetwork, routes: _Routes, stop_margin: float):
+    """Where each route meets each crosswalk: the arc position ``stop_margin`` m before it enters
+    ``[A, C]`` (NaN: never) and the centre of the crossed stretch ``[A, C, 2]`` (m)."""
     a, c = len(routes.length), len(net.crosswalks)
     s_stop = np.full((a, c), np.nan)
     centre = np.zeros((a, c, 2))
@@ -178,7 +181,7 @@ def _crosswalk_crossings(net: RoadNetwork, routes: _Routes, spec_idm_margin: flo
         inside = (np.abs(along) <= cw.half_length) & (np.abs(across) <= cw.half_depth) & inside_len
         hit = inside.any(axis=1)
         first = inside.argmax(axis=1)
-        s_stop[hit, k] = first[hit] * routes.ds - spec_idm_margin
+        s_stop[hit, k] = first[hit] * routes.ds - stop_margin
         w = inside / np.maximum(inside.sum(axis=1, keepdims=True), 1)
         centre[:, k] = np.einsum("an,anx->ax", w, routes.xy)
     return s_stop, centre
@@ -223,7 +226,7 @@ def simulate(
     # Obstacles that do not depend on the vehicles, for every frame at once.
     has_signal = sig_arm >= 0
     if signals is not None:
-        green = np.stack([signals.green_arms(float(tt), max(net.num_arms, 1)) for tt in times])  # [T, arms]
+        green = signals.green_arms(times, max(net.num_arms, 1))  # [T, arms]
         green_at = has_signal[None, :] & green[:, sig_arm.clip(0)]  # [T, A]
     busy = np.zeros((a_n, len(net.crosswalks), t_n), dtype=bool)  # a pedestrian near the path crossing
     if len(net.crosswalks) and len(peds.xy):
