@@ -12,7 +12,7 @@ from uncad.errors import ConfigError, ContractError
 from uncad.geometry import resample_polyline
 from uncad.model.encoders import SceneFeatures
 from uncad.model.laplace import inverse_softplus, laplace_nll, laplace_scale
-from uncad.model.layers import sigmoid_focal_loss
+from uncad.model.layers import DecoderLayer, denormalise_xy, inverse_sigmoid, metric_encoding, normalise_xy, sigmoid_focal_loss
 from uncad.model.map_head import MapDecoder, MapHeadConfig
 from uncad.model.map_loss import MapLossConfig, map_loss
 from uncad.model.matching import match_map
@@ -111,6 +111,30 @@ def test_focal_loss_reduces_to_bce_without_focusing():
     fl = sigmoid_focal_loss(torch.tensor([4.0, -4.0]), torch.tensor([1.0, 1.0]), alpha=-1, gamma=2.0)
     ce = F.binary_cross_entropy_with_logits(torch.tensor([4.0, -4.0]), torch.tensor([1.0, 1.0]), reduction="none")
     assert (fl / ce)[0] < 1e-3 < (fl / ce)[1]
+
+
+def test_layers_coordinates_encodings_and_attention_masks():
+    xy = torch.tensor([[-30.0, -15.0], [30.0, 15.0], [0.0, 0.0], [12.3, -4.5]])
+    u = normalise_xy(xy, ROI)
+    assert torch.allclose(u[:3], torch.tensor([[0.0, 0.0], [1.0, 1.0], [0.5, 0.5]]))
+    assert torch.allclose(denormalise_xy(u, ROI), xy)
+    enc = metric_encoding(xy, ROI, 16)
+    assert enc.shape == (4, 16) and enc.abs().max() <= 1.0
+    assert torch.cdist(enc, enc)[~torch.eye(4, dtype=torch.bool)].min() > 0.1  # distinct places
+    with pytest.raises(ValueError, match="sine_encoding.dim"):
+        metric_encoding(xy, ROI, 6)
+    # Masked keys are ignored: changing them leaves the output unchanged.
+    torch.manual_seed(0)
+    layer = DecoderLayer(16, 2, 32)
+    x, mem = torch.randn(1, 3, 16), torch.randn(1, 5, 16)
+    mask = torch.tensor([[False, False, True, True, True]])
+    other = mem.clone()
+    other[:, 2:] += 10.0
+    assert torch.allclose(layer(x, mem, key_padding_mask=mask), layer(x, other, key_padding_mask=mask), atol=1e-6)
+    assert not torch.allclose(layer(x, mem), layer(x, other))
+    with pytest.raises(ValueError, match="cross-attention"):
+        DecoderLayer(16, 2, 32, cross_attn=False)(x, mem)
+    assert torch.allclose(inverse_sigmoid(torch.tensor([0.2, 0.9])).sigmoid(), torch.tensor([0.2, 0.9]))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -186,8 +186,8 @@ class MapDecoder(nn.Module):
     def _query_pos(self, ref_n: Tensor) -> Tensor:
         """Positional embedding ``[B, M, D]`` of the current points (``ref_n`` [B, M, P, 2] in [0, 1]).
 
-        An MLP on the P centred coordinates keeps the element's shape and place for O(P D) per
-        element; a sine encoding of every point would cost O(P D) trigonometric calls instead.
+        An MLP on the 2P centred coordinates sees the element's shape and place at once, and is
+        far cheaper than sine-encoding each of the M x P points and pooling.
         """
         return self.pos_mlp((ref_n - 0.5).flatten(2))
 
