@@ -10,7 +10,18 @@ from uncad.model.registry import create_model, list_models, model_config
 
 from model_fixtures import tiny_batch
 
-TINY = [n for n in list_models() if n.endswith("_tiny")]
+TINY = [n for n in list_models() if n.endswith("_tiny") and ("_base" in n or "_uncad" in n)]
+# The rows of the paper's Table 3, as overrides of the bare family names.
+TABLE3 = {
+    "ID-1": dict(mue=False, ugpnp=False, cas=False, ucas=False),
+    "ID-2": dict(mue=True, ugpnp=False, cas=False, ucas=False),
+    "ID-3": dict(mue=True, ugpnp=True, cas=False, ucas=False),
+    "ID-4": dict(mue=True, ugpnp=True, cas=True, ucas=False),
+    "ID-5": dict(mue=True, ugpnp=True, cas=False, ucas=True),
+}
+# ID-3/4/5 share their network with the uncad variant (they differ in selection only), ID-1 is the
+# VAD baseline; ID-2 (MUE without UGPnP) is the one extra network.
+CASES = [(n, {}) for n in TINY] + [(f"{fam}_tiny", TABLE3["ID-2"]) for fam in ("vad", "sparsedrive")]
 
 
 @pytest.fixture(scope="module")
@@ -18,11 +29,11 @@ def batch():
     return tiny_batch(3)
 
 
-@pytest.mark.parametrize("name", TINY)
-def test_forward_backward_every_parameter_gets_a_gradient(name, batch):
+@pytest.mark.parametrize("name, overrides", CASES)
+def test_forward_backward_every_parameter_gets_a_gradient(name, overrides, batch):
     torch.manual_seed(0)
     inputs, targets = batch
-    model = create_model(name)
+    model = create_model(name, **overrides)
     out = model(inputs)
     cfg = model.config
     n_e = 1 if (cfg.family == "vad" and not cfg.ugpnp) else 6
@@ -72,6 +83,42 @@ def test_uncertainty_changes_the_plan(batch):
                 head.scale.bias.add_(1.0)
         changed = not torch.equal(base, model(inputs).plan.traj)
         assert changed == expect_change
+
+
+def test_config_round_trips_through_yaml_and_rebuilds_the_same_model(batch):
+    import yaml
+
+    from uncad.config import from_dict, to_dict
+    from uncad.model.families import Planner, PlannerConfig
+
+    torch.manual_seed(0)
+    model = create_model("sparsedrive_uncad_tiny", plan_modes=4).eval()
+    cfg = from_dict(PlannerConfig, yaml.safe_load(yaml.safe_dump(to_dict(model.config))))
+    assert cfg == model.config
+    again = Planner(cfg)
+    again.load_state_dict(model.state_dict())
+    inputs, _ = batch
+    torch.testing.assert_close(again.eval()(inputs).plan.traj, model(inputs).plan.traj, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("family", ["vad", "sparsedrive"])
+def test_table3_rows(family):
+    """Each ablation row builds the network and the selection it names."""
+    expect = {  # (has b, cross-attends to Q_m', N_e, (use_uncertainty, use_boundary, use_agents))
+        "ID-1": (False, False, 1 if family == "vad" else 6, (False, False, False)),
+        "ID-2": (True, False, 1 if family == "vad" else 6, (False, False, False)),
+        "ID-3": (True, True, 6, (False, False, False)),
+        "ID-4": (True, True, 6, (False, False, True)),
+        "ID-5": (True, True, 6, (True, True, True)),
+    }
+    for row, overrides in TABLE3.items():
+        model = create_model(f"{family}_tiny", **overrides)
+        has_b, guided, n_e, checks = expect[row]
+        assert model.map_head.heads[0].scale is not None if has_b else model.map_head.heads[0].scale is None
+        assert (model.uncertainty is not None) == guided
+        assert model.plan_head.anchors.shape[1] == n_e
+        sel = model.selection_config()
+        assert (sel.use_uncertainty, sel.use_boundary, sel.use_agents) == checks, row
 
 
 def test_ablation_switches_and_config(batch):
