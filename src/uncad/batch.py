@@ -7,7 +7,7 @@ metrics. Padding is explicit: every padded axis has a boolean mask (True = real 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Any, Sequence
+from typing import Any, Optional, Sequence
 
 import numpy as np
 import torch
@@ -17,7 +17,34 @@ from .scene import Sample, SampleMeta
 
 
 def _to(x: Any, device) -> Any:
-    return x.to(device) if isinstance(x, torch.Tensor) else x
+    return x.to(device) if isinstance(x, (torch.Tensor, CameraInputs)) else x
+
+
+@dataclass(frozen=True)
+class CameraInputs:
+    """Multi-view camera inputs of a batch (no ground truth): what a camera BEV encoder sees.
+
+    images      [B, N_cam, 3, H, W] float32 RGB in [0, 1] at the network input size
+    intrinsics  [B, N_cam, 3, 3] float32 pinhole matrices for *that* image size (pixels)
+    cam_to_ego  [B, N_cam, 4, 4] float32 camera (x right, y down, z forward) -> ego frame at the
+                sample time (x forward, y left, z up; metres)
+    """
+
+    images: torch.Tensor
+    intrinsics: torch.Tensor
+    cam_to_ego: torch.Tensor
+
+    def __post_init__(self) -> None:
+        if self.images.ndim != 5 or self.images.shape[2] != 3:
+            raise ContractError(f"CameraInputs.images: expected [B, N_cam, 3, H, W], got {tuple(self.images.shape)}")
+        b, n = self.images.shape[:2]
+        if tuple(self.intrinsics.shape) != (b, n, 3, 3):
+            raise ContractError(f"CameraInputs.intrinsics: expected [{b}, {n}, 3, 3], got {tuple(self.intrinsics.shape)}")
+        if tuple(self.cam_to_ego.shape) != (b, n, 4, 4):
+            raise ContractError(f"CameraInputs.cam_to_ego: expected [{b}, {n}, 4, 4], got {tuple(self.cam_to_ego.shape)}")
+
+    def to(self, device) -> "CameraInputs":
+        return CameraInputs(self.images.to(device), self.intrinsics.to(device), self.cam_to_ego.to(device))
 
 
 @dataclass(frozen=True)
@@ -27,11 +54,13 @@ class InputBatch:
     raster      [B, C, H, W] float32
     ego_history [B, H_hist, 2] float32 (ego frame, metres)
     command     [B] int64 (0 RIGHT, 1 LEFT, 2 STRAIGHT)
+    cameras     optional :class:`CameraInputs` (camera encoders); None for the raster path
     """
 
     raster: torch.Tensor
     ego_history: torch.Tensor
     command: torch.Tensor
+    cameras: Optional[CameraInputs] = None
 
     def __post_init__(self) -> None:
         b = self.raster.shape[0]
@@ -41,6 +70,8 @@ class InputBatch:
             raise ContractError(f"InputBatch.ego_history: expected [{b}, H, 2], got {tuple(self.ego_history.shape)}")
         if self.command.shape != (b,):
             raise ContractError(f"InputBatch.command: expected [{b}], got {tuple(self.command.shape)}")
+        if self.cameras is not None and (not isinstance(self.cameras, CameraInputs) or self.cameras.images.shape[0] != b):
+            raise ContractError(f"InputBatch.cameras: expected CameraInputs with batch size {b}, got {type(self.cameras).__name__}")
 
     @property
     def batch_size(self) -> int:
@@ -166,4 +197,4 @@ def require_inputs(obj: Any, who: str) -> InputBatch:
     return obj
 
 
-__all__ = ["InputBatch", "TargetBatch", "collate", "require_inputs", "SampleMeta"]
+__all__ = ["CameraInputs", "InputBatch", "TargetBatch", "collate", "require_inputs", "SampleMeta"]

@@ -14,6 +14,7 @@ import sys
 # Modules that provide sub-commands, in the order they appear in --help.
 COMMAND_MODULES = [
     "uncad.data.cli",
+    "uncad.data.convert_cli",
     "uncad.train",
     "uncad.eval",
     "uncad.demo",

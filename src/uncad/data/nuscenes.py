@@ -1,0 +1,603 @@
+"""Full nuScenes (with cameras) through the official devkit -> uncad scenes, samples and camera records.
+
+Needs the optional devkit (``nuscenes-devkit``; README "nuScenes with cameras" says how to install
+it beside numpy 2 / shapely 2.2). It is imported only when a conversion runs.
+
+What one conversion writes under ``out`` (no pickle anywhere, every file written atomically):
+
+* ``scenes/<scene-name>.json`` + ``.npz``: each scene as a :class:`~uncad.scene.Scene` on its
+  2 Hz keyframe timeline, world (global map) frame, in the project format of
+  :mod:`uncad.data.real` (agents through instance tokens, map of DESIGN.md §3 within
+  ``map_radius_m`` of the ego path). The raster (CPU) path can train on these directly.
+* ``samples/``: the planning samples in the sample cache of :mod:`uncad.data.dataset`, built by
+  :func:`uncad.data.samples.build_samples` (ego history/future, command, agents and futures,
+  60 x 30 m map vectors, +-51.2 m drivable area, GT footprint conflicts). Their raster is empty
+  (``[0, 1, 1]``): camera models read the images instead.
+* ``cameras.npz``: per sample (same order) the six image paths relative to the dataroot,
+  ``intrinsics [S, 6, 3, 3]`` and ``cam_to_ego [S, 6, 4, 4]`` (camera -> ego frame of the
+  keyframe's reference sensor pose, so the small ego motion between a camera's exposure and
+  the keyframe is compensated).
+* ``manifest.json`` (last): counts, the split of each scene (the devkit's official lists) and
+  a summary of what was skipped and why.
+
+Map layers (DESIGN.md §3): dividers = ``road_divider`` + ``lane_divider``; crossings =
+``ped_crossing``; boundary = outline of union(``road_segment``, ``lane``); drivable =
+``drivable_area``. Geometry comes from the devkit's ``extract_line`` / ``extract_polygon``; the
+records are found with our own STRtree because the devkit's ``get_records_in_patch`` misses a
+line none of whose *nodes* lies in the patch.
+
+Frames: nuScenes ego poses are global (x east, y north); the ego origin is the rear axle.
+Annotation sizes are ``[width, length, height]``; the Scene stores ``(length, width)``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+from collections import Counter
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import shapely
+import torch
+from shapely.geometry import LineString, Point
+
+from ..batch import CameraInputs, InputBatch, TargetBatch, collate
+from ..errors import ConfigError, DataError
+from ..scene import AgentClass, Inputs, MapClass, MapElement, Sample, Scene, SceneMetadata
+from ..sim.perception import PerceptionConfig
+from .real import _atomic_write, _line_pieces, save_project_scene
+from .samples import SampleConfig, SkipReport, build_samples
+
+CAMERA_CHANNELS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+VERSIONS = ("v1.0-trainval", "v1.0-mini", "v1.0-test")
+SOURCE = "nuscenes"
+LICENCE = "nuScenes terms of use, CC BY-NC-SA 4.0 (non-commercial)"
+FORMAT_NAME = "uncad-nuscenes"
+FORMAT_VERSION = 1
+EMPTY_RASTER_SHAPE = (0, 1, 1)  # camera samples carry no simulated raster
+
+# Scene-level skip reasons (sample-level ones come from the sample builder).
+SKIP_MAP = "map expansion file missing for the log's location"
+SKIP_REFERENCE = "keyframe without the reference sensor"
+SKIP_CAMERA = "keyframe without one of the cameras"
+SKIP_IMAGE = "camera image file missing on disk"
+SKIP_SHORT = "scene with fewer than 2 keyframes"
+
+
+def _default_sample_config() -> SampleConfig:
+    # Keyframes are the 2 Hz timeline: one keyframe per planning step.
+    return SampleConfig(source_hz=2.0)
+
+
+@dataclass(frozen=True)
+class NuScenesConfig:
+    """How a nuScenes conversion cuts scenes and samples.
+
+    cameras           channels kept, in this order (the camera axis of every camera array)
+    reference_channel the sensor whose keyframe ego pose is the sample's ego pose
+    map_radius_m      map content kept within this distance of a scene's ego path (80 m covers
+                      the corners of the +-51.2 m drivable patch, 72.4 m away, with margin)
+    check_images      skip scenes whose camera files are missing under the dataroot
+    sample            the sample builder's settings (``source_hz`` = 2: keyframes)
+    seed              seed of the sample builder
+    """
+
+    cameras: tuple = CAMERA_CHANNELS
+    reference_channel: str = "LIDAR_TOP"
+    map_radius_m: float = 80.0
+    check_images: bool = True
+    sample: SampleConfig = field(default_factory=_default_sample_config)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        if not self.cameras:
+            raise ConfigError("NuScenesConfig.cameras: expected at least one camera channel, got none")
+        if self.map_radius_m <= 0:
+            raise ConfigError(f"NuScenesConfig.map_radius_m: expected > 0 metres, got {self.map_radius_m}")
+        if self.sample.frames_per_step != 1:
+            raise ConfigError(f"NuScenesConfig.sample: expected one 2 Hz keyframe per step (source_hz * step_seconds = 1), got {self.sample.frames_per_step}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Small geometry helpers (quaternions as nuScenes writes them: [w, x, y, z])
+# ----------------------------------------------------------------------------------------------
+
+
+def quaternion_matrix(q) -> np.ndarray:
+    """Rotation matrix ``[3, 3]`` of a unit quaternion ``[w, x, y, z]`` (normalised first)."""
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def quaternion_yaw(q) -> float:
+    """Heading (rotation about z, radians, counter-clockwise from +x) of ``[w, x, y, z]``."""
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def pose_matrix(translation, rotation) -> np.ndarray:
+    """Homogeneous ``[4, 4]`` transform of a nuScenes record (translation [3], quaternion [4])."""
+    m = np.eye(4)
+    m[:3, :3] = quaternion_matrix(rotation)
+    m[:3, 3] = np.asarray(translation, dtype=np.float64)
+    return m
+
+
+def agent_class(category: str) -> AgentClass:
+    """nuScenes category -> AgentClass: bicycles and motorcycles (ridden or not) are CYCLIST,
+    other ``vehicle.*`` VEHICLE, ``human.pedestrian.*`` PEDESTRIAN, everything else OTHER."""
+    if category in ("vehicle.bicycle", "vehicle.motorcycle"):
+        return AgentClass.CYCLIST
+    if category.startswith("vehicle."):
+        return AgentClass.VEHICLE
+    if category.startswith("human.pedestrian"):
+        return AgentClass.PEDESTRIAN
+    return AgentClass.OTHER
+
+
+def finite_difference_velocity(xy: np.ndarray, valid: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Velocities ``[A, T, 2]`` (m/s) of tracks ``xy [A, T, 2]`` sampled at times ``t [T]``.
+
+    Central difference where both neighbours are valid, one-sided at track ends, 0 for a track
+    seen once.
+    """
+    dt = np.diff(t)[None, :, None]
+    step = np.diff(xy, axis=1) / dt  # [A, T-1, 2] between frames t and t+1
+    ok = valid[:, 1:] & valid[:, :-1]
+    fwd = np.zeros_like(xy)
+    bwd = np.zeros_like(xy)
+    fok = np.zeros(valid.shape, bool)
+    bok = np.zeros(valid.shape, bool)
+    fwd[:, :-1], fok[:, :-1] = np.where(ok[..., None], step, 0.0), ok
+    bwd[:, 1:], bok[:, 1:] = np.where(ok[..., None], step, 0.0), ok
+    n = (fok.astype(float) + bok.astype(float))[..., None]
+    return np.where(n > 0, (fwd + bwd) / np.maximum(n, 1.0), 0.0) * valid[..., None]
+
+
+# ----------------------------------------------------------------------------------------------
+# Map: one spatial index per map location, queried per scene
+# ----------------------------------------------------------------------------------------------
+
+
+class MapIndex:
+    """The layers of one ``NuScenesMap`` as shapely geometries with STRtrees (world frame)."""
+
+    def __init__(self, nusc_map) -> None:
+        def lines(layer):
+            recs = getattr(nusc_map, layer)
+            return [r["token"] for r in recs], [nusc_map.extract_line(r["line_token"]) for r in recs]
+
+        def polys(layer):
+            recs = getattr(nusc_map, layer)
+            return [r["token"] for r in recs], [shapely.make_valid(nusc_map.extract_polygon(r["polygon_token"])) for r in recs]
+
+        div_tok, div_geom, div_layer = [], [], []
+        for layer in ("road_divider", "lane_divider"):
+            tok, geom = lines(layer)
+            keep = [i for i, g in enumerate(geom) if not g.is_empty and g.length > 0]
+            div_tok += [tok[i] for i in keep]
+            div_geom += [geom[i] for i in keep]
+            div_layer += [layer] * len(keep)
+        self.dividers = (div_tok, np.array(div_geom, dtype=object), div_layer)
+        ped_tok, ped_geom = polys("ped_crossing")
+        self.crossings = (ped_tok, np.array(ped_geom, dtype=object))
+        rs_tok, rs_geom = polys("road_segment")
+        ln_tok, ln_geom = polys("lane")
+        self.surface = np.array(rs_geom + ln_geom, dtype=object)
+        da = [shapely.make_valid(nusc_map.extract_polygon(t)) for r in nusc_map.drivable_area for t in r["polygon_tokens"]]
+        self.drivable = np.array(da, dtype=object)
+        self.trees = {name: shapely.STRtree(g) for name, g in
+                      (("dividers", self.dividers[1]), ("crossings", self.crossings[1]), ("surface", self.surface), ("drivable", self.drivable))}
+
+    def elements(self, region) -> tuple[list[MapElement], object]:
+        """Map elements (world frame) and the drivable area within ``region`` (a shapely polygon)."""
+        out: list[MapElement] = []
+        tok, geom, layer = self.dividers
+        for i in self.trees["dividers"].query(region, predicate="intersects"):
+            for k, p in enumerate(_line_pieces(region.intersection(geom[i]))):
+                if len(p) >= 2:
+                    out.append(MapElement(MapClass.DIVIDER, p, element_id=f"{layer[i]}:{tok[i]}#{k}"))
+        tok, geom = self.crossings
+        for i in self.trees["crossings"].query(region, predicate="intersects"):
+            for k, poly in enumerate(shapely.get_parts(geom[i])):
+                if poly.geom_type == "Polygon" and not poly.is_empty:
+                    ring = np.asarray(poly.exterior.coords, dtype=np.float64)[:-1, :2]
+                    if len(ring) >= 3:
+                        out.append(MapElement(MapClass.PED_CROSSING, ring, closed=True, element_id=f"ped_crossing:{tok[i]}#{k}"))
+        # Boundary: outline of the union of whole surfaces, *then* clipped (clipping the union
+        # first would add the region's edge as a fake boundary).
+        idx = self.trees["surface"].query(region, predicate="intersects")
+        if len(idx):
+            surface = shapely.union_all(self.surface[idx])
+            for r, ring in enumerate(shapely.get_rings(shapely.get_parts(surface))):
+                pts = np.asarray(ring.coords, dtype=np.float64)[:, :2]
+                if region.contains(ring):
+                    out.append(MapElement(MapClass.BOUNDARY, pts[:-1], closed=True, element_id=f"boundary:{r}"))
+                    continue
+                for k, p in enumerate(_line_pieces(region.intersection(ring))):
+                    if len(p) >= 2:
+                        out.append(MapElement(MapClass.BOUNDARY, p, element_id=f"boundary:{r}#{k}"))
+        idx = self.trees["drivable"].query(region, predicate="intersects")
+        drivable = None
+        if len(idx):
+            clipped = shapely.union_all(self.drivable[idx]).intersection(region)
+            parts = [g for g in shapely.get_parts(clipped) if g.geom_type == "Polygon" and not g.is_empty]
+            drivable = shapely.union_all(parts) if parts else None
+            if drivable is not None and drivable.geom_type not in ("Polygon", "MultiPolygon"):
+                drivable = None
+        return out, drivable
+
+
+# ----------------------------------------------------------------------------------------------
+# One scene
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CameraTimeline:
+    """Camera records of a scene's keyframes (T keyframes, N cameras).
+
+    paths       [T, N] str, relative to the dataroot
+    intrinsics  [T, N, 3, 3] float64 pixels (of the stored image)
+    cam_to_ego  [T, N, 4, 4] float64 camera -> ego frame of the keyframe's reference pose
+    """
+
+    paths: np.ndarray
+    intrinsics: np.ndarray
+    cam_to_ego: np.ndarray
+
+
+class SceneSkipped(Exception):
+    """A scene the converter leaves out; ``reason`` is one of the ``SKIP_*`` strings."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(reason)
+        self.reason, self.detail = reason, detail
+
+
+def _split_of(name: str, version: str) -> str:
+    from nuscenes.utils.splits import create_splits_scenes
+
+    keys = ("mini_train", "mini_val") if version == "v1.0-mini" else ("train", "val", "test")
+    splits = create_splits_scenes()
+    for k in keys:
+        if name in splits[k]:
+            return k.replace("mini_", "")
+    return "unlisted"
+
+
+def convert_scene(nusc, maps: dict, scene_record: dict, config: NuScenesConfig = NuScenesConfig()) -> tuple[Scene, CameraTimeline]:
+    """One devkit scene -> (Scene on the keyframe timeline, its cameras). Raises :class:`SceneSkipped`.
+
+    ``maps`` maps a location name to its :class:`MapIndex` (missing -> skipped).
+    """
+    cfg = config
+    log = nusc.get("log", scene_record["log_token"])
+    location = log["location"]
+    if location not in maps:
+        raise SceneSkipped(SKIP_MAP, location)
+    samples = []
+    tok = scene_record["first_sample_token"]
+    while tok:
+        s = nusc.get("sample", tok)
+        samples.append(s)
+        tok = s["next"]
+    if len(samples) < 2:
+        raise SceneSkipped(SKIP_SHORT, scene_record["name"])
+    t = len(samples)
+    ts = np.empty(t)
+    ego_xy, ego_yaw = np.empty((t, 2)), np.empty(t)
+    n = len(cfg.cameras)
+    paths = np.empty((t, n), dtype=object)
+    intr, c2e = np.empty((t, n, 3, 3)), np.empty((t, n, 4, 4))
+    tracks: dict[str, dict] = {}
+    for k, s in enumerate(samples):
+        ref_tok = s["data"].get(cfg.reference_channel)
+        if ref_tok is None:
+            raise SceneSkipped(SKIP_REFERENCE, f"{scene_record['name']} keyframe {k}")
+        ref_pose = nusc.get("ego_pose", nusc.get("sample_data", ref_tok)["ego_pose_token"])
+        ts[k] = s["timestamp"] * 1e-6
+        ego_xy[k] = ref_pose["translation"][:2]
+        ego_yaw[k] = quaternion_yaw(ref_pose["rotation"])
+        world_to_ref = np.linalg.inv(pose_matrix(ref_pose["translation"], ref_pose["rotation"]))
+        for c, ch in enumerate(cfg.cameras):
+            sd_tok = s["data"].get(ch)
+            if sd_tok is None:
+                raise SceneSkipped(SKIP_CAMERA, f"{scene_record['name']} keyframe {k} {ch}")
+            sd = nusc.get("sample_data", sd_tok)
+            if cfg.check_images and not os.path.isfile(os.path.join(nusc.dataroot, sd["filename"])):
+                raise SceneSkipped(SKIP_IMAGE, sd["filename"])
+            cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+            pose = nusc.get("ego_pose", sd["ego_pose_token"])
+            paths[k, c] = sd["filename"]
+            intr[k, c] = np.asarray(cs["camera_intrinsic"], dtype=np.float64)
+            c2e[k, c] = world_to_ref @ pose_matrix(pose["translation"], pose["rotation"]) @ pose_matrix(cs["translation"], cs["rotation"])
+        for ann_tok in s["anns"]:
+            ann = nusc.get("sample_annotation", ann_tok)
+            tr = tracks.setdefault(ann["instance_token"], {"cls": int(agent_class(ann["category_name"])), "frames": {}, "size": None})
+            tr["frames"][k] = (ann["translation"][0], ann["translation"][1], quaternion_yaw(ann["rotation"]))
+            tr["size"] = (ann["size"][1], ann["size"][0])  # nuScenes [w, l, h] -> (length, width)
+    ids = list(tracks)
+    a = len(ids)
+    axy, ayaw, avalid = np.zeros((a, t, 2)), np.zeros((a, t)), np.zeros((a, t), bool)
+    for i, inst in enumerate(ids):
+        for k, (x, y, yaw) in tracks[inst]["frames"].items():
+            axy[i, k], ayaw[i, k], avalid[i, k] = (x, y), yaw, True
+    size = np.array([tracks[i]["size"] for i in ids], dtype=np.float64).reshape(a, 2)
+    size = np.maximum(size, 0.05)  # a few annotations have zero extents; Scene wants positive sizes
+    path = LineString(ego_xy) if len(np.unique(ego_xy, axis=0)) > 1 else Point(ego_xy[0])
+    elements, drivable = maps[location].elements(path.buffer(cfg.map_radius_m))
+    meta = SceneMetadata(source=SOURCE, scene_id=scene_record["name"], licence=LICENCE, city=location,
+                         extra={"scene_token": scene_record["token"], "log_token": log["token"], "split": _split_of(scene_record["name"], nusc.version)})
+    scene = Scene(
+        timestamps=ts, ego_xy=ego_xy, ego_yaw=ego_yaw, agent_ids=ids,
+        agent_cls=np.array([tracks[i]["cls"] for i in ids], dtype=np.int64),
+        agent_xy=axy, agent_yaw=ayaw, agent_size=size, agent_vel=finite_difference_velocity(axy, avalid, ts),
+        agent_valid=avalid, map_elements=elements, drivable=drivable, metadata=meta, dt=cfg.sample.step_seconds,
+    )
+    return scene, CameraTimeline(paths=paths.astype(str), intrinsics=intr, cam_to_ego=c2e)
+
+
+def strip_raster(sample: Sample) -> Sample:
+    """``sample`` with an empty raster (camera samples carry images, not a simulated raster)."""
+    return replace(sample, inputs=Inputs(raster=np.zeros(EMPTY_RASTER_SHAPE, np.float32), ego_history=sample.inputs.ego_history, command=sample.inputs.command))
+
+
+# ----------------------------------------------------------------------------------------------
+# Whole dataset, in parallel workers
+# ----------------------------------------------------------------------------------------------
+
+_WORKER: dict = {}
+
+
+def _load_devkit(dataroot: str, version: str, locations) -> tuple:
+    try:
+        from nuscenes.map_expansion.map_api import NuScenesMap
+        from nuscenes.nuscenes import NuScenes
+    except ImportError as exc:
+        raise ConfigError(f"nuscenes-devkit: expected the optional devkit to be importable (README 'nuScenes with cameras'), got {exc}") from None
+    nusc = NuScenes(version=version, dataroot=dataroot, verbose=False)
+    maps = {}
+    for loc in sorted(locations or {nusc.get("log", s["log_token"])["location"] for s in nusc.scene}):
+        if os.path.isfile(os.path.join(dataroot, "maps", "expansion", f"{loc}.json")):
+            maps[loc] = MapIndex(NuScenesMap(dataroot=dataroot, map_name=loc))
+    return nusc, maps
+
+
+def _worker_init(dataroot: str, version: str, config: NuScenesConfig, out: str) -> None:
+    if "nusc" not in _WORKER:  # inherited through fork when the parent loaded it
+        _WORKER["nusc"], _WORKER["maps"] = _load_devkit(dataroot, version, None)
+    _WORKER["config"], _WORKER["out"] = config, out
+
+
+def _convert_one(scene_token: str):
+    """Worker: one scene -> (name, split, samples, camera arrays, skip report) or a skip."""
+    nusc, maps, cfg, out = _WORKER["nusc"], _WORKER["maps"], _WORKER["config"], Path(_WORKER["out"])
+    rec = nusc.get("scene", scene_token)
+    try:
+        scene, cams = convert_scene(nusc, maps, rec, cfg)
+    except SceneSkipped as exc:
+        return {"name": rec["name"], "skipped": exc.reason, "detail": exc.detail}
+    save_project_scene(scene, out / "scenes" / f"{rec['name']}.json")
+    samples, report = build_samples(scene, cfg.sample, PerceptionConfig(), cfg.seed)
+    frames = np.array([s.meta.frame for s in samples], dtype=np.int64)
+    return {
+        "name": rec["name"], "split": scene.metadata.extra["split"], "samples": [strip_raster(s) for s in samples], "report": report,
+        "paths": cams.paths[frames], "intrinsics": cams.intrinsics[frames], "cam_to_ego": cams.cam_to_ego[frames],
+    }
+
+
+@dataclass
+class ConvertSummary:
+    """What a conversion produced and what it left out (``skipped_scenes``: reason -> scene names)."""
+
+    scenes: int = 0
+    samples: int = 0
+    skipped_scenes: dict = field(default_factory=dict)
+    skipped_samples: dict = field(default_factory=dict)
+    splits: dict = field(default_factory=dict)
+
+    def lines(self) -> list[str]:
+        out = [f"converted {self.scenes} scenes into {self.samples} samples ({', '.join(f'{k}: {v}' for k, v in sorted(self.splits.items())) or 'no split'})"]
+        for reason, names in sorted(self.skipped_scenes.items()):
+            out.append(f"skipped {len(names)} scenes: {reason} (e.g. {names[0]})")
+        for reason, count in sorted(self.skipped_samples.items()):
+            out.append(f"skipped {count} keyframes: {reason}")
+        return out
+
+
+def convert_nuscenes(dataroot: str | Path, version: str, out: str | Path, workers: int = 1, config: NuScenesConfig = NuScenesConfig(),
+                     scene_names: list[str] | None = None) -> ConvertSummary:
+    """Convert a nuScenes release at ``dataroot`` into ``out`` (module docstring), with ``workers`` processes.
+
+    ``scene_names`` limits the conversion to those scenes (default: every scene of ``version``).
+    """
+    from .dataset import write_cache
+
+    if version not in VERSIONS:
+        raise ConfigError(f"convert nuscenes --version: expected one of {', '.join(VERSIONS)}, got {version!r}")
+    dataroot, out = Path(dataroot), Path(out)
+    if not (dataroot / version).is_dir():
+        raise DataError(dataroot / version, "tables", f"the {version} JSON tables of a nuScenes dataroot", "missing")
+    if workers < 1:
+        raise ConfigError(f"convert nuscenes --workers: expected >= 1, got {workers}")
+    (out / "scenes").mkdir(parents=True, exist_ok=True)
+    _WORKER["nusc"], _WORKER["maps"] = _load_devkit(str(dataroot), version, None)
+    nusc = _WORKER["nusc"]
+    records = [s for s in nusc.scene if scene_names is None or s["name"] in scene_names]
+    tokens = [s["token"] for s in sorted(records, key=lambda s: s["name"])]
+    try:
+        if workers == 1:
+            _worker_init(str(dataroot), version, config, str(out))
+            results = [_convert_one(t) for t in tokens]
+        else:
+            # fork shares the loaded tables with the workers; spawn (no fork) loads them per worker.
+            ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+            with ctx.Pool(workers, initializer=_worker_init, initargs=(str(dataroot), version, config, str(out))) as pool:
+                results = pool.map(_convert_one, tokens, chunksize=1)
+    finally:
+        _WORKER.clear()
+    summary = ConvertSummary()
+    samples, report = [], SkipReport()
+    cams = {"paths": [], "intrinsics": [], "cam_to_ego": []}
+    scene_rows = []
+    for r in results:
+        if "skipped" in r:
+            summary.skipped_scenes.setdefault(r["skipped"], []).append(r["name"])
+            scene_rows.append({"name": r["name"], "skipped": r["skipped"], "detail": r["detail"]})
+            continue
+        summary.scenes += 1
+        summary.splits[r["split"]] = summary.splits.get(r["split"], 0) + len(r["samples"])
+        scene_rows.append({"name": r["name"], "split": r["split"], "samples": len(r["samples"]), "scene_file": f"scenes/{r['name']}.json"})
+        samples.extend(r["samples"])
+        report.merge(r["report"])
+        for k in cams:
+            cams[k].append(r[k])
+    summary.samples = len(samples)
+    summary.skipped_samples = dict(Counter(report.counts))
+    n = len(config.cameras)
+    arrays = {
+        "channels": np.array(config.cameras),
+        "sample_id": np.array([s.meta.sample_id for s in samples], dtype=str).reshape(-1),
+        "paths": np.concatenate(cams["paths"]) if samples else np.zeros((0, n), dtype="<U1"),
+        "intrinsics": np.concatenate(cams["intrinsics"]) if samples else np.zeros((0, n, 3, 3)),
+        "cam_to_ego": np.concatenate(cams["cam_to_ego"]) if samples else np.zeros((0, n, 4, 4)),
+    }
+
+    def write_npz(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+
+    write_cache(out / "samples", samples, report, {"source": SOURCE, "nuscenes_version": version})
+    _atomic_write(out / "cameras.npz", write_npz)
+    manifest = {
+        "format": FORMAT_NAME, "format_version": FORMAT_VERSION, "nuscenes_version": version, "licence": LICENCE,
+        "config": json.loads(json.dumps(asdict(config), default=list)), "scenes": scene_rows,
+        "summary": {"scenes": summary.scenes, "samples": summary.samples, "splits": summary.splits,
+                    "skipped_scenes": summary.skipped_scenes, "skipped_samples": summary.skipped_samples},
+    }
+    _atomic_write(out / "manifest.json", lambda tmp: tmp.write_text(json.dumps(manifest, indent=1)))
+    return summary
+
+
+# ----------------------------------------------------------------------------------------------
+# Reading a conversion back, and camera batches
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    """The cameras of one sample: ``paths`` (N, relative to the dataroot), ``intrinsics [N, 3, 3]``,
+    ``cam_to_ego [N, 4, 4]`` (see :class:`CameraTimeline`)."""
+
+    paths: tuple
+    intrinsics: np.ndarray
+    cam_to_ego: np.ndarray
+
+
+@dataclass(frozen=True)
+class ConvertedNuScenes:
+    """A conversion read back: ``samples[i]`` goes with ``cameras[i]`` and ``splits[i]``."""
+
+    samples: list
+    cameras: list
+    splits: list
+    report: SkipReport
+    manifest: dict
+
+    def indices(self, split: str) -> list[int]:
+        """Sample indices of one split (``train``, ``val``, ``test`` or ``unlisted``)."""
+        return [i for i, s in enumerate(self.splits) if s == split]
+
+
+def load_converted(out: str | Path) -> ConvertedNuScenes:
+    """Read what :func:`convert_nuscenes` wrote to ``out``; :class:`DataError` when incomplete."""
+    from .dataset import read_cache
+
+    out = Path(out)
+    mpath = out / "manifest.json"
+    if not mpath.is_file():
+        raise DataError(mpath, "manifest", "a finished nuScenes conversion (manifest written last)", "missing")
+    try:
+        manifest = json.loads(mpath.read_text())
+    except json.JSONDecodeError as exc:
+        raise DataError(mpath, "json", "valid JSON", f"line {exc.lineno}: {exc.msg}") from None
+    if manifest.get("format") != FORMAT_NAME or manifest.get("format_version") != FORMAT_VERSION:
+        raise DataError(mpath, "format", f"{FORMAT_NAME} version {FORMAT_VERSION}", f"{manifest.get('format')} {manifest.get('format_version')}")
+    samples, report = read_cache(out / "samples")
+    try:
+        with np.load(out / "cameras.npz", allow_pickle=False) as z:
+            cam = {k: z[k] for k in ("sample_id", "paths", "intrinsics", "cam_to_ego")}
+    except (OSError, KeyError, ValueError) as exc:
+        raise DataError(out / "cameras.npz", "arrays", "sample_id, paths, intrinsics, cam_to_ego", str(exc)[:80]) from None
+    ids = [s.meta.sample_id for s in samples]
+    if list(cam["sample_id"]) != ids:
+        raise DataError(out / "cameras.npz", "sample_id", "the samples of samples/ in the same order", f"{len(cam['sample_id'])} ids")
+    cameras = [CameraFrame(tuple(str(p) for p in cam["paths"][i]), cam["intrinsics"][i], cam["cam_to_ego"][i]) for i in range(len(ids))]
+    split_of = {r["name"]: r.get("split", "unlisted") for r in manifest["scenes"]}
+    return ConvertedNuScenes(samples, cameras, [split_of.get(s.meta.scene_id, "unlisted") for s in samples], report, manifest)
+
+
+def load_images(dataroot: str | Path, frame: CameraFrame, image_size: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Images ``[N, 3, H, W]`` float32 RGB in [0, 1] resized to ``image_size = (H, W)``, and the
+    intrinsics ``[N, 3, 3]`` scaled to that size (``u' = u * W / W0``, ``v' = v * H / H0``)."""
+    import cv2
+
+    h, w = int(image_size[0]), int(image_size[1])
+    images, intr = np.empty((len(frame.paths), 3, h, w), np.float32), frame.intrinsics.copy()
+    for c, rel in enumerate(frame.paths):
+        path = Path(dataroot) / rel
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise DataError(path, "image", "a readable camera image", "missing or unreadable")
+        h0, w0 = img.shape[:2]
+        img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if w < w0 else cv2.INTER_LINEAR)
+        images[c] = img[:, :, ::-1].transpose(2, 0, 1) / np.float32(255.0)
+        intr[c, 0] *= w / w0
+        intr[c, 1] *= h / h0
+    return images, intr
+
+
+class CameraSampleDataset(torch.utils.data.Dataset):
+    """Items ``(Sample, CameraFrame-with-images)`` of a conversion; batch with :func:`collate_camera_samples`.
+
+    ``image_size`` (H, W) is the network input size; ``indices`` selects samples (e.g.
+    ``converted.indices("train")``).
+    """
+
+    def __init__(self, converted: ConvertedNuScenes, dataroot: str | Path, image_size: tuple = (256, 704), indices: list | None = None) -> None:
+        self.converted, self.dataroot, self.image_size = converted, Path(dataroot), tuple(image_size)
+        self.indices = list(range(len(converted.samples))) if indices is None else list(indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int):
+        j = self.indices[i]
+        frame = self.converted.cameras[j]
+        images, intr = load_images(self.dataroot, frame, self.image_size)
+        return self.converted.samples[j], images, intr, frame.cam_to_ego
+
+
+def collate_camera_samples(items) -> tuple[InputBatch, TargetBatch]:
+    """``[(Sample, images [N,3,H,W], intrinsics [N,3,3], cam_to_ego [N,4,4])]`` -> batches with cameras."""
+    inputs, targets = collate([it[0] for it in items])
+    t = lambda k: torch.from_numpy(np.stack([it[k] for it in items]).astype(np.float32))  # noqa: E731
+    cams = CameraInputs(images=t(1), intrinsics=t(2), cam_to_ego=t(3))
+    return replace(inputs, cameras=cams), targets
+
+
+__all__ = [
+    "CAMERA_CHANNELS", "NuScenesConfig", "MapIndex", "CameraTimeline", "SceneSkipped", "convert_scene", "convert_nuscenes",
+    "ConvertSummary", "CameraFrame", "ConvertedNuScenes", "load_converted", "load_images", "CameraSampleDataset",
+    "collate_camera_samples", "agent_class", "quaternion_yaw", "quaternion_matrix", "pose_matrix", "finite_difference_velocity",
+]
