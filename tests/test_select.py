@@ -538,3 +538,15 @@ def test_batch_of_32_mixed_cases_equals_each_frame_alone(cases):
         for name in ("index", "num_col", "kept", "agent_hit_steps", "bd_steps", "unc_flag"):
             assert torch.equal(getattr(one, name)[0], getattr(sel, name)[i]), (i, name)
     assert len(set(sel.index.tolist())) > 1 and len(set(sel.num_col.amin(-1).tolist())) > 1
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_gives_the_cpu_result(cases):
+    # Stable cases only: the GPU may round a distance on a threshold edge the other way.
+    traj, logits, mp, ag, map_mask, agent_mask = reference_batch([c for c in cases if c["vad_fixed"]["stable"]])
+    cpu = select_trajectory(traj, logits, mp, ag, UCASConfig.vad(), map_mask=map_mask, agent_mask=agent_mask)
+    dev = torch.device("cuda")
+    gpu = select_trajectory(traj.to(dev), logits.to(dev), mp.to(dev), ag.to(dev), UCASConfig.vad(), map_mask=map_mask.to(dev), agent_mask=agent_mask.to(dev))
+    for name in ("index", "num_col", "kept", "agent_hit_steps", "bd_steps", "unc_flag"):
+        assert torch.equal(getattr(gpu, name).cpu(), getattr(cpu, name)), name
