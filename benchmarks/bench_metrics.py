@@ -14,6 +14,7 @@ extrapolated to the full set. Both are checked to agree on the subset.
 from __future__ import annotations
 
 import argparse
+import resource
 import time
 
 import numpy as np
@@ -138,6 +139,7 @@ def main() -> None:
     plan, tg = make_scenes(args.samples, args.obstacles)
     print(f"built {args.samples} scenes x {args.obstacles} obstacles/frame in {time.perf_counter() - t0:.1f} s")
     cfg = P.PlanningMetricConfig()
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
     compute_metrics(plan[:50], P.PlanningTargets(*(getattr(tg, f)[:50] for f in ("ego_future", "ego_future_mask", "obstacle_boxes", "obstacle_cls", "obstacle_mask", "complete")), tg.drivable[:50]))
     t0, c0 = time.perf_counter(), time.process_time()
@@ -151,6 +153,8 @@ def main() -> None:
     print(f"vectorised, all planning metrics over {args.samples} samples: {total:.2f} s wall, {total_cpu:.2f} s CPU")
     for name, (sec, cpu) in per.items():
         print(f"  {name:22s} {sec:6.3f} s wall {cpu:6.3f} s CPU   mean value {results[name].value.mean():.4f}")
+    inputs_mb = sum(getattr(tg, f).nbytes for f in ("ego_future", "obstacle_boxes", "obstacle_cls", "obstacle_mask")) / 2**20
+    print(f"peak RSS {rss_before:.0f} MiB after building the scenes, {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB after the metrics (numeric inputs {inputs_mb:.0f} MiB; obstacles are processed {cfg.chunk_samples} samples at a time)")
 
     m = args.loop_samples
     sub = P.PlanningTargets(*(getattr(tg, f)[:m] for f in ("ego_future", "ego_future_mask", "obstacle_boxes", "obstacle_cls", "obstacle_mask", "complete")), tg.drivable[:m])

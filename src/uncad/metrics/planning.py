@@ -257,12 +257,20 @@ def _near_pairs(trajs: np.ndarray, boxes: np.ndarray, active: np.ndarray, reach_
 
     A pair is kept when the obstacle's circumscribed circle reaches within ``reach_x`` / ``reach_y``
     (metres) of the footprint centre (``offset`` ahead of the waypoint along x) along each axis;
-    the reaches are chosen by the callers to be conservative, so no hit is ever dropped.
+    the reaches are chosen by the callers to be conservative, so no hit is ever dropped. Float32
+    is ample here: the margins are centimetres to metres, far above its rounding.
     """
-    r_ob = np.hypot(boxes[..., 3], boxes[..., 4])[:, None] / 2.0  # [N, 1, T, K]
-    dx = np.abs(boxes[:, None, :, :, 0] - (trajs[..., 0] + offset)[..., None])
-    dy = np.abs(boxes[:, None, :, :, 1] - trajs[..., 1][..., None])
-    return active[:, None] & (dx <= r_ob + reach_x) & (dy <= r_ob + reach_y)
+    b32 = boxes.astype(np.float32)
+    r_ob = (np.hypot(b32[..., 3], b32[..., 4]) / 2)[:, None]  # [N, 1, T, K]
+    t32 = trajs.astype(np.float32)
+    dx = b32[:, None, :, :, 0] - (t32[..., 0] + np.float32(offset))[..., None]
+    np.abs(dx, out=dx)
+    near = dx <= r_ob + np.float32(reach_x)
+    dy = b32[:, None, :, :, 1] - t32[..., 1][..., None]
+    np.abs(dy, out=dy)
+    near &= dy <= r_ob + np.float32(reach_y)
+    near &= active[:, None]
+    return near
 
 
 def _grid_collision(trajs: np.ndarray, targets: PlanningTargets, variant: "GridVariant", cfg: PlanningMetricConfig) -> np.ndarray:
@@ -401,22 +409,22 @@ def _sat_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _box_collision(trajs: np.ndarray, targets: PlanningTargets, cfg: PlanningMetricConfig) -> np.ndarray:
     """SparseDrive oriented-box hits ``[N, R, T]`` of the ego at ``trajs [N, R, T, 2]``."""
     n, r, t, _ = trajs.shape
-    flat = trajs.reshape(n * r, t, 2)
-    yaw = sparsedrive_heading(flat, cfg.box_static_distance, cfg.box_lidar_zero_motion)
-    ego = _ego_boxes(flat, yaw, cfg).reshape(n, r, t, 4, 2)
-    active = targets.obstacle_mask
-    if cfg.box_classes is not None:
-        active = active & np.isin(targets.obstacle_cls, cfg.box_classes)
+    hit = np.zeros((n, r, t), dtype=bool)
     # Circle pre-test around the shifted footprint centre; only pairs that pass get the exact test.
     reach = np.hypot(cfg.ego_length, cfg.ego_width) / 2.0 + abs(cfg.ego_center_offset)
-    near = _near_pairs(trajs, targets.obstacle_boxes, active, reach, reach, 0.0)
-    ni, ri, ti, ki = np.nonzero(near)
-    hit = np.zeros((n, r, t), dtype=bool)
-    if len(ni):
-        o = targets.obstacle_boxes[ni, ti, ki]
-        corners = box_corners(o[:, 0], o[:, 1], o[:, 2], o[:, 3], o[:, 4])
-        inter = _sat_overlap(ego[ni, ri, ti], corners)
-        hit[ni[inter], ri[inter], ti[inter]] = True
+    for s in range(0, n, cfg.chunk_samples):
+        sl = slice(s, s + cfg.chunk_samples)
+        tr, ob = trajs[sl], targets.obstacle_boxes[sl]
+        yaw = sparsedrive_heading(tr.reshape(-1, t, 2), cfg.box_static_distance, cfg.box_lidar_zero_motion)
+        ego = _ego_boxes(tr.reshape(-1, t, 2), yaw, cfg).reshape(tr.shape[:3] + (4, 2))
+        active = targets.obstacle_mask[sl]
+        if cfg.box_classes is not None:
+            active = active & np.isin(targets.obstacle_cls[sl], cfg.box_classes)
+        ni, ri, ti, ki = np.nonzero(_near_pairs(tr, ob, active, reach, reach, 0.0))
+        if len(ni):
+            o = ob[ni, ti, ki]
+            inter = _sat_overlap(ego[ni, ri, ti], box_corners(o[:, 0], o[:, 1], o[:, 2], o[:, 3], o[:, 4]))
+            hit[sl][ni[inter], ri[inter], ti[inter]] = True
     return hit
 
 
