@@ -522,6 +522,18 @@ def test_batched_equals_per_frame_oracle(name):
     assert cfg.use_uncertainty is False or sel.unc_flag_raw.any()
 
 
+def test_candidate_order_does_not_matter():
+    """Permuting the candidates permutes every per-candidate term and keeps the chosen path."""
+    gen = torch.Generator().manual_seed(3)
+    traj, logits, mp, ag, map_mask, agent_mask = random_batch(gen, B=8)
+    perm = torch.randperm(traj.shape[1], generator=gen)
+    a = select_trajectory(traj, logits, mp, ag, UCASConfig.vad(), map_mask=map_mask, agent_mask=agent_mask)
+    b = select_trajectory(traj[:, perm], logits[:, perm], mp, ag, UCASConfig.vad(), map_mask=map_mask, agent_mask=agent_mask)
+    for name in ("num_col", "kept", "min_nll", "agent_hits", "unc_flag", "rescored_logits"):
+        assert torch.equal(getattr(a, name)[:, perm], getattr(b, name)), name
+    assert torch.equal(a.traj, b.traj) and torch.equal(perm[b.index], a.index)
+
+
 def test_batch_of_32_mixed_cases_equals_each_frame_alone(cases):
     """No batch-size-1 assumption: 32 mixed reference + random frames, batched vs one at a time."""
     ref = reference_batch([cases[i] for i in range(0, 300, 10)] + [cases[1], cases[2]], dtype=torch.float64)
