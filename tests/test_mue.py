@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -374,3 +376,26 @@ def test_overfits_one_sample_below_one_metre(mode):
     for q, g in zip(m.pred.tolist(), m.gt.tolist()):
         c = int(tg.map_cls[0, g])
         assert scores[q, c] > scores[unmatched, c].max()
+
+
+def test_scale_learns_where_the_ground_truth_is_noisy():
+    """The boundary's GT jitters sideways by N(0, 1 m) from step to step, the divider's never:
+    the NLL-trained b_y of the boundary grows towards E|noise| = 0.8 m, the divider's stays small."""
+    torch.manual_seed(0)
+    dec = MapDecoder(tiny_cfg(num_queries=6))
+    feats = features(1)
+    _, clean = collate([sample([DIVIDER, BOUNDARY])])
+    opt = torch.optim.AdamW(dec.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(200):
+        pts = clean.map_points.clone()
+        pts[0, 1, :, 1] += torch.randn(1, generator=g)
+        opt.zero_grad()
+        map_loss(dec(feats).layers, dataclasses.replace(clean, map_points=pts))["map_total"].backward()
+        opt.step()
+    with torch.no_grad():
+        final = dec(feats).final
+    m = match_map(final.points, final.logits, clean.map_points, clean.map_cls, clean.map_mask, ROI)
+    b_y = {int(gt): float(final.scale[0, q, :, 1].mean()) for q, gt in zip(m.pred, m.gt)}
+    assert b_y[1] > 3.0 * b_y[0]
+    assert 0.3 < b_y[1] < 2.0
