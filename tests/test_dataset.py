@@ -202,6 +202,8 @@ def test_specs_and_bad_specs(tmp_path):
     assert len(scenes) == 2 and all(s.metadata.source == "procedural" for s in scenes)
     again = load_scenes("procedural:2:0")
     np.testing.assert_array_equal(scenes[0].ego_xy, again[0].ego_xy)
+    sharp = load_scenes("procedural-sharp:3:0")
+    assert all(s.metadata.extra["layout"] == "curve" and s.metadata.extra["curve_radius_min"] <= 30.0 for s in sharp)
 
 
 # ---------------------------------------------------------------- real data (the shipped copies)
@@ -252,9 +254,10 @@ def test_cli_inspect_and_render(tmp_path, capsys):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size < 300_000
     assert "scene-0655:00065" in capsys.readouterr().out
     # Bad input: one line on stderr, exit code 2, nothing written.
-    assert main(["data", "render", "real-val", "--index", "999", "--out", str(tmp_path / "x.png")]) == 2
+    n = len(build_samples(load_scenes("procedural:1:0")[0], SampleConfig(), IDEAL)[0])
+    assert main(["data", "render", "procedural:1:0", "--index", str(n), "--out", str(tmp_path / "x.png")]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "--index" in err and "below 105" in err
+    assert err.count("\n") == 0 and "--index" in err and f"below {n}" in err
     assert not (tmp_path / "x.png").exists()
     assert main(["data", "inspect", str(tmp_path / "missing")]) == 2
     assert "data spec" in capsys.readouterr().err

@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ren = dsub.add_parser(
         "render",
         help="draw one sample and its perception raster to a PNG",
-        description="Cut the samples of PATH_OR_SPEC in order (scene by scene, 2 Hz steps) and draw sample number INDEX: "
+        description="Cut the samples of PATH_OR_SPEC in order (scene by scene, 2 Hz steps) and draw sample number I (--index): "
         "drivable area, map by class, agents with their futures, obstacles, ego history and GT future, and the 8 "
         "simulated raster channels beside it.",
     )
