@@ -2,8 +2,11 @@
 
 ``Q_unc = MLP(sqrt(2) * b)`` per point (sqrt(2) b is the Laplace standard deviation), then
 ``Q_m' = pool_P( LN( Linear( ReLU( LN(Q_point + Q_unc) ) ) ) )``, "add then LN-ReLU-Linear-LN"
-as the VAD variant of UncAD does, max-pooled over the P points of each element. The scale is
-not detached: downstream prediction/planning losses train the b-head through Q_m'.
+as the VAD variant of UncAD does, max-pooled over the P points of each element. The paper's
+equation writes ``MLP([Q_m, Q_unc])`` (concatenation); a linear layer on a concatenation is a
+sum of two linear maps, so adding the already-projected ``Q_unc`` is the same family of
+functions at half the width. The scale is not detached: downstream prediction/planning losses
+train the b-head through Q_m'.
 
 The std enters in metres (what :class:`~uncad.predictions.MapPrediction` carries), not in the
 normalised ROI units the authors feed: metres put typical values (0.1-5) in a range an MLP
