@@ -264,3 +264,42 @@ def test_properties_of_random_scenes(traj, obstacles, hole):
     for name, r in moved.items():
         assert np.isfinite(r.value).all(), name
     assert moved["l2"].value == pytest.approx(np.full((1, T), np.hypot(1.7, 1.7)))
+
+
+def _brute_force_grid(plan, boxes, cfg=PlanningMetricConfig()):
+    """The obvious ST-P3 implementation: paint a full 200 x 200 grid per step with cv2."""
+    import cv2
+
+    from uncad.geometry import box_corners
+    from uncad.metrics.planning import _ego_cell_pattern
+
+    n, r = cfg.grid_size, cfg.grid_resolution
+    b = -cfg.grid_half_extent + r / 2
+    pat = _ego_cell_pattern(cfg)
+    out = np.zeros(T, bool)
+    for t in range(T):
+        img = np.zeros((n, n), np.uint8)
+        for box in boxes:
+            c = box_corners(*box)
+            verts = np.stack([np.round((-c[:, 1] - b + r / 2) / r), np.round((-c[:, 0] - b + r / 2) / r)], -1)
+            cv2.fillPoly(img, [verts.astype(np.int32)], 1)
+        rows = np.clip(np.trunc(n - (plan[t, 0] / r + pat[:, 0])), 0, n - 1).astype(int)
+        cols = np.clip(np.trunc(-plan[t, 1] / r + pat[:, 1]), 0, n - 1).astype(int)
+        out[t] = img[rows, cols].any()
+    return out
+
+
+def test_grid_border_obstacles_and_off_grid_waypoints_match_a_full_raster():
+    # Obstacles straddling the +-50 m grid edge (OpenCV clips their outline there) and waypoints
+    # beyond the edge (their cells are clipped onto the border, as in the references).
+    rng = np.random.default_rng(7)
+    far_gt = np.stack([np.zeros(T), np.full(T, -30.0)], -1)  # GT well away from everything
+    hits = 0
+    for _ in range(30):
+        plan = np.stack([np.linspace(44, 56, T) + rng.normal(0, 1, T), rng.normal(0, 2, T)], -1)
+        boxes = [[rng.uniform(46, 54), rng.uniform(-4, 4), rng.uniform(-3, 3), rng.uniform(1, 8), rng.uniform(0.5, 3)] for _ in range(4)]
+        tg = targets(gt=far_gt, boxes=boxes, cls=[AgentClass.VEHICLE] * 4)
+        res = collision_grid(plan[None], tg)
+        np.testing.assert_array_equal(res.value[0].astype(bool), _brute_force_grid(plan, boxes))
+        hits += int(res.value.sum())
+    assert hits > 20  # the scenes do exercise collisions at the border

@@ -18,7 +18,7 @@ from typing import Any, Sequence
 import numpy as np
 import shapely
 
-from ..errors import ContractError
+from ..errors import ConfigError, ContractError
 from ..geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH, box_corners
 from ..scene import AgentClass, Targets, check_array
 from .raster import cells_filled
@@ -140,9 +140,6 @@ def check_plans(plans: Any, targets: PlanningTargets, who: str = "plans") -> np.
 # Configuration
 # ----------------------------------------------------------------------------------------------
 
-_VEHICLES = (int(AgentClass.VEHICLE), int(AgentClass.CYCLIST))
-
-
 @dataclass(frozen=True)
 class PlanningMetricConfig:
     """Every threshold of the planning metrics; defaults follow the published references.
@@ -167,17 +164,15 @@ class PlanningMetricConfig:
     grid_half_extent: float = 50.0
     grid_resolution: float = 0.5
     grid_classes: tuple = (int(AgentClass.VEHICLE), int(AgentClass.PEDESTRIAN), int(AgentClass.CYCLIST))
-    grid_vehicle_classes: tuple = _VEHICLES
+    grid_vehicle_classes: tuple = (int(AgentClass.VEHICLE), int(AgentClass.CYCLIST))
     box_classes: tuple | None = None
     box_static_distance: float = 0.5
     box_lidar_zero_motion: bool = False
     chunk_samples: int = 1024
 
     def __post_init__(self) -> None:
-        for name in ("ego_length", "ego_width", "grid_half_extent", "grid_resolution", "box_static_distance"):
+        for name in ("ego_length", "ego_width", "grid_half_extent", "grid_resolution", "box_static_distance", "chunk_samples"):
             if not getattr(self, name) > 0:
-                from ..errors import ConfigError
-
                 raise ConfigError(f"PlanningMetricConfig.{name}: expected a positive number, got {getattr(self, name)}")
 
     @property
@@ -200,6 +195,15 @@ def l2_error(plans: Any, targets: PlanningTargets) -> MetricResult:
 # ----------------------------------------------------------------------------------------------
 # Collision, grid variant (ST-P3 / VAD / UniAD)
 # ----------------------------------------------------------------------------------------------
+
+
+class GridVariant(str, Enum):
+    """Whose occupancy grid: VAD/ST-P3 (vehicles + pedestrians, image rows running backward) or
+    UniAD (vehicles only, rows running forward; the truncation then lands one cell further back
+    whenever the waypoint is not on a cell boundary)."""
+
+    VAD = "vad"
+    UNIAD = "uniad"
 
 
 def _ego_cell_pattern(cfg: PlanningMetricConfig) -> np.ndarray:
@@ -273,7 +277,7 @@ def _near_pairs(trajs: np.ndarray, boxes: np.ndarray, active: np.ndarray, reach_
     return near
 
 
-def _grid_collision(trajs: np.ndarray, targets: PlanningTargets, variant: "GridVariant", cfg: PlanningMetricConfig) -> np.ndarray:
+def _grid_collision(trajs: np.ndarray, targets: PlanningTargets, variant: GridVariant, cfg: PlanningMetricConfig) -> np.ndarray:
     """ST-P3 grid hits ``[N, R, T]`` of the ego box at waypoints ``trajs [N, R, T, 2]``.
 
     Obstacles are turned into integer polygons only where they come near the ego: the ego cells
@@ -323,15 +327,6 @@ def _cv2_cells_filled(verts: np.ndarray, cells: np.ndarray, n_grid: int) -> bool
     img = np.zeros((n_grid, n_grid), np.uint8)
     cv2.fillPoly(img, [verts.astype(np.int32)], 1)
     return bool(img[cells[:, 0], cells[:, 1]].any())
-
-
-class GridVariant(str, Enum):
-    """Whose occupancy grid: VAD/ST-P3 (vehicles + pedestrians, image rows running backward) or
-    UniAD (vehicles only, rows running forward; the truncation then lands one cell further back
-    whenever the waypoint is not on a cell boundary)."""
-
-    VAD = "vad"
-    UNIAD = "uniad"
 
 
 def collision_grid(
