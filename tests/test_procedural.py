@@ -177,6 +177,12 @@ def test_sharp_curve_radius_is_what_the_ego_drives():
         seen += 1
         assert r.min() >= 0.97 * cfg.curve_radius[0]
         assert r.min() == pytest.approx(info["ego_lane_radius"], rel=0.03)
+        # the expert slows for the bend: lateral acceleration stays at its comfort bound
+        speed = np.linalg.norm(np.gradient(sc.ego_xy, sc.dt, axis=0), axis=1)
+        lateral = speed * np.abs(np.gradient(np.unwrap(sc.ego_yaw), sc.dt))
+        assert lateral.max() <= 1.05 * cfg.ego_idm.lateral_accel
+        assert lateral.max() >= 0.8 * cfg.ego_idm.lateral_accel  # ... and uses it, not crawling
+        assert np.gradient(speed, sc.dt).min() >= -cfg.ego_idm.max_decel
     assert seen >= 4
 
 

@@ -98,6 +98,11 @@ class ProceduralConfig:
     # World placement: random rotation and a translation within +-world_offset
     world_offset: float = 500.0
 
+    # Speed-limit tracking: a vehicle above its planned limit brakes to meet the limit this many
+    # seconds of travel ahead (IDM's free-road term alone lets it overshoot bends by ~25 %).
+    speed_preview: float = 0.2
+    speed_smoothing: float = 8.0  # m: window that rounds the corners of the planned speed profile
+
     # Geometry sampling
     point_spacing: float = 0.5  # route and lane polylines, metres
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import minimum_filter1d, uniform_filter1d
 
 from ...errors import ContractError
 from .config import IDMParams, ProceduralConfig
@@ -155,7 +156,7 @@ class _Routes:
         return p0 + w[..., None] * (p1 - p0), y0 + w * (y1 - y0)
 
 
-def _speed_limits(routes: _Routes, specs: list[VehicleSpec]) -> np.ndarray:
+def _speed_limits(routes: _Routes, specs: list[VehicleSpec], smooth: float) -> np.ndarray:
     """``[A, N]`` speed limit along each route: desired speed, curvature limit, planned braking."""
     a_lat = np.array([sp.idm.lateral_accel for sp in specs])[:, None]
     b = np.array([sp.idm.comfort_decel for sp in specs])[:, None]
@@ -164,7 +165,11 @@ def _speed_limits(routes: _Routes, specs: list[VehicleSpec]) -> np.ndarray:
     s = np.arange(vlim.shape[1])[None, :] * routes.ds
     # v(s)^2 <= min_{s' >= s} vlim(s')^2 + 2 b (s' - s): a reverse running minimum
     reach = np.minimum.accumulate((vlim**2 + 2 * b * s)[:, ::-1], axis=1)[:, ::-1] - 2 * b * s
-    return np.sqrt(np.maximum(reach, 0.0))
+    profile = np.sqrt(np.maximum(reach, 0.0))
+    # Round the corners of the profile so braking and the bend ramp in instead of stepping (jerk):
+    # a sliding minimum then a sliding mean of the same window never exceeds the limit.
+    w = max(int(round(smooth / routes.ds)), 1)
+    return uniform_filter1d(minimum_filter1d(profile, w, axis=1, mode="nearest"), w, axis=1, mode="nearest")
 
 
 def _crosswalk_crossings(net: RoadNetwork, routes: _Routes, stop_margin: float):
@@ -200,7 +205,7 @@ def simulate(
     dt = float(times[1] - times[0]) if t_n > 1 else cfg.dt
     peds = peds if peds is not None else Pedestrians.empty(t_n)
     routes = _Routes(net, specs, cfg.point_spacing)
-    vlim_table = _speed_limits(routes, specs)
+    vlim_table = _speed_limits(routes, specs, cfg.speed_smoothing)
     a_n = len(specs)
     ar = np.arange(a_n)
 
@@ -257,6 +262,12 @@ def simulate(
         gaps = np.where(ahead, pos - half_len[None, :] - (s + front)[:, None], np.inf)
         lead = gaps.argmin(axis=1)
         gap = gaps[ar, lead]
+        if t == 0:
+            # Start on the planned profile and able to stop comfortably behind the vehicle ahead,
+            # so a scene does not open with an emergency brake.
+            v_plan = vlim_table[ar, np.minimum((s / routes.ds).astype(np.int64), last_idx)]
+            v_safe = v[lead] + np.sqrt(2.0 * b_comf * np.maximum(gap - s_min, 0.0))
+            v = np.minimum(v, np.minimum(v_plan, v_safe))
         dv = v - v[lead]
         pending = ~active & ~done & (spawn <= times[t])
         if pending.any():  # spawns wait until their entry is clear
@@ -284,10 +295,16 @@ def simulate(
         # --- IDM (x / inf = 0 drops absent obstacles)
         v0 = np.maximum(vlim_table[ar, np.minimum((s / routes.ds).astype(np.int64), last_idx)], 1e-3)
         free = 1.0 - (v / v0) ** delta
+        # IDM's free-road term only nudges a vehicle that is above its limit; to hold the planned
+        # profile (and so the lateral-acceleration bound) brake to meet the limit a short
+        # `preview` ahead (about one step: the profile already contains the braking envelope).
+        preview = np.maximum(v * cfg.speed_preview, routes.ds)
+        v_ahead = vlim_table[ar, np.minimum(((s + preview) / routes.ds).astype(np.int64), last_idx)]
+        acc_limit = (v_ahead * v_ahead - v * v) / (2.0 * preview)
         s_star_lead = s_min + np.maximum(0.0, v * headway + v * dv / sqrt_ab)
         s_star_stop = s_min + v * headway + v * v / sqrt_ab
         inter = np.maximum((s_star_lead / np.maximum(gap, 0.1)) ** 2, (s_star_stop / gap_stop) ** 2)
-        acc = a_max * (free - inter)
+        acc = np.minimum(a_max * (free - inter), np.where(v > v_ahead, acc_limit, np.inf))
         acc = np.where(stops, np.minimum(acc, -v / dt), acc)  # a vehicle that wants to stand still
         acc = np.minimum(np.maximum(acc, -b_max), a_max)
         v_new = np.maximum(v + acc * dt, 0.0)
