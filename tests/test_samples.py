@@ -274,3 +274,16 @@ def test_real_val_samples_obey_the_contract(real_val_samples):
     assert {int(AgentClass.VEHICLE), int(AgentClass.PEDESTRIAN)} <= set(agents.tolist())
     assert sum(s.targets.complete for s in samples) > 0.8 * len(samples)
     assert all(s.targets.obstacle_mask.any() for s in samples if s.meta.source == "av2")
+
+
+def test_arc_length_resampling_matches_shapely_interpolation():
+    from uncad.data.samples import _resample_lines
+
+    rng = np.random.default_rng(0)
+    lines = [shapely.LineString(np.cumsum(rng.normal(size=(int(rng.integers(2, 9)), 2)), 0)) for _ in range(40)]
+    lines.append(shapely.LineString([[0, 0], [0, 0], [1, 0], [1, 0], [3, 0]]))  # repeated points
+    lines = np.array(lines, dtype=object)
+    for closed, frac in ((False, np.linspace(0, 1, 20)), (True, np.linspace(0, 1, 21)[:-1])):
+        ref = shapely.get_coordinates(shapely.line_interpolate_point(lines[:, None], frac[None], normalized=True).ravel()).reshape(len(lines), 20, 2)
+        np.testing.assert_allclose(_resample_lines(lines, 20, closed), ref, atol=1e-9)
+    np.testing.assert_allclose(_resample_lines(lines[-1:], 4, False)[0], [[0, 0], [1, 0], [2, 0], [3, 0]], atol=1e-12)

@@ -186,10 +186,22 @@ def _resample_lines(lines: np.ndarray, num: int, closed: bool) -> np.ndarray:
     """``[P]`` LineStrings -> ``[P, num, 2]`` points evenly spaced by arc length.
 
     ``closed``: the lines are rings; ``num`` distinct points are spread over the whole ring.
+    Vectorised over all lines at once on their flat coordinates (no per-point shapely objects).
     """
+    coords, owner = shapely.get_coordinates(lines, return_index=True)
+    n = len(lines)
+    first = np.searchsorted(owner, np.arange(n))
+    last = np.searchsorted(owner, np.arange(n), side="right") - 1
+    seg = np.linalg.norm(np.diff(coords, axis=0), axis=1)
+    seg[owner[1:] != owner[:-1]] = 0.0  # no length across the gap between two lines
+    cum = np.concatenate([[0.0], np.cumsum(seg)])  # arc length along the concatenation
+    total = cum[last] - cum[first]
     frac = np.linspace(0.0, 1.0, num + 1)[:-1] if closed else np.linspace(0.0, 1.0, num)
-    pts = shapely.line_interpolate_point(lines[:, None], frac[None, :], normalized=True)
-    return shapely.get_coordinates(pts.ravel()).reshape(len(lines), num, 2)
+    target = cum[first][:, None] + frac[None, :] * total[:, None]  # [P, num] global arc position
+    j = np.clip(np.searchsorted(cum, target, side="right"), first[:, None] + 1, last[:, None])  # segment end point
+    span = cum[j] - cum[j - 1]
+    t = np.where(span > 0, (target - cum[j - 1]) / np.where(span > 0, span, 1.0), 0.0)
+    return coords[j - 1] + t[..., None] * (coords[j] - coords[j - 1])
 
 
 def _clip_map(geo: _SceneGeometry, origin_xy, origin_yaw, cfg: SampleConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -212,7 +224,8 @@ def _clip_map(geo: _SceneGeometry, origin_xy, origin_yaw, cfg: SampleConfig) -> 
             classes.append(np.full(int(keep.sum()), int(MapClass.PED_CROSSING), dtype=np.int64))
     if not pieces:
         return np.zeros((0, cfg.map_points, 2), np.float32), np.zeros(0, np.int64)
-    local = world_to_local(np.concatenate(pieces), origin_xy, origin_yaw)
+    c, s_ = np.cos(origin_yaw), np.sin(origin_yaw)
+    local = (np.concatenate(pieces) - origin_xy) @ np.array([[c, -s_], [s_, c]])
     # Clipped points lie on the ROI edge up to rounding; keep them inside exactly.
     local[..., 0] = np.clip(local[..., 0], *cfg.roi_x)
     local[..., 1] = np.clip(local[..., 1], *cfg.roi_y)
