@@ -138,3 +138,24 @@ def test_bad_config():
         PerceptionConfig(dropout=1.5)
     with pytest.raises(ConfigError, match="resolution"):
         PerceptionConfig(resolution=0.0)
+
+
+def test_ideal_raster_agrees_with_the_sample_targets_on_real_data():
+    # The raster and the GT vectors come from the same map: with degradations off, every GT map
+    # point and agent centre of real samples lands on (or next to) a lit pixel of its layer.
+    from uncad.data.samples import SampleConfig, build_samples
+    from uncad.data.splits import load_scenes
+
+    for scene in load_scenes("real-val"):
+        for s in build_samples(scene, SampleConfig(), IDEAL)[0][::4]:
+            t = s.targets
+            for cls, ch in ((0, Channel.DIVIDER), (1, Channel.PED_CROSSING), (2, Channel.BOUNDARY)):
+                pts = t.map_points[t.map_cls == cls].reshape(-1, 2)
+                if not len(pts):
+                    continue
+                lit = cv2.dilate(s.inputs.raster[ch], np.ones((3, 3)))
+                rc = np.clip(np.round(ego_to_raster(pts)).astype(int), 0, [119, 59])
+                assert lit[rc[:, 0], rc[:, 1]].min() == 1.0, (s.meta.sample_id, ch.name)
+            if len(t.agent_boxes):
+                rc = np.clip(np.round(ego_to_raster(t.agent_boxes[:, :2])).astype(int), 0, [119, 59])
+                assert s.inputs.raster[Channel.AGENTS_T0][rc[:, 0], rc[:, 1]].min() == 1.0, s.meta.sample_id

@@ -218,6 +218,7 @@ class SceneLayers:
         return cls(pts, counts, np.array(chans, dtype=np.int64), bbox)
 
 
+_PAD = 1  # drawing margin in pixels (see render_layers)
 _MAP_CHANNEL_OF_CLASS = {MapClass.DIVIDER: Channel.DIVIDER, MapClass.PED_CROSSING: Channel.PED_CROSSING, MapClass.BOUNDARY: Channel.BOUNDARY}
 _FILLED = (Channel.PED_CROSSING, Channel.DRIVABLE)
 
@@ -239,10 +240,15 @@ def _world_to_ego(origin_xy, origin_yaw: float) -> np.ndarray:
     return np.array([[c, s, -(c * o[0] + s * o[1])], [-s, c, s * o[0] - c * o[1]], [0.0, 0.0, 1.0]])
 
 
-def _ego_to_fixed_point(config: PerceptionConfig) -> np.ndarray:
-    """3x3 transform: ego metres -> OpenCV fixed-point (col, row), the affine form of :func:`ego_to_raster`."""
+def _ego_to_fixed_point(config: PerceptionConfig, pad: int = 0) -> np.ndarray:
+    """3x3 transform: ego metres -> OpenCV fixed-point (col, row) on a canvas padded by ``pad``
+    pixels, the affine form of :func:`ego_to_raster`."""
     k = _SCALE / config.resolution
-    return np.array([[0.0, -k, _SCALE * (config.roi_y[1] / config.resolution - 0.5)], [-k, 0.0, _SCALE * (config.roi_x[1] / config.resolution - 0.5)], [0.0, 0.0, 1.0]])
+    return np.array([
+        [0.0, -k, _SCALE * (config.roi_y[1] / config.resolution - 0.5 + pad)],
+        [-k, 0.0, _SCALE * (config.roi_x[1] / config.resolution - 0.5 + pad)],
+        [0.0, 0.0, 1.0],
+    ])
 
 
 def _apply(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -319,9 +325,12 @@ def render_layers(
     Returns ``[C, H, W]`` float32 in [0, 1].
     """
     c_, h, w = config.shape
-    out = np.zeros((c_, h, w), dtype=np.float32)
+    # Draw on a canvas one pixel wider on every side, then crop: OpenCV clips lines at the outer
+    # pixel *centres*, which would drop the last half pixel of lines leaving the raster.
+    pad = _PAD
+    out = np.zeros((c_, h + 2 * pad, w + 2 * pad), dtype=np.float32)
     to_ego = _world_to_ego(origin_xy, origin_yaw)
-    to_pix = _ego_to_fixed_point(config)
+    to_pix = _ego_to_fixed_point(config, pad)
     misalign = rng.normal(0.0, [config.shift_std_m, config.shift_std_m, config.rot_std_rad])
     # The perceived map is the true map moved by one small rigid transform (localization error).
     map_to_pix = to_pix @ _se2(misalign[2], misalign[:2]) @ to_ego
@@ -360,7 +369,7 @@ def render_layers(
     boxes, frame_of, centre, margin = boxes[near], frame_of[near], centre[near], margin[near]
     corners = _apply(to_ego, box_corners(*boxes.T))  # [A, 4, 2] ego metres
     keep = rng.random(len(boxes)) >= config.agent_miss_prob
-    visibility = np.ones((h, w), dtype=np.float32)
+    visibility = np.ones(out.shape[1:], dtype=np.float32)
     now = np.flatnonzero(frame_of == 0)
     if config.occlusion and len(now):
         dist = np.linalg.norm(centre[now], axis=1)
@@ -368,7 +377,7 @@ def render_layers(
         if len(casts):
             far = 4.0 * float(np.hypot(np.ptp(config.roi_x), np.ptp(config.roi_y)))
             quads, c_min, c_max = _shadow_polygons(corners[casts], far)
-            shadow = np.zeros((h, w), dtype=np.uint8)
+            shadow = np.zeros(out.shape[1:], dtype=np.uint8)
             # One convex fill per box: fillPoly's even-odd rule would cancel overlapping shadows.
             for poly in _fixed(to_pix, np.concatenate([quads, corners[casts]], 0)):
                 cv2.fillConvexPoly(shadow, poly, 1, cv2.LINE_8, _SHIFT)
@@ -380,10 +389,12 @@ def render_layers(
         cv2.fillConvexPoly(out[AGENT_CHANNEL_SECONDS[k][0]], poly, 1.0, cv2.LINE_8, _SHIFT)
 
     # Degradations of the perceived map.
-    maps = out[: len(MAP_CHANNELS)]
     if config.blur_sigma_px > 0:
         for ch in MAP_CHANNELS:
-            cv2.GaussianBlur(maps[ch], (0, 0), config.blur_sigma_px, dst=maps[ch])
+            cv2.GaussianBlur(out[ch], (0, 0), config.blur_sigma_px, dst=out[ch])
+    out = np.ascontiguousarray(out[:, pad : pad + h, pad : pad + w])
+    visibility = visibility[pad : pad + h, pad : pad + w]
+    maps = out[: len(MAP_CHANNELS)]
     maps *= (visibility * _range_gain(config))[None]
     if config.dropout > 0:
         b = config.dropout_block_px
