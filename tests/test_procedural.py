@@ -137,6 +137,18 @@ def test_velocities_match_positions(batch):
     assert np.all(np.linalg.norm(np.diff(sc.ego_xy, axis=0), axis=1) / sc.dt <= CFG.ego_speed[1] + 0.2)
 
 
+def test_expert_drives_comfortably(batch):
+    lateral, decel = [], []
+    for sc in batch:
+        speed = np.linalg.norm(np.gradient(sc.ego_xy, sc.dt, axis=0), axis=1)
+        lateral.append((speed * np.abs(np.gradient(np.unwrap(sc.ego_yaw), sc.dt))).max())
+        decel.append(np.gradient(speed, sc.dt).min())
+    # bends within the lateral bound; braking for leads, signals and pedestrians stays gentle
+    assert max(lateral) <= 1.05 * CFG.ego_idm.lateral_accel
+    assert min(decel) >= -2 * CFG.ego_idm.comfort_decel
+    assert np.median(lateral) >= 0.5 * CFG.ego_idm.lateral_accel  # and it does drive bends
+
+
 def test_agents_appear_and_disappear(batch):
     appear = disappear = 0
     for sc in batch:

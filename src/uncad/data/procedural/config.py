@@ -94,6 +94,7 @@ class ProceduralConfig:
     ped_size: tuple[float, float] = (0.6, 0.6)  # (length, width)
     ped_yield_radius: float = 4.0  # a vehicle yields when a pedestrian is this close to its path crossing
     yield_stop_margin: float = 1.0  # vehicles stop this far before the crossing point
+    yield_decel: float = 3.0  # m/s^2: a vehicle that would need harder braking drives on instead
 
     # World placement: random rotation and a translation within +-world_offset
     world_offset: float = 500.0

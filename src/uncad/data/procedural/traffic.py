@@ -189,6 +189,7 @@ def _crosswalk_crossings(net: RoadNetwork, routes: _Routes, stop_margin: float):
         s_stop[hit, k] = first[hit] * routes.ds - stop_margin
         w = inside / np.maximum(inside.sum(axis=1, keepdims=True), 1)
         centre[:, k] = np.einsum("an,anx->ax", w, routes.xy)
+        centre[~hit, k] = np.nan  # never crossed: no pedestrian can be near it
     return s_stop, centre
 
 
@@ -250,6 +251,7 @@ def simulate(
     stops = v_des <= 0
     last_idx = routes.num_points - 1
     inf = np.full(a_n, np.inf)
+    yielding = np.zeros(busy.shape[:2], dtype=bool)  # [A, C] stopping for a pedestrian there
 
     for t in range(t_n):
         # --- leader on a shared lane: j's position expressed along i's route
@@ -262,13 +264,6 @@ def simulate(
         gaps = np.where(ahead, pos - half_len[None, :] - (s + front)[:, None], np.inf)
         lead = gaps.argmin(axis=1)
         gap = gaps[ar, lead]
-        if t == 0:
-            # Start on the planned profile and able to stop comfortably behind the vehicle ahead,
-            # so a scene does not open with an emergency brake.
-            v_plan = vlim_table[ar, np.minimum((s / routes.ds).astype(np.int64), last_idx)]
-            v_safe = v[lead] + np.sqrt(2.0 * b_comf * np.maximum(gap - s_min, 0.0))
-            v = np.minimum(v, np.minimum(v_plan, v_safe))
-        dv = v - v[lead]
         pending = ~active & ~done & (spawn <= times[t])
         if pending.any():  # spawns wait until their entry is clear
             enter = pending & (gap > s_min + v * headway + 5.0)
@@ -278,7 +273,6 @@ def simulate(
                 enter[:] = False
                 enter[cand[first]] = True
             active |= enter
-        out_s[:, t], out_v[:, t], out_a[:, t], out_gap[:, t] = s, v, active, np.where(active, gap, np.inf)
 
         # --- stationary obstacles: red stop lines and crosswalks in use
         gap_stop = inf
@@ -289,8 +283,19 @@ def simulate(
             gap_stop = np.where(has_signal & ~is_green & ~committed, np.maximum(g_line, 0.1), inf)
         if busy.shape[1]:
             g_cw = cw_stop - (s + front)[:, None]
-            blocking = busy[:, :, t] & (g_cw > -cfg.yield_stop_margin)
-            gap_stop = np.minimum(gap_stop, np.where(blocking, np.maximum(g_cw, 0.1), np.inf).min(axis=1))
+            # yield when it can still stop gently (IDM brakes gently from its desired gap
+            # s0 + vT onwards), and keep yielding until the crossing is free
+            can_stop = g_cw >= (s_min + v * headway + v * v / (2.0 * cfg.yield_decel))[:, None]
+            yielding = busy[:, :, t] & (g_cw > -cfg.yield_stop_margin) & (yielding | can_stop)
+            gap_stop = np.minimum(gap_stop, np.where(yielding, np.maximum(g_cw, 0.1), np.inf).min(axis=1))
+        if t == 0:
+            # Start on the planned profile and at a speed IDM is content with for the obstacles
+            # ahead, so a scene does not open with an emergency brake.
+            v_plan = vlim_table[ar, np.minimum((s / routes.ds).astype(np.int64), last_idx)]
+            room = np.maximum(np.minimum(gap, gap_stop) - s_min, 0.0)
+            v = np.minimum(v, np.minimum(v_plan, np.minimum(np.sqrt(2.0 * b_comf * room), room / headway)))
+        dv = v - v[lead]
+        out_s[:, t], out_v[:, t], out_a[:, t], out_gap[:, t] = s, v, active, np.where(active, gap, np.inf)
 
         # --- IDM (x / inf = 0 drops absent obstacles)
         v0 = np.maximum(vlim_table[ar, np.minimum((s / routes.ds).astype(np.int64), last_idx)], 1e-3)
