@@ -261,3 +261,16 @@ def test_cli_inspect_and_render(tmp_path, capsys):
     assert not (tmp_path / "x.png").exists()
     assert main(["data", "inspect", str(tmp_path / "missing")]) == 2
     assert "data spec" in capsys.readouterr().err
+
+
+def test_cache_key_follows_the_files_a_path_spec_reads(tmp_path):
+    from uncad.data.real import data_dir
+
+    src = data_dir() / "nuscenes" / "scene-0061.json"
+    copy = tmp_path / "scene-0061.json"
+    copy.write_bytes(src.read_bytes())
+    (tmp_path / "scene-0061.npz").write_bytes(src.with_suffix(".npz").read_bytes())
+    before = cache_key(str(tmp_path), SampleConfig(), PerceptionConfig(), 0)
+    assert before == cache_key(str(tmp_path), SampleConfig(), PerceptionConfig(), 0)
+    os.utime(copy, ns=(copy.stat().st_atime_ns, copy.stat().st_mtime_ns + 10**9))  # the log was re-written
+    assert cache_key(str(tmp_path), SampleConfig(), PerceptionConfig(), 0) != before

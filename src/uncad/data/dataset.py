@@ -9,8 +9,8 @@
   hex WKB strings, because WKT text does not round-trip every float64 exactly) and a ``manifest.json`` listing the shards with their SHA-256.
   Every file is written to a temporary name and moved into place with ``os.replace``; the
   manifest is written last, so a crash leaves either a complete cache or none (temporary files
-  are never read). The cache folder name is a hash of the spec, both configs, the seed and the
-  code of the sample builder, the perception simulator and this serializer.
+  are never read). The cache folder name is a hash of the spec, both configs, the seed, the
+  (name, size, mtime) of the files the spec reads and the code that builds samples.
 """
 
 from __future__ import annotations
@@ -35,9 +35,7 @@ from ..batch import collate
 from ..errors import ConfigError, DataError
 from ..geometry import wrap_angle
 from ..scene import Command, Inputs, Sample, SampleMeta, Targets
-from ..sim import perception as _perception
 from ..sim.perception import PerceptionConfig, ego_to_raster, raster_to_ego
-from . import samples as _samples
 from .samples import SampleConfig, SkipReport
 
 CACHE_FORMAT = "uncad-sample-cache"
@@ -182,7 +180,7 @@ class PlanningDataset(Dataset):
 
 
 def worker_init_fn(worker_id: int) -> None:
-    """Seed NumPy's and Python's global generators from the worker's torch seed.
+    """Seed NumPy's and Python's global generators from the worker's torch seed; one OpenCV thread.
 
     Without it every worker would start from the same global NumPy state. (The dataset's own
     augmentation does not use global state; this protects any code that does.)
@@ -190,6 +188,7 @@ def worker_init_fn(worker_id: int) -> None:
     seed = torch.initial_seed() % 2**32
     np.random.seed(seed)
     random.seed(seed)
+    cv2.setNumThreads(1)  # one thread per worker: the workers already use the cores
 
 
 def make_loader(
@@ -236,18 +235,52 @@ def set_epoch(loader: DataLoader, epoch: int) -> None:
 # ----------------------------------------------------------------------------------------------
 
 
+_PACKAGE = Path(__file__).resolve().parents[1]  # src/uncad
+
+
 def _code_fingerprint() -> str:
+    """Hash of the code that makes samples: every importer, the procedural world, the sample
+    builder, the perception simulator, this serializer and the contract (not the CLIs)."""
+    files = sorted(p for p in [*(_PACKAGE / "data").rglob("*.py"), *(_PACKAGE / "sim").rglob("*.py"), _PACKAGE / "scene.py", _PACKAGE / "geometry.py"] if p.name != "cli.py")
     h = hashlib.sha256(__version__.encode())
-    for module in (_samples, _perception):
-        h.update(Path(module.__file__).read_bytes())
-    h.update(Path(__file__).read_bytes())
+    for path in files:
+        h.update(path.relative_to(_PACKAGE).as_posix().encode())
+        h.update(path.read_bytes())
     return h.hexdigest()
 
 
+def _data_fingerprint(spec: str) -> list:
+    """(name, size, mtime) of the files a spec reads, so re-converted or edited logs miss the cache.
+
+    Procedural specs read no files (the generator's code is in the code fingerprint).
+    """
+    from .splits import REAL_SPECS
+
+    if spec in REAL_SPECS:
+        from .real import data_dir
+
+        root = data_dir()
+    elif Path(spec).exists():
+        root = Path(spec)
+    else:
+        return []
+    files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
+    return [[p.as_posix(), p.stat().st_size, p.stat().st_mtime_ns] for p in files]
+
+
 def cache_key(spec: str, sample_config: SampleConfig, perception_config: PerceptionConfig, seed: int) -> str:
-    """Hex digest naming the cache of these samples (changes with any input or the code)."""
+    """Hex digest naming the cache of these samples: it changes with the spec, either config, the
+    seed, the files the spec reads and the code that builds samples."""
     blob = json.dumps(
-        {"spec": str(spec), "sample": sample_config.to_dict(), "perception": perception_config.to_dict(), "seed": int(seed), "format": CACHE_VERSION, "code": _code_fingerprint()},
+        {
+            "spec": str(spec),
+            "sample": sample_config.to_dict(),
+            "perception": perception_config.to_dict(),
+            "seed": int(seed),
+            "format": CACHE_VERSION,
+            "code": _code_fingerprint(),
+            "data": _data_fingerprint(str(spec)),
+        },
         sort_keys=True,
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:24]
