@@ -113,6 +113,8 @@ def load_map(path: Path) -> tuple[list[MapElement], object]:
         raise DataError(path, "file", "an existing map JSON", "missing") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DataError(path, "json", "valid JSON", str(exc)[:80]) from None
+    except RecursionError:  # a nesting bomb ([[[[...]]]]): the decoder runs out of stack
+        raise DataError(path, "json", "valid JSON of plausible nesting depth", "nesting too deep") from None
     if not isinstance(data, dict):
         raise DataError(path, "json", "an object with lane_segments/pedestrian_crossings/drivable_areas", type(data).__name__)
     for key in ("lane_segments", "pedestrian_crossings", "drivable_areas"):
