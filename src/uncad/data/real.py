@@ -189,6 +189,8 @@ def load_project_scene(path: str | Path) -> Scene:
         raise DataError(json_path, "file", "an existing scene JSON", "missing") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DataError(json_path, "json", "valid JSON", str(exc)[:80]) from None
+    except RecursionError:  # a nesting bomb ([[[[...]]]]): the decoder runs out of stack
+        raise DataError(json_path, "json", "valid JSON of plausible nesting depth", "nesting too deep") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT_NAME:
         raise DataError(json_path, "format", f"'{FORMAT_NAME}'", doc.get("format") if isinstance(doc, dict) else type(doc).__name__)
     if doc.get("version") != FORMAT_VERSION:
@@ -200,7 +202,13 @@ def load_project_scene(path: str | Path) -> Scene:
     for key in ("source", "scene_id", "licence"):
         if not isinstance(md.get(key), str):
             raise DataError(json_path, f"metadata.{key}", "a string", type(md.get(key)).__name__)
+    # The arrays live beside the JSON: a name with a folder part ("../x.npz", "/etc/x") would
+    # make the scene read a file elsewhere.
+    if doc["arrays"] in ("", ".", "..") or Path(doc["arrays"]).name != doc["arrays"] or "\\" in doc["arrays"]:
+        raise DataError(json_path, "arrays", "a file name beside the JSON (no folder part)", repr(doc["arrays"])[:80])
     npz_path = json_path.with_name(doc["arrays"])
+    if npz_path.exists() and npz_path.resolve().parent != json_path.resolve().parent:
+        raise DataError(npz_path, "arrays", "a file in the scene's own folder, not a link to another folder", str(npz_path.resolve())[:80])
     try:
         with np.load(npz_path, allow_pickle=False) as z:
             missing = [k for k in SCENE_ARRAYS + MAP_ARRAYS if k not in z.files]
