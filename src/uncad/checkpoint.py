@@ -18,6 +18,7 @@ never unpickled. Every failure is one :class:`CheckpointError` line naming the f
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
 import shutil
@@ -75,11 +76,18 @@ def read_tensors(path: str | Path) -> dict[str, torch.Tensor]:
         raw = fh.read(n)
     try:
         header = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError):
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):  # RecursionError: a nesting bomb
         raise CheckpointError(f"{p}: corrupt safetensors header (not JSON)") from None
     if not isinstance(header, dict):
         raise CheckpointError(f"{p}: corrupt safetensors header (expected a mapping)")
-    ends = [v.get("data_offsets", [0, 0])[1] for k, v in header.items() if k != "__metadata__" and isinstance(v, dict)]
+    ends = []
+    for k, v in header.items():
+        if k == "__metadata__" or not isinstance(v, dict):
+            continue
+        off = v.get("data_offsets", [0, 0])
+        if not (isinstance(off, list) and len(off) == 2 and all(type(x) is int and x >= 0 for x in off)):
+            raise CheckpointError(f"{p}: corrupt safetensors header ({str(k)[:40]}.data_offsets: expected [begin, end] byte offsets, got {str(off)[:40]})")
+        ends.append(off[1])
     need = 8 + n + max(ends, default=0)
     if size < need:
         raise CheckpointError(f"{p}: truncated (expected {need} bytes, file has {size})")
@@ -271,7 +279,7 @@ def read_state(path: str | Path) -> dict:
         raise CheckpointError(f"{sp}: missing (every checkpoint folder has one)")
     try:
         state = json.loads(sp.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):  # RecursionError: a nesting bomb
         raise CheckpointError(f"{sp}: corrupt or truncated JSON") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"{sp}: format: expected {FORMAT!r}, got {state.get('format') if isinstance(state, dict) else type(state).__name__!r}")
@@ -354,9 +362,10 @@ def _tracked(run_dir: Path) -> dict:
     p = run_dir / "best.json"
     if p.is_file():
         try:
-            return json.loads(p.read_text())
-        except json.JSONDecodeError:
+            info = json.loads(p.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
             return {}
+        return info if isinstance(info, dict) else {}
     return {}
 
 
@@ -368,10 +377,11 @@ def best_checkpoint(run_dir: str | Path) -> Optional[Path]:
     scored = []
     for ck in list_checkpoints(d):
         try:
-            value = json.loads((ck / STATE_FILE).read_text()).get("metrics", {}).get(metric)
-        except json.JSONDecodeError:
+            metrics = json.loads((ck / STATE_FILE).read_text()).get("metrics", {})
+            value = metrics.get(metric)
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError, AttributeError):  # not a mapping
             continue
-        if value is not None:
+        if isinstance(value, (int, float)) and math.isfinite(value):
             scored.append((value if mode == "min" else -value, ck))
     return min(scored, key=lambda x: x[0])[1] if scored else None
 
