@@ -200,14 +200,20 @@ def test_sharp_curve_radius_is_what_the_ego_drives():
 
 def test_curve_radii_stay_in_range_and_sharp_ones_are_common():
     cfg = replace(CFG, layout_probs=(0, 1, 0, 0))
-    lo, hi, sharp = [], [], 0
+    lo, hi, sharp, double = [], [], 0, 0
     for seed in range(60):
-        info = generate_scene(seed, replace(cfg, duration=(10.0, 10.0))).metadata.extra
+        sc = generate_scene(seed, replace(cfg, duration=(10.0, 10.0)))
+        info = sc.metadata.extra
         lo.append(info["curve_radius_min"])
         hi.append(info["curve_radius_max"])
         sharp += info["curve_radius_min"] <= 30.0
+        bends = info["bends"]
+        double += len(bends) == 2
+        # the road never turns back onto itself, so its surface is one valid polygon
+        assert abs(sum(b["sign"] * b["angle_deg"] for b in bends)) <= cfg.max_total_turn_deg + 1e-9
+        assert sc.drivable.geom_type == "Polygon" and sc.drivable.is_valid
     assert min(lo) >= cfg.curve_radius[0] and max(hi) <= cfg.curve_radius[1]
-    assert sharp >= 20 and max(hi) > 60.0
+    assert sharp >= 20 and max(hi) > 60.0 and 10 <= double <= 35
 
 
 def test_intersections_have_crosswalks_on_every_arm():

@@ -50,6 +50,9 @@ class ProceduralConfig:
     sharp_curve_prob: float = 0.5
     sharp_radius: Range = (8.0, 30.0)
     curve_angle_deg: Range = (35.0, 150.0)
+    second_bend_prob: float = 0.35  # a second bend (S or double bend) after the first
+    bend_gap: Range = (0.0, 25.0)  # straight road between the two bends
+    max_total_turn_deg: float = 170.0  # two bends the same way turn at most this much together
     # Intersections: kerb fillet radius; right turns then have radius corner + lane_width / 2,
     # kept >= curve_radius[0] so connectors honour the same radius range as curves.
     corner_radius: Range = (5.0, 12.0)
@@ -112,7 +115,7 @@ class ProceduralConfig:
             return ConfigError(f"ProceduralConfig.{name}: expected {expected}, got {got}")
 
         for name in (
-            "duration", "lane_width", "curve_radius", "sharp_radius", "curve_angle_deg",
+            "duration", "lane_width", "curve_radius", "sharp_radius", "curve_angle_deg", "bend_gap",
             "corner_radius", "crosswalk_depth", "crosswalk_gap", "shoulder_width", "green_time",
             "ego_green_start", "ego_speed", "ego_initial_speed_frac", "ego_start_distance",
             "vehicle_speed", "vehicle_length", "vehicle_width", "vehicle_gap", "parked_spacing", "ped_speed",

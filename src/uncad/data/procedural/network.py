@@ -270,43 +270,71 @@ def sample_curve_radius(rng: np.random.Generator, cfg: ProceduralConfig) -> floa
     return float(np.exp(rng.uniform(lo, hi)))
 
 
-def curve_network(rng: np.random.Generator, cfg: ProceduralConfig, ego_reach: float, width: float) -> RoadNetwork:
-    """Straight lead-in, one circular curve (left or right), straight exit; the ego drives forward.
+def _bend(rng: np.random.Generator, cfg: ProceduralConfig, n_f: int, n_b: int, width: float, sign: float = 0.0, max_angle: float = np.inf) -> tuple[float, float, float]:
+    """(sign, reference-line radius, sweep in radians) of one bend; +1 turns left. ``sign`` 0
+    draws the direction; the sweep is capped at ``max_angle`` radians.
 
-    Every lane centreline radius lies in ``cfg.curve_radius``: the sampled radius is the innermost
-    lane's, shifted down when the outermost lane would exceed the maximum.
+    The sampled radius is the innermost lane's, shifted down when the outermost lane would exceed
+    the maximum, so every lane centreline radius lies in ``cfg.curve_radius``.
+    """
+    sign = sign or (1.0 if rng.random() < 0.5 else -1.0)
+    n_in, n_out = (n_b, n_f) if sign > 0 else (n_f, n_b)  # lanes on the inside / outside of the bend
+    r_in = sample_curve_radius(rng, cfg)
+    r_in = max(cfg.curve_radius[0], min(r_in, cfg.curve_radius[1] - (n_in + n_out - 1) * width))
+    return sign, r_in + (n_in - 0.5) * width, min(float(np.deg2rad(rng.uniform(*cfg.curve_angle_deg))), max_angle)
+
+
+def curve_network(rng: np.random.Generator, cfg: ProceduralConfig, ego_reach: float, width: float) -> RoadNetwork:
+    """Straight lead-in, one circular bend (left or right) or, with ``second_bend_prob``, two
+    (an S or a double bend) separated by ``bend_gap`` m of straight, then a straight exit.
+
+    The ego drives a forward lane; the first bend starts ``ego_start_distance`` ahead of it.
+    Every lane centreline radius lies in ``cfg.curve_radius``.
     """
     n_f, n_b = _lanes(rng, cfg), _lanes(rng, cfg)
-    sign = 1.0 if rng.random() < 0.5 else -1.0  # +1 turns left
-    n_in, n_out = (n_b, n_f) if sign > 0 else (n_f, n_b)  # lanes on the inside / outside of the bend
-    span = (n_in + n_out - 1) * width
-    r_in = sample_curve_radius(rng, cfg)
-    r_in = max(cfg.curve_radius[0], min(r_in, cfg.curve_radius[1] - span))
-    r_ref = r_in + (n_in - 0.5) * width
-    angle = np.deg2rad(rng.uniform(*cfg.curve_angle_deg))
+    bends = [_bend(rng, cfg, n_f, n_b, width)]
+    gap = 0.0
+    if rng.random() < cfg.second_bend_prob:
+        gap = float(rng.uniform(*cfg.bend_gap))
+        # Same-way bends must not turn the road back onto itself: with the total turn below
+        # 180 deg the road is monotone along one direction, so it cannot cross itself. Without
+        # room for a same-way bend, the second one is an S.
+        room = np.deg2rad(cfg.max_total_turn_deg) - bends[0][2]
+        same = rng.random() < 0.5 and room >= np.deg2rad(cfg.curve_angle_deg[0])
+        sign = bends[0][0] if same else -bends[0][0]
+        bends.append(_bend(rng, cfg, n_f, n_b, width, sign=sign, max_angle=room if same else np.inf))
     start_d = float(rng.uniform(*cfg.ego_start_distance))
     ds = cfg.point_spacing
-    l_in = cfg.behind_margin + start_d  # the bend starts start_d ahead of the ego
-    n_in_steps = int(np.ceil(l_in / ds))
-    n_arc = max(int(np.ceil(r_ref * angle / ds)), 2)
-    n_out_steps = int(np.ceil((ego_reach + cfg.ahead_margin) / ds))
-    kappa = np.concatenate([np.zeros(n_in_steps), np.full(n_arc, sign / r_ref), np.zeros(n_out_steps)])
-    # the arc uses a slightly adjusted step so that it sweeps exactly `angle`
-    steps = np.concatenate([np.full(n_in_steps, ds), np.full(n_arc, r_ref * angle / n_arc), np.full(n_out_steps, ds)])
+    l_in = cfg.behind_margin + start_d
+    # piecewise-constant curvature: (curvature, length) pieces; each arc uses a slightly adjusted
+    # step so that it sweeps exactly its angle
+    pieces = [(0.0, l_in)]
+    for k, (sign, r_ref, angle) in enumerate(bends):
+        if k:
+            pieces.append((0.0, gap))
+        pieces.append((sign / r_ref, r_ref * angle))
+    pieces.append((0.0, ego_reach + cfg.ahead_margin))
+    kappa, steps = [], []
+    for c, length in pieces:
+        n = max(int(np.ceil(length / ds)), 1 if c == 0 else 2)
+        kappa.append(np.full(n, c))
+        steps.append(np.full(n, length / n))
+    kappa, steps = np.concatenate(kappa), np.concatenate(steps)
     yaw = np.concatenate([[0.0], np.cumsum(kappa * steps)])
     mid = 0.5 * (yaw[1:] + yaw[:-1])
     ref = np.concatenate([np.zeros((1, 2)), np.cumsum(np.stack([np.cos(mid), np.sin(mid)], -1) * steps[:, None], axis=0)])
     lanes, dividers, surfaces, parking = [], [], [], []
     road = _two_way_road(lanes, dividers, surfaces, parking, ref, n_f, n_b, width, "road", spacing=ds)
     ego_idx = int(rng.integers(n_f))
-    ego_lane = road.forward[ego_idx]
-    radii = [r_ref + sign * (i + 0.5) * width for i in range(n_f)] + [r_ref - sign * (i + 0.5) * width for i in range(n_b)]
+    # lane radii per bend: forward lanes lie right of the reference, backward lanes left
+    radii = np.array([[r + sign * (i + 0.5) * width for i in range(n_f)] + [r - sign * (i + 0.5) * width for i in range(n_b)] for sign, r, _ in bends])
     return RoadNetwork(
-        lanes, {}, road.forward + road.backward, [], dividers, surfaces, parking, (ego_lane,), cfg.behind_margin,
+        lanes, {}, road.forward + road.backward, [], dividers, surfaces, parking, (road.forward[ego_idx],), cfg.behind_margin,
         info={
-            "layout": "curve", "lanes": (n_f, n_b), "lane_width": width, "curve_sign": int(sign),
-            "curve_angle_deg": float(np.rad2deg(angle)), "curve_radius_min": float(min(radii)),
-            "curve_radius_max": float(max(radii)), "ego_lane_radius": float(radii[ego_idx]), "curve_start": l_in,
+            "layout": "curve", "lanes": (n_f, n_b), "lane_width": width,
+            "bends": [{"sign": int(sg), "ref_radius": float(r), "angle_deg": float(np.rad2deg(a))} for sg, r, a in bends],
+            "curve_radius_min": float(radii.min()), "curve_radius_max": float(radii.max()),
+            "ego_lane_radius": float(radii[:, ego_idx].min()), "curve_start": l_in,
         },
     )
 
