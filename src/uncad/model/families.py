@@ -28,6 +28,7 @@ from ..batch import InputBatch, TargetBatch, require_inputs
 from ..errors import ConfigError
 from ..predictions import AgentPrediction, ModelOutput
 from ..scene import FUTURE_STEPS, HISTORY_STEPS, MAP_POINTS, ROI_X, ROI_Y
+from .camera import CameraEncoderConfig
 from .encoders import RasterBEVEncoder, RasterEncoderConfig
 from .layers import Extent
 from .losses import LossConfig, detection_loss, motion_loss, plan_loss
@@ -38,6 +39,7 @@ from .planning import PlanHead, PlanHeadConfig, agent_pos
 from .uncertainty import UncertaintyConfig, UncertaintyEncoder
 
 FAMILIES = ("vad", "sparsedrive")
+ENCODERS = ("raster", "camera")
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,9 @@ class PlannerConfig:
     unc_hidden              width of the uncertainty encoder's std MLP
     roi                     metres covered by the map/agent heads and the raster
     loss / map_loss         loss weights
+    encoder                 "raster" (simulated BEV raster, the CPU path) or "camera" (multi-view
+                            images, lift-splat: :class:`uncad.model.camera.CameraBEVEncoder`)
+    camera                  the camera encoder's config (required when encoder == "camera")
     """
 
     family: str = "vad"
@@ -82,8 +87,14 @@ class PlannerConfig:
     roi: Extent = (ROI_X, ROI_Y)
     loss: LossConfig = field(default_factory=LossConfig)
     map_loss: MapLossConfig = field(default_factory=MapLossConfig)
+    encoder: str = "raster"
+    camera: Optional[CameraEncoderConfig] = None
 
     def __post_init__(self) -> None:
+        if self.encoder not in ENCODERS:
+            raise ConfigError(f"PlannerConfig.encoder: expected one of {ENCODERS}, got {self.encoder!r}")
+        if self.encoder == "camera" and self.camera is None:
+            raise ConfigError("PlannerConfig.camera: expected a CameraEncoderConfig for encoder='camera', got None")
         if self.family not in FAMILIES:
             raise ConfigError(f"PlannerConfig.family: expected one of {FAMILIES}, got {self.family!r}")
         if self.ugpnp and not self.mue:
@@ -124,7 +135,12 @@ class Planner(nn.Module):
         c = config
         self.config, self.name, self.family = c, name or f"{c.family}_custom", c.family
         mode = c.head_mode
-        self.encoder = RasterBEVEncoder(RasterEncoderConfig(in_channels=c.in_channels, dim=c.dim, roi=c.roi, groups=min(8, c.dim // 4)))
+        if c.encoder == "camera":
+            from .camera import CameraBEVEncoder
+
+            self.encoder = CameraBEVEncoder(c.camera, dim=c.dim, roi=c.roi)
+        else:
+            self.encoder = RasterBEVEncoder(RasterEncoderConfig(in_channels=c.in_channels, dim=c.dim, roi=c.roi, groups=min(8, c.dim // 4)))
         self.map_head = MapDecoder(MapHeadConfig(num_queries=c.map_queries, num_points=c.map_points, dim=c.dim, layers=c.layers, heads=c.heads,
                                                  ffn=c.ffn, laplace=c.mue, mode=mode, roi=c.roi))
         self.uncertainty = UncertaintyEncoder(UncertaintyConfig(dim=c.dim, hidden=c.unc_hidden)) if c.ugpnp else None
@@ -203,4 +219,4 @@ class Planner(nn.Module):
         self.plan_head.set_anchors(anchors)
 
 
-__all__ = ["FAMILIES", "PlannerConfig", "Planner"]
+__all__ = ["FAMILIES", "ENCODERS", "PlannerConfig", "Planner"]

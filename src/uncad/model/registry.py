@@ -6,7 +6,10 @@ family   ``vad`` | ``sparsedrive``
 variant  ``base`` (the family's baseline: ID-1 of Table 3 for VAD) | ``uncad`` (MUE + UGPnP + UCAS,
          ID-5); the bare ``{family}_{size}`` is the baseline too, meant for ablation overrides such
          as ``create_model("vad_small", mue=True, ugpnp=True, cas=True)`` (ID-4)
-size     ``tiny`` (tests) | ``small`` (CPU demo; the default when omitted) | ``paper`` (full size)
+size     ``tiny`` (tests) | ``small`` (CPU demo; the default when omitted) | ``paper`` (full size);
+         ``cam_toy`` (camera tests, CPU) | ``cam_paper`` (the paper's camera setting: ResNet-50,
+         six 256 x 704 images, lift-splat BEV) take multi-view images instead of the raster
+         (``InputBatch.cameras``; README "nuScenes with cameras")
 
 Overrides are :class:`~uncad.model.families.PlannerConfig` fields; unknown ones raise ConfigError.
 """
@@ -16,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 
 from ..errors import ConfigError
+from .camera import CameraEncoderConfig
 from .families import FAMILIES, Planner, PlannerConfig
 
 SIZES = {
@@ -26,6 +30,16 @@ SIZES = {
     # Paper-sized heads: D=256, 6 layers, 8 heads; 100 map queries, 300 agent queries as VAD.
     "paper": dict(dim=256, layers=6, heads=8, ffn=512, map_queries=100, agent_queries=300, unc_hidden=64),
 }
+# Camera input: the same heads behind a lift-splat encoder. The toy one trains a batch-6 step in
+# ~0.5 s on one CPU thread (ResNet-18 stem + 2 stages, 64 x 32 images, 1 m cells -> 15 x 8 tokens).
+SIZES["cam_toy"] = dict(SIZES["tiny"], encoder="camera", camera=CameraEncoderConfig(
+    backbone="resnet18", stages=2, image_size=(32, 64), depth_min=1.0, depth_max=41.0, depth_step=4.0, context_dim=16,
+    bev_cell=1.0, bev_stride=4))
+# The paper's setting (VAD / SparseDrive use ResNet-50 on the six nuScenes cameras): stride-16
+# features of 256 x 704 images, 59 depth bins of 1 m, a 0.5 m splat grid -> 60 x 30 = 1800 tokens.
+SIZES["cam_paper"] = dict(SIZES["paper"], encoder="camera", camera=CameraEncoderConfig(
+    backbone="resnet50", stages=3, image_size=(256, 704), depth_min=1.0, depth_max=60.0, depth_step=1.0, context_dim=64,
+    bev_cell=0.5, bev_stride=2))
 
 VARIANTS = {
     "vad": {
