@@ -135,6 +135,9 @@ def match_map(
     empty = MapMatch(*(torch.zeros(0, dtype=torch.long, device=points.device),) * 3, points.new_zeros(0, p, 2))
     if g == 0 or not bool(gt_mask.any()):
         return empty
+    # A diverged head (NaN/inf) would otherwise reach the assignment solver as a bare ValueError.
+    if not (bool(torch.isfinite(points).all()) and bool(torch.isfinite(logits).all())):
+        raise ContractError("match_map.points/logits: expected finite predictions, got NaN or inf (a diverged map head?)")
     pred_n = normalise_xy(points, roi).flatten(2)  # [B, Q, 2P]
     # Both directions of every element first; only crossings need all 2P orders, so they are
     # gathered into their own [R, 2P, P, 2] block instead of padding every element to 2P orders.
