@@ -1,0 +1,52 @@
+"""The campaign's tallies (the Hypothesis profiles live in ``_fuzz.py``).
+
+Tallies: tests record what they exercised with the session fixture ``tally``
+(``tally["fuzz/<target>"] += 1`` per Hypothesis example, ``faults/...`` per fault trial survived,
+``hostile/...`` per hostile file refused). The totals are printed in the terminal summary and
+written as JSON to ``$UNCAD_RELIABILITY_JSON`` when set, else to ``reliability_tally.json`` in
+pytest's temporary base folder (``scripts/reliability_report.py`` reads them from there).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+_TALLY: Counter = Counter()
+TALLY_FILE = "reliability_tally.json"
+
+
+@pytest.fixture(scope="session")
+def tally() -> Counter:
+    """The session's counter of fuzz examples, fault trials and refused hostile files."""
+    return _TALLY
+
+
+def _tally_path(config) -> Path:
+    env = os.environ.get("UNCAD_RELIABILITY_JSON")
+    if env:
+        return Path(env)
+    return Path(config._tmp_path_factory.getbasetemp()) / TALLY_FILE  # type: ignore[attr-defined]
+
+
+def pytest_sessionfinish(session, exitstatus) -> None:
+    if not _TALLY:
+        return
+    path = _tally_path(session.config)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    doc = {"profile": os.environ.get("HYPOTHESIS_PROFILE", "ci"), "counts": dict(sorted(_TALLY.items()))}
+    path.write_text(json.dumps(doc, indent=1))
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:
+    if not _TALLY:
+        return
+    tr = terminalreporter
+    tr.section("reliability tallies")
+    for key, n in sorted(_TALLY.items()):
+        tr.write_line(f"{key:48s} {n}")
+    tr.write_line(f"written to {_tally_path(config)}")
