@@ -100,7 +100,7 @@ def test_ego_and_vehicles_stay_on_the_drivable_area(batch):
         c = _footprint_centres(sc)
         inside = shapely.contains_xy(sc.drivable, c[:, 0], c[:, 1])
         assert inside.mean() >= 0.99, sc.metadata.scene_id
-        veh = sc.agent_cls == AgentClass.VEHICLE
+        veh = np.isin(sc.agent_cls, [AgentClass.VEHICLE, AgentClass.CYCLIST])
         xy = sc.agent_xy[veh][sc.agent_valid[veh]]
         veh_in += int(shapely.contains_xy(sc.drivable, xy[:, 0], xy[:, 1]).sum())
         veh_total += len(xy)
@@ -110,7 +110,7 @@ def test_ego_and_vehicles_stay_on_the_drivable_area(batch):
 def test_moving_vehicles_rarely_overlap(batch):
     frames, overlapping = 0, 0
     for sc in batch:
-        moving = np.array([i.startswith("vehicle:") for i in sc.agent_ids], dtype=bool)
+        moving = np.array([i.startswith(("vehicle:", "cyclist:")) for i in sc.agent_ids], dtype=bool)
         c = _footprint_centres(sc)
         for t in range(0, sc.num_frames, 5):
             idx = np.flatnonzero(moving & sc.agent_valid[:, t])
@@ -157,7 +157,10 @@ def test_agents_appear_and_disappear(batch):
         disappear += int((~v[:, -1] & v.any(axis=1)).sum())
     assert appear > 0 and disappear > 0
     kinds = {i.split(":")[0] for sc in batch for i in sc.agent_ids}
-    assert kinds == {"vehicle", "pedestrian", "parked"}
+    assert kinds == {"vehicle", "cyclist", "pedestrian", "parked"}
+    cls_of = {"vehicle": AgentClass.VEHICLE, "cyclist": AgentClass.CYCLIST, "pedestrian": AgentClass.PEDESTRIAN, "parked": AgentClass.VEHICLE}
+    for sc in batch:
+        assert [cls_of[i.split(":")[0]] for i in sc.agent_ids] == sc.agent_cls.tolist()
 
 
 # ----------------------------------------------------------------------------------------------

@@ -55,6 +55,14 @@ def _front_limit(lane) -> float:
     return lane.stop_s - 0.5 if np.isfinite(lane.stop_s) else lane.length - 10.0
 
 
+def _road_user(rng: np.random.Generator, cfg: ProceduralConfig, car_length: float) -> tuple[int, float, float, float]:
+    """(class, length, width, desired speed) of one lane-following road user: a car, or with
+    ``cyclist_prob`` a cyclist riding in the lane (slower, so traffic queues behind it)."""
+    if rng.random() < cfg.cyclist_prob:
+        return AgentClass.CYCLIST, float(rng.uniform(*cfg.cyclist_length)), float(rng.uniform(*cfg.cyclist_width)), float(rng.uniform(*cfg.cyclist_speed))
+    return AgentClass.VEHICLE, car_length, float(rng.uniform(*cfg.vehicle_width)), float(rng.uniform(*cfg.vehicle_speed))
+
+
 def _place_traffic(
     rng: np.random.Generator, net: RoadNetwork, cfg: ProceduralConfig, ego: VehicleSpec, duration: float
 ) -> list[VehicleSpec]:
@@ -77,19 +85,17 @@ def _place_traffic(
                 break
             near_ego = root == ego.route[0] and abs(s - ego_centre) < length / 2 + EGO_LENGTH / 2 + 8.0
             if not near_ego:
-                v_des = float(rng.uniform(*cfg.vehicle_speed))
+                cls, length, width, v_des = _road_user(rng, cfg, length)
                 v0 = v_des * float(rng.uniform(0.5, 1.0))
                 if np.isfinite(lane.stop_s):
                     v0 = min(v0, float(np.sqrt(2 * idm.comfort_decel * max(lane.stop_s - s - length / 2 - 0.5, 0.0))))
-                width = float(rng.uniform(*cfg.vehicle_width))
-                specs.append(VehicleSpec(_routes_from(net, root, rng), s, v0, v_des, length, width, idm))
+                specs.append(VehicleSpec(_routes_from(net, root, rng), s, v0, v_des, length, width, idm, cls=cls))
             s += length / 2 + float(rng.uniform(*cfg.vehicle_gap))
         if root not in net.entries:
             continue
         for t_spawn in np.sort(rng.uniform(0.0, duration, rng.poisson(cfg.spawn_rate * duration))):
-            v_des = float(rng.uniform(*cfg.vehicle_speed))
-            length, width = float(rng.uniform(*cfg.vehicle_length)), float(rng.uniform(*cfg.vehicle_width))
-            specs.append(VehicleSpec(_routes_from(net, root, rng), length / 2, 0.8 * v_des, v_des, length, width, idm, spawn_time=float(t_spawn)))
+            cls, length, width, v_des = _road_user(rng, cfg, float(rng.uniform(*cfg.vehicle_length)))
+            specs.append(VehicleSpec(_routes_from(net, root, rng), length / 2, 0.8 * v_des, v_des, length, width, idm, spawn_time=float(t_spawn), cls=cls))
     if len(specs) > cfg.max_vehicles:
         keep = np.sort(rng.choice(len(specs), cfg.max_vehicles, replace=False))
         specs = [specs[i] for i in keep]
@@ -223,6 +229,7 @@ def _assemble(seed, cfg, rng, net, times, tracks: Tracks, vehicles, peds: Pedest
     keep = veh_valid.any(axis=1)
     v_xy, v_yaw, v_speed, veh_valid = tracks.xy[1:][keep], tracks.yaw[1:][keep], tracks.speed[1:][keep], veh_valid[keep]
     v_size = np.array([(sp.length, sp.width) for sp in vehicles]).reshape(-1, 2)[keep]
+    v_cls = np.array([sp.cls for sp in vehicles], dtype=np.int64)[keep]
     v_vel = v_speed[..., None] * np.stack([np.cos(v_yaw), np.sin(v_yaw)], -1)
     n_v, n_p, n_k = len(v_xy), len(peds.xy), len(parked_xy)
 
@@ -231,8 +238,9 @@ def _assemble(seed, cfg, rng, net, times, tracks: Tracks, vehicles, peds: Pedest
     agent_vel = np.concatenate([v_vel, np.repeat(peds.velocity[:, None], t_n, 1), np.zeros((n_k, t_n, 2))])
     agent_valid = np.concatenate([veh_valid, peds.valid, np.ones((n_k, t_n), bool)])
     agent_size = np.concatenate([v_size, np.tile(np.asarray(cfg.ped_size, np.float64), (n_p, 1)), parked_size]).reshape(-1, 2)
-    agent_cls = np.array([AgentClass.VEHICLE] * n_v + [AgentClass.PEDESTRIAN] * n_p + [AgentClass.VEHICLE] * n_k, dtype=np.int64)
-    ids = [f"vehicle:{i}" for i in range(n_v)] + [f"pedestrian:{i}" for i in range(n_p)] + [f"parked:{i}" for i in range(n_k)]
+    agent_cls = np.concatenate([v_cls, np.full(n_p, AgentClass.PEDESTRIAN), np.full(n_k, AgentClass.VEHICLE)]).astype(np.int64)
+    kind = {AgentClass.VEHICLE: "vehicle", AgentClass.CYCLIST: "cyclist"}
+    ids = [f"{kind[c]}:{i}" for i, c in enumerate(v_cls)] + [f"pedestrian:{i}" for i in range(n_p)] + [f"parked:{i}" for i in range(n_k)]
 
     # World placement: a random rigid transform so no heading or position is special.
     yaw0 = float(rng.uniform(-np.pi, np.pi))

@@ -85,6 +85,10 @@ class ProceduralConfig:
     vehicle_width: Range = (1.7, 2.0)
     vehicle_gap: Range = (6.0, 35.0)  # initial spacing along a lane (centre to centre beyond lengths)
     vehicle_idm: IDMParams = IDMParams()
+    cyclist_prob: float = 0.06  # share of lane-following road users that are cyclists
+    cyclist_length: Range = (1.6, 2.0)
+    cyclist_width: Range = (0.6, 0.8)
+    cyclist_speed: Range = (3.0, 7.0)
     max_vehicles: int = 30  # placed at random; the ego's lead vehicle comes on top
     spawn_rate: float = 0.05  # vehicles per second entering each lane at its far end
     ego_lead_prob: float = 0.35  # probability of a vehicle placed just ahead of the ego
@@ -118,7 +122,7 @@ class ProceduralConfig:
             "duration", "lane_width", "curve_radius", "sharp_radius", "curve_angle_deg", "bend_gap",
             "corner_radius", "crosswalk_depth", "crosswalk_gap", "shoulder_width", "green_time",
             "ego_green_start", "ego_speed", "ego_initial_speed_frac", "ego_start_distance",
-            "vehicle_speed", "vehicle_length", "vehicle_width", "vehicle_gap", "parked_spacing", "ped_speed",
+            "vehicle_speed", "vehicle_length", "vehicle_width", "cyclist_length", "cyclist_width", "cyclist_speed", "vehicle_gap", "parked_spacing", "ped_speed",
         ):
             lo, hi = getattr(self, name)
             if not lo <= hi:

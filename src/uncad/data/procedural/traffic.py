@@ -17,6 +17,7 @@ import numpy as np
 from scipy.ndimage import minimum_filter1d, uniform_filter1d
 
 from ...errors import ContractError
+from ...scene import AgentClass
 from .config import IDMParams, ProceduralConfig
 from .network import RoadNetwork
 
@@ -41,6 +42,7 @@ class VehicleSpec:
     spawn_time: float = 0.0
     center_offset: float = 0.0
     persistent: bool = False
+    cls: int = AgentClass.VEHICLE  # what the Scene calls it (vehicle or cyclist)
 
 
 @dataclass(frozen=True)
