@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "uncad.model.cli",
     "uncad.model.anchors",
     "uncad.evaluate",
+    "uncad.closed_loop",
 ]
 
 

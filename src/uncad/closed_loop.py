@@ -1,0 +1,1001 @@
+"""Closed-loop evaluation: the planner drives its own plans through a scene of a real (or
+procedural) log, and is scored in the style of nuPlan / NAVSIM (``docs/metrics.md``,
+"Closed-loop").
+
+One rollout, at the scene's 10 Hz::
+
+    ego starts at the log's state at ``start_frame`` (1 s of logged history before it)
+    every plan_interval (0.5 s):
+        raster      <- the perception simulator rendered from the *simulated* ego pose, with the
+                       (simulated) agent boxes of now, 0.5 s and 1.0 s ago
+        ego_history <- the simulated past ego positions, in the simulated ego frame
+        command     <- the nuScenes rule on the expert route: the logged ego path ahead of the
+                       route point nearest the simulated ego, in the simulated ego frame
+        plan        <- the policy (a planner: forward + its UCAS / CAS / top-score selection)
+    every frame (10 Hz):
+        pure pursuit (steering) + a speed law on the plan's timing (acceleration)
+        -> kinematic bicycle model (rear-axle reference, exact arc integration)
+        agents      <- their logs (non-reactive), or, with ``reactive``, vehicles behind the ego
+                       on their logged path slow down for it with IDM car-following
+
+Positions are metres in the world frame of the scene unless a name says ``ego``; yaw in radians
+counter-clockwise; the ego reference point is the log's (rear-axle) point and its footprint is
+the metric one (4.084 x 1.85 m, centre 0.5 m ahead).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+import zlib
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Optional, Protocol, Sequence
+
+import numpy as np
+import shapely
+import torch
+
+from .batch import InputBatch
+from .data.procedural.config import IDMParams
+from .errors import ConfigError, ContractError, DataError
+from .geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH, box_corners, local_to_world, wrap_angle, world_to_local
+from .metrics.planning import _sat_overlap as sat_overlap
+from .scene import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, AgentClass, Scene, command_from_future
+from .sim.perception import AGENT_CHANNEL_SECONDS, PerceptionConfig, SceneLayers, render_layers
+
+# ----------------------------------------------------------------------------------------------
+# Configuration
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """Kinematic bicycle model limits (SI units). ``wheelbase`` of a mid-size car (~2.9 m);
+    steering angle and rate as a passenger car's; braking down to ``-max_decel``."""
+
+    wheelbase: float = 2.9
+    max_steer: float = 0.6  # rad (~34 deg)
+    max_steer_rate: float = 0.8  # rad/s
+    max_accel: float = 3.0  # m/s^2
+    max_decel: float = 6.0  # m/s^2 (positive number)
+    max_speed: float = 30.0  # m/s
+    # Powertrain / brake response: the applied acceleration follows the command as a first-order
+    # lag with this time constant (s), so a new plan every 0.5 s does not jolt the car.
+    accel_time_constant: float = 0.3
+
+    def __post_init__(self) -> None:
+        for name in ("wheelbase", "max_steer", "max_steer_rate", "max_accel", "max_decel", "max_speed", "accel_time_constant"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"VehicleConfig.{name}: expected > 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Tracking controller.
+
+    Steering: pure pursuit towards the plan point ``lookahead`` metres further along the plan
+    than the ego's projection on it, ``lookahead = clip(lookahead_min + lookahead_time * v,
+    lookahead_min, lookahead_max)``.
+    Acceleration: ``a = speed_gain * (v_ref - v) + position_gain * (s_ref - s)`` where ``s_ref(tau)``
+    is the arc length the plan reaches ``tau`` seconds after it was made and ``s`` the distance
+    the ego has covered along it: a PI law on speed (the position error is the integral of the
+    speed error since the plan started). ``v_ref`` is read ``speed_preview`` seconds ahead.
+    Plans shorter than ``min_plan_length`` metres mean "stop": brake, keep the wheel still.
+    """
+
+    lookahead_min: float = 3.0
+    lookahead_time: float = 0.6
+    lookahead_max: float = 15.0
+    speed_gain: float = 1.5
+    position_gain: float = 0.6
+    speed_preview: float = 0.2
+    min_plan_length: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not 0 < self.lookahead_min <= self.lookahead_max:
+            raise ConfigError(f"ControllerConfig.lookahead_min: expected 0 < lookahead_min <= lookahead_max, got {self.lookahead_min}, {self.lookahead_max}")
+
+
+@dataclass(frozen=True)
+class ReactiveConfig:
+    """Reactive agents (``ClosedLoopConfig.reactive``): agents of ``classes`` follow their logged
+    path, at most as far as their log has gone, and brake for the ego with IDM when its footprint
+    is ahead of them on that path (longitudinal gap in (0, ``lookahead``], lateral offset of the
+    ego centre within ``lane_half_width``, heading difference below ``max_heading_diff``) *and*
+    closer than IDM's desired gap; otherwise they replay their log (catching up, if delayed, at
+    IDM's free-road acceleration)."""
+
+    idm: IDMParams = IDMParams()
+    classes: tuple = (int(AgentClass.VEHICLE),)
+    lane_half_width: float = 1.8
+    lookahead: float = 40.0
+    max_heading_diff: float = math.pi / 3
+
+
+@dataclass(frozen=True)
+class MetricConfig:
+    """Closed-loop metric thresholds (defaults from nuPlan's closed-loop score where it has one).
+
+    stopped_speed         the ego counts as stopped below this speed (m/s): collisions then are
+                          not at fault and TTC is not checked
+    static_speed          an agent whose logged speed never exceeds this is a static object
+    static_multiplier     collision multiplier when every at-fault collision is with static objects
+    offroad_tolerance     a footprint corner further than this outside the drivable area is off-road
+    ttc_horizon/ttc_step  constant-velocity look-ahead of the TTC test (s)
+    progress_min_distance below this expert progress (m) the progress ratio is 1
+    smooth_window         frames of the Savitzky-Golay filter applied before differentiating
+    max_lon_accel / min_lon_accel / max_lat_accel / max_yaw_rate / max_yaw_accel / max_lon_jerk
+                          comfort bounds (m/s^2, rad/s, rad/s^2, m/s^3)
+    weight_progress / weight_ttc / weight_comfort   weights of the averaged terms of the score
+    """
+
+    stopped_speed: float = 0.05
+    static_speed: float = 0.2
+    static_multiplier: float = 0.5
+    offroad_tolerance: float = 0.3
+    ttc_horizon: float = 1.0
+    ttc_step: float = 0.1
+    progress_min_distance: float = 5.0
+    smooth_window: int = 7
+    max_lon_accel: float = 2.40
+    min_lon_accel: float = -4.05
+    max_lat_accel: float = 4.89
+    max_yaw_rate: float = 0.95
+    max_yaw_accel: float = 1.93
+    max_lon_jerk: float = 4.13
+    weight_progress: float = 5.0
+    weight_ttc: float = 5.0
+    weight_comfort: float = 2.0
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    """One closed-loop run.
+
+    seconds       simulate at most this long per scene (None: to the end of the log)
+    start_frame   first simulated frame (None: the planner's history, 1 s = 10 frames)
+    plan_interval seconds between plans (a whole number of frames)
+    reactive      agents react to the ego (:class:`ReactiveConfig`); else they replay their logs
+    seed          drives the perception degradations, per (seed, scene, frame)
+    snapshots     plan steps drawn in the rollout picture
+    """
+
+    vehicle: VehicleConfig = VehicleConfig()
+    controller: ControllerConfig = ControllerConfig()
+    reactive: bool = False
+    reactive_config: ReactiveConfig = ReactiveConfig()
+    metrics: MetricConfig = MetricConfig()
+    perception: PerceptionConfig = PerceptionConfig()
+    seconds: Optional[float] = None
+    start_frame: Optional[int] = None
+    plan_interval: float = STEP_SECONDS
+    future_steps: int = FUTURE_STEPS
+    history_steps: int = HISTORY_STEPS
+    seed: int = 0
+    snapshots: int = 4
+
+    def __post_init__(self) -> None:
+        if self.seconds is not None and not self.seconds > 0:
+            raise ConfigError(f"ClosedLoopConfig.seconds: expected None or > 0, got {self.seconds}")
+        if self.start_frame is not None and self.start_frame < 0:
+            raise ConfigError(f"ClosedLoopConfig.start_frame: expected None or >= 0, got {self.start_frame}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Vehicle model and controller (vectorised over leading dimensions)
+# ----------------------------------------------------------------------------------------------
+
+
+def bicycle_step(state: np.ndarray, accel: np.ndarray, steer: np.ndarray, dt: float, cfg: VehicleConfig = VehicleConfig()) -> np.ndarray:
+    """Advance kinematic bicycle states ``[..., 4]`` (x, y, yaw, v) by ``dt`` seconds.
+
+    ``accel [...]`` m/s^2 and ``steer [...]`` rad are held over the step (clipped to the limits).
+    The rear axle moves on an arc of curvature ``tan(steer) / wheelbase``; the arc is integrated
+    exactly (so a constant steer traces a circle of radius ``wheelbase / tan(steer)`` whatever
+    ``dt``), the speed changes linearly and never goes negative (the car stops, no reverse).
+    """
+    s = np.asarray(state, dtype=np.float64)
+    a = np.clip(accel, -cfg.max_decel, cfg.max_accel)
+    delta = np.clip(steer, -cfg.max_steer, cfg.max_steer)
+    v0 = s[..., 3]
+    v1 = np.clip(v0 + a * dt, 0.0, cfg.max_speed)
+    # Distance: the trapezoid, except when braking to a stop inside the step (then v0^2 / 2|a|).
+    stops = (v0 + a * dt < 0.0) & (a < 0)
+    ds = np.where(stops, v0**2 / (2.0 * np.maximum(-a, 1e-9)), 0.5 * (v0 + v1) * dt)
+    dth = np.tan(delta) / cfg.wheelbase * ds
+    chord = ds * np.sinc(dth / (2.0 * np.pi))  # 2 R sin(dth / 2), exact and stable as dth -> 0
+    heading = s[..., 2] + 0.5 * dth
+    return np.stack([s[..., 0] + chord * np.cos(heading), s[..., 1] + chord * np.sin(heading), wrap_angle(s[..., 2] + dth), v1], -1)
+
+
+def actuate(applied: np.ndarray, command: np.ndarray, dt: float, cfg: VehicleConfig = VehicleConfig()) -> np.ndarray:
+    """Acceleration applied over the next step ``[...]``: the previous one moved towards the
+    ``command`` by the first-order lag of ``cfg.accel_time_constant`` (m/s^2)."""
+    return applied + (np.asarray(command) - applied) * min(1.0, dt / cfg.accel_time_constant)
+
+
+def _project(path: np.ndarray, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Arc length of the projection of ``point [..., 2]`` on polylines ``path [..., P, 2]`` and
+    the cumulative arc length ``[..., P]`` of each path."""
+    seg = np.diff(path, axis=-2)  # [..., P-1, 2]
+    seg_len = np.linalg.norm(seg, axis=-1)
+    cum = np.concatenate([np.zeros(seg_len.shape[:-1] + (1,)), np.cumsum(seg_len, -1)], -1)
+    rel = point[..., None, :] - path[..., :-1, :]
+    t = np.clip((rel * seg).sum(-1) / np.maximum(seg_len**2, 1e-12), 0.0, 1.0)
+    d = np.linalg.norm(rel - t[..., None] * seg, axis=-1)
+    i = d.argmin(-1)
+    take = lambda x: np.take_along_axis(x, i[..., None], -1)[..., 0]  # noqa: E731
+    return take(cum[..., :-1]) + take(t) * take(seg_len), cum
+
+
+def _point_at(path: np.ndarray, cum: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Points ``[..., 2]`` at arc length ``s [...]`` along ``path [..., P, 2]`` (cumulative ``cum``);
+    beyond the end the last segment is extended."""
+    p = path.shape[-2]
+    i = np.clip((cum <= s[..., None]).sum(-1) - 1, 0, p - 2)
+    take = lambda x, j: np.take_along_axis(x, j[..., None, None].repeat(2, -1), -2)[..., 0, :]  # noqa: E731
+    a, b = take(path, i), take(path, i + 1)
+    c0 = np.take_along_axis(cum, i[..., None], -1)[..., 0]
+    length = np.maximum(np.linalg.norm(b - a, axis=-1), 1e-9)
+    return a + ((s - c0) / length)[..., None] * (b - a)
+
+
+def tracking_command(
+    state: np.ndarray,
+    plan_xy: np.ndarray,
+    plan_dt: float,
+    elapsed: np.ndarray,
+    prev_steer: np.ndarray,
+    dt: float,
+    vehicle: VehicleConfig = VehicleConfig(),
+    cfg: ControllerConfig = ControllerConfig(),
+) -> tuple[np.ndarray, np.ndarray]:
+    """Acceleration and steering ``([...], [...])`` that track a timed plan.
+
+    state      [..., 4] (x, y, yaw, v) world
+    plan_xy    [..., P, 2] world positions at times 0, plan_dt, 2 plan_dt, ... after the plan was
+               made (index 0 = the ego position then)
+    elapsed    [...] seconds since the plan was made; prev_steer [...] the steering now (rad)
+    See :class:`ControllerConfig` for the laws.
+    """
+    st = np.asarray(state, dtype=np.float64)
+    plan = np.asarray(plan_xy, dtype=np.float64)
+    s_ego, cum = _project(plan, st[..., :2])
+    times = plan_dt * np.arange(plan.shape[-2])
+    total = cum[..., -1]
+    # Reference arc length and speed along the plan's own timing (speeds at segment midpoints).
+    tau = np.broadcast_to(np.asarray(elapsed, dtype=np.float64), total.shape)
+    s_ref = _interp_shared(tau, times, cum)
+    v_ref = _interp_shared(tau + cfg.speed_preview, times[:-1] + 0.5 * plan_dt, np.diff(cum, axis=-1) / plan_dt)
+    v = st[..., 3]
+    accel = cfg.speed_gain * (v_ref - v) + cfg.position_gain * (s_ref - s_ego)
+    # Pure pursuit on the rear axle.
+    ld = np.clip(cfg.lookahead_min + cfg.lookahead_time * v, cfg.lookahead_min, cfg.lookahead_max)
+    target = _point_at(plan, cum, s_ego + ld)
+    local = world_to_local_batched(target, st[..., :2], st[..., 2])
+    dist = np.maximum(np.linalg.norm(local, axis=-1), 1e-6)
+    alpha = np.arctan2(local[..., 1], local[..., 0])
+    steer = np.arctan(2.0 * vehicle.wheelbase * np.sin(alpha) / dist)
+    stop = total < cfg.min_plan_length
+    accel = np.where(stop, -vehicle.max_decel * np.minimum(1.0, v / 2.0 + 0.25), accel)
+    steer = np.where(stop, prev_steer, steer)
+    max_delta = vehicle.max_steer_rate * dt
+    steer = prev_steer + np.clip(steer - prev_steer, -max_delta, max_delta)
+    return np.clip(accel, -vehicle.max_decel, vehicle.max_accel), np.clip(steer, -vehicle.max_steer, vehicle.max_steer)
+
+
+def _interp_shared(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
+    """``np.interp`` per leading index: ``x [...]``, shared increasing ``xp [P]``, values ``fp [..., P]``
+    (held constant outside ``xp``)."""
+    xc = np.clip(x, xp[0], xp[-1])
+    i = np.clip(np.searchsorted(xp, xc, side="right") - 1, 0, len(xp) - 2)
+    w = (xc - xp[i]) / (xp[i + 1] - xp[i])
+    lo = np.take_along_axis(fp, i[..., None], -1)[..., 0]
+    hi = np.take_along_axis(fp, (i + 1)[..., None], -1)[..., 0]
+    return lo + w * (hi - lo)
+
+
+def world_to_local_batched(points: np.ndarray, origin_xy: np.ndarray, origin_yaw: np.ndarray) -> np.ndarray:
+    """:func:`uncad.geometry.world_to_local` with one pose per leading index: points ``[..., 2]``,
+    origins ``[..., 2]`` and yaws ``[...]``."""
+    c, s = np.cos(origin_yaw), np.sin(origin_yaw)
+    d = np.asarray(points, dtype=np.float64) - origin_xy
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+
+def idm_desired_gap(v: np.ndarray, dv: np.ndarray, p: IDMParams = IDMParams()) -> np.ndarray:
+    """IDM's desired bumper gap ``s*`` (m) at speed ``v`` closing on its leader at ``dv`` (m/s)."""
+    return p.min_gap + np.maximum(0.0, v * p.time_headway + v * dv / (2.0 * math.sqrt(p.max_accel * p.comfort_decel)))
+
+
+def idm_accel(v: np.ndarray, v0: np.ndarray, gap: np.ndarray, dv: np.ndarray, p: IDMParams = IDMParams()) -> np.ndarray:
+    """IDM acceleration ``[...]``: speed ``v``, desired speed ``v0``, bumper gap ``gap`` (inf when no
+    leader), approach rate ``dv = v - v_leader`` (SI units). Bounded below by ``-max_decel``."""
+    v0 = np.maximum(v0, 0.1)
+    s_star = idm_desired_gap(v, dv, p)
+    inter = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
+    return np.maximum(p.max_accel * (1.0 - (v / v0) ** p.delta - inter), -p.max_decel)
+
+
+# ----------------------------------------------------------------------------------------------
+# Policies: what plans. A learned planner sees the InputBatch only.
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PlanStep:
+    """One policy decision for a batch of B (ego frame at the plan time, metres).
+
+    traj        [B, T, 2] the selected plan
+    candidates  [B, N, T, 2] the candidates of the command (None for scripted policies)
+    map_points / map_scale / map_scores  [B, M, P, 2] / [B, M, P, 2] or None / [B, M, 3]: the
+                planner's map (None for scripted policies), drawn in the rollout pictures
+    agent_boxes [B, A, 5] and agent_scores [B, A]: detected agents (None for scripted policies)
+    """
+
+    traj: np.ndarray
+    candidates: Optional[np.ndarray] = None
+    map_points: Optional[np.ndarray] = None
+    map_scale: Optional[np.ndarray] = None
+    map_scores: Optional[np.ndarray] = None
+    agent_boxes: Optional[np.ndarray] = None
+    agent_scores: Optional[np.ndarray] = None
+
+
+@dataclass(frozen=True)
+class PolicyContext:
+    """What the simulator knows at a plan step. Learned planners must not use it; scripted
+    reference policies (log replay, lane keeping in tests) read the world from it.
+
+    scene; frame (the log frame of now); pose [3] (x, y, yaw) of the simulated ego, world frame;
+    speed (m/s) of the simulated ego."""
+
+    scene: Scene
+    frame: int
+    pose: np.ndarray
+    speed: float
+
+
+class Policy(Protocol):
+    """``policy(inputs, contexts) -> PlanStep``: a batch of B inputs and B contexts (one per scene)."""
+
+    def __call__(self, inputs: InputBatch, contexts: Sequence[PolicyContext]) -> PlanStep: ...
+
+
+class PlannerPolicy:
+    """A :class:`uncad.model.families.Planner` (or anything with ``forward(InputBatch)`` and
+    ``select(out, command)``): forward, then the planner's own selection (UCAS, CAS or the top
+    score, as its switches say)."""
+
+    def __init__(self, planner: torch.nn.Module, device: str | torch.device = "cpu") -> None:
+        self.planner = planner.eval().to(device)
+        self.device = torch.device(device)
+
+    @torch.no_grad()
+    def __call__(self, inputs: InputBatch, contexts: Sequence[PolicyContext]) -> PlanStep:
+        inputs = inputs.to(self.device)
+        out = self.planner(inputs)
+        sel = self.planner.select(out, inputs.command)
+        cand, _ = out.plan.for_command(inputs.command)
+        np_ = lambda t: t.detach().float().cpu().numpy()  # noqa: E731
+        return PlanStep(
+            traj=np_(sel.traj), candidates=np_(cand), map_points=np_(out.map.points),
+            map_scale=None if out.map.scale is None else np_(out.map.scale), map_scores=np_(out.map.scores),
+            agent_boxes=np_(out.agents.boxes), agent_scores=np_(out.agents.logits.sigmoid().amax(-1)),
+        )
+
+
+class LogReplayPolicy:
+    """Reference policy: the logged ego future (the expert), expressed from the simulated pose at
+    the same log times; shows what the controller and the metrics make of the log itself."""
+
+    def __init__(self, steps: int = FUTURE_STEPS, step_frames: int = 5) -> None:
+        self.steps, self.step_frames = steps, step_frames
+
+    def __call__(self, inputs: InputBatch, contexts: Sequence[PolicyContext]) -> PlanStep:
+        futs = []
+        for c in contexts:
+            xy, n = c.scene.ego_xy, c.scene.num_frames
+            idx = c.frame + self.step_frames * np.arange(1, self.steps + 1)
+            # Past the end of the log, continue at the last logged velocity (the log does not stop there).
+            last_v = (xy[-1] - xy[-2]) if n >= 2 else np.zeros(2)
+            pts = xy[np.minimum(idx, n - 1)] + np.maximum(idx - (n - 1), 0)[:, None] * last_v
+            futs.append(world_to_local(pts, c.pose[:2], float(c.pose[2])))
+        return PlanStep(traj=np.stack(futs).astype(np.float32))
+
+
+# ----------------------------------------------------------------------------------------------
+# The rollout
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """A simulated scene. K simulated frames (log frames ``frames``), A agents, P plans.
+
+    frames      [K] log frame indices; ego [K, 4] (x, y, yaw, v) world; accel [K], steer [K]
+                the acceleration (after the actuator lag) and steering applied *from* each frame
+    agent_xy [A, K, 2], agent_yaw [A, K], agent_vel [A, K, 2], agent_valid [A, K]: agents as
+                simulated (their logs when non-reactive)
+    plan_frames [P] log frames of the plans; plans [P, T, 2] selected plans, world frame;
+    commands [P]; snapshots: list of (plan index, PlanStep of batch one) drawn in pictures
+    wall_seconds: this scene's share of the rollout's wall-clock time
+    """
+
+    scene_id: str
+    frames: np.ndarray
+    ego: np.ndarray
+    accel: np.ndarray
+    steer: np.ndarray
+    agent_xy: np.ndarray
+    agent_yaw: np.ndarray
+    agent_vel: np.ndarray
+    agent_valid: np.ndarray
+    plan_frames: np.ndarray
+    plans: np.ndarray
+    commands: np.ndarray
+    snapshots: list = field(default_factory=list)
+    wall_seconds: float = 0.0
+
+    @property
+    def seconds(self) -> float:
+        return float(len(self.frames) - 1) * 0.1 if len(self.frames) else 0.0
+
+
+def _frame_rng(seed: int, scene_id: str, frame: int) -> np.random.Generator:
+    return np.random.default_rng([int(seed) & 0xFFFFFFFF, zlib.crc32(scene_id.encode()), int(frame)])
+
+
+def _log_speed(scene: Scene, f: int) -> float:
+    g = min(f + 1, scene.num_frames - 1)
+    h = max(g - 1, 0)
+    return float(np.linalg.norm(scene.ego_xy[g] - scene.ego_xy[h]) / max(scene.timestamps[g] - scene.timestamps[h], 1e-6)) if g > h else 0.0
+
+
+class _ReactiveAgents:
+    """Agents progressing along their logged paths (arc length ``s``), never beyond their log."""
+
+    def __init__(self, scene: Scene, cfg: ReactiveConfig) -> None:
+        self.cfg = cfg
+        xy, valid = scene.agent_xy, scene.agent_valid
+        step = np.where(valid[:, 1:] & valid[:, :-1], np.linalg.norm(np.diff(xy, axis=1), axis=-1), 0.0)
+        self.s_log = np.concatenate([np.zeros((len(xy), 1)), np.cumsum(step, 1)], 1)  # [A, T] non-decreasing
+        self.active = np.isin(scene.agent_cls, cfg.classes)
+        self.s = None  # set at the first frame
+        self.v = None
+
+    def locate(self, scene: Scene, s: np.ndarray, f: int) -> tuple[np.ndarray, np.ndarray]:
+        """World positions ``[A, 2]`` and yaws ``[A]`` at arc lengths ``s`` along each logged path,
+        searched among the frames up to ``f`` (a delayed agent is where its log was earlier)."""
+        a = len(s)
+        cum = self.s_log[:, : f + 1]
+        # The last frame whose logged arc length is <= s, then interpolate to the next.
+        j = np.clip((cum <= s[:, None] + 1e-9).sum(1) - 1, 0, f)
+        k = np.minimum(j + 1, f)
+        ar = np.arange(a)
+        span = cum[ar, k] - cum[ar, j]
+        w = np.where(span > 1e-9, (s - cum[ar, j]) / np.maximum(span, 1e-9), 0.0)
+        p = scene.agent_xy[ar, j] + w[:, None] * (scene.agent_xy[ar, k] - scene.agent_xy[ar, j])
+        yaw = scene.agent_yaw[ar, j] + w * wrap_angle(scene.agent_yaw[ar, k] - scene.agent_yaw[ar, j])
+        return p, yaw
+
+    def step(self, scene: Scene, f: int, ego_state: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Positions and yaws of all agents at frame ``f + 1`` given the ego state at ``f``."""
+        if self.s is None:
+            self.s = self.s_log[:, f].copy()
+            self.v = np.linalg.norm(scene.agent_vel[:, f], axis=-1)
+        p, yaw = self.locate(scene, self.s, f)
+        hx, hy = np.cos(yaw), np.sin(yaw)
+        ego_c = ego_state[:2] + EGO_CENTER_OFFSET * np.array([math.cos(ego_state[2]), math.sin(ego_state[2])])
+        d = ego_c - p
+        lon = d[:, 0] * hx + d[:, 1] * hy
+        lat = -d[:, 0] * hy + d[:, 1] * hx
+        ego_v_along = ego_state[3] * np.cos(wrap_angle(ego_state[2] - yaw))
+        gap = lon - 0.5 * scene.agent_size[:, 0] - 0.5 * EGO_LENGTH
+        lead = (lon > 0) & (lon <= self.cfg.lookahead) & (np.abs(lat) <= self.cfg.lane_half_width) & (np.abs(wrap_angle(ego_state[2] - yaw)) <= self.cfg.max_heading_diff)
+        v_log = np.linalg.norm(scene.agent_vel[:, min(f + 1, scene.num_frames - 1)], axis=-1)
+        dv = self.v - ego_v_along
+        # An agent deviates from its log only while IDM's desired gap to the ego is violated;
+        # otherwise its log (which the cap below enforces) is safe enough to replay.
+        binding = lead & (gap < idm_desired_gap(self.v, dv, self.cfg.idm))
+        a = np.where(binding, idm_accel(self.v, np.maximum(v_log, self.v), np.where(lead, gap, np.inf), dv, self.cfg.idm), np.inf)
+        v1 = np.maximum(self.v + a * dt, 0.0)
+        g = min(f + 1, scene.num_frames - 1)
+        s1 = np.minimum(self.s + v1 * dt, self.s_log[:, g])
+        s1 = np.where(self.active, s1, self.s_log[:, g])  # the other classes replay their logs
+        self.v = np.where(self.active, (s1 - self.s) / dt, v_log)
+        self.s = s1
+        return self.locate(scene, s1, g)
+
+
+def _expert_match(route: np.ndarray, point: np.ndarray, start: int) -> int:
+    """Index of the route point nearest ``point`` among indices >= ``start`` (monotone)."""
+    d = np.linalg.norm(route[start:] - point, axis=-1)
+    return start + int(d.argmin())
+
+
+class _SceneSim:
+    """The simulated state of one scene over its whole timeline (the log before the start frame)."""
+
+    def __init__(self, scene: Scene, cfg: ClosedLoopConfig, f0: int, step_frames: int) -> None:
+        n = scene.num_frames
+        if f0 >= n - 1:
+            raise DataError(scene.metadata.scene_id, "num_frames", f"more than start frame {f0} + 1 frames for a closed-loop rollout", n)
+        self.scene, self.cfg, self.f0, self.step_frames = scene, cfg, f0, step_frames
+        self.f_end = n - 1 if cfg.seconds is None else min(n - 1, f0 + int(round(cfg.seconds / scene.dt)))
+        self.layers = SceneLayers.from_scene(scene)
+        self.ego = np.zeros((n, 4))
+        self.ego[:, :2], self.ego[:, 2] = scene.ego_xy, scene.ego_yaw
+        self.ego[f0, 3] = _log_speed(scene, f0)
+        self.axy, self.ayaw, self.avalid = scene.agent_xy.copy(), scene.agent_yaw.copy(), scene.agent_valid
+        self.reactive = _ReactiveAgents(scene, cfg.reactive_config) if cfg.reactive else None
+        self.accel, self.steers = np.zeros(n), np.zeros(n)
+        # Start with the steering that gives the logged yaw rate.
+        yaw_rate = float(wrap_angle(scene.ego_yaw[f0 + 1] - scene.ego_yaw[f0]) / scene.dt)
+        v = cfg.vehicle
+        self.steer = float(np.clip(math.atan(v.wheelbase * yaw_rate / max(self.ego[f0, 3], 0.5)), -v.max_steer, v.max_steer))
+        self.route, self.match = scene.ego_xy[f0:], 0
+        self.plan_world, self.plan_made = None, f0
+        self.plan_frames, self.plans, self.commands, self.steps = [], [], [], []
+        self.wall = 0.0
+
+    def inputs(self, f: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """Raster ``[C, H, W]``, ego history ``[H, 2]`` and command at frame ``f``, from the simulated state."""
+        sc, cfg, pose = self.scene, self.cfg, self.ego[f, :3]
+        boxes = []
+        for _, sec in AGENT_CHANNEL_SECONDS:
+            g = f - int(round(sec / sc.dt))
+            v = self.avalid[:, g] if g >= 0 else np.zeros(sc.num_agents, bool)
+            boxes.append(np.concatenate([self.axy[v, g], self.ayaw[v, g, None], sc.agent_size[v]], 1))
+        raster = render_layers(self.layers, pose[:2], float(pose[2]), boxes, cfg.perception, _frame_rng(cfg.seed, sc.metadata.scene_id, f))
+        hist_idx = np.maximum(f - self.step_frames * np.arange(cfg.history_steps, 0, -1), 0)
+        history = world_to_local(self.ego[hist_idx, :2], pose[:2], float(pose[2])).astype(np.float32)
+        self.match = _expert_match(self.route, pose[:2], self.match)
+        fi = self.match + self.step_frames * np.arange(1, cfg.future_steps + 1)
+        fmask = fi < len(self.route)
+        fut = world_to_local(self.route[np.minimum(fi, len(self.route) - 1)], pose[:2], float(pose[2]))
+        return raster, history, int(command_from_future(fut, fmask))
+
+    def take_plan(self, f: int, traj_ego: np.ndarray, command: int, step: PlanStep) -> None:
+        pose = self.ego[f, :3]
+        traj_ego = np.asarray(traj_ego)
+        if traj_ego.shape != (self.cfg.future_steps, 2) or not np.isfinite(traj_ego).all():
+            raise ContractError(f"PlanStep.traj: expected finite [{self.cfg.future_steps}, 2] metres per scene, got shape {traj_ego.shape} (or NaN)")
+        world = local_to_world(np.asarray(traj_ego, dtype=np.float64), pose[:2], float(pose[2]))
+        self.plan_world = np.concatenate([pose[None, :2], world], 0)
+        self.plan_made = f
+        self.plan_frames.append(f)
+        self.plans.append(world)
+        self.commands.append(command)
+        self.steps.append(step)
+
+    def advance_agents(self, f: int) -> None:
+        if self.reactive is not None:
+            p, y = self.reactive.step(self.scene, f, self.ego[f], self.scene.dt)
+            self.axy[:, f + 1], self.ayaw[:, f + 1] = p, y
+
+    def result(self) -> Rollout:
+        sc, f0, f1 = self.scene, self.f0, self.f_end
+        sl = slice(f0, f1 + 1)
+        if self.reactive is not None:
+            vel = np.zeros_like(self.axy)
+            vel[:, 1:] = np.diff(self.axy, axis=1) / sc.dt
+            vel[:, f0] = sc.agent_vel[:, f0]
+        else:
+            vel = sc.agent_vel
+        picks = np.unique(np.linspace(0, len(self.steps) - 1, max(1, self.cfg.snapshots)).round().astype(int))
+        return Rollout(
+            scene_id=sc.metadata.scene_id, frames=np.arange(f0, f1 + 1), ego=self.ego[sl].copy(), accel=self.accel[sl].copy(),
+            steer=self.steers[sl].copy(), agent_xy=self.axy[:, sl].copy(), agent_yaw=self.ayaw[:, sl].copy(), agent_vel=vel[:, sl].copy(),
+            agent_valid=self.avalid[:, sl].copy(), plan_frames=np.array(self.plan_frames, dtype=np.int64),
+            plans=np.array(self.plans).reshape(-1, self.cfg.future_steps, 2), commands=np.array(self.commands, dtype=np.int64),
+            snapshots=[(int(i), self.steps[i]) for i in picks], wall_seconds=self.wall,
+        )
+
+
+def _batch_step(step: PlanStep, i: int) -> PlanStep:
+    """Entry ``i`` of a batched PlanStep, kept as a batch of one."""
+    return PlanStep(**{k: (None if v is None else np.asarray(v)[i : i + 1]) for k, v in asdict(step).items()})
+
+
+def simulate_many(scenes: Sequence[Scene], policy: Policy, config: ClosedLoopConfig = ClosedLoopConfig()) -> list[Rollout]:
+    """Roll ``policy`` out through every scene in lockstep (see the module docstring): at each
+    plan time the policy is called once on the batch of scenes still running, and the vehicle
+    model and controller step all of them together. Deterministic for a given ``config.seed`` and
+    set of scenes (a scene's perception noise depends only on the seed, the scene and the frame)."""
+    cfg = config
+    if not scenes:
+        return []
+    dts = {float(s.dt) for s in scenes}
+    if len(dts) != 1:
+        raise DataError(",".join(s.metadata.scene_id for s in scenes), "dt", "scenes of one frame rate in a batch", sorted(dts))
+    dt = dts.pop()
+    step_frames = int(round(cfg.plan_interval / dt))
+    if step_frames < 1 or abs(step_frames * dt - cfg.plan_interval) > 1e-6:
+        raise ConfigError(f"ClosedLoopConfig.plan_interval: expected a whole number of {dt:g} s frames, got {cfg.plan_interval}")
+    f0 = cfg.history_steps * step_frames if cfg.start_frame is None else cfg.start_frame
+    sims = [_SceneSim(s, cfg, f0, step_frames) for s in scenes]
+    for f in range(f0, max(s.f_end for s in sims)):
+        live = [s for s in sims if f < s.f_end]
+        tick = time.perf_counter()
+        if (f - f0) % step_frames == 0:
+            made = [s.inputs(f) for s in live]
+            inputs = InputBatch(
+                raster=torch.from_numpy(np.stack([m[0] for m in made])), ego_history=torch.from_numpy(np.stack([m[1] for m in made])),
+                command=torch.tensor([m[2] for m in made], dtype=torch.int64),
+            )
+            contexts = [PolicyContext(s.scene, f, s.ego[f, :3].copy(), float(s.ego[f, 3])) for s in live]
+            step = policy(inputs, contexts)
+            for i, (s, m) in enumerate(zip(live, made)):
+                s.take_plan(f, step.traj[i], m[2], _batch_step(step, i))
+        state = np.stack([s.ego[f] for s in live])
+        elapsed = np.array([(f - s.plan_made) * dt for s in live])
+        accel, steer = tracking_command(state, np.stack([s.plan_world for s in live]), cfg.plan_interval, elapsed,
+                                        np.array([s.steer for s in live]), dt, cfg.vehicle, cfg.controller)
+        accel = actuate(np.array([s.accel[f - 1] if f > f0 else 0.0 for s in live]), accel, dt, cfg.vehicle)
+        nxt = bicycle_step(state, accel, steer, dt, cfg.vehicle)
+        share = (time.perf_counter() - tick) / len(live)
+        for i, s in enumerate(live):
+            t1 = time.perf_counter()
+            s.accel[f], s.steers[f], s.steer = accel[i], steer[i], float(steer[i])
+            s.ego[f + 1] = nxt[i]
+            s.advance_agents(f)
+            s.wall += share + time.perf_counter() - t1
+    return [s.result() for s in sims]
+
+
+def simulate(scene: Scene, policy: Policy, config: ClosedLoopConfig = ClosedLoopConfig()) -> Rollout:
+    """Roll ``policy`` out through one scene (:func:`simulate_many` with a batch of one)."""
+    return simulate_many([scene], policy, config)[0]
+
+
+# ----------------------------------------------------------------------------------------------
+# Metrics
+# ----------------------------------------------------------------------------------------------
+
+METRIC_COLUMNS = (
+    "score", "no_at_fault_collision", "drivable_compliance", "progress", "ttc_ok", "comfort_ok",
+    "collisions", "at_fault_collisions", "offroad_seconds", "offroad_metres", "ttc_violation_seconds",
+    "max_lon_accel", "min_lon_accel", "max_abs_lon_jerk", "max_abs_yaw_rate", "max_abs_lat_accel", "distance", "seconds",
+)
+
+
+def ego_footprint(ego: np.ndarray) -> np.ndarray:
+    """Footprint corners ``[K, 4, 2]`` of ego states ``[K, >=3]`` (metric footprint, heading aligned)."""
+    c, s = np.cos(ego[:, 2]), np.sin(ego[:, 2])
+    return box_corners(ego[:, 0] + EGO_CENTER_OFFSET * c, ego[:, 1] + EGO_CENTER_OFFSET * s, ego[:, 2], EGO_LENGTH, EGO_WIDTH)
+
+
+def _overlaps(ego_corners: np.ndarray, ego_centre: np.ndarray, boxes: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``[A, ...]`` whether agent boxes ``[A, ..., 5]`` (valid ``[A, ...]``) overlap the ego footprints
+    ``[..., 4, 2]`` (centres ``[..., 2]``); a circle pre-test keeps the exact test sparse."""
+    reach = 0.5 * math.hypot(EGO_LENGTH, EGO_WIDTH) + 0.5 * np.hypot(boxes[..., 3], boxes[..., 4])
+    near = valid & (np.linalg.norm(boxes[..., :2] - ego_centre, axis=-1) <= reach)
+    out = np.zeros(valid.shape, dtype=bool)
+    idx = np.nonzero(near)
+    if len(idx[0]):
+        b = boxes[idx]
+        ec = np.broadcast_to(ego_corners, valid.shape + (4, 2))[idx]
+        out[idx] = sat_overlap(ec, box_corners(b[:, 0], b[:, 1], b[:, 2], b[:, 3], b[:, 4]))
+    return out
+
+
+def _smooth_derivative(x: np.ndarray, dt: float, deriv: int, window: int) -> np.ndarray:
+    from scipy.signal import savgol_filter
+
+    w = min(window, len(x) if len(x) % 2 else len(x) - 1)
+    if w < deriv + 2:
+        return np.zeros_like(x)
+    return savgol_filter(x, w, min(deriv + 1, w - 1), deriv=deriv, delta=dt, mode="interp")
+
+
+def scene_metrics(scene: Scene, rollout: Rollout, cfg: MetricConfig = MetricConfig()) -> dict:
+    """Closed-loop metrics of one rollout (``docs/metrics.md``, "Closed-loop"). Returns a dict
+    with the :data:`METRIC_COLUMNS` and ``events`` (frame, agent, at_fault) of each collision."""
+    dt = float(scene.dt)
+    ego = rollout.ego
+    k = len(ego)
+    corners = ego_footprint(ego)
+    centre = corners.mean(1)
+    boxes = np.concatenate([rollout.agent_xy, rollout.agent_yaw[..., None], np.broadcast_to(scene.agent_size[:, None], rollout.agent_xy.shape)], -1)
+    hit = _overlaps(corners, centre, boxes, rollout.agent_valid)  # [A, K]
+
+    # Collisions: one event per agent, at its first contact frame.
+    speed = ego[:, 3]
+    logged_speed = np.where(scene.agent_valid, np.linalg.norm(scene.agent_vel, axis=-1), 0.0).max(1) if scene.num_agents else np.zeros(0)
+    static = logged_speed <= cfg.static_speed
+    events = []
+    rear_x = EGO_CENTER_OFFSET - 0.5 * EGO_LENGTH
+    for a in np.flatnonzero(hit.any(1)):
+        j = int(np.argmax(hit[a]))
+        rel = world_to_local(rollout.agent_xy[a, j], ego[j, :2], float(ego[j, 2]))
+        rear = rel[0] < rear_x
+        at_fault = bool(speed[j] >= cfg.stopped_speed and not rear)
+        events.append(dict(frame=int(rollout.frames[j]), agent=scene.agent_ids[a], cls=AgentClass(int(scene.agent_cls[a])).name,
+                           at_fault=at_fault, static=bool(static[a])))
+    fault = [e for e in events if e["at_fault"]]
+    if not fault:
+        nc = 1.0
+    elif all(e["static"] for e in fault):
+        nc = cfg.static_multiplier
+    else:
+        nc = 0.0
+
+    # Drivable area: corners further than the tolerance outside it.
+    step = np.concatenate([[0.0], np.linalg.norm(np.diff(ego[:, :2], axis=0), axis=1)])
+    if scene.drivable is not None:
+        geom = scene.drivable
+        shapely.prepare(geom)
+        flat = corners.reshape(-1, 2)
+        inside = shapely.contains_xy(geom, flat[:, 0], flat[:, 1])
+        dist = np.zeros(len(flat))
+        if (~inside).any():
+            dist[~inside] = shapely.distance(geom, shapely.points(flat[~inside]))
+        off = (dist > cfg.offroad_tolerance).reshape(k, 4).any(1)
+        dac = 0.0 if off.any() else 1.0
+    else:
+        off, dac = np.zeros(k, bool), float("nan")
+
+    # Progress along the expert route (the logged ego path from the start frame to the log end).
+    route = shapely.LineString(scene.ego_xy[rollout.frames[0]:]) if scene.num_frames - rollout.frames[0] >= 2 else None
+    if route is not None and route.length > 0:
+        expert = float(route.project(shapely.Point(scene.ego_xy[rollout.frames[-1]])))
+        done = float(route.project(shapely.Point(ego[-1, :2])))
+        progress = 1.0 if expert < cfg.progress_min_distance else float(np.clip(done / expert, 0.0, 1.0))
+    else:
+        progress = 1.0
+
+    # Time to collision under constant velocity, moving ego, agents not behind it, not in contact.
+    horizons = np.arange(1, int(round(cfg.ttc_horizon / cfg.ttc_step)) + 1) * cfg.ttc_step  # [H]
+    heading = np.stack([np.cos(ego[:, 2]), np.sin(ego[:, 2])], -1)
+    ego_f = ego[:, None, :2] + horizons[None, :, None] * speed[:, None, None] * heading[:, None, :]  # [K, H, 2]
+    ego_fc = ego_footprint(np.concatenate([ego_f, np.broadcast_to(ego[:, None, 2:3], (k, len(horizons), 1))], -1).reshape(-1, 3)).reshape(k, len(horizons), 4, 2)
+    agent_f = rollout.agent_xy[:, :, None] + horizons[None, None, :, None] * rollout.agent_vel[:, :, None]  # [A, K, H, 2]
+    fboxes = np.concatenate([agent_f, np.broadcast_to(boxes[:, :, None, 2:], agent_f.shape[:3] + (3,))], -1)
+    rel_x = ((rollout.agent_xy - ego[None, :, :2]) * heading[None]).sum(-1)  # [A, K] along the ego heading
+    ttc_valid = rollout.agent_valid & ~hit & (rel_x >= rear_x) & (speed[None] >= cfg.stopped_speed)
+    ttc_hit = _overlaps(ego_fc, ego_fc.mean(-2), fboxes, np.broadcast_to(ttc_valid[..., None], agent_f.shape[:3]))
+    ttc_frames = ttc_hit.any((0, 2))
+    ttc_ok = 0.0 if ttc_frames.any() else 1.0
+
+    # Comfort on smoothed signals.
+    yaw = np.unwrap(ego[:, 2])
+    lon_acc = _smooth_derivative(speed, dt, 1, cfg.smooth_window)
+    jerk = _smooth_derivative(speed, dt, 2, cfg.smooth_window)
+    yaw_rate = _smooth_derivative(yaw, dt, 1, cfg.smooth_window)
+    yaw_acc = _smooth_derivative(yaw, dt, 2, cfg.smooth_window)
+    lat_acc = speed * yaw_rate
+    comfort = float(
+        lon_acc.max(initial=0) <= cfg.max_lon_accel and lon_acc.min(initial=0) >= cfg.min_lon_accel and np.abs(lat_acc).max(initial=0) <= cfg.max_lat_accel
+        and np.abs(yaw_rate).max(initial=0) <= cfg.max_yaw_rate and np.abs(yaw_acc).max(initial=0) <= cfg.max_yaw_accel and np.abs(jerk).max(initial=0) <= cfg.max_lon_jerk
+    )
+
+    w = (cfg.weight_progress, cfg.weight_ttc, cfg.weight_comfort)
+    dac_term = 1.0 if math.isnan(dac) else dac
+    score = nc * dac_term * (w[0] * progress + w[1] * ttc_ok + w[2] * comfort) / sum(w)
+    return dict(
+        scene_id=rollout.scene_id, score=score, no_at_fault_collision=nc, drivable_compliance=dac, progress=progress, ttc_ok=ttc_ok, comfort_ok=comfort,
+        collisions=len(events), at_fault_collisions=len(fault), offroad_seconds=float(off.sum() * dt), offroad_metres=float(step[off].sum()),
+        ttc_violation_seconds=float(ttc_frames.sum() * dt), max_lon_accel=float(lon_acc.max(initial=0)), min_lon_accel=float(lon_acc.min(initial=0)),
+        max_abs_lon_jerk=float(np.abs(jerk).max(initial=0)), max_abs_yaw_rate=float(np.abs(yaw_rate).max(initial=0)),
+        max_abs_lat_accel=float(np.abs(lat_acc).max(initial=0)), distance=float(step.sum()), seconds=rollout.seconds, events=events,
+        offroad_frames=rollout.frames[off].tolist(), ttc_frames=rollout.frames[ttc_frames].tolist(),
+    )
+
+
+def aggregate(rows: Sequence[dict]) -> dict:
+    """Mean of every metric column over scenes (NaN columns, e.g. no drivable area, skipped)."""
+    out = {}
+    for c in METRIC_COLUMNS:
+        vals = np.array([r[c] for r in rows], dtype=np.float64)
+        vals = vals[np.isfinite(vals)]
+        out[c] = float(vals.mean()) if len(vals) else None
+    out["scenes"] = len(rows)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Pictures
+# ----------------------------------------------------------------------------------------------
+
+
+def rollout_figure(scene: Scene, rollout: Rollout, path: str | Path, title: str = "", score_min: float = 0.4) -> Path:
+    """A picture strip of one rollout: a world-frame overview (drivable area, expert route, the
+    simulated path coloured by speed, collisions and off-road frames marked) and one ego-frame
+    panel per snapshot (the planner's map with its Laplace ellipses, detected agents, the
+    candidates, the selected plan, the path actually driven over the next 3 s and the expert
+    route). Saved as PNG at ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Ellipse
+
+    from .viz import MAP_COLORS, draw_boxes, draw_drivable, draw_ego, draw_map, draw_trajectory, setup_bev_axes
+    from .scene import MapClass
+
+    snaps = rollout.snapshots
+    fig, axes = plt.subplots(1, 1 + len(snaps), figsize=(3.4 * (1 + len(snaps)), 5.6), squeeze=False)
+    ax = axes[0, 0]
+    ego = rollout.ego
+    lo, hi = ego[:, :2].min(0) - 25, ego[:, :2].max(0) + 25
+    # The overview is in the world frame: (x, y) plotted directly, equal aspect.
+    if scene.drivable is not None:
+        from matplotlib.patches import PathPatch
+        from matplotlib.path import Path as MPath
+
+        g = shapely.clip_by_rect(scene.drivable, lo[0], lo[1], hi[0], hi[1])
+        for poly in getattr(g, "geoms", [g]):
+            if poly.is_empty or poly.geom_type != "Polygon":
+                continue
+            rings = [np.asarray(poly.exterior.coords)] + [np.asarray(r.coords) for r in poly.interiors]
+            codes = np.concatenate([[MPath.MOVETO] + [MPath.LINETO] * (len(r) - 2) + [MPath.CLOSEPOLY] for r in rings])
+            ax.add_patch(PathPatch(MPath(np.concatenate(rings)[:, :2], codes), facecolor="#e8e8e8", edgecolor="#bbbbbb", lw=0.5, zorder=0))
+    ax.plot(*scene.ego_xy[rollout.frames[0]:].T, color="#7f7f7f", ls="--", lw=1.5, label="expert (log)", zorder=2)
+    sc = ax.scatter(ego[:, 0], ego[:, 1], c=ego[:, 3], s=4, cmap="viridis", zorder=3, label="simulated")
+    fig.colorbar(sc, ax=ax, fraction=0.04, label="speed (m/s)")
+    m = scene_metrics(scene, rollout)
+    for e in m["events"]:
+        j = int(e["frame"] - rollout.frames[0])
+        ax.plot(*ego[j, :2], marker="x", color="red" if e["at_fault"] else "orange", ms=9, mew=2, zorder=5)
+    offj = np.asarray(m["offroad_frames"], dtype=int) - rollout.frames[0]
+    if len(offj):
+        ax.scatter(ego[offj, 0], ego[offj, 1], s=10, color="#d62728", zorder=4, label="off-road")
+    ax.set_aspect("equal")
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.legend(fontsize=6, loc="best")
+    ax.set_title(f"{title}\nscore {m['score']:.2f} progress {m['progress']:.2f} off-road {m['offroad_seconds']:.1f}s", fontsize=7)
+    ax.tick_params(labelsize=6)
+
+    for ax, (pi, step) in zip(axes[0, 1:], snaps):
+        f = int(rollout.plan_frames[pi])
+        j = f - int(rollout.frames[0])
+        pose = ego[j, :3]
+        to_ego = lambda p: world_to_local(p, pose[:2], float(pose[2]))  # noqa: E731
+        setup_bev_axes(ax, title=f"t = {(f - rollout.frames[0]) * scene.dt:.1f} s, command {['RIGHT', 'LEFT', 'STRAIGHT'][int(rollout.commands[pi])]}")
+        if scene.drivable is not None:
+            patch = shapely.Point(pose[:2]).buffer(45.0)
+            draw_drivable(ax, shapely.transform(shapely.intersection(scene.drivable, patch), to_ego))
+        if step.map_points is not None:
+            keep = step.map_scores[0].max(-1) >= score_min
+            cls = step.map_scores[0].argmax(-1)
+            draw_map(ax, step.map_points[0][keep], cls[keep], linewidth=1.0)
+            if step.map_scale is not None:
+                for mi in np.flatnonzero(keep & (cls != int(MapClass.PED_CROSSING))):
+                    for (px, py), (bx, by) in zip(step.map_points[0, mi], step.map_scale[0, mi]):
+                        # Plot axes are (y reversed, x): the ellipse's width is b_y, its height b_x.
+                        ax.add_patch(Ellipse((py, px), 2 * by, 2 * bx, fill=False, ec=MAP_COLORS[MapClass(int(cls[mi]))], lw=0.4, alpha=0.6))
+        if step.agent_boxes is not None:
+            good = step.agent_scores[0] >= score_min
+            draw_boxes(ax, step.agent_boxes[0][good], color="#17becf", fill_alpha=0.25)
+        v = rollout.agent_valid[:, j]
+        if v.any():
+            local = to_ego(rollout.agent_xy[v, j])
+            draw_boxes(ax, np.concatenate([local, wrap_angle(rollout.agent_yaw[v, j] - pose[2])[:, None], scene.agent_size[v]], 1), scene.agent_cls[v])
+        if step.candidates is not None:
+            for cand in step.candidates[0]:
+                draw_trajectory(ax, cand, color="#1f77b4", lw=0.7, alpha=0.6, markersize=1)
+        draw_trajectory(ax, to_ego(scene.ego_xy[f : f + 31]), color="#7f7f7f", ls="--", marker=None, lw=1.5)
+        draw_trajectory(ax, to_ego(ego[j : j + 31, :2]), color="#2ca02c", marker=None, lw=2.0)
+        draw_trajectory(ax, step.traj[0], color="#d62728", lw=1.6)
+        draw_ego(ax, color="#2ca02c")
+        ax.tick_params(labelsize=6)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------------------------
+# Running a split and the CLI
+# ----------------------------------------------------------------------------------------------
+
+
+def evaluate_closed_loop(
+    scenes: Sequence[Scene], policy: Policy, config: ClosedLoopConfig = ClosedLoopConfig(), figures: Optional[Path] = None, title: str = ""
+) -> dict:
+    """Roll ``policy`` out through every scene. Returns ``{"scenes": [per-scene metrics],
+    "aggregate": means, "config": the resolved config, "sim_seconds", "wall_seconds"}``; with
+    ``figures`` a picture strip per scene is written there."""
+    rows, sim_s, wall_s = [], 0.0, 0.0
+    t0 = time.perf_counter()
+    rolls = simulate_many(scenes, policy, config)
+    wall_s = time.perf_counter() - t0
+    for scene, roll in zip(scenes, rolls):
+        row = scene_metrics(scene, roll, config.metrics)
+        row["plans"] = int(len(roll.plan_frames))
+        row["commands"] = np.bincount(roll.commands, minlength=3).tolist()
+        rows.append(row)
+        sim_s += roll.seconds
+        if figures is not None:
+            rollout_figure(scene, roll, Path(figures) / f"{_safe(scene.metadata.scene_id)}.png", title=f"{title} {scene.metadata.scene_id}".strip())
+    return dict(scenes=rows, aggregate=aggregate(rows), config=json.loads(json.dumps(asdict(config), default=str)), sim_seconds=sim_s, wall_seconds=wall_s)
+
+
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
+def report_markdown(report: dict, title: str) -> str:
+    """The per-scene table and the aggregate row as markdown."""
+    cols = ("score", "no_at_fault_collision", "drivable_compliance", "progress", "ttc_ok", "comfort_ok", "at_fault_collisions", "offroad_seconds", "offroad_metres", "distance")
+    heads = ("score", "NC", "DAC", "EP", "TTC", "C", "at-fault", "off-road s", "off-road m", "driven m")
+
+    def fmt(v):
+        return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else (f"{v:.2f}" if isinstance(v, float) else str(v))
+
+    lines = [f"# {title}", "", "| scene | " + " | ".join(heads) + " |", "|---|" + "---|" * len(heads)]
+    for r in report["scenes"]:
+        lines.append(f"| {r['scene_id']} | " + " | ".join(fmt(r[c]) for c in cols) + " |")
+    agg = report["aggregate"]
+    lines.append("| **mean** | " + " | ".join(fmt(agg[c]) for c in cols) + " |")
+    rt = report["sim_seconds"] / max(report["wall_seconds"], 1e-9)
+    lines += ["", f"{agg['scenes']} scenes, {report['sim_seconds']:.1f} s simulated in {report['wall_seconds']:.1f} s ({rt:.1f}x real time)."]
+    return "\n".join(lines) + "\n"
+
+
+def _perception_from_state(state: dict) -> PerceptionConfig:
+    """The perception config the checkpoint was trained with (its run config), else the default."""
+    from .config import from_dict
+
+    data = (state.get("config") or {}).get("data") or {}
+    return from_dict(PerceptionConfig, data.get("perception") or {}, "checkpoint config data.perception")
+
+
+def _cmd(args: argparse.Namespace) -> int:
+    from .data.splits import load_scenes
+    from .eval import load_planner
+
+    torch.set_num_threads(max(1, args.threads))
+    if args.checkpoint == "log-replay":
+        policy, perception, name = LogReplayPolicy(), PerceptionConfig(), "log replay (expert)"
+    else:
+        model, state = load_planner(args.checkpoint)
+        policy, perception, name = PlannerPolicy(model), _perception_from_state(state), state["model"]["name"]
+    cfg = ClosedLoopConfig(reactive=args.reactive, seconds=args.seconds, seed=args.seed, perception=perception)
+    scenes = load_scenes(args.data)
+    if args.limit > 0:
+        scenes = scenes[: args.limit]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = evaluate_closed_loop(scenes, policy, cfg, figures=None if args.no_figures else out / "rollouts", title=name)
+    report.update(checkpoint=str(args.checkpoint), model=name, data=args.data)
+    title = f"Closed loop: {name} on {args.data} ({'reactive' if args.reactive else 'non-reactive'} agents)"
+    (out / "report.json").write_text(json.dumps(report, indent=1, default=str))
+    md = report_markdown(report, title)
+    (out / "report.md").write_text(md)
+    print(md)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "closed-loop",
+        help="drive a planner through scenes in closed loop and score it (nuPlan/NAVSIM style)",
+        description="Closed-loop evaluation: the planner drives its own plans (kinematic bicycle + tracking controller at 10 Hz, "
+        "replanning every 0.5 s from perception rendered at the simulated pose); writes report.json, report.md and one picture strip per scene.",
+    )
+    p.add_argument("checkpoint", help="checkpoint folder (or run folder), or 'log-replay' for the expert reference")
+    p.add_argument("--data", required=True, help="scenes: real-train | real-val | procedural:N:SEED | procedural-sharp:N:SEED | a path")
+    p.add_argument("--reactive", action="store_true", help="vehicles behind the ego on their path keep distance (IDM) instead of replaying their logs")
+    p.add_argument("--out", default="runs/closed_loop", help="output folder (default runs/closed_loop)")
+    p.add_argument("--seconds", type=float, default=None, help="simulate at most this many seconds per scene (default: the whole log)")
+    p.add_argument("--seed", type=int, default=0, help="perception degradation seed")
+    p.add_argument("--limit", type=int, default=0, help="only the first N scenes (0 = all)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--no-figures", action="store_true", help="skip the rollout pictures")
+    p.set_defaults(func=_cmd)
+
+
+__all__ = [
+    "VehicleConfig", "ControllerConfig", "ReactiveConfig", "MetricConfig", "ClosedLoopConfig",
+    "bicycle_step", "actuate", "tracking_command", "idm_accel", "idm_desired_gap", "PlanStep", "PolicyContext", "Policy", "PlannerPolicy", "LogReplayPolicy",
+    "Rollout", "simulate", "simulate_many", "scene_metrics", "aggregate", "ego_footprint", "rollout_figure", "evaluate_closed_loop", "report_markdown",
+    "METRIC_COLUMNS", "register",
+]
