@@ -199,10 +199,6 @@ def generate_scene(seed: int, config: ProceduralConfig = ProceduralConfig()) -> 
         net.ego_route, net.ego_s0, ego_speed * float(rng.uniform(*cfg.ego_initial_speed_frac)), ego_speed,
         EGO_LENGTH, EGO_WIDTH, cfg.ego_idm, center_offset=EGO_CENTER_OFFSET, persistent=True,
     )
-    if np.isfinite(net.lanes[ego.route[0]].stop_s):
-        b = cfg.ego_idm.comfort_decel
-        room = net.lanes[ego.route[0]].stop_s - ego.s0 - EGO_CENTER_OFFSET - EGO_LENGTH / 2
-        ego = VehicleSpec(**{**ego.__dict__, "speed0": min(ego.speed0, float(np.sqrt(2 * b * max(room, 0.0))))})
     vehicles = _place_traffic(rng, net, cfg, ego, times[-1])
     peds = _pedestrians(rng, net, cfg, times)
     signals = None

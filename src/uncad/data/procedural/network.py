@@ -64,9 +64,10 @@ class RoadNetwork:
 
     ``roots`` are the lanes without a predecessor, where traffic is placed at the start;
     ``entries`` (default: the roots) are those at the edge of the map where later traffic
-    appears (not lanes leaving an intersection, where it would pop up in crossing traffic). ``siblings[l]`` lists lanes that
-    start where lane ``l`` starts (connectors out of one approach lane), so car following treats
-    a vehicle entering any of them as still ahead. ``ego_route`` and ``ego_s0`` place the expert.
+    appears (not lanes leaving an intersection, where it would pop up in crossing traffic).
+    ``siblings[l]`` lists lanes that start where lane ``l`` starts (connectors out of one
+    approach lane), so car following treats a vehicle entering any of them as still ahead.
+    ``ego_route`` (lane ids) and ``ego_s0`` (m along it, rear axle) place the expert.
     """
 
     lanes: list[Lane]
@@ -124,12 +125,6 @@ def left_normals(points: np.ndarray) -> np.ndarray:
     t = np.gradient(points, axis=0)
     t /= np.linalg.norm(t, axis=1, keepdims=True)
     return np.stack([-t[:, 1], t[:, 0]], -1)
-
-
-def offset(points: np.ndarray, distance: float, normals: np.ndarray | None = None) -> np.ndarray:
-    """Polyline shifted ``distance`` metres to the left (negative: right)."""
-    n = left_normals(points) if normals is None else normals
-    return points + distance * n
 
 
 def headings(points: np.ndarray) -> np.ndarray:
