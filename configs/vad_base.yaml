@@ -10,8 +10,9 @@ model:
   overrides: {}
   anchors: fit
 data:
-  # real-train logs plus procedural scenes for volume; real-val is never trained on.
-  train: [real-train]
+  # Procedural scenes give volume (~4,200 samples); the 263 real-train samples are listed four
+  # times so real driving is ~20% of what the planner sees. real-val is never trained on.
+  train: [real-train, real-train, real-train, real-train, "procedural:150:1"]
   val: ""
   batch_size: 16
   augment: {mirror_prob: 0.5}
@@ -24,9 +25,9 @@ optim:
   grad_clip: 10.0
 schedule:
   epochs: 0
-  max_steps: 600
+  max_steps: 900  # x 16 = 14,400 samples, ~5 min per model on 2 free cores
 checkpoint:
-  every_steps: 200
+  every_steps: 300
   keep_last: 1
   keep_best: 0
 log:
