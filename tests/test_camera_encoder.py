@@ -16,8 +16,10 @@ pytest.importorskip("torchvision", reason="optional camera extra not installed (
 from model_fixtures import make_sample  # noqa: E402
 
 from uncad.batch import CameraInputs, InputBatch, collate  # noqa: E402
+from uncad.config import from_dict, to_dict  # noqa: E402
 from uncad.errors import CheckpointError, ContractError  # noqa: E402
 from uncad.model.camera import CameraBEVEncoder, CameraEncoderConfig, frustum_points, splat  # noqa: E402
+from uncad.model.families import PlannerConfig  # noqa: E402
 from uncad.model.registry import create_model, model_config  # noqa: E402
 
 EXTENT = ((-30.0, 30.0), (-15.0, 15.0))
@@ -177,3 +179,4 @@ def test_paper_camera_configs_are_the_papers_setting():
         c = model_config(name)
         assert c.camera.backbone == "resnet50" and c.map_queries == 100 and c.map_points == 20 and c.steps == 6
         assert c.num_plan_modes == 6 and c.camera.num_cameras == 6
+        assert from_dict(PlannerConfig, to_dict(c)) == c  # the YAML / checkpoint round trip keeps the camera config

@@ -86,7 +86,7 @@ class NuScenesConfig:
     seed              seed of the sample builder
     """
 
-    cameras: tuple = CAMERA_CHANNELS
+    cameras: tuple[str, ...] = CAMERA_CHANNELS
     reference_channel: str = "LIDAR_TOP"
     map_radius_m: float = 80.0
     check_images: bool = True

@@ -65,7 +65,7 @@ class CameraEncoderConfig:
     backbone: str = "resnet50"
     weights_path: Optional[str] = None
     stages: int = 3
-    image_size: tuple = (256, 704)
+    image_size: tuple[int, int] = (256, 704)
     num_cameras: int = 6
     depth_min: float = 1.0
     depth_max: float = 60.0
@@ -73,10 +73,10 @@ class CameraEncoderConfig:
     context_dim: int = 64
     bev_cell: float = 0.5
     bev_stride: int = 2
-    z_range: tuple = (-5.0, 3.0)
+    z_range: tuple[float, float] = (-5.0, 3.0)
     groups: int = 8
-    mean: tuple = (0.485, 0.456, 0.406)
-    std: tuple = (0.229, 0.224, 0.225)
+    mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    std: tuple[float, float, float] = (0.229, 0.224, 0.225)
 
     def __post_init__(self) -> None:
         for name in ("image_size", "z_range", "mean", "std"):
