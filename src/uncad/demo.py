@@ -45,15 +45,16 @@ def export_checkpoint(run_checkpoint: Path, dest: Path) -> Path:
                               extra={"exported_from": str(run_checkpoint)})
 
 
-def train_models(names: Sequence[str], seeds: Sequence[int], out_dir: Path, configs: Path) -> dict[str, list[Path]]:
-    """Train each ``configs/{name}.yaml`` once per seed; the final checkpoint of each run."""
+def train_models(names: Sequence[str], seeds: Sequence[int], out_dir: Path, configs: Path, threads: int = 0) -> dict[str, list[Path]]:
+    """Train each ``configs/{name}.yaml`` once per seed (``threads`` > 0 replaces the config's
+    CPU threads); the final checkpoint of each run."""
     from .train import TrainConfig, train
 
     runs: dict[str, list[Path]] = {}
     for name in names:
         for seed in seeds:
             cfg = load_config(configs / f"{name}.yaml", TrainConfig)
-            cfg = replace(cfg, seed=seed, name=f"{name}_seed{seed}", out_dir=str(out_dir))
+            cfg = replace(cfg, seed=seed, name=f"{name}_seed{seed}", out_dir=str(out_dir), threads=threads or cfg.threads)
             t0 = time.perf_counter()
             res = train(cfg)
             print(f"trained {name} seed {seed}: {res.step} steps in {time.perf_counter() - t0:.0f} s")
@@ -135,7 +136,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     names = tuple(args.models)
     if args.train:
-        runs = train_models(names, args.seeds, out / "train", Path(args.configs))
+        runs = train_models(names, args.seeds, out / "train", Path(args.configs), args.threads)
         if args.export:
             for name, paths in runs.items():
                 export_checkpoint(paths[0], Path(args.export) / name)
