@@ -54,7 +54,16 @@ class SafeUnpickler(pickle.Unpickler):
             py3 = (_compat_pickle.IMPORT_MAPPING.get(module, module), name)
         if py3 not in ALLOWED_GLOBALS:
             raise DataError(self._path, "pickle global", "one of the allowed types", f"{module}.{name}")
+        if py3 == ("_codecs", "encode"):
+            return self._latin1_encode
         return super().find_class(module, name)
+
+    def _latin1_encode(self, obj: Any, encoding: str = "utf-8", errors: str = "strict") -> bytes:
+        # Protocol-2 bytes are written as encode(text, "latin1"); any other codec (zlib, hex,
+        # rot13, ...) would only serve to smuggle transformed data past the reader.
+        if not isinstance(obj, str) or str(encoding).lower().replace("-", "") not in ("latin1", "iso88591"):
+            raise DataError(self._path, "pickle _codecs.encode", "text encoded as latin1 (protocol-2 bytes)", f"encoding {str(encoding)[:20]!r}")
+        return obj.encode("latin1", errors)
 
     def persistent_load(self, pid: Any) -> Any:
         raise DataError(self._path, "pickle persistent id", "no persistent references", repr(pid)[:60])
@@ -78,5 +87,7 @@ def safe_loads(data: bytes, path: str | Path = "<bytes>") -> Any:
         return SafeUnpickler(io.BytesIO(data), path).load()
     except DataError:
         raise
-    except (EOFError, pickle.UnpicklingError, ValueError, TypeError, IndexError, AttributeError, KeyError) as exc:
+    # MemoryError/OverflowError: a corrupt length field claims more bytes than exist or fit.
+    # SystemError: numpy/CPython internals tripping over an inconsistent stream.
+    except (EOFError, pickle.UnpicklingError, ValueError, TypeError, LookupError, AttributeError, MemoryError, OverflowError, SystemError) as exc:
         raise DataError(path, "pickle stream", "a complete, well-formed pickle", f"{type(exc).__name__}: {str(exc)[:80]}") from None
