@@ -20,7 +20,8 @@ class DataError(UncadError, ValueError):
         msg = f"{path}: {field}: expected {expected}"
         if got is not None:
             msg += f", got {got}"
-        super().__init__(msg)
+        # One line whatever the file holds (a repr of an array spans several lines).
+        super().__init__(" ".join(msg.splitlines()))
 
 
 class ConfigError(UncadError, ValueError):
