@@ -38,7 +38,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
-from ..errors import DataError
+from ..errors import ContractError, DataError
 from ..scene import AgentClass, MapClass, MapElement, Scene, SceneMetadata
 from .base import outline_elements, require_finite
 from .safe_pickle import safe_load
@@ -219,27 +219,30 @@ def scene_from_description(path: Path, sd: Any, types: ScenarioNetMapTypes = Sce
     # splits are made by whole logs so a window never leaks across them.
     log = re.match(r"scene-\d+", scene_id) if dataset == "nuscenes" else None
     extra["log"] = log.group(0) if log else scene_id
-    return Scene(
-        timestamps=t - t[0],
-        ego_xy=ego_pos,
-        ego_yaw=ego_yaw,
-        agent_ids=ids,
-        agent_cls=np.array(cls, dtype=np.int64),
-        agent_xy=np.where(mask3, stack(xy, (n_a, n_t, 2)), 0.0),
-        agent_yaw=np.where(valid_a, stack(yaw, (n_a, n_t)), 0.0),
-        agent_size=stack(size, (n_a, 2)),
-        agent_vel=np.where(mask3, stack(vel, (n_a, n_t, 2)), 0.0),
-        agent_valid=valid_a,
-        map_elements=elements,
-        drivable=drivable,
-        metadata=SceneMetadata(
-            source=f"scenarionet-{dataset}" if dataset else "scenarionet",
-            scene_id=scene_id,
-            licence=LICENCES.get(dataset, "see the dataset's licence"),
-            city=str(meta.get("map", "")),
-            extra=extra,
-        ),
-    )
+    try:
+        return Scene(
+            timestamps=t - t[0],
+            ego_xy=ego_pos,
+            ego_yaw=ego_yaw,
+            agent_ids=ids,
+            agent_cls=np.array(cls, dtype=np.int64),
+            agent_xy=np.where(mask3, stack(xy, (n_a, n_t, 2)), 0.0),
+            agent_yaw=np.where(valid_a, stack(yaw, (n_a, n_t)), 0.0),
+            agent_size=stack(size, (n_a, 2)),
+            agent_vel=np.where(mask3, stack(vel, (n_a, n_t, 2)), 0.0),
+            agent_valid=valid_a,
+            map_elements=elements,
+            drivable=drivable,
+            metadata=SceneMetadata(
+                source=f"scenarionet-{dataset}" if dataset else "scenarionet",
+                scene_id=scene_id,
+                licence=LICENCES.get(dataset, "see the dataset's licence"),
+                city=str(meta.get("map", "")),
+                extra=extra,
+            ),
+        )
+    except ContractError as exc:  # e.g. sizes that overflow to inf in the median of huge values
+        raise DataError(path, "scene", "values that satisfy the Scene contract", str(exc)[:120]) from None
 
 
 IMPORTER = ScenarioNetImporter()
