@@ -120,6 +120,9 @@ def load_map(path: Path) -> tuple[list[MapElement], object]:
     for key in ("lane_segments", "pedestrian_crossings", "drivable_areas"):
         if not isinstance(data.get(key), dict):
             raise DataError(path, key, "an object keyed by id", type(data.get(key)).__name__)
+        for eid, entry in data[key].items():
+            if not isinstance(entry, dict):
+                raise DataError(path, f"{key}.{eid}", "an object", type(entry).__name__)
 
     elements: list[MapElement] = []
     seen: set[bytes] = set()
