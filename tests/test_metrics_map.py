@@ -25,8 +25,13 @@ def gt_map():
 
 def test_chamfer_of_parallel_lines_is_their_offset_and_ignores_order():
     a, b = densify(line(0)[None], 100), densify(line(0.7)[None], 100)
-    assert chamfer(a, b)[0, 0] == pytest.approx(0.7)
-    assert chamfer(a, densify(line(0)[::-1][None].copy(), 100))[0, 0] == pytest.approx(0.0, abs=1e-9)
+    assert chamfer(a, b)[0] == pytest.approx(0.7)
+    assert chamfer(a, densify(line(0)[::-1][None].copy(), 100))[0] == pytest.approx(0.0, abs=1e-6)
+    # Against the definition, on random polylines of different lengths.
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(0, 5, (3, 7, 2)), rng.normal(0, 5, (3, 11, 2))
+    want = [(np.mean([min(np.linalg.norm(p - q) for q in yy) for p in xx]) + np.mean([min(np.linalg.norm(p - q) for p in xx) for q in yy])) / 2 for xx, yy in zip(x, y)]
+    np.testing.assert_allclose(chamfer(x, y), want)
 
 
 def test_perfect_map_has_ap_one_and_offsets_cross_the_thresholds():
@@ -109,3 +114,77 @@ def test_calibration_ignores_low_scores_and_far_matches(tmp_path):
     assert plot_reliability(calibration(m), tmp_path / "rel.png").stat().st_size > 1000
     with pytest.raises(ContractError, match="positive Laplace scales"):
         match_points(pred, -scale, scores, gt, [np.array([0])])
+
+
+def _brute_force_ap(pts, scores, gts, gcls, cfg=MapAPConfig()):
+    """MapTR's procedure written the obvious way: full CD matrices, greedy loop per sample."""
+    dets = {c: [] for c in range(3)}  # (score, tp per threshold)
+    num_gt = np.zeros(3, int)
+    for i in range(len(pts)):
+        flat = scores[i].reshape(-1)
+        top = np.argsort(-flat, kind="stable")[: cfg.max_detections]
+        g_dense = densify(gts[i], cfg.num_eval_points)
+        for c in range(3):
+            num_gt[c] += int((gcls[i] == c).sum())
+            q = [t // 3 for t in top if t % 3 == c]
+            gsel = np.flatnonzero(gcls[i] == c)
+            cd = np.array([[chamfer(densify(pts[i, qq][None], cfg.num_eval_points), g_dense[g][None])[0] for g in gsel] for qq in q]).reshape(len(q), len(gsel))
+            for thr_i, thr in enumerate(cfg.thresholds):
+                covered = set()
+                for r in np.argsort(-scores[i, q, c], kind="stable"):
+                    ok = len(gsel) and cd[r].min() <= thr and int(cd[r].argmin()) not in covered
+                    if ok:
+                        covered.add(int(cd[r].argmin()))
+                    dets[c].append((scores[i, q[r], c], thr_i, float(ok)))
+    out = {}
+    for c in range(3):
+        for thr_i, thr in enumerate(cfg.thresholds):
+            rows = sorted([d for d in dets[c] if d[1] == thr_i], key=lambda d: -d[0])
+            out[(c, thr)] = average_precision(np.array([d[2] for d in rows]), num_gt[c])
+    return out
+
+
+def test_vectorised_ap_equals_the_straightforward_procedure():
+    rng = np.random.default_rng(4)
+    b, m = 6, 12
+    gts, gcls, pts = [], [], np.zeros((b, m, P, 2))
+    for i in range(b):
+        g = rng.integers(2, 6)
+        start, d = rng.uniform(-20, 20, (g, 1, 2)), rng.normal(0, 1, (g, 1, 2))
+        gts.append(start + np.linspace(0, 8, P)[None, :, None] * d)
+        gcls.append(rng.integers(0, 3, g))
+        for j in range(m):  # noisy copies of GT elements (some twice) and junk
+            pts[i, j] = gts[i][j % g] + rng.normal(0, rng.choice([0.1, 0.6, 1.2, 5.0]), (1, 2)) if j < 2 * g else rng.uniform(-25, 25, (P, 2))
+    scores = rng.random((b, m, 3))
+    got = map_ap(pts, scores, gts, gcls, MapAPConfig(max_detections=20))
+    want = _brute_force_ap(pts, scores, gts, gcls, MapAPConfig(max_detections=20))
+    names = ("divider", "ped_crossing", "boundary")
+    for (c, thr), v in want.items():
+        assert got.ap[names[c]][thr] == pytest.approx(v), (names[c], thr)
+    assert 0 < got.mean_ap < 1
+
+
+def test_real_split_maps_scored_against_themselves():
+    """On the shipped real validation logs: the GT map as a prediction scores AP 1; the same map
+    shifted 2 m sideways scores 0 at 0.5 m, and its elements stay matched for calibration."""
+    from uncad.data.splits import load_samples
+
+    samples, _ = load_samples("real-val")
+    samples = samples[::5]
+    m = max(len(s.targets.map_cls) for s in samples)
+    pts = np.zeros((len(samples), m, P, 2))
+    scores = np.zeros((len(samples), m, 3))
+    mask = np.zeros((len(samples), m), bool)
+    for i, s in enumerate(samples):
+        g = len(s.targets.map_cls)
+        pts[i, :g] = s.targets.map_points
+        scores[i, np.arange(g), s.targets.map_cls] = 0.9
+        mask[i, :g] = True
+    gts, gcls = [s.targets.map_points for s in samples], [s.targets.map_cls for s in samples]
+    assert sum(len(c) for c in gcls) > 50
+    perfect = map_ap(pts, scores, gts, gcls, pred_mask=mask)
+    assert perfect.mean_ap == pytest.approx(1.0)
+    shifted = map_ap(pts + [0.0, 2.0], scores, gts, gcls, pred_mask=mask)
+    assert all(shifted.ap[c][0.5] < 0.2 for c in shifted.ap if perfect.num_gt[c])
+    matched = match_points(pts, np.full(pts.shape, 0.5), np.where(mask[..., None], scores, 0.0), gts, gcls)
+    assert len(matched.err) == sum(len(c) for c in gcls) * P and np.abs(matched.err).max() < 1e-5

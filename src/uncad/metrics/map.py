@@ -61,11 +61,14 @@ def densify(lines: np.ndarray, num: int) -> np.ndarray:
 
 
 def chamfer(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Symmetric Chamfer distance ``[A, B]`` between polylines ``a [A, Q, 2]`` and ``b [B, Q, 2]``."""
-    if not len(a) or not len(b):
-        return np.zeros((len(a), len(b)))
-    d = np.linalg.norm(a[:, None, :, None, :] - b[None, :, None, :, :], axis=-1)  # [A, B, Q, Q]
-    return (d.min(-1).mean(-1) + d.min(-2).mean(-1)) / 2.0
+    """Chamfer distance ``[A]`` between paired polylines ``a [A, Q, 2]`` and ``b [A, Q', 2]``.
+
+    Squared distances come from a batched matrix product (``|a|^2 + |b|^2 - 2 a.b``), which
+    avoids an ``[A, Q, Q', 2]`` difference tensor; the root is taken after the minimum.
+    """
+    d2 = (a * a).sum(-1)[:, :, None] + (b * b).sum(-1)[:, None, :] - 2.0 * np.einsum("aqd,ard->aqr", a, b)
+    np.maximum(d2, 0.0, out=d2)
+    return (np.sqrt(d2.min(-1)).mean(-1) + np.sqrt(d2.min(-2)).mean(-1)) / 2.0
 
 
 def average_precision(tp: np.ndarray, num_gt: int) -> float:
@@ -100,6 +103,13 @@ class MapAPResult:
         }
 
 
+def _bbox_gap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance between axis-aligned bounding boxes ``[..., 4]`` (xmin, ymin, xmax, ymax); 0 if they overlap."""
+    gx = np.maximum(0.0, np.maximum(a[..., 0] - b[..., 2], b[..., 0] - a[..., 2]))
+    gy = np.maximum(0.0, np.maximum(a[..., 1] - b[..., 3], b[..., 1] - a[..., 3]))
+    return np.hypot(gx, gy)
+
+
 def map_ap(
     pred_points: Any,
     pred_scores: Any,
@@ -113,59 +123,78 @@ def map_ap(
     pred_points [B, M, P, 2] metres; pred_scores [B, M, C] class probabilities in [0, 1]
     (e.g. ``MapPrediction.scores``); pred_mask [B, M] bool or None (all real);
     gt_points: B arrays ``[G_b, P', 2]``; gt_cls: B arrays ``[G_b]`` of :class:`MapClass`.
+
+    Chamfer distances are computed only for (detection, GT) pairs of the same sample and class
+    whose bounding boxes lie within the largest threshold: every point of a pair farther apart
+    is farther than that, so such a pair can neither match nor be a detection's closest
+    matchable GT. Because each detection claims one fixed GT (its closest), the greedy matching
+    reduces to "the highest-scored claimant of each GT is the true positive", done by sorting.
     """
     pts, scores = _np(pred_points).astype(np.float64), _np(pred_scores).astype(np.float64)
-    b, m = pts.shape[:2]
-    if pts.ndim != 4 or pts.shape[-1] != 2 or scores.shape != (b, m, config.num_classes):
-        raise ContractError(f"map_ap: expected pred_points [B, M, P, 2] and pred_scores [B, M, {config.num_classes}], got {pts.shape} and {scores.shape}")
+    nc = config.num_classes
+    if pts.ndim != 4 or pts.shape[-1] != 2 or scores.shape != pts.shape[:2] + (nc,):
+        raise ContractError(f"map_ap: expected pred_points [B, M, P, 2] and pred_scores [B, M, {nc}], got {pts.shape} and {scores.shape}")
     if not (np.isfinite(pts).all() and np.isfinite(scores).all()):
         raise ContractError("map_ap: pred_points/pred_scores: expected finite values, got NaN or inf")
+    b, m = pts.shape[:2]
     if len(gt_points) != b or len(gt_cls) != b:
         raise ContractError(f"map_ap: expected {b} GT entries, got {len(gt_points)} points and {len(gt_cls)} classes")
     mask = np.ones((b, m), bool) if pred_mask is None else _np(pred_mask).astype(bool)
+
+    # Detections: top-k (query, class) pairs per sample, flattened over the batch.
     flat = np.where(mask[..., None], scores, -np.inf).reshape(b, -1)
     k = min(config.max_detections, flat.shape[1])
-    top = np.argsort(-flat, axis=1, kind="stable")[:, :k]  # [B, k] (query * C + class)
-    dense_pred = densify(pts, config.num_eval_points)  # [B, M, Q, 2]
-    names = [MapClass(c).name.lower() for c in range(config.num_classes)]
-    # Per class: (score, sample, CD to each GT of that sample) for every detection.
-    det_scores = {c: [] for c in range(config.num_classes)}
-    det_cd = {c: [] for c in range(config.num_classes)}
-    det_sample = {c: [] for c in range(config.num_classes)}
-    num_gt = {c: 0 for c in range(config.num_classes)}
-    for i in range(b):  # per sample: gather its detections, CD against its GT, all vectorised
-        g_cls = np.asarray(gt_cls[i], dtype=np.int64)
-        g_pts = densify(np.asarray(gt_points[i], dtype=np.float64), config.num_eval_points) if len(g_cls) else np.zeros((0, config.num_eval_points, 2))
-        q, c = np.divmod(top[i], config.num_classes)
-        ok = np.isfinite(flat[i, top[i]])
-        q, c = q[ok], c[ok]
-        for cl in range(config.num_classes):
-            sel = c == cl
-            gsel = g_cls == cl
-            num_gt[cl] += int(gsel.sum())
-            if sel.any():
-                det_scores[cl].append(scores[i, q[sel], cl])
-                det_cd[cl].append(chamfer(dense_pred[i, q[sel]], g_pts[gsel]))
-                det_sample[cl].append(np.full(int(sel.sum()), i))
+    top = np.argsort(-flat, axis=1, kind="stable")[:, :k]
+    top_score = np.take_along_axis(flat, top, 1)
+    keep = np.isfinite(top_score)
+    d_sample = np.broadcast_to(np.arange(b)[:, None], top.shape)[keep]
+    d_query, d_cls = np.divmod(top[keep], nc)
+    d_score = top_score[keep]
+    d_pts = densify(pts[d_sample, d_query], config.num_eval_points)  # [D, Q, 2]
+
+    # GT flattened over the batch, sorted by (sample, class) so each group is contiguous.
+    g_sample = np.concatenate([np.full(len(c), i) for i, c in enumerate(gt_cls)]).astype(np.int64)
+    g_cls = np.concatenate([np.asarray(c, np.int64) for c in gt_cls]) if b else np.zeros(0, np.int64)
+    g_raw = [np.asarray(g, np.float64).reshape(-1, *np.shape(g)[1:]) for g in gt_points if len(g)]
+    g_pts = densify(np.concatenate(g_raw), config.num_eval_points) if g_raw else np.zeros((0, config.num_eval_points, 2))
+    group = g_sample * nc + g_cls
+    order = np.argsort(group, kind="stable")
+    g_pts, group, g_cls = g_pts[order], group[order], g_cls[order]
+    num_gt = np.bincount(g_cls, minlength=nc)
+
+    # Candidate pairs: each detection against the GT of its (sample, class) group, pruned by bbox gap.
+    d_group = d_sample * nc + d_cls
+    start = np.searchsorted(group, d_group, "left")
+    count = np.searchsorted(group, d_group, "right") - start
+    pair_det = np.repeat(np.arange(len(d_group)), count)
+    pair_gt = np.repeat(start - np.cumsum(count) + count, count) + np.arange(count.sum())
+    box = lambda x: np.concatenate([x.min(1), x.max(1)], -1)  # noqa: E731 - [N, 4]
+    near = _bbox_gap(box(d_pts)[pair_det], box(g_pts)[pair_gt]) <= max(config.thresholds)
+    pair_det, pair_gt = pair_det[near], pair_gt[near]
+    cd = np.concatenate([chamfer(d_pts[pair_det[i : i + 512]], g_pts[pair_gt[i : i + 512]]) for i in range(0, len(pair_det), 512)] or [np.zeros(0)])
+
+    # Each detection's closest candidate GT (or none).
+    best_cd = np.full(len(d_group), np.inf)
+    best_gt = np.full(len(d_group), -1)
+    if len(cd):
+        by = np.lexsort((cd, pair_det))  # per detection, ascending CD
+        first = np.r_[True, pair_det[by][1:] != pair_det[by][:-1]]
+        best_cd[pair_det[by][first]] = cd[by][first]
+        best_gt[pair_det[by][first]] = pair_gt[by][first]
+
+    names = [MapClass(c).name.lower() for c in range(nc)]
     ap, ap_class = {}, {}
-    for cl in range(config.num_classes):
-        name = names[cl]
-        ap[name] = {}
-        s = np.concatenate(det_scores[cl]) if det_scores[cl] else np.zeros(0)
-        samples = np.concatenate(det_sample[cl]) if det_sample[cl] else np.zeros(0, np.int64)
-        rows = [row for arr in det_cd[cl] for row in arr]  # CD of each detection to its sample's GT
-        order = np.argsort(-s, kind="stable")
-        nearest = [(int(np.argmin(rows[d])), float(np.min(rows[d]))) if len(rows[d]) else (-1, np.inf) for d in order]
+    for c in range(nc):
+        sel = np.flatnonzero(d_cls == c)
+        sel = sel[np.argsort(-d_score[sel], kind="stable")]
+        ap[names[c]] = {}
         for thr in config.thresholds:
-            tp = np.zeros(len(s))
-            taken: set = set()
-            # Greedy in global score order (MapTR): a detection claims its closest GT; if a
-            # higher-scored detection already claimed it, it is a false positive.
-            for rank, (d, (j, cd)) in enumerate(zip(order, nearest)):
-                if cd <= thr and (samples[d], j) not in taken:
-                    taken.add((samples[d], j))
-                    tp[rank] = 1.0
-            ap[name][thr] = average_precision(tp, num_gt[cl])
-        ap_class[name] = float(np.mean(list(ap[name].values())))
+            claims = best_cd[sel] <= thr
+            tp = np.zeros(len(sel))
+            claimed = np.flatnonzero(claims)
+            _, first_claim = np.unique(best_gt[sel][claimed], return_index=True)
+            tp[claimed[first_claim]] = 1.0
+            ap[names[c]][thr] = average_precision(tp, int(num_gt[c]))
+        ap_class[names[c]] = float(np.mean(list(ap[names[c]].values())))
     finite = [v for v in ap_class.values() if np.isfinite(v)]
-    return MapAPResult(ap, ap_class, float(np.mean(finite)) if finite else float("nan"), {names[c]: n for c, n in num_gt.items()})
+    return MapAPResult(ap, ap_class, float(np.mean(finite)) if finite else float("nan"), {names[c]: int(num_gt[c]) for c in range(nc)})
