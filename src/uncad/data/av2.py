@@ -60,6 +60,7 @@ EGO_CATEGORY = "EGO_VEHICLE"
 NO_MARK = "NONE"
 ANNOTATION_COLUMNS = ("timestamp_ns", "track_uuid", "category", "length_m", "width_m", "qw", "qx", "qy", "qz", "tx_m", "ty_m")
 POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m")
+TEXT_COLUMNS = ("track_uuid", "category")  # every other column is numeric
 # Coordinates are rounded to this many decimals (1 mm) to recognise a boundary shared by two lanes.
 DEDUP_DECIMALS = 3
 
@@ -83,6 +84,8 @@ def _read_feather(path: Path, columns: tuple[str, ...]) -> dict[str, np.ndarray]
         if c not in table.column_names:
             raise DataError(path, c, "a column of that name", f"columns {table.column_names}")
         out[c] = table.column(c).to_numpy(zero_copy_only=False)
+        if c not in TEXT_COLUMNS and out[c].dtype.kind not in "fiu":
+            raise DataError(path, c, "a numeric column", f"{table.schema.field(c).type} values")
     if len(out["timestamp_ns"]) == 0:
         raise DataError(path, "timestamp_ns", "at least one row", "an empty table")
     return out
