@@ -149,3 +149,17 @@ def test_real_split_end_to_end(tmp_path):
     l2 = next(m for m in report["metrics"] if m["metric"] == "l2" and m["protocol"] == "stp3")
     keep = np.array([s.targets.complete and s.targets.ego_future_mask.all() for s in samples])
     assert l2["columns"]["3s"] == pytest.approx(np.linalg.norm(gt[keep], axis=-1).mean(), rel=1e-6)
+
+
+def test_planning_targets_from_a_collated_batch_equal_from_targets():
+    from uncad.batch import collate
+    from uncad.metrics.planning import PlanningTargets
+    from uncad.metrics.registry import compute_metrics
+
+    _, batch = collate(SAMPLES)
+    a = PlanningTargets.from_batch(batch)
+    b = PlanningTargets.from_targets([s.targets for s in SAMPLES], [s.meta.sample_id for s in SAMPLES])
+    assert a.sample_ids == b.sample_ids == ("s0", "s1", "s2")
+    ra, rb = compute_metrics(plans(), a), compute_metrics(plans(), b)
+    for name in ra:
+        np.testing.assert_array_equal(ra[name].value, rb[name].value, err_msg=name)

@@ -303,3 +303,14 @@ def test_grid_border_obstacles_and_off_grid_waypoints_match_a_full_raster():
         np.testing.assert_array_equal(res.value[0].astype(bool), _brute_force_grid(plan, boxes))
         hits += int(res.value.sum())
     assert hits > 20  # the scenes do exercise collisions at the border
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, T - 1), st.integers(0, 1), st.sampled_from([np.nan, np.inf, -np.inf]))
+def test_any_non_finite_plan_value_is_refused_by_every_metric(step, axis, bad):
+    plan = STRAIGHT.copy()
+    plan[step, axis] = bad
+    tg = targets(boxes=[[6.0, 0.0, 0.0, 4.0, 1.8]], cls=[AgentClass.VEHICLE])
+    for fn in (l2_error, collision_box, collision_grid, drivable_conflict):
+        with pytest.raises(ContractError, match="planning metrics.plans: expected finite values"):
+            fn(plan[None], tg)
