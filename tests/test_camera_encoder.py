@@ -124,6 +124,16 @@ def test_missing_cameras_and_bad_weight_files_are_one_line_errors(tmp_path):
         toy_encoder(weights_path=str(bad))
 
 
+def test_camera_inputs_contract():
+    cams = CameraInputs(torch.zeros(2, 6, 3, 8, 16), torch.zeros(2, 6, 3, 3), torch.zeros(2, 6, 4, 4))
+    with pytest.raises(ContractError, match="InputBatch.cameras"):
+        InputBatch(torch.zeros(1, 0, 1, 1), torch.zeros(1, 2, 2), torch.zeros(1, dtype=torch.long), cams)
+    with pytest.raises(ContractError, match="CameraInputs.intrinsics"):
+        CameraInputs(torch.zeros(2, 6, 3, 8, 16), torch.zeros(2, 5, 3, 3), torch.zeros(2, 6, 4, 4))
+    moved = InputBatch(torch.zeros(2, 0, 1, 1), torch.zeros(2, 2, 2), torch.zeros(2, dtype=torch.long), cams).to("cpu")
+    assert isinstance(moved.cameras, CameraInputs) and moved.cameras.images.shape == (2, 6, 3, 8, 16)
+
+
 def test_local_weights_file_is_loaded(tmp_path):
     import torchvision
 

@@ -13,13 +13,18 @@ import numpy as np
 import pytest
 import shapely
 
-pytest.importorskip("nuscenes.nuscenes", reason="optional nuscenes-devkit not installed (README: nuScenes with cameras)")
-pytest.importorskip("nuscenes.map_expansion.map_api")
+pytest.importorskip("nuscenes", reason="optional nuscenes-devkit not installed (README: nuScenes with cameras)")
 
 from fixtures import mini_nuscenes as mini  # noqa: E402
 
 from uncad.cli import main  # noqa: E402
 from uncad.data import nuscenes as nu  # noqa: E402
+from uncad.errors import ConfigError  # noqa: E402
+
+try:
+    nu.import_devkit()  # under rc_context: the devkit's global matplotlib style stays out of other tests
+except ConfigError as exc:  # installed but not importable (a missing dependency of the extra)
+    pytest.skip(str(exc), allow_module_level=True)
 from uncad.data.real import load_project_scene  # noqa: E402
 from uncad.errors import DataError  # noqa: E402
 from uncad.scene import AgentClass, Command, MapClass  # noqa: E402
@@ -188,3 +193,16 @@ def test_cli_and_bad_input(converted, tmp_path, capsys):
     assert "v1.0-mini" in err and "tables" in err and len(err.strip().splitlines()) == 1
     with pytest.raises(DataError, match="manifest"):
         nu.load_converted(tmp_path / "nothing")
+
+
+def test_importing_the_devkit_leaves_the_matplotlib_style_alone(monkeypatch):
+    import sys
+
+    import matplotlib
+
+    # Make the map module import afresh (its import-time plt.style.use runs again), then compare.
+    monkeypatch.delitem(sys.modules, "nuscenes.map_expansion.map_api")
+    before = dict(matplotlib.rcParams)
+    nu.import_devkit()
+    assert "nuscenes.map_expansion.map_api" in sys.modules
+    assert dict(matplotlib.rcParams) == before

@@ -359,12 +359,25 @@ def strip_raster(sample: Sample) -> Sample:
 _WORKER: dict = {}
 
 
-def _load_devkit(dataroot: str, version: str, locations) -> tuple:
+def import_devkit() -> tuple:
+    """``(NuScenes, NuScenesMap)`` from the optional devkit; ConfigError when it is not installed.
+
+    The devkit's map module sets a global matplotlib style when first imported; importing it
+    inside ``rc_context`` keeps the caller's plotting style untouched.
+    """
+    import matplotlib
+
     try:
-        from nuscenes.map_expansion.map_api import NuScenesMap
-        from nuscenes.nuscenes import NuScenes
+        with matplotlib.rc_context():
+            from nuscenes.map_expansion.map_api import NuScenesMap
+            from nuscenes.nuscenes import NuScenes
     except ImportError as exc:
         raise ConfigError(f"nuscenes-devkit: expected the optional devkit to be importable (README 'nuScenes with cameras'), got {exc}") from None
+    return NuScenes, NuScenesMap
+
+
+def _load_devkit(dataroot: str, version: str, locations) -> tuple:
+    NuScenes, NuScenesMap = import_devkit()  # noqa: N806 - the devkit's class names
     nusc = NuScenes(version=version, dataroot=dataroot, verbose=False)
     maps = {}
     for loc in sorted(locations or {nusc.get("log", s["log_token"])["location"] for s in nusc.scene}):
@@ -597,7 +610,7 @@ def collate_camera_samples(items) -> tuple[InputBatch, TargetBatch]:
 
 
 __all__ = [
-    "CAMERA_CHANNELS", "NuScenesConfig", "MapIndex", "CameraTimeline", "SceneSkipped", "convert_scene", "convert_nuscenes",
+    "CAMERA_CHANNELS", "NuScenesConfig", "import_devkit", "MapIndex", "CameraTimeline", "SceneSkipped", "convert_scene", "convert_nuscenes",
     "ConvertSummary", "CameraFrame", "ConvertedNuScenes", "load_converted", "load_images", "CameraSampleDataset",
     "collate_camera_samples", "agent_class", "quaternion_yaw", "quaternion_matrix", "pose_matrix", "finite_difference_velocity",
 ]
