@@ -96,7 +96,7 @@ def test_lidar_frame_file_scores_identically(tmp_path, monkeypatch):
     lidar = write(tmp_path, "lidar.npz", sample_id=np.array(["s0", "s1", "s2"]), plan=ego_to_lidar(plans()), frame=np.array("lidar"))
     outs = []
     for path in (ego, lidar):
-        report, _ = ev.evaluate_predictions(ev.load_predictions(path), SAMPLES)
+        report = ev.evaluate_predictions(ev.load_predictions(path), SAMPLES).report
         outs.append([m["columns"] for m in report["metrics"]])
     assert outs[0] == outs[1]
 
@@ -105,7 +105,7 @@ def test_missing_unknown_and_malformed_predictions_are_one_line_errors(tmp_path,
     part = write(tmp_path, sample_id=np.array(["s0", "s1"]), plan=plans()[:2])
     with pytest.raises(DataError, match="1 missing, e.g. 's2'"):
         ev.evaluate_predictions(ev.load_predictions(part), SAMPLES)
-    report, _ = ev.evaluate_predictions(ev.load_predictions(part), SAMPLES, allow_missing=True)
+    report = ev.evaluate_predictions(ev.load_predictions(part), SAMPLES, allow_missing=True).report
     assert report["num_missing_predictions"] == 1 and report["num_evaluated"] == 2
     unknown = write(tmp_path, "u.npz", sample_id=np.array(["s0", "s1", "zz"]), plan=plans())
     with pytest.raises(DataError, match="unknown, e.g. 'zz'"):
@@ -137,7 +137,7 @@ def test_real_split_end_to_end(tmp_path):
     samples, _ = load_samples("real-val")
     ids = np.array([s.meta.sample_id for s in samples])
     gt = np.stack([s.targets.ego_future for s in samples]).astype(np.float64)
-    report, results = ev.evaluate_predictions(ev.load_predictions(write(tmp_path, "gt.npz", sample_id=ids, plan=gt)), samples)
+    report = ev.evaluate_predictions(ev.load_predictions(write(tmp_path, "gt.npz", sample_id=ids, plan=gt)), samples).report
     for m in report["metrics"]:
         assert m["num_scored"] + m["num_skipped_incomplete"] + m["num_unscorable"] == len(samples)
         if m["metric"] == "l2":

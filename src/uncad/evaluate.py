@@ -30,7 +30,7 @@ import numpy as np
 
 from .errors import DataError
 from .geometry import lidar_to_ego
-from .metrics.calibration import calibration, match_points, plot_reliability
+from .metrics.calibration import CalibrationResult, calibration, match_points, plot_reliability
 from .metrics.map import map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
 from .metrics.registry import compute_metrics, metric_names
@@ -110,6 +110,18 @@ def load_predictions(path: str | Path) -> PredictionFile:
     return PredictionFile(str(path), ids, plan, mp, ms, mb)
 
 
+@dataclass(frozen=True)
+class Evaluation:
+    """What ``uncad evaluate`` computed: ``report`` is JSON-ready; ``aggregates`` are the table
+    rows; ``results`` the per-sample :class:`MetricResult` per metric; ``calibration`` the
+    :class:`CalibrationResult` when map scales were given."""
+
+    report: dict
+    aggregates: list
+    results: dict
+    calibration: Optional[CalibrationResult] = None
+
+
 def evaluate_predictions(
     pred: PredictionFile,
     samples: Sequence,
@@ -117,12 +129,9 @@ def evaluate_predictions(
     metrics: Sequence[str] | None = None,
     allow_missing: bool = False,
     cfg: PlanningMetricConfig = PlanningMetricConfig(),
-) -> tuple[dict, dict]:
-    """Score ``pred`` against ``samples`` (list of :class:`uncad.scene.Sample`).
-
-    Returns ``(report, results)``: a JSON-ready report (aggregates per protocol, counts, map AP
-    and calibration when present) and the per-sample :class:`MetricResult` of each metric.
-    """
+) -> Evaluation:
+    """Score ``pred`` against ``samples`` (list of :class:`uncad.scene.Sample`): planning metrics
+    under each protocol with their counts, plus map AP and calibration when present."""
     by_id = {s.meta.sample_id: s for s in samples}
     unknown = [x for x in pred.sample_id if x not in by_id]
     if unknown:
@@ -150,6 +159,7 @@ def evaluate_predictions(
         "frame": "ego (x forward, y left, metres)",
         "metrics": [a.to_dict() for a in aggs],
     }
+    cal = None
     if pred.map_points is not None:
         gt_pts = [s.targets.map_points for s in kept]
         gt_cls = [s.targets.map_cls for s in kept]
@@ -157,18 +167,16 @@ def evaluate_predictions(
         if pred.map_scale is not None:
             cal = calibration(match_points(pred.map_points[idx], pred.map_scale[idx], pred.map_scores[idx], gt_pts, gt_cls))
             report["calibration"] = cal.to_dict()
-            report["_calibration_object"] = cal
-    report["_aggregates"] = aggs
-    return report, results
+    return Evaluation(report, aggs, results, cal)
 
 
-def write_report(report: dict, out: str | Path) -> list[Path]:
+def write_report(evaluation: Evaluation, out: str | Path) -> list[Path]:
     """Write ``metrics.json`` and ``metrics.md`` (and ``reliability.png`` with calibration)."""
+    report = evaluation.report
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    public = {k: v for k, v in report.items() if not k.startswith("_")}
-    (out / "metrics.json").write_text(json.dumps(public, indent=2))
+    (out / "metrics.json").write_text(json.dumps(report, indent=2))
     written.append(out / "metrics.json")
     md = [
         f"# uncad evaluate: {Path(report['predictions']).name}",
@@ -177,7 +185,7 @@ def write_report(report: dict, out: str | Path) -> list[Path]:
         f"({report['num_missing_predictions']} without a prediction). Frame: ego. Collision `grid` = ST-P3/VAD occupancy grid, "
         "`box` = SparseDrive oriented boxes; DACR axis-aligned = the UncAD authors' footprint. See docs/metrics.md.",
         "",
-        format_table(report["_aggregates"]),
+        format_table(evaluation.aggregates),
     ]
     if "map_ap" in report:
         ap = report["map_ap"]
@@ -192,7 +200,7 @@ def write_report(report: dict, out: str | Path) -> list[Path]:
             cov = cal["coverage"][c]
             fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
             md.append(f"| {c} | {n} | {fmt(cal['nll'][c])} | " + " | ".join(fmt(cov[k]["empirical"]) for k in cov) + " |")
-        written.append(plot_reliability(report["_calibration_object"], out / "reliability.png"))
+        written.append(plot_reliability(evaluation.calibration, out / "reliability.png"))
         md += ["", "![reliability](reliability.png)"]
     (out / "metrics.md").write_text("\n".join(md) + "\n")
     written.append(out / "metrics.md")
@@ -210,9 +218,9 @@ def _load_samples(spec: str):
 def run(args: argparse.Namespace, loader: Callable[[str], list] | None = None) -> int:
     pred = load_predictions(args.predictions)
     samples = (loader or _load_samples)(args.data)
-    report, _ = evaluate_predictions(pred, samples, args.protocol, args.metrics, args.allow_missing)
-    written = write_report(report, args.out)
-    print(format_table(report["_aggregates"], markdown=False))
+    evaluation = evaluate_predictions(pred, samples, args.protocol, args.metrics, args.allow_missing)
+    written = write_report(evaluation, args.out)
+    print(format_table(evaluation.aggregates, markdown=False))
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
 
