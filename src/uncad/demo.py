@@ -62,6 +62,21 @@ def train_models(names: Sequence[str], seeds: Sequence[int], out_dir: Path, conf
     return runs
 
 
+def find_checkpoints(roots: Sequence[Path], name: str) -> list[Path]:
+    """Checkpoints of model ``name`` under ``roots``, one per seed: ``root/name`` (a shipped
+    checkpoint or a run) and runs ``root/name_seed*`` that ``demo --train`` leaves."""
+    found = []
+    for root in roots:
+        if (root / name).exists():
+            found.append(ck.resolve(root / name))
+        found += [ck.resolve(p) for p in sorted(root.glob(f"{name}_seed*")) if p.is_dir()]
+    if not found:
+        from .errors import CheckpointError
+
+        raise CheckpointError(f"{', '.join(map(str, roots))}: no checkpoint of {name!r} (expected {name}/ or {name}_seed*/)")
+    return found
+
+
 def pick_figure_samples(preds: dict, samples: Sequence, count: int) -> list[int]:
     """Samples where the planners disagree most (UncAD's selection differs from its baseline's),
     turning samples first: the cases the paper's figures show."""
@@ -142,8 +157,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                 export_checkpoint(paths[0], Path(args.export) / name)
         checkpoints = runs
     else:
-        ck_root = Path(args.checkpoints) if args.checkpoints else root / "checkpoints"
-        checkpoints = {n: [ck.resolve(ck_root / n)] for n in names}
+        roots = [Path(r) for r in args.checkpoints] or [root / "checkpoints"]
+        checkpoints = {n: find_checkpoints(roots, n) for n in names}
     run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit)
     print(f"demo finished in {time.perf_counter() - t0:.0f} s")
     return 0
@@ -157,7 +172,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds with --train (mean ± spread over them)")
     p.add_argument("--export", default="", help="with --train: write each model's seed-0 weights here (e.g. checkpoints)")
     p.add_argument("--models", nargs="+", default=list(DEMO_MODELS))
-    p.add_argument("--checkpoints", default="", help="folder of shipped checkpoints (default: the repository's checkpoints/)")
+    p.add_argument("--checkpoints", nargs="*", default=[], help="folders holding NAME/ checkpoints or NAME_seed*/ runs; several "
+                   "folders = several seeds, reported as mean ± spread (default: the repository's checkpoints/)")
     p.add_argument("--configs", default=str(repo_root() / "configs"))
     p.add_argument("--data", default="real-val")
     p.add_argument("--out", default="runs/demo")
@@ -167,4 +183,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_demo)
 
 
-__all__ = ["run_demo", "train_models", "export_checkpoint", "write_figures", "pick_figure_samples", "DEMO_MODELS"]
+__all__ = ["run_demo", "train_models", "find_checkpoints", "export_checkpoint", "write_figures", "pick_figure_samples", "DEMO_MODELS"]

@@ -16,7 +16,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from .geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH
-from .scene import ROI_X, ROI_Y, MapClass, Sample
+from .scene import ROI_X, ROI_Y, Command, MapClass, Sample
 
 EGO_COLOR = "#2ca02c"
 CANDIDATE_COLOR = "#1f77b4"
@@ -120,8 +120,16 @@ def comparison_figure(sample: Sample, panels: Sequence[Panel], path: str | Path,
     fig, axes = plt.subplots(1, len(panels), figsize=(w * len(panels), h), squeeze=False)
     for ax, panel in zip(axes[0], panels):
         draw_panel(ax, sample, panel, cfg)
-    fig.suptitle(f"{sample.meta.sample_id}  command {sample.inputs.command}" + (f"\n{note}" if note else ""), fontsize=8)
-    fig.tight_layout()
+    from matplotlib.lines import Line2D
+
+    legend = [Line2D([], [], color=c, lw=lw, ls=ls, label=t) for c, lw, ls, t in (
+        (EGO_COLOR, 4, "-", "ego"), (CANDIDATE_COLOR, 1, "-", "candidates"), (SELECTED_COLOR, 2, "-", "selected"), (GT_COLOR, 2, "--", "GT"),
+        (MAP_COLORS[int(MapClass.BOUNDARY)], 1, "-", "boundary ± b"), (MAP_COLORS[int(MapClass.DIVIDER)], 1, "-", "divider ± b"),
+        ("#d9d9d9", 2.5, "-", "GT map"), ("#17becf", 1, "-", "agents"))]
+    fig.legend(handles=legend, loc="lower center", ncol=4, fontsize=6, frameon=False)
+    title = f"{sample.meta.sample_id}  command {Command(int(sample.inputs.command)).name}"
+    fig.suptitle(title + (f"\n{note}" if note else ""), fontsize=8)
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=cfg.dpi)
