@@ -212,8 +212,8 @@ def generate_scene(seed: int, config: ProceduralConfig = ProceduralConfig()) -> 
         signals = SignalPlan(order, ego_start - order.index(0) * slot, green, cfg.all_red_time)
     tracks = simulate(net, [ego, *vehicles], times, cfg, peds, signals)
     parked_xy, parked_yaw, parked_size = _parked(rng, net, cfg)
-    drivable = net.drivable()
-    elements = net.map_elements(drivable)
+    drivable = net.drivable(cfg.simplify_tolerance)
+    elements = net.map_elements(drivable, cfg.simplify_tolerance)
     return _assemble(seed, cfg, rng, net, times, tracks, vehicles, peds, (parked_xy, parked_yaw, parked_size), drivable, elements)
 
 

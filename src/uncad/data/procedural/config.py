@@ -113,6 +113,9 @@ class ProceduralConfig:
 
     # Geometry sampling
     point_spacing: float = 0.5  # route and lane polylines, metres
+    # Map output: drivable outline and dividers simplified within this many metres, which drops
+    # the collinear points of straight roads (20-40x fewer vertices for clipping and DACR).
+    simplify_tolerance: float = 0.01
 
     def __post_init__(self) -> None:
         def bad(name: str, expected: str, got: object) -> ConfigError:

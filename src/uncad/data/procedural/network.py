@@ -88,13 +88,20 @@ class RoadNetwork:
         if self.entries is None:
             self.entries = list(self.roots)
 
-    def drivable(self):
-        """Union of the road surfaces (shapely Polygon or MultiPolygon)."""
-        return shapely.union_all(self.surfaces)
+    def drivable(self, tolerance: float = 0.0):
+        """Union of the road surfaces (shapely Polygon or MultiPolygon), simplified within
+        ``tolerance`` m (straight kerbs then keep their end points only)."""
+        union = shapely.union_all(self.surfaces)
+        return shapely.simplify(union, tolerance) if tolerance > 0 else union
 
-    def map_elements(self, drivable) -> list[MapElement]:
-        """Dividers, crossings, and boundary rings (exterior and interior) of ``drivable``."""
+    def map_elements(self, drivable, tolerance: float = 0.0) -> list[MapElement]:
+        """Dividers (simplified within ``tolerance`` m), crossings, and the boundary rings
+        (exterior and interior) of ``drivable``."""
         out = list(self.dividers)
+        if tolerance > 0 and out:
+            idx = np.repeat(np.arange(len(out)), [len(e.points) for e in out])
+            lines = shapely.simplify(shapely.linestrings(np.concatenate([e.points for e in out]), indices=idx), tolerance)
+            out = [MapElement(e.cls, shapely.get_coordinates(g), e.closed, e.element_id) for e, g in zip(out, lines)]
         for i, cw in enumerate(self.crosswalks):
             out.append(MapElement(MapClass.PED_CROSSING, cw.corners(), closed=True, element_id=f"crosswalk:{i}"))
         polys = getattr(drivable, "geoms", [drivable])
