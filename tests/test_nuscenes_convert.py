@@ -195,6 +195,12 @@ def test_cli_and_bad_input(converted, tmp_path, capsys):
         nu.load_converted(tmp_path / "nothing")
 
 
+def test_missing_image_at_load_time_is_a_one_line_error(converted, tmp_path):
+    _, _, _, conv = converted
+    with pytest.raises(DataError, match=r"CAM_FRONT.*image: expected a readable camera image"):
+        nu.load_images(tmp_path, conv.cameras[0], (18, 32))  # a dataroot without the images
+
+
 def test_importing_the_devkit_leaves_the_matplotlib_style_alone(monkeypatch):
     import sys
 

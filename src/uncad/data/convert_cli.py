@@ -10,7 +10,7 @@ def _cmd_nuscenes(args) -> int:
     from .nuscenes import convert_nuscenes
 
     start = time.perf_counter()
-    summary = convert_nuscenes(args.dataroot, args.version, args.out, workers=args.workers, scene_names=args.scenes or None)
+    summary = convert_nuscenes(args.dataroot, args.version, args.out, workers=args.workers, scene_names=args.scenes or None, progress=not args.quiet)
     for line in summary.lines():
         print(line)
     print(f"wrote {args.out} in {time.perf_counter() - start:.1f} s (manifest.json lists every scene and skip)")
@@ -35,4 +35,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     n.add_argument("--workers", type=int, default=1, metavar="N", help="parallel worker processes (default: 1)")
     n.add_argument("--out", required=True, metavar="DIR", help="output folder")
     n.add_argument("--scenes", nargs="*", metavar="NAME", help="only these scene names (default: all)")
+    n.add_argument("--quiet", action="store_true", help="no progress bar")
     n.set_defaults(func=_cmd_nuscenes)

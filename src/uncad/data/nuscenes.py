@@ -429,11 +429,14 @@ class ConvertSummary:
 
 
 def convert_nuscenes(dataroot: str | Path, version: str, out: str | Path, workers: int = 1, config: NuScenesConfig = NuScenesConfig(),
-                     scene_names: list[str] | None = None) -> ConvertSummary:
+                     scene_names: list[str] | None = None, progress: bool = False) -> ConvertSummary:
     """Convert a nuScenes release at ``dataroot`` into ``out`` (module docstring), with ``workers`` processes.
 
-    ``scene_names`` limits the conversion to those scenes (default: every scene of ``version``).
+    ``scene_names`` limits the conversion to those scenes (default: every scene of ``version``);
+    ``progress`` shows a per-scene progress bar on stderr.
     """
+    from tqdm import tqdm
+
     from .dataset import write_cache
 
     if version not in VERSIONS:
@@ -449,14 +452,15 @@ def convert_nuscenes(dataroot: str | Path, version: str, out: str | Path, worker
     records = [s for s in nusc.scene if scene_names is None or s["name"] in scene_names]
     tokens = [s["token"] for s in sorted(records, key=lambda s: s["name"])]
     try:
+        bar = dict(total=len(tokens), desc="nuScenes scenes", unit="scene", disable=not progress)
         if workers == 1:
             _worker_init(str(dataroot), version, config, str(out))
-            results = [_convert_one(t) for t in tokens]
+            results = [_convert_one(t) for t in tqdm(tokens, **bar)]
         else:
             # fork shares the loaded tables with the workers; spawn (no fork) loads them per worker.
             ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
             with ctx.Pool(workers, initializer=_worker_init, initargs=(str(dataroot), version, config, str(out))) as pool:
-                results = pool.map(_convert_one, tokens, chunksize=1)
+                results = list(tqdm(pool.imap(_convert_one, tokens, chunksize=1), **bar))  # imap keeps the scene order
     finally:
         _WORKER.clear()
     summary = ConvertSummary()
