@@ -83,8 +83,8 @@ def test_l2_matches_uniad_per_step_and_vad_cumulative(reference):
     plan, targets, ref = reference
     res = l2_error(plan, targets)
     np.testing.assert_allclose(res.value, ref["l2_per_step_uniad"], atol=1e-5)  # reference ran in float32
-    per_case = np.array([[aggregate(_one(res, i), "stp3").columns[c] for c in ("1s", "2s", "3s")] for i in range(0, 400, 37)])
-    np.testing.assert_allclose(per_case, ref["l2_stp3_vad_1s_2s_3s"][::37], atol=1e-5)
+    per_case = np.array([[aggregate(_one(res, i), "stp3").columns[c] for c in ("1s", "2s", "3s")] for i in range(400)])
+    np.testing.assert_allclose(per_case, ref["l2_stp3_vad_1s_2s_3s"], atol=1e-5)
 
 
 def _one(res, i):
