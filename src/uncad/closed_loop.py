@@ -818,7 +818,7 @@ def rollout_figure(scene: Scene, rollout: Rollout, path: str | Path, title: str 
     from .scene import MapClass
 
     snaps = rollout.snapshots
-    fig, axes = plt.subplots(1, 1 + len(snaps), figsize=(3.4 * (1 + len(snaps)), 5.6), squeeze=False)
+    fig, axes = plt.subplots(1, 1 + len(snaps), figsize=(3.4 * (2 + len(snaps)), 5.6), squeeze=False, gridspec_kw=dict(width_ratios=[2.0] + [1.0] * len(snaps)))
     ax = axes[0, 0]
     ego = rollout.ego
     lo, hi = ego[:, :2].min(0) - 25, ego[:, :2].max(0) + 25
@@ -988,7 +988,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=None, help="simulate at most this many seconds per scene (default: the whole log)")
     p.add_argument("--seed", type=int, default=0, help="perception degradation seed")
     p.add_argument("--limit", type=int, default=0, help="only the first N scenes (0 = all)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    # One thread: a batch of a few scenes is too small to split, and on a busy 2-core machine a
+    # second thread spins more than it computes (benchmarks/RESULTS.md, "Closed loop").
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--no-figures", action="store_true", help="skip the rollout pictures")
     p.set_defaults(func=_cmd)
 
