@@ -146,6 +146,17 @@ class _SceneGeometry:
     layers: SceneLayers
 
 
+def _valid_surface(geom):
+    """An invalid (Multi)Polygon made valid, keeping only its surfaces; None when none is left.
+
+    Repaired part by part: GEOS refuses to repair a MultiPolygon whose collapsed (zero-area)
+    part would mix dimensions, and a repaired bow-tie may come back with stray lines.
+    """
+    repaired = shapely.get_parts(shapely.make_valid(shapely.get_parts(geom)))
+    polys = [p for p in repaired if p.geom_type == "Polygon" and not p.is_empty]
+    return shapely.union_all(polys) if polys else None
+
+
 def _prepare(scene: Scene) -> _SceneGeometry:
     lines, line_cls, polys = [], [], []
     has_boundary = False
@@ -162,7 +173,7 @@ def _prepare(scene: Scene) -> _SceneGeometry:
         line_cls.append(int(el.cls))
     drivable = scene.drivable
     if drivable is not None and not drivable.is_valid:
-        drivable = shapely.make_valid(drivable)
+        drivable = _valid_surface(drivable)
     if not has_boundary and drivable is not None:
         rings = shapely.get_rings(shapely.get_parts(drivable))
         lines.extend(rings.tolist())
