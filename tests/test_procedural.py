@@ -361,6 +361,20 @@ def test_ego_waits_at_a_red_stop_line_then_goes():
     assert front[-1] > 70.0
 
 
+def test_vehicles_spawning_together_enter_one_after_another():
+    idm = IDMParams()
+    # arrivals from standstill at half their length along the lane: the first to enter sits
+    # behind the others, so only a check alongside (not just ahead) keeps them apart
+    lengths = [3.8, 4.2, 4.6]
+    specs = [VehicleSpec((0,), n / 2, 0.0, 10.0, n, 1.8, idm, spawn_time=0.3) for n in lengths]
+    tr = simulate(_one_lane(), specs, np.arange(200) * 0.1, CFG)
+    first = [int(np.argmax(a)) for a in tr.active]
+    assert len(set(first)) == 3 and all(a.any() for a in tr.active)
+    both = tr.active[:, None, :] & tr.active[None, :, :]
+    apart = np.abs(tr.s[:, None, :] - tr.s[None, :, :]) >= 4.6  # never two boxes in one place
+    assert np.all(apart | ~both | np.eye(3, dtype=bool)[..., None])
+
+
 def test_routes_must_name_lanes_of_the_network():
     with pytest.raises(ContractError, match="VehicleSpec.route"):
         simulate(_one_lane(), [VehicleSpec((3,), 0.0, 1.0, 1.0, 4.0, 1.8)], np.arange(5) * 0.1, CFG)

@@ -267,8 +267,10 @@ def simulate(
         lead = gaps.argmin(axis=1)
         gap = gaps[ar, lead]
         pending = ~active & ~done & (spawn <= times[t])
-        if pending.any():  # spawns wait until their entry is clear
-            enter = pending & (gap > s_min + v * headway + 5.0)
+        if pending.any():  # spawns wait until their entry is clear, ahead and alongside
+            overlap = np.abs(pos - (s + centre_off)[:, None]) < half_len[:, None] + half_len[None, :] + s_min[:, None]
+            crowded = (active[None, :] & not_self & overlap).any(axis=1)
+            enter = pending & ~crowded & (gap > s_min + v * headway + 5.0)
             if enter.sum() > 1:  # pending vehicles do not see each other: one entry per lane and step
                 cand = np.flatnonzero(enter)
                 _, first = np.unique(routes.lane_ids[cand, 0], return_index=True)
