@@ -9,8 +9,8 @@ $(BIN)/uncad: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e ".[dev,tensorboard]"
-	# Optional camera/nuScenes extras (README "nuScenes with cameras"): the devkit pins numpy<2, so it goes in
-	# with --no-deps beside the few packages it imports. A failure here leaves the core setup intact.
+# Optional camera/nuScenes extras (README "nuScenes with cameras"): the devkit pins numpy<2, so it goes in
+# with --no-deps beside the few packages it imports. A failure here leaves the core setup intact.
 	$(BIN)/pip install --quiet -e ".[camera,nuscenes]" && $(BIN)/pip install --quiet --no-deps "nuscenes-devkit==1.2.0" \
 		|| echo "note: optional camera/nuScenes extras not installed; their tests will be skipped"
 	touch $(BIN)/uncad

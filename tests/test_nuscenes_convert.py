@@ -158,6 +158,9 @@ def test_scene_files_and_camera_batches(converted):
     assert cams.images.shape == (2, 6, 3, 18, 32) and 0.0 <= float(cams.images.min()) and float(cams.images.max()) <= 1.0
     np.testing.assert_allclose(cams.intrinsics[0, 0].numpy(), [[20, 0, 16], [0, 20, 9], [0, 0, 1]])  # halved image
     assert targets.ego_future.shape == (2, 6, 2) and inputs.raster.shape[1] == 0
+    batches = list(nu.camera_loader(nu.CameraSampleDataset(conv, root, (18, 32), conv.indices("unlisted")), batch_size=4, shuffle=False))
+    assert [b[0].cameras.images.shape[0] for b in batches] == [4, 4, 4, 4]  # all 16 samples (the fixture's scenes are unlisted)
+    assert [m.sample_id for m in batches[0][1].meta] == [s.meta.sample_id for s in conv.samples[:4]]
 
 
 def test_parallel_workers_give_the_same_samples(converted, tmp_path):

@@ -264,6 +264,12 @@ class SceneSkipped(Exception):
         self.reason, self.detail = reason, detail
 
 
+def _is_relative_inside(rel: str) -> bool:
+    """Whether a path from the tables stays inside its root (no absolute path, no ``..``)."""
+    parts = Path(rel).parts
+    return bool(parts) and not Path(rel).is_absolute() and ".." not in parts
+
+
 def _split_of(name: str, version: str) -> str:
     from nuscenes.utils.splits import create_splits_scenes
 
@@ -314,6 +320,8 @@ def convert_scene(nusc, maps: dict, scene_record: dict, config: NuScenesConfig =
             if sd_tok is None:
                 raise SceneSkipped(SKIP_CAMERA, f"{scene_record['name']} keyframe {k} {ch}")
             sd = nusc.get("sample_data", sd_tok)
+            if not _is_relative_inside(str(sd["filename"])):
+                raise DataError(Path(nusc.dataroot) / nusc.version / "sample_data.json", "filename", "a path inside the dataroot", str(sd["filename"])[:80])
             if cfg.check_images and not os.path.isfile(os.path.join(nusc.dataroot, sd["filename"])):
                 raise SceneSkipped(SKIP_IMAGE, sd["filename"])
             cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
@@ -450,6 +458,10 @@ def convert_nuscenes(dataroot: str | Path, version: str, out: str | Path, worker
     _WORKER["nusc"], _WORKER["maps"] = _load_devkit(str(dataroot), version, None)
     nusc = _WORKER["nusc"]
     records = [s for s in nusc.scene if scene_names is None or s["name"] in scene_names]
+    for rec in records:  # names become output file names: they must not reach outside ``out``
+        name = str(rec["name"])
+        if name in ("", ".", "..") or Path(name).name != name or "\\" in name:
+            raise DataError(dataroot / version / "scene.json", "name", "a plain scene name (no folder part)", name[:80])
     tokens = [s["token"] for s in sorted(records, key=lambda s: s["name"])]
     try:
         bar = dict(total=len(tokens), desc="nuScenes scenes", unit="scene", disable=not progress)
@@ -572,6 +584,8 @@ def load_images(dataroot: str | Path, frame: CameraFrame, image_size: tuple) -> 
     h, w = int(image_size[0]), int(image_size[1])
     images, intr = np.empty((len(frame.paths), 3, h, w), np.float32), frame.intrinsics.copy()
     for c, rel in enumerate(frame.paths):
+        if not _is_relative_inside(rel):
+            raise DataError(Path(dataroot) / str(rel), "image", "a camera image path inside the dataroot", str(rel)[:80])
         path = Path(dataroot) / rel
         img = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if img is None:
@@ -613,7 +627,21 @@ def collate_camera_samples(items) -> tuple[InputBatch, TargetBatch]:
     return replace(inputs, cameras=cams), targets
 
 
+def camera_loader(dataset: CameraSampleDataset, batch_size: int, shuffle: bool = True, num_workers: int = 0, distributed: bool = False,
+                  seed: int = 0, drop_last: bool = False) -> torch.utils.data.DataLoader:
+    """A DataLoader of ``(InputBatch with cameras, TargetBatch)``; ``distributed`` shards it over the
+    ranks of the initialised process group (call ``loader.sampler.set_epoch(e)`` every epoch)."""
+    from torch.utils.data import DataLoader, DistributedSampler
+
+    if batch_size < 1:
+        raise ConfigError(f"camera_loader.batch_size: expected >= 1, got {batch_size}")
+    sampler = DistributedSampler(dataset, shuffle=shuffle, seed=seed, drop_last=drop_last) if distributed else None
+    return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle and sampler is None, sampler=sampler, num_workers=num_workers,
+                      collate_fn=collate_camera_samples, generator=torch.Generator().manual_seed(int(seed)), drop_last=drop_last)
+
+
 __all__ = [
+    "camera_loader",
     "CAMERA_CHANNELS", "NuScenesConfig", "import_devkit", "MapIndex", "CameraTimeline", "SceneSkipped", "convert_scene", "convert_nuscenes",
     "ConvertSummary", "CameraFrame", "ConvertedNuScenes", "load_converted", "load_images", "CameraSampleDataset",
     "collate_camera_samples", "agent_class", "quaternion_yaw", "quaternion_matrix", "pose_matrix", "finite_difference_velocity",
