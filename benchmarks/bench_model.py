@@ -2,13 +2,19 @@
 
 For each family the baseline and the UncAD variant of the same size (``_small`` by default:
 D=64, 2 layers, 2 heads, FFN 128, 50 map queries x 20 points, 30 agents) are timed in the same
-run, interleaved round by round so machine noise hits both alike. On a shared machine noise only
-ever adds time, so each figure is the best round (the median of the calls within a round, then
-the fastest round) and the ratio compares those; the UncAD/baseline ratio (target: UncAD adds <= 10 % latency). UCAS is timed at batch 32 with 18
-candidates per frame (3 commands x 6 modes), 50 map elements x 20 points and 50 agents (target
-<= 1 ms per frame), next to agent-only CAS on the same inputs.
+run, interleaved call by call so load from other jobs hits both alike. Two clocks:
 
-    python benchmarks/bench_model.py [--size small] [--threads 2] [--rounds 7] [--write]
+* wall clock with ``--threads`` intra-op threads (2 by default): what a user sees; on a machine
+  shared with other jobs it swings widely, so the median of the interleaved calls is reported
+  (fastest call in brackets) and the UncAD/baseline ratio compares medians;
+* CPU time of the calling thread with 1 intra-op thread (``time.thread_time``): all compute
+  runs in that thread and time spent waiting for a core is not counted, so this is the
+  noise-robust measure of the work each variant does; the <= 10 % latency target is judged on it.
+
+UCAS is timed at batch 32 with 18 candidates per frame (3 commands x 6 modes), 50 map elements
+x 20 points and 50 agents (target <= 1 ms per frame), next to agent-only CAS on the same inputs.
+
+    python benchmarks/bench_model.py [--sizes small [paper]] [--threads 2] [--calls 15] [--write]
 
 ``--write`` replaces the "Model speed (bench_model.py)" section of benchmarks/RESULTS.md.
 """
@@ -16,6 +22,7 @@ candidates per frame (3 commands x 6 modes), 50 map elements x 20 points and 50 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import time
@@ -36,17 +43,19 @@ def _inputs(b: int) -> InputBatch:
     return InputBatch(torch.randn(b, 8, 120, 60, generator=g), torch.randn(b, 2, 2, generator=g), torch.randint(0, 3, (b,), generator=g))
 
 
-def _time(fn, repeats: int) -> float:
-    """Median seconds of ``repeats`` calls."""
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return statistics.median(out)
+def _interleaved(fns: dict, calls: int, clock=time.perf_counter) -> dict:
+    """Seconds (median, fastest) of each function over ``calls`` calls, alternating between the
+    functions call by call so that load from other jobs hits every variant alike."""
+    times = {k: [] for k in fns}
+    for _ in range(calls):
+        for k, fn in fns.items():
+            t0 = clock()
+            fn()
+            times[k].append(clock() - t0)
+    return {k: (statistics.median(v), min(v)) for k, v in times.items()}
 
 
-def bench_models(size: str, rounds: int) -> list[dict]:
+def bench_models(size: str, calls: int, threads: int) -> list[dict]:
     rows = []
     for fam in ("vad", "sparsedrive"):
         models = {}
@@ -54,27 +63,24 @@ def bench_models(size: str, rounds: int) -> list[dict]:
             torch.manual_seed(0)
             models[v] = create_model(f"{fam}_{v}_{size}").eval()
         x1, x16 = _inputs(1), _inputs(16)
-        lat = {v: [] for v in models}
-        thr = {v: [] for v in models}
+        one = {v: (lambda m=m: m(x1)) for v, m in models.items()}
+        many = {v: (lambda m=m: m(x16)) for v, m in models.items()}
         with torch.inference_mode():
-            for m in models.values():  # warm-up
-                for _ in range(3):
-                    m(x1)
-                m(x16)
-            for _ in range(rounds):
-                for v, m in models.items():
-                    lat[v].append(_time(lambda: m(x1), 10))
-                    thr[v].append(16 / _time(lambda: m(x16), 2))
+            _interleaved(many, 2)  # warm-up
+            torch.set_num_threads(threads)
+            lat, thr = _interleaved(one, 6 * calls), _interleaved(many, calls)
+            torch.set_num_threads(1)
+            cpu1, cpu16 = _interleaved(one, 6 * calls, time.thread_time), _interleaved(many, calls, time.thread_time)
         for v, m in models.items():
             rows.append(dict(name=f"{fam}_{v}_{size}", params=sum(p.numel() for p in m.parameters()),
-                             latency_ms=1e3 * min(lat[v]), throughput=max(thr[v])))
+                             lat=1e3 * lat[v][0], lat_min=1e3 * lat[v][1], thr=16 / thr[v][0], thr_max=16 / thr[v][1],
+                             cpu1=1e3 * cpu1[v][0], cpu16=16 / cpu16[v][0]))
         base, unc = rows[-2], rows[-1]
-        unc["latency_ratio"] = unc["latency_ms"] / base["latency_ms"]
-        unc["throughput_ratio"] = unc["throughput"] / base["throughput"]
+        unc["ratios"] = {k: unc[k] / base[k] for k in ("lat", "thr", "cpu1", "cpu16")}
     return rows
 
 
-def bench_ucas(rounds: int) -> dict:
+def bench_ucas(calls: int) -> dict:
     g = torch.Generator().manual_seed(1)
     b, n, t, m, p, a, k = 32, 18, 6, 50, 20, 50, 6
     steps = torch.arange(1, t + 1).float()
@@ -87,25 +93,27 @@ def bench_ucas(rounds: int) -> dict:
     boxes = torch.cat([torch.rand(b, a, 2, generator=g) * 40 - 20, torch.rand(b, a, 1, generator=g) * 6, torch.full((b, a, 2), 2.0)], -1)
     motion = boxes[:, :, None, None, :2] + torch.randn(b, a, k, t, 2, generator=g).cumsum(3)
     agents = AgentPrediction(boxes, torch.randn(b, a, 4, generator=g), motion, torch.randn(b, a, k, generator=g))
-    out = {}
-    for label, cfg in (("ucas", UCASConfig.vad()), ("cas", UCASConfig.cas(UCASConfig.vad()))):
-        select_trajectory(traj, logits, mp, agents, cfg)
-        out[label] = 1e3 * min(_time(lambda: select_trajectory(traj, logits, mp, agents, cfg), 5) for _ in range(rounds)) / b
-    return out
+    cfgs = {"ucas": UCASConfig.vad(), "cas": UCASConfig.cas(UCASConfig.vad())}
+    fns = {k: (lambda c=c: select_trajectory(traj, logits, mp, agents, c)) for k, c in cfgs.items()}
+    wall, cpu = _interleaved(fns, calls), _interleaved(fns, calls, time.thread_time)
+    return {k: dict(wall=1e3 * wall[k][0] / b, cpu=1e3 * cpu[k][0] / b) for k in cfgs}
 
 
-def report(size: str, threads: int, rows: list[dict], ucas: dict) -> str:
+def report(sizes: list, threads: int, rows: list[dict], ucas: dict, ucas_threads: int) -> str:
     lines = [HEADING, "",
-             f"Machine: 2-core CPU, shared with other jobs (noisy); torch {torch.__version__}, {threads} threads, "
-             f"{platform.processor() or platform.machine()}. Configs `_{size}`; random rasters; best of interleaved rounds (median of the calls in a round).", "",
-             "| model | params | forward batch 1 (ms) | throughput batch 16 (samples/s) | UncAD / base latency | UncAD / base throughput |",
-             "|---|---|---|---|---|---|"]
+             f"Machine: 2-core CPU shared with other jobs (noisy; load average {os.getloadavg()[0]:.1f} at the end of the run); "
+             f"torch {torch.__version__}, {platform.machine()}. Configs {', '.join(f'`_{x}`' for x in sizes)}, random rasters, eval mode, calls interleaved "
+             f"base/UncAD. Wall: {threads} threads, median (fastest call). CPU: 1 thread, median CPU time of the calling thread.", "",
+             f"| model | params | forward b=1 wall ms | b=16 wall samples/s | forward b=1 CPU ms | b=16 CPU samples/s | "
+             f"UncAD/base: wall latency, wall thr., CPU latency, CPU thr. |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
-        ratio = f"{r['latency_ratio']:.3f}" if "latency_ratio" in r else "-"
-        tr = f"{r['throughput_ratio']:.3f}" if "throughput_ratio" in r else "-"
-        lines.append(f"| {r['name']} | {r['params']:,} | {r['latency_ms']:.2f} | {r['throughput']:.0f} | {ratio} | {tr} |")
-    lines += ["", f"UCAS per frame (batch 32, 18 candidates, 50 map x 20 points, 50 agents, T=6): {ucas['ucas']:.3f} ms "
-              f"(target <= 1 ms); agent-only CAS on the same inputs: {ucas['cas']:.3f} ms.", ""]
+        ratio = ", ".join(f"{r['ratios'][k]:.3f}" for k in ("lat", "thr", "cpu1", "cpu16")) if "ratios" in r else "-"
+        lines.append(f"| {r['name']} | {r['params']:,} | {r['lat']:.2f} ({r['lat_min']:.2f}) | {r['thr']:.0f} ({r['thr_max']:.0f}) | "
+                     f"{r['cpu1']:.2f} | {r['cpu16']:.0f} | {ratio} |")
+    lines += ["", f"UCAS per frame (batch 32, 18 candidates, 50 map x 20 points, 50 agents, T=6; {ucas_threads} thread(s) wall, "
+              f"1 thread CPU): UCAS {ucas['ucas']['wall']:.3f} ms wall / {ucas['ucas']['cpu']:.3f} ms CPU (target <= 1 ms); "
+              f"agent-only CAS {ucas['cas']['wall']:.3f} ms wall / {ucas['cas']['cpu']:.3f} ms CPU.", ""]
     return "\n".join(lines)
 
 
@@ -121,15 +129,15 @@ def write_section(text: str, path: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--size", default="small", choices=("tiny", "small", "paper"))
+    ap.add_argument("--sizes", nargs="+", default=["small"], choices=("tiny", "small", "paper"), help="config sizes to time")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--calls", type=int, default=15, help="batch-16 calls per model (batch-1: 6x as many)")
     ap.add_argument("--write", action="store_true", help="update benchmarks/RESULTS.md")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    rows = bench_models(args.size, args.rounds)
-    ucas = bench_ucas(args.rounds)
-    text = report(args.size, args.threads, rows, ucas)
+    rows = [r for size in args.sizes for r in bench_models(size, args.calls, args.threads)]
+    torch.set_num_threads(1)  # thread CPU time below only counts with one intra-op thread
+    ucas = bench_ucas(args.calls)
+    text = report(args.sizes, args.threads, rows, ucas, 1)
     print(text)
     if args.write:
         write_section(text, Path(__file__).with_name("RESULTS.md"))
