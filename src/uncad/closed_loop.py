@@ -124,7 +124,8 @@ class MetricConfig:
     static_speed          an agent whose logged speed never exceeds this is a static object
     static_multiplier     collision multiplier when every at-fault collision is with static objects
     offroad_tolerance     a footprint corner further than this outside the drivable area is off-road
-    ttc_horizon/ttc_step  constant-velocity look-ahead of the TTC test (s)
+    ttc_horizon/ttc_step  look-ahead of the TTC test (s), at constant speed and turn rate
+    ttc_max_yaw_rate      agents' turn rates are clipped to this (rad/s; box yaw noise)
     progress_min_distance below this expert progress (m) the progress ratio is 1
     smooth_window         frames of the Savitzky-Golay filter applied before differentiating
     max_lon_accel / min_lon_accel / max_lat_accel / max_yaw_rate / max_yaw_accel / max_lon_jerk
@@ -138,6 +139,7 @@ class MetricConfig:
     offroad_tolerance: float = 0.3
     ttc_horizon: float = 1.0
     ttc_step: float = 0.1
+    ttc_max_yaw_rate: float = 1.0
     progress_min_distance: float = 5.0
     smooth_window: int = 7
     max_lon_accel: float = 2.40
@@ -422,7 +424,7 @@ class Rollout:
                 simulated (their logs when non-reactive)
     plan_frames [P] log frames of the plans; plans [P, T, 2] selected plans, world frame;
     commands [P]; snapshots: list of (plan index, PlanStep of batch one) drawn in pictures
-    wall_seconds: this scene's share of the rollout's wall-clock time
+    wall_seconds: this scene's share of the rollout's wall-clock time; dt: seconds per frame
     """
 
     scene_id: str
@@ -439,10 +441,12 @@ class Rollout:
     commands: np.ndarray
     snapshots: list = field(default_factory=list)
     wall_seconds: float = 0.0
+    dt: float = 0.1
 
     @property
     def seconds(self) -> float:
-        return float(len(self.frames) - 1) * 0.1 if len(self.frames) else 0.0
+        """Simulated time (s)."""
+        return float(len(self.frames) - 1) * self.dt
 
 
 def _frame_rng(seed: int, scene_id: str, frame: int) -> np.random.Generator:
@@ -592,7 +596,7 @@ class _SceneSim:
             steer=self.steers[sl].copy(), agent_xy=self.axy[:, sl].copy(), agent_yaw=self.ayaw[:, sl].copy(), agent_vel=vel[:, sl].copy(),
             agent_valid=self.avalid[:, sl].copy(), plan_frames=np.array(self.plan_frames, dtype=np.int64),
             plans=np.array(self.plans).reshape(-1, self.cfg.future_steps, 2), commands=np.array(self.commands, dtype=np.int64),
-            snapshots=[(int(i), self.steps[i]) for i in picks], wall_seconds=self.wall,
+            snapshots=[(int(i), self.steps[i]) for i in picks], wall_seconds=self.wall, dt=float(sc.dt),
         )
 
 
@@ -692,7 +696,17 @@ def _smooth_derivative(x: np.ndarray, dt: float, deriv: int, window: int) -> np.
     return savgol_filter(x, w, min(deriv + 1, w - 1), deriv=deriv, delta=dt, mode="interp")
 
 
-def scene_metrics(scene: Scene, rollout: Rollout, cfg: MetricConfig = MetricConfig()) -> dict:
+def _ctrv(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, omega: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions ``[..., H, 2]`` and headings ``[..., H]`` after ``tau [H]`` seconds at constant speed
+    and turn rate, from ``xy [..., 2]``, ``heading``, ``speed`` (m/s) and ``omega`` (rad/s) ``[...]``."""
+    ds = speed[..., None] * tau
+    dth = omega[..., None] * tau
+    chord = ds * np.sinc(dth / (2.0 * np.pi))
+    mid = heading[..., None] + 0.5 * dth
+    return xy[..., None, :] + np.stack([chord * np.cos(mid), chord * np.sin(mid)], -1), heading[..., None] + dth
+
+
+def scene_metrics(scene: Scene, rollout: Rollout, cfg: MetricConfig = MetricConfig(), vehicle: VehicleConfig = VehicleConfig()) -> dict:
     """Closed-loop metrics of one rollout (``docs/metrics.md``, "Closed-loop"). Returns a dict
     with the :data:`METRIC_COLUMNS` and ``events`` (frame, agent, at_fault) of each collision."""
     dt = float(scene.dt)
@@ -748,16 +762,26 @@ def scene_metrics(scene: Scene, rollout: Rollout, cfg: MetricConfig = MetricConf
     else:
         progress = 1.0
 
-    # Time to collision under constant velocity, moving ego, agents not behind it, not in contact.
+    # Time to collision: every object keeps its speed and turn rate (the ego its steering, an agent
+    # its yaw rate), so a car following a curve is not projected across it; moving ego only,
+    # agents behind it or already in contact left out.
     horizons = np.arange(1, int(round(cfg.ttc_horizon / cfg.ttc_step)) + 1) * cfg.ttc_step  # [H]
     heading = np.stack([np.cos(ego[:, 2]), np.sin(ego[:, 2])], -1)
-    ego_f = ego[:, None, :2] + horizons[None, :, None] * speed[:, None, None] * heading[:, None, :]  # [K, H, 2]
-    ego_fc = ego_footprint(np.concatenate([ego_f, np.broadcast_to(ego[:, None, 2:3], (k, len(horizons), 1))], -1).reshape(-1, 3)).reshape(k, len(horizons), 4, 2)
-    agent_f = rollout.agent_xy[:, :, None] + horizons[None, None, :, None] * rollout.agent_vel[:, :, None]  # [A, K, H, 2]
-    fboxes = np.concatenate([agent_f, np.broadcast_to(boxes[:, :, None, 2:], agent_f.shape[:3] + (3,))], -1)
+    ego_omega = speed * np.tan(rollout.steer) / vehicle.wheelbase
+    exy, eyaw = _ctrv(ego[:, :2], ego[:, 2], speed, ego_omega, horizons)  # [K, H, 2], [K, H]
+    ego_fc = ego_footprint(np.concatenate([exy, eyaw[..., None]], -1).reshape(-1, 3)).reshape(k, len(horizons), 4, 2)
+    aspeed = np.linalg.norm(rollout.agent_vel, axis=-1)
+    amove = np.arctan2(rollout.agent_vel[..., 1], rollout.agent_vel[..., 0])
+    aomega = np.zeros_like(aspeed)
+    if k > 1:
+        aomega[:, 1:] = np.clip(wrap_angle(np.diff(rollout.agent_yaw, axis=1)) / dt, -cfg.ttc_max_yaw_rate, cfg.ttc_max_yaw_rate)
+        aomega[:, 1:] *= rollout.agent_valid[:, 1:] & rollout.agent_valid[:, :-1]
+    axy_f, amove_f = _ctrv(rollout.agent_xy, amove, aspeed, aomega, horizons)  # [A, K, H, 2]
+    ayaw_f = rollout.agent_yaw[..., None] + (amove_f - amove[..., None])
+    fboxes = np.concatenate([axy_f, ayaw_f[..., None], np.broadcast_to(boxes[:, :, None, 3:], axy_f.shape[:3] + (2,))], -1)
     rel_x = ((rollout.agent_xy - ego[None, :, :2]) * heading[None]).sum(-1)  # [A, K] along the ego heading
     ttc_valid = rollout.agent_valid & ~hit & (rel_x >= rear_x) & (speed[None] >= cfg.stopped_speed)
-    ttc_hit = _overlaps(ego_fc, ego_fc.mean(-2), fboxes, np.broadcast_to(ttc_valid[..., None], agent_f.shape[:3]))
+    ttc_hit = _overlaps(ego_fc, ego_fc.mean(-2), fboxes, np.broadcast_to(ttc_valid[..., None], axy_f.shape[:3]))
     ttc_frames = ttc_hit.any((0, 2))
     ttc_ok = 0.0 if ttc_frames.any() else 1.0
 
@@ -908,7 +932,7 @@ def evaluate_closed_loop(
     rolls = simulate_many(scenes, policy, config)
     wall_s = time.perf_counter() - t0
     for scene, roll in zip(scenes, rolls):
-        row = scene_metrics(scene, roll, config.metrics)
+        row = scene_metrics(scene, roll, config.metrics, config.vehicle)
         row["plans"] = int(len(roll.plan_frames))
         row["commands"] = np.bincount(roll.commands, minlength=3).tolist()
         rows.append(row)
