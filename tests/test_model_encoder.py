@@ -55,7 +55,7 @@ def test_raster_flip_matches_the_perception_pixel_mapping():
     assert cfg.raster_x_descending and cfg.raster_y_descending
     centres = cell_centers(120, 60, cfg.roi).numpy()  # convention after the flips
     xy = np.array([[25.3, 12.1], [-29.9, -14.9], [0.1, -7.6]])
-    rc = np.floor(ego_to_raster(xy)).astype(int) + (ego_to_raster(xy) % 1 > 0.5)  # nearest pixel
+    rc = np.rint(ego_to_raster(xy)).astype(int)  # nearest pixel
     flipped = np.stack([119 - rc[:, 0], 59 - rc[:, 1]], -1)
     np.testing.assert_allclose(centres[flipped[:, 0], flipped[:, 1]], raster_to_ego(rc), atol=1e-5)
     np.testing.assert_allclose(centres[flipped[:, 0], flipped[:, 1]], xy, atol=0.25 + 1e-6)

@@ -171,3 +171,19 @@ def test_real_samples_run_through_forward_loss_and_selection(name):
     assert sel.traj.shape == (inputs.batch_size, 6, 2) and torch.isfinite(sel.traj).all()
     cand, _ = out.plan.for_command(inputs.command)
     torch.testing.assert_close(sel.traj, cand[torch.arange(inputs.batch_size), sel.index])
+
+
+def test_batch_without_any_agent_or_map_element_gives_finite_losses():
+    from uncad.batch import collate
+
+    from model_fixtures import make_sample
+
+    inputs, targets = collate([make_sample(0, 0, 0), make_sample(1, 0, 0, complete=False)])
+    assert targets.agent_boxes.shape[1] == 0 and targets.map_points.shape[1] == 0
+    torch.manual_seed(0)
+    model = create_model("sparsedrive_uncad_tiny")
+    losses = model.loss(model(inputs), targets)
+    assert all(torch.isfinite(v) for v in losses.values())
+    assert losses["det_box"].item() == 0.0 and losses["motion_reg"].item() == 0.0 and losses["det_cls"].item() > 0
+    losses["total"].backward()
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())
