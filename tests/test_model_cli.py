@@ -73,7 +73,7 @@ def test_model_summary_and_list(capsys):
 
 def test_anchors_cli_fits_loadable_anchors(tmp_path, capsys):
     out = tmp_path / "anchors.npz"
-    assert main(["anchors", "--data", "procedural:2:0", "--out", str(out), "--modes", "3"]) == 0
+    assert main(["anchors", "--data", "real-val", "--out", str(out), "--modes", "3"]) == 0
     a = load_anchors(out)
     assert a.shape == (3, 3, 6, 2) and np.isfinite(a).all()
     model = create_model("vad_tiny", mue=True, ugpnp=True, plan_modes=3)
