@@ -2,7 +2,8 @@
 
 For each demo model: samples/s of full training steps (DataLoader with the demo's augmentation
 and collate -> forward -> all losses -> backward -> AdamW), measured after warm-up steps, and
-the share of step time spent in the loader. The baseline of each family is measured in the
+the share of step time spent in the loader; wall and process-CPU rates (CPU time is the
+steadier figure on a shared machine). The baseline of each family is measured in the
 same run, so the UncAD/baseline ratio is meaningful on a noisy shared machine.
 
     python benchmarks/bench_train.py [--steps 8] [--batch 16] [--threads 2]
@@ -29,20 +30,23 @@ def measure(name: str, dataset, batch: int, steps: int, warmup: int) -> dict:
     loader = DataLoader(dataset, batch_size=batch, sampler=RandomSampler(dataset, replacement=True, num_samples=batch * (steps + warmup)),
                         collate_fn=collate, drop_last=True)
     it = iter(loader)
-    load_s = step_s = 0.0
+    load_s = step_s = cpu_s = 0.0
     for i in range(steps + warmup):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         inputs, targets = next(it)
         t1 = time.perf_counter()
         losses = model.loss(model(inputs), targets)
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()
         opt.step()
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         if i >= warmup:
             load_s += t1 - t0
             step_s += t2 - t0
-    return {"samples_per_s": batch * steps / step_s, "loader_share": load_s / step_s, "params": sum(p.numel() for p in model.parameters())}
+            cpu_s += c2 - c0
+    n = batch * steps
+    return {"samples_per_s": n / step_s, "samples_per_cpu_s": n / cpu_s, "loader_share": load_s / step_s,
+            "params": sum(p.numel() for p in model.parameters())}
 
 
 def main() -> None:
@@ -57,12 +61,13 @@ def main() -> None:
     data = DataSection(augment={"mirror_prob": 0.5})
     dataset = training_dataset(load_split(args.data, data, 0), data, 0)
     print(f"training throughput, {args.threads} threads, batch {args.batch}, {args.steps} timed steps, data {args.data} ({len(dataset)} samples)")
-    print(f"{'model':<20} {'params':>9} {'samples/s':>10} {'loader %':>9} {'vs baseline':>12}")
+    print(f"{'model':<20} {'params':>9} {'samples/s':>10} {'per CPU-s':>10} {'loader %':>9} {'vs baseline (CPU)':>18}")
     res = {}
     for name in MODELS:
         res[name] = r = measure(name, dataset, args.batch, args.steps, args.warmup)
         base = res.get(name.replace("_uncad", "_base"), r)
-        print(f"{name:<20} {r['params']:>9,} {r['samples_per_s']:>10.1f} {100 * r['loader_share']:>8.1f}% {r['samples_per_s'] / base['samples_per_s']:>11.2f}x")
+        ratio = r["samples_per_cpu_s"] / base["samples_per_cpu_s"]
+        print(f"{name:<20} {r['params']:>9,} {r['samples_per_s']:>10.1f} {r['samples_per_cpu_s']:>10.1f} {100 * r['loader_share']:>8.1f}% {ratio:>17.2f}x")
 
 
 if __name__ == "__main__":

@@ -442,6 +442,8 @@ def train(
     if steps_per_epoch < 1:
         raise ConfigError(f"data.batch_size: {cfg.data.batch_size} is larger than the {per_rank} training samples per process")
     total = cfg.schedule.max_steps if cfg.schedule.max_steps > 0 else cfg.schedule.epochs * steps_per_epoch
+    if total < 1:
+        raise ConfigError(f"schedule: expected epochs >= 1 or max_steps >= 1, got epochs={cfg.schedule.epochs}, max_steps={cfg.schedule.max_steps}")
 
     decay, no_decay = [], []
     for n_, p in model.named_parameters():
