@@ -215,18 +215,22 @@ def save_checkpoint(
         "config": config or {},
         "extra": extra or {},
     }
-    _write_tensors(model.state_dict(), tmp / MODEL_FILE)
-    if optimizer is not None:
-        tensors: dict[str, torch.Tensor] = {}
-        state["optimizer"] = _optimizer_to(optimizer, "optim", tensors)
-        state["scheduler"] = scheduler.state_dict() if scheduler is not None else None
-        state["scaler"] = scaler.state_dict() if scaler is not None and scaler.is_enabled() else None
-        state["rng"] = _rng_to(tensors)
-        _write_tensors(tensors, tmp / OPTIM_FILE)
-    (tmp / STATE_FILE).write_text(json.dumps(state, indent=1))
-    _fsync(tmp / STATE_FILE)
-    if config:
-        (tmp / CONFIG_FILE).write_text(yaml.safe_dump(config, sort_keys=False))
+    try:
+        _write_tensors(model.state_dict(), tmp / MODEL_FILE)
+        if optimizer is not None:
+            tensors: dict[str, torch.Tensor] = {}
+            state["optimizer"] = _optimizer_to(optimizer, "optim", tensors)
+            state["scheduler"] = scheduler.state_dict() if scheduler is not None else None
+            state["scaler"] = scaler.state_dict() if scaler is not None and scaler.is_enabled() else None
+            state["rng"] = _rng_to(tensors)
+            _write_tensors(tensors, tmp / OPTIM_FILE)
+        (tmp / STATE_FILE).write_text(json.dumps(state, indent=1))
+        _fsync(tmp / STATE_FILE)
+        if config:
+            (tmp / CONFIG_FILE).write_text(yaml.safe_dump(config, sort_keys=False))
+    except BaseException:  # a full disk (ENOSPC), an interrupt: leave no half-written folder behind
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     if final.exists():  # re-saving a step after a resume: swap, never leave a half folder
         old = final.parent / f".old-{final.name}-{os.getpid()}"
         final.rename(old)
