@@ -69,7 +69,9 @@ class Predictions:
     traj [N, T, 2] selected plan; top [N, T, 2] the top-scored plan of the command (before any
     rescoring); command [N]; selected [N] candidate index; changed [N] bool: selection differs
     from the top score; map_points [N, M, P, 2], map_scores [N, M, 3], map_scale [N, M, P, 2]
-    or None (deterministic map head); sample_ids list of N.
+    or None (deterministic map head); flags: per-sample share of candidates that selection
+    flagged as uncertain (``unc``), near/crossing a boundary (``boundary``) or hitting an agent
+    (``agent``), each [N]; sample_ids list of N.
     """
 
     traj: np.ndarray
@@ -80,6 +82,7 @@ class Predictions:
     map_points: np.ndarray
     map_scores: np.ndarray
     map_scale: Optional[np.ndarray]
+    flags: dict
     sample_ids: list
 
 
@@ -88,6 +91,7 @@ def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, d
     """Run ``planner`` over ``samples`` in batches and select one trajectory per sample."""
     planner.eval()
     parts: dict[str, list] = {k: [] for k in ("traj", "top", "command", "selected", "changed", "map_points", "map_scores", "map_scale")}
+    flags: dict[str, list] = {"unc": [], "boundary": [], "agent": []}
     ids: list = []
     for start in range(0, len(samples), batch_size):
         inputs, _ = collate(samples[start : start + batch_size])
@@ -106,9 +110,13 @@ def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, d
         parts["map_scores"].append(out.map.scores.float().cpu().numpy())
         if out.map.scale is not None:
             parts["map_scale"].append(out.map.scale.float().cpu().numpy())
+        if hasattr(sel, "unc_flag"):  # a UCAS Selection carries its per-candidate terms
+            flags["unc"].append(sel.unc_flag.float().mean(-1).cpu().numpy())
+            flags["boundary"].append(sel.bd_steps.any(-1).float().mean(-1).cpu().numpy())
+            flags["agent"].append((sel.agent_hits > 0).float().mean(-1).cpu().numpy())
         ids.extend(s.meta.sample_id for s in samples[start : start + batch_size])
     arrays = {k: (np.concatenate(v) if v else None) for k, v in parts.items()}
-    return Predictions(**arrays, sample_ids=ids)
+    return Predictions(**arrays, flags={k: np.concatenate(v) for k, v in flags.items() if v}, sample_ids=ids)
 
 
 def _subset(res: MetricResult, keep: np.ndarray) -> MetricResult:
@@ -143,8 +151,20 @@ def score(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig()) 
         "num_turning": int(turning.sum()),
         "num_straight": int((~turning).sum()),
         "planning": planning_tables(results, pred.command, cfg.protocols),
-        "selection": {"changed_fraction": float(pred.changed.mean()) if len(pred.changed) else 0.0},
+        "selection": selection_effect(pred, targets, command_all=pred.command, cfg=cfg),
         **map_quality(pred, samples, cfg),
+    }
+
+
+def selection_effect(pred: Predictions, targets: PlanningTargets, command_all: np.ndarray, cfg: EvalConfig = EvalConfig()) -> dict:
+    """How selection changed the outcome: share of samples whose plan it changed, the stp3
+    Table 1 metrics of the top-scored plan (no rescoring) to compare with the selected one, and
+    the mean share of candidates each check flagged."""
+    top = planning_tables(planning_results(pred.top, targets, cfg.metrics), command_all, ["stp3"])["stp3"]["all"]
+    return {
+        "changed_fraction": float(pred.changed.mean()) if len(pred.changed) else 0.0,
+        "top_plan_stp3": {m: top[m] for m in TABLE_METRICS},
+        "flagged_share": {k: float(v.mean()) for k, v in pred.flags.items()},
     }
 
 
@@ -214,6 +234,11 @@ def report_markdown(report: dict, title: str) -> str:
         out += [f"- {k}: `{json.dumps(v) if isinstance(v, dict) else v}`" for k, v in meta.items()] + [""]
     out.append(f"{report['num_samples']} samples ({report['num_turning']} turning, {report['num_straight']} straight); "
                f"selection changed the top-scored plan on {100 * report['selection']['changed_fraction']:.1f}% of them.")
+    top = report["selection"].get("top_plan_stp3")
+    if top:
+        out.append("Top-scored plan before selection (stp3, all, Avg): " + ", ".join(
+            f"{PLANNING_METRICS[m][0]} {_fmt(top[m]['columns']['avg'], PLANNING_METRICS[m][1])}" for m in TABLE_METRICS)
+            + "; candidates flagged by selection (mean share): " + (", ".join(f"{k} {100 * v:.1f}%" for k, v in report["selection"]["flagged_share"].items()) or "none (no checks)") + ".")
     for subset in SUBSETS:
         aggs = [
             Aggregate(a["metric"], Protocol(p), {k: (float("nan") if v is None else v) for k, v in a["columns"].items()},
@@ -224,7 +249,7 @@ def report_markdown(report: dict, title: str) -> str:
     ap = report.get("map_ap")
     if ap:
         out += ["", "## Map (Chamfer AP, thresholds " + ", ".join(next(iter(ap["ap"].values()), {}).keys()) + " m)", "",
-                "| class | AP | GT elements |", "|---|---:|---:|"]
+                "| class | AP (%) | GT elements |", "|---|---:|---:|"]
         out += [f"| {c} | {_fmt(v, 100)} | {ap['num_gt'].get(c, 0)} |" for c, v in ap["ap_class"].items()]
         out.append(f"| mean | {_fmt(ap['mean_ap'], 100)} | |")
     cal = report.get("calibration")
