@@ -134,6 +134,28 @@ def test_controller_tracks_a_straight_and_a_curved_reference(radius):
     assert m["drivable_compliance"] == 1.0 and m["progress"] > 0.98 and m["comfort_ok"] == 1.0
 
 
+def test_commands_come_from_the_expert_route_ahead_of_the_simulated_ego():
+    from uncad.scene import Command
+
+    left = cl.simulate(road_scene(frames=80, speed=8.0, radius=25.0), cl.LogReplayPolicy())
+    full = left.plan_frames + 30 < 80  # plans with 3 s of route left: 24 m of a 25 m arc ends ~10 m left
+    assert full.sum() >= 4 and set(left.commands[full].tolist()) == {int(Command.LEFT)}
+    straight = cl.simulate(road_scene(frames=60), StraightPolicy())
+    assert set(straight.commands.tolist()) == {int(Command.STRAIGHT)}
+    # The expert moves to the left lane and stops there at x = 5 m; an ego driving straight on at
+    # 10 m/s first sees the route ending 3.5 m to its left (LEFT), then passes it: the route's
+    # points then lie behind it and the command is STRAIGHT, not a turn back towards them.
+    scene = road_scene(frames=60)
+    xy = scene.ego_xy.copy()
+    xy[:, 1] = np.interp(xy[:, 0], [0.0, 5.0], [LANE_Y, -LANE_Y])
+    xy[15:] = xy[15]
+    scene = Scene(**{**scene.__dict__, "ego_xy": xy})
+    passed = cl.simulate(scene, StraightPolicy(speed=10.0))
+    x_at_plan = passed.ego[passed.plan_frames - passed.frames[0], 0]
+    assert passed.commands[0] == int(Command.LEFT)
+    assert set(passed.commands[x_at_plan > 5.0 + 1.0].tolist()) == {int(Command.STRAIGHT)}
+
+
 # ----------------------------------------------------------------------------------------------
 # Hand-built scenes with known outcomes
 # ----------------------------------------------------------------------------------------------

@@ -10,7 +10,8 @@ One rollout, at the scene's 10 Hz::
                        (simulated) agent boxes of now, 0.5 s and 1.0 s ago
         ego_history <- the simulated past ego positions, in the simulated ego frame
         command     <- the nuScenes rule on the expert route: the logged ego path ahead of the
-                       route point nearest the simulated ego, in the simulated ego frame
+                       route point nearest the simulated ego, in the simulated ego frame (points
+                       behind the simulated ego left out)
         plan        <- the policy (a planner: forward + its UCAS / CAS / top-score selection)
     every frame (10 Hz):
         pure pursuit (steering) + a speed law on the plan's timing (acceleration)
@@ -559,8 +560,10 @@ class _SceneSim:
         history = world_to_local(self.ego[hist_idx, :2], pose[:2], float(pose[2])).astype(np.float32)
         self.match = _expert_match(self.route, pose[:2], self.match)
         fi = self.match + self.step_frames * np.arange(1, cfg.future_steps + 1)
-        fmask = fi < len(self.route)
         fut = world_to_local(self.route[np.minimum(fi, len(self.route) - 1)], pose[:2], float(pose[2]))
+        # Only route points that exist and lie ahead: an ego that overtook the end of the log (the
+        # expert stopped, the ego did not) has no route left and gets STRAIGHT.
+        fmask = (fi < len(self.route)) & (fut[:, 0] > 0.0)
         return raster, history, int(command_from_future(fut, fmask))
 
     def take_plan(self, f: int, traj_ego: np.ndarray, command: int, step: PlanStep) -> None:
