@@ -139,3 +139,16 @@ def test_ablate_builds_table3_rows_from_three_models(tmp_path):
         import argparse
 
         _cmd_ablate(argparse.Namespace(checkpoints=str(tmp_path), data="real-val", limit=4, out=str(out), batch_size=4, seed=0, threads=1))
+
+
+def test_eval_reads_a_folder_of_raw_logs(tmp_path):
+    from uncad.demo import repo_root
+
+    torch.manual_seed(0)
+    folder = _save(create_model("sparsedrive_uncad_tiny"), tmp_path / "ck")
+    raw = repo_root() / "data" / "real" / "raw_excerpt" / "scenarionet"  # 3 s ScenarioNet excerpts: no complete future
+    assert main(["eval", str(folder), "--data", str(raw), "--out", str(tmp_path / "out"), "--threads", "1"]) == 0
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    l2 = rep["planning"]
+    assert rep["num_samples"] == 6 and l2["uniad"]["all"]["l2"]["num_scored"] == 6
+    assert l2["stp3"]["all"]["l2"]["num_scored"] == 0 and l2["stp3"]["all"]["l2"]["num_skipped_incomplete"] == 6
