@@ -17,7 +17,7 @@ from uncad.data.procedural import (
     simulate,
 )
 from uncad.data.procedural.network import Crosswalk, Lane, RoadNetwork, densify
-from uncad.data.procedural.traffic import Pedestrians
+from uncad.data.procedural.traffic import PedestrianPlan
 from uncad.errors import ConfigError, ContractError
 from uncad.geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH, box_corners
 from uncad.scene import AgentClass, Command, MapClass, Scene, SceneMetadata
@@ -326,18 +326,40 @@ def test_ego_stops_behind_a_stopped_lead_vehicle():
     assert tr.speed[0, np.searchsorted(tr.s[0], 50.0)] < 9.0
 
 
-def test_ego_yields_to_a_pedestrian_on_the_crosswalk():
-    cw = Crosswalk(np.array([60.0, 0.0]), np.array([0.0, 1.0]), 3.0, 1.5)
-    t_n = 180
-    times = np.arange(t_n) * 0.1
-    # a pedestrian standing on the crossing until 10 s, then gone
-    valid = times < 10.0
-    peds = Pedestrians(np.tile([60.0, 0.5], (1, t_n, 1)), np.zeros(1), np.zeros((1, 2)), valid[None])
-    tr = simulate(_one_lane(crosswalks=[cw]), [_ego(20.0, 8.0)], times, CFG, peds=peds)
+def _crossing_at(x: float, appear: float, speed: float):
+    """A crosswalk across the hand-built lane at ``x`` and one pedestrian who reaches its kerb at
+    ``appear`` s and walks across (1 m off the road each side) at ``speed`` m/s."""
+    cw = Crosswalk(np.array([x, 0.0]), np.array([0.0, 1.0]), 3.0, 1.5)
+    plan = PedestrianPlan(np.array([0]), np.array([[x, -4.0]]), np.array([[0.0, 1.0]]), np.array([speed]), np.array([8.0]), np.array([appear]))
+    return cw, plan
+
+
+def test_ego_yields_to_a_walking_pedestrian():
+    cw, plan = _crossing_at(60.0, appear=0.0, speed=0.5)  # on the crossing for 16 s
+    times = np.arange(240) * 0.1
+    tr = simulate(_one_lane(crosswalks=[cw]), [_ego(0.0, 8.0)], times, CFG, peds=plan)
+    ped = tr.peds
+    walking = np.linalg.norm(ped.velocity[0], axis=-1) > 0
+    assert walking[0]  # the ego was far enough away: the pedestrian set off at once
     front = tr.s[0] + EGO_CENTER_OFFSET + EGO_LENGTH / 2
-    assert front[valid].max() <= cw.center[0] - cw.half_depth  # stopped before the crossing
-    assert tr.speed[0, np.searchsorted(times, 9.5)] < 0.2
+    # waited before the crossing until the pedestrian had cleared its path (y = 0) by 2 m
+    in_the_way = ped.valid[0] & (ped.xy[0, :, 1] < CFG.ped_clear_distance)
+    assert front[in_the_way].max() <= cw.center[0] - cw.half_depth
+    assert tr.speed[0][in_the_way].min() < 0.1  # it came to a stop
     assert front[-1] > cw.center[0] + 5.0  # and drives on afterwards
+    np.testing.assert_allclose(ped.xy[0, ped.valid[0]][-1], [60.0, 4.0], atol=0.1)
+
+
+def test_pedestrian_waits_for_an_approaching_car():
+    cw, plan = _crossing_at(60.0, appear=0.0, speed=1.2)
+    times = np.arange(120) * 0.1
+    tr = simulate(_one_lane(crosswalks=[cw]), [_ego(30.0, 10.0)], times, CFG, peds=plan)
+    walking = np.linalg.norm(tr.peds.velocity[0], axis=-1) > 0
+    rear = tr.s[0] + EGO_CENTER_OFFSET - EGO_LENGTH / 2
+    started = int(np.argmax(walking))
+    assert walking.any() and rear[started] > cw.center[0]  # only once the car was past the crossing
+    assert tr.speed[0].min() > 9.0  # the car never had to brake
+    assert np.allclose(tr.peds.xy[0, :started], [60.0, -4.0])  # standing at the kerb meanwhile
 
 
 def test_signal_phases_follow_the_plan():

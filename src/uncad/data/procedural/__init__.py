@@ -18,10 +18,11 @@ from ...geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH, rotation, wrap
 from ...scene import AgentClass, Command, Scene, SceneMetadata, command_from_future
 from .config import LAYOUTS, TURNS, IDMParams, ProceduralConfig
 from .network import RoadNetwork, curve_network, intersection_network, straight_network
-from .traffic import Pedestrians, SignalPlan, Tracks, VehicleSpec, simulate
+from .traffic import PedestrianPlan, Pedestrians, SignalPlan, Tracks, VehicleSpec, simulate
 
 __all__ = [
     "IDMParams",
+    "PedestrianPlan",
     "ProceduralConfig",
     "RoadNetwork",
     "SignalPlan",
@@ -113,29 +114,25 @@ def _place_traffic(
     return specs
 
 
-def _pedestrians(rng: np.random.Generator, net: RoadNetwork, cfg: ProceduralConfig, times: np.ndarray) -> Pedestrians:
-    """Pedestrians walking across crosswalks (either way) from kerb to kerb, valid while on it."""
+def _pedestrians(rng: np.random.Generator, net: RoadNetwork, cfg: ProceduralConfig, times: np.ndarray) -> PedestrianPlan | None:
+    """Pedestrians who cross a crosswalk (either way) from 1 m off one kerb to 1 m off the other."""
     n = int(rng.integers(cfg.pedestrians[0], cfg.pedestrians[1] + 1)) if net.crosswalks else 0
     if n == 0:
-        return Pedestrians.empty(len(times))
+        return None
     cw_idx = rng.integers(len(net.crosswalks), size=n)
     direction = rng.choice([-1.0, 1.0], size=n)
     speed = rng.uniform(*cfg.ped_speed, size=n)
     lateral = rng.uniform(-0.7, 0.7, size=n)
-    half_len = np.array([net.crosswalks[i].half_length for i in cw_idx]) + 1.0  # start on the kerb
-    path_len = 2 * half_len
-    t_start = rng.uniform(times[0] - path_len / speed, times[-1])
+    half_len = np.array([net.crosswalks[i].half_length for i in cw_idx]) + 1.0
+    length = 2 * half_len
+    appear = rng.uniform(times[0] - length / speed, times[-1])
     centre = np.stack([net.crosswalks[i].center for i in cw_idx])
     walk = np.stack([net.crosswalks[i].walk_dir for i in cw_idx]) * direction[:, None]
     normal = np.stack([-walk[:, 1], walk[:, 0]], -1)
     depth = np.array([net.crosswalks[i].half_depth for i in cw_idx])
     start = centre - walk * half_len[:, None] + normal * (lateral * depth)[:, None]
-    travelled = (times[None, :] - t_start[:, None]) * speed[:, None]  # [P, T]
-    valid = (travelled >= 0) & (travelled <= path_len[:, None])
-    xy = start[:, None, :] + walk[:, None, :] * travelled[..., None]
-    keep = valid.any(axis=1)
-    yaw = np.arctan2(walk[:, 1], walk[:, 0])
-    return Pedestrians(xy[keep], yaw[keep], (walk * speed[:, None])[keep], valid[keep])
+    keep = (times[0] - appear) * speed < length  # not already across before the first frame
+    return PedestrianPlan(cw_idx[keep], start[keep], walk[keep], speed[keep], length[keep], appear[keep])
 
 
 def _parked(rng: np.random.Generator, net: RoadNetwork, cfg: ProceduralConfig):
@@ -214,7 +211,7 @@ def generate_scene(seed: int, config: ProceduralConfig = ProceduralConfig()) -> 
     parked_xy, parked_yaw, parked_size = _parked(rng, net, cfg)
     drivable = net.drivable(cfg.simplify_tolerance)
     elements = net.map_elements(drivable, cfg.simplify_tolerance)
-    return _assemble(seed, cfg, rng, net, times, tracks, vehicles, peds, (parked_xy, parked_yaw, parked_size), drivable, elements)
+    return _assemble(seed, cfg, rng, net, times, tracks, vehicles, tracks.peds, (parked_xy, parked_yaw, parked_size), drivable, elements)
 
 
 def _assemble(seed, cfg, rng, net, times, tracks: Tracks, vehicles, peds: Pedestrians, parked, drivable, elements) -> Scene:
@@ -231,7 +228,7 @@ def _assemble(seed, cfg, rng, net, times, tracks: Tracks, vehicles, peds: Pedest
 
     agent_xy = np.concatenate([v_xy, peds.xy, np.repeat(parked_xy[:, None], t_n, 1)])
     agent_yaw = np.concatenate([v_yaw, np.repeat(peds.yaw[:, None], t_n, 1), np.repeat(parked_yaw[:, None], t_n, 1)])
-    agent_vel = np.concatenate([v_vel, np.repeat(peds.velocity[:, None], t_n, 1), np.zeros((n_k, t_n, 2))])
+    agent_vel = np.concatenate([v_vel, peds.velocity, np.zeros((n_k, t_n, 2))])
     agent_valid = np.concatenate([veh_valid, peds.valid, np.ones((n_k, t_n), bool)])
     agent_size = np.concatenate([v_size, np.tile(np.asarray(cfg.ped_size, np.float64), (n_p, 1)), parked_size]).reshape(-1, 2)
     agent_cls = np.concatenate([v_cls, np.full(n_p, AgentClass.PEDESTRIAN), np.full(n_k, AgentClass.VEHICLE)]).astype(np.int64)

@@ -99,6 +99,9 @@ class ProceduralConfig:
     pedestrians: tuple[int, int] = (0, 10)
     ped_speed: Range = (0.9, 1.6)
     ped_size: tuple[float, float] = (0.6, 0.6)  # (length, width)
+    ped_accept_time: float = 4.0  # a pedestrian waits while a vehicle is this many seconds away...
+    ped_accept_distance: float = 5.0  # ... plus this many metres (moving vehicles only)
+    ped_clear_distance: float = 2.0  # a pedestrian this far past a vehicle's path no longer blocks it
     ped_yield_radius: float = 4.0  # a vehicle yields when a pedestrian is this close to its path crossing
     yield_stop_margin: float = 1.0  # vehicles stop this far before the crossing point
     yield_decel: float = 3.0  # m/s^2: a vehicle that would need harder braking drives on instead

@@ -65,26 +65,8 @@ class SignalPlan:
 
 
 @dataclass(frozen=True)
-class Tracks:
-    """Simulated vehicles, ``A`` agents over ``T`` frames.
-
-    s, speed [A, T] arc position (m) and speed (m/s); active [A, T] bool;
-    xy [A, T, 2] reference points (m; the box centre lies ``center_offset`` ahead), yaw [A, T]
-    heading (rad); gap [A, T] bumper gap to the vehicle
-    ahead (m, inf where none).
-    """
-
-    s: np.ndarray
-    speed: np.ndarray
-    active: np.ndarray
-    xy: np.ndarray
-    yaw: np.ndarray
-    gap: np.ndarray
-
-
-@dataclass(frozen=True)
 class Pedestrians:
-    """Pedestrian tracks: xy [P, T, 2] (m), yaw [P], velocity [P, 2] (m/s), valid [P, T]."""
+    """Pedestrian tracks: xy [P, T, 2] (m), yaw [P], velocity [P, T, 2] (m/s), valid [P, T]."""
 
     xy: np.ndarray
     yaw: np.ndarray
@@ -93,7 +75,46 @@ class Pedestrians:
 
     @staticmethod
     def empty(num_frames: int) -> "Pedestrians":
-        return Pedestrians(np.zeros((0, num_frames, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros((0, num_frames), bool))
+        return Pedestrians(np.zeros((0, num_frames, 2)), np.zeros(0), np.zeros((0, num_frames, 2)), np.zeros((0, num_frames), bool))
+
+
+@dataclass(frozen=True)
+class PedestrianPlan:
+    """Pedestrians who cross on crosswalks, ``P`` of them.
+
+    Each arrives at the kerb at ``appear`` [P] s, standing at ``start`` [P, 2] (m) and facing
+    along ``walk`` [P, 2] (unit); it waits there until no vehicle is about to pass the crosswalk
+    ``crosswalk`` [P] (index), then walks ``length`` [P] m at ``speed`` [P] m/s and is gone.
+    One who appeared before the first frame is already walking (or has left).
+    """
+
+    crosswalk: np.ndarray
+    start: np.ndarray
+    walk: np.ndarray
+    speed: np.ndarray
+    length: np.ndarray
+    appear: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.speed)
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """Simulated road users, ``A`` vehicles over ``T`` frames, and the pedestrians.
+
+    s, speed [A, T] arc position (m) and speed (m/s); active [A, T] bool;
+    xy [A, T, 2] reference points (m; the box centre lies ``center_offset`` ahead), yaw [A, T]
+    heading (rad); gap [A, T] bumper gap to the vehicle ahead (m, inf where none).
+    """
+
+    s: np.ndarray
+    speed: np.ndarray
+    active: np.ndarray
+    xy: np.ndarray
+    yaw: np.ndarray
+    gap: np.ndarray
+    peds: Pedestrians
 
 
 class _Routes:
@@ -107,6 +128,10 @@ class _Routes:
         self.lane_start = np.full((a, r + 1), np.inf)  # arc position where each route lane starts
         self.lane_ids = np.zeros((a, r), dtype=np.int64)
         self.lane_offset = np.full((a, len(net.lanes)), np.nan)  # [i, lane]: its start along i's route
+        predecessors: dict[int, list[int]] = {}
+        for lane, nxt in net.successors.items():
+            for n in nxt:
+                predecessors.setdefault(n, []).append(lane)
         for i, spec in enumerate(specs):
             if not spec.route or not all(0 <= lid < len(net.lanes) for lid in spec.route):
                 raise ContractError(f"VehicleSpec.route: expected lane ids 0..{len(net.lanes) - 1}, got {spec.route} (vehicle {i})")
@@ -129,6 +154,11 @@ class _Routes:
                 for sib in net.siblings.get(lid, []):
                     if np.isnan(self.lane_offset[i, sib]):
                         self.lane_offset[i, sib] = self.lane_start[i, k]
+                # lanes merging into this one: a vehicle on them is placed by its distance to the
+                # merge point (zipper order), so two vehicles never reach the merge together
+                for pred in predecessors.get(lid, []):
+                    if k > 0 and pred != spec.route[k - 1] and np.isnan(self.lane_offset[i, pred]):
+                        self.lane_offset[i, pred] = self.lane_start[i, k] - net.lanes[pred].length
         self.num_points = np.array([len(p) for p in per])
         self.length = (self.num_points - 1) * ds
         nmax = int(self.num_points.max())
@@ -176,9 +206,11 @@ def _speed_limits(routes: _Routes, specs: list[VehicleSpec], smooth: float) -> n
 
 def _crosswalk_crossings(net: RoadNetwork, routes: _Routes, stop_margin: float):
     """Where each route meets each crosswalk: the arc position ``stop_margin`` m before it enters
-    ``[A, C]`` (NaN: never) and the centre of the crossed stretch ``[A, C, 2]`` (m)."""
+    and the one where it leaves ``[A, C]`` (NaN: never), and the centre of the crossed stretch
+    ``[A, C, 2]`` (m)."""
     a, c = len(routes.length), len(net.crosswalks)
     s_stop = np.full((a, c), np.nan)
+    s_exit = np.full((a, c), np.nan)
     centre = np.zeros((a, c, 2))
     inside_len = np.arange(routes.xy.shape[1])[None, :] < routes.num_points[:, None]
     for k, cw in enumerate(net.crosswalks):
@@ -189,10 +221,12 @@ def _crosswalk_crossings(net: RoadNetwork, routes: _Routes, stop_margin: float):
         hit = inside.any(axis=1)
         first = inside.argmax(axis=1)
         s_stop[hit, k] = first[hit] * routes.ds - stop_margin
+        last = inside.shape[1] - 1 - inside[:, ::-1].argmax(axis=1)
+        s_exit[hit, k] = last[hit] * routes.ds
         w = inside / np.maximum(inside.sum(axis=1, keepdims=True), 1)
         centre[:, k] = np.einsum("an,anx->ax", w, routes.xy)
         centre[~hit, k] = np.nan  # never crossed: no pedestrian can be near it
-    return s_stop, centre
+    return s_stop, s_exit, centre
 
 
 def simulate(
@@ -200,13 +234,17 @@ def simulate(
     specs: list[VehicleSpec],
     times: np.ndarray,
     cfg: ProceduralConfig,
-    peds: Pedestrians | None = None,
+    peds: PedestrianPlan | None = None,
     signals: SignalPlan | None = None,
 ) -> Tracks:
-    """Simulate ``specs`` on ``net`` over ``times`` ``[T]`` (s, uniform step); see the module doc."""
+    """Simulate ``specs`` and ``peds`` on ``net`` over ``times`` ``[T]`` (s, uniform step).
+
+    See the module doc for the vehicles. A waiting pedestrian starts across when no vehicle is
+    on its crosswalk or moving towards it within ``ped_accept_time`` s plus
+    ``ped_accept_distance`` m; vehicles yield to walking pedestrians.
+    """
     t_n = len(times)
     dt = float(times[1] - times[0]) if t_n > 1 else cfg.dt
-    peds = peds if peds is not None else Pedestrians.empty(t_n)
     routes = _Routes(net, specs, cfg.point_spacing)
     vlim_table = _speed_limits(routes, specs, cfg.speed_smoothing)
     a_n = len(specs)
@@ -229,17 +267,21 @@ def simulate(
         lane = net.lanes[sp.route[0]]
         if lane.arm >= 0:
             sig_arm[i], s_stopline[i] = lane.arm, lane.stop_s
-    cw_stop, cw_centre = _crosswalk_crossings(net, routes, cfg.yield_stop_margin)
+    cw_stop, cw_exit, cw_centre = _crosswalk_crossings(net, routes, cfg.yield_stop_margin)
+    cw_entry = cw_stop + cfg.yield_stop_margin
 
     # Obstacles that do not depend on the vehicles, for every frame at once.
     has_signal = sig_arm >= 0
     if signals is not None:
         green = signals.green_arms(times, max(net.num_arms, 1))  # [T, arms]
         green_at = has_signal[None, :] & green[:, sig_arm.clip(0)]  # [T, A]
-    busy = np.zeros((a_n, len(net.crosswalks), t_n), dtype=bool)  # a pedestrian near the path crossing
-    if len(net.crosswalks) and len(peds.xy):
-        d = np.linalg.norm(cw_centre[:, :, None, None, :] - peds.xy[None, None], axis=-1)  # [A, C, P, T]
-        busy = ((d < cfg.ped_yield_radius) & peds.valid[None, None]).any(axis=2)
+    p_n = len(peds) if peds is not None and len(net.crosswalks) else 0
+    ped_xy, ped_vel = np.zeros((p_n, t_n, 2)), np.zeros((p_n, t_n, 2))
+    ped_valid = np.zeros((p_n, t_n), dtype=bool)
+    if p_n:
+        walking = peds.appear < times[0]  # appeared earlier: already on its way
+        progress = np.where(walking, (times[0] - peds.appear) * peds.speed, 0.0)
+        walk_vel = peds.walk * peds.speed[:, None]
 
     s = np.array([sp.s0 for sp in specs], dtype=np.float64)
     v = np.array([sp.speed0 for sp in specs], dtype=np.float64)
@@ -253,7 +295,7 @@ def simulate(
     stops = v_des <= 0
     last_idx = routes.num_points - 1
     inf = np.full(a_n, np.inf)
-    yielding = np.zeros(busy.shape[:2], dtype=bool)  # [A, C] stopping for a pedestrian there
+    yielding = np.zeros((a_n, len(net.crosswalks)), dtype=bool)  # [A, C] stopping for a pedestrian there
 
     for t in range(t_n):
         # --- leader on a shared lane: j's position expressed along i's route
@@ -285,12 +327,28 @@ def simulate(
             is_green = green_at[t]
             committed |= has_signal & ((g_line < 0) | (is_green & (g_line < np.maximum(v * v / (2 * b_comf), v))))
             gap_stop = np.where(has_signal & ~is_green & ~committed, np.maximum(g_line, 0.1), inf)
-        if busy.shape[1]:
+        if p_n:
+            present = (peds.appear <= times[t]) & (progress < peds.length)
+            rear = s + centre_off - half_len
+            reach = np.where(v > 0.5, v * cfg.ped_accept_time + cfg.ped_accept_distance, 0.0)
+            threat = active[:, None] & (cw_entry - (s + front)[:, None] < reach[:, None]) & (rear[:, None] < cw_exit)
+            walking |= present & ~threat.any(axis=0)[peds.crosswalk]
+            moving_ped = walking & present
+            pos = peds.start + peds.walk * progress[:, None]
+            ped_xy[:, t], ped_valid[:, t] = pos, present
+            ped_vel[:, t] = np.where(moving_ped[:, None], walk_vel, 0.0)
+            # [A, C]: a walking pedestrian on the crossing that has not yet cleared this path
+            rel = cw_centre[:, :, None, :] - pos[moving_ped][None, None]  # [A, C, P', 2]
+            w = peds.walk[moving_ped]
+            ahead = (rel * w).sum(-1)  # how far the pedestrian still has to walk to the path
+            aside = np.abs(rel[..., 0] * w[:, 1] - rel[..., 1] * w[:, 0])
+            busy = ((ahead > -cfg.ped_clear_distance) & (aside < cfg.ped_yield_radius)).any(axis=-1)
+            progress = np.where(moving_ped, progress + peds.speed * dt, progress)
             g_cw = cw_stop - (s + front)[:, None]
             # yield when it can still stop gently (IDM brakes gently from its desired gap
             # s0 + vT onwards), and keep yielding until the crossing is free
             can_stop = g_cw >= (s_min + v * headway + v * v / (2.0 * cfg.yield_decel))[:, None]
-            yielding = busy[:, :, t] & (g_cw > -cfg.yield_stop_margin) & (yielding | can_stop)
+            yielding = busy & (g_cw > -cfg.yield_stop_margin) & (yielding | can_stop)
             gap_stop = np.minimum(gap_stop, np.where(yielding, np.maximum(g_cw, 0.1), np.inf).min(axis=1))
         if t == 0:
             # Start on the planned profile and at a speed IDM is content with for the obstacles
@@ -325,4 +383,5 @@ def simulate(
         active &= ~finished
 
     xy, yaw = routes.lookup(np.minimum(out_s, routes.length[:, None]))
-    return Tracks(out_s, out_v, out_a, xy, yaw, out_gap)
+    yaw_p = np.arctan2(peds.walk[:, 1], peds.walk[:, 0]) if p_n else np.zeros(0)
+    return Tracks(out_s, out_v, out_a, xy, yaw, out_gap, Pedestrians(ped_xy, yaw_p, ped_vel, ped_valid))
