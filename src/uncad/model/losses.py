@@ -25,6 +25,7 @@ from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
 from ..batch import TargetBatch
+from ..errors import ContractError
 from ..predictions import AgentPrediction, MapPrediction, PlanCandidates
 from ..scene import MapClass
 from .layers import Extent, sigmoid_focal_loss
@@ -87,7 +88,10 @@ def hungarian(cost: Tensor, gt_mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 
     Returns flattened ``(batch, pred, gt)`` long tensors of the matched pairs.
     """
-    c, m = cost.detach().cpu().numpy(), gt_mask.cpu().numpy()
+    # float(): numpy has no bfloat16, the dtype of the cost under CPU bf16 autocast.
+    c, m = cost.detach().float().cpu().numpy(), gt_mask.cpu().numpy()
+    if not np.isfinite(np.where(m[:, None, :], c, 0.0)).all():  # padded GT columns are never read
+        raise ContractError("hungarian.cost: expected finite matching costs, got NaN or inf (diverged predictions?)")
     bi, pi, gi = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
     for s in range(c.shape[0]):  # the assignment itself is inherently per sample
         cols = np.flatnonzero(m[s])
