@@ -153,7 +153,7 @@ def match_map(
         l1_min[rb, :, rg] = ring_min
     cls_cost = focal_cost(logits, cfg.focal_alpha, cfg.focal_gamma)  # [B, Q, C]
     cls_cost = torch.gather(cls_cost, 2, gt_cls.long().clamp_min(0).unsqueeze(1).expand(b, q, g))
-    cost = (cfg.cost_cls * cls_cost + cfg.cost_pts * l1_min).cpu().numpy()
+    cost = (cfg.cost_cls * cls_cost + cfg.cost_pts * l1_min).float().cpu().numpy()  # numpy has no bfloat16
     masks = gt_mask.cpu().numpy()
     bi, pi, gi = [], [], []
     for s in range(b):  # the assignment itself is inherently per sample
