@@ -282,6 +282,13 @@ def simulate(
         walking = peds.appear < times[0]  # appeared earlier: already on its way
         progress = np.where(walking, (times[0] - peds.appear) * peds.speed, 0.0)
         walk_vel = peds.walk * peds.speed[:, None]
+        # Pedestrians walk straight, so relative to each vehicle path's crossing point (on their
+        # own crosswalk) the distance still to walk is `to_path - progress` and the sideways
+        # offset is fixed: [A, P] tables.
+        rel = cw_centre[:, peds.crosswalk] - peds.start[None]  # [A, P, 2]
+        to_path = (rel * peds.walk[None]).sum(-1)
+        beside = np.abs(rel[..., 0] * peds.walk[None, :, 1] - rel[..., 1] * peds.walk[None, :, 0]) < cfg.ped_yield_radius
+        ped_on_cw = np.eye(len(net.crosswalks))[peds.crosswalk]  # [P, C] one-hot
 
     s = np.array([sp.s0 for sp in specs], dtype=np.float64)
     v = np.array([sp.speed0 for sp in specs], dtype=np.float64)
@@ -338,11 +345,8 @@ def simulate(
             ped_xy[:, t], ped_valid[:, t] = pos, present
             ped_vel[:, t] = np.where(moving_ped[:, None], walk_vel, 0.0)
             # [A, C]: a walking pedestrian on the crossing that has not yet cleared this path
-            rel = cw_centre[:, :, None, :] - pos[moving_ped][None, None]  # [A, C, P', 2]
-            w = peds.walk[moving_ped]
-            ahead = (rel * w).sum(-1)  # how far the pedestrian still has to walk to the path
-            aside = np.abs(rel[..., 0] * w[:, 1] - rel[..., 1] * w[:, 0])
-            busy = ((ahead > -cfg.ped_clear_distance) & (aside < cfg.ped_yield_radius)).any(axis=-1)
+            blocks = moving_ped[None, :] & beside & (to_path - progress[None, :] > -cfg.ped_clear_distance)
+            busy = (blocks.astype(np.float64) @ ped_on_cw) > 0
             progress = np.where(moving_ped, progress + peds.speed * dt, progress)
             g_cw = cw_stop - (s + front)[:, None]
             # yield when it can still stop gently (IDM brakes gently from its desired gap
