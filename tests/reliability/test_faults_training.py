@@ -76,13 +76,14 @@ def _steps(run_dir: Path) -> list[int]:
     return [int(p.name[len(ck.STEP_PREFIX):]) for p in ck.list_checkpoints(run_dir)]
 
 
-def _all_loadable(run_dir: Path) -> None:
+def _all_loadable(run_dir: Path, tally) -> None:
     """Every checkpoint the run lists is complete: state, weights and optimizer tensors load."""
     for folder in ck.list_checkpoints(run_dir):
         state = ck.read_state(folder)
         ck.load_weights(create_model(MODEL), folder)
         ck.read_tensors(folder / ck.OPTIM_FILE)
         assert state["step"] % EVERY == 0
+        tally["faults/checkpoint loads verified"] += 1
 
 
 @pytest.fixture(scope="module")
@@ -142,7 +143,8 @@ def test_kill_9_at_random_moments_then_resume_gives_the_uninterrupted_run(refere
         kills += 1
         after = _steps(run)
         assert after[: len(before)] == before, "a complete checkpoint was lost"
-        _all_loadable(run)
+        tally["faults/complete checkpoints lost"] += len(set(before) - set(after))  # 0, or the assert above fails
+        _all_loadable(run, tally)
         if moment == "write":
             torn = Path(marker.read_text())
             assert torn.parent.name.startswith(".tmp-") and torn.exists(), "the kill did not land inside the write"
@@ -154,10 +156,11 @@ def test_kill_9_at_random_moments_then_resume_gives_the_uninterrupted_run(refere
     _, err = proc.communicate(timeout=240)
     assert proc.returncode == 0, err[-1500:]
     assert _steps(run)[-1] == STEPS and not list(run.glob(".tmp-*"))
-    _all_loadable(run)
+    _all_loadable(run, tally)
     got = _losses(run)
     assert sorted(got) == list(range(1, STEPS + 1))  # the curve has every step once
     np.testing.assert_allclose([got[s] for s in range(1, STEPS + 1)], [ref_losses[s] for s in range(1, STEPS + 1)], rtol=1e-5)
+    tally["faults/loss-curve steps equal to the uninterrupted run"] += STEPS
     weights = ck.read_tensors(ck.find_latest(run) / ck.MODEL_FILE)
     assert all(torch.allclose(weights[k], ref_weights[k], atol=1e-5) for k in ref_weights)
 
@@ -190,11 +193,12 @@ def test_a_full_disk_during_a_checkpoint_write_keeps_the_previous_checkpoint(ref
     # the previous checkpoint is byte-for-byte intact and still the latest; no torn folder is left
     assert ck.find_latest(first.run_dir) == previous and _digest(previous) == digest
     assert not list(first.run_dir.glob(".tmp-*"))
-    _all_loadable(first.run_dir)
+    _all_loadable(first.run_dir, tally)
     done = train(cfg, resume=True)  # space freed: the run picks up from the intact checkpoint
     assert done.step == STEPS
     got = _losses(done.run_dir)
     np.testing.assert_allclose([got[s] for s in range(1, STEPS + 1)], [ref_losses[s] for s in range(1, STEPS + 1)], rtol=1e-5)
+    tally["faults/loss-curve steps equal to the uninterrupted run"] += STEPS
     tally["faults/full-disk write"] += 1
 
 
