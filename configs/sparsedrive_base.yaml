@@ -25,9 +25,9 @@ optim:
   grad_clip: 10.0
 schedule:
   epochs: 0
-  max_steps: 900  # x 16 = 14,400 samples, ~5 min per model on 2 free cores
+  max_steps: 500  # x 16 = 8,000 samples (~1.5 passes), a few minutes per model on 2 free cores
 checkpoint:
-  every_steps: 300
+  every_steps: 250
   keep_last: 1
   keep_best: 0
 log:
