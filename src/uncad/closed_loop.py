@@ -84,7 +84,7 @@ class ControllerConfig:
     is the arc length the plan reaches ``tau`` seconds after it was made and ``s`` the distance
     the ego has covered along it: a PI law on speed (the position error is the integral of the
     speed error since the plan started). ``v_ref`` is read ``speed_preview`` seconds ahead.
-    Plans shorter than ``min_plan_length`` metres mean "stop": brake, keep the wheel still.
+    Plans shorter than ``min_plan_length`` metres give no steering direction: the wheel is held.
     """
 
     lookahead_min: float = 3.0
@@ -282,9 +282,9 @@ def tracking_command(
     dist = np.maximum(np.linalg.norm(local, axis=-1), 1e-6)
     alpha = np.arctan2(local[..., 1], local[..., 0])
     steer = np.arctan(2.0 * vehicle.wheelbase * np.sin(alpha) / dist)
-    stop = total < cfg.min_plan_length
-    accel = np.where(stop, -vehicle.max_decel * np.minimum(1.0, v / 2.0 + 0.25), accel)
-    steer = np.where(stop, prev_steer, steer)
+    # A plan that (nearly) stands still has no direction to steer for; its zero reference speed
+    # already brakes through the speed law.
+    steer = np.where(total < cfg.min_plan_length, prev_steer, steer)
     max_delta = vehicle.max_steer_rate * dt
     steer = prev_steer + np.clip(steer - prev_steer, -max_delta, max_delta)
     return np.clip(accel, -vehicle.max_decel, vehicle.max_accel), np.clip(steer, -vehicle.max_steer, vehicle.max_steer)
