@@ -123,6 +123,28 @@ def test_moving_vehicles_rarely_overlap(batch):
     assert overlapping / frames <= 0.01
 
 
+def test_traffic_does_not_run_into_pedestrians(batch):
+    frames = hits = ego_hits = 0
+    for sc in batch:
+        c = _footprint_centres(sc)
+        ped = np.flatnonzero(sc.agent_cls == AgentClass.PEDESTRIAN)
+        moving = np.flatnonzero(np.array([i.startswith(("vehicle:", "cyclist:")) for i in sc.agent_ids], dtype=bool))
+        for t in range(0, sc.num_frames, 2):
+            p = ped[sc.agent_valid[ped, t]]
+            if not len(p):
+                continue
+            m = moving[sc.agent_valid[moving, t]]
+            peds = shapely.polygons(box_corners(sc.agent_xy[p, t, 0], sc.agent_xy[p, t, 1], sc.agent_yaw[p, t], sc.agent_size[p, 0], sc.agent_size[p, 1]))
+            cars = shapely.polygons(box_corners(sc.agent_xy[m, t, 0], sc.agent_xy[m, t, 1], sc.agent_yaw[m, t], sc.agent_size[m, 0], sc.agent_size[m, 1]))
+            ego = shapely.Polygon(box_corners(c[t, 0], c[t, 1], sc.ego_yaw[t], EGO_LENGTH, EGO_WIDTH))
+            frames += 1
+            hits += bool(len(shapely.STRtree(cars).query(peds, predicate="intersects")[0]))
+            ego_hits += bool(shapely.intersects(ego, peds).any())
+    assert frames > 100
+    assert ego_hits == 0  # the expert always yields
+    assert hits / frames <= 0.01
+
+
 def test_velocities_match_positions(batch):
     errs = []
     for sc in batch[:10]:

@@ -115,7 +115,8 @@ def _place_traffic(
 
 
 def _pedestrians(rng: np.random.Generator, net: RoadNetwork, cfg: ProceduralConfig, times: np.ndarray) -> PedestrianPlan | None:
-    """Pedestrians who cross a crosswalk (either way) from 1 m off one kerb to 1 m off the other."""
+    """Pedestrians who cross a crosswalk (either way) from 1 m off one kerb to 1 m off the other,
+    arriving at the kerb during the scene."""
     n = int(rng.integers(cfg.pedestrians[0], cfg.pedestrians[1] + 1)) if net.crosswalks else 0
     if n == 0:
         return None
@@ -125,14 +126,15 @@ def _pedestrians(rng: np.random.Generator, net: RoadNetwork, cfg: ProceduralConf
     lateral = rng.uniform(-0.7, 0.7, size=n)
     half_len = np.array([net.crosswalks[i].half_length for i in cw_idx]) + 1.0
     length = 2 * half_len
-    appear = rng.uniform(times[0] - length / speed, times[-1])
+    # everyone starts at the kerb, so gap acceptance decides every crossing (one already on the
+    # road at the first frame could be in front of a car that can no longer stop gently)
+    appear = rng.uniform(times[0], times[-1])
     centre = np.stack([net.crosswalks[i].center for i in cw_idx])
     walk = np.stack([net.crosswalks[i].walk_dir for i in cw_idx]) * direction[:, None]
     normal = np.stack([-walk[:, 1], walk[:, 0]], -1)
     depth = np.array([net.crosswalks[i].half_depth for i in cw_idx])
     start = centre - walk * half_len[:, None] + normal * (lateral * depth)[:, None]
-    keep = (times[0] - appear) * speed < length  # not already across before the first frame
-    return PedestrianPlan(cw_idx[keep], start[keep], walk[keep], speed[keep], length[keep], appear[keep])
+    return PedestrianPlan(cw_idx, start, walk, speed, length, appear)
 
 
 def _parked(rng: np.random.Generator, net: RoadNetwork, cfg: ProceduralConfig):
