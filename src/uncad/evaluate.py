@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional, Sequence
@@ -70,29 +72,37 @@ def load_predictions(path: str | Path) -> PredictionFile:
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "predictions", "an existing .npz file", "no such file")
+    # Truncated or garbage archives fail on open or on the first read of a member (BadZipFile,
+    # zlib.error, EOFError), object arrays on their read (ValueError: no pickle allowed).
+    unreadable = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error)
     try:
         data = np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as exc:  # truncated, not a zip, or holds pickled objects
+    except unreadable as exc:
         raise DataError(path, "predictions", "an .npz written by numpy without pickled objects", type(exc).__name__) from None
-    with data:
-        for name in ("sample_id", "plan"):
-            if name not in data.files:
-                raise DataError(path, name, "a field of the prediction file", "missing")
-        ids = data["sample_id"]
-        if ids.ndim != 1 or ids.dtype.kind not in "US":
-            raise DataError(path, "sample_id", "a 1-D array of strings", f"{ids.dtype} {ids.shape}")
-        ids = tuple(str(x) for x in ids)
-        if len(set(ids)) != len(ids):
-            dup = next(x for x in ids if ids.count(x) > 1)
-            raise DataError(path, "sample_id", "unique ids", f"{dup!r} twice")
-        n = len(ids)
-        plan = _field(data, path, "plan", 3, 2, n)
-        frame = str(data["frame"]) if "frame" in data.files else "ego"
-        if frame not in FRAMES:
-            raise DataError(path, "frame", "'ego' or 'lidar'", repr(frame))
-        mp = _field(data, path, "map_points", 4, 2, n) if "map_points" in data.files else None
-        ms = _field(data, path, "map_scores", 3, 3, n) if "map_scores" in data.files else None
-        mb = _field(data, path, "map_scale", 4, 2, n) if "map_scale" in data.files else None
+    try:
+        with data:
+            for name in ("sample_id", "plan"):
+                if name not in data.files:
+                    raise DataError(path, name, "a field of the prediction file", "missing")
+            ids = data["sample_id"]
+            if ids.ndim != 1 or ids.dtype.kind not in "US":
+                raise DataError(path, "sample_id", "a 1-D array of strings", f"{ids.dtype} {ids.shape}")
+            ids = tuple(str(x) for x in ids)
+            if len(set(ids)) != len(ids):
+                dup = next(x for x in ids if ids.count(x) > 1)
+                raise DataError(path, "sample_id", "unique ids", f"{dup!r} twice")
+            n = len(ids)
+            plan = _field(data, path, "plan", 3, 2, n)
+            frame = str(data["frame"]) if "frame" in data.files else "ego"
+            if frame not in FRAMES:
+                raise DataError(path, "frame", "'ego' or 'lidar'", repr(frame))
+            mp = _field(data, path, "map_points", 4, 2, n) if "map_points" in data.files else None
+            ms = _field(data, path, "map_scores", 3, 3, n) if "map_scores" in data.files else None
+            mb = _field(data, path, "map_scale", 4, 2, n) if "map_scale" in data.files else None
+    except DataError:
+        raise
+    except unreadable as exc:
+        raise DataError(path, "predictions", "an .npz written by numpy without pickled objects", f"{type(exc).__name__}: {str(exc)[:60]}") from None
     if (mp is None) != (ms is None):
         raise DataError(path, "map_points/map_scores", "both or neither", "only one of them")
     if mp is not None and ms.shape[1] != mp.shape[1]:
