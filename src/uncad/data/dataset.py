@@ -426,18 +426,30 @@ def read_cache(folder: str | Path) -> tuple[list, SkipReport]:
         manifest = json.loads(mpath.read_text())
     except json.JSONDecodeError as exc:
         raise DataError(mpath, "manifest", "valid JSON", f"line {exc.lineno}: {exc.msg}") from None
-    if manifest.get("format") != CACHE_FORMAT or manifest.get("version") != CACHE_VERSION:
-        raise DataError(mpath, "format", f"{CACHE_FORMAT} version {CACHE_VERSION}", f"{manifest.get('format')} {manifest.get('version')}")
+    except (UnicodeDecodeError, RecursionError):  # RecursionError: a nesting bomb
+        raise DataError(mpath, "manifest", "valid JSON of plausible nesting depth", "undecodable or nested too deep") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != CACHE_FORMAT or manifest.get("version") != CACHE_VERSION:
+        got = f"{manifest.get('format')} {manifest.get('version')}" if isinstance(manifest, dict) else type(manifest).__name__
+        raise DataError(mpath, "format", f"{CACHE_FORMAT} version {CACHE_VERSION}", got)
     samples: list = []
-    for shard in manifest["shards"]:
-        path = folder / shard["file"]
-        if not path.is_file() or _sha256(path) != shard["sha256"]:
-            raise DataError(path, "sha256", "the shard the manifest lists", "missing or changed")
-        with np.load(path, allow_pickle=False) as z:
-            samples.extend(_decode({k: z[k] for k in z.files}))
-    report = SkipReport()
-    for scene_id, frame, reason in manifest["skips"]["entries"]:
-        report.add(scene_id, frame, reason)
+    try:
+        shards, entries = list(manifest["shards"]), list(manifest["skips"]["entries"])
+        for shard in shards:
+            name = str(shard["file"])
+            if Path(name).name != name:  # shards live in the cache folder itself
+                raise DataError(mpath, "shards.file", "a file name inside the cache folder", name[:80])
+            path = folder / name
+            if not path.is_file() or _sha256(path) != shard["sha256"]:
+                raise DataError(path, "sha256", "the shard the manifest lists", "missing or changed")
+            with np.load(path, allow_pickle=False) as z:
+                samples.extend(_decode({k: z[k] for k in z.files}))
+        report = SkipReport()
+        for scene_id, frame, reason in entries:
+            report.add(scene_id, frame, reason)
+    except (KeyError, TypeError, ValueError) as exc:
+        if isinstance(exc, DataError):
+            raise
+        raise DataError(mpath, "manifest", "the shards and skips a sample cache lists", f"{type(exc).__name__}: {str(exc)[:60]}") from None
     return samples, report
 
 
