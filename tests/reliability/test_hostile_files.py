@@ -421,3 +421,51 @@ def test_truncated_and_garbage_raw_files_are_refused(tmp_path, tally):
         with pytest.raises(DataError, match=name.split(".")[0]):
             av2.AV2Importer().load(copy)
         tally["hostile/truncated"] += 1
+
+
+# ----------------------------------------------------------------------------------------------
+# Other files users hand to uncad: planner predictions (uncad evaluate) and the sample cache
+# ----------------------------------------------------------------------------------------------
+
+
+def test_prediction_files_with_pickles_or_garbage_are_refused(tmp_path, tally):
+    from uncad.evaluate import load_predictions
+
+    sentinel = tmp_path / "pwned"
+    np.savez(tmp_path / "ok.npz", sample_id=np.array(["a"]), plan=np.zeros((1, 6, 2)))
+    good = (tmp_path / "ok.npz").read_bytes()
+    cases = {
+        "object-array.npz": None,  # written below: a pickled object array with a payload
+        "truncated.npz": good[: len(good) // 2],
+        "zip-magic-garbage.npz": b"PK\x03\x04" + b"\0" * 200,
+        "pickle.npz": pickle.dumps({"plan": _Reduce(sentinel)}, protocol=2),
+        "json-bomb.npz": b"[" * 100_000,
+    }
+    np.savez(tmp_path / "object-array.npz", sample_id=np.array([_Reduce(sentinel)], dtype=object), plan=np.zeros((1, 6, 2)))
+    for name, data in cases.items():
+        if data is not None:
+            (tmp_path / name).write_bytes(data)
+        with pytest.raises(DataError) as exc:
+            load_predictions(tmp_path / name)
+        assert str(tmp_path / name) in str(exc.value)
+        tally["hostile/prediction-file"] += 1
+    assert not sentinel.exists()
+    assert load_predictions(tmp_path / "ok.npz").plan.shape == (1, 6, 2)
+
+
+@pytest.mark.parametrize("manifest", ["bomb", "list", "no-shards", "shard-outside", "shard-not-a-dict"])
+def test_sample_cache_manifests_are_validated(manifest, tmp_path, tally):
+    from uncad.data.dataset import CACHE_FORMAT, CACHE_VERSION, read_cache
+
+    head = {"format": CACHE_FORMAT, "version": CACHE_VERSION, "skips": {"entries": []}}
+    text = {
+        "bomb": "[" * 100_000 + "]" * 100_000,
+        "list": "[1, 2]",
+        "no-shards": json.dumps(head),
+        "shard-outside": json.dumps({**head, "shards": [{"file": "../elsewhere.npz", "sha256": "0"}]}),
+        "shard-not-a-dict": json.dumps({**head, "shards": [7]}),
+    }[manifest]
+    (tmp_path / "manifest.json").write_text(text)
+    with pytest.raises(DataError, match="manifest.json"):
+        read_cache(tmp_path)
+    tally["hostile/cache-manifest"] += 1
