@@ -469,3 +469,19 @@ def test_sample_cache_manifests_are_validated(manifest, tmp_path, tally):
     with pytest.raises(DataError, match="manifest.json"):
         read_cache(tmp_path)
     tally["hostile/cache-manifest"] += 1
+
+
+def test_the_cli_reports_a_hostile_file_in_one_line(tmp_path, capsys, tally):
+    """What a user sees: ``uncad data inspect`` on a folder with a payload pickle exits 2 with
+    one line naming the file and the refused global; the payload never runs."""
+    from uncad.cli import main
+
+    sentinel = tmp_path / "pwned"
+    folder = tmp_path / "logs"
+    folder.mkdir()
+    (folder / "sd_evil.pkl").write_bytes(pickle.dumps({"tracks": _System(sentinel)}, protocol=2))
+    assert main(["data", "inspect", str(folder)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "sd_evil.pkl" in err and "pickle global" in err and "system" in err
+    assert not sentinel.exists()
+    tally["hostile/pickle-payload (CLI)"] += 1
