@@ -1,12 +1,13 @@
 """Traffic of the procedural world: IDM car following along lane routes, signals, yielding.
 
 Every vehicle (the ego expert is agent 0) drives along a fixed route of lanes at arc position
-``s`` with the Intelligent Driver Model. Its desired speed is capped by a curvature speed limit
-``sqrt(a_lat / kappa)`` that is planned backwards with the comfortable deceleration, so vehicles
-slow down *before* sharp bends. Obstacles are the nearest vehicle ahead on a shared lane, the
-stop line of a red signal and the stop point before a crosswalk a pedestrian is using; the IDM
-interaction term of the most restrictive one applies. All agents advance together: the time loop
-is the only Python loop, every step is vectorised over agents.
+``s`` with the Intelligent Driver Model. Its speed is also held under a limit profile: the
+desired speed capped by ``sqrt(a_lat / kappa)``, planned backwards with the comfortable
+deceleration, so vehicles slow down *before* sharp bends. Obstacles are the nearest vehicle
+ahead on a shared lane, the stop line of a red signal and the stop point before a crosswalk a
+pedestrian is walking on; the IDM interaction term of the most restrictive one applies.
+Pedestrians wait at the kerb until no vehicle is about to pass (gap acceptance). All road users
+advance together: the time loop is the only Python loop, every step is vectorised over agents.
 """
 
 from __future__ import annotations
