@@ -13,9 +13,12 @@ import shapely
 from hypothesis import given
 from hypothesis import strategies as st
 
+from uncad.batch import collate
 from uncad.data.dataset import mirror_sample, rotate_sample
 from uncad.data.samples import SampleConfig, build_samples
 from uncad.errors import UncadError
+from uncad.metrics.planning import PlanningTargets
+from uncad.metrics.registry import compute_metrics
 from uncad.scene import AgentClass, MapClass, MapElement, Scene, SceneMetadata
 from uncad.sim.perception import PerceptionConfig, render_raster
 
@@ -105,6 +108,13 @@ def test_sample_builder_gives_finite_samples_or_a_documented_error(scene, preset
         assert s.targets.ego_future_mask.sum() >= min_future
         if (scene.ego_xy == scene.ego_xy[0]).all():  # a standing ego plans zero-length futures
             assert np.abs(s.targets.ego_future[s.targets.ego_future_mask]).max(initial=0.0) < 1e-3
+    if samples:  # downstream of the builder: padding, and the metrics of the GT plan itself
+        inputs, targets = collate(samples)
+        assert targets.map_mask.sum(1).tolist() == [len(s.targets.map_cls) for s in samples]
+        assert targets.agent_mask.sum(1).tolist() == [len(s.targets.agent_cls) for s in samples]
+        pt = PlanningTargets.from_batch(targets)
+        for name, res in compute_metrics(pt.ego_future, pt).items():
+            assert np.isfinite(res.value).all() and (res.value == 0).all(), name
 
 
 @given(scene=scenes(), frame=st.integers(0, 44), preset=st.sampled_from(["clear", "rain", "night"]), seed=st.integers(0, 3))

@@ -112,6 +112,8 @@ def test_training_step_stays_finite(name, case, samples, tally):
         out = model(inputs)
     for t in (out.map.points, out.map.logits, out.plan.traj, out.plan.logits, out.agents.boxes, out.agents.motion):
         assert torch.isfinite(t).all()
+    chosen = model.select(out, inputs.command)  # the family's selection (UCAS / CAS) on those outputs
+    assert torch.isfinite(chosen.traj).all()
     tally["numerics/" + case] += 1
 
 
