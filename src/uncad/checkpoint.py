@@ -290,6 +290,8 @@ def read_state(path: str | Path) -> dict:
     for key in ("step", "model"):
         if key not in state:
             raise CheckpointError(f"{sp}: {key}: missing")
+    if type(state["step"]) is not int or state["step"] < 0 or not isinstance(state["model"], dict):
+        raise CheckpointError(f"{sp}: step/model: expected a step count >= 0 and a model mapping, got {str(state['step'])[:20]!r}, {type(state['model']).__name__}")
     return state
 
 
@@ -325,16 +327,22 @@ def load_training_state(path: str | Path, optimizer, scheduler=None, scaler=None
     if "optimizer" not in state:
         raise CheckpointError(f"{folder}: an inference-only checkpoint (no {OPTIM_FILE}); cannot resume training from it")
     tensors = read_tensors(folder / OPTIM_FILE)
+    # A state.json edited or written by another tool can hold anything where these records
+    # belong; whatever does not restore is one CheckpointError line, never a traceback.
+    broken = (KeyError, ValueError, RuntimeError, TypeError, AttributeError, IndexError, OverflowError)
     try:
         optimizer.load_state_dict(_optimizer_from(state["optimizer"], tensors))
-    except (KeyError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{folder / OPTIM_FILE}: optimizer state does not fit this model ({str(exc).splitlines()[0]})") from None
-    if scheduler is not None and state.get("scheduler") is not None:
-        scheduler.load_state_dict(state["scheduler"])
-    if scaler is not None and state.get("scaler") is not None:
-        scaler.load_state_dict(state["scaler"])
-    if restore_rng:
-        _rng_from(state["rng"], tensors)
+    except broken as exc:
+        raise CheckpointError(f"{folder / OPTIM_FILE}: optimizer state does not fit this model ({(str(exc).splitlines() or [type(exc).__name__])[0][:100]})") from None
+    try:
+        if scheduler is not None and state.get("scheduler") is not None:
+            scheduler.load_state_dict(state["scheduler"])
+        if scaler is not None and state.get("scaler") is not None:
+            scaler.load_state_dict(state["scaler"])
+        if restore_rng:
+            _rng_from(state["rng"], tensors)
+    except broken as exc:
+        raise CheckpointError(f"{folder / STATE_FILE}: scheduler/scaler/rng: expected the records uncad writes ({type(exc).__name__}: {str(exc)[:80]})") from None
     return state
 
 
