@@ -21,6 +21,25 @@ import yaml
 from .errors import ConfigError
 
 T = TypeVar("T")
+# YAML aliases share one object, so a small file can describe billions of values ("billion
+# laughs"); anything that walks the config (validation, the copy written next to every run)
+# would expand them. A real config has a few hundred values.
+MAX_CONFIG_VALUES = 100_000
+
+
+def _check_expanded_size(data: Any, where: str) -> None:
+    """ConfigError when ``data`` holds more than MAX_CONFIG_VALUES values once aliases expand."""
+    stack, seen = [data], 0
+    while stack:
+        v = stack.pop()
+        seen += 1
+        if seen > MAX_CONFIG_VALUES:
+            raise ConfigError(f"{where}: expected at most {MAX_CONFIG_VALUES} values (YAML aliases expanded), got more")
+        if isinstance(v, dict):
+            stack.extend(v.keys())
+            stack.extend(v.values())
+        elif isinstance(v, (list, tuple, set)):
+            stack.extend(v)
 
 
 def _type_name(tp: Any) -> str:
@@ -120,6 +139,9 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError:
         value = raw
+    except RecursionError:  # PyYAML composes nested values recursively: a nesting bomb
+        raise ConfigError(f"override {key.strip()!r}: value nested too deeply") from None
+    _check_expanded_size(value, f"override {key.strip()!r}")
     # YAML reads 1e-3 as a string (it wants a dot); numbers people type must stay numbers.
     if isinstance(value, str):
         try:
@@ -159,6 +181,9 @@ def read_yaml(path: str | Path) -> dict:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark is not None else ""
         raise ConfigError(f"{p}: not valid YAML{at}") from None
+    except RecursionError:  # PyYAML composes nested values recursively: a nesting bomb
+        raise ConfigError(f"{p}: not valid YAML (nested too deeply)") from None
+    _check_expanded_size(data, str(p))
     if data is None:
         return {}
     if not isinstance(data, dict):
