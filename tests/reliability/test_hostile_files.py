@@ -485,3 +485,29 @@ def test_the_cli_reports_a_hostile_file_in_one_line(tmp_path, capsys, tally):
     assert len(err.splitlines()) == 1 and "sd_evil.pkl" in err and "pickle global" in err and "system" in err
     assert not sentinel.exists()
     tally["hostile/pickle-payload (CLI)"] += 1
+
+
+def _laughs(levels: int) -> str:
+    """A "billion laughs" YAML: each level repeats the previous one 9 times by alias."""
+    rows = ['    l0: &l0 ["ha", "ha", "ha", "ha", "ha", "ha", "ha", "ha", "ha"]']
+    rows += [f"    l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 9)}]" for i in range(1, levels)]
+    return "model:\n  name: vad_tiny\n  overrides:\n" + "\n".join(rows) + "\n"
+
+
+@pytest.mark.parametrize("bomb", ["billion-laughs", "deep-nesting", "override-nesting"])
+def test_yaml_config_bombs_are_refused(bomb, tmp_path, tally):
+    """Configs travel with checkpoints and runs from strangers; a bomb is refused quickly."""
+    import time
+
+    from uncad.config import load_config
+    from uncad.errors import ConfigError
+    from uncad.train import TrainConfig
+
+    path = tmp_path / "config.yaml"
+    path.write_text({"billion-laughs": _laughs(9), "deep-nesting": "name: " + "[" * 20_000 + "]" * 20_000, "override-nesting": "name: run\n"}[bomb])
+    overrides = ["name=" + "[" * 10_000] if bomb == "override-nesting" else []
+    t0 = time.perf_counter()
+    with pytest.raises(ConfigError):
+        load_config(path, TrainConfig, overrides)
+    assert time.perf_counter() - t0 < 30  # 9^9 = 387 million values, refused without expanding them
+    tally["hostile/yaml-bomb"] += 1
