@@ -10,6 +10,8 @@ constant-speed, constant-turn-rate arcs used until a model is given fitted ancho
 
 from __future__ import annotations
 
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -113,9 +115,9 @@ def load_anchors(path: str | Path) -> np.ndarray:
     try:
         with np.load(path, allow_pickle=False) as f:
             a = f["anchors"]
-    except (KeyError, ValueError, OSError) as exc:
+    except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:  # missing, pickled, truncated, garbage
         raise DataError(path, "anchors", "an .npz with an 'anchors' array", type(exc).__name__) from None
-    if a.ndim != 4 or a.shape[0] != NUM_COMMANDS or a.shape[-1] != 2 or not np.isfinite(a).all():
+    if a.dtype.kind not in "fiu" or a.ndim != 4 or a.shape[0] != NUM_COMMANDS or a.shape[-1] != 2 or not np.isfinite(a).all():
         raise DataError(path, "anchors", f"finite float array [{NUM_COMMANDS}, N_e, T, 2]", a.shape)
     return a.astype(np.float32)
 
