@@ -511,3 +511,21 @@ def test_yaml_config_bombs_are_refused(bomb, tmp_path, tally):
         load_config(path, TrainConfig, overrides)
     assert time.perf_counter() - t0 < 30  # 9^9 = 387 million values, refused without expanding them
     tally["hostile/yaml-bomb"] += 1
+
+
+def test_anchor_files_with_pickles_or_garbage_are_refused(tmp_path, tally):
+    from uncad.model.anchors import load_anchors, save_anchors
+
+    sentinel = tmp_path / "pwned"
+    save_anchors(tmp_path / "ok.npz", np.zeros((3, 6, 6, 2)))
+    good = (tmp_path / "ok.npz").read_bytes()
+    np.savez(tmp_path / "object.npz", anchors=np.array([_Reduce(sentinel)], dtype=object))
+    np.savez(tmp_path / "text.npz", anchors=np.full((3, 6, 6, 2), "x"))
+    (tmp_path / "truncated.npz").write_bytes(good[: len(good) // 2])
+    (tmp_path / "garbage.npz").write_bytes(b"PK\x03\x04" + b"\0" * 64)
+    for name in ("object.npz", "text.npz", "truncated.npz", "garbage.npz"):
+        with pytest.raises(DataError, match="anchors"):
+            load_anchors(tmp_path / name)
+        tally["hostile/anchor-file"] += 1
+    assert not sentinel.exists()
+    assert load_anchors(tmp_path / "ok.npz").shape == (3, 6, 6, 2)
