@@ -397,7 +397,10 @@ def _trim_log(path: Path, last_step: int) -> None:
                 kept.append(line)
         except json.JSONDecodeError:  # a half-written last line of a killed run
             continue
-    path.write_text("".join(x + "\n" for x in kept))
+    # Rewrite beside and swap: a kill during the rewrite must not cut the curve already logged.
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(x + "\n" for x in kept))
+    os.replace(tmp, path)
 
 
 def train(
