@@ -35,7 +35,8 @@ MODEL = "vad_tiny"
 REPO = Path(__file__).resolve().parents[2]
 # The subprocess runs ``uncad train``; with UNCAD_FAULT_MARKER set it first wraps the checkpoint
 # tensor writer so that its first write leaves a torn file, announces itself and stalls, which
-# lets the parent kill it exactly there.
+# lets the parent kill it exactly there. UNCAD_FAULT_TRIM does the same to the rewrite of
+# metrics.jsonl that a resumed run makes when it drops the steps the killed run never saved.
 WORKER = """
 import os, sys, time
 from pathlib import Path
@@ -50,6 +51,17 @@ if marker:
         Path(marker).write_text(str(path))
         time.sleep(120)
     ck._write_tensors = torn_write
+trim = os.environ.get("UNCAD_FAULT_TRIM")
+if trim:  # the resumed run's rewrite of metrics.jsonl: write half of it, announce, stall
+    import pathlib
+    real_write_text = pathlib.Path.write_text
+    def torn_write_text(self, data, *args, **kwargs):
+        if self.name.startswith("metrics.jsonl"):
+            real_write_text(self, data[: len(data) // 2], *args, **kwargs)
+            real_write_text(pathlib.Path(trim), str(self))
+            time.sleep(120)
+        return real_write_text(self, data, *args, **kwargs)
+    pathlib.Path.write_text = torn_write_text
 from uncad.cli import main
 sys.exit(main(sys.argv[1:]))
 """
@@ -68,7 +80,16 @@ def _config(root: Path, name: str) -> TrainConfig:
 
 
 def _losses(run_dir: Path) -> dict[int, float]:
-    rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    """Logged training loss per step ({} before the first log line)."""
+    log = run_dir / "metrics.jsonl"
+    if not log.exists():
+        return {}
+    rows = []
+    for line in log.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:  # the half-written last line of a killed process
+            continue
     return {r["step"]: r["train/total"] for r in rows if "train/total" in r}
 
 
@@ -116,25 +137,27 @@ def test_kill_9_at_random_moments_then_resume_gives_the_uninterrupted_run(refere
     run = cfg.run_dir
     rng = np.random.default_rng(8)
     # Moments: during start-up (imports, sample cache, model build), right after a given step
-    # was logged (plus a random delay, so some kills land inside a step), and inside a
-    # checkpoint write (the torn-write hook).
-    plan = ["startup", "step", "write", "step", "step", "write", "step"]
+    # was logged (plus a random delay, so some kills land inside a step), inside the resumed
+    # run's rewrite of its loss log, and inside a checkpoint write (the torn-write hooks).
+    plan = ["startup", "step", "trim", "write", "step", "step", "write", "step"]
     kills = 0
     for moment in plan:
         before = _steps(run)
         marker = root / f"marker-{kills}"
-        proc = _start(cfg_path, {"UNCAD_FAULT_MARKER": str(marker)} if moment == "write" else None)
+        hook = {"write": {"UNCAD_FAULT_MARKER": str(marker)}, "trim": {"UNCAD_FAULT_TRIM": str(marker)}}.get(moment)
+        proc = _start(cfg_path, hook)
         if moment == "startup":
             time.sleep(float(rng.uniform(0.2, 1.5)))
         elif moment == "step":
             # beyond what any earlier (killed) process logged, so the kill lands in new work
-            logged = max(_losses(run), default=0) if (run / "metrics.jsonl").exists() else 0
-            target = min(STEPS - 1, max(logged, max(before, default=0)) + int(rng.integers(1, 2 * EVERY)))
-            _wait(proc, lambda: (run / "metrics.jsonl").exists() and max(_losses(run), default=0) >= target)
+            logged = max(_losses(run), default=0)
+            # and past at least one more checkpoint, so the next process resumes (and trims its log)
+            target = min(STEPS - 1, max(logged, max(before, default=0)) + int(rng.integers(EVERY + 1, 2 * EVERY + 1)))
+            _wait(proc, lambda: max(_losses(run), default=0) >= target)
             time.sleep(float(rng.uniform(0.0, 0.15)))
         else:
             _wait(proc, marker.exists)
-            assert marker.exists(), "the run never reached a checkpoint write"
+            assert marker.exists(), f"the run never reached the hooked {moment}"
         if proc.poll() is not None:  # finished (or failed) before the kill: nothing to test here
             assert proc.returncode == 0, proc.stderr.read()[-1500:]
             break
@@ -145,6 +168,8 @@ def test_kill_9_at_random_moments_then_resume_gives_the_uninterrupted_run(refere
         assert after[: len(before)] == before, "a complete checkpoint was lost"
         tally["faults/complete checkpoints lost"] += len(set(before) - set(after))  # 0, or the assert above fails
         _all_loadable(run, tally)
+        # the logged curve up to the last complete checkpoint survives every kill
+        assert set(range(1, max(after, default=0) + 1)) <= set(_losses(run)), "logged loss steps were lost"
         if moment == "write":
             torn = Path(marker.read_text())
             assert torn.parent.name.startswith(".tmp-") and torn.exists(), "the kill did not land inside the write"
