@@ -156,6 +156,24 @@ def test_commands_come_from_the_expert_route_ahead_of_the_simulated_ego():
     assert set(passed.commands[x_at_plan > 5.0 + 1.0].tolist()) == {int(Command.STRAIGHT)}
 
 
+def test_plans_that_turn_back_are_cut_and_the_car_stops_instead_of_reversing():
+    traj = np.array([[[1.0, 0.0], [2.0, 0.0], [1.5, 0.0], [3.0, 0.0], [4.0, 0.0], [5.0, 0.0]],
+                     [[-1.0, 0.0], [-2.0, 0.0], [-3.0, 0.0], [-4.0, 0.0], [-5.0, 0.0], [-6.0, 0.0]],
+                     [[1.0, 0.0], [2.0, 1.0], [2.0, 2.0], [1.0, 3.0], [0.0, 3.0], [-1.0, 3.0]]])  # last: a U-turn
+    cut = cl.forward_plan(traj)
+    np.testing.assert_array_equal(cut[0], [[1, 0], [2, 0], [2, 0], [2, 0], [2, 0], [2, 0]])
+    np.testing.assert_array_equal(cut[1], np.zeros((6, 2)))  # backwards from the start: stand still
+    np.testing.assert_array_equal(cut[2], traj[2])  # 45-degree steps are a turn, not a reversal
+
+    class Backwards:  # a stopped expert the ego overshoots: the plan points behind it
+        def __call__(self, inputs, contexts):
+            return cl.PlanStep(traj=np.tile(np.linspace(-0.5, -3.0, 6)[:, None] * [1.0, 0.0], (len(contexts), 1, 1)).astype(np.float32))
+
+    roll = cl.simulate(road_scene(frames=60), Backwards())
+    assert roll.ego[-1, 3] == 0.0 and roll.ego[:, 3].max() <= 10.0 + 1e-9  # it brakes, never speeds up
+    assert np.all(np.diff(roll.ego[:, 0]) >= -1e-9)  # and never moves backwards
+
+
 # ----------------------------------------------------------------------------------------------
 # Hand-built scenes with known outcomes
 # ----------------------------------------------------------------------------------------------

@@ -85,6 +85,7 @@ class ControllerConfig:
     the ego has covered along it: a PI law on speed (the position error is the integral of the
     speed error since the plan started). ``v_ref`` is read ``speed_preview`` seconds ahead.
     Plans shorter than ``min_plan_length`` metres give no steering direction: the wheel is held.
+    Plans are first cut where they turn back (:func:`forward_plan`).
     """
 
     lookahead_min: float = 3.0
@@ -94,6 +95,10 @@ class ControllerConfig:
     position_gain: float = 0.6
     speed_preview: float = 0.2
     min_plan_length: float = 0.5
+    # The car does not reverse: a plan is cut (it stops there) at the first waypoint whose step
+    # points backwards, i.e. whose direction has a cosine below this with the previous step's
+    # (the first step: with the heading). -0.5 allows turns of up to 120 degrees per 0.5 s.
+    reversal_cos: float = -0.5
 
     def __post_init__(self) -> None:
         if not 0 < self.lookahead_min <= self.lookahead_max:
@@ -218,6 +223,23 @@ def actuate(applied: np.ndarray, command: np.ndarray, dt: float, cfg: VehicleCon
     """Acceleration applied over the next step ``[...]``: the previous one moved towards the
     ``command`` by the first-order lag of ``cfg.accel_time_constant`` (m/s^2)."""
     return applied + (np.asarray(command) - applied) * min(1.0, dt / cfg.accel_time_constant)
+
+
+def forward_plan(traj: np.ndarray, reversal_cos: float = -0.5) -> np.ndarray:
+    """Plans ``[..., T, 2]`` (ego frame, starting from the origin heading +x) cut at their first
+    backward step: from that waypoint on, every waypoint is replaced by the last one before it,
+    so the tracked plan stops there instead of asking a car that cannot reverse to turn back."""
+    t = np.asarray(traj, dtype=np.float64)
+    prev = np.concatenate([np.zeros_like(t[..., :1, :]), t[..., :-1, :]], -2)
+    d = t - prev  # [..., T, 2]
+    ref = np.concatenate([np.broadcast_to(np.array([1.0, 0.0]), d[..., :1, :].shape), d[..., :-1, :]], -2)
+    norm = np.linalg.norm(d, axis=-1) * np.linalg.norm(ref, axis=-1)
+    cos = np.where(norm > 1e-9, (d * ref).sum(-1) / np.maximum(norm, 1e-9), 1.0)
+    bad = np.logical_or.accumulate(cos < reversal_cos, axis=-1)
+    keep = np.where(bad, -1, np.arange(t.shape[-2]))
+    last = np.maximum.accumulate(keep, axis=-1)  # index of the last good waypoint (-1: the origin)
+    padded = np.concatenate([np.zeros_like(t[..., :1, :]), t], -2)
+    return np.take_along_axis(padded, (last + 1)[..., None].repeat(2, -1), -2)
 
 
 def _project(path: np.ndarray, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -571,7 +593,7 @@ class _SceneSim:
         traj_ego = np.asarray(traj_ego)
         if traj_ego.shape != (self.cfg.future_steps, 2) or not np.isfinite(traj_ego).all():
             raise ContractError(f"PlanStep.traj: expected finite [{self.cfg.future_steps}, 2] metres per scene, got shape {traj_ego.shape} (or NaN)")
-        world = local_to_world(np.asarray(traj_ego, dtype=np.float64), pose[:2], float(pose[2]))
+        world = local_to_world(forward_plan(traj_ego, self.cfg.controller.reversal_cos), pose[:2], float(pose[2]))
         self.plan_world = np.concatenate([pose[None, :2], world], 0)
         self.plan_made = f
         self.plan_frames.append(f)
@@ -1024,7 +1046,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 __all__ = [
     "VehicleConfig", "ControllerConfig", "ReactiveConfig", "MetricConfig", "ClosedLoopConfig",
-    "bicycle_step", "actuate", "tracking_command", "idm_accel", "idm_desired_gap", "PlanStep", "PolicyContext", "Policy", "PlannerPolicy", "LogReplayPolicy",
+    "bicycle_step", "actuate", "forward_plan", "tracking_command", "idm_accel", "idm_desired_gap", "PlanStep", "PolicyContext", "Policy", "PlannerPolicy", "LogReplayPolicy",
     "Rollout", "simulate", "simulate_many", "scene_metrics", "aggregate", "ego_footprint", "rollout_figure", "evaluate_closed_loop", "report_markdown",
     "METRIC_COLUMNS", "register",
 ]
