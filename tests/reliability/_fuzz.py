@@ -19,9 +19,9 @@ PROFILE = os.environ.get("HYPOTHESIS_PROFILE", "ci")
 _COMMON = dict(deadline=None, print_blob=True, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much])
 # Shared CPUs make per-example timing meaningless: no deadline. CI keeps no example database so a
 # test run writes nothing into the working tree.
-settings.register_profile("uncad-ci", max_examples=30, derandomize=True, database=None, **_COMMON)
-settings.register_profile("uncad-deep", max_examples=1200, **_COMMON)
-_BASE = settings.get_profile("uncad-deep" if PROFILE == "deep" else "uncad-ci")
+settings.register_profile("ci", max_examples=30, derandomize=True, database=None, **_COMMON)
+settings.register_profile("deep", max_examples=1200, **_COMMON)
+_BASE = settings.get_profile("deep" if PROFILE == "deep" else "ci")
 
 
 def fuzz(scale: float = 1.0) -> settings:

@@ -1,4 +1,8 @@
-"""The campaign's tallies (the Hypothesis profiles live in ``_fuzz.py``).
+"""The campaign's Hypothesis profiles and tallies.
+
+Profiles ``ci`` (default) and ``deep`` (``HYPOTHESIS_PROFILE=deep``) are registered by
+``_fuzz.py``, imported here so they exist as soon as the suite is collected; they apply to the
+fuzz targets decorated with ``_fuzz.fuzz`` only, not to the project's other Hypothesis tests.
 
 Tallies: tests record what they exercised with the session fixture ``tally``
 (``tally["fuzz/<target>"] += 1`` per Hypothesis example, ``faults/...`` per fault trial survived,
@@ -15,6 +19,8 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
+
+from . import _fuzz  # noqa: F401  (registers the ci/deep Hypothesis profiles)
 
 _TALLY: Counter = Counter()
 TALLY_FILE = "reliability_tally.json"
