@@ -56,7 +56,7 @@ def main() -> None:
     _, m_wall, _ = timed(lambda: [scene_metrics(s, r) for s, r in zip(scenes, rolls)])
 
     print(f"{len(scenes)} scenes of {args.data}, {sim:.1f} simulated s, torch threads {args.threads}")
-    print(f"| rollout | wall s | sim s / wall s | CPU s | vs serial |")
+    print("| rollout | wall s | sim s / wall s | CPU s | vs serial |")
     print("|---|---|---|---|---|")
     serial = rows[1][2]
     for name, s, w, c in rows:
