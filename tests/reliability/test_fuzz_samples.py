@@ -9,11 +9,13 @@ Allowed outcomes: samples that satisfy the Sample contract with finite values (r
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import shapely
 from hypothesis import given
 from hypothesis import strategies as st
 
 from uncad.batch import collate
+from uncad.data import real
 from uncad.data.dataset import mirror_sample, rotate_sample
 from uncad.data.samples import SampleConfig, build_samples
 from uncad.errors import UncadError
@@ -140,3 +142,27 @@ def test_augmentations_keep_samples_finite(scene, angle, tally):
         _finite_sample(rotate_sample(s, angle), in_roi=False)  # documented: rotated points may leave the ROI
         twice = mirror_sample(mirror_sample(s))  # mirroring is an involution
         np.testing.assert_allclose(twice.targets.ego_future, s.targets.ego_future, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def scratch(tmp_path_factory):
+    return tmp_path_factory.mktemp("roundtrip")
+
+
+@given(scene=scenes())
+@fuzz(0.7)
+def test_project_format_round_trips_adversarial_scenes(scene, scratch, tally):
+    """Whatever a Scene may hold (degenerate elements, invalid or holed drivable areas, UTM
+    offsets) is written by save_project_scene and read back unchanged."""
+    tally["fuzz/project-roundtrip"] += 1
+    path = real.save_project_scene(scene, scratch / f"s{tally['fuzz/project-roundtrip']}.json")
+    back = real.load_project_scene(path)
+    for name in real.SCENE_ARRAYS:
+        np.testing.assert_array_equal(getattr(back, name), getattr(scene, name), err_msg=name)
+    assert [(e.cls, e.closed) for e in back.map_elements] == [(e.cls, e.closed) for e in scene.map_elements]
+    for a, b in zip(back.map_elements, scene.map_elements):
+        np.testing.assert_array_equal(a.points, b.points)
+    if scene.drivable is None:
+        assert back.drivable is None
+    else:
+        assert back.drivable.equals_exact(scene.drivable, 0.0) or (back.drivable.is_empty and scene.drivable.is_empty)
