@@ -235,6 +235,32 @@ def test_car_leaving_the_road_goes_off_road_at_the_frame_geometry_predicts():
     assert m["offroad_metres"] == pytest.approx(1.0 * (roll.frames[-1] - expected + 1), rel=1e-6)
 
 
+def _oncoming_on_a_curve(lane_radius, phi, frames=60, radius=12.0, speed=6.0):
+    """The ego drives a left curve (radius 12 m, 6 m/s); a car comes the other way at 6 m/s on a
+    concentric circle of ``lane_radius``, starting ``phi`` radians ahead along it."""
+    th = phi - speed * np.arange(frames) * DT / lane_radius
+    xy = np.stack([lane_radius * np.sin(th), radius - lane_radius * np.cos(th)], -1)
+    car = (AgentClass.VEHICLE, xy, th + np.pi, (4.5, 1.9))
+    return road_scene(frames=frames, speed=speed, radius=radius, agents=[car], name=f"oncoming-{lane_radius}-{phi}")
+
+
+@pytest.mark.parametrize("lane_radius", [15.5, 8.5])  # the lane outside / inside the ego's, 3.5 m away
+def test_ttc_follows_the_curve_so_oncoming_traffic_in_its_own_lane_is_no_violation(lane_radius):
+    for phi in (1.0, 2.0):
+        scene = _oncoming_on_a_curve(lane_radius, phi)
+        roll = cl.simulate(scene, cl.LogReplayPolicy())
+        m = cl.scene_metrics(scene, roll)
+        assert m["ttc_ok"] == 1.0 and m["collisions"] == 0, (lane_radius, phi)
+        # Straight-line extrapolation (no steering, no yaw rate) would have flagged these.
+        straight = cl.Rollout(**{**roll.__dict__, "steer": np.zeros_like(roll.steer)})
+        if phi == 1.0 and lane_radius == 8.5 or phi == 2.0 and lane_radius == 15.5:
+            assert cl.scene_metrics(scene, straight, cl.MetricConfig(ttc_max_yaw_rate=0.0))["ttc_ok"] == 0.0
+    # In the ego's own lane the same car is a head-on conflict: TTC fires before the contact.
+    scene = _oncoming_on_a_curve(12.0, 2.0)
+    m = cl.scene_metrics(scene, cl.simulate(scene, cl.LogReplayPolicy()))
+    assert m["collisions"] == 1 and m["events"][0]["at_fault"] and m["ttc_frames"][0] < m["events"][0]["frame"]
+
+
 def _follower_scene():
     frames = 80
     t = np.arange(frames) * DT

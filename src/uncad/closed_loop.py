@@ -798,9 +798,10 @@ def scene_metrics(scene: Scene, rollout: Rollout, cfg: MetricConfig = MetricConf
     aspeed = np.linalg.norm(rollout.agent_vel, axis=-1)
     amove = np.arctan2(rollout.agent_vel[..., 1], rollout.agent_vel[..., 0])
     aomega = np.zeros_like(aspeed)
-    if k > 1:
-        aomega[:, 1:] = np.clip(wrap_angle(np.diff(rollout.agent_yaw, axis=1)) / dt, -cfg.ttc_max_yaw_rate, cfg.ttc_max_yaw_rate)
-        aomega[:, 1:] *= rollout.agent_valid[:, 1:] & rollout.agent_valid[:, :-1]
+    if k > 1:  # backward differences of the box yaw; the first frame takes the forward one
+        rate = np.clip(wrap_angle(np.diff(rollout.agent_yaw, axis=1)) / dt, -cfg.ttc_max_yaw_rate, cfg.ttc_max_yaw_rate)
+        rate *= rollout.agent_valid[:, 1:] & rollout.agent_valid[:, :-1]
+        aomega[:, 1:], aomega[:, 0] = rate, rate[:, 0]
     axy_f, amove_f = _ctrv(rollout.agent_xy, amove, aspeed, aomega, horizons)  # [A, K, H, 2]
     ayaw_f = rollout.agent_yaw[..., None] + (amove_f - amove[..., None])
     fboxes = np.concatenate([axy_f, ayaw_f[..., None], np.broadcast_to(boxes[:, :, None, 3:], axy_f.shape[:3] + (2,))], -1)
