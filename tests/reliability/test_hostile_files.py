@@ -155,7 +155,7 @@ def test_allowed_content_still_loads(tmp_path):
         np.testing.assert_array_equal(got["arr"], value["arr"])
 
 
-def test_real_scenario_pickle_excerpt_loads(tally):
+def test_real_scenario_pickle_excerpt_loads():
     raw = sorted((REPO / "data" / "real" / "raw_excerpt" / "scenarionet").glob("*.pkl"))
     assert raw, "the shipped raw excerpt is missing"
     scene = scenarionet.IMPORTER.load(raw[0])
