@@ -118,9 +118,25 @@ def reference(tmp_path_factory):
     return root, _losses(res.run_dir), ck.read_tensors(ck.find_latest(res.run_dir) / ck.MODEL_FILE)
 
 
+_STARTED: list[subprocess.Popen] = []
+
+
+@pytest.fixture(autouse=True)
+def _no_stray_trainers():
+    """A failing assertion between start and kill must not leave a stalled trainer behind."""
+    yield
+    for proc in _STARTED:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
+    _STARTED.clear()
+
+
 def _start(cfg_path: Path, env_extra: dict | None = None) -> subprocess.Popen:
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join([str(REPO / "src"), os.environ.get("PYTHONPATH", "")]), **(env_extra or {}))
-    return subprocess.Popen([sys.executable, "-c", WORKER, "train", str(cfg_path), "--resume"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, "-c", WORKER, "train", str(cfg_path), "--resume"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    _STARTED.append(proc)
+    return proc
 
 
 def _wait(proc: subprocess.Popen, until, timeout: float = 90.0) -> None:
