@@ -374,3 +374,7 @@ def test_cli_writes_report_and_pictures(tmp_path, tiny_policy):
     assert (out / "rollouts" / "cli.png").stat().st_size > 10_000
     assert "| **mean** |" in (out / "report.md").read_text()
     assert main(["closed-loop", str(tmp_path / "nope"), "--data", str(tmp_path / "data"), "--out", str(out)]) == 2
+    # The same weights with the top-scored plan instead of UCAS.
+    top = tmp_path / "top"
+    assert main(["closed-loop", str(folder), "--data", str(tmp_path / "data"), "--out", str(top), "--selection", "top", "--no-figures"]) == 0
+    assert json.loads((top / "report.json").read_text())["model"] == "vad_uncad_tiny (selection: top)"

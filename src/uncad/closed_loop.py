@@ -1006,8 +1006,10 @@ def _cmd(args: argparse.Namespace) -> int:
     if args.checkpoint == "log-replay":
         policy, perception, name = LogReplayPolicy(), PerceptionConfig(), "log replay (expert)"
     else:
-        model, state = load_planner(args.checkpoint)
-        policy, perception, name = PlannerPolicy(model), _perception_from_state(state), state["model"]["name"]
+        overrides = {} if args.selection == "own" else dict(ucas=args.selection == "ucas", cas=args.selection == "cas")
+        model, state = load_planner(args.checkpoint, **overrides)
+        name = state["model"]["name"] + ("" if args.selection == "own" else f" (selection: {args.selection})")
+        policy, perception = PlannerPolicy(model), _perception_from_state(state)
     cfg = ClosedLoopConfig(reactive=args.reactive, seconds=args.seconds, seed=args.seed, perception=perception)
     scenes = load_scenes(args.data)
     if args.limit > 0:
@@ -1036,6 +1038,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reactive", action="store_true", help="vehicles behind the ego on their path keep distance (IDM) instead of replaying their logs")
     p.add_argument("--out", default="runs/closed_loop", help="output folder (default runs/closed_loop)")
     p.add_argument("--seconds", type=float, default=None, help="simulate at most this many seconds per scene (default: the whole log)")
+    p.add_argument("--selection", choices=("own", "top", "cas", "ucas"), default="own",
+                   help="plan selection: the checkpoint's own (default), the top score, agent-only CAS or UCAS (needs a MUE model); same weights")
     p.add_argument("--seed", type=int, default=0, help="perception degradation seed")
     p.add_argument("--limit", type=int, default=0, help="only the first N scenes (0 = all)")
     # One thread: a batch of a few scenes is too small to split, and on a busy 2-core machine a
