@@ -1,0 +1,184 @@
+"""Data sources of ``uncad train`` / ``uncad eval``: one spec string -> a dataset and its collate.
+
+Two kinds of source:
+
+* raster sources (every spec of :mod:`uncad.data.splits` and ``py:package.module:function``):
+  lists of :class:`~uncad.scene.Sample` collated by :func:`uncad.batch.collate`, built exactly
+  as ``uncad train`` always did;
+* camera sources, ``nuscenes-converted:DIR[:SPLIT[:DATAROOT]]``: the planning samples of an
+  ``uncad convert nuscenes`` output folder ``DIR`` whose batches carry ``InputBatch.cameras``
+  (six images per sample, read from the nuScenes ``DATAROOT`` when a batch is collated, so in
+  the DataLoader's worker processes). ``SPLIT`` is ``train``, ``val``, ``test``, ``unlisted``
+  (scenes in no official list) or ``all`` (default); ``DATAROOT`` defaults to the dataroot the
+  conversion recorded in its ``manifest.json``. A plain folder path stays a raster source
+  (the converter's ``scenes/`` are project-format scenes the raster path reads).
+
+A dataset whose batches need more than :func:`uncad.batch.collate` carries its own
+``collate_fn``; :func:`collate_fn_of` is how the training loop and the evaluator find it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+from torch.utils.data import Dataset
+
+from ..batch import collate
+from ..errors import ConfigError, DataError
+
+CAMERA_PREFIX = "nuscenes-converted:"
+CAMERA_SPLITS = ("train", "val", "test", "unlisted", "all")
+# The camera encoder's default input size (CameraEncoderConfig.image_size): a model that names
+# no camera setting of its own gets the paper's 256 x 704.
+DEFAULT_IMAGE_SIZE = (256, 704)
+
+
+def is_camera_spec(spec: str) -> bool:
+    """Whether ``spec`` names a converted nuScenes folder (a camera source)."""
+    return str(spec).startswith(CAMERA_PREFIX)
+
+
+def parse_camera_spec(spec: str) -> tuple[Path, str, Optional[Path]]:
+    """``nuscenes-converted:DIR[:SPLIT[:DATAROOT]]`` -> ``(DIR, SPLIT, DATAROOT or None)``."""
+    parts = str(spec)[len(CAMERA_PREFIX):].split(":", 2)
+    folder = parts[0]
+    split = parts[1] if len(parts) > 1 and parts[1] else "all"
+    dataroot = Path(parts[2]) if len(parts) > 2 and parts[2] else None
+    if not folder:
+        raise ConfigError(f"data spec {spec!r}: expected {CAMERA_PREFIX}DIR[:SPLIT[:DATAROOT]] with the folder of `uncad convert nuscenes --out`")
+    if split not in CAMERA_SPLITS:
+        raise ConfigError(f"data spec {spec!r}: expected SPLIT one of {', '.join(CAMERA_SPLITS)}, got {split!r}")
+    return Path(folder), split, dataroot
+
+
+def image_size_of(model_name: str, overrides: Optional[dict] = None) -> tuple[int, int]:
+    """The camera input size ``(H, W)`` pixels of a registered model (its ``camera.image_size``);
+    :data:`DEFAULT_IMAGE_SIZE` for a model without a camera setting or a user factory."""
+    if ":" in model_name:  # package.module:factory — its config is not known before it is built
+        return DEFAULT_IMAGE_SIZE
+    from ..model.registry import model_config
+
+    camera = getattr(model_config(model_name, **dict(overrides or {})), "camera", None)
+    return tuple(camera.image_size) if camera is not None else DEFAULT_IMAGE_SIZE
+
+
+class CameraSampleSet(list):
+    """The samples of a camera source: a list of plain :class:`~uncad.scene.Sample` (targets and
+    metadata, no images) whose :meth:`collate_fn` reads each sample's six images.
+
+    It serves as a map-style training dataset (``set[i]`` is a Sample) and as the sample list
+    ``uncad eval`` scores; images are decoded only for the samples of a batch.
+
+    frames      sample_id -> :class:`~uncad.data.nuscenes.CameraFrame` (paths, intrinsics, extrinsics)
+    dataroot    folder the image paths are relative to
+    image_size  (H, W) pixels the images are resized to (intrinsics scaled to match)
+    """
+
+    def __init__(self, samples: Sequence, frames: dict, dataroot: Path, image_size: tuple[int, int]) -> None:
+        super().__init__(samples)
+        self.frames, self.dataroot, self.image_size = frames, Path(dataroot), (int(image_size[0]), int(image_size[1]))
+
+    @property
+    def samples(self) -> list:
+        """The plain samples (what anchor fitting reads)."""
+        return list(self)
+
+    def subset(self, indices: Sequence[int]) -> "CameraSampleSet":
+        """The samples at ``indices``, with the same camera records."""
+        return CameraSampleSet([self[i] for i in indices], self.frames, self.dataroot, self.image_size)
+
+    def collate_fn(self, samples: Sequence):
+        """``(InputBatch with cameras, TargetBatch)`` of ``samples`` (members of this set)."""
+        from .nuscenes import collate_camera_samples, load_images
+
+        items = []
+        for s in samples:
+            frame = self.frames[s.meta.sample_id]
+            images, intrinsics = load_images(self.dataroot, frame, self.image_size)
+            items.append((s, images, intrinsics, frame.cam_to_ego))
+        return collate_camera_samples(items)
+
+
+def load_camera_samples(spec: str, image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE) -> CameraSampleSet:
+    """The :class:`CameraSampleSet` a ``nuscenes-converted:`` spec names (module docstring)."""
+    from .nuscenes import load_converted
+
+    folder, split, dataroot = parse_camera_spec(spec)
+    converted = load_converted(folder)
+    if dataroot is None:
+        recorded = converted.manifest.get("dataroot")
+        if not recorded:
+            raise DataError(folder / "manifest.json", "dataroot", f"a recorded nuScenes dataroot, or one given as {CAMERA_PREFIX}DIR:SPLIT:DATAROOT", "none recorded")
+        dataroot = Path(recorded)
+    if not dataroot.is_dir():
+        raise DataError(dataroot, "dataroot", "the nuScenes dataroot holding the converted samples' camera images", "no such folder")
+    indices = range(len(converted.samples)) if split == "all" else converted.indices(split)
+    frames = {}
+    for i in indices:
+        sid = converted.samples[i].meta.sample_id
+        if sid in frames:
+            raise DataError(folder / "cameras.npz", "sample_id", "unique sample ids", f"{sid} twice")
+        frames[sid] = converted.cameras[i]
+    if not frames:
+        raise DataError(folder / "manifest.json", "scenes", f"samples in split {split!r}", f"none (splits present: {', '.join(sorted(set(converted.splits))) or 'none'})")
+    return CameraSampleSet([converted.samples[i] for i in indices], frames, dataroot, image_size)
+
+
+def _check_camera_data_section(data) -> None:
+    """Camera samples are built at conversion time, with no simulated raster: the raster-side
+    options cannot apply to them, so asking for them is an error rather than silently ignored."""
+    from ..config import from_dict
+    from .dataset import AugmentConfig
+
+    for key in ("sample", "perception"):
+        if getattr(data, key):
+            raise ConfigError(f"data.{key}: camera sources ({CAMERA_PREFIX}...) use the samples built by `uncad convert nuscenes`; expected no overrides, got {getattr(data, key)!r}")
+    if from_dict(AugmentConfig, data.augment, "data.augment").enabled:
+        raise ConfigError(f"data.augment: camera sources ({CAMERA_PREFIX}...) have no image-consistent augmentation; expected rotate_max_rad = mirror_prob = 0, got {data.augment!r}")
+
+
+def build_train_set(specs: Sequence[str], data, seed: int, model_name: str = "", model_overrides: Optional[dict] = None) -> Dataset:
+    """The training dataset of ``data.train`` specs: the concatenated raster samples with the
+    configured augmentation, or one camera source (camera and raster specs do not mix: a batch
+    either carries images or it does not)."""
+    from ..train import load_split, training_dataset
+
+    camera = [s for s in specs if is_camera_spec(s)]
+    if not camera:
+        return training_dataset([s for spec in specs for s in load_split(spec, data, seed)], data, seed)
+    if len(camera) != len(specs):
+        raise ConfigError(f"data.train: expected only camera sources or only raster sources, got {list(specs)!r}")
+    _check_camera_data_section(data)
+    size = image_size_of(model_name, model_overrides) if model_name else DEFAULT_IMAGE_SIZE
+    sets = [load_camera_samples(s, size) for s in camera]
+    merged = CameraSampleSet([x for st in sets for x in st], {}, sets[0].dataroot, size)
+    for st in sets:
+        if st.dataroot != merged.dataroot:
+            raise ConfigError(f"data.train: expected camera sources with one dataroot, got {merged.dataroot} and {st.dataroot}")
+        clash = merged.frames.keys() & st.frames.keys()
+        if clash:
+            raise ConfigError(f"data.train: the camera sources share sample {sorted(clash)[0]!r}; expected disjoint splits")
+        merged.frames.update(st.frames)
+    return merged
+
+
+def build_eval_set(spec: str, data, seed: int, model_name: str = "", model_overrides: Optional[dict] = None) -> Dataset:
+    """The validation dataset of one spec (no augmentation): a camera source, or the raster
+    samples as the training loop's ``SampleList``."""
+    if is_camera_spec(spec):
+        _check_camera_data_section(data)
+        return load_camera_samples(spec, image_size_of(model_name, model_overrides) if model_name else DEFAULT_IMAGE_SIZE)
+    from ..train import SampleList, load_split
+
+    return SampleList(load_split(spec, data, seed))
+
+
+def collate_fn_of(dataset) -> Callable:
+    """The collate function of ``dataset``'s batches: its own ``collate_fn`` (camera sources)
+    or :func:`uncad.batch.collate`."""
+    return getattr(dataset, "collate_fn", None) or collate
+
+
+__all__ = ["CAMERA_PREFIX", "CAMERA_SPLITS", "DEFAULT_IMAGE_SIZE", "is_camera_spec", "parse_camera_spec", "image_size_of",
+           "CameraSampleSet", "load_camera_samples", "build_train_set", "build_eval_set", "collate_fn_of"]
