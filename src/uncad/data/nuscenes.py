@@ -17,8 +17,8 @@ What one conversion writes under ``out`` (no pickle anywhere, every file written
   ``intrinsics [S, 6, 3, 3]`` and ``cam_to_ego [S, 6, 4, 4]`` (camera -> ego frame of the
   keyframe's reference sensor pose, so the small ego motion between a camera's exposure and
   the keyframe is compensated).
-* ``manifest.json`` (last): counts, the split of each scene (the devkit's official lists) and
-  a summary of what was skipped and why.
+* ``manifest.json`` (last): counts, the split of each scene (the devkit's official lists), the
+  absolute dataroot the image paths are relative to, and a summary of what was skipped and why.
 
 Map layers (DESIGN.md §3): dividers = ``road_divider`` + ``lane_divider``; crossings =
 ``ped_crossing``; boundary = outline of union(``road_segment``, ``lane``); drivable =
@@ -510,6 +510,8 @@ def convert_nuscenes(dataroot: str | Path, version: str, out: str | Path, worker
     _atomic_write(out / "cameras.npz", write_npz)
     manifest = {
         "format": FORMAT_NAME, "format_version": FORMAT_VERSION, "nuscenes_version": version, "licence": LICENCE,
+        # where the camera images are: camera data sources (uncad.data.sources) read them from here
+        "dataroot": str(dataroot.resolve()),
         "config": json.loads(json.dumps(asdict(config), default=list)), "scenes": scene_rows,
         "summary": {"scenes": summary.scenes, "samples": summary.samples, "splits": summary.splits,
                     "skipped_scenes": summary.skipped_scenes, "skipped_samples": summary.skipped_samples},
