@@ -359,6 +359,7 @@ class PlanStep:
     map_points / map_scale / map_scores  [B, M, P, 2] / [B, M, P, 2] or None / [B, M, 3]: the
                 planner's map (None for scripted policies), drawn in the rollout pictures
     agent_boxes [B, A, 5] and agent_scores [B, A]: detected agents (None for scripted policies)
+    overridden  [B] bool: the selection (UCAS / CAS) chose another plan than the top-scored one
     """
 
     traj: np.ndarray
@@ -368,6 +369,7 @@ class PlanStep:
     map_scores: Optional[np.ndarray] = None
     agent_boxes: Optional[np.ndarray] = None
     agent_scores: Optional[np.ndarray] = None
+    overridden: Optional[np.ndarray] = None
 
 
 @dataclass(frozen=True)
@@ -404,12 +406,13 @@ class PlannerPolicy:
         inputs = inputs.to(self.device)
         out = self.planner(inputs)
         sel = self.planner.select(out, inputs.command)
-        cand, _ = out.plan.for_command(inputs.command)
+        cand, logits = out.plan.for_command(inputs.command)
         np_ = lambda t: t.detach().float().cpu().numpy()  # noqa: E731
         return PlanStep(
             traj=np_(sel.traj), candidates=np_(cand), map_points=np_(out.map.points),
             map_scale=None if out.map.scale is None else np_(out.map.scale), map_scores=np_(out.map.scores),
             agent_boxes=np_(out.agents.boxes), agent_scores=np_(out.agents.logits.sigmoid().amax(-1)),
+            overridden=(sel.index != logits.argmax(-1)).cpu().numpy(),
         )
 
 
@@ -446,7 +449,8 @@ class Rollout:
     agent_xy [A, K, 2], agent_yaw [A, K], agent_vel [A, K, 2], agent_valid [A, K]: agents as
                 simulated (their logs when non-reactive)
     plan_frames [P] log frames of the plans; plans [P, T, 2] selected plans, world frame;
-    commands [P]; snapshots: list of (plan index, PlanStep of batch one) drawn in pictures
+    commands [P]; steps: the PlanStep (batch of one) of every plan; snapshots: (plan index,
+    PlanStep) pairs drawn in the pictures
     wall_seconds: this scene's share of the rollout's wall-clock time; dt: seconds per frame
     """
 
@@ -462,6 +466,7 @@ class Rollout:
     plan_frames: np.ndarray
     plans: np.ndarray
     commands: np.ndarray
+    steps: list = field(default_factory=list)
     snapshots: list = field(default_factory=list)
     wall_seconds: float = 0.0
     dt: float = 0.1
@@ -621,7 +626,7 @@ class _SceneSim:
             steer=self.steers[sl].copy(), agent_xy=self.axy[:, sl].copy(), agent_yaw=self.ayaw[:, sl].copy(), agent_vel=vel[:, sl].copy(),
             agent_valid=self.avalid[:, sl].copy(), plan_frames=np.array(self.plan_frames, dtype=np.int64),
             plans=np.array(self.plans).reshape(-1, self.cfg.future_steps, 2), commands=np.array(self.commands, dtype=np.int64),
-            snapshots=[(int(i), self.steps[i]) for i in picks], wall_seconds=self.wall, dt=float(sc.dt),
+            steps=list(self.steps), snapshots=[(int(i), self.steps[i]) for i in picks], wall_seconds=self.wall, dt=float(sc.dt),
         )
 
 
@@ -837,10 +842,12 @@ def scene_metrics(scene: Scene, rollout: Rollout, cfg: MetricConfig = MetricConf
 
 
 def aggregate(rows: Sequence[dict]) -> dict:
-    """Mean of every metric column over scenes (NaN columns, e.g. no drivable area, skipped)."""
+    """Mean of every metric column over scenes, and of ``override_rate`` when the rows have it
+    (NaN or None entries, e.g. no drivable area, skipped)."""
     out = {}
-    for c in METRIC_COLUMNS:
-        vals = np.array([r[c] for r in rows], dtype=np.float64)
+    extra = ("override_rate",) if rows and all("override_rate" in r for r in rows) else ()
+    for c in METRIC_COLUMNS + extra:
+        vals = np.array([np.nan if r[c] is None else r[c] for r in rows], dtype=np.float64)
         vals = vals[np.isfinite(vals)]
         out[c] = float(vals.mean()) if len(vals) else None
     out["scenes"] = len(rows)
@@ -961,11 +968,18 @@ def evaluate_closed_loop(
         row = scene_metrics(scene, roll, config.metrics, config.vehicle)
         row["plans"] = int(len(roll.plan_frames))
         row["commands"] = np.bincount(roll.commands, minlength=3).tolist()
+        row["override_rate"] = _override_rate(roll)
         rows.append(row)
         sim_s += roll.seconds
         if figures is not None:
             rollout_figure(scene, roll, Path(figures) / f"{_safe(scene.metadata.scene_id)}.png", title=f"{title} {scene.metadata.scene_id}".strip())
     return dict(scenes=rows, aggregate=aggregate(rows), config=json.loads(json.dumps(asdict(config), default=str)), sim_seconds=sim_s, wall_seconds=wall_s)
+
+
+def _override_rate(roll: Rollout) -> Optional[float]:
+    """Share of plan steps where the selection overrode the top-scored plan (None: no record)."""
+    flags = [bool(st.overridden[0]) for st in roll.steps if st.overridden is not None]
+    return float(np.mean(flags)) if flags else None
 
 
 def _safe(name: str) -> str:
@@ -974,8 +988,8 @@ def _safe(name: str) -> str:
 
 def report_markdown(report: dict, title: str) -> str:
     """The per-scene table and the aggregate row as markdown."""
-    cols = ("score", "no_at_fault_collision", "drivable_compliance", "progress", "ttc_ok", "comfort_ok", "at_fault_collisions", "offroad_seconds", "offroad_metres", "distance")
-    heads = ("score", "NC", "DAC", "EP", "TTC", "C", "at-fault", "off-road s", "off-road m", "driven m")
+    cols = ("score", "no_at_fault_collision", "drivable_compliance", "progress", "ttc_ok", "comfort_ok", "at_fault_collisions", "offroad_seconds", "offroad_metres", "distance", "override_rate")
+    heads = ("score", "NC", "DAC", "EP", "TTC", "C", "at-fault", "off-road s", "off-road m", "driven m", "overridden")
 
     def fmt(v):
         return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else (f"{v:.2f}" if isinstance(v, float) else str(v))
