@@ -28,8 +28,8 @@ import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from . import checkpoint as ck
-from .batch import collate
 from .config import dump_yaml, load_config, to_dict
+from .data.sources import build_eval_set, build_train_set, collate_fn_of
 from .errors import ConfigError
 
 # ----------------------------------------------------------------------------------------------
@@ -52,7 +52,8 @@ class ModelSection:
 @dataclass(frozen=True)
 class DataSection:
     """``train``: split specs concatenated for training (``real-train``, ``procedural:N:SEED``,
-    a folder of raw logs); ``val``: the split scored for keep-best (empty: no validation).
+    a folder of raw logs, or camera sources ``nuscenes-converted:DIR[:SPLIT[:DATAROOT]]`` of
+    :mod:`uncad.data.sources`); ``val``: the split scored for keep-best (empty: no validation).
     ``sample``/``perception``/``augment``: fields of the data package's SampleConfig,
     PerceptionConfig and AugmentConfig (training-time mirror/rotation); ``cache_dir``: built
     samples are cached there (keyed by spec, configs, seed and code version; empty = no cache)."""
@@ -339,7 +340,7 @@ def validate(model: torch.nn.Module, dataset: Dataset, batch_size: int, device: 
     l2_sum = torch.zeros((), dtype=torch.float64)
     l2_count = torch.zeros((), dtype=torch.float64)
     for start in range(0, len(idx), batch_size):
-        inputs, targets = collate([dataset[i] for i in idx[start : start + batch_size]])
+        inputs, targets = collate_fn_of(dataset)([dataset[i] for i in idx[start : start + batch_size]])
         inputs, targets = inputs.to(device), targets.to(device)
         with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
             out = planner(inputs)
@@ -433,9 +434,9 @@ def train(
     random.seed(cfg.seed)
 
     if train_set is None:
-        train_set = training_dataset([s for spec in cfg.data.train for s in load_split(spec, cfg.data, cfg.seed)], cfg.data, cfg.seed)
+        train_set = build_train_set(cfg.data.train, cfg.data, cfg.seed, cfg.model.name, cfg.model.overrides)
     if val_set is None and cfg.data.val:
-        val_set = SampleList(load_split(cfg.data.val, cfg.data, cfg.seed))
+        val_set = build_eval_set(cfg.data.val, cfg.data, cfg.seed, cfg.model.name, cfg.model.overrides)
 
     model = build_model(cfg.model.name, cfg.model.overrides).to(device)
     identity = ck.model_identity(model, cfg.model.name, cfg.model.overrides)
@@ -515,7 +516,7 @@ def train(
             batch_size=cfg.data.batch_size,
             sampler=_SkipSampler(sampler, skip),
             drop_last=True,
-            collate_fn=collate,
+            collate_fn=collate_fn_of(train_set),
             num_workers=cfg.data.num_workers,
             generator=torch.Generator().manual_seed(cfg.seed * 100003 + epoch),
             persistent_workers=False,
