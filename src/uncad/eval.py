@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from . import checkpoint as ck
-from .batch import collate
+from .data.sources import collate_fn_of
 from .metrics.calibration import CalibrationConfig, calibration, match_points
 from .metrics.map import MapAPConfig, map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
@@ -94,7 +94,7 @@ def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, d
     flags: dict[str, list] = {"unc": [], "boundary": [], "agent": []}
     ids: list = []
     for start in range(0, len(samples), batch_size):
-        inputs, _ = collate(samples[start : start + batch_size])
+        inputs, _ = collate_fn_of(samples)(samples[start : start + batch_size])
         inputs = inputs.to(device)
         out = planner(inputs)
         sel = planner.select(out, inputs.command)
@@ -299,14 +299,19 @@ def load_planner(path: str | Path, **overrides) -> tuple[torch.nn.Module, dict]:
     return model, state
 
 
-def load_data(spec: str, seed: int = 0, limit: int = 0) -> list:
+def load_data(spec: str, seed: int = 0, limit: int = 0, image_size: tuple[int, int] | None = None) -> list:
     """Samples of a split spec or raw-log folder (as ``uncad train`` reads them); ``limit`` > 0
-    keeps that many, evenly spaced over the split (a quick look that still spans every log)."""
+    keeps that many, evenly spaced over the split (a quick look that still spans every log).
+    A camera source (``nuscenes-converted:...``) gives a :class:`~uncad.data.sources.CameraSampleSet`
+    whose batches carry images resized to ``image_size`` (H, W; default the paper's 256 x 704)."""
+    from .data.sources import DEFAULT_IMAGE_SIZE, is_camera_spec, load_camera_samples
     from .train import DataSection, load_split
 
-    samples = load_split(spec, DataSection(), seed)
+    camera = is_camera_spec(spec)
+    samples = load_camera_samples(spec, image_size or DEFAULT_IMAGE_SIZE) if camera else load_split(spec, DataSection(), seed)
     if 0 < limit < len(samples):
-        samples = [samples[i] for i in np.linspace(0, len(samples) - 1, limit).round().astype(int)]
+        keep = np.linspace(0, len(samples) - 1, limit).round().astype(int)
+        samples = samples.subset(keep) if camera else [samples[i] for i in keep]
     return samples
 
 
@@ -320,7 +325,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     folder = ck.resolve(args.checkpoint)
     model, state = load_planner(folder)
-    samples = load_data(args.data, args.seed, args.limit)
+    from .data.sources import image_size_of
+
+    samples = load_data(args.data, args.seed, args.limit, image_size_of(state["model"]["name"], state["model"]["overrides"]))
     report = evaluate(model, samples, EvalConfig(batch_size=args.batch_size, seed=args.seed))
     report.update(checkpoint=str(folder), model=state["model"], data=args.data)
     out = Path(args.out)
@@ -372,7 +379,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="score a checkpoint: Table 1 layout, turning/straight split, JSON + Markdown",
                        description="Evaluate a checkpoint (folder, its model.safetensors, or a run folder = its best checkpoint).")
     p.add_argument("checkpoint")
-    p.add_argument("--data", default="real-val", help="split spec (real-val, real-train, procedural:N:SEED) or a folder of raw logs")
+    p.add_argument("--data", default="real-val", help="split spec (real-val, real-train, procedural:N:SEED), a folder of raw logs, or a camera source nuscenes-converted:DIR[:SPLIT[:DATAROOT]]")
     p.add_argument("--out", default="runs/eval", help="output folder for report.json / report.md")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--seed", type=int, default=0, help="seed of the perception degradations")
