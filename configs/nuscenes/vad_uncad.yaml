@@ -6,8 +6,10 @@
 # Data: `uncad convert nuscenes --dataroot /data/nuscenes --version v1.0-trainval --workers 8
 #        --out data/nuscenes_uncad` writes the samples and camera records (README "nuScenes with cameras").
 # Check the setting on a GPU first: `python scripts/gpu_check.py configs/nuscenes/vad_uncad.yaml`.
-# NOTE: `uncad train` does not feed camera batches yet (its data sources are raster samples);
-# until it does, this file documents the setting and drives scripts/gpu_check.py.
+# data.train / data.val are camera sources `nuscenes-converted:DIR[:SPLIT[:DATAROOT]]` (uncad.data.sources):
+#   DIR = the converter's --out folder (PLACEHOLDER: data/nuscenes_uncad), SPLIT = train | val (the
+#   devkit's official lists), DATAROOT = the nuScenes dataroot (optional: default the one recorded
+#   in DIR/manifest.json). Train: `uncad train THIS.yaml` (or torchrun --nproc_per_node 8 -m uncad.cli train THIS.yaml).
 #
 # ESTIMATES, NOT MEASURED (no GPU has run this config yet; scripts/gpu_check.py measures them):
 #   GPU memory for training: ~3 GB per GPU at batch 1 with AMP (UncAD adds ~2% parameters and 6 plan modes per command)
@@ -23,8 +25,8 @@ model:
   overrides: {}
   anchors: fit
 data:
-  train: [data/nuscenes_uncad]
-  val: data/nuscenes_uncad
+  train: ["nuscenes-converted:data/nuscenes_uncad:train"]
+  val: "nuscenes-converted:data/nuscenes_uncad:val"
   batch_size: 1
   num_workers: 8
 optim:
