@@ -1,0 +1,48 @@
+name: vad_base_seed0
+out_dir: runs/seed0/train
+seed: 0
+device: auto
+amp: true
+threads: 1
+ddp_find_unused: true
+model:
+  name: vad_base
+  overrides: {}
+  anchors: fit
+data:
+  train:
+  - real-train
+  - real-train
+  - real-train
+  - real-train
+  - procedural:150:1
+  val: ''
+  batch_size: 16
+  num_workers: 0
+  sample: {}
+  perception: {}
+  augment:
+    mirror_prob: 0.5
+  cache_dir: cache/samples
+optim:
+  lr: 0.001
+  weight_decay: 0.01
+  betas:
+  - 0.9
+  - 0.999
+  warmup_steps: 50
+  min_lr_ratio: 0.05
+  grad_clip: 10.0
+schedule:
+  epochs: 0
+  max_steps: 500
+checkpoint:
+  every_steps: 250
+  keep_last: 1
+  keep_best: 0
+  metric: val/total
+  mode: min
+log:
+  every_steps: 10
+  tensorboard: true
+  progress: true

@@ -1,0 +1,68 @@
+"""``uncad demo``: the fast path end to end on the shipped checkpoints and real-val data, and the
+``--train`` path (retrain, export, evaluate) with tiny configs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from uncad import checkpoint as ck
+from uncad.cli import main
+from uncad.demo import DEMO_MODELS, repo_root
+
+SHIPPED = repo_root() / "checkpoints"
+
+
+def test_shipped_checkpoints_are_small_safe_and_match_their_configs():
+    total = 0
+    for name in (*DEMO_MODELS, "vad_mue"):
+        folder = SHIPPED / name
+        state = ck.read_state(folder)
+        cfg = yaml.safe_load((repo_root() / "configs" / f"{name}.yaml").read_text())
+        assert state["config"]["model"]["name"] == cfg["model"]["name"] and state["config"]["seed"] == 0
+        assert {p.name for p in folder.iterdir()} <= {ck.MODEL_FILE, ck.STATE_FILE, ck.CONFIG_FILE}
+        total += sum(p.stat().st_size for p in folder.iterdir())
+    assert total <= 20 * 2**20
+
+
+def test_demo_fast_path_end_to_end(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--limit", "16", "--figures", "2", "--threads", "1"]) == 0
+    printed = capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert list(summary) == list(DEMO_MODELS)
+    for name in DEMO_MODELS:
+        rep = json.loads((out / name / "report.json").read_text())
+        assert rep["num_samples"] == 16 and rep["data"] == "real-val"
+        assert rep["planning"]["stp3"]["all"]["dacr"]["num_scored"] > 0
+        assert f"| {name} |" in printed
+    assert "calibration" in summary["vad_uncad"] and "calibration" not in summary["vad_base"]  # only MUE has b
+    figs = sorted(out.glob("fig_*.png"))
+    assert len(figs) == 2 and all(f.stat().st_size > 10_000 for f in figs)
+    md = (out / "summary.md").read_text()
+    assert "turning samples" in md and "straight samples" in md and "protocol stp3" in md
+
+
+def test_demo_train_path_retrains_exports_and_evaluates(tmp_path):
+    configs = tmp_path / "configs"
+    configs.mkdir()
+    for name, model in (("vad_base", "vad_base_tiny"), ("vad_uncad", "vad_uncad_tiny")):
+        (configs / f"{name}.yaml").write_text(yaml.safe_dump({
+            "name": name, "threads": 1, "model": {"name": model},
+            "data": {"train": ["real-train"], "batch_size": 4},
+            "schedule": {"max_steps": 2}, "log": {"progress": False, "tensorboard": False},
+        }))
+    out = tmp_path / "demo"
+    args = ["demo", "--train", "--seeds", "0", "1", "--models", "vad_base", "vad_uncad", "--configs", str(configs),
+            "--export", str(tmp_path / "exported"), "--out", str(out), "--limit", "6", "--figures", "1", "--threads", "1"]
+    assert main(args) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["vad_uncad"]["num_seeds"] == 2 and "spread" in summary["vad_uncad"]["planning"]["stp3"]["all"]["l2"]
+    assert ck.read_state(tmp_path / "exported" / "vad_uncad")["model"]["name"] == "vad_uncad_tiny"
+    assert not (tmp_path / "exported" / "vad_uncad" / ck.OPTIM_FILE).exists()  # inference-only export
+    assert (out / "train" / "vad_base_seed1" / "config.yaml").exists()
+    with pytest.raises(Exception):
+        ck.load_training_state(tmp_path / "exported" / "vad_base", None)
