@@ -27,11 +27,12 @@ MAP_COLORS = {int(MapClass.DIVIDER): "#ff7f0e", int(MapClass.PED_CROSSING): "#94
 
 @dataclass(frozen=True)
 class FigureConfig:
-    """``score_min``: predicted map elements drawn (max class score, as UCAS's 0.4 for VAD);
+    """``score_min``: predicted map elements drawn (max class score). It is below UCAS's 0.4 on
+    purpose: the figure shows what the small heads predict even where UCAS ignores it;
     ``ellipse_classes``: classes whose points get an uncertainty ellipse; ``extent``: metres shown
     (x range, y range); ``dpi`` of the PNG; ``panel_size`` inches per panel (w, h)."""
 
-    score_min: float = 0.4
+    score_min: float = 0.25
     ellipse_classes: tuple[int, ...] = (int(MapClass.DIVIDER), int(MapClass.BOUNDARY))
     extent: tuple = (ROI_X, ROI_Y)
     dpi: int = 110
