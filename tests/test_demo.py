@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 import yaml
@@ -12,6 +11,7 @@ import yaml
 from uncad import checkpoint as ck
 from uncad.cli import main
 from uncad.demo import DEMO_MODELS, repo_root
+from uncad.errors import CheckpointError
 
 SHIPPED = repo_root() / "checkpoints"
 
@@ -64,5 +64,5 @@ def test_demo_train_path_retrains_exports_and_evaluates(tmp_path):
     assert ck.read_state(tmp_path / "exported" / "vad_uncad")["model"]["name"] == "vad_uncad_tiny"
     assert not (tmp_path / "exported" / "vad_uncad" / ck.OPTIM_FILE).exists()  # inference-only export
     assert (out / "train" / "vad_base_seed1" / "config.yaml").exists()
-    with pytest.raises(Exception):
+    with pytest.raises(CheckpointError, match="inference-only"):
         ck.load_training_state(tmp_path / "exported" / "vad_base", None)

@@ -134,10 +134,12 @@ def test_ablate_builds_table3_rows_from_three_models(tmp_path):
     assert md[2].startswith("| 1 |  |  |  |  |") and md[6].startswith("| 5 | ✓ | ✓ |  | ✓ |")
     # a checkpoint in the wrong slot is named, not silently scored
     _save(create_model("vad_base_tiny"), tmp_path / "vad_mue")
-    with pytest.raises(Exception, match=r"vad_mue: model: expected mue=True, ugpnp=False for Table 3 row ID-2"):
-        from uncad.eval import _cmd_ablate
-        import argparse
+    import argparse
 
+    from uncad.errors import CheckpointError
+    from uncad.eval import _cmd_ablate
+
+    with pytest.raises(CheckpointError, match=r"vad_mue: model: expected mue=True, ugpnp=False for Table 3 row ID-2"):
         _cmd_ablate(argparse.Namespace(checkpoints=str(tmp_path), data="real-val", limit=4, out=str(out), batch_size=4, seed=0, threads=1))
 
 
