@@ -562,3 +562,27 @@ def test_cuda_gives_the_cpu_result(cases):
     gpu = select_trajectory(traj.to(dev), logits.to(dev), mp.to(dev), ag.to(dev), UCASConfig.vad(), map_mask=map_mask.to(dev), agent_mask=agent_mask.to(dev))
     for name in ("index", "num_col", "kept", "agent_hit_steps", "bd_steps", "unc_flag"):
         assert torch.equal(getattr(gpu, name).cpu(), getattr(cpu, name)), name
+
+
+def test_agents_behind_can_be_left_out_of_the_agent_check():
+    # A slow ego (0.5 m/step along +x) and a car starting 8 m behind at 3 m/step on the same line:
+    # the car's box reaches the ego's box within the horizon, so the reference check counts hits;
+    # with ignore_agents_behind=-2 the car (centre x = -8 < -2) is not considered, while a car
+    # ahead of that line is still checked.
+    slow = (0.5 * torch.arange(1, 7, dtype=torch.float64)).view(1, 1, 6, 1) * torch.tensor([1.0, 0.0], dtype=torch.float64)
+    chaser = agents_of([[-8.0, 0.0, 0.0, 4.0, 2.0]], [[[-8.0 + 3.0 * k, 0.0] for k in range(1, 7)]])
+    zero = torch.zeros(1, 1, dtype=torch.float64)
+    assert int(select_trajectory(slow, zero, None, chaser, AGENTS_ONLY).agent_hits) > 0
+    rear_blind = replace(AGENTS_ONLY, ignore_agents_behind=-2.0)
+    assert int(select_trajectory(slow, zero, None, chaser, rear_blind).agent_hits) == 0
+    parked = agents_of([[3.0, 0.0, 0.0, 4.0, 2.0]], [[[3.0, 0.0]] * 6])
+    assert int(select_trajectory(slow, zero, None, parked, rear_blind).agent_hits) == int(
+        select_trajectory(slow, zero, None, parked, AGENTS_ONLY).agent_hits) > 0
+
+
+def test_planner_passes_ignore_agents_behind_to_its_selection():
+    from uncad.model.registry import create_model
+
+    assert create_model("sparsedrive_base_tiny").selection_config().ignore_agents_behind is None
+    cfg = create_model("sparsedrive_base_tiny", ignore_agents_behind=-2.0).selection_config()
+    assert cfg.ignore_agents_behind == -2.0 and cfg.use_agents and not cfg.use_boundary

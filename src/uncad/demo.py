@@ -109,9 +109,11 @@ def write_figures(models: dict, samples: Sequence, indices: Sequence[int], out: 
     return paths
 
 
-def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: int = 6, threads: int = 2, limit: int = 0) -> dict:
+def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: int = 6, threads: int = 2, limit: int = 0,
+             overrides: dict | None = None) -> dict:
     """Evaluate each model's checkpoints (one per seed) on ``data``; write reports, tables and
-    figures into ``out``. Returns the summary (per model: mean ± spread report)."""
+    figures into ``out``. ``overrides`` are selection-only planner switches applied to every
+    model (e.g. ``ignore_agents_behind``). Returns the summary (per model: mean ± spread report)."""
     torch.set_num_threads(threads)
     out.mkdir(parents=True, exist_ok=True)
     samples = load_data(data, limit=limit)
@@ -119,7 +121,7 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
     for name, paths in checkpoints.items():
         reports = []
         for k, path in enumerate(paths):
-            model, state = load_planner(path)
+            model, state = load_planner(path, **(overrides or {}))
             t0 = time.perf_counter()
             pred = predict(model, samples, EvalConfig().batch_size)
             rep = score(pred, samples, EvalConfig())
@@ -159,7 +161,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     else:
         roots = [Path(r) for r in args.checkpoints] or [root / "checkpoints"]
         checkpoints = {n: find_checkpoints(roots, n) for n in names}
-    run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit)
+    overrides = {} if args.ignore_agents_behind is None else {"ignore_agents_behind": args.ignore_agents_behind}
+    run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit, overrides=overrides)
     print(f"demo finished in {time.perf_counter() - t0:.0f} s")
     return 0
 
@@ -180,6 +183,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--figures", type=int, default=6, help="number of BEV figures")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--limit", type=int, default=0, help="evaluate only this many samples, evenly spaced (0 = all)")
+    p.add_argument("--ignore-agents-behind", type=float, default=None, metavar="X",
+                   help="CAS/UCAS agent check leaves out agents whose centre starts behind x = X m (e.g. -2); default: every agent, as the reference")
     p.set_defaults(func=_cmd_demo)
 
 

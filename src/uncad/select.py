@@ -59,6 +59,11 @@ class UCASConfig:
     # VAD keeps agents with score > 0.4 (strict); SparseDrive keeps score >= 0.35.
     agent_score_min: float = 0.4
     agent_score_inclusive: bool = False
+    # Agents whose current centre lies behind this x (metres, ego frame; e.g. -2.0) are left out
+    # of the agent check: a predicted car closing in from behind "hits" every slow candidate, and
+    # penalising those pushes selection towards faster plans although the ego is not at fault.
+    # None (the reference behaviour) checks every agent.
+    ignore_agents_behind: Optional[float] = None
     # A track whose last position is closer than this to its start keeps its start heading.
     static_displacement: float = 0.6
     ego_length: float = 4.084
@@ -307,6 +312,8 @@ def _agent_terms(traj, agents, agent_mask, config):
     valid = score >= config.agent_score_min if config.agent_score_inclusive else score > config.agent_score_min
     if agent_mask is not None:
         valid = valid & agent_mask
+    if config.ignore_agents_behind is not None:
+        valid = valid & (agents.boxes[..., 0] >= config.ignore_agents_behind)
     if A == 0:
         return traj.new_zeros((B, N, T), dtype=torch.long), valid.any(-1)
     # Top-1 motion mode (first on ties), first T steps, absolute positions.

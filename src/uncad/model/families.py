@@ -69,6 +69,9 @@ class PlannerConfig:
     ugpnp: bool = False
     cas: bool = False
     ucas: bool = False
+    # Selection only (no weights): leave agents starting behind this x (metres, ego frame) out of
+    # the CAS/UCAS agent check; None = every agent, as the reference (uncad.select.UCASConfig).
+    ignore_agents_behind: Optional[float] = None
     dim: int = 64
     layers: int = 2
     heads: int = 2
@@ -194,6 +197,7 @@ class Planner(nn.Module):
         from ..select import UCASConfig
 
         base = UCASConfig.vad() if self.family == "vad" else UCASConfig.sparsedrive()
+        base = dataclasses.replace(base, ignore_agents_behind=self.config.ignore_agents_behind)
         if self.config.ucas:
             return base
         if self.config.cas:
