@@ -32,7 +32,6 @@ boundary = the rings of that union.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +40,7 @@ from shapely.geometry import Polygon
 
 from ..errors import DataError
 from ..scene import AgentClass, MapClass, MapElement, Scene, SceneMetadata
-from .base import outline_elements, require_finite, track_velocities
+from .base import outline_elements, read_json, require_finite, track_velocities
 
 LICENCE = "CC BY-NC-SA 4.0 (Argoverse 2 Terms of Use)"
 POSE_FILE = "city_SE3_egovehicle.feather"
@@ -110,14 +109,7 @@ def _undirected_key(pts: np.ndarray) -> bytes:
 
 def load_map(path: Path) -> tuple[list[MapElement], object]:
     """Map elements and the drivable (Multi)Polygon (city frame) of a ``log_map_archive`` file."""
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DataError(path, "file", "an existing map JSON", "missing") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DataError(path, "json", "valid JSON", str(exc)[:80]) from None
-    except RecursionError:  # a nesting bomb ([[[[...]]]]): the decoder runs out of stack
-        raise DataError(path, "json", "valid JSON of plausible nesting depth", "nesting too deep") from None
+    data = read_json(path, "an existing map JSON")
     if not isinstance(data, dict):
         raise DataError(path, "json", "an object with lane_segments/pedestrian_crossings/drivable_areas", type(data).__name__)
     for key in ("lane_segments", "pedestrian_crossings", "drivable_areas"):

@@ -12,6 +12,7 @@ and map-element construction checks.
 from __future__ import annotations
 
 import importlib
+import json
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -127,3 +128,19 @@ def outline_elements(area, prefix: str = "boundary") -> list[MapElement]:
         for i, r in enumerate(rings)
         if len(r.coords) >= 4  # a valid ring has >= 3 distinct points plus the repeated first
     ]
+
+
+def read_json(path: Path, missing: str):
+    """Parse a JSON file; every failure is a one-line :class:`DataError` naming the file.
+
+    ``missing`` says what was expected when the file does not exist (e.g. "an existing map JSON").
+    A nesting bomb (``[[[[...]]]]``) exhausts the decoder's stack and is refused the same way.
+    """
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise DataError(path, "file", missing, "missing") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataError(path, "json", "valid JSON", str(exc)[:80]) from None
+    except RecursionError:
+        raise DataError(path, "json", "valid JSON of plausible nesting depth", "nesting too deep") from None

@@ -36,6 +36,7 @@ from shapely.geometry import LineString, Point
 
 from ..errors import ConfigError, DataError
 from ..scene import MapElement, Scene, SceneMetadata
+from .base import read_json
 
 FORMAT_NAME = "uncad-scene"
 FORMAT_VERSION = 1
@@ -183,14 +184,7 @@ def load_project_scene(path: str | Path) -> Scene:
     files; the arrays are then validated by :class:`Scene` itself.
     """
     json_path = Path(path).with_suffix(".json")
-    try:
-        doc = json.loads(json_path.read_text())
-    except FileNotFoundError:
-        raise DataError(json_path, "file", "an existing scene JSON", "missing") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DataError(json_path, "json", "valid JSON", str(exc)[:80]) from None
-    except RecursionError:  # a nesting bomb ([[[[...]]]]): the decoder runs out of stack
-        raise DataError(json_path, "json", "valid JSON of plausible nesting depth", "nesting too deep") from None
+    doc = read_json(json_path, "an existing scene JSON")
     if not isinstance(doc, dict) or doc.get("format") != FORMAT_NAME:
         raise DataError(json_path, "format", f"'{FORMAT_NAME}'", doc.get("format") if isinstance(doc, dict) else type(doc).__name__)
     if doc.get("version") != FORMAT_VERSION:
