@@ -215,3 +215,13 @@ def test_importing_the_devkit_leaves_the_matplotlib_style_alone(monkeypatch):
     nu.import_devkit()
     assert "nuscenes.map_expansion.map_api" in sys.modules
     assert dict(matplotlib.rcParams) == before
+
+
+@pytest.mark.parametrize("text", ["[" * 100000 + "]" * 100000, "[1, 2]", "{not json"])
+def test_hostile_manifest_is_refused_in_one_line(tmp_path, text):
+    # A nesting bomb, a manifest that is not an object, and invalid JSON each give a DataError
+    # naming the file (before, the first two escaped as RecursionError / AttributeError).
+    (tmp_path / "manifest.json").write_text(text)
+    with pytest.raises(DataError, match="manifest.json") as exc:
+        nu.load_converted(tmp_path)
+    assert "\n" not in str(exc.value)

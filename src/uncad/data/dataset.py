@@ -36,6 +36,7 @@ from ..errors import ConfigError, DataError
 from ..geometry import wrap_angle
 from ..scene import Command, Inputs, Sample, SampleMeta, Targets
 from ..sim.perception import PerceptionConfig, ego_to_raster, raster_to_ego
+from .base import read_json
 from .samples import SampleConfig, SkipReport
 
 CACHE_FORMAT = "uncad-sample-cache"
@@ -422,12 +423,7 @@ def read_cache(folder: str | Path) -> tuple[list, SkipReport]:
     mpath = folder / "manifest.json"
     if not mpath.is_file():
         raise DataError(mpath, "manifest", "a complete sample cache (manifest written last)", "missing")
-    try:
-        manifest = json.loads(mpath.read_text())
-    except json.JSONDecodeError as exc:
-        raise DataError(mpath, "manifest", "valid JSON", f"line {exc.lineno}: {exc.msg}") from None
-    except (UnicodeDecodeError, RecursionError):  # RecursionError: a nesting bomb
-        raise DataError(mpath, "manifest", "valid JSON of plausible nesting depth", "undecodable or nested too deep") from None
+    manifest = read_json(mpath, "a complete sample cache (manifest written last)")
     if not isinstance(manifest, dict) or manifest.get("format") != CACHE_FORMAT or manifest.get("version") != CACHE_VERSION:
         got = f"{manifest.get('format')} {manifest.get('version')}" if isinstance(manifest, dict) else type(manifest).__name__
         raise DataError(mpath, "format", f"{CACHE_FORMAT} version {CACHE_VERSION}", got)

@@ -49,6 +49,7 @@ from ..batch import CameraInputs, InputBatch, TargetBatch, collate
 from ..errors import ConfigError, DataError
 from ..scene import AgentClass, Inputs, MapClass, MapElement, Sample, Scene, SceneMetadata
 from ..sim.perception import PerceptionConfig
+from .base import read_json
 from .real import _atomic_write, _line_pieces, save_project_scene
 from .samples import SampleConfig, SkipReport, build_samples
 
@@ -558,10 +559,9 @@ def load_converted(out: str | Path) -> ConvertedNuScenes:
     mpath = out / "manifest.json"
     if not mpath.is_file():
         raise DataError(mpath, "manifest", "a finished nuScenes conversion (manifest written last)", "missing")
-    try:
-        manifest = json.loads(mpath.read_text())
-    except json.JSONDecodeError as exc:
-        raise DataError(mpath, "json", "valid JSON", f"line {exc.lineno}: {exc.msg}") from None
+    manifest = read_json(mpath, "a finished nuScenes conversion (manifest written last)")
+    if not isinstance(manifest, dict):
+        raise DataError(mpath, "json", "an object with format/scenes", type(manifest).__name__)
     if manifest.get("format") != FORMAT_NAME or manifest.get("format_version") != FORMAT_VERSION:
         raise DataError(mpath, "format", f"{FORMAT_NAME} version {FORMAT_VERSION}", f"{manifest.get('format')} {manifest.get('format_version')}")
     samples, report = read_cache(out / "samples")
