@@ -33,7 +33,13 @@ def test_demo_fast_path_end_to_end(tmp_path, capsys):
     assert main(["demo", "--out", str(out), "--limit", "16", "--figures", "2", "--threads", "1"]) == 0
     printed = capsys.readouterr().out
     summary = json.loads((out / "summary.json").read_text())
-    assert list(summary) == list(DEMO_MODELS)
+    assert list(summary) == [*DEMO_MODELS, "paired"]
+    paired = summary["paired"]
+    assert [(r["family"], r["metric"]) for r in paired] == [(f, m) for f in ("vad", "sparsedrive") for m in ("l2", "collision_grid", "dacr")]
+    for r in paired:  # the paired means are the seed table's stp3 Avg (same scored samples)
+        assert r["ci95"][0] <= r["diff"] <= r["ci95"][1] and r["n_boot"] == 10000 and r["block"] == 10
+        assert r["base"] == pytest.approx(summary[r["baseline"]]["planning"]["stp3"]["all"][r["metric"]]["columns"]["avg"])
+        assert r["num_samples"] == summary[r["uncad"]]["planning"]["stp3"]["all"][r["metric"]]["num_scored"]
     for name in DEMO_MODELS:
         rep = json.loads((out / name / "report.json").read_text())
         assert rep["num_samples"] == 16 and rep["data"] == "real-val"
@@ -44,6 +50,8 @@ def test_demo_fast_path_end_to_end(tmp_path, capsys):
     assert len(figs) == 2 and all(f.stat().st_size > 10_000 for f in figs)
     md = (out / "summary.md").read_text()
     assert "turning samples" in md and "straight samples" in md and "protocol stp3" in md
+    assert "### Paired difference, UncAD − baseline (stp3 Avg, block bootstrap over 10-sample segments)" in md
+    assert "| vad | CR (%) |" in md and "P(UncAD lower)" in printed
 
 
 def test_demo_train_path_retrains_exports_and_evaluates(tmp_path):
@@ -61,6 +69,7 @@ def test_demo_train_path_retrains_exports_and_evaluates(tmp_path):
     assert main(args) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["vad_uncad"]["num_seeds"] == 2 and "spread" in summary["vad_uncad"]["planning"]["stp3"]["all"]["l2"]
+    assert all(r["family"] == "vad" and r["seeds"] == [2, 2] for r in summary["paired"])
     assert ck.read_state(tmp_path / "exported" / "vad_uncad")["model"]["name"] == "vad_uncad_tiny"
     assert not (tmp_path / "exported" / "vad_uncad" / ck.OPTIM_FILE).exists()  # inference-only export
     assert (out / "train" / "vad_base_seed1" / "config.yaml").exists()

@@ -9,6 +9,14 @@ and the reports into ``runs/demo/``.
 (one run per model and seed, ``--seeds 0 1 2`` for mean ± spread) and evaluates what it trained
 instead of the shipped weights; ``--export DIR`` also writes the seed-0 weights as inference
 checkpoints (how ``checkpoints/`` was made).
+
+Seed tables (mean ± half-range) cannot say whether a difference is real when the spreads
+overlap, so the summary also holds a paired statistic per family (``summary.md`` section
+"Paired difference", ``summary.json`` key ``"paired"``): on the samples both models score, the
+per-sample stp3 Avg of DE, CR and DACR (each model averaged over its seeds), UncAD − baseline,
+with a 95 % interval from a block bootstrap that resamples segments of ``--block`` consecutive
+frames of a log (``--boot`` draws; consecutive frames are correlated, single samples are not
+independent draws), see :mod:`uncad.metrics.compare`.
 """
 
 from __future__ import annotations
@@ -26,7 +34,9 @@ import torch
 from . import checkpoint as ck
 from .batch import collate
 from .config import load_config
-from .eval import EvalConfig, comparison_table, load_data, load_planner, mean_spread, predict, score, write_report
+from .eval import EvalConfig, comparison_table, load_data, load_planner, mean_spread, planning_results, predict, score, write_report
+from .metrics.compare import PAIRED_METRICS, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
+from .metrics.planning import PlanningTargets
 
 DEMO_MODELS = ("vad_base", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
 FAMILY_PAIRS = (("vad_base", "vad_uncad"), ("sparsedrive_base", "sparsedrive_uncad"))
@@ -109,36 +119,71 @@ def write_figures(models: dict, samples: Sequence, indices: Sequence[int], out: 
     return paths
 
 
+def paired_comparison(per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]], sample_ids: Sequence[str],
+                      block: int = 10, n_boot: int = 10000, seed: int = 0) -> list[dict]:
+    """Paired block bootstrap (UncAD − baseline) per pair of :data:`FAMILY_PAIRS` present in
+    ``per_sample`` (model -> metric -> one ``(values [N], mask [N])`` per seed) and metric of
+    :data:`~uncad.metrics.compare.PAIRED_METRICS`; pairs without a commonly scored sample are
+    left out. One dict per (family, metric)."""
+    blocks = segment_ids(sample_ids, block)
+    rows = []
+    for base, unc in FAMILY_PAIRS:
+        if base not in per_sample or unc not in per_sample:
+            continue
+        for metric in PAIRED_METRICS:
+            b, o = per_sample[base][metric], per_sample[unc][metric]
+            mask = np.logical_and.reduce([m for _, m in b] + [m for _, m in o])
+            if not mask.any():
+                continue
+            res = paired_bootstrap(np.stack([v for v, _ in b]), np.stack([v for v, _ in o]), mask, blocks, n_boot=n_boot, seed=seed)
+            rows.append({"family": base.removesuffix("_base"), "baseline": base, "uncad": unc, "metric": metric,
+                         "seeds": [len(b), len(o)], "block": block, **res})
+    return rows
+
+
 def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: int = 6, threads: int = 2, limit: int = 0,
-             overrides: dict | None = None) -> dict:
+             overrides: dict | None = None, block: int = 10, n_boot: int = 10000) -> dict:
     """Evaluate each model's checkpoints (one per seed) on ``data``; write reports, tables and
     figures into ``out``. ``overrides`` are selection-only planner switches applied to every
-    model (e.g. ``ignore_agents_behind``). Returns the summary (per model: mean ± spread report)."""
+    model (e.g. ``ignore_agents_behind``); ``block`` / ``n_boot``: segment length and draws of the
+    paired bootstrap (:func:`paired_comparison`). Returns the summary (per model: mean ± spread
+    report; ``"paired"``: the paired rows), as written to ``summary.json``."""
     torch.set_num_threads(threads)
     out.mkdir(parents=True, exist_ok=True)
     samples = load_data(data, limit=limit)
-    summary, first_models, preds = {}, {}, {}
+    cfg = EvalConfig()
+    sample_ids = [s.meta.sample_id for s in samples]
+    targets = PlanningTargets.from_targets([s.targets for s in samples], sample_ids)
+    summary, first_models, preds, per_sample = {}, {}, {}, {}
     for name, paths in checkpoints.items():
         reports = []
         for k, path in enumerate(paths):
             model, state = load_planner(path, **(overrides or {}))
             t0 = time.perf_counter()
-            pred = predict(model, samples, EvalConfig().batch_size)
-            rep = score(pred, samples, EvalConfig())
+            pred = predict(model, samples, cfg.batch_size)
+            rep = score(pred, samples, cfg)
             rep.update(checkpoint=str(path), model=state["model"], data=data, inference_seconds=time.perf_counter() - t0)
             write_report(rep, out / name / (f"seed{k}" if len(paths) > 1 else ""), name)
             reports.append(rep)
+            results = planning_results(pred.traj, targets, cfg.metrics)
+            for metric in PAIRED_METRICS:
+                per_sample.setdefault(name, {}).setdefault(metric, []).append(per_sample_stp3_avg(results[metric]))
             if k == 0:
                 first_models[name], preds[name] = model, pred
         summary[name] = mean_spread(reports) if len(reports) > 1 else reports[0]
+    paired = paired_comparison(per_sample, sample_ids, block, n_boot)
     tables = []
     for subset in ("all", "turning", "straight"):
         tables.append(f"### real-val, {subset} samples\n\n" + comparison_table(summary, "stp3", subset))
     tables.append("### real-val, all samples, uniad protocol\n\n" + comparison_table(summary, "uniad", "all"))
+    if paired:
+        tables.append(f"### Paired difference, UncAD − baseline (stp3 Avg, block bootstrap over {block}-sample segments)\n\n"
+                      + paired_table(paired, block, n_boot))
     md = "\n\n".join(tables)
     seeds = {n: len(p) for n, p in checkpoints.items()}
     md = f"# uncad demo: baseline vs UncAD on {data}\n\nseeds per model: {seeds}\n\n" + md + "\n"
     (out / "summary.md").write_text(md)
+    summary["paired"] = paired
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     figs = write_figures(first_models, samples, pick_figure_samples(preds, samples, figures), out) if figures else []
     print(md)
@@ -148,6 +193,10 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
+    if args.block < 1 or args.boot < 1:
+        from .errors import ConfigError
+
+        raise ConfigError(f"demo: --block and --boot: expected positive integers, got {args.block} and {args.boot}")
     torch.set_num_threads(max(1, args.threads))
     root = repo_root()
     out = Path(args.out)
@@ -162,7 +211,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         roots = [Path(r) for r in args.checkpoints] or [root / "checkpoints"]
         checkpoints = {n: find_checkpoints(roots, n) for n in names}
     overrides = {} if args.ignore_agents_behind is None else {"ignore_agents_behind": args.ignore_agents_behind}
-    run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit, overrides=overrides)
+    run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit, overrides=overrides,
+             block=args.block, n_boot=args.boot)
     print(f"demo finished in {time.perf_counter() - t0:.0f} s")
     return 0
 
@@ -170,7 +220,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="the main job: baseline vs UncAD (both families) on the shipped real data, with figures",
                        description="Evaluate the shipped checkpoints on real-val (or retrain them first with --train), print the "
-                       "comparison tables and write BEV figures into runs/demo/.")
+                       "comparison tables (seed mean ± spread, and a paired UncAD − baseline difference per family with a block-bootstrap "
+                       "95 % interval) and write BEV figures into runs/demo/.")
     p.add_argument("--train", action="store_true", help="retrain the models from configs/ first (about 30 min on 2 cores)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds with --train (mean ± spread over them)")
     p.add_argument("--export", default="", help="with --train: write each model's seed-0 weights here (e.g. checkpoints)")
@@ -183,9 +234,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--figures", type=int, default=6, help="number of BEV figures")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--limit", type=int, default=0, help="evaluate only this many samples, evenly spaced (0 = all)")
+    p.add_argument("--block", type=int, default=10, help="paired UncAD − baseline comparison: bootstrap resamples segments of this many "
+                   "consecutive frames of a log (consecutive frames are correlated; 1 = per-sample bootstrap)")
+    p.add_argument("--boot", type=int, default=10000, help="bootstrap draws of the paired comparison's 95 %% interval")
     p.add_argument("--ignore-agents-behind", type=float, default=None, metavar="X",
                    help="CAS/UCAS agent check leaves out agents whose centre starts behind x = X m (e.g. -2); default: every agent, as the reference")
     p.set_defaults(func=_cmd_demo)
 
 
-__all__ = ["run_demo", "train_models", "find_checkpoints", "export_checkpoint", "write_figures", "pick_figure_samples", "DEMO_MODELS"]
+__all__ = ["run_demo", "paired_comparison", "train_models", "find_checkpoints", "export_checkpoint", "write_figures", "pick_figure_samples", "DEMO_MODELS"]

@@ -1,0 +1,161 @@
+"""Paired comparison of two planners on the same samples: per-sample stp3 Avg values and a
+block (cluster) bootstrap of their difference.
+
+Seed tables (mean ± half-range) overlap when the seed spread is larger than the effect, yet both
+planners are scored on the *same* samples, so the per-sample difference removes the variation
+that the samples share. Consecutive frames of one log are strongly correlated, so the bootstrap
+resamples segments of ``block`` consecutive frames (a moving-block / cluster bootstrap), not
+single samples: a per-sample bootstrap would treat ~10 near-copies as 10 independent draws and
+overstate the confidence.
+
+* :func:`per_sample_stp3_avg`: the value each sample contributes to the ``stp3`` Avg column of
+  :func:`~uncad.metrics.results.aggregate` (``values[mask].mean()`` is that column);
+* :func:`segment_ids`: block id per ``"<log>:<frame>"`` sample id;
+* :func:`paired_bootstrap`: mean difference (other − base), its 95 % percentile interval and the
+  bootstrap shares of negative / positive differences;
+* :func:`paired_table`: Markdown rows (family, metric).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import ContractError
+from .results import MetricResult, ProtocolConfig
+
+# Metric -> (column label, display scale) of the paired table (the paper's Table 1 columns).
+PAIRED_METRICS = {"l2": ("DE (m)", 1.0), "collision_grid": ("CR (%)", 100.0), "dacr": ("DACR (%)", 100.0)}
+
+
+def per_sample_stp3_avg(result: MetricResult, config: ProtocolConfig = ProtocolConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """Per-sample value of the ``stp3`` Avg column and the mask of samples ``stp3`` scores.
+
+    Avg is the mean of the columns "mean over steps 1..h" for h in ``config.horizon_steps``; each
+    column is a mean over the kept samples of equally many steps, so Avg is the mean over kept
+    samples of ``mean_h(mean(value[i, :h]))``. Kept = sample_valid, complete and every step up to
+    the longest horizon valid (as :func:`~uncad.metrics.results.aggregate`). Values of samples
+    outside the mask are NaN."""
+    steps = config.horizon_steps
+    n, t = result.value.shape
+    if max(steps) > t:
+        raise ContractError(f"per_sample_stp3_avg[{result.name}]: horizon steps {steps} exceed the {t} future steps of the result")
+    mask = result.sample_valid & result.complete & result.valid[:, : max(steps)].all(axis=1)
+    v = np.asarray(result.value, np.float64)
+    per = np.mean([v[:, :h].mean(axis=1) for h in steps], axis=0) if n else np.zeros(0)
+    return np.where(mask, per, np.nan), mask
+
+
+def segment_ids(sample_ids: Sequence[str], block: int) -> np.ndarray:
+    """Block id per sample: samples ``"<log_or_scene>:<frame>"`` grouped by log (logs numbered
+    in order of first appearance), ordered by frame, each log cut into consecutive runs of
+    ``block`` samples (the last run of a log may be shorter; blocks never span two logs). The
+    returned ``[N]`` int array follows the input order."""
+    if int(block) != block or block < 1:
+        raise ContractError(f"segment_ids: block: expected a positive integer, got {block!r}")
+    logs: dict[str, list[tuple[int, int]]] = {}
+    for i, sid in enumerate(sample_ids):
+        log, sep, frame = str(sid).rpartition(":")
+        if not sep or not log:
+            raise ContractError(f"segment_ids: sample id {sid!r}: expected '<log>:<frame>'")
+        try:
+            f = int(frame)
+        except ValueError:
+            raise ContractError(f"segment_ids: sample id {sid!r}: expected an integer frame after the last ':'") from None
+        logs.setdefault(log, []).append((f, i))
+    out = np.empty(len(sample_ids), np.int64)
+    next_id = 0
+    for members in logs.values():
+        members.sort()  # by frame, then input position (stable for duplicates)
+        for j, (_, i) in enumerate(members):
+            out[i] = next_id + j // block
+        next_id += (len(members) + block - 1) // block
+    return out
+
+
+def _as_seeds(name: str, a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, np.float64)
+    if a.ndim == 1:
+        a = a[None]
+    if a.ndim != 2 or a.shape[0] == 0:
+        raise ContractError(f"paired_bootstrap: {name}: expected [S, N] per-seed per-sample values, got shape {a.shape}")
+    return a
+
+
+def paired_bootstrap(base: np.ndarray, other: np.ndarray, mask: np.ndarray, blocks: np.ndarray, n_boot: int = 10000,
+                     seed: int = 0) -> dict:
+    """Paired block bootstrap of ``mean(other) − mean(base)`` over the samples in ``mask``.
+
+    ``base`` ``[S1, N]`` and ``other`` ``[S2, N]`` are per-seed per-sample values (a ``[N]`` array is
+    one seed); each model is first averaged over its seeds. ``mask`` ``[N]`` marks samples both
+    score; ``blocks`` ``[N]`` their block ids (:func:`segment_ids`). Each draw resamples the k
+    blocks holding a scored sample with replacement and takes the ratio of resampled sums
+    (a weighted mean, as the full-sample mean). Returns base / other means, diff, the 95 %
+    percentile interval ``ci95``, ``p_lower`` / ``p_higher`` (share of draws with diff < 0 / > 0),
+    ``num_samples``, ``num_blocks``, ``n_boot`` and ``relative`` (diff / base; None if base is 0).
+    Deterministic for a given ``seed``."""
+    b, o = _as_seeds("base", base), _as_seeds("other", other)
+    mask = np.asarray(mask)
+    blocks = np.asarray(blocks)
+    n = b.shape[1]
+    if o.shape[1] != n or mask.shape != (n,) or blocks.shape != (n,):
+        raise ContractError(f"paired_bootstrap: expected base [S, N], other [S, N], mask [N], blocks [N] with one N, got base {b.shape}, "
+                            f"other {o.shape}, mask {mask.shape}, blocks {blocks.shape}")
+    if mask.dtype != bool:
+        raise ContractError(f"paired_bootstrap: mask: expected a bool array, got dtype {mask.dtype}")
+    if int(n_boot) != n_boot or n_boot < 1:
+        raise ContractError(f"paired_bootstrap: n_boot: expected a positive integer, got {n_boot!r}")
+    if not mask.any():
+        raise ContractError("paired_bootstrap: mask: expected at least one sample scored by both models, got none")
+    mb, mo = b[:, mask].mean(axis=0), o[:, mask].mean(axis=0)
+    if not (np.isfinite(mb).all() and np.isfinite(mo).all()):
+        raise ContractError("paired_bootstrap: expected finite values on every masked sample, got NaN/inf")
+    _, inv = np.unique(blocks[mask], return_inverse=True)
+    k = int(inv.max()) + 1
+    count = np.bincount(inv, minlength=k).astype(np.float64)
+    sum_d = np.bincount(inv, weights=mo - mb, minlength=k)
+    n_boot = int(n_boot)
+    draws = np.random.default_rng(seed).integers(0, k, size=(n_boot, k))
+    # times[r, j]: how often draw r picked block j (one bincount over row-offset indices).
+    times = np.bincount((draws + k * np.arange(n_boot)[:, None]).ravel(), minlength=n_boot * k).reshape(n_boot, k).astype(np.float64)
+    boot = (times @ sum_d) / (times @ count)
+    base_mean, other_mean = float(mb.mean()), float(mo.mean())
+    diff = float((mo - mb).mean())
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    return {
+        "base": base_mean,
+        "other": other_mean,
+        "diff": diff,
+        "ci95": [float(lo), float(hi)],
+        "p_lower": float((boot < 0).mean()),
+        "p_higher": float((boot > 0).mean()),
+        "num_samples": int(mask.sum()),
+        "num_blocks": k,
+        "n_boot": n_boot,
+        "relative": None if base_mean == 0 else diff / base_mean,
+    }
+
+
+def paired_table(rows: list[dict], block: int | None = None, n_boot: int | None = None) -> str:
+    """Markdown: one row per (family, metric) of :func:`paired_bootstrap` results. Each row dict
+    holds ``family``, ``metric`` (a key of :data:`PAIRED_METRICS`) and the bootstrap result keys.
+    Rates are shown in %; a note says how the interval was drawn."""
+    lines = ["| Family | Metric | baseline | UncAD | difference | 95 % CI | P(UncAD lower) |", "|---|---|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        label, scale = PAIRED_METRICS[r["metric"]]
+        lo, hi = r["ci95"]
+        lines.append(f"| {r['family']} | {label} | {r['base'] * scale:.2f} | {r['other'] * scale:.2f} | {r['diff'] * scale:+.2f} | "
+                     f"[{lo * scale:+.2f}, {hi * scale:+.2f}] | {r['p_lower']:.3f} |")
+    if rows:
+        seg = f"{block}-sample segments" if block else "segments"
+        boots = f"{n_boot} " if n_boot else ""
+        counts = sorted({(r["num_samples"], r["num_blocks"]) for r in rows})
+        lines += ["", f"Paired over the samples both models score (stp3 Avg; each model averaged over its seeds first); 95 % CI = "
+                  f"percentile interval of {boots}bootstrap draws of {seg} of consecutive frames within a log; P(UncAD lower) = share "
+                  f"of draws with difference < 0 (lower is better for DE, CR, DACR); samples/segments: "
+                  + ", ".join(f"{n}/{k}" for n, k in counts) + "."]
+    return "\n".join(lines)
+
+
+__all__ = ["PAIRED_METRICS", "per_sample_stp3_avg", "segment_ids", "paired_bootstrap", "paired_table"]
