@@ -75,3 +75,20 @@ def test_demo_train_path_retrains_exports_and_evaluates(tmp_path):
     assert (out / "train" / "vad_base_seed1" / "config.yaml").exists()
     with pytest.raises(CheckpointError, match="inference-only"):
         ck.load_training_state(tmp_path / "exported" / "vad_base", None)
+
+
+def test_demo_oracle_adds_the_ground_truth_perception_analysis(tmp_path):
+    out = tmp_path / "demo"
+    args = ["demo", "--out", str(out), "--limit", "8", "--figures", "0", "--threads", "1", "--boot", "100",
+            "--models", "vad_base", "vad_uncad", "sparsedrive_base", "--oracle"]
+    assert main(args) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert list(summary) == ["vad_base", "vad_uncad", "sparsedrive_base", "paired", "oracle"] and summary["paired"]
+    oracle = summary["oracle"]
+    assert not oracle["vad_base"]["applicable"] and oracle["vad_base"]["rows"] == {}
+    for name in ("vad_uncad", "sparsedrive_base"):  # UCAS and CAS: the planner's own row is its report
+        assert oracle[name]["applicable"] and oracle[name]["scale_m"] == 0.5
+        assert oracle[name]["rows"]["planner"]["planning"]["stp3"]["all"]["dacr"] == summary[name]["planning"]["stp3"]["all"]["dacr"]
+    md = (out / "summary.md").read_text()
+    assert "### Selection with ground-truth perception (analysis)" in md and "oracle selection not applicable" in md
+    assert "### Paired difference" in md

@@ -17,6 +17,12 @@ per-sample stp3 Avg of DE, CR and DACR (each model averaged over its seeds), Unc
 with a 95 % interval from a block bootstrap that resamples segments of ``--block`` consecutive
 frames of a log (``--boot`` draws; consecutive frames are correlated, single samples are not
 independent draws), see :mod:`uncad.metrics.compare`.
+
+``--oracle`` (off by default) adds the analysis of :mod:`uncad.oracle`: each model's seed-0
+candidates re-selected by UCAS with the ground-truth map and/or agents (``summary.md`` section
+"Selection with ground-truth perception (analysis)", ``summary.json`` key ``"oracle"``); models
+whose selection is off (the VAD baseline) are listed as not applicable. It is an upper bound
+of the selection given perfect perception, never a model result.
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ from .config import load_config
 from .eval import EvalConfig, comparison_table, load_data, load_planner, mean_spread, planning_results, predict, score, write_report
 from .metrics.compare import PAIRED_METRICS, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
 from .metrics.planning import PlanningTargets
+from .oracle import check_scale, oracle_markdown, oracle_selection
 
 DEMO_MODELS = ("vad_base", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
 FAMILY_PAIRS = (("vad_base", "vad_uncad"), ("sparsedrive_base", "sparsedrive_uncad"))
@@ -142,12 +149,14 @@ def paired_comparison(per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.
 
 
 def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: int = 6, threads: int = 2, limit: int = 0,
-             overrides: dict | None = None, block: int = 10, n_boot: int = 10000) -> dict:
+             overrides: dict | None = None, block: int = 10, n_boot: int = 10000, oracle: bool = False, oracle_scale: float = 0.5) -> dict:
     """Evaluate each model's checkpoints (one per seed) on ``data``; write reports, tables and
     figures into ``out``. ``overrides`` are selection-only planner switches applied to every
     model (e.g. ``ignore_agents_behind``); ``block`` / ``n_boot``: segment length and draws of the
-    paired bootstrap (:func:`paired_comparison`). Returns the summary (per model: mean ± spread
-    report; ``"paired"``: the paired rows), as written to ``summary.json``."""
+    paired bootstrap (:func:`paired_comparison`); ``oracle``: also re-select each model's seed-0
+    candidates with ground-truth perception (:func:`uncad.oracle.oracle_selection`, GT map scale
+    ``oracle_scale`` m). Returns the summary (per model: mean ± spread report; ``"paired"``: the
+    paired rows; with ``oracle``, ``"oracle"``: model -> analysis), as written to ``summary.json``."""
     torch.set_num_threads(threads)
     out.mkdir(parents=True, exist_ok=True)
     samples = load_data(data, limit=limit)
@@ -179,11 +188,16 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
     if paired:
         tables.append(f"### Paired difference, UncAD − baseline (stp3 Avg, block bootstrap over {block}-sample segments)\n\n"
                       + paired_table(paired, block, n_boot))
+    analyses = {name: oracle_selection(model, samples, oracle_scale, cfg.batch_size) for name, model in first_models.items()} if oracle else {}
+    if oracle:
+        tables.append(oracle_markdown(analyses, data, level=3).rstrip())
     md = "\n\n".join(tables)
     seeds = {n: len(p) for n, p in checkpoints.items()}
     md = f"# uncad demo: baseline vs UncAD on {data}\n\nseeds per model: {seeds}\n\n" + md + "\n"
     (out / "summary.md").write_text(md)
     summary["paired"] = paired
+    if oracle:
+        summary["oracle"] = analyses
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     figs = write_figures(first_models, samples, pick_figure_samples(preds, samples, figures), out) if figures else []
     print(md)
@@ -197,6 +211,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         from .errors import ConfigError
 
         raise ConfigError(f"demo: --block and --boot: expected positive integers, got {args.block} and {args.boot}")
+    if args.oracle:
+        check_scale(args.oracle_scale)
     torch.set_num_threads(max(1, args.threads))
     root = repo_root()
     out = Path(args.out)
@@ -212,7 +228,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         checkpoints = {n: find_checkpoints(roots, n) for n in names}
     overrides = {} if args.ignore_agents_behind is None else {"ignore_agents_behind": args.ignore_agents_behind}
     run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit, overrides=overrides,
-             block=args.block, n_boot=args.boot)
+             block=args.block, n_boot=args.boot, oracle=args.oracle, oracle_scale=args.oracle_scale)
     print(f"demo finished in {time.perf_counter() - t0:.0f} s")
     return 0
 
@@ -239,6 +255,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--boot", type=int, default=10000, help="bootstrap draws of the paired comparison's 95 %% interval")
     p.add_argument("--ignore-agents-behind", type=float, default=None, metavar="X",
                    help="CAS/UCAS agent check leaves out agents whose centre starts behind x = X m (e.g. -2); default: every agent, as the reference")
+    p.add_argument("--oracle", action="store_true", help="also re-select each model's candidates with ground-truth map/agents "
+                   "(analysis of the selection given perfect perception, not a model result; summary key \"oracle\")")
+    p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")
     p.set_defaults(func=_cmd_demo)
 
 

@@ -10,7 +10,10 @@
 * Table 2 / Fig. 3: each metric again over turning (command LEFT/RIGHT) and straight samples;
 * map AP and uncertainty calibration of the map head (where the metrics package has them).
 
-Reports are plain dicts written as ``report.json`` + ``report.md``.
+Reports are plain dicts written as ``report.json`` + ``report.md``. ``--oracle`` adds
+``report["oracle"]`` (:func:`uncad.oracle.oracle_selection`: the planner's candidates re-selected
+with ground-truth perception, an analysis of the selection, not a model result) and its own
+section of ``report.md``.
 """
 
 from __future__ import annotations
@@ -260,6 +263,10 @@ def report_markdown(report: dict, title: str) -> str:
             cov = cal["coverage"].get(c, {})
             cells = [f"{_fmt(cov[k]['empirical'], 100)}% / {100 * cov[k]['nominal']:.0f}%" if k in cov else "–" for k in ("1.0", "2.0", "3.0")]
             out.append(f"| {c} | {_fmt(nll, 1)} | " + " | ".join(cells) + f" | {cal['num_points'].get(c, 0)} |")
+    if "oracle" in report:  # uncad eval --oracle: an analysis section, not part of the model's tables
+        from .oracle import oracle_markdown
+
+        out += ["", oracle_markdown({report.get("model", {}).get("name", title): report["oracle"]}, str(report.get("data", ""))).rstrip()]
     return "\n".join(out) + "\n"
 
 
@@ -323,6 +330,10 @@ def write_report(report: dict, out: Path, title: str) -> None:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
+    if args.oracle:
+        from .oracle import check_scale
+
+        check_scale(args.oracle_scale)
     folder = ck.resolve(args.checkpoint)
     model, state = load_planner(folder)
     from .data.sources import image_size_of
@@ -330,6 +341,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     samples = load_data(args.data, args.seed, args.limit, image_size_of(state["model"]["name"], state["model"]["overrides"]))
     report = evaluate(model, samples, EvalConfig(batch_size=args.batch_size, seed=args.seed))
     report.update(checkpoint=str(folder), model=state["model"], data=args.data)
+    if args.oracle:
+        from .oracle import oracle_selection
+
+        report["oracle"] = oracle_selection(model, samples, args.oracle_scale, args.batch_size)
     out = Path(args.out)
     write_report(report, out, state["model"]["name"])
     print(comparison_table({state["model"]["name"]: report}))
@@ -385,6 +400,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the perception degradations")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
+    p.add_argument("--oracle", action="store_true", help="also re-select the planner's candidates with ground-truth map/agents "
+                   "(an analysis of the selection, not a model result): report.json key \"oracle\" and a report.md section")
+    p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")
     p.set_defaults(func=_cmd_eval)
     a = sub.add_parser("ablate", help="Table 3: the five ablation rows of the VAD family",
                        description="Table 3 of the paper for the VAD family: checkpoints vad_base (ID-1), vad_mue (ID-2) and "
