@@ -62,6 +62,8 @@ class PlannerConfig:
     encoder                 "raster" (simulated BEV raster, the CPU path) or "camera" (multi-view
                             images, lift-splat: :class:`uncad.model.camera.CameraBEVEncoder`)
     camera                  the camera encoder's config (required when encoder == "camera")
+    map_query_init          "learned" map queries/anchors, or "dense" two-stage query selection
+                            (:class:`uncad.model.map_head.MapHeadConfig`)
     """
 
     family: str = "vad"
@@ -92,6 +94,7 @@ class PlannerConfig:
     map_loss: MapLossConfig = field(default_factory=MapLossConfig)
     encoder: str = "raster"
     camera: Optional[CameraEncoderConfig] = None
+    map_query_init: str = "learned"
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -145,7 +148,8 @@ class Planner(nn.Module):
         else:
             self.encoder = RasterBEVEncoder(RasterEncoderConfig(in_channels=c.in_channels, dim=c.dim, roi=c.roi, groups=min(8, c.dim // 4)))
         self.map_head = MapDecoder(MapHeadConfig(num_queries=c.map_queries, num_points=c.map_points, dim=c.dim, layers=c.layers, heads=c.heads,
-                                                 ffn=c.ffn, laplace=c.mue, mode=mode, roi=c.roi))
+                                                 ffn=c.ffn, laplace=c.mue, mode=mode, roi=c.roi,
+                                                 query_init=c.map_query_init))
         self.uncertainty = UncertaintyEncoder(UncertaintyConfig(dim=c.dim, hidden=c.unc_hidden)) if c.ugpnp else None
         agent_cfg = AgentHeadConfig(num_queries=c.agent_queries, dim=c.dim, layers=c.layers, heads=c.heads, ffn=c.ffn, mode=mode, roi=c.roi,
                                     motion_modes=c.motion_modes, motion_layers=c.motion_layers, steps=c.steps)
@@ -171,14 +175,14 @@ class Planner(nn.Module):
         motion, motion_logits, agent_q = self.motion_head(det.queries, boxes, map_q, map_pos)
         plan = self.plan_head(inputs.ego_history, agent_q, agent_pos(boxes, c.roi, c.dim), map_q, map_pos)
         agents = AgentPrediction(boxes=boxes, logits=logits, motion=motion, motion_logits=motion_logits)
-        return ModelOutput(map=map_pred, agents=agents, plan=plan, aux={"map_layers": maps.layers, "agent_layers": det.layers})
+        return ModelOutput(map=map_pred, agents=agents, plan=plan, aux={"map_layers": maps.layers, "map_dense": maps.dense, "agent_layers": det.layers})
 
     def loss(self, out: ModelOutput, targets: TargetBatch) -> dict[str, Tensor]:
         """All loss terms (weighted scalars) and their sum ``"total"``."""
         if not isinstance(targets, TargetBatch):
             raise TypeError(f"{type(self).__name__}.loss: expected a TargetBatch, got {type(targets).__name__}")
         c = self.config
-        terms = dict(map_loss(out.aux["map_layers"], targets, c.map_loss))
+        terms = dict(map_loss(out.aux["map_layers"], targets, c.map_loss, dense=out.aux.get("map_dense")))
         total = terms["map_total"]
         match = None
         for layer in out.aux["agent_layers"]:

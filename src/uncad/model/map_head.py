@@ -29,9 +29,10 @@ from ..predictions import MapPrediction
 from ..scene import MAP_POINTS, ROI_X, ROI_Y
 from .encoders import SceneFeatures
 from .laplace import inverse_softplus, laplace_scale
-from .layers import MLP, DecoderLayer, Extent, denormalise_xy, inverse_sigmoid
+from .layers import MLP, DecoderLayer, Extent, denormalise_xy, inverse_sigmoid, normalise_xy
 
 MODES = ("global", "sampling")
+QUERY_INITS = ("learned", "dense")
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,11 @@ class MapHeadConfig:
     b_init       initial b (normalised units): a moderate value keeps early NLL gradients on the
                  means useful instead of flattening them under a huge default scale
     dropout      attention/FFN dropout; keep 0 on CPU (any dropout selects a ~3x slower kernel)
+    query_init   "learned": M learned queries start from M learned anchor polylines (MapTR, VAD);
+                 "dense": a 1x1 dense head on the BEV map scores every cell per class and
+                 regresses a polyline from it; the M best cells give the initial polylines and,
+                 through their features, the query content (two-stage query selection as in
+                 Deformable DETR). Starts every query from the input instead of a data prior.
     """
 
     num_queries: int = 100
@@ -65,8 +71,11 @@ class MapHeadConfig:
     b_max: float = 10.0
     b_init: float = 0.02
     dropout: float = 0.0
+    query_init: str = "learned"
 
     def __post_init__(self) -> None:
+        if self.query_init not in QUERY_INITS:
+            raise ConfigError(f"MapHeadConfig.query_init: expected one of {QUERY_INITS}, got {self.query_init!r}")
         if self.mode not in MODES:
             raise ConfigError(f"MapHeadConfig.mode: expected one of {MODES}, got {self.mode!r}")
         for name in ("num_queries", "num_points", "dim", "layers", "heads", "ffn", "num_classes"):
@@ -96,10 +105,27 @@ class MapDecoderOutput:
     layers: list
     queries: Tensor
     point_queries: Optional[Tensor]
+    dense: Optional["DenseMapOutput"] = None
 
     @property
     def final(self) -> MapPrediction:
         return self.layers[-1]
+
+
+@dataclass(frozen=True)
+class DenseMapOutput:
+    """Per-BEV-cell predictions of ``query_init="dense"`` (trained by :func:`uncad.model.map_loss.dense_map_loss`).
+
+    logits  [B, C, L] class logits per cell (L = h*w cells, row-major as ``SceneFeatures.tokens``)
+    points  [B, L, P, 2] polyline per cell, metres, ego frame
+    centres [L, 2] cell centres, metres
+    cell    (dx, dy) cell size, metres
+    """
+
+    logits: Tensor
+    points: Tensor
+    centres: Tensor
+    cell: tuple
 
 
 class _PointHead(nn.Module):
@@ -169,7 +195,8 @@ class MapDecoder(nn.Module):
         d, m, p = cfg.dim, cfg.num_queries, cfg.num_points
         self.query = nn.Embedding(m, d)
         self.point_embed = nn.Embedding(p, d)
-        self.anchors = nn.Parameter(inverse_sigmoid(_segment_anchors(m, p)))
+        # Learned initial polylines (query_init="learned" only; the dense init regresses them per input).
+        self.anchors = nn.Parameter(inverse_sigmoid(_segment_anchors(m, p))) if cfg.query_init == "learned" else None
         self.pos_mlp = MLP(2 * p, d, d, num_layers=2)
         sampling = cfg.mode == "sampling"
         blocks = (DecoderLayer(d, cfg.heads, cfg.ffn, cfg.dropout, cross_attn=not sampling) for _ in range(cfg.layers))
@@ -182,6 +209,37 @@ class MapDecoder(nn.Module):
             self.sample_norm = nn.ModuleList(nn.LayerNorm(d) for _ in range(cfg.layers))
         self.heads = nn.ModuleList(_PointHead(cfg) for _ in range(cfg.layers))
         self.out_norm = nn.LayerNorm(d)
+        if cfg.query_init == "dense":
+            self.dense_cls = nn.Conv2d(d, cfg.num_classes, 1)
+            self.dense_reg = nn.Conv2d(d, 2 * p, 1)
+            self.dense_proj = nn.Linear(d, d)
+            nn.init.constant_(self.dense_cls.bias, -math.log(99.0))  # focal-loss prior p = 0.01
+            with torch.no_grad():
+                # Every cell starts as a short straight segment along x through its centre.
+                self.dense_reg.weight.mul_(0.01)
+                t = torch.linspace(-1.0, 1.0, p) * 0.08
+                self.dense_reg.bias.copy_(torch.stack([t, torch.zeros(p)], -1).flatten())
+
+    def _dense_init(self, feats: SceneFeatures) -> tuple[Tensor, Tensor, DenseMapOutput]:
+        """Two-stage query selection: (queries [B, M, D], reference logits [B, M, P, 2], dense output)."""
+        cfg = self.cfg
+        bev = feats.bev
+        bsz, _, h, w = bev.shape
+        m, p = cfg.num_queries, cfg.num_points
+        if h * w < m:
+            raise ContractError(f"SceneFeatures.bev: query_init='dense' needs at least num_queries={m} cells, got {h}x{w}")
+        logits = self.dense_cls(bev).flatten(2)  # [B, C, L]
+        offsets = self.dense_reg(bev).flatten(2).transpose(1, 2).reshape(bsz, h * w, p, 2)  # normalised units
+        centres = feats.cell_centers().reshape(h * w, 2)
+        centres_n = normalise_xy(centres, cfg.roi)
+        points_n = centres_n.view(1, h * w, 1, 2) + offsets
+        top = logits.detach().amax(1).topk(m, dim=1).indices  # [B, M] best cells
+        ref = points_n.detach().gather(1, top.view(bsz, m, 1, 1).expand(bsz, m, p, 2))
+        tok = feats.tokens.gather(1, top.unsqueeze(-1).expand(bsz, m, feats.tokens.shape[-1]))
+        q = self.query.weight.unsqueeze(0) + self.dense_proj(tok)
+        (x0, x1), (y0, y1) = feats.bev_extent
+        dense = DenseMapOutput(logits=logits, points=denormalise_xy(points_n, cfg.roi), centres=centres, cell=((x1 - x0) / h, (y1 - y0) / w))
+        return q, inverse_sigmoid(ref.clamp(0.0, 1.0), eps=1e-3), dense
 
     def _query_pos(self, ref_n: Tensor) -> Tensor:
         """Positional embedding ``[B, M, D]`` of the current points (``ref_n`` [B, M, P, 2] in [0, 1]).
@@ -205,8 +263,12 @@ class MapDecoder(nn.Module):
         if feats.tokens.shape[-1] != cfg.dim:
             raise ContractError(f"SceneFeatures.tokens: expected width {cfg.dim} (MapHeadConfig.dim), got {feats.tokens.shape[-1]}")
         bsz = feats.tokens.shape[0]
-        q = self.query.weight.unsqueeze(0).expand(bsz, -1, -1)
-        ref_logit = self.anchors.unsqueeze(0).expand(bsz, -1, -1, -1)
+        dense = None
+        if cfg.query_init == "dense":
+            q, ref_logit, dense = self._dense_init(feats)
+        else:
+            q = self.query.weight.unsqueeze(0).expand(bsz, -1, -1)
+            ref_logit = self.anchors.unsqueeze(0).expand(bsz, -1, -1, -1)
         (x0, x1), (y0, y1) = cfg.roi
         size = q.new_tensor([x1 - x0, y1 - y0])
         layers = []
@@ -232,7 +294,7 @@ class MapDecoder(nn.Module):
         point_queries = qn.unsqueeze(2) + self.point_embed.weight
         if sampled is not None:
             point_queries = point_queries + sampled
-        return MapDecoderOutput(layers=layers, queries=qn, point_queries=point_queries)
+        return MapDecoderOutput(layers=layers, queries=qn, point_queries=point_queries, dense=dense)
 
 
-__all__ = ["MapHeadConfig", "MapDecoder", "MapDecoderOutput", "MODES"]
+__all__ = ["MapHeadConfig", "MapDecoder", "MapDecoderOutput", "DenseMapOutput", "MODES", "QUERY_INITS"]

@@ -34,6 +34,8 @@ class MapLossConfig:
     l1_weight           baseline (deterministic head) L1 on points
     nll_weight          Laplace NLL on points (laplace head)
     dir_weight          1 - cosine between predicted and GT segment directions
+    dense_cls_weight    per-cell focal loss of the dense query-selection head (query_init="dense")
+    dense_reg_weight    its per-cell polyline L1 (normalised units, the better of both directions)
     focal_alpha/gamma   focal loss parameters
     match               matching-cost configuration
     """
@@ -46,6 +48,8 @@ class MapLossConfig:
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     match: MatchConfig = field(default_factory=MatchConfig)
+    dense_cls_weight: float = 1.0
+    dense_reg_weight: float = 1.0
 
 
 def _roi_size(ref: Tensor, roi: Extent) -> Tensor:
@@ -79,13 +83,48 @@ def layer_map_loss(pred: MapPrediction, targets: TargetBatch, cfg: MapLossConfig
     return {"cls": cls, "reg": reg, "dir": direction}, match
 
 
-def map_loss(layers: list, targets: TargetBatch, cfg: MapLossConfig = MapLossConfig()) -> dict[str, Tensor]:
+def dense_map_loss(dense, targets: TargetBatch, cfg: MapLossConfig = MapLossConfig()) -> dict[str, Tensor]:
+    """Loss of the dense query-selection head (:class:`uncad.model.map_head.DenseMapOutput`).
+
+    A cell is positive for class c when a GT element of class c has a point within half the
+    cell diagonal of the cell centre; its regression target is the nearest such element (any
+    class), compared in the better of its two point orders. Focal loss over every (cell, class),
+    divided by the number of positive pairs; L1 summed over points and coordinates (normalised
+    ROI units), averaged over positive cells. Returns unweighted ``{"cls", "reg"}``.
+    """
+    logits, pts = dense.logits, dense.points  # [B, C, L], [B, L, P, 2]
+    b, c, n = logits.shape
+    gt, gcls, gmask = targets.map_points, targets.map_cls.long(), targets.map_mask
+    if gt.shape[1] == 0 or not bool(gmask.any()):
+        return {"cls": sigmoid_focal_loss(logits, torch.zeros_like(logits), cfg.focal_alpha, cfg.focal_gamma).sum(), "reg": logits.sum() * 0.0}
+    radius = 0.5 * float(torch.tensor(dense.cell, dtype=torch.float64).norm())
+    d = torch.cdist(dense.centres.to(gt.dtype).unsqueeze(0).expand(b, -1, -1), gt.flatten(1, 2)).view(b, n, gt.shape[1], gt.shape[2]).amin(-1)
+    d = d.masked_fill(~gmask.unsqueeze(1), float("inf"))  # [B, L, G]
+    near = d <= radius
+    onehot = F.one_hot(gcls.clamp(0, c - 1), c).to(logits.dtype) * gmask.unsqueeze(-1)  # [B, G, C]
+    target = (torch.einsum("blg,bgc->bcl", near.to(logits.dtype), onehot) > 0).to(logits.dtype)
+    num = max(int(target.sum()), 1)
+    cls = sigmoid_focal_loss(logits, target, cfg.focal_alpha, cfg.focal_gamma).sum() / num
+    pos = near.any(-1)  # [B, L]
+    if not bool(pos.any()):
+        return {"cls": cls, "reg": pts.sum() * 0.0}
+    g = d.argmin(-1)  # nearest element per cell
+    bi, li = pos.nonzero(as_tuple=True)
+    tgt = gt[bi, g[bi, li]]  # [K, P, 2] metres
+    pred_n, tgt_n = normalise_xy(pts[bi, li], cfg.roi), normalise_xy(tgt, cfg.roi)
+    l1 = torch.minimum((pred_n - tgt_n).abs().sum((-1, -2)), (pred_n - tgt_n.flip(-2)).abs().sum((-1, -2)))
+    return {"cls": cls, "reg": l1.mean()}
+
+
+def map_loss(layers: list, targets: TargetBatch, cfg: MapLossConfig = MapLossConfig(), dense=None) -> dict[str, Tensor]:
     """MUE map loss summed over decoder layers.
 
     layers: list of :class:`MapPrediction` (one per decoder layer, metres); targets: TargetBatch
     with ``map_points [B, G, P, 2]``, ``map_cls [B, G]``, ``map_mask [B, G]``.
     Returns weighted scalars ``map_cls``, ``map_reg`` (``map_nll`` or ``map_l1`` also present, the
-    same value, to name which one ran), ``map_dir`` and their sum ``map_total``.
+    same value, to name which one ran), ``map_dir`` and their sum ``map_total``; with ``dense``
+    (the dense query-selection output) also ``map_dense_cls`` and ``map_dense_reg``, included in
+    ``map_total``.
     """
     if not layers:
         raise ContractError("map_loss.layers: expected at least one MapPrediction, got an empty list")
@@ -105,7 +144,12 @@ def map_loss(layers: list, targets: TargetBatch, cfg: MapLossConfig = MapLossCon
     }
     out["map_nll" if laplace else "map_l1"] = out["map_reg"]
     out["map_total"] = out["map_cls"] + out["map_reg"] + out["map_dir"]
+    if dense is not None:
+        terms = dense_map_loss(dense, targets, cfg)
+        out["map_dense_cls"] = cfg.dense_cls_weight * terms["cls"]
+        out["map_dense_reg"] = cfg.dense_reg_weight * terms["reg"]
+        out["map_total"] = out["map_total"] + out["map_dense_cls"] + out["map_dense_reg"]
     return out
 
 
-__all__ = ["MapLossConfig", "map_loss", "layer_map_loss"]
+__all__ = ["MapLossConfig", "map_loss", "layer_map_loss", "dense_map_loss"]
