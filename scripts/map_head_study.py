@@ -10,10 +10,16 @@ Two experiments, both on the committed training mixture (configs/<model>.yaml da
              (PlannerConfig overrides, e.g. '{"map_query_init": "dense"}').
 ``overfit``  fit the map loss alone on the first --samples samples of real-train and print map AP
              on those same samples: can the head learn at all?
+``calibrate`` for a checkpoint: Platt-scale its boundary logits on training data (real-train +
+             procedural:20:1; a predicted element is a hit when its Chamfer distance to a GT
+             boundary is <= 1 m), print the fit and what the raw UCAS threshold maps to, and
+             compare UCAS on real-val and procedural-sharp:12:4242 with raw and calibrated scores:
+             are the thresholds in the wrong units?
 
     python scripts/map_head_study.py curve --model vad_uncad --steps 1000
     python scripts/map_head_study.py curve --model vad_uncad --steps 1000 --ov '{"map_query_init": "dense"}'
     python scripts/map_head_study.py overfit --model vad_uncad --samples 16 --steps 100
+    python scripts/map_head_study.py calibrate --checkpoint checkpoints/vad_uncad
 
 Prints one JSON line per evaluation. Not part of the test suite (minutes per run on 2 cores).
 """
@@ -147,9 +153,83 @@ def overfit(a: argparse.Namespace) -> None:
                               "ap_class": q["map_ap"]["ap_class"]}), flush=True)
 
 
+def _outputs(model, samples, bs: int = 32):
+    for k in range(0, len(samples), bs):
+        inputs, _ = collate(samples[k : k + bs])
+        with torch.no_grad():
+            yield samples[k : k + bs], inputs, model(inputs)
+
+
+def _platt(model, samples, cls: int = 2, thr: float = 1.0) -> tuple[float, float, float]:
+    from uncad.metrics.map import chamfer, densify
+
+    xs, ys = [], []
+    for chunk, _, out in _outputs(model, samples):
+        pts, lg = out.map.points.numpy(), out.map.logits[..., cls].numpy()
+        for b, s in enumerate(chunk):
+            g = s.targets.map_points[s.targets.map_cls == cls]
+            hit = np.zeros(len(pts[b]))
+            if len(g):
+                pd, gd = densify(pts[b], 50), densify(g, 50)
+                d = chamfer(np.repeat(pd, len(gd), 0), np.tile(gd, (len(pd), 1, 1))).reshape(len(pd), len(gd)).min(1)
+                hit = (d <= thr).astype(float)
+            xs.append(lg[b])
+            ys.append(hit)
+    x, y = torch.tensor(np.concatenate(xs)), torch.tensor(np.concatenate(ys))
+    ab = torch.tensor([1.0, 0.0], dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([ab], max_iter=200)
+
+    def closure():
+        opt.zero_grad()
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(ab[0] * x + ab[1], y)
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    ab = ab.detach()
+    return float(ab[0]), float(ab[1]), float(y.mean())
+
+
+def _selection_row(model, samples, ab) -> dict:
+    from uncad.eval import planning_results, planning_tables
+    from uncad.metrics.planning import PlanningTargets
+    from uncad.predictions import MapPrediction
+    from uncad.select import select_plan
+
+    trajs, flags = [], []
+    for _, inputs, out in _outputs(model, samples):
+        lg = out.map.logits.clone()
+        if ab is not None:
+            lg[..., 2] = ab[0] * lg[..., 2] + ab[1]
+        sel = select_plan(out.plan, inputs.command, MapPrediction(out.map.points, lg, out.map.scale), out.agents, model.selection_config())
+        trajs.append(sel.traj.numpy())
+        flags.append(sel.bd_steps.any(-1).float().mean(-1).numpy())
+    targets = PlanningTargets.from_targets([s.targets for s in samples], [s.meta.sample_id for s in samples])
+    cmd = np.array([int(s.inputs.command) for s in samples])
+    r = planning_tables(planning_results(np.concatenate(trajs), targets), cmd, ["stp3"])["stp3"]["all"]
+    return {**{m: r[m]["columns"]["avg"] for m in ("l2", "collision_grid", "dacr")}, "boundary_flagged": float(np.concatenate(flags).mean())}
+
+
+def calibrate(a: argparse.Namespace) -> None:
+    from uncad.eval import load_planner
+
+    model, _ = load_planner(a.checkpoint)
+    model.eval()
+    slope, bias, hit_rate = _platt(model, load_data("real-train") + load_data("procedural:20:1"))
+    cfg = model.selection_config()
+    raw = cfg.boundary_score_min if cfg.boundary_score_is_logit else float(np.log(cfg.boundary_score_min / (1 - cfg.boundary_score_min)))
+    cal = 1 / (1 + np.exp(-(slope * raw + bias)))
+    print(json.dumps({"checkpoint": a.checkpoint, "platt_slope": slope, "platt_bias": bias, "hit_rate": hit_rate,
+                      "threshold_raw_logit": raw, "threshold_calibrated_p": float(cal)}), flush=True)
+    for spec in ("real-val", "procedural-sharp:12:4242"):
+        samples = load_data(spec)
+        print(json.dumps({"data": spec, "raw": _selection_row(model, samples, None), "calibrated": _selection_row(model, samples, (slope, bias))}), flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("study", choices=["curve", "overfit"])
+    ap.add_argument("study", choices=["curve", "overfit", "calibrate"])
+    ap.add_argument("--checkpoint", default="checkpoints/vad_uncad", help="calibrate: the checkpoint to study")
     ap.add_argument("--model", default="vad_uncad")
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--eval-every", type=int, default=500)
@@ -161,7 +241,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    (curve if a.study == "curve" else overfit)(a)
+    {"curve": curve, "overfit": overfit, "calibrate": calibrate}[a.study](a)
 
 
 if __name__ == "__main__":
