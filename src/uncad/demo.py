@@ -149,17 +149,19 @@ def paired_comparison(per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.
 
 
 def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: int = 6, threads: int = 2, limit: int = 0,
-             overrides: dict | None = None, block: int = 10, n_boot: int = 10000, oracle: bool = False, oracle_scale: float = 0.5) -> dict:
+             overrides: dict | None = None, block: int = 10, n_boot: int = 10000, oracle: bool = False, oracle_scale: float = 0.5,
+             perception: str = "") -> dict:
     """Evaluate each model's checkpoints (one per seed) on ``data``; write reports, tables and
     figures into ``out``. ``overrides`` are selection-only planner switches applied to every
     model (e.g. ``ignore_agents_behind``); ``block`` / ``n_boot``: segment length and draws of the
     paired bootstrap (:func:`paired_comparison`); ``oracle``: also re-select each model's seed-0
     candidates with ground-truth perception (:func:`uncad.oracle.oracle_selection`, GT map scale
-    ``oracle_scale`` m). Returns the summary (per model: mean ± spread report; ``"paired"``: the
+    ``oracle_scale`` m); ``perception``: degradation preset of the sensor raster (``rain``,
+    ``night``; empty = clear). Returns the summary (per model: mean ± spread report; ``"paired"``: the
     paired rows; with ``oracle``, ``"oracle"``: model -> analysis), as written to ``summary.json``."""
     torch.set_num_threads(threads)
     out.mkdir(parents=True, exist_ok=True)
-    samples = load_data(data, limit=limit)
+    samples = load_data(data, limit=limit, perception=perception)
     cfg = EvalConfig()
     sample_ids = [s.meta.sample_id for s in samples]
     targets = PlanningTargets.from_targets([s.targets for s in samples], sample_ids)
@@ -193,7 +195,7 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
         tables.append(oracle_markdown(analyses, data, level=3).rstrip())
     md = "\n\n".join(tables)
     seeds = {n: len(p) for n, p in checkpoints.items()}
-    md = f"# uncad demo: baseline vs UncAD on {data}\n\nseeds per model: {seeds}\n\n" + md + "\n"
+    md = f"# uncad demo: baseline vs UncAD on {data}\n\nseeds per model: {seeds}; perception: {perception or 'clear'}\n\n" + md + "\n"
     (out / "summary.md").write_text(md)
     summary["paired"] = paired
     if oracle:
@@ -228,7 +230,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         checkpoints = {n: find_checkpoints(roots, n) for n in names}
     overrides = {} if args.ignore_agents_behind is None else {"ignore_agents_behind": args.ignore_agents_behind}
     run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit, overrides=overrides,
-             block=args.block, n_boot=args.boot, oracle=args.oracle, oracle_scale=args.oracle_scale)
+             block=args.block, n_boot=args.boot, oracle=args.oracle, oracle_scale=args.oracle_scale, perception=getattr(args, "perception", ""))
     print(f"demo finished in {time.perf_counter() - t0:.0f} s")
     return 0
 
@@ -246,6 +248,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "folders = several seeds, reported as mean ± spread (default: the repository's checkpoints/)")
     p.add_argument("--configs", default=str(repo_root() / "configs"))
     p.add_argument("--data", default="real-val")
+    p.add_argument("--perception", default="", choices=["", "clear", "rain", "night"],
+                   help="degradation preset of the simulated sensor raster for the evaluation (default clear)")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--figures", type=int, default=6, help="number of BEV figures")
     p.add_argument("--threads", type=int, default=2)

@@ -306,16 +306,27 @@ def load_planner(path: str | Path, **overrides) -> tuple[torch.nn.Module, dict]:
     return model, state
 
 
-def load_data(spec: str, seed: int = 0, limit: int = 0, image_size: tuple[int, int] | None = None) -> list:
+def load_data(spec: str, seed: int = 0, limit: int = 0, image_size: tuple[int, int] | None = None, perception: str = "") -> list:
     """Samples of a split spec or raw-log folder (as ``uncad train`` reads them); ``limit`` > 0
     keeps that many, evenly spaced over the split (a quick look that still spans every log).
+    ``perception`` names a :data:`uncad.sim.perception.PRESETS` degradation (``clear``, ``rain``,
+    ``night``) for the simulated sensor raster; empty = the default (``clear``).
     A camera source (``nuscenes-converted:...``) gives a :class:`~uncad.data.sources.CameraSampleSet`
     whose batches carry images resized to ``image_size`` (H, W; default the paper's 256 x 704)."""
     from .data.sources import DEFAULT_IMAGE_SIZE, is_camera_spec, load_camera_samples
     from .train import DataSection, load_split
 
     camera = is_camera_spec(spec)
-    samples = load_camera_samples(spec, image_size or DEFAULT_IMAGE_SIZE) if camera else load_split(spec, DataSection(), seed)
+    if perception:
+        from .errors import ConfigError
+        from .sim.perception import PRESETS
+
+        if perception not in PRESETS:
+            raise ConfigError(f"--perception: expected one of {', '.join(PRESETS)}, got {perception!r}")
+        if camera:
+            raise ConfigError(f"--perception: applies to the simulated raster only, not to the camera source {spec!r}")
+    data = DataSection(perception={"preset": perception}) if perception else DataSection()
+    samples = load_camera_samples(spec, image_size or DEFAULT_IMAGE_SIZE) if camera else load_split(spec, data, seed)
     if 0 < limit < len(samples):
         keep = np.linspace(0, len(samples) - 1, limit).round().astype(int)
         samples = samples.subset(keep) if camera else [samples[i] for i in keep]
@@ -338,9 +349,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     model, state = load_planner(folder)
     from .data.sources import image_size_of
 
-    samples = load_data(args.data, args.seed, args.limit, image_size_of(state["model"]["name"], state["model"]["overrides"]))
+    samples = load_data(args.data, args.seed, args.limit, image_size_of(state["model"]["name"], state["model"]["overrides"]),
+                        getattr(args, "perception", ""))
     report = evaluate(model, samples, EvalConfig(batch_size=args.batch_size, seed=args.seed))
-    report.update(checkpoint=str(folder), model=state["model"], data=args.data)
+    report.update(checkpoint=str(folder), model=state["model"], data=args.data, perception=getattr(args, "perception", "") or "clear")
     if args.oracle:
         from .oracle import oracle_selection
 
@@ -365,7 +377,8 @@ def ablation_checkpoints(root: Path) -> dict[int, Path]:
 
 def _cmd_ablate(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
-    samples = load_data(args.data, args.seed, args.limit)
+    perception = getattr(args, "perception", "")  # programmatic Namespaces may predate the flag
+    samples = load_data(args.data, args.seed, args.limit, perception=perception)
     rows, table = {}, []
     paths = ablation_checkpoints(Path(args.checkpoints))
     for i, mue, ugpnp, cas, ucas in ABLATION_ROWS:
@@ -381,7 +394,7 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
         tick = lambda b: "✓" if b else ""  # noqa: E731
         table.append(f"| {i} | {tick(mue)} | {tick(ugpnp)} | {tick(cas)} | {tick(ucas)} | {_fmt(agg['collision_grid']['columns']['avg'], 100)} | {_fmt(agg['dacr']['columns']['avg'], 100)} |")
     md = "\n".join(["| ID | MUE | UGPnP | CAS | UCAS | CR (%) | DACR (%) |", "|---|---|---|---|---|---:|---:|", *table, "",
-                    f"{PROTOCOL_NOTES['stp3']}; Avg columns; data {args.data}."])
+                    f"{PROTOCOL_NOTES['stp3']}; Avg columns; data {args.data}, perception {perception or 'clear'}."])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "ablation.json").write_text(json.dumps(rows, indent=1))
@@ -400,6 +413,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the perception degradations")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
+    p.add_argument("--perception", default="", choices=["", "clear", "rain", "night"],
+                   help="degradation preset of the simulated sensor raster (default clear): does the model's uncertainty react?")
     p.add_argument("--oracle", action="store_true", help="also re-select the planner's candidates with ground-truth map/agents "
                    "(an analysis of the selection, not a model result): report.json key \"oracle\" and a report.md section")
     p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")
@@ -414,6 +429,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--threads", type=int, default=2)
     a.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
+    a.add_argument("--perception", default="", choices=["", "clear", "rain", "night"], help="degradation preset of the simulated sensor raster (default clear)")
     a.set_defaults(func=_cmd_ablate)
 
 
