@@ -38,20 +38,10 @@ from uncad.batch import collate
 from uncad.config import load_config
 from uncad.data.sources import build_train_set, collate_fn_of
 from uncad.eval import evaluate, load_data, map_quality, predict
+from uncad.model.anchors import kmeans
 from uncad.model.layers import inverse_sigmoid
 from uncad.model.registry import create_model
 from uncad.train import TrainConfig, _init_anchors, lr_factor
-
-
-def _kmeans(x: np.ndarray, k: int, iters: int = 50, seed: int = 0) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    c = x[rng.choice(len(x), k, replace=False)].copy()
-    for _ in range(iters):
-        lab = ((x**2).sum(1)[:, None] - 2 * x @ c.T + (c**2).sum(1)[None]).argmin(1)
-        for j in range(k):
-            m = lab == j
-            c[j] = x[m].mean(0) if m.any() else x[rng.integers(len(x))]
-    return c
 
 
 def kmeans_query_anchors(model, samples) -> None:
@@ -70,13 +60,14 @@ def kmeans_query_anchors(model, samples) -> None:
     norm = lambda p: np.stack([(p[..., 0] - x0) / (x1 - x0), (p[..., 1] - y0) / (y1 - y0)], -1)  # noqa: E731
     rng = np.random.default_rng(0)
     e = norm(els).reshape(len(els), -1)
-    e = e[rng.choice(len(e), min(len(e), 20000), replace=False)]
+    # subsampled: uncad.model.anchors.kmeans holds an [N, k, F] distance tensor per iteration
+    e = e[rng.choice(len(e), min(len(e), 8000), replace=False)]
     m, p = model.map_head.anchors.shape[:2]
-    model.map_head.anchors.data = inverse_sigmoid(torch.tensor(_kmeans(e, m).reshape(m, p, 2).clip(0.02, 0.98), dtype=torch.float32))
+    model.map_head.anchors.data = inverse_sigmoid(torch.tensor(kmeans(e, m, iters=50)[0].reshape(m, p, 2).clip(0.02, 0.98), dtype=torch.float32))
     c = norm(ctr)
     c = c[(c > 0).all(1) & (c < 1).all(1)]
-    c = c[rng.choice(len(c), min(len(c), 20000), replace=False)]
-    model.agent_head.ref.data = inverse_sigmoid(torch.tensor(_kmeans(c, model.agent_head.ref.shape[0]).clip(0.02, 0.98), dtype=torch.float32))
+    c = c[rng.choice(len(c), min(len(c), 8000), replace=False)]
+    model.agent_head.ref.data = inverse_sigmoid(torch.tensor(kmeans(c, model.agent_head.ref.shape[0], iters=50)[0].clip(0.02, 0.98), dtype=torch.float32))
 
 
 def _report(model, val, step: int, t0: float) -> dict:

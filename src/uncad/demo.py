@@ -40,7 +40,7 @@ import torch
 from . import checkpoint as ck
 from .batch import collate
 from .config import load_config
-from .eval import EvalConfig, comparison_table, load_data, load_planner, mean_spread, planning_results, predict, score, write_report
+from .eval import EvalConfig, comparison_table, load_data, load_planner, mean_spread, predict, score, write_report
 from .metrics.compare import PAIRED_METRICS, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
 from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection
@@ -172,11 +172,11 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
             model, state = load_planner(path, **(overrides or {}))
             t0 = time.perf_counter()
             pred = predict(model, samples, cfg.batch_size)
-            rep = score(pred, samples, cfg)
+            results: dict = {}
+            rep = score(pred, samples, cfg, targets=targets, results_out=results)
             rep.update(checkpoint=str(path), model=state["model"], data=data, inference_seconds=time.perf_counter() - t0)
             write_report(rep, out / name / (f"seed{k}" if len(paths) > 1 else ""), name)
             reports.append(rep)
-            results = planning_results(pred.traj, targets, cfg.metrics)
             for metric in PAIRED_METRICS:
                 per_sample.setdefault(name, {}).setdefault(metric, []).append(per_sample_stp3_avg(results[metric]))
             if k == 0:
@@ -230,7 +230,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         checkpoints = {n: find_checkpoints(roots, n) for n in names}
     overrides = {} if args.ignore_agents_behind is None else {"ignore_agents_behind": args.ignore_agents_behind}
     run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit, overrides=overrides,
-             block=args.block, n_boot=args.boot, oracle=args.oracle, oracle_scale=args.oracle_scale, perception=getattr(args, "perception", ""))
+             block=args.block, n_boot=args.boot, oracle=args.oracle, oracle_scale=args.oracle_scale, perception=args.perception)
     print(f"demo finished in {time.perf_counter() - t0:.0f} s")
     return 0
 

@@ -144,10 +144,19 @@ def planning_tables(results: dict[str, MetricResult], command: np.ndarray, proto
     }
 
 
-def score(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig()) -> dict:
-    """The report dict of predictions on ``samples`` (see the module docstring)."""
-    targets = PlanningTargets.from_targets([s.targets for s in samples], [s.meta.sample_id for s in samples])
+def score(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig(), targets: Optional[PlanningTargets] = None,
+          results_out: Optional[dict] = None) -> dict:
+    """The report dict of predictions on ``samples`` (see the module docstring).
+
+    ``targets``: the samples' :class:`PlanningTargets` when the caller already built them (several
+    checkpoints scored on the same samples); ``results_out``: a dict that receives the
+    per-sample :class:`MetricResult` of every planning metric (what the tables aggregate).
+    """
+    if targets is None:
+        targets = PlanningTargets.from_targets([s.targets for s in samples], [s.meta.sample_id for s in samples])
     results = planning_results(pred.traj, targets, cfg.metrics)
+    if results_out is not None:
+        results_out.update(results)
     turning = np.isin(pred.command, [int(Command.LEFT), int(Command.RIGHT)])
     return {
         "num_samples": len(samples),
@@ -350,9 +359,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from .data.sources import image_size_of
 
     samples = load_data(args.data, args.seed, args.limit, image_size_of(state["model"]["name"], state["model"]["overrides"]),
-                        getattr(args, "perception", ""))
+                        args.perception)
     report = evaluate(model, samples, EvalConfig(batch_size=args.batch_size, seed=args.seed))
-    report.update(checkpoint=str(folder), model=state["model"], data=args.data, perception=getattr(args, "perception", "") or "clear")
+    report.update(checkpoint=str(folder), model=state["model"], data=args.data, perception=args.perception or "clear")
     if args.oracle:
         from .oracle import oracle_selection
 
@@ -377,8 +386,7 @@ def ablation_checkpoints(root: Path) -> dict[int, Path]:
 
 def _cmd_ablate(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
-    perception = getattr(args, "perception", "")  # programmatic Namespaces may predate the flag
-    samples = load_data(args.data, args.seed, args.limit, perception=perception)
+    samples = load_data(args.data, args.seed, args.limit, perception=args.perception)
     rows, table = {}, []
     paths = ablation_checkpoints(Path(args.checkpoints))
     for i, mue, ugpnp, cas, ucas in ABLATION_ROWS:
@@ -394,7 +402,7 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
         tick = lambda b: "✓" if b else ""  # noqa: E731
         table.append(f"| {i} | {tick(mue)} | {tick(ugpnp)} | {tick(cas)} | {tick(ucas)} | {_fmt(agg['collision_grid']['columns']['avg'], 100)} | {_fmt(agg['dacr']['columns']['avg'], 100)} |")
     md = "\n".join(["| ID | MUE | UGPnP | CAS | UCAS | CR (%) | DACR (%) |", "|---|---|---|---|---|---:|---:|", *table, "",
-                    f"{PROTOCOL_NOTES['stp3']}; Avg columns; data {args.data}, perception {perception or 'clear'}."])
+                    f"{PROTOCOL_NOTES['stp3']}; Avg columns; data {args.data}, perception {args.perception or 'clear'}."])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "ablation.json").write_text(json.dumps(rows, indent=1))

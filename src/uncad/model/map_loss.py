@@ -9,6 +9,7 @@ the class logits towards "no element").
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -97,7 +98,7 @@ def dense_map_loss(dense, targets: TargetBatch, cfg: MapLossConfig = MapLossConf
     gt, gcls, gmask = targets.map_points, targets.map_cls.long(), targets.map_mask
     if gt.shape[1] == 0 or not bool(gmask.any()):
         return {"cls": sigmoid_focal_loss(logits, torch.zeros_like(logits), cfg.focal_alpha, cfg.focal_gamma).sum(), "reg": logits.sum() * 0.0}
-    radius = 0.5 * float(torch.tensor(dense.cell, dtype=torch.float64).norm())
+    radius = 0.5 * math.hypot(*dense.cell)
     d = torch.cdist(dense.centres.to(gt.dtype).unsqueeze(0).expand(b, -1, -1), gt.flatten(1, 2)).view(b, n, gt.shape[1], gt.shape[2]).amin(-1)
     d = d.masked_fill(~gmask.unsqueeze(1), float("inf"))  # [B, L, G]
     near = d <= radius
