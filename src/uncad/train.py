@@ -216,6 +216,12 @@ def _init_anchors(model: torch.nn.Module, how: str, train_set: Dataset) -> None:
     fut = np.stack([s.targets.ego_future for s in samples])
     mask = np.stack([s.targets.ego_future_mask for s in samples])
     cmds = np.array([int(s.inputs.command) for s in samples])
+    head_cfg = getattr(getattr(model, "plan_head", None), "cfg", None)
+    if getattr(head_cfg, "prior", "none") == "cv":  # anchors are offsets from the constant-velocity prior
+        from .model.planning import constant_velocity
+
+        hist = torch.from_numpy(np.stack([s.inputs.ego_history for s in samples]).astype(np.float32))
+        fut = fut - constant_velocity(hist, fut.shape[1]).numpy()
     model.set_anchors(fit_anchors(fut, cmds, model.config.num_plan_modes, mask=mask))
 
 

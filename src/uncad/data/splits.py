@@ -5,6 +5,8 @@ Specs:
     real-all                 both
     procedural:N:SEED        N procedural scenes, deterministic per SEED (e.g. procedural:200:0)
     procedural-sharp:N:SEED  N procedural scenes that are all sharp curves (radius 8-30 m)
+    views:SPEC               every tracked vehicle of SPEC's scenes as the ego (:mod:`.views`),
+                             e.g. views:real-train; the recording ego's own samples are not in it
     PATH                     a raw log (AV2 log folder, ScenarioNet .pkl), a project-format
                              scene (.json/.npz), or a folder holding any number of those
 """
@@ -20,7 +22,7 @@ from ..sim.perception import PerceptionConfig
 from .samples import SampleConfig, SkipReport, build_samples
 
 REAL_SPECS = ("real-train", "real-val", "real-all")
-SPEC_HELP = "real-train | real-val | real-all | procedural:N:SEED | procedural-sharp:N:SEED | a path to logs"
+SPEC_HELP = "real-train | real-val | real-all | procedural:N:SEED | procedural-sharp:N:SEED | views:SPEC | a path to logs"
 
 
 def _procedural(spec: str) -> list[Scene]:
@@ -44,6 +46,13 @@ def _procedural(spec: str) -> list[Scene]:
 def load_scenes(spec: str) -> list[Scene]:
     """The scenes named by ``spec`` (see the module docstring), in a deterministic order."""
     spec = str(spec)
+    if spec.startswith("views:"):
+        from .views import vehicle_views
+
+        inner = spec[len("views:"):]
+        if not inner or inner.startswith("views:"):
+            raise ConfigError(f"data spec {spec!r}: expected views:SPEC with SPEC one of {SPEC_HELP.replace(' | views:SPEC', '')}")
+        return [v for scene in load_scenes(inner) for v in vehicle_views(scene)]
     if spec in REAL_SPECS:
         from .real import load_split
 

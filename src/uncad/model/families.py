@@ -31,7 +31,7 @@ from ..scene import FUTURE_STEPS, HISTORY_STEPS, MAP_POINTS, ROI_X, ROI_Y
 from .camera import CameraEncoderConfig
 from .encoders import RasterBEVEncoder, RasterEncoderConfig
 from .layers import Extent
-from .losses import LossConfig, detection_loss, motion_loss, plan_loss
+from .losses import LossConfig, dense_agent_loss, detection_loss, motion_loss, plan_loss
 from .map_head import MapDecoder, MapHeadConfig
 from .map_loss import MapLossConfig, map_loss
 from .motion import AgentDecoder, AgentHeadConfig, MotionHead, map_query_pos
@@ -64,6 +64,18 @@ class PlannerConfig:
     camera                  the camera encoder's config (required when encoder == "camera")
     map_query_init          "learned" map queries/anchors, or "dense" two-stage query selection
                             (:class:`uncad.model.map_head.MapHeadConfig`)
+    map_dense_aux           train the map head's dense per-cell head (BEV segmentation) as an
+                            auxiliary loss even with learned queries
+    agent_query_init        "learned" agent references or "dense" CenterNet-style proposals
+                            (:class:`uncad.model.motion.AgentHeadConfig`)
+    encoder_stages          stride-2 stages of the raster encoder: 3 -> 15 x 8 tokens (4 m cells),
+                            2 -> 30 x 15 tokens (2 m cells)
+    plan_prior              "none" (anchors are absolute trajectories, the paper) or "cv" (anchors
+                            are offsets from the constant-velocity extrapolation of the ego
+                            history; :class:`uncad.model.planning.PlanHeadConfig`)
+    map_head_mode           how the map decoder gathers features: None = the family's
+                            (:attr:`head_mode`), or "global" / "sampling" (features sampled at the
+                            element's points, as MapTR's deformable attention does in VAD)
     """
 
     family: str = "vad"
@@ -95,6 +107,11 @@ class PlannerConfig:
     encoder: str = "raster"
     camera: Optional[CameraEncoderConfig] = None
     map_query_init: str = "learned"
+    map_dense_aux: bool = False
+    agent_query_init: str = "learned"
+    encoder_stages: int = 3
+    plan_prior: str = "none"
+    map_head_mode: Optional[str] = None
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -109,6 +126,10 @@ class PlannerConfig:
             raise ConfigError("PlannerConfig.ucas: expected mue=True (UCAS needs the Laplace scale b), got mue=False")
         if self.cas and self.ucas:
             raise ConfigError("PlannerConfig.cas: expected at most one of cas / ucas, got both")
+        if self.map_head_mode not in (None, "global", "sampling"):
+            raise ConfigError(f"PlannerConfig.map_head_mode: expected None, 'global' or 'sampling', got {self.map_head_mode!r}")
+        if self.encoder_stages not in (1, 2, 3, 4):
+            raise ConfigError(f"PlannerConfig.encoder_stages: expected 1 .. 4, got {self.encoder_stages!r}")
         if self.plan_modes is not None and self.plan_modes < 1:
             raise ConfigError(f"PlannerConfig.plan_modes: expected None or >= 1, got {self.plan_modes}")
         if tuple(map(tuple, self.map_loss.roi)) != tuple(map(tuple, self.roi)):
@@ -146,17 +167,19 @@ class Planner(nn.Module):
 
             self.encoder = CameraBEVEncoder(c.camera, dim=c.dim, roi=c.roi)
         else:
-            self.encoder = RasterBEVEncoder(RasterEncoderConfig(in_channels=c.in_channels, dim=c.dim, roi=c.roi, groups=min(8, c.dim // 4)))
+            self.encoder = RasterBEVEncoder(RasterEncoderConfig(in_channels=c.in_channels, dim=c.dim, stages=c.encoder_stages, roi=c.roi,
+                                                                 groups=min(8, c.dim // 4)))
         self.map_head = MapDecoder(MapHeadConfig(num_queries=c.map_queries, num_points=c.map_points, dim=c.dim, layers=c.layers, heads=c.heads,
-                                                 ffn=c.ffn, laplace=c.mue, mode=mode, roi=c.roi,
-                                                 query_init=c.map_query_init))
+                                                 ffn=c.ffn, laplace=c.mue, mode=c.map_head_mode or mode, roi=c.roi,
+                                                 query_init=c.map_query_init, dense_aux=c.map_dense_aux))
         self.uncertainty = UncertaintyEncoder(UncertaintyConfig(dim=c.dim, hidden=c.unc_hidden)) if c.ugpnp else None
         agent_cfg = AgentHeadConfig(num_queries=c.agent_queries, dim=c.dim, layers=c.layers, heads=c.heads, ffn=c.ffn, mode=mode, roi=c.roi,
-                                    motion_modes=c.motion_modes, motion_layers=c.motion_layers, steps=c.steps)
+                                    motion_modes=c.motion_modes, motion_layers=c.motion_layers, steps=c.steps,
+                                    query_init=c.agent_query_init)
         self.agent_head = AgentDecoder(agent_cfg)
         self.motion_head = MotionHead(agent_cfg)
         self.plan_head = PlanHead(PlanHeadConfig(dim=c.dim, layers=c.plan_layers, heads=c.heads, ffn=c.ffn, modes=c.num_plan_modes,
-                                                 steps=c.steps, history_steps=c.history_steps, roi=c.roi))
+                                                 steps=c.steps, history_steps=c.history_steps, roi=c.roi, prior=c.plan_prior))
 
     def forward(self, inputs: InputBatch) -> ModelOutput:
         inputs = require_inputs(inputs, f"{type(self).__name__}.forward")
@@ -175,7 +198,8 @@ class Planner(nn.Module):
         motion, motion_logits, agent_q = self.motion_head(det.queries, boxes, map_q, map_pos)
         plan = self.plan_head(inputs.ego_history, agent_q, agent_pos(boxes, c.roi, c.dim), map_q, map_pos)
         agents = AgentPrediction(boxes=boxes, logits=logits, motion=motion, motion_logits=motion_logits)
-        return ModelOutput(map=map_pred, agents=agents, plan=plan, aux={"map_layers": maps.layers, "map_dense": maps.dense, "agent_layers": det.layers})
+        return ModelOutput(map=map_pred, agents=agents, plan=plan, aux={"map_layers": maps.layers, "map_dense": maps.dense, "agent_layers": det.layers,
+                                                                        "agent_dense": det.dense})
 
     def loss(self, out: ModelOutput, targets: TargetBatch) -> dict[str, Tensor]:
         """All loss terms (weighted scalars) and their sum ``"total"``."""
@@ -189,6 +213,11 @@ class Planner(nn.Module):
             det, match = detection_loss(layer.boxes, layer.logits, targets, c.roi, c.loss)
             for k, v in det.items():
                 terms[k] = terms.get(k, 0.0) + v
+        dense_det = out.aux.get("agent_dense")
+        if dense_det is not None:
+            d = dense_agent_loss(dense_det, targets, c.roi, self.agent_head.cfg.heatmap_sigma)
+            terms["det_dense_cls"], terms["det_dense_box"] = c.loss.dense_det_cls * d["cls"], c.loss.dense_det_box * d["box"]
+            total = total + terms["det_dense_cls"] + terms["det_dense_box"]
         terms.update(motion_loss(out.agents, match, targets, c.loss))
         terms.update(plan_loss(out.plan, out.map, out.agents, targets, c.loss))
         for k in ("det_cls", "det_box", "motion_reg", "motion_cls", "plan_reg", "plan_cls", "plan_boundary", "plan_collision", "plan_direction"):

@@ -37,6 +37,7 @@ class LossConfig:
     """Loss weights (VAD end-to-end values) and the constraint-loss geometry (metres).
 
     det_cls / det_box         detection focal classification / L1 box (per layer)
+    dense_det_cls / dense_det_box  CenterNet heatmap / box losses of the dense agent proposals
     match_cls / match_box     Hungarian cost weights
     motion_reg / motion_cls   motion L1 / mode cross-entropy
     plan_reg / plan_cls       plan L1 1.0 / plan score focal 0.5
@@ -53,6 +54,8 @@ class LossConfig:
 
     det_cls: float = 2.0
     det_box: float = 0.25
+    dense_det_cls: float = 1.0
+    dense_det_box: float = 1.0
     match_cls: float = 2.0
     match_box: float = 0.25
     motion_reg: float = 0.2
@@ -122,6 +125,42 @@ def detection_loss(boxes: Tensor, logits: Tensor, targets: TargetBatch, roi: Ext
     cls = sigmoid_focal_loss(logits, onehot, cfg.focal_alpha, cfg.focal_gamma).sum() / num
     box = (pf[bi, pi] - gf[bi, gi]).abs().sum() / num
     return {"det_cls": cfg.det_cls * cls, "det_box": cfg.det_box * box}, match
+
+
+def dense_agent_loss(dense, targets: TargetBatch, roi: Extent, sigma: float = 1.0, alpha: float = 2.0, beta: float = 4.0) -> dict:
+    """CenterNet loss of the dense agent proposal head (:class:`uncad.model.motion.DenseAgentOutput`).
+
+    Heatmap target per class: ``exp(-d^2 / 2 sigma^2)`` of the distance from each cell centre to
+    the nearest GT centre of that class, 1 at the cell nearest to each GT centre (its peak).
+    Penalty-reduced focal loss (``(1 - p)^alpha log p`` at peaks, ``(1 - y)^beta p^alpha log(1 - p)``
+    elsewhere) divided by the number of peaks; L1 on :func:`box_features` of the peak cell's box,
+    averaged over GT agents inside the ROI. Returns unweighted ``{"cls", "box"}``.
+    """
+    logits = dense.logits.flatten(2)  # [B, C, L]
+    b, c, n = logits.shape
+    centres = dense.centres.to(logits.dtype)  # [L, 2]
+    gt, gcls = targets.agent_boxes[..., :2].to(logits.dtype), targets.agent_cls.long().clamp(0, c - 1)
+    (x0, x1), (y0, y1) = roi
+    inside = targets.agent_mask & (gt[..., 0] > x0) & (gt[..., 0] < x1) & (gt[..., 1] > y0) & (gt[..., 1] < y1)
+    p = logits.sigmoid().clamp(1e-4, 1 - 1e-4)
+    if gt.shape[1] == 0 or not bool(inside.any()):
+        neg = -(p.pow(alpha) * (1 - p).log()).sum()
+        return {"cls": neg, "box": logits.sum() * 0.0}
+    d2 = ((centres[None, :, None, :] - gt[:, None, :, :]) ** 2).sum(-1)  # [B, L, G]
+    g = torch.exp(-d2 / (2 * sigma * sigma)) * inside[:, None, :]
+    onehot = F.one_hot(gcls, c).to(logits.dtype) * inside[..., None]  # [B, G, C]
+    heat = (g[:, None, :, :] * onehot.transpose(1, 2)[:, :, None, :]).amax(-1)  # [B, C, L]
+    peak_cell = d2.argmin(1)  # [B, G]
+    bi, gi = inside.nonzero(as_tuple=True)
+    peaks = torch.zeros_like(heat, dtype=torch.bool)
+    peaks[bi, gcls[bi, gi], peak_cell[bi, gi]] = True
+    num = max(int(peaks.sum()), 1)
+    pos = -((1 - p).pow(alpha) * p.log()) * peaks
+    neg = -((1 - heat).pow(beta) * p.pow(alpha) * (1 - p).log()) * ~peaks
+    cls = (pos.sum() + neg.sum()) / num
+    pf = box_features(dense.boxes[bi, peak_cell[bi, gi]], roi)
+    tf = box_features(targets.agent_boxes[bi, gi].to(pf.dtype), roi)
+    return {"cls": cls, "box": (pf - tf).abs().sum(-1).mean()}
 
 
 def _last_valid(mask: Tensor) -> tuple[Tensor, Tensor]:
@@ -216,4 +255,4 @@ def plan_loss(plan: PlanCandidates, map_pred: MapPrediction, agents: AgentPredic
     return out
 
 
-__all__ = ["LossConfig", "box_features", "hungarian", "detection_loss", "motion_loss", "plan_loss"]
+__all__ = ["LossConfig", "box_features", "hungarian", "detection_loss", "dense_agent_loss", "motion_loss", "plan_loss"]

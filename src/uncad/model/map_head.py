@@ -55,6 +55,9 @@ class MapHeadConfig:
                  regresses a polyline from it; the M best cells give the initial polylines and,
                  through their features, the query content (two-stage query selection as in
                  Deformable DETR). Starts every query from the input instead of a data prior.
+    dense_aux    build the dense per-cell head (BEV segmentation + per-cell polyline) and train
+                 it as an auxiliary loss even with learned queries: a dense, per-pixel signal
+                 that teaches the encoder where map elements are far sooner than set matching
     """
 
     num_queries: int = 100
@@ -72,6 +75,12 @@ class MapHeadConfig:
     b_init: float = 0.02
     dropout: float = 0.0
     query_init: str = "learned"
+    dense_aux: bool = False
+
+    @property
+    def has_dense(self) -> bool:
+        """Whether the dense per-cell head exists (for query selection or as an auxiliary loss)."""
+        return self.query_init == "dense" or self.dense_aux
 
     def __post_init__(self) -> None:
         if self.query_init not in QUERY_INITS:
@@ -209,7 +218,7 @@ class MapDecoder(nn.Module):
             self.sample_norm = nn.ModuleList(nn.LayerNorm(d) for _ in range(cfg.layers))
         self.heads = nn.ModuleList(_PointHead(cfg) for _ in range(cfg.layers))
         self.out_norm = nn.LayerNorm(d)
-        if cfg.query_init == "dense":
+        if cfg.has_dense:
             self.dense_cls = nn.Conv2d(d, cfg.num_classes, 1)
             self.dense_reg = nn.Conv2d(d, 2 * p, 1)
             self.dense_proj = nn.Linear(d, d)
@@ -264,9 +273,9 @@ class MapDecoder(nn.Module):
             raise ContractError(f"SceneFeatures.tokens: expected width {cfg.dim} (MapHeadConfig.dim), got {feats.tokens.shape[-1]}")
         bsz = feats.tokens.shape[0]
         dense = None
-        if cfg.query_init == "dense":
+        if cfg.has_dense:
             q, ref_logit, dense = self._dense_init(feats)
-        else:
+        if cfg.query_init != "dense":
             q = self.query.weight.unsqueeze(0).expand(bsz, -1, -1)
             ref_logit = self.anchors.unsqueeze(0).expand(bsz, -1, -1, -1)
         (x0, x1), (y0, y1) = cfg.roi

@@ -15,7 +15,9 @@ Everything leaving this module is in metres in the ego frame.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 import torch.nn.functional as F
@@ -24,9 +26,10 @@ from torch import Tensor, nn
 from ..errors import ConfigError, ContractError
 from ..scene import FUTURE_STEPS, ROI_X, ROI_Y, AgentClass
 from .encoders import SceneFeatures
-from .layers import MLP, Attention, DecoderLayer, Extent, FeedForward, denormalise_xy, inverse_sigmoid, metric_encoding
+from .layers import MLP, Attention, DecoderLayer, Extent, FeedForward, denormalise_xy, inverse_sigmoid, metric_encoding, normalise_xy
 
 MODES = ("global", "sampling")
+QUERY_INITS = ("learned", "dense")
 
 
 @dataclass(frozen=True)
@@ -44,6 +47,12 @@ class AgentHeadConfig:
     motion_modes   K motion modes per agent
     motion_layers  self-attention + map cross-attention rounds of the motion head
     steps          T_f future steps
+    query_init     "learned": A learned reference centres (DETR); "dense": a CenterNet-style
+                   dense head on the BEV map (per-class centre heatmap + per-cell box) proposes
+                   the A best cells after 3x3 peak suppression, and their boxes and features
+                   start the queries (two-stage selection as in Deformable DETR). Trained by
+                   :func:`uncad.model.losses.dense_agent_loss`.
+    heatmap_sigma  metres: spread of the Gaussian centre target of the dense head
     """
 
     num_queries: int = 30
@@ -60,8 +69,14 @@ class AgentHeadConfig:
     motion_modes: int = 6
     motion_layers: int = 1
     steps: int = FUTURE_STEPS
+    query_init: str = "learned"
+    heatmap_sigma: float = 1.0
 
     def __post_init__(self) -> None:
+        if self.query_init not in QUERY_INITS:
+            raise ConfigError(f"AgentHeadConfig.query_init: expected one of {QUERY_INITS}, got {self.query_init!r}")
+        if not self.heatmap_sigma > 0:
+            raise ConfigError(f"AgentHeadConfig.heatmap_sigma: expected > 0 metres, got {self.heatmap_sigma}")
         if self.mode not in MODES:
             raise ConfigError(f"AgentHeadConfig.mode: expected one of {MODES}, got {self.mode!r}")
         for name in ("num_queries", "dim", "layers", "heads", "ffn", "num_classes", "sample_points", "motion_modes", "motion_layers", "steps"):
@@ -80,11 +95,27 @@ class AgentLayerOutput:
 
 
 @dataclass(frozen=True)
+class DenseAgentOutput:
+    """Per-BEV-cell predictions of ``query_init="dense"``.
+
+    logits  [B, C, h, w] centre-heatmap logits per class
+    boxes   [B, h*w, 5] box per cell (x, y, yaw, length, width), metres / radians, ego frame
+    centres [h*w, 2] cell centres, metres
+    """
+
+    logits: Tensor
+    boxes: Tensor
+    centres: Tensor
+
+
+@dataclass(frozen=True)
 class AgentDecoderOutput:
-    """layers: one :class:`AgentLayerOutput` per layer (last = final); queries [B, A, D] Q_a."""
+    """layers: one :class:`AgentLayerOutput` per layer (last = final); queries [B, A, D] Q_a;
+    dense: the dense proposal head's output (``query_init="dense"``) or None."""
 
     layers: list
     queries: Tensor
+    dense: Optional[DenseAgentOutput] = None
 
     @property
     def final(self) -> AgentLayerOutput:
@@ -131,6 +162,41 @@ class AgentDecoder(nn.Module):
             self.ffn = nn.ModuleList(FeedForward(d, cfg.ffn) for _ in range(cfg.layers))
         self.heads = nn.ModuleList(_BoxHead(cfg) for _ in range(cfg.layers))
         self.out_norm = nn.LayerNorm(d)
+        if cfg.query_init == "dense":
+            self.dense_cls = nn.Conv2d(d, cfg.num_classes, 1)
+            self.dense_reg = nn.Conv2d(d, 6, 1)  # centre offset (metres), sin, cos, log l, log w
+            self.dense_proj = nn.Linear(d, d)
+            nn.init.constant_(self.dense_cls.bias, -math.log(99.0))  # focal prior p = 0.01
+            with torch.no_grad():
+                self.dense_reg.weight.mul_(0.01)
+                self.dense_reg.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 1.0, *torch.tensor(cfg.size_init).log().tolist()]))
+
+    def _dense_init(self, feats: SceneFeatures) -> tuple[Tensor, Tensor, Tensor, DenseAgentOutput]:
+        """Two-stage proposals: (queries [B, A, D], centre logits [B, A, 2], log size [B, A, 2], dense output)."""
+        cfg = self.cfg
+        bev = feats.bev
+        bsz, _, h, w = bev.shape
+        a = cfg.num_queries
+        if h * w < a:
+            raise ContractError(f"SceneFeatures.bev: query_init='dense' needs at least num_queries={a} cells, got {h}x{w}")
+        logits = self.dense_cls(bev)  # [B, C, h, w]
+        reg = self.dense_reg(bev).flatten(2).transpose(1, 2)  # [B, L, 6]
+        centres = feats.cell_centers().reshape(h * w, 2)
+        xy = centres.unsqueeze(0) + reg[..., 0:2]
+        yaw = torch.atan2(reg[..., 2], reg[..., 3])
+        boxes = torch.cat([xy, yaw.unsqueeze(-1), reg[..., 4:6].exp()], dim=-1)
+        # Peak suppression (CenterNet): a cell proposes only where it is the 3x3 maximum.
+        score = logits.detach().amax(1, keepdim=True)
+        peak = score == F.max_pool2d(score, 3, 1, 1)
+        score = torch.where(peak, score, score - 1e4).flatten(1)
+        top = score.topk(a, dim=1).indices  # [B, A]
+        idx = top.unsqueeze(-1)
+        ref_xy = xy.detach().gather(1, idx.expand(bsz, a, 2))
+        log_size = reg[..., 4:6].detach().gather(1, idx.expand(bsz, a, 2))
+        tok = feats.tokens.gather(1, idx.expand(bsz, a, feats.tokens.shape[-1]))
+        q = self.query.weight.unsqueeze(0) + self.dense_proj(tok)
+        ref_logit = inverse_sigmoid(normalise_xy(ref_xy, cfg.roi).clamp(0.0, 1.0), eps=1e-3)
+        return q, ref_logit, log_size, DenseAgentOutput(logits=logits, boxes=boxes, centres=centres)
 
     def _sample(self, feats: SceneFeatures, i: int, q: Tensor, centre: Tensor) -> Tensor:
         """Mean of BEV features ``[B, A, D]`` sampled at learned offsets around ``centre`` (metres)."""
@@ -146,9 +212,13 @@ class AgentDecoder(nn.Module):
         if feats.tokens.shape[-1] != cfg.dim:
             raise ContractError(f"SceneFeatures.tokens: expected width {cfg.dim} (AgentHeadConfig.dim), got {feats.tokens.shape[-1]}")
         bsz = feats.tokens.shape[0]
-        q = self.query.weight.unsqueeze(0).expand(bsz, -1, -1)
-        ref_logit = self.ref.unsqueeze(0).expand(bsz, -1, -1)
-        log_size = self.log_size.expand(bsz, cfg.num_queries, 2)
+        dense = None
+        if cfg.query_init == "dense":
+            q, ref_logit, log_size, dense = self._dense_init(feats)
+        else:
+            q = self.query.weight.unsqueeze(0).expand(bsz, -1, -1)
+            ref_logit = self.ref.unsqueeze(0).expand(bsz, -1, -1)
+            log_size = self.log_size.expand(bsz, cfg.num_queries, 2)
         layers = []
         for i in range(cfg.layers):
             centre = denormalise_xy(ref_logit.sigmoid(), cfg.roi)
@@ -167,7 +237,7 @@ class AgentDecoder(nn.Module):
             layers.append(AgentLayerOutput(boxes=boxes, logits=logits))
             # Refine from detached estimates (deformable-DETR style): each layer learns its own correction.
             ref_logit, log_size = xy_logit.detach(), (log_size + d_size).detach()
-        return AgentDecoderOutput(layers=layers, queries=qn)
+        return AgentDecoderOutput(layers=layers, queries=qn, dense=dense)
 
 
 def map_query_pos(points: Tensor, extent: Extent, dim: int) -> Tensor:
@@ -218,4 +288,4 @@ class MotionHead(nn.Module):
         return motion, self.score(mq).squeeze(-1), q
 
 
-__all__ = ["AgentHeadConfig", "AgentDecoder", "AgentDecoderOutput", "AgentLayerOutput", "MotionHead", "map_query_pos", "MODES"]
+__all__ = ["AgentHeadConfig", "AgentDecoder", "AgentDecoderOutput", "AgentLayerOutput", "DenseAgentOutput", "QUERY_INITS", "MotionHead", "map_query_pos", "MODES"]

@@ -36,6 +36,13 @@ class PlanHeadConfig:
     history_steps  past ego positions fed to the ego query
     motion_scale   metres per unit for the anchor/history MLP inputs (keeps them O(1))
     roi            extent of the positional encodings of agents (metres)
+    prior          "none": ``tau_e = anchor + MLP(Q)`` (the paper); "cv": the anchors are offsets
+                   from the constant-velocity extrapolation of the ego history,
+                   ``tau_e = cv(history) + anchor + MLP(Q)``, and are fitted on
+                   ``future - cv(history)`` (:func:`constant_velocity`). The plan still comes from
+                   the learned queries; the prior only moves the origin of every mode to where
+                   the car would be without acting, so an untrained head starts at the
+                   no-learning baseline instead of at a speed-agnostic anchor.
     """
 
     dim: int = 64
@@ -47,8 +54,11 @@ class PlanHeadConfig:
     history_steps: int = HISTORY_STEPS
     motion_scale: float = 10.0
     roi: Extent = (ROI_X, ROI_Y)
+    prior: str = "none"
 
     def __post_init__(self) -> None:
+        if self.prior not in PLAN_PRIORS:
+            raise ConfigError(f"PlanHeadConfig.prior: expected one of {PLAN_PRIORS}, got {self.prior!r}")
         for name in ("dim", "layers", "heads", "ffn", "modes", "steps", "history_steps"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"PlanHeadConfig.{name}: expected >= 1, got {getattr(self, name)}")
@@ -56,6 +66,20 @@ class PlanHeadConfig:
             raise ConfigError(f"PlanHeadConfig.dim: expected a multiple of heads ({self.heads}) and of 4, got {self.dim}")
         if not self.motion_scale > 0:
             raise ConfigError(f"PlanHeadConfig.motion_scale: expected > 0 metres, got {self.motion_scale}")
+
+
+PLAN_PRIORS = ("none", "cv")
+
+
+def constant_velocity(ego_history: Tensor, steps: int) -> Tensor:
+    """Constant-velocity extrapolation ``[B, steps, 2]`` of ``ego_history [B, H, 2]``.
+
+    The history is oldest first and ends 0.5 s before the current pose, which is the origin of
+    the ego frame; the last displacement (origin - last history point) is repeated per step.
+    """
+    step = -ego_history[:, -1, :]  # [B, 2] metres per 0.5 s
+    k = torch.arange(1, steps + 1, device=ego_history.device, dtype=ego_history.dtype)
+    return step[:, None, :] * k[None, :, None]
 
 
 class PlanHead(nn.Module):
@@ -109,6 +133,8 @@ class PlanHead(nn.Module):
             q = ffn(q)
         q = self.norm(q).view(b, c, n, -1)
         traj = self.anchors + self.traj(q).view(b, c, n, cfg.steps, 2) * cfg.motion_scale
+        if cfg.prior == "cv":
+            traj = traj + constant_velocity(ego_history, cfg.steps)[:, None, None]
         return PlanCandidates(traj=traj, logits=self.score(q).squeeze(-1))
 
 
@@ -117,4 +143,4 @@ def agent_pos(boxes: Tensor, extent: Extent, dim: int) -> Tensor:
     return metric_encoding(boxes[..., :2].detach(), extent, dim)
 
 
-__all__ = ["PlanHeadConfig", "PlanHead", "agent_pos"]
+__all__ = ["PLAN_PRIORS", "PlanHeadConfig", "PlanHead", "agent_pos", "constant_velocity"]

@@ -1,0 +1,200 @@
+"""The training-recipe parts of issue 12: constant-velocity plan prior, dense agent proposals,
+segment-distance map positives, encoder stages, and vehicle views of a log."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from uncad.batch import collate
+from uncad.data.samples import build_samples
+from uncad.data.views import RECORDING_EGO_ID, vehicle_views
+from uncad.errors import ConfigError
+from uncad.geometry import EGO_CENTER_OFFSET
+from uncad.model.families import PlannerConfig
+from uncad.model.losses import dense_agent_loss
+from uncad.model.map_loss import _polyline_distance
+from uncad.model.motion import DenseAgentOutput
+from uncad.model.planning import constant_velocity
+from uncad.model.registry import create_model
+from uncad.scene import AgentClass, MapClass, MapElement, Scene, SceneMetadata
+
+RECIPE = dict(encoder_stages=2, map_dense_aux=True, agent_query_init="dense", plan_prior="cv")
+
+
+def _scene(n_frames: int = 60) -> Scene:
+    """Ego driving +x at 5 m/s; agent 0 a car ahead at 8 m/s in the next lane; agent 1 a pedestrian."""
+    t = np.arange(n_frames) * 0.1
+    ego = np.stack([5.0 * t, np.zeros_like(t)], -1)
+    car = np.stack([10.0 + 8.0 * t, np.full_like(t, 3.5)], -1)
+    ped = np.stack([np.full_like(t, 20.0), np.full_like(t, -6.0)], -1)
+    xy = np.stack([car, ped])
+    vel = np.stack([np.tile([8.0, 0.0], (n_frames, 1)), np.zeros((n_frames, 2))])
+    lines = [MapElement(MapClass.BOUNDARY, np.array([[-50.0, y], [200.0, y]])) for y in (-2.0, 5.5)]
+    return Scene(
+        timestamps=t, ego_xy=ego, ego_yaw=np.zeros(n_frames), agent_ids=["car", "ped"],
+        agent_cls=np.array([int(AgentClass.VEHICLE), int(AgentClass.PEDESTRIAN)]), agent_xy=xy, agent_yaw=np.zeros((2, n_frames)),
+        agent_size=np.array([[4.5, 1.9], [0.6, 0.6]]), agent_vel=vel, agent_valid=np.ones((2, n_frames), bool),
+        map_elements=lines, drivable=None, metadata=SceneMetadata(source="procedural", scene_id="hand", licence="test"),
+    )
+
+
+def test_constant_velocity_continues_the_last_displacement():
+    hist = torch.tensor([[[-2.0, -0.2], [-1.0, -0.1]]])  # 2 m/s along x, drifting left
+    cv = constant_velocity(hist, 6)
+    expected = torch.tensor([[[1.0 * k, 0.1 * k] for k in range(1, 7)]])
+    assert torch.allclose(cv, expected)
+
+
+def test_cv_prior_untrained_plan_is_cv_plus_anchor():
+    """With prior "cv" and zero anchors, an untrained head (tiny residual init) plans ~ constant velocity."""
+    torch.manual_seed(0)
+    m = create_model("vad_base_tiny", plan_prior="cv")
+    m.set_anchors(np.zeros_like(m.plan_head.anchors.numpy()))
+    s, _ = build_samples(_scene())
+    inputs, _ = collate(s[3:5])
+    out = m(inputs)
+    cv = constant_velocity(inputs.ego_history, 6)
+    assert (out.plan.traj[:, 2, 0] - cv).abs().max() < 0.2
+    # The hand-built ego drives 5 m/s: 2.5 m per 0.5 s step.
+    assert torch.allclose(cv[:, -1, 0], torch.full((2,), 15.0), atol=1e-4)
+
+
+def test_anchor_fit_subtracts_the_prior():
+    from uncad.train import SampleList, _init_anchors
+
+    s, _ = build_samples(_scene())
+    m = create_model("vad_base_tiny", plan_prior="cv")
+    _init_anchors(m, "fit", SampleList(s))
+    # Constant-speed ego: the future equals the CV extrapolation, so the fitted offsets are 0.
+    assert m.plan_head.anchors[2].abs().max() < 1e-3
+
+
+def test_dense_agent_loss_is_lowest_for_the_true_heatmap():
+    s, _ = build_samples(_scene())
+    _, targets = collate(s[3:4])
+    h, w = 30, 15
+    from uncad.model.encoders import cell_centers
+
+    centres = cell_centers(h, w, ((-30.0, 30.0), (-15.0, 15.0))).reshape(-1, 2)
+    gt = targets.agent_boxes[0, targets.agent_mask[0]]
+    boxes = torch.zeros(1, h * w, 5)
+    boxes[..., 3:] = 1.0
+
+    def loss_with(logit_fn):
+        logits = torch.full((1, 4, h * w), -6.0)
+        logit_fn(logits)
+        return dense_agent_loss(DenseAgentOutput(logits.view(1, 4, h, w), boxes, centres), targets, ((-30.0, 30.0), (-15.0, 15.0)))
+
+    def true_peaks(logits):
+        for g, c in zip(gt, targets.agent_cls[0][targets.agent_mask[0]]):
+            logits[0, int(c), ((centres - g[:2]) ** 2).sum(-1).argmin()] = 6.0
+
+    def wrong_peaks(logits):
+        logits[0, 0, :5] = 6.0
+
+    good, bad, none = loss_with(true_peaks), loss_with(wrong_peaks), loss_with(lambda x: None)
+    assert good["cls"] < none["cls"] < bad["cls"]
+    assert good["box"] > 0  # boxes are unit squares at the origin, far from the GT
+
+
+def test_polyline_distance_uses_segments_not_points():
+    line = torch.tensor([[[[0.0, 0.0], [10.0, 0.0]]]])  # one 2-point element, 10 m long
+    centres = torch.tensor([[5.0, 0.3], [12.0, 0.0], [-1.0, 1.0]])
+    d = _polyline_distance(centres, line)[0, :, 0]
+    assert torch.allclose(d, torch.tensor([0.3, 2.0, 2.0 ** 0.5]), atol=1e-5)
+
+
+@pytest.mark.parametrize("family", ["vad", "sparsedrive"])
+def test_recipe_model_trains_and_gives_all_losses(family):
+    torch.manual_seed(0)
+    m = create_model(f"{family}_uncad_tiny", **RECIPE)
+    s, _ = build_samples(_scene())
+    inputs, targets = collate(s[3:7])
+    out = m(inputs)
+    assert out.map.points.shape[1] == m.config.map_queries
+    losses = m.loss(out, targets)
+    for k in ("det_dense_cls", "det_dense_box", "map_dense_cls", "map_dense_reg"):
+        assert torch.isfinite(losses[k]) and losses[k] > 0
+    losses["total"].backward()
+    assert m.agent_head.dense_cls.weight.grad.abs().sum() > 0
+    assert m.map_head.dense_cls.weight.grad.abs().sum() > 0
+    assert m.encoder.backbone[-1][0].weight.shape[0] == m.config.dim  # 2 stages -> 30 x 15 tokens
+    assert out.aux["agent_dense"].logits.shape[-2:] == (30, 15)
+
+
+def test_dense_agent_proposals_start_on_the_heatmap_peaks():
+    """The queries' initial centres come from the cells with the highest heatmap score."""
+    torch.manual_seed(0)
+    m = create_model("sparsedrive_base_tiny", agent_query_init="dense", encoder_stages=2)
+    with torch.no_grad():
+        m.agent_head.dense_cls.weight.zero_()
+        m.agent_head.dense_cls.bias.fill_(-5.0)
+    s, _ = build_samples(_scene())
+    inputs, _ = collate(s[3:4])
+    feats = m.encoder(inputs)
+    bev = feats.bev
+    # Put a strong peak in cell (row 20, col 7) by hand through a bias image.
+    hooked = torch.full((1, 4, 30, 15), -5.0)
+    hooked[0, 0, 20, 7] = 5.0
+    m.agent_head.dense_cls.forward = lambda x: hooked  # type: ignore[method-assign]
+    q, ref_logit, _, dense = m.agent_head._dense_init(feats)
+    first = torch.sigmoid(ref_logit[0, 0])
+    centre = feats.cell_centers()[20, 7]
+    assert bev.shape[-2:] == (30, 15)
+    got = torch.stack([first[0] * 60 - 30, first[1] * 30 - 15])
+    assert torch.allclose(got, centre + dense.boxes[0, 20 * 15 + 7, :2] - centre, atol=0.05)
+
+
+def test_bad_recipe_values_name_the_key():
+    with pytest.raises(ConfigError, match="plan_prior|PlanHeadConfig.prior"):
+        create_model("vad_base_tiny", plan_prior="linear")
+    with pytest.raises(ConfigError, match="agent_query_init|AgentHeadConfig.query_init"):
+        create_model("vad_base_tiny", agent_query_init="random")
+    with pytest.raises(ConfigError, match="encoder_stages"):
+        PlannerConfig(encoder_stages=7)
+    with pytest.raises(ConfigError, match="map_head_mode"):
+        PlannerConfig(map_head_mode="deformable")
+
+
+def test_vehicle_views_swap_the_ego():
+    scene = _scene()
+    views = vehicle_views(scene)
+    assert [v.metadata.extra["view_of"] for v in views] == ["car"]  # the pedestrian is not a vehicle
+    v = views[0]
+    assert v.metadata.scene_id == "hand~car" and v.metadata.extra["log"] == "hand"
+    # The view's ego is the car's reference point: its box centre shifted back along the heading.
+    assert np.allclose(v.ego_xy, scene.agent_xy[0] - [EGO_CENTER_OFFSET, 0.0])
+    rec = v.agent_ids.index(RECORDING_EGO_ID)
+    assert "car" not in v.agent_ids
+    assert np.allclose(v.agent_xy[rec], scene.ego_xy + [EGO_CENTER_OFFSET, 0.0])
+    assert np.allclose(v.agent_vel[rec], [5.0, 0.0])
+    samples, _ = build_samples(v)
+    s = samples[5]
+    # The car drives 8 m/s: 4 m per 0.5 s step. At time t the recording ego's box centre
+    # (5 t + 0.5) lies 9 + 3 t behind the view's ego point (10 + 8 t - 0.5) and 3.5 m to its right.
+    assert np.allclose(s.targets.ego_future[0], [4.0, 0.0], atol=1e-5)
+    t = s.meta.timestamp
+    assert np.abs(s.targets.agent_boxes[:, :2] - [-9.0 - 3.0 * t, -3.5]).max(-1).min() < 1e-4
+
+
+def test_vehicle_views_of_a_real_training_log():
+    from uncad.data.splits import load_scenes
+
+    base = load_scenes("real-train")[0]
+    views = vehicle_views(base)
+    assert views, "a real log has tracked vehicles"
+    for v in views[:5]:
+        assert v.metadata.extra["log"] == str(base.metadata.extra.get("log", base.metadata.scene_id))
+        assert len(v.map_elements) == len(base.map_elements)
+        assert v.num_frames >= 16
+
+
+def test_views_spec_is_refused_nested():
+    from uncad.data.splits import load_scenes
+
+    with pytest.raises(ConfigError, match="views:SPEC"):
+        load_scenes("views:")
+    with pytest.raises(ConfigError, match="views:SPEC"):
+        load_scenes("views:views:real-train")
