@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -99,6 +100,37 @@ def test_lidar_frame_file_scores_identically(tmp_path, monkeypatch):
         report = ev.evaluate_predictions(ev.load_predictions(path), SAMPLES).report
         outs.append([m["columns"] for m in report["metrics"]])
     assert outs[0] == outs[1]
+
+
+def test_agent_fields_give_a_detection_section_in_either_frame(tmp_path):
+    """Agents in the file: detection is scored (no raster here, so no visible-only recall); a
+    lidar-frame file scores the same; the older format without agents has no detection section."""
+    from uncad.geometry import ego_yaw_to_lidar
+
+    samples = [make_sample("s0"), make_sample("s1")]
+    gt = np.array([[8.0, 3.0, 0.2, 4.0, 1.8], [20.0, -2.0, 0.0, 4.0, 1.8]], np.float32)
+    samples = [Sample(s.inputs, replace(s.targets, agent_boxes=gt, agent_cls=np.zeros(2, np.int64), agent_vel=np.zeros((2, 2), np.float32),
+                                         agent_future=np.zeros((2, T, 2), np.float32), agent_future_mask=np.zeros((2, T), bool)), s.meta)
+               for s in samples]
+    boxes = np.repeat(gt[None].astype(np.float64), 2, 0)
+    boxes[:, 1, 0] += 3.0  # the second detection is 3 m off: a false positive at 2 m
+    scores = np.zeros((2, 2, 4))
+    scores[:, :, 0] = [0.9, 0.5]
+    ids = np.array(["s0", "s1"])
+    ego = write(tmp_path, "ego.npz", sample_id=ids, plan=plans()[:2], agent_boxes=boxes, agent_scores=scores)
+    lidar_boxes = np.concatenate([ego_to_lidar(boxes[..., :2]), ego_yaw_to_lidar(boxes[..., 2:3]), boxes[..., 3:]], -1)
+    lidar = write(tmp_path, "lidar.npz", sample_id=ids, plan=ego_to_lidar(plans()[:2]), frame=np.array("lidar"),
+                  agent_boxes=lidar_boxes, agent_scores=scores)
+    dets = [ev.evaluate_predictions(ev.load_predictions(p), samples).report["detection"] for p in (ego, lidar)]
+    assert dets[0]["recall_2m_all"] == 0.5 and dets[0]["precision_2m"] == 0.5 and dets[0]["recall_2m"] is None
+    for k in ("recall_2m_all", "precision_2m", "mean_ap", "num_tp", "num_pred_kept"):
+        assert dets[0][k] == pytest.approx(dets[1][k]), k
+    old = write(tmp_path, "old.npz", sample_id=ids, plan=plans()[:2])
+    assert "detection" not in ev.evaluate_predictions(ev.load_predictions(old), samples).report
+    with pytest.raises(DataError, match="both or neither"):
+        ev.load_predictions(write(tmp_path, "half.npz", sample_id=ids, plan=plans()[:2], agent_boxes=boxes))
+    with pytest.raises(DataError, match=r"probabilities in \[0, 1\]"):
+        ev.load_predictions(write(tmp_path, "logits.npz", sample_id=ids, plan=plans()[:2], agent_boxes=boxes, agent_scores=scores * 5))
 
 
 def test_missing_unknown_and_malformed_predictions_are_one_line_errors(tmp_path, monkeypatch, capsys):

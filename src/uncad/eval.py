@@ -32,6 +32,7 @@ import torch
 from . import checkpoint as ck
 from .data.sources import collate_fn_of
 from .metrics.calibration import CalibrationConfig, calibration, match_points
+from .metrics.detection import DetectionConfig, detection_metrics, visible_in_raster
 from .metrics.map import MapAPConfig, map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
 from .metrics.registry import compute_metrics
@@ -55,7 +56,8 @@ SUBSETS = ("all", "turning", "straight")
 @dataclass(frozen=True)
 class EvalConfig:
     """``batch_size`` of inference; ``protocols`` to aggregate under; ``seed`` of the data's
-    perception degradations; thresholds of the planning metrics, map AP and calibration."""
+    perception degradations; thresholds of the planning metrics, map AP, calibration and
+    detection (its score threshold is replaced by the planner's, see :func:`detection_quality`)."""
 
     batch_size: int = 16
     protocols: tuple[str, ...] = ("stp3", "uniad")
@@ -63,6 +65,7 @@ class EvalConfig:
     metrics: PlanningMetricConfig = PlanningMetricConfig()
     map_ap: MapAPConfig = MapAPConfig()
     calibration: CalibrationConfig = CalibrationConfig()
+    detection: DetectionConfig = DetectionConfig()
 
 
 @dataclass(frozen=True)
@@ -75,6 +78,13 @@ class Predictions:
     or None (deterministic map head); flags: per-sample share of candidates that selection
     flagged as uncertain (``unc``), near/crossing a boundary (``boundary``) or hitting an agent
     (``agent``), each [N]; sample_ids list of N.
+
+    All candidates and the detections (None for planners without them, e.g. the ego-status
+    baselines of :mod:`uncad.baselines`): candidates [N, 3, K, T, 2] and candidate_logits
+    [N, 3, K] (per command); agent_boxes [N, A, 5] (x, y, yaw, length, width) and agent_scores
+    [N, A, C] class probabilities; agent_score_threshold / agent_score_inclusive: the agent
+    score threshold of the planner's selection (what the detection metrics count at).
+    map_points / map_scores None: no map output (no map metrics).
     """
 
     traj: np.ndarray
@@ -82,18 +92,26 @@ class Predictions:
     command: np.ndarray
     selected: np.ndarray
     changed: np.ndarray
-    map_points: np.ndarray
-    map_scores: np.ndarray
+    map_points: Optional[np.ndarray]
+    map_scores: Optional[np.ndarray]
     map_scale: Optional[np.ndarray]
     flags: dict
     sample_ids: list
+    candidates: Optional[np.ndarray] = None
+    candidate_logits: Optional[np.ndarray] = None
+    agent_boxes: Optional[np.ndarray] = None
+    agent_scores: Optional[np.ndarray] = None
+    agent_score_threshold: float = 0.4
+    agent_score_inclusive: bool = False
 
 
 @torch.no_grad()
 def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, device: str | torch.device = "cpu") -> Predictions:
     """Run ``planner`` over ``samples`` in batches and select one trajectory per sample."""
     planner.eval()
-    parts: dict[str, list] = {k: [] for k in ("traj", "top", "command", "selected", "changed", "map_points", "map_scores", "map_scale")}
+    keys = ("traj", "top", "command", "selected", "changed", "map_points", "map_scores", "map_scale", "candidates", "candidate_logits",
+            "agent_boxes", "agent_scores")
+    parts: dict[str, list] = {k: [] for k in keys}
     flags: dict[str, list] = {"unc": [], "boundary": [], "agent": []}
     ids: list = []
     for start in range(0, len(samples), batch_size):
@@ -113,13 +131,19 @@ def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, d
         parts["map_scores"].append(out.map.scores.float().cpu().numpy())
         if out.map.scale is not None:
             parts["map_scale"].append(out.map.scale.float().cpu().numpy())
+        parts["candidates"].append(out.plan.traj.float().cpu().numpy())
+        parts["candidate_logits"].append(out.plan.logits.float().cpu().numpy())
+        parts["agent_boxes"].append(out.agents.boxes.float().cpu().numpy())
+        parts["agent_scores"].append(out.agents.logits.float().sigmoid().cpu().numpy())
         if hasattr(sel, "unc_flag"):  # a UCAS Selection carries its per-candidate terms
             flags["unc"].append(sel.unc_flag.float().mean(-1).cpu().numpy())
             flags["boundary"].append(sel.bd_steps.any(-1).float().mean(-1).cpu().numpy())
             flags["agent"].append((sel.agent_hits > 0).float().mean(-1).cpu().numpy())
         ids.extend(s.meta.sample_id for s in samples[start : start + batch_size])
     arrays = {k: (np.concatenate(v) if v else None) for k, v in parts.items()}
-    return Predictions(**arrays, flags={k: np.concatenate(v) for k, v in flags.items() if v}, sample_ids=ids)
+    sel_cfg = planner.selection_config() if hasattr(planner, "selection_config") else None
+    thr = {} if sel_cfg is None else {"agent_score_threshold": float(sel_cfg.agent_score_min), "agent_score_inclusive": bool(sel_cfg.agent_score_inclusive)}
+    return Predictions(**arrays, flags={k: np.concatenate(v) for k, v in flags.items() if v}, sample_ids=ids, **thr)
 
 
 def _subset(res: MetricResult, keep: np.ndarray) -> MetricResult:
@@ -158,14 +182,20 @@ def score(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig(), 
     if results_out is not None:
         results_out.update(results)
     turning = np.isin(pred.command, [int(Command.LEFT), int(Command.RIGHT)])
-    return {
+    report = {
         "num_samples": len(samples),
         "num_turning": int(turning.sum()),
         "num_straight": int((~turning).sum()),
         "planning": planning_tables(results, pred.command, cfg.protocols),
         "selection": selection_effect(pred, targets, command_all=pred.command, cfg=cfg),
-        **map_quality(pred, samples, cfg),
     }
+    for part in (map_quality(pred, samples, cfg), detection_quality(pred, samples, cfg)):
+        for k, v in part.items():
+            if k == "not_scored":  # the reason of each section left out
+                report.setdefault(k, {}).update(v)
+            else:
+                report[k] = v
+    return report
 
 
 def selection_effect(pred: Predictions, targets: PlanningTargets, command_all: np.ndarray, cfg: EvalConfig = EvalConfig()) -> dict:
@@ -181,7 +211,10 @@ def selection_effect(pred: Predictions, targets: PlanningTargets, command_all: n
 
 
 def map_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig()) -> dict:
-    """Chamfer map AP of the predicted map and, for a Laplace head, the calibration of b."""
+    """Chamfer map AP of the predicted map and, for a Laplace head, the calibration of b
+    (``{"not_scored": {"map": reason}}`` for a planner without a map output)."""
+    if pred.map_points is None:
+        return {"not_scored": {"map": "no map output (ego-status baseline)"}}
     gt_pts = [s.targets.map_points for s in samples]
     gt_cls = [s.targets.map_cls for s in samples]
     out = {"map_ap": map_ap(pred.map_points, pred.map_scores, gt_pts, gt_cls, cfg.map_ap).to_dict()}
@@ -189,6 +222,38 @@ def map_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConf
         matched = match_points(pred.map_points, pred.map_scale, pred.map_scores, gt_pts, gt_cls, cfg.calibration)
         out["calibration"] = calibration(matched, cfg.calibration).to_dict()
     return out
+
+
+def gt_visibility(samples: Sequence) -> Optional[list]:
+    """Per sample, ``[G]`` bool: GT agents visible in the sample's own input raster
+    (:func:`uncad.metrics.detection.visible_in_raster`); None when a sample has no sensor raster
+    (camera sources)."""
+    from .sim.perception import Channel
+
+    out = []
+    for s in samples:
+        raster = getattr(s.inputs, "raster", None)
+        if raster is None or np.ndim(raster) != 3 or np.shape(raster)[0] <= int(Channel.AGENTS_T0):
+            return None
+        out.append(visible_in_raster(raster, s.targets.agent_boxes))
+    return out
+
+
+def detection_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig()) -> dict:
+    """``{"detection": ...}``: recall / precision at 2 m and centre-distance mAP of the planner's
+    agent detections (:mod:`uncad.metrics.detection`), counted at the planner's own agent score
+    threshold (``pred.agent_score_threshold``); ``{"not_scored": {"detection": reason}}`` for a
+    planner without detections."""
+    if pred.agent_boxes is None:
+        return {"not_scored": {"detection": "no agent detections (ego-status baseline)"}}
+    dcfg = dataclasses.replace(cfg.detection, score_threshold=float(pred.agent_score_threshold),
+                               score_inclusive=bool(pred.agent_score_inclusive))
+    visible = gt_visibility(samples)
+    res = detection_metrics(pred.agent_boxes, pred.agent_scores, [s.targets.agent_boxes for s in samples],
+                            [s.targets.agent_cls for s in samples], visible, dcfg).to_dict()
+    if visible is None:  # no raster to tell visible agents from hidden ones
+        res["recall_2m"], res["num_gt_visible"] = None, None
+    return {"detection": res}
 
 
 def evaluate(planner: torch.nn.Module, samples: Sequence, cfg: EvalConfig = EvalConfig(), device: str = "cpu") -> dict:
@@ -238,6 +303,33 @@ def comparison_table(rows: dict[str, dict], protocol: str = "stp3", subset: str 
     return "\n".join(lines)
 
 
+DETECTION_COLUMNS = (("recall_2m", "recall@2m visible"), ("recall_2m_all", "recall@2m all"), ("precision_2m", "precision@2m"),
+                     ("mean_ap", "mAP (0.5/1/2/4 m)"))
+
+
+def _frac(v: Optional[float], spread: Optional[float] = None) -> str:
+    return "–" if v is None else f"{v:.3f}" + (f" ± {spread:.3f}" if spread is not None else "")
+
+
+def perception_table(rows: dict[str, dict]) -> str:
+    """Markdown: one row per named report with its detection metrics (fractions, 0-1) and map
+    mAP; "–" plus the reason for a row without them (the ego-status baselines)."""
+    head = "| Method | " + " | ".join(label for _, label in DETECTION_COLUMNS) + " | score threshold | GT agents (visible) | map mAP | note |"
+    lines = [head, "|---|" + "---:|" * (len(DETECTION_COLUMNS) + 3) + "---|"]
+    for label, rep in rows.items():
+        det, ap = rep.get("detection"), rep.get("map_ap")
+        why = rep.get("not_scored", {})
+        cells = [_frac(det.get(k), det.get("spread", {}).get(k)) if det else "–" for k, _ in DETECTION_COLUMNS]
+        thr = f"{'≥' if det['score_inclusive'] else '>'} {det['score_threshold']:g}" if det else "–"
+        counts = f"{det['num_gt']} ({'–' if det['num_gt_visible'] is None else det['num_gt_visible']})" if det else "–"
+        note = "; ".join(f"{k}: {v}" for k, v in why.items())
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {thr} | {counts} | {_frac(ap['mean_ap'], ap.get('spread', {}).get('mean_ap')) if ap else '–'} | {note} |")
+    lines += ["", "Fractions (0-1). Detection: centre distance, greedy by score; recall/precision count the predictions above the "
+              "selection's agent score threshold; recall visible = GT agents with a pixel in the raster's current occupancy channel; "
+              "mAP: nuScenes-style centre-distance AP over 0.5/1/2/4 m, mean over classes with GT (docs/metrics.md)."]
+    return "\n".join(lines)
+
+
 def report_markdown(report: dict, title: str) -> str:
     """A single checkpoint's report: Table 1 rows per protocol and subset, plus extras."""
     out = [f"# {title}", ""]
@@ -264,6 +356,21 @@ def report_markdown(report: dict, title: str) -> str:
                 "| class | AP (%) | GT elements |", "|---|---:|---:|"]
         out += [f"| {c} | {_fmt(v, 100)} | {ap['num_gt'].get(c, 0)} |" for c, v in ap["ap_class"].items()]
         out.append(f"| mean | {_fmt(ap['mean_ap'], 100)} | |")
+    det = report.get("detection")
+    if det:
+        out += ["", f"## Agent detection (centre distance; fractions 0-1; counted at agent score "
+                f"{'≥' if det['score_inclusive'] else '>'} {det['score_threshold']:g})", "",
+                f"recall@2m over visible GT agents {_frac(det['recall_2m'])} ({det['num_gt_visible']} visible), over all GT agents in the ROI "
+                f"{_frac(det['recall_2m_all'])} ({det['num_gt']}); precision@2m {_frac(det['precision_2m'])} ({det['num_tp']} of "
+                f"{det['num_pred_kept']} kept predictions); mAP {_frac(det['mean_ap'])}.", "",
+                "| class | AP 0.5 m | 1 m | 2 m | 4 m | mean | GT agents |", "|---|---:|---:|---:|---:|---:|---:|"]
+        out += [f"| {c} | " + " | ".join(_frac(v) for v in det["ap"][c].values()) + f" | {_frac(v)} | {det['num_gt_class'][c]} |"
+                for c, v in det["ap_class"].items()]
+    for k, why in report.get("not_scored", {}).items():
+        out += ["", f"{k}: not scored ({why})."]
+    if report.get("baselines"):  # uncad eval --baselines: the ego-status rows beside this model's
+        rows = {title: report, **{b["baseline"]: b for b in report["baselines"].values()}}
+        out += ["", "## Against the ego-status baselines (uncad.baselines)", "", comparison_table(rows), "", perception_table(rows)]
     cal = report.get("calibration")
     if cal:
         out += ["", "## Uncertainty calibration (matched points; coverage of |error| <= k·b vs nominal 1 - exp(-k))", "",
@@ -280,7 +387,8 @@ def report_markdown(report: dict, title: str) -> str:
 
 
 def mean_spread(reports: Sequence[dict]) -> dict:
-    """Mean over seeds of every planning column, with ``spread`` = (max − min) / 2 per column."""
+    """Mean over seeds of every planning column, with ``spread`` = (max − min) / 2 per column;
+    likewise the detection scalars and map mAP (``report["detection"]["spread"]``, ...)."""
     base = json.loads(json.dumps(reports[0]))
     for p, subs in base["planning"].items():
         for s, mets in subs.items():
@@ -292,6 +400,15 @@ def mean_spread(reports: Sequence[dict]) -> dict:
                     agg["columns"][c] = float(np.mean(vals)) if vals else None
                     spread[c] = float((max(vals) - min(vals)) / 2) if vals else None
                 agg["spread"] = spread
+    # Detection scalars and map mAP: mean over seeds, with their half-range under "spread".
+    for section, keys in (("detection", [k for k, _ in DETECTION_COLUMNS]), ("map_ap", ["mean_ap"])):
+        if all(r.get(section) for r in reports):
+            spread = {}
+            for k in keys:
+                vals = [r[section][k] for r in reports if r[section].get(k) is not None]
+                base[section][k] = float(np.mean(vals)) if vals else None
+                spread[k] = float((max(vals) - min(vals)) / 2) if vals else None
+            base[section]["spread"] = spread
     base["num_seeds"] = len(reports)
     return base
 
@@ -360,16 +477,34 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     samples = load_data(args.data, args.seed, args.limit, image_size_of(state["model"]["name"], state["model"]["overrides"]),
                         args.perception)
-    report = evaluate(model, samples, EvalConfig(batch_size=args.batch_size, seed=args.seed))
+    cfg = EvalConfig(batch_size=args.batch_size, seed=args.seed)
+    t0 = time.perf_counter()
+    pred = predict(model, samples, cfg.batch_size)
+    targets = PlanningTargets.from_targets([s.targets for s in samples], [s.meta.sample_id for s in samples])
+    report = score(pred, samples, cfg, targets=targets)
+    report["inference_seconds"] = time.perf_counter() - t0
     report.update(checkpoint=str(folder), model=state["model"], data=args.data, perception=args.perception or "clear")
     if args.oracle:
         from .oracle import oracle_selection
 
         report["oracle"] = oracle_selection(model, samples, args.oracle_scale, args.batch_size)
+    rows = {state["model"]["name"]: report}
+    if args.baselines:
+        from .baselines import score_baselines
+
+        report["baselines"] = score_baselines(samples, cfg, targets, mlp_checkpoint=args.ego_mlp or None)
+        rows.update({rep["baseline"]: rep for rep in report["baselines"].values()})
     out = Path(args.out)
     write_report(report, out, state["model"]["name"])
-    print(comparison_table({state["model"]["name"]: report}))
-    print(f"wrote {out / 'report.json'} and {out / 'report.md'}")
+    print(comparison_table(rows))
+    print()
+    print(perception_table(rows))
+    written = [out / "report.json", out / "report.md"]
+    if args.save_predictions:
+        from .evaluate import save_predictions
+
+        written.append(save_predictions(pred, args.save_predictions))
+    print("wrote " + ", ".join(map(str, written)))
     return 0
 
 
@@ -426,6 +561,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--oracle", action="store_true", help="also re-select the planner's candidates with ground-truth map/agents "
                    "(an analysis of the selection, not a model result): report.json key \"oracle\" and a report.md section")
     p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")
+    p.add_argument("--baselines", action="store_true", help="also score the ego-status baselines (constant velocity, ego-status MLP) "
+                   "on the same samples: rows of the printed tables, report.json key \"baselines\"")
+    p.add_argument("--ego-mlp", default="", metavar="DIR", help="with --baselines: the ego-status MLP checkpoint (default checkpoints/ego_mlp)")
+    p.add_argument("--save-predictions", default="", metavar="FILE", help="write every sample's selected plan, all candidates, map "
+                   "elements (points, b, class scores) and agent boxes with scores as an .npz that `uncad evaluate --predictions` scores "
+                   "(it reproduces this report's planning, map and detection numbers)")
     p.set_defaults(func=_cmd_eval)
     a = sub.add_parser("ablate", help="Table 3: the five ablation rows of the VAD family",
                        description="Table 3 of the paper for the VAD family: checkpoints vad_base (ID-1), vad_mue (ID-2) and "

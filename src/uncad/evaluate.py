@@ -13,6 +13,19 @@ Prediction file (``.npz``, written e.g. with ``np.savez``)::
     map_points  [N, M, P, 2] float, optional  predicted map polylines (same frame as plan)
     map_scores  [N, M, 3] float, optional     class probabilities (divider, ped_crossing, boundary)
     map_scale   [N, M, P, 2] float, optional  Laplace scale b per point, metres (for calibration)
+    agent_boxes [N, A, 5] float, optional     detected agents (x, y, yaw, length, width), same frame
+    agent_scores [N, A, C] float, optional    their class probabilities in [0, 1] (AgentClass order)
+    agent_score_threshold () float, optional  detection score the recall/precision count at
+                                              (default 0.4, VAD's UCAS threshold)
+    agent_score_inclusive () bool, optional   score >= threshold (True) or > threshold (False, default)
+
+Written by ``uncad eval --save-predictions`` (:func:`save_predictions`), which adds fields this
+command does not score: ``command`` [N], ``selected`` [N] candidate index, ``top_plan`` [N, T, 2]
+(the top-scored plan before selection), ``candidates`` [N, 3, K, T, 2] and ``candidate_logits``
+[N, 3, K] (every plan candidate per command). With agents, the report gets a ``detection``
+section (:mod:`uncad.metrics.detection`; which GT agents are visible is read from the split's
+own rasters, so give the same ``--perception`` as the run that made the file). Files without
+the agent fields (the older format) are read as before.
 
 Every sample of the split must have a prediction unless ``--allow-missing`` is given (then the
 missing ones are skipped and counted); a prediction whose id is not in the split is an error.
@@ -31,8 +44,9 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from .errors import DataError
-from .geometry import lidar_to_ego
+from .geometry import lidar_to_ego, lidar_yaw_to_ego
 from .metrics.calibration import CalibrationResult, calibration, match_points, plot_reliability
+from .metrics.detection import DetectionConfig, detection_metrics
 from .metrics.map import map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
 from .metrics.registry import compute_metrics, metric_names
@@ -52,6 +66,10 @@ class PredictionFile:
     map_points: Optional[np.ndarray] = None
     map_scores: Optional[np.ndarray] = None
     map_scale: Optional[np.ndarray] = None
+    agent_boxes: Optional[np.ndarray] = None
+    agent_scores: Optional[np.ndarray] = None
+    agent_score_threshold: float = 0.4
+    agent_score_inclusive: bool = False
 
 
 def _field(data, path, name, ndim, last=None, n=None) -> np.ndarray:
@@ -99,6 +117,10 @@ def load_predictions(path: str | Path) -> PredictionFile:
             mp = _field(data, path, "map_points", 4, 2, n) if "map_points" in data.files else None
             ms = _field(data, path, "map_scores", 3, 3, n) if "map_scores" in data.files else None
             mb = _field(data, path, "map_scale", 4, 2, n) if "map_scale" in data.files else None
+            ab = _field(data, path, "agent_boxes", 3, 5, n) if "agent_boxes" in data.files else None
+            asc = _field(data, path, "agent_scores", 3, None, n) if "agent_scores" in data.files else None
+            thr = float(_field(data, path, "agent_score_threshold", 0)) if "agent_score_threshold" in data.files else 0.4
+            inclusive = bool(np.asarray(data["agent_score_inclusive"])) if "agent_score_inclusive" in data.files else False
     except DataError:
         raise
     except unreadable as exc:
@@ -111,13 +133,39 @@ def load_predictions(path: str | Path) -> PredictionFile:
         raise DataError(path, "map_scale", f"the shape of map_points {None if mp is None else mp.shape}", mb.shape)
     if mb is not None and not (mb > 0).all():
         raise DataError(path, "map_scale", "positive Laplace scales (metres)", "values <= 0")
+    if (ab is None) != (asc is None):
+        raise DataError(path, "agent_boxes/agent_scores", "both or neither", "only one of them")
+    if ab is not None and asc.shape[:2] != ab.shape[:2]:
+        raise DataError(path, "agent_scores", f"[N, {ab.shape[1]}, C] like agent_boxes", asc.shape)
+    if asc is not None and asc.size and not ((asc >= 0) & (asc <= 1)).all():
+        raise DataError(path, "agent_scores", "class probabilities in [0, 1]", "values outside")
     if frame == "lidar":
         plan = lidar_to_ego(plan)
         if mp is not None:
             mp = lidar_to_ego(mp)
         if mb is not None:
             mb = mb[..., ::-1].copy()  # scales are magnitudes: the axes swap, the sign does not matter
-    return PredictionFile(str(path), ids, plan, mp, ms, mb)
+        if ab is not None:
+            ab = np.concatenate([lidar_to_ego(ab[..., :2]), lidar_yaw_to_ego(ab[..., 2:3]), ab[..., 3:]], -1)
+    return PredictionFile(str(path), ids, plan, mp, ms, mb, ab, asc, thr, inclusive)
+
+
+def save_predictions(pred, path: str | Path) -> Path:
+    """Write :class:`uncad.eval.Predictions` as a prediction ``.npz`` (module doc; ego frame):
+    plan, map, agents and every candidate, the arrays as the planner produced them (float32)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fields = {"sample_id": np.array([str(x) for x in pred.sample_ids]), "plan": pred.traj, "frame": np.array("ego"),
+              "command": pred.command, "selected": pred.selected, "top_plan": pred.top}
+    optional = {"map_points": pred.map_points, "map_scores": pred.map_scores, "map_scale": pred.map_scale, "candidates": pred.candidates,
+                "candidate_logits": pred.candidate_logits, "agent_boxes": pred.agent_boxes, "agent_scores": pred.agent_scores}
+    fields.update({k: v for k, v in optional.items() if v is not None})
+    if pred.agent_boxes is not None:
+        fields["agent_score_threshold"] = np.array(float(pred.agent_score_threshold))
+        fields["agent_score_inclusive"] = np.array(bool(pred.agent_score_inclusive))
+    with open(path, "wb") as f:  # a file object: np.savez would append ".npz" to a name without it
+        np.savez(f, **fields)
+    return path
 
 
 @dataclass(frozen=True)
@@ -177,6 +225,17 @@ def evaluate_predictions(
         if pred.map_scale is not None:
             cal = calibration(match_points(pred.map_points[idx], pred.map_scale[idx], pred.map_scores[idx], gt_pts, gt_cls))
             report["calibration"] = cal.to_dict()
+    if pred.agent_boxes is not None:
+        from .eval import gt_visibility
+
+        visible = gt_visibility(kept)
+        dcfg = DetectionConfig(score_threshold=pred.agent_score_threshold, score_inclusive=pred.agent_score_inclusive,
+                               num_classes=pred.agent_scores.shape[-1])
+        det = detection_metrics(pred.agent_boxes[idx], pred.agent_scores[idx], [s.targets.agent_boxes for s in kept],
+                                [s.targets.agent_cls for s in kept], visible, dcfg).to_dict()
+        if visible is None:
+            det["recall_2m"], det["num_gt_visible"] = None, None
+        report["detection"] = det
     return Evaluation(report, aggs, results, cal)
 
 
@@ -212,22 +271,27 @@ def write_report(evaluation: Evaluation, out: str | Path) -> list[Path]:
             md.append(f"| {c} | {n} | {fmt(cal['nll'][c])} | " + " | ".join(fmt(cov[k]["empirical"]) for k in cov) + " |")
         written.append(plot_reliability(evaluation.calibration, out / "reliability.png"))
         md += ["", "![reliability](reliability.png)"]
+    if "detection" in report:
+        from .eval import perception_table
+
+        md += ["", "## Agent detection", "", perception_table({Path(report["predictions"]).name: {"detection": report["detection"]}})]
     (out / "metrics.md").write_text("\n".join(md) + "\n")
     written.append(out / "metrics.md")
     return written
 
 
-def _load_samples(spec: str):
-    """The split's samples (indirection so tests can inject hand-built samples)."""
-    from .data.splits import load_samples
+def _load_samples(spec: str, perception: str = ""):
+    """The split's samples, as ``uncad eval`` reads them (indirection so tests can inject
+    hand-built samples); ``perception``: the raster's degradation preset (empty = clear)."""
+    from .eval import load_data
 
-    samples, _ = load_samples(spec)
-    return samples
+    return load_data(spec, perception=perception)
 
 
 def run(args: argparse.Namespace, loader: Callable[[str], list] | None = None) -> int:
     pred = load_predictions(args.predictions)
-    samples = (loader or _load_samples)(args.data)
+    perception = getattr(args, "perception", "")
+    samples = (loader or _load_samples)(args.data, **({"perception": perception} if perception else {}))
     evaluation = evaluate_predictions(pred, samples, args.protocol, args.metrics, args.allow_missing)
     written = write_report(evaluation, args.out)
     print(format_table(evaluation.aggregates, markdown=False))
@@ -241,10 +305,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="score a planner's saved trajectories against a data split",
         description=__doc__.split("\n\n")[1] + " File format: see `python -c 'import uncad.evaluate; help(uncad.evaluate)'` or docs/metrics.md.",
     )
-    p.add_argument("--predictions", required=True, help="prediction .npz (sample_id, plan [N, 6, 2], optional frame / map_*)")
+    p.add_argument("--predictions", required=True, help="prediction .npz (sample_id, plan [N, 6, 2], optional frame / map_* / agent_*), "
+                   "e.g. from `uncad eval --save-predictions`")
     p.add_argument("--data", required=True, help="data split spec, as for `uncad train` (e.g. real-val, procedural:50:1)")
     p.add_argument("--out", required=True, help="folder for metrics.json and metrics.md")
     p.add_argument("--protocol", nargs="+", choices=[x.value for x in Protocol], default=["stp3", "uniad"], help="aggregation protocols (default: both)")
     p.add_argument("--metrics", nargs="+", choices=metric_names(), default=None, help="planning metrics (default: all)")
     p.add_argument("--allow-missing", action="store_true", help="skip split samples without a prediction instead of failing")
+    p.add_argument("--perception", default="", choices=["", "clear", "rain", "night"],
+                   help="degradation preset of the split's simulated raster (default clear); it decides which GT agents count as "
+                   "visible for detection recall, so give the one `uncad eval --save-predictions` ran with")
     p.set_defaults(func=run)
