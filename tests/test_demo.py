@@ -33,7 +33,12 @@ def test_demo_fast_path_end_to_end(tmp_path, capsys):
     assert main(["demo", "--out", str(out), "--limit", "16", "--figures", "2", "--threads", "1"]) == 0
     printed = capsys.readouterr().out
     summary = json.loads((out / "summary.json").read_text())
-    assert list(summary) == [*DEMO_MODELS, "paired"]
+    assert list(summary) == [*DEMO_MODELS, "baselines", "paired"]
+    assert set(summary["baselines"]) == {"constant_velocity", "ego_mlp"}  # ego-status rows, scored on the same samples
+    for name in DEMO_MODELS:  # detection beside planning, at the family's UCAS agent threshold
+        det = summary[name]["detection"]
+        assert det["unit"] == "fraction" and det["score_threshold"] == (0.35 if name.startswith("sparsedrive") else 0.4)
+    assert "| Constant velocity (ego status) |" in printed and "| Ego-status MLP |" in printed and "recall@2m visible" in printed
     paired = summary["paired"]
     assert [(r["family"], r["metric"]) for r in paired] == [(f, m) for f in ("vad", "sparsedrive") for m in ("l2", "collision_grid", "dacr")]
     for r in paired:  # the paired means are the seed table's stp3 Avg (same scored samples)
@@ -83,7 +88,7 @@ def test_demo_oracle_adds_the_ground_truth_perception_analysis(tmp_path):
             "--models", "vad_base", "vad_uncad", "sparsedrive_base", "--oracle"]
     assert main(args) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert list(summary) == ["vad_base", "vad_uncad", "sparsedrive_base", "paired", "oracle"] and summary["paired"]
+    assert list(summary) == ["vad_base", "vad_uncad", "sparsedrive_base", "baselines", "paired", "oracle"] and summary["paired"]
     oracle = summary["oracle"]
     assert not oracle["vad_base"]["applicable"] and oracle["vad_base"]["rows"] == {}
     for name in ("vad_uncad", "sparsedrive_base"):  # UCAS and CAS: the planner's own row is its report

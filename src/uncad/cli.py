@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "uncad.train",
     "uncad.eval",
     "uncad.demo",
+    "uncad.baselines",
     "uncad.model.cli",
     "uncad.model.anchors",
     "uncad.evaluate",

@@ -5,6 +5,12 @@ Fast path (no download, a few minutes on 2 cores): evaluate the shipped checkpoi
 print the paper's Table 1 layout (all / turning / straight), write Fig. 4-5 style BEV figures
 and the reports into ``runs/demo/``.
 
+Below the models, every table has the ego-status baselines of :mod:`uncad.baselines` as rows
+(constant velocity and the shipped ego-status MLP ``checkpoints/ego_mlp``; ``--no-baselines``
+leaves them out; ``summary.json`` key ``"baselines"``), and a perception table gives each
+model's agent detection (recall / precision at 2 m, centre-distance mAP, :mod:`uncad.metrics.detection`)
+and map mAP; the baselines have neither ("–" with the reason).
+
 ``--train`` first retrains those models from scratch with the committed ``configs/*.yaml``
 (one run per model and seed, ``--seeds 0 1 2`` for mean ± spread) and evaluates what it trained
 instead of the shipped weights; ``--export DIR`` also writes the seed-0 weights as inference
@@ -40,8 +46,9 @@ import torch
 from . import checkpoint as ck
 from .batch import collate
 from .config import load_config
-from .eval import EvalConfig, comparison_table, load_data, load_planner, mean_spread, predict, score, write_report
+from .eval import EvalConfig, comparison_table, load_data, load_planner, mean_spread, perception_table, predict, score, write_report
 from .metrics.compare import PAIRED_METRICS, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
+from .baselines import score_baselines
 from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection
 
@@ -150,15 +157,18 @@ def paired_comparison(per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.
 
 def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: int = 6, threads: int = 2, limit: int = 0,
              overrides: dict | None = None, block: int = 10, n_boot: int = 10000, oracle: bool = False, oracle_scale: float = 0.5,
-             perception: str = "") -> dict:
+             perception: str = "", with_baselines: bool = True, ego_mlp: str | Path | None = None) -> dict:
     """Evaluate each model's checkpoints (one per seed) on ``data``; write reports, tables and
     figures into ``out``. ``overrides`` are selection-only planner switches applied to every
     model (e.g. ``ignore_agents_behind``); ``block`` / ``n_boot``: segment length and draws of the
     paired bootstrap (:func:`paired_comparison`); ``oracle``: also re-select each model's seed-0
     candidates with ground-truth perception (:func:`uncad.oracle.oracle_selection`, GT map scale
     ``oracle_scale`` m); ``perception``: degradation preset of the sensor raster (``rain``,
-    ``night``; empty = clear). Returns the summary (per model: mean ± spread report; ``"paired"``: the
-    paired rows; with ``oracle``, ``"oracle"``: model -> analysis), as written to ``summary.json``."""
+    ``night``; empty = clear); ``with_baselines``: add the ego-status baselines of
+    :mod:`uncad.baselines` as rows (constant velocity, the MLP of checkpoint ``ego_mlp``, default
+    ``checkpoints/ego_mlp``). Returns the summary (per model: mean ± spread report;
+    ``"baselines"``: name -> report; ``"paired"``: the paired rows; with ``oracle``, ``"oracle"``:
+    model -> analysis), as written to ``summary.json``."""
     torch.set_num_threads(threads)
     out.mkdir(parents=True, exist_ok=True)
     samples = load_data(data, limit=limit, perception=perception)
@@ -183,10 +193,14 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
                 first_models[name], preds[name] = model, pred
         summary[name] = mean_spread(reports) if len(reports) > 1 else reports[0]
     paired = paired_comparison(per_sample, sample_ids, block, n_boot)
+    baselines = score_baselines(samples, cfg, targets, mlp_checkpoint=ego_mlp) if with_baselines else {}
+    rows = {**summary, **{rep["baseline"]: rep for rep in baselines.values()}}  # the ego-status rows below the models
     tables = []
     for subset in ("all", "turning", "straight"):
-        tables.append(f"### real-val, {subset} samples\n\n" + comparison_table(summary, "stp3", subset))
-    tables.append("### real-val, all samples, uniad protocol\n\n" + comparison_table(summary, "uniad", "all"))
+        tables.append(f"### {data}, {subset} samples\n\n" + comparison_table(rows, "stp3", subset))
+    tables.append(f"### {data}, all samples, uniad protocol\n\n" + comparison_table(rows, "uniad", "all"))
+    tables.append(f"### {data}, perception: agent detection and map (seed 0 of each model unless several seeds: mean ± half-range)\n\n"
+                  + perception_table(rows))
     if paired:
         tables.append(f"### Paired difference, UncAD − baseline (stp3 Avg, block bootstrap over {block}-sample segments)\n\n"
                       + paired_table(paired, block, n_boot))
@@ -197,6 +211,8 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
     seeds = {n: len(p) for n, p in checkpoints.items()}
     md = f"# uncad demo: baseline vs UncAD on {data}\n\nseeds per model: {seeds}; perception: {perception or 'clear'}\n\n" + md + "\n"
     (out / "summary.md").write_text(md)
+    if baselines:
+        summary["baselines"] = baselines
     summary["paired"] = paired
     if oracle:
         summary["oracle"] = analyses
@@ -230,7 +246,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         checkpoints = {n: find_checkpoints(roots, n) for n in names}
     overrides = {} if args.ignore_agents_behind is None else {"ignore_agents_behind": args.ignore_agents_behind}
     run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit, overrides=overrides,
-             block=args.block, n_boot=args.boot, oracle=args.oracle, oracle_scale=args.oracle_scale, perception=args.perception)
+             block=args.block, n_boot=args.boot, oracle=args.oracle, oracle_scale=args.oracle_scale, perception=args.perception,
+             with_baselines=not args.no_baselines, ego_mlp=args.ego_mlp or None)
     print(f"demo finished in {time.perf_counter() - t0:.0f} s")
     return 0
 
@@ -262,6 +279,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--oracle", action="store_true", help="also re-select each model's candidates with ground-truth map/agents "
                    "(analysis of the selection given perfect perception, not a model result; summary key \"oracle\")")
     p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")
+    p.add_argument("--no-baselines", action="store_true", help="leave out the ego-status baseline rows (constant velocity and the "
+                   "ego-status MLP, which see only the ego history and the command; on by default)")
+    p.add_argument("--ego-mlp", default="", metavar="DIR", help="ego-status MLP checkpoint of the baseline row (default checkpoints/ego_mlp, "
+                   "written by `uncad fit-ego-mlp`)")
     p.set_defaults(func=_cmd_demo)
 
 

@@ -1,0 +1,295 @@
+"""Ego-status baselines: planners that see only the ego history and the command, no sensor.
+
+They keep the learned planners honest (AD-MLP; Li et al., "Is Ego Status All You Need for
+Open-Loop End-to-End Autonomous Driving?", CVPR 2024): a learned planner that does not beat
+them on DE has learned nothing from its perception. Two of them, with one interface
+(:class:`EgoStatusBaseline`: ``plan(ego_history [B, H, 2], command [B]) -> [B, T, 2]``), scored
+by the same :func:`uncad.eval.score` path as the learned planners (:func:`baseline_predictions`):
+
+* :class:`ConstantVelocity`: the last 0.5 s displacement of the ego history, repeated for the
+  six future steps (``p_k = -k * h[-1]``, the ego at the origin; ``Inputs.ego_history`` holds the
+  positions at -1.0 s and -0.5 s, oldest first). No parameters.
+* :class:`EgoMLP`: a 2-hidden-layer MLP from the history (positions at -1.0 s and -0.5 s) and
+  the one-hot command to the six future points, trained by :func:`fit_ego_mlp` on the training
+  mixture of the shipped models (``configs/vad_base.yaml`` data section, mirror augmentation as
+  every mirrored copy). ``uncad fit-ego-mlp --out checkpoints/ego_mlp`` wrote the shipped weights
+  (deterministic: seed 0, one thread).
+
+A baseline has no map and no detections: its report says so under ``"not_scored"``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from .errors import CheckpointError, ConfigError
+
+FUTURE_STEPS = 6
+NUM_COMMANDS = 3
+BASELINES = ("constant_velocity", "ego_mlp")
+LABELS = {"constant_velocity": "Constant velocity (ego status)", "ego_mlp": "Ego-status MLP"}
+MLP_NAME = "ego_mlp"
+MLP_FAMILY = "ego_status"
+
+
+def _history(ego_history) -> np.ndarray:
+    h = np.asarray(ego_history, np.float64)
+    if h.ndim != 3 or h.shape[-1] != 2 or h.shape[1] < 1:
+        raise ConfigError(f"ego-status baseline: ego_history: expected [B, H >= 1, 2], got {h.shape}")
+    return h
+
+
+class EgoStatusBaseline:
+    """A planner from ego status alone: ``plan(ego_history [B, H, 2], command [B]) -> [B, T, 2]``
+    (ego frame, metres, steps at 0.5 ... 3.0 s). ``name`` keys it in reports, ``label`` in tables."""
+
+    name: str = ""
+    label: str = ""
+
+    def plan(self, ego_history: np.ndarray, command: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class ConstantVelocity(EgoStatusBaseline):
+    """Repeat the last 0.5 s displacement: ``p_k = -k * h[-1]`` for k = 1..steps (module doc)."""
+
+    name, label = "constant_velocity", LABELS["constant_velocity"]
+
+    def __init__(self, steps: int = FUTURE_STEPS) -> None:
+        self.steps = int(steps)
+
+    def plan(self, ego_history: np.ndarray, command: Optional[np.ndarray] = None) -> np.ndarray:
+        step = -_history(ego_history)[:, -1]  # [B, 2]: displacement from -0.5 s to now (the origin)
+        return np.arange(1, self.steps + 1)[None, :, None] * step[:, None, :]
+
+
+class EgoMLP(nn.Module):
+    """MLP (history [B, H, 2], command [B]) -> future [B, T, 2]; inputs and outputs in units of
+    ``scale`` metres. ``history_steps`` H, ``hidden`` width of the two hidden layers."""
+
+    family = MLP_FAMILY
+
+    def __init__(self, history_steps: int = 2, steps: int = FUTURE_STEPS, hidden: int = 128, scale: float = 10.0) -> None:
+        super().__init__()
+        self.history_steps, self.steps, self.hidden, self.scale = int(history_steps), int(steps), int(hidden), float(scale)
+        self.net = nn.Sequential(nn.Linear(2 * self.history_steps + NUM_COMMANDS, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, 2 * self.steps))
+
+    def forward(self, history: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([history.flatten(1) / self.scale, nn.functional.one_hot(command.long(), NUM_COMMANDS).to(history.dtype)], 1)
+        return self.net(x).view(-1, self.steps, 2) * self.scale
+
+
+class EgoMLPBaseline(EgoStatusBaseline):
+    """:class:`EgoMLP` weights behind the baseline interface."""
+
+    name, label = "ego_mlp", LABELS["ego_mlp"]
+
+    def __init__(self, model: EgoMLP) -> None:
+        self.model = model.eval()
+
+    @torch.no_grad()
+    def plan(self, ego_history: np.ndarray, command: np.ndarray) -> np.ndarray:
+        h = _history(ego_history)
+        if h.shape[1] != self.model.history_steps:
+            raise ConfigError(f"ego_mlp: ego_history: expected {self.model.history_steps} past steps, got {h.shape[1]}")
+        out = self.model(torch.as_tensor(h, dtype=torch.float32), torch.as_tensor(np.asarray(command), dtype=torch.long))
+        return out.double().numpy()
+
+
+# ----------------------------------------------------------------------------------------------
+# Scoring through uncad.eval
+# ----------------------------------------------------------------------------------------------
+
+
+def baseline_predictions(baseline: EgoStatusBaseline, samples: Sequence):
+    """:class:`uncad.eval.Predictions` of ``baseline`` on ``samples``: the plan is both the
+    selected and the top-scored one; no map, no detections, no selection flags."""
+    from .eval import Predictions
+
+    hist = np.stack([np.asarray(s.inputs.ego_history) for s in samples])
+    command = np.array([int(s.inputs.command) for s in samples], np.int64)
+    traj = baseline.plan(hist, command)
+    n = len(samples)
+    return Predictions(traj=traj, top=traj, command=command, selected=np.zeros(n, np.int64), changed=np.zeros(n, bool),
+                       map_points=None, map_scores=None, map_scale=None, flags={}, sample_ids=[s.meta.sample_id for s in samples])
+
+
+def load_baselines(names: Sequence[str] = BASELINES, mlp_checkpoint: str | Path | None = None) -> list[EgoStatusBaseline]:
+    """The named baselines; ``ego_mlp`` reads ``mlp_checkpoint`` (default the shipped ``checkpoints/ego_mlp``)."""
+    out: list[EgoStatusBaseline] = []
+    for n in names:
+        if n == "constant_velocity":
+            out.append(ConstantVelocity())
+        elif n == "ego_mlp":
+            out.append(EgoMLPBaseline(load_ego_mlp(mlp_checkpoint or default_mlp_checkpoint())))
+        else:
+            raise ConfigError(f"baselines: expected names from {', '.join(BASELINES)}, got {n!r}")
+    return out
+
+
+def score_baselines(samples: Sequence, cfg=None, targets=None, names: Sequence[str] = BASELINES, mlp_checkpoint=None,
+                    results_out: Optional[dict] = None) -> dict[str, dict]:
+    """``{name: report}`` of each baseline on ``samples`` (the report of :func:`uncad.eval.score`,
+    with ``"baseline"`` = its table label); ``results_out[name]`` receives its per-sample results."""
+    from .eval import EvalConfig, score
+
+    cfg = cfg or EvalConfig()
+    reports = {}
+    for b in load_baselines(names, mlp_checkpoint):
+        res: dict = {}
+        rep = score(baseline_predictions(b, samples), samples, cfg, targets=targets, results_out=res)
+        rep.update(baseline=b.label, model={"name": b.name, "family": MLP_FAMILY, "overrides": {}})
+        reports[b.name] = rep
+        if results_out is not None:
+            results_out[b.name] = res
+    return reports
+
+
+# ----------------------------------------------------------------------------------------------
+# Training the MLP
+# ----------------------------------------------------------------------------------------------
+
+
+def default_mlp_checkpoint() -> Path:
+    from .demo import repo_root
+
+    return repo_root() / "checkpoints" / MLP_NAME
+
+
+def ego_status_arrays(samples: Sequence, mirror: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """history [N, H, 2], command [N], future [N, T, 2], future mask [N, T] of ``samples``;
+    ``mirror`` appends every sample mirrored (y -> -y, LEFT <-> RIGHT), as the training's
+    ``mirror_prob`` augmentation does at random."""
+    hist = np.stack([s.inputs.ego_history for s in samples]).astype(np.float32)
+    cmd = np.array([int(s.inputs.command) for s in samples], np.int64)
+    fut = np.stack([s.targets.ego_future for s in samples]).astype(np.float32)
+    mask = np.stack([s.targets.ego_future_mask for s in samples]).astype(bool)
+    if mirror:
+        from .scene import Command
+
+        flip = np.array([1.0, -1.0], np.float32)
+        swap = np.array([int(Command.LEFT), int(Command.RIGHT), int(Command.STRAIGHT)])  # RIGHT(0)->LEFT, LEFT(1)->RIGHT
+        hist, fut = np.concatenate([hist, hist * flip]), np.concatenate([fut, fut * flip])
+        cmd, mask = np.concatenate([cmd, swap[cmd]]), np.concatenate([mask, mask])
+    return hist, cmd, fut, mask
+
+
+def train_ego_mlp(hist: np.ndarray, cmd: np.ndarray, fut: np.ndarray, mask: np.ndarray, steps: int = 3000, batch_size: int = 256,
+                  lr: float = 1e-3, seed: int = 0, hidden: int = 128) -> tuple[EgoMLP, list[float]]:
+    """Fit an :class:`EgoMLP` by AdamW on the masked mean L2 distance per waypoint (the DE
+    metric), cosine learning-rate decay; batches drawn by a seeded generator. Returns the model
+    and the loss every 100 steps."""
+    if steps < 1 or batch_size < 1 or not len(hist):
+        raise ConfigError(f"fit-ego-mlp: expected steps >= 1, batch_size >= 1 and samples, got {steps}, {batch_size}, {len(hist)}")
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    model = EgoMLP(hist.shape[1], fut.shape[1], hidden)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=lr * 0.05)
+    h, c, f, m = (torch.as_tensor(x) for x in (hist, cmd, fut, mask))
+    m = m.float()
+    losses = []
+    model.train()
+    for step in range(steps):
+        idx = torch.randint(0, len(h), (batch_size,), generator=gen)
+        pred = model(h[idx], c[idx])
+        err = torch.linalg.vector_norm(pred - f[idx], dim=-1)  # [b, T]
+        loss = (err * m[idx]).sum() / m[idx].sum().clamp_min(1.0)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % 100 == 0 or step == steps - 1:
+            losses.append(float(loss.detach()))
+    return model.eval(), losses
+
+
+def training_samples(config: str | Path, seed: int = 0) -> tuple[list, dict]:
+    """The training samples the config's data section lists (each spec loaded once, repeated as
+    listed) and a summary of that mixture."""
+    from .config import load_config
+    from .train import TrainConfig, load_split
+
+    cfg = load_config(config, TrainConfig)
+    cache: dict[str, list] = {}
+    samples: list = []
+    for spec in cfg.data.train:
+        if spec not in cache:
+            cache[spec] = load_split(spec, cfg.data, seed)
+        samples += cache[spec]
+    return samples, {"train": list(cfg.data.train), "mirror_prob": cfg.data.augment.get("mirror_prob", 0.0), "num_samples": len(samples)}
+
+
+def fit_ego_mlp(out: str | Path, config: str | Path, steps: int = 3000, seed: int = 0, batch_size: int = 256, lr: float = 1e-3,
+                hidden: int = 128) -> Path:
+    """Train the ego-status MLP on the config's training mixture and write it as a checkpoint
+    folder (``model.safetensors`` + ``state.json``, :func:`uncad.checkpoint.save_checkpoint`)."""
+    from . import checkpoint as ck
+
+    t0 = time.perf_counter()
+    samples, mix = training_samples(config, seed)
+    hist, cmd, fut, mask = ego_status_arrays(samples, mirror=mix["mirror_prob"] > 0)
+    t_data = time.perf_counter() - t0
+    model, losses = train_ego_mlp(hist, cmd, fut, mask, steps, batch_size, lr, seed, hidden)
+    t_fit = time.perf_counter() - t0 - t_data
+    ident = ck.ModelIdentity(name=MLP_NAME, family=MLP_FAMILY, overrides={})
+    cfg = {"data": {**mix, "config": str(config), "mirror_copies": bool(mix["mirror_prob"] > 0)}, "seed": seed, "steps": steps,
+           "batch_size": batch_size, "lr": lr, "hidden": hidden, "history_steps": int(hist.shape[1]), "future_steps": int(fut.shape[1]),
+           "scale": model.scale}
+    folder = ck.save_checkpoint(out, model, ident, step=steps, epoch=0, metrics={"train_l2": losses[-1]}, config=cfg,
+                                extra={"loss_every_100": losses, "data_seconds": round(t_data, 1), "fit_seconds": round(t_fit, 1)})
+    print(f"ego-status MLP: {len(hist)} training examples ({mix['num_samples']} samples{' + mirrored' if mix['mirror_prob'] > 0 else ''}), "
+          f"{steps} steps, final train L2 {losses[-1]:.3f} m; data {t_data:.0f} s, fit {t_fit:.0f} s; wrote {folder}")
+    return folder
+
+
+def load_ego_mlp(path: str | Path) -> EgoMLP:
+    """The :class:`EgoMLP` of a checkpoint folder written by :func:`fit_ego_mlp` (checked, no pickle)."""
+    from . import checkpoint as ck
+
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: no ego-status MLP checkpoint (write one with `uncad fit-ego-mlp --out {path}`)")
+    state = ck.read_state(path)
+    if state["model"].get("name") != MLP_NAME:
+        raise CheckpointError(f"{path}: model.name: expected {MLP_NAME!r}, got {state['model'].get('name')!r}")
+    c = state["config"]
+    model = EgoMLP(int(c["history_steps"]), int(c["future_steps"]), int(c["hidden"]), float(c["scale"]))
+    ck.load_weights(model, path)
+    return model.eval()
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    torch.set_num_threads(max(1, args.threads))
+    fit_ego_mlp(args.out, args.config, args.steps, args.seed, args.batch_size, args.lr, args.hidden)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from .demo import repo_root
+
+    p = sub.add_parser("fit-ego-mlp", help="train the ego-status MLP baseline (ego history + command -> plan) and save it",
+                       description="Train the ego-status-only MLP baseline (AD-MLP style: no sensor input) on the training mixture "
+                       "of a config's data section and write it as a checkpoint folder; `uncad eval --baselines` and `uncad demo` "
+                       "read checkpoints/ego_mlp.")
+    p.add_argument("--out", default=str(default_mlp_checkpoint()), help="checkpoint folder to write (default: the shipped checkpoints/ego_mlp)")
+    p.add_argument("--config", default=str(repo_root() / "configs" / "vad_base.yaml"), help="training config whose data section is used")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--hidden", type=int, default=128)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.set_defaults(func=_cmd_fit)
+
+
+__all__ = ["EgoStatusBaseline", "ConstantVelocity", "EgoMLP", "EgoMLPBaseline", "baseline_predictions", "score_baselines", "load_baselines",
+           "train_ego_mlp", "fit_ego_mlp", "load_ego_mlp", "ego_status_arrays", "BASELINES", "LABELS"]
