@@ -60,7 +60,8 @@ def test_shipped_mlp_beats_a_zero_plan_and_is_near_constant_velocity_on_real_val
     # measured: constant velocity 0.754 m, MLP 0.804 m, zero plan 5.62 m (90 scored samples)
     assert de["constant_velocity"] == pytest.approx(0.754, abs=0.005)
     assert de["ego_mlp"] < 0.2 * de_zero and de["ego_mlp"] < de["constant_velocity"] + 0.15
-    assert reps["ego_mlp"]["not_scored"] == {"map": "no map output (ego-status baseline)", "detection": "no agent detections (ego-status baseline)"}
+    assert reps["ego_mlp"]["not_scored"] == {"map": "no map output (ego-status baseline)",
+                                             "detection": "no agent detections (ego-status baseline)"}
     model = load_ego_mlp(default_mlp_checkpoint())
     assert isinstance(model, EgoMLP) and sum(p.numel() for p in model.parameters()) < 50_000
 
@@ -80,7 +81,8 @@ def test_fit_ego_mlp_cli_writes_a_loadable_checkpoint(tmp_path):
     from uncad.cli import main
 
     cfg = tmp_path / "c.yaml"
-    cfg.write_text(yaml.safe_dump({"name": "x", "model": {"name": "vad_base_tiny"}, "data": {"train": ["real-train"], "augment": {"mirror_prob": 0.5}}}))
+    data = {"train": ["real-train"], "augment": {"mirror_prob": 0.5}}
+    cfg.write_text(yaml.safe_dump({"name": "x", "model": {"name": "vad_base_tiny"}, "data": data}))
     assert main(["fit-ego-mlp", "--out", str(tmp_path / "mlp"), "--config", str(cfg), "--steps", "30"]) == 0
     model = load_ego_mlp(tmp_path / "mlp")
     assert model(torch.zeros(1, 2, 2), torch.tensor([2])).shape == (1, 6, 2)

@@ -162,7 +162,8 @@ def test_eval_save_predictions_is_reproduced_exactly_by_evaluate(tmp_path, capsy
     torch.manual_seed(0)
     folder = _save(create_model("sparsedrive_uncad_tiny"), tmp_path / "ck")
     npz = tmp_path / "pred.npz"
-    args = ["eval", str(folder), "--data", "real-val", "--limit", "12", "--out", str(tmp_path / "out"), "--threads", "1", "--save-predictions", str(npz)]
+    args = ["eval", str(folder), "--data", "real-val", "--limit", "12", "--out", str(tmp_path / "out"), "--threads", "1",
+            "--save-predictions", str(npz)]
     assert main(args) == 0
     printed = capsys.readouterr().out
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
@@ -185,7 +186,8 @@ def test_eval_save_predictions_is_reproduced_exactly_by_evaluate(tmp_path, capsy
 def test_eval_baselines_adds_the_ego_status_rows(tmp_path, capsys):
     torch.manual_seed(0)
     folder = _save(create_model("vad_base_tiny"), tmp_path / "ck")
-    assert main(["eval", str(folder), "--data", "real-val", "--limit", "10", "--out", str(tmp_path / "out"), "--threads", "1", "--baselines"]) == 0
+    args = ["eval", str(folder), "--data", "real-val", "--limit", "10", "--out", str(tmp_path / "out"), "--threads", "1", "--baselines"]
+    assert main(args) == 0
     printed = capsys.readouterr().out
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
     assert set(rep["baselines"]) == {"constant_velocity", "ego_mlp"}

@@ -42,12 +42,13 @@ def test_recall_precision_and_ap_of_a_hand_built_scene():
     assert r.ap_class["vehicle"] == pytest.approx((2 * 40 / 90 + 2) / 4) and r.ap_class["pedestrian"] == pytest.approx(0.4)
     assert np.isnan(r.ap_class["cyclist"]) and r.mean_ap == pytest.approx(((2 * 40 / 90 + 2) / 4 + 0.4) / 2)  # classes without GT left out
     d = r.to_dict()
-    assert d["unit"] == "fraction" and d["ap_class"]["cyclist"] is None and d["num_gt_class"] == {"vehicle": 2, "pedestrian": 1, "cyclist": 0, "other": 0}
+    assert d["unit"] == "fraction" and d["ap_class"]["cyclist"] is None
+    assert d["num_gt_class"] == {"vehicle": 2, "pedestrian": 1, "cyclist": 0, "other": 0}
 
 
 def test_score_threshold_is_the_selection_one_and_inclusive_counts_equality():
-    assert (DetectionConfig.for_family("vad").score_threshold, DetectionConfig.for_family("vad").score_inclusive) == (0.4, False)
-    assert (DetectionConfig.for_family("sparsedrive").score_threshold, DetectionConfig.for_family("sparsedrive").score_inclusive) == (0.35, True)
+    vad, sd = DetectionConfig.for_family("vad"), DetectionConfig.for_family("sparsedrive")
+    assert (vad.score_threshold, vad.score_inclusive, sd.score_threshold, sd.score_inclusive) == (0.4, False, 0.35, True)
     r = detection_metrics(*_preds(), GT, GT_CLS, VISIBLE, DetectionConfig(score_threshold=0.2, score_inclusive=True))
     assert (r.num_pred_kept, r.num_tp, r.recall_2m_all, r.precision_2m) == (5, 3, 1.0, 0.6)
     r = detection_metrics(*_preds(), GT, GT_CLS, VISIBLE, DetectionConfig(score_threshold=0.2, score_inclusive=False))

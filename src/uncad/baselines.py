@@ -280,7 +280,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Train the ego-status-only MLP baseline (AD-MLP style: no sensor input) on the training mixture "
                        "of a config's data section and write it as a checkpoint folder; `uncad eval --baselines` and `uncad demo` "
                        "read checkpoints/ego_mlp.")
-    p.add_argument("--out", default=str(default_mlp_checkpoint()), help="checkpoint folder to write (default: the shipped checkpoints/ego_mlp)")
+    p.add_argument("--out", default=str(default_mlp_checkpoint()),
+                   help="checkpoint folder to write (default: the shipped checkpoints/ego_mlp)")
     p.add_argument("--config", default=str(repo_root() / "configs" / "vad_base.yaml"), help="training config whose data section is used")
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch-size", type=int, default=256)

@@ -281,7 +281,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")
     p.add_argument("--no-baselines", action="store_true", help="leave out the ego-status baseline rows (constant velocity and the "
                    "ego-status MLP, which see only the ego history and the command; on by default)")
-    p.add_argument("--ego-mlp", default="", metavar="DIR", help="ego-status MLP checkpoint of the baseline row (default checkpoints/ego_mlp, "
+    p.add_argument("--ego-mlp", default="", metavar="DIR",
+                   help="ego-status MLP checkpoint of the baseline row (default checkpoints/ego_mlp, "
                    "written by `uncad fit-ego-mlp`)")
     p.set_defaults(func=_cmd_demo)
 

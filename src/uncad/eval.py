@@ -142,7 +142,8 @@ def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, d
         ids.extend(s.meta.sample_id for s in samples[start : start + batch_size])
     arrays = {k: (np.concatenate(v) if v else None) for k, v in parts.items()}
     sel_cfg = planner.selection_config() if hasattr(planner, "selection_config") else None
-    thr = {} if sel_cfg is None else {"agent_score_threshold": float(sel_cfg.agent_score_min), "agent_score_inclusive": bool(sel_cfg.agent_score_inclusive)}
+    thr = {} if sel_cfg is None else {"agent_score_threshold": float(sel_cfg.agent_score_min),
+                                      "agent_score_inclusive": bool(sel_cfg.agent_score_inclusive)}
     return Predictions(**arrays, flags={k: np.concatenate(v) for k, v in flags.items() if v}, sample_ids=ids, **thr)
 
 
@@ -314,7 +315,8 @@ def _frac(v: Optional[float], spread: Optional[float] = None) -> str:
 def perception_table(rows: dict[str, dict]) -> str:
     """Markdown: one row per named report with its detection metrics (fractions, 0-1) and map
     mAP; "–" plus the reason for a row without them (the ego-status baselines)."""
-    head = "| Method | " + " | ".join(label for _, label in DETECTION_COLUMNS) + " | score threshold | GT agents (visible) | map mAP | note |"
+    head = "| Method | " + " | ".join(label for _, label in DETECTION_COLUMNS)
+    head += " | score threshold | GT agents (visible) | map mAP | note |"
     lines = [head, "|---|" + "---:|" * (len(DETECTION_COLUMNS) + 3) + "---|"]
     for label, rep in rows.items():
         det, ap = rep.get("detection"), rep.get("map_ap")
@@ -323,7 +325,8 @@ def perception_table(rows: dict[str, dict]) -> str:
         thr = f"{'≥' if det['score_inclusive'] else '>'} {det['score_threshold']:g}" if det else "–"
         counts = f"{det['num_gt']} ({'–' if det['num_gt_visible'] is None else det['num_gt_visible']})" if det else "–"
         note = "; ".join(f"{k}: {v}" for k, v in why.items())
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {thr} | {counts} | {_frac(ap['mean_ap'], ap.get('spread', {}).get('mean_ap')) if ap else '–'} | {note} |")
+        map_ap_cell = _frac(ap["mean_ap"], ap.get("spread", {}).get("mean_ap")) if ap else "–"
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {thr} | {counts} | {map_ap_cell} | {note} |")
     lines += ["", "Fractions (0-1). Detection: centre distance, greedy by score; recall/precision count the predictions above the "
               "selection's agent score threshold; recall visible = GT agents with a pixel in the raster's current occupancy channel; "
               "mAP: nuScenes-style centre-distance AP over 0.5/1/2/4 m, mean over classes with GT (docs/metrics.md)."]
@@ -360,7 +363,8 @@ def report_markdown(report: dict, title: str) -> str:
     if det:
         out += ["", f"## Agent detection (centre distance; fractions 0-1; counted at agent score "
                 f"{'≥' if det['score_inclusive'] else '>'} {det['score_threshold']:g})", "",
-                f"recall@2m over visible GT agents {_frac(det['recall_2m'])} ({det['num_gt_visible']} visible), over all GT agents in the ROI "
+                f"recall@2m over visible GT agents {_frac(det['recall_2m'])} ({det['num_gt_visible']} visible), "
+                "over all GT agents in the ROI "
                 f"{_frac(det['recall_2m_all'])} ({det['num_gt']}); precision@2m {_frac(det['precision_2m'])} ({det['num_tp']} of "
                 f"{det['num_pred_kept']} kept predictions); mAP {_frac(det['mean_ap'])}.", "",
                 "| class | AP 0.5 m | 1 m | 2 m | 4 m | mean | GT agents |", "|---|---:|---:|---:|---:|---:|---:|"]
@@ -563,7 +567,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")
     p.add_argument("--baselines", action="store_true", help="also score the ego-status baselines (constant velocity, ego-status MLP) "
                    "on the same samples: rows of the printed tables, report.json key \"baselines\"")
-    p.add_argument("--ego-mlp", default="", metavar="DIR", help="with --baselines: the ego-status MLP checkpoint (default checkpoints/ego_mlp)")
+    p.add_argument("--ego-mlp", default="", metavar="DIR",
+                   help="with --baselines: the ego-status MLP checkpoint (default checkpoints/ego_mlp)")
     p.add_argument("--save-predictions", default="", metavar="FILE", help="write every sample's selected plan, all candidates, map "
                    "elements (points, b, class scores) and agent boxes with scores as an .npz that `uncad evaluate --predictions` scores "
                    "(it reproduces this report's planning, map and detection numbers)")

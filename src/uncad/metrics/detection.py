@@ -59,7 +59,8 @@ class DetectionConfig:
         if not (self.match_distance > 0 and all(t > 0 for t in self.ap_thresholds) and self.ap_thresholds):
             raise ContractError(f"DetectionConfig: expected positive distances, got {self.match_distance} and {self.ap_thresholds}")
         if not (0 <= self.min_recall < 1 and 0 <= self.min_precision < 1):
-            raise ContractError(f"DetectionConfig: expected min_recall/min_precision in [0, 1), got {self.min_recall}, {self.min_precision}")
+            raise ContractError(f"DetectionConfig: expected min_recall/min_precision in [0, 1), "
+                                f"got {self.min_recall}, {self.min_precision}")
 
     @classmethod
     def for_family(cls, family: str, **overrides) -> "DetectionConfig":
@@ -238,7 +239,8 @@ def detection_metrics(
     boxes, scores = _np(pred_boxes).astype(np.float64), _np(pred_scores).astype(np.float64)
     nc = config.num_classes
     if boxes.ndim != 3 or boxes.shape[-1] != 5 or scores.shape != boxes.shape[:2] + (nc,):
-        raise ContractError(f"detection_metrics: expected pred_boxes [B, A, 5] and pred_scores [B, A, {nc}], got {boxes.shape} and {scores.shape}")
+        raise ContractError(f"detection_metrics: expected pred_boxes [B, A, 5] and pred_scores [B, A, {nc}], "
+                            f"got {boxes.shape} and {scores.shape}")
     if not (np.isfinite(boxes).all() and np.isfinite(scores).all()):
         raise ContractError("detection_metrics: pred_boxes/pred_scores: expected finite values, got NaN or inf")
     if scores.size and (scores.min() < 0 or scores.max() > 1):
