@@ -72,7 +72,12 @@ def report(model, val, step: int, cpu_min: float) -> dict:
     if rep.get("calibration"):
         cov = rep["calibration"]["coverage"]["all"]
         out["coverage"] = {k: v["empirical"] for k, v in cov.items()}
-    out.update(detection_at_2m(model, val, float(sel.agent_score_min)))
+    det = rep.get("detection") or {}
+    quick = detection_at_2m(model, val, float(sel.agent_score_min))
+    # recall_2m / precision_2m: the eval report's (GT visible in the raster; the selection's
+    # threshold); recall_roi_2m: the quick greedy check over every GT agent in the ROI.
+    out.update(recall_2m=det.get("recall_2m", quick["recall_2m"]), precision_2m=det.get("precision_2m", quick["precision_2m"]),
+               recall_2m_all=det.get("recall_2m_all"), det_map=det.get("mean_ap"), recall_roi_2m=quick["recall_2m"])
     pl = rep["planning"]["stp3"]["all"]
     out["selected"] = {m: pl[m]["columns"]["avg"] for m in ("l2", "collision_grid", "dacr")}
     out["top"] = {m: rep["selection"]["top_plan_stp3"][m]["columns"]["avg"] for m in ("l2", "collision_grid", "dacr")}

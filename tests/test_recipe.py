@@ -198,3 +198,40 @@ def test_views_spec_is_refused_nested():
         load_scenes("views:")
     with pytest.raises(ConfigError, match="views:SPEC"):
         load_scenes("views:views:real-train")
+
+
+def test_offset_field_target_points_to_the_nearest_line():
+    """A perfect field (the true vectors) scores 0 loss; a zero field scores the mean distance / range."""
+    from uncad.model.map_head import DenseMapOutput
+    from uncad.model.map_loss import MapLossConfig, _field_loss
+
+    s, _ = build_samples(_scene())
+    _, targets = collate(s[3:4])
+    from uncad.model.encoders import cell_centers
+
+    centres = cell_centers(30, 15, ((-30.0, 30.0), (-15.0, 15.0))).reshape(-1, 2)
+    gt, gcls, gmask = targets.map_points, targets.map_cls.long(), targets.map_mask
+    d, near = _polyline_distance(centres, gt, nearest=True)
+    assert torch.allclose((near - centres[None, :, None]).norm(dim=-1), d, atol=2e-3)  # cdist uses the matmul form
+    # Two boundaries at y = -2 and y = 5.5 (ego frame): the true field of a cell at y is vertical.
+    bd = int(MapClass.BOUNDARY)
+    truth = torch.zeros(1, 3, centres.shape[0], 2)
+    y = centres[:, 1]
+    nearest_y = torch.where((y - (-2.0)).abs() < (y - 5.5).abs(), -2.0, 5.5)
+    truth[0, bd, :, 1] = nearest_y - y
+    dense = DenseMapOutput(logits=torch.zeros(1, 3, centres.shape[0]), points=torch.zeros(1, centres.shape[0], 20, 2), centres=centres,
+                           cell=(2.0, 2.0), field=truth)
+    cfg = MapLossConfig()
+    assert float(_field_loss(dense, d, near, gcls, gmask, cfg)) < 0.05  # densified points: the nearest lies <= 0.4 m along x
+    zero = DenseMapOutput(dense.logits, dense.points, centres, (2.0, 2.0), torch.zeros_like(truth))
+    assert float(_field_loss(zero, d, near, gcls, gmask, cfg)) > 0.2
+
+
+def test_offset_field_needs_the_dense_head():
+    with pytest.raises(ConfigError, match="map_offset_field"):
+        PlannerConfig(map_offset_field=True)
+    m = create_model("sparsedrive_uncad_tiny", **RECIPE, map_offset_field=True)
+    s, _ = build_samples(_scene())
+    inputs, targets = collate(s[3:6])
+    losses = m.loss(m(inputs), targets)
+    assert torch.isfinite(losses["map_dense_field"]) and losses["map_dense_field"] > 0

@@ -66,6 +66,8 @@ class PlannerConfig:
                             (:class:`uncad.model.map_head.MapHeadConfig`)
     map_dense_aux           train the map head's dense per-cell head (BEV segmentation) as an
                             auxiliary loss even with learned queries
+    map_offset_field        the dense head also regresses, per class, the vector from each BEV cell
+                            to the nearest element point (``MapHeadConfig.offset_field``)
     agent_query_init        "learned" agent references or "dense" CenterNet-style proposals
                             (:class:`uncad.model.motion.AgentHeadConfig`)
     encoder_stages          stride-2 stages of the raster encoder: 3 -> 15 x 8 tokens (4 m cells),
@@ -108,6 +110,7 @@ class PlannerConfig:
     camera: Optional[CameraEncoderConfig] = None
     map_query_init: str = "learned"
     map_dense_aux: bool = False
+    map_offset_field: bool = False
     agent_query_init: str = "learned"
     encoder_stages: int = 3
     plan_prior: str = "none"
@@ -126,6 +129,8 @@ class PlannerConfig:
             raise ConfigError("PlannerConfig.ucas: expected mue=True (UCAS needs the Laplace scale b), got mue=False")
         if self.cas and self.ucas:
             raise ConfigError("PlannerConfig.cas: expected at most one of cas / ucas, got both")
+        if self.map_offset_field and not (self.map_dense_aux or self.map_query_init == "dense"):
+            raise ConfigError("PlannerConfig.map_offset_field: expected map_dense_aux=True or map_query_init='dense' (the field is a dense-head output)")
         if self.map_head_mode not in (None, "global", "sampling"):
             raise ConfigError(f"PlannerConfig.map_head_mode: expected None, 'global' or 'sampling', got {self.map_head_mode!r}")
         if self.encoder_stages not in (1, 2, 3, 4):
@@ -171,7 +176,8 @@ class Planner(nn.Module):
                                                                  groups=min(8, c.dim // 4)))
         self.map_head = MapDecoder(MapHeadConfig(num_queries=c.map_queries, num_points=c.map_points, dim=c.dim, layers=c.layers, heads=c.heads,
                                                  ffn=c.ffn, laplace=c.mue, mode=c.map_head_mode or mode, roi=c.roi,
-                                                 query_init=c.map_query_init, dense_aux=c.map_dense_aux))
+                                                 query_init=c.map_query_init, dense_aux=c.map_dense_aux,
+                                                 offset_field=c.map_offset_field))
         self.uncertainty = UncertaintyEncoder(UncertaintyConfig(dim=c.dim, hidden=c.unc_hidden)) if c.ugpnp else None
         agent_cfg = AgentHeadConfig(num_queries=c.agent_queries, dim=c.dim, layers=c.layers, heads=c.heads, ffn=c.ffn, mode=mode, roi=c.roi,
                                     motion_modes=c.motion_modes, motion_layers=c.motion_layers, steps=c.steps,

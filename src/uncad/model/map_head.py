@@ -58,6 +58,11 @@ class MapHeadConfig:
     dense_aux    build the dense per-cell head (BEV segmentation + per-cell polyline) and train
                  it as an auxiliary loss even with learned queries: a dense, per-pixel signal
                  that teaches the encoder where map elements are far sooner than set matching
+    offset_field with the dense head, also regress per class the vector from each cell to the
+                 nearest element point (within ``field_range`` metres): the BEV features then
+                 encode where the nearest line is, which is exactly what a point sampling them
+                 needs to move onto it
+    field_range  metres; cells farther than this from every element of a class are not trained
     """
 
     num_queries: int = 100
@@ -76,6 +81,8 @@ class MapHeadConfig:
     dropout: float = 0.0
     query_init: str = "learned"
     dense_aux: bool = False
+    offset_field: bool = False
+    field_range: float = 6.0
 
     @property
     def has_dense(self) -> bool:
@@ -129,12 +136,15 @@ class DenseMapOutput:
     points  [B, L, P, 2] polyline per cell, metres, ego frame
     centres [L, 2] cell centres, metres
     cell    (dx, dy) cell size, metres
+    field   [B, C, L, 2] or None: per class, the vector (metres) from each cell centre to the
+            nearest point of an element of that class (``MapHeadConfig.offset_field``)
     """
 
     logits: Tensor
     points: Tensor
     centres: Tensor
     cell: tuple
+    field: Optional[Tensor] = None
 
 
 class _PointHead(nn.Module):
@@ -221,6 +231,7 @@ class MapDecoder(nn.Module):
         if cfg.has_dense:
             self.dense_cls = nn.Conv2d(d, cfg.num_classes, 1)
             self.dense_reg = nn.Conv2d(d, 2 * p, 1)
+            self.dense_field = nn.Conv2d(d, 2 * cfg.num_classes, 1) if cfg.offset_field else None
             self.dense_proj = nn.Linear(d, d)
             nn.init.constant_(self.dense_cls.bias, -math.log(99.0))  # focal-loss prior p = 0.01
             with torch.no_grad():
@@ -247,7 +258,11 @@ class MapDecoder(nn.Module):
         tok = feats.tokens.gather(1, top.unsqueeze(-1).expand(bsz, m, feats.tokens.shape[-1]))
         q = self.query.weight.unsqueeze(0) + self.dense_proj(tok)
         (x0, x1), (y0, y1) = feats.bev_extent
-        dense = DenseMapOutput(logits=logits, points=denormalise_xy(points_n, cfg.roi), centres=centres, cell=((x1 - x0) / h, (y1 - y0) / w))
+        field = None
+        if self.dense_field is not None:  # [B, C, L, 2] metres
+            field = self.dense_field(bev).flatten(2).view(bsz, cfg.num_classes, 2, h * w).transpose(2, 3) * cfg.field_range
+        dense = DenseMapOutput(logits=logits, points=denormalise_xy(points_n, cfg.roi), centres=centres, cell=((x1 - x0) / h, (y1 - y0) / w),
+                               field=field)
         return q, inverse_sigmoid(ref.clamp(0.0, 1.0), eps=1e-3), dense
 
     def _query_pos(self, ref_n: Tensor) -> Tensor:

@@ -37,6 +37,8 @@ class MapLossConfig:
     dir_weight          1 - cosine between predicted and GT segment directions
     dense_cls_weight    per-cell focal loss of the dense query-selection head (query_init="dense")
     dense_reg_weight    its per-cell polyline L1 (normalised units, the better of both directions)
+    dense_field_weight  its offset-field L1 (``MapHeadConfig.offset_field``; metres / field_range)
+    field_range         metres, must equal the head's ``field_range``
     focal_alpha/gamma   focal loss parameters
     match               matching-cost configuration
     """
@@ -51,6 +53,8 @@ class MapLossConfig:
     match: MatchConfig = field(default_factory=MatchConfig)
     dense_cls_weight: float = 1.0
     dense_reg_weight: float = 1.0
+    dense_field_weight: float = 1.0
+    field_range: float = 6.0
 
 
 def _roi_size(ref: Tensor, roi: Extent) -> Tensor:
@@ -84,14 +88,14 @@ def layer_map_loss(pred: MapPrediction, targets: TargetBatch, cfg: MapLossConfig
     return {"cls": cls, "reg": reg, "dir": direction}, match
 
 
-def _polyline_distance(centres: Tensor, polylines: Tensor, spacing: float = 0.5, max_split: int = 16) -> Tensor:
+def _polyline_distance(centres: Tensor, polylines: Tensor, spacing: float = 0.5, max_split: int = 16, nearest: bool = False):
     """Distance ``[B, L, G]`` from each of ``centres [L, 2]`` to each polyline ``[B, G, P, 2]``.
 
     Segments are split into ``k`` equal parts (``k`` the smallest number that makes every part
     of the batch at most ``2 * spacing`` long, capped at ``max_split``) and the distance is
     taken to the nearest of those points with one ``cdist``: at most ``spacing`` metres above
     the exact distance to the segments (exact at the points), at a tenth of the exact
-    computation's CPU time.
+    computation's CPU time. With ``nearest`` also returns that nearest point ``[B, L, G, 2]``.
     """
     b, g, p, _ = polylines.shape
     seg = polylines[:, :, 1:] - polylines[:, :, :-1]  # [B, G, S, 2]
@@ -101,7 +105,11 @@ def _polyline_distance(centres: Tensor, polylines: Tensor, spacing: float = 0.5,
     dense = polylines[:, :, :-1, None] + seg[:, :, :, None] * frac[:, None]  # [B, G, S, k, 2]
     dense = torch.cat([dense.flatten(2, 3), polylines[:, :, -1:]], dim=2)  # [B, G, S*k + 1, 2]
     d = torch.cdist(centres.to(polylines.dtype).unsqueeze(0).expand(b, -1, -1), dense.flatten(1, 2))
-    return d.view(b, -1, g, dense.shape[2]).amin(-1)
+    dist, idx = d.view(b, -1, g, dense.shape[2]).min(-1)  # [B, L, G]
+    if not nearest:
+        return dist
+    pts = dense.unsqueeze(1).expand(-1, dist.shape[1], -1, -1, -1).gather(3, idx[..., None, None].expand(-1, -1, -1, 1, 2)).squeeze(3)
+    return dist, pts  # and the nearest point [B, L, G, 2]
 
 
 def dense_map_loss(dense, targets: TargetBatch, cfg: MapLossConfig = MapLossConfig()) -> dict[str, Tensor]:
@@ -120,7 +128,12 @@ def dense_map_loss(dense, targets: TargetBatch, cfg: MapLossConfig = MapLossConf
     if gt.shape[1] == 0 or not bool(gmask.any()):
         return {"cls": sigmoid_focal_loss(logits, torch.zeros_like(logits), cfg.focal_alpha, cfg.focal_gamma).sum(), "reg": logits.sum() * 0.0}
     radius = 0.5 * math.hypot(*dense.cell)
-    d = _polyline_distance(dense.centres.to(gt.dtype), gt)  # [B, L, G]
+    field_loss = None
+    if dense.field is not None:
+        d, near_pts = _polyline_distance(dense.centres.to(gt.dtype), gt, nearest=True)  # [B, L, G], [B, L, G, 2]
+        field_loss = _field_loss(dense, d, near_pts, gcls, gmask, cfg)
+    else:
+        d = _polyline_distance(dense.centres.to(gt.dtype), gt)  # [B, L, G]
     d = d.masked_fill(~gmask.unsqueeze(1), float("inf"))  # [B, L, G]
     near = d <= radius
     onehot = F.one_hot(gcls.clamp(0, c - 1), c).to(logits.dtype) * gmask.unsqueeze(-1)  # [B, G, C]
@@ -129,13 +142,37 @@ def dense_map_loss(dense, targets: TargetBatch, cfg: MapLossConfig = MapLossConf
     cls = sigmoid_focal_loss(logits, target, cfg.focal_alpha, cfg.focal_gamma).sum() / num
     pos = near.any(-1)  # [B, L]
     if not bool(pos.any()):
-        return {"cls": cls, "reg": pts.sum() * 0.0}
+        out = {"cls": cls, "reg": pts.sum() * 0.0}
+        if field_loss is not None:
+            out["field"] = field_loss
+        return out
     g = d.argmin(-1)  # nearest element per cell
     bi, li = pos.nonzero(as_tuple=True)
     tgt = gt[bi, g[bi, li]]  # [K, P, 2] metres
     pred_n, tgt_n = normalise_xy(pts[bi, li], cfg.roi), normalise_xy(tgt, cfg.roi)
     l1 = torch.minimum((pred_n - tgt_n).abs().sum((-1, -2)), (pred_n - tgt_n.flip(-2)).abs().sum((-1, -2)))
-    return {"cls": cls, "reg": l1.mean()}
+    out = {"cls": cls, "reg": l1.mean()}
+    if field_loss is not None:
+        out["field"] = field_loss
+    return out
+
+
+def _field_loss(dense, d: Tensor, near_pts: Tensor, gcls: Tensor, gmask: Tensor, cfg: "MapLossConfig") -> Tensor:
+    """L1 (metres / field range) between the predicted offset field and the vector from each cell
+    to the nearest GT point of each class, over (cell, class) pairs within the field range."""
+    field = dense.field  # [B, C, L, 2]
+    c = field.shape[1]
+    rng = cfg.field_range
+    dist_c, vec_c = [], []
+    for k in range(c):  # C = 3 classes: a loop of three masked minima
+        dk = d.masked_fill(~(gmask & (gcls == k)).unsqueeze(1), float("inf"))  # [B, L, G]
+        m, j = dk.min(-1)
+        dist_c.append(m)
+        vec_c.append(near_pts.gather(2, j[..., None, None].expand(-1, -1, 1, 2)).squeeze(2))
+    dist, near = torch.stack(dist_c, 1), torch.stack(vec_c, 1)  # [B, C, L], [B, C, L, 2]
+    target = near - dense.centres.to(near.dtype)
+    use = (dist <= rng).to(field.dtype)
+    return ((field - target).abs().sum(-1) * use).sum() / (use.sum().clamp_min(1.0) * rng)
 
 
 def map_loss(layers: list, targets: TargetBatch, cfg: MapLossConfig = MapLossConfig(), dense=None) -> dict[str, Tensor]:
@@ -171,6 +208,9 @@ def map_loss(layers: list, targets: TargetBatch, cfg: MapLossConfig = MapLossCon
         out["map_dense_cls"] = cfg.dense_cls_weight * terms["cls"]
         out["map_dense_reg"] = cfg.dense_reg_weight * terms["reg"]
         out["map_total"] = out["map_total"] + out["map_dense_cls"] + out["map_dense_reg"]
+        if "field" in terms:
+            out["map_dense_field"] = cfg.dense_field_weight * terms["field"]
+            out["map_total"] = out["map_total"] + out["map_dense_field"]
     return out
 
 
