@@ -4,33 +4,43 @@
 name: sparsedrive_uncad
 out_dir: runs/train
 seed: 0
-threads: 2
+threads: 1
 model:
   name: sparsedrive_uncad
-  overrides: {}
+  overrides:
+    # The CPU training recipe (docs/training_recipe.md): 2 encoder stages (30 x 15 BEV cells of
+    # 2 m), CenterNet-style dense agent proposals, a dense map segmentation + offset-field
+    # auxiliary loss, map features sampled at the element points, constant-velocity plan prior.
+    encoder_stages: 2
+    agent_query_init: dense
+    map_dense_aux: true
+    map_offset_field: true
+    map_head_mode: sampling
+    plan_prior: cv
   anchors: fit
 data:
-  # Procedural scenes give volume (~4,200 samples); the 263 real-train samples are listed four
-  # times so real driving is ~20% of what the planner sees. real-val is never trained on.
-  train: [real-train, real-train, real-train, real-train, "procedural:150:1"]
+  # Real driving first: the 263 real-train samples listed four times, every tracked vehicle of
+  # the training logs as an ego (views:real-train, ~9,000 samples from the same logs), and
+  # procedural scenes for volume (~4,200). real-val is never trained on.
+  train: [real-train, real-train, real-train, real-train, "views:real-train", "procedural:150:1"]
   val: ""
   batch_size: 16
   augment: {mirror_prob: 0.5}
   cache_dir: cache/samples
 optim:
-  lr: 0.001
+  lr: 0.002
   weight_decay: 0.01
   warmup_steps: 50
   min_lr_ratio: 0.05
   grad_clip: 10.0
 schedule:
   epochs: 0
-  max_steps: 500  # x 16 = 8,000 samples (~1.5 passes), a few minutes per model on 2 free cores
+  max_steps: 1500  # x 16 = 24,000 samples (~1.7 passes); ~20 CPU-minutes per model on one thread
 checkpoint:
-  every_steps: 250
+  every_steps: 100
   keep_last: 1
   keep_best: 0
 log:
   every_steps: 10
   tensorboard: true
-  progress: true
+  progress: false
