@@ -118,7 +118,7 @@ def tiny_val(seed: int) -> list[Sample]:
 def tiny_config(tmp_path: Path, name="run", **kw) -> TrainConfig:
     base = TrainConfig(
         name=name, out_dir=str(tmp_path), seed=3, device="cpu", threads=1,
-        model=ModelSection(name="test_train:make_tiny", overrides={"width": 8}),
+        model=ModelSection(name="test_train:make_tiny", overrides={"width": 8}, allow_custom=True),
         data=DataSection(train=("py:test_train:tiny_samples",), val="py:test_train:tiny_val", batch_size=8),
         optim=OptimSection(lr=1e-2, warmup_steps=3),
         schedule=ScheduleSection(epochs=3),

@@ -32,7 +32,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from .errors import CheckpointError
+from .errors import CheckpointError, ConfigError
+from .safe_io import check_regular, read_text
 
 FORMAT = "uncad-checkpoint/1"
 MODEL_FILE = "model.safetensors"
@@ -43,6 +44,13 @@ STEP_PREFIX = "step-"
 # A safetensors header is JSON; anything far beyond this is garbage, not a header.
 _MAX_HEADER_BYTES = 100 * 1024 * 1024
 _PICKLE_SUFFIXES = (".pt", ".pth", ".ckpt", ".pkl", ".pickle", ".bin")
+# state.json holds scalars and the run config; a few MB at most in any real run.
+MAX_STATE_BYTES = 32 * 1024 * 1024
+MAX_TENSOR_FILE_BYTES = 64 * 1024**3
+_DTYPE_BYTES = {"BOOL": 1, "U8": 1, "I8": 1, "F8_E5M2": 1, "F8_E4M3": 1, "I16": 2, "U16": 2, "F16": 2, "BF16": 2,
+                "I32": 4, "U32": 4, "F32": 4, "I64": 8, "U64": 8, "F64": 8}
+_TORCH_DTYPE = {torch.bool: "BOOL", torch.uint8: "U8", torch.int8: "I8", torch.int16: "I16", torch.float16: "F16",
+                torch.bfloat16: "BF16", torch.int32: "I32", torch.float32: "F32", torch.int64: "I64", torch.float64: "F64"}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -57,12 +65,17 @@ def _refuse_pickle(path: Path, head: bytes) -> None:
         raise CheckpointError(f"{path}: a pickle file; refused without unpickling (uncad reads only safetensors)")
 
 
-def read_tensors(path: str | Path) -> dict[str, torch.Tensor]:
-    """Load a safetensors file after checking it is one and complete (never unpickles)."""
+def _tensor_error(p: Path):
+    return lambda expected, got: CheckpointError(f"{p}: expected {expected}, got {got}")
+
+
+def read_header(path: str | Path) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """``{name: (dtype, shape)}`` of a safetensors file from its header alone, after checking the
+    file is a regular, complete safetensors file (no pickle, no tensor data read)."""
     p = Path(path)
-    if not p.is_file():
+    if not p.exists():
         raise CheckpointError(f"{p}: file not found")
-    size = p.stat().st_size
+    size = check_regular(p, _tensor_error(p), MAX_TENSOR_FILE_BYTES)
     with p.open("rb") as fh:
         head = fh.read(8)
         _refuse_pickle(p, head)
@@ -80,17 +93,30 @@ def read_tensors(path: str | Path) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{p}: corrupt safetensors header (not JSON)") from None
     if not isinstance(header, dict):
         raise CheckpointError(f"{p}: corrupt safetensors header (expected a mapping)")
-    ends = []
+    ends, out = [], {}
     for k, v in header.items():
         if k == "__metadata__" or not isinstance(v, dict):
             continue
         off = v.get("data_offsets", [0, 0])
         if not (isinstance(off, list) and len(off) == 2 and all(type(x) is int and x >= 0 for x in off)):
             raise CheckpointError(f"{p}: corrupt safetensors header ({str(k)[:40]}.data_offsets: expected [begin, end] byte offsets, got {str(off)[:40]})")
+        shape, dtype = v.get("shape"), v.get("dtype")
+        if not (isinstance(shape, list) and len(shape) <= 16 and all(type(x) is int and 0 <= x < 2**48 for x in shape)) or dtype not in _DTYPE_BYTES:
+            raise CheckpointError(f"{p}: corrupt safetensors header ({str(k)[:40]}: expected a known dtype and a shape, got {str(dtype)[:12]} {str(shape)[:40]})")
+        if off[1] - off[0] != math.prod(shape) * _DTYPE_BYTES[dtype]:
+            raise CheckpointError(f"{p}: corrupt safetensors header ({str(k)[:40]}: {dtype} {shape} does not fill data_offsets {off})")
         ends.append(off[1])
+        out[k] = (dtype, tuple(shape))
     need = 8 + n + max(ends, default=0)
     if size < need:
         raise CheckpointError(f"{p}: truncated (expected {need} bytes, file has {size})")
+    return out
+
+
+def read_tensors(path: str | Path) -> dict[str, torch.Tensor]:
+    """Load a safetensors file after checking it is one and complete (never unpickles)."""
+    p = Path(path)
+    read_header(p)
     try:
         return load_file(str(p))
     except (SafetensorError, OSError, ValueError) as exc:
@@ -242,6 +268,19 @@ def save_checkpoint(
     return final
 
 
+def _json_value(v: Any) -> Any:
+    """Checked overrides as the plain JSON values state.json holds (dataclasses as mappings)."""
+    import dataclasses
+
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return {f.name: _json_value(getattr(v, f.name)) for f in dataclasses.fields(v)}
+    if isinstance(v, dict):
+        return {k: _json_value(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_value(x) for x in v]
+    return v
+
+
 def _plain(cfg: Any) -> Any:
     import dataclasses
 
@@ -275,16 +314,36 @@ def resolve(path: str | Path) -> Path:
     return found
 
 
+def _read_json(sp: Path) -> Any:
+    """A checkpoint's JSON file: regular, at most MAX_STATE_BYTES, no nesting bomb, and numbers
+    uncad writes (an integer beyond int64 or ``1e999`` is refused, not turned into inf)."""
+    text = read_text(sp, lambda expected, got: CheckpointError(f"{sp}: expected {expected}, got {got}"), MAX_STATE_BYTES)
+
+    def finite(x: str) -> float:
+        v = float(x)
+        if not math.isfinite(v):
+            raise ValueError(f"number out of range: {x[:20]}")
+        return v
+
+    def small_int(x: str) -> int:
+        if len(x.lstrip("-")) > 19:  # beyond int64 (and float64 exactness): not a value uncad writes
+            raise ValueError(f"integer out of range: {x[:20]}...")
+        return int(x)
+
+    try:
+        return json.loads(text, parse_float=finite, parse_int=small_int)  # NaN/Infinity literals: metrics uncad wrote
+    except (json.JSONDecodeError, ValueError, RecursionError) as exc:  # RecursionError: a nesting bomb
+        why = f" ({str(exc)[:60]})" if not isinstance(exc, (json.JSONDecodeError, RecursionError)) else ""
+        raise CheckpointError(f"{sp}: corrupt or truncated JSON{why}") from None
+
+
 def read_state(path: str | Path) -> dict:
     """The validated ``state.json`` of a checkpoint folder."""
     folder = resolve(path)
     sp = folder / STATE_FILE
-    if not sp.is_file():
+    if not sp.exists():
         raise CheckpointError(f"{sp}: missing (every checkpoint folder has one)")
-    try:
-        state = json.loads(sp.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):  # RecursionError: a nesting bomb
-        raise CheckpointError(f"{sp}: corrupt or truncated JSON") from None
+    state = _read_json(sp)
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"{sp}: format: expected {FORMAT!r}, got {state.get('format') if isinstance(state, dict) else type(state).__name__!r}")
     for key in ("step", "model"):
@@ -295,8 +354,29 @@ def read_state(path: str | Path) -> dict:
     return state
 
 
+def _check_against(model: torch.nn.Module, header: dict[str, tuple[str, tuple[int, ...]]], folder: Path, name: Any) -> None:
+    """The weight file's names, shapes and dtypes (from its header) are those of ``model``, which
+    may live on the meta device: nothing of the file has been read yet."""
+    own = model.state_dict()
+    missing = sorted(set(own) - set(header))
+    unexpected = sorted(set(header) - set(own))
+    if missing or unexpected:
+        what = f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}"
+        raise CheckpointError(f"{folder / MODEL_FILE}: parameters: expected those of {str(name)[:60]!r} as built, {what}")
+    for k, v in own.items():
+        dtype, shape = header[k]
+        if shape != tuple(v.shape):
+            raise CheckpointError(f"{folder / MODEL_FILE}: {k}: expected shape {tuple(v.shape)}, got {shape} (another model size?)")
+        want = _TORCH_DTYPE.get(v.dtype, str(v.dtype))
+        # a float parameter stored in another float precision is still the same weights; a bool
+        # or integer file where floats belong is not (an all-bool file scored 3.8e6 m of L2)
+        if dtype != want and not (v.dtype.is_floating_point and dtype in ("F16", "BF16", "F32", "F64")):
+            raise CheckpointError(f"{folder / MODEL_FILE}: {k}: expected dtype {want}, got {dtype}")
+
+
 def load_weights(model: torch.nn.Module, path: str | Path) -> dict:
-    """Load weights into ``model`` after checking family, parameter names and shapes.
+    """Load weights into ``model`` after checking family, parameter names, shapes, dtypes and
+    that every floating-point weight is finite.
 
     Returns the checkpoint state. A checkpoint of another family, another size or with
     missing/unexpected parameters raises one CheckpointError line.
@@ -305,19 +385,73 @@ def load_weights(model: torch.nn.Module, path: str | Path) -> dict:
     state = read_state(folder)
     fam = getattr(model, "family", None)
     if fam is not None and state["model"].get("family") != fam:
-        raise CheckpointError(f"{folder / STATE_FILE}: model.family: expected {fam!r} (the model being loaded), got {state['model'].get('family')!r}")
+        raise CheckpointError(f"{folder / STATE_FILE}: model.family: expected {fam!r} (the model being loaded), got {str(state['model'].get('family'))[:40]!r}")
+    _check_against(model, read_header(folder / MODEL_FILE), folder, state["model"].get("name"))
     weights = read_tensors(folder / MODEL_FILE)
-    own = model.state_dict()
-    missing = sorted(set(own) - set(weights))
-    unexpected = sorted(set(weights) - set(own))
-    if missing or unexpected:
-        what = f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}"
-        raise CheckpointError(f"{folder / MODEL_FILE}: parameters: expected those of {state['model'].get('name')!r} as built, {what}")
-    for k, v in own.items():
-        if tuple(weights[k].shape) != tuple(v.shape):
-            raise CheckpointError(f"{folder / MODEL_FILE}: {k}: expected shape {tuple(v.shape)}, got {tuple(weights[k].shape)} (another model size?)")
+    for k, v in weights.items():
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            raise CheckpointError(f"{folder / MODEL_FILE}: {k}: expected finite weights, got NaN or inf")
     model.load_state_dict(weights)
     return state
+
+
+def model_record(state: dict, where: str | Path) -> ModelIdentity:
+    """The checked ``model`` record of a checkpoint's state: a registered ``name``, a ``family``
+    and ``overrides`` typed and bounded by :func:`uncad.model.registry.check_overrides`.
+
+    A checkpoint is data: a name that is not in the registry (``package.module:factory``) is
+    refused here, never imported. Raises one CheckpointError line naming ``where``.
+    """
+    from .model.registry import REGISTRY, check_overrides, model_config
+
+    rec = state.get("model")
+    if not isinstance(rec, dict) or set(rec) - {"name", "family", "overrides"} or not isinstance(rec.get("name"), str) \
+            or not isinstance(rec.get("family"), str) or not isinstance(rec.get("overrides", {}), dict):
+        got = sorted(map(str, rec))[:4] if isinstance(rec, dict) else type(rec).__name__
+        raise CheckpointError(f"{where}: model: expected a record of a name, a family and an overrides mapping, got {str(got)[:80]}")
+    name = rec["name"]
+    if name not in REGISTRY:
+        custom = " (a checkpoint cannot name code to run; build your own model and use uncad.checkpoint.load_weights)" if ":" in name else ""
+        raise CheckpointError(f"{where}: model.name: expected a registered model (uncad models), got {name[:80]!r}{custom}")
+    try:
+        overrides = check_overrides(rec.get("overrides", {}), "model.overrides")
+        family = model_config(name, **overrides).family
+    except ConfigError as exc:
+        raise CheckpointError(f"{where}: {exc}") from None
+    if family != rec["family"]:
+        raise CheckpointError(f"{where}: model.family: expected {family!r} (what {name!r} builds), got {rec['family'][:40]!r}")
+    return ModelIdentity(name=name, family=family, overrides=overrides)
+
+
+def load_registered_model(path: str | Path, **overrides) -> tuple[torch.nn.Module, dict]:
+    """Build the registered planner a checkpoint names and load its weights.
+
+    Nothing read from the checkpoint chooses code: the name must be a registry name, the stored
+    overrides are typed and bounded first, the model is then built on the meta device (no
+    memory) and its parameters are compared with the weight file's header; only a checkpoint
+    that matches is built for real and loaded (:func:`load_weights`: dtypes, finite values).
+    ``overrides`` (from the caller, e.g. ``ucas=True``) change switches that leave the weights'
+    shapes alone. Returns the model in eval mode and the state, whose ``model`` record is the
+    checked one (overrides as plain JSON values).
+    """
+    from .model.registry import create_model
+
+    folder = resolve(path)
+    state = read_state(folder)
+    ident = model_record(state, folder / STATE_FILE)
+    kwargs = {**ident.overrides, **overrides}
+    try:
+        with torch.device("meta"):
+            skeleton = create_model(ident.name, **kwargs)
+    except ConfigError as exc:
+        raise CheckpointError(f"{folder / STATE_FILE}: {exc}") from None
+    _check_against(skeleton, read_header(folder / MODEL_FILE), folder, ident.name)
+    del skeleton
+    model = create_model(ident.name, **kwargs)
+    load_weights(model, folder)
+    model.eval()
+    state = dict(state, model={"name": ident.name, "family": ident.family, "overrides": _json_value(ident.overrides)})
+    return model, state
 
 
 def load_training_state(path: str | Path, optimizer, scheduler=None, scaler=None, restore_rng: bool = True) -> dict:
@@ -437,6 +571,9 @@ __all__ = [
     "model_identity",
     "save_checkpoint",
     "load_weights",
+    "load_registered_model",
+    "model_record",
+    "read_header",
     "load_training_state",
     "read_state",
     "read_tensors",

@@ -306,13 +306,7 @@ def load_planner(path: str | Path, **overrides) -> tuple[torch.nn.Module, dict]:
 
     ``overrides`` change constructor switches that leave the weights' shapes alone (e.g.
     ``ucas=True`` to apply UCAS to a model trained without it)."""
-    from .train import build_model
-
-    state = ck.read_state(path)
-    model = build_model(state["model"]["name"], {**state["model"]["overrides"], **overrides})
-    ck.load_weights(model, path)
-    model.eval()
-    return model, state
+    return ck.load_registered_model(path, **overrides)  # registry names only: a checkpoint is data
 
 
 def load_data(spec: str, seed: int = 0, limit: int = 0, image_size: tuple[int, int] | None = None, perception: str = "") -> list:

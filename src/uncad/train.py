@@ -42,11 +42,15 @@ class ModelSection:
     """``name``: a registered model (``uncad.model.registry``) or ``package.module:factory``
     for your own planner; ``overrides``: keyword arguments of the factory (e.g. ``mue: false``).
     ``anchors`` (planners with ``set_anchors``): ``fit`` = K-means over the training GT futures,
-    ``default`` = the planner's built-in arcs, or a path to an ``uncad anchors`` ``.npz``."""
+    ``default`` = the planner's built-in arcs, or a path to an ``uncad anchors`` ``.npz``.
+    ``allow_custom``: a ``package.module:factory`` name is imported and called only when this is
+    true (``uncad train --allow-custom-model``); checkpoints never build one (uncad eval and the
+    other loaders take registry names only)."""
 
     name: str = "vad_uncad_small"
     overrides: dict = field(default_factory=dict)
     anchors: str = "fit"
+    allow_custom: bool = False
 
 
 @dataclass(frozen=True)
@@ -148,10 +152,14 @@ class TrainConfig:
 # ----------------------------------------------------------------------------------------------
 
 
-def build_model(name: str, overrides: Optional[dict] = None) -> torch.nn.Module:
-    """A registered model by name, or ``package.module:factory`` called with ``overrides``."""
+def build_model(name: str, overrides: Optional[dict] = None, *, allow_custom: bool = False) -> torch.nn.Module:
+    """A registered model by name, or, with ``allow_custom`` (the user's own config or command
+    line, never a checkpoint), ``package.module:factory`` called with ``overrides``."""
     overrides = dict(overrides or {})
     if ":" in name:
+        if not allow_custom:
+            raise ConfigError(f"model.name: {name!r} names code to import; set model.allow_custom: true "
+                              "(uncad train --allow-custom-model) to run your own factory, or use a registered model")
         mod, _, fn = name.partition(":")
         try:
             factory = getattr(importlib.import_module(mod), fn)
@@ -438,7 +446,7 @@ def train(
     if val_set is None and cfg.data.val:
         val_set = build_eval_set(cfg.data.val, cfg.data, cfg.seed, cfg.model.name, cfg.model.overrides)
 
-    model = build_model(cfg.model.name, cfg.model.overrides).to(device)
+    model = build_model(cfg.model.name, cfg.model.overrides, allow_custom=cfg.model.allow_custom).to(device)
     identity = ck.model_identity(model, cfg.model.name, cfg.model.overrides)
 
     per_rank = len(train_set) // info.world
@@ -577,7 +585,8 @@ def train(
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config, TrainConfig, args.overrides)
+    overrides = list(args.overrides) + (["model.allow_custom=true"] if args.allow_custom_model else [])
+    cfg = load_config(args.config, TrainConfig, overrides)
     result = train(cfg, resume=args.resume, stop_at_step=args.stop_at_step)
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"trained {cfg.model.name} for {result.step} steps; run folder {result.run_dir}; last checkpoint {result.last_checkpoint}")
@@ -598,6 +607,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("config", help="YAML config (see configs/)")
     p.add_argument("overrides", nargs="*", help="key.sub=value overrides")
     p.add_argument("--resume", action="store_true", help="continue from the run's latest complete checkpoint")
+    p.add_argument("--allow-custom-model", action="store_true",
+                   help="let model.name be your own package.module:factory (imported and called; off by default)")
     p.add_argument("--stop-at-step", type=int, default=None, help="stop after this global step (the schedule stays that of the full run)")
     p.set_defaults(func=_cmd_train)
 

@@ -40,11 +40,13 @@ def _tally_path(config) -> Path:
 
 
 def pytest_sessionfinish(session, exitstatus) -> None:
+    from ._limits import BOMBS
+
     if not _TALLY:
         return
     path = _tally_path(session.config)
     path.parent.mkdir(parents=True, exist_ok=True)
-    doc = {"profile": os.environ.get("HYPOTHESIS_PROFILE", "ci"), "counts": dict(sorted(_TALLY.items()))}
+    doc = {"profile": os.environ.get("HYPOTHESIS_PROFILE", "ci"), "counts": dict(sorted(_TALLY.items())), "bombs": dict(sorted(BOMBS.items()))}
     path.write_text(json.dumps(doc, indent=1))
 
 
@@ -53,6 +55,10 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:
         return
     tr = terminalreporter
     tr.section("reliability tallies")
+    from ._limits import BOMBS
+
     for key, n in sorted(_TALLY.items()):
         tr.write_line(f"{key:48s} {n}")
+    for key, b in sorted(BOMBS.items()):
+        tr.write_line(f"bomb {key:43s} peak {b['peak_mb']:.1f} MB, {b['seconds']:.3f} s: {b['outcome'][:60]}")
     tr.write_line(f"written to {_tally_path(config)}")

@@ -17,6 +17,9 @@ Overrides are :class:`~uncad.model.families.PlannerConfig` fields; unknown ones 
 from __future__ import annotations
 
 import dataclasses
+import math
+import typing
+from typing import Any
 
 from ..errors import ConfigError
 from .camera import CameraEncoderConfig
@@ -81,7 +84,126 @@ def model_config(name: str, **overrides) -> PlannerConfig:
     unknown = sorted(set(overrides) - valid)
     if unknown:
         raise ConfigError(f"create_model.{unknown[0]}: unknown PlannerConfig field; expected one of {', '.join(sorted(valid))}")
-    return PlannerConfig(**{**REGISTRY[name], **overrides})
+    from ..config import _coerce
+
+    hints = typing.get_type_hints(PlannerConfig)
+    # typed like a config file: mappings become the nested dataclasses, lists tuples
+    typed = {k: _coerce(v, hints[k], f"create_model.{k}") for k, v in overrides.items()}
+    return PlannerConfig(**{**REGISTRY[name], **typed})
+
+
+# ----------------------------------------------------------------------------------------------
+# Overrides read from a file (a checkpoint's state.json): checked before anything is built
+# ----------------------------------------------------------------------------------------------
+
+# A number read from a file may be at most this many times the largest magnitude its field takes
+# in the registry (or its default), and a positive one at least that many times smaller than the
+# smallest: sizes up to 4x the paper's heads, steps no finer than 1/4 of the finest registered.
+MAX_SIZE_FACTOR = 4
+# Magnitudes these small are not a reference for a bound (a switch at 0 or 1 may still be 4x16).
+_MIN_REF_INT, _MIN_REF_FLOAT = 16, 32.0
+MAX_TEXT = 200
+
+
+def _numbers(value: Any, prefix: str, out: dict[str, list[float]]) -> None:
+    """Every number (not bool) of ``value``, by dotted path (tuple items as ``path[i]``)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        for f in dataclasses.fields(value):
+            _numbers(getattr(value, f.name), f"{prefix}.{f.name}" if prefix else f.name, out)
+    elif isinstance(value, (tuple, list)):
+        for i, v in enumerate(value):
+            _numbers(v, f"{prefix}[{i}]", out)
+    elif isinstance(value, (int, float)) and not isinstance(value, bool):
+        out.setdefault(prefix, []).append(float(value))
+
+
+def _nested_defaults(tp: Any) -> list:
+    """Default instances of the dataclasses a field type names (``Optional[X]`` included)."""
+    found = []
+    for t in (tp, *typing.get_args(tp)):
+        if dataclasses.is_dataclass(t):
+            try:
+                found.append(t())
+            except (TypeError, ConfigError):  # a dataclass without defaults is no reference
+                pass
+    return found
+
+
+def _reference_numbers() -> dict[str, list[float]]:
+    """Numbers each PlannerConfig path takes in the defaults and every registered model; derived
+    from the dataclasses, so fields other engineers add are bounded without a table to edit."""
+    ref: dict[str, list[float]] = {}
+    _numbers(PlannerConfig(), "", ref)
+    for name, f in typing.get_type_hints(PlannerConfig).items():
+        for default in _nested_defaults(f):
+            _numbers(default, name, ref)
+    for entry in REGISTRY.values():
+        for k, v in entry.items():
+            _numbers(v, k, ref)
+    return ref
+
+
+def _bounds(path: str, ref: dict[str, list[float]], is_int: bool) -> tuple[float, float]:
+    vals = ref.get(path, [])
+    big = max([abs(v) for v in vals] + [_MIN_REF_INT if is_int else _MIN_REF_FLOAT]) * MAX_SIZE_FACTOR
+    low = -big if not vals or min(vals) < 0 else 0.0
+    if vals and min(vals) > 0 and not is_int:  # steps, cells, depths: not arbitrarily fine
+        low = min(vals) / MAX_SIZE_FACTOR
+    return low, big
+
+
+def _check_numbers(value: Any, where: str, path: str, ref: dict[str, list[float]]) -> None:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        for f in dataclasses.fields(value):
+            _check_numbers(getattr(value, f.name), f"{where}.{f.name}", f"{path}.{f.name}", ref)
+    elif isinstance(value, (tuple, list)):
+        for i, v in enumerate(value):
+            _check_numbers(v, f"{where}[{i}]", f"{path}[{i}]", ref)
+    elif isinstance(value, str):
+        if len(value) > MAX_TEXT:
+            raise ConfigError(f"{where}: expected a text of at most {MAX_TEXT} characters, got {len(value)}")
+    elif isinstance(value, (int, float)) and not isinstance(value, bool):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+        low, high = _bounds(path, ref, isinstance(value, int))
+        if not (low <= value <= high) and not (value == 0 and low > 0):
+            raise ConfigError(f"{where}: expected a value in [{low:g}, {high:g}] ({MAX_SIZE_FACTOR}x the registered range), got {value!r}")
+
+
+def check_overrides(overrides: Any, where: str = "model.overrides") -> dict:
+    """PlannerConfig overrides read from a file, typed and bounded before any model is built.
+
+    Keys must be PlannerConfig fields; values are coerced to the annotated types (nested
+    dataclasses from mappings); every number must be finite and within ``MAX_SIZE_FACTOR`` of
+    the range the registry uses for that field (a ``dim`` of 65 536 would allocate 38 GB; a
+    ``depth_step`` of 1e-9 billions of depth bins); texts are short. Fields ending in ``_path``
+    (files read while building, e.g. ``camera.weights_path``) are dropped: the weights come from
+    the checkpoint, and a file must not name other files to open. Raises ConfigError.
+    """
+    from ..config import _coerce
+
+    if not isinstance(overrides, dict):
+        raise ConfigError(f"{where}: expected a mapping of PlannerConfig fields, got {type(overrides).__name__}")
+    hints = typing.get_type_hints(PlannerConfig)
+    ref = _reference_numbers()
+    out = {}
+    for k, v in overrides.items():
+        if not isinstance(k, str) or k not in hints:
+            raise ConfigError(f"{where}.{str(k)[:40]}: unknown PlannerConfig field; expected one of {', '.join(sorted(hints))}")
+        value = _coerce(v, hints[k], f"{where}.{k}")
+        value = _drop_paths(value)
+        _check_numbers(value, f"{where}.{k}", k, ref)
+        out[k] = value
+    return out
+
+
+def _drop_paths(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        changes = {f.name: None for f in dataclasses.fields(value) if f.name.endswith("_path") and getattr(value, f.name) is not None}
+        changes.update({f.name: _drop_paths(getattr(value, f.name)) for f in dataclasses.fields(value)
+                        if dataclasses.is_dataclass(getattr(value, f.name)) and f.name not in changes})
+        return dataclasses.replace(value, **changes) if changes else value
+    return value
 
 
 def create_model(name: str, **overrides) -> Planner:
@@ -94,4 +216,4 @@ def variant_of(config: PlannerConfig, variant: str) -> PlannerConfig:
     return dataclasses.replace(config, **VARIANTS[config.family][variant])
 
 
-__all__ = ["SIZES", "VARIANTS", "REGISTRY", "list_models", "model_config", "create_model", "variant_of"]
+__all__ = ["SIZES", "VARIANTS", "REGISTRY", "MAX_SIZE_FACTOR", "list_models", "model_config", "check_overrides", "create_model", "variant_of"]
