@@ -73,7 +73,7 @@ def train_models(names: Sequence[str], seeds: Sequence[int], out_dir: Path, conf
             cfg = load_config(configs / f"{name}.yaml", TrainConfig)
             cfg = replace(cfg, seed=seed, name=f"{name}_seed{seed}", out_dir=str(out_dir), threads=threads or cfg.threads)
             t0 = time.perf_counter()
-            res = train(cfg)
+            res = train(cfg, overwrite=True)  # demo --train trains afresh: a re-run replaces its runs
             print(f"trained {name} seed {seed}: {res.step} steps in {time.perf_counter() - t0:.0f} s")
             runs.setdefault(name, []).append(ck.find_latest(res.run_dir))
     return runs

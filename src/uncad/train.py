@@ -141,6 +141,26 @@ class TrainConfig:
             raise ConfigError(f"data.batch_size: expected >= 1, got {self.data.batch_size}")
         if self.checkpoint.mode not in ("min", "max"):
             raise ConfigError(f"checkpoint.mode: expected min or max, got {self.checkpoint.mode!r}")
+        o = self.optim
+        checks = (
+            ("optim.lr", o.lr, math.isfinite(o.lr) and o.lr >= 0, "a finite number >= 0"),
+            ("optim.weight_decay", o.weight_decay, math.isfinite(o.weight_decay) and o.weight_decay >= 0, "a finite number >= 0"),
+            ("optim.betas", o.betas, all(0.0 <= b < 1.0 for b in o.betas), "two numbers in [0, 1)"),
+            ("optim.warmup_steps", o.warmup_steps, o.warmup_steps >= 0, "an integer >= 0"),
+            ("optim.min_lr_ratio", o.min_lr_ratio, 0.0 <= o.min_lr_ratio <= 1.0, "a number in [0, 1]"),
+            ("optim.grad_clip", o.grad_clip, o.grad_clip >= 0 and not math.isnan(o.grad_clip), "a number >= 0 (0 = off)"),
+            ("data.num_workers", self.data.num_workers, self.data.num_workers >= 0, "an integer >= 0"),
+            ("schedule.epochs", self.schedule.epochs, self.schedule.epochs >= 0, "an integer >= 0"),
+            ("schedule.max_steps", self.schedule.max_steps, self.schedule.max_steps >= 0, "an integer >= 0 (0 = use epochs)"),
+            ("checkpoint.every_steps", self.checkpoint.every_steps, self.checkpoint.every_steps >= 0, "an integer >= 0 (0 = each epoch)"),
+            ("checkpoint.keep_last", self.checkpoint.keep_last, self.checkpoint.keep_last >= 1, "an integer >= 1 (the last checkpoint is always kept)"),
+            ("checkpoint.keep_best", self.checkpoint.keep_best, self.checkpoint.keep_best >= 0, "an integer >= 0"),
+            ("log.every_steps", self.log.every_steps, self.log.every_steps >= 1, "an integer >= 1"),
+            ("threads", self.threads, self.threads >= 0, "an integer >= 0 (0 = torch's default)"),
+        )
+        for key, value, ok, want in checks:
+            if not ok:
+                raise ConfigError(f"{key}: expected {want}, got {value!r}")
 
     @property
     def run_dir(self) -> Path:
@@ -416,16 +436,44 @@ def train(
     cfg: TrainConfig,
     *,
     resume: bool = False,
+    overwrite: bool = False,
     train_set: Optional[Dataset] = None,
     val_set: Optional[Dataset] = None,
     stop_at_step: Optional[int] = None,
 ) -> TrainResult:
     """Run (or resume) training as ``cfg`` says; returns what it did.
 
+    The run folder holds one run. A folder that already holds one (a checkpoint or a training
+    log) is refused unless ``resume`` (continue its latest checkpoint) or ``overwrite`` (remove
+    its checkpoints, log and TensorBoard events first, so only the new run is left). One trainer
+    at a time: rank 0 holds the folder's lock (:class:`uncad.checkpoint.RunLock`) for the whole
+    run; a second trainer is refused, the lock of a killed one is taken over.
+
     ``train_set``/``val_set`` replace the config's data splits (datasets of ``Sample``).
     ``stop_at_step`` ends the run early after that global step, as a preemption would (the
     schedule stays that of the full run, so a resumed run continues the same curve).
     """
+    if resume and overwrite:
+        raise ConfigError("--resume and --overwrite: expected at most one (continue the run, or replace it)")
+    lock = ck.RunLock(cfg.run_dir) if int(os.environ.get("RANK", "0")) == 0 else None
+    if lock is not None:
+        lock.acquire()
+    try:
+        if lock is not None:
+            ck.recover_run(cfg.run_dir)
+            held = ck.run_in_folder(cfg.run_dir)
+            if held and overwrite:
+                ck.clear_run(cfg.run_dir)
+            elif held and not resume:
+                raise ConfigError(f"{cfg.run_dir}: already holds a run ({held}); pass --resume to continue it or --overwrite "
+                                  "to replace it (or choose another name=...)")
+        return _train(cfg, resume=resume, train_set=train_set, val_set=val_set, stop_at_step=stop_at_step)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _train(cfg: TrainConfig, *, resume: bool, train_set: Optional[Dataset], val_set: Optional[Dataset], stop_at_step: Optional[int]) -> TrainResult:
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     info = setup_distributed(torch.device("cuda" if cfg.device != "cpu" and torch.cuda.is_available() else "cpu"))
@@ -587,7 +635,7 @@ def train(
 def _cmd_train(args: argparse.Namespace) -> int:
     overrides = list(args.overrides) + (["model.allow_custom=true"] if args.allow_custom_model else [])
     cfg = load_config(args.config, TrainConfig, overrides)
-    result = train(cfg, resume=args.resume, stop_at_step=args.stop_at_step)
+    result = train(cfg, resume=args.resume, overwrite=args.overwrite, stop_at_step=args.stop_at_step)
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"trained {cfg.model.name} for {result.step} steps; run folder {result.run_dir}; last checkpoint {result.last_checkpoint}")
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
@@ -602,11 +650,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "train",
         help="train a planner from a YAML config (torchrun for DDP)",
         description="Train a planner. Overrides are dotted keys, e.g. optim.lr=3e-4 data.batch_size=16. "
-        "Run under `torchrun --nproc_per_node N` for DistributedDataParallel.",
+        "Run under `torchrun --nproc_per_node N` for DistributedDataParallel. A run folder (out_dir/name) holds one run: "
+        "training into one that already has checkpoints needs --resume (continue it) or --overwrite (replace it), "
+        "and a second trainer on the same folder is refused while the first runs.",
     )
     p.add_argument("config", help="YAML config (see configs/)")
     p.add_argument("overrides", nargs="*", help="key.sub=value overrides")
     p.add_argument("--resume", action="store_true", help="continue from the run's latest complete checkpoint")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run already in the run folder (its checkpoints, log and events are removed first)")
     p.add_argument("--allow-custom-model", action="store_true",
                    help="let model.name be your own package.module:factory (imported and called; off by default)")
     p.add_argument("--stop-at-step", type=int, default=None, help="stop after this global step (the schedule stays that of the full run)")
