@@ -38,8 +38,10 @@ from .metrics.planning import PlanningMetricConfig, PlanningTargets
 from .metrics.registry import compute_metrics, metric_names
 from .metrics.results import Protocol
 from .metrics.tables import aggregate_all, format_table
+from .safe_io import check_npz
 
 FRAMES = ("ego", "lidar")
+MAX_ABS_VALUE = 1e4  # no plan point, map point or scale is 10 km away
 
 
 @dataclass(frozen=True)
@@ -64,6 +66,8 @@ def _field(data, path, name, ndim, last=None, n=None) -> np.ndarray:
     a = a.astype(np.float64)
     if not np.isfinite(a).all():
         raise DataError(path, name, "finite values", "NaN or inf")
+    if a.size and np.abs(a).max() > MAX_ABS_VALUE:  # 1e155 m scored "n/a", 3e38 m a number
+        raise DataError(path, name, f"physical values (|x| <= {MAX_ABS_VALUE:g}: metres, scales, probabilities)", f"{np.abs(a).max():.3g}")
     return a
 
 
@@ -76,6 +80,7 @@ def load_predictions(path: str | Path) -> PredictionFile:
     # zlib.error, EOFError), object arrays on their read (ValueError: no pickle allowed).
     unreadable = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error)
     try:
+        check_npz(path, lambda expected, got: DataError(path, "predictions", expected, got))  # sizes from the headers, before inflating
         data = np.load(path, allow_pickle=False)
     except unreadable as exc:
         raise DataError(path, "predictions", "an .npz written by numpy without pickled objects", type(exc).__name__) from None

@@ -110,7 +110,7 @@ def check_npz(path: str | Path, error: Error, max_total: int = MAX_NPZ_BYTES, ma
                     raise error("array headers that match their data", f"{info.filename[:40]}: shape {tuple(shape)} of {dtype} "
                                 f"needs {need} bytes, the member holds {info.file_size - header_end}")
     except (zipfile.BadZipFile, zipfile.LargeZipFile, ValueError, OSError, EOFError, NotImplementedError) as exc:
-        raise error("an .npz archive written by numpy", f"{type(exc).__name__}: {str(exc)[:60]}") from None
+        raise error("a complete numpy .npz archive without pickled objects", f"{type(exc).__name__}: {str(exc)[:60]}") from None
 
 
 def load_npz(path: str | Path, error: Error, max_total: int = MAX_NPZ_BYTES, max_member: int = MAX_NPZ_MEMBER_BYTES):

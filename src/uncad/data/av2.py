@@ -40,7 +40,11 @@ from shapely.geometry import Polygon
 
 from ..errors import DataError
 from ..scene import AgentClass, MapClass, MapElement, Scene, SceneMetadata
-from .base import outline_elements, read_json, require_finite, track_velocities
+from ..safe_io import MAX_DATA_FILE_BYTES, check_regular
+from .base import check_frame_times, outline_elements, read_json, require_finite, track_velocities
+
+# Columns of one log once decompressed (a real annotations file is a few tens of MB).
+MAX_TABLE_BYTES = 2 * 1024**3
 
 LICENCE = "CC BY-NC-SA 4.0 (Argoverse 2 Terms of Use)"
 POSE_FILE = "city_SE3_egovehicle.feather"
@@ -72,10 +76,29 @@ def quaternion_yaw(qw: np.ndarray, qx: np.ndarray, qy: np.ndarray, qz: np.ndarra
 def _read_feather(path: Path, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
     import pyarrow.feather as feather
 
-    if not path.is_file():
+    import pyarrow as pa
+
+    if not path.exists():
         raise DataError(path, "file", "an existing feather file", "missing")
+    check_regular(path, lambda expected, got: DataError(path, "file", expected, got), MAX_DATA_FILE_BYTES)  # no FIFO, no device
     try:
-        table = feather.read_table(path)
+        try:  # Arrow IPC (feather v2): decompress batch by batch, counting, so a compressed bomb stops early
+            reader = pa.ipc.open_file(str(path))
+        except pa.ArrowInvalid:
+            reader = None
+        if reader is None:
+            table = feather.read_table(path)  # feather v1: never compressed, bounded by the file size
+        else:
+            batches, total = [], 0
+            for i in range(reader.num_record_batches):
+                batch = reader.get_batch(i)
+                total += batch.nbytes
+                if total > MAX_TABLE_BYTES:
+                    raise DataError(path, "feather", f"at most {MAX_TABLE_BYTES} bytes of columns once decompressed", "more")
+                batches.append(batch)
+            table = pa.Table.from_batches(batches, schema=reader.schema)
+    except DataError:
+        raise
     except Exception as exc:  # pyarrow raises several types (ArrowInvalid, OSError) for bad files
         raise DataError(path, "feather", "a complete Arrow/feather file", f"{type(exc).__name__}: {str(exc)[:80]}") from None
     out = {}
@@ -215,6 +238,7 @@ class AV2Importer:
         ego_yaw_u = np.interp(rel, prel, pyaw)
         ego_yaw = (ego_yaw_u + np.pi) % (2 * np.pi) - np.pi
         t = (sweeps - sweeps[0]).astype(np.float64) * 1e-9
+        check_frame_times(ann_path, "timestamp_ns", t)  # 10 Hz sweeps; a log with half of them is refused
 
         # Boxes: sweep ego frame -> city frame, gathered into [A, T].
         local = require_finite(ann_path, "tx_m/ty_m", np.stack([ann["tx_m"], ann["ty_m"]], -1))

@@ -130,17 +130,48 @@ def outline_elements(area, prefix: str = "boundary") -> list[MapElement]:
     ]
 
 
+# Scenes are 10 Hz (Scene.dt); each frame step may deviate this much (AV2 sweep jitter is ~1 ms).
+FRAME_DT = 0.1
+FRAME_DT_TOLERANCE = 0.5
+
+
+def check_frame_times(path: Path, field: str, t: np.ndarray, dt: float = FRAME_DT) -> None:
+    """Refuse frame times that are not ``dt`` apart: a log at another rate (ScenarioNet at
+    2 Hz) or with dropped frames (AV2 with half its sweeps) would be read as 10 Hz, so "1 s of
+    history" would span 5 s. uncad does not resample; the error says so."""
+    steps = np.diff(np.asarray(t, dtype=np.float64))
+    if not len(steps):
+        return
+    bad = np.abs(steps - dt) > FRAME_DT_TOLERANCE * dt
+    if bad.any():
+        raise DataError(path, field, f"frames {dt:g} s apart ({1 / dt:g} Hz; uncad reads logs at that rate and does not resample)",
+                        f"{int(bad.sum())} of {len(steps)} steps off, median {float(np.median(steps)):.3g} s, "
+                        f"range {float(steps.min()):.3g}..{float(steps.max()):.3g} s")
+
+
 def read_json(path: Path, missing: str):
     """Parse a JSON file; every failure is a one-line :class:`DataError` naming the file.
 
     ``missing`` says what was expected when the file does not exist (e.g. "an existing map JSON").
     A nesting bomb (``[[[[...]]]]``) exhausts the decoder's stack and is refused the same way.
     """
+    from ..safe_io import MAX_JSON_BYTES, read_text
+
+    if not Path(path).exists():
+        raise DataError(path, "file", missing, "missing")
+    # regular files of bounded size only: a FIFO would block, a link to /dev/zero read forever
+    text = read_text(path, lambda expected, got: DataError(path, "file", expected, got), MAX_JSON_BYTES)
     try:
-        return json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise DataError(path, "file", missing, "missing") from None
+        return json.loads(text, parse_int=_bounded_int)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DataError(path, "json", "valid JSON", str(exc)[:80]) from None
     except RecursionError:
         raise DataError(path, "json", "valid JSON of plausible nesting depth", "nesting too deep") from None
+    except ValueError as exc:  # an integer literal beyond int64
+        raise DataError(path, "json", "numbers within 64 bits", str(exc)[:60]) from None
+
+
+def _bounded_int(text: str) -> int:
+    if len(text.lstrip("-")) > 19:
+        raise ValueError(f"integer {text[:20]}... out of range")
+    return int(text)

@@ -34,6 +34,7 @@ from .. import __version__
 from ..batch import collate
 from ..errors import ConfigError, DataError
 from ..geometry import wrap_angle
+from ..safe_io import check_npz
 from ..scene import Command, Inputs, Sample, SampleMeta, Targets
 from ..sim.perception import PerceptionConfig, ego_to_raster, raster_to_ego
 from .base import read_json
@@ -437,6 +438,7 @@ def read_cache(folder: str | Path) -> tuple[list, SkipReport]:
             path = folder / name
             if not path.is_file() or _sha256(path) != shard["sha256"]:
                 raise DataError(path, "sha256", "the shard the manifest lists", "missing or changed")
+            check_npz(path, lambda expected, got, path=path: DataError(path, "shard", expected, got))
             with np.load(path, allow_pickle=False) as z:
                 samples.extend(_decode({k: z[k] for k in z.files}))
         report = SkipReport()

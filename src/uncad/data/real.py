@@ -35,6 +35,7 @@ import shapely
 from shapely.geometry import LineString, Point
 
 from ..errors import ConfigError, DataError
+from ..safe_io import check_npz
 from ..scene import MapElement, Scene, SceneMetadata
 from .base import read_json
 
@@ -203,6 +204,8 @@ def load_project_scene(path: str | Path) -> Scene:
     npz_path = json_path.with_name(doc["arrays"])
     if npz_path.exists() and npz_path.resolve().parent != json_path.resolve().parent:
         raise DataError(npz_path, "arrays", "a file in the scene's own folder, not a link to another folder", str(npz_path.resolve())[:80])
+    if npz_path.exists():  # sizes from the zip/npy headers before anything is inflated
+        check_npz(npz_path, lambda expected, got: DataError(npz_path, "npz", expected, got))
     try:
         with np.load(npz_path, allow_pickle=False) as z:
             missing = [k for k in SCENE_ARRAYS + MAP_ARRAYS if k not in z.files]

@@ -40,7 +40,7 @@ from shapely.geometry import Polygon
 
 from ..errors import ContractError, DataError
 from ..scene import AgentClass, MapClass, MapElement, Scene, SceneMetadata
-from .base import outline_elements, require_finite
+from .base import check_frame_times, outline_elements, require_finite
 from .safe_pickle import safe_load
 
 LICENCES = {"nuscenes": "CC BY-NC-SA 4.0 (nuScenes)", "waymo": "Waymo Open Dataset License Agreement (non-commercial)"}
@@ -56,6 +56,15 @@ class ScenarioNetMapTypes:
     boundary_edge_types: tuple[str, ...] = ("ROAD_EDGE_BOUNDARY", "ROAD_EDGE_MEDIAN", "ROAD_EDGE_UNKNOWN")
     crossing_types: tuple[str, ...] = ("CROSSWALK",)
 
+
+# Bounds of one scenario (a Waymo scenario is 91 frames x ~200 tracks, a nuScenes window 200 x 300):
+# a file beyond them is refused before its arrays are converted (a few hundred bytes of pickle
+# used to claim a million frames and fill 5 GB).
+MAX_FRAMES = 20_000
+MAX_TRACKS = 20_000
+MAX_TRACK_FRAMES = 5_000_000  # tracks x frames
+MAX_MAP_FEATURES = 200_000
+MAX_POINTS = 10_000_000  # polyline/polygon points of all map features
 
 TRACK_CLASSES = {"VEHICLE": AgentClass.VEHICLE, "PEDESTRIAN": AgentClass.PEDESTRIAN, "CYCLIST": AgentClass.CYCLIST}
 # nuScenes keyframes are every 5th 10 Hz frame (2 Hz); the others are interpolated.
@@ -74,6 +83,12 @@ def _field(path: Path, d: Any, key: str, kind: type | tuple[type, ...], where: s
 
 def _array(path: Path, field: str, v: Any, n: int | None, cols: tuple[int, ...] | None) -> np.ndarray:
     """``v`` as float64 ``[n]`` (cols None) or ``[n, c]`` with c in ``cols``; finite."""
+    if isinstance(v, (np.ndarray, list)):  # judge the size before the float64 copy is made
+        rows = len(v) if not isinstance(v, np.ndarray) or v.ndim else 1
+        limit = n if n is not None else MAX_POINTS
+        if rows > limit or (isinstance(v, np.ndarray) and v.size > rows * 3):
+            want = f"[{n if n is not None else f'<= {MAX_POINTS}'}{'' if cols is None else ', ' + '|'.join(map(str, cols))}]"
+            raise DataError(path, field, f"shape {want}", getattr(v, "shape", rows))
     try:
         a = np.array(v, dtype=np.float64)  # a copy: the pickled arrays are never aliased
     except (TypeError, ValueError):
@@ -105,6 +120,16 @@ def map_from_features(path: Path, features: dict, types: ScenarioNetMapTypes = S
     """Map elements and drivable area (world frame) from ScenarioNet ``map_features``."""
     elements: list[MapElement] = []
     rings: list[np.ndarray] = []
+    if len(features) > MAX_MAP_FEATURES:
+        raise DataError(path, "map_features", f"at most {MAX_MAP_FEATURES} features", len(features))
+    points = 0
+    for fid in sorted(features, key=str):
+        feat = features[fid]
+        for key in ("polyline", "polygon"):
+            arr = feat.get(key) if isinstance(feat, dict) else None
+            points += len(arr) if isinstance(arr, (np.ndarray, list)) and getattr(arr, "ndim", 1) >= 1 else 0
+        if points > MAX_POINTS:
+            raise DataError(path, "map_features", f"at most {MAX_POINTS} points in all", f"more (at {str(fid)[:40]})")
     for fid in sorted(features, key=str):
         feat = features[fid]
         where = f"map_features.{fid}."
@@ -171,14 +196,23 @@ def scene_from_description(path: Path, sd: Any, types: ScenarioNetMapTypes = Sce
         return _field(path, _field(path, tracks, tid, dict, "tracks."), "state", dict, f"tracks.{tid}.")
 
     ego = state(sdc)
-    ego_pos = _array(path, f"tracks.{sdc}.state.position", ego.get("position"), None, (2, 3))[:, :2]
+    raw_pos = ego.get("position")
+    if isinstance(raw_pos, (np.ndarray, list)) and len(raw_pos) > MAX_FRAMES:
+        raise DataError(path, f"tracks.{sdc}.state.position", f"at most {MAX_FRAMES} frames", len(raw_pos))
+    if len(tracks) > MAX_TRACKS or len(tracks) * len(raw_pos if isinstance(raw_pos, (np.ndarray, list)) else ()) > MAX_TRACK_FRAMES:
+        raise DataError(path, "tracks", f"at most {MAX_TRACKS} tracks and {MAX_TRACK_FRAMES} track frames", f"{len(tracks)} tracks")
+    ego_pos = _array(path, f"tracks.{sdc}.state.position", raw_pos, None, (2, 3))[:, :2]
     n_t = len(ego_pos)
     if "ts" in meta:
         t = _array(path, "metadata.ts", meta["ts"], n_t, None)
     else:
-        t = np.arange(n_t) * float(meta.get("sample_rate", 0.1))
+        rate = meta.get("sample_rate", 0.1)
+        if isinstance(rate, bool) or not isinstance(rate, (int, float, np.number)) or not np.isfinite(rate) or rate <= 0:
+            raise DataError(path, "metadata.sample_rate", "a positive frame step in seconds", str(rate)[:40])
+        t = np.arange(n_t) * float(rate)
     if n_t < 1 or np.any(np.diff(t) <= 0):
         raise DataError(path, "metadata.ts", "strictly increasing frame times", "non-increasing")
+    check_frame_times(path, "metadata.ts" if "ts" in meta else "metadata.sample_rate", t)
     ego_valid = _array(path, f"tracks.{sdc}.state.valid", ego.get("valid"), n_t, None) > 0.5
     if not ego_valid.all():
         raise DataError(path, f"tracks.{sdc}.state.valid", "an ego pose at every frame", f"{int((~ego_valid).sum())} invalid frames")
