@@ -291,11 +291,22 @@ def _plain(cfg: Any) -> Any:
     return json.loads(json.dumps(cfg, default=str))
 
 
+def _file_kind(p: Path) -> str:
+    import stat
+
+    mode = p.stat().st_mode
+    for test, name in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
 def resolve(path: str | Path) -> Path:
     """Checkpoint folder for ``path``: a checkpoint folder, its ``model.safetensors``, or a run
     folder (its best checkpoint by the tracked metric, else the latest)."""
     p = Path(path)
     if p.is_file():
+        check_regular(p, _tensor_error(p), MAX_TENSOR_FILE_BYTES)
         with p.open("rb") as fh:
             _refuse_pickle(p, fh.read(8))
         if p.name == MODEL_FILE:
@@ -303,6 +314,8 @@ def resolve(path: str | Path) -> Path:
         raise CheckpointError(f"{p}: expected a checkpoint folder or its {MODEL_FILE}")
     if not p.exists():
         raise CheckpointError(f"{p}: checkpoint not found")
+    if not p.is_dir():  # a FIFO, a device, a socket: never opened
+        raise CheckpointError(f"{p}: expected a checkpoint folder or its {MODEL_FILE}, got {_file_kind(p)}")
     if (p / STATE_FILE).exists() or (p / MODEL_FILE).exists():
         return p
     pickles = sorted(x.name for x in p.iterdir() if x.suffix in _PICKLE_SUFFIXES)

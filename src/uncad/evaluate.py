@@ -74,13 +74,14 @@ def _field(data, path, name, ndim, last=None, n=None) -> np.ndarray:
 def load_predictions(path: str | Path) -> PredictionFile:
     """Read and validate a prediction ``.npz`` (module doc); lidar-frame files become ego frame."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():  # a FIFO or device is refused by check_npz below
         raise DataError(path, "predictions", "an existing .npz file", "no such file")
     # Truncated or garbage archives fail on open or on the first read of a member (BadZipFile,
     # zlib.error, EOFError), object arrays on their read (ValueError: no pickle allowed).
     unreadable = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error)
+    # sizes from the zip/npy headers, before anything is inflated
+    check_npz(path, lambda expected, got: DataError(path, "predictions", expected, got), unreadable="an .npz written by numpy without pickled objects")
     try:
-        check_npz(path, lambda expected, got: DataError(path, "predictions", expected, got))  # sizes from the headers, before inflating
         data = np.load(path, allow_pickle=False)
     except unreadable as exc:
         raise DataError(path, "predictions", "an .npz written by numpy without pickled objects", type(exc).__name__) from None

@@ -27,6 +27,10 @@ MAX_JSON_BYTES = 256 * 1024 * 1024
 MAX_NPZ_BYTES = 4 * 1024**3
 MAX_NPZ_MEMBER_BYTES = 2 * 1024**3
 MAX_NPZ_MEMBERS = 4096
+# Deflate of ordinary arrays shrinks them a few times; a member that inflates more than this (and
+# beyond a few MB) is a decompression bomb, not data (2.4 MB inflating to 3 GB is 1250:1).
+MAX_NPZ_RATIO = 200
+_RATIO_FREE_BYTES = 16 * 1024 * 1024
 
 
 def _kind(mode: int) -> str:
@@ -78,7 +82,8 @@ def read_text(path: str | Path, error: Error, max_bytes: int = MAX_JSON_BYTES) -
         raise error("UTF-8 text", str(exc)[:60]) from None
 
 
-def check_npz(path: str | Path, error: Error, max_total: int = MAX_NPZ_BYTES, max_member: int = MAX_NPZ_MEMBER_BYTES) -> None:
+def check_npz(path: str | Path, error: Error, max_total: int = MAX_NPZ_BYTES, max_member: int = MAX_NPZ_MEMBER_BYTES,
+              unreadable: str = "a complete numpy .npz archive without pickled objects") -> None:
     """Refuse an ``.npz`` from its zip and ``.npy`` headers alone: too many members, members or
     archive that inflate beyond the limits, ``.npy`` headers whose shape claims more data than the
     member holds (a header claiming 10¹² rows), object arrays. Reads no array data."""
@@ -94,6 +99,9 @@ def check_npz(path: str | Path, error: Error, max_total: int = MAX_NPZ_BYTES, ma
             for info in infos:
                 if info.file_size > max_member:
                     raise error(f"arrays of at most {max_member} bytes uncompressed", f"{info.filename[:40]}: {info.file_size} bytes")
+                if info.file_size > _RATIO_FREE_BYTES and info.file_size > MAX_NPZ_RATIO * max(1, info.compress_size):
+                    raise error(f"members that inflate at most {MAX_NPZ_RATIO}:1 (a decompression bomb otherwise)",
+                                f"{info.filename[:40]}: {info.compress_size} -> {info.file_size} bytes")
                 if not info.filename.endswith(".npy"):
                     continue
                 with zf.open(info) as fh:
@@ -110,7 +118,7 @@ def check_npz(path: str | Path, error: Error, max_total: int = MAX_NPZ_BYTES, ma
                     raise error("array headers that match their data", f"{info.filename[:40]}: shape {tuple(shape)} of {dtype} "
                                 f"needs {need} bytes, the member holds {info.file_size - header_end}")
     except (zipfile.BadZipFile, zipfile.LargeZipFile, ValueError, OSError, EOFError, NotImplementedError) as exc:
-        raise error("a complete numpy .npz archive without pickled objects", f"{type(exc).__name__}: {str(exc)[:60]}") from None
+        raise error(unreadable, f"{type(exc).__name__}: {str(exc)[:60]}") from None
 
 
 def load_npz(path: str | Path, error: Error, max_total: int = MAX_NPZ_BYTES, max_member: int = MAX_NPZ_MEMBER_BYTES):

@@ -35,11 +35,11 @@ _buf = io.StringIO()
 try:
     with contextlib.redirect_stdout(_buf), contextlib.redirect_stderr(_buf):
 {body}
-    _out = _buf.getvalue() + "OK"
+    _out = _buf.getvalue().strip() or "OK"
 except MemoryError:
-    _out = _buf.getvalue() + "MemoryError"
+    _out = (_buf.getvalue() + " MemoryError").strip()
 except BaseException as exc:
-    _out = _buf.getvalue() + type(exc).__name__ + ": " + " ".join(str(exc).splitlines())
+    _out = (_buf.getvalue() + " " + type(exc).__name__ + ": " + " ".join(str(exc).splitlines())).strip()
 _dt = time.perf_counter() - _t0
 _peak = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - _rss0) / 1024
 print(json.dumps({{"out": _out, "peak_mb": _peak, "seconds": _dt}}))
@@ -64,4 +64,7 @@ BOMBS: dict[str, dict] = {}
 
 def record_bomb(name: str, result: dict) -> None:
     """Keep a bomb's cost for the campaign's figures (``bombs`` in the tally JSON)."""
-    BOMBS[name] = {"peak_mb": round(result["peak_mb"], 1), "seconds": round(result["seconds"], 3), "outcome": result["out"][-160:]}
+    import re
+
+    outcome = re.sub(r"/\S*/", "", result["out"])  # the test's temporary folder says nothing
+    BOMBS[name] = {"peak_mb": round(result["peak_mb"], 1), "seconds": round(result["seconds"], 3), "outcome": outcome[:200]}
