@@ -132,7 +132,7 @@ def outline_elements(area, prefix: str = "boundary") -> list[MapElement]:
 
 # Scenes are 10 Hz (Scene.dt); each frame step may deviate this much (AV2 sweep jitter is ~1 ms).
 FRAME_DT = 0.1
-FRAME_DT_TOLERANCE = 0.5
+FRAME_DT_TOLERANCE = 0.3
 
 
 def check_frame_times(path: Path, field: str, t: np.ndarray, dt: float = FRAME_DT) -> None:
