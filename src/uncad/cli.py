@@ -47,6 +47,13 @@ def main(argv: list[str] | None = None) -> int:
     except (UncadError, FileNotFoundError) as exc:
         print(f"uncad {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a full disk, a read-only folder, a permission: one line, not a traceback
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"uncad {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"uncad {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -90,6 +90,8 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        if not -(2**63) <= value < 2**63:  # seeds, sizes and steps are 64-bit everywhere they go
+            raise ConfigError(f"{where}: expected an integer within 64 bits, got one of {len(str(abs(value)))} digits")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):

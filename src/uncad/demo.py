@@ -44,6 +44,7 @@ from .eval import EvalConfig, comparison_table, load_data, load_planner, mean_sp
 from .metrics.compare import PAIRED_METRICS, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
 from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection
+from .outputs import finish_out, prepare_out
 
 DEMO_MODELS = ("vad_base", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
 FAMILY_PAIRS = (("vad_base", "vad_uncad"), ("sparsedrive_base", "sparsedrive_uncad"))
@@ -217,7 +218,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         check_scale(args.oracle_scale)
     torch.set_num_threads(max(1, args.threads))
     root = repo_root()
-    out = Path(args.out)
+    out = prepare_out(args.out, "demo", marker=True)  # writable, and marked INCOMPLETE until the end
     names = tuple(args.models)
     if args.train:
         runs = train_models(names, args.seeds, out / "train", Path(args.configs), args.threads)
@@ -231,6 +232,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     overrides = {} if args.ignore_agents_behind is None else {"ignore_agents_behind": args.ignore_agents_behind}
     run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit, overrides=overrides,
              block=args.block, n_boot=args.boot, oracle=args.oracle, oracle_scale=args.oracle_scale, perception=args.perception)
+    finish_out(out)
     print(f"demo finished in {time.perf_counter() - t0:.0f} s")
     return 0
 

@@ -37,6 +37,7 @@ from .metrics.planning import PlanningMetricConfig, PlanningTargets
 from .metrics.registry import compute_metrics
 from .metrics.results import Aggregate, MetricResult, Protocol, aggregate
 from .metrics.tables import format_table
+from .outputs import prepare_out
 from .scene import Command
 
 # Registered planning metrics (uncad.metrics.registry) a report holds, with the paper's short
@@ -63,6 +64,12 @@ class EvalConfig:
     metrics: PlanningMetricConfig = PlanningMetricConfig()
     map_ap: MapAPConfig = MapAPConfig()
     calibration: CalibrationConfig = CalibrationConfig()
+
+    def __post_init__(self) -> None:
+        if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int) or self.batch_size < 1:
+            from .errors import ConfigError
+
+            raise ConfigError(f"--batch-size: expected an integer >= 1, got {self.batch_size!r}")
 
 
 @dataclass(frozen=True)
@@ -344,6 +351,8 @@ def write_report(report: dict, out: Path, title: str) -> None:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
+    EvalConfig(batch_size=args.batch_size)  # bad arguments and an unwritable --out: one line before the work
+    prepare_out(args.out, "eval")
     if args.oracle:
         from .oracle import check_scale
 
@@ -380,6 +389,8 @@ def ablation_checkpoints(root: Path) -> dict[int, Path]:
 
 def _cmd_ablate(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
+    EvalConfig(batch_size=args.batch_size)
+    prepare_out(args.out, "ablate")
     samples = load_data(args.data, args.seed, args.limit, perception=args.perception)
     rows, table = {}, []
     paths = ablation_checkpoints(Path(args.checkpoints))

@@ -38,6 +38,7 @@ from .metrics.planning import PlanningMetricConfig, PlanningTargets
 from .metrics.registry import compute_metrics, metric_names
 from .metrics.results import Protocol
 from .metrics.tables import aggregate_all, format_table
+from .outputs import prepare_out
 from .safe_io import check_npz
 
 FRAMES = ("ego", "lidar")
@@ -232,6 +233,7 @@ def _load_samples(spec: str):
 
 
 def run(args: argparse.Namespace, loader: Callable[[str], list] | None = None) -> int:
+    prepare_out(args.out, "evaluate")  # a read-only or full --out: one line before the work
     pred = load_predictions(args.predictions)
     samples = (loader or _load_samples)(args.data)
     evaluation = evaluate_predictions(pred, samples, args.protocol, args.metrics, args.allow_missing)
