@@ -101,7 +101,8 @@ def read_header(path: str | Path) -> dict[str, tuple[str, tuple[int, ...]]]:
         if not (isinstance(off, list) and len(off) == 2 and all(type(x) is int and x >= 0 for x in off)):
             raise CheckpointError(f"{p}: corrupt safetensors header ({str(k)[:40]}.data_offsets: expected [begin, end] byte offsets, got {str(off)[:40]})")
         shape, dtype = v.get("shape"), v.get("dtype")
-        if not (isinstance(shape, list) and len(shape) <= 16 and all(type(x) is int and 0 <= x < 2**48 for x in shape)) or dtype not in _DTYPE_BYTES:
+        if not (isinstance(shape, list) and len(shape) <= 16 and all(type(x) is int and 0 <= x < 2**48 for x in shape)) \
+                or not isinstance(dtype, str) or dtype not in _DTYPE_BYTES:
             raise CheckpointError(f"{p}: corrupt safetensors header ({str(k)[:40]}: expected a known dtype and a shape, got {str(dtype)[:12]} {str(shape)[:40]})")
         if off[1] - off[0] != math.prod(shape) * _DTYPE_BYTES[dtype]:
             raise CheckpointError(f"{p}: corrupt safetensors header ({str(k)[:40]}: {dtype} {shape} does not fill data_offsets {off})")

@@ -290,3 +290,67 @@ def test_a_genuine_checkpoint_still_loads_exactly(saved):
     assert state["model"] == {"name": MODEL, "family": "vad", "overrides": {}}
     model, _ = load_planner(saved, ucas=False, cas=True)  # selection switches leave the weights alone
     assert model.config.cas
+
+
+# ----------------------------------------------------------------------------------------------
+# Fuzzing the loader: model records, overrides and safetensors headers from strangers
+# ----------------------------------------------------------------------------------------------
+
+from hypothesis import given  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from ._fuzz import fuzz  # noqa: E402
+
+_FIELDS = sorted(typing.get_type_hints(registry.PlannerConfig)) + ["command", "__class__", "", "x" * 300]
+_JSON = st.recursive(
+    st.one_of(st.none(), st.booleans(), st.integers(-(2**70), 2**70), st.sampled_from([0, 1, 2, 6, 32, 64, 65536, 10**9]),
+              st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=12), st.sampled_from(["vad", "camera", "raster", "dense"])),
+    lambda inner: st.one_of(st.lists(inner, max_size=4), st.dictionaries(st.sampled_from(_FIELDS + ["image_size", "depth_step", "weights_path"]), inner, max_size=4)),
+    max_leaves=12,
+)
+
+
+@given(overrides=st.dictionaries(st.sampled_from(_FIELDS), _JSON, max_size=4),
+       name=st.sampled_from([MODEL, "vad_uncad_tiny", "os:system", 3, None, "sparsedrive_tiny"]),
+       family=st.sampled_from(["vad", "sparsedrive", None, 7]))
+@fuzz()
+def test_fuzzed_model_records_load_or_refuse(saved, tmp_path_factory, overrides, name, family, tally):
+    tally["fuzz/checkpoint-model-record"] += 1
+    folder = _copy(saved, tmp_path_factory.mktemp("fz"))
+    state = json.loads((folder / ck.STATE_FILE).read_text())
+    state["model"] = {"name": name, "family": family, "overrides": overrides}
+    (folder / ck.STATE_FILE).write_text(json.dumps(state))
+    try:
+        model, st_ = load_planner(folder)
+    except CheckpointError as exc:
+        assert "\n" not in str(exc)
+        return
+    assert st_["model"]["name"] in registry.REGISTRY and sum(p.numel() for p in model.parameters()) > 0
+
+
+@given(edits=st.lists(st.tuples(st.sampled_from(["dtype", "shape", "data_offsets", "drop", "extra", "metadata"]), _JSON), min_size=1, max_size=3),
+       which=st.integers(0, 10_000))
+@fuzz()
+def test_fuzzed_safetensors_headers_load_or_refuse(saved, tmp_path_factory, edits, which, tally):
+    tally["fuzz/checkpoint-safetensors-header"] += 1
+    folder = _copy(saved, tmp_path_factory.mktemp("fh"))
+    raw = (folder / ck.MODEL_FILE).read_bytes()
+    n = int.from_bytes(raw[:8], "little")
+    header = json.loads(raw[8:8 + n])
+    names = sorted(k for k in header if k != "__metadata__")
+    for kind, value in edits:
+        key = names[which % len(names)]
+        if kind == "drop":
+            header.pop(key, None)
+        elif kind == "extra":
+            header[f"x{which}"] = value
+        elif kind == "metadata":
+            header["__metadata__"] = value
+        elif isinstance(header.get(key), dict):
+            header[key][kind] = value
+    blob = json.dumps(header).encode()
+    (folder / ck.MODEL_FILE).write_bytes(len(blob).to_bytes(8, "little") + blob + raw[8 + n:])
+    try:
+        load_planner(folder)
+    except CheckpointError as exc:
+        assert "\n" not in str(exc)
