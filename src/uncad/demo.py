@@ -51,6 +51,7 @@ from .metrics.compare import PAIRED_METRICS, paired_bootstrap, paired_table, per
 from .baselines import score_baselines
 from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection
+from .outputs import finish_out, prepare_out
 
 DEMO_MODELS = ("vad_base", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
 FAMILY_PAIRS = (("vad_base", "vad_uncad"), ("sparsedrive_base", "sparsedrive_uncad"))
@@ -80,7 +81,7 @@ def train_models(names: Sequence[str], seeds: Sequence[int], out_dir: Path, conf
             cfg = load_config(configs / f"{name}.yaml", TrainConfig)
             cfg = replace(cfg, seed=seed, name=f"{name}_seed{seed}", out_dir=str(out_dir), threads=threads or cfg.threads)
             t0 = time.perf_counter()
-            res = train(cfg)
+            res = train(cfg, overwrite=True)  # demo --train trains afresh: a re-run replaces its runs
             print(f"trained {name} seed {seed}: {res.step} steps in {time.perf_counter() - t0:.0f} s")
             runs.setdefault(name, []).append(ck.find_latest(res.run_dir))
     return runs
@@ -233,7 +234,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         check_scale(args.oracle_scale)
     torch.set_num_threads(max(1, args.threads))
     root = repo_root()
-    out = Path(args.out)
+    out = prepare_out(args.out, "demo", marker=True)  # writable, and marked INCOMPLETE until the end
     names = tuple(args.models)
     if args.train:
         runs = train_models(names, args.seeds, out / "train", Path(args.configs), args.threads)
@@ -248,6 +249,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit, overrides=overrides,
              block=args.block, n_boot=args.boot, oracle=args.oracle, oracle_scale=args.oracle_scale, perception=args.perception,
              with_baselines=not args.no_baselines, ego_mlp=args.ego_mlp or None)
+    finish_out(out)
     print(f"demo finished in {time.perf_counter() - t0:.0f} s")
     return 0
 

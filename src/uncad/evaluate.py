@@ -52,8 +52,11 @@ from .metrics.planning import PlanningMetricConfig, PlanningTargets
 from .metrics.registry import compute_metrics, metric_names
 from .metrics.results import Protocol
 from .metrics.tables import aggregate_all, format_table
+from .outputs import prepare_out
+from .safe_io import check_npz
 
 FRAMES = ("ego", "lidar")
+MAX_ABS_VALUE = 1e4  # no plan point, map point or scale is 10 km away
 
 
 @dataclass(frozen=True)
@@ -82,17 +85,21 @@ def _field(data, path, name, ndim, last=None, n=None) -> np.ndarray:
     a = a.astype(np.float64)
     if not np.isfinite(a).all():
         raise DataError(path, name, "finite values", "NaN or inf")
+    if a.size and np.abs(a).max() > MAX_ABS_VALUE:  # 1e155 m scored "n/a", 3e38 m a number
+        raise DataError(path, name, f"physical values (|x| <= {MAX_ABS_VALUE:g}: metres, scales, probabilities)", f"{np.abs(a).max():.3g}")
     return a
 
 
 def load_predictions(path: str | Path) -> PredictionFile:
     """Read and validate a prediction ``.npz`` (module doc); lidar-frame files become ego frame."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():  # a FIFO or device is refused by check_npz below
         raise DataError(path, "predictions", "an existing .npz file", "no such file")
     # Truncated or garbage archives fail on open or on the first read of a member (BadZipFile,
     # zlib.error, EOFError), object arrays on their read (ValueError: no pickle allowed).
     unreadable = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error)
+    # sizes from the zip/npy headers, before anything is inflated
+    check_npz(path, lambda expected, got: DataError(path, "predictions", expected, got), unreadable="an .npz written by numpy without pickled objects")
     try:
         data = np.load(path, allow_pickle=False)
     except unreadable as exc:
@@ -289,6 +296,7 @@ def _load_samples(spec: str, perception: str = ""):
 
 
 def run(args: argparse.Namespace, loader: Callable[[str], list] | None = None) -> int:
+    prepare_out(args.out, "evaluate")  # a read-only or full --out: one line before the work
     pred = load_predictions(args.predictions)
     perception = getattr(args, "perception", "")
     samples = (loader or _load_samples)(args.data, **({"perception": perception} if perception else {}))
