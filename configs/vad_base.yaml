@@ -9,12 +9,11 @@ model:
   name: vad_base
   overrides:
     # The CPU training recipe (docs/training_recipe.md): 2 encoder stages (30 x 15 BEV cells of
-    # 2 m), CenterNet-style dense agent proposals, a dense map segmentation + offset-field
+    # 2 m), CenterNet-style dense agent proposals, a dense map segmentation
     # auxiliary loss, map features sampled at the element points, constant-velocity plan prior.
     encoder_stages: 2
     agent_query_init: dense
     map_dense_aux: true
-    map_offset_field: true
     map_head_mode: sampling
     plan_prior: cv
   anchors: fit
