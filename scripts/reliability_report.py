@@ -25,11 +25,18 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 SUITE = REPO / "tests" / "reliability"
-GROUPS = {"fuzz": "test_fuzz_*.py", "faults": "test_faults_training.py", "hostile": "test_hostile_files.py", "numerics": "test_numerics.py"}
+GROUPS = {"fuzz": ("test_fuzz_*.py",), "faults": ("test_faults_training.py",), "hostile": ("test_hostile_files.py",),
+          "numerics": ("test_numerics.py",),
+          # round 2 (issue 15): untrusted checkpoints, run folders, resource bombs, frame rates, the CLI table
+          "untrusted": ("test_untrusted_checkpoints.py", "test_run_folders.py", "test_resource_bombs.py", "test_frame_rates.py",
+                        "test_cli_no_traceback.py")}
 HEADINGS = {
     "fuzz": ("Fuzz target", "examples run"),
     "faults": ("Fault injection", "count"),
     "hostile": ("Hostile files refused", "files"),
+    "runs": ("Run-folder cases", "cases"),
+    "bombs": ("Resource bombs refused under a memory limit", "files"),
+    "cli": ("CLI cases without a traceback", "cases"),
     "numerics": ("Numerical robustness (training steps, 4 models)", "steps finite"),
 }
 
@@ -41,13 +48,14 @@ def run_campaign(profile: str, only: list[str], out: Path, extra: list[str]) -> 
     for p in (tally_path, junit):
         if p.exists():
             p.unlink()
-    files = sorted({str(f) for g in (only or GROUPS) for f in SUITE.glob(GROUPS[g])})
+    files = sorted({str(f) for g in (only or GROUPS) for pattern in GROUPS[g] for f in SUITE.glob(pattern)})
     env = dict(os.environ, HYPOTHESIS_PROFILE=profile, UNCAD_RELIABILITY_JSON=str(tally_path))
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-W", "ignore", f"--junitxml={junit}", *files, *extra]
     t0 = time.perf_counter()
     rc = subprocess.call(cmd, cwd=REPO, env=env)
     wall = time.perf_counter() - t0
-    tallies = json.loads(tally_path.read_text())["counts"] if tally_path.exists() else {}
+    doc = json.loads(tally_path.read_text()) if tally_path.exists() else {}
+    tallies, bombs = doc.get("counts", {}), doc.get("bombs", {})
     suite = ET.parse(junit).getroot() if junit.exists() else None
     if suite is not None and suite.tag == "testsuites":
         suite = suite[0]
@@ -60,6 +68,7 @@ def run_campaign(profile: str, only: list[str], out: Path, extra: list[str]) -> 
         "pytest": outcome,
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
         "counts": tallies,
+        "bombs": bombs,
     }
 
 
@@ -77,9 +86,15 @@ def to_markdown(report: dict) -> str:
             continue
         lines += [f"| {title} | {unit} |", "|---|---:|"]
         lines += [f"| {name} | {n} |" for name, n in rows]
-        total = sum(n for name, n in rows if group in ("fuzz", "hostile"))
+        total = sum(n for name, n in rows if group in ("fuzz", "hostile", "bombs", "runs", "cli"))
         if total:
             lines.append(f"| **total** | **{total}** |")
+        lines.append("")
+    bombs = report.get("bombs") or {}
+    if bombs:
+        lines += ["| Bomb (each in a fresh interpreter, address space = imports + 1 GiB) | peak RSS growth (MB) | time (s) | outcome |",
+                  "|---|---:|---:|---|"]
+        lines += [f"| {k} | {b['peak_mb']:.1f} | {b['seconds']:.3f} | {b['outcome'][:90]} |" for k, b in sorted(bombs.items())]
         lines.append("")
     return "\n".join(lines)
 

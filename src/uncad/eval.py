@@ -351,12 +351,12 @@ def write_report(report: dict, out: Path, title: str) -> None:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
-    EvalConfig(batch_size=args.batch_size)  # bad arguments and an unwritable --out: one line before the work
-    prepare_out(args.out, "eval")
     if args.oracle:
         from .oracle import check_scale
 
         check_scale(args.oracle_scale)
+    EvalConfig(batch_size=args.batch_size)  # bad arguments and an unwritable --out: one line before the work
+    prepare_out(args.out, "eval")
     folder = ck.resolve(args.checkpoint)
     model, state = load_planner(folder)
     from .data.sources import image_size_of
