@@ -17,6 +17,8 @@ from typing import Callable
 
 import numpy as np
 
+from .errors import UncadError
+
 Error = Callable[[str, object], Exception]
 
 # Dataset files (a ScenarioNet scenario is ~1-20 MB, an AV2 map JSON a few MB).
@@ -117,6 +119,8 @@ def check_npz(path: str | Path, error: Error, max_total: int = MAX_NPZ_BYTES, ma
                 if need > info.file_size - header_end:
                     raise error("array headers that match their data", f"{info.filename[:40]}: shape {tuple(shape)} of {dtype} "
                                 f"needs {need} bytes, the member holds {info.file_size - header_end}")
+    except UncadError:  # our own refusals above (a DataError is a ValueError too)
+        raise
     except (zipfile.BadZipFile, zipfile.LargeZipFile, ValueError, OSError, EOFError, NotImplementedError) as exc:
         raise error(unreadable, f"{type(exc).__name__}: {str(exc)[:60]}") from None
 
