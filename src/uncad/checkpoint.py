@@ -103,7 +103,8 @@ def read_header(path: str | Path) -> dict[str, tuple[str, tuple[int, ...]]]:
         shape, dtype = v.get("shape"), v.get("dtype")
         if not (isinstance(shape, list) and len(shape) <= 16 and all(type(x) is int and 0 <= x < 2**48 for x in shape)) \
                 or not isinstance(dtype, str) or dtype not in _DTYPE_BYTES:
-            raise CheckpointError(f"{p}: corrupt safetensors header ({str(k)[:40]}: expected a known dtype and a shape, got {str(dtype)[:12]} {str(shape)[:40]})")
+            raise CheckpointError(f"{p}: corrupt safetensors header ({str(k)[:40]}: expected a known dtype and a shape, "
+                                  f"got {str(dtype)[:12]} {str(shape)[:40]})")
         if off[1] - off[0] != math.prod(shape) * _DTYPE_BYTES[dtype]:
             raise CheckpointError(f"{p}: corrupt safetensors header ({str(k)[:40]}: {dtype} {shape} does not fill data_offsets {off})")
         ends.append(off[1])
@@ -296,7 +297,8 @@ def _file_kind(p: Path) -> str:
     import stat
 
     mode = p.stat().st_mode
-    for test, name in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+    kinds = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+    for test, name in kinds:
         if test(mode):
             return name
     return "not a regular file"
@@ -399,7 +401,8 @@ def load_weights(model: torch.nn.Module, path: str | Path) -> dict:
     state = read_state(folder)
     fam = getattr(model, "family", None)
     if fam is not None and state["model"].get("family") != fam:
-        raise CheckpointError(f"{folder / STATE_FILE}: model.family: expected {fam!r} (the model being loaded), got {str(state['model'].get('family'))[:40]!r}")
+        got = str(state["model"].get("family"))[:40]
+        raise CheckpointError(f"{folder / STATE_FILE}: model.family: expected {fam!r} (the model being loaded), got {got!r}")
     _check_against(model, read_header(folder / MODEL_FILE), folder, state["model"].get("name"))
     weights = read_tensors(folder / MODEL_FILE)
     for k, v in weights.items():
@@ -425,7 +428,8 @@ def model_record(state: dict, where: str | Path) -> ModelIdentity:
         raise CheckpointError(f"{where}: model: expected a record of a name, a family and an overrides mapping, got {str(got)[:80]}")
     name = rec["name"]
     if name not in REGISTRY:
-        custom = " (a checkpoint cannot name code to run; build your own model and use uncad.checkpoint.load_weights)" if ":" in name else ""
+        custom = " (a checkpoint cannot name code to run; build your own model and use uncad.checkpoint.load_weights)"
+        custom = custom if ":" in name else ""
         raise CheckpointError(f"{where}: model.name: expected a registered model (uncad models), got {name[:80]!r}{custom}")
     try:
         overrides = check_overrides(rec.get("overrides", {}), "model.overrides")

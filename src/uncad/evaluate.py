@@ -81,7 +81,8 @@ def load_predictions(path: str | Path) -> PredictionFile:
     # zlib.error, EOFError), object arrays on their read (ValueError: no pickle allowed).
     unreadable = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error)
     # sizes from the zip/npy headers, before anything is inflated
-    check_npz(path, lambda expected, got: DataError(path, "predictions", expected, got), unreadable="an .npz written by numpy without pickled objects")
+    check_npz(path, lambda expected, got: DataError(path, "predictions", expected, got),
+              unreadable="an .npz written by numpy without pickled objects")
     try:
         data = np.load(path, allow_pickle=False)
     except unreadable as exc:

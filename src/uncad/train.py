@@ -153,7 +153,8 @@ class TrainConfig:
             ("schedule.epochs", self.schedule.epochs, self.schedule.epochs >= 0, "an integer >= 0"),
             ("schedule.max_steps", self.schedule.max_steps, self.schedule.max_steps >= 0, "an integer >= 0 (0 = use epochs)"),
             ("checkpoint.every_steps", self.checkpoint.every_steps, self.checkpoint.every_steps >= 0, "an integer >= 0 (0 = each epoch)"),
-            ("checkpoint.keep_last", self.checkpoint.keep_last, self.checkpoint.keep_last >= 1, "an integer >= 1 (the last checkpoint is always kept)"),
+            ("checkpoint.keep_last", self.checkpoint.keep_last, self.checkpoint.keep_last >= 1,
+             "an integer >= 1 (the last checkpoint is always kept)"),
             ("checkpoint.keep_best", self.checkpoint.keep_best, self.checkpoint.keep_best >= 0, "an integer >= 0"),
             ("log.every_steps", self.log.every_steps, self.log.every_steps >= 1, "an integer >= 1"),
             ("threads", self.threads, self.threads >= 0, "an integer >= 0 (0 = torch's default)"),
@@ -473,7 +474,8 @@ def train(
             lock.release()
 
 
-def _train(cfg: TrainConfig, *, resume: bool, train_set: Optional[Dataset], val_set: Optional[Dataset], stop_at_step: Optional[int]) -> TrainResult:
+def _train(cfg: TrainConfig, *, resume: bool, train_set: Optional[Dataset], val_set: Optional[Dataset],
+           stop_at_step: Optional[int]) -> TrainResult:
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     info = setup_distributed(torch.device("cuda" if cfg.device != "cpu" and torch.cuda.is_available() else "cpu"))

@@ -218,7 +218,8 @@ def test_npz_bombs_are_refused_from_their_headers(tmp_path, kind, tally):
         except DataError as exc:
             print("REFUSED", exc)
     """, setup=SETUP, headroom=GIB)
-    assert res["out"].startswith("REFUSED") and ("inflate at most" if kind.startswith("deflate") else "headers that match") in res["out"], res
+    want = "inflate at most" if kind.startswith("deflate") else "headers that match"
+    assert res["out"].startswith("REFUSED") and want in res["out"], res
     assert res["seconds"] < 5 and res["peak_mb"] < 100, res
     record_bomb(f"prediction .npz: {kind} ({path.stat().st_size} B)", res)
     tally["bombs/npz"] += 1

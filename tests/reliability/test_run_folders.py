@@ -188,7 +188,8 @@ def test_a_kill_between_the_renames_of_a_swap_is_recovered(tmp_path, tally):
     torch.manual_seed(0)
     ck.save_checkpoint(run / "step-00000004", _net(), IDENT, step=4, epoch=0, metrics={"v": 1.0})
     env = {**os.environ, "PYTHONPATH": str(SRC), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-c", _KILL_BETWEEN_RENAMES, str(run / "step-00000004")], env=env, capture_output=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-c", _KILL_BETWEEN_RENAMES, str(run / "step-00000004")], env=env, capture_output=True,
+                          timeout=120)
     assert proc.returncode == -9
     assert not (run / "step-00000004").exists() and list(run.glob(".old-step-00000004-*")) and list(run.glob(".tmp-step-00000004-*"))
     assert ck.find_latest(run) is None  # hidden, as the issue found

@@ -261,7 +261,8 @@ def test_weight_dtypes_are_checked(saved, tmp_path, tally):
 RECORDS = [None, [], "vad_tiny", 3, {"name": 3, "family": "vad", "overrides": {}}, {"family": "vad", "overrides": {}},
            {"name": "vad_tiny", "family": None, "overrides": {}}, {"name": "vad_tiny", "family": "vad", "overrides": []},
            {"name": "vad_tiny", "family": "vad", "overrides": {}, "factory": "os:system"},
-           {"name": "vad_tiny", "family": "sparsedrive", "overrides": {}}, {"name": "vad_tiny", "family": "vad", "overrides": {"family": "sparsedrive"}}]
+           {"name": "vad_tiny", "family": "sparsedrive", "overrides": {}},
+           {"name": "vad_tiny", "family": "vad", "overrides": {"family": "sparsedrive"}}]
 
 
 @pytest.mark.parametrize("record", RECORDS, ids=lambda r: str(r)[:50])
@@ -305,7 +306,8 @@ _FIELDS = sorted(typing.get_type_hints(registry.PlannerConfig)) + ["command", "_
 _JSON = st.recursive(
     st.one_of(st.none(), st.booleans(), st.integers(-(2**70), 2**70), st.sampled_from([0, 1, 2, 6, 32, 64, 65536, 10**9]),
               st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=12), st.sampled_from(["vad", "camera", "raster", "dense"])),
-    lambda inner: st.one_of(st.lists(inner, max_size=4), st.dictionaries(st.sampled_from(_FIELDS + ["image_size", "depth_step", "weights_path"]), inner, max_size=4)),
+    lambda inner: st.one_of(st.lists(inner, max_size=4),
+                            st.dictionaries(st.sampled_from(_FIELDS + ["image_size", "depth_step", "weights_path"]), inner, max_size=4)),
     max_leaves=12,
 )
 
@@ -328,7 +330,8 @@ def test_fuzzed_model_records_load_or_refuse(saved, tmp_path_factory, overrides,
     assert st_["model"]["name"] in registry.REGISTRY and sum(p.numel() for p in model.parameters()) > 0
 
 
-@given(edits=st.lists(st.tuples(st.sampled_from(["dtype", "shape", "data_offsets", "drop", "extra", "metadata"]), _JSON), min_size=1, max_size=3),
+@given(edits=st.lists(st.tuples(st.sampled_from(["dtype", "shape", "data_offsets", "drop", "extra", "metadata"]), _JSON),
+                      min_size=1, max_size=3),
        which=st.integers(0, 10_000))
 @fuzz()
 def test_fuzzed_safetensors_headers_load_or_refuse(saved, tmp_path_factory, edits, which, tally):

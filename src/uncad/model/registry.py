@@ -216,4 +216,5 @@ def variant_of(config: PlannerConfig, variant: str) -> PlannerConfig:
     return dataclasses.replace(config, **VARIANTS[config.family][variant])
 
 
-__all__ = ["SIZES", "VARIANTS", "REGISTRY", "MAX_SIZE_FACTOR", "list_models", "model_config", "check_overrides", "create_model", "variant_of"]
+__all__ = ["SIZES", "VARIANTS", "REGISTRY", "MAX_SIZE_FACTOR", "list_models", "model_config", "check_overrides", "create_model",
+           "variant_of"]
