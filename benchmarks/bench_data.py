@@ -8,10 +8,10 @@ Runs on procedural scenes and the shipped real validation logs, and times in the
   point-in-polygon tests of buffered lines, polygons and boxes), the baseline the OpenCV path
   replaces.
 
-Prints the figures and writes them to the "Samples and perception raster" section of
-``benchmarks/RESULTS.md`` (``--no-write`` to skip). Usage::
+Prints the figures; ``--write`` also records them in the "Samples and perception raster" section
+of ``benchmarks/RESULTS.md`` (benchmarks print, a person decides what is recorded). Usage::
 
-    python benchmarks/bench_data.py [--procedural 20] [--baseline-samples 40] [--no-write]
+    python benchmarks/bench_data.py [--procedural 20] [--baseline-samples 40] [--write]
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--procedural", type=int, default=20, help="procedural scenes (default 20)")
     ap.add_argument("--baseline-samples", type=int, default=40, help="samples for the raster-only comparison (default 40)")
-    ap.add_argument("--no-write", action="store_true", help="print only; do not update benchmarks/RESULTS.md")
+    ap.add_argument("--write", action="store_true", help="also record the figures in benchmarks/RESULTS.md")
     args = ap.parse_args()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
@@ -162,7 +162,7 @@ def main() -> None:
     ]
     text = "\n".join(lines)
     print(text)
-    if not args.no_write:
+    if args.write:
         write_results(text, Path(__file__).resolve().parent / "RESULTS.md")
 
 

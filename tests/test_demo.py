@@ -33,7 +33,8 @@ def test_demo_fast_path_end_to_end(tmp_path, capsys):
     assert main(["demo", "--out", str(out), "--limit", "16", "--figures", "2", "--threads", "1"]) == 0
     printed = capsys.readouterr().out
     summary = json.loads((out / "summary.json").read_text())
-    assert list(summary) == [*DEMO_MODELS, "baselines", "paired"]
+    assert list(summary) == [*DEMO_MODELS, "baselines", "map_reader", "paired"]
+    assert 0 < summary["map_reader"]["map_ap"]["mean_ap"] <= 1  # the no-learning map reference, same samples
     assert set(summary["baselines"]) == {"constant_velocity", "ego_mlp"}  # ego-status rows, scored on the same samples
     for name in DEMO_MODELS:  # detection beside planning, at the family's UCAS agent threshold
         det = summary[name]["detection"]
@@ -88,7 +89,7 @@ def test_demo_oracle_adds_the_ground_truth_perception_analysis(tmp_path):
             "--models", "vad_base", "vad_uncad", "sparsedrive_base", "--oracle"]
     assert main(args) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert list(summary) == ["vad_base", "vad_uncad", "sparsedrive_base", "baselines", "paired", "oracle"] and summary["paired"]
+    assert list(summary) == ["vad_base", "vad_uncad", "sparsedrive_base", "baselines", "map_reader", "paired", "oracle"] and summary["paired"]
     oracle = summary["oracle"]
     assert not oracle["vad_base"]["applicable"] and oracle["vad_base"]["rows"] == {}
     for name in ("vad_uncad", "sparsedrive_base"):  # UCAS and CAS: the planner's own row is its report

@@ -153,6 +153,23 @@ def score_baselines(samples: Sequence, cfg=None, targets=None, names: Sequence[s
     return reports
 
 
+MAP_READER_LABEL = "Raster map reader (no learning)"
+
+
+def score_map_reader(samples: Sequence, cfg=None) -> dict:
+    """Report of :mod:`uncad.map_reader` (the raster's own map channels vectorised, no learning)
+    on ``samples``: ``map_ap`` only, with ``not_scored`` saying why nothing else is there."""
+    from .eval import EvalConfig
+    from .map_reader import read_maps
+    from .metrics.map import map_ap
+
+    cfg = cfg or EvalConfig()
+    pts, scores = read_maps([s.inputs.raster for s in samples])
+    rep = map_ap(pts, scores, [s.targets.map_points for s in samples], [s.targets.map_cls for s in samples], cfg.map_ap).to_dict()
+    return {"map_ap": rep, "baseline": MAP_READER_LABEL, "model": {"name": "map_reader", "family": "no_learning", "overrides": {}},
+            "not_scored": {"detection": "a map baseline (no detections)", "planning": "a map baseline (no plans)"}}
+
+
 # ----------------------------------------------------------------------------------------------
 # Training the MLP
 # ----------------------------------------------------------------------------------------------

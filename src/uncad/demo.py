@@ -48,7 +48,7 @@ from .batch import collate
 from .config import load_config
 from .eval import EvalConfig, comparison_table, load_data, load_planner, mean_spread, perception_table, predict, score, write_report
 from .metrics.compare import PAIRED_METRICS, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
-from .baselines import score_baselines
+from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
 from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import finish_out, prepare_out
@@ -196,12 +196,13 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
     paired = paired_comparison(per_sample, sample_ids, block, n_boot)
     baselines = score_baselines(samples, cfg, targets, mlp_checkpoint=ego_mlp) if with_baselines else {}
     rows = {**summary, **{rep["baseline"]: rep for rep in baselines.values()}}  # the ego-status rows below the models
+    reader = score_map_reader(samples, cfg) if with_baselines and all(s.inputs.raster.size for s in samples[:1]) else None
     tables = []
     for subset in ("all", "turning", "straight"):
         tables.append(f"### {data}, {subset} samples\n\n" + comparison_table(rows, "stp3", subset))
     tables.append(f"### {data}, all samples, uniad protocol\n\n" + comparison_table(rows, "uniad", "all"))
     tables.append(f"### {data}, perception: agent detection and map (seed 0 of each model unless several seeds: mean ± half-range)\n\n"
-                  + perception_table(rows))
+                  + perception_table({**rows, MAP_READER_LABEL: reader} if reader else rows))
     if paired:
         tables.append(f"### Paired difference, UncAD − baseline (stp3 Avg, block bootstrap over {block}-sample segments)\n\n"
                       + paired_table(paired, block, n_boot))
@@ -214,6 +215,8 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
     (out / "summary.md").write_text(md)
     if baselines:
         summary["baselines"] = baselines
+    if reader:
+        summary["map_reader"] = reader
     summary["paired"] = paired
     if oracle:
         summary["oracle"] = analyses

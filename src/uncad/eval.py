@@ -323,8 +323,8 @@ def perception_table(rows: dict[str, dict]) -> str:
     """Markdown: one row per named report with its detection metrics (fractions, 0-1) and map
     mAP; "–" plus the reason for a row without them (the ego-status baselines)."""
     head = "| Method | " + " | ".join(label for _, label in DETECTION_COLUMNS)
-    head += " | score threshold | GT agents (visible) | map mAP | note |"
-    lines = [head, "|---|" + "---:|" * (len(DETECTION_COLUMNS) + 3) + "---|"]
+    head += " | score threshold | GT agents (visible) | map mAP | boundary AP | divider AP | note |"
+    lines = [head, "|---|" + "---:|" * (len(DETECTION_COLUMNS) + 5) + "---|"]
     for label, rep in rows.items():
         det, ap = rep.get("detection"), rep.get("map_ap")
         why = rep.get("not_scored", {})
@@ -333,7 +333,8 @@ def perception_table(rows: dict[str, dict]) -> str:
         counts = f"{det['num_gt']} ({'–' if det['num_gt_visible'] is None else det['num_gt_visible']})" if det else "–"
         note = "; ".join(f"{k}: {v}" for k, v in why.items())
         map_ap_cell = _frac(ap["mean_ap"], ap.get("spread", {}).get("mean_ap")) if ap else "–"
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {thr} | {counts} | {map_ap_cell} | {note} |")
+        cls_cells = [_frac(ap["ap_class"].get(c)) if ap and "ap_class" in ap else "–" for c in ("boundary", "divider")]
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {thr} | {counts} | {map_ap_cell} | " + " | ".join(cls_cells) + f" | {note} |")
     lines += ["", "Fractions (0-1). Detection: centre distance, greedy by score; recall/precision count the predictions above the "
               "selection's agent score threshold; recall visible = GT agents with a pixel in the raster's current occupancy channel; "
               "mAP: nuScenes-style centre-distance AP over 0.5/1/2/4 m, mean over classes with GT (docs/metrics.md)."]
