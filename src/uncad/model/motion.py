@@ -169,7 +169,7 @@ class AgentDecoder(nn.Module):
             nn.init.constant_(self.dense_cls.bias, -math.log(99.0))  # focal prior p = 0.01
             with torch.no_grad():
                 self.dense_reg.weight.mul_(0.01)
-                self.dense_reg.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 1.0, *torch.tensor(cfg.size_init).log().tolist()]))
+                self.dense_reg.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 1.0, *(math.log(v) for v in cfg.size_init)]))
 
     def _dense_init(self, feats: SceneFeatures) -> tuple[Tensor, Tensor, Tensor, DenseAgentOutput]:
         """Two-stage proposals: (queries [B, A, D], centre logits [B, A, 2], log size [B, A, 2], dense output)."""
