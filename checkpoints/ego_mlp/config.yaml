@@ -4,10 +4,11 @@ data:
   - real-train
   - real-train
   - real-train
+  - views:real-train
   - procedural:150:1
   mirror_prob: 0.5
-  num_samples: 5212
-  config: /work/wt-eval/configs/vad_base.yaml
+  num_samples: 12732
+  config: /work/main/configs/vad_base.yaml
   mirror_copies: true
 seed: 0
 steps: 3000
