@@ -196,3 +196,14 @@ def test_eval_baselines_adds_the_ego_status_rows(tmp_path, capsys):
         assert b["planning"]["stp3"]["all"]["l2"]["num_scored"] == rep["planning"]["stp3"]["all"]["l2"]["num_scored"]
     assert "| Constant velocity (ego status) |" in printed and "| Ego-status MLP |" in printed and "no agent detections" in printed
     assert "Against the ego-status baselines" in (tmp_path / "out" / "report.md").read_text()
+
+
+def test_calibration_table_prints_coverage_beside_the_nominal():
+    from uncad.eval import calibration_table
+
+    cov = {"divider": {"1.0": {"empirical": 0.6}, "2.0": {"empirical": 0.9}, "3.0": {"empirical": 0.99}},
+           "boundary": {"1.0": {"empirical": None}}}
+    md = calibration_table({"m": {"calibration": {"coverage": cov}}, "baseline": {"not_scored": {"map": "x"}}})
+    assert "| nominal (Laplace) | 63.2 | 86.5 | 95.0 |" in md
+    assert "| m | 60.0 | 90.0 | 99.0 | – | – | – |" in md and "baseline" not in md
+    assert calibration_table({"baseline": {}}) == ""

@@ -46,7 +46,7 @@ import torch
 from . import checkpoint as ck
 from .batch import collate
 from .config import load_config
-from .eval import EvalConfig, comparison_table, load_data, load_planner, mean_spread, perception_table, predict, score, write_report
+from .eval import EvalConfig, calibration_table, comparison_table, load_data, load_planner, mean_spread, perception_table, predict, score, write_report
 from .metrics.compare import PAIRED_METRICS, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
 from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
 from .metrics.planning import PlanningTargets
@@ -203,6 +203,9 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
     tables.append(f"### {data}, all samples, uniad protocol\n\n" + comparison_table(rows, "uniad", "all"))
     tables.append(f"### {data}, perception: agent detection and map (seed 0 of each model unless several seeds: mean ± half-range)\n\n"
                   + perception_table({**rows, MAP_READER_LABEL: reader} if reader else rows))
+    cal = calibration_table(rows)
+    if cal:
+        tables.append(f"### {data}, calibration of the Laplace scale b (MUE models)\n\n" + cal)
     if paired:
         tables.append(f"### Paired difference, UncAD − baseline (stp3 Avg, block bootstrap over {block}-sample segments)\n\n"
                       + paired_table(paired, block, n_boot))

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -339,6 +340,29 @@ def perception_table(rows: dict[str, dict]) -> str:
               "selection's agent score threshold; recall visible = GT agents with a pixel in the raster's current occupancy channel; "
               "mAP: nuScenes-style centre-distance AP over 0.5/1/2/4 m, mean over classes with GT (docs/metrics.md)."]
     return "\n".join(lines)
+
+
+def calibration_table(rows: dict[str, dict]) -> str:
+    """Markdown: coverage of ``|error| <= k b`` for dividers and boundaries per model with a
+    Laplace map head, beside the nominal ``1 - exp(-k)`` (percent, one decimal); "" when no row
+    has a calibration section."""
+    ks = ("1.0", "2.0", "3.0")
+    lines = []
+    for label, rep in rows.items():
+        cov = (rep.get("calibration") or {}).get("coverage")
+        if not cov:
+            continue
+        cells = []
+        for cls in ("divider", "boundary"):
+            for k in ks:
+                v = cov.get(cls, {}).get(k, {}).get("empirical")
+                cells.append("–" if v is None else f"{100 * v:.1f}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    if not lines:
+        return ""
+    nominal = " | ".join(f"{100 * (1 - math.exp(-float(k))):.1f}" for k in ks)
+    head = ["| Method | divider 1·b | 2·b | 3·b | boundary 1·b | 2·b | 3·b |", "|---|" + "---:|" * 6, f"| nominal (Laplace) | {nominal} | {nominal} |"]
+    return "\n".join(head + lines + ["", "Share (%) of matched GT point coordinates within k·b of the predicted mean (docs/metrics.md)."])
 
 
 def report_markdown(report: dict, title: str) -> str:
