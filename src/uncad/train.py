@@ -13,7 +13,6 @@ already taken. Stopping and resuming therefore gives the loss sequence of an uni
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import math
 import os
@@ -21,7 +20,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Optional, Sequence
+from typing import Iterator, Optional
 
 import numpy as np
 import torch
@@ -29,8 +28,12 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from . import checkpoint as ck
 from .config import dump_yaml, load_config, to_dict
-from .data.sources import build_eval_set, build_train_set, collate_fn_of
+from .data.sources import DataSection, build_eval_set, build_train_set, collate_fn_of
+from .data.sources import SampleList, _data_configs, load_split, training_dataset  # noqa: F401 (re-exported: they lived here)
 from .errors import ConfigError
+from .model.anchors import fit_anchors
+from .model.planning import constant_velocity
+from .model.registry import build_model
 
 # ----------------------------------------------------------------------------------------------
 # Configuration
@@ -51,25 +54,6 @@ class ModelSection:
     overrides: dict = field(default_factory=dict)
     anchors: str = "fit"
     allow_custom: bool = False
-
-
-@dataclass(frozen=True)
-class DataSection:
-    """``train``: split specs concatenated for training (``real-train``, ``procedural:N:SEED``,
-    a folder of raw logs, or camera sources ``nuscenes-converted:DIR[:SPLIT[:DATAROOT]]`` of
-    :mod:`uncad.data.sources`); ``val``: the split scored for keep-best (empty: no validation).
-    ``sample``/``perception``/``augment``: fields of the data package's SampleConfig,
-    PerceptionConfig and AugmentConfig (training-time mirror/rotation); ``cache_dir``: built
-    samples are cached there (keyed by spec, configs, seed and code version; empty = no cache)."""
-
-    train: tuple[str, ...] = ("real-train",)
-    val: str = ""
-    batch_size: int = 32
-    num_workers: int = 0
-    sample: dict = field(default_factory=dict)
-    perception: dict = field(default_factory=dict)
-    augment: dict = field(default_factory=dict)
-    cache_dir: str = ""
 
 
 @dataclass(frozen=True)
@@ -169,65 +153,8 @@ class TrainConfig:
 
 
 # ----------------------------------------------------------------------------------------------
-# Building models and data
+# Planning anchors (models come from uncad.model.registry.build_model, data from uncad.data.sources)
 # ----------------------------------------------------------------------------------------------
-
-
-def build_model(name: str, overrides: Optional[dict] = None, *, allow_custom: bool = False) -> torch.nn.Module:
-    """A registered model by name, or, with ``allow_custom`` (the user's own config or command
-    line, never a checkpoint), ``package.module:factory`` called with ``overrides``."""
-    overrides = dict(overrides or {})
-    if ":" in name:
-        if not allow_custom:
-            raise ConfigError(f"model.name: {name!r} names code to import; set model.allow_custom: true "
-                              "(uncad train --allow-custom-model) to run your own factory, or use a registered model")
-        mod, _, fn = name.partition(":")
-        try:
-            factory = getattr(importlib.import_module(mod), fn)
-        except (ImportError, AttributeError):
-            raise ConfigError(f"model.name: cannot import factory {name!r}") from None
-        return factory(**overrides)
-    from .model.registry import create_model
-
-    return create_model(name, **overrides)
-
-
-def load_split(spec: str, data: DataSection, seed: int) -> list:
-    """Samples of one split spec with the run's sample/perception overrides.
-
-    ``py:package.module:function`` calls ``function(seed)`` for a list of ``Sample`` (your own
-    data pipeline); any other spec goes to :func:`uncad.data.splits.load_samples`.
-    """
-    if spec.startswith("py:"):
-        mod, _, fn = spec[3:].partition(":")
-        try:
-            factory = getattr(importlib.import_module(mod), fn)
-        except (ImportError, AttributeError, ValueError):
-            raise ConfigError(f"data: cannot import sample factory {spec!r}") from None
-        return list(factory(seed))
-    from .data.splits import load_samples
-
-    sample_cfg, perception_cfg = _data_configs(data)
-    samples, _report = load_samples(spec, sample_cfg, perception_cfg, seed, cache_dir=data.cache_dir or None)
-    return samples
-
-
-def _data_configs(data: DataSection):
-    from .config import from_dict
-    from .data.samples import SampleConfig
-    from .sim.perception import PerceptionConfig
-
-    return from_dict(SampleConfig, data.sample, "data.sample"), from_dict(PerceptionConfig, data.perception, "data.perception")
-
-
-def training_dataset(samples: Sequence, data: DataSection, seed: int) -> Dataset:
-    """The training samples with the configured augmentation (deterministic per seed, epoch and
-    index, so a resumed run sees the same augmented samples)."""
-    from .config import from_dict
-    from .data.dataset import AugmentConfig, PlanningDataset
-
-    _, perception_cfg = _data_configs(data)
-    return PlanningDataset(list(samples), from_dict(AugmentConfig, data.augment, "data.augment"), seed, perception_cfg)
 
 
 def _init_anchors(model: torch.nn.Module, how: str, train_set: Dataset) -> None:
@@ -238,8 +165,6 @@ def _init_anchors(model: torch.nn.Module, how: str, train_set: Dataset) -> None:
     if how != "fit":
         model.set_anchors(Path(how))
         return
-    from .model.anchors import fit_anchors
-
     # the un-augmented samples: anchors describe how the logs drive
     samples = getattr(train_set, "samples", None) or [train_set[i] for i in range(len(train_set))]
     fut = np.stack([s.targets.ego_future for s in samples])
@@ -247,24 +172,9 @@ def _init_anchors(model: torch.nn.Module, how: str, train_set: Dataset) -> None:
     cmds = np.array([int(s.inputs.command) for s in samples])
     head_cfg = getattr(getattr(model, "plan_head", None), "cfg", None)
     if getattr(head_cfg, "prior", "none") == "cv":  # anchors are offsets from the constant-velocity prior
-        from .model.planning import constant_velocity
-
         hist = torch.from_numpy(np.stack([s.inputs.ego_history for s in samples]).astype(np.float32))
         fut = fut - constant_velocity(hist, fut.shape[1]).numpy()
     model.set_anchors(fit_anchors(fut, cmds, model.config.num_plan_modes, mask=mask))
-
-
-class SampleList(Dataset):
-    """A list of ``Sample`` as a map-style dataset (batches come from :func:`uncad.batch.collate`)."""
-
-    def __init__(self, samples: Sequence):
-        self.samples = list(samples)
-
-    def __len__(self) -> int:
-        return len(self.samples)
-
-    def __getitem__(self, i: int):
-        return self.samples[i]
 
 
 class _SkipSampler(Sampler):

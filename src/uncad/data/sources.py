@@ -19,13 +19,20 @@ A dataset whose batches need more than :func:`uncad.batch.collate` carries its o
 
 from __future__ import annotations
 
+import importlib
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
 from torch.utils.data import Dataset
 
 from ..batch import collate
+from ..config import from_dict
 from ..errors import ConfigError, DataError
+from ..sim.perception import PerceptionConfig
+from .dataset import AugmentConfig, PlanningDataset
+from .samples import SampleConfig
+from .splits import load_samples
 
 CAMERA_PREFIX = "nuscenes-converted:"
 CAMERA_SPLITS = ("train", "val", "test", "unlisted", "all")
@@ -128,9 +135,6 @@ def load_camera_samples(spec: str, image_size: tuple[int, int] = DEFAULT_IMAGE_S
 def _check_camera_data_section(data) -> None:
     """Camera samples are built at conversion time, with no simulated raster: the raster-side
     options cannot apply to them, so asking for them is an error rather than silently ignored."""
-    from ..config import from_dict
-    from .dataset import AugmentConfig
-
     for key in ("sample", "perception"):
         if getattr(data, key):
             raise ConfigError(f"data.{key}: camera sources ({CAMERA_PREFIX}...) use the samples built by `uncad convert nuscenes`; expected no overrides, got {getattr(data, key)!r}")
@@ -142,8 +146,6 @@ def build_train_set(specs: Sequence[str], data, seed: int, model_name: str = "",
     """The training dataset of ``data.train`` specs: the concatenated raster samples with the
     configured augmentation, or one camera source (camera and raster specs do not mix: a batch
     either carries images or it does not)."""
-    from ..train import load_split, training_dataset
-
     camera = [s for s in specs if is_camera_spec(s)]
     if not camera:
         return training_dataset([s for spec in specs for s in load_split(spec, data, seed)], data, seed)
@@ -169,9 +171,73 @@ def build_eval_set(spec: str, data, seed: int, model_name: str = "", model_overr
     if is_camera_spec(spec):
         _check_camera_data_section(data)
         return load_camera_samples(spec, image_size_of(model_name, model_overrides) if model_name else DEFAULT_IMAGE_SIZE)
-    from ..train import SampleList, load_split
-
     return SampleList(load_split(spec, data, seed))
+
+
+# ----------------------------------------------------------------------------------------------
+# Raster sources: a run's data section and its samples
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DataSection:
+    """``train``: split specs concatenated for training (``real-train``, ``procedural:N:SEED``,
+    a folder of raw logs, or camera sources ``nuscenes-converted:DIR[:SPLIT[:DATAROOT]]`` of
+    :mod:`uncad.data.sources`); ``val``: the split scored for keep-best (empty: no validation).
+    ``sample``/``perception``/``augment``: fields of the data package's SampleConfig,
+    PerceptionConfig and AugmentConfig (training-time mirror/rotation); ``cache_dir``: built
+    samples are cached there (keyed by spec, configs, seed and code version; empty = no cache)."""
+
+    train: tuple[str, ...] = ("real-train",)
+    val: str = ""
+    batch_size: int = 32
+    num_workers: int = 0
+    sample: dict = field(default_factory=dict)
+    perception: dict = field(default_factory=dict)
+    augment: dict = field(default_factory=dict)
+    cache_dir: str = ""
+
+
+def load_split(spec: str, data: DataSection, seed: int) -> list:
+    """Samples of one split spec with the run's sample/perception overrides.
+
+    ``py:package.module:function`` calls ``function(seed)`` for a list of ``Sample`` (your own
+    data pipeline); any other spec goes to :func:`uncad.data.splits.load_samples`.
+    """
+    if spec.startswith("py:"):
+        mod, _, fn = spec[3:].partition(":")
+        try:
+            factory = getattr(importlib.import_module(mod), fn)
+        except (ImportError, AttributeError, ValueError):
+            raise ConfigError(f"data: cannot import sample factory {spec!r}") from None
+        return list(factory(seed))
+    sample_cfg, perception_cfg = _data_configs(data)
+    samples, _report = load_samples(spec, sample_cfg, perception_cfg, seed, cache_dir=data.cache_dir or None)
+    return samples
+
+
+def _data_configs(data: DataSection):
+    return from_dict(SampleConfig, data.sample, "data.sample"), from_dict(PerceptionConfig, data.perception, "data.perception")
+
+
+def training_dataset(samples: Sequence, data: DataSection, seed: int) -> Dataset:
+    """The training samples with the configured augmentation (deterministic per seed, epoch and
+    index, so a resumed run sees the same augmented samples)."""
+    _, perception_cfg = _data_configs(data)
+    return PlanningDataset(list(samples), from_dict(AugmentConfig, data.augment, "data.augment"), seed, perception_cfg)
+
+
+class SampleList(Dataset):
+    """A list of ``Sample`` as a map-style dataset (batches come from :func:`uncad.batch.collate`)."""
+
+    def __init__(self, samples: Sequence):
+        self.samples = list(samples)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, i: int):
+        return self.samples[i]
 
 
 def collate_fn_of(dataset) -> Callable:
@@ -181,4 +247,5 @@ def collate_fn_of(dataset) -> Callable:
 
 
 __all__ = ["CAMERA_PREFIX", "CAMERA_SPLITS", "DEFAULT_IMAGE_SIZE", "is_camera_spec", "parse_camera_spec", "image_size_of",
-           "CameraSampleSet", "load_camera_samples", "build_train_set", "build_eval_set", "collate_fn_of"]
+           "CameraSampleSet", "load_camera_samples", "build_train_set", "build_eval_set", "collate_fn_of",
+           "DataSection", "load_split", "training_dataset", "SampleList"]

@@ -17,10 +17,14 @@ Overrides are :class:`~uncad.model.families.PlannerConfig` fields; unknown ones 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import math
 import typing
-from typing import Any
+from typing import Any, Optional
 
+import torch
+
+from ..config import _coerce
 from ..errors import ConfigError
 from .camera import CameraEncoderConfig
 from .families import FAMILIES, Planner, PlannerConfig
@@ -84,8 +88,6 @@ def model_config(name: str, **overrides) -> PlannerConfig:
     unknown = sorted(set(overrides) - valid)
     if unknown:
         raise ConfigError(f"create_model.{unknown[0]}: unknown PlannerConfig field; expected one of {', '.join(sorted(valid))}")
-    from ..config import _coerce
-
     hints = typing.get_type_hints(PlannerConfig)
     # typed like a config file: mappings become the nested dataclasses, lists tuples
     typed = {k: _coerce(v, hints[k], f"create_model.{k}") for k, v in overrides.items()}
@@ -180,8 +182,6 @@ def check_overrides(overrides: Any, where: str = "model.overrides") -> dict:
     (files read while building, e.g. ``camera.weights_path``) are dropped: the weights come from
     the checkpoint, and a file must not name other files to open. Raises ConfigError.
     """
-    from ..config import _coerce
-
     if not isinstance(overrides, dict):
         raise ConfigError(f"{where}: expected a mapping of PlannerConfig fields, got {type(overrides).__name__}")
     hints = typing.get_type_hints(PlannerConfig)
@@ -211,10 +211,27 @@ def create_model(name: str, **overrides) -> Planner:
     return Planner(model_config(name, **overrides), name=name)
 
 
+def build_model(name: str, overrides: Optional[dict] = None, *, allow_custom: bool = False) -> torch.nn.Module:
+    """A registered model by name, or, with ``allow_custom`` (the user's own config or command
+    line, never a checkpoint), ``package.module:factory`` called with ``overrides``."""
+    overrides = dict(overrides or {})
+    if ":" in name:
+        if not allow_custom:
+            raise ConfigError(f"model.name: {name!r} names code to import; set model.allow_custom: true "
+                              "(uncad train --allow-custom-model) to run your own factory, or use a registered model")
+        mod, _, fn = name.partition(":")
+        try:
+            factory = getattr(importlib.import_module(mod), fn)
+        except (ImportError, AttributeError):
+            raise ConfigError(f"model.name: cannot import factory {name!r}") from None
+        return factory(**overrides)
+    return create_model(name, **overrides)
+
+
 def variant_of(config: PlannerConfig, variant: str) -> PlannerConfig:
     """The same-size config of the family's ``base`` or ``uncad`` variant (for overhead figures)."""
     return dataclasses.replace(config, **VARIANTS[config.family][variant])
 
 
 __all__ = ["SIZES", "VARIANTS", "REGISTRY", "MAX_SIZE_FACTOR", "list_models", "model_config", "check_overrides", "create_model",
-           "variant_of"]
+           "build_model", "variant_of"]
