@@ -35,24 +35,13 @@ from .metrics.calibration import CalibrationConfig, calibration, match_points
 from .metrics.detection import DetectionConfig, detection_metrics, visible_in_raster
 from .metrics.map import MapAPConfig, map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
-from .metrics.registry import compute_metrics
-from .metrics.results import Aggregate, MetricResult, Protocol, aggregate
+from .metrics.report import PLANNING_METRICS, PROTOCOL_NOTES, SUBSETS, TABLE_METRICS, planning_results, planning_tables
+from .metrics.report import fmt_fraction as _frac, fmt_scaled as _fmt, subset_result as _subset  # noqa: F401 (they lived here)
+from .metrics.results import Aggregate, Protocol
 from .metrics.tables import format_table
+from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import prepare_out
 from .scene import Command
-
-# Registered planning metrics (uncad.metrics.registry) a report holds, with the paper's short
-# column names and display scale.
-PLANNING_METRICS = {
-    "l2": ("DE (m)", 1.0),
-    "collision_grid": ("CR (%)", 100.0),
-    "collision_box": ("CR box (%)", 100.0),
-    "dacr": ("DACR (%)", 100.0),
-    "dacr_heading": ("DACR heading (%)", 100.0),
-}
-TABLE_METRICS = ("l2", "collision_grid", "dacr")  # the paper's Table 1 columns
-SUBSETS = ("all", "turning", "straight")
-
 
 @dataclass(frozen=True)
 class EvalConfig:
@@ -152,28 +141,6 @@ def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, d
     thr = {} if sel_cfg is None else {"agent_score_threshold": float(sel_cfg.agent_score_min),
                                       "agent_score_inclusive": bool(sel_cfg.agent_score_inclusive)}
     return Predictions(**arrays, flags={k: np.concatenate(v) for k, v in flags.items() if v}, sample_ids=ids, **thr)
-
-
-def _subset(res: MetricResult, keep: np.ndarray) -> MetricResult:
-    return dataclasses.replace(
-        res, value=res.value[keep], valid=res.valid[keep], sample_valid=res.sample_valid[keep], complete=res.complete[keep],
-        extra={k: v[keep] for k, v in res.extra.items() if isinstance(v, np.ndarray) and len(v) == len(keep)},
-    )
-
-
-def planning_results(traj: np.ndarray, targets: PlanningTargets, cfg: PlanningMetricConfig = PlanningMetricConfig()) -> dict[str, MetricResult]:
-    """Per-sample, per-step planning metrics of trajectories ``[N, T, 2]`` (PLANNING_METRICS)."""
-    return compute_metrics(traj, targets, tuple(PLANNING_METRICS), cfg)
-
-
-def planning_tables(results: dict[str, MetricResult], command: np.ndarray, protocols: Sequence[str]) -> dict:
-    """``{protocol: {subset: {metric: Aggregate.to_dict()}}}`` for subsets all/turning/straight."""
-    turning = np.isin(command, [int(Command.LEFT), int(Command.RIGHT)])
-    masks = {"all": np.ones_like(turning), "turning": turning, "straight": ~turning}
-    return {
-        p: {s: {k: aggregate(_subset(r, m), Protocol(p)).to_dict() for k, r in results.items()} for s, m in masks.items()}
-        for p in protocols
-    }
 
 
 def score(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig(), targets: Optional[PlanningTargets] = None,
@@ -278,16 +245,6 @@ def evaluate(planner: torch.nn.Module, samples: Sequence, cfg: EvalConfig = Eval
 # ----------------------------------------------------------------------------------------------
 
 
-def _fmt(v: Optional[float], scale: float) -> str:
-    return "–" if v is None else f"{v * scale:.2f}"
-
-
-PROTOCOL_NOTES = {
-    "stp3": "protocol stp3 (ST-P3/VAD/SparseDrive/UncAD): column k s = mean over steps 1..2k, samples without a complete 6-step future skipped",
-    "uniad": "protocol uniad: value at exactly step 2k, masked steps count 0, every sample in the denominator",
-}
-
-
 def comparison_table(rows: dict[str, dict], protocol: str = "stp3", subset: str = "all", metrics: Sequence[str] = TABLE_METRICS) -> str:
     """Markdown in the paper's Table 1 layout: one row per named report, DE/CR/DACR at 1/2/3 s
     and Avg. ``rows`` maps a row label to a report (or to a mean/spread report of seeds)."""
@@ -313,10 +270,6 @@ def comparison_table(rows: dict[str, dict], protocol: str = "stp3", subset: str 
 
 DETECTION_COLUMNS = (("recall_2m", "recall@2m visible"), ("recall_2m_all", "recall@2m all"), ("precision_2m", "precision@2m"),
                      ("mean_ap", "mAP (0.5/1/2/4 m)"))
-
-
-def _frac(v: Optional[float], spread: Optional[float] = None) -> str:
-    return "–" if v is None else f"{v:.3f}" + (f" ± {spread:.3f}" if spread is not None else "")
 
 
 def perception_table(rows: dict[str, dict]) -> str:
@@ -392,8 +345,6 @@ def report_markdown(report: dict, title: str) -> str:
             cells = [f"{_fmt(cov[k]['empirical'], 100)}% / {100 * cov[k]['nominal']:.0f}%" if k in cov else "–" for k in ("1.0", "2.0", "3.0")]
             out.append(f"| {c} | {_fmt(nll, 1)} | " + " | ".join(cells) + f" | {cal['num_points'].get(c, 0)} |")
     if "oracle" in report:  # uncad eval --oracle: an analysis section, not part of the model's tables
-        from .oracle import oracle_markdown
-
         out += ["", oracle_markdown({report.get("model", {}).get("name", title): report["oracle"]}, str(report.get("data", ""))).rstrip()]
     return "\n".join(out) + "\n"
 
@@ -474,8 +425,6 @@ def write_report(report: dict, out: Path, title: str) -> None:
 def _cmd_eval(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     if args.oracle:
-        from .oracle import check_scale
-
         check_scale(args.oracle_scale)
     EvalConfig(batch_size=args.batch_size)  # bad arguments and an unwritable --out: one line before the work
     prepare_out(args.out, "eval")
@@ -493,8 +442,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     report["inference_seconds"] = time.perf_counter() - t0
     report.update(checkpoint=str(folder), model=state["model"], data=args.data, perception=args.perception or "clear")
     if args.oracle:
-        from .oracle import oracle_selection
-
         report["oracle"] = oracle_selection(model, samples, args.oracle_scale, args.batch_size)
     rows = {state["model"]["name"]: report}
     if args.baselines:

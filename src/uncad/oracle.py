@@ -36,8 +36,9 @@ from torch import Tensor
 from .batch import TargetBatch
 from .data.sources import collate_fn_of
 from .errors import ConfigError
-from .eval import PLANNING_METRICS, PROTOCOL_NOTES, TABLE_METRICS, _fmt, planning_results, planning_tables
 from .metrics.planning import PlanningTargets
+from .metrics.report import PLANNING_METRICS, PROTOCOL_NOTES, TABLE_METRICS, planning_results, planning_tables
+from .metrics.report import fmt_scaled as _fmt
 from .predictions import AgentPrediction, MapPrediction
 from .scene import AgentClass, MapClass
 from .select import UCASConfig, select_plan
@@ -149,7 +150,7 @@ def oracle_selection(planner: torch.nn.Module, samples: Sequence, scale_m: float
     "num_candidates", "rows": {name: {"label", "map", "agents", "checks", "changed_fraction" (share of
     samples whose plan differs from the top score), "changed_vs_planner_fraction" (from the
     planner's own selection), "planning": {protocol: {subset: {metric: Aggregate.to_dict()}}}}}}`` with metrics DE, CR
-    (grid) and DACR (``uncad.eval.TABLE_METRICS``). Where oracle selection does not apply
+    (grid) and DACR (``uncad.metrics.report.TABLE_METRICS``). Where oracle selection does not apply
     (:func:`not_applicable_reason`) ``rows`` is empty and no ground truth is used.
     """
     check_scale(scale_m)
