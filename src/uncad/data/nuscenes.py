@@ -50,6 +50,7 @@ from ..errors import ConfigError, DataError
 from ..scene import AgentClass, Inputs, MapClass, MapElement, Sample, Scene, SceneMetadata
 from ..sim.perception import PerceptionConfig
 from .base import read_json
+from .cache import read_cache, write_cache
 from .real import _atomic_write, _line_pieces, save_project_scene
 from .samples import SampleConfig, SkipReport, build_samples
 
@@ -446,8 +447,6 @@ def convert_nuscenes(dataroot: str | Path, version: str, out: str | Path, worker
     """
     from tqdm import tqdm
 
-    from .dataset import write_cache
-
     if version not in VERSIONS:
         raise ConfigError(f"convert nuscenes --version: expected one of {', '.join(VERSIONS)}, got {version!r}")
     dataroot, out = Path(dataroot), Path(out)
@@ -553,8 +552,6 @@ class ConvertedNuScenes:
 
 def load_converted(out: str | Path) -> ConvertedNuScenes:
     """Read what :func:`convert_nuscenes` wrote to ``out``; :class:`DataError` when incomplete."""
-    from .dataset import read_cache
-
     out = Path(out)
     mpath = out / "manifest.json"
     if not mpath.is_file():

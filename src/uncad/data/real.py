@@ -58,6 +58,7 @@ TRAIN_LOGS = frozenset(
     }
 )
 SPLITS = {"real-train": TRAIN_LOGS, "real-val": VAL_LOGS}
+REAL_SPECS = ("real-train", "real-val", "real-all")  # the data specs of the shipped logs (uncad.data.splits)
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ from ..config import from_dict
 from ..errors import ConfigError, DataError
 from ..sim.perception import PerceptionConfig
 from .dataset import AugmentConfig, PlanningDataset
+from .nuscenes import collate_camera_samples, load_converted, load_images
 from .samples import SampleConfig
 from .splits import load_samples
 
@@ -97,8 +98,6 @@ class CameraSampleSet(list):
 
     def collate_fn(self, samples: Sequence):
         """``(InputBatch with cameras, TargetBatch)`` of ``samples`` (members of this set)."""
-        from .nuscenes import collate_camera_samples, load_images
-
         items = []
         for s in samples:
             frame = self.frames[s.meta.sample_id]
@@ -109,8 +108,6 @@ class CameraSampleSet(list):
 
 def load_camera_samples(spec: str, image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE) -> CameraSampleSet:
     """The :class:`CameraSampleSet` a ``nuscenes-converted:`` spec names (module docstring)."""
-    from .nuscenes import load_converted
-
     folder, split, dataroot = parse_camera_spec(spec)
     converted = load_converted(folder)
     if dataroot is None:

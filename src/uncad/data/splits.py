@@ -19,9 +19,14 @@ from pathlib import Path
 from ..errors import ConfigError, DataError
 from ..scene import Scene
 from ..sim.perception import PerceptionConfig
+from . import procedural
+from .base import discover, importer_for, load_scene
+from .cache import cache_key, read_cache, write_cache
+from .real import REAL_SPECS
+from .real import load_split as load_real_split
 from .samples import SampleConfig, SkipReport, build_samples
+from .views import vehicle_views
 
-REAL_SPECS = ("real-train", "real-val", "real-all")
 SPEC_HELP = "real-train | real-val | real-all | procedural:N:SEED | procedural-sharp:N:SEED | views:SPEC | a path to logs"
 
 
@@ -34,8 +39,6 @@ def _procedural(spec: str) -> list[Scene]:
         raise ConfigError(f"data spec {spec!r}: expected {kind}:N:SEED with integers N >= 1 and SEED") from None
     if n < 1:
         raise ConfigError(f"data spec {spec!r}: expected N >= 1 scenes, got {n}")
-    from . import procedural
-
     config = procedural.ProceduralConfig()
     if kind == "procedural-sharp":
         # Only curves, always drawn from the sharp radius range.
@@ -47,25 +50,19 @@ def load_scenes(spec: str) -> list[Scene]:
     """The scenes named by ``spec`` (see the module docstring), in a deterministic order."""
     spec = str(spec)
     if spec.startswith("views:"):
-        from .views import vehicle_views
-
         inner = spec[len("views:"):]
         if not inner or inner.startswith("views:"):
             raise ConfigError(f"data spec {spec!r}: expected views:SPEC with SPEC one of {SPEC_HELP.replace(' | views:SPEC', '')}")
         return [v for scene in load_scenes(inner) for v in vehicle_views(scene)]
     if spec in REAL_SPECS:
-        from .real import load_split
-
         if spec == "real-all":
-            return load_split("real-train") + load_split("real-val")
-        return load_split(spec)
+            return load_real_split("real-train") + load_real_split("real-val")
+        return load_real_split(spec)
     if spec.split(":")[0] in ("procedural", "procedural-sharp"):
         return _procedural(spec)
     path = Path(spec)
     if not path.exists():
         raise DataError(spec, "data spec", f"{SPEC_HELP} (no such file or folder)")
-    from .base import discover, importer_for, load_scene
-
     try:
         importer = importer_for(path)  # the path is one log (an AV2 log is a folder too)
     except DataError:
@@ -93,8 +90,6 @@ def load_samples(
     :mod:`uncad.data.dataset`, keyed by the spec, both configs, the seed and the code version.
     """
     if cache_dir is not None:
-        from .dataset import cached_samples
-
         return cached_samples(spec, sample_config, perception_config, seed, cache_dir)
     samples: list = []
     report = SkipReport()
@@ -105,4 +100,24 @@ def load_samples(
     return samples, report
 
 
-__all__ = ["load_scenes", "load_samples", "REAL_SPECS", "SPEC_HELP"]
+def cached_samples(
+    spec: str,
+    sample_config: SampleConfig = SampleConfig(),
+    perception_config: PerceptionConfig = PerceptionConfig(),
+    seed: int = 0,
+    cache_dir: str | Path = ".uncad_cache",
+) -> tuple[list, SkipReport]:
+    """The samples of ``spec``, read from the cache under ``cache_dir`` or built and cached there."""
+    folder = Path(cache_dir) / cache_key(spec, sample_config, perception_config, seed)
+    try:
+        return read_cache(folder)
+    except DataError:
+        pass  # absent, partial or stale: rebuild
+    samples, report = load_samples(spec, sample_config, perception_config, seed)
+    info = {"spec": str(spec), "seed": int(seed), "sample_config": sample_config.to_dict(),
+            "perception_config": perception_config.to_dict()}
+    write_cache(folder, samples, report, info)
+    return samples, report
+
+
+__all__ = ["load_scenes", "load_samples", "cached_samples", "REAL_SPECS", "SPEC_HELP"]
