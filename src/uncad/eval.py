@@ -30,18 +30,21 @@ import numpy as np
 import torch
 
 from . import checkpoint as ck
-from .data.sources import collate_fn_of
+from .data.sources import collate_fn_of, load_data  # noqa: F401 (load_data lived here)
+from .evaluate import save_predictions
 from .metrics.calibration import CalibrationConfig, calibration, match_points
-from .metrics.detection import DetectionConfig, detection_metrics, visible_in_raster
+from .metrics.detection import DetectionConfig, detection_metrics, gt_visibility, visible_in_raster  # noqa: F401
 from .metrics.map import MapAPConfig, map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
-from .metrics.report import PLANNING_METRICS, PROTOCOL_NOTES, SUBSETS, TABLE_METRICS, planning_results, planning_tables
+from .metrics.report import DETECTION_COLUMNS, PLANNING_METRICS, PROTOCOL_NOTES, SUBSETS, TABLE_METRICS, perception_table
+from .metrics.report import planning_results, planning_tables
 from .metrics.report import fmt_fraction as _frac, fmt_scaled as _fmt, subset_result as _subset  # noqa: F401 (they lived here)
 from .metrics.results import Aggregate, Protocol
 from .metrics.tables import format_table
 from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import prepare_out
 from .scene import Command
+
 
 @dataclass(frozen=True)
 class EvalConfig:
@@ -199,21 +202,6 @@ def map_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConf
     return out
 
 
-def gt_visibility(samples: Sequence) -> Optional[list]:
-    """Per sample, ``[G]`` bool: GT agents visible in the sample's own input raster
-    (:func:`uncad.metrics.detection.visible_in_raster`); None when a sample has no sensor raster
-    (camera sources)."""
-    from .sim.perception import Channel
-
-    out = []
-    for s in samples:
-        raster = getattr(s.inputs, "raster", None)
-        if raster is None or np.ndim(raster) != 3 or np.shape(raster)[0] <= int(Channel.AGENTS_T0):
-            return None
-        out.append(visible_in_raster(raster, s.targets.agent_boxes))
-    return out
-
-
 def detection_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig()) -> dict:
     """``{"detection": ...}``: recall / precision at 2 m and centre-distance mAP of the planner's
     agent detections (:mod:`uncad.metrics.detection`), counted at the planner's own agent score
@@ -265,32 +253,6 @@ def comparison_table(rows: dict[str, dict], protocol: str = "stp3", subset: str 
     n = next(iter(rows.values()))["planning"][protocol][subset][metrics[0]]["num_scored"] if rows else 0
     lines.append("")
     lines.append(f"{PROTOCOL_NOTES[protocol]}; subset {subset}, {n} scored samples; CR = grid variant, DACR = axis-aligned footprint.")
-    return "\n".join(lines)
-
-
-DETECTION_COLUMNS = (("recall_2m", "recall@2m visible"), ("recall_2m_all", "recall@2m all"), ("precision_2m", "precision@2m"),
-                     ("mean_ap", "mAP (0.5/1/2/4 m)"))
-
-
-def perception_table(rows: dict[str, dict]) -> str:
-    """Markdown: one row per named report with its detection metrics (fractions, 0-1) and map
-    mAP; "–" plus the reason for a row without them (the ego-status baselines)."""
-    head = "| Method | " + " | ".join(label for _, label in DETECTION_COLUMNS)
-    head += " | score threshold | GT agents (visible) | map mAP | boundary AP | divider AP | note |"
-    lines = [head, "|---|" + "---:|" * (len(DETECTION_COLUMNS) + 5) + "---|"]
-    for label, rep in rows.items():
-        det, ap = rep.get("detection"), rep.get("map_ap")
-        why = rep.get("not_scored", {})
-        cells = [_frac(det.get(k), det.get("spread", {}).get(k)) if det else "–" for k, _ in DETECTION_COLUMNS]
-        thr = f"{'≥' if det['score_inclusive'] else '>'} {det['score_threshold']:g}" if det else "–"
-        counts = f"{det['num_gt']} ({'–' if det['num_gt_visible'] is None else det['num_gt_visible']})" if det else "–"
-        note = "; ".join(f"{k}: {v}" for k, v in why.items())
-        map_ap_cell = _frac(ap["mean_ap"], ap.get("spread", {}).get("mean_ap")) if ap else "–"
-        cls_cells = [_frac(ap["ap_class"].get(c)) if ap and "ap_class" in ap else "–" for c in ("boundary", "divider")]
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {thr} | {counts} | {map_ap_cell} | " + " | ".join(cls_cells) + f" | {note} |")
-    lines += ["", "Fractions (0-1). Detection: centre distance, greedy by score; recall/precision count the predictions above the "
-              "selection's agent score threshold; recall visible = GT agents with a pixel in the raster's current occupancy channel; "
-              "mAP: nuScenes-style centre-distance AP over 0.5/1/2/4 m, mean over classes with GT (docs/metrics.md)."]
     return "\n".join(lines)
 
 
@@ -389,33 +351,6 @@ def load_planner(path: str | Path, **overrides) -> tuple[torch.nn.Module, dict]:
     return ck.load_registered_model(path, **overrides)  # registry names only: a checkpoint is data
 
 
-def load_data(spec: str, seed: int = 0, limit: int = 0, image_size: tuple[int, int] | None = None, perception: str = "") -> list:
-    """Samples of a split spec or raw-log folder (as ``uncad train`` reads them); ``limit`` > 0
-    keeps that many, evenly spaced over the split (a quick look that still spans every log).
-    ``perception`` names a :data:`uncad.sim.perception.PRESETS` degradation (``clear``, ``rain``,
-    ``night``) for the simulated sensor raster; empty = the default (``clear``).
-    A camera source (``nuscenes-converted:...``) gives a :class:`~uncad.data.sources.CameraSampleSet`
-    whose batches carry images resized to ``image_size`` (H, W; default the paper's 256 x 704)."""
-    from .data.sources import DEFAULT_IMAGE_SIZE, is_camera_spec, load_camera_samples
-    from .train import DataSection, load_split
-
-    camera = is_camera_spec(spec)
-    if perception:
-        from .errors import ConfigError
-        from .sim.perception import PRESETS
-
-        if perception not in PRESETS:
-            raise ConfigError(f"--perception: expected one of {', '.join(PRESETS)}, got {perception!r}")
-        if camera:
-            raise ConfigError(f"--perception: applies to the simulated raster only, not to the camera source {spec!r}")
-    data = DataSection(perception={"preset": perception}) if perception else DataSection()
-    samples = load_camera_samples(spec, image_size or DEFAULT_IMAGE_SIZE) if camera else load_split(spec, data, seed)
-    if 0 < limit < len(samples):
-        keep = np.linspace(0, len(samples) - 1, limit).round().astype(int)
-        samples = samples.subset(keep) if camera else [samples[i] for i in keep]
-    return samples
-
-
 def write_report(report: dict, out: Path, title: str) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(report, indent=1))
@@ -456,8 +391,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     print(perception_table(rows))
     written = [out / "report.json", out / "report.md"]
     if args.save_predictions:
-        from .evaluate import save_predictions
-
         written.append(save_predictions(pred, args.save_predictions))
     print("wrote " + ", ".join(map(str, written)))
     return 0

@@ -46,10 +46,12 @@ import numpy as np
 from .errors import DataError
 from .geometry import lidar_to_ego, lidar_yaw_to_ego
 from .metrics.calibration import CalibrationResult, calibration, match_points, plot_reliability
-from .metrics.detection import DetectionConfig, detection_metrics
+from .data.sources import load_data
+from .metrics.detection import DetectionConfig, detection_metrics, gt_visibility
 from .metrics.map import map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
 from .metrics.registry import compute_metrics, metric_names
+from .metrics.report import perception_table
 from .metrics.results import Protocol
 from .metrics.tables import aggregate_all, format_table
 from .outputs import prepare_out
@@ -234,8 +236,6 @@ def evaluate_predictions(
             cal = calibration(match_points(pred.map_points[idx], pred.map_scale[idx], pred.map_scores[idx], gt_pts, gt_cls))
             report["calibration"] = cal.to_dict()
     if pred.agent_boxes is not None:
-        from .eval import gt_visibility
-
         visible = gt_visibility(kept)
         dcfg = DetectionConfig(score_threshold=pred.agent_score_threshold, score_inclusive=pred.agent_score_inclusive,
                                num_classes=pred.agent_scores.shape[-1])
@@ -280,8 +280,6 @@ def write_report(evaluation: Evaluation, out: str | Path) -> list[Path]:
         written.append(plot_reliability(evaluation.calibration, out / "reliability.png"))
         md += ["", "![reliability](reliability.png)"]
     if "detection" in report:
-        from .eval import perception_table
-
         md += ["", "## Agent detection", "", perception_table({Path(report["predictions"]).name: {"detection": report["detection"]}})]
     (out / "metrics.md").write_text("\n".join(md) + "\n")
     written.append(out / "metrics.md")
@@ -291,8 +289,6 @@ def write_report(evaluation: Evaluation, out: str | Path) -> list[Path]:
 def _load_samples(spec: str, perception: str = ""):
     """The split's samples, as ``uncad eval`` reads them (indirection so tests can inject
     hand-built samples); ``perception``: the raster's degradation preset (empty = clear)."""
-    from .eval import load_data
-
     return load_data(spec, perception=perception)
 
 

@@ -24,12 +24,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
+import numpy as np
 from torch.utils.data import Dataset
 
 from ..batch import collate
 from ..config import from_dict
 from ..errors import ConfigError, DataError
-from ..sim.perception import PerceptionConfig
+from ..sim.perception import PRESETS, PerceptionConfig
 from .dataset import AugmentConfig, PlanningDataset
 from .nuscenes import collate_camera_samples, load_converted, load_images
 from .samples import SampleConfig
@@ -237,6 +238,27 @@ class SampleList(Dataset):
         return self.samples[i]
 
 
+def load_data(spec: str, seed: int = 0, limit: int = 0, image_size: tuple[int, int] | None = None, perception: str = "") -> list:
+    """Samples of a split spec or raw-log folder (as ``uncad train`` reads them); ``limit`` > 0
+    keeps that many, evenly spaced over the split (a quick look that still spans every log).
+    ``perception`` names a :data:`uncad.sim.perception.PRESETS` degradation (``clear``, ``rain``,
+    ``night``) for the simulated sensor raster; empty = the default (``clear``).
+    A camera source (``nuscenes-converted:...``) gives a :class:`~uncad.data.sources.CameraSampleSet`
+    whose batches carry images resized to ``image_size`` (H, W; default the paper's 256 x 704)."""
+    camera = is_camera_spec(spec)
+    if perception:
+        if perception not in PRESETS:
+            raise ConfigError(f"--perception: expected one of {', '.join(PRESETS)}, got {perception!r}")
+        if camera:
+            raise ConfigError(f"--perception: applies to the simulated raster only, not to the camera source {spec!r}")
+    data = DataSection(perception={"preset": perception}) if perception else DataSection()
+    samples = load_camera_samples(spec, image_size or DEFAULT_IMAGE_SIZE) if camera else load_split(spec, data, seed)
+    if 0 < limit < len(samples):
+        keep = np.linspace(0, len(samples) - 1, limit).round().astype(int)
+        samples = samples.subset(keep) if camera else [samples[i] for i in keep]
+    return samples
+
+
 def collate_fn_of(dataset) -> Callable:
     """The collate function of ``dataset``'s batches: its own ``collate_fn`` (camera sources)
     or :func:`uncad.batch.collate`."""
@@ -245,4 +267,4 @@ def collate_fn_of(dataset) -> Callable:
 
 __all__ = ["CAMERA_PREFIX", "CAMERA_SPLITS", "DEFAULT_IMAGE_SIZE", "is_camera_spec", "parse_camera_spec", "image_size_of",
            "CameraSampleSet", "load_camera_samples", "build_train_set", "build_eval_set", "collate_fn_of",
-           "DataSection", "load_split", "training_dataset", "SampleList"]
+           "DataSection", "load_split", "training_dataset", "SampleList", "load_data"]

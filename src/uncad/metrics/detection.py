@@ -38,6 +38,7 @@ import numpy as np
 
 from ..errors import ContractError
 from ..scene import AgentClass
+from ..sim.perception import Channel, PerceptionConfig, ego_to_raster, raster_to_ego
 
 
 @dataclass(frozen=True)
@@ -124,8 +125,6 @@ def visible_in_raster(raster: np.ndarray, boxes: np.ndarray, threshold: float = 
     a pixel still has one). Agents the sensor missed or that lie in another agent's occlusion
     shadow are not drawn in that channel (:func:`uncad.sim.perception.render_layers`).
     """
-    from ..sim.perception import Channel, PerceptionConfig, ego_to_raster, raster_to_ego
-
     cfg = perception or PerceptionConfig()
     r = np.asarray(raster)
     b = np.asarray(boxes, np.float64).reshape(-1, 5)
@@ -285,4 +284,18 @@ def detection_metrics(
                            n_gt, n_vis, num_gt_class, n_kept, n_tp, config)
 
 
-__all__ = ["DetectionConfig", "DetectionResult", "detection_metrics", "greedy_match", "nuscenes_ap", "visible_in_raster"]
+def gt_visibility(samples: Sequence) -> Optional[list]:
+    """Per sample, ``[G]`` bool: GT agents visible in the sample's own input raster
+    (:func:`visible_in_raster`); None when a sample has no sensor raster
+    (camera sources)."""
+    out = []
+    for s in samples:
+        raster = getattr(s.inputs, "raster", None)
+        if raster is None or np.ndim(raster) != 3 or np.shape(raster)[0] <= int(Channel.AGENTS_T0):
+            return None
+        out.append(visible_in_raster(raster, s.targets.agent_boxes))
+    return out
+
+
+__all__ = ["DetectionConfig", "DetectionResult", "detection_metrics", "greedy_match", "nuscenes_ap", "visible_in_raster",
+           "gt_visibility"]

@@ -44,6 +44,33 @@ def fmt_fraction(v: Optional[float], spread: Optional[float] = None) -> str:
     return "–" if v is None else f"{v:.3f}" + (f" ± {spread:.3f}" if spread is not None else "")
 
 
+DETECTION_COLUMNS = (("recall_2m", "recall@2m visible"), ("recall_2m_all", "recall@2m all"), ("precision_2m", "precision@2m"),
+                     ("mean_ap", "mAP (0.5/1/2/4 m)"))
+
+
+def perception_table(rows: dict[str, dict]) -> str:
+    """Markdown: one row per named report with its detection metrics (fractions, 0-1) and map
+    mAP; "–" plus the reason for a row without them (the ego-status baselines)."""
+    head = "| Method | " + " | ".join(label for _, label in DETECTION_COLUMNS)
+    head += " | score threshold | GT agents (visible) | map mAP | boundary AP | divider AP | note |"
+    lines = [head, "|---|" + "---:|" * (len(DETECTION_COLUMNS) + 5) + "---|"]
+    for label, rep in rows.items():
+        det, ap = rep.get("detection"), rep.get("map_ap")
+        why = rep.get("not_scored", {})
+        cells = [fmt_fraction(det.get(k), det.get("spread", {}).get(k)) if det else "–" for k, _ in DETECTION_COLUMNS]
+        thr = f"{'≥' if det['score_inclusive'] else '>'} {det['score_threshold']:g}" if det else "–"
+        counts = f"{det['num_gt']} ({'–' if det['num_gt_visible'] is None else det['num_gt_visible']})" if det else "–"
+        note = "; ".join(f"{k}: {v}" for k, v in why.items())
+        map_ap_cell = fmt_fraction(ap["mean_ap"], ap.get("spread", {}).get("mean_ap")) if ap else "–"
+        cls_cells = [fmt_fraction(ap["ap_class"].get(c)) if ap and "ap_class" in ap else "–" for c in ("boundary", "divider")]
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {thr} | {counts} | {map_ap_cell} | "
+                     + " | ".join(cls_cells) + f" | {note} |")
+    lines += ["", "Fractions (0-1). Detection: centre distance, greedy by score; recall/precision count the predictions above the "
+              "selection's agent score threshold; recall visible = GT agents with a pixel in the raster's current occupancy channel; "
+              "mAP: nuScenes-style centre-distance AP over 0.5/1/2/4 m, mean over classes with GT (docs/metrics.md)."]
+    return "\n".join(lines)
+
+
 def subset_result(res: MetricResult, keep: np.ndarray) -> MetricResult:
     """``res`` restricted to the samples where ``keep`` is true."""
     return dataclasses.replace(
@@ -69,4 +96,4 @@ def planning_tables(results: dict[str, MetricResult], command: np.ndarray, proto
 
 
 __all__ = ["PLANNING_METRICS", "TABLE_METRICS", "SUBSETS", "PROTOCOL_NOTES", "fmt_scaled", "fmt_fraction", "subset_result",
-           "planning_results", "planning_tables"]
+           "planning_results", "planning_tables", "DETECTION_COLUMNS", "perception_table"]
