@@ -33,6 +33,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from .errors import CheckpointError, ConfigError
+from .model.registry import REGISTRY, check_overrides, create_model, model_config
 from .safe_io import check_regular, read_text
 
 FORMAT = "uncad-checkpoint/1"
@@ -419,8 +420,6 @@ def model_record(state: dict, where: str | Path) -> ModelIdentity:
     A checkpoint is data: a name that is not in the registry (``package.module:factory``) is
     refused here, never imported. Raises one CheckpointError line naming ``where``.
     """
-    from .model.registry import REGISTRY, check_overrides, model_config
-
     rec = state.get("model")
     if not isinstance(rec, dict) or set(rec) - {"name", "family", "overrides"} or not isinstance(rec.get("name"), str) \
             or not isinstance(rec.get("family"), str) or not isinstance(rec.get("overrides", {}), dict):
@@ -452,8 +451,6 @@ def load_registered_model(path: str | Path, **overrides) -> tuple[torch.nn.Modul
     shapes alone. Returns the model in eval mode and the state, whose ``model`` record is the
     checked one (overrides as plain JSON values).
     """
-    from .model.registry import create_model
-
     folder = resolve(path)
     state = read_state(folder)
     ident = model_record(state, folder / STATE_FILE)

@@ -40,11 +40,14 @@ import shapely
 import torch
 
 from .batch import InputBatch
+from .checkpoint import load_registered_model
+from .config import from_dict
 from .data.procedural.config import IDMParams
+from .data.splits import load_scenes
 from .errors import ConfigError, ContractError, DataError
 from .geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH, box_corners, local_to_world, wrap_angle, world_to_local
 from .metrics.planning import _sat_overlap as sat_overlap
-from .scene import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, AgentClass, Scene, command_from_future
+from .scene import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, AgentClass, MapClass, Scene, command_from_future
 from .sim.perception import AGENT_CHANNEL_SECONDS, PerceptionConfig, SceneLayers, render_layers
 
 # ----------------------------------------------------------------------------------------------
@@ -872,7 +875,6 @@ def rollout_figure(scene: Scene, rollout: Rollout, path: str | Path, title: str 
     from matplotlib.patches import Ellipse
 
     from .viz import MAP_COLORS, draw_boxes, draw_drivable, draw_ego, draw_map, draw_trajectory, setup_bev_axes
-    from .scene import MapClass
 
     snaps = rollout.snapshots
     fig, axes = plt.subplots(1, 1 + len(snaps), figsize=(3.4 * (2 + len(snaps)), 5.6), squeeze=False, gridspec_kw=dict(width_ratios=[2.0] + [1.0] * len(snaps)))
@@ -1006,22 +1008,17 @@ def report_markdown(report: dict, title: str) -> str:
 
 def _perception_from_state(state: dict) -> PerceptionConfig:
     """The perception config the checkpoint was trained with (its run config), else the default."""
-    from .config import from_dict
-
     data = (state.get("config") or {}).get("data") or {}
     return from_dict(PerceptionConfig, data.get("perception") or {}, "checkpoint config data.perception")
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    from .data.splits import load_scenes
-    from .eval import load_planner
-
     torch.set_num_threads(max(1, args.threads))
     if args.checkpoint == "log-replay":
         policy, perception, name = LogReplayPolicy(), PerceptionConfig(), "log replay (expert)"
     else:
         overrides = {} if args.selection == "own" else dict(ucas=args.selection == "ucas", cas=args.selection == "cas")
-        model, state = load_planner(args.checkpoint, **overrides)
+        model, state = load_registered_model(args.checkpoint, **overrides)
         name = state["model"]["name"] + ("" if args.selection == "own" else f" (selection: {args.selection})")
         policy, perception = PlannerPolicy(model), _perception_from_state(state)
     cfg = ClosedLoopConfig(reactive=args.reactive, seconds=args.seconds, seed=args.seed, perception=perception)
