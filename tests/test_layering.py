@@ -1,0 +1,110 @@
+"""The layering rule of issue 14: the library (``data/``, ``model/``, ``sim/``, ``metrics/``, ``viz*``
+and the shared top-level modules) never imports the command layer, and the library's modules
+import one another without circles.
+
+Two checks: importing every library module in a fresh interpreter leaves no command module in
+``sys.modules`` (what really happens at import time), and no import statement of a library file,
+function-local ones included, names a command module (what could happen when a function runs).
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "src" / "uncad"
+# The command layer: thin commands over the library (README "Architecture").
+COMMANDS = frozenset({"train", "eval", "demo", "oracle", "closed_loop", "evaluate", "cli", "baselines"})
+COMMAND_MODULES = frozenset(f"uncad.{c}" for c in COMMANDS)
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def library_files() -> list[Path]:
+    """Every source file of the library: all of ``uncad`` but the command modules."""
+    return sorted(p for p in PACKAGE.rglob("*.py") if _module_name(p) not in COMMAND_MODULES)
+
+
+def _imports(path: Path) -> list[tuple[str, int, bool]]:
+    """``(absolute module name, line, at module level)`` of every import in ``path``; for
+    ``from X import a, b`` both ``X.a`` and ``X.b`` (a name may be a submodule)."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    module = _module_name(path)
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    top = {id(n) for n in tree.body}
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [(a.name, node.lineno, id(node) in top) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                base = ".".join(anchor + ([node.module] if node.module else []))
+            out += [(base, node.lineno, id(node) in top)] + [(f"{base}.{a.name}", node.lineno, id(node) in top) for a in node.names]
+    return out
+
+
+def _command_of(name: str) -> str | None:
+    for cmd in COMMAND_MODULES:
+        if name == cmd or name.startswith(cmd + "."):
+            return cmd
+    return None
+
+
+def test_library_files_name_no_command_module():
+    found = sorted({f"{p.relative_to(PACKAGE.parent)}:{line} imports {_command_of(name)}"
+                    for p in library_files() for name, line, _ in _imports(p) if _command_of(name)})
+    assert not found, "the library imports the command layer:\n" + "\n".join(found)
+
+
+def test_importing_the_library_loads_no_command_module():
+    names = [_module_name(p) for p in library_files()]
+    code = (
+        "import importlib, json, sys\n"
+        f"names = {names!r}\n"
+        f"commands = {sorted(COMMAND_MODULES)!r}\n"
+        "pulled = {}\n"
+        "for n in names:\n"
+        "    importlib.import_module(n)\n"
+        "    for c in commands:\n"
+        "        if c in sys.modules and c not in pulled:\n"
+        "            pulled[c] = n\n"
+        "print(json.dumps(pulled))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(PACKAGE.parent), os.environ.get("PYTHONPATH", "")]),
+           "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    pulled = json.loads(res.stdout.strip().splitlines()[-1])
+    assert not pulled, "importing these library modules loaded command modules: " + ", ".join(f"{m} -> {c}" for c, m in pulled.items())
+
+
+def test_library_has_no_import_circles():
+    """Module-level imports between library modules form no cycle (a function-local import must
+    not be the way a circle is hidden either: those count too)."""
+    files = {_module_name(p): p for p in library_files()}
+    graph = {m: sorted({n for n, _, _ in _imports(p) if n in files and n != m and not m.startswith(n + ".")})
+             for m, p in files.items()}
+    cycles, state = [], {}
+
+    def visit(m: str, stack: list[str]) -> None:
+        state[m] = 1
+        for n in graph[m]:
+            if state.get(n) == 1:
+                cycles.append(stack[stack.index(n):] + [n] if n in stack else [m, n])
+            elif not state.get(n):
+                visit(n, stack + [n])
+        state[m] = 2
+
+    for m in graph:
+        if not state.get(m):
+            visit(m, [m])
+    assert not cycles, "import circles in the library:\n" + "\n".join(" -> ".join(c) for c in cycles)
