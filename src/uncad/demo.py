@@ -52,6 +52,7 @@ from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
 from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import finish_out, prepare_out
+from .sim.perception import PRESETS
 
 DEMO_MODELS = ("vad_base", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
 FAMILY_PAIRS = (("vad_base", "vad_uncad"), ("sparsedrive_base", "sparsedrive_uncad"))
@@ -270,7 +271,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "folders = several seeds, reported as mean ± spread (default: the repository's checkpoints/)")
     p.add_argument("--configs", default=str(repo_root() / "configs"))
     p.add_argument("--data", default="real-val")
-    p.add_argument("--perception", default="", choices=["", "clear", "rain", "night"],
+    p.add_argument("--perception", default="", choices=("", *PRESETS),
                    help="degradation preset of the simulated sensor raster for the evaluation (default clear)")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--figures", type=int, default=6, help="number of BEV figures")

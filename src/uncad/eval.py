@@ -44,6 +44,7 @@ from .metrics.tables import format_table
 from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import prepare_out
 from .scene import Command
+from .sim.perception import PRESETS
 
 
 @dataclass(frozen=True)
@@ -446,7 +447,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the perception degradations")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
-    p.add_argument("--perception", default="", choices=["", "clear", "rain", "night"],
+    p.add_argument("--perception", default="", choices=("", *PRESETS),
                    help="degradation preset of the simulated sensor raster (default clear): does the model's uncertainty react?")
     p.add_argument("--oracle", action="store_true", help="also re-select the planner's candidates with ground-truth map/agents "
                    "(an analysis of the selection, not a model result): report.json key \"oracle\" and a report.md section")
@@ -469,7 +470,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--threads", type=int, default=2)
     a.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
-    a.add_argument("--perception", default="", choices=["", "clear", "rain", "night"], help="degradation preset of the simulated sensor raster (default clear)")
+    a.add_argument("--perception", default="", choices=("", *PRESETS), help="degradation preset of the simulated sensor raster (default clear)")
     a.set_defaults(func=_cmd_ablate)
 
 

@@ -56,6 +56,7 @@ from .metrics.results import Protocol
 from .metrics.tables import aggregate_all, format_table
 from .outputs import prepare_out
 from .safe_io import check_npz
+from .sim.perception import PRESETS
 
 FRAMES = ("ego", "lidar")
 MAX_ABS_VALUE = 1e4  # no plan point, map point or scale is 10 km away
@@ -317,7 +318,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--protocol", nargs="+", choices=[x.value for x in Protocol], default=["stp3", "uniad"], help="aggregation protocols (default: both)")
     p.add_argument("--metrics", nargs="+", choices=metric_names(), default=None, help="planning metrics (default: all)")
     p.add_argument("--allow-missing", action="store_true", help="skip split samples without a prediction instead of failing")
-    p.add_argument("--perception", default="", choices=["", "clear", "rain", "night"],
+    p.add_argument("--perception", default="", choices=("", *PRESETS),
                    help="degradation preset of the split's simulated raster (default clear); it decides which GT agents count as "
                    "visible for detection recall, so give the one `uncad eval --save-predictions` ran with")
     p.set_defaults(func=run)

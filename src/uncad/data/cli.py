@@ -17,7 +17,7 @@ from .splits import SPEC_HELP, load_scenes
 
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", metavar="PATH_OR_SPEC", help=f"what to read: {SPEC_HELP}")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="clear", help="perception raster preset (default: clear)")
+    p.add_argument("--preset", choices=tuple(PRESETS), default="clear", help="perception raster preset (default: clear)")
     p.add_argument("--start-offset", type=int, default=0, metavar="F", help="first sample frame, 0-4 at 10 Hz (default: 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the raster degradations (default: 0)")
 
