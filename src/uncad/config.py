@@ -19,6 +19,7 @@ from typing import Any, Sequence, TypeVar
 import yaml
 
 from .errors import ConfigError
+from .safe_io import atomic_write
 
 T = TypeVar("T")
 # YAML aliases share one object, so a small file can describe billions of values ("billion
@@ -214,9 +215,8 @@ def to_dict(cfg: Any) -> dict:
 def dump_yaml(cfg: Any, path: str | Path) -> None:
     """Write the resolved config as YAML (atomically: a reader never sees half a file)."""
     p = Path(path)
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
-    tmp.replace(p)
+    text = yaml.safe_dump(to_dict(cfg), sort_keys=False)
+    atomic_write(p, lambda tmp: tmp.write_text(text), p.with_name(p.name + ".tmp"))
 
 
 __all__ = ["from_dict", "load_config", "apply_overrides", "parse_override", "read_yaml", "to_dict", "dump_yaml"]

@@ -129,3 +129,8 @@ def heading_from_positions(traj: np.ndarray, start_yaw: float = 0.0, min_step: f
         last = np.where(dist[..., i] >= min_step, raw[..., i], last)
         out[..., i] = last
     return out
+
+
+def quaternion_yaw(qw: np.ndarray, qx: np.ndarray, qy: np.ndarray, qz: np.ndarray) -> np.ndarray:
+    """Yaw (rotation about z, radians, counter-clockwise from +x) of unit quaternions, ZYX convention."""
+    return np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))

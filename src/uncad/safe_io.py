@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import os
 import stat
+import tempfile
 import zipfile
 from pathlib import Path
 from typing import Callable
@@ -131,4 +132,25 @@ def load_npz(path: str | Path, error: Error, max_total: int = MAX_NPZ_BYTES, max
     return np.load(path, allow_pickle=False)
 
 
-__all__ = ["check_regular", "read_bytes", "read_text", "check_npz", "load_npz", "MAX_DATA_FILE_BYTES", "MAX_JSON_BYTES", "MAX_NPZ_BYTES"]
+def atomic_write(path: str | Path, write: Callable[[Path], object], tmp: str | Path | None = None) -> None:
+    """Write ``path`` whole or not at all: ``write(tmp_path)`` fills a temporary file beside
+    ``path`` (``tmp``, or a fresh ``.NAME.XXXX.tmp``), which is synced to disk and moved into place
+    with ``os.replace``; a failed write leaves no temporary file behind."""
+    path = Path(path)
+    if tmp is None:
+        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        os.close(fd)
+        tmp = name
+    tmp = Path(tmp)
+    try:
+        write(tmp)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+__all__ = ["atomic_write", "check_regular", "read_bytes", "read_text", "check_npz", "load_npz", "MAX_DATA_FILE_BYTES", "MAX_JSON_BYTES",
+           "MAX_NPZ_BYTES"]

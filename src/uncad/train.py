@@ -34,6 +34,7 @@ from .errors import ConfigError
 from .model.anchors import fit_anchors
 from .model.planning import constant_velocity
 from .model.registry import build_model
+from .safe_io import atomic_write
 
 # ----------------------------------------------------------------------------------------------
 # Configuration
@@ -344,9 +345,8 @@ def _trim_log(path: Path, last_step: int) -> None:
         except json.JSONDecodeError:  # a half-written last line of a killed run
             continue
     # Rewrite beside and swap: a kill during the rewrite must not cut the curve already logged.
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(x + "\n" for x in kept))
-    os.replace(tmp, path)
+    text = "".join(x + "\n" for x in kept)
+    atomic_write(path, lambda tmp: tmp.write_text(text), path.with_name(path.name + ".tmp"))  # RUN_FILES names this tmp
 
 
 def train(

@@ -39,6 +39,7 @@ import shapely
 from shapely.geometry import Polygon
 
 from ..errors import DataError
+from ..geometry import quaternion_yaw
 from ..scene import AgentClass, MapClass, MapElement, Scene, SceneMetadata
 from ..safe_io import MAX_DATA_FILE_BYTES, check_regular
 from .base import check_frame_times, outline_elements, read_json, require_finite, track_velocities
@@ -66,11 +67,6 @@ POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m")
 TEXT_COLUMNS = ("track_uuid", "category")  # every other column is numeric
 # Coordinates are rounded to this many decimals (1 mm) to recognise a boundary shared by two lanes.
 DEDUP_DECIMALS = 3
-
-
-def quaternion_yaw(qw: np.ndarray, qx: np.ndarray, qy: np.ndarray, qz: np.ndarray) -> np.ndarray:
-    """Yaw (rotation about z, radians) of unit quaternions, ZYX convention."""
-    return np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
 
 
 def _read_feather(path: Path, columns: tuple[str, ...]) -> dict[str, np.ndarray]:

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +20,7 @@ import shapely
 
 from .. import __version__
 from ..errors import DataError
-from ..safe_io import check_npz
+from ..safe_io import atomic_write, check_npz
 from ..scene import Inputs, Sample, SampleMeta, Targets
 from ..sim.perception import PerceptionConfig
 from .base import read_json
@@ -169,20 +167,6 @@ def _decode(d: dict[str, np.ndarray]) -> list:
     return out
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Write via ``write(tmp_path)`` to a temporary file beside ``path``, then ``os.replace``."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -200,7 +184,7 @@ def write_cache(folder: str | Path, samples: list, report: SkipReport, info: dic
             with open(tmp, "wb") as fh:
                 np.savez_compressed(fh, **arrays)
 
-        _atomic_write(folder / name, write)
+        atomic_write(folder / name, write)
         shards.append({"file": name, "count": len(arrays["command"]), "sha256": _sha256(folder / name)})
     manifest = {
         "format": CACHE_FORMAT,
@@ -210,7 +194,7 @@ def write_cache(folder: str | Path, samples: list, report: SkipReport, info: dic
         "shards": shards,
         "skips": {"counts": dict(report.counts), "entries": [list(e) for e in report.entries]},
     }
-    _atomic_write(folder / "manifest.json", lambda tmp: tmp.write_text(json.dumps(manifest, indent=1)))
+    atomic_write(folder / "manifest.json", lambda tmp: tmp.write_text(json.dumps(manifest, indent=1)))
     return folder
 
 

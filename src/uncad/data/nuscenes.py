@@ -33,7 +33,6 @@ Annotation sizes are ``[width, length, height]``; the Scene stores ``(length, wi
 from __future__ import annotations
 
 import json
-import math
 import multiprocessing as mp
 import os
 from collections import Counter
@@ -47,11 +46,13 @@ from shapely.geometry import LineString, Point
 
 from ..batch import CameraInputs, InputBatch, TargetBatch, collate
 from ..errors import ConfigError, DataError
+from ..geometry import quaternion_yaw as _yaw
+from ..safe_io import atomic_write
 from ..scene import AgentClass, Inputs, MapClass, MapElement, Sample, Scene, SceneMetadata
 from ..sim.perception import PerceptionConfig
 from .base import read_json
 from .cache import read_cache, write_cache
-from .real import _atomic_write, _line_pieces, save_project_scene
+from .real import _line_pieces, save_project_scene
 from .samples import SampleConfig, SkipReport, build_samples
 
 CAMERA_CHANNELS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
@@ -123,7 +124,7 @@ def quaternion_matrix(q) -> np.ndarray:
 def quaternion_yaw(q) -> float:
     """Heading (rotation about z, radians, counter-clockwise from +x) of ``[w, x, y, z]``."""
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return float(_yaw(w, x, y, z))
 
 
 def pose_matrix(translation, rotation) -> np.ndarray:
@@ -507,7 +508,7 @@ def convert_nuscenes(dataroot: str | Path, version: str, out: str | Path, worker
             np.savez_compressed(fh, **arrays)
 
     write_cache(out / "samples", samples, report, {"source": SOURCE, "nuscenes_version": version})
-    _atomic_write(out / "cameras.npz", write_npz)
+    atomic_write(out / "cameras.npz", write_npz)
     manifest = {
         "format": FORMAT_NAME, "format_version": FORMAT_VERSION, "nuscenes_version": version, "licence": LICENCE,
         # where the camera images are: camera data sources (uncad.data.sources) read them from here
@@ -516,7 +517,7 @@ def convert_nuscenes(dataroot: str | Path, version: str, out: str | Path, worker
         "summary": {"scenes": summary.scenes, "samples": summary.samples, "splits": summary.splits,
                     "skipped_scenes": summary.skipped_scenes, "skipped_samples": summary.skipped_samples},
     }
-    _atomic_write(out / "manifest.json", lambda tmp: tmp.write_text(json.dumps(manifest, indent=1)))
+    atomic_write(out / "manifest.json", lambda tmp: tmp.write_text(json.dumps(manifest, indent=1)))
     return summary
 
 

@@ -35,7 +35,7 @@ import shapely
 from shapely.geometry import LineString, Point
 
 from ..errors import ConfigError, DataError
-from ..safe_io import check_npz
+from ..safe_io import atomic_write, check_npz
 from ..scene import MapElement, Scene, SceneMetadata
 from .base import read_json
 
@@ -133,17 +133,6 @@ def _scene_fields(scene: Scene) -> dict:
 # ----------------------------------------------------------------------------------------------
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Write via a temporary file in the same folder then ``os.replace`` (no torn files)."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def save_project_scene(scene: Scene, json_path: str | Path) -> Path:
     """Write ``scene`` as ``<name>.json`` + ``<name>.npz`` (atomically). Returns the JSON path."""
     json_path = Path(json_path)
@@ -174,8 +163,8 @@ def save_project_scene(scene: Scene, json_path: str | Path) -> Path:
         with open(tmp, "wb") as fh:  # a file object: np.savez would append ".npz" to a name
             np.savez_compressed(fh, **arrays)
 
-    _atomic_write(npz_path, write_npz)
-    _atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(doc, indent=1, sort_keys=True)))
+    atomic_write(npz_path, write_npz)
+    atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(doc, indent=1, sort_keys=True)))
     return json_path
 
 
