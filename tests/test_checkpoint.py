@@ -162,3 +162,11 @@ def test_inference_checkpoint_cannot_resume_and_manager_keeps_last_and_best(tmp_
     mgr2.save(m, _ident(m), step=1, epoch=0)
     mgr2.save(m, _ident(m), step=1, epoch=0)  # re-saving a step replaces it whole
     assert [p.name for p in ck.list_checkpoints(tmp_path / "run2")] == ["step-00000001"]
+
+
+def test_run_label_names_checkpoints_with_overrides_by_their_run():
+    run_label = ck.run_label
+    assert run_label({"model": {"name": "vad_small", "overrides": {"mue": True}}, "config": {"name": "vad_mue_seed0"}}) == "vad_mue"
+    assert run_label({"model": {"name": "vad_base", "overrides": {}}, "config": {"name": "vad_base_seed3"}}) == "vad_base"
+    assert run_label({"model": {"name": "vad_small", "overrides": {"mue": True}}}) == "vad_small"  # no run name recorded
+    assert run_label({"model": {"name": "vad_small", "overrides": {"mue": True}}, "config": {"name": "my_run"}}) == "my_run"

@@ -21,6 +21,7 @@ import json
 import math
 import os
 import random
+import re
 import shutil
 import struct
 from dataclasses import dataclass
@@ -736,7 +737,20 @@ class CheckpointManager:
                 shutil.rmtree(ck, ignore_errors=True)
 
 
+def run_label(state: dict) -> str:
+    """The name a checkpoint's rows carry in tables: its registry model name, unless the checkpoint
+    changes that model with overrides (``vad_small`` with ``mue: true`` is not ``vad_small``); then
+    its run's name (``config.name``) without the ``_seed<N>`` that ``uncad demo --train`` adds
+    (``vad_mue``). A checkpoint without a run name keeps the model name."""
+    model = state.get("model") or {}
+    run = str((state.get("config") or {}).get("name") or "")
+    if not model.get("overrides") or not run:
+        return str(model.get("name", run))
+    return re.sub(r"_seed\d+$", "", run) or run
+
+
 __all__ = [
+    "run_label",
     "CheckpointManager",
     "RunLock",
     "recover_run",

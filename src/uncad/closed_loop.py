@@ -40,7 +40,7 @@ import shapely
 import torch
 
 from .batch import InputBatch
-from .checkpoint import load_registered_model
+from .checkpoint import load_registered_model, run_label
 from .config import from_dict
 from .data.procedural.config import IDMParams
 from .data.splits import load_scenes
@@ -1019,7 +1019,7 @@ def _cmd(args: argparse.Namespace) -> int:
     else:
         overrides = {} if args.selection == "own" else dict(ucas=args.selection == "ucas", cas=args.selection == "cas")
         model, state = load_registered_model(args.checkpoint, **overrides)
-        name = state["model"]["name"] + ("" if args.selection == "own" else f" (selection: {args.selection})")
+        name = run_label(state) + ("" if args.selection == "own" else f" (selection: {args.selection})")
         policy, perception = PlannerPolicy(model), _perception_from_state(state)
     cfg = ClosedLoopConfig(reactive=args.reactive, seconds=args.seconds, seed=args.seed, perception=perception)
     scenes = load_scenes(args.data)

@@ -131,7 +131,7 @@ def write_figures(models: dict, samples: Sequence, indices: Sequence[int], out: 
     paths = []
     for j, s in enumerate(chosen):
         panels = [per_model[name][j] for name in models]
-        paths.append(comparison_figure(s, panels, out / f"fig_{j:02d}_{s.meta.sample_id.replace('/', '_')}.png"))
+        paths.append(comparison_figure(s, panels, out / f"fig_{j:02d}_{s.meta.sample_id.replace('/', '_').replace(':', '_')}.png"))
     return paths
 
 

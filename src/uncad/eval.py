@@ -305,7 +305,7 @@ def report_markdown(report: dict, title: str) -> str:
                 "| class | NLL (nats/coord) | coverage k=1 | k=2 | k=3 | points |", "|---|---:|---:|---:|---:|---:|"]
         for c, nll in cal["nll"].items():
             cov = cal["coverage"].get(c, {})
-            cells = [f"{_fmt(cov[k]['empirical'], 100)}% / {100 * cov[k]['nominal']:.0f}%" if k in cov else "–" for k in ("1.0", "2.0", "3.0")]
+            cells = [f"{_fmt(cov[k]['empirical'], 100)}% / {100 * cov[k]['nominal']:.1f}%" if k in cov else "–" for k in ("1.0", "2.0", "3.0")]
             out.append(f"| {c} | {_fmt(nll, 1)} | " + " | ".join(cells) + f" | {cal['num_points'].get(c, 0)} |")
     if "oracle" in report:  # uncad eval --oracle: an analysis section, not part of the model's tables
         out += ["", oracle_markdown({report.get("model", {}).get("name", title): report["oracle"]}, str(report.get("data", ""))).rstrip()]
@@ -379,14 +379,14 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     report.update(checkpoint=str(folder), model=state["model"], data=args.data, perception=args.perception or "clear")
     if args.oracle:
         report["oracle"] = oracle_selection(model, samples, args.oracle_scale, args.batch_size)
-    rows = {state["model"]["name"]: report}
+    rows = {ck.run_label(state): report}
     if args.baselines:
         from .baselines import score_baselines
 
         report["baselines"] = score_baselines(samples, cfg, targets, mlp_checkpoint=args.ego_mlp or None)
         rows.update({rep["baseline"]: rep for rep in report["baselines"].values()})
     out = Path(args.out)
-    write_report(report, out, state["model"]["name"])
+    write_report(report, out, ck.run_label(state))
     print(comparison_table(rows))
     print()
     print(perception_table(rows))
