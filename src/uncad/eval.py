@@ -305,10 +305,11 @@ def report_markdown(report: dict, title: str) -> str:
                 "| class | NLL (nats/coord) | coverage k=1 | k=2 | k=3 | points |", "|---|---:|---:|---:|---:|---:|"]
         for c, nll in cal["nll"].items():
             cov = cal["coverage"].get(c, {})
-            cells = [f"{_fmt(cov[k]['empirical'], 100)}% / {100 * cov[k]['nominal']:.1f}%" if k in cov else "–" for k in ("1.0", "2.0", "3.0")]
+            cells = [f"{_fmt(cov[k]['empirical'], 100)}% / {100 * cov[k]['nominal']:.1f}%" if k in cov else "–"
+                     for k in ("1.0", "2.0", "3.0")]
             out.append(f"| {c} | {_fmt(nll, 1)} | " + " | ".join(cells) + f" | {cal['num_points'].get(c, 0)} |")
     if "oracle" in report:  # uncad eval --oracle: an analysis section, not part of the model's tables
-        out += ["", oracle_markdown({report.get("model", {}).get("name", title): report["oracle"]}, str(report.get("data", ""))).rstrip()]
+        out += ["", oracle_markdown({title: report["oracle"]}, str(report.get("data", ""))).rstrip()]
     return "\n".join(out) + "\n"
 
 
