@@ -29,6 +29,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from .config import load_config, repo_root
+from .data.sources import load_split
 from .errors import CheckpointError, ConfigError
 
 FUTURE_STEPS = 6
@@ -176,8 +178,6 @@ def score_map_reader(samples: Sequence, cfg=None) -> dict:
 
 
 def default_mlp_checkpoint() -> Path:
-    from .demo import repo_root
-
     return repo_root() / "checkpoints" / MLP_NAME
 
 
@@ -232,8 +232,7 @@ def train_ego_mlp(hist: np.ndarray, cmd: np.ndarray, fut: np.ndarray, mask: np.n
 def training_samples(config: str | Path, seed: int = 0) -> tuple[list, dict]:
     """The training samples the config's data section lists (each spec loaded once, repeated as
     listed) and a summary of that mixture."""
-    from .config import load_config
-    from .train import TrainConfig, load_split
+    from .train import TrainConfig
 
     cfg = load_config(config, TrainConfig)
     cache: dict[str, list] = {}
@@ -291,8 +290,6 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from .demo import repo_root
-
     p = sub.add_parser("fit-ego-mlp", help="train the ego-status MLP baseline (ego history + command -> plan) and save it",
                        description="Train the ego-status-only MLP baseline (AD-MLP style: no sensor input) on the training mixture "
                        "of a config's data section and write it as a checkpoint folder; `uncad eval --baselines` and `uncad demo` "

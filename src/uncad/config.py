@@ -219,4 +219,9 @@ def dump_yaml(cfg: Any, path: str | Path) -> None:
     atomic_write(p, lambda tmp: tmp.write_text(text), p.with_name(p.name + ".tmp"))
 
 
-__all__ = ["from_dict", "load_config", "apply_overrides", "parse_override", "read_yaml", "to_dict", "dump_yaml"]
+def repo_root() -> Path:
+    """The folder holding ``configs/`` and ``checkpoints/`` (the source checkout)."""
+    return Path(__file__).resolve().parents[2]
+
+
+__all__ = ["from_dict", "load_config", "apply_overrides", "parse_override", "read_yaml", "to_dict", "dump_yaml", "repo_root"]

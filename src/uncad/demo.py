@@ -45,7 +45,7 @@ import torch
 
 from . import checkpoint as ck
 from .batch import collate
-from .config import load_config
+from .config import load_config, repo_root
 from .eval import EvalConfig, comparison_table, load_data, load_planner, mean_spread, perception_table, predict, score, write_report
 from .metrics.compare import PAIRED_METRICS, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
 from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
@@ -56,11 +56,6 @@ from .sim.perception import PRESETS
 
 DEMO_MODELS = ("vad_base", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
 FAMILY_PAIRS = (("vad_base", "vad_uncad"), ("sparsedrive_base", "sparsedrive_uncad"))
-
-
-def repo_root() -> Path:
-    """The folder holding ``configs/`` and ``checkpoints/`` (the source checkout)."""
-    return Path(__file__).resolve().parents[2]
 
 
 def export_checkpoint(run_checkpoint: Path, dest: Path) -> Path:
