@@ -12,6 +12,7 @@ import numpy as np
 
 from .geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH, box_corners
 from .scene import ROI_X, ROI_Y, AgentClass, MapClass
+from .sim.perception import Channel, PerceptionConfig
 
 MAP_COLORS = {MapClass.DIVIDER: "#f28e2b", MapClass.PED_CROSSING: "#4e79a7", MapClass.BOUNDARY: "#e15759"}
 AGENT_COLORS = {AgentClass.VEHICLE: "#59a14f", AgentClass.PEDESTRIAN: "#b07aa1", AgentClass.CYCLIST: "#edc948", AgentClass.OTHER: "#9c755f"}
@@ -99,8 +100,6 @@ def sample_figure(sample, perception_config=None, title: str | None = None):
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
-
-    from .sim.perception import Channel, PerceptionConfig
 
     pc = perception_config or PerceptionConfig()
     t = sample.targets

@@ -19,6 +19,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from ..errors import DataError
+from ..safe_io import MAX_JSON_BYTES, read_text
 from ..scene import MapClass, MapElement, Scene
 
 # Importer modules, tried in this order by :func:`importer_for`. Each exposes ``IMPORTER``.
@@ -155,8 +156,6 @@ def read_json(path: Path, missing: str):
     ``missing`` says what was expected when the file does not exist (e.g. "an existing map JSON").
     A nesting bomb (``[[[[...]]]]``) exhausts the decoder's stack and is refused the same way.
     """
-    from ..safe_io import MAX_JSON_BYTES, read_text
-
     if not Path(path).exists():
         raise DataError(path, "file", missing, "missing")
     # regular files of bounded size only: a FIFO would block, a link to /dev/zero read forever
