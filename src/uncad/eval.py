@@ -471,7 +471,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--threads", type=int, default=2)
     a.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
-    a.add_argument("--perception", default="", choices=("", *PRESETS), help="degradation preset of the simulated sensor raster (default clear)")
+    a.add_argument("--perception", default="", choices=("", *PRESETS),
+                   help="degradation preset of the simulated sensor raster (default clear)")
     a.set_defaults(func=_cmd_ablate)
 
 
