@@ -21,6 +21,7 @@ import json
 import math
 import os
 import random
+import re
 import shutil
 import struct
 from dataclasses import dataclass
@@ -33,6 +34,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from .errors import CheckpointError, ConfigError
+from .model.registry import REGISTRY, check_overrides, create_model, model_config
 from .safe_io import check_regular, read_text
 
 FORMAT = "uncad-checkpoint/1"
@@ -419,8 +421,6 @@ def model_record(state: dict, where: str | Path) -> ModelIdentity:
     A checkpoint is data: a name that is not in the registry (``package.module:factory``) is
     refused here, never imported. Raises one CheckpointError line naming ``where``.
     """
-    from .model.registry import REGISTRY, check_overrides, model_config
-
     rec = state.get("model")
     if not isinstance(rec, dict) or set(rec) - {"name", "family", "overrides"} or not isinstance(rec.get("name"), str) \
             or not isinstance(rec.get("family"), str) or not isinstance(rec.get("overrides", {}), dict):
@@ -452,8 +452,6 @@ def load_registered_model(path: str | Path, **overrides) -> tuple[torch.nn.Modul
     shapes alone. Returns the model in eval mode and the state, whose ``model`` record is the
     checked one (overrides as plain JSON values).
     """
-    from .model.registry import create_model
-
     folder = resolve(path)
     state = read_state(folder)
     ident = model_record(state, folder / STATE_FILE)
@@ -739,7 +737,20 @@ class CheckpointManager:
                 shutil.rmtree(ck, ignore_errors=True)
 
 
+def run_label(state: dict) -> str:
+    """The name a checkpoint's rows carry in tables: its registry model name, unless the checkpoint
+    changes that model with overrides (``vad_small`` with ``mue: true`` is not ``vad_small``); then
+    its run's name (``config.name``) without the ``_seed<N>`` that ``uncad demo --train`` adds
+    (``vad_mue``). A checkpoint without a run name keeps the model name."""
+    model = state.get("model") or {}
+    run = str((state.get("config") or {}).get("name") or "")
+    if not model.get("overrides") or not run:
+        return str(model.get("name", run))
+    return re.sub(r"_seed\d+$", "", run) or run
+
+
 __all__ = [
+    "run_label",
     "CheckpointManager",
     "RunLock",
     "recover_run",

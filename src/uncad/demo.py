@@ -45,21 +45,18 @@ import torch
 
 from . import checkpoint as ck
 from .batch import collate
-from .config import load_config
-from .eval import EvalConfig, calibration_table, comparison_table, load_data, load_planner, mean_spread, perception_table, predict, score, write_report
+from .config import load_config, repo_root
+from .eval import (EvalConfig, calibration_table, comparison_table, load_data, load_planner, mean_spread, perception_table, predict,
+                   score, write_report)
 from .metrics.compare import PAIRED_METRICS, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
 from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
 from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import finish_out, prepare_out
+from .sim.perception import PRESETS
 
 DEMO_MODELS = ("vad_base", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
 FAMILY_PAIRS = (("vad_base", "vad_uncad"), ("sparsedrive_base", "sparsedrive_uncad"))
-
-
-def repo_root() -> Path:
-    """The folder holding ``configs/`` and ``checkpoints/`` (the source checkout)."""
-    return Path(__file__).resolve().parents[2]
 
 
 def export_checkpoint(run_checkpoint: Path, dest: Path) -> Path:
@@ -130,7 +127,7 @@ def write_figures(models: dict, samples: Sequence, indices: Sequence[int], out: 
     paths = []
     for j, s in enumerate(chosen):
         panels = [per_model[name][j] for name in models]
-        paths.append(comparison_figure(s, panels, out / f"fig_{j:02d}_{s.meta.sample_id.replace('/', '_')}.png"))
+        paths.append(comparison_figure(s, panels, out / f"fig_{j:02d}_{s.meta.sample_id.replace('/', '_').replace(':', '_')}.png"))
     return paths
 
 
@@ -273,7 +270,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "folders = several seeds, reported as mean ± spread (default: the repository's checkpoints/)")
     p.add_argument("--configs", default=str(repo_root() / "configs"))
     p.add_argument("--data", default="real-val")
-    p.add_argument("--perception", default="", choices=["", "clear", "rain", "night"],
+    p.add_argument("--perception", default="", choices=("", *PRESETS),
                    help="degradation preset of the simulated sensor raster for the evaluation (default clear)")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--figures", type=int, default=6, help="number of BEV figures")

@@ -31,28 +31,21 @@ import numpy as np
 import torch
 
 from . import checkpoint as ck
-from .data.sources import collate_fn_of
+from .data.sources import collate_fn_of, load_data  # noqa: F401 (load_data lived here)
+from .evaluate import save_predictions
 from .metrics.calibration import CalibrationConfig, calibration, match_points
-from .metrics.detection import DetectionConfig, detection_metrics, visible_in_raster
+from .metrics.detection import DetectionConfig, detection_metrics, gt_visibility, visible_in_raster  # noqa: F401
 from .metrics.map import MapAPConfig, map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
-from .metrics.registry import compute_metrics
-from .metrics.results import Aggregate, MetricResult, Protocol, aggregate
+from .metrics.report import DETECTION_COLUMNS, PLANNING_METRICS, PROTOCOL_NOTES, SUBSETS, TABLE_METRICS, perception_table
+from .metrics.report import planning_results, planning_tables
+from .metrics.report import fmt_fraction as _frac, fmt_scaled as _fmt, subset_result as _subset  # noqa: F401 (they lived here)
+from .metrics.results import Aggregate, Protocol
 from .metrics.tables import format_table
+from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import prepare_out
 from .scene import Command
-
-# Registered planning metrics (uncad.metrics.registry) a report holds, with the paper's short
-# column names and display scale.
-PLANNING_METRICS = {
-    "l2": ("DE (m)", 1.0),
-    "collision_grid": ("CR (%)", 100.0),
-    "collision_box": ("CR box (%)", 100.0),
-    "dacr": ("DACR (%)", 100.0),
-    "dacr_heading": ("DACR heading (%)", 100.0),
-}
-TABLE_METRICS = ("l2", "collision_grid", "dacr")  # the paper's Table 1 columns
-SUBSETS = ("all", "turning", "straight")
+from .sim.perception import PRESETS
 
 
 @dataclass(frozen=True)
@@ -155,28 +148,6 @@ def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, d
     return Predictions(**arrays, flags={k: np.concatenate(v) for k, v in flags.items() if v}, sample_ids=ids, **thr)
 
 
-def _subset(res: MetricResult, keep: np.ndarray) -> MetricResult:
-    return dataclasses.replace(
-        res, value=res.value[keep], valid=res.valid[keep], sample_valid=res.sample_valid[keep], complete=res.complete[keep],
-        extra={k: v[keep] for k, v in res.extra.items() if isinstance(v, np.ndarray) and len(v) == len(keep)},
-    )
-
-
-def planning_results(traj: np.ndarray, targets: PlanningTargets, cfg: PlanningMetricConfig = PlanningMetricConfig()) -> dict[str, MetricResult]:
-    """Per-sample, per-step planning metrics of trajectories ``[N, T, 2]`` (PLANNING_METRICS)."""
-    return compute_metrics(traj, targets, tuple(PLANNING_METRICS), cfg)
-
-
-def planning_tables(results: dict[str, MetricResult], command: np.ndarray, protocols: Sequence[str]) -> dict:
-    """``{protocol: {subset: {metric: Aggregate.to_dict()}}}`` for subsets all/turning/straight."""
-    turning = np.isin(command, [int(Command.LEFT), int(Command.RIGHT)])
-    masks = {"all": np.ones_like(turning), "turning": turning, "straight": ~turning}
-    return {
-        p: {s: {k: aggregate(_subset(r, m), Protocol(p)).to_dict() for k, r in results.items()} for s, m in masks.items()}
-        for p in protocols
-    }
-
-
 def score(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig(), targets: Optional[PlanningTargets] = None,
           results_out: Optional[dict] = None) -> dict:
     """The report dict of predictions on ``samples`` (see the module docstring).
@@ -233,21 +204,6 @@ def map_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConf
     return out
 
 
-def gt_visibility(samples: Sequence) -> Optional[list]:
-    """Per sample, ``[G]`` bool: GT agents visible in the sample's own input raster
-    (:func:`uncad.metrics.detection.visible_in_raster`); None when a sample has no sensor raster
-    (camera sources)."""
-    from .sim.perception import Channel
-
-    out = []
-    for s in samples:
-        raster = getattr(s.inputs, "raster", None)
-        if raster is None or np.ndim(raster) != 3 or np.shape(raster)[0] <= int(Channel.AGENTS_T0):
-            return None
-        out.append(visible_in_raster(raster, s.targets.agent_boxes))
-    return out
-
-
 def detection_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig()) -> dict:
     """``{"detection": ...}``: recall / precision at 2 m and centre-distance mAP of the planner's
     agent detections (:mod:`uncad.metrics.detection`), counted at the planner's own agent score
@@ -279,16 +235,6 @@ def evaluate(planner: torch.nn.Module, samples: Sequence, cfg: EvalConfig = Eval
 # ----------------------------------------------------------------------------------------------
 
 
-def _fmt(v: Optional[float], scale: float) -> str:
-    return "–" if v is None else f"{v * scale:.2f}"
-
-
-PROTOCOL_NOTES = {
-    "stp3": "protocol stp3 (ST-P3/VAD/SparseDrive/UncAD): column k s = mean over steps 1..2k, samples without a complete 6-step future skipped",
-    "uniad": "protocol uniad: value at exactly step 2k, masked steps count 0, every sample in the denominator",
-}
-
-
 def comparison_table(rows: dict[str, dict], protocol: str = "stp3", subset: str = "all", metrics: Sequence[str] = TABLE_METRICS) -> str:
     """Markdown in the paper's Table 1 layout: one row per named report, DE/CR/DACR at 1/2/3 s
     and Avg. ``rows`` maps a row label to a report (or to a mean/spread report of seeds)."""
@@ -309,36 +255,6 @@ def comparison_table(rows: dict[str, dict], protocol: str = "stp3", subset: str 
     n = next(iter(rows.values()))["planning"][protocol][subset][metrics[0]]["num_scored"] if rows else 0
     lines.append("")
     lines.append(f"{PROTOCOL_NOTES[protocol]}; subset {subset}, {n} scored samples; CR = grid variant, DACR = axis-aligned footprint.")
-    return "\n".join(lines)
-
-
-DETECTION_COLUMNS = (("recall_2m", "recall@2m visible"), ("recall_2m_all", "recall@2m all"), ("precision_2m", "precision@2m"),
-                     ("mean_ap", "mAP (0.5/1/2/4 m)"))
-
-
-def _frac(v: Optional[float], spread: Optional[float] = None) -> str:
-    return "–" if v is None else f"{v:.3f}" + (f" ± {spread:.3f}" if spread is not None else "")
-
-
-def perception_table(rows: dict[str, dict]) -> str:
-    """Markdown: one row per named report with its detection metrics (fractions, 0-1) and map
-    mAP; "–" plus the reason for a row without them (the ego-status baselines)."""
-    head = "| Method | " + " | ".join(label for _, label in DETECTION_COLUMNS)
-    head += " | score threshold | GT agents (visible) | map mAP | boundary AP | divider AP | note |"
-    lines = [head, "|---|" + "---:|" * (len(DETECTION_COLUMNS) + 5) + "---|"]
-    for label, rep in rows.items():
-        det, ap = rep.get("detection"), rep.get("map_ap")
-        why = rep.get("not_scored", {})
-        cells = [_frac(det.get(k), det.get("spread", {}).get(k)) if det else "–" for k, _ in DETECTION_COLUMNS]
-        thr = f"{'≥' if det['score_inclusive'] else '>'} {det['score_threshold']:g}" if det else "–"
-        counts = f"{det['num_gt']} ({'–' if det['num_gt_visible'] is None else det['num_gt_visible']})" if det else "–"
-        note = "; ".join(f"{k}: {v}" for k, v in why.items())
-        map_ap_cell = _frac(ap["mean_ap"], ap.get("spread", {}).get("mean_ap")) if ap else "–"
-        cls_cells = [_frac(ap["ap_class"].get(c)) if ap and "ap_class" in ap else "–" for c in ("boundary", "divider")]
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {thr} | {counts} | {map_ap_cell} | " + " | ".join(cls_cells) + f" | {note} |")
-    lines += ["", "Fractions (0-1). Detection: centre distance, greedy by score; recall/precision count the predictions above the "
-              "selection's agent score threshold; recall visible = GT agents with a pixel in the raster's current occupancy channel; "
-              "mAP: nuScenes-style centre-distance AP over 0.5/1/2/4 m, mean over classes with GT (docs/metrics.md)."]
     return "\n".join(lines)
 
 
@@ -413,12 +329,11 @@ def report_markdown(report: dict, title: str) -> str:
                 "| class | NLL (nats/coord) | coverage k=1 | k=2 | k=3 | points |", "|---|---:|---:|---:|---:|---:|"]
         for c, nll in cal["nll"].items():
             cov = cal["coverage"].get(c, {})
-            cells = [f"{_fmt(cov[k]['empirical'], 100)}% / {100 * cov[k]['nominal']:.0f}%" if k in cov else "–" for k in ("1.0", "2.0", "3.0")]
+            cells = [f"{_fmt(cov[k]['empirical'], 100)}% / {100 * cov[k]['nominal']:.1f}%" if k in cov else "–"
+                     for k in ("1.0", "2.0", "3.0")]
             out.append(f"| {c} | {_fmt(nll, 1)} | " + " | ".join(cells) + f" | {cal['num_points'].get(c, 0)} |")
     if "oracle" in report:  # uncad eval --oracle: an analysis section, not part of the model's tables
-        from .oracle import oracle_markdown
-
-        out += ["", oracle_markdown({report.get("model", {}).get("name", title): report["oracle"]}, str(report.get("data", ""))).rstrip()]
+        out += ["", oracle_markdown({title: report["oracle"]}, str(report.get("data", ""))).rstrip()]
     return "\n".join(out) + "\n"
 
 
@@ -462,33 +377,6 @@ def load_planner(path: str | Path, **overrides) -> tuple[torch.nn.Module, dict]:
     return ck.load_registered_model(path, **overrides)  # registry names only: a checkpoint is data
 
 
-def load_data(spec: str, seed: int = 0, limit: int = 0, image_size: tuple[int, int] | None = None, perception: str = "") -> list:
-    """Samples of a split spec or raw-log folder (as ``uncad train`` reads them); ``limit`` > 0
-    keeps that many, evenly spaced over the split (a quick look that still spans every log).
-    ``perception`` names a :data:`uncad.sim.perception.PRESETS` degradation (``clear``, ``rain``,
-    ``night``) for the simulated sensor raster; empty = the default (``clear``).
-    A camera source (``nuscenes-converted:...``) gives a :class:`~uncad.data.sources.CameraSampleSet`
-    whose batches carry images resized to ``image_size`` (H, W; default the paper's 256 x 704)."""
-    from .data.sources import DEFAULT_IMAGE_SIZE, is_camera_spec, load_camera_samples
-    from .train import DataSection, load_split
-
-    camera = is_camera_spec(spec)
-    if perception:
-        from .errors import ConfigError
-        from .sim.perception import PRESETS
-
-        if perception not in PRESETS:
-            raise ConfigError(f"--perception: expected one of {', '.join(PRESETS)}, got {perception!r}")
-        if camera:
-            raise ConfigError(f"--perception: applies to the simulated raster only, not to the camera source {spec!r}")
-    data = DataSection(perception={"preset": perception}) if perception else DataSection()
-    samples = load_camera_samples(spec, image_size or DEFAULT_IMAGE_SIZE) if camera else load_split(spec, data, seed)
-    if 0 < limit < len(samples):
-        keep = np.linspace(0, len(samples) - 1, limit).round().astype(int)
-        samples = samples.subset(keep) if camera else [samples[i] for i in keep]
-    return samples
-
-
 def write_report(report: dict, out: Path, title: str) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(report, indent=1))
@@ -498,8 +386,6 @@ def write_report(report: dict, out: Path, title: str) -> None:
 def _cmd_eval(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     if args.oracle:
-        from .oracle import check_scale
-
         check_scale(args.oracle_scale)
     EvalConfig(batch_size=args.batch_size)  # bad arguments and an unwritable --out: one line before the work
     prepare_out(args.out, "eval")
@@ -517,24 +403,20 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     report["inference_seconds"] = time.perf_counter() - t0
     report.update(checkpoint=str(folder), model=state["model"], data=args.data, perception=args.perception or "clear")
     if args.oracle:
-        from .oracle import oracle_selection
-
         report["oracle"] = oracle_selection(model, samples, args.oracle_scale, args.batch_size)
-    rows = {state["model"]["name"]: report}
+    rows = {ck.run_label(state): report}
     if args.baselines:
         from .baselines import score_baselines
 
         report["baselines"] = score_baselines(samples, cfg, targets, mlp_checkpoint=args.ego_mlp or None)
         rows.update({rep["baseline"]: rep for rep in report["baselines"].values()})
     out = Path(args.out)
-    write_report(report, out, state["model"]["name"])
+    write_report(report, out, ck.run_label(state))
     print(comparison_table(rows))
     print()
     print(perception_table(rows))
     written = [out / "report.json", out / "report.md"]
     if args.save_predictions:
-        from .evaluate import save_predictions
-
         written.append(save_predictions(pred, args.save_predictions))
     print("wrote " + ", ".join(map(str, written)))
     return 0
@@ -590,7 +472,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the perception degradations")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
-    p.add_argument("--perception", default="", choices=["", "clear", "rain", "night"],
+    p.add_argument("--perception", default="", choices=("", *PRESETS),
                    help="degradation preset of the simulated sensor raster (default clear): does the model's uncertainty react?")
     p.add_argument("--oracle", action="store_true", help="also re-select the planner's candidates with ground-truth map/agents "
                    "(an analysis of the selection, not a model result): report.json key \"oracle\" and a report.md section")
@@ -613,7 +495,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--threads", type=int, default=2)
     a.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
-    a.add_argument("--perception", default="", choices=["", "clear", "rain", "night"], help="degradation preset of the simulated sensor raster (default clear)")
+    a.add_argument("--perception", default="", choices=("", *PRESETS),
+                   help="degradation preset of the simulated sensor raster (default clear)")
     a.set_defaults(func=_cmd_ablate)
 
 
