@@ -1,5 +1,5 @@
-name: vad_base_seed0
-out_dir: runs/seed0/train
+name: vad_base
+out_dir: runs/train
 seed: 0
 device: auto
 amp: true
@@ -7,14 +7,21 @@ threads: 1
 ddp_find_unused: true
 model:
   name: vad_base
-  overrides: {}
+  overrides:
+    encoder_stages: 2
+    agent_query_init: dense
+    map_dense_aux: true
+    map_head_mode: sampling
+    plan_prior: cv
   anchors: fit
+  allow_custom: false
 data:
   train:
   - real-train
   - real-train
   - real-train
   - real-train
+  - views:real-train
   - procedural:150:1
   val: ''
   batch_size: 16
@@ -25,7 +32,7 @@ data:
     mirror_prob: 0.5
   cache_dir: cache/samples
 optim:
-  lr: 0.001
+  lr: 0.002
   weight_decay: 0.01
   betas:
   - 0.9
@@ -35,9 +42,9 @@ optim:
   grad_clip: 10.0
 schedule:
   epochs: 0
-  max_steps: 500
+  max_steps: 1500
 checkpoint:
-  every_steps: 250
+  every_steps: 100
   keep_last: 1
   keep_best: 0
   metric: val/total
@@ -45,4 +52,4 @@ checkpoint:
 log:
   every_steps: 10
   tensorboard: true
-  progress: true
+  progress: false

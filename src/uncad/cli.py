@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "uncad.model.cli",
     "uncad.model.anchors",
     "uncad.evaluate",
+    "uncad.calibrate",
     "uncad.closed_loop",
 ]
 

@@ -17,6 +17,7 @@ distance, metres) are dropped. Errors are then taken point by point in that orde
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -183,3 +184,18 @@ def plot_reliability(result: CalibrationResult, path: str | Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def fit_scale(matched: MatchedPoints, classes: Sequence[int] = tuple(int(c) for c in MapClass),
+              target: float = 1.0 - math.exp(-1.0)) -> tuple[float, ...]:
+    """One factor per class of ``classes`` for the predicted scales: the ``target`` quantile of
+    ``|err| / b`` over the matched coordinates of that (GT) class, so that ``|err| <= s b`` holds
+    for a ``target`` share of them (63.2 %, the Laplace coverage at 1 b). Post-hoc temperature
+    scaling of b; fit it on training data, never on the data it is evaluated on. 1.0 for a class
+    with no matched point."""
+    z_all = np.abs(matched.err) / np.maximum(matched.scale, 1e-9)
+    out = []
+    for c in classes:
+        z = z_all[matched.cls == c].ravel()
+        out.append(float(np.quantile(z, target)) if z.size else 1.0)
+    return tuple(out)

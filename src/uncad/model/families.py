@@ -78,6 +78,11 @@ class PlannerConfig:
     map_head_mode           how the map decoder gathers features: None = the family's
                             (:attr:`head_mode`), or "global" / "sampling" (features sampled at the
                             element's points, as MapTR's deformable attention does in VAD)
+    map_b_scale             post-hoc temperature of the Laplace scale per map class (divider,
+                            crossing, boundary): in eval mode the *output* b of an element is
+                            multiplied by the factor of its top class (training, the NLL and the
+                            uncertainty encoder's input are unchanged); ``uncad calibrate`` fits it
+                            on training data
     """
 
     family: str = "vad"
@@ -115,6 +120,7 @@ class PlannerConfig:
     encoder_stages: int = 3
     plan_prior: str = "none"
     map_head_mode: Optional[str] = None
+    map_b_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -129,6 +135,11 @@ class PlannerConfig:
             raise ConfigError("PlannerConfig.ucas: expected mue=True (UCAS needs the Laplace scale b), got mue=False")
         if self.cas and self.ucas:
             raise ConfigError("PlannerConfig.cas: expected at most one of cas / ucas, got both")
+        sc = self.map_b_scale
+        if not (isinstance(sc, (tuple, list)) and len(sc) == 3
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) and 0.25 <= float(v) <= 4.0 for v in sc)):
+            raise ConfigError(f"PlannerConfig.map_b_scale: expected 3 numbers in [0.25, 4] (divider, crossing, boundary), got {sc!r}")
+        object.__setattr__(self, "map_b_scale", tuple(float(v) for v in sc))
         if self.map_offset_field and not (self.map_dense_aux or self.map_query_init == "dense"):
             raise ConfigError("PlannerConfig.map_offset_field: expected map_dense_aux=True or map_query_init='dense' (the field is a dense-head output)")
         if self.map_head_mode not in (None, "global", "sampling"):
@@ -198,6 +209,10 @@ class Planner(nn.Module):
             map_q = self.uncertainty(q_point, map_pred)  # Q_m'
         else:
             map_q = maps.queries  # Q_m: the deterministic guidance of the ablation
+        if any(v != 1.0 for v in c.map_b_scale) and not self.training and map_pred.scale is not None:
+            # post-hoc calibration of the reported b by each element's top class (after Q_m' was computed from the raw b)
+            factor = map_pred.scale.new_tensor(c.map_b_scale)[map_pred.logits.argmax(-1)]  # [B, M]
+            map_pred = dataclasses.replace(map_pred, scale=map_pred.scale * factor[..., None, None])
         map_pos = map_query_pos(map_pred.points, c.roi, c.dim)
         det = self.agent_head(feats)
         boxes, logits = det.final.boxes, det.final.logits
