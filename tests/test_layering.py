@@ -18,7 +18,7 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "src" / "uncad"
 # The command layer: thin commands over the library (README "Architecture").
-COMMANDS = frozenset({"train", "eval", "demo", "oracle", "closed_loop", "evaluate", "cli", "baselines"})
+COMMANDS = frozenset({"train", "eval", "demo", "oracle", "closed_loop", "evaluate", "cli", "baselines", "calibrate"})
 COMMAND_MODULES = frozenset(f"uncad.{c}" for c in COMMANDS)
 
 

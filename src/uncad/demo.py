@@ -262,7 +262,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Evaluate the shipped checkpoints on real-val (or retrain them first with --train), print the "
                        "comparison tables (seed mean ± spread, and a paired UncAD − baseline difference per family with a block-bootstrap "
                        "95 % interval) and write BEV figures into runs/demo/.")
-    p.add_argument("--train", action="store_true", help="retrain the models from configs/ first (about 30 min on 2 cores)")
+    p.add_argument("--train", action="store_true", help="retrain the models from configs/ first (about 20 CPU-minutes per model, one thread each)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds with --train (mean ± spread over them)")
     p.add_argument("--export", default="", help="with --train: write each model's seed-0 weights here (e.g. checkpoints)")
     p.add_argument("--models", nargs="+", default=list(DEMO_MODELS))

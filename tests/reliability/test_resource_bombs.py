@@ -243,3 +243,21 @@ def test_genuine_files_still_load(tmp_path):
     rng = np.random.default_rng(0)
     np.savez_compressed(tmp_path / "p.npz", sample_id=np.array([f"s{i}" for i in range(20_000)]), plan=rng.normal(0, 5, (20_000, 6, 2)))
     assert load_predictions(tmp_path / "p.npz").plan.shape == (20_000, 6, 2)
+
+
+def test_anchor_files_are_bounded_before_they_inflate(tmp_path):
+    """An anchors .npz whose header claims 10^12 rows is refused from its header (no allocation)."""
+    import struct
+    import zipfile
+
+    from uncad.errors import DataError
+    from uncad.model.anchors import load_anchors
+
+    head = "{'descr': '<f4', 'fortran_order': False, 'shape': (1000000000000, 6, 6, 2), }"
+    head = head + " " * (118 - len(head)) + "\n"
+    data = b"\x93NUMPY\x01\x00" + struct.pack("<H", len(head)) + head.encode() + b"\0" * 64
+    path = tmp_path / "anchors.npz"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("anchors.npy", data)
+    with pytest.raises(DataError, match="headers that match their data"):
+        load_anchors(path)

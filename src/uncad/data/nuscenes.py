@@ -54,6 +54,7 @@ from .base import read_json
 from .cache import read_cache, write_cache
 from .real import _line_pieces, save_project_scene
 from .samples import SampleConfig, SkipReport, build_samples
+from ..safe_io import check_npz
 
 CAMERA_CHANNELS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 VERSIONS = ("v1.0-trainval", "v1.0-mini", "v1.0-test")
@@ -563,6 +564,7 @@ def load_converted(out: str | Path) -> ConvertedNuScenes:
     if manifest.get("format") != FORMAT_NAME or manifest.get("format_version") != FORMAT_VERSION:
         raise DataError(mpath, "format", f"{FORMAT_NAME} version {FORMAT_VERSION}", f"{manifest.get('format')} {manifest.get('format_version')}")
     samples, report = read_cache(out / "samples")
+    check_npz(out / "cameras.npz", lambda expected, got: DataError(out / "cameras.npz", "npz", expected, got))
     try:
         with np.load(out / "cameras.npz", allow_pickle=False) as z:
             cam = {k: z[k] for k in ("sample_id", "paths", "intrinsics", "cam_to_ego")}

@@ -18,6 +18,7 @@ import numpy as np
 
 from ..errors import ConfigError, DataError
 from ..scene import FUTURE_STEPS, STEP_SECONDS, Command
+from ..safe_io import check_npz
 
 NUM_COMMANDS = len(Command)
 
@@ -112,6 +113,7 @@ def load_anchors(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "file", "an anchors .npz written by `uncad anchors`", "no such file")
+    check_npz(path, lambda expected, got: DataError(path, "anchors", expected, got))
     try:
         with np.load(path, allow_pickle=False) as f:
             a = f["anchors"]
