@@ -3,6 +3,8 @@ segment-distance map positives, encoder stages, and vehicle views of a log."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -235,3 +237,18 @@ def test_offset_field_needs_the_dense_head():
     inputs, targets = collate(s[3:6])
     losses = m.loss(m(inputs), targets)
     assert torch.isfinite(losses["map_dense_field"]) and losses["map_dense_field"] > 0
+
+
+def test_plan_ego_skip_reaches_the_output_and_is_off_by_default():
+    assert create_model("vad_base_tiny").plan_head.ego_skip is None
+    torch.manual_seed(0)
+    m = create_model("vad_base_tiny", plan_ego_skip=True)
+    s, _ = build_samples(_scene())
+    inputs, targets = collate(s[3:5])
+    out = m(inputs)
+    m.loss(out, targets)["plan_reg"].backward()
+    assert m.plan_head.ego_skip.layers[0].weight.grad.abs().sum() > 0
+    # a different history changes the plan through the skip even with attention frozen out
+    faster = dataclasses.replace(inputs, ego_history=inputs.ego_history * 2.0)
+    with torch.no_grad():
+        assert not torch.allclose(m(faster).plan.traj, out.plan.traj)

@@ -78,6 +78,8 @@ class PlannerConfig:
     map_head_mode           how the map decoder gathers features: None = the family's
                             (:attr:`head_mode`), or "global" / "sampling" (features sampled at the
                             element's points, as MapTR's deformable attention does in VAD)
+    plan_ego_skip           the ego history (and command) also reach the plan head's output MLPs
+                            directly (:class:`uncad.model.planning.PlanHeadConfig` ``ego_skip``)
     map_b_scale             post-hoc temperature of the Laplace scale per map class (divider,
                             crossing, boundary): in eval mode the *output* b of an element is
                             multiplied by the factor of its top class (training, the NLL and the
@@ -121,6 +123,7 @@ class PlannerConfig:
     plan_prior: str = "none"
     map_head_mode: Optional[str] = None
     map_b_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    plan_ego_skip: bool = False
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -196,7 +199,8 @@ class Planner(nn.Module):
         self.agent_head = AgentDecoder(agent_cfg)
         self.motion_head = MotionHead(agent_cfg)
         self.plan_head = PlanHead(PlanHeadConfig(dim=c.dim, layers=c.plan_layers, heads=c.heads, ffn=c.ffn, modes=c.num_plan_modes,
-                                                 steps=c.steps, history_steps=c.history_steps, roi=c.roi, prior=c.plan_prior))
+                                                 steps=c.steps, history_steps=c.history_steps, roi=c.roi, prior=c.plan_prior,
+                                                 ego_skip=c.plan_ego_skip))
 
     def forward(self, inputs: InputBatch) -> ModelOutput:
         inputs = require_inputs(inputs, f"{type(self).__name__}.forward")

@@ -55,6 +55,7 @@ class PlanHeadConfig:
     motion_scale: float = 10.0
     roi: Extent = (ROI_X, ROI_Y)
     prior: str = "none"
+    ego_skip: bool = False
 
     def __post_init__(self) -> None:
         if self.prior not in PLAN_PRIORS:
@@ -105,6 +106,7 @@ class PlanHead(nn.Module):
         self.norm = nn.LayerNorm(d)
         self.traj = MLP(d, d, cfg.steps * 2, num_layers=3)
         self.score = MLP(d, d, 1, num_layers=2)
+        self.ego_skip = MLP(cfg.history_steps * 2 + c, d, d, num_layers=2) if cfg.ego_skip else None
         # Start close to the anchors: a tiny (not zero, so every layer gets a gradient) residual.
         nn.init.normal_(self.traj.layers[-1].weight, std=1e-3)
         nn.init.zeros_(self.traj.layers[-1].bias)
@@ -132,6 +134,10 @@ class PlanHead(nn.Module):
             q = ma(q, pos, map_q, map_pos)
             q = ffn(q)
         q = self.norm(q).view(b, c, n, -1)
+        if self.ego_skip is not None:  # ego status straight to the output MLPs, per command
+            cmd = torch.eye(c, device=q.device, dtype=q.dtype)
+            hist = (ego_history.reshape(b, 1, -1) / cfg.motion_scale).expand(b, c, -1)
+            q = q + self.ego_skip(torch.cat([hist, cmd.expand(b, c, c)], -1)).unsqueeze(2)
         traj = self.anchors + self.traj(q).view(b, c, n, cfg.steps, 2) * cfg.motion_scale
         if cfg.prior == "cv":
             traj = traj + constant_velocity(ego_history, cfg.steps)[:, None, None]
