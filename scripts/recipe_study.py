@@ -113,9 +113,10 @@ def main() -> None:
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.optim.weight_decay}, {"params": rest, "weight_decay": 0.0}], lr=lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg.optim.warmup_steps, a.steps_hint, cfg.optim.min_lr_ratio))
     gen = torch.Generator().manual_seed(a.seed)
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     sink = open(a.out, "a") if a.out else None
     if sink:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         sink.write(json.dumps({"model": a.model, "ov": ov, "lr": lr, "minutes": a.minutes, "seed": a.seed, "data": specs,
                                "train_samples": len(train_set)}) + "\n")
     step, cpu, next_eval, t_wall = 0, 0.0, a.eval_every, time.time()
