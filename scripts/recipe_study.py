@@ -105,7 +105,9 @@ def main() -> None:
     specs = json.loads(a.data) if a.data else list(cfg.data.train)
     train_set = build_train_set(specs, cfg.data, a.seed, cfg.model.name, ov)
     model = create_model(cfg.model.name, **ov)
-    _init_anchors(model, cfg.model.anchors, train_set)
+    t_prior = time.process_time()
+    prior_info = _init_anchors(model, cfg.model.anchors, train_set, mirror=float(cfg.data.augment.get("mirror_prob", 0.0)) > 0, seed=a.seed)
+    prior_minutes = (time.process_time() - t_prior) / 60  # fitting the priors is training time too
     val = load_data("real-val")
     lr = a.lr or cfg.optim.lr
     decay = [p for n, p in model.named_parameters() if p.ndim > 1 and not n.endswith(".bias")]
@@ -118,8 +120,8 @@ def main() -> None:
     sink = open(a.out, "a") if a.out else None
     if sink:
         sink.write(json.dumps({"model": a.model, "ov": ov, "lr": lr, "minutes": a.minutes, "seed": a.seed, "data": specs,
-                               "train_samples": len(train_set)}) + "\n")
-    step, cpu, next_eval, t_wall = 0, 0.0, a.eval_every, time.time()
+                               "train_samples": len(train_set), "prior_cpu_minutes": round(prior_minutes, 3), "prior": prior_info}) + "\n")
+    step, cpu, next_eval, t_wall = 0, prior_minutes, a.eval_every, time.time()
     model.train()
     done = False
     while not done:

@@ -252,3 +252,110 @@ def test_plan_ego_skip_reaches_the_output_and_is_off_by_default():
     faster = dataclasses.replace(inputs, ego_history=inputs.ego_history * 2.0)
     with torch.no_grad():
         assert not torch.allclose(m(faster).plan.traj, out.plan.traj)
+
+
+def _decelerating_examples(n: int = 600, seed: int = 0):
+    """Ego status whose future is a known function of it: each car brakes at 1 m/s^2 from its
+    speed (2 .. 14 m/s along x); the history is at -1.0 / -0.5 s. Command straight."""
+    rng = np.random.default_rng(seed)
+    v = rng.uniform(2.0, 14.0, n)
+    t = np.arange(1, 7) * 0.5
+    fut = np.stack([v[:, None] * t - 0.5 * t**2, np.zeros((n, 6))], -1).astype(np.float32)
+    hist = np.stack([np.stack([-2 * 0.5 * v - 0.5, np.zeros(n)], -1), np.stack([-0.5 * v - 0.125, np.zeros(n)], -1)], 1).astype(np.float32)
+    return hist, np.full(n, 2, np.int64), fut, np.ones((n, 6), bool)
+
+
+def test_ego_mlp_prior_is_fitted_then_frozen_and_anchors_are_the_residual():
+    """prior "ego_mlp": the fitted prior explains a braking future that constant velocity misses;
+    the anchors are fitted on what is left (~0); the prior gets no gradient from the planner loss."""
+    from uncad.model.planning import fit_plan_priors
+
+    torch.manual_seed(0)
+    m = create_model("vad_base_tiny", plan_prior="ego_mlp")
+    hist, cmd, fut, mask = _decelerating_examples()
+    info = fit_plan_priors(m.plan_head, hist, cmd, fut, mask, prior_steps=1500)
+    org = m.plan_head.origin(torch.from_numpy(hist[:50]))[:, 2].numpy()
+    cv = constant_velocity(torch.from_numpy(hist[:50]), 6).numpy()
+    err_prior, err_cv = np.abs(org - fut[:50]).max(), np.abs(cv - fut[:50]).max()
+    assert err_cv > 3.0 and err_prior < 0.5, (err_prior, err_cv)  # braking 1 m/s^2 over 3 s: CV is 4.5 m long
+    assert np.abs(m.plan_head.anchors[2].numpy()).max() < 0.5 and info["prior_train_l2"] < 0.5
+    assert not any(p.requires_grad for p in m.plan_head.prior_net.parameters())
+    s, _ = build_samples(_scene())
+    inputs, targets = collate(s[3:5])
+    m.loss(m(inputs), targets)["total"].backward()
+    assert all(p.grad is None for p in m.plan_head.prior_net.parameters())
+    assert any(p.grad is not None for p in m.plan_head.traj.parameters())
+
+
+def test_score_prior_prefers_the_commonest_winner_and_survives_a_checkpoint(tmp_path):
+    """score_prior: logit_prior is the log-frequency of each anchor winning; an untrained head
+    ranks modes by it; the prior and the fitted prior network round-trip through a checkpoint."""
+    from uncad import checkpoint as ck
+    from uncad.model.planning import fit_plan_priors
+
+    torch.manual_seed(0)
+    ov = dict(plan_prior="ego_mlp", plan_score_prior=True, plan_modes=3)
+    m = create_model("sparsedrive_base_tiny", **ov)
+    hist, cmd, fut, mask = _decelerating_examples(300)
+    # Two clusters of residual behind a common one: 200 on the prior, 100 pushed 6 m left.
+    fut = fut.copy()
+    fut[200:, :, 1] += np.linspace(1.0, 6.0, 6)
+    info = fit_plan_priors(m.plan_head, hist, cmd, fut, mask, prior_steps=200)
+    lp = m.plan_head.logit_prior[2]
+    assert np.isclose(torch.logsumexp(lp, 0).item(), 0.0, atol=1e-5)
+    assert sum(info["winner_counts"][2]) == 300 + 3  # add-one smoothing
+    assert lp.max() > np.log(0.5)  # the common cluster holds ~2/3 of the winners
+    s, _ = build_samples(_scene())
+    inputs, _ = collate(s[3:5])
+    out = m(inputs)
+    assert (out.plan.logits[:, 2].argmax(-1) == lp.argmax()).all()
+    folder = ck.save_checkpoint(tmp_path / "ck", m, ck.model_identity(m, "sparsedrive_base_tiny", ov), step=0, epoch=0)
+    m2, _ = ck.load_registered_model(folder)
+    assert torch.equal(m2.plan_head.logit_prior, m.plan_head.logit_prior)
+    assert torch.equal(m2.plan_head.prior_net.net[0].weight, m.plan_head.prior_net.net[0].weight)
+    assert torch.allclose(m2(inputs).plan.traj, m.eval()(inputs).plan.traj)
+
+
+def test_plan_prior_and_score_prior_are_off_by_default_and_checked():
+    m = create_model("vad_base_tiny")
+    assert m.plan_head.prior_net is None and not hasattr(m.plan_head, "logit_prior")
+    with pytest.raises(ConfigError, match="prior"):
+        create_model("vad_base_tiny", plan_prior="ego")
+
+
+def test_reader_queries_start_on_the_lines_the_reader_traces_in_the_input():
+    """map_query_init="reader": the first reader_queries references are the reader's elements of
+    the *input* raster (normalised), empty reader slots and the other queries keep the learned
+    anchors; the proposals come from InputBatch alone."""
+    from uncad.map_reader import MapReaderConfig, read_maps
+    from uncad.model.layers import normalise_xy
+
+    torch.manual_seed(0)
+    m = create_model("vad_uncad_tiny", map_query_init="reader", map_reader_queries=4)
+    s, _ = build_samples(_scene())
+    inputs, _ = collate(s[3:5])
+    pts, scores = m._reader_proposals(inputs)
+    ref_pts, ref_scores = read_maps(inputs.raster.numpy(), MapReaderConfig(max_elements=4))
+    assert np.allclose(pts.numpy(), ref_pts) and np.allclose(scores.numpy(), ref_scores)
+    assert (scores.amax(-1) > 0).any(), "the hand-built scene's boundaries must be read"
+    head = m.map_head
+    q0 = head.query.weight.unsqueeze(0).expand(2, -1, -1)
+    a0 = head.anchors.unsqueeze(0).expand(2, -1, -1, -1)
+    q, ref = head._reader_init(q0, a0, (pts, scores))
+    used = scores.amax(-1) > 0
+    got = ref.sigmoid()[:, :4]
+    want = normalise_xy(pts, head.cfg.roi).clamp(0.01, 0.99)
+    assert torch.allclose(got[used], want[used], atol=1e-3)
+    assert torch.equal(ref[:, :4][~used], a0[:, :4][~used]) and torch.equal(ref[:, 4:], a0[:, 4:])
+    assert torch.equal(q[:, 4:], q0[:, 4:]) and not torch.equal(q[:, :4][used], q0[:, :4][used])
+    out = m(inputs)  # the full forward runs with the reader
+    assert out.map.points.shape[1] == head.cfg.num_queries
+
+
+def test_reader_init_values_are_checked():
+    from uncad.model.camera import CameraEncoderConfig
+
+    with pytest.raises(ConfigError, match="reader_queries"):
+        create_model("vad_uncad_tiny", map_query_init="reader", map_reader_queries=0)
+    with pytest.raises(ConfigError, match="map_query_init"):
+        PlannerConfig(map_query_init="reader", encoder="camera", camera=CameraEncoderConfig())

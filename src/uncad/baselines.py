@@ -27,18 +27,17 @@ from typing import Optional, Sequence
 
 import numpy as np
 import torch
-from torch import nn
 
 from .config import load_config, repo_root
 from .data.sources import load_split
 from .errors import CheckpointError, ConfigError
+from .model.ego_status import EgoMLP, ego_status_arrays, train_ego_mlp
 
 FUTURE_STEPS = 6
-NUM_COMMANDS = 3
 BASELINES = ("constant_velocity", "ego_mlp")
 LABELS = {"constant_velocity": "Constant velocity (ego status)", "ego_mlp": "Ego-status MLP"}
 MLP_NAME = "ego_mlp"
-MLP_FAMILY = "ego_status"
+MLP_FAMILY = EgoMLP.family
 
 
 def _history(ego_history) -> np.ndarray:
@@ -70,23 +69,6 @@ class ConstantVelocity(EgoStatusBaseline):
     def plan(self, ego_history: np.ndarray, command: Optional[np.ndarray] = None) -> np.ndarray:
         step = -_history(ego_history)[:, -1]  # [B, 2]: displacement from -0.5 s to now (the origin)
         return np.arange(1, self.steps + 1)[None, :, None] * step[:, None, :]
-
-
-class EgoMLP(nn.Module):
-    """MLP (history [B, H, 2], command [B]) -> future [B, T, 2]; inputs and outputs in units of
-    ``scale`` metres. ``history_steps`` H, ``hidden`` width of the two hidden layers."""
-
-    family = MLP_FAMILY
-
-    def __init__(self, history_steps: int = 2, steps: int = FUTURE_STEPS, hidden: int = 128, scale: float = 10.0) -> None:
-        super().__init__()
-        self.history_steps, self.steps, self.hidden, self.scale = int(history_steps), int(steps), int(hidden), float(scale)
-        self.net = nn.Sequential(nn.Linear(2 * self.history_steps + NUM_COMMANDS, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, 2 * self.steps))
-
-    def forward(self, history: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([history.flatten(1) / self.scale, nn.functional.one_hot(command.long(), NUM_COMMANDS).to(history.dtype)], 1)
-        return self.net(x).view(-1, self.steps, 2) * self.scale
 
 
 class EgoMLPBaseline(EgoStatusBaseline):
@@ -179,54 +161,6 @@ def score_map_reader(samples: Sequence, cfg=None) -> dict:
 
 def default_mlp_checkpoint() -> Path:
     return repo_root() / "checkpoints" / MLP_NAME
-
-
-def ego_status_arrays(samples: Sequence, mirror: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """history [N, H, 2], command [N], future [N, T, 2], future mask [N, T] of ``samples``;
-    ``mirror`` appends every sample mirrored (y -> -y, LEFT <-> RIGHT), as the training's
-    ``mirror_prob`` augmentation does at random."""
-    hist = np.stack([s.inputs.ego_history for s in samples]).astype(np.float32)
-    cmd = np.array([int(s.inputs.command) for s in samples], np.int64)
-    fut = np.stack([s.targets.ego_future for s in samples]).astype(np.float32)
-    mask = np.stack([s.targets.ego_future_mask for s in samples]).astype(bool)
-    if mirror:
-        from .scene import Command
-
-        flip = np.array([1.0, -1.0], np.float32)
-        swap = np.array([int(Command.LEFT), int(Command.RIGHT), int(Command.STRAIGHT)])  # RIGHT(0)->LEFT, LEFT(1)->RIGHT
-        hist, fut = np.concatenate([hist, hist * flip]), np.concatenate([fut, fut * flip])
-        cmd, mask = np.concatenate([cmd, swap[cmd]]), np.concatenate([mask, mask])
-    return hist, cmd, fut, mask
-
-
-def train_ego_mlp(hist: np.ndarray, cmd: np.ndarray, fut: np.ndarray, mask: np.ndarray, steps: int = 3000, batch_size: int = 256,
-                  lr: float = 1e-3, seed: int = 0, hidden: int = 128) -> tuple[EgoMLP, list[float]]:
-    """Fit an :class:`EgoMLP` by AdamW on the masked mean L2 distance per waypoint (the DE
-    metric), cosine learning-rate decay; batches drawn by a seeded generator. Returns the model
-    and the loss every 100 steps."""
-    if steps < 1 or batch_size < 1 or not len(hist):
-        raise ConfigError(f"fit-ego-mlp: expected steps >= 1, batch_size >= 1 and samples, got {steps}, {batch_size}, {len(hist)}")
-    torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed)
-    model = EgoMLP(hist.shape[1], fut.shape[1], hidden)
-    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=lr * 0.05)
-    h, c, f, m = (torch.as_tensor(x) for x in (hist, cmd, fut, mask))
-    m = m.float()
-    losses = []
-    model.train()
-    for step in range(steps):
-        idx = torch.randint(0, len(h), (batch_size,), generator=gen)
-        pred = model(h[idx], c[idx])
-        err = torch.linalg.vector_norm(pred - f[idx], dim=-1)  # [b, T]
-        loss = (err * m[idx]).sum() / m[idx].sum().clamp_min(1.0)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        if step % 100 == 0 or step == steps - 1:
-            losses.append(float(loss.detach()))
-    return model.eval(), losses
 
 
 def training_samples(config: str | Path, seed: int = 0) -> tuple[list, dict]:

@@ -32,7 +32,8 @@ from .data.sources import DataSection, build_eval_set, build_train_set, collate_
 from .data.sources import SampleList, _data_configs, load_split, training_dataset  # noqa: F401 (re-exported: they lived here)
 from .errors import ConfigError
 from .model.anchors import fit_anchors
-from .model.planning import constant_velocity
+from .model.ego_status import ego_status_arrays, mirror_examples
+from .model.planning import fit_plan_priors
 from .model.registry import build_model
 from .safe_io import atomic_write
 
@@ -158,24 +159,24 @@ class TrainConfig:
 # ----------------------------------------------------------------------------------------------
 
 
-def _init_anchors(model: torch.nn.Module, how: str, train_set: Dataset) -> None:
-    """Planning anchors are K-means centres of the training GT futures (DESIGN.md §6): fitted
-    once before the first step, then carried in the weights, so a resumed run keeps them."""
+def _init_anchors(model: torch.nn.Module, how: str, train_set: Dataset, mirror: bool = False, seed: int = 0) -> dict:
+    """Planning anchors are K-means centres of the training GT futures (DESIGN.md §6), relative to
+    the plan prior's origin (:func:`uncad.model.planning.fit_plan_priors`, which also fits an
+    ``ego_mlp`` prior, on mirrored copies too when ``mirror``, and a score prior): fitted once
+    before the first step, then carried in the weights, so a resumed run keeps them."""
     if not hasattr(model, "set_anchors") or how == "default":
-        return
+        return {}
     if how != "fit":
         model.set_anchors(Path(how))
-        return
+        return {}
     # the un-augmented samples: anchors describe how the logs drive
     samples = getattr(train_set, "samples", None) or [train_set[i] for i in range(len(train_set))]
-    fut = np.stack([s.targets.ego_future for s in samples])
-    mask = np.stack([s.targets.ego_future_mask for s in samples])
-    cmds = np.array([int(s.inputs.command) for s in samples])
-    head_cfg = getattr(getattr(model, "plan_head", None), "cfg", None)
-    if getattr(head_cfg, "prior", "none") == "cv":  # anchors are offsets from the constant-velocity prior
-        hist = torch.from_numpy(np.stack([s.inputs.ego_history for s in samples]).astype(np.float32))
-        fut = fut - constant_velocity(hist, fut.shape[1]).numpy()
-    model.set_anchors(fit_anchors(fut, cmds, model.config.num_plan_modes, mask=mask))
+    arrays = ego_status_arrays(samples)
+    head = getattr(model, "plan_head", None)
+    if head is None:
+        model.set_anchors(fit_anchors(arrays[2], arrays[1], model.config.num_plan_modes, mask=arrays[3]))
+        return {}
+    return fit_plan_priors(head, *arrays, seed=seed, prior_examples=mirror_examples(*arrays) if mirror else None)
 
 
 class _SkipSampler(Sampler):
@@ -447,7 +448,9 @@ def _train(cfg: TrainConfig, *, resume: bool, train_set: Optional[Dataset], val_
         state = ck.load_training_state(latest, optimizer, scheduler, scaler)
         step = int(state["step"])
     else:
-        _init_anchors(model, cfg.model.anchors, train_set)
+        prior_info = _init_anchors(model, cfg.model.anchors, train_set, mirror=float(cfg.data.augment.get("mirror_prob", 0.0)) > 0, seed=cfg.seed)
+        if prior_info and info.main:
+            print(f"plan priors: {json.dumps(prior_info)}", flush=True)
 
     manager = None
     logf = tb = None

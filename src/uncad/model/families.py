@@ -26,6 +26,7 @@ from torch import Tensor, nn
 
 from ..batch import InputBatch, TargetBatch, require_inputs
 from ..errors import ConfigError
+from ..map_reader import MapReaderConfig, read_maps
 from ..predictions import AgentPrediction, ModelOutput
 from ..scene import FUTURE_STEPS, HISTORY_STEPS, MAP_POINTS, ROI_X, ROI_Y
 from .camera import CameraEncoderConfig
@@ -62,8 +63,10 @@ class PlannerConfig:
     encoder                 "raster" (simulated BEV raster, the CPU path) or "camera" (multi-view
                             images, lift-splat: :class:`uncad.model.camera.CameraBEVEncoder`)
     camera                  the camera encoder's config (required when encoder == "camera")
-    map_query_init          "learned" map queries/anchors, or "dense" two-stage query selection
-                            (:class:`uncad.model.map_head.MapHeadConfig`)
+    map_query_init          "learned" map queries/anchors, "dense" two-stage query selection, or
+                            "reader": the first ``map_reader_queries`` queries start from what the
+                            no-learning raster reader traces in the input
+                            (:class:`uncad.model.map_head.MapHeadConfig`; raster encoder only)
     map_dense_aux           train the map head's dense per-cell head (BEV segmentation) as an
                             auxiliary loss even with learned queries
     map_offset_field        the dense head also regresses, per class, the vector from each BEV cell
@@ -72,9 +75,12 @@ class PlannerConfig:
                             (:class:`uncad.model.motion.AgentHeadConfig`)
     encoder_stages          stride-2 stages of the raster encoder: 3 -> 15 x 8 tokens (4 m cells),
                             2 -> 30 x 15 tokens (2 m cells)
-    plan_prior              "none" (anchors are absolute trajectories, the paper) or "cv" (anchors
+    plan_prior              "none" (anchors are absolute trajectories, the paper), "cv" (anchors
                             are offsets from the constant-velocity extrapolation of the ego
-                            history; :class:`uncad.model.planning.PlanHeadConfig`)
+                            history) or "ego_mlp" (offsets from an ego-status MLP fitted on the
+                            training set, then frozen; :class:`uncad.model.planning.PlanHeadConfig`)
+    plan_score_prior        mode scores start at the training-set log-frequency of each anchor
+                            being the winner (``PlanHeadConfig.score_prior``)
     map_head_mode           how the map decoder gathers features: None = the family's
                             (:attr:`head_mode`), or "global" / "sampling" (features sampled at the
                             element's points, as MapTR's deformable attention does in VAD)
@@ -124,6 +130,8 @@ class PlannerConfig:
     map_head_mode: Optional[str] = None
     map_b_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     plan_ego_skip: bool = False
+    plan_score_prior: bool = False
+    map_reader_queries: int = 25
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -145,6 +153,8 @@ class PlannerConfig:
         object.__setattr__(self, "map_b_scale", tuple(float(v) for v in sc))
         if self.map_offset_field and not (self.map_dense_aux or self.map_query_init == "dense"):
             raise ConfigError("PlannerConfig.map_offset_field: expected map_dense_aux=True or map_query_init='dense' (the field is a dense-head output)")
+        if self.map_query_init == "reader" and self.encoder != "raster":
+            raise ConfigError(f"PlannerConfig.map_query_init: 'reader' reads the raster; expected encoder='raster', got {self.encoder!r}")
         if self.map_head_mode not in (None, "global", "sampling"):
             raise ConfigError(f"PlannerConfig.map_head_mode: expected None, 'global' or 'sampling', got {self.map_head_mode!r}")
         if self.encoder_stages not in (1, 2, 3, 4):
@@ -191,6 +201,7 @@ class Planner(nn.Module):
         self.map_head = MapDecoder(MapHeadConfig(num_queries=c.map_queries, num_points=c.map_points, dim=c.dim, layers=c.layers, heads=c.heads,
                                                  ffn=c.ffn, laplace=c.mue, mode=c.map_head_mode or mode, roi=c.roi,
                                                  query_init=c.map_query_init, dense_aux=c.map_dense_aux,
+                                                 reader_queries=c.map_reader_queries,
                                                  offset_field=c.map_offset_field))
         self.uncertainty = UncertaintyEncoder(UncertaintyConfig(dim=c.dim, hidden=c.unc_hidden)) if c.ugpnp else None
         agent_cfg = AgentHeadConfig(num_queries=c.agent_queries, dim=c.dim, layers=c.layers, heads=c.heads, ffn=c.ffn, mode=mode, roi=c.roi,
@@ -200,13 +211,13 @@ class Planner(nn.Module):
         self.motion_head = MotionHead(agent_cfg)
         self.plan_head = PlanHead(PlanHeadConfig(dim=c.dim, layers=c.plan_layers, heads=c.heads, ffn=c.ffn, modes=c.num_plan_modes,
                                                  steps=c.steps, history_steps=c.history_steps, roi=c.roi, prior=c.plan_prior,
-                                                 ego_skip=c.plan_ego_skip))
+                                                 ego_skip=c.plan_ego_skip, score_prior=c.plan_score_prior))
 
     def forward(self, inputs: InputBatch) -> ModelOutput:
         inputs = require_inputs(inputs, f"{type(self).__name__}.forward")
         c = self.config
         feats = self.encoder(inputs)
-        maps = self.map_head(feats)
+        maps = self.map_head(feats, self._reader_proposals(inputs) if c.map_query_init == "reader" else None)
         map_pred = maps.final
         if self.uncertainty is not None:
             q_point = maps.point_queries if maps.point_queries is not None else maps.queries
@@ -225,6 +236,14 @@ class Planner(nn.Module):
         agents = AgentPrediction(boxes=boxes, logits=logits, motion=motion, motion_logits=motion_logits)
         return ModelOutput(map=map_pred, agents=agents, plan=plan, aux={"map_layers": maps.layers, "map_dense": maps.dense, "agent_layers": det.layers,
                                                                         "agent_dense": det.dense})
+
+    def _reader_proposals(self, inputs: InputBatch) -> tuple[Tensor, Tensor]:
+        """Map elements the no-learning reader traces in the input raster (never the GT map):
+        points [B, R, P, 2] metres and class scores [B, R, 3], best first."""
+        cfg = MapReaderConfig(max_elements=self.map_head.cfg.reader_queries, points=self.map_head.cfg.num_points)
+        pts, scores = read_maps(inputs.raster.detach().float().cpu().numpy(), cfg)
+        dev = inputs.raster.device
+        return torch.from_numpy(pts).to(dev), torch.from_numpy(scores).to(dev)
 
     def loss(self, out: ModelOutput, targets: TargetBatch) -> dict[str, Tensor]:
         """All loss terms (weighted scalars) and their sum ``"total"``."""

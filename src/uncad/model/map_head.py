@@ -32,7 +32,7 @@ from .laplace import inverse_softplus, laplace_scale
 from .layers import MLP, DecoderLayer, Extent, denormalise_xy, inverse_sigmoid, normalise_xy
 
 MODES = ("global", "sampling")
-QUERY_INITS = ("learned", "dense")
+QUERY_INITS = ("learned", "dense", "reader")
 
 
 @dataclass(frozen=True)
@@ -55,6 +55,14 @@ class MapHeadConfig:
                  regresses a polyline from it; the M best cells give the initial polylines and,
                  through their features, the query content (two-stage query selection as in
                  Deformable DETR). Starts every query from the input instead of a data prior.
+                 "reader": the first ``reader_queries`` queries start from the elements that the
+                 no-learning raster reader (:mod:`uncad.map_reader`) traces in the input
+                 (``proposals`` of :meth:`MapDecoder.forward`), their content from the reader's
+                 class scores; the others, and the slots the reader leaves empty, keep their
+                 learned anchors. The head then learns to correct, reclassify, complete and
+                 reject what a hand-written pipeline reads, instead of finding every line from a
+                 fixed prior (classical proposals, learned refinement).
+    reader_queries  with ``query_init="reader"``: how many of the M queries take reader proposals
     dense_aux    build the dense per-cell head (BEV segmentation + per-cell polyline) and train
                  it as an auxiliary loss even with learned queries: a dense, per-pixel signal
                  that teaches the encoder where map elements are far sooner than set matching
@@ -80,6 +88,7 @@ class MapHeadConfig:
     b_init: float = 0.02
     dropout: float = 0.0
     query_init: str = "learned"
+    reader_queries: int = 25
     dense_aux: bool = False
     offset_field: bool = False
     field_range: float = 6.0
@@ -92,6 +101,8 @@ class MapHeadConfig:
     def __post_init__(self) -> None:
         if self.query_init not in QUERY_INITS:
             raise ConfigError(f"MapHeadConfig.query_init: expected one of {QUERY_INITS}, got {self.query_init!r}")
+        if self.query_init == "reader" and not 1 <= self.reader_queries <= self.num_queries:
+            raise ConfigError(f"MapHeadConfig.reader_queries: expected 1 .. num_queries ({self.num_queries}), got {self.reader_queries}")
         if self.mode not in MODES:
             raise ConfigError(f"MapHeadConfig.mode: expected one of {MODES}, got {self.mode!r}")
         for name in ("num_queries", "num_points", "dim", "layers", "heads", "ffn", "num_classes"):
@@ -215,7 +226,8 @@ class MapDecoder(nn.Module):
         self.query = nn.Embedding(m, d)
         self.point_embed = nn.Embedding(p, d)
         # Learned initial polylines (query_init="learned" only; the dense init regresses them per input).
-        self.anchors = nn.Parameter(inverse_sigmoid(_segment_anchors(m, p))) if cfg.query_init == "learned" else None
+        self.anchors = nn.Parameter(inverse_sigmoid(_segment_anchors(m, p))) if cfg.query_init in ("learned", "reader") else None
+        self.reader_proj = nn.Linear(cfg.num_classes, d) if cfg.query_init == "reader" else None
         self.pos_mlp = MLP(2 * p, d, d, num_layers=2)
         sampling = cfg.mode == "sampling"
         blocks = (DecoderLayer(d, cfg.heads, cfg.ffn, cfg.dropout, cross_attn=not sampling) for _ in range(cfg.layers))
@@ -281,8 +293,25 @@ class MapDecoder(nn.Module):
         # Pool and transpose in grid_sample's layout, where P is the contiguous axis.
         return out.permute(0, 2, 3, 1).contiguous(), out.amax(dim=-1).transpose(1, 2)
 
-    def forward(self, feats: SceneFeatures) -> MapDecoderOutput:
-        """feats: tokens [B, L, D], bev [B, D, h, w]. Returns per-layer predictions in metres."""
+    def _reader_init(self, q: Tensor, ref_logit: Tensor, proposals: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+        """Put reader proposals (points [B, R', P, 2] metres, class scores [B, R', C], best first,
+        score 0 = empty slot) into the first ``reader_queries`` queries."""
+        cfg = self.cfg
+        points, scores = proposals
+        r = min(cfg.reader_queries, points.shape[1])
+        if points.shape[2:] != (cfg.num_points, 2) or scores.shape[-1] != cfg.num_classes or points.shape[0] != q.shape[0]:
+            raise ContractError(f"MapDecoder proposals: expected points [B, R, {cfg.num_points}, 2] and scores [B, R, {cfg.num_classes}], "
+                                f"got {tuple(points.shape)} and {tuple(scores.shape)}")
+        points, scores = points[:, :r].to(q.dtype), scores[:, :r].to(q.dtype)
+        used = (scores.amax(-1) > 0)[..., None]  # [B, r, 1]
+        prop_logit = inverse_sigmoid(normalise_xy(points, cfg.roi).clamp(0.01, 0.99), eps=1e-3)
+        ref_logit = torch.cat([torch.where(used[..., None], prop_logit, ref_logit[:, :r]), ref_logit[:, r:]], 1)
+        q = torch.cat([q[:, :r] + self.reader_proj(scores) * used, q[:, r:]], 1)
+        return q, ref_logit
+
+    def forward(self, feats: SceneFeatures, proposals: Optional[tuple[Tensor, Tensor]] = None) -> MapDecoderOutput:
+        """feats: tokens [B, L, D], bev [B, D, h, w]; ``proposals`` (points [B, R, P, 2] metres,
+        scores [B, R, C]) with ``query_init="reader"``. Returns per-layer predictions in metres."""
         cfg = self.cfg
         if feats.tokens.shape[-1] != cfg.dim:
             raise ContractError(f"SceneFeatures.tokens: expected width {cfg.dim} (MapHeadConfig.dim), got {feats.tokens.shape[-1]}")
@@ -293,6 +322,10 @@ class MapDecoder(nn.Module):
         if cfg.query_init != "dense":
             q = self.query.weight.unsqueeze(0).expand(bsz, -1, -1)
             ref_logit = self.anchors.unsqueeze(0).expand(bsz, -1, -1, -1)
+        if cfg.query_init == "reader":
+            if proposals is None:
+                raise ContractError("MapDecoder.forward: query_init='reader' needs proposals (points, scores) from uncad.map_reader")
+            q, ref_logit = self._reader_init(q, ref_logit, proposals)
         (x0, x1), (y0, y1) = cfg.roi
         size = q.new_tensor([x1 - x0, y1 - y0])
         layers = []

@@ -16,13 +16,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from ..errors import ConfigError, ContractError
 from ..predictions import PlanCandidates
 from ..scene import FUTURE_STEPS, HISTORY_STEPS, ROI_X, ROI_Y, Command
-from .anchors import default_anchors
+from .anchors import default_anchors, fit_anchors
+from .ego_status import EgoMLP, train_ego_mlp
 from .layers import MLP, Attention, Extent, FeedForward, metric_encoding
 
 
@@ -43,6 +45,16 @@ class PlanHeadConfig:
                    the learned queries; the prior only moves the origin of every mode to where
                    the car would be without acting, so an untrained head starts at the
                    no-learning baseline instead of at a speed-agnostic anchor.
+                   "ego_mlp": as "cv" with a learned origin, ``tau_e = f(history, command) +
+                   anchor + MLP(Q)``: ``f`` is an :class:`.ego_status.EgoMLP` fitted on the
+                   training set's ego status before the first step (:func:`fit_plan_priors`),
+                   then frozen and carried in the weights. The head only learns what perception
+                   adds to ego status (see :mod:`.ego_status` for why it is fitted apart).
+    score_prior    add a per-command, per-mode log-frequency ``logit_prior [3, N_e]`` (how often
+                   each anchor is the training-set winner, :func:`fit_plan_priors`) to the mode
+                   scores, as a detector's classification bias starts at the class prior: an
+                   untrained score head then prefers the commonest mode instead of an arbitrary
+                   one.
     """
 
     dim: int = 64
@@ -56,6 +68,7 @@ class PlanHeadConfig:
     roi: Extent = (ROI_X, ROI_Y)
     prior: str = "none"
     ego_skip: bool = False
+    score_prior: bool = False
 
     def __post_init__(self) -> None:
         if self.prior not in PLAN_PRIORS:
@@ -69,7 +82,7 @@ class PlanHeadConfig:
             raise ConfigError(f"PlanHeadConfig.motion_scale: expected > 0 metres, got {self.motion_scale}")
 
 
-PLAN_PRIORS = ("none", "cv")
+PLAN_PRIORS = ("none", "cv", "ego_mlp")
 
 
 def constant_velocity(ego_history: Tensor, steps: int) -> Tensor:
@@ -107,6 +120,11 @@ class PlanHead(nn.Module):
         self.traj = MLP(d, d, cfg.steps * 2, num_layers=3)
         self.score = MLP(d, d, 1, num_layers=2)
         self.ego_skip = MLP(cfg.history_steps * 2 + c, d, d, num_layers=2) if cfg.ego_skip else None
+        self.prior_net = EgoMLP(cfg.history_steps, cfg.steps, scale=cfg.motion_scale) if cfg.prior == "ego_mlp" else None
+        if self.prior_net is not None:  # fitted once by fit_plan_priors, then frozen
+            self.prior_net.requires_grad_(False)
+        if cfg.score_prior:
+            self.register_buffer("logit_prior", torch.zeros(c, cfg.modes))
         # Start close to the anchors: a tiny (not zero, so every layer gets a gradient) residual.
         nn.init.normal_(self.traj.layers[-1].weight, std=1e-3)
         nn.init.zeros_(self.traj.layers[-1].bias)
@@ -138,10 +156,60 @@ class PlanHead(nn.Module):
             cmd = torch.eye(c, device=q.device, dtype=q.dtype)
             hist = (ego_history.reshape(b, 1, -1) / cfg.motion_scale).expand(b, c, -1)
             q = q + self.ego_skip(torch.cat([hist, cmd.expand(b, c, c)], -1)).unsqueeze(2)
-        traj = self.anchors + self.traj(q).view(b, c, n, cfg.steps, 2) * cfg.motion_scale
+        traj = self.anchors + self.traj(q).view(b, c, n, cfg.steps, 2) * cfg.motion_scale + self.origin(ego_history)[:, :, None]
+        logits = self.score(q).squeeze(-1)
+        if cfg.score_prior:
+            logits = logits + self.logit_prior
+        return PlanCandidates(traj=traj, logits=logits)
+
+    def origin(self, ego_history: Tensor) -> Tensor:
+        """Where the prior puts the car, per command: ``[B, 3, T, 2]`` metres (zeros for "none")."""
+        b, cfg = ego_history.shape[0], self.cfg
         if cfg.prior == "cv":
-            traj = traj + constant_velocity(ego_history, cfg.steps)[:, None, None]
-        return PlanCandidates(traj=traj, logits=self.score(q).squeeze(-1))
+            return constant_velocity(ego_history, cfg.steps)[:, None].expand(b, len(Command), -1, -1)
+        if cfg.prior == "ego_mlp":
+            return self.prior_net.all_commands(ego_history)
+        return ego_history.new_zeros(b, len(Command), cfg.steps, 2)
+
+
+def fit_plan_priors(head: PlanHead, hist: np.ndarray, cmd: np.ndarray, fut: np.ndarray, mask: np.ndarray, seed: int = 0,
+                    prior_steps: int = 3000, prior_examples: tuple | None = None) -> dict:
+    """Fit what the plan head takes from the training set before its first step, in place.
+
+    hist [N, H, 2], cmd [N], fut [N, T, 2], mask [N, T]: the training samples' ego status, as the
+    logs drive (un-augmented). In order: the ``ego_mlp`` prior network (``prior_steps`` AdamW steps
+    of 256 examples, :func:`.ego_status.train_ego_mlp`, on ``prior_examples`` = (hist, cmd, fut,
+    mask) if given, e.g. with mirrored copies where training mirrors); the K-means anchors of
+    ``fut - origin`` per command (:func:`.anchors.fit_anchors`); with ``score_prior`` the
+    log-frequency of each anchor being the winner (closest final point, as the loss picks it),
+    add-one smoothed per command. Returns a summary (prior train loss, winner counts).
+    """
+    cfg, info = head.cfg, {}
+    if cfg.prior == "ego_mlp":
+        head.prior_net.requires_grad_(True)
+        _, losses = train_ego_mlp(*(prior_examples or (hist, cmd, fut, mask)), steps=prior_steps, seed=seed, model=head.prior_net)
+        head.prior_net.requires_grad_(False)
+        for p in head.prior_net.parameters():  # no stale gradient of the fit may reach the planner's optimiser
+            p.grad = None
+        info["prior_train_l2"] = losses[-1]
+    with torch.no_grad():
+        org = head.origin(torch.from_numpy(np.asarray(hist, np.float32)))  # [N, 3, T, 2]
+        org = org[torch.arange(len(cmd)), torch.as_tensor(cmd)].numpy()
+    res = np.asarray(fut, np.float32) - org
+    anchors = fit_anchors(res, cmd, cfg.modes, mask=mask)
+    head.set_anchors(anchors)
+    if cfg.score_prior:
+        counts = np.ones((len(Command), cfg.modes))
+        m = np.asarray(mask, bool)
+        last = np.where(m.any(1), m.shape[1] - 1 - np.argmax(m[:, ::-1], axis=1), -1)
+        ok = last >= 0
+        end = res[np.arange(len(res)), np.maximum(last, 0)]  # [N, 2]
+        end_a = anchors[cmd, :, np.maximum(last, 0)]  # [N, N_e, 2]
+        win = np.linalg.norm(end_a - end[:, None], axis=-1).argmin(-1)
+        np.add.at(counts, (cmd[ok], win[ok]), 1.0)
+        head.logit_prior.copy_(torch.from_numpy(np.log(counts / counts.sum(1, keepdims=True))).float())
+        info["winner_counts"] = counts.astype(int).tolist()
+    return info
 
 
 def agent_pos(boxes: Tensor, extent: Extent, dim: int) -> Tensor:
@@ -149,4 +217,4 @@ def agent_pos(boxes: Tensor, extent: Extent, dim: int) -> Tensor:
     return metric_encoding(boxes[..., :2].detach(), extent, dim)
 
 
-__all__ = ["PLAN_PRIORS", "PlanHeadConfig", "PlanHead", "agent_pos", "constant_velocity"]
+__all__ = ["PLAN_PRIORS", "PlanHeadConfig", "PlanHead", "agent_pos", "constant_velocity", "fit_plan_priors"]
