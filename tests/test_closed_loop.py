@@ -235,6 +235,31 @@ def test_car_leaving_the_road_goes_off_road_at_the_frame_geometry_predicts():
     assert m["offroad_metres"] == pytest.approx(1.0 * (roll.frames[-1] - expected + 1), rel=1e-6)
 
 
+def test_each_metric_term_alone_gives_its_column_and_the_terms_give_the_score():
+    from uncad.metrics import closed_loop as mcl
+
+    frames = 100
+    wall = (AgentClass.OTHER, np.tile([60.0, 0.0], (frames, 1)), np.zeros(frames), (1.0, 2 * ROAD_HALF))
+    scene = road_scene(frames=frames, agents=[wall], heading=math.radians(3))
+    roll = cl.simulate(scene, StraightPolicy(speed=10.0))
+    for sc in (scene, Scene(**{**scene.__dict__, "drivable": None})):  # the second: DAC not scored
+        row = cl.scene_metrics(sc, roll)
+        nc, dac, ep = mcl.no_collision(sc, roll), mcl.drivable_compliance(sc, roll), mcl.ego_progress(sc, roll)
+        ttc, c = mcl.time_to_collision(sc, roll), mcl.comfort(sc, roll)
+        assert [t.name for t in (nc, dac, ep, ttc, c)] == ["NC", "DAC", "EP", "TTC", "C"]
+        assert (nc.value, nc.events, nc.at_fault) == (row["no_at_fault_collision"], row["events"], row["at_fault_collisions"])
+        np.testing.assert_equal([dac.value, dac.offroad_seconds, dac.offroad_metres], [row["drivable_compliance"], row["offroad_seconds"], row["offroad_metres"]])
+        assert roll.frames[dac.offroad].tolist() == row["offroad_frames"] and roll.frames[ttc.violations].tolist() == row["ttc_frames"]
+        assert (ep.value, ttc.value, ttc.seconds, c.value) == (row["progress"], row["ttc_ok"], row["ttc_violation_seconds"], row["comfort_ok"])
+        assert c.max_lon_accel == row["max_lon_accel"] and c.max_abs_lat_accel == row["max_abs_lat_accel"]
+        assert mcl.closed_loop_score(nc.value, dac.value, ep.value, ttc.value, c.value) == row["score"]
+    # The wall is static and hit at fault (NC 0.5), the drift to the left leaves the road, TTC fires.
+    assert nc.value == 0.5 and ttc.value == 0.0 and math.isnan(dac.value)
+    assert cl.scene_metrics(scene, roll)["drivable_compliance"] == 0.0
+    assert row["score"] == pytest.approx(0.5 * (5 * ep.value + 5 * 0.0 + 2 * c.value) / 12)  # a NaN DAC counts as 1
+    assert cl.aggregate is mcl.aggregate_closed_loop
+
+
 def _oncoming_on_a_curve(lane_radius, phi, frames=60, radius=12.0, speed=6.0):
     """The ego drives a left curve (radius 12 m, 6 m/s); a car comes the other way at 6 m/s on a
     concentric circle of ``lane_radius``, starting ``phi`` radians ahead along it."""

@@ -44,9 +44,9 @@ from .checkpoint import load_registered_model, run_label
 from .config import from_dict
 from .data.splits import load_scenes
 from .errors import ConfigError, ContractError, DataError
-from .geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH, box_corners, local_to_world, wrap_angle, world_to_local
-from .metrics.planning import _sat_overlap as sat_overlap
-from .scene import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, AgentClass, MapClass, Scene, command_from_future
+from .geometry import local_to_world, wrap_angle, world_to_local
+from .metrics.closed_loop import METRIC_COLUMNS, MetricConfig, aggregate_closed_loop, scene_metrics
+from .scene import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, MapClass, Scene, command_from_future
 from .sim.agents import IDMParams, ReactiveAgents, ReactiveConfig, idm_accel, idm_desired_gap
 from .sim.perception import AGENT_CHANNEL_SECONDS, PerceptionConfig, SceneLayers, render_layers
 from .sim.vehicle import ControllerConfig, VehicleConfig, actuate, bicycle_step, ego_footprint, forward_plan, tracking_command, world_to_local_batched
@@ -54,44 +54,6 @@ from .sim.vehicle import ControllerConfig, VehicleConfig, actuate, bicycle_step,
 # ----------------------------------------------------------------------------------------------
 # Configuration
 # ----------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class MetricConfig:
-    """Closed-loop metric thresholds (defaults from nuPlan's closed-loop score where it has one).
-
-    stopped_speed         the ego counts as stopped below this speed (m/s): collisions then are
-                          not at fault and TTC is not checked
-    static_speed          an agent whose logged speed never exceeds this is a static object
-    static_multiplier     collision multiplier when every at-fault collision is with static objects
-    offroad_tolerance     a footprint corner further than this outside the drivable area is off-road
-    ttc_horizon/ttc_step  look-ahead of the TTC test (s), at constant speed and turn rate
-    ttc_max_yaw_rate      agents' turn rates are clipped to this (rad/s; box yaw noise)
-    progress_min_distance below this expert progress (m) the progress ratio is 1
-    smooth_window         frames of the Savitzky-Golay filter applied before differentiating
-    max_lon_accel / min_lon_accel / max_lat_accel / max_yaw_rate / max_yaw_accel / max_lon_jerk
-                          comfort bounds (m/s^2, rad/s, rad/s^2, m/s^3)
-    weight_progress / weight_ttc / weight_comfort   weights of the averaged terms of the score
-    """
-
-    stopped_speed: float = 0.05
-    static_speed: float = 0.2
-    static_multiplier: float = 0.5
-    offroad_tolerance: float = 0.3
-    ttc_horizon: float = 1.0
-    ttc_step: float = 0.1
-    ttc_max_yaw_rate: float = 1.0
-    progress_min_distance: float = 5.0
-    smooth_window: int = 7
-    max_lon_accel: float = 2.40
-    min_lon_accel: float = -4.05
-    max_lat_accel: float = 4.89
-    max_yaw_rate: float = 0.95
-    max_yaw_accel: float = 1.93
-    max_lon_jerk: float = 4.13
-    weight_progress: float = 5.0
-    weight_ttc: float = 5.0
-    weight_comfort: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -412,166 +374,8 @@ def simulate(scene: Scene, policy: Policy, config: ClosedLoopConfig = ClosedLoop
     return simulate_many([scene], policy, config)[0]
 
 
-# ----------------------------------------------------------------------------------------------
-# Metrics
-# ----------------------------------------------------------------------------------------------
-
-METRIC_COLUMNS = (
-    "score", "no_at_fault_collision", "drivable_compliance", "progress", "ttc_ok", "comfort_ok",
-    "collisions", "at_fault_collisions", "offroad_seconds", "offroad_metres", "ttc_violation_seconds",
-    "max_lon_accel", "min_lon_accel", "max_abs_lon_jerk", "max_abs_yaw_rate", "max_abs_lat_accel", "distance", "seconds",
-)
-
-
-def _overlaps(ego_corners: np.ndarray, ego_centre: np.ndarray, boxes: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """``[A, ...]`` whether agent boxes ``[A, ..., 5]`` (valid ``[A, ...]``) overlap the ego footprints
-    ``[..., 4, 2]`` (centres ``[..., 2]``); a circle pre-test keeps the exact test sparse."""
-    reach = 0.5 * math.hypot(EGO_LENGTH, EGO_WIDTH) + 0.5 * np.hypot(boxes[..., 3], boxes[..., 4])
-    near = valid & (np.linalg.norm(boxes[..., :2] - ego_centre, axis=-1) <= reach)
-    out = np.zeros(valid.shape, dtype=bool)
-    idx = np.nonzero(near)
-    if len(idx[0]):
-        b = boxes[idx]
-        ec = np.broadcast_to(ego_corners, valid.shape + (4, 2))[idx]
-        out[idx] = sat_overlap(ec, box_corners(b[:, 0], b[:, 1], b[:, 2], b[:, 3], b[:, 4]))
-    return out
-
-
-def _smooth_derivative(x: np.ndarray, dt: float, deriv: int, window: int) -> np.ndarray:
-    from scipy.signal import savgol_filter
-
-    w = min(window, len(x) if len(x) % 2 else len(x) - 1)
-    if w < deriv + 2:
-        return np.zeros_like(x)
-    return savgol_filter(x, w, min(deriv + 1, w - 1), deriv=deriv, delta=dt, mode="interp")
-
-
-def _ctrv(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, omega: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Positions ``[..., H, 2]`` and headings ``[..., H]`` after ``tau [H]`` seconds at constant speed
-    and turn rate, from ``xy [..., 2]``, ``heading``, ``speed`` (m/s) and ``omega`` (rad/s) ``[...]``."""
-    ds = speed[..., None] * tau
-    dth = omega[..., None] * tau
-    chord = ds * np.sinc(dth / (2.0 * np.pi))
-    mid = heading[..., None] + 0.5 * dth
-    return xy[..., None, :] + np.stack([chord * np.cos(mid), chord * np.sin(mid)], -1), heading[..., None] + dth
-
-
-def scene_metrics(scene: Scene, rollout: Rollout, cfg: MetricConfig = MetricConfig(), vehicle: VehicleConfig = VehicleConfig()) -> dict:
-    """Closed-loop metrics of one rollout (``docs/metrics.md``, "Closed-loop"). Returns a dict
-    with the :data:`METRIC_COLUMNS` and ``events`` (frame, agent, at_fault) of each collision."""
-    dt = float(scene.dt)
-    ego = rollout.ego
-    k = len(ego)
-    corners = ego_footprint(ego)
-    centre = corners.mean(1)
-    boxes = np.concatenate([rollout.agent_xy, rollout.agent_yaw[..., None], np.broadcast_to(scene.agent_size[:, None], rollout.agent_xy.shape)], -1)
-    hit = _overlaps(corners, centre, boxes, rollout.agent_valid)  # [A, K]
-
-    # Collisions: one event per agent, at its first contact frame.
-    speed = ego[:, 3]
-    logged_speed = np.where(scene.agent_valid, np.linalg.norm(scene.agent_vel, axis=-1), 0.0).max(1) if scene.num_agents else np.zeros(0)
-    static = logged_speed <= cfg.static_speed
-    events = []
-    rear_x = EGO_CENTER_OFFSET - 0.5 * EGO_LENGTH
-    for a in np.flatnonzero(hit.any(1)):
-        j = int(np.argmax(hit[a]))
-        rel = world_to_local(rollout.agent_xy[a, j], ego[j, :2], float(ego[j, 2]))
-        rear = rel[0] < rear_x
-        at_fault = bool(speed[j] >= cfg.stopped_speed and not rear)
-        events.append(dict(frame=int(rollout.frames[j]), agent=scene.agent_ids[a], cls=AgentClass(int(scene.agent_cls[a])).name,
-                           at_fault=at_fault, static=bool(static[a])))
-    fault = [e for e in events if e["at_fault"]]
-    if not fault:
-        nc = 1.0
-    elif all(e["static"] for e in fault):
-        nc = cfg.static_multiplier
-    else:
-        nc = 0.0
-
-    # Drivable area: corners further than the tolerance outside it.
-    step = np.concatenate([[0.0], np.linalg.norm(np.diff(ego[:, :2], axis=0), axis=1)])
-    if scene.drivable is not None:
-        geom = scene.drivable
-        shapely.prepare(geom)
-        flat = corners.reshape(-1, 2)
-        inside = shapely.contains_xy(geom, flat[:, 0], flat[:, 1])
-        dist = np.zeros(len(flat))
-        if (~inside).any():
-            dist[~inside] = shapely.distance(geom, shapely.points(flat[~inside]))
-        off = (dist > cfg.offroad_tolerance).reshape(k, 4).any(1)
-        dac = 0.0 if off.any() else 1.0
-    else:
-        off, dac = np.zeros(k, bool), float("nan")
-
-    # Progress along the expert route (the logged ego path from the start frame to the log end).
-    route = shapely.LineString(scene.ego_xy[rollout.frames[0]:]) if scene.num_frames - rollout.frames[0] >= 2 else None
-    if route is not None and route.length > 0:
-        expert = float(route.project(shapely.Point(scene.ego_xy[rollout.frames[-1]])))
-        done = float(route.project(shapely.Point(ego[-1, :2])))
-        progress = 1.0 if expert < cfg.progress_min_distance else float(np.clip(done / expert, 0.0, 1.0))
-    else:
-        progress = 1.0
-
-    # Time to collision: every object keeps its speed and turn rate (the ego its steering, an agent
-    # its yaw rate), so a car following a curve is not projected across it; moving ego only,
-    # agents behind it or already in contact left out.
-    horizons = np.arange(1, int(round(cfg.ttc_horizon / cfg.ttc_step)) + 1) * cfg.ttc_step  # [H]
-    heading = np.stack([np.cos(ego[:, 2]), np.sin(ego[:, 2])], -1)
-    ego_omega = speed * np.tan(rollout.steer) / vehicle.wheelbase
-    exy, eyaw = _ctrv(ego[:, :2], ego[:, 2], speed, ego_omega, horizons)  # [K, H, 2], [K, H]
-    ego_fc = ego_footprint(np.concatenate([exy, eyaw[..., None]], -1).reshape(-1, 3)).reshape(k, len(horizons), 4, 2)
-    aspeed = np.linalg.norm(rollout.agent_vel, axis=-1)
-    amove = np.arctan2(rollout.agent_vel[..., 1], rollout.agent_vel[..., 0])
-    aomega = np.zeros_like(aspeed)
-    if k > 1:  # backward differences of the box yaw; the first frame takes the forward one
-        rate = np.clip(wrap_angle(np.diff(rollout.agent_yaw, axis=1)) / dt, -cfg.ttc_max_yaw_rate, cfg.ttc_max_yaw_rate)
-        rate *= rollout.agent_valid[:, 1:] & rollout.agent_valid[:, :-1]
-        aomega[:, 1:], aomega[:, 0] = rate, rate[:, 0]
-    axy_f, amove_f = _ctrv(rollout.agent_xy, amove, aspeed, aomega, horizons)  # [A, K, H, 2]
-    ayaw_f = rollout.agent_yaw[..., None] + (amove_f - amove[..., None])
-    fboxes = np.concatenate([axy_f, ayaw_f[..., None], np.broadcast_to(boxes[:, :, None, 3:], axy_f.shape[:3] + (2,))], -1)
-    rel_x = ((rollout.agent_xy - ego[None, :, :2]) * heading[None]).sum(-1)  # [A, K] along the ego heading
-    ttc_valid = rollout.agent_valid & ~hit & (rel_x >= rear_x) & (speed[None] >= cfg.stopped_speed)
-    ttc_hit = _overlaps(ego_fc, ego_fc.mean(-2), fboxes, np.broadcast_to(ttc_valid[..., None], axy_f.shape[:3]))
-    ttc_frames = ttc_hit.any((0, 2))
-    ttc_ok = 0.0 if ttc_frames.any() else 1.0
-
-    # Comfort on smoothed signals.
-    yaw = np.unwrap(ego[:, 2])
-    lon_acc = _smooth_derivative(speed, dt, 1, cfg.smooth_window)
-    jerk = _smooth_derivative(speed, dt, 2, cfg.smooth_window)
-    yaw_rate = _smooth_derivative(yaw, dt, 1, cfg.smooth_window)
-    yaw_acc = _smooth_derivative(yaw, dt, 2, cfg.smooth_window)
-    lat_acc = speed * yaw_rate
-    comfort = float(
-        lon_acc.max(initial=0) <= cfg.max_lon_accel and lon_acc.min(initial=0) >= cfg.min_lon_accel and np.abs(lat_acc).max(initial=0) <= cfg.max_lat_accel
-        and np.abs(yaw_rate).max(initial=0) <= cfg.max_yaw_rate and np.abs(yaw_acc).max(initial=0) <= cfg.max_yaw_accel and np.abs(jerk).max(initial=0) <= cfg.max_lon_jerk
-    )
-
-    w = (cfg.weight_progress, cfg.weight_ttc, cfg.weight_comfort)
-    dac_term = 1.0 if math.isnan(dac) else dac
-    score = nc * dac_term * (w[0] * progress + w[1] * ttc_ok + w[2] * comfort) / sum(w)
-    return dict(
-        scene_id=rollout.scene_id, score=score, no_at_fault_collision=nc, drivable_compliance=dac, progress=progress, ttc_ok=ttc_ok, comfort_ok=comfort,
-        collisions=len(events), at_fault_collisions=len(fault), offroad_seconds=float(off.sum() * dt), offroad_metres=float(step[off].sum()),
-        ttc_violation_seconds=float(ttc_frames.sum() * dt), max_lon_accel=float(lon_acc.max(initial=0)), min_lon_accel=float(lon_acc.min(initial=0)),
-        max_abs_lon_jerk=float(np.abs(jerk).max(initial=0)), max_abs_yaw_rate=float(np.abs(yaw_rate).max(initial=0)),
-        max_abs_lat_accel=float(np.abs(lat_acc).max(initial=0)), distance=float(step.sum()), seconds=rollout.seconds, events=events,
-        offroad_frames=rollout.frames[off].tolist(), ttc_frames=rollout.frames[ttc_frames].tolist(),
-    )
-
-
-def aggregate(rows: Sequence[dict]) -> dict:
-    """Mean of every metric column over scenes, and of ``override_rate`` when the rows have it
-    (NaN or None entries, e.g. no drivable area, skipped)."""
-    out = {}
-    extra = ("override_rate",) if rows and all("override_rate" in r for r in rows) else ()
-    for c in METRIC_COLUMNS + extra:
-        vals = np.array([np.nan if r[c] is None else r[c] for r in rows], dtype=np.float64)
-        vals = vals[np.isfinite(vals)]
-        out[c] = float(vals.mean()) if len(vals) else None
-    out["scenes"] = len(rows)
-    return out
+# The old name of the closed-loop mean over scenes (not uncad.metrics.aggregate, the open-loop protocols).
+aggregate = aggregate_closed_loop
 
 
 # ----------------------------------------------------------------------------------------------
@@ -692,7 +496,7 @@ def evaluate_closed_loop(
         sim_s += roll.seconds
         if figures is not None:
             rollout_figure(scene, roll, Path(figures) / f"{_safe(scene.metadata.scene_id)}.png", title=f"{title} {scene.metadata.scene_id}".strip())
-    return dict(scenes=rows, aggregate=aggregate(rows), config=json.loads(json.dumps(asdict(config), default=str)), sim_seconds=sim_s, wall_seconds=wall_s)
+    return dict(scenes=rows, aggregate=aggregate_closed_loop(rows), config=json.loads(json.dumps(asdict(config), default=str)), sim_seconds=sim_s, wall_seconds=wall_s)
 
 
 def _override_rate(roll: Rollout) -> Optional[float]:
