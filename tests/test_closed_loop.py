@@ -12,7 +12,7 @@ import shapely
 import torch
 
 from uncad import closed_loop as cl
-from uncad.errors import DataError
+from uncad.errors import ContractError, DataError
 from uncad.geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH, world_to_local
 from uncad.scene import AgentClass, MapClass, MapElement, Scene, SceneMetadata
 from uncad.sim.perception import Channel, PerceptionConfig, ego_to_raster
@@ -405,3 +405,51 @@ def test_cli_writes_report_and_pictures(tmp_path, tiny_policy):
     top_report = json.loads((top / "report.json").read_text())
     assert top_report["model"] == "vad_uncad_tiny (selection: top)"
     assert top_report["aggregate"]["override_rate"] == 0.0  # the top score is never overridden
+
+
+def _figure_titles(monkeypatch) -> list:
+    """The overview titles of the figures saved from now on."""
+    import matplotlib.figure
+
+    seen, save = [], matplotlib.figure.Figure.savefig
+
+    def spy(fig, *args, **kwargs):
+        seen.append(fig.axes[0].get_title())
+        return save(fig, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", spy)
+    return seen
+
+
+def test_rollout_figures_show_the_metrics_row_of_the_report(tmp_path, monkeypatch):
+    # A stopping car: progress ~0.1, so without the progress weight the score is another one.
+    scene = road_scene(frames=40, name="fig")
+    cfg = cl.ClosedLoopConfig(metrics=cl.MetricConfig(weight_progress=0.0))
+    titles = _figure_titles(monkeypatch)
+    report = cl.evaluate_closed_loop([scene], StraightPolicy(speed=0.0), cfg, figures=tmp_path, title="stop")
+    row = report["scenes"][0]
+    roll = cl.simulate(scene, StraightPolicy(speed=0.0), cfg)
+    default = cl.scene_metrics(scene, roll)
+    assert f"{default['score']:.2f}" != f"{row['score']:.2f}"  # the figure used to show this one
+    assert len(titles) == 1 and f"score {row['score']:.2f} progress {row['progress']:.2f}" in titles[0]
+    assert (tmp_path / "fig.png").stat().st_size > 10_000
+    # A row is drawn as given, and must be this rollout's row.
+    cl.rollout_figure(scene, roll, tmp_path / "given.png", metrics={**row, "score": 0.123, "progress": 0.456, "offroad_seconds": 7.8})
+    assert titles[-1].endswith("score 0.12 progress 0.46 off-road 7.8s")
+    with pytest.raises(ContractError, match="scene 'fig'"):
+        cl.rollout_figure(scene, roll, tmp_path / "x.png", metrics={**row, "scene_id": "other"})
+    with pytest.raises(ContractError, match="missing events, offroad_frames"):
+        cl.rollout_figure(scene, roll, tmp_path / "x.png", metrics={k: row[k] for k in ("scene_id", "score", "progress", "offroad_seconds")})
+
+
+def test_closed_loop_reexports_the_library_it_was_split_into():
+    from uncad import viz_closed_loop
+    from uncad.metrics import closed_loop as metrics
+    from uncad.sim import agents, rollout, vehicle
+
+    homes = {name: mod for mod in (vehicle, agents, rollout, metrics, viz_closed_loop) for name in mod.__all__}
+    for name in cl.__all__:
+        if name in homes:
+            assert getattr(cl, name) is getattr(homes[name], name), name
+    assert {"simulate", "scene_metrics", "bicycle_step", "ReactiveConfig", "rollout_figure", "METRIC_COLUMNS"} <= set(homes) & set(cl.__all__)
+    assert cl.aggregate is metrics.aggregate_closed_loop
