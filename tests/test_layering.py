@@ -5,6 +5,8 @@ import one another without circles.
 Two checks: importing every library module in a fresh interpreter leaves no command module in
 ``sys.modules`` (what really happens at import time), and no import statement of a library file,
 function-local ones included, names a command module (what could happen when a function runs).
+Beside them, two rules of the same issue's target layout: the library modules a command was split
+into stay in the library, and no source file grows past 600 lines.
 """
 
 from __future__ import annotations
@@ -20,6 +22,11 @@ PACKAGE = Path(__file__).resolve().parents[1] / "src" / "uncad"
 # The command layer: thin commands over the library (README "Architecture").
 COMMANDS = frozenset({"train", "eval", "demo", "oracle", "closed_loop", "evaluate", "cli", "baselines", "calibrate"})
 COMMAND_MODULES = frozenset(f"uncad.{c}" for c in COMMANDS)
+# Library modules that command modules were split into (issue 14): closed_loop -> these.
+SPLIT_FROM_COMMANDS = ("uncad.sim.vehicle", "uncad.sim.agents", "uncad.sim.rollout", "uncad.metrics.closed_loop", "uncad.viz_closed_loop")
+MAX_LINES = 600
+# Files over MAX_LINES from before the rule; they may shrink, not grow, and leave this list when split.
+OVER_MAX_LINES = {"checkpoint.py": 773, "data/nuscenes.py": 650}
 
 
 def _module_name(path: Path) -> str:
@@ -108,3 +115,19 @@ def test_library_has_no_import_circles():
         if not state.get(m):
             visit(m, [m])
     assert not cycles, "import circles in the library:\n" + "\n".join(" -> ".join(c) for c in cycles)
+
+
+def test_modules_split_from_commands_are_library_modules():
+    names = {_module_name(p) for p in library_files()}
+    missing = [m for m in SPLIT_FROM_COMMANDS if m not in names]
+    assert not missing, "expected in the library (not the command layer): " + ", ".join(missing)
+
+
+def test_no_source_file_over_600_lines():
+    over = {}
+    for p in sorted(PACKAGE.rglob("*.py")):
+        rel = p.relative_to(PACKAGE).as_posix()
+        n = len(p.read_text(encoding="utf-8").splitlines())
+        if n > OVER_MAX_LINES.get(rel, MAX_LINES):
+            over[rel] = n
+    assert not over, f"source files over {MAX_LINES} lines (split them): " + ", ".join(f"{k} ({v})" for k, v in over.items())
