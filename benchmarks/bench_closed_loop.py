@@ -6,7 +6,7 @@ Rows (all on the ``real-val`` scenes, or ``--data``):
 - ``<model>, serial``: the demo planner (``vad_uncad_small`` by default, untrained is fine for
   timing) called once per scene per plan (batch 1, the baseline);
 - ``<model>, lockstep``: the same planner with every scene in one batch per plan
-  (:func:`uncad.closed_loop.simulate_many`), the way ``uncad closed-loop`` runs.
+  (:func:`uncad.sim.rollout.simulate_many`), the way ``uncad closed-loop`` runs.
 Metrics are scored after the timed rollouts and timed separately. Target: >= 10x real time
 with 2 threads.
 
@@ -20,9 +20,10 @@ import time
 
 import torch
 
-from uncad.closed_loop import ClosedLoopConfig, LogReplayPolicy, PlannerPolicy, scene_metrics, simulate, simulate_many
 from uncad.data.splits import load_scenes
+from uncad.metrics.closed_loop import scene_metrics
 from uncad.model.registry import create_model
+from uncad.sim.rollout import ClosedLoopConfig, LogReplayPolicy, PlannerPolicy, simulate, simulate_many
 
 
 def timed(fn):
