@@ -52,6 +52,7 @@ class ClosedLoopConfig:
     start_frame   first simulated frame (None: the planner's history, 1 s = 10 frames)
     plan_interval seconds between plans (a whole number of frames)
     reactive      agents react to the ego (:class:`ReactiveConfig`); else they replay their logs
+    metrics       how the run is scored (:mod:`uncad.metrics.closed_loop`); the simulator does not read it
     seed          drives the perception degradations, per (seed, scene, frame)
     snapshots     plan steps drawn in the rollout picture
     """
