@@ -12,7 +12,7 @@ import shapely
 import torch
 
 from uncad import closed_loop as cl
-from uncad.errors import DataError
+from uncad.errors import ContractError, DataError
 from uncad.geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH, world_to_local
 from uncad.scene import AgentClass, MapClass, MapElement, Scene, SceneMetadata
 from uncad.sim.perception import Channel, PerceptionConfig, ego_to_raster
@@ -235,6 +235,31 @@ def test_car_leaving_the_road_goes_off_road_at_the_frame_geometry_predicts():
     assert m["offroad_metres"] == pytest.approx(1.0 * (roll.frames[-1] - expected + 1), rel=1e-6)
 
 
+def test_each_metric_term_alone_gives_its_column_and_the_terms_give_the_score():
+    from uncad.metrics import closed_loop as mcl
+
+    frames = 100
+    wall = (AgentClass.OTHER, np.tile([60.0, 0.0], (frames, 1)), np.zeros(frames), (1.0, 2 * ROAD_HALF))
+    scene = road_scene(frames=frames, agents=[wall], heading=math.radians(3))
+    roll = cl.simulate(scene, StraightPolicy(speed=10.0))
+    for sc in (scene, Scene(**{**scene.__dict__, "drivable": None})):  # the second: DAC not scored
+        row = cl.scene_metrics(sc, roll)
+        nc, dac, ep = mcl.no_collision(sc, roll), mcl.drivable_compliance(sc, roll), mcl.ego_progress(sc, roll)
+        ttc, c = mcl.time_to_collision(sc, roll), mcl.comfort(sc, roll)
+        assert [t.name for t in (nc, dac, ep, ttc, c)] == ["NC", "DAC", "EP", "TTC", "C"]
+        assert (nc.value, nc.events, nc.at_fault) == (row["no_at_fault_collision"], row["events"], row["at_fault_collisions"])
+        np.testing.assert_equal([dac.value, dac.offroad_seconds, dac.offroad_metres], [row["drivable_compliance"], row["offroad_seconds"], row["offroad_metres"]])
+        assert roll.frames[dac.offroad].tolist() == row["offroad_frames"] and roll.frames[ttc.violations].tolist() == row["ttc_frames"]
+        assert (ep.value, ttc.value, ttc.seconds, c.value) == (row["progress"], row["ttc_ok"], row["ttc_violation_seconds"], row["comfort_ok"])
+        assert c.max_lon_accel == row["max_lon_accel"] and c.max_abs_lat_accel == row["max_abs_lat_accel"]
+        assert mcl.closed_loop_score(nc.value, dac.value, ep.value, ttc.value, c.value) == row["score"]
+    # The wall is static and hit at fault (NC 0.5), the drift to the left leaves the road, TTC fires.
+    assert nc.value == 0.5 and ttc.value == 0.0 and math.isnan(dac.value)
+    assert cl.scene_metrics(scene, roll)["drivable_compliance"] == 0.0
+    assert row["score"] == pytest.approx(0.5 * (5 * ep.value + 5 * 0.0 + 2 * c.value) / 12)  # a NaN DAC counts as 1
+    assert cl.aggregate is mcl.aggregate_closed_loop
+
+
 def _oncoming_on_a_curve(lane_radius, phi, frames=60, radius=12.0, speed=6.0):
     """The ego drives a left curve (radius 12 m, 6 m/s); a car comes the other way at 6 m/s on a
     concentric circle of ``lane_radius``, starting ``phi`` radians ahead along it."""
@@ -380,3 +405,51 @@ def test_cli_writes_report_and_pictures(tmp_path, tiny_policy):
     top_report = json.loads((top / "report.json").read_text())
     assert top_report["model"] == "vad_uncad_tiny (selection: top)"
     assert top_report["aggregate"]["override_rate"] == 0.0  # the top score is never overridden
+
+
+def _figure_titles(monkeypatch) -> list:
+    """The overview titles of the figures saved from now on."""
+    import matplotlib.figure
+
+    seen, save = [], matplotlib.figure.Figure.savefig
+
+    def spy(fig, *args, **kwargs):
+        seen.append(fig.axes[0].get_title())
+        return save(fig, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", spy)
+    return seen
+
+
+def test_rollout_figures_show_the_metrics_row_of_the_report(tmp_path, monkeypatch):
+    # A stopping car: progress ~0.1, so without the progress weight the score is another one.
+    scene = road_scene(frames=40, name="fig")
+    cfg = cl.ClosedLoopConfig(metrics=cl.MetricConfig(weight_progress=0.0))
+    titles = _figure_titles(monkeypatch)
+    report = cl.evaluate_closed_loop([scene], StraightPolicy(speed=0.0), cfg, figures=tmp_path, title="stop")
+    row = report["scenes"][0]
+    roll = cl.simulate(scene, StraightPolicy(speed=0.0), cfg)
+    default = cl.scene_metrics(scene, roll)
+    assert f"{default['score']:.2f}" != f"{row['score']:.2f}"  # the figure used to show this one
+    assert len(titles) == 1 and f"score {row['score']:.2f} progress {row['progress']:.2f}" in titles[0]
+    assert (tmp_path / "fig.png").stat().st_size > 10_000
+    # A row is drawn as given, and must be this rollout's row.
+    cl.rollout_figure(scene, roll, tmp_path / "given.png", metrics={**row, "score": 0.123, "progress": 0.456, "offroad_seconds": 7.8})
+    assert titles[-1].endswith("score 0.12 progress 0.46 off-road 7.8s")
+    with pytest.raises(ContractError, match="scene 'fig'"):
+        cl.rollout_figure(scene, roll, tmp_path / "x.png", metrics={**row, "scene_id": "other"})
+    with pytest.raises(ContractError, match="missing events, offroad_frames"):
+        cl.rollout_figure(scene, roll, tmp_path / "x.png", metrics={k: row[k] for k in ("scene_id", "score", "progress", "offroad_seconds")})
+
+
+def test_closed_loop_reexports_the_library_it_was_split_into():
+    from uncad import viz_closed_loop
+    from uncad.metrics import closed_loop as metrics
+    from uncad.sim import agents, rollout, vehicle
+
+    homes = {name: mod for mod in (vehicle, agents, rollout, metrics, viz_closed_loop) for name in mod.__all__}
+    for name in cl.__all__:
+        if name in homes:
+            assert getattr(cl, name) is getattr(homes[name], name), name
+    assert {"simulate", "scene_metrics", "bicycle_step", "ReactiveConfig", "rollout_figure", "METRIC_COLUMNS"} <= set(homes) & set(cl.__all__)
+    assert cl.aggregate is metrics.aggregate_closed_loop
