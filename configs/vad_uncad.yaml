@@ -10,12 +10,17 @@ model:
   overrides:
     # The CPU training recipe (docs/training_recipe.md): 2 encoder stages (30 x 15 BEV cells of
     # 2 m), CenterNet-style dense agent proposals, a dense map segmentation
-    # auxiliary loss, map features sampled at the element points, constant-velocity plan prior.
+    # auxiliary loss, map features sampled at the element points; the first 25 map queries start
+    # on what the no-learning raster reader traces in the input; plan modes are offsets from a
+    # frozen ego-status MLP fitted on the training set, and their scores start at each
+    # mode's winner log-frequency.
     encoder_stages: 2
     agent_query_init: dense
     map_dense_aux: true
     map_head_mode: sampling
-    plan_prior: cv
+    map_query_init: reader
+    plan_prior: ego_mlp
+    plan_score_prior: true
   anchors: fit
 data:
   # Real driving first: the 263 real-train samples listed four times, every tracked vehicle of

@@ -112,6 +112,24 @@ def test_plan_wta_regression_and_score():
         assert out[k].item() == 0.0
 
 
+def test_plan_ce_scores_rank_the_winner_first():
+    """plan_cls_loss="ce": softmax cross-entropy on the winner (mode 1 here): log(3) for equal
+    logits, lower when the winner scores highest; a bad value names the key."""
+    import math
+
+    fut = _straight(2.0)
+    modes = torch.stack([_straight(1.0), fut, _straight(3.0)])
+    t = _plan_targets(fut)
+    cfg = dataclasses.replace(CFG, plan_cls_loss="ce")
+    out = plan_loss(_plan(modes), _no_map(), _no_agents(), t, cfg)
+    assert out["plan_cls"].item() == pytest.approx(cfg.plan_cls * math.log(3), rel=1e-5)
+    good = _plan(modes)
+    good.logits[0, 2, 1] = 3.0
+    assert plan_loss(good, _no_map(), _no_agents(), t, cfg)["plan_cls"] < out["plan_cls"] / 4
+    with pytest.raises(Exception, match="plan_cls_loss"):
+        LossConfig(plan_cls_loss="softmax")
+
+
 def _line_map(y, cls, score_logit=5.0, along="x"):
     s = torch.linspace(-30, 30, 20)
     pts = torch.stack([s, torch.full_like(s, y)], -1) if along == "x" else torch.stack([torch.full_like(s, y), s], -1)

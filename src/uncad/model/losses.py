@@ -6,7 +6,7 @@
 * motion (last layer's matches): winner-takes-all by final-step error (the last *valid* GT step),
   L1 on the winner's valid steps, cross-entropy on the mode logits;
 * planning: the GT command's N_e modes, winner by final-step error, L1 on the winner, sigmoid
-  focal on the mode scores; VAD's constraint losses on every mode of the GT command against the
+  focal (or, with ``plan_cls_loss="ce"``, softmax cross-entropy) on the mode scores; VAD's constraint losses on every mode of the GT command against the
   *detached* confident predictions: ego-boundary distance, ego-agent collision, heading vs the
   nearest divider direction.
 
@@ -25,11 +25,14 @@ from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
 from ..batch import TargetBatch
-from ..errors import ContractError
+from ..errors import ConfigError, ContractError
 from ..predictions import AgentPrediction, MapPrediction, PlanCandidates
 from ..scene import MapClass
 from .layers import Extent, sigmoid_focal_loss
 from .matching import focal_cost
+
+
+PLAN_CLS_LOSSES = ("focal", "ce")
 
 
 @dataclass(frozen=True)
@@ -50,6 +53,9 @@ class LossConfig:
                               which a confident agent's top-1 motion point is penalised
     direction_distance        dividers farther than this from a plan point give no heading loss
     min_heading_step          plan steps shorter than this carry no heading (standing still)
+    plan_cls_loss             "focal": per-mode sigmoid focal on the one-hot winner (SparseDrive);
+                              "ce": softmax cross-entropy over the command's modes, which trains
+                              exactly the ranking that the top-scored plan and UCAS read
     """
 
     det_cls: float = 2.0
@@ -74,6 +80,11 @@ class LossConfig:
     collision_lat: float = 1.5
     direction_distance: float = 2.0
     min_heading_step: float = 0.1
+    plan_cls_loss: str = "focal"
+
+    def __post_init__(self) -> None:
+        if self.plan_cls_loss not in PLAN_CLS_LOSSES:
+            raise ConfigError(f"LossConfig.plan_cls_loss: expected one of {PLAN_CLS_LOSSES}, got {self.plan_cls_loss!r}")
 
 
 def box_features(boxes: Tensor, roi: Extent) -> Tensor:
@@ -214,8 +225,11 @@ def plan_loss(plan: PlanCandidates, map_pred: MapPrediction, agents: AgentPredic
     fmask = targets.ego_future_mask
     winner, l1, has = _wta(traj, targets.ego_future, fmask)
     ns = has.sum().clamp_min(1)
-    onehot = F.one_hot(winner, n).to(logits.dtype)
-    cls = (sigmoid_focal_loss(logits, onehot, cfg.focal_alpha, cfg.focal_gamma).sum(-1) * has).sum() / ns
+    if cfg.plan_cls_loss == "ce":
+        cls = (F.cross_entropy(logits, winner, reduction="none") * has).sum() / ns
+    else:
+        onehot = F.one_hot(winner, n).to(logits.dtype)
+        cls = (sigmoid_focal_loss(logits, onehot, cfg.focal_alpha, cfg.focal_gamma).sum(-1) * has).sum() / ns
     out = {"plan_reg": cfg.plan_reg * (l1 * has).sum() / ns, "plan_cls": cfg.plan_cls * cls}
 
     step_w = fmask.to(traj.dtype)[:, None, :].expand(b, n, t)  # constrain only steps with a GT future
