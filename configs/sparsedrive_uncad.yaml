@@ -21,6 +21,8 @@ model:
     map_query_init: reader
     plan_prior: ego_mlp
     plan_score_prior: true
+    # mode scores by softmax cross-entropy on the winner: the ranking the top plan and UCAS read
+    loss: {plan_cls_loss: ce}
   anchors: fit
 data:
   # Real driving first: the 263 real-train samples listed four times, every tracked vehicle of
