@@ -191,6 +191,16 @@ def test_cache_key_depends_on_inputs():
                 cache_key("real-val", SampleConfig(), PerceptionConfig(preset="night"), 0), cache_key("real-val", SampleConfig(), PerceptionConfig(), 1)}) == 5
 
 
+def test_cache_key_follows_the_sample_code_not_the_closed_loop_simulator():
+    """The key hashes the code that makes samples (importers, builder, sensor simulator, contract);
+    the closed-loop simulator under sim/ and the CLIs make no samples and are left out."""
+    from uncad.data.cache import fingerprint_files
+
+    names = {p.relative_to(p.parents[1]).as_posix() if p.parent.name in ("sim", "data") else p.name for p in fingerprint_files()}
+    assert {"sim/perception.py", "data/samples.py", "data/cache.py", "scene.py", "geometry.py"} <= names
+    assert not names & {"sim/rollout.py", "sim/vehicle.py", "sim/agents.py", "data/cli.py"}
+
+
 def test_specs_and_bad_specs(tmp_path):
     with pytest.raises(DataError, match="no-such-dir: data spec"):
         load_scenes("no-such-dir")

@@ -36,13 +36,25 @@ SHARD_SIZE = 256  # samples per .npz shard
 _PACKAGE = Path(__file__).resolve().parents[1]  # src/uncad
 
 
+# The modules of sim/ that make samples: the simulated sensor. The closed-loop simulator
+# (vehicle, agents, rollout) lives beside it but never touches a sample, so editing it must not
+# throw away every cache.
+_SAMPLE_SIM_MODULES = ("__init__.py", "perception.py")
+
+
+def fingerprint_files() -> list[Path]:
+    """The source files whose bytes name a cache: every importer, the procedural world, the
+    sample builder and this serializer (``data/``, not its CLI), the perception simulator, the
+    contract (``scene.py``) and ``geometry.py``."""
+    sources = [*(_PACKAGE / "data").rglob("*.py"), *(_PACKAGE / "sim" / m for m in _SAMPLE_SIM_MODULES), _PACKAGE / "scene.py",
+               _PACKAGE / "geometry.py"]
+    return sorted(p for p in sources if p.name != "cli.py" and p.exists())
+
+
 def _code_fingerprint() -> str:
-    """Hash of the code that makes samples: every importer, the procedural world, the sample
-    builder, the perception simulator, this serializer and the contract (not the CLIs)."""
-    sources = [*(_PACKAGE / "data").rglob("*.py"), *(_PACKAGE / "sim").rglob("*.py"), _PACKAGE / "scene.py", _PACKAGE / "geometry.py"]
-    files = sorted(p for p in sources if p.name != "cli.py")
+    """Hash of the code that makes samples (:func:`fingerprint_files`) and the package version."""
     h = hashlib.sha256(__version__.encode())
-    for path in files:
+    for path in fingerprint_files():
         h.update(path.relative_to(_PACKAGE).as_posix().encode())
         h.update(path.read_bytes())
     return h.hexdigest()
