@@ -3,8 +3,9 @@
 Runs ``scripts/recipe_study.py`` twice, one after the other, each single-threaded for
 ``--minutes`` of training CPU time (evaluation excluded) on the VAD-style + UncAD model:
 
-* old: the recipe of the previous shipped checkpoints (3 encoder stages, learned agent and map
-  queries, global map attention, absolute plan anchors, lr 1e-3, real-train + procedural);
+* old: the recipe of the first shipped checkpoints (3 encoder stages, learned agent and map
+  queries, global map attention, absolute plan anchors, focal mode scores, lr 1e-3, real-train +
+  procedural);
 * new: ``configs/vad_uncad.yaml`` as committed (docs/training_recipe.md).
 
 and prints their real-val figures side by side with the new/old ratio. Both runs see the same
@@ -24,7 +25,8 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-OLD = dict(ov={"encoder_stages": 3, "agent_query_init": "learned", "map_dense_aux": False, "map_head_mode": None, "plan_prior": "none"},
+OLD = dict(ov={"encoder_stages": 3, "agent_query_init": "learned", "map_dense_aux": False, "map_head_mode": None, "plan_prior": "none",
+               "map_query_init": "learned", "plan_score_prior": False, "loss": {"plan_cls_loss": "focal"}},
            lr=1e-3, data=["real-train", "real-train", "real-train", "real-train", "procedural:150:1"])
 
 
