@@ -41,7 +41,7 @@ optim:
   grad_clip: 10.0
 schedule:
   epochs: 0
-  max_steps: 1500  # x 16 = 24,000 samples (~1.7 passes); ~20 CPU-minutes per model on one thread
+  max_steps: 1000  # x 16 = 16,000 samples (~1.3 passes); ~17 CPU-minutes per model on one thread
 checkpoint:
   every_steps: 100
   keep_last: 1
