@@ -403,7 +403,8 @@ def test_cli_writes_report_and_pictures(tmp_path, tiny_policy):
     top = tmp_path / "top"
     assert main(["closed-loop", str(folder), "--data", str(tmp_path / "data"), "--out", str(top), "--selection", "top", "--no-figures"]) == 0
     top_report = json.loads((top / "report.json").read_text())
-    assert top_report["model"] == "vad_uncad_tiny (selection: top)"
+    assert top_report["model"] == "vad_uncad_tiny (selection: top)" and top_report["selection"]["rule"] == "top"
+    assert report["selection"]["rule"] == "ucas" and report["selection"]["settings"] == {}
     assert top_report["aggregate"]["override_rate"] == 0.0  # the top score is never overridden
 
 

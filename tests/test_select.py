@@ -582,7 +582,10 @@ def test_agents_behind_can_be_left_out_of_the_agent_check():
 
 def test_planner_passes_ignore_agents_behind_to_its_selection():
     from uncad.model.registry import create_model
+    from uncad.selection import SelectionConfig, apply_selection
 
-    assert create_model("sparsedrive_base_tiny").selection_config().ignore_agents_behind is None
-    cfg = create_model("sparsedrive_base_tiny", ignore_agents_behind=-2.0).selection_config()
+    model = create_model("sparsedrive_base_tiny")
+    assert model.selection_config().ignore_agents_behind is None
+    apply_selection(model, SelectionConfig(ignore_agents_behind=-2.0))
+    cfg = model.selection_config()
     assert cfg.ignore_agents_behind == -2.0 and cfg.use_agents and not cfg.use_boundary

@@ -36,6 +36,8 @@ from safetensors.torch import load_file, save_file
 from .errors import CheckpointError, ConfigError
 from .model.registry import REGISTRY, check_overrides, create_model, model_config
 from .safe_io import check_regular, read_text
+from .config import to_dict
+from .selection import LEGACY_MODEL_KEYS, SelectionConfig, apply_selection, checkpoint_selection
 
 FORMAT = "uncad-checkpoint/1"
 MODEL_FILE = "model.safetensors"
@@ -432,7 +434,8 @@ def model_record(state: dict, where: str | Path) -> ModelIdentity:
         custom = custom if ":" in name else ""
         raise CheckpointError(f"{where}: model.name: expected a registered model (uncad models), got {name[:80]!r}{custom}")
     try:
-        overrides = check_overrides(rec.get("overrides", {}), "model.overrides")
+        overrides = {k: v for k, v in rec.get("overrides", {}).items() if k not in LEGACY_MODEL_KEYS}  # read by checkpoint_selection
+        overrides = check_overrides(overrides, "model.overrides")
         family = model_config(name, **overrides).family
     except ConfigError as exc:
         raise CheckpointError(f"{where}: {exc}") from None
@@ -449,11 +452,16 @@ def load_registered_model(path: str | Path, **overrides) -> tuple[torch.nn.Modul
     memory) and its parameters are compared with the weight file's header; only a checkpoint
     that matches is built for real and loaded (:func:`load_weights`: dtypes, finite values).
     ``overrides`` (from the caller, e.g. ``ucas=True``) change switches that leave the weights'
-    shapes alone. Returns the model in eval mode and the state, whose ``model`` record is the
-    checked one (overrides as plain JSON values).
+    shapes alone. The model runs the checkpoint's selection (:func:`uncad.selection.checkpoint_selection`).
+    Returns the model in eval mode and the state, whose ``model`` record is the checked one
+    (overrides as plain JSON values) and whose ``config.selection`` holds that selection.
     """
     folder = resolve(path)
     state = read_state(folder)
+    try:
+        selection = checkpoint_selection(state)
+    except ConfigError as exc:
+        raise CheckpointError(f"{folder / STATE_FILE}: {exc}") from None
     ident = model_record(state, folder / STATE_FILE)
     kwargs = {**ident.overrides, **overrides}
     try:
@@ -466,7 +474,12 @@ def load_registered_model(path: str | Path, **overrides) -> tuple[torch.nn.Modul
     model = create_model(ident.name, **kwargs)
     load_weights(model, folder)
     model.eval()
-    state = dict(state, model={"name": ident.name, "family": ident.family, "overrides": _json_value(ident.overrides)})
+    try:
+        apply_selection(model, selection)
+    except ConfigError as exc:
+        raise CheckpointError(f"{folder / STATE_FILE}: {exc}") from None
+    config = dict(state.get("config") or {}, selection=to_dict(selection)) if selection != SelectionConfig() else state.get("config")
+    state = dict(state, model={"name": ident.name, "family": ident.family, "overrides": _json_value(ident.overrides)}, config=config)
     return model, state
 
 
@@ -749,25 +762,6 @@ def run_label(state: dict) -> str:
     return re.sub(r"_seed\d+$", "", run) or run
 
 
-__all__ = [
-    "run_label",
-    "CheckpointManager",
-    "RunLock",
-    "recover_run",
-    "run_in_folder",
-    "clear_run",
-    "ModelIdentity",
-    "model_identity",
-    "save_checkpoint",
-    "load_weights",
-    "load_registered_model",
-    "model_record",
-    "read_header",
-    "load_training_state",
-    "read_state",
-    "read_tensors",
-    "resolve",
-    "find_latest",
-    "best_checkpoint",
-    "list_checkpoints",
-]
+__all__ = ["run_label", "CheckpointManager", "RunLock", "recover_run", "run_in_folder", "clear_run", "ModelIdentity", "model_identity",
+           "save_checkpoint", "load_weights", "load_registered_model", "model_record", "read_header", "load_training_state",
+           "read_state", "read_tensors", "resolve", "find_latest", "best_checkpoint", "list_checkpoints"]

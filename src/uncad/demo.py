@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -53,6 +54,7 @@ from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
 from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import finish_out, prepare_out
+from .selection import SelectionConfig, add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
 from .sim.perception import PRESETS
 
 DEMO_MODELS = ("vad_base", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
@@ -154,11 +156,11 @@ def paired_comparison(per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.
 
 
 def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: int = 6, threads: int = 2, limit: int = 0,
-             overrides: dict | None = None, block: int = 10, n_boot: int = 10000, oracle: bool = False, oracle_scale: float = 0.5,
+             selection: SelectionConfig | None = None, block: int = 10, n_boot: int = 10000, oracle: bool = False, oracle_scale: float = 0.5,
              perception: str = "", with_baselines: bool = True, ego_mlp: str | Path | None = None) -> dict:
     """Evaluate each model's checkpoints (one per seed) on ``data``; write reports, tables and
-    figures into ``out``. ``overrides`` are selection-only planner switches applied to every
-    model (e.g. ``ignore_agents_behind``); ``block`` / ``n_boot``: segment length and draws of the
+    figures into ``out``. ``selection`` changes every model's plan selection on top of its
+    checkpoint's (:func:`uncad.selection.apply_selection`, e.g. ``ignore_agents_behind``); ``block`` / ``n_boot``: segment length and draws of the
     paired bootstrap (:func:`paired_comparison`); ``oracle``: also re-select each model's seed-0
     candidates with ground-truth perception (:func:`uncad.oracle.oracle_selection`, GT map scale
     ``oracle_scale`` m); ``perception``: degradation preset of the sensor raster (``rain``,
@@ -177,11 +179,13 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
     for name, paths in checkpoints.items():
         reports = []
         for k, path in enumerate(paths):
-            model, state = load_planner(path, **(overrides or {}))
+            model, state = load_planner(path)
+            apply_selection(model, selection)
             t0 = time.perf_counter()
             pred = predict(model, samples, cfg.batch_size)
             results: dict = {}
             rep = score(pred, samples, cfg, targets=targets, results_out=results)
+            rep["selection"].update(selection_record(model))
             rep.update(checkpoint=str(path), model=state["model"], data=data, inference_seconds=time.perf_counter() - t0)
             write_report(rep, out / name / (f"seed{k}" if len(paths) > 1 else ""), name)
             reports.append(rep)
@@ -211,7 +215,8 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
         tables.append(oracle_markdown(analyses, data, level=3).rstrip())
     md = "\n\n".join(tables)
     seeds = {n: len(p) for n, p in checkpoints.items()}
-    md = f"# uncad demo: baseline vs UncAD on {data}\n\nseeds per model: {seeds}; perception: {perception or 'clear'}\n\n" + md + "\n"
+    sel = f"; {selection_label(selection)} (every model)" if selection and selection_label(selection) else ""
+    md = f"# uncad demo: baseline vs UncAD on {data}\n\nseeds per model: {seeds}; perception: {perception or 'clear'}{sel}\n\n" + md + "\n"
     (out / "summary.md").write_text(md)
     if baselines:
         summary["baselines"] = baselines
@@ -235,6 +240,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         raise ConfigError(f"demo: --block and --boot: expected positive integers, got {args.block} and {args.boot}")
     if args.oracle:
         check_scale(args.oracle_scale)
+    selection = selection_from_args(args)
+    if args.ignore_agents_behind is not None:  # deprecated spelling of --selection ignore_agents_behind=X
+        print("uncad demo: note: --ignore-agents-behind X is deprecated; use --selection ignore_agents_behind=X", file=sys.stderr)
+        selection = selection.merged(SelectionConfig(ignore_agents_behind=args.ignore_agents_behind))
     torch.set_num_threads(max(1, args.threads))
     root = repo_root()
     out = prepare_out(args.out, "demo", marker=True)  # writable, and marked INCOMPLETE until the end
@@ -248,8 +257,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     else:
         roots = [Path(r) for r in args.checkpoints] or [root / "checkpoints"]
         checkpoints = {n: find_checkpoints(roots, n) for n in names}
-    overrides = {} if args.ignore_agents_behind is None else {"ignore_agents_behind": args.ignore_agents_behind}
-    run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit, overrides=overrides,
+    run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit, selection=selection,
              block=args.block, n_boot=args.boot, oracle=args.oracle, oracle_scale=args.oracle_scale, perception=args.perception,
              with_baselines=not args.no_baselines, ego_mlp=args.ego_mlp or None)
     finish_out(out)
@@ -279,8 +287,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--block", type=int, default=10, help="paired UncAD − baseline comparison: bootstrap resamples segments of this many "
                    "consecutive frames of a log (consecutive frames are correlated; 1 = per-sample bootstrap)")
     p.add_argument("--boot", type=int, default=10000, help="bootstrap draws of the paired comparison's 95 %% interval")
-    p.add_argument("--ignore-agents-behind", type=float, default=None, metavar="X",
-                   help="CAS/UCAS agent check leaves out agents whose centre starts behind x = X m (e.g. -2); default: every agent, as the reference")
+    add_selection_arguments(p)
+    p.add_argument("--ignore-agents-behind", type=float, default=None, help=argparse.SUPPRESS)  # deprecated: --selection ignore_agents_behind=X
     p.add_argument("--oracle", action="store_true", help="also re-select each model's candidates with ground-truth map/agents "
                    "(analysis of the selection given perfect perception, not a model result; summary key \"oracle\")")
     p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")

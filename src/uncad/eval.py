@@ -45,6 +45,7 @@ from .metrics.tables import format_table
 from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import prepare_out
 from .scene import Command
+from .selection import add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
 from .sim.perception import PRESETS
 
 
@@ -370,10 +371,10 @@ def mean_spread(reports: Sequence[dict]) -> dict:
 
 
 def load_planner(path: str | Path, **overrides) -> tuple[torch.nn.Module, dict]:
-    """Build the planner a checkpoint names and load its weights (checked; no pickle).
+    """Build the planner a checkpoint names and load its weights (checked; no pickle); it runs
+    the checkpoint's selection (change it with :func:`uncad.selection.apply_selection`).
 
-    ``overrides`` change constructor switches that leave the weights' shapes alone (e.g.
-    ``ucas=True`` to apply UCAS to a model trained without it)."""
+    ``overrides`` change constructor switches that leave the weights' shapes alone."""
     return ck.load_registered_model(path, **overrides)  # registry names only: a checkpoint is data
 
 
@@ -388,9 +389,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.oracle:
         check_scale(args.oracle_scale)
     EvalConfig(batch_size=args.batch_size)  # bad arguments and an unwritable --out: one line before the work
+    selection = selection_from_args(args)
     prepare_out(args.out, "eval")
     folder = ck.resolve(args.checkpoint)
     model, state = load_planner(folder)
+    apply_selection(model, selection)
+    label = ck.run_label(state) + (f" ({selection_label(selection)})" if selection_label(selection) else "")
     from .data.sources import image_size_of
 
     samples = load_data(args.data, args.seed, args.limit, image_size_of(state["model"]["name"], state["model"]["overrides"]),
@@ -402,16 +406,17 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     report = score(pred, samples, cfg, targets=targets)
     report["inference_seconds"] = time.perf_counter() - t0
     report.update(checkpoint=str(folder), model=state["model"], data=args.data, perception=args.perception or "clear")
+    report["selection"].update(selection_record(model))
     if args.oracle:
         report["oracle"] = oracle_selection(model, samples, args.oracle_scale, args.batch_size)
-    rows = {ck.run_label(state): report}
+    rows = {label: report}
     if args.baselines:
         from .baselines import score_baselines
 
         report["baselines"] = score_baselines(samples, cfg, targets, mlp_checkpoint=args.ego_mlp or None)
         rows.update({rep["baseline"]: rep for rep in report["baselines"].values()})
     out = Path(args.out)
-    write_report(report, out, ck.run_label(state))
+    write_report(report, out, label)
     print(comparison_table(rows))
     print()
     print(perception_table(rows))
@@ -436,24 +441,32 @@ def ablation_checkpoints(root: Path) -> dict[int, Path]:
 def _cmd_ablate(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     EvalConfig(batch_size=args.batch_size)
+    selection = selection_from_args(args)
+    if selection.rule != "own":
+        from .errors import ConfigError
+
+        raise ConfigError(f"selection.rule: each Table 3 row sets the rule (ID-1..3 top, ID-4 cas, ID-5 ucas); expected thresholds only, got {selection.rule!r}")
     prepare_out(args.out, "ablate")
     samples = load_data(args.data, args.seed, args.limit, perception=args.perception)
     rows, table = {}, []
     paths = ablation_checkpoints(Path(args.checkpoints))
     for i, mue, ugpnp, cas, ucas in ABLATION_ROWS:
         path = paths[i]
-        model, _ = load_planner(path, cas=cas, ucas=ucas)
+        model, _ = load_planner(path)
         if (model.config.mue, model.config.ugpnp) != (mue, ugpnp):
             from .errors import CheckpointError
 
             raise CheckpointError(f"{path}: model: expected mue={mue}, ugpnp={ugpnp} for Table 3 row ID-{i}, got mue={model.config.mue}, ugpnp={model.config.ugpnp}")
+        apply_selection(model, dataclasses.replace(selection, rule="ucas" if ucas else "cas" if cas else "top"))
         rep = evaluate(model, samples, EvalConfig(batch_size=args.batch_size, seed=args.seed))
+        rep["selection"].update(selection_record(model))
         rows[f"ID-{i}"] = rep
         agg = rep["planning"]["stp3"]["all"]
         tick = lambda b: "✓" if b else ""  # noqa: E731
         table.append(f"| {i} | {tick(mue)} | {tick(ugpnp)} | {tick(cas)} | {tick(ucas)} | {_fmt(agg['collision_grid']['columns']['avg'], 100)} | {_fmt(agg['dacr']['columns']['avg'], 100)} |")
     md = "\n".join(["| ID | MUE | UGPnP | CAS | UCAS | CR (%) | DACR (%) |", "|---|---|---|---|---|---:|---:|", *table, "",
-                    f"{PROTOCOL_NOTES['stp3']}; Avg columns; data {args.data}, perception {args.perception or 'clear'}."])
+                    f"{PROTOCOL_NOTES['stp3']}; Avg columns; data {args.data}, perception {args.perception or 'clear'}"
+                    + (f"; {selection_label(selection)} (every row)" if selection_label(selection) else "") + "."])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "ablation.json").write_text(json.dumps(rows, indent=1))
@@ -484,6 +497,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--save-predictions", default="", metavar="FILE", help="write every sample's selected plan, all candidates, map "
                    "elements (points, b, class scores) and agent boxes with scores as an .npz that `uncad evaluate --predictions` scores "
                    "(it reproduces this report's planning, map and detection numbers)")
+    add_selection_arguments(p)
     p.set_defaults(func=_cmd_eval)
     a = sub.add_parser("ablate", help="Table 3: the five ablation rows of the VAD family",
                        description="Table 3 of the paper for the VAD family: checkpoints vad_base (ID-1), vad_mue (ID-2) and "
@@ -497,6 +511,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
     a.add_argument("--perception", default="", choices=("", *PRESETS),
                    help="degradation preset of the simulated sensor raster (default clear)")
+    add_selection_arguments(a)  # thresholds only: each row sets the rule
     a.set_defaults(func=_cmd_ablate)
 
 

@@ -36,6 +36,7 @@ from .model.ego_status import ego_status_arrays, mirror_examples
 from .model.planning import fit_plan_priors
 from .model.registry import build_model
 from .safe_io import atomic_write
+from .selection import SelectionConfig, apply_selection
 
 # ----------------------------------------------------------------------------------------------
 # Configuration
@@ -104,7 +105,8 @@ class LogSection:
 class TrainConfig:
     """A whole training run. The run folder is ``out_dir/name``. ``device``: ``auto`` (CUDA if
     present), ``cpu`` or ``cuda``. ``amp`` mixed precision, used only on CUDA. ``threads``: torch
-    CPU threads per process (0 = leave torch's default)."""
+    CPU threads per process (0 = leave torch's default). ``selection``: the plan selection the
+    model runs (validation, and what its checkpoints' evaluation starts from; :mod:`uncad.selection`)."""
 
     name: str = "run"
     out_dir: str = "runs"
@@ -119,6 +121,7 @@ class TrainConfig:
     schedule: ScheduleSection = field(default_factory=ScheduleSection)
     checkpoint: CheckpointSection = field(default_factory=CheckpointSection)
     log: LogSection = field(default_factory=LogSection)
+    selection: SelectionConfig = field(default_factory=SelectionConfig)
 
     def __post_init__(self) -> None:
         if self.device not in ("auto", "cpu", "cuda"):
@@ -414,6 +417,7 @@ def _train(cfg: TrainConfig, *, resume: bool, train_set: Optional[Dataset], val_
         val_set = build_eval_set(cfg.data.val, cfg.data, cfg.seed, cfg.model.name, cfg.model.overrides)
 
     model = build_model(cfg.model.name, cfg.model.overrides, allow_custom=cfg.model.allow_custom).to(device)
+    apply_selection(model, cfg.selection)
     identity = ck.model_identity(model, cfg.model.name, cfg.model.overrides)
 
     per_rank = len(train_set) // info.world

@@ -29,6 +29,8 @@ from ..errors import ConfigError
 from ..map_reader import MapReaderConfig, read_maps
 from ..predictions import AgentPrediction, ModelOutput
 from ..scene import FUTURE_STEPS, HISTORY_STEPS, MAP_POINTS, ROI_X, ROI_Y
+from ..select import UCASConfig
+from ..selection import SelectionConfig, own_rule, resolve_selection
 from .camera import CameraEncoderConfig
 from .encoders import RasterBEVEncoder, RasterEncoderConfig
 from .layers import Extent
@@ -98,9 +100,6 @@ class PlannerConfig:
     ugpnp: bool = False
     cas: bool = False
     ucas: bool = False
-    # Selection only (no weights): leave agents starting behind this x (metres, ego frame) out of
-    # the CAS/UCAS agent check; None = every agent, as the reference (uncad.select.UCASConfig).
-    ignore_agents_behind: Optional[float] = None
     dim: int = 64
     layers: int = 2
     heads: int = 2
@@ -186,6 +185,8 @@ class Planner(nn.Module):
     out.aux    {"map_layers": [MapPrediction per layer], "agent_layers": [AgentLayerOutput per layer]}
     """
 
+    selection: SelectionConfig = SelectionConfig()  # the planner's own selection (uncad.selection)
+
     def __init__(self, config: PlannerConfig, name: str = "") -> None:
         super().__init__()
         c = config
@@ -269,17 +270,10 @@ class Planner(nn.Module):
         terms["total"] = total
         return terms
 
-    def selection_config(self):
-        """The :class:`uncad.select.UCASConfig` the switches ask for (all checks off = argmax)."""
-        from ..select import UCASConfig
-
-        base = UCASConfig.vad() if self.family == "vad" else UCASConfig.sparsedrive()
-        base = dataclasses.replace(base, ignore_agents_behind=self.config.ignore_agents_behind)
-        if self.config.ucas:
-            return base
-        if self.config.cas:
-            return UCASConfig.cas(base)
-        return dataclasses.replace(base, use_uncertainty=False, use_boundary=False, use_agents=False)
+    def selection_config(self) -> UCASConfig:
+        """The :class:`uncad.select.UCASConfig` the switches ask for (all checks off = argmax),
+        changed by :attr:`selection` (set it with :func:`uncad.selection.apply_selection`)."""
+        return resolve_selection(self.family, own_rule(self.config), self.selection)
 
     @torch.no_grad()
     def select(self, out: ModelOutput, command: Tensor):
