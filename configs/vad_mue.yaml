@@ -44,3 +44,8 @@ log:
   every_steps: 10
   tensorboard: true
   progress: false
+selection:
+  # The plan selection that validation runs and the checkpoints start from (uncad.selection,
+  # docs/ucas.md): own = as the model's switches say (the top-scored plan), with the family's UCAS
+  # thresholds; add any UCASConfig key (e.g. nll_threshold: 3.0) to change one.
+  rule: own

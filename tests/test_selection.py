@@ -216,3 +216,11 @@ def test_training_runs_and_stores_its_selection_section(tmp_path):
     model, _ = load_planner(ck.find_latest(res.run_dir))
     assert model.selection == SelectionConfig(rule="cas", agent_score_min=0.5)
     assert model.selection_config() == dataclasses.replace(UCASConfig.cas(UCASConfig.vad()), agent_score_min=0.5)
+
+
+def test_every_shipped_config_has_a_valid_selection_section():
+    paths = sorted((repo_root() / "configs").rglob("*.yaml"))
+    assert paths
+    for path in paths:
+        assert "selection" in yaml.safe_load(path.read_text()), path
+        assert load_config(path, TrainConfig).selection == SelectionConfig(), path

@@ -46,3 +46,8 @@ log:
   every_steps: 50
   tensorboard: true
   progress: true
+selection:
+  # The plan selection that validation runs and the checkpoints start from (uncad.selection,
+  # docs/ucas.md): own = as the model's switches say (the top-scored plan (one plan per command)), with the family's UCAS
+  # thresholds; add any UCASConfig key (e.g. nll_threshold: 3.0) to change one.
+  rule: own
