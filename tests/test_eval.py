@@ -140,7 +140,7 @@ def test_ablate_builds_table3_rows_from_three_models(tmp_path):
     from uncad.eval import _cmd_ablate
 
     with pytest.raises(CheckpointError, match=r"vad_mue: model: expected mue=True, ugpnp=False for Table 3 row ID-2"):
-        _cmd_ablate(argparse.Namespace(checkpoints=str(tmp_path), data="real-val", limit=4, out=str(out), batch_size=4, seed=0, threads=1, perception=""))
+        _cmd_ablate(argparse.Namespace(checkpoints=str(tmp_path), data="real-val", limit=4, out=str(out), batch_size=4, seed=0, threads=1, perception="clear"))
 
 
 def test_eval_reads_a_folder_of_raw_logs(tmp_path):

@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 
 from . import checkpoint as ck
-from .data.sources import load_data
+from .data.sources import evaluation_perception, load_data
 from .errors import ConfigError
 from .eval import EvalConfig, predict
 from .metrics.calibration import fit_scale, match_points
@@ -44,7 +44,7 @@ def fit_checkpoint(folder: str | Path, data: str = "real-train", out: str | Path
         raise ConfigError(f"{folder}: expected a model with the MUE Laplace map head (mue=True), got {state['model']['name']}")
     old = list(model.config.map_b_scale)
     model.config = dataclasses.replace(model.config, map_b_scale=(1.0, 1.0, 1.0))  # fit on the raw b
-    samples = load_data(data)
+    samples = load_data(data, perception=evaluation_perception("clear", [state]))  # the raster uncad eval scores it on
     pred = predict(model, samples, batch_size)
     cfg = EvalConfig().calibration
     matched = match_points(pred.map_points, pred.map_scale, pred.map_scores, [s.targets.map_points for s in samples],

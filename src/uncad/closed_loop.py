@@ -33,14 +33,13 @@ import numpy as np
 import torch
 
 from .checkpoint import load_registered_model, run_label
-from .config import from_dict
+from .data.sources import add_perception_argument, evaluation_perception
 from .data.splits import load_scenes
 from .metrics.closed_loop import METRIC_COLUMNS, MetricConfig, aggregate_closed_loop, scene_metrics
 from .errors import ConfigError
 from .scene import Scene
 from .selection import SelectionConfig, add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
 from .sim.agents import IDMParams, ReactiveConfig, idm_accel, idm_desired_gap
-from .sim.perception import PerceptionConfig
 from .sim.rollout import ClosedLoopConfig, LogReplayPolicy, PlannerPolicy, PlanStep, Policy, PolicyContext, Rollout, simulate, simulate_many
 from .sim.vehicle import ControllerConfig, VehicleConfig, actuate, bicycle_step, ego_footprint, forward_plan, tracking_command, world_to_local_batched
 from .viz_closed_loop import rollout_figure
@@ -100,12 +99,6 @@ def report_markdown(report: dict, title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _perception_from_state(state: dict) -> PerceptionConfig:
-    """The perception config the checkpoint was trained with (its run config), else the default."""
-    data = (state.get("config") or {}).get("data") or {}
-    return from_dict(PerceptionConfig, data.get("perception") or {}, "checkpoint config data.perception")
-
-
 def _cmd(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     selection = selection_from_args(args)
@@ -113,13 +106,13 @@ def _cmd(args: argparse.Namespace) -> int:
     if args.checkpoint == "log-replay":
         if selection != SelectionConfig():
             raise ConfigError("--selection: log-replay drives the logged path; expected no selection settings")
-        policy, perception, name = LogReplayPolicy(), PerceptionConfig(), "log replay (expert)"
+        policy, perception, name = LogReplayPolicy(), evaluation_perception(args.perception), "log replay (expert)"
     else:
         model, state = load_registered_model(args.checkpoint)
         apply_selection(model, selection)
         label = selection_label(selection)
         name = run_label(state) + (f" ({label})" if label else "")
-        policy, perception, selection_info = PlannerPolicy(model), _perception_from_state(state), selection_record(model)
+        policy, perception, selection_info = PlannerPolicy(model), evaluation_perception(args.perception, [state]), selection_record(model)
     cfg = ClosedLoopConfig(reactive=args.reactive, seconds=args.seconds, seed=args.seed, perception=perception)
     scenes = load_scenes(args.data)
     if args.limit > 0:
@@ -127,7 +120,7 @@ def _cmd(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     report = evaluate_closed_loop(scenes, policy, cfg, figures=None if args.no_figures else out / "rollouts", title=name)
-    report.update(checkpoint=str(args.checkpoint), model=name, data=args.data, selection=selection_info)
+    report.update(checkpoint=str(args.checkpoint), model=name, data=args.data, perception=args.perception, selection=selection_info)
     title = f"Closed loop: {name} on {args.data} ({'reactive' if args.reactive else 'non-reactive'} agents)"
     (out / "report.json").write_text(json.dumps(report, indent=1, default=str))
     md = report_markdown(report, title)
@@ -149,6 +142,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="runs/closed_loop", help="output folder (default runs/closed_loop)")
     p.add_argument("--seconds", type=float, default=None, help="simulate at most this many seconds per scene (default: the whole log)")
     add_selection_arguments(p)  # e.g. --selection top: the same weights with the top-scored plan
+    add_perception_argument(p, "degradation preset of the raster rendered at the simulated pose, on the raster geometry the "
+                            "checkpoint was trained on (as uncad eval)")
     p.add_argument("--seed", type=int, default=0, help="perception degradation seed")
     p.add_argument("--limit", type=int, default=0, help="only the first N scenes (0 = all)")
     # One thread: a batch of a few scenes is too small to split, and on a busy 2-core machine a

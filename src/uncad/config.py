@@ -49,7 +49,7 @@ def _type_name(tp: Any) -> str:
 
 def _coerce(value: Any, tp: Any, where: str) -> Any:
     """Check/convert ``value`` to the annotated type ``tp``; ``where`` names it in errors."""
-    origin = typing.get_origin(tp)
+    origin = typing.get_origin(tp) or (tp if tp in (tuple, list) else None)  # a bare ``tuple`` reads a YAML list too
     args = typing.get_args(tp)
     if tp is Any:
         return value
@@ -117,7 +117,10 @@ def _build(cls: type, data: dict, where: str) -> Any:
     kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
     try:
         return cls(**kwargs)
-    except ConfigError:
+    except ConfigError as exc:  # "PerceptionConfig.preset: ..." is named by its dotted key, "data.perception.preset: ..."
+        msg = str(exc)
+        if where and msg.startswith(cls.__name__ + "."):
+            raise ConfigError(where + msg[len(cls.__name__):]) from None
         raise
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{where or cls.__name__}: {exc}") from None

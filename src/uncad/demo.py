@@ -47,6 +47,7 @@ import torch
 from . import checkpoint as ck
 from .batch import collate
 from .config import load_config, repo_root
+from .data.sources import add_perception_argument, evaluation_perception
 from .eval import (EvalConfig, calibration_table, comparison_table, load_data, load_planner, mean_spread, perception_table, predict,
                    score, write_report)
 from .metrics.compare import PAIRED_METRICS, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
@@ -55,7 +56,6 @@ from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import finish_out, prepare_out
 from .selection import SelectionConfig, add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
-from .sim.perception import PRESETS
 
 DEMO_MODELS = ("vad_base", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
 FAMILY_PAIRS = (("vad_base", "vad_uncad"), ("sparsedrive_base", "sparsedrive_uncad"))
@@ -157,21 +157,22 @@ def paired_comparison(per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.
 
 def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: int = 6, threads: int = 2, limit: int = 0,
              selection: SelectionConfig | None = None, block: int = 10, n_boot: int = 10000, oracle: bool = False, oracle_scale: float = 0.5,
-             perception: str = "", with_baselines: bool = True, ego_mlp: str | Path | None = None) -> dict:
+             perception: str = "clear", with_baselines: bool = True, ego_mlp: str | Path | None = None) -> dict:
     """Evaluate each model's checkpoints (one per seed) on ``data``; write reports, tables and
     figures into ``out``. ``selection`` changes every model's plan selection on top of its
     checkpoint's (:func:`uncad.selection.apply_selection`, e.g. ``ignore_agents_behind``); ``block`` / ``n_boot``: segment length and draws of the
     paired bootstrap (:func:`paired_comparison`); ``oracle``: also re-select each model's seed-0
     candidates with ground-truth perception (:func:`uncad.oracle.oracle_selection`, GT map scale
-    ``oracle_scale`` m); ``perception``: degradation preset of the sensor raster (``rain``,
-    ``night``; empty = clear); ``with_baselines``: add the ego-status baselines of
+    ``oracle_scale`` m); ``perception``: degradation preset of the sensor raster (``clear``,
+    ``rain``, ``night``) on the checkpoints' raster geometry (:func:`uncad.data.sources.evaluation_perception`); ``with_baselines``: add the ego-status baselines of
     :mod:`uncad.baselines` as rows (constant velocity, the MLP of checkpoint ``ego_mlp``, default
     ``checkpoints/ego_mlp``). Returns the summary (per model: mean ± spread report;
     ``"baselines"``: name -> report; ``"paired"``: the paired rows; with ``oracle``, ``"oracle"``:
     model -> analysis), as written to ``summary.json``."""
     torch.set_num_threads(threads)
     out.mkdir(parents=True, exist_ok=True)
-    samples = load_data(data, limit=limit, perception=perception)
+    states = [ck.read_state(p) for paths in checkpoints.values() for p in paths]
+    samples = load_data(data, limit=limit, perception=evaluation_perception(perception, states))
     cfg = EvalConfig()
     sample_ids = [s.meta.sample_id for s in samples]
     targets = PlanningTargets.from_targets([s.targets for s in samples], sample_ids)
@@ -216,7 +217,7 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
     md = "\n\n".join(tables)
     seeds = {n: len(p) for n, p in checkpoints.items()}
     sel = f"; {selection_label(selection)} (every model)" if selection and selection_label(selection) else ""
-    md = f"# uncad demo: baseline vs UncAD on {data}\n\nseeds per model: {seeds}; perception: {perception or 'clear'}{sel}\n\n" + md + "\n"
+    md = f"# uncad demo: baseline vs UncAD on {data}\n\nseeds per model: {seeds}; perception: {perception}{sel}\n\n" + md + "\n"
     (out / "summary.md").write_text(md)
     if baselines:
         summary["baselines"] = baselines
@@ -278,8 +279,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "folders = several seeds, reported as mean ± spread (default: the repository's checkpoints/)")
     p.add_argument("--configs", default=str(repo_root() / "configs"))
     p.add_argument("--data", default="real-val")
-    p.add_argument("--perception", default="", choices=("", *PRESETS),
-                   help="degradation preset of the simulated sensor raster for the evaluation (default clear)")
+    add_perception_argument(p, "degradation preset of the simulated sensor raster for the evaluation")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--figures", type=int, default=6, help="number of BEV figures")
     p.add_argument("--threads", type=int, default=2)

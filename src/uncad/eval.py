@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from . import checkpoint as ck
-from .data.sources import collate_fn_of, load_data  # noqa: F401 (load_data lived here)
+from .data.sources import add_perception_argument, collate_fn_of, evaluation_perception, load_data  # noqa: F401 (load_data lived here)
 from .evaluate import save_predictions
 from .metrics.calibration import CalibrationConfig, calibration, match_points
 from .metrics.detection import DetectionConfig, detection_metrics, gt_visibility, visible_in_raster  # noqa: F401
@@ -46,7 +46,6 @@ from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import prepare_out
 from .scene import Command
 from .selection import add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
-from .sim.perception import PRESETS
 
 
 @dataclass(frozen=True)
@@ -398,14 +397,14 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from .data.sources import image_size_of
 
     samples = load_data(args.data, args.seed, args.limit, image_size_of(state["model"]["name"], state["model"]["overrides"]),
-                        args.perception)
+                        evaluation_perception(args.perception, [state]))
     cfg = EvalConfig(batch_size=args.batch_size, seed=args.seed)
     t0 = time.perf_counter()
     pred = predict(model, samples, cfg.batch_size)
     targets = PlanningTargets.from_targets([s.targets for s in samples], [s.meta.sample_id for s in samples])
     report = score(pred, samples, cfg, targets=targets)
     report["inference_seconds"] = time.perf_counter() - t0
-    report.update(checkpoint=str(folder), model=state["model"], data=args.data, perception=args.perception or "clear")
+    report.update(checkpoint=str(folder), model=state["model"], data=args.data, perception=args.perception)
     report["selection"].update(selection_record(model))
     if args.oracle:
         report["oracle"] = oracle_selection(model, samples, args.oracle_scale, args.batch_size)
@@ -447,9 +446,10 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
 
         raise ConfigError(f"selection.rule: each Table 3 row sets the rule (ID-1..3 top, ID-4 cas, ID-5 ucas); expected thresholds only, got {selection.rule!r}")
     prepare_out(args.out, "ablate")
-    samples = load_data(args.data, args.seed, args.limit, perception=args.perception)
-    rows, table = {}, []
     paths = ablation_checkpoints(Path(args.checkpoints))
+    states = [ck.read_state(ck.resolve(p)) for p in dict.fromkeys(paths.values())]
+    samples = load_data(args.data, args.seed, args.limit, perception=evaluation_perception(args.perception, states))
+    rows, table = {}, []
     for i, mue, ugpnp, cas, ucas in ABLATION_ROWS:
         path = paths[i]
         model, _ = load_planner(path)
@@ -465,7 +465,7 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
         tick = lambda b: "✓" if b else ""  # noqa: E731
         table.append(f"| {i} | {tick(mue)} | {tick(ugpnp)} | {tick(cas)} | {tick(ucas)} | {_fmt(agg['collision_grid']['columns']['avg'], 100)} | {_fmt(agg['dacr']['columns']['avg'], 100)} |")
     md = "\n".join(["| ID | MUE | UGPnP | CAS | UCAS | CR (%) | DACR (%) |", "|---|---|---|---|---|---:|---:|", *table, "",
-                    f"{PROTOCOL_NOTES['stp3']}; Avg columns; data {args.data}, perception {args.perception or 'clear'}"
+                    f"{PROTOCOL_NOTES['stp3']}; Avg columns; data {args.data}, perception {args.perception}"
                     + (f"; {selection_label(selection)} (every row)" if selection_label(selection) else "") + "."])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -485,8 +485,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the perception degradations")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
-    p.add_argument("--perception", default="", choices=("", *PRESETS),
-                   help="degradation preset of the simulated sensor raster (default clear): does the model's uncertainty react?")
+    add_perception_argument(p, "degradation preset of the simulated sensor raster, on the raster geometry the checkpoint was "
+                            "trained on (docs/data.md, 'Which raster an evaluation renders'): does the model's uncertainty react?")
     p.add_argument("--oracle", action="store_true", help="also re-select the planner's candidates with ground-truth map/agents "
                    "(an analysis of the selection, not a model result): report.json key \"oracle\" and a report.md section")
     p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")
@@ -509,8 +509,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--threads", type=int, default=2)
     a.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
-    a.add_argument("--perception", default="", choices=("", *PRESETS),
-                   help="degradation preset of the simulated sensor raster (default clear)")
+    add_perception_argument(a, "degradation preset of the simulated sensor raster")
     add_selection_arguments(a)  # thresholds only: each row sets the rule
     a.set_defaults(func=_cmd_ablate)
 

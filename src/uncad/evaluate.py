@@ -46,7 +46,7 @@ import numpy as np
 from .errors import DataError
 from .geometry import lidar_to_ego, lidar_yaw_to_ego
 from .metrics.calibration import CalibrationResult, calibration, match_points, plot_reliability
-from .data.sources import load_data
+from .data.sources import add_perception_argument, evaluation_perception, load_data
 from .metrics.detection import DetectionConfig, detection_metrics, gt_visibility
 from .metrics.map import map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
@@ -56,7 +56,7 @@ from .metrics.results import Protocol
 from .metrics.tables import aggregate_all, format_table
 from .outputs import prepare_out
 from .safe_io import check_npz
-from .sim.perception import PRESETS
+from .sim.perception import PerceptionConfig
 
 FRAMES = ("ego", "lidar")
 MAX_ABS_VALUE = 1e4  # no plan point, map point or scale is 10 km away
@@ -287,17 +287,17 @@ def write_report(evaluation: Evaluation, out: str | Path) -> list[Path]:
     return written
 
 
-def _load_samples(spec: str, perception: str = ""):
+def _load_samples(spec: str, perception: Optional[PerceptionConfig] = None):
     """The split's samples, as ``uncad eval`` reads them (indirection so tests can inject
-    hand-built samples); ``perception``: the raster's degradation preset (empty = clear)."""
+    hand-built samples); ``perception``: the raster (default: preset clear)."""
     return load_data(spec, perception=perception)
 
 
 def run(args: argparse.Namespace, loader: Callable[[str], list] | None = None) -> int:
     prepare_out(args.out, "evaluate")  # a read-only or full --out: one line before the work
     pred = load_predictions(args.predictions)
-    perception = getattr(args, "perception", "")
-    samples = (loader or _load_samples)(args.data, **({"perception": perception} if perception else {}))
+    perception = evaluation_perception(getattr(args, "perception", "clear"))  # no checkpoint here: the default geometry
+    samples = (loader or _load_samples)(args.data, **({"perception": perception} if perception != PerceptionConfig() else {}))
     evaluation = evaluate_predictions(pred, samples, args.protocol, args.metrics, args.allow_missing)
     written = write_report(evaluation, args.out)
     print(format_table(evaluation.aggregates, markdown=False))
@@ -318,7 +318,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--protocol", nargs="+", choices=[x.value for x in Protocol], default=["stp3", "uniad"], help="aggregation protocols (default: both)")
     p.add_argument("--metrics", nargs="+", choices=metric_names(), default=None, help="planning metrics (default: all)")
     p.add_argument("--allow-missing", action="store_true", help="skip split samples without a prediction instead of failing")
-    p.add_argument("--perception", default="", choices=("", *PRESETS),
-                   help="degradation preset of the split's simulated raster (default clear); it decides which GT agents count as "
-                   "visible for detection recall, so give the one `uncad eval --save-predictions` ran with")
+    add_perception_argument(p, "degradation preset of the split's simulated raster; it decides which GT agents count as "
+                            "visible for detection recall, so give the one `uncad eval --save-predictions` ran with")
     p.set_defaults(func=run)

@@ -10,14 +10,15 @@ import numpy as np
 
 from ..errors import ConfigError, DataError
 from ..scene import AgentClass, Command, MapClass
-from ..sim.perception import PRESETS, PerceptionConfig
+from ..sim.perception import PerceptionConfig
 from .samples import SampleConfig, SkipReport, build_samples
+from .sources import add_perception_argument
 from .splits import SPEC_HELP, load_scenes
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", metavar="PATH_OR_SPEC", help=f"what to read: {SPEC_HELP}")
-    p.add_argument("--preset", choices=tuple(PRESETS), default="clear", help="perception raster preset (default: clear)")
+    add_perception_argument(p, "perception raster preset (--preset: the old name, deprecated)", aliases=("--preset",))
     p.add_argument("--start-offset", type=int, default=0, metavar="F", help="first sample frame, 0-4 at 10 Hz (default: 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the raster degradations (default: 0)")
 
@@ -51,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _configs(args) -> tuple[SampleConfig, PerceptionConfig]:
-    return SampleConfig(start_offset=args.start_offset), PerceptionConfig(preset=args.preset)
+    return SampleConfig(start_offset=args.start_offset), PerceptionConfig(preset=args.perception)
 
 
 def cmd_inspect(args) -> int:

@@ -19,8 +19,10 @@ A dataset whose batches need more than :func:`uncad.batch.collate` carries its o
 
 from __future__ import annotations
 
+import argparse
 import importlib
-from dataclasses import dataclass, field
+import sys
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
@@ -30,7 +32,7 @@ from torch.utils.data import Dataset
 from ..batch import collate
 from ..config import from_dict
 from ..errors import ConfigError, DataError
-from ..sim.perception import PRESETS, PerceptionConfig
+from ..sim.perception import PRESET_NAMES, PerceptionConfig
 from .dataset import AugmentConfig, PlanningDataset
 from .nuscenes import collate_camera_samples, load_converted, load_images
 from .samples import SampleConfig
@@ -133,8 +135,8 @@ def load_camera_samples(spec: str, image_size: tuple[int, int] = DEFAULT_IMAGE_S
 def _check_camera_data_section(data) -> None:
     """Camera samples are built at conversion time, with no simulated raster: the raster-side
     options cannot apply to them, so asking for them is an error rather than silently ignored."""
-    for key in ("sample", "perception"):
-        if getattr(data, key):
+    for key, given in (("sample", bool(data.sample)), ("perception", data.perception != PerceptionConfig())):
+        if given:
             raise ConfigError(f"data.{key}: camera sources ({CAMERA_PREFIX}...) use the samples built by `uncad convert nuscenes`; expected no overrides, got {getattr(data, key)!r}")
     if from_dict(AugmentConfig, data.augment, "data.augment").enabled:
         raise ConfigError(f"data.augment: camera sources ({CAMERA_PREFIX}...) have no image-consistent augmentation; expected rotate_max_rad = mirror_prob = 0, got {data.augment!r}")
@@ -182,8 +184,9 @@ class DataSection:
     """``train``: split specs concatenated for training (``real-train``, ``procedural:N:SEED``,
     a folder of raw logs, or camera sources ``nuscenes-converted:DIR[:SPLIT[:DATAROOT]]`` of
     :mod:`uncad.data.sources`); ``val``: the split scored for keep-best (empty: no validation).
-    ``sample``/``perception``/``augment``: fields of the data package's SampleConfig,
-    PerceptionConfig and AugmentConfig (training-time mirror/rotation); ``cache_dir``: built
+    ``sample``/``augment``: fields of the data package's SampleConfig and AugmentConfig
+    (training-time mirror/rotation); ``perception``: the sensor raster (a PerceptionConfig, checked
+    when the config is read: a bad preset fails at load); ``cache_dir``: built
     samples are cached there (keyed by spec, configs, seed and code version; empty = no cache)."""
 
     train: tuple[str, ...] = ("real-train",)
@@ -191,7 +194,7 @@ class DataSection:
     batch_size: int = 32
     num_workers: int = 0
     sample: dict = field(default_factory=dict)
-    perception: dict = field(default_factory=dict)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     augment: dict = field(default_factory=dict)
     cache_dir: str = ""
 
@@ -215,7 +218,7 @@ def load_split(spec: str, data: DataSection, seed: int) -> list:
 
 
 def _data_configs(data: DataSection):
-    return from_dict(SampleConfig, data.sample, "data.sample"), from_dict(PerceptionConfig, data.perception, "data.perception")
+    return from_dict(SampleConfig, data.sample, "data.sample"), data.perception
 
 
 def training_dataset(samples: Sequence, data: DataSection, seed: int) -> Dataset:
@@ -238,25 +241,64 @@ class SampleList(Dataset):
         return self.samples[i]
 
 
-def load_data(spec: str, seed: int = 0, limit: int = 0, image_size: tuple[int, int] | None = None, perception: str = "") -> list:
+def load_data(spec: str, seed: int = 0, limit: int = 0, image_size: tuple[int, int] | None = None,
+              perception: Optional[PerceptionConfig] = None) -> list:
     """Samples of a split spec or raw-log folder (as ``uncad train`` reads them); ``limit`` > 0
     keeps that many, evenly spaced over the split (a quick look that still spans every log).
-    ``perception`` names a :data:`uncad.sim.perception.PRESETS` degradation (``clear``, ``rain``,
-    ``night``) for the simulated sensor raster; empty = the default (``clear``).
+    ``perception``: the simulated sensor raster (default ``PerceptionConfig()``, preset ``clear``;
+    the evaluating commands pass :func:`evaluation_perception`).
     A camera source (``nuscenes-converted:...``) gives a :class:`~uncad.data.sources.CameraSampleSet`
     whose batches carry images resized to ``image_size`` (H, W; default the paper's 256 x 704)."""
     camera = is_camera_spec(spec)
-    if perception:
-        if perception not in PRESETS:
-            raise ConfigError(f"--perception: expected one of {', '.join(PRESETS)}, got {perception!r}")
-        if camera:
-            raise ConfigError(f"--perception: applies to the simulated raster only, not to the camera source {spec!r}")
-    data = DataSection(perception={"preset": perception}) if perception else DataSection()
+    perception = PerceptionConfig() if perception is None else perception
+    if not isinstance(perception, PerceptionConfig):
+        raise ConfigError(f"load_data.perception: expected a PerceptionConfig, got {type(perception).__name__}")
+    if camera and perception != PerceptionConfig():
+        raise ConfigError(f"--perception: applies to the simulated raster only, not to the camera source {spec!r}")
+    data = DataSection(perception=perception)
     samples = load_camera_samples(spec, image_size or DEFAULT_IMAGE_SIZE) if camera else load_split(spec, data, seed)
     if 0 < limit < len(samples):
         keep = np.linspace(0, len(samples) - 1, limit).round().astype(int)
         samples = samples.subset(keep) if camera else [samples[i] for i in keep]
     return samples
+
+
+def evaluation_perception(preset: str = "clear", trained: Sequence[dict] = ()) -> PerceptionConfig:
+    """The raster every evaluating command renders (``uncad eval``, ``demo``, ``ablate``,
+    ``calibrate``, ``closed-loop``), one rule: the raster *geometry* the checkpoints were trained
+    on (resolution, ROI, occlusion, line width: what the model's input layer expects) with the
+    *degradations* of ``preset`` (``--perception``, default ``clear``), never the training
+    preset. ``trained``: the checkpoints' states (their run config's ``data.perception``); the
+    checkpoints scored together must share one geometry."""
+    if preset not in PRESET_NAMES:
+        raise ConfigError(f"--perception: expected one of {', '.join(PRESET_NAMES)}, got {preset!r}")
+    found: dict[PerceptionConfig, str] = {}
+    for state in trained:
+        data = ((state.get("config") or {}).get("data") or {}) if isinstance(state, dict) else {}
+        cfg = from_dict(PerceptionConfig, data.get("perception") or {}, "checkpoint config data.perception").with_preset(preset)
+        found.setdefault(cfg, str((state.get("config") or {}).get("name") or (state.get("model") or {}).get("name") or "?"))
+    if len(found) > 1:
+        (a, na), (b, nb) = list(found.items())[:2]
+        diff = [k for k in asdict(a) if getattr(a, k) != getattr(b, k)]
+        raise ConfigError(f"--perception: the checkpoints were trained on different rasters ({na} and {nb} differ in {', '.join(diff)}); "
+                          "expected one raster geometry: evaluate them separately")
+    return next(iter(found), PerceptionConfig(preset=preset))
+
+
+class _PerceptionFlag(argparse.Action):
+    """``--perception PRESET``; an old spelling (``--preset``) still works and says so once."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if option_string != "--perception":
+            print(f"note: {option_string} is deprecated; use --perception {values}", file=sys.stderr)
+        setattr(namespace, self.dest, values)
+
+
+def add_perception_argument(parser: argparse.ArgumentParser, help: str, aliases: Sequence[str] = ()) -> None:
+    """The ``--perception`` flag of every command that renders the raster: a preset of
+    :data:`uncad.sim.perception.PRESETS` (default clear); ``aliases``: deprecated spellings."""
+    parser.add_argument("--perception", *aliases, dest="perception", action=_PerceptionFlag, choices=PRESET_NAMES, default="clear",
+                        help=f"{help} ({', '.join(PRESET_NAMES)}; default clear)")
 
 
 def collate_fn_of(dataset) -> Callable:
@@ -267,4 +309,4 @@ def collate_fn_of(dataset) -> Callable:
 
 __all__ = ["CAMERA_PREFIX", "CAMERA_SPLITS", "DEFAULT_IMAGE_SIZE", "is_camera_spec", "parse_camera_spec", "image_size_of",
            "CameraSampleSet", "load_camera_samples", "build_train_set", "build_eval_set", "collate_fn_of",
-           "DataSection", "load_split", "training_dataset", "SampleList", "load_data"]
+           "DataSection", "load_split", "training_dataset", "SampleList", "load_data", "evaluation_perception", "add_perception_argument"]

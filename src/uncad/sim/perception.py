@@ -20,6 +20,7 @@ the degradations are array operations, deterministic for a given ``numpy.random.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import asdict, dataclass
 from enum import IntEnum
 from functools import lru_cache
@@ -60,6 +61,8 @@ PRESETS: dict[str, dict[str, float]] = {
     "rain": dict(shift_std_m=0.35, rot_std_rad=0.010, range_decay_m=80.0, dropout=0.12, blur_sigma_px=0.6, clutter_rate=6.0, noise_std=0.06, agent_miss_prob=0.05),
     "night": dict(shift_std_m=0.5, rot_std_rad=0.015, range_decay_m=50.0, dropout=0.25, blur_sigma_px=0.8, clutter_rate=12.0, noise_std=0.10, agent_miss_prob=0.12),
 }
+PRESET_NAMES = tuple(PRESETS)  # the choices of every --perception flag
+DEGRADATION_FIELDS = tuple(PRESETS["clear"])  # the fields a preset fills; the others are the raster's geometry
 _IDEAL = dict(shift_std_m=0.0, rot_std_rad=0.0, range_decay_m=0.0, dropout=0.0, blur_sigma_px=0.0, clutter_rate=0.0, noise_std=0.0, agent_miss_prob=0.0)
 
 
@@ -130,6 +133,10 @@ class PerceptionConfig:
     def ideal(cls, **overrides) -> "PerceptionConfig":
         """A raster without any degradation (exact map, no occlusion): a baseline and test oracle."""
         return cls(**{**_IDEAL, "occlusion": False, **overrides})
+
+    def with_preset(self, preset: str) -> "PerceptionConfig":
+        """The same raster geometry with ``preset``'s degradations (every :data:`DEGRADATION_FIELDS` value from the preset)."""
+        return dataclasses.replace(self, preset=preset, **{name: None for name in DEGRADATION_FIELDS})
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -445,6 +452,8 @@ __all__ = [
     "Channel",
     "NUM_CHANNELS",
     "PRESETS",
+    "PRESET_NAMES",
+    "DEGRADATION_FIELDS",
     "PerceptionConfig",
     "SceneLayers",
     "ego_to_raster",
