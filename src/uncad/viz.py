@@ -12,10 +12,10 @@ import numpy as np
 
 from .geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH, box_corners
 from .scene import ROI_X, ROI_Y, AgentClass, MapClass
+from . import palette
+from .palette import AGENT_COLORS, MAP_COLORS
 from .sim.perception import Channel, PerceptionConfig
 
-MAP_COLORS = {MapClass.DIVIDER: "#f28e2b", MapClass.PED_CROSSING: "#4e79a7", MapClass.BOUNDARY: "#e15759"}
-AGENT_COLORS = {AgentClass.VEHICLE: "#59a14f", AgentClass.PEDESTRIAN: "#b07aa1", AgentClass.CYCLIST: "#edc948", AgentClass.OTHER: "#9c755f"}
 
 
 def _uv(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -35,7 +35,7 @@ def setup_bev_axes(ax, x_range=ROI_X, y_range=ROI_Y, title: str | None = None) -
         ax.set_title(title, fontsize=9)
 
 
-def draw_drivable(ax, geom, color: str = "#e8e8e8", **kw) -> None:
+def draw_drivable(ax, geom, color: str = palette.DRIVABLE, **kw) -> None:
     """Fill a shapely (Multi)Polygon (holes kept) in the ego frame."""
     if geom is None or geom.is_empty:
         return
@@ -82,7 +82,7 @@ def draw_trajectory(ax, xy: np.ndarray, mask: np.ndarray | None = None, color: s
     ax.plot(u, v, color=color, label=label, **{"marker": "o", "markersize": 3, "zorder": 4, **kw})
 
 
-def draw_ego(ax, color: str = "k") -> None:
+def draw_ego(ax, color: str = palette.EGO) -> None:
     """The metric ego footprint at the origin (centre 0.5 m ahead of the reference point)."""
     draw_boxes(ax, np.array([[EGO_CENTER_OFFSET, 0.0, 0.0, EGO_LENGTH, EGO_WIDTH]]), color=color, fill_alpha=0.8)
 
@@ -111,13 +111,13 @@ def sample_figure(sample, perception_config=None, title: str | None = None):
     draw_map(ax, t.map_points, t.map_cls)
     valid = t.obstacle_mask
     if valid.any():
-        draw_boxes(ax, t.obstacle_boxes[valid], color="#bbbbbb", fill_alpha=0.15)
+        draw_boxes(ax, t.obstacle_boxes[valid], color=palette.GT_BOX, fill_alpha=0.15)
     draw_boxes(ax, t.agent_boxes, t.agent_cls)
-    for fut, m in zip(t.agent_future, t.agent_future_mask):
-        draw_trajectory(ax, fut, m, color="#59a14f", linewidth=0.8, markersize=1.5)
-    draw_ego(ax)
-    draw_trajectory(ax, sample.inputs.ego_history, color="#555555", label="ego history")
-    draw_trajectory(ax, t.ego_future, t.ego_future_mask, color="#d62728", label="ego future (GT)")
+    for fut, m, cls in zip(t.agent_future, t.agent_future_mask, t.agent_cls):
+        draw_trajectory(ax, fut, m, color=AGENT_COLORS[AgentClass(int(cls))], linewidth=0.8, markersize=1.5)
+    draw_ego(ax, color=palette.EGO)
+    draw_trajectory(ax, sample.inputs.ego_history, color=palette.HISTORY, label="ego history")
+    draw_trajectory(ax, t.ego_future, t.ego_future_mask, color=palette.GT, ls="--", label="ego future (GT)")
     cmd = ["RIGHT", "LEFT", "STRAIGHT"][int(sample.inputs.command)]
     ax.legend(loc="lower left", fontsize=7, title=f"command {cmd}", title_fontsize=7)
     for k, ch in enumerate(Channel):

@@ -19,6 +19,7 @@ from .errors import ContractError
 from .geometry import world_to_local, wrap_angle
 from .scene import MapClass, Scene
 from .sim.rollout import Rollout
+from . import palette
 from .viz import MAP_COLORS, draw_boxes, draw_drivable, draw_ego, draw_map, draw_trajectory, setup_bev_axes
 
 # What the overview reads of a metrics row.
@@ -64,17 +65,17 @@ def rollout_figure(scene: Scene, rollout: Rollout, path: str | Path, title: str 
                 continue
             rings = [np.asarray(poly.exterior.coords)] + [np.asarray(r.coords) for r in poly.interiors]
             codes = np.concatenate([[MPath.MOVETO] + [MPath.LINETO] * (len(r) - 2) + [MPath.CLOSEPOLY] for r in rings])
-            ax.add_patch(PathPatch(MPath(np.concatenate(rings)[:, :2], codes), facecolor="#e8e8e8", edgecolor="#bbbbbb", lw=0.5, zorder=0))
-    ax.plot(*scene.ego_xy[rollout.frames[0]:].T, color="#7f7f7f", ls="--", lw=1.5, label="expert (log)", zorder=2)
+            ax.add_patch(PathPatch(MPath(np.concatenate(rings)[:, :2], codes), facecolor=palette.DRIVABLE, edgecolor=palette.DRIVABLE_EDGE, lw=0.5, zorder=0))
+    ax.plot(*scene.ego_xy[rollout.frames[0]:].T, color=palette.GT, ls="--", lw=1.5, label="expert (log)", zorder=2)
     sc = ax.scatter(ego[:, 0], ego[:, 1], c=ego[:, 3], s=4, cmap="viridis", zorder=3, label="simulated")
     fig.colorbar(sc, ax=ax, fraction=0.04, label="speed (m/s)")
     m = metrics
     for e in m["events"]:
         j = int(e["frame"] - rollout.frames[0])
-        ax.plot(*ego[j, :2], marker="x", color="red" if e["at_fault"] else "orange", ms=9, mew=2, zorder=5)
+        ax.plot(*ego[j, :2], marker="x", color=palette.AT_FAULT if e["at_fault"] else palette.NOT_AT_FAULT, ms=9, mew=2, zorder=5)
     offj = np.asarray(m["offroad_frames"], dtype=int) - rollout.frames[0]
     if len(offj):
-        ax.scatter(ego[offj, 0], ego[offj, 1], s=10, color="#d62728", zorder=4, label="off-road")
+        ax.scatter(ego[offj, 0], ego[offj, 1], s=10, color=palette.AT_FAULT, zorder=4, label="off-road")
     ax.set_aspect("equal")
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
@@ -102,18 +103,18 @@ def rollout_figure(scene: Scene, rollout: Rollout, path: str | Path, title: str 
                         ax.add_patch(Ellipse((py, px), 2 * by, 2 * bx, fill=False, ec=MAP_COLORS[MapClass(int(cls[mi]))], lw=0.4, alpha=0.6))
         if step.agent_boxes is not None:
             good = step.agent_scores[0] >= score_min
-            draw_boxes(ax, step.agent_boxes[0][good], color="#17becf", fill_alpha=0.25)
+            draw_boxes(ax, step.agent_boxes[0][good], color=palette.DETECTED, fill_alpha=0.25)
         v = rollout.agent_valid[:, j]
         if v.any():
             local = to_ego(rollout.agent_xy[v, j])
             draw_boxes(ax, np.concatenate([local, wrap_angle(rollout.agent_yaw[v, j] - pose[2])[:, None], scene.agent_size[v]], 1), scene.agent_cls[v])
         if step.candidates is not None:
             for cand in step.candidates[0]:
-                draw_trajectory(ax, cand, color="#1f77b4", lw=0.7, alpha=0.6, markersize=1)
-        draw_trajectory(ax, to_ego(scene.ego_xy[f : f + 31]), color="#7f7f7f", ls="--", marker=None, lw=1.5)
-        draw_trajectory(ax, to_ego(ego[j : j + 31, :2]), color="#2ca02c", marker=None, lw=2.0)
-        draw_trajectory(ax, step.traj[0], color="#d62728", lw=1.6)
-        draw_ego(ax, color="#2ca02c")
+                draw_trajectory(ax, cand, color=palette.CANDIDATE, lw=0.7, alpha=0.6, markersize=1)
+        draw_trajectory(ax, to_ego(scene.ego_xy[f : f + 31]), color=palette.GT, ls="--", marker=None, lw=1.5)
+        draw_trajectory(ax, to_ego(ego[j : j + 31, :2]), color=palette.EGO, marker=None, lw=2.0)
+        draw_trajectory(ax, step.traj[0], color=palette.SELECTED, lw=1.6)
+        draw_ego(ax, color=palette.EGO)
         ax.tick_params(labelsize=6)
     fig.tight_layout()
     path = Path(path)

@@ -16,13 +16,12 @@ from typing import Optional, Sequence
 import numpy as np
 
 from .geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH
+from . import palette
+from .palette import MAP_COLORS
 from .scene import ROI_X, ROI_Y, Command, MapClass, Sample
 
-EGO_COLOR = "#2ca02c"
-CANDIDATE_COLOR = "#1f77b4"
-SELECTED_COLOR = "#d62728"
-GT_COLOR = "#7f7f7f"
-MAP_COLORS = {int(MapClass.DIVIDER): "#ff7f0e", int(MapClass.PED_CROSSING): "#9467bd", int(MapClass.BOUNDARY): "#8c564b"}
+# The shared palette (uncad.palette), under the names this module always had.
+EGO_COLOR, CANDIDATE_COLOR, SELECTED_COLOR, GT_COLOR = palette.EGO, palette.CANDIDATE, palette.SELECTED, palette.GT
 
 
 @dataclass(frozen=True)
@@ -76,9 +75,9 @@ def draw_panel(ax, sample: Sample, panel: Panel, cfg: FigureConfig = FigureConfi
 
     tg = sample.targets
     for pts in tg.map_points:
-        ax.plot(*_uv(pts), color="#d9d9d9", lw=2.5, zorder=1)
+        ax.plot(*_uv(pts), color=palette.GT_MAP, lw=2.5, zorder=1)
     for box in tg.agent_boxes:
-        ax.plot(*_uv(_box_outline(box)), color="#bdbdbd", lw=0.8, zorder=2)
+        ax.plot(*_uv(_box_outline(box)), color=palette.GT_BOX, lw=0.8, zorder=2)
     keep = panel.map_scores.max(-1) >= cfg.score_min
     for m in np.flatnonzero(keep):
         cls = int(panel.map_scores[m].argmax())
@@ -92,7 +91,7 @@ def draw_panel(ax, sample: Sample, panel: Panel, cfg: FigureConfig = FigureConfi
                                      fill=False, ec=MAP_COLORS[cls], lw=0.4, alpha=0.6, zorder=3))
     for box, score in zip(panel.agent_boxes, panel.agent_scores):
         if score >= cfg.score_min:
-            ax.plot(*_uv(_box_outline(box)), color="#17becf", lw=0.9, zorder=4)
+            ax.plot(*_uv(_box_outline(box)), color=palette.DETECTED, lw=0.9, zorder=4)
     origin = np.zeros((1, 2))
     for cand in panel.candidates:
         ax.plot(*_uv(np.concatenate([origin, cand])), color=CANDIDATE_COLOR, lw=0.9, alpha=0.7, zorder=5)
@@ -126,7 +125,7 @@ def comparison_figure(sample: Sample, panels: Sequence[Panel], path: str | Path,
     legend = [Line2D([], [], color=c, lw=lw, ls=ls, label=t) for c, lw, ls, t in (
         (EGO_COLOR, 4, "-", "ego"), (CANDIDATE_COLOR, 1, "-", "candidates"), (SELECTED_COLOR, 2, "-", "selected"), (GT_COLOR, 2, "--", "GT"),
         (MAP_COLORS[int(MapClass.BOUNDARY)], 1, "-", "boundary ± b"), (MAP_COLORS[int(MapClass.DIVIDER)], 1, "-", "divider ± b"),
-        ("#d9d9d9", 2.5, "-", "GT map"), ("#17becf", 1, "-", "agents"))]
+        (palette.GT_MAP, 2.5, "-", "GT map"), (palette.DETECTED, 1, "-", "agents"))]
     fig.legend(handles=legend, loc="lower center", ncol=4, fontsize=6, frameon=False)
     title = f"{sample.meta.sample_id}  command {Command(int(sample.inputs.command)).name}"
     fig.suptitle(title + (f"\n{note}" if note else ""), fontsize=8)
