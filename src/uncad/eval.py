@@ -38,7 +38,7 @@ from .metrics.detection import DetectionConfig, detection_metrics, gt_visibility
 from .metrics.map import MapAPConfig, map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
 from .metrics.report import DETECTION_COLUMNS, PLANNING_METRICS, PROTOCOL_NOTES, SUBSETS, TABLE_METRICS, perception_table
-from .metrics.report import planning_results, planning_tables
+from .metrics.report import UNITS, calibration_section, fmt_percent, map_ap_section, planning_results, planning_tables, unscorable_notes
 from .metrics.report import fmt_fraction as _frac, fmt_scaled as _fmt, subset_result as _subset  # noqa: F401 (they lived here)
 from .metrics.results import Aggregate, Protocol
 from .metrics.tables import format_table
@@ -163,6 +163,7 @@ def score(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig(), 
         results_out.update(results)
     turning = np.isin(pred.command, [int(Command.LEFT), int(Command.RIGHT)])
     report = {
+        "units": UNITS,
         "num_samples": len(samples),
         "num_turning": int(turning.sum()),
         "num_straight": int((~turning).sum()),
@@ -255,6 +256,7 @@ def comparison_table(rows: dict[str, dict], protocol: str = "stp3", subset: str 
     n = next(iter(rows.values()))["planning"][protocol][subset][metrics[0]]["num_scored"] if rows else 0
     lines.append("")
     lines.append(f"{PROTOCOL_NOTES[protocol]}; subset {subset}, {n} scored samples; CR = grid variant, DACR = axis-aligned footprint.")
+    lines += unscorable_notes(rows, protocol, subset, metrics)
     return "\n".join(lines)
 
 
@@ -303,20 +305,18 @@ def report_markdown(report: dict, title: str) -> str:
         out += ["", f"## {subset} samples", "", format_table(aggs)]
     ap = report.get("map_ap")
     if ap:
-        out += ["", "## Map (Chamfer AP, thresholds " + ", ".join(next(iter(ap["ap"].values()), {}).keys()) + " m)", "",
-                "| class | AP (%) | GT elements |", "|---|---:|---:|"]
-        out += [f"| {c} | {_fmt(v, 100)} | {ap['num_gt'].get(c, 0)} |" for c, v in ap["ap_class"].items()]
-        out.append(f"| mean | {_fmt(ap['mean_ap'], 100)} | |")
+        out += map_ap_section(ap)
     det = report.get("detection")
     if det:
-        out += ["", f"## Agent detection (centre distance; fractions 0-1; counted at agent score "
+        pct = fmt_percent
+        out += ["", f"## Agent detection (centre distance; percent; counted at agent score "
                 f"{'≥' if det['score_inclusive'] else '>'} {det['score_threshold']:g})", "",
-                f"recall@2m over visible GT agents {_frac(det['recall_2m'])} ({det['num_gt_visible']} visible), "
+                f"recall@2m over visible GT agents {pct(det['recall_2m'])} % ({det['num_gt_visible']} visible), "
                 "over all GT agents in the ROI "
-                f"{_frac(det['recall_2m_all'])} ({det['num_gt']}); precision@2m {_frac(det['precision_2m'])} ({det['num_tp']} of "
-                f"{det['num_pred_kept']} kept predictions); mAP {_frac(det['mean_ap'])}.", "",
-                "| class | AP 0.5 m | 1 m | 2 m | 4 m | mean | GT agents |", "|---|---:|---:|---:|---:|---:|---:|"]
-        out += [f"| {c} | " + " | ".join(_frac(v) for v in det["ap"][c].values()) + f" | {_frac(v)} | {det['num_gt_class'][c]} |"
+                f"{pct(det['recall_2m_all'])} % ({det['num_gt']}); precision@2m {pct(det['precision_2m'])} % ({det['num_tp']} of "
+                f"{det['num_pred_kept']} kept predictions); mAP {pct(det['mean_ap'])} %.", "",
+                "| class | AP (%) 0.5 m | 1 m | 2 m | 4 m | mean | GT agents |", "|---|---:|---:|---:|---:|---:|---:|"]
+        out += [f"| {c} | " + " | ".join(pct(v) for v in det["ap"][c].values()) + f" | {pct(v)} | {det['num_gt_class'][c]} |"
                 for c, v in det["ap_class"].items()]
     for k, why in report.get("not_scored", {}).items():
         out += ["", f"{k}: not scored ({why})."]
@@ -325,13 +325,7 @@ def report_markdown(report: dict, title: str) -> str:
         out += ["", "## Against the ego-status baselines (uncad.baselines)", "", comparison_table(rows), "", perception_table(rows)]
     cal = report.get("calibration")
     if cal:
-        out += ["", "## Uncertainty calibration (matched points; coverage of |error| <= k·b vs nominal 1 - exp(-k))", "",
-                "| class | NLL (nats/coord) | coverage k=1 | k=2 | k=3 | points |", "|---|---:|---:|---:|---:|---:|"]
-        for c, nll in cal["nll"].items():
-            cov = cal["coverage"].get(c, {})
-            cells = [f"{_fmt(cov[k]['empirical'], 100)}% / {100 * cov[k]['nominal']:.1f}%" if k in cov else "–"
-                     for k in ("1.0", "2.0", "3.0")]
-            out.append(f"| {c} | {_fmt(nll, 1)} | " + " | ".join(cells) + f" | {cal['num_points'].get(c, 0)} |")
+        out += calibration_section(cal)
     if "oracle" in report:  # uncad eval --oracle: an analysis section, not part of the model's tables
         out += ["", oracle_markdown({title: report["oracle"]}, str(report.get("data", ""))).rstrip()]
     return "\n".join(out) + "\n"

@@ -51,7 +51,7 @@ from .metrics.detection import DetectionConfig, detection_metrics, gt_visibility
 from .metrics.map import map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
 from .metrics.registry import compute_metrics, metric_names
-from .metrics.report import perception_table
+from .metrics.report import UNITS, calibration_section, map_ap_section, perception_table
 from .metrics.results import Protocol
 from .metrics.tables import aggregate_all, format_table
 from .outputs import prepare_out
@@ -220,6 +220,7 @@ def evaluate_predictions(
     results = compute_metrics(pred.plan[idx], targets, metrics, cfg)
     aggs = aggregate_all(results, [Protocol(p) for p in protocols])
     report: dict = {
+        "units": UNITS,
         "predictions": pred.path,
         "num_samples_in_split": len(samples),
         "num_predictions": len(pred.sample_id),
@@ -266,18 +267,9 @@ def write_report(evaluation: Evaluation, out: str | Path) -> list[Path]:
         format_table(evaluation.aggregates),
     ]
     if "map_ap" in report:
-        ap = report["map_ap"]
-        md += ["", "## Map AP (Chamfer, mean over 0.5 / 1.0 / 1.5 m)", "", "| class | AP | GT elements |", "|---|---:|---:|"]
-        pct = lambda v: "n/a" if v is None else f"{100 * v:.1f}"  # noqa: E731
-        md += [f"| {c} | {pct(v)} | {ap['num_gt'][c]} |" for c, v in ap["ap_class"].items()]
-        md += [f"| **mAP** | {pct(ap['mean_ap'])} | |"]
+        md += map_ap_section(report["map_ap"])
     if "calibration" in report:
-        cal = report["calibration"]
-        md += ["", "## Uncertainty calibration (matched elements)", "", "| class | points | NLL | cov@1b (0.632) | cov@2b (0.865) | cov@3b (0.950) |", "|---|---:|---:|---:|---:|---:|"]
-        for c, n in cal["num_points"].items():
-            cov = cal["coverage"][c]
-            fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
-            md.append(f"| {c} | {n} | {fmt(cal['nll'][c])} | " + " | ".join(fmt(cov[k]["empirical"]) for k in cov) + " |")
+        md += calibration_section(report["calibration"])
         written.append(plot_reliability(evaluation.calibration, out / "reliability.png"))
         md += ["", "![reliability](reliability.png)"]
     if "detection" in report:

@@ -39,6 +39,7 @@ import numpy as np
 from ..errors import ContractError
 from ..scene import AgentClass
 from ..sim.perception import Channel, PerceptionConfig, ego_to_raster, raster_to_ego
+from .results import RATE
 
 
 @dataclass(frozen=True)
@@ -93,7 +94,7 @@ class DetectionResult:
         f = lambda v: None if v is None or not np.isfinite(v) else float(v)  # noqa: E731 - JSON has no NaN
         c = self.config
         return {
-            "unit": "fraction",
+            "unit": RATE,
             "recall_2m": f(self.recall_2m),
             "recall_2m_all": f(self.recall_2m_all),
             "precision_2m": f(self.precision_2m),

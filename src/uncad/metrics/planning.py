@@ -22,7 +22,7 @@ from ..errors import ConfigError, ContractError
 from ..geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH, box_corners
 from ..scene import AgentClass, Targets, check_array
 from .raster import cells_filled
-from .results import MetricResult
+from .results import RATE, MetricResult
 
 # ----------------------------------------------------------------------------------------------
 # Inputs
@@ -344,7 +344,7 @@ def collision_grid(
     hit, gt = np.moveaxis(_grid_collision(np.stack([p, targets.ego_future], 1), targets, variant, cfg), 1, 0)
     name = "collision_grid" if variant is GridVariant.VAD else "collision_grid_uniad"
     return MetricResult(
-        name, (hit & ~gt).astype(np.float64), targets.ego_future_mask.copy(), np.ones(len(p), bool), targets.complete.copy(), "%", {"gt_collision": gt}
+        name, (hit & ~gt).astype(np.float64), targets.ego_future_mask.copy(), np.ones(len(p), bool), targets.complete.copy(), RATE, {"gt_collision": gt}
     )
 
 
@@ -431,7 +431,7 @@ def collision_box(plans: Any, targets: PlanningTargets, cfg: PlanningMetricConfi
     p = check_plans(plans, targets)
     hit, gt = np.moveaxis(_box_collision(np.stack([p, targets.ego_future], 1), targets, cfg), 1, 0)
     return MetricResult(
-        "collision_box", (hit & ~gt).astype(np.float64), targets.ego_future_mask.copy(), np.ones(len(p), bool), targets.complete.copy(), "%", {"gt_collision": gt}
+        "collision_box", (hit & ~gt).astype(np.float64), targets.ego_future_mask.copy(), np.ones(len(p), bool), targets.complete.copy(), RATE, {"gt_collision": gt}
     )
 
 
@@ -472,4 +472,4 @@ def drivable_conflict(
     gt = _outside(_footprint_corners(targets.ego_future, heading_aligned, cfg), targets.drivable) & has[:, None]
     hit = _outside(_footprint_corners(p, heading_aligned, cfg), targets.drivable) & has[:, None]
     name = "dacr_heading" if heading_aligned else "dacr"
-    return MetricResult(name, (hit & ~gt).astype(np.float64), targets.ego_future_mask.copy(), has, targets.complete.copy(), "%", {"gt_conflict": gt})
+    return MetricResult(name, (hit & ~gt).astype(np.float64), targets.ego_future_mask.copy(), has, targets.complete.copy(), RATE, {"gt_conflict": gt})

@@ -1,6 +1,11 @@
 """The paper's planning tables, shared by every report (``uncad eval``, ``uncad demo``, the oracle):
 which registered metrics a report holds, their column names and scale, the protocol notes, the
-subsets (all / turning / straight), the per-protocol tables and the cell formatting."""
+subsets (all / turning / straight), the per-protocol tables and the cell formatting, and the
+perception, map-AP and calibration sections every report prints the same way.
+
+Units, everywhere: ``report.json`` stores every rate (collision, DACR, AP, recall, precision,
+coverage) as a fraction 0-1 and says so (``"unit": "fraction"``); every table prints rates in
+percent and says so in its column names (:data:`UNITS`)."""
 
 from __future__ import annotations
 
@@ -11,8 +16,11 @@ import numpy as np
 
 from ..scene import Command
 from .planning import PlanningMetricConfig, PlanningTargets
-from .registry import compute_metrics
-from .results import MetricResult, Protocol, aggregate
+from .registry import compute_metrics, get_metric
+from .results import RATE, MetricResult, Protocol, aggregate
+
+UNITS = (f"rates (collision, DACR, AP, recall, precision, coverage) are stored as fractions 0-1 (unit {RATE!r}), distances in "
+         "metres, NLL in nats per coordinate; tables print rates in percent")
 
 # Registered planning metrics (uncad.metrics.registry) a report holds, with the paper's short
 # column names and display scale.
@@ -44,31 +52,81 @@ def fmt_fraction(v: Optional[float], spread: Optional[float] = None) -> str:
     return "–" if v is None else f"{v:.3f}" + (f" ± {spread:.3f}" if spread is not None else "")
 
 
+def fmt_percent(v: Optional[float], spread: Optional[float] = None, digits: int = 1) -> str:
+    """A fraction (0-1) printed in percent (one decimal) with its ``± spread``; "–" for a missing value."""
+    return "–" if v is None else f"{100 * v:.{digits}f}" + (f" ± {100 * spread:.{digits}f}" if spread is not None else "")
+
+
 DETECTION_COLUMNS = (("recall_2m", "recall@2m visible"), ("recall_2m_all", "recall@2m all"), ("precision_2m", "precision@2m"),
                      ("mean_ap", "mAP (0.5/1/2/4 m)"))
 
 
 def perception_table(rows: dict[str, dict]) -> str:
-    """Markdown: one row per named report with its detection metrics (fractions, 0-1) and map
-    mAP; "–" plus the reason for a row without them (the ego-status baselines)."""
-    head = "| Method | " + " | ".join(label for _, label in DETECTION_COLUMNS)
-    head += " | score threshold | GT agents (visible) | map mAP | boundary AP | divider AP | note |"
+    """Markdown: one row per named report with its detection metrics and map mAP (in percent);
+    "–" plus the reason for a row without them (the ego-status baselines)."""
+    head = "| Method | " + " | ".join(f"{label} (%)" for _, label in DETECTION_COLUMNS)
+    head += " | score threshold | GT agents (visible) | map mAP (%) | boundary AP (%) | divider AP (%) | note |"
     lines = [head, "|---|" + "---:|" * (len(DETECTION_COLUMNS) + 5) + "---|"]
     for label, rep in rows.items():
         det, ap = rep.get("detection"), rep.get("map_ap")
         why = rep.get("not_scored", {})
-        cells = [fmt_fraction(det.get(k), det.get("spread", {}).get(k)) if det else "–" for k, _ in DETECTION_COLUMNS]
+        cells = [fmt_percent(det.get(k), det.get("spread", {}).get(k)) if det else "–" for k, _ in DETECTION_COLUMNS]
         thr = f"{'≥' if det['score_inclusive'] else '>'} {det['score_threshold']:g}" if det else "–"
         counts = f"{det['num_gt']} ({'–' if det['num_gt_visible'] is None else det['num_gt_visible']})" if det else "–"
         note = "; ".join(f"{k}: {v}" for k, v in why.items())
-        map_ap_cell = fmt_fraction(ap["mean_ap"], ap.get("spread", {}).get("mean_ap")) if ap else "–"
-        cls_cells = [fmt_fraction(ap["ap_class"].get(c)) if ap and "ap_class" in ap else "–" for c in ("boundary", "divider")]
+        map_ap_cell = fmt_percent(ap["mean_ap"], ap.get("spread", {}).get("mean_ap")) if ap else "–"
+        cls_cells = [fmt_percent(ap["ap_class"].get(c)) if ap and "ap_class" in ap else "–" for c in ("boundary", "divider")]
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {thr} | {counts} | {map_ap_cell} | "
                      + " | ".join(cls_cells) + f" | {note} |")
-    lines += ["", "Fractions (0-1). Detection: centre distance, greedy by score; recall/precision count the predictions above the "
-              "selection's agent score threshold; recall visible = GT agents with a pixel in the raster's current occupancy channel; "
+    lines += ["", "Percent (report.json: fractions 0-1). Detection: centre distance, greedy by score; recall/precision count the predictions "
+              "above the selection's agent score threshold; recall visible = GT agents with a pixel in the raster's current occupancy channel; "
               "mAP: nuScenes-style centre-distance AP over 0.5/1/2/4 m, mean over classes with GT (docs/metrics.md)."]
     return "\n".join(lines)
+
+
+def map_ap_section(ap: dict, heading: str = "##") -> list[str]:
+    """Markdown lines of a report's map AP (``MapAPResult.to_dict()``): AP per class in percent."""
+    thresholds = ", ".join(next(iter(ap["ap"].values()), {}).keys())
+    lines = ["", f"{heading} Map AP (Chamfer distance, mean over thresholds {thresholds} m)", "", "| class | AP (%) | GT elements |", "|---|---:|---:|"]
+    lines += [f"| {c} | {fmt_percent(v)} | {ap['num_gt'].get(c, 0)} |" for c, v in ap["ap_class"].items()]
+    return lines + [f"| **mean** | {fmt_percent(ap['mean_ap'])} | |"]
+
+
+def calibration_section(cal: dict, heading: str = "##") -> list[str]:
+    """Markdown lines of a report's calibration of b (``CalibrationResult.to_dict()``): per class
+    the NLL and the coverage of ``|error| <= k·b`` in percent, below the nominal ``1 - exp(-k)``
+    of a calibrated Laplace (63.2 / 86.5 / 95.0 %)."""
+    ks = list(next(iter(cal["coverage"].values()), {}).keys())
+    nominal = next(({k: d[k]["nominal"] for k in ks} for d in cal["coverage"].values() if d), {})
+    lines = ["", f"{heading} Uncertainty calibration (matched GT point coordinates within k·b of the prediction, docs/metrics.md)", "",
+             "| class | points | NLL (nats/coord) | " + " | ".join(f"coverage {float(k):g}·b (%)" for k in ks) + " |",
+             "|---|---:|---:|" + "---:|" * len(ks), "| nominal (Laplace 1 - exp(-k)) | | | " + " | ".join(fmt_percent(nominal.get(k)) for k in ks) + " |"]
+    for c, nll in cal["nll"].items():
+        cov = cal["coverage"].get(c, {})
+        lines.append(f"| {c} | {cal['num_points'].get(c, 0)} | {fmt_scaled(nll, 1.0)} | "
+                     + " | ".join(fmt_percent(cov[k]["empirical"]) if k in cov else "–" for k in ks) + " |")
+    return lines
+
+
+def unscorable_notes(rows: dict[str, dict], protocol: str, subset: str, metrics: Sequence[str]) -> list[str]:
+    """One line per metric that some row could not score on some samples: how many, which rows
+    and why (the metric's registered reason). A "–" cell is a column no sample could be scored in."""
+    notes = []
+    for m in metrics:
+        hit = {}
+        for label, rep in rows.items():
+            agg = rep["planning"][protocol][subset][m]
+            if agg["num_unscorable"]:
+                hit[label] = (agg["num_unscorable"], agg["num_scored"] + agg["num_skipped_incomplete"] + agg["num_unscorable"], agg["num_scored"])
+        if not hit:
+            continue
+        reason = get_metric(m).unscorable or "the metric cannot score them"
+        counts = sorted({(u, n) for u, n, _ in hit.values()})
+        where = "every row" if len(hit) == len(rows) else ", ".join(hit)
+        none = [label for label, (_, _, s) in hit.items() if s == 0]
+        notes.append(f"{PLANNING_METRICS.get(m, (m,))[0]}: " + ", ".join(f"{u} of {n}" for u, n in counts)
+                     + f" samples not scored in {where} ({reason})" + ("; – = no sample left to score" if none else "") + ".")
+    return notes
 
 
 def subset_result(res: MetricResult, keep: np.ndarray) -> MetricResult:
@@ -95,5 +153,6 @@ def planning_tables(results: dict[str, MetricResult], command: np.ndarray, proto
     }
 
 
-__all__ = ["PLANNING_METRICS", "TABLE_METRICS", "SUBSETS", "PROTOCOL_NOTES", "fmt_scaled", "fmt_fraction", "subset_result",
+__all__ = ["UNITS", "fmt_percent", "map_ap_section", "calibration_section", "unscorable_notes",
+           "PLANNING_METRICS", "TABLE_METRICS", "SUBSETS", "PROTOCOL_NOTES", "fmt_scaled", "fmt_fraction", "subset_result",
            "planning_results", "planning_tables", "DETECTION_COLUMNS", "perception_table"]

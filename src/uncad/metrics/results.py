@@ -22,6 +22,11 @@ from ..errors import ContractError
 from ..scene import check_array
 
 
+# The unit every rate is stored in (collision, DACR, AP, coverage, recall: 0-1, never percent);
+# tables print rates in percent and say so in their column names.
+RATE = "fraction"
+
+
 class Protocol(str, Enum):
     """How per-step values become table columns."""
 
@@ -46,6 +51,7 @@ class MetricResult:
     """Per-sample, per-step metric values with validity.
 
     value        [N, T] float64 (metres for L2, 0/1 for rates)
+    unit         "m" or :data:`RATE` ("fraction"): what ``value`` and the aggregated columns hold
     valid        [N, T] bool: the step has ground truth (the ego future exists there)
     sample_valid [N] bool: the metric could score the sample at all (e.g. DACR needs a drivable
                  polygon); invalid samples are excluded from every protocol and counted

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from .registry import get_metric
-from .results import Aggregate, Protocol, ProtocolConfig, aggregate
+from .results import RATE, Aggregate, Protocol, ProtocolConfig, aggregate
 
 
 def aggregate_all(results: dict, protocols: Sequence[Protocol | str] = (Protocol.STP3, Protocol.UNIAD), config: ProtocolConfig = ProtocolConfig()) -> list[Aggregate]:
@@ -35,7 +35,7 @@ def format_table(aggregates: Iterable[Aggregate], labels: Sequence[str] = ("1s",
     """Render aggregates as a Markdown (or aligned plain-text) table.
 
     Columns: metric [protocol], the horizon columns, Avg, samples scored, skipped (incomplete
-    future) and unscorable (e.g. no drivable polygon). Rates are printed in percent.
+    future) and unscorable (e.g. no drivable polygon). Rates (stored as fractions) are printed in percent.
     """
     header = ["metric [protocol]", *labels, "Avg", "scored", "skipped", "unscorable"]
     rows = []
@@ -43,7 +43,7 @@ def format_table(aggregates: Iterable[Aggregate], labels: Sequence[str] = ("1s",
         try:
             percent = get_metric(a.metric).percent
         except ConfigError:
-            percent = a.unit == "%"
+            percent = a.unit == RATE
         rows.append([row_label(a), *(_fmt(a.columns[k], percent) for k in labels), _fmt(a.columns["avg"], percent), str(a.num_scored), str(a.num_skipped_incomplete), str(a.num_unscorable)])
     if markdown:
         lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" if i == 0 else "---:" for i in range(len(header))) + "|"]
