@@ -56,7 +56,7 @@ def test_demo_fast_path_end_to_end(tmp_path, capsys):
     assert len(figs) == 2 and all(f.stat().st_size > 10_000 for f in figs)
     md = (out / "summary.md").read_text()
     assert "turning samples" in md and "straight samples" in md and "protocol stp3" in md
-    assert "### Paired difference, UncAD − baseline (stp3 Avg, block bootstrap over 10-sample segments)" in md
+    assert "### real-val, paired difference, UncAD − baseline (stp3 Avg, block bootstrap over 10-sample segments)" in md
     assert "| vad | CR (%) |" in md and "P(UncAD lower)" in printed
 
 
@@ -97,4 +97,4 @@ def test_demo_oracle_adds_the_ground_truth_perception_analysis(tmp_path):
         assert oracle[name]["rows"]["planner"]["planning"]["stp3"]["all"]["dacr"] == summary[name]["planning"]["stp3"]["all"]["dacr"]
     md = (out / "summary.md").read_text()
     assert "### Selection with ground-truth perception (analysis)" in md and "oracle selection not applicable" in md
-    assert "### Paired difference" in md
+    assert "### real-val, paired difference" in md

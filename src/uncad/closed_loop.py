@@ -37,6 +37,7 @@ from .data.sources import add_perception_argument, evaluation_perception
 from .data.splits import load_scenes
 from .metrics.closed_loop import METRIC_COLUMNS, MetricConfig, aggregate_closed_loop, scene_metrics
 from .errors import ConfigError
+from .outputs import safe_filename
 from .scene import Scene
 from .selection import SelectionConfig, add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
 from .sim.agents import IDMParams, ReactiveConfig, idm_accel, idm_desired_gap
@@ -67,7 +68,7 @@ def evaluate_closed_loop(
         rows.append(row)
         sim_s += roll.seconds
         if figures is not None:
-            rollout_figure(scene, roll, Path(figures) / f"{_safe(scene.metadata.scene_id)}.png", title=f"{title} {scene.metadata.scene_id}".strip(), metrics=row)
+            rollout_figure(scene, roll, Path(figures) / safe_filename(f"{scene.metadata.scene_id}.png"), title=f"{title} {scene.metadata.scene_id}".strip(), metrics=row)
     return dict(scenes=rows, aggregate=aggregate_closed_loop(rows), config=json.loads(json.dumps(asdict(config), default=str)), sim_seconds=sim_s, wall_seconds=wall_s)
 
 
@@ -75,10 +76,6 @@ def _override_rate(roll: Rollout) -> Optional[float]:
     """Share of plan steps where the selection overrode the top-scored plan (None: no record)."""
     flags = [bool(st.overridden[0]) for st in roll.steps if st.overridden is not None]
     return float(np.mean(flags)) if flags else None
-
-
-def _safe(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
 
 
 def report_markdown(report: dict, title: str) -> str:

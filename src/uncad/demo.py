@@ -50,11 +50,12 @@ from .config import load_config, repo_root
 from .data.sources import add_perception_argument, evaluation_perception
 from .eval import (EvalConfig, calibration_table, comparison_table, load_data, load_planner, mean_spread, perception_table, predict,
                    score, write_report)
-from .metrics.compare import PAIRED_METRICS, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
+from .metrics.compare import PAIRED_METRICS, excluded_samples, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
+from .metrics.registry import get_metric
 from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
 from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection
-from .outputs import finish_out, prepare_out
+from .outputs import finish_out, prepare_out, safe_filename
 from .selection import SelectionConfig, add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
 
 DEMO_MODELS = ("vad_base", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
@@ -129,16 +130,18 @@ def write_figures(models: dict, samples: Sequence, indices: Sequence[int], out: 
     paths = []
     for j, s in enumerate(chosen):
         panels = [per_model[name][j] for name in models]
-        paths.append(comparison_figure(s, panels, out / f"fig_{j:02d}_{s.meta.sample_id.replace('/', '_').replace(':', '_')}.png"))
+        paths.append(comparison_figure(s, panels, out / safe_filename(f"fig_{j:02d}_{s.meta.sample_id}.png")))
     return paths
 
 
 def paired_comparison(per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]], sample_ids: Sequence[str],
-                      block: int = 10, n_boot: int = 10000, seed: int = 0) -> list[dict]:
+                      block: int = 10, n_boot: int = 10000, seed: int = 0, excluded: dict[str, dict[str, int]] | None = None) -> list[dict]:
     """Paired block bootstrap (UncAD − baseline) per pair of :data:`FAMILY_PAIRS` present in
     ``per_sample`` (model -> metric -> one ``(values [N], mask [N])`` per seed) and metric of
-    :data:`~uncad.metrics.compare.PAIRED_METRICS`; pairs without a commonly scored sample are
-    left out. One dict per (family, metric)."""
+    :data:`~uncad.metrics.compare.PAIRED_METRICS`. One dict per (family, metric); ``excluded``
+    (metric -> reason -> samples, :func:`~uncad.metrics.compare.excluded_samples`) says why
+    samples were not scored: each row carries it, and a (family, metric) without a commonly
+    scored sample is a row with ``left_out`` (the reason) and no statistics."""
     blocks = segment_ids(sample_ids, block)
     rows = []
     for base, unc in FAMILY_PAIRS:
@@ -147,11 +150,15 @@ def paired_comparison(per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.
         for metric in PAIRED_METRICS:
             b, o = per_sample[base][metric], per_sample[unc][metric]
             mask = np.logical_and.reduce([m for _, m in b] + [m for _, m in o])
+            why = dict((excluded or {}).get(metric, {}))
             if not mask.any():
+                reasons = ", ".join(f"{n} of {len(mask)} samples: {k}" for k, n in why.items()) or "no sample scored by both models"
+                rows.append({"family": base.removesuffix("_base"), "baseline": base, "uncad": unc, "metric": metric,
+                             "left_out": f"no sample both models score ({reasons})", "excluded": why})
                 continue
             res = paired_bootstrap(np.stack([v for v, _ in b]), np.stack([v for v, _ in o]), mask, blocks, n_boot=n_boot, seed=seed)
             rows.append({"family": base.removesuffix("_base"), "baseline": base, "uncad": unc, "metric": metric,
-                         "seeds": [len(b), len(o)], "block": block, **res})
+                         "seeds": [len(b), len(o)], "block": block, **res, "excluded": why})
     return rows
 
 
@@ -176,7 +183,7 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
     cfg = EvalConfig()
     sample_ids = [s.meta.sample_id for s in samples]
     targets = PlanningTargets.from_targets([s.targets for s in samples], sample_ids)
-    summary, first_models, preds, per_sample = {}, {}, {}, {}
+    summary, first_models, preds, per_sample, excluded = {}, {}, {}, {}, {}
     for name, paths in checkpoints.items():
         reports = []
         for k, path in enumerate(paths):
@@ -192,10 +199,11 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
             reports.append(rep)
             for metric in PAIRED_METRICS:
                 per_sample.setdefault(name, {}).setdefault(metric, []).append(per_sample_stp3_avg(results[metric]))
+                excluded.setdefault(metric, excluded_samples(results[metric], get_metric(metric).unscorable or "not scorable"))
             if k == 0:
                 first_models[name], preds[name] = model, pred
         summary[name] = mean_spread(reports) if len(reports) > 1 else reports[0]
-    paired = paired_comparison(per_sample, sample_ids, block, n_boot)
+    paired = paired_comparison(per_sample, sample_ids, block, n_boot, excluded=excluded)
     baselines = score_baselines(samples, cfg, targets, mlp_checkpoint=ego_mlp) if with_baselines else {}
     rows = {**summary, **{rep["baseline"]: rep for rep in baselines.values()}}  # the ego-status rows below the models
     reader = score_map_reader(samples, cfg) if with_baselines and all(s.inputs.raster.size for s in samples[:1]) else None
@@ -209,7 +217,7 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
     if cal:
         tables.append(f"### {data}, calibration of the Laplace scale b (MUE models)\n\n" + cal)
     if paired:
-        tables.append(f"### Paired difference, UncAD − baseline (stp3 Avg, block bootstrap over {block}-sample segments)\n\n"
+        tables.append(f"### {data}, paired difference, UncAD − baseline (stp3 Avg, block bootstrap over {block}-sample segments)\n\n"
                       + paired_table(paired, block, n_boot))
     analyses = {name: oracle_selection(model, samples, oracle_scale, cfg.batch_size) for name, model in first_models.items()} if oracle else {}
     if oracle:
@@ -268,7 +276,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="the main job: baseline vs UncAD (both families) on the shipped real data, with figures",
-                       description="Evaluate the shipped checkpoints on real-val (or retrain them first with --train), print the "
+                       description="Evaluate the shipped checkpoints on --data (default real-val; or retrain them first with --train), print the "
                        "comparison tables (seed mean ± spread, and a paired UncAD − baseline difference per family with a block-bootstrap "
                        "95 % interval) and write BEV figures into runs/demo/.")
     p.add_argument("--train", action="store_true", help="retrain the models from configs/ first (about 20 CPU-minutes per model, one thread each)")
@@ -278,7 +286,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoints", nargs="*", default=[], help="folders holding NAME/ checkpoints or NAME_seed*/ runs; several "
                    "folders = several seeds, reported as mean ± spread (default: the repository's checkpoints/)")
     p.add_argument("--configs", default=str(repo_root() / "configs"))
-    p.add_argument("--data", default="real-val")
+    p.add_argument("--data", default="real-val", help="split spec the models are scored on (default real-val; every heading and "
+                   "report names it), as for `uncad eval --data`")
     add_perception_argument(p, "degradation preset of the simulated sensor raster for the evaluation")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--figures", type=int, default=6, help="number of BEV figures")

@@ -1,4 +1,5 @@
-"""Output folders of the commands: checked before the work, marked while they are incomplete.
+"""Output folders of the commands: checked before the work, marked while they are incomplete,
+and the one way a command turns an id into a file name (:func:`safe_filename`).
 
 ``prepare_out(out, command)`` creates the folder and writes a probe there, so a read-only or full
 file system is one line *before* minutes of work, and refuses a disk with less than
@@ -39,6 +40,14 @@ def prepare_out(out: str | Path, command: str, marker: bool = False) -> Path:
     return out
 
 
+def safe_filename(name: str) -> str:
+    """``name`` as a file name that is valid on every system: only letters, digits, ``-``, ``_``
+    and ``.`` are kept, anything else (``:`` of sample ids, ``/``, the characters Windows refuses)
+    becomes ``_``; no leading dot."""
+    out = "".join(c if (c.isascii() and c.isalnum()) or c in "-_." else "_" for c in str(name))
+    return ("_" + out[1:] if out.startswith(".") else out) or "_"
+
+
 def finish_out(out: str | Path) -> None:
     try:
         (Path(out) / MARKER).unlink()
@@ -46,4 +55,4 @@ def finish_out(out: str | Path) -> None:
         pass
 
 
-__all__ = ["prepare_out", "finish_out", "MARKER"]
+__all__ = ["prepare_out", "finish_out", "safe_filename", "MARKER"]

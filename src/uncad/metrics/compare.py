@@ -47,6 +47,19 @@ def per_sample_stp3_avg(result: MetricResult, config: ProtocolConfig = ProtocolC
     return np.where(mask, per, np.nan), mask
 
 
+INCOMPLETE = "incomplete future (stp3 skips it)"
+
+
+def excluded_samples(result: MetricResult, unscorable: str = "the metric cannot score it",
+                     config: ProtocolConfig = ProtocolConfig()) -> dict[str, int]:
+    """How many samples :func:`per_sample_stp3_avg` leaves out of ``result``, by reason:
+    ``unscorable`` (``sample_valid`` False, e.g. no drivable polygon for DACR) and
+    :data:`INCOMPLETE`; reasons with no sample are left out."""
+    unscored = ~result.sample_valid
+    incomplete = result.sample_valid & ~(result.complete & result.valid[:, : max(config.horizon_steps)].all(axis=1))
+    return {k: int(v.sum()) for k, v in ((unscorable, unscored), (INCOMPLETE, incomplete)) if v.any()}
+
+
 def segment_ids(sample_ids: Sequence[str], block: int) -> np.ndarray:
     """Block id per sample: samples ``"<log_or_scene>:<frame>"`` grouped by log (logs numbered
     in order of first appearance), ordered by frame, each log cut into consecutive runs of
@@ -139,8 +152,12 @@ def paired_bootstrap(base: np.ndarray, other: np.ndarray, mask: np.ndarray, bloc
 
 def paired_table(rows: list[dict], block: int | None = None, n_boot: int | None = None) -> str:
     """Markdown: one row per (family, metric) of :func:`paired_bootstrap` results. Each row dict
-    holds ``family``, ``metric`` (a key of :data:`PAIRED_METRICS`) and the bootstrap result keys.
+    holds ``family``, ``metric`` (a key of :data:`PAIRED_METRICS`) and the bootstrap result keys;
+    a row with ``left_out`` (no sample both models score) is named below the table with its
+    reason instead, and ``excluded`` (reason -> samples) says which samples a row lost and why.
     Rates are shown in %; a note says how the interval was drawn."""
+    dropped = [r for r in rows if r.get("left_out")]
+    rows = [r for r in rows if not r.get("left_out")]
     lines = ["| Family | Metric | baseline | UncAD | difference | 95 % CI | P(UncAD lower) |", "|---|---|---:|---:|---:|---:|---:|"]
     for r in rows:
         label, scale = PAIRED_METRICS[r["metric"]]
@@ -155,7 +172,16 @@ def paired_table(rows: list[dict], block: int | None = None, n_boot: int | None 
                   f"percentile interval of {boots}bootstrap draws of {seg} of consecutive frames within a log; P(UncAD lower) = share "
                   f"of draws with difference < 0 (lower is better for DE, CR, DACR); samples/segments: "
                   + ", ".join(f"{n}/{k}" for n, k in counts) + "."]
+    excluded = {}
+    for r in rows:  # one line per (metric, reasons): the samples a row lost
+        if r.get("excluded"):
+            key = (PAIRED_METRICS[r["metric"]][0], tuple(sorted(r["excluded"].items())))
+            excluded.setdefault(key, []).append(r["family"])
+    for (label, reasons), families in excluded.items():
+        lines.append(f"{label} ({', '.join(families)}): left out " + ", ".join(f"{n} samples ({why})" for why, n in reasons) + ".")
+    for r in dropped:
+        lines.append(f"Not in the table: {r['family']} {PAIRED_METRICS[r['metric']][0]}, {r['left_out']}.")
     return "\n".join(lines)
 
 
-__all__ = ["PAIRED_METRICS", "per_sample_stp3_avg", "segment_ids", "paired_bootstrap", "paired_table"]
+__all__ = ["PAIRED_METRICS", "INCOMPLETE", "excluded_samples", "per_sample_stp3_avg", "segment_ids", "paired_bootstrap", "paired_table"]

@@ -17,25 +17,27 @@ from .results import MetricResult
 
 @dataclass(frozen=True)
 class MetricSpec:
-    """A registered metric: ``fn`` computes it, ``label`` names it in tables (with its unit)."""
+    """A registered metric: ``fn`` computes it, ``label`` names it in tables (with its unit);
+    ``unscorable`` says why a sample may be left out of it (``MetricResult.sample_valid`` False)."""
 
     name: str
     fn: Callable[..., MetricResult]
     label: str
     description: str
     percent: bool  # rates are printed as percentages
+    unscorable: str = ""
 
 
 _REGISTRY: dict[str, MetricSpec] = {}
 
 
-def register_metric(name: str, label: str, description: str, percent: bool = False) -> Callable:
+def register_metric(name: str, label: str, description: str, percent: bool = False, unscorable: str = "") -> Callable:
     """Decorator registering ``fn(plans, targets, cfg) -> MetricResult`` under ``name``."""
 
     def deco(fn: Callable[..., MetricResult]) -> Callable[..., MetricResult]:
         if name in _REGISTRY:
             raise ConfigError(f"metrics registry: name {name!r} is already registered")
-        _REGISTRY[name] = MetricSpec(name, fn, label, description, percent)
+        _REGISTRY[name] = MetricSpec(name, fn, label, description, percent, unscorable)
         return fn
 
     return deco
@@ -67,9 +69,10 @@ register_metric("collision_grid_uniad", "Collision (%) grid/UniAD", "UniAD's occ
     lambda p, t, c: P.collision_grid(p, t, c, P.GridVariant.UNIAD)
 )
 register_metric("collision_box", "Collision (%) box", "SparseDrive oriented-box collision, all annotated boxes", True)(P.collision_box)
-register_metric("dacr", "DACR (%) axis-aligned", "UncAD drivable-area conflict, axis-aligned footprint (the authors')", True)(
+NO_DRIVABLE = "the source has no drivable-area polygon for it"
+register_metric("dacr", "DACR (%) axis-aligned", "UncAD drivable-area conflict, axis-aligned footprint (the authors')", True, NO_DRIVABLE)(
     lambda p, t, c: P.drivable_conflict(p, t, c, heading_aligned=False)
 )
-register_metric("dacr_heading", "DACR (%) heading-aligned", "drivable-area conflict, footprint rotated with the heading", True)(
+register_metric("dacr_heading", "DACR (%) heading-aligned", "drivable-area conflict, footprint rotated with the heading", True, NO_DRIVABLE)(
     lambda p, t, c: P.drivable_conflict(p, t, c, heading_aligned=True)
 )
