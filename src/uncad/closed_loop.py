@@ -68,7 +68,8 @@ def evaluate_closed_loop(
         rows.append(row)
         sim_s += roll.seconds
         if figures is not None:
-            rollout_figure(scene, roll, Path(figures) / safe_filename(f"{scene.metadata.scene_id}.png"), title=f"{title} {scene.metadata.scene_id}".strip(), metrics=row)
+            rollout_figure(scene, roll, Path(figures) / safe_filename(f"{scene.metadata.scene_id}.png"),
+                           title=f"{title} {scene.metadata.scene_id}".strip(), metrics=row)
     return dict(scenes=rows, aggregate=aggregate_closed_loop(rows), config=json.loads(json.dumps(asdict(config), default=str)), sim_seconds=sim_s, wall_seconds=wall_s)
 
 

@@ -163,15 +163,18 @@ def paired_comparison(per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.
 
 
 def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: int = 6, threads: int = 2, limit: int = 0,
-             selection: SelectionConfig | None = None, block: int = 10, n_boot: int = 10000, oracle: bool = False, oracle_scale: float = 0.5,
+             selection: SelectionConfig | None = None,
+             block: int = 10, n_boot: int = 10000, oracle: bool = False, oracle_scale: float = 0.5,
              perception: str = "clear", with_baselines: bool = True, ego_mlp: str | Path | None = None) -> dict:
     """Evaluate each model's checkpoints (one per seed) on ``data``; write reports, tables and
     figures into ``out``. ``selection`` changes every model's plan selection on top of its
-    checkpoint's (:func:`uncad.selection.apply_selection`, e.g. ``ignore_agents_behind``); ``block`` / ``n_boot``: segment length and draws of the
+    checkpoint's (:func:`uncad.selection.apply_selection`, e.g. ``ignore_agents_behind``);
+    ``block`` / ``n_boot``: segment length and draws of the
     paired bootstrap (:func:`paired_comparison`); ``oracle``: also re-select each model's seed-0
     candidates with ground-truth perception (:func:`uncad.oracle.oracle_selection`, GT map scale
     ``oracle_scale`` m); ``perception``: degradation preset of the sensor raster (``clear``,
-    ``rain``, ``night``) on the checkpoints' raster geometry (:func:`uncad.data.sources.evaluation_perception`); ``with_baselines``: add the ego-status baselines of
+    ``rain``, ``night``) on the checkpoints' raster geometry
+    (:func:`uncad.data.sources.evaluation_perception`); ``with_baselines``: add the ego-status baselines of
     :mod:`uncad.baselines` as rows (constant velocity, the MLP of checkpoint ``ego_mlp``, default
     ``checkpoints/ego_mlp``). Returns the summary (per model: mean ± spread report;
     ``"baselines"``: name -> report; ``"paired"``: the paired rows; with ``oracle``, ``"oracle"``:
@@ -276,7 +279,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="the main job: baseline vs UncAD (both families) on the shipped real data, with figures",
-                       description="Evaluate the shipped checkpoints on --data (default real-val; or retrain them first with --train), print the "
+                       description="Evaluate the shipped checkpoints on --data (default real-val; or retrain them first with "
+                       "--train), print the "
                        "comparison tables (seed mean ± spread, and a paired UncAD − baseline difference per family with a block-bootstrap "
                        "95 % interval) and write BEV figures into runs/demo/.")
     p.add_argument("--train", action="store_true", help="retrain the models from configs/ first (about 20 CPU-minutes per model, one thread each)")
@@ -297,7 +301,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "consecutive frames of a log (consecutive frames are correlated; 1 = per-sample bootstrap)")
     p.add_argument("--boot", type=int, default=10000, help="bootstrap draws of the paired comparison's 95 %% interval")
     add_selection_arguments(p)
-    p.add_argument("--ignore-agents-behind", type=float, default=None, help=argparse.SUPPRESS)  # deprecated: --selection ignore_agents_behind=X
+    # deprecated spelling of --selection ignore_agents_behind=X
+    p.add_argument("--ignore-agents-behind", type=float, default=None, help=argparse.SUPPRESS)
     p.add_argument("--oracle", action="store_true", help="also re-select each model's candidates with ground-truth map/agents "
                    "(analysis of the selection given perfect perception, not a model result; summary key \"oracle\")")
     p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")

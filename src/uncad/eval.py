@@ -1,7 +1,8 @@
 """``uncad eval`` and ``uncad ablate``: the paper's tables from a checkpoint and a data split.
 
 ``evaluate(planner, samples)`` runs the planner batched, selects one trajectory per sample
-(UCAS, CAS or the top score, as the planner's switches say) and scores it:
+(UCAS, CAS or the top score: the checkpoint's selection, changed by ``--selection``, see
+:mod:`uncad.selection`) and scores it:
 
 * Table 1 layout: DE (L2, m), CR (%), DACR (%) at 1 s / 2 s / 3 s and Avg, under each protocol
   named in the table (``stp3``: the VAD/SparseDrive/UncAD convention; ``uniad``);
@@ -10,7 +11,9 @@
 * Table 2 / Fig. 3: each metric again over turning (command LEFT/RIGHT) and straight samples;
 * map AP and uncertainty calibration of the map head (where the metrics package has them).
 
-Reports are plain dicts written as ``report.json`` + ``report.md``. ``--oracle`` adds
+Reports are plain dicts written as ``report.json`` + ``report.md`` (rates as fractions 0-1 with
+``"unit": "fraction"``, tables in percent; ``report["selection"]`` records the rule and
+thresholds that ran). ``--oracle`` adds
 ``report["oracle"]`` (:func:`uncad.oracle.oracle_selection`: the planner's candidates re-selected
 with ground-truth perception, an analysis of the selection, not a model result) and its own
 section of ``report.md``.
@@ -438,7 +441,8 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
     if selection.rule != "own":
         from .errors import ConfigError
 
-        raise ConfigError(f"selection.rule: each Table 3 row sets the rule (ID-1..3 top, ID-4 cas, ID-5 ucas); expected thresholds only, got {selection.rule!r}")
+        raise ConfigError("selection.rule: each Table 3 row sets the rule (ID-1..3 top, ID-4 cas, ID-5 ucas); "
+                          f"expected thresholds only, got {selection.rule!r}")
     prepare_out(args.out, "ablate")
     paths = ablation_checkpoints(Path(args.checkpoints))
     states = [ck.read_state(ck.resolve(p)) for p in dict.fromkeys(paths.values())]

@@ -78,16 +78,17 @@ def perception_table(rows: dict[str, dict]) -> str:
         cls_cells = [fmt_percent(ap["ap_class"].get(c)) if ap and "ap_class" in ap else "–" for c in ("boundary", "divider")]
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {thr} | {counts} | {map_ap_cell} | "
                      + " | ".join(cls_cells) + f" | {note} |")
-    lines += ["", "Percent (report.json: fractions 0-1). Detection: centre distance, greedy by score; recall/precision count the predictions "
-              "above the selection's agent score threshold; recall visible = GT agents with a pixel in the raster's current occupancy channel; "
-              "mAP: nuScenes-style centre-distance AP over 0.5/1/2/4 m, mean over classes with GT (docs/metrics.md)."]
+    lines += ["", "Percent (report.json: fractions 0-1). Detection: centre distance, greedy by score; recall/precision count the "
+              "predictions above the selection's agent score threshold; recall visible = GT agents with a pixel in the raster's current "
+              "occupancy channel; mAP: nuScenes-style centre-distance AP over 0.5/1/2/4 m, mean over classes with GT (docs/metrics.md)."]
     return "\n".join(lines)
 
 
 def map_ap_section(ap: dict, heading: str = "##") -> list[str]:
     """Markdown lines of a report's map AP (``MapAPResult.to_dict()``): AP per class in percent."""
     thresholds = ", ".join(next(iter(ap["ap"].values()), {}).keys())
-    lines = ["", f"{heading} Map AP (Chamfer distance, mean over thresholds {thresholds} m)", "", "| class | AP (%) | GT elements |", "|---|---:|---:|"]
+    lines = ["", f"{heading} Map AP (Chamfer distance, mean over thresholds {thresholds} m)", "",
+             "| class | AP (%) | GT elements |", "|---|---:|---:|"]
     lines += [f"| {c} | {fmt_percent(v)} | {ap['num_gt'].get(c, 0)} |" for c, v in ap["ap_class"].items()]
     return lines + [f"| **mean** | {fmt_percent(ap['mean_ap'])} | |"]
 
@@ -100,7 +101,8 @@ def calibration_section(cal: dict, heading: str = "##") -> list[str]:
     nominal = next(({k: d[k]["nominal"] for k in ks} for d in cal["coverage"].values() if d), {})
     lines = ["", f"{heading} Uncertainty calibration (matched GT point coordinates within k·b of the prediction, docs/metrics.md)", "",
              "| class | points | NLL (nats/coord) | " + " | ".join(f"coverage {float(k):g}·b (%)" for k in ks) + " |",
-             "|---|---:|---:|" + "---:|" * len(ks), "| nominal (Laplace 1 - exp(-k)) | | | " + " | ".join(fmt_percent(nominal.get(k)) for k in ks) + " |"]
+             "|---|---:|---:|" + "---:|" * len(ks),
+             "| nominal (Laplace 1 - exp(-k)) | | | " + " | ".join(fmt_percent(nominal.get(k)) for k in ks) + " |"]
     for c, nll in cal["nll"].items():
         cov = cal["coverage"].get(c, {})
         lines.append(f"| {c} | {cal['num_points'].get(c, 0)} | {fmt_scaled(nll, 1.0)} | "
@@ -117,7 +119,8 @@ def unscorable_notes(rows: dict[str, dict], protocol: str, subset: str, metrics:
         for label, rep in rows.items():
             agg = rep["planning"][protocol][subset][m]
             if agg["num_unscorable"]:
-                hit[label] = (agg["num_unscorable"], agg["num_scored"] + agg["num_skipped_incomplete"] + agg["num_unscorable"], agg["num_scored"])
+                total = agg["num_scored"] + agg["num_skipped_incomplete"] + agg["num_unscorable"]
+                hit[label] = (agg["num_unscorable"], total, agg["num_scored"])
         if not hit:
             continue
         reason = get_metric(m).unscorable or "the metric cannot score them"

@@ -123,7 +123,7 @@ class Policy(Protocol):
 class PlannerPolicy:
     """A :class:`uncad.model.families.Planner` (or anything with ``forward(InputBatch)`` and
     ``select(out, command)``): forward, then the planner's own selection (UCAS, CAS or the top
-    score, as its switches say)."""
+    score: its switches, changed by :func:`uncad.selection.apply_selection`)."""
 
     def __init__(self, planner: torch.nn.Module, device: str | torch.device = "cpu") -> None:
         self.planner = planner.eval().to(device)
