@@ -48,7 +48,7 @@ from . import checkpoint as ck
 from .batch import collate
 from .config import load_config, repo_root
 from .data.sources import add_perception_argument, evaluation_perception
-from .eval import (EvalConfig, calibration_table, comparison_table, load_data, load_planner, mean_spread, perception_table, predict,
+from .eval import (EvalConfig, calibration_table, checkpoint_states, comparison_table, load_data, load_planner, mean_spread, perception_table, predict,
                    score, write_report)
 from .metrics.compare import PAIRED_METRICS, excluded_samples, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
 from .metrics.registry import get_metric
@@ -181,7 +181,7 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
     model -> analysis), as written to ``summary.json``."""
     torch.set_num_threads(threads)
     out.mkdir(parents=True, exist_ok=True)
-    states = [ck.read_state(p) for paths in checkpoints.values() for p in paths]
+    states = checkpoint_states([p for paths in checkpoints.values() for p in paths])
     samples = load_data(data, limit=limit, perception=evaluation_perception(perception, states))
     cfg = EvalConfig()
     sample_ids = [s.meta.sample_id for s in samples]

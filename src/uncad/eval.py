@@ -374,6 +374,19 @@ def load_planner(path: str | Path, **overrides) -> tuple[torch.nn.Module, dict]:
     return ck.load_registered_model(path, **overrides)  # registry names only: a checkpoint is data
 
 
+def checkpoint_states(paths: Sequence[str | Path]) -> list[dict]:
+    """The states of the checkpoints at ``paths`` (each once, in order), each model record checked
+    (:func:`uncad.checkpoint.model_record`): what :func:`evaluation_perception` reads, and a bad
+    checkpoint named before any data is built."""
+    states = []
+    for path in dict.fromkeys(map(str, paths)):
+        folder = ck.resolve(path)
+        state = ck.read_state(folder)
+        ck.model_record(state, folder / ck.STATE_FILE)
+        states.append(state)
+    return states
+
+
 def write_report(report: dict, out: Path, title: str) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(report, indent=1))
@@ -445,8 +458,7 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
                           f"expected thresholds only, got {selection.rule!r}")
     prepare_out(args.out, "ablate")
     paths = ablation_checkpoints(Path(args.checkpoints))
-    states = [ck.read_state(ck.resolve(p)) for p in dict.fromkeys(paths.values())]
-    samples = load_data(args.data, args.seed, args.limit, perception=evaluation_perception(args.perception, states))
+    samples = load_data(args.data, args.seed, args.limit, perception=evaluation_perception(args.perception, checkpoint_states(paths.values())))
     rows, table = {}, []
     for i, mue, ugpnp, cas, ucas in ABLATION_ROWS:
         path = paths[i]
