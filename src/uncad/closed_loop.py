@@ -33,12 +33,14 @@ import numpy as np
 import torch
 
 from .checkpoint import load_registered_model, run_label
-from .config import from_dict
+from .data.sources import add_perception_argument, evaluation_perception
 from .data.splits import load_scenes
 from .metrics.closed_loop import METRIC_COLUMNS, MetricConfig, aggregate_closed_loop, scene_metrics
+from .errors import ConfigError
+from .outputs import safe_filename
 from .scene import Scene
+from .selection import SelectionConfig, add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
 from .sim.agents import IDMParams, ReactiveConfig, idm_accel, idm_desired_gap
-from .sim.perception import PerceptionConfig
 from .sim.rollout import ClosedLoopConfig, LogReplayPolicy, PlannerPolicy, PlanStep, Policy, PolicyContext, Rollout, simulate, simulate_many
 from .sim.vehicle import ControllerConfig, VehicleConfig, actuate, bicycle_step, ego_footprint, forward_plan, tracking_command, world_to_local_batched
 from .viz_closed_loop import rollout_figure
@@ -66,7 +68,8 @@ def evaluate_closed_loop(
         rows.append(row)
         sim_s += roll.seconds
         if figures is not None:
-            rollout_figure(scene, roll, Path(figures) / f"{_safe(scene.metadata.scene_id)}.png", title=f"{title} {scene.metadata.scene_id}".strip(), metrics=row)
+            rollout_figure(scene, roll, Path(figures) / safe_filename(f"{scene.metadata.scene_id}.png"),
+                           title=f"{title} {scene.metadata.scene_id}".strip(), metrics=row)
     return dict(scenes=rows, aggregate=aggregate_closed_loop(rows), config=json.loads(json.dumps(asdict(config), default=str)), sim_seconds=sim_s, wall_seconds=wall_s)
 
 
@@ -74,10 +77,6 @@ def _override_rate(roll: Rollout) -> Optional[float]:
     """Share of plan steps where the selection overrode the top-scored plan (None: no record)."""
     flags = [bool(st.overridden[0]) for st in roll.steps if st.overridden is not None]
     return float(np.mean(flags)) if flags else None
-
-
-def _safe(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
 
 
 def report_markdown(report: dict, title: str) -> str:
@@ -98,21 +97,20 @@ def report_markdown(report: dict, title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _perception_from_state(state: dict) -> PerceptionConfig:
-    """The perception config the checkpoint was trained with (its run config), else the default."""
-    data = (state.get("config") or {}).get("data") or {}
-    return from_dict(PerceptionConfig, data.get("perception") or {}, "checkpoint config data.perception")
-
-
 def _cmd(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
+    selection = selection_from_args(args)
+    selection_info: dict = {}
     if args.checkpoint == "log-replay":
-        policy, perception, name = LogReplayPolicy(), PerceptionConfig(), "log replay (expert)"
+        if selection != SelectionConfig():
+            raise ConfigError("--selection: log-replay drives the logged path; expected no selection settings")
+        policy, perception, name = LogReplayPolicy(), evaluation_perception(args.perception), "log replay (expert)"
     else:
-        overrides = {} if args.selection == "own" else dict(ucas=args.selection == "ucas", cas=args.selection == "cas")
-        model, state = load_registered_model(args.checkpoint, **overrides)
-        name = run_label(state) + ("" if args.selection == "own" else f" (selection: {args.selection})")
-        policy, perception = PlannerPolicy(model), _perception_from_state(state)
+        model, state = load_registered_model(args.checkpoint)
+        apply_selection(model, selection)
+        label = selection_label(selection)
+        name = run_label(state) + (f" ({label})" if label else "")
+        policy, perception, selection_info = PlannerPolicy(model), evaluation_perception(args.perception, [state]), selection_record(model)
     cfg = ClosedLoopConfig(reactive=args.reactive, seconds=args.seconds, seed=args.seed, perception=perception)
     scenes = load_scenes(args.data)
     if args.limit > 0:
@@ -120,7 +118,7 @@ def _cmd(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     report = evaluate_closed_loop(scenes, policy, cfg, figures=None if args.no_figures else out / "rollouts", title=name)
-    report.update(checkpoint=str(args.checkpoint), model=name, data=args.data)
+    report.update(checkpoint=str(args.checkpoint), model=name, data=args.data, perception=args.perception, selection=selection_info)
     title = f"Closed loop: {name} on {args.data} ({'reactive' if args.reactive else 'non-reactive'} agents)"
     (out / "report.json").write_text(json.dumps(report, indent=1, default=str))
     md = report_markdown(report, title)
@@ -141,8 +139,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reactive", action="store_true", help="vehicles behind the ego on their path keep distance (IDM) instead of replaying their logs")
     p.add_argument("--out", default="runs/closed_loop", help="output folder (default runs/closed_loop)")
     p.add_argument("--seconds", type=float, default=None, help="simulate at most this many seconds per scene (default: the whole log)")
-    p.add_argument("--selection", choices=("own", "top", "cas", "ucas"), default="own",
-                   help="plan selection: the checkpoint's own (default), the top score, agent-only CAS or UCAS (needs a MUE model); same weights")
+    add_selection_arguments(p)  # e.g. --selection top: the same weights with the top-scored plan
+    add_perception_argument(p, "degradation preset of the raster rendered at the simulated pose, on the raster geometry the "
+                            "checkpoint was trained on (as uncad eval)")
     p.add_argument("--seed", type=int, default=0, help="perception degradation seed")
     p.add_argument("--limit", type=int, default=0, help="only the first N scenes (0 = all)")
     # One thread: a batch of a few scenes is too small to split, and on a busy 2-core machine a

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -46,14 +47,16 @@ import torch
 from . import checkpoint as ck
 from .batch import collate
 from .config import load_config, repo_root
-from .eval import (EvalConfig, calibration_table, comparison_table, load_data, load_planner, mean_spread, perception_table, predict,
+from .data.sources import add_perception_argument, evaluation_perception
+from .eval import (EvalConfig, calibration_table, checkpoint_states, comparison_table, load_data, load_planner, mean_spread, perception_table, predict,
                    score, write_report)
-from .metrics.compare import PAIRED_METRICS, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
+from .metrics.compare import PAIRED_METRICS, excluded_samples, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
+from .metrics.registry import get_metric
 from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
 from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection
-from .outputs import finish_out, prepare_out
-from .sim.perception import PRESETS
+from .outputs import finish_out, prepare_out, safe_filename
+from .selection import SelectionConfig, add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
 
 DEMO_MODELS = ("vad_base", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
 FAMILY_PAIRS = (("vad_base", "vad_uncad"), ("sparsedrive_base", "sparsedrive_uncad"))
@@ -127,16 +130,18 @@ def write_figures(models: dict, samples: Sequence, indices: Sequence[int], out: 
     paths = []
     for j, s in enumerate(chosen):
         panels = [per_model[name][j] for name in models]
-        paths.append(comparison_figure(s, panels, out / f"fig_{j:02d}_{s.meta.sample_id.replace('/', '_').replace(':', '_')}.png"))
+        paths.append(comparison_figure(s, panels, out / safe_filename(f"fig_{j:02d}_{s.meta.sample_id}.png")))
     return paths
 
 
 def paired_comparison(per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]], sample_ids: Sequence[str],
-                      block: int = 10, n_boot: int = 10000, seed: int = 0) -> list[dict]:
+                      block: int = 10, n_boot: int = 10000, seed: int = 0, excluded: dict[str, dict[str, int]] | None = None) -> list[dict]:
     """Paired block bootstrap (UncAD − baseline) per pair of :data:`FAMILY_PAIRS` present in
     ``per_sample`` (model -> metric -> one ``(values [N], mask [N])`` per seed) and metric of
-    :data:`~uncad.metrics.compare.PAIRED_METRICS`; pairs without a commonly scored sample are
-    left out. One dict per (family, metric)."""
+    :data:`~uncad.metrics.compare.PAIRED_METRICS`. One dict per (family, metric); ``excluded``
+    (metric -> reason -> samples, :func:`~uncad.metrics.compare.excluded_samples`) says why
+    samples were not scored: each row carries it, and a (family, metric) without a commonly
+    scored sample is a row with ``left_out`` (the reason) and no statistics."""
     blocks = segment_ids(sample_ids, block)
     rows = []
     for base, unc in FAMILY_PAIRS:
@@ -145,52 +150,63 @@ def paired_comparison(per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.
         for metric in PAIRED_METRICS:
             b, o = per_sample[base][metric], per_sample[unc][metric]
             mask = np.logical_and.reduce([m for _, m in b] + [m for _, m in o])
+            why = dict((excluded or {}).get(metric, {}))
             if not mask.any():
+                reasons = ", ".join(f"{n} of {len(mask)} samples: {k}" for k, n in why.items()) or "no sample scored by both models"
+                rows.append({"family": base.removesuffix("_base"), "baseline": base, "uncad": unc, "metric": metric,
+                             "left_out": f"no sample both models score ({reasons})", "excluded": why})
                 continue
             res = paired_bootstrap(np.stack([v for v, _ in b]), np.stack([v for v, _ in o]), mask, blocks, n_boot=n_boot, seed=seed)
             rows.append({"family": base.removesuffix("_base"), "baseline": base, "uncad": unc, "metric": metric,
-                         "seeds": [len(b), len(o)], "block": block, **res})
+                         "seeds": [len(b), len(o)], "block": block, **res, "excluded": why})
     return rows
 
 
 def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: int = 6, threads: int = 2, limit: int = 0,
-             overrides: dict | None = None, block: int = 10, n_boot: int = 10000, oracle: bool = False, oracle_scale: float = 0.5,
-             perception: str = "", with_baselines: bool = True, ego_mlp: str | Path | None = None) -> dict:
+             selection: SelectionConfig | None = None,
+             block: int = 10, n_boot: int = 10000, oracle: bool = False, oracle_scale: float = 0.5,
+             perception: str = "clear", with_baselines: bool = True, ego_mlp: str | Path | None = None) -> dict:
     """Evaluate each model's checkpoints (one per seed) on ``data``; write reports, tables and
-    figures into ``out``. ``overrides`` are selection-only planner switches applied to every
-    model (e.g. ``ignore_agents_behind``); ``block`` / ``n_boot``: segment length and draws of the
+    figures into ``out``. ``selection`` changes every model's plan selection on top of its
+    checkpoint's (:func:`uncad.selection.apply_selection`, e.g. ``ignore_agents_behind``);
+    ``block`` / ``n_boot``: segment length and draws of the
     paired bootstrap (:func:`paired_comparison`); ``oracle``: also re-select each model's seed-0
     candidates with ground-truth perception (:func:`uncad.oracle.oracle_selection`, GT map scale
-    ``oracle_scale`` m); ``perception``: degradation preset of the sensor raster (``rain``,
-    ``night``; empty = clear); ``with_baselines``: add the ego-status baselines of
+    ``oracle_scale`` m); ``perception``: degradation preset of the sensor raster (``clear``,
+    ``rain``, ``night``) on the checkpoints' raster geometry
+    (:func:`uncad.data.sources.evaluation_perception`); ``with_baselines``: add the ego-status baselines of
     :mod:`uncad.baselines` as rows (constant velocity, the MLP of checkpoint ``ego_mlp``, default
     ``checkpoints/ego_mlp``). Returns the summary (per model: mean ± spread report;
     ``"baselines"``: name -> report; ``"paired"``: the paired rows; with ``oracle``, ``"oracle"``:
     model -> analysis), as written to ``summary.json``."""
     torch.set_num_threads(threads)
     out.mkdir(parents=True, exist_ok=True)
-    samples = load_data(data, limit=limit, perception=perception)
+    states = checkpoint_states([p for paths in checkpoints.values() for p in paths])
+    samples = load_data(data, limit=limit, perception=evaluation_perception(perception, states))
     cfg = EvalConfig()
     sample_ids = [s.meta.sample_id for s in samples]
     targets = PlanningTargets.from_targets([s.targets for s in samples], sample_ids)
-    summary, first_models, preds, per_sample = {}, {}, {}, {}
+    summary, first_models, preds, per_sample, excluded = {}, {}, {}, {}, {}
     for name, paths in checkpoints.items():
         reports = []
         for k, path in enumerate(paths):
-            model, state = load_planner(path, **(overrides or {}))
+            model, state = load_planner(path)
+            apply_selection(model, selection)
             t0 = time.perf_counter()
             pred = predict(model, samples, cfg.batch_size)
             results: dict = {}
             rep = score(pred, samples, cfg, targets=targets, results_out=results)
+            rep["selection"].update(selection_record(model))
             rep.update(checkpoint=str(path), model=state["model"], data=data, inference_seconds=time.perf_counter() - t0)
             write_report(rep, out / name / (f"seed{k}" if len(paths) > 1 else ""), name)
             reports.append(rep)
             for metric in PAIRED_METRICS:
                 per_sample.setdefault(name, {}).setdefault(metric, []).append(per_sample_stp3_avg(results[metric]))
+                excluded.setdefault(metric, excluded_samples(results[metric], get_metric(metric).unscorable or "not scorable"))
             if k == 0:
                 first_models[name], preds[name] = model, pred
         summary[name] = mean_spread(reports) if len(reports) > 1 else reports[0]
-    paired = paired_comparison(per_sample, sample_ids, block, n_boot)
+    paired = paired_comparison(per_sample, sample_ids, block, n_boot, excluded=excluded)
     baselines = score_baselines(samples, cfg, targets, mlp_checkpoint=ego_mlp) if with_baselines else {}
     rows = {**summary, **{rep["baseline"]: rep for rep in baselines.values()}}  # the ego-status rows below the models
     reader = score_map_reader(samples, cfg) if with_baselines and all(s.inputs.raster.size for s in samples[:1]) else None
@@ -204,14 +220,15 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
     if cal:
         tables.append(f"### {data}, calibration of the Laplace scale b (MUE models)\n\n" + cal)
     if paired:
-        tables.append(f"### Paired difference, UncAD − baseline (stp3 Avg, block bootstrap over {block}-sample segments)\n\n"
+        tables.append(f"### {data}, paired difference, UncAD − baseline (stp3 Avg, block bootstrap over {block}-sample segments)\n\n"
                       + paired_table(paired, block, n_boot))
     analyses = {name: oracle_selection(model, samples, oracle_scale, cfg.batch_size) for name, model in first_models.items()} if oracle else {}
     if oracle:
         tables.append(oracle_markdown(analyses, data, level=3).rstrip())
     md = "\n\n".join(tables)
     seeds = {n: len(p) for n, p in checkpoints.items()}
-    md = f"# uncad demo: baseline vs UncAD on {data}\n\nseeds per model: {seeds}; perception: {perception or 'clear'}\n\n" + md + "\n"
+    sel = f"; {selection_label(selection)} (every model)" if selection and selection_label(selection) else ""
+    md = f"# uncad demo: baseline vs UncAD on {data}\n\nseeds per model: {seeds}; perception: {perception}{sel}\n\n" + md + "\n"
     (out / "summary.md").write_text(md)
     if baselines:
         summary["baselines"] = baselines
@@ -235,6 +252,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         raise ConfigError(f"demo: --block and --boot: expected positive integers, got {args.block} and {args.boot}")
     if args.oracle:
         check_scale(args.oracle_scale)
+    selection = selection_from_args(args)
+    if args.ignore_agents_behind is not None:  # deprecated spelling of --selection ignore_agents_behind=X
+        print("uncad demo: note: --ignore-agents-behind X is deprecated; use --selection ignore_agents_behind=X", file=sys.stderr)
+        selection = selection.merged(SelectionConfig(ignore_agents_behind=args.ignore_agents_behind))
     torch.set_num_threads(max(1, args.threads))
     root = repo_root()
     out = prepare_out(args.out, "demo", marker=True)  # writable, and marked INCOMPLETE until the end
@@ -248,8 +269,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     else:
         roots = [Path(r) for r in args.checkpoints] or [root / "checkpoints"]
         checkpoints = {n: find_checkpoints(roots, n) for n in names}
-    overrides = {} if args.ignore_agents_behind is None else {"ignore_agents_behind": args.ignore_agents_behind}
-    run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit, overrides=overrides,
+    run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit, selection=selection,
              block=args.block, n_boot=args.boot, oracle=args.oracle, oracle_scale=args.oracle_scale, perception=args.perception,
              with_baselines=not args.no_baselines, ego_mlp=args.ego_mlp or None)
     finish_out(out)
@@ -259,7 +279,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="the main job: baseline vs UncAD (both families) on the shipped real data, with figures",
-                       description="Evaluate the shipped checkpoints on real-val (or retrain them first with --train), print the "
+                       description="Evaluate the shipped checkpoints on --data (default real-val; or retrain them first with "
+                       "--train), print the "
                        "comparison tables (seed mean ± spread, and a paired UncAD − baseline difference per family with a block-bootstrap "
                        "95 % interval) and write BEV figures into runs/demo/.")
     p.add_argument("--train", action="store_true", help="retrain the models from configs/ first (about 20 CPU-minutes per model, one thread each)")
@@ -269,9 +290,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoints", nargs="*", default=[], help="folders holding NAME/ checkpoints or NAME_seed*/ runs; several "
                    "folders = several seeds, reported as mean ± spread (default: the repository's checkpoints/)")
     p.add_argument("--configs", default=str(repo_root() / "configs"))
-    p.add_argument("--data", default="real-val")
-    p.add_argument("--perception", default="", choices=("", *PRESETS),
-                   help="degradation preset of the simulated sensor raster for the evaluation (default clear)")
+    p.add_argument("--data", default="real-val", help="split spec the models are scored on (default real-val; every heading and "
+                   "report names it), as for `uncad eval --data`")
+    add_perception_argument(p, "degradation preset of the simulated sensor raster for the evaluation")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--figures", type=int, default=6, help="number of BEV figures")
     p.add_argument("--threads", type=int, default=2)
@@ -279,8 +300,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--block", type=int, default=10, help="paired UncAD − baseline comparison: bootstrap resamples segments of this many "
                    "consecutive frames of a log (consecutive frames are correlated; 1 = per-sample bootstrap)")
     p.add_argument("--boot", type=int, default=10000, help="bootstrap draws of the paired comparison's 95 %% interval")
-    p.add_argument("--ignore-agents-behind", type=float, default=None, metavar="X",
-                   help="CAS/UCAS agent check leaves out agents whose centre starts behind x = X m (e.g. -2); default: every agent, as the reference")
+    add_selection_arguments(p)
+    # deprecated spelling of --selection ignore_agents_behind=X
+    p.add_argument("--ignore-agents-behind", type=float, default=None, help=argparse.SUPPRESS)
     p.add_argument("--oracle", action="store_true", help="also re-select each model's candidates with ground-truth map/agents "
                    "(analysis of the selection given perfect perception, not a model result; summary key \"oracle\")")
     p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")
