@@ -12,7 +12,8 @@ model:
     agent_query_init: dense
     map_dense_aux: true
     map_head_mode: sampling
-    plan_prior: cv
+    map_query_init: reader
+    plan_prior: ego_mlp
   anchors: fit
   allow_custom: false
 data:
@@ -42,7 +43,7 @@ optim:
   grad_clip: 10.0
 schedule:
   epochs: 0
-  max_steps: 1500
+  max_steps: 1000
 checkpoint:
   every_steps: 100
   keep_last: 1
