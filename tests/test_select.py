@@ -450,12 +450,23 @@ def oracle(traj, logits, pts, scale, map_logits, map_mask, boxes, agent_logits, 
                 L, W = cfg.ego_length * cfg.ego_scale, cfg.ego_width * cfg.ego_scale
                 ex = p[0] + cfg.ego_forward_offset * math.cos(yaws[t])
                 ey = p[1] + cfg.ego_forward_offset * math.sin(yaws[t])
+
+                def touch(ax, ay, ayaw, al, aw, cx, cy, cyaw, length, width):
+                    return any(inside(c, cx, cy, cyaw, length, width) for c in corners(ax, ay, ayaw, al, aw)) or any(
+                        inside(c, ax, ay, ayaw, al, aw) for c in corners(cx, cy, cyaw, length, width))
+
                 for a_track, a_yaws, al, aw in valid_agents:
                     ax, ay = a_track[t]
-                    if any(inside(c, ex, ey, yaws[t], L, W) for c in corners(ax, ay, a_yaws[t], al, aw)) or any(
-                        inside(c, ax, ay, a_yaws[t], al, aw) for c in corners(ex, ey, yaws[t], L, W)
-                    ):
-                        count += 1
+                    hit = touch(ax, ay, a_yaws[t], al, aw, ex, ey, yaws[t], L, W)
+                    if cfg.added_contact_only:
+                        # The ego standing at the origin (heading 0) for the whole horizon.
+                        s_margin = touch(ax, ay, a_yaws[t], al, aw, cfg.ego_forward_offset, 0.0, 0.0, L, W)
+                        s_foot = touch(ax, ay, a_yaws[t], al, aw, cfg.ego_forward_offset, 0.0, 0.0, cfg.ego_length, cfg.ego_width)
+                        if s_foot:
+                            hit = False
+                        elif s_margin:
+                            hit = touch(ax, ay, a_yaws[t], al, aw, ex, ey, yaws[t], cfg.ego_length, cfg.ego_width)
+                    count += int(hit)
             steps_ag.append(count)
         min_nll.append(best)
         unc.append(best < cfg.nll_threshold)
@@ -496,6 +507,8 @@ CONFIGS = {
     "sd": UCASConfig.sparsedrive(),
     "cas": UCASConfig.cas(),
     "always_clear": UCASConfig.vad(clear_all_flagged="always", nll_threshold=4.0),
+    "sd_added_contact": UCASConfig.sparsedrive(added_contact_only=True),
+    "vad_added_contact_small_box": UCASConfig.vad(added_contact_only=True, ego_scale=0.8),
 }
 
 
@@ -586,3 +599,97 @@ def test_planner_passes_ignore_agents_behind_to_its_selection():
     assert create_model("sparsedrive_base_tiny").selection_config().ignore_agents_behind is None
     cfg = create_model("sparsedrive_base_tiny", ignore_agents_behind=-2.0).selection_config()
     assert cfg.ignore_agents_behind == -2.0 and cfg.use_agents and not cfg.use_boundary
+
+
+# --------------------------------------------------------------------------------------------
+# Added contact (added_contact_only): the stopped-ego effect. SparseDrive's box: footprint
+# 4.08 x 1.73 m, x in [-1.64, 2.44], |y| <= 0.865 (centre 0.4 m ahead of the waypoint); enlarged
+# x 1.2: x in [-2.048, 2.848], |y| <= 1.038.
+
+SD_AGENTS = UCASConfig.cas()
+SD_ADDED = replace(SD_AGENTS, added_contact_only=True)
+STOP = torch.zeros(6, 2, dtype=torch.float64)
+
+
+def _stop_and_go(speed=2.0):
+    """Candidate 0 stands still, candidate 1 drives along +x; the planner prefers the stop."""
+    return torch.stack([STOP, straight(1, speed)[0]])[None], torch.tensor([[1.0, 0.0]], dtype=torch.float64)
+
+
+def test_stop_is_not_vetoed_by_a_car_queued_behind_or_a_truck_passing_beside():
+    traj, logits = _stop_and_go()
+    # A car queued 0.3 m behind the footprint (its front at x = -1.94, inside the enlarged box,
+    # which reaches -2.048) and a truck 0.1 m beside it (its near side at y = 0.965 < 1.038),
+    # passing at 1 m/step: both inside the margin, neither touches the footprint.
+    queued = [-1.94 - 2.25, 0.0, 0.0, 4.5, 1.9]
+    truck = [0.0, 0.865 + 0.1 + 1.25, 0.0, 10.0, 2.5]
+    ag = agents_of([queued, truck], [[queued[:2]] * 6, [[truck[0] + k, truck[1]] for k in range(1, 7)]])
+    ref = select_trajectory(traj, logits, None, ag, SD_AGENTS)
+    # Both neighbours "hit" the stop at every step; the moving plan only grazes the truck's
+    # margin while it overtakes it, so the reference picks the moving plan.
+    assert ref.agent_hits[0].tolist() == [12, 6] and int(ref.index) == 1
+    added = select_trajectory(traj, logits, None, ag, SD_ADDED)
+    assert added.agent_hits[0].tolist() == [0, 0] and int(added.index) == 0  # the stop stands
+
+
+def test_a_car_on_the_path_still_vetoes_a_moving_candidate():
+    traj, logits = _stop_and_go()
+    logits = -logits  # now the planner prefers driving on
+    parked = [12.0, 0.0, 0.0, 4.5, 1.9]  # on the moving candidate's path, far from the standing ego
+    ag = agents_of([parked], [[parked[:2]] * 6])
+    ref = select_trajectory(traj, logits, None, ag, SD_AGENTS)
+    added = select_trajectory(traj, logits, None, ag, SD_ADDED)
+    assert ref.agent_hits[0, 1] > 0 and torch.equal(added.agent_hit_steps, ref.agent_hit_steps)
+    assert int(added.index) == int(ref.index) == 0
+    # Two moving candidates, one into the car and one a lane to the left: the free one is kept.
+    two = straight(2, lateral=3.5)[None]
+    sel = select_trajectory(two, torch.tensor([[1.0, 0.0]], dtype=torch.float64), None, ag, SD_ADDED)
+    assert sel.agent_hits[0, 0] > 0 and sel.agent_hits[0, 1] == 0 and int(sel.index) == 1
+
+
+def test_driving_into_a_car_queued_inside_the_margin_is_still_vetoed():
+    # A car 0.3 m ahead of the footprint (rear at x = 2.74 < 2.848): the standing ego's enlarged
+    # box touches it, its footprint does not. The moving candidate's footprint runs into it (a
+    # contact the stop does not have), the stop's footprint does not.
+    traj, logits = _stop_and_go()
+    logits = -logits
+    ahead = [2.74 + 2.25, 0.0, 0.0, 4.5, 1.9]
+    ag = agents_of([ahead], [[ahead[:2]] * 6])
+    ref = select_trajectory(traj, logits, None, ag, SD_AGENTS)
+    # The reference charges the stop at all 6 steps and the moving plan only while it overlaps
+    # the car (steps 1-4, it then "passes through"): it picks driving into the car ahead.
+    assert ref.agent_hits[0].tolist() == [6, 4] and int(ref.index) == 1
+    added = select_trajectory(traj, logits, None, ag, SD_ADDED)
+    assert added.agent_hits[0].tolist() == [0, 4] and int(added.index) == 0
+
+
+def test_contact_a_standing_ego_would_have_is_charged_to_no_candidate():
+    # A car closing from behind at 3 m/step (centre -8 + 3k, 4 m long) drives through the
+    # standing ego at steps 2-4. A slow candidate (0.5 m/step) overlaps it at steps 2-5; at step 5
+    # only because it moved ahead into the car's path: that step alone is charged.
+    slow = torch.stack([STOP, straight(1, 0.5)[0]])[None]
+    chaser = [-8.0, 0.0, 0.0, 4.0, 2.0]
+    ag = agents_of([chaser], [[[-8.0 + 3.0 * k, 0.0] for k in range(1, 7)]])
+    zero = torch.zeros(1, 2, dtype=torch.float64)
+    ref = select_trajectory(slow, zero, None, ag, SD_AGENTS)
+    assert ref.agent_hit_steps[0].tolist() == [[0, 1, 1, 1, 0, 0], [0, 1, 1, 1, 1, 0]]
+    added = select_trajectory(slow, zero, None, ag, SD_ADDED)
+    assert added.agent_hit_steps[0].tolist() == [[0] * 6, [0, 0, 0, 0, 1, 0]]
+
+
+def test_a_standing_candidate_never_collides_with_added_contact():
+    gen = torch.Generator().manual_seed(11)
+    traj, logits, mp, ag, map_mask, agent_mask = random_batch(gen, B=16)
+    traj[:, 0] = 0.0  # candidate 0 stands still in every frame
+    for cfg in (UCASConfig.vad(added_contact_only=True), UCASConfig.sparsedrive(added_contact_only=True)):
+        sel = select_trajectory(traj, logits, mp, ag, cfg, map_mask=map_mask, agent_mask=agent_mask)
+        ref = select_trajectory(traj, logits, mp, ag, replace(cfg, added_contact_only=False), map_mask=map_mask, agent_mask=agent_mask)
+        assert (sel.agent_hits[:, 0] == 0).all() and (ref.agent_hits[:, 0] > 0).any()
+        # Added contact only removes hits, never adds one.
+        assert (sel.agent_hit_steps <= ref.agent_hit_steps).all() and (sel.agent_hits < ref.agent_hits).any()
+
+
+def test_added_contact_only_is_validated():
+    with pytest.raises(ConfigError, match="added_contact_only"):
+        UCASConfig(added_contact_only="yes")
+    assert UCASConfig.vad().added_contact_only is False and UCASConfig.sparsedrive().added_contact_only is False

@@ -15,6 +15,32 @@ implementation differs from the authors' released code.
 3. Agents (``use_agents``): one count per (agent, step) pair where the ego box and the agent's
    top-1 predicted box overlap (corner-in-box test both ways).
 
+Added contact (``added_contact_only``, off in the reference settings). The ego box of the agent
+check is the footprint enlarged by ``ego_scale``: a safety margin. A neighbour queued 0.3 m
+behind a stopped ego, or a truck passing beside it, is already inside that margin before any
+plan starts, so the reference check charges the *stopped* candidate one hit per step and
+prefers a moving one, which may then drive into the car ahead. No plan can keep a margin that
+the present already violates, and standing still cannot cause a contact that standing still
+would not have. So the option compares each candidate with the counterfactual of an ego that
+stands at its t = 0 pose (the origin, heading +x, the same forward offset) for the whole
+horizon. For each agent and step t:
+
+- the agent's box at t is clear of the standing ego's enlarged box: the reference test (the
+  candidate's enlarged box);
+- it overlaps the standing enlarged box but not the standing footprint (``ego_length`` ×
+  ``ego_width``, unscaled, the footprint the CR metric uses): the margin is void for this pair
+  and the candidate's footprint is tested instead;
+- it overlaps the standing footprint: the contact happens whatever the ego does, so no
+  candidate is charged for it.
+
+Consequences, each tested: a candidate that stands still (its boxes are those of the standing
+ego) never collides; for an agent that never comes near the standing ego nothing changes, so a
+moving candidate is still vetoed by a car on its path; a candidate that drives from inside the
+margin into a neighbour's footprint (into the car queued 0.3 m ahead) is still vetoed. What is
+given up: a candidate is no longer rewarded for moving out of the way of an agent predicted to
+drive into the standing ego (a car closing from behind); such predictions are mostly false
+detections (docs/findings.md, point 4), and the collision would not be the ego's doing.
+
 Everything is batched over samples and candidates; nothing assumes ``B == 1`` and no input
 tensor is modified. All positions are metres in the ego frame (x forward, y left).
 """
@@ -64,6 +90,13 @@ class UCASConfig:
     # penalising those pushes selection towards faster plans although the ego is not at fault.
     # None (the reference behaviour) checks every agent.
     ignore_agents_behind: Optional[float] = None
+    # Charge each candidate only for the agent contact its own motion adds to standing still
+    # (module docstring, "Added contact"): an agent that would already touch the enlarged box of an ego
+    # standing at its t = 0 pose is tested against the unscaled footprint instead, and one that
+    # would touch the footprint itself is not counted. A stationary candidate then never collides,
+    # a moving one is still vetoed by anything it drives into. False (the reference) counts every
+    # overlap of the enlarged box.
+    added_contact_only: bool = False
     # A track whose last position is closer than this to its start keeps its start heading.
     static_displacement: float = 0.6
     ego_length: float = 4.084
@@ -82,6 +115,8 @@ class UCASConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"UCASConfig.{name}: expected a finite number >= 0, got {v!r}")
+        if not isinstance(self.added_contact_only, bool):
+            raise ConfigError(f"UCASConfig.added_contact_only: expected True or False, got {self.added_contact_only!r}")
         if not self.penalty < 0:
             raise ConfigError(f"UCASConfig.penalty: expected a negative number, got {self.penalty!r}")
 
@@ -209,6 +244,11 @@ def _corners_inside(corners: torch.Tensor, center: torch.Tensor, yaw: torch.Tens
     return ((u <= hl) & (u >= -hl) & (v <= hw) & (v >= -hw)).any(-1)
 
 
+def _boxes_touch(c1, yaw1, len1, wid1, c2, yaw2, len2, wid2) -> torch.Tensor:
+    """Oriented boxes overlap (a corner of either inside the other, edges included) -> ``[...]``."""
+    return _corners_inside(_corners(c1, yaw1, len1, wid1), c2, yaw2, len2, wid2) | _corners_inside(_corners(c2, yaw2, len2, wid2), c1, yaw1, len1, wid1)
+
+
 def _segments_cross(a0: torch.Tensor, a1: torch.Tensor, b0: torch.Tensor, b1: torch.Tensor) -> torch.Tensor:
     """Segments ``a0->a1`` and ``b0->b1`` (``[..., 2]``, broadcast) meet, endpoints included.
 
@@ -334,8 +374,10 @@ def _agent_terms(traj, agents, agent_mask, config):
 
     # Two boxes can only touch when their centres are closer than the sum of their half
     # diagonals: test that densely over [B, N, A, T], then run the exact corner test on those
-    # pairs only (few in real scenes).
-    r_e = 0.5 * math.hypot(config.ego_length * config.ego_scale, config.ego_width * config.ego_scale)
+    # pairs only (few in real scenes). The added-contact rule may test the unscaled footprint,
+    # which is the larger box when ego_scale < 1.
+    grow = max(config.ego_scale, 1.0) if config.added_contact_only else config.ego_scale
+    r_e = 0.5 * math.hypot(config.ego_length * grow, config.ego_width * grow)
     r_a = 0.5 * torch.hypot(a_len, a_wid)  # [B, A, T]
     gap = (e_center[:, :, None] - future[:, None]).square().sum(-1)  # [B, N, A, T]
     reach = (r_a[:, None] + r_e) * (1 + 1e-6) + 1e-6  # slack: the exact test decides edge contact
@@ -345,8 +387,17 @@ def _agent_terms(traj, agents, agent_mask, config):
     ac, ay, al, aw = future[b, a, t], a_yaw[b, a, t], a_len[b, a, t], a_wid[b, a, t]
     e_len = ec.new_tensor(config.ego_length * config.ego_scale).expand_as(ey)
     e_wid = ec.new_tensor(config.ego_width * config.ego_scale).expand_as(ey)
-    hit = _corners_inside(_corners(ac, ay, al, aw), ec, ey, e_len, e_wid)
-    hit = hit | _corners_inside(_corners(ec, ey, e_len, e_wid), ac, ay, al, aw)
+    hit = _boxes_touch(ac, ay, al, aw, ec, ey, e_len, e_wid)
+    if config.added_contact_only:
+        # The standing ego (origin, heading 0) against every agent box [B, A, T], enlarged and
+        # unscaled; then each near pair keeps only the contact that standing would not have.
+        s_yaw = torch.zeros_like(a_yaw)
+        s_center = torch.stack([torch.full_like(a_yaw, config.ego_forward_offset), s_yaw], -1)
+        foot_len, foot_wid = torch.full_like(a_yaw, config.ego_length), torch.full_like(a_yaw, config.ego_width)
+        s_margin = _boxes_touch(future, a_yaw, a_len, a_wid, s_center, s_yaw, foot_len * config.ego_scale, foot_wid * config.ego_scale)
+        s_foot = _boxes_touch(future, a_yaw, a_len, a_wid, s_center, s_yaw, foot_len, foot_wid)
+        foot = _boxes_touch(ac, ay, al, aw, ec, ey, foot_len[b, a, t], foot_wid[b, a, t])
+        hit = torch.where(s_margin[b, a, t], foot, hit) & ~s_foot[b, a, t]
     steps = torch.zeros((B, N, T), dtype=torch.long, device=traj.device)
     steps.index_put_((b, n, t), hit.long(), accumulate=True)
     return steps, valid.any(-1)

@@ -95,6 +95,9 @@ class PlannerConfig:
     # Selection only (no weights): leave agents starting behind this x (metres, ego frame) out of
     # the CAS/UCAS agent check; None = every agent, as the reference (uncad.select.UCASConfig).
     ignore_agents_behind: Optional[float] = None
+    # Selection only: charge each candidate only for the agent contact its motion adds to standing
+    # still (uncad.select.UCASConfig.added_contact_only); False = the reference agent check.
+    added_contact_only: bool = False
     dim: int = 64
     layers: int = 2
     heads: int = 2
@@ -255,7 +258,8 @@ class Planner(nn.Module):
         from ..select import UCASConfig
 
         base = UCASConfig.vad() if self.family == "vad" else UCASConfig.sparsedrive()
-        base = dataclasses.replace(base, ignore_agents_behind=self.config.ignore_agents_behind)
+        base = dataclasses.replace(base, ignore_agents_behind=self.config.ignore_agents_behind,
+                                   added_contact_only=self.config.added_contact_only)
         if self.config.ucas:
             return base
         if self.config.cas:
