@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from uncad.errors import ContractError
-from uncad.metrics.compare import paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
+from uncad.metrics.compare import log_time_segment_ids, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
 from uncad.metrics.results import MetricResult, ProtocolConfig, aggregate
 
 
@@ -165,3 +165,17 @@ def test_paired_table_rows_and_scales():
     assert lines[2] == "| vad | CR (%) | 2.00 | 1.00 | -1.00 | [-1.00, -1.00] | 1.000 |"
     assert lines[3] == "| vad | DE (m) | 1.00 | 1.25 | +0.25 | [+0.25, +0.25] | 0.000 |"
     assert "10-sample segments" in md and "100 bootstrap draws" in md and "20/2" in md
+
+
+def test_log_time_segments_put_simultaneous_views_of_one_log_together():
+    scenes = ["log-a", "log-a~car1", "log-a~car2", "log-a~car1", "log-b~car1", "log-b"]
+    times = [0.0, 1.0, 4.9, 5.0, 1.0, 12.0]
+    ids = log_time_segment_ids(scenes, times, 5.0)
+    # log-a window 0 holds the ego and both cars; log-a 5-10 s, log-b 0-5 s and 10-15 s are blocks of their own
+    assert ids[0] == ids[1] == ids[2] and len({ids[0], ids[3], ids[4], ids[5]}) == 4
+    assert ids.dtype == np.int64 and ids.shape == (6,)
+    assert log_time_segment_ids(["x"], [-0.5], 5.0).tolist() == [0]  # negative times still bin
+    with pytest.raises(ContractError, match="seconds"):
+        log_time_segment_ids(scenes, times, 0)
+    with pytest.raises(ContractError, match="finite timestamps"):
+        log_time_segment_ids(scenes, times[:2], 5.0)

@@ -11,6 +11,8 @@ overstate the confidence.
 * :func:`per_sample_stp3_avg`: the value each sample contributes to the ``stp3`` Avg column of
   :func:`~uncad.metrics.results.aggregate` (``values[mask].mean()`` is that column);
 * :func:`segment_ids`: block id per ``"<log>:<frame>"`` sample id;
+* :func:`log_time_segment_ids`: block id per (log, time window), for samples of many egos in one
+  log (``views:`` specs): simultaneous views of one street share a block;
 * :func:`paired_bootstrap`: mean difference (other − base), its 95 % percentile interval and the
   bootstrap shares of negative / positive differences;
 * :func:`paired_table`: Markdown rows (family, metric).
@@ -72,6 +74,26 @@ def segment_ids(sample_ids: Sequence[str], block: int) -> np.ndarray:
             out[i] = next_id + j // block
         next_id += (len(members) + block - 1) // block
     return out
+
+
+def log_time_segment_ids(scene_ids: Sequence[str], timestamps: Sequence[float], seconds: float) -> np.ndarray:
+    """Block id per sample: one block per (log, window of ``seconds`` of log time). A scene id's
+    log is the part before ``~`` (a vehicle view, :mod:`uncad.data.views`, is named
+    ``"<scene_id>~<agent_id>"``), so every vehicle seen in one window of a log falls in one
+    block: those views share the street, the traffic and the moment, and a bootstrap must not
+    draw them as independent. Windows are ``floor(timestamp / seconds)``; ids are numbered by
+    sorted (log, window). ``[N]`` int array in input order."""
+    if not (isinstance(seconds, (int, float)) and np.isfinite(seconds) and seconds > 0):
+        raise ContractError(f"log_time_segment_ids: seconds: expected a finite number > 0, got {seconds!r}")
+    t = np.asarray(timestamps, np.float64)
+    if t.shape != (len(scene_ids),) or not np.isfinite(t).all():
+        raise ContractError(f"log_time_segment_ids: expected {len(scene_ids)} finite timestamps, got shape {t.shape}")
+    if not len(t):
+        return np.zeros(0, np.int64)
+    _, log = np.unique(np.array([str(s).split("~")[0] for s in scene_ids]), return_inverse=True)
+    window = np.floor(t / seconds).astype(np.int64)
+    _, inv = np.unique(np.stack([log.reshape(-1), window], 1), axis=0, return_inverse=True)
+    return inv.reshape(-1).astype(np.int64)
 
 
 def _as_seeds(name: str, a: np.ndarray) -> np.ndarray:
@@ -158,4 +180,4 @@ def paired_table(rows: list[dict], block: int | None = None, n_boot: int | None 
     return "\n".join(lines)
 
 
-__all__ = ["PAIRED_METRICS", "per_sample_stp3_avg", "segment_ids", "paired_bootstrap", "paired_table"]
+__all__ = ["PAIRED_METRICS", "per_sample_stp3_avg", "segment_ids", "log_time_segment_ids", "paired_bootstrap", "paired_table"]
