@@ -51,6 +51,9 @@ PAIRS = {"vad": ("checkpoints/vad_base", "checkpoints/vad_uncad"),
          "sparsedrive": ("checkpoints/sparsedrive_base", "checkpoints/sparsedrive_uncad")}
 METRICS = {"collision_grid": ("CR", 100.0), "dacr": ("DACR", 100.0), "l2": ("DE", 1.0)}
 TARGETS = {"collision_grid": 0.01, "dacr": 0.005, "l2": 0.05}  # CR 1 point, DACR 0.5 point, DE 0.05 m
+# The paper's relative effects (VAD: CR −26 %, DACR −42 %): the absolute effect they mean on a set
+# is this share of the baseline's rate there.
+PAPER_RELATIVE = {"collision_grid": 0.26, "dacr": 0.42}
 Z95, Z80 = 1.959964, 0.841621
 SAMPLE_SECONDS = 0.5  # the sample builder's default stride: one sample per 0.5 s of log
 
@@ -104,7 +107,11 @@ def analyse(base: dict, unc: dict, metric: str, blocks: np.ndarray, n_boot: int)
     st["events_base_or_uncad"] = int(((base[metric][mask] > 0) | (unc[metric][mask] > 0)).sum())
     boot = paired_bootstrap(base[metric], unc[metric], mask, blocks, n_boot=n_boot)
     lo, hi = boot["ci95"]
-    st.update(ci95=[lo, hi], hw_boot=(hi - lo) / 2, hw_analytic=Z95 * st["se"])
+    st.update(ci95=[lo, hi], hw_boot=(hi - lo) / 2, hw_analytic=Z95 * st["se"], base=boot["base"], uncad=boot["other"])
+    rel = PAPER_RELATIVE.get(metric)
+    paper = rel * boot["base"] if rel is not None else None
+    st["paper_effect"] = paper
+    st["segments_hw_eq_paper"] = (Z95 * st["sd_seg"] / paper) ** 2 if paper and st["sd_seg"] > 0 else None
     target = TARGETS[metric]
     if st["sd_seg"] > 0:
         k50 = (Z95 * st["sd_seg"] / target) ** 2
@@ -126,7 +133,8 @@ def verify(base: dict, unc: dict, metric: str, blocks: np.ndarray, draws: int, n
     seg = np.unique(blocks[mask])
     k = len(seg)
     rng = np.random.default_rng(seed)
-    grid = sorted({g for g in (3, 5, 10, 20, 40, 80, 160) if g < k} | ({k // 2} if k >= 6 else set()))
+    # Subsets of at most half the set: larger ones share most of their segments with the full set.
+    grid = sorted({g for g in (3, 5, 10, 20, 40, 80, 160) if g <= k // 2} | ({k // 2} if k >= 6 else set()) | ({k - 1} if k < 20 else set()))
     rows = []
     for kk in grid:
         hws, extrap = [], []
@@ -193,10 +201,11 @@ def markdown(report: dict) -> str:
     for spec, rep in report["specs"].items():
         for scheme, rows in rep["schemes"].items():
             out += [f"### {spec} ({rep['num_samples']} samples; {scheme})", "",
-                    "| pair | metric | scored / segments | samples with an event | diff | 95 % CI (bootstrap) | half-width: bootstrap / 1.96·se "
-                    "| SD per sample | SD of a segment mean | design effect | resolvable now (hw) / at 80 % power | target "
-                    "| segments (samples) for hw = target | for 80 % power |",
-                    "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+                    "| pair | metric | scored / segments | samples with an event | baseline / UncAD | diff | 95 % CI (bootstrap) "
+                    "| half-width: bootstrap / 1.96·se | SD per sample | SD of a segment mean | design effect "
+                    "| resolvable now (hw) / at 80 % power | target | segments (samples) for hw = target | for 80 % power "
+                    "| paper's relative effect here | segments for hw = it |",
+                    "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
             for key, r in rows.items():
                 fam, metric = key.split("/")
                 lab, sc = METRICS[metric]
@@ -205,12 +214,15 @@ def markdown(report: dict) -> str:
                 def seg(k, s):
                     return "–" if k is None else f"{np.ceil(k):.0f} ({np.ceil(s):.0f})"
 
-                out.append(f"| {fam} | {lab} | {r['n']} / {r['k']} | {r['events_base_or_uncad']} | {_f(r['mean'], sc, '{:+.2f}')} | "
+                paper = "–" if r.get("paper_effect") is None else f"{_f(r['paper_effect'], sc)}{unit}"
+                k_paper = "–" if r.get("segments_hw_eq_paper") is None else f"{np.ceil(r['segments_hw_eq_paper']):.0f}"
+                out.append(f"| {fam} | {lab} | {r['n']} / {r['k']} | {r['events_base_or_uncad']} | {_f(r['base'], sc)} / {_f(r['uncad'], sc)} | "
+                           f"{_f(r['mean'], sc, '{:+.2f}')} | "
                            f"[{_f(r['ci95'][0], sc, '{:+.2f}')}, {_f(r['ci95'][1], sc, '{:+.2f}')}] | {_f(r['hw_boot'], sc)} / "
                            f"{_f(r['hw_analytic'], sc)} | {_f(r['sd_sample'], sc)} | {_f(r['sd_seg'], sc)} | "
                            f"{_f(r['design_effect'], 1.0, '{:.1f}')} | {_f(r['resolvable_now'], sc)} / {_f(r['resolvable_now_80_power'], sc)}"
                            f"{unit} | {_f(r['target'], sc)}{unit} | {seg(r['segments_hw_eq_target'], r['samples_hw_eq_target'] or 0)} | "
-                           f"{seg(r['segments_80_power'], r['samples_80_power'] or 0)} |")
+                           f"{seg(r['segments_80_power'], r['samples_80_power'] or 0)} | {paper} | {k_paper} |")
             out.append("")
         for key, rows in rep.get("verify", {}).items():
             fam, metric = key.split("/")

@@ -46,8 +46,8 @@ import torch
 from . import checkpoint as ck
 from .batch import collate
 from .config import load_config, repo_root
-from .eval import (EvalConfig, calibration_table, comparison_table, load_data, load_planner, mean_spread, perception_table, predict,
-                   score, write_report)
+from .eval import (REFERENCE_AGENT_CHECK_HELP, EvalConfig, calibration_table, comparison_table, load_data, load_planner, mean_spread,
+                   perception_table, predict, score, write_report)
 from .metrics.compare import PAIRED_METRICS, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
 from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
 from .metrics.planning import PlanningTargets
@@ -249,6 +249,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         roots = [Path(r) for r in args.checkpoints] or [root / "checkpoints"]
         checkpoints = {n: find_checkpoints(roots, n) for n in names}
     overrides = {} if args.ignore_agents_behind is None else {"ignore_agents_behind": args.ignore_agents_behind}
+    if args.reference_agent_check:
+        overrides["added_contact_only"] = False
     run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit, overrides=overrides,
              block=args.block, n_boot=args.boot, oracle=args.oracle, oracle_scale=args.oracle_scale, perception=args.perception,
              with_baselines=not args.no_baselines, ego_mlp=args.ego_mlp or None)
@@ -281,6 +283,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--boot", type=int, default=10000, help="bootstrap draws of the paired comparison's 95 %% interval")
     p.add_argument("--ignore-agents-behind", type=float, default=None, metavar="X",
                    help="CAS/UCAS agent check leaves out agents whose centre starts behind x = X m (e.g. -2); default: every agent, as the reference")
+    p.add_argument("--reference-agent-check", action="store_true", help=REFERENCE_AGENT_CHECK_HELP)
     p.add_argument("--oracle", action="store_true", help="also re-select each model's candidates with ground-truth map/agents "
                    "(analysis of the selection given perfect perception, not a model result; summary key \"oracle\")")
     p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")

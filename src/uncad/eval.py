@@ -48,6 +48,11 @@ from .scene import Command
 from .sim.perception import PRESETS
 
 
+REFERENCE_AGENT_CHECK_HELP = ("CAS/UCAS agent check as in the authors' code: every overlap of the enlarged ego box counts, also the "
+                              "neighbours a stopped ego already has (default: only the contact a candidate's own motion adds, "
+                              "UCASConfig.added_contact_only; docs/ucas.md)")
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     """``batch_size`` of inference; ``protocols`` to aggregate under; ``seed`` of the data's
@@ -390,7 +395,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     EvalConfig(batch_size=args.batch_size)  # bad arguments and an unwritable --out: one line before the work
     prepare_out(args.out, "eval")
     folder = ck.resolve(args.checkpoint)
-    model, state = load_planner(folder)
+    model, state = load_planner(folder, **({"added_contact_only": False} if args.reference_agent_check else {}))
     from .data.sources import image_size_of
 
     samples = load_data(args.data, args.seed, args.limit, image_size_of(state["model"]["name"], state["model"]["overrides"]),
@@ -477,6 +482,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--oracle", action="store_true", help="also re-select the planner's candidates with ground-truth map/agents "
                    "(an analysis of the selection, not a model result): report.json key \"oracle\" and a report.md section")
     p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")
+    p.add_argument("--reference-agent-check", action="store_true", help=REFERENCE_AGENT_CHECK_HELP)
     p.add_argument("--baselines", action="store_true", help="also score the ego-status baselines (constant velocity, ego-status MLP) "
                    "on the same samples: rows of the printed tables, report.json key \"baselines\"")
     p.add_argument("--ego-mlp", default="", metavar="DIR",
