@@ -693,3 +693,15 @@ def test_added_contact_only_is_validated():
     with pytest.raises(ConfigError, match="added_contact_only"):
         UCASConfig(added_contact_only="yes")
     assert UCASConfig.vad().added_contact_only is False and UCASConfig.sparsedrive().added_contact_only is False
+
+
+def test_planners_select_with_added_contact_by_default_and_the_reference_stays_reachable():
+    from uncad.model.registry import create_model
+
+    for name in ("vad_uncad_tiny", "sparsedrive_uncad_tiny", "sparsedrive_base_tiny"):
+        cfg = create_model(name).selection_config()
+        assert cfg.added_contact_only and cfg.use_agents
+        ref = create_model(name, added_contact_only=False).selection_config()
+        family = UCASConfig.vad() if name.startswith("vad") else UCASConfig.sparsedrive()
+        # The reference setting is exactly the preset (with CAS's map checks off for the baseline).
+        assert replace(ref, use_uncertainty=family.use_uncertainty, use_boundary=family.use_boundary) == family

@@ -96,8 +96,11 @@ class PlannerConfig:
     # the CAS/UCAS agent check; None = every agent, as the reference (uncad.select.UCASConfig).
     ignore_agents_behind: Optional[float] = None
     # Selection only: charge each candidate only for the agent contact its motion adds to standing
-    # still (uncad.select.UCASConfig.added_contact_only); False = the reference agent check.
-    added_contact_only: bool = False
+    # still (uncad.select.UCASConfig.added_contact_only), so neighbours already inside the enlarged
+    # box do not veto a stopped ego. On by default: on the training data (real-train +
+    # views:real-train) it lowered CR by 0.09-0.10 points and DE by 0.05 m for every shipped model
+    # with a selection (scripts/ucas_stopped_ego.py, docs/ucas.md). False = the reference check.
+    added_contact_only: bool = True
     dim: int = 64
     layers: int = 2
     heads: int = 2
