@@ -1,6 +1,7 @@
 # SparseDrive-style + UncAD: MUE, UGPnP, UCAS.
 # Small CPU size (D=64, 2 layers). Trained by `uncad demo --train` (or `uncad train configs/sparsedrive_uncad.yaml`);
-# the shipped checkpoints/sparsedrive_uncad was trained with exactly this file, seed 0.
+# NOTE: the shipped checkpoints/sparsedrive_uncad is still the round-1 model (this file at commit 6c50307, the
+# constant-velocity prior, 1,500 steps); its retraining with this round-2 recipe is under way (docs/training_recipe.md).
 name: sparsedrive_uncad
 out_dir: runs/train
 seed: 0
@@ -10,12 +11,19 @@ model:
   overrides:
     # The CPU training recipe (docs/training_recipe.md): 2 encoder stages (30 x 15 BEV cells of
     # 2 m), CenterNet-style dense agent proposals, a dense map segmentation
-    # auxiliary loss, map features sampled at the element points, constant-velocity plan prior.
+    # auxiliary loss, map features sampled at the element points; the first 25 map queries start
+    # on what the no-learning raster reader traces in the input; plan modes are offsets from a
+    # frozen ego-status MLP fitted on the training set, and their scores start at each
+    # mode's winner log-frequency.
     encoder_stages: 2
     agent_query_init: dense
     map_dense_aux: true
     map_head_mode: sampling
-    plan_prior: cv
+    map_query_init: reader
+    plan_prior: ego_mlp
+    plan_score_prior: true
+    # mode scores by softmax cross-entropy on the winner: the ranking the top plan and UCAS read
+    loss: {plan_cls_loss: ce}
   anchors: fit
 data:
   # Real driving first: the 263 real-train samples listed four times, every tracked vehicle of
@@ -34,7 +42,7 @@ optim:
   grad_clip: 10.0
 schedule:
   epochs: 0
-  max_steps: 1500  # x 16 = 24,000 samples (~1.7 passes); ~20 CPU-minutes per model on one thread
+  max_steps: 1000  # x 16 = 16,000 samples (~1.3 passes); ~17 CPU-minutes per model on one thread
 checkpoint:
   every_steps: 100
   keep_last: 1
@@ -43,3 +51,8 @@ log:
   every_steps: 10
   tensorboard: true
   progress: false
+selection:
+  # The plan selection that validation runs and the checkpoints start from (uncad.selection,
+  # docs/ucas.md): own = as the model's switches say (UCAS), with the family's UCAS
+  # thresholds; add any UCASConfig key (e.g. nll_threshold: 3.0) to change one.
+  rule: own

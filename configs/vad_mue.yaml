@@ -11,12 +11,15 @@ model:
     mue: true
     # The CPU training recipe (docs/training_recipe.md): 2 encoder stages (30 x 15 BEV cells of
     # 2 m), CenterNet-style dense agent proposals, a dense map segmentation
-    # auxiliary loss, map features sampled at the element points, constant-velocity plan prior.
+    # auxiliary loss, map features sampled at the element points; the first 25 map queries start
+    # on what the no-learning raster reader traces in the input; plan modes are offsets from a
+    # frozen ego-status MLP fitted on the training set.
     encoder_stages: 2
     agent_query_init: dense
     map_dense_aux: true
     map_head_mode: sampling
-    plan_prior: cv
+    map_query_init: reader
+    plan_prior: ego_mlp
   anchors: fit
 data:
   # Real driving first: the 263 real-train samples listed four times, every tracked vehicle of
@@ -35,7 +38,7 @@ optim:
   grad_clip: 10.0
 schedule:
   epochs: 0
-  max_steps: 1500  # x 16 = 24,000 samples (~1.7 passes); ~20 CPU-minutes per model on one thread
+  max_steps: 1000  # x 16 = 16,000 samples (~1.3 passes); ~17 CPU-minutes per model on one thread
 checkpoint:
   every_steps: 100
   keep_last: 1
@@ -44,3 +47,8 @@ log:
   every_steps: 10
   tensorboard: true
   progress: false
+selection:
+  # The plan selection that validation runs and the checkpoints start from (uncad.selection,
+  # docs/ucas.md): own = as the model's switches say (the top-scored plan), with the family's UCAS
+  # thresholds; add any UCASConfig key (e.g. nll_threshold: 3.0) to change one.
+  rule: own

@@ -595,9 +595,12 @@ def test_agents_behind_can_be_left_out_of_the_agent_check():
 
 def test_planner_passes_ignore_agents_behind_to_its_selection():
     from uncad.model.registry import create_model
+    from uncad.selection import SelectionConfig, apply_selection
 
-    assert create_model("sparsedrive_base_tiny").selection_config().ignore_agents_behind is None
-    cfg = create_model("sparsedrive_base_tiny", ignore_agents_behind=-2.0).selection_config()
+    model = create_model("sparsedrive_base_tiny")
+    assert model.selection_config().ignore_agents_behind is None
+    apply_selection(model, SelectionConfig(ignore_agents_behind=-2.0))
+    cfg = model.selection_config()
     assert cfg.ignore_agents_behind == -2.0 and cfg.use_agents and not cfg.use_boundary
 
 
@@ -697,11 +700,15 @@ def test_added_contact_only_is_validated():
 
 def test_planners_select_with_added_contact_by_default_and_the_reference_stays_reachable():
     from uncad.model.registry import create_model
+    from uncad.selection import SelectionConfig, apply_selection, load_selection
 
     for name in ("vad_uncad_tiny", "sparsedrive_uncad_tiny", "sparsedrive_base_tiny"):
-        cfg = create_model(name).selection_config()
+        model = create_model(name)
+        cfg = model.selection_config()
         assert cfg.added_contact_only and cfg.use_agents
-        ref = create_model(name, added_contact_only=False).selection_config()
+        assert load_selection("", ["added_contact_only=false"]) == SelectionConfig(added_contact_only=False)  # the flag form
+        apply_selection(model, SelectionConfig(added_contact_only=False))
+        ref = model.selection_config()
         family = UCASConfig.vad() if name.startswith("vad") else UCASConfig.sparsedrive()
         # The reference setting is exactly the preset (with CAS's map checks off for the baseline).
         assert replace(ref, use_uncertainty=family.use_uncertainty, use_boundary=family.use_boundary) == family

@@ -1,7 +1,8 @@
 """``uncad eval`` and ``uncad ablate``: the paper's tables from a checkpoint and a data split.
 
 ``evaluate(planner, samples)`` runs the planner batched, selects one trajectory per sample
-(UCAS, CAS or the top score, as the planner's switches say) and scores it:
+(UCAS, CAS or the top score: the checkpoint's selection, changed by ``--selection``, see
+:mod:`uncad.selection`) and scores it:
 
 * Table 1 layout: DE (L2, m), CR (%), DACR (%) at 1 s / 2 s / 3 s and Avg, under each protocol
   named in the table (``stp3``: the VAD/SparseDrive/UncAD convention; ``uniad``);
@@ -10,7 +11,9 @@
 * Table 2 / Fig. 3: each metric again over turning (command LEFT/RIGHT) and straight samples;
 * map AP and uncertainty calibration of the map head (where the metrics package has them).
 
-Reports are plain dicts written as ``report.json`` + ``report.md``. ``--oracle`` adds
+Reports are plain dicts written as ``report.json`` + ``report.md`` (rates as fractions 0-1 with
+``"unit": "fraction"``, tables in percent; ``report["selection"]`` records the rule and
+thresholds that ran). ``--oracle`` adds
 ``report["oracle"]`` (:func:`uncad.oracle.oracle_selection`: the planner's candidates re-selected
 with ground-truth perception, an analysis of the selection, not a model result) and its own
 section of ``report.md``.
@@ -31,26 +34,21 @@ import numpy as np
 import torch
 
 from . import checkpoint as ck
-from .data.sources import collate_fn_of, load_data  # noqa: F401 (load_data lived here)
+from .data.sources import add_perception_argument, collate_fn_of, evaluation_perception, load_data  # noqa: F401 (load_data lived here)
 from .evaluate import save_predictions
 from .metrics.calibration import CalibrationConfig, calibration, match_points
 from .metrics.detection import DetectionConfig, detection_metrics, gt_visibility, visible_in_raster  # noqa: F401
 from .metrics.map import MapAPConfig, map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
 from .metrics.report import DETECTION_COLUMNS, PLANNING_METRICS, PROTOCOL_NOTES, SUBSETS, TABLE_METRICS, perception_table
-from .metrics.report import planning_results, planning_tables
+from .metrics.report import UNITS, calibration_section, fmt_percent, map_ap_section, planning_results, planning_tables, unscorable_notes
 from .metrics.report import fmt_fraction as _frac, fmt_scaled as _fmt, subset_result as _subset  # noqa: F401 (they lived here)
 from .metrics.results import Aggregate, Protocol
 from .metrics.tables import format_table
 from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import prepare_out
 from .scene import Command
-from .sim.perception import PRESETS
-
-
-REFERENCE_AGENT_CHECK_HELP = ("CAS/UCAS agent check as in the authors' code: every overlap of the enlarged ego box counts, also the "
-                              "neighbours a stopped ego already has (default: only the contact a candidate's own motion adds, "
-                              "UCASConfig.added_contact_only; docs/ucas.md)")
+from .selection import add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
 
 
 @dataclass(frozen=True)
@@ -168,6 +166,7 @@ def score(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig(), 
         results_out.update(results)
     turning = np.isin(pred.command, [int(Command.LEFT), int(Command.RIGHT)])
     report = {
+        "units": UNITS,
         "num_samples": len(samples),
         "num_turning": int(turning.sum()),
         "num_straight": int((~turning).sum()),
@@ -260,6 +259,7 @@ def comparison_table(rows: dict[str, dict], protocol: str = "stp3", subset: str 
     n = next(iter(rows.values()))["planning"][protocol][subset][metrics[0]]["num_scored"] if rows else 0
     lines.append("")
     lines.append(f"{PROTOCOL_NOTES[protocol]}; subset {subset}, {n} scored samples; CR = grid variant, DACR = axis-aligned footprint.")
+    lines += unscorable_notes(rows, protocol, subset, metrics)
     return "\n".join(lines)
 
 
@@ -308,20 +308,18 @@ def report_markdown(report: dict, title: str) -> str:
         out += ["", f"## {subset} samples", "", format_table(aggs)]
     ap = report.get("map_ap")
     if ap:
-        out += ["", "## Map (Chamfer AP, thresholds " + ", ".join(next(iter(ap["ap"].values()), {}).keys()) + " m)", "",
-                "| class | AP (%) | GT elements |", "|---|---:|---:|"]
-        out += [f"| {c} | {_fmt(v, 100)} | {ap['num_gt'].get(c, 0)} |" for c, v in ap["ap_class"].items()]
-        out.append(f"| mean | {_fmt(ap['mean_ap'], 100)} | |")
+        out += map_ap_section(ap)
     det = report.get("detection")
     if det:
-        out += ["", f"## Agent detection (centre distance; fractions 0-1; counted at agent score "
+        pct = fmt_percent
+        out += ["", f"## Agent detection (centre distance; percent; counted at agent score "
                 f"{'≥' if det['score_inclusive'] else '>'} {det['score_threshold']:g})", "",
-                f"recall@2m over visible GT agents {_frac(det['recall_2m'])} ({det['num_gt_visible']} visible), "
+                f"recall@2m over visible GT agents {pct(det['recall_2m'])} % ({det['num_gt_visible']} visible), "
                 "over all GT agents in the ROI "
-                f"{_frac(det['recall_2m_all'])} ({det['num_gt']}); precision@2m {_frac(det['precision_2m'])} ({det['num_tp']} of "
-                f"{det['num_pred_kept']} kept predictions); mAP {_frac(det['mean_ap'])}.", "",
-                "| class | AP 0.5 m | 1 m | 2 m | 4 m | mean | GT agents |", "|---|---:|---:|---:|---:|---:|---:|"]
-        out += [f"| {c} | " + " | ".join(_frac(v) for v in det["ap"][c].values()) + f" | {_frac(v)} | {det['num_gt_class'][c]} |"
+                f"{pct(det['recall_2m_all'])} % ({det['num_gt']}); precision@2m {pct(det['precision_2m'])} % ({det['num_tp']} of "
+                f"{det['num_pred_kept']} kept predictions); mAP {pct(det['mean_ap'])} %.", "",
+                "| class | AP (%) 0.5 m | 1 m | 2 m | 4 m | mean | GT agents |", "|---|---:|---:|---:|---:|---:|---:|"]
+        out += [f"| {c} | " + " | ".join(pct(v) for v in det["ap"][c].values()) + f" | {pct(v)} | {det['num_gt_class'][c]} |"
                 for c, v in det["ap_class"].items()]
     for k, why in report.get("not_scored", {}).items():
         out += ["", f"{k}: not scored ({why})."]
@@ -330,13 +328,7 @@ def report_markdown(report: dict, title: str) -> str:
         out += ["", "## Against the ego-status baselines (uncad.baselines)", "", comparison_table(rows), "", perception_table(rows)]
     cal = report.get("calibration")
     if cal:
-        out += ["", "## Uncertainty calibration (matched points; coverage of |error| <= k·b vs nominal 1 - exp(-k))", "",
-                "| class | NLL (nats/coord) | coverage k=1 | k=2 | k=3 | points |", "|---|---:|---:|---:|---:|---:|"]
-        for c, nll in cal["nll"].items():
-            cov = cal["coverage"].get(c, {})
-            cells = [f"{_fmt(cov[k]['empirical'], 100)}% / {100 * cov[k]['nominal']:.1f}%" if k in cov else "–"
-                     for k in ("1.0", "2.0", "3.0")]
-            out.append(f"| {c} | {_fmt(nll, 1)} | " + " | ".join(cells) + f" | {cal['num_points'].get(c, 0)} |")
+        out += calibration_section(cal)
     if "oracle" in report:  # uncad eval --oracle: an analysis section, not part of the model's tables
         out += ["", oracle_markdown({title: report["oracle"]}, str(report.get("data", ""))).rstrip()]
     return "\n".join(out) + "\n"
@@ -375,11 +367,24 @@ def mean_spread(reports: Sequence[dict]) -> dict:
 
 
 def load_planner(path: str | Path, **overrides) -> tuple[torch.nn.Module, dict]:
-    """Build the planner a checkpoint names and load its weights (checked; no pickle).
+    """Build the planner a checkpoint names and load its weights (checked; no pickle); it runs
+    the checkpoint's selection (change it with :func:`uncad.selection.apply_selection`).
 
-    ``overrides`` change constructor switches that leave the weights' shapes alone (e.g.
-    ``ucas=True`` to apply UCAS to a model trained without it)."""
+    ``overrides`` change constructor switches that leave the weights' shapes alone."""
     return ck.load_registered_model(path, **overrides)  # registry names only: a checkpoint is data
+
+
+def checkpoint_states(paths: Sequence[str | Path]) -> list[dict]:
+    """The states of the checkpoints at ``paths`` (each once, in order), each model record checked
+    (:func:`uncad.checkpoint.model_record`): what :func:`evaluation_perception` reads, and a bad
+    checkpoint named before any data is built."""
+    states = []
+    for path in dict.fromkeys(map(str, paths)):
+        folder = ck.resolve(path)
+        state = ck.read_state(folder)
+        ck.model_record(state, folder / ck.STATE_FILE)
+        states.append(state)
+    return states
 
 
 def write_report(report: dict, out: Path, title: str) -> None:
@@ -393,30 +398,34 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.oracle:
         check_scale(args.oracle_scale)
     EvalConfig(batch_size=args.batch_size)  # bad arguments and an unwritable --out: one line before the work
+    selection = selection_from_args(args)
     prepare_out(args.out, "eval")
     folder = ck.resolve(args.checkpoint)
-    model, state = load_planner(folder, **({"added_contact_only": False} if args.reference_agent_check else {}))
+    model, state = load_planner(folder)
+    apply_selection(model, selection)
+    label = ck.run_label(state) + (f" ({selection_label(selection)})" if selection_label(selection) else "")
     from .data.sources import image_size_of
 
     samples = load_data(args.data, args.seed, args.limit, image_size_of(state["model"]["name"], state["model"]["overrides"]),
-                        args.perception)
+                        evaluation_perception(args.perception, [state]))
     cfg = EvalConfig(batch_size=args.batch_size, seed=args.seed)
     t0 = time.perf_counter()
     pred = predict(model, samples, cfg.batch_size)
     targets = PlanningTargets.from_targets([s.targets for s in samples], [s.meta.sample_id for s in samples])
     report = score(pred, samples, cfg, targets=targets)
     report["inference_seconds"] = time.perf_counter() - t0
-    report.update(checkpoint=str(folder), model=state["model"], data=args.data, perception=args.perception or "clear")
+    report.update(checkpoint=str(folder), model=state["model"], data=args.data, perception=args.perception)
+    report["selection"].update(selection_record(model))
     if args.oracle:
         report["oracle"] = oracle_selection(model, samples, args.oracle_scale, args.batch_size)
-    rows = {ck.run_label(state): report}
+    rows = {label: report}
     if args.baselines:
         from .baselines import score_baselines
 
         report["baselines"] = score_baselines(samples, cfg, targets, mlp_checkpoint=args.ego_mlp or None)
         rows.update({rep["baseline"]: rep for rep in report["baselines"].values()})
     out = Path(args.out)
-    write_report(report, out, ck.run_label(state))
+    write_report(report, out, label)
     print(comparison_table(rows))
     print()
     print(perception_table(rows))
@@ -441,24 +450,33 @@ def ablation_checkpoints(root: Path) -> dict[int, Path]:
 def _cmd_ablate(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     EvalConfig(batch_size=args.batch_size)
+    selection = selection_from_args(args)
+    if selection.rule != "own":
+        from .errors import ConfigError
+
+        raise ConfigError("selection.rule: each Table 3 row sets the rule (ID-1..3 top, ID-4 cas, ID-5 ucas); "
+                          f"expected thresholds only, got {selection.rule!r}")
     prepare_out(args.out, "ablate")
-    samples = load_data(args.data, args.seed, args.limit, perception=args.perception)
-    rows, table = {}, []
     paths = ablation_checkpoints(Path(args.checkpoints))
+    samples = load_data(args.data, args.seed, args.limit, perception=evaluation_perception(args.perception, checkpoint_states(paths.values())))
+    rows, table = {}, []
     for i, mue, ugpnp, cas, ucas in ABLATION_ROWS:
         path = paths[i]
-        model, _ = load_planner(path, cas=cas, ucas=ucas)
+        model, _ = load_planner(path)
         if (model.config.mue, model.config.ugpnp) != (mue, ugpnp):
             from .errors import CheckpointError
 
             raise CheckpointError(f"{path}: model: expected mue={mue}, ugpnp={ugpnp} for Table 3 row ID-{i}, got mue={model.config.mue}, ugpnp={model.config.ugpnp}")
+        apply_selection(model, dataclasses.replace(selection, rule="ucas" if ucas else "cas" if cas else "top"))
         rep = evaluate(model, samples, EvalConfig(batch_size=args.batch_size, seed=args.seed))
+        rep["selection"].update(selection_record(model))
         rows[f"ID-{i}"] = rep
         agg = rep["planning"]["stp3"]["all"]
         tick = lambda b: "✓" if b else ""  # noqa: E731
         table.append(f"| {i} | {tick(mue)} | {tick(ugpnp)} | {tick(cas)} | {tick(ucas)} | {_fmt(agg['collision_grid']['columns']['avg'], 100)} | {_fmt(agg['dacr']['columns']['avg'], 100)} |")
     md = "\n".join(["| ID | MUE | UGPnP | CAS | UCAS | CR (%) | DACR (%) |", "|---|---|---|---|---|---:|---:|", *table, "",
-                    f"{PROTOCOL_NOTES['stp3']}; Avg columns; data {args.data}, perception {args.perception or 'clear'}."])
+                    f"{PROTOCOL_NOTES['stp3']}; Avg columns; data {args.data}, perception {args.perception}"
+                    + (f"; {selection_label(selection)} (every row)" if selection_label(selection) else "") + "."])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "ablation.json").write_text(json.dumps(rows, indent=1))
@@ -477,12 +495,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the perception degradations")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
-    p.add_argument("--perception", default="", choices=("", *PRESETS),
-                   help="degradation preset of the simulated sensor raster (default clear): does the model's uncertainty react?")
+    add_perception_argument(p, "degradation preset of the simulated sensor raster, on the raster geometry the checkpoint was "
+                            "trained on (docs/data.md, 'Which raster an evaluation renders'): does the model's uncertainty react?")
     p.add_argument("--oracle", action="store_true", help="also re-select the planner's candidates with ground-truth map/agents "
                    "(an analysis of the selection, not a model result): report.json key \"oracle\" and a report.md section")
     p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")
-    p.add_argument("--reference-agent-check", action="store_true", help=REFERENCE_AGENT_CHECK_HELP)
     p.add_argument("--baselines", action="store_true", help="also score the ego-status baselines (constant velocity, ego-status MLP) "
                    "on the same samples: rows of the printed tables, report.json key \"baselines\"")
     p.add_argument("--ego-mlp", default="", metavar="DIR",
@@ -490,6 +507,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--save-predictions", default="", metavar="FILE", help="write every sample's selected plan, all candidates, map "
                    "elements (points, b, class scores) and agent boxes with scores as an .npz that `uncad evaluate --predictions` scores "
                    "(it reproduces this report's planning, map and detection numbers)")
+    add_selection_arguments(p)
     p.set_defaults(func=_cmd_eval)
     a = sub.add_parser("ablate", help="Table 3: the five ablation rows of the VAD family",
                        description="Table 3 of the paper for the VAD family: checkpoints vad_base (ID-1), vad_mue (ID-2) and "
@@ -501,8 +519,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--threads", type=int, default=2)
     a.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
-    a.add_argument("--perception", default="", choices=("", *PRESETS),
-                   help="degradation preset of the simulated sensor raster (default clear)")
+    add_perception_argument(a, "degradation preset of the simulated sensor raster")
+    add_selection_arguments(a)  # thresholds only: each row sets the rule
     a.set_defaults(func=_cmd_ablate)
 
 
