@@ -25,17 +25,18 @@ from uncad.eval import load_data, load_planner, predict
 from uncad.model.families import PlannerConfig
 from uncad.model.registry import create_model
 from uncad.select import UCASConfig
-from uncad.selection import (SelectionConfig, apply_selection, checkpoint_selection, load_selection, resolve_selection,
-                             selection_label, selection_record)
+from uncad.selection import (PLANNER_DEFAULTS, SelectionConfig, apply_selection, checkpoint_selection, load_selection,
+                             resolve_selection, selection_label, selection_record)
 from uncad.train import TrainConfig
 
 SHIPPED = repo_root() / "checkpoints"
 
 
 def _old_rule(family: str, cas: bool, ucas: bool, ignore_behind=None) -> UCASConfig:
-    """What ``Planner.selection_config`` returned before the selection section (the formula, written out)."""
+    """What ``Planner.selection_config`` returned before the selection section (the formula, written
+    out), with the planners' departures from the authors' presets (``PLANNER_DEFAULTS``)."""
     base = UCASConfig.vad() if family == "vad" else UCASConfig.sparsedrive()
-    base = dataclasses.replace(base, ignore_agents_behind=ignore_behind)
+    base = dataclasses.replace(base, ignore_agents_behind=ignore_behind, **PLANNER_DEFAULTS)
     if ucas:
         return base
     if cas:
@@ -94,7 +95,9 @@ def test_own_selection_is_what_the_switches_always_gave(name, switches):
 
 
 def test_rules_and_settings_resolve_on_the_family_thresholds():
-    assert resolve_selection("sparsedrive", "ucas", SelectionConfig(rule="cas")) == UCASConfig.cas(UCASConfig.sparsedrive())
+    assert resolve_selection("sparsedrive", "ucas", SelectionConfig(rule="cas")) == UCASConfig.cas(UCASConfig.sparsedrive(**PLANNER_DEFAULTS))
+    # The authors' presets stay one setting away.
+    assert resolve_selection("vad", "ucas", SelectionConfig(added_contact_only=False)) == UCASConfig.vad()
     top = resolve_selection("vad", "ucas", SelectionConfig(rule="top", nll_threshold=3.0))
     assert not (top.use_uncertainty or top.use_boundary or top.use_agents) and top.nll_threshold == 3.0
     boundary_only = resolve_selection("vad", "top", SelectionConfig(use_boundary=True))  # a use_* key wins over the rule
@@ -215,7 +218,7 @@ def test_training_runs_and_stores_its_selection_section(tmp_path):
     res = train(cfg)
     model, _ = load_planner(ck.find_latest(res.run_dir))
     assert model.selection == SelectionConfig(rule="cas", agent_score_min=0.5)
-    assert model.selection_config() == dataclasses.replace(UCASConfig.cas(UCASConfig.vad()), agent_score_min=0.5)
+    assert model.selection_config() == dataclasses.replace(UCASConfig.cas(UCASConfig.vad(**PLANNER_DEFAULTS)), agent_score_min=0.5)
 
 
 def test_every_shipped_config_has_a_valid_selection_section():

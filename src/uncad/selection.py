@@ -6,7 +6,12 @@ neither -> the top-scored plan) with its family's thresholds (:meth:`UCASConfig.
 
     rule      own | top | cas | ucas   (own: as the planner's switches say)
     <field>   any field of :class:`uncad.select.UCASConfig` (``nll_threshold``,
-              ``agent_score_min``, ``ignore_agents_behind``, ...); null keeps the planner's value
+              ``agent_score_min``, ``ignore_agents_behind``, ``added_contact_only``, ...); null
+              keeps the planner's value
+
+The family's thresholds are the authors' presets with :data:`PLANNER_DEFAULTS` on top
+(``added_contact_only=True``: the stopped-ego fix of docs/ucas.md; ``added_contact_only=false``
+gives the authors' agent check back).
 
 The fields are derived from ``UCASConfig``, so a threshold is declared once, in
 :mod:`uncad.select`. Values are typed and checked when the section is built: a bad value fails
@@ -37,6 +42,13 @@ CHECKS = ("use_uncertainty", "use_boundary", "use_agents")
 # Model settings of older checkpoints that are selection settings (read as such, never built into the model).
 LEGACY_MODEL_KEYS = ("ignore_agents_behind",)
 _UCAS_TYPES = typing.get_type_hints(UCASConfig)
+# Where the planners' selection departs from the authors' settings (the UCASConfig presets, on
+# which the reference vectors run). added_contact_only: a candidate is charged only for the agent
+# contact its own motion adds to standing still, so a stopped ego is not vetoed by the neighbours
+# it already has inside the enlarged box. Chosen on training data (real-train + views:real-train):
+# lower CR and DE for every shipped model with a selection (docs/ucas.md, "Stopped ego";
+# scripts/ucas_stopped_ego.py). `--selection added_contact_only=false` is the authors' rule.
+PLANNER_DEFAULTS = {"added_contact_only": True}
 
 
 def _post_init(self) -> None:
@@ -86,10 +98,12 @@ def own_rule(planner_config: Any) -> str:
 
 def resolve_selection(family: str, rule: str, selection: Optional[SelectionConfig] = None) -> UCASConfig:
     """The :class:`UCASConfig` a planner of ``family`` whose own rule is ``rule`` selects with,
-    changed by ``selection``: the family's thresholds, the rule's checks, then the set fields."""
+    changed by ``selection``: the family's thresholds with :data:`PLANNER_DEFAULTS`, the rule's
+    checks, then the set fields."""
     selection = selection or SelectionConfig()
     rule = rule if selection.rule == "own" else selection.rule
     base = UCASConfig.vad() if family == "vad" else UCASConfig.sparsedrive()
+    base = dataclasses.replace(base, **PLANNER_DEFAULTS)
     if rule == "cas":
         base = UCASConfig.cas(base)
     elif rule == "top":
@@ -183,6 +197,6 @@ def selection_from_args(args: argparse.Namespace) -> SelectionConfig:
     return load_selection(getattr(args, "selection_config", ""), getattr(args, "selection", ()) or ())
 
 
-__all__ = ["SELECTION_RULES", "CHECKS", "LEGACY_MODEL_KEYS", "SelectionConfig", "own_rule", "resolve_selection", "effective_rule",
+__all__ = ["SELECTION_RULES", "CHECKS", "LEGACY_MODEL_KEYS", "PLANNER_DEFAULTS", "SelectionConfig", "own_rule", "resolve_selection", "effective_rule",
            "apply_selection", "selection_record", "selection_label", "checkpoint_selection", "load_selection",
            "add_selection_arguments", "selection_from_args"]
