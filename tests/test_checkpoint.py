@@ -95,6 +95,23 @@ def test_pickled_checkpoints_are_refused_without_unpickling(tmp_path, how):
     assert not marker.exists()
 
 
+@pytest.mark.parametrize("header_len", [0x80, 0x180, 0x5480])
+def test_safetensors_whose_header_length_starts_with_the_pickle_marker_loads(tmp_path, header_len):
+    # The first byte of a safetensors file is the low byte of its header length; 0x80 is also
+    # pickle's PROTO opcode. A shipped training checkpoint (header 0x5480) was once refused as a
+    # pickle. Built by hand: the header padded with spaces (the format allows it) to that length.
+    import json
+    import struct
+
+    head = json.dumps({"w": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]}}).encode()
+    head = head + b" " * (header_len - len(head))
+    f = tmp_path / "m.safetensors"
+    f.write_bytes(struct.pack("<Q", header_len) + head + struct.pack("<2f", 1.5, -2.0))
+    assert f.read_bytes()[:1] == b"\x80"
+    assert ck.read_header(f) == {"w": ("F32", (2,))}
+    assert torch.equal(ck.read_tensors(f)["w"], torch.tensor([1.5, -2.0]))
+
+
 def test_truncated_and_corrupt_files_give_one_line_errors(tmp_path):
     m = TinyPlanner()
     folder = ck.save_checkpoint(tmp_path / "c", m, _ident(m), step=1, epoch=0, optimizer=_trained_optimizer(m)[0])

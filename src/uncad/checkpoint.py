@@ -65,7 +65,9 @@ _TORCH_DTYPE = {torch.bool: "BOOL", torch.uint8: "U8", torch.int8: "I8", torch.i
 def _refuse_pickle(path: Path, head: bytes) -> None:
     if head[:4] == b"PK\x03\x04":
         raise CheckpointError(f"{path}: a torch.save/zip pickle archive; refused without unpickling (uncad reads only safetensors)")
-    if head[:1] == b"\x80" or path.suffix in _PICKLE_SUFFIXES:
+    # A pickle starts with PROTO (0x80); so does a safetensors file whose header length has 0x80
+    # as its low byte, but there the ninth byte opens the JSON header ('{', not a pickle opcode).
+    if (head[:1] == b"\x80" and head[8:9] != b"{") or path.suffix in _PICKLE_SUFFIXES:
         raise CheckpointError(f"{path}: a pickle file; refused without unpickling (uncad reads only safetensors)")
 
 
@@ -81,15 +83,16 @@ def read_header(path: str | Path) -> dict[str, tuple[str, tuple[int, ...]]]:
         raise CheckpointError(f"{p}: file not found")
     size = check_regular(p, _tensor_error(p), MAX_TENSOR_FILE_BYTES)
     with p.open("rb") as fh:
-        head = fh.read(8)
+        head = fh.read(9)
         _refuse_pickle(p, head)
         if len(head) < 8:
             raise CheckpointError(f"{p}: truncated (expected a safetensors header, file has {size} bytes)")
-        (n,) = struct.unpack("<Q", head)
+        (n,) = struct.unpack("<Q", head[:8])
         if n > _MAX_HEADER_BYTES:
             raise CheckpointError(f"{p}: not a safetensors file (header length {n} is not plausible)")
         if size < 8 + n:
             raise CheckpointError(f"{p}: truncated (header says {n} bytes, file has {size})")
+        fh.seek(8)
         raw = fh.read(n)
     try:
         header = json.loads(raw.decode("utf-8"))
@@ -315,7 +318,7 @@ def resolve(path: str | Path) -> Path:
     if p.is_file():
         check_regular(p, _tensor_error(p), MAX_TENSOR_FILE_BYTES)
         with p.open("rb") as fh:
-            _refuse_pickle(p, fh.read(8))
+            _refuse_pickle(p, fh.read(9))
         if p.name == MODEL_FILE:
             return p.parent
         raise CheckpointError(f"{p}: expected a checkpoint folder or its {MODEL_FILE}")
