@@ -15,7 +15,10 @@ by the same :func:`uncad.eval.score` path as the learned planners (:func:`baseli
   every mirrored copy). ``uncad fit-ego-mlp --out checkpoints/ego_mlp`` wrote the shipped weights
   (deterministic: seed 0, one thread).
 
-A baseline has no map and no detections: its report says so under ``"not_scored"``.
+Both hold exactly still where the plan stays within :data:`uncad.model.ego_status.HOLD_RADIUS`
+of the current pose, as the learned planners do (``hold_radius``; the same output rule for every
+row of a table, see that constant for why). A baseline has no map and no detections: its report
+says so under ``"not_scored"``.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import torch
 from .config import load_config, repo_root
 from .data.sources import load_split
 from .errors import CheckpointError, ConfigError
-from .model.ego_status import EgoMLP, ego_status_arrays, train_ego_mlp
+from .model.ego_status import HOLD_RADIUS, EgoMLP, ego_status_arrays, hold_still, train_ego_mlp
 
 FUTURE_STEPS = 6
 BASELINES = ("constant_velocity", "ego_mlp")
@@ -63,12 +66,12 @@ class ConstantVelocity(EgoStatusBaseline):
 
     name, label = "constant_velocity", LABELS["constant_velocity"]
 
-    def __init__(self, steps: int = FUTURE_STEPS) -> None:
-        self.steps = int(steps)
+    def __init__(self, steps: int = FUTURE_STEPS, hold_radius: float = HOLD_RADIUS) -> None:
+        self.steps, self.hold_radius = int(steps), float(hold_radius)
 
     def plan(self, ego_history: np.ndarray, command: Optional[np.ndarray] = None) -> np.ndarray:
         step = -_history(ego_history)[:, -1]  # [B, 2]: displacement from -0.5 s to now (the origin)
-        return np.arange(1, self.steps + 1)[None, :, None] * step[:, None, :]
+        return hold_still(np.arange(1, self.steps + 1)[None, :, None] * step[:, None, :], self.hold_radius)
 
 
 class EgoMLPBaseline(EgoStatusBaseline):
@@ -76,8 +79,8 @@ class EgoMLPBaseline(EgoStatusBaseline):
 
     name, label = "ego_mlp", LABELS["ego_mlp"]
 
-    def __init__(self, model: EgoMLP) -> None:
-        self.model = model.eval()
+    def __init__(self, model: EgoMLP, hold_radius: float = HOLD_RADIUS) -> None:
+        self.model, self.hold_radius = model.eval(), float(hold_radius)
 
     @torch.no_grad()
     def plan(self, ego_history: np.ndarray, command: np.ndarray) -> np.ndarray:
@@ -85,7 +88,7 @@ class EgoMLPBaseline(EgoStatusBaseline):
         if h.shape[1] != self.model.history_steps:
             raise ConfigError(f"ego_mlp: ego_history: expected {self.model.history_steps} past steps, got {h.shape[1]}")
         out = self.model(torch.as_tensor(h, dtype=torch.float32), torch.as_tensor(np.asarray(command), dtype=torch.long))
-        return out.double().numpy()
+        return hold_still(out.double().numpy(), self.hold_radius)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -106,28 +109,31 @@ def baseline_predictions(baseline: EgoStatusBaseline, samples: Sequence):
                        map_points=None, map_scores=None, map_scale=None, flags={}, sample_ids=[s.meta.sample_id for s in samples])
 
 
-def load_baselines(names: Sequence[str] = BASELINES, mlp_checkpoint: str | Path | None = None) -> list[EgoStatusBaseline]:
-    """The named baselines; ``ego_mlp`` reads ``mlp_checkpoint`` (default the shipped ``checkpoints/ego_mlp``)."""
+def load_baselines(names: Sequence[str] = BASELINES, mlp_checkpoint: str | Path | None = None,
+                   hold_radius: float = HOLD_RADIUS) -> list[EgoStatusBaseline]:
+    """The named baselines; ``ego_mlp`` reads ``mlp_checkpoint`` (default the shipped
+    ``checkpoints/ego_mlp``); ``hold_radius`` their hold deadband (metres, 0 = off)."""
     out: list[EgoStatusBaseline] = []
     for n in names:
         if n == "constant_velocity":
-            out.append(ConstantVelocity())
+            out.append(ConstantVelocity(hold_radius=hold_radius))
         elif n == "ego_mlp":
-            out.append(EgoMLPBaseline(load_ego_mlp(mlp_checkpoint or default_mlp_checkpoint())))
+            out.append(EgoMLPBaseline(load_ego_mlp(mlp_checkpoint or default_mlp_checkpoint()), hold_radius=hold_radius))
         else:
             raise ConfigError(f"baselines: expected names from {', '.join(BASELINES)}, got {n!r}")
     return out
 
 
 def score_baselines(samples: Sequence, cfg=None, targets=None, names: Sequence[str] = BASELINES, mlp_checkpoint=None,
-                    results_out: Optional[dict] = None) -> dict[str, dict]:
+                    results_out: Optional[dict] = None, hold_radius: float = HOLD_RADIUS) -> dict[str, dict]:
     """``{name: report}`` of each baseline on ``samples`` (the report of :func:`uncad.eval.score`,
-    with ``"baseline"`` = its table label); ``results_out[name]`` receives its per-sample results."""
+    with ``"baseline"`` = its table label); ``results_out[name]`` receives its per-sample results;
+    ``hold_radius`` as :func:`load_baselines`."""
     from .eval import EvalConfig, score
 
     cfg = cfg or EvalConfig()
     reports = {}
-    for b in load_baselines(names, mlp_checkpoint):
+    for b in load_baselines(names, mlp_checkpoint, hold_radius):
         res: dict = {}
         rep = score(baseline_predictions(b, samples), samples, cfg, targets=targets, results_out=res)
         rep.update(baseline=b.label, model={"name": b.name, "family": MLP_FAMILY, "overrides": {}})

@@ -40,6 +40,7 @@ from .metrics.calibration import CalibrationConfig, calibration, match_points
 from .metrics.detection import DetectionConfig, detection_metrics, gt_visibility, visible_in_raster  # noqa: F401
 from .metrics.map import MapAPConfig, map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
+from .model.ego_status import HOLD_RADIUS
 from .metrics.report import DETECTION_COLUMNS, PLANNING_METRICS, PROTOCOL_NOTES, SUBSETS, TABLE_METRICS, perception_table
 from .metrics.report import UNITS, calibration_section, fmt_percent, map_ap_section, planning_results, planning_tables, unscorable_notes
 from .metrics.report import fmt_fraction as _frac, fmt_scaled as _fmt, subset_result as _subset  # noqa: F401 (they lived here)
@@ -393,6 +394,16 @@ def write_report(report: dict, out: Path, title: str) -> None:
     (out / "report.md").write_text(report_markdown(report, title))
 
 
+def _hold_radius(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0.0 <= value <= 0.5:
+        raise argparse.ArgumentTypeError(f"expected metres in [0, 0.5], got {text!r}")
+    return value
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     if args.oracle:
@@ -401,7 +412,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     selection = selection_from_args(args)
     prepare_out(args.out, "eval")
     folder = ck.resolve(args.checkpoint)
-    model, state = load_planner(folder)
+    model, state = load_planner(folder, **({} if args.hold_radius is None else {"plan_hold_radius": args.hold_radius}))
     apply_selection(model, selection)
     label = ck.run_label(state) + (f" ({selection_label(selection)})" if selection_label(selection) else "")
     from .data.sources import image_size_of
@@ -422,7 +433,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.baselines:
         from .baselines import score_baselines
 
-        report["baselines"] = score_baselines(samples, cfg, targets, mlp_checkpoint=args.ego_mlp or None)
+        report["baselines"] = score_baselines(samples, cfg, targets, mlp_checkpoint=args.ego_mlp or None,
+                                              hold_radius=getattr(getattr(model, "config", None), "plan_hold_radius", HOLD_RADIUS))
         rows.update({rep["baseline"]: rep for rep in report["baselines"].values()})
     out = Path(args.out)
     write_report(report, out, label)
@@ -492,6 +504,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", default="real-val", help="split spec (real-val, real-train, procedural:N:SEED), a folder of raw logs, or a camera source nuscenes-converted:DIR[:SPLIT[:DATAROOT]]")
     p.add_argument("--out", default="runs/eval", help="output folder for report.json / report.md")
     p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--hold-radius", type=_hold_radius, default=None, metavar="M",
+                   help="plan waypoints closer than M metres to the current pose are output exactly at it, for the model "
+                        "and --baselines alike (default: the checkpoint's, 0.05; 0 = the raw regression output, which the "
+                        "ST-P3 grid counts as a collision when a stopped ego moves 1 mm; docs/training_recipe.md)")
     p.add_argument("--seed", type=int, default=0, help="seed of the perception degradations")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")

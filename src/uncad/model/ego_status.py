@@ -25,6 +25,31 @@ from ..scene import FUTURE_STEPS, Command
 
 NUM_COMMANDS = len(Command)
 
+HOLD_RADIUS = 0.05
+"""Metres: a planned waypoint closer than this to the current pose is output exactly at it.
+
+Why (measured, ``docs/training_recipe.md`` "The hold deadband"): the ST-P3 grid collision
+truncates ``waypoint / 0.5 m + integer pattern`` to cells, so at a plan of exactly 0 the ego
+box edges lie on cell borders and a displacement of a millimetre in the wrong direction adds a
+whole row of cells. A stopped ego in a queue, whose neighbour is a cell away, then "collides"
+with a plan that moves it 1 mm. A regression output is never exactly 0; constant velocity is.
+On real-val this artefact was 16 of the 18 colliding samples of the round-2 VAD baseline. 5 cm
+(a tenth of a cell) is below the first 0.5 s of any start from rest above 0.4 m/s^2, so no real
+motion is held; on the training logs it changes no collision and no DE by more than 1 mm.
+"""
+
+
+def hold_still(traj, radius: float = HOLD_RADIUS):
+    """``traj [..., 2]`` (torch or numpy, metres, ego frame) with every waypoint whose distance to
+    the origin is below ``radius`` set to exactly 0 (hold the current pose); ``radius`` 0 returns
+    ``traj`` unchanged. See :data:`HOLD_RADIUS` for why."""
+    if radius <= 0:
+        return traj
+    if isinstance(traj, torch.Tensor):
+        return traj.masked_fill(torch.linalg.vector_norm(traj, dim=-1, keepdim=True) < radius, 0.0)
+    t = np.asarray(traj)
+    return np.where(np.linalg.norm(t, axis=-1, keepdims=True) < radius, np.zeros((), t.dtype), t)
+
 
 class EgoMLP(nn.Module):
     """MLP (history [B, H, 2], command [B]) -> future [B, T, 2]; inputs and outputs in units of
@@ -104,4 +129,4 @@ def train_ego_mlp(hist: np.ndarray, cmd: np.ndarray, fut: np.ndarray, mask: np.n
     return model.eval(), losses
 
 
-__all__ = ["EgoMLP", "NUM_COMMANDS", "ego_status_arrays", "mirror_examples", "train_ego_mlp"]
+__all__ = ["EgoMLP", "HOLD_RADIUS", "NUM_COMMANDS", "hold_still", "ego_status_arrays", "mirror_examples", "train_ego_mlp"]

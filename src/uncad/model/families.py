@@ -32,6 +32,7 @@ from ..scene import FUTURE_STEPS, HISTORY_STEPS, MAP_POINTS, ROI_X, ROI_Y
 from ..select import UCASConfig
 from ..selection import SelectionConfig, own_rule, resolve_selection
 from .camera import CameraEncoderConfig
+from .ego_status import HOLD_RADIUS
 from .encoders import RasterBEVEncoder, RasterEncoderConfig
 from .layers import Extent
 from .losses import LossConfig, dense_agent_loss, detection_loss, motion_loss, plan_loss
@@ -86,6 +87,9 @@ class PlannerConfig:
     map_head_mode           how the map decoder gathers features: None = the family's
                             (:attr:`head_mode`), or "global" / "sampling" (features sampled at the
                             element's points, as MapTR's deformable attention does in VAD)
+    plan_hold_radius        metres; in eval mode plan waypoints closer than this to the current pose
+                            are output exactly at it (``PlanHeadConfig.hold_radius``,
+                            :data:`uncad.model.ego_status.HOLD_RADIUS` the default; 0 = off)
     plan_ego_skip           the ego history (and command) also reach the plan head's output MLPs
                             directly (:class:`uncad.model.planning.PlanHeadConfig` ``ego_skip``)
     map_b_scale             post-hoc temperature of the Laplace scale per map class (divider,
@@ -131,6 +135,7 @@ class PlannerConfig:
     plan_ego_skip: bool = False
     plan_score_prior: bool = False
     map_reader_queries: int = 25
+    plan_hold_radius: float = HOLD_RADIUS
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -212,7 +217,8 @@ class Planner(nn.Module):
         self.motion_head = MotionHead(agent_cfg)
         self.plan_head = PlanHead(PlanHeadConfig(dim=c.dim, layers=c.plan_layers, heads=c.heads, ffn=c.ffn, modes=c.num_plan_modes,
                                                  steps=c.steps, history_steps=c.history_steps, roi=c.roi, prior=c.plan_prior,
-                                                 ego_skip=c.plan_ego_skip, score_prior=c.plan_score_prior))
+                                                 ego_skip=c.plan_ego_skip, score_prior=c.plan_score_prior,
+                                                 hold_radius=c.plan_hold_radius))
 
     def forward(self, inputs: InputBatch) -> ModelOutput:
         inputs = require_inputs(inputs, f"{type(self).__name__}.forward")

@@ -24,7 +24,7 @@ from ..errors import ConfigError, ContractError
 from ..predictions import PlanCandidates
 from ..scene import FUTURE_STEPS, HISTORY_STEPS, ROI_X, ROI_Y, Command
 from .anchors import default_anchors, fit_anchors
-from .ego_status import EgoMLP, train_ego_mlp
+from .ego_status import EgoMLP, hold_still, train_ego_mlp
 from .layers import MLP, Attention, Extent, FeedForward, metric_encoding
 
 
@@ -55,6 +55,10 @@ class PlanHeadConfig:
                    scores, as a detector's classification bias starts at the class prior: an
                    untrained score head then prefers the commonest mode instead of an arbitrary
                    one.
+    hold_radius    metres; in eval mode every candidate waypoint closer than this to the
+                   current pose is output exactly at it (:func:`.ego_status.hold_still`: the
+                   ST-P3 grid counts a 1 mm move of a stopped ego as entering the next cell row).
+                   Training is unchanged. 0 turns it off.
     """
 
     dim: int = 64
@@ -69,8 +73,11 @@ class PlanHeadConfig:
     prior: str = "none"
     ego_skip: bool = False
     score_prior: bool = False
+    hold_radius: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.hold_radius, (int, float)) and not isinstance(self.hold_radius, bool) and 0.0 <= self.hold_radius <= 0.5):
+            raise ConfigError(f"PlanHeadConfig.hold_radius: expected metres in [0, 0.5], got {self.hold_radius!r}")
         if self.prior not in PLAN_PRIORS:
             raise ConfigError(f"PlanHeadConfig.prior: expected one of {PLAN_PRIORS}, got {self.prior!r}")
         for name in ("dim", "layers", "heads", "ffn", "modes", "steps", "history_steps"):
@@ -157,6 +164,8 @@ class PlanHead(nn.Module):
             hist = (ego_history.reshape(b, 1, -1) / cfg.motion_scale).expand(b, c, -1)
             q = q + self.ego_skip(torch.cat([hist, cmd.expand(b, c, c)], -1)).unsqueeze(2)
         traj = self.anchors + self.traj(q).view(b, c, n, cfg.steps, 2) * cfg.motion_scale + self.origin(ego_history)[:, :, None]
+        if cfg.hold_radius > 0 and not self.training:
+            traj = hold_still(traj, cfg.hold_radius)
         logits = self.score(q).squeeze(-1)
         if cfg.score_prior:
             logits = logits + self.logit_prior
