@@ -3,7 +3,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test lint bench clean
 
 $(BIN)/uncad: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -20,8 +20,13 @@ setup: $(BIN)/uncad
 demo: setup
 	$(BIN)/uncad demo
 
-test: setup
+test: setup lint
 	$(BIN)/python -m pytest tests; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests (exit 5)"; exit 0; fi; exit $$rc
+
+# The formatter and a small lint rule set ([tool.ruff] in pyproject.toml); `ruff format .` fixes the first.
+lint: setup
+	$(BIN)/ruff format --check --quiet src tests benchmarks scripts
+	$(BIN)/ruff check --quiet src tests benchmarks scripts
 
 bench: setup
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done

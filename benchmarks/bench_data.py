@@ -76,7 +76,13 @@ def numpy_raster(scene, frame: int, config: PerceptionConfig) -> np.ndarray:
         if f < 0:
             continue
         v = scene.agent_valid[:, f]
-        corners = world_to_local(box_corners(scene.agent_xy[v, f, 0], scene.agent_xy[v, f, 1], scene.agent_yaw[v, f], scene.agent_size[v, 0], scene.agent_size[v, 1]), o, yaw)
+        corners = world_to_local(
+            box_corners(
+                scene.agent_xy[v, f, 0], scene.agent_xy[v, f, 1], scene.agent_yaw[v, f], scene.agent_size[v, 0], scene.agent_size[v, 1]
+            ),
+            o,
+            yaw,
+        )
         if len(corners):
             g = shapely.union_all(shapely.polygons(corners))
             shapely.prepare(g)
@@ -119,7 +125,12 @@ def main() -> None:
     for name, scenes in datasets.items():
         build_all(scenes[:1], PerceptionConfig())  # warm caches (range map, noise bank)
         res = {}
-        for label, pc in (("clear", PerceptionConfig()), ("rain", PerceptionConfig(preset="rain")), ("night", PerceptionConfig(preset="night")), ("ideal", PerceptionConfig.ideal())):
+        for label, pc in (
+            ("clear", PerceptionConfig()),
+            ("rain", PerceptionConfig(preset="rain")),
+            ("night", PerceptionConfig(preset="night")),
+            ("ideal", PerceptionConfig.ideal()),
+        ):
             cpu, wall, n = timed(lambda pc=pc: build_all(scenes, pc))
             res[label] = (n / cpu, n / wall, n)
         rows.append((name, res))
@@ -131,10 +142,20 @@ def main() -> None:
     layers = {id(s): SceneLayers.from_scene(s) for s in scenes}
     cv_cpu, cv_wall, _ = timed(lambda: [render_raster(s, f, ideal, np.random.default_rng(0), layers[id(s)]) for s, f in frames])
     np_cpu, np_wall, _ = timed(lambda: [numpy_raster(s, f, ideal) for s, f in frames])
-    agree = np.mean([
-        (np.abs(render_raster(s, f, ideal, np.random.default_rng(0), layers[id(s)])[[Channel.PED_CROSSING, Channel.DRIVABLE, Channel.AGENTS_T0]] - numpy_raster(s, f, ideal)[[Channel.PED_CROSSING, Channel.DRIVABLE, Channel.AGENTS_T0]]) < 0.5).mean()
-        for s, f in frames[:10]
-    ])
+    agree = np.mean(
+        [
+            (
+                np.abs(
+                    render_raster(s, f, ideal, np.random.default_rng(0), layers[id(s)])[
+                        [Channel.PED_CROSSING, Channel.DRIVABLE, Channel.AGENTS_T0]
+                    ]
+                    - numpy_raster(s, f, ideal)[[Channel.PED_CROSSING, Channel.DRIVABLE, Channel.AGENTS_T0]]
+                )
+                < 0.5
+            ).mean()
+            for s, f in frames[:10]
+        ]
+    )
     n = len(frames)
 
     stamp = time.strftime("%Y-%m-%d %H:%M")
@@ -152,7 +173,9 @@ def main() -> None:
     ]
     for name, res in rows:
         c = res["clear"]
-        lines.append(f"| {name} | {c[2]} | {c[0]:.0f} / {c[1]:.0f} /s | {res['rain'][0]:.0f} /s | {res['night'][0]:.0f} /s | {res['ideal'][0]:.0f} /s | {c[0] / TARGET:.2f}x |")
+        lines.append(
+            f"| {name} | {c[2]} | {c[0]:.0f} / {c[1]:.0f} /s | {res['rain'][0]:.0f} /s | {res['night'][0]:.0f} /s | {res['ideal'][0]:.0f} /s | {c[0] / TARGET:.2f}x |"
+        )
     lines += [
         "",
         f"Raster alone ({n} frames, undegraded): OpenCV {cv_cpu / n * 1e3:.2f} ms CPU ({cv_wall / n * 1e3:.2f} ms wall) per raster; "

@@ -76,7 +76,10 @@ def loop_metrics(plan: np.ndarray, tg: P.PlanningTargets, cfg: P.PlanningMetricC
     pat = P._ego_cell_pattern(cfg)
     for i in range(n):
         out["l2"][i] = np.sqrt(((plan[i] - tg.ego_future[i]) ** 2).sum(-1))
-        for variant, classes, backward in (("collision_grid", cfg.grid_classes, True), ("collision_grid_uniad", cfg.grid_vehicle_classes, False)):
+        for variant, classes, backward in (
+            ("collision_grid", cfg.grid_classes, True),
+            ("collision_grid_uniad", cfg.grid_vehicle_classes, False),
+        ):
             grids = np.zeros((t, size, size), np.uint8)
             for s in range(t):
                 for j in range(tg.obstacle_boxes.shape[2]):
@@ -141,7 +144,16 @@ def main() -> None:
     cfg = P.PlanningMetricConfig()
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
-    compute_metrics(plan[:50], P.PlanningTargets(*(getattr(tg, f)[:50] for f in ("ego_future", "ego_future_mask", "obstacle_boxes", "obstacle_cls", "obstacle_mask", "complete")), tg.drivable[:50]))
+    compute_metrics(
+        plan[:50],
+        P.PlanningTargets(
+            *(
+                getattr(tg, f)[:50]
+                for f in ("ego_future", "ego_future_mask", "obstacle_boxes", "obstacle_cls", "obstacle_mask", "complete")
+            ),
+            tg.drivable[:50],
+        ),
+    )
     t0, c0 = time.perf_counter(), time.process_time()
     per = {}
     results = {}
@@ -154,15 +166,22 @@ def main() -> None:
     for name, (sec, cpu) in per.items():
         print(f"  {name:22s} {sec:6.3f} s wall {cpu:6.3f} s CPU   mean value {results[name].value.mean():.4f}")
     inputs_mb = sum(getattr(tg, f).nbytes for f in ("ego_future", "obstacle_boxes", "obstacle_cls", "obstacle_mask")) / 2**20
-    print(f"peak RSS {rss_before:.0f} MiB after building the scenes, {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB after the metrics (numeric inputs {inputs_mb:.0f} MiB; obstacles are processed {cfg.chunk_samples} samples at a time)")
+    print(
+        f"peak RSS {rss_before:.0f} MiB after building the scenes, {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB after the metrics (numeric inputs {inputs_mb:.0f} MiB; obstacles are processed {cfg.chunk_samples} samples at a time)"
+    )
 
     m = args.loop_samples
-    sub = P.PlanningTargets(*(getattr(tg, f)[:m] for f in ("ego_future", "ego_future_mask", "obstacle_boxes", "obstacle_cls", "obstacle_mask", "complete")), tg.drivable[:m])
+    sub = P.PlanningTargets(
+        *(getattr(tg, f)[:m] for f in ("ego_future", "ego_future_mask", "obstacle_boxes", "obstacle_cls", "obstacle_mask", "complete")),
+        tg.drivable[:m],
+    )
     s, c = time.perf_counter(), time.process_time()
     loop = loop_metrics(plan[:m], sub, cfg)
     loop_sec, loop_cpu = time.perf_counter() - s, time.process_time() - c
     scale = args.samples / m
-    print(f"per-sample loop on {m} samples: {loop_sec:.2f} s wall, {loop_cpu:.2f} s CPU -> extrapolated to {args.samples}: {loop_sec * scale:.1f} s wall, {loop_cpu * scale:.1f} s CPU")
+    print(
+        f"per-sample loop on {m} samples: {loop_sec:.2f} s wall, {loop_cpu:.2f} s CPU -> extrapolated to {args.samples}: {loop_sec * scale:.1f} s wall, {loop_cpu * scale:.1f} s CPU"
+    )
     print(f"speed-up: {loop_sec * scale / total:.1f}x wall, {loop_cpu * scale / total_cpu:.1f}x CPU")
     for name, v in loop.items():
         agree = np.allclose(v, results[name].value[:m]) if name == "l2" else np.array_equal(v, results[name].value[:m])

@@ -72,9 +72,18 @@ def bench_models(size: str, calls: int, threads: int) -> list[dict]:
             torch.set_num_threads(1)
             cpu1, cpu16 = _interleaved(one, 6 * calls, time.thread_time), _interleaved(many, calls, time.thread_time)
         for v, m in models.items():
-            rows.append(dict(name=f"{fam}_{v}_{size}", params=sum(p.numel() for p in m.parameters()),
-                             lat=1e3 * lat[v][0], lat_min=1e3 * lat[v][1], thr=16 / thr[v][0], thr_max=16 / thr[v][1],
-                             cpu1=1e3 * cpu1[v][0], cpu16=16 / cpu16[v][0]))
+            rows.append(
+                dict(
+                    name=f"{fam}_{v}_{size}",
+                    params=sum(p.numel() for p in m.parameters()),
+                    lat=1e3 * lat[v][0],
+                    lat_min=1e3 * lat[v][1],
+                    thr=16 / thr[v][0],
+                    thr_max=16 / thr[v][1],
+                    cpu1=1e3 * cpu1[v][0],
+                    cpu16=16 / cpu16[v][0],
+                )
+            )
         base, unc = rows[-2], rows[-1]
         unc["ratios"] = {k: unc[k] / base[k] for k in ("lat", "thr", "cpu1", "cpu16")}
     return rows
@@ -100,20 +109,30 @@ def bench_ucas(calls: int) -> dict:
 
 
 def report(sizes: list, threads: int, rows: list[dict], ucas: dict, ucas_threads: int) -> str:
-    lines = [HEADING, "",
-             f"Machine: 2-core CPU shared with other jobs (noisy; load average {os.getloadavg()[0]:.1f} at the end of the run); "
-             f"torch {torch.__version__}, {platform.machine()}. Configs {', '.join(f'`_{x}`' for x in sizes)}, random rasters, eval mode, calls interleaved "
-             f"base/UncAD. Wall: {threads} threads, median (fastest call). CPU: 1 thread, median CPU time of the calling thread.", "",
-             f"| model | params | forward b=1 wall ms | b=16 wall samples/s | forward b=1 CPU ms | b=16 CPU samples/s | "
-             f"UncAD/base: wall latency, wall thr., CPU latency, CPU thr. |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        HEADING,
+        "",
+        f"Machine: 2-core CPU shared with other jobs (noisy; load average {os.getloadavg()[0]:.1f} at the end of the run); "
+        f"torch {torch.__version__}, {platform.machine()}. Configs {', '.join(f'`_{x}`' for x in sizes)}, random rasters, eval mode, calls interleaved "
+        f"base/UncAD. Wall: {threads} threads, median (fastest call). CPU: 1 thread, median CPU time of the calling thread.",
+        "",
+        "| model | params | forward b=1 wall ms | b=16 wall samples/s | forward b=1 CPU ms | b=16 CPU samples/s | "
+        "UncAD/base: wall latency, wall thr., CPU latency, CPU thr. |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         ratio = ", ".join(f"{r['ratios'][k]:.3f}" for k in ("lat", "thr", "cpu1", "cpu16")) if "ratios" in r else "-"
-        lines.append(f"| {r['name']} | {r['params']:,} | {r['lat']:.2f} ({r['lat_min']:.2f}) | {r['thr']:.0f} ({r['thr_max']:.0f}) | "
-                     f"{r['cpu1']:.2f} | {r['cpu16']:.0f} | {ratio} |")
-    lines += ["", f"UCAS per frame (batch 32, 18 candidates, 50 map x 20 points, 50 agents, T=6; {ucas_threads} thread(s) wall, "
-              f"1 thread CPU): UCAS {ucas['ucas']['wall']:.3f} ms wall / {ucas['ucas']['cpu']:.3f} ms CPU (target <= 1 ms); "
-              f"agent-only CAS {ucas['cas']['wall']:.3f} ms wall / {ucas['cas']['cpu']:.3f} ms CPU.", ""]
+        lines.append(
+            f"| {r['name']} | {r['params']:,} | {r['lat']:.2f} ({r['lat_min']:.2f}) | {r['thr']:.0f} ({r['thr_max']:.0f}) | "
+            f"{r['cpu1']:.2f} | {r['cpu16']:.0f} | {ratio} |"
+        )
+    lines += [
+        "",
+        f"UCAS per frame (batch 32, 18 candidates, 50 map x 20 points, 50 agents, T=6; {ucas_threads} thread(s) wall, "
+        f"1 thread CPU): UCAS {ucas['ucas']['wall']:.3f} ms wall / {ucas['ucas']['cpu']:.3f} ms CPU (target <= 1 ms); "
+        f"agent-only CAS {ucas['cas']['wall']:.3f} ms wall / {ucas['cas']['cpu']:.3f} ms CPU.",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -123,7 +142,7 @@ def write_section(text: str, path: Path) -> None:
     if HEADING in old:
         start = old.index(HEADING)
         nxt = old.find("\n## ", start + len(HEADING))
-        old = old[:start] + (old[nxt + 1:] if nxt >= 0 else "")
+        old = old[:start] + (old[nxt + 1 :] if nxt >= 0 else "")
     path.write_text(old.rstrip("\n") + "\n\n" + text)
 
 

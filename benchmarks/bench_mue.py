@@ -52,7 +52,9 @@ def timed(fn, repeats: int = 7, warmup: int = 2) -> float:
 
 def features(b: int, d: int) -> SceneFeatures:
     g = torch.Generator().manual_seed(0)
-    return SceneFeatures(torch.randn(b, 120, d, generator=g), torch.randn(b, 120, d, generator=g), torch.randn(b, d, 15, 8, generator=g), ROI)
+    return SceneFeatures(
+        torch.randn(b, 120, d, generator=g), torch.randn(b, 120, d, generator=g), torch.randn(b, d, 15, 8, generator=g), ROI
+    )
 
 
 def map_targets(b: int, g: int, seed: int = 0) -> TargetBatch:
@@ -66,12 +68,26 @@ def map_targets(b: int, g: int, seed: int = 0) -> TargetBatch:
     pts[..., -1, :] = torch.where(ring[..., None], pts[..., 0, :], pts[..., -1, :])  # closed rings repeat their start
     z = torch.zeros
     return TargetBatch(
-        ego_future=z(b, 6, 2), ego_future_yaw=z(b, 6), ego_future_mask=z(b, 6, dtype=torch.bool), command=z(b, dtype=torch.long),
-        agent_boxes=z(b, 0, 5), agent_cls=z(b, 0, dtype=torch.long), agent_vel=z(b, 0, 2), agent_future=z(b, 0, 6, 2),
-        agent_future_mask=z(b, 0, 6, dtype=torch.bool), agent_mask=z(b, 0, dtype=torch.bool),
-        map_points=pts.clamp(-29.9, 29.9), map_cls=cls, map_mask=torch.ones(b, g, dtype=torch.bool),
-        gt_conflict=z(b, 6, dtype=torch.bool), obstacle_boxes=z(b, 6, 0, 5), obstacle_cls=z(b, 6, 0, dtype=torch.long),
-        obstacle_mask=z(b, 6, 0, dtype=torch.bool), complete=torch.ones(b, dtype=torch.bool), drivable=[None] * b, meta=[None] * b,
+        ego_future=z(b, 6, 2),
+        ego_future_yaw=z(b, 6),
+        ego_future_mask=z(b, 6, dtype=torch.bool),
+        command=z(b, dtype=torch.long),
+        agent_boxes=z(b, 0, 5),
+        agent_cls=z(b, 0, dtype=torch.long),
+        agent_vel=z(b, 0, 2),
+        agent_future=z(b, 0, 6, 2),
+        agent_future_mask=z(b, 0, 6, dtype=torch.bool),
+        agent_mask=z(b, 0, dtype=torch.bool),
+        map_points=pts.clamp(-29.9, 29.9),
+        map_cls=cls,
+        map_mask=torch.ones(b, g, dtype=torch.bool),
+        gt_conflict=z(b, 6, dtype=torch.bool),
+        obstacle_boxes=z(b, 6, 0, 5),
+        obstacle_cls=z(b, 6, 0, dtype=torch.long),
+        obstacle_mask=z(b, 6, 0, dtype=torch.bool),
+        complete=torch.ones(b, dtype=torch.bool),
+        drivable=[None] * b,
+        meta=[None] * b,
     )
 
 
@@ -136,7 +152,9 @@ def bench_decoder() -> None:
     unc = UncertaintyEncoder(UncertaintyConfig(dim=256))
     n_mue = sum(p.numel() for p in unc.parameters()) + sum(p.numel() for h in dec.heads for p in h.scale.parameters())
     n_dec = sum(p.numel() for p in dec.parameters())
-    print(f"paper size: map decoder {n_dec / 1e6:.2f} M params, MUE parts (b-head + encoder) {n_mue / 1e3:.1f} k = {100 * n_mue / n_dec:.2f}% of the decoder alone")
+    print(
+        f"paper size: map decoder {n_dec / 1e6:.2f} M params, MUE parts (b-head + encoder) {n_mue / 1e3:.1f} k = {100 * n_mue / n_dec:.2f}% of the decoder alone"
+    )
 
 
 def bench_point_head() -> None:

@@ -25,14 +25,35 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-OLD = dict(ov={"encoder_stages": 3, "agent_query_init": "learned", "map_dense_aux": False, "map_head_mode": None, "plan_prior": "none",
-               "map_query_init": "learned", "plan_score_prior": False, "loss": {"plan_cls_loss": "focal"}},
-           lr=1e-3, data=["real-train", "real-train", "real-train", "real-train", "procedural:150:1"])
+OLD = dict(
+    ov={
+        "encoder_stages": 3,
+        "agent_query_init": "learned",
+        "map_dense_aux": False,
+        "map_head_mode": None,
+        "plan_prior": "none",
+        "map_query_init": "learned",
+        "plan_score_prior": False,
+        "loss": {"plan_cls_loss": "focal"},
+    },
+    lr=1e-3,
+    data=["real-train", "real-train", "real-train", "real-train", "procedural:150:1"],
+)
 
 
 def run(minutes: float, out: Path, old: bool) -> dict:
-    cmd = [sys.executable, str(ROOT / "scripts" / "recipe_study.py"), "--model", "vad_uncad", "--minutes", str(minutes),
-           "--eval-every", str(minutes), "--out", str(out)]
+    cmd = [
+        sys.executable,
+        str(ROOT / "scripts" / "recipe_study.py"),
+        "--model",
+        "vad_uncad",
+        "--minutes",
+        str(minutes),
+        "--eval-every",
+        str(minutes),
+        "--out",
+        str(out),
+    ]
     if old:
         cmd += ["--ov", json.dumps(OLD["ov"]), "--lr", str(OLD["lr"]), "--data", json.dumps(OLD["data"])]
     subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
@@ -46,8 +67,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         old = run(a.minutes, Path(tmp) / "old.jsonl", old=True)
         new = run(a.minutes, Path(tmp) / "new.jsonl", old=False)
-    rows = [("steps", "step", 1.0), ("map mAP (%)", "map_ap", 100.0), ("detection recall 2 m (%)", "recall_2m", 100.0),
-            ("detection precision 2 m (%)", "precision_2m", 100.0)]
+    rows = [
+        ("steps", "step", 1.0),
+        ("map mAP (%)", "map_ap", 100.0),
+        ("detection recall 2 m (%)", "recall_2m", 100.0),
+        ("detection precision 2 m (%)", "precision_2m", 100.0),
+    ]
     print(f"training CPU-minutes per recipe: {a.minutes}")
     print(f"{'metric':32s} {'old':>9s} {'new':>9s} {'new/old':>8s}")
     for label, key, scale in rows:

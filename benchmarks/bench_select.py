@@ -38,7 +38,9 @@ def scene(B: int, N: int, T: int = 6, M: int = 50, P: int = 20, A: int = 50, K: 
     map_logits = torch.full((B, M, 3), -3.0)
     conf = torch.randn(B, M, 1, generator=g) * 1.5 + 1.0
     map_logits.scatter_(2, cls.unsqueeze(-1), conf.abs() if worst else conf)  # worst: p >= 0.5
-    boxes = torch.cat([torch.rand(B, A, 2, generator=g) * 60 - 30, torch.rand(B, A, 1, generator=g) * 6 - 3, torch.rand(B, A, 2, generator=g) * 3 + 1], -1)
+    boxes = torch.cat(
+        [torch.rand(B, A, 2, generator=g) * 60 - 30, torch.rand(B, A, 1, generator=g) * 6 - 3, torch.rand(B, A, 2, generator=g) * 3 + 1], -1
+    )
     motion = boxes[:, :, None, None, :2] + torch.cumsum(torch.randn(B, A, K, T, 2, generator=g), 3)
     agents = AgentPrediction(boxes, torch.randn(B, A, 4, generator=g), motion, torch.randn(B, A, K, generator=g))
     return traj, logits, MapPrediction(pts, map_logits, scale), agents
@@ -74,8 +76,11 @@ def main() -> None:
         def per_frame():
             for i in range(B):
                 select_trajectory(
-                    traj[i : i + 1], logits[i : i + 1], MapPrediction(mp.points[i : i + 1], mp.logits[i : i + 1], mp.scale[i : i + 1]),
-                    AgentPrediction(ag.boxes[i : i + 1], ag.logits[i : i + 1], ag.motion[i : i + 1], ag.motion_logits[i : i + 1]), cfg,
+                    traj[i : i + 1],
+                    logits[i : i + 1],
+                    MapPrediction(mp.points[i : i + 1], mp.logits[i : i + 1], mp.scale[i : i + 1]),
+                    AgentPrediction(ag.boxes[i : i + 1], ag.logits[i : i + 1], ag.motion[i : i + 1], ag.motion_logits[i : i + 1]),
+                    cfg,
                 )
 
         single, single_cpu = (x / B for x in timed(per_frame, max(1, args.repeat // 4)))
@@ -86,8 +91,20 @@ def main() -> None:
 
         def run_oracle():
             for i in range(F):
-                oracle(d(traj[i]), d(logits[i]), d(mp.points[i]), d(mp.scale[i]), d(mp.logits[i]), ones,
-                       d(ag.boxes[i]), d(ag.logits[i]), d(ag.motion[i]), d(ag.motion_logits[i]), aones, cfg)
+                oracle(
+                    d(traj[i]),
+                    d(logits[i]),
+                    d(mp.points[i]),
+                    d(mp.scale[i]),
+                    d(mp.logits[i]),
+                    ones,
+                    d(ag.boxes[i]),
+                    d(ag.logits[i]),
+                    d(ag.motion[i]),
+                    d(ag.motion_logits[i]),
+                    aones,
+                    cfg,
+                )
 
         loop, loop_cpu = (x / F for x in timed(run_oracle, 1))
         print(

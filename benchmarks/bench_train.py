@@ -27,8 +27,13 @@ def measure(name: str, dataset, batch: int, steps: int, warmup: int) -> dict:
     torch.manual_seed(0)
     model = build_model(name)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    loader = DataLoader(dataset, batch_size=batch, sampler=RandomSampler(dataset, replacement=True, num_samples=batch * (steps + warmup)),
-                        collate_fn=collate, drop_last=True)
+    loader = DataLoader(
+        dataset,
+        batch_size=batch,
+        sampler=RandomSampler(dataset, replacement=True, num_samples=batch * (steps + warmup)),
+        collate_fn=collate,
+        drop_last=True,
+    )
     it = iter(loader)
     load_s = step_s = cpu_s = 0.0
     for i in range(steps + warmup):
@@ -45,8 +50,12 @@ def measure(name: str, dataset, batch: int, steps: int, warmup: int) -> dict:
             step_s += t2 - t0
             cpu_s += c2 - c0
     n = batch * steps
-    return {"samples_per_s": n / step_s, "samples_per_cpu_s": n / cpu_s, "loader_share": load_s / step_s,
-            "params": sum(p.numel() for p in model.parameters())}
+    return {
+        "samples_per_s": n / step_s,
+        "samples_per_cpu_s": n / cpu_s,
+        "loader_share": load_s / step_s,
+        "params": sum(p.numel() for p in model.parameters()),
+    }
 
 
 def main() -> None:
@@ -60,14 +69,18 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     data = DataSection(augment={"mirror_prob": 0.5})
     dataset = training_dataset(load_split(args.data, data, 0), data, 0)
-    print(f"training throughput, {args.threads} threads, batch {args.batch}, {args.steps} timed steps, data {args.data} ({len(dataset)} samples)")
+    print(
+        f"training throughput, {args.threads} threads, batch {args.batch}, {args.steps} timed steps, data {args.data} ({len(dataset)} samples)"
+    )
     print(f"{'model':<20} {'params':>9} {'samples/s':>10} {'per CPU-s':>10} {'loader %':>9} {'vs baseline (CPU)':>18}")
     res = {}
     for name in MODELS:
         res[name] = r = measure(name, dataset, args.batch, args.steps, args.warmup)
         base = res.get(name.replace("_uncad", "_base"), r)
         ratio = r["samples_per_cpu_s"] / base["samples_per_cpu_s"]
-        print(f"{name:<20} {r['params']:>9,} {r['samples_per_s']:>10.1f} {r['samples_per_cpu_s']:>10.1f} {100 * r['loader_share']:>8.1f}% {ratio:>17.2f}x")
+        print(
+            f"{name:<20} {r['params']:>9,} {r['samples_per_s']:>10.1f} {r['samples_per_cpu_s']:>10.1f} {100 * r['loader_share']:>8.1f}% {ratio:>17.2f}x"
+        )
 
 
 if __name__ == "__main__":

@@ -30,7 +30,10 @@ from uncad.data.scenarionet import IMPORTER as SCENARIONET
 
 # Raw excerpts for the importer tests: which logs, how long, how much map.
 EXCERPT_AV2_LOG = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
-EXCERPT_SCENARIONET = ("sd_nuscenes_v1.0-mini_scene-0103.pkl", "sd_nuscenes_mini_val_scene-0103_dc762bf1bc694d3e8141bf592f9b1456_747aa46b9a4641fe90db05d97db2acea.pkl")
+EXCERPT_SCENARIONET = (
+    "sd_nuscenes_v1.0-mini_scene-0103.pkl",
+    "sd_nuscenes_mini_val_scene-0103_dc762bf1bc694d3e8141bf592f9b1456_747aa46b9a4641fe90db05d97db2acea.pkl",
+)
 EXCERPT_FRAMES = 30
 EXCERPT_RADIUS_M = 40.0
 
@@ -65,9 +68,19 @@ def write_av2_excerpt(log: Path, out: Path) -> None:
         return np.array([[p["x"], p["y"]] for p in lst])
 
     keep = {
-        "lane_segments": {k: v for k, v in m["lane_segments"].items() if _near(np.concatenate([pts(v["left_lane_boundary"]), pts(v["right_lane_boundary"])]), centres, EXCERPT_RADIUS_M)},
-        "pedestrian_crossings": {k: v for k, v in m["pedestrian_crossings"].items() if _near(np.concatenate([pts(v["edge1"]), pts(v["edge2"])[::-1]]), centres, EXCERPT_RADIUS_M, surface=True)},
-        "drivable_areas": {k: v for k, v in m["drivable_areas"].items() if _near(pts(v["area_boundary"]), centres, EXCERPT_RADIUS_M, surface=True)},
+        "lane_segments": {
+            k: v
+            for k, v in m["lane_segments"].items()
+            if _near(np.concatenate([pts(v["left_lane_boundary"]), pts(v["right_lane_boundary"])]), centres, EXCERPT_RADIUS_M)
+        },
+        "pedestrian_crossings": {
+            k: v
+            for k, v in m["pedestrian_crossings"].items()
+            if _near(np.concatenate([pts(v["edge1"]), pts(v["edge2"])[::-1]]), centres, EXCERPT_RADIUS_M, surface=True)
+        },
+        "drivable_areas": {
+            k: v for k, v in m["drivable_areas"].items() if _near(pts(v["area_boundary"]), centres, EXCERPT_RADIUS_M, surface=True)
+        },
     }
     dst = out / log.name
     (dst / "map").mkdir(parents=True, exist_ok=True)
@@ -90,7 +103,11 @@ def write_scenarionet_excerpt(pkl: Path, out: Path) -> None:
     sd["map_features"] = {
         k: v
         for k, v in sd["map_features"].items()
-        if any(_near(v[g], centres, EXCERPT_RADIUS_M, surface=g == "polygon" or k.startswith("boundary_")) for g in ("polyline", "polygon") if g in v and len(v[g]))
+        if any(
+            _near(v[g], centres, EXCERPT_RADIUS_M, surface=g == "polygon" or k.startswith("boundary_"))
+            for g in ("polyline", "polygon")
+            if g in v and len(v[g])
+        )
     }
     out.mkdir(parents=True, exist_ok=True)
     (out / pkl.name).write_bytes(pickle.dumps(sd, protocol=4))
@@ -115,7 +132,9 @@ def main(argv: list[str] | None = None) -> int:
         out = save_project_scene(scene, out_dir / f"{scene.metadata.scene_id}.json")
         size = out.stat().st_size + out.with_suffix(".npz").stat().st_size
         n_cls = np.bincount([int(e.cls) for e in scene.map_elements], minlength=3).tolist()
-        print(f"{out}: {scene.num_frames} frames, {scene.num_agents} agents, map (divider, crossing, boundary) = {n_cls}, {size / 1024:.0f} KiB")
+        print(
+            f"{out}: {scene.num_frames} frames, {scene.num_agents} agents, map (divider, crossing, boundary) = {n_cls}, {size / 1024:.0f} KiB"
+        )
     if args.excerpt:
         ex = args.out / "raw_excerpt"
         write_av2_excerpt(next(p for p in AV2.discover(args.src) if p.name == EXCERPT_AV2_LOG), ex / "av2")

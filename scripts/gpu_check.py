@@ -43,8 +43,14 @@ from uncad.train import TrainConfig  # noqa: E402
 
 PUBLISHED_FPS = {"VAD-Tiny": 16.8, "VAD-Base": 4.5, "SparseDrive-S": 9.0}
 # nuScenes rig: optical-axis yaw (rad, ego frame) and mounting position (m) of the six cameras.
-RIG = [(0.0, (1.7, 0.0, 1.5)), (-0.96, (1.5, -0.5, 1.5)), (0.96, (1.5, 0.5, 1.5)),
-       (math.pi, (-1.0, 0.0, 1.6)), (1.92, (0.0, 0.8, 1.5)), (-1.92, (0.0, -0.8, 1.5))]
+RIG = [
+    (0.0, (1.7, 0.0, 1.5)),
+    (-0.96, (1.5, -0.5, 1.5)),
+    (0.96, (1.5, 0.5, 1.5)),
+    (math.pi, (-1.0, 0.0, 1.6)),
+    (1.92, (0.0, 0.8, 1.5)),
+    (-1.92, (0.0, -0.8, 1.5)),
+]
 NUSC_FOCAL, NUSC_W, NUSC_H = 1266.0, 1600, 900
 
 
@@ -58,13 +64,28 @@ def _sample(i: int, rng: np.random.Generator) -> Sample:
     xs = np.linspace(-30, 30, 20, dtype=np.float32)
     pts = np.stack([np.stack([xs, np.full(20, y, np.float32)], -1) for y in np.linspace(-14, 14, m)])
     targets = Targets(
-        ego_future=fut, ego_future_yaw=np.zeros(tf, np.float32), ego_future_mask=np.ones(tf, bool), agent_boxes=boxes,
-        agent_cls=(np.arange(a) % 4).astype(np.int64), agent_vel=vel, agent_future=(boxes[:, None, :2] + vel[:, None] * t[None, :, None]).astype(np.float32),
-        agent_future_mask=np.ones((a, tf), bool), map_points=pts, map_cls=(np.arange(m) % 3).astype(np.int64), drivable=None,
-        gt_conflict=np.zeros(tf, bool), obstacle_boxes=np.zeros((tf, 0, 5), np.float32), obstacle_cls=np.zeros((tf, 0), np.int64),
-        obstacle_mask=np.zeros((tf, 0), bool), complete=True,
+        ego_future=fut,
+        ego_future_yaw=np.zeros(tf, np.float32),
+        ego_future_mask=np.ones(tf, bool),
+        agent_boxes=boxes,
+        agent_cls=(np.arange(a) % 4).astype(np.int64),
+        agent_vel=vel,
+        agent_future=(boxes[:, None, :2] + vel[:, None] * t[None, :, None]).astype(np.float32),
+        agent_future_mask=np.ones((a, tf), bool),
+        map_points=pts,
+        map_cls=(np.arange(m) % 3).astype(np.int64),
+        drivable=None,
+        gt_conflict=np.zeros(tf, bool),
+        obstacle_boxes=np.zeros((tf, 0, 5), np.float32),
+        obstacle_cls=np.zeros((tf, 0), np.int64),
+        obstacle_mask=np.zeros((tf, 0), bool),
+        complete=True,
     )
-    inputs = Inputs(raster=np.zeros((0, 1, 1), np.float32), ego_history=np.array([[-5, 0], [-2.5, 0]], np.float32), command=int(command_from_future(fut, np.ones(tf, bool))))
+    inputs = Inputs(
+        raster=np.zeros((0, 1, 1), np.float32),
+        ego_history=np.array([[-5, 0], [-2.5, 0]], np.float32),
+        command=int(command_from_future(fut, np.ones(tf, bool))),
+    )
     return Sample(inputs, targets, SampleMeta(f"gpu_check:{i}", "gpu_check", "synthetic", i, 0.0))
 
 
@@ -154,10 +175,19 @@ def check(config_path: Path, toy: bool, steps: int, iters: int, batch: int | Non
     infer_mem = _peak_mb(device)
     med = statistics.median(lat)
     return {
-        "config": str(config_path.relative_to(ROOT) if config_path.is_relative_to(ROOT) else config_path), "model": name,
-        "params_m": params / 1e6, "image_size": list(cam.image_size), "cameras": cam.num_cameras, "batch": bs,
-        "train_step_s": statistics.median(times), "train_peak_mb": train_mem, "infer_ms": med * 1e3, "fps": 1.0 / med, "infer_cpu_ms": statistics.median(cpu) * 1e3,
-        "infer_peak_mb": infer_mem, "amp": use_amp,
+        "config": str(config_path.relative_to(ROOT) if config_path.is_relative_to(ROOT) else config_path),
+        "model": name,
+        "params_m": params / 1e6,
+        "image_size": list(cam.image_size),
+        "cameras": cam.num_cameras,
+        "batch": bs,
+        "train_step_s": statistics.median(times),
+        "train_peak_mb": train_mem,
+        "infer_ms": med * 1e3,
+        "fps": 1.0 / med,
+        "infer_cpu_ms": statistics.median(cpu) * 1e3,
+        "infer_peak_mb": infer_mem,
+        "amp": use_amp,
     }
 
 
@@ -170,7 +200,9 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=None, help="training batch size (default: the config's data.batch_size)")
     p.add_argument("--device", default=None, help="torch device (default: cuda if available; cpu with --toy)")
     p.add_argument("--no-amp", action="store_true", help="train and infer in float32 on the GPU")
-    p.add_argument("--threads", type=int, default=1, help="CPU threads (default 1: on a shared 2-core machine more threads spin and slow down)")
+    p.add_argument(
+        "--threads", type=int, default=1, help="CPU threads (default 1: on a shared 2-core machine more threads spin and slow down)"
+    )
     p.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -181,14 +213,20 @@ def main(argv=None) -> int:
     steps = args.steps if args.steps is not None else (3 if args.toy else 10)
     iters = args.iters if args.iters is not None else (10 if args.toy else 30)
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
-    print(f"device: {card} | torch {torch.__version__} | {'toy size' if args.toy else 'paper size'} | {steps} train steps, {iters} inference calls")
-    print(f"{'config':<38} {'model':<28} {'params':>8} {'batch':>5} {'step s':>7} {'train MB':>9} {'infer ms':>9} {'FPS':>7} {'infer MB':>9} {'CPU ms':>7}")
+    print(
+        f"device: {card} | torch {torch.__version__} | {'toy size' if args.toy else 'paper size'} | {steps} train steps, {iters} inference calls"
+    )
+    print(
+        f"{'config':<38} {'model':<28} {'params':>8} {'batch':>5} {'step s':>7} {'train MB':>9} {'infer ms':>9} {'FPS':>7} {'infer MB':>9} {'CPU ms':>7}"
+    )
     rows = []
     for path in configs:
         r = check(Path(path).resolve(), args.toy, steps, iters, args.batch, device, not args.no_amp)
         rows.append(r)
-        print(f"{r['config']:<38} {r['model']:<28} {r['params_m']:>7.1f}M {r['batch']:>5} {r['train_step_s']:>7.3f} {r['train_peak_mb']:>9.0f} "
-              f"{r['infer_ms']:>9.1f} {r['fps']:>7.1f} {r['infer_peak_mb']:>9.0f} {r['infer_cpu_ms']:>7.1f}")
+        print(
+            f"{r['config']:<38} {r['model']:<28} {r['params_m']:>7.1f}M {r['batch']:>5} {r['train_step_s']:>7.3f} {r['train_peak_mb']:>9.0f} "
+            f"{r['infer_ms']:>9.1f} {r['fps']:>7.1f} {r['infer_peak_mb']:>9.0f} {r['infer_cpu_ms']:>7.1f}"
+        )
     print("published: " + ", ".join(f"{k} {v} FPS" for k, v in PUBLISHED_FPS.items()) + " (VAD: RTX 3090; SparseDrive: RTX 4090)")
     if device.type == "cpu":
         print("memory on CPU is the process peak RSS (cumulative over the configs run so far)")

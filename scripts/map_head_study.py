@@ -63,17 +63,26 @@ def kmeans_query_anchors(model, samples) -> None:
     # subsampled: uncad.model.anchors.kmeans holds an [N, k, F] distance tensor per iteration
     e = e[rng.choice(len(e), min(len(e), 8000), replace=False)]
     m, p = model.map_head.anchors.shape[:2]
-    model.map_head.anchors.data = inverse_sigmoid(torch.tensor(kmeans(e, m, iters=50)[0].reshape(m, p, 2).clip(0.02, 0.98), dtype=torch.float32))
+    model.map_head.anchors.data = inverse_sigmoid(
+        torch.tensor(kmeans(e, m, iters=50)[0].reshape(m, p, 2).clip(0.02, 0.98), dtype=torch.float32)
+    )
     c = norm(ctr)
     c = c[(c > 0).all(1) & (c < 1).all(1)]
     c = c[rng.choice(len(c), min(len(c), 8000), replace=False)]
-    model.agent_head.ref.data = inverse_sigmoid(torch.tensor(kmeans(c, model.agent_head.ref.shape[0], iters=50)[0].clip(0.02, 0.98), dtype=torch.float32))
+    model.agent_head.ref.data = inverse_sigmoid(
+        torch.tensor(kmeans(c, model.agent_head.ref.shape[0], iters=50)[0].clip(0.02, 0.98), dtype=torch.float32)
+    )
 
 
 def _report(model, val, step: int, t0: float) -> dict:
     model.eval()
     rep = evaluate(model, val)
-    out = {"step": step, "minutes": round((time.time() - t0) / 60, 2), "map_ap": rep["map_ap"]["mean_ap"], "ap_class": rep["map_ap"]["ap_class"]}
+    out = {
+        "step": step,
+        "minutes": round((time.time() - t0) / 60, 2),
+        "map_ap": rep["map_ap"]["mean_ap"],
+        "ap_class": rep["map_ap"]["ap_class"],
+    }
     if rep.get("calibration"):
         out["coverage_1b"] = rep["calibration"]["coverage"]["all"]["1.0"]["empirical"]
     out["flagged_share"] = rep["selection"]["flagged_share"]
@@ -101,14 +110,21 @@ def curve(a: argparse.Namespace) -> None:
     val = load_data("real-val")
     decay = [p for n, p in model.named_parameters() if p.ndim > 1 and not n.endswith(".bias")]
     rest = [p for n, p in model.named_parameters() if not (p.ndim > 1 and not n.endswith(".bias"))]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.optim.weight_decay}, {"params": rest, "weight_decay": 0.0}], lr=cfg.optim.lr)
+    opt = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": cfg.optim.weight_decay}, {"params": rest, "weight_decay": 0.0}], lr=cfg.optim.lr
+    )
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg.optim.warmup_steps, a.steps, cfg.optim.min_lr_ratio))
     gen = torch.Generator().manual_seed(a.seed)
     step, t0 = 0, time.time()
     model.train()
     while step < a.steps:
-        loader = DataLoader(train_set, batch_size=cfg.data.batch_size, sampler=RandomSampler(train_set, generator=gen), drop_last=True,
-                            collate_fn=collate_fn_of(train_set))
+        loader = DataLoader(
+            train_set,
+            batch_size=cfg.data.batch_size,
+            sampler=RandomSampler(train_set, generator=gen),
+            drop_last=True,
+            collate_fn=collate_fn_of(train_set),
+        )
         for inputs, targets in loader:
             losses = model.loss(model(inputs), targets)
             opt.zero_grad()
@@ -140,8 +156,18 @@ def overfit(a: argparse.Namespace) -> None:
             model.eval()
             q = map_quality(predict(model, samples), samples)
             model.train()
-            print(json.dumps({"step": i + 1, "seconds": round(time.time() - t0), "map_loss": float(loss.detach()), "map_ap": q["map_ap"]["mean_ap"],
-                              "ap_class": q["map_ap"]["ap_class"]}), flush=True)
+            print(
+                json.dumps(
+                    {
+                        "step": i + 1,
+                        "seconds": round(time.time() - t0),
+                        "map_loss": float(loss.detach()),
+                        "map_ap": q["map_ap"]["mean_ap"],
+                        "ap_class": q["map_ap"]["ap_class"],
+                    }
+                ),
+                flush=True,
+            )
 
 
 def _outputs(model, samples, bs: int = 32):
@@ -198,7 +224,10 @@ def _selection_row(model, samples, ab) -> dict:
     targets = PlanningTargets.from_targets([s.targets for s in samples], [s.meta.sample_id for s in samples])
     cmd = np.array([int(s.inputs.command) for s in samples])
     r = planning_tables(planning_results(np.concatenate(trajs), targets), cmd, ["stp3"])["stp3"]["all"]
-    return {**{m: r[m]["columns"]["avg"] for m in ("l2", "collision_grid", "dacr")}, "boundary_flagged": float(np.concatenate(flags).mean())}
+    return {
+        **{m: r[m]["columns"]["avg"] for m in ("l2", "collision_grid", "dacr")},
+        "boundary_flagged": float(np.concatenate(flags).mean()),
+    }
 
 
 def calibrate(a: argparse.Namespace) -> None:
@@ -210,11 +239,27 @@ def calibrate(a: argparse.Namespace) -> None:
     cfg = model.selection_config()
     raw = cfg.boundary_score_min if cfg.boundary_score_is_logit else float(np.log(cfg.boundary_score_min / (1 - cfg.boundary_score_min)))
     cal = 1 / (1 + np.exp(-(slope * raw + bias)))
-    print(json.dumps({"checkpoint": a.checkpoint, "platt_slope": slope, "platt_bias": bias, "hit_rate": hit_rate,
-                      "threshold_raw_logit": raw, "threshold_calibrated_p": float(cal)}), flush=True)
+    print(
+        json.dumps(
+            {
+                "checkpoint": a.checkpoint,
+                "platt_slope": slope,
+                "platt_bias": bias,
+                "hit_rate": hit_rate,
+                "threshold_raw_logit": raw,
+                "threshold_calibrated_p": float(cal),
+            }
+        ),
+        flush=True,
+    )
     for spec in ("real-val", "procedural-sharp:12:4242"):
         samples = load_data(spec)
-        print(json.dumps({"data": spec, "raw": _selection_row(model, samples, None), "calibrated": _selection_row(model, samples, (slope, bias))}), flush=True)
+        print(
+            json.dumps(
+                {"data": spec, "raw": _selection_row(model, samples, None), "calibrated": _selection_row(model, samples, (slope, bias))}
+            ),
+            flush=True,
+        )
 
 
 def main() -> None:

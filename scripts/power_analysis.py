@@ -47,8 +47,10 @@ from uncad.metrics.compare import log_time_segment_ids, paired_bootstrap, per_sa
 from uncad.metrics.planning import PlanningMetricConfig, PlanningTargets
 from uncad.metrics.report import planning_results
 
-PAIRS = {"vad": ("checkpoints/vad_base", "checkpoints/vad_uncad"),
-         "sparsedrive": ("checkpoints/sparsedrive_base", "checkpoints/sparsedrive_uncad")}
+PAIRS = {
+    "vad": ("checkpoints/vad_base", "checkpoints/vad_uncad"),
+    "sparsedrive": ("checkpoints/sparsedrive_base", "checkpoints/sparsedrive_uncad"),
+}
 METRICS = {"collision_grid": ("CR", 100.0), "dacr": ("DACR", 100.0), "l2": ("DE", 1.0)}
 TARGETS = {"collision_grid": 0.01, "dacr": 0.005, "l2": 0.05}  # CR 1 point, DACR 0.5 point, DE 0.05 m
 # The paper's relative effects (VAD: CR −26 %, DACR −42 %): the absolute effect they mean on a set
@@ -72,8 +74,11 @@ def measure(spec: str, checkpoint: str, cache: Path, limit: int, samples_cache: 
     pred = predict(planner, samples, 16)
     ids = [s.meta.sample_id for s in samples]
     res = planning_results(pred.traj, PlanningTargets.from_targets([s.targets for s in samples], ids), PlanningMetricConfig())
-    out: dict = {"ids": np.array(ids), "scene": np.array([s.meta.scene_id for s in samples]),
-                 "time": np.array([s.meta.timestamp for s in samples], np.float64)}
+    out: dict = {
+        "ids": np.array(ids),
+        "scene": np.array([s.meta.scene_id for s in samples]),
+        "time": np.array([s.meta.timestamp for s in samples], np.float64),
+    }
     mask = np.ones(len(samples), bool)
     for metric in METRICS:
         v, m = per_sample_stp3_avg(res[metric])
@@ -93,11 +98,19 @@ def cluster_stats(d: np.ndarray, blocks: np.ndarray) -> dict:
     s = np.bincount(inv, weights=d, minlength=k)
     mean = float(d.mean())
     r = s - mean * cnt
-    se = float(np.sqrt(k / (k - 1) * np.sum(r ** 2)) / n) if k > 1 else float("nan")
+    se = float(np.sqrt(k / (k - 1) * np.sum(r**2)) / n) if k > 1 else float("nan")
     sd_iid = float(d.std(ddof=1)) if n > 1 else float("nan")
-    return {"n": n, "k": k, "per_segment": n / k, "mean": mean, "se": se, "sd_seg": se * np.sqrt(k), "sd_sample": sd_iid,
-            "design_effect": (se ** 2) / (sd_iid ** 2 / n) if sd_iid > 0 else None,
-            "events_base_or_uncad": None}
+    return {
+        "n": n,
+        "k": k,
+        "per_segment": n / k,
+        "mean": mean,
+        "se": se,
+        "sd_seg": se * np.sqrt(k),
+        "sd_sample": sd_iid,
+        "design_effect": (se**2) / (sd_iid**2 / n) if sd_iid > 0 else None,
+        "events_base_or_uncad": None,
+    }
 
 
 def analyse(base: dict, unc: dict, metric: str, blocks: np.ndarray, n_boot: int) -> dict:
@@ -116,12 +129,25 @@ def analyse(base: dict, unc: dict, metric: str, blocks: np.ndarray, n_boot: int)
     if st["sd_seg"] > 0:
         k50 = (Z95 * st["sd_seg"] / target) ** 2
         k80 = ((Z95 + Z80) * st["sd_seg"] / target) ** 2
-        st.update(target=target, segments_hw_eq_target=k50, samples_hw_eq_target=k50 * st["per_segment"],
-                  segments_80_power=k80, samples_80_power=k80 * st["per_segment"],
-                  resolvable_now=Z95 * st["se"], resolvable_now_80_power=(Z95 + Z80) * st["se"])
+        st.update(
+            target=target,
+            segments_hw_eq_target=k50,
+            samples_hw_eq_target=k50 * st["per_segment"],
+            segments_80_power=k80,
+            samples_80_power=k80 * st["per_segment"],
+            resolvable_now=Z95 * st["se"],
+            resolvable_now_80_power=(Z95 + Z80) * st["se"],
+        )
     else:
-        st.update(target=target, segments_hw_eq_target=None, samples_hw_eq_target=None, segments_80_power=None,
-                  samples_80_power=None, resolvable_now=None, resolvable_now_80_power=None)
+        st.update(
+            target=target,
+            segments_hw_eq_target=None,
+            samples_hw_eq_target=None,
+            segments_80_power=None,
+            samples_80_power=None,
+            resolvable_now=None,
+            resolvable_now_80_power=None,
+        )
     return st
 
 
@@ -134,7 +160,9 @@ def verify(base: dict, unc: dict, metric: str, blocks: np.ndarray, draws: int, n
     k = len(seg)
     rng = np.random.default_rng(seed)
     # Subsets of at most half the set: larger ones share most of their segments with the full set.
-    grid = sorted({g for g in (3, 5, 10, 20, 40, 80, 160) if g <= k // 2} | ({k // 2} if k >= 6 else set()) | ({k - 1} if k < 20 else set()))
+    grid = sorted(
+        {g for g in (3, 5, 10, 20, 40, 80, 160) if g <= k // 2} | ({k // 2} if k >= 6 else set()) | ({k - 1} if k < 20 else set())
+    )
     rows = []
     for kk in grid:
         hws, extrap = [], []
@@ -145,9 +173,18 @@ def verify(base: dict, unc: dict, metric: str, blocks: np.ndarray, draws: int, n
             hw = (b["ci95"][1] - b["ci95"][0]) / 2
             hws.append(hw)
             extrap.append(hw * np.sqrt(kk / k))
-        rows.append({"k": kk, "hw_mean": float(np.mean(hws)), "hw_predicted": Z95 * full["sd_seg"] / np.sqrt(kk),
-                     "extrap_full_median": float(np.median(extrap)), "extrap_full_q10": float(np.quantile(extrap, 0.1)),
-                     "extrap_full_q90": float(np.quantile(extrap, 0.9)), "hw_full": full["hw_boot"], "k_full": k})
+        rows.append(
+            {
+                "k": kk,
+                "hw_mean": float(np.mean(hws)),
+                "hw_predicted": Z95 * full["sd_seg"] / np.sqrt(kk),
+                "extrap_full_median": float(np.median(extrap)),
+                "extrap_full_q10": float(np.quantile(extrap, 0.1)),
+                "extrap_full_q90": float(np.quantile(extrap, 0.9)),
+                "hw_full": full["hw_boot"],
+                "k_full": k,
+            }
+        )
     return rows
 
 
@@ -171,8 +208,10 @@ def main() -> None:
         any_ = next(iter(per.values()))
         schemes = {"segments": segment_ids(list(any_["ids"]), a.block)}
         if spec.startswith("views:"):
-            schemes = {"log-time segments": log_time_segment_ids(list(any_["scene"]), any_["time"], a.block * SAMPLE_SECONDS),
-                       "per-vehicle segments": schemes["segments"]}
+            schemes = {
+                "log-time segments": log_time_segment_ids(list(any_["scene"]), any_["time"], a.block * SAMPLE_SECONDS),
+                "per-vehicle segments": schemes["segments"],
+            }
         rep = report["specs"][spec] = {"num_samples": int(len(any_["ids"])), "schemes": {}}
         for scheme, blocks in schemes.items():
             rows = rep["schemes"][scheme] = {}
@@ -200,12 +239,15 @@ def markdown(report: dict) -> str:
     out = []
     for spec, rep in report["specs"].items():
         for scheme, rows in rep["schemes"].items():
-            out += [f"### {spec} ({rep['num_samples']} samples; {scheme})", "",
-                    "| pair | metric | scored / segments | samples with an event | baseline / UncAD | diff | 95 % CI (bootstrap) "
-                    "| half-width: bootstrap / 1.96·se | SD per sample | SD of a segment mean | design effect "
-                    "| resolvable now (hw) / at 80 % power | target | segments (samples) for hw = target | for 80 % power "
-                    "| paper's relative effect here | segments for hw = it |",
-                    "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+            out += [
+                f"### {spec} ({rep['num_samples']} samples; {scheme})",
+                "",
+                "| pair | metric | scored / segments | samples with an event | baseline / UncAD | diff | 95 % CI (bootstrap) "
+                "| half-width: bootstrap / 1.96·se | SD per sample | SD of a segment mean | design effect "
+                "| resolvable now (hw) / at 80 % power | target | segments (samples) for hw = target | for 80 % power "
+                "| paper's relative effect here | segments for hw = it |",
+                "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            ]
             for key, r in rows.items():
                 fam, metric = key.split("/")
                 lab, sc = METRICS[metric]
@@ -216,23 +258,30 @@ def markdown(report: dict) -> str:
 
                 paper = "–" if r.get("paper_effect") is None else f"{_f(r['paper_effect'], sc)}{unit}"
                 k_paper = "–" if r.get("segments_hw_eq_paper") is None else f"{np.ceil(r['segments_hw_eq_paper']):.0f}"
-                out.append(f"| {fam} | {lab} | {r['n']} / {r['k']} | {r['events_base_or_uncad']} | {_f(r['base'], sc)} / {_f(r['uncad'], sc)} | "
-                           f"{_f(r['mean'], sc, '{:+.2f}')} | "
-                           f"[{_f(r['ci95'][0], sc, '{:+.2f}')}, {_f(r['ci95'][1], sc, '{:+.2f}')}] | {_f(r['hw_boot'], sc)} / "
-                           f"{_f(r['hw_analytic'], sc)} | {_f(r['sd_sample'], sc)} | {_f(r['sd_seg'], sc)} | "
-                           f"{_f(r['design_effect'], 1.0, '{:.1f}')} | {_f(r['resolvable_now'], sc)} / {_f(r['resolvable_now_80_power'], sc)}"
-                           f"{unit} | {_f(r['target'], sc)}{unit} | {seg(r['segments_hw_eq_target'], r['samples_hw_eq_target'] or 0)} | "
-                           f"{seg(r['segments_80_power'], r['samples_80_power'] or 0)} | {paper} | {k_paper} |")
+                out.append(
+                    f"| {fam} | {lab} | {r['n']} / {r['k']} | {r['events_base_or_uncad']} | {_f(r['base'], sc)} / {_f(r['uncad'], sc)} | "
+                    f"{_f(r['mean'], sc, '{:+.2f}')} | "
+                    f"[{_f(r['ci95'][0], sc, '{:+.2f}')}, {_f(r['ci95'][1], sc, '{:+.2f}')}] | {_f(r['hw_boot'], sc)} / "
+                    f"{_f(r['hw_analytic'], sc)} | {_f(r['sd_sample'], sc)} | {_f(r['sd_seg'], sc)} | "
+                    f"{_f(r['design_effect'], 1.0, '{:.1f}')} | {_f(r['resolvable_now'], sc)} / {_f(r['resolvable_now_80_power'], sc)}"
+                    f"{unit} | {_f(r['target'], sc)}{unit} | {seg(r['segments_hw_eq_target'], r['samples_hw_eq_target'] or 0)} | "
+                    f"{seg(r['segments_80_power'], r['samples_80_power'] or 0)} | {paper} | {k_paper} |"
+                )
             out.append("")
         for key, rows in rep.get("verify", {}).items():
             fam, metric = key.split("/")
             lab, sc = METRICS[metric]
-            out += [f"#### {spec}, {fam} {lab}: subsampled segments (verification)", "",
-                    "| k' | mean bootstrap half-width | predicted 1.96·sd_seg/√k' | extrapolated to the full set: median [10 %, 90 %] | full set's own |",
-                    "|---:|---:|---:|---:|---:|"]
+            out += [
+                f"#### {spec}, {fam} {lab}: subsampled segments (verification)",
+                "",
+                "| k' | mean bootstrap half-width | predicted 1.96·sd_seg/√k' | extrapolated to the full set: median [10 %, 90 %] | full set's own |",
+                "|---:|---:|---:|---:|---:|",
+            ]
             for r in rows:
-                out.append(f"| {r['k']} | {_f(r['hw_mean'], sc)} | {_f(r['hw_predicted'], sc)} | {_f(r['extrap_full_median'], sc)} "
-                           f"[{_f(r['extrap_full_q10'], sc)}, {_f(r['extrap_full_q90'], sc)}] | {_f(r['hw_full'], sc)} (k = {r['k_full']}) |")
+                out.append(
+                    f"| {r['k']} | {_f(r['hw_mean'], sc)} | {_f(r['hw_predicted'], sc)} | {_f(r['extrap_full_median'], sc)} "
+                    f"[{_f(r['extrap_full_q10'], sc)}, {_f(r['extrap_full_q90'], sc)}] | {_f(r['hw_full'], sc)} (k = {r['k_full']}) |"
+                )
             out.append("")
     return "\n".join(out)
 

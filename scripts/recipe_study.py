@@ -76,8 +76,13 @@ def report(model, val, step: int, cpu_min: float) -> dict:
     quick = detection_at_2m(model, val, float(sel.agent_score_min))
     # recall_2m / precision_2m: the eval report's (GT visible in the raster; the selection's
     # threshold); recall_roi_2m: the quick greedy check over every GT agent in the ROI.
-    out.update(recall_2m=det.get("recall_2m", quick["recall_2m"]), precision_2m=det.get("precision_2m", quick["precision_2m"]),
-               recall_2m_all=det.get("recall_2m_all"), det_map=det.get("mean_ap"), recall_roi_2m=quick["recall_2m"])
+    out.update(
+        recall_2m=det.get("recall_2m", quick["recall_2m"]),
+        precision_2m=det.get("precision_2m", quick["precision_2m"]),
+        recall_2m_all=det.get("recall_2m_all"),
+        det_map=det.get("mean_ap"),
+        recall_roi_2m=quick["recall_2m"],
+    )
     pl = rep["planning"]["stp3"]["all"]
     out["selected"] = {m: pl[m]["columns"]["avg"] for m in ("l2", "collision_grid", "dacr")}
     out["top"] = {m: rep["selection"]["top_plan_stp3"][m]["columns"]["avg"] for m in ("l2", "collision_grid", "dacr")}
@@ -119,14 +124,33 @@ def main() -> None:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     sink = open(a.out, "a") if a.out else None
     if sink:
-        sink.write(json.dumps({"model": a.model, "ov": ov, "lr": lr, "minutes": a.minutes, "seed": a.seed, "data": specs,
-                               "train_samples": len(train_set), "prior_cpu_minutes": round(prior_minutes, 3), "prior": prior_info}) + "\n")
+        sink.write(
+            json.dumps(
+                {
+                    "model": a.model,
+                    "ov": ov,
+                    "lr": lr,
+                    "minutes": a.minutes,
+                    "seed": a.seed,
+                    "data": specs,
+                    "train_samples": len(train_set),
+                    "prior_cpu_minutes": round(prior_minutes, 3),
+                    "prior": prior_info,
+                }
+            )
+            + "\n"
+        )
     step, cpu, next_eval, t_wall = 0, prior_minutes, a.eval_every, time.time()
     model.train()
     done = False
     while not done:
-        loader = DataLoader(train_set, batch_size=cfg.data.batch_size, sampler=RandomSampler(train_set, generator=gen), drop_last=True,
-                            collate_fn=collate_fn_of(train_set))
+        loader = DataLoader(
+            train_set,
+            batch_size=cfg.data.batch_size,
+            sampler=RandomSampler(train_set, generator=gen),
+            drop_last=True,
+            collate_fn=collate_fn_of(train_set),
+        )
         it = iter(loader)
         while True:
             t0 = time.process_time()

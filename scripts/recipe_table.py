@@ -31,15 +31,19 @@ def main() -> None:
     ap.add_argument("--at", type=float, default=0.0, help="report each run's evaluation nearest this many CPU-minutes (0 = its last)")
     a = ap.parse_args()
     runs = {p.stem: read_run(p) for p in a.runs}
-    print("| run | CPU-min | steps | mAP (%) | boundary AP (%) | divider AP (%) | recall 2 m, all GT in ROI (%) | precision 2 m (%) | DE avg (m) | CR avg (%) |")
+    print(
+        "| run | CPU-min | steps | mAP (%) | boundary AP (%) | divider AP (%) | recall 2 m, all GT in ROI (%) | precision 2 m (%) | DE avg (m) | CR avg (%) |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for name, (_, rows) in runs.items():
         if not rows:
             continue
         r = min(rows, key=lambda x: abs(x["cpu_minutes"] - a.at)) if a.at else rows[-1]
-        print(f"| {name} | {r['cpu_minutes']:.1f} | {r['step']} | {100 * r['map_ap']:.1f} | {100 * r['ap_class']['boundary']:.1f} | "
-              f"{100 * r['ap_class']['divider']:.1f} | {100 * r.get('recall_roi_2m', r['recall_2m']):.1f} | {100 * r['precision_2m']:.1f} | "
-              f"{r['selected']['l2']:.2f} | {100 * r['selected']['collision_grid']:.2f} |")
+        print(
+            f"| {name} | {r['cpu_minutes']:.1f} | {r['step']} | {100 * r['map_ap']:.1f} | {100 * r['ap_class']['boundary']:.1f} | "
+            f"{100 * r['ap_class']['divider']:.1f} | {100 * r.get('recall_roi_2m', r['recall_2m']):.1f} | {100 * r['precision_2m']:.1f} | "
+            f"{r['selected']['l2']:.2f} | {100 * r['selected']['collision_grid']:.2f} |"
+        )
     if a.figure:
         import matplotlib
 
@@ -47,8 +51,12 @@ def main() -> None:
         import matplotlib.pyplot as plt
 
         fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
-        keys = [("mAP (%)", lambda r: 100 * r["map_ap"]), ("boundary AP (%)", lambda r: 100 * r["ap_class"]["boundary"]),
-                ("detection recall at 2 m, GT in ROI (%)", lambda r: 100 * r.get("recall_roi_2m", r["recall_2m"])), ("DE stp3 Avg (m)", lambda r: r["selected"]["l2"])]
+        keys = [
+            ("mAP (%)", lambda r: 100 * r["map_ap"]),
+            ("boundary AP (%)", lambda r: 100 * r["ap_class"]["boundary"]),
+            ("detection recall at 2 m, GT in ROI (%)", lambda r: 100 * r.get("recall_roi_2m", r["recall_2m"])),
+            ("DE stp3 Avg (m)", lambda r: r["selected"]["l2"]),
+        ]
         for ax, (label, fn) in zip(axes, keys):
             for name, (_, rows) in runs.items():
                 if rows:

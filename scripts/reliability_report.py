@@ -25,11 +25,20 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 SUITE = REPO / "tests" / "reliability"
-GROUPS = {"fuzz": ("test_fuzz_*.py",), "faults": ("test_faults_training.py",), "hostile": ("test_hostile_files.py",),
-          "numerics": ("test_numerics.py",),
-          # round 2 (issue 15): untrusted checkpoints, run folders, resource bombs, frame rates, the CLI table
-          "untrusted": ("test_untrusted_checkpoints.py", "test_run_folders.py", "test_resource_bombs.py", "test_frame_rates.py",
-                        "test_cli_no_traceback.py")}
+GROUPS = {
+    "fuzz": ("test_fuzz_*.py",),
+    "faults": ("test_faults_training.py",),
+    "hostile": ("test_hostile_files.py",),
+    "numerics": ("test_numerics.py",),
+    # round 2 (issue 15): untrusted checkpoints, run folders, resource bombs, frame rates, the CLI table
+    "untrusted": (
+        "test_untrusted_checkpoints.py",
+        "test_run_folders.py",
+        "test_resource_bombs.py",
+        "test_frame_rates.py",
+        "test_cli_no_traceback.py",
+    ),
+}
 HEADINGS = {
     "fuzz": ("Fuzz target", "examples run"),
     "faults": ("Fault injection", "count"),
@@ -92,8 +101,10 @@ def to_markdown(report: dict) -> str:
         lines.append("")
     bombs = report.get("bombs") or {}
     if bombs:
-        lines += ["| Bomb (each in a fresh interpreter, address space = imports + 1 GiB) | peak RSS growth (MB) | time (s) | outcome |",
-                  "|---|---:|---:|---|"]
+        lines += [
+            "| Bomb (each in a fresh interpreter, address space = imports + 1 GiB) | peak RSS growth (MB) | time (s) | outcome |",
+            "|---|---:|---:|---|",
+        ]
         lines += [f"| {k} | {b['peak_mb']:.1f} | {b['seconds']:.3f} | {b['outcome'][:90]} |" for k, b in sorted(bombs.items())]
         lines.append("")
     return "\n".join(lines)

@@ -92,17 +92,28 @@ def segments(samples, block: int) -> np.ndarray:
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| data | checkpoint | agents | plans changed | " + " | ".join(f"{lab} off | {lab} on | {lab} on − off [95 % CI]" for lab, _ in METRICS.values())
-             + " | scored / segments |", "|---|---|---|---:|" + "---:|" * (3 * len(METRICS)) + "---:|"]
+    lines = [
+        "| data | checkpoint | agents | plans changed | "
+        + " | ".join(f"{lab} off | {lab} on | {lab} on − off [95 % CI]" for lab, _ in METRICS.values())
+        + " | scored / segments |",
+        "|---|---|---|---:|" + "---:|" * (3 * len(METRICS)) + "---:|",
+    ]
     for r in rows:
         cells = []
         for metric, (_, scale) in METRICS.items():
             m = r[metric]
             lo, hi = m["ci95"]
-            cells += [f"{m['base'] * scale:.3f}", f"{m['other'] * scale:.3f}", f"{m['diff'] * scale:+.3f} [{lo * scale:+.3f}, {hi * scale:+.3f}]"]
+            cells += [
+                f"{m['base'] * scale:.3f}",
+                f"{m['other'] * scale:.3f}",
+                f"{m['diff'] * scale:+.3f} [{lo * scale:+.3f}, {hi * scale:+.3f}]",
+            ]
         m = r["collision_grid"]
-        lines.append(f"| {r['data']} | {Path(r['checkpoint']).name} | {r['agents']} | {r['changed']:.3f} | " + " | ".join(cells)
-                     + f" | {m['num_samples']} / {m['num_blocks']} |")
+        lines.append(
+            f"| {r['data']} | {Path(r['checkpoint']).name} | {r['agents']} | {r['changed']:.3f} | "
+            + " | ".join(cells)
+            + f" | {m['num_samples']} / {m['num_blocks']} |"
+        )
     return "\n".join(lines)
 
 
@@ -144,9 +155,12 @@ def main() -> None:
     if len(a.data) > 1:
         for (path, agents), pool in pooled.items():
             values = {k: np.concatenate(v) for k, v in pool.items()}
-            report["rows"].append({"data": " + ".join(a.data), "checkpoint": path, "agents": agents,
-                                   **compare(values, values.pop("blocks"), a.boot)})
-    print(f"stp3 Avg; on − off with a 95 % block-bootstrap interval ({a.block}-sample segments; views: {a.block * 0.5:g} s windows of a log)\n")
+            report["rows"].append(
+                {"data": " + ".join(a.data), "checkpoint": path, "agents": agents, **compare(values, values.pop("blocks"), a.boot)}
+            )
+    print(
+        f"stp3 Avg; on − off with a 95 % block-bootstrap interval ({a.block}-sample segments; views: {a.block * 0.5:g} s windows of a log)\n"
+    )
     print(table(report["rows"]))
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)

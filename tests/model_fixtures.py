@@ -25,18 +25,35 @@ def make_sample(i: int, agents: int, elements: int, complete: bool = True, seed:
     amask = np.ones((agents, tf), bool)
     amask[::2, 3:] = False  # some agents leave the log early
     xs = np.linspace(-30, 30, 20, dtype=np.float32)
-    pts = np.stack([np.stack([xs, np.full(20, y, np.float32)], -1) for y in np.linspace(-10, 10, elements)]) if elements else np.zeros((0, 20, 2), np.float32)
+    pts = (
+        np.stack([np.stack([xs, np.full(20, y, np.float32)], -1) for y in np.linspace(-10, 10, elements)])
+        if elements
+        else np.zeros((0, 20, 2), np.float32)
+    )
     cls = (np.arange(elements) % 3).astype(np.int64)
     k = 3
     targets = Targets(
-        ego_future=fut, ego_future_yaw=np.zeros(tf, np.float32), ego_future_mask=fmask,
-        agent_boxes=boxes, agent_cls=(np.arange(agents) % 4).astype(np.int64), agent_vel=vel,
-        agent_future=afut, agent_future_mask=amask, map_points=pts.astype(np.float32), map_cls=cls, drivable=None,
-        gt_conflict=np.zeros(tf, bool), obstacle_boxes=np.zeros((tf, k, 5), np.float32),
-        obstacle_cls=np.zeros((tf, k), np.int64), obstacle_mask=np.zeros((tf, k), bool), complete=complete,
+        ego_future=fut,
+        ego_future_yaw=np.zeros(tf, np.float32),
+        ego_future_mask=fmask,
+        agent_boxes=boxes,
+        agent_cls=(np.arange(agents) % 4).astype(np.int64),
+        agent_vel=vel,
+        agent_future=afut,
+        agent_future_mask=amask,
+        map_points=pts.astype(np.float32),
+        map_cls=cls,
+        drivable=None,
+        gt_conflict=np.zeros(tf, bool),
+        obstacle_boxes=np.zeros((tf, k, 5), np.float32),
+        obstacle_cls=np.zeros((tf, k), np.int64),
+        obstacle_mask=np.zeros((tf, k), bool),
+        complete=complete,
     )
     hist = np.array([[-2 * speed * 0.5, 0.0], [-speed * 0.5, 0.0]], np.float32)
-    inputs = Inputs(raster=rng.standard_normal((8, 120, 60)).astype(np.float32), ego_history=hist, command=int(command_from_future(fut, fmask)))
+    inputs = Inputs(
+        raster=rng.standard_normal((8, 120, 60)).astype(np.float32), ego_history=hist, command=int(command_from_future(fut, fmask))
+    )
     return Sample(inputs, targets, SampleMeta(f"s{i}", "scene", "test", i, 0.0))
 
 

@@ -7,8 +7,17 @@ import numpy as np
 import pytest
 import torch
 
-from uncad.baselines import (ConstantVelocity, EgoMLP, EgoMLPBaseline, baseline_predictions, default_mlp_checkpoint, ego_status_arrays,
-                             load_ego_mlp, score_baselines, train_ego_mlp)
+from uncad.baselines import (
+    ConstantVelocity,
+    EgoMLP,
+    EgoMLPBaseline,
+    baseline_predictions,
+    default_mlp_checkpoint,
+    ego_status_arrays,
+    load_ego_mlp,
+    score_baselines,
+    train_ego_mlp,
+)
 from uncad.errors import CheckpointError, ConfigError
 
 
@@ -60,8 +69,10 @@ def test_shipped_mlp_beats_a_zero_plan_and_is_near_constant_velocity_on_real_val
     # measured: constant velocity 0.754 m, MLP 0.804 m, zero plan 5.62 m (90 scored samples)
     assert de["constant_velocity"] == pytest.approx(0.754, abs=0.005)
     assert de["ego_mlp"] < 0.2 * de_zero and de["ego_mlp"] < de["constant_velocity"] + 0.15
-    assert reps["ego_mlp"]["not_scored"] == {"map": "no map output (ego-status baseline)",
-                                             "detection": "no agent detections (ego-status baseline)"}
+    assert reps["ego_mlp"]["not_scored"] == {
+        "map": "no map output (ego-status baseline)",
+        "detection": "no agent detections (ego-status baseline)",
+    }
     model = load_ego_mlp(default_mlp_checkpoint())
     assert isinstance(model, EgoMLP) and sum(p.numel() for p in model.parameters()) < 50_000
 

@@ -40,8 +40,18 @@ def rig(yaws, translations):
 
 
 def toy_encoder(**kw):
-    cfg = CameraEncoderConfig(backbone="resnet18", stages=1, depth_min=1.0, depth_max=21.0, depth_step=1.0, context_dim=4,
-                              bev_cell=0.5, bev_stride=1, num_cameras=2, **kw)
+    cfg = CameraEncoderConfig(
+        backbone="resnet18",
+        stages=1,
+        depth_min=1.0,
+        depth_max=21.0,
+        depth_step=1.0,
+        context_dim=4,
+        bev_cell=0.5,
+        bev_stride=1,
+        num_cameras=2,
+        **kw,
+    )
     return CameraBEVEncoder(cfg, dim=8, roi=EXTENT)
 
 
@@ -74,7 +84,7 @@ def test_points_outside_the_roi_or_height_band_are_dropped_and_mass_is_kept_insi
     depth = torch.full((1, 2, 20, 8, 16), 1.0 / 20)
     pts = frustum_points(k, cam_to_ego, enc.depths, (32, 64), (8, 16))
     bev = splat(context, depth, pts, EXTENT, 0.5, (-5.0, 3.0))
-    inside = ((pts[..., 0] >= -30) & (pts[..., 0] < 30) & (pts[..., 1] >= -15) & (pts[..., 1] < 15) & (pts[..., 2] >= -5) & (pts[..., 2] < 3))
+    inside = (pts[..., 0] >= -30) & (pts[..., 0] < 30) & (pts[..., 1] >= -15) & (pts[..., 1] < 15) & (pts[..., 2] >= -5) & (pts[..., 2] < 3)
     np.testing.assert_allclose(bev.sum().item(), inside.float().sum().item() / 20, rtol=1e-5)
     assert inside.float().mean() < 1.0  # the 20 m bins of the side rays do leave the 30 m wide ROI
     # Nothing lands behind a forward camera: the front camera's points all have x > 1.7.
@@ -100,7 +110,11 @@ def test_encoder_forward_gives_scene_features_in_the_bev_convention(monkeypatch)
     cell = divmod(int(raw[0, 0].argmax()), raw.shape[-1])
     x0, y0 = EXTENT[0][0] + (cell[0] + 0.5) * 0.5, EXTENT[1][0] + (cell[1] + 0.5) * 0.5
     assert abs(x0 - 0.6) <= 0.25 and abs(y0 - 11.1) <= 0.25
-    feats = enc(InputBatch(torch.zeros(1, 0, 1, 1), torch.zeros(1, 2, 2), torch.zeros(1, dtype=torch.long), CameraInputs(images, k.clone(), cam_to_ego)))
+    feats = enc(
+        InputBatch(
+            torch.zeros(1, 0, 1, 1), torch.zeros(1, 2, 2), torch.zeros(1, dtype=torch.long), CameraInputs(images, k.clone(), cam_to_ego)
+        )
+    )
     assert feats.bev.shape == (1, 8, 120, 60) and feats.tokens.shape == (1, 7200, 8) and feats.pos.shape == (1, 7200, 8)
     centres = feats.cell_centers()
     np.testing.assert_allclose(centres[cell].tolist(), [x0, y0], atol=1e-5)

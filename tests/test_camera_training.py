@@ -72,8 +72,22 @@ def test_camera_source_batches_carry_the_six_cameras_at_the_models_input_size(co
 def test_train_writes_a_checkpoint_and_eval_reports_on_it(converted, tmp_path, model, one_thread, capsys):
     root, out = converted
     spec = f"nuscenes-converted:{out}:unlisted"
-    rc = main(["train", CONFIG, f"model.name={model}", f"data.train=[{spec}]", f"data.val={spec}", f"out_dir={tmp_path}",
-               "name=cam", "device=cpu", "schedule.max_steps=2", "checkpoint.every_steps=2", "log.every_steps=1", "log.progress=false"])
+    rc = main(
+        [
+            "train",
+            CONFIG,
+            f"model.name={model}",
+            f"data.train=[{spec}]",
+            f"data.val={spec}",
+            f"out_dir={tmp_path}",
+            "name=cam",
+            "device=cpu",
+            "schedule.max_steps=2",
+            "checkpoint.every_steps=2",
+            "log.every_steps=1",
+            "log.progress=false",
+        ]
+    )
     assert rc == 0
     run = tmp_path / "cam"
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]

@@ -28,7 +28,7 @@ def _ident(m, name="tiny"):
 
 def _trained_optimizer(model):
     opt = torch.optim.AdamW(model.parameters(), lr=1e-2)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 ** s)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5**s)
     for _ in range(2):
         opt.zero_grad()
         sum(p.square().sum() for p in model.parameters()).backward()
@@ -41,11 +41,13 @@ def test_round_trip_restores_weights_optimizer_scheduler_and_rng(tmp_path):
     torch.manual_seed(0)
     m = TinyPlanner()
     opt, sched = _trained_optimizer(m)
-    folder = ck.save_checkpoint(tmp_path / "c", m, _ident(m), step=7, epoch=1, metrics={"val/l2": 1.5}, config={"a": 1}, optimizer=opt, scheduler=sched)
+    folder = ck.save_checkpoint(
+        tmp_path / "c", m, _ident(m), step=7, epoch=1, metrics={"val/l2": 1.5}, config={"a": 1}, optimizer=opt, scheduler=sched
+    )
     after_save = torch.rand(3)  # what the RNG yields next after the save point
     m2 = TinyPlanner()
     opt2 = torch.optim.AdamW(m2.parameters(), lr=1e-2)
-    sched2 = torch.optim.lr_scheduler.LambdaLR(opt2, lambda s: 0.5 ** s)
+    sched2 = torch.optim.lr_scheduler.LambdaLR(opt2, lambda s: 0.5**s)
     ck.load_weights(m2, folder)
     state = ck.load_training_state(folder, opt2, sched2)
     assert state["step"] == 7 and state["metrics"] == {"val/l2": 1.5} and state["config"] == {"a": 1}

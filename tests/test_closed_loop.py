@@ -48,13 +48,30 @@ def road_scene(frames=100, speed=10.0, heading=0.0, start=(-10.0, LANE_Y), agent
     for i, (c, p, y, s) in enumerate(agents):
         cls[i], axy[i], ayaw[i], size[i] = int(c), p, y, s
     vel = np.gradient(axy, DT, axis=1) if frames > 1 and a else np.zeros((a, frames, 2))
-    elements = [
-        MapElement(MapClass.BOUNDARY, np.array([[road[0], ROAD_HALF], [road[1], ROAD_HALF]])),
-        MapElement(MapClass.BOUNDARY, np.array([[road[0], -ROAD_HALF], [road[1], -ROAD_HALF]])),
-        MapElement(MapClass.DIVIDER, np.array([[road[0], 0.0], [road[1], 0.0]])),
-    ] if radius is None else []
-    return Scene(t, xy, yaw, [f"a{i}" for i in range(a)], cls, axy, ayaw, size, vel, np.ones((a, frames), bool), elements, drivable,
-                 SceneMetadata("test", name, "test"))
+    elements = (
+        [
+            MapElement(MapClass.BOUNDARY, np.array([[road[0], ROAD_HALF], [road[1], ROAD_HALF]])),
+            MapElement(MapClass.BOUNDARY, np.array([[road[0], -ROAD_HALF], [road[1], -ROAD_HALF]])),
+            MapElement(MapClass.DIVIDER, np.array([[road[0], 0.0], [road[1], 0.0]])),
+        ]
+        if radius is None
+        else []
+    )
+    return Scene(
+        t,
+        xy,
+        yaw,
+        [f"a{i}" for i in range(a)],
+        cls,
+        axy,
+        ayaw,
+        size,
+        vel,
+        np.ones((a, frames), bool),
+        elements,
+        drivable,
+        SceneMetadata("test", name, "test"),
+    )
 
 
 class LaneCentrePolicy:
@@ -157,9 +174,13 @@ def test_commands_come_from_the_expert_route_ahead_of_the_simulated_ego():
 
 
 def test_plans_that_turn_back_are_cut_and_the_car_stops_instead_of_reversing():
-    traj = np.array([[[1.0, 0.0], [2.0, 0.0], [1.5, 0.0], [3.0, 0.0], [4.0, 0.0], [5.0, 0.0]],
-                     [[-1.0, 0.0], [-2.0, 0.0], [-3.0, 0.0], [-4.0, 0.0], [-5.0, 0.0], [-6.0, 0.0]],
-                     [[1.0, 0.0], [2.0, 1.0], [2.0, 2.0], [1.0, 3.0], [0.0, 3.0], [-1.0, 3.0]]])  # last: a U-turn
+    traj = np.array(
+        [
+            [[1.0, 0.0], [2.0, 0.0], [1.5, 0.0], [3.0, 0.0], [4.0, 0.0], [5.0, 0.0]],
+            [[-1.0, 0.0], [-2.0, 0.0], [-3.0, 0.0], [-4.0, 0.0], [-5.0, 0.0], [-6.0, 0.0]],
+            [[1.0, 0.0], [2.0, 1.0], [2.0, 2.0], [1.0, 3.0], [0.0, 3.0], [-1.0, 3.0]],
+        ]
+    )  # last: a U-turn
     cut = cl.forward_plan(traj)
     np.testing.assert_array_equal(cut[0], [[1, 0], [2, 0], [2, 0], [2, 0], [2, 0], [2, 0]])
     np.testing.assert_array_equal(cut[1], np.zeros((6, 2)))  # backwards from the start: stand still
@@ -248,9 +269,17 @@ def test_each_metric_term_alone_gives_its_column_and_the_terms_give_the_score():
         ttc, c = mcl.time_to_collision(sc, roll), mcl.comfort(sc, roll)
         assert [t.name for t in (nc, dac, ep, ttc, c)] == ["NC", "DAC", "EP", "TTC", "C"]
         assert (nc.value, nc.events, nc.at_fault) == (row["no_at_fault_collision"], row["events"], row["at_fault_collisions"])
-        np.testing.assert_equal([dac.value, dac.offroad_seconds, dac.offroad_metres], [row["drivable_compliance"], row["offroad_seconds"], row["offroad_metres"]])
+        np.testing.assert_equal(
+            [dac.value, dac.offroad_seconds, dac.offroad_metres],
+            [row["drivable_compliance"], row["offroad_seconds"], row["offroad_metres"]],
+        )
         assert roll.frames[dac.offroad].tolist() == row["offroad_frames"] and roll.frames[ttc.violations].tolist() == row["ttc_frames"]
-        assert (ep.value, ttc.value, ttc.seconds, c.value) == (row["progress"], row["ttc_ok"], row["ttc_violation_seconds"], row["comfort_ok"])
+        assert (ep.value, ttc.value, ttc.seconds, c.value) == (
+            row["progress"],
+            row["ttc_ok"],
+            row["ttc_violation_seconds"],
+            row["comfort_ok"],
+        )
         assert c.max_lon_accel == row["max_lon_accel"] and c.max_abs_lat_accel == row["max_abs_lat_accel"]
         assert mcl.closed_loop_score(nc.value, dac.value, ep.value, ttc.value, c.value) == row["score"]
     # The wall is static and hit at fault (NC 0.5), the drift to the left leaves the road, TTC fires.
@@ -401,7 +430,9 @@ def test_cli_writes_report_and_pictures(tmp_path, tiny_policy):
     assert main(["closed-loop", str(tmp_path / "nope"), "--data", str(tmp_path / "data"), "--out", str(out)]) == 2
     # The same weights with the top-scored plan instead of UCAS.
     top = tmp_path / "top"
-    assert main(["closed-loop", str(folder), "--data", str(tmp_path / "data"), "--out", str(top), "--selection", "top", "--no-figures"]) == 0
+    assert (
+        main(["closed-loop", str(folder), "--data", str(tmp_path / "data"), "--out", str(top), "--selection", "top", "--no-figures"]) == 0
+    )
     top_report = json.loads((top / "report.json").read_text())
     assert top_report["model"] == "vad_uncad_tiny (selection: top)" and top_report["selection"]["rule"] == "top"
     assert report["selection"]["rule"] == "ucas" and report["selection"]["settings"] == {}
@@ -440,7 +471,9 @@ def test_rollout_figures_show_the_metrics_row_of_the_report(tmp_path, monkeypatc
     with pytest.raises(ContractError, match="scene 'fig'"):
         cl.rollout_figure(scene, roll, tmp_path / "x.png", metrics={**row, "scene_id": "other"})
     with pytest.raises(ContractError, match="missing events, offroad_frames"):
-        cl.rollout_figure(scene, roll, tmp_path / "x.png", metrics={k: row[k] for k in ("scene_id", "score", "progress", "offroad_seconds")})
+        cl.rollout_figure(
+            scene, roll, tmp_path / "x.png", metrics={k: row[k] for k in ("scene_id", "score", "progress", "offroad_seconds")}
+        )
 
 
 def test_closed_loop_reexports_the_library_it_was_split_into():
@@ -452,5 +485,7 @@ def test_closed_loop_reexports_the_library_it_was_split_into():
     for name in cl.__all__:
         if name in homes:
             assert getattr(cl, name) is getattr(homes[name], name), name
-    assert {"simulate", "scene_metrics", "bicycle_step", "ReactiveConfig", "rollout_figure", "METRIC_COLUMNS"} <= set(homes) & set(cl.__all__)
+    assert {"simulate", "scene_metrics", "bicycle_step", "ReactiveConfig", "rollout_figure", "METRIC_COLUMNS"} <= set(homes) & set(
+        cl.__all__
+    )
     assert cl.aggregate is metrics.aggregate_closed_loop

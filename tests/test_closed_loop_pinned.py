@@ -50,8 +50,10 @@ RUNS = {
     "hurry": (lambda: DriftPolicy(step_frames=10), cl.ClosedLoopConfig(seconds=8.0)),
     "hurry_reactive": (lambda: DriftPolicy(step_frames=10), cl.ClosedLoopConfig(seconds=8.0, reactive=True)),
     "drift_right": (lambda: DriftPolicy(-4.0, step_frames=10), cl.ClosedLoopConfig(seconds=8.0)),
-    "drift_right_metrics": (lambda: DriftPolicy(-4.0, step_frames=10),
-                            cl.ClosedLoopConfig(seconds=8.0, metrics=cl.MetricConfig(offroad_tolerance=1.0, ttc_horizon=2.0))),
+    "drift_right_metrics": (
+        lambda: DriftPolicy(-4.0, step_frames=10),
+        cl.ClosedLoopConfig(seconds=8.0, metrics=cl.MetricConfig(offroad_tolerance=1.0, ttc_horizon=2.0)),
+    ),
 }
 
 
@@ -62,7 +64,9 @@ def pinned_scenes():
 
 
 def scene_fingerprint(scenes) -> list:
-    return [[s.metadata.scene_id, s.num_frames, s.num_agents, float(s.ego_xy.sum()), float(s.agent_xy[s.agent_valid].sum())] for s in scenes]
+    return [
+        [s.metadata.scene_id, s.num_frames, s.num_agents, float(s.ego_xy.sum()), float(s.agent_xy[s.agent_valid].sum())] for s in scenes
+    ]
 
 
 def run_fingerprint(name: str) -> dict:
@@ -74,13 +78,18 @@ def run_fingerprint(name: str) -> dict:
     rolls = cl.simulate_many(scenes, make(), cfg)
     rows = []
     for row, roll in zip(report["scenes"], rolls):
-        rows.append(dict(
-            metrics={c: row[c] for c in cl.METRIC_COLUMNS},
-            events=[(e["frame"], e["agent"], e["cls"], e["at_fault"], e["static"]) for e in row["events"]],
-            offroad_frames=row["offroad_frames"], ttc_frames=row["ttc_frames"], commands=row["commands"], plans=row["plans"],
-            sums=[float(roll.ego[:, i].sum()) for i in range(4)] + [float(roll.accel.sum()), float(roll.steer.sum()),
-                                                                     float(roll.agent_xy[roll.agent_valid].sum()), float(roll.plans.sum())],
-        ))
+        rows.append(
+            dict(
+                metrics={c: row[c] for c in cl.METRIC_COLUMNS},
+                events=[(e["frame"], e["agent"], e["cls"], e["at_fault"], e["static"]) for e in row["events"]],
+                offroad_frames=row["offroad_frames"],
+                ttc_frames=row["ttc_frames"],
+                commands=row["commands"],
+                plans=row["plans"],
+                sums=[float(roll.ego[:, i].sum()) for i in range(4)]
+                + [float(roll.accel.sum()), float(roll.steer.sum()), float(roll.agent_xy[roll.agent_valid].sum()), float(roll.plans.sum())],
+            )
+        )
     return dict(rows=rows, aggregate=report["aggregate"])
 
 

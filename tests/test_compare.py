@@ -15,9 +15,13 @@ from uncad.metrics.results import MetricResult, ProtocolConfig, aggregate
 def _result(value, valid=None, sample_valid=None, complete=None, name="m"):
     v = np.asarray(value, float)
     n = len(v)
-    return MetricResult(name, v, np.ones(v.shape, bool) if valid is None else np.asarray(valid, bool),
-                        np.ones(n, bool) if sample_valid is None else np.asarray(sample_valid, bool),
-                        np.ones(n, bool) if complete is None else np.asarray(complete, bool))
+    return MetricResult(
+        name,
+        v,
+        np.ones(v.shape, bool) if valid is None else np.asarray(valid, bool),
+        np.ones(n, bool) if sample_valid is None else np.asarray(sample_valid, bool),
+        np.ones(n, bool) if complete is None else np.asarray(complete, bool),
+    )
 
 
 def test_per_sample_stp3_avg_by_hand_and_matches_aggregate():

@@ -2,11 +2,10 @@
 
 import numpy as np
 import pytest
-import torch
 from hypothesis import given, settings, strategies as st
 
 from uncad import geometry as g
-from uncad.batch import InputBatch, collate, require_inputs
+from uncad.batch import collate, require_inputs
 from uncad.errors import ContractError
 from uncad.scene import Command, Inputs, Sample, SampleMeta, Targets, command_from_future
 
@@ -68,12 +67,22 @@ def test_command_uses_last_valid_position():
 def _targets(a=2, m=3, k=4):
     tf = 6
     return Targets(
-        ego_future=np.zeros((tf, 2), np.float32), ego_future_yaw=np.zeros(tf, np.float32), ego_future_mask=np.ones(tf, bool),
-        agent_boxes=np.zeros((a, 5), np.float32), agent_cls=np.zeros(a, np.int64), agent_vel=np.zeros((a, 2), np.float32),
-        agent_future=np.zeros((a, tf, 2), np.float32), agent_future_mask=np.ones((a, tf), bool),
-        map_points=np.zeros((m, 20, 2), np.float32), map_cls=np.zeros(m, np.int64), drivable=None,
-        gt_conflict=np.zeros(tf, bool), obstacle_boxes=np.zeros((tf, k, 5), np.float32),
-        obstacle_cls=np.zeros((tf, k), np.int64), obstacle_mask=np.ones((tf, k), bool), complete=True,
+        ego_future=np.zeros((tf, 2), np.float32),
+        ego_future_yaw=np.zeros(tf, np.float32),
+        ego_future_mask=np.ones(tf, bool),
+        agent_boxes=np.zeros((a, 5), np.float32),
+        agent_cls=np.zeros(a, np.int64),
+        agent_vel=np.zeros((a, 2), np.float32),
+        agent_future=np.zeros((a, tf, 2), np.float32),
+        agent_future_mask=np.ones((a, tf), bool),
+        map_points=np.zeros((m, 20, 2), np.float32),
+        map_cls=np.zeros(m, np.int64),
+        drivable=None,
+        gt_conflict=np.zeros(tf, bool),
+        obstacle_boxes=np.zeros((tf, k, 5), np.float32),
+        obstacle_cls=np.zeros((tf, k), np.int64),
+        obstacle_mask=np.ones((tf, k), bool),
+        complete=True,
     )
 
 

@@ -13,7 +13,17 @@ import torch
 from test_samples import make_scene, parked
 from uncad.batch import InputBatch, TargetBatch
 from uncad.data import dataset as ds
-from uncad.data.dataset import AugmentConfig, PlanningDataset, cache_key, cached_samples, make_loader, mirror_sample, read_cache, rotate_sample, set_epoch
+from uncad.data.dataset import (
+    AugmentConfig,
+    PlanningDataset,
+    cache_key,
+    cached_samples,
+    make_loader,
+    mirror_sample,
+    read_cache,
+    rotate_sample,
+    set_epoch,
+)
 from uncad.data.samples import SampleConfig, build_samples
 from uncad.data.splits import load_samples, load_scenes
 from uncad.errors import ConfigError, DataError
@@ -25,7 +35,9 @@ IDEAL = PerceptionConfig.ideal()
 
 @pytest.fixture(scope="module")
 def toy_samples() -> list:
-    scene = make_scene(speed=8.0, yaw_rate=0.5, agents=[parked(30.0, 4.0), parked(20.0, -3.0)], crossings=[[[20, -6], [23, -6], [23, 6], [20, 6]]])
+    scene = make_scene(
+        speed=8.0, yaw_rate=0.5, agents=[parked(30.0, 4.0), parked(20.0, -3.0)], crossings=[[[20, -6], [23, -6], [23, 6], [20, 6]]]
+    )
     return build_samples(scene, SampleConfig(), PerceptionConfig(preset="rain"), seed=1)[0]
 
 
@@ -187,8 +199,18 @@ def test_cache_never_reads_partial_files(toy_samples, tmp_path, monkeypatch):
 def test_cache_key_depends_on_inputs():
     base = cache_key("real-val", SampleConfig(), PerceptionConfig(), 0)
     assert base == cache_key("real-val", SampleConfig(), PerceptionConfig(), 0)
-    assert len({base, cache_key("real-train", SampleConfig(), PerceptionConfig(), 0), cache_key("real-val", SampleConfig(start_offset=1), PerceptionConfig(), 0),
-                cache_key("real-val", SampleConfig(), PerceptionConfig(preset="night"), 0), cache_key("real-val", SampleConfig(), PerceptionConfig(), 1)}) == 5
+    assert (
+        len(
+            {
+                base,
+                cache_key("real-train", SampleConfig(), PerceptionConfig(), 0),
+                cache_key("real-val", SampleConfig(start_offset=1), PerceptionConfig(), 0),
+                cache_key("real-val", SampleConfig(), PerceptionConfig(preset="night"), 0),
+                cache_key("real-val", SampleConfig(), PerceptionConfig(), 1),
+            }
+        )
+        == 5
+    )
 
 
 def test_cache_key_follows_the_sample_code_not_the_closed_loop_simulator():
@@ -199,6 +221,25 @@ def test_cache_key_follows_the_sample_code_not_the_closed_loop_simulator():
     names = {p.relative_to(p.parents[1]).as_posix() if p.parent.name in ("sim", "data") else p.name for p in fingerprint_files()}
     assert {"sim/perception.py", "data/samples.py", "data/cache.py", "scene.py", "geometry.py"} <= names
     assert not names & {"sim/rollout.py", "sim/vehicle.py", "sim/agents.py", "data/cli.py"}
+
+
+def test_cache_key_survives_reformatting_but_not_a_code_change(tmp_path, monkeypatch):
+    """The code enters the key as its syntax tree: a formatter's line breaks, parentheses,
+    trailing commas and comments keep every cache; a changed expression names a new one."""
+    import uncad.data.cache as cache
+
+    src = tmp_path / "uncad" / "data" / "builder.py"
+    src.parent.mkdir(parents=True)
+    monkeypatch.setattr(cache, "_PACKAGE", tmp_path / "uncad")
+    monkeypatch.setattr(cache, "fingerprint_files", lambda: [src])
+
+    def key(text: str) -> str:
+        src.write_text(text)
+        return cache._code_fingerprint()
+
+    base = key("def f(a, b):\n    return a + 2 * b\n")
+    assert key("# a comment\ndef f(a,\n      b,):\n    return (a + (2 * b))  # why\n") == base
+    assert key("def f(a, b):\n    return a + 3 * b\n") != base
 
 
 def test_specs_and_bad_specs(tmp_path):

@@ -41,7 +41,9 @@ def test_demo_fast_path_end_to_end(tmp_path, capsys):
         assert det["unit"] == "fraction" and det["score_threshold"] == (0.35 if name.startswith("sparsedrive") else 0.4)
     assert "| Constant velocity (ego status) |" in printed and "| Ego-status MLP |" in printed and "recall@2m visible" in printed
     paired = summary["paired"]
-    assert [(r["family"], r["metric"]) for r in paired] == [(f, m) for f in ("vad", "sparsedrive") for m in ("l2", "collision_grid", "dacr")]
+    assert [(r["family"], r["metric"]) for r in paired] == [
+        (f, m) for f in ("vad", "sparsedrive") for m in ("l2", "collision_grid", "dacr")
+    ]
     for r in paired:  # the paired means are the seed table's stp3 Avg (same scored samples)
         assert r["ci95"][0] <= r["diff"] <= r["ci95"][1] and r["n_boot"] == 10000 and r["block"] == 10
         assert r["base"] == pytest.approx(summary[r["baseline"]]["planning"]["stp3"]["all"][r["metric"]]["columns"]["avg"])
@@ -64,14 +66,41 @@ def test_demo_train_path_retrains_exports_and_evaluates(tmp_path):
     configs = tmp_path / "configs"
     configs.mkdir()
     for name, model in (("vad_base", "vad_base_tiny"), ("vad_uncad", "vad_uncad_tiny")):
-        (configs / f"{name}.yaml").write_text(yaml.safe_dump({
-            "name": name, "threads": 1, "model": {"name": model},
-            "data": {"train": ["real-train"], "batch_size": 4},
-            "schedule": {"max_steps": 2}, "log": {"progress": False, "tensorboard": False},
-        }))
+        (configs / f"{name}.yaml").write_text(
+            yaml.safe_dump(
+                {
+                    "name": name,
+                    "threads": 1,
+                    "model": {"name": model},
+                    "data": {"train": ["real-train"], "batch_size": 4},
+                    "schedule": {"max_steps": 2},
+                    "log": {"progress": False, "tensorboard": False},
+                }
+            )
+        )
     out = tmp_path / "demo"
-    args = ["demo", "--train", "--seeds", "0", "1", "--models", "vad_base", "vad_uncad", "--configs", str(configs),
-            "--export", str(tmp_path / "exported"), "--out", str(out), "--limit", "6", "--figures", "1", "--threads", "1"]
+    args = [
+        "demo",
+        "--train",
+        "--seeds",
+        "0",
+        "1",
+        "--models",
+        "vad_base",
+        "vad_uncad",
+        "--configs",
+        str(configs),
+        "--export",
+        str(tmp_path / "exported"),
+        "--out",
+        str(out),
+        "--limit",
+        "6",
+        "--figures",
+        "1",
+        "--threads",
+        "1",
+    ]
     assert main(args) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["vad_uncad"]["num_seeds"] == 2 and "spread" in summary["vad_uncad"]["planning"]["stp3"]["all"]["l2"]
@@ -85,11 +114,29 @@ def test_demo_train_path_retrains_exports_and_evaluates(tmp_path):
 
 def test_demo_oracle_adds_the_ground_truth_perception_analysis(tmp_path):
     out = tmp_path / "demo"
-    args = ["demo", "--out", str(out), "--limit", "8", "--figures", "0", "--threads", "1", "--boot", "100",
-            "--models", "vad_base", "vad_uncad", "sparsedrive_base", "--oracle"]
+    args = [
+        "demo",
+        "--out",
+        str(out),
+        "--limit",
+        "8",
+        "--figures",
+        "0",
+        "--threads",
+        "1",
+        "--boot",
+        "100",
+        "--models",
+        "vad_base",
+        "vad_uncad",
+        "sparsedrive_base",
+        "--oracle",
+    ]
     assert main(args) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert list(summary) == ["vad_base", "vad_uncad", "sparsedrive_base", "baselines", "map_reader", "paired", "oracle"] and summary["paired"]
+    assert (
+        list(summary) == ["vad_base", "vad_uncad", "sparsedrive_base", "baselines", "map_reader", "paired", "oracle"] and summary["paired"]
+    )
     oracle = summary["oracle"]
     assert not oracle["vad_base"]["applicable"] and oracle["vad_base"]["rows"] == {}
     for name in ("vad_uncad", "sparsedrive_base"):  # UCAS and CAS: the planner's own row is its report

@@ -33,12 +33,22 @@ def _targets(drivable, obstacle=None, complete=True) -> Targets:
     fmask = np.ones(T, bool)
     fmask[-1] = complete
     return Targets(
-        ego_future=GT.astype(np.float32), ego_future_yaw=np.zeros(T, np.float32), ego_future_mask=fmask,
-        agent_boxes=np.zeros((0, 5), np.float32), agent_cls=np.zeros(0, np.int64), agent_vel=np.zeros((0, 2), np.float32),
-        agent_future=np.zeros((0, T, 2), np.float32), agent_future_mask=np.zeros((0, T), bool),
-        map_points=np.zeros((0, 20, 2), np.float32), map_cls=np.zeros(0, np.int64), drivable=drivable,
-        gt_conflict=np.zeros(T, bool), obstacle_boxes=boxes, obstacle_cls=np.full((T, k), int(AgentClass.VEHICLE), np.int64),
-        obstacle_mask=mask, complete=complete,
+        ego_future=GT.astype(np.float32),
+        ego_future_yaw=np.zeros(T, np.float32),
+        ego_future_mask=fmask,
+        agent_boxes=np.zeros((0, 5), np.float32),
+        agent_cls=np.zeros(0, np.int64),
+        agent_vel=np.zeros((0, 2), np.float32),
+        agent_future=np.zeros((0, T, 2), np.float32),
+        agent_future_mask=np.zeros((0, T), bool),
+        map_points=np.zeros((0, 20, 2), np.float32),
+        map_cls=np.zeros(0, np.int64),
+        drivable=drivable,
+        gt_conflict=np.zeros(T, bool),
+        obstacle_boxes=boxes,
+        obstacle_cls=np.full((T, k), int(AgentClass.VEHICLE), np.int64),
+        obstacle_mask=mask,
+        complete=complete,
     )
 
 
@@ -140,7 +150,11 @@ def test_ablate_builds_table3_rows_from_three_models(tmp_path):
     from uncad.eval import _cmd_ablate
 
     with pytest.raises(CheckpointError, match=r"vad_mue: model: expected mue=True, ugpnp=False for Table 3 row ID-2"):
-        _cmd_ablate(argparse.Namespace(checkpoints=str(tmp_path), data="real-val", limit=4, out=str(out), batch_size=4, seed=0, threads=1, perception="clear"))
+        _cmd_ablate(
+            argparse.Namespace(
+                checkpoints=str(tmp_path), data="real-val", limit=4, out=str(out), batch_size=4, seed=0, threads=1, perception="clear"
+            )
+        )
 
 
 def test_eval_reads_a_folder_of_raw_logs(tmp_path):
@@ -162,8 +176,20 @@ def test_eval_save_predictions_is_reproduced_exactly_by_evaluate(tmp_path, capsy
     torch.manual_seed(0)
     folder = _save(create_model("sparsedrive_uncad_tiny"), tmp_path / "ck")
     npz = tmp_path / "pred.npz"
-    args = ["eval", str(folder), "--data", "real-val", "--limit", "12", "--out", str(tmp_path / "out"), "--threads", "1",
-            "--save-predictions", str(npz)]
+    args = [
+        "eval",
+        str(folder),
+        "--data",
+        "real-val",
+        "--limit",
+        "12",
+        "--out",
+        str(tmp_path / "out"),
+        "--threads",
+        "1",
+        "--save-predictions",
+        str(npz),
+    ]
     assert main(args) == 0
     printed = capsys.readouterr().out
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
@@ -201,8 +227,10 @@ def test_eval_baselines_adds_the_ego_status_rows(tmp_path, capsys):
 def test_calibration_table_prints_coverage_beside_the_nominal():
     from uncad.eval import calibration_table
 
-    cov = {"divider": {"1.0": {"empirical": 0.6}, "2.0": {"empirical": 0.9}, "3.0": {"empirical": 0.99}},
-           "boundary": {"1.0": {"empirical": None}}}
+    cov = {
+        "divider": {"1.0": {"empirical": 0.6}, "2.0": {"empirical": 0.9}, "3.0": {"empirical": 0.99}},
+        "boundary": {"1.0": {"empirical": None}},
+    }
     md = calibration_table({"m": {"calibration": {"coverage": cov}}, "baseline": {"not_scored": {"map": "x"}}})
     assert "| nominal (Laplace) | 63.2 | 86.5 | 95.0 |" in md
     assert "| m | 60.0 | 90.0 | 99.0 | – | – | – |" in md and "baseline" not in md

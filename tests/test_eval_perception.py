@@ -39,7 +39,25 @@ def test_unknown_preset_is_refused():
 
 def test_eval_cli_records_the_preset(tmp_path):
     out = tmp_path / "ev"
-    assert main(["eval", "checkpoints/vad_base", "--data", "real-val", "--limit", "6", "--perception", "rain", "--threads", "1", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "checkpoints/vad_base",
+                "--data",
+                "real-val",
+                "--limit",
+                "6",
+                "--perception",
+                "rain",
+                "--threads",
+                "1",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     import json
 
     rep = json.loads((out / "report.json").read_text())
@@ -94,12 +112,51 @@ def test_closed_loop_renders_the_asked_preset_not_the_training_one(tmp_path, mon
     from uncad import closed_loop
 
     seen = []
-    monkeypatch.setattr(closed_loop, "evaluate_closed_loop", lambda scenes, policy, cfg, **kw: seen.append(cfg.perception) or
-                        {"scenes": [], "aggregate": {"scenes": 0, **{c: None for c in ("score", "no_at_fault_collision", "drivable_compliance",
-                         "progress", "ttc_ok", "comfort_ok", "at_fault_collisions", "offroad_seconds", "offroad_metres", "distance",
-                         "override_rate")}}, "sim_seconds": 0.0, "wall_seconds": 1.0})
+    monkeypatch.setattr(
+        closed_loop,
+        "evaluate_closed_loop",
+        lambda scenes, policy, cfg, **kw: seen.append(cfg.perception)
+        or {
+            "scenes": [],
+            "aggregate": {
+                "scenes": 0,
+                **{
+                    c: None
+                    for c in (
+                        "score",
+                        "no_at_fault_collision",
+                        "drivable_compliance",
+                        "progress",
+                        "ttc_ok",
+                        "comfort_ok",
+                        "at_fault_collisions",
+                        "offroad_seconds",
+                        "offroad_metres",
+                        "distance",
+                        "override_rate",
+                    )
+                },
+            },
+            "sim_seconds": 0.0,
+            "wall_seconds": 1.0,
+        },
+    )
     for preset in ("clear", "night"):
-        assert main(["closed-loop", "log-replay", "--data", "procedural:1:0", "--out", str(tmp_path / preset), "--perception", preset,
-                     "--no-figures"]) == 0
+        assert (
+            main(
+                [
+                    "closed-loop",
+                    "log-replay",
+                    "--data",
+                    "procedural:1:0",
+                    "--out",
+                    str(tmp_path / preset),
+                    "--perception",
+                    preset,
+                    "--no-figures",
+                ]
+            )
+            == 0
+        )
         assert json.loads((tmp_path / preset / "report.json").read_text())["perception"] == preset
     assert seen == [PerceptionConfig(), PerceptionConfig(preset="night")]

@@ -28,7 +28,9 @@ from uncad.scene import AgentClass, MapClass, Scene
 EXCERPT = real.data_dir() / "raw_excerpt"
 EXCERPT_AV2 = EXCERPT / "av2" / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 EXCERPT_SN = EXCERPT / "scenarionet" / "sd_nuscenes_v1.0-mini_scene-0103.pkl"
-EXCERPT_SN_CW = EXCERPT / "scenarionet" / "sd_nuscenes_mini_val_scene-0103_dc762bf1bc694d3e8141bf592f9b1456_747aa46b9a4641fe90db05d97db2acea.pkl"
+EXCERPT_SN_CW = (
+    EXCERPT / "scenarionet" / "sd_nuscenes_mini_val_scene-0103_dc762bf1bc694d3e8141bf592f9b1456_747aa46b9a4641fe90db05d97db2acea.pkl"
+)
 EXCERPT_FRAMES = 30
 
 
@@ -197,9 +199,40 @@ def write_av2_log(root: Path, *, nan_box: bool = False) -> Path:
     pt = t0 - 5_000_000 + np.arange(0, 1_100_000_000, 5_000_000)  # 200 Hz, brackets the sweeps
     ts = (pt - t0) * 1e-9
     qw, qx, qy, qz = _yaw_quat(np.full(len(pt), np.pi / 2))
-    feather.write_feather(pa.table({"timestamp_ns": pt, "qw": qw, "qx": qx, "qy": qy, "qz": qz, "tx_m": np.full(len(pt), 100.0), "ty_m": 200.0 + 10.0 * ts, "tz_m": np.zeros(len(pt))}), log / "city_SE3_egovehicle.feather")
+    feather.write_feather(
+        pa.table(
+            {
+                "timestamp_ns": pt,
+                "qw": qw,
+                "qx": qx,
+                "qy": qy,
+                "qz": qz,
+                "tx_m": np.full(len(pt), 100.0),
+                "ty_m": 200.0 + 10.0 * ts,
+                "tz_m": np.zeros(len(pt)),
+            }
+        ),
+        log / "city_SE3_egovehicle.feather",
+    )
     sweeps = t0 + np.arange(5) * 100_000_000
-    rows = {k: [] for k in ("timestamp_ns", "track_uuid", "category", "length_m", "width_m", "height_m", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")}
+    rows = {
+        k: []
+        for k in (
+            "timestamp_ns",
+            "track_uuid",
+            "category",
+            "length_m",
+            "width_m",
+            "height_m",
+            "qw",
+            "qx",
+            "qy",
+            "qz",
+            "tx_m",
+            "ty_m",
+            "tz_m",
+        )
+    }
 
     def add(t, uid, cat, x, y, yaw, size=(4.0, 2.0)):
         w, a, b, c = (float(q) for q in _yaw_quat(yaw))
@@ -215,14 +248,26 @@ def write_av2_log(root: Path, *, nan_box: bool = False) -> Path:
     feather.write_feather(pa.table(rows), log / "annotations.feather")
     shared = [_pt(98, 190), _pt(98, 220)]
     lanes = {
-        "1": {"left_lane_boundary": shared, "left_lane_mark_type": "DASHED_WHITE", "right_lane_boundary": [_pt(102, 190), _pt(102, 220)], "right_lane_mark_type": "NONE"},
+        "1": {
+            "left_lane_boundary": shared,
+            "left_lane_mark_type": "DASHED_WHITE",
+            "right_lane_boundary": [_pt(102, 190), _pt(102, 220)],
+            "right_lane_mark_type": "NONE",
+        },
         # The neighbour lane lists the shared boundary in the opposite direction.
-        "2": {"left_lane_boundary": [_pt(94, 220), _pt(94, 190)], "left_lane_mark_type": "SOLID_YELLOW", "right_lane_boundary": shared[::-1], "right_lane_mark_type": "DASHED_WHITE"},
+        "2": {
+            "left_lane_boundary": [_pt(94, 220), _pt(94, 190)],
+            "left_lane_mark_type": "SOLID_YELLOW",
+            "right_lane_boundary": shared[::-1],
+            "right_lane_mark_type": "DASHED_WHITE",
+        },
     }
     crossings = {"7": {"edge1": [_pt(94, 215), _pt(102, 215)], "edge2": [_pt(94, 218), _pt(102, 218)]}}
     square = lambda x0, x1, y0, y1: [_pt(x0, y0), _pt(x1, y0), _pt(x1, y1), _pt(x0, y1)]  # noqa: E731
     areas = {"a": {"area_boundary": square(90, 106, 180, 210)}, "b": {"area_boundary": square(90, 106, 205, 230)}}
-    (log / "map" / "log_map_archive_log_a____PIT_city_1.json").write_text(json.dumps({"lane_segments": lanes, "pedestrian_crossings": crossings, "drivable_areas": areas}))
+    (log / "map" / "log_map_archive_log_a____PIT_city_1.json").write_text(
+        json.dumps({"lane_segments": lanes, "pedestrian_crossings": crossings, "drivable_areas": areas})
+    )
     return log
 
 
@@ -276,7 +321,17 @@ def test_av2_bad_inputs_name_file_and_field(tmp_path):
     mp.write_text('{"lane_segments": {')
     with pytest.raises(DataError, match=r"log_map_archive_log_a____PIT_city_1\.json: json: expected valid JSON"):
         av2.IMPORTER.load(log2)
-    mp.write_text(json.dumps({"lane_segments": {"1": {"left_lane_boundary": [_pt(0, 0), {"x": float("nan"), "y": 1, "z": 0}], "left_lane_mark_type": "DASHED_WHITE"}}, "pedestrian_crossings": {}, "drivable_areas": {}}))
+    mp.write_text(
+        json.dumps(
+            {
+                "lane_segments": {
+                    "1": {"left_lane_boundary": [_pt(0, 0), {"x": float("nan"), "y": 1, "z": 0}], "left_lane_mark_type": "DASHED_WHITE"}
+                },
+                "pedestrian_crossings": {},
+                "drivable_areas": {},
+            }
+        )
+    )
     with pytest.raises(DataError, match=r"lane_segments\.1\.left_lane_boundary: expected finite"):
         av2.IMPORTER.load(log2)
 

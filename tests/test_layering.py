@@ -67,8 +67,14 @@ def _command_of(name: str) -> str | None:
 
 
 def test_library_files_name_no_command_module():
-    found = sorted({f"{p.relative_to(PACKAGE.parent)}:{line} imports {_command_of(name)}"
-                    for p in library_files() for name, line, _ in _imports(p) if _command_of(name)})
+    found = sorted(
+        {
+            f"{p.relative_to(PACKAGE.parent)}:{line} imports {_command_of(name)}"
+            for p in library_files()
+            for name, line, _ in _imports(p)
+            if _command_of(name)
+        }
+    )
     assert not found, "the library imports the command layer:\n" + "\n".join(found)
 
 
@@ -86,8 +92,12 @@ def test_importing_the_library_loads_no_command_module():
         "            pulled[c] = n\n"
         "print(json.dumps(pulled))\n"
     )
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(PACKAGE.parent), os.environ.get("PYTHONPATH", "")]),
-           "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(PACKAGE.parent), os.environ.get("PYTHONPATH", "")]),
+        "OMP_NUM_THREADS": "1",
+        "MPLBACKEND": "Agg",
+    }
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     pulled = json.loads(res.stdout.strip().splitlines()[-1])
@@ -98,15 +108,14 @@ def test_library_has_no_import_circles():
     """Module-level imports between library modules form no cycle (a function-local import must
     not be the way a circle is hidden either: those count too)."""
     files = {_module_name(p): p for p in library_files()}
-    graph = {m: sorted({n for n, _, _ in _imports(p) if n in files and n != m and not m.startswith(n + ".")})
-             for m, p in files.items()}
+    graph = {m: sorted({n for n, _, _ in _imports(p) if n in files and n != m and not m.startswith(n + ".")}) for m, p in files.items()}
     cycles, state = [], {}
 
     def visit(m: str, stack: list[str]) -> None:
         state[m] = 1
         for n in graph[m]:
             if state.get(n) == 1:
-                cycles.append(stack[stack.index(n):] + [n] if n in stack else [m, n])
+                cycles.append(stack[stack.index(n) :] + [n] if n in stack else [m, n])
             elif not state.get(n):
                 visit(n, stack + [n])
         state[m] = 2

@@ -7,7 +7,7 @@ from uncad.batch import collate
 from uncad.errors import ConfigError
 from uncad.model.encoders import cell_centers
 from uncad.model.map_head import DenseMapOutput, MapHeadConfig
-from uncad.model.map_loss import MapLossConfig, dense_map_loss
+from uncad.model.map_loss import dense_map_loss
 from uncad.model.registry import create_model
 from uncad.scene import ROI_X, ROI_Y, MapClass
 
@@ -17,8 +17,12 @@ from model_fixtures import make_sample, tiny_batch
 def _dense_for(points: torch.Tensor, h: int = 15, w: int = 8, c: int = 3) -> DenseMapOutput:
     """A dense output on the 15 x 8 grid of the small raster encoder, every cell predicting ``points``."""
     centres = cell_centers(h, w, (ROI_X, ROI_Y)).reshape(h * w, 2)
-    return DenseMapOutput(logits=torch.zeros(1, c, h * w), points=points.expand(1, h * w, *points.shape[-2:]).clone(),
-                          centres=centres, cell=((ROI_X[1] - ROI_X[0]) / h, (ROI_Y[1] - ROI_Y[0]) / w))
+    return DenseMapOutput(
+        logits=torch.zeros(1, c, h * w),
+        points=points.expand(1, h * w, *points.shape[-2:]).clone(),
+        centres=centres,
+        cell=((ROI_X[1] - ROI_X[0]) / h, (ROI_Y[1] - ROI_Y[0]) / w),
+    )
 
 
 def _one_divider_targets():
@@ -63,7 +67,9 @@ def test_dense_loss_without_map_elements_is_finite():
     empty = TargetBatch(**fields)
     p = targets.map_points.shape[2]
     dense = _dense_for(torch.zeros(1, 1, p, 2))
-    out = dense_map_loss(DenseMapOutput(dense.logits.expand(2, -1, -1), dense.points.expand(2, -1, -1, -1), dense.centres, dense.cell), empty)
+    out = dense_map_loss(
+        DenseMapOutput(dense.logits.expand(2, -1, -1), dense.points.expand(2, -1, -1, -1), dense.centres, dense.cell), empty
+    )
     assert torch.isfinite(out["cls"]) and float(out["reg"]) == 0.0
 
 

@@ -50,15 +50,19 @@ def test_equivalent_orders_counts_and_content():
     for o in d_orders:
         start = int((distinct - o[0]).norm(dim=-1).argmin())
         fwd = distinct.roll(-start, 0)
-        bwd = torch.cat([distinct[start:start + 1], distinct[: start].flip(0), distinct[start + 1 :].flip(0)])
+        bwd = torch.cat([distinct[start : start + 1], distinct[:start].flip(0), distinct[start + 1 :].flip(0)])
         assert torch.equal(o, fwd) or torch.equal(o, bwd)
 
 
 def _match_one(pred_pts, pred_cls, gt_pts, gt_cls):
     q = pred_pts.shape[0]
     return match_map(
-        pred_pts.unsqueeze(0), _confident_logits(pred_cls, q), gt_pts.unsqueeze(0),
-        torch.tensor([gt_cls]), torch.ones(1, len(gt_cls), dtype=torch.bool), ROI,
+        pred_pts.unsqueeze(0),
+        _confident_logits(pred_cls, q),
+        gt_pts.unsqueeze(0),
+        torch.tensor([gt_cls]),
+        torch.ones(1, len(gt_cls), dtype=torch.bool),
+        ROI,
     )
 
 
@@ -118,7 +122,9 @@ def test_padding_and_empty_samples():
     assert pairs == [(0, 0, 0), (2, 0, 1), (2, 1, 0)]
     none = match_map(pts, torch.zeros(3, 2, 3), gt_pts, torch.zeros(3, 2, dtype=torch.long), torch.zeros(3, 2, dtype=torch.bool), ROI)
     assert none.num == 0 and none.target.shape == (0, P, 2)
-    no_gt = match_map(pts, torch.zeros(3, 2, 3), torch.zeros(3, 0, P, 2), torch.zeros(3, 0, dtype=torch.long), torch.zeros(3, 0, dtype=torch.bool), ROI)
+    no_gt = match_map(
+        pts, torch.zeros(3, 2, 3), torch.zeros(3, 0, P, 2), torch.zeros(3, 0, dtype=torch.long), torch.zeros(3, 0, dtype=torch.bool), ROI
+    )
     assert no_gt.num == 0
 
 
@@ -132,7 +138,14 @@ def test_more_gt_than_queries_matches_every_query():
 
 def test_wrong_point_count_is_a_contract_error():
     with pytest.raises(ContractError, match="map_points"):
-        match_map(torch.zeros(1, 2, P, 2), torch.zeros(1, 2, 3), torch.zeros(1, 1, 10, 2), torch.zeros(1, 1, dtype=torch.long), torch.ones(1, 1, dtype=torch.bool), ROI)
+        match_map(
+            torch.zeros(1, 2, P, 2),
+            torch.zeros(1, 2, 3),
+            torch.zeros(1, 1, 10, 2),
+            torch.zeros(1, 1, dtype=torch.long),
+            torch.ones(1, 1, dtype=torch.bool),
+            ROI,
+        )
 
 
 def test_points_cost_weight_is_configurable():

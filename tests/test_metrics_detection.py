@@ -90,8 +90,13 @@ def test_vectorised_matching_equals_a_plain_loop_and_ignores_padding():
     gts = [np.concatenate([gxy[b, gok[b]], np.zeros((gok[b].sum(), 3)) + 1], 1) for b in range(7)]
     cls = [np.zeros(len(g), int) for g in gts]
     full = detection_metrics(boxes, scores, gts, cls, pred_mask=ok)
-    pad = detection_metrics(np.concatenate([boxes, np.zeros((7, 3, 5))], 1), np.concatenate([scores, np.ones((7, 3, 4))], 1), gts, cls,
-                            pred_mask=np.concatenate([ok, np.zeros((7, 3), bool)], 1))
+    pad = detection_metrics(
+        np.concatenate([boxes, np.zeros((7, 3, 5))], 1),
+        np.concatenate([scores, np.ones((7, 3, 4))], 1),
+        gts,
+        cls,
+        pred_mask=np.concatenate([ok, np.zeros((7, 3), bool)], 1),
+    )
     assert full.to_dict() == pad.to_dict()
     halves = [detection_metrics(boxes[s], scores[s], gts[s], cls[s], pred_mask=ok[s]) for s in (slice(0, 3), slice(3, 7))]
     assert full.num_tp == sum(h.num_tp for h in halves) and full.num_pred_kept == sum(h.num_pred_kept for h in halves)

@@ -72,7 +72,14 @@ def run_cli(args, monkeypatch):
 def test_cli_scores_a_prediction_file_and_writes_json_and_markdown(tmp_path, monkeypatch, capsys):
     map_pts = np.repeat(SAMPLES[0].targets.map_points[None], 3, 0) + np.array([0.0, 0.3])
     scores = np.repeat(np.array([[[0.9, 0.0, 0.0], [0.0, 0.0, 0.8]]]), 3, 0)
-    path = write(tmp_path, sample_id=np.array(["s2", "s1", "s0"]), plan=plans()[[2, 1, 0]], map_points=map_pts, map_scores=scores, map_scale=np.full(map_pts.shape, 0.3))
+    path = write(
+        tmp_path,
+        sample_id=np.array(["s2", "s1", "s0"]),
+        plan=plans()[[2, 1, 0]],
+        map_points=map_pts,
+        map_scores=scores,
+        map_scale=np.full(map_pts.shape, 0.3),
+    )
     assert run_cli(["evaluate", "--predictions", str(path), "--data", "hand", "--out", str(tmp_path / "out")], monkeypatch) == 0
     report = json.loads((tmp_path / "out" / "metrics.json").read_text())
     rows = {(m["metric"], m["protocol"]): m for m in report["metrics"]}
@@ -109,9 +116,21 @@ def test_agent_fields_give_a_detection_section_in_either_frame(tmp_path):
 
     samples = [make_sample("s0"), make_sample("s1")]
     gt = np.array([[8.0, 3.0, 0.2, 4.0, 1.8], [20.0, -2.0, 0.0, 4.0, 1.8]], np.float32)
-    samples = [Sample(s.inputs, replace(s.targets, agent_boxes=gt, agent_cls=np.zeros(2, np.int64), agent_vel=np.zeros((2, 2), np.float32),
-                                         agent_future=np.zeros((2, T, 2), np.float32), agent_future_mask=np.zeros((2, T), bool)), s.meta)
-               for s in samples]
+    samples = [
+        Sample(
+            s.inputs,
+            replace(
+                s.targets,
+                agent_boxes=gt,
+                agent_cls=np.zeros(2, np.int64),
+                agent_vel=np.zeros((2, 2), np.float32),
+                agent_future=np.zeros((2, T, 2), np.float32),
+                agent_future_mask=np.zeros((2, T), bool),
+            ),
+            s.meta,
+        )
+        for s in samples
+    ]
     boxes = np.repeat(gt[None].astype(np.float64), 2, 0)
     boxes[:, 1, 0] += 3.0  # the second detection is 3 m off: a false positive at 2 m
     scores = np.zeros((2, 2, 4))
@@ -119,8 +138,15 @@ def test_agent_fields_give_a_detection_section_in_either_frame(tmp_path):
     ids = np.array(["s0", "s1"])
     ego = write(tmp_path, "ego.npz", sample_id=ids, plan=plans()[:2], agent_boxes=boxes, agent_scores=scores)
     lidar_boxes = np.concatenate([ego_to_lidar(boxes[..., :2]), ego_yaw_to_lidar(boxes[..., 2:3]), boxes[..., 3:]], -1)
-    lidar = write(tmp_path, "lidar.npz", sample_id=ids, plan=ego_to_lidar(plans()[:2]), frame=np.array("lidar"),
-                  agent_boxes=lidar_boxes, agent_scores=scores)
+    lidar = write(
+        tmp_path,
+        "lidar.npz",
+        sample_id=ids,
+        plan=ego_to_lidar(plans()[:2]),
+        frame=np.array("lidar"),
+        agent_boxes=lidar_boxes,
+        agent_scores=scores,
+    )
     dets = [ev.evaluate_predictions(ev.load_predictions(p), samples).report["detection"] for p in (ego, lidar)]
     assert dets[0]["recall_2m_all"] == 0.5 and dets[0]["precision_2m"] == 0.5 and dets[0]["recall_2m"] is None
     for k in ("recall_2m_all", "precision_2m", "mean_ap", "num_tp", "num_pred_kept"):
@@ -148,7 +174,10 @@ def test_missing_unknown_and_malformed_predictions_are_one_line_errors(tmp_path,
         "nan.npz": (dict(sample_id=np.array(["s0", "s1", "s2"]), plan=bad), "plan: expected finite"),
         "shape.npz": (dict(sample_id=np.array(["s0", "s1", "s2"]), plan=plans()[:, :, :1]), "plan: expected 3 dims ending in 2"),
         "dup.npz": (dict(sample_id=np.array(["s0", "s0", "s2"]), plan=plans()), "expected unique ids"),
-        "frame.npz": (dict(sample_id=np.array(["s0", "s1", "s2"]), plan=plans(), frame=np.array("world")), "frame: expected 'ego' or 'lidar'"),
+        "frame.npz": (
+            dict(sample_id=np.array(["s0", "s1", "s2"]), plan=plans(), frame=np.array("world")),
+            "frame: expected 'ego' or 'lidar'",
+        ),
         "noplan.npz": (dict(sample_id=np.array(["s0"])), "plan: expected a field"),
     }
     for name, (fields, msg) in cases.items():
@@ -157,7 +186,9 @@ def test_missing_unknown_and_malformed_predictions_are_one_line_errors(tmp_path,
         err = capsys.readouterr().err.strip()
         assert err.count("\n") == 0 and str(path) in err and msg in err, err
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
-    assert run_cli(["evaluate", "--predictions", str(tmp_path / "junk.npz"), "--data", "hand", "--out", str(tmp_path / "o")], monkeypatch) == 2
+    assert (
+        run_cli(["evaluate", "--predictions", str(tmp_path / "junk.npz"), "--data", "hand", "--out", str(tmp_path / "o")], monkeypatch) == 2
+    )
     assert "expected an .npz" in capsys.readouterr().err
 
 
@@ -176,7 +207,20 @@ def test_real_split_end_to_end(tmp_path):
             assert m["num_scored"] > 50
         assert all(v == 0.0 for v in m["columns"].values() if v is not None), m
     still = np.zeros_like(gt)
-    assert cli.main(["evaluate", "--predictions", str(write(tmp_path, "still.npz", sample_id=ids, plan=still)), "--data", "real-val", "--out", str(tmp_path / "o")]) == 0
+    assert (
+        cli.main(
+            [
+                "evaluate",
+                "--predictions",
+                str(write(tmp_path, "still.npz", sample_id=ids, plan=still)),
+                "--data",
+                "real-val",
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
+        == 0
+    )
     report = json.loads((tmp_path / "o" / "metrics.json").read_text())
     l2 = next(m for m in report["metrics"] if m["metric"] == "l2" and m["protocol"] == "stp3")
     keep = np.array([s.targets.complete and s.targets.ego_future_mask.all() for s in samples])

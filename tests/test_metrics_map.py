@@ -30,7 +30,10 @@ def test_chamfer_of_parallel_lines_is_their_offset_and_ignores_order():
     # Against the definition, on random polylines of different lengths.
     rng = np.random.default_rng(0)
     x, y = rng.normal(0, 5, (3, 7, 2)), rng.normal(0, 5, (3, 11, 2))
-    want = [(np.mean([min(np.linalg.norm(p - q) for q in yy) for p in xx]) + np.mean([min(np.linalg.norm(p - q) for p in xx) for q in yy])) / 2 for xx, yy in zip(x, y)]
+    want = [
+        (np.mean([min(np.linalg.norm(p - q) for q in yy) for p in xx]) + np.mean([min(np.linalg.norm(p - q) for p in xx) for q in yy])) / 2
+        for xx, yy in zip(x, y)
+    ]
     np.testing.assert_allclose(chamfer(x, y), want)
 
 
@@ -63,7 +66,9 @@ def test_average_precision_area_mode():
 
 def test_map_ap_accepts_torch_map_prediction_and_rejects_nan():
     gp, gc = gt_map()
-    pred = MapPrediction(points=torch.tensor(gp[0][None], dtype=torch.float32), logits=torch.full((1, 3, 3), -5.0) + 10 * torch.eye(3)[None])
+    pred = MapPrediction(
+        points=torch.tensor(gp[0][None], dtype=torch.float32), logits=torch.full((1, 3, 3), -5.0) + 10 * torch.eye(3)[None]
+    )
     assert map_ap(pred.points, pred.scores, gp, gc).mean_ap == pytest.approx(1.0)
     bad = gp[0][None].copy()
     bad[0, 0, 0, 0] = np.nan
@@ -128,7 +133,9 @@ def _brute_force_ap(pts, scores, gts, gcls, cfg=MapAPConfig()):
             num_gt[c] += int((gcls[i] == c).sum())
             q = [t // 3 for t in top if t % 3 == c]
             gsel = np.flatnonzero(gcls[i] == c)
-            cd = np.array([[chamfer(densify(pts[i, qq][None], cfg.num_eval_points), g_dense[g][None])[0] for g in gsel] for qq in q]).reshape(len(q), len(gsel))
+            cd = np.array(
+                [[chamfer(densify(pts[i, qq][None], cfg.num_eval_points), g_dense[g][None])[0] for g in gsel] for qq in q]
+            ).reshape(len(q), len(gsel))
             for thr_i, thr in enumerate(cfg.thresholds):
                 covered = set()
                 for r in np.argsort(-scores[i, q, c], kind="stable"):
@@ -154,7 +161,9 @@ def test_vectorised_ap_equals_the_straightforward_procedure():
         gts.append(start + np.linspace(0, 8, P)[None, :, None] * d)
         gcls.append(rng.integers(0, 3, g))
         for j in range(m):  # noisy copies of GT elements (some twice) and junk
-            pts[i, j] = gts[i][j % g] + rng.normal(0, rng.choice([0.1, 0.6, 1.2, 5.0]), (1, 2)) if j < 2 * g else rng.uniform(-25, 25, (P, 2))
+            pts[i, j] = (
+                gts[i][j % g] + rng.normal(0, rng.choice([0.1, 0.6, 1.2, 5.0]), (1, 2)) if j < 2 * g else rng.uniform(-25, 25, (P, 2))
+            )
     scores = rng.random((b, m, 3))
     got = map_ap(pts, scores, gts, gcls, MapAPConfig(max_detections=20))
     want = _brute_force_ap(pts, scores, gts, gcls, MapAPConfig(max_detections=20))

@@ -45,7 +45,10 @@ def targets(gt=STRAIGHT, boxes=(), cls=(), drivable=BIG_ROAD, mask=None, complet
 def stack(*tgs):
     """Concatenate one-sample targets into a batch (same K)."""
     return PlanningTargets(
-        *(np.concatenate([getattr(t, f) for t in tgs]) for f in ("ego_future", "ego_future_mask", "obstacle_boxes", "obstacle_cls", "obstacle_mask", "complete")),
+        *(
+            np.concatenate([getattr(t, f) for t in tgs])
+            for f in ("ego_future", "ego_future_mask", "obstacle_boxes", "obstacle_cls", "obstacle_mask", "complete")
+        ),
         tuple(g for t in tgs for g in t.drivable),
     )
 
@@ -193,7 +196,9 @@ def test_lidar_frame_scene_scores_identically_to_the_ego_frame_scene():
     # the way a user would: every metric must be bit-identical.
     rng = np.random.default_rng(3)
     road = shapely.Polygon(shapely.box(-40, -6, 40, 40).exterior.coords, [shapely.box(10, 3, 14, 5).exterior.coords])
-    boxes = np.stack([rng.uniform(0, 20, 12), rng.uniform(-5, 5, 12), rng.uniform(-3, 3, 12), rng.uniform(0.5, 5, 12), rng.uniform(0.5, 2, 12)], -1)
+    boxes = np.stack(
+        [rng.uniform(0, 20, 12), rng.uniform(-5, 5, 12), rng.uniform(-3, 3, 12), rng.uniform(0.5, 5, 12), rng.uniform(0.5, 2, 12)], -1
+    )
     cls = rng.integers(0, 4, 12)
     tg_ego = targets(boxes=list(boxes), cls=list(cls), drivable=road)
     plan = TURN_LEFT + rng.normal(0, 0.3, TURN_LEFT.shape)
@@ -202,7 +207,9 @@ def test_lidar_frame_scene_scores_identically_to_the_ego_frame_scene():
     lidar_road = shapely.transform(road, ego_to_lidar)
     lidar_plan, lidar_gt = ego_to_lidar(plan), ego_to_lidar(STRAIGHT)
     back_boxes = np.concatenate([lidar_to_ego(lidar_boxes[:, :2]), lidar_yaw_to_ego(lidar_boxes[:, 2:3]), lidar_boxes[:, 3:]], -1)
-    tg_lidar = targets(gt=lidar_to_ego(lidar_gt), boxes=list(back_boxes), cls=list(cls), drivable=shapely.transform(lidar_road, lidar_to_ego))
+    tg_lidar = targets(
+        gt=lidar_to_ego(lidar_gt), boxes=list(back_boxes), cls=list(cls), drivable=shapely.transform(lidar_road, lidar_to_ego)
+    )
 
     a = compute_metrics(plan[None], tg_ego)
     b = compute_metrics(lidar_to_ego(lidar_plan)[None], tg_lidar)
@@ -215,7 +222,9 @@ def test_batch_equals_one_sample_at_a_time():
     rng = np.random.default_rng(5)
     tgs, plans = [], []
     for _ in range(7):
-        boxes = np.stack([rng.uniform(0, 14, 5), rng.uniform(-3, 3, 5), rng.uniform(-3, 3, 5), rng.uniform(0.5, 5, 5), rng.uniform(0.5, 2, 5)], -1)
+        boxes = np.stack(
+            [rng.uniform(0, 14, 5), rng.uniform(-3, 3, 5), rng.uniform(-3, 3, 5), rng.uniform(0.5, 5, 5), rng.uniform(0.5, 2, 5)], -1
+        )
         tgs.append(targets(boxes=list(boxes), cls=list(rng.integers(0, 4, 5)), drivable=shapely.box(-50, -2, 50, 50)))
         plans.append(STRAIGHT + rng.normal(0, 1.0, STRAIGHT.shape))
     batch = compute_metrics(np.stack(plans), stack(*tgs), cfg=PlanningMetricConfig(chunk_samples=3))

@@ -41,7 +41,11 @@ def test_arbitrary_quads_lines_and_points_match_fillpoly():
     # Non-convex, self-intersecting, degenerate (collinear, repeated) vertices: all inside the image.
     rng = np.random.default_rng(1)
     polys = list(rng.integers(0, SIZE, (200, 4, 2)))
-    polys += [np.array([[5, 5], [5, 5], [5, 5], [5, 5]]), np.array([[3, 4], [20, 4], [20, 4], [3, 4]]), np.array([[7, 2], [7, 30], [8, 30], [8, 2]])]
+    polys += [
+        np.array([[5, 5], [5, 5], [5, 5], [5, 5]]),
+        np.array([[3, 4], [20, 4], [20, 4], [3, 4]]),
+        np.array([[7, 2], [7, 30], [8, 30], [8, 2]]),
+    ]
     polys = np.array(polys, dtype=np.int64)
     got = cells_filled(polys, np.broadcast_to(CELLS, (len(polys),) + CELLS.shape))
     for p, g in zip(polys, got):

@@ -55,7 +55,9 @@ def cases_to_ego(cases):
             cls[i, :, j] = CLASSES[a["cls"]]
             mask[i, :, j] = True
         drivable.append(shapely.transform(shapely.from_wkt(c["drivable_wkt"]), lidar_to_ego))
-    targets = PlanningTargets(gt, np.ones((n, t), bool), boxes, cls, mask, np.ones(n, bool), tuple(drivable), tuple(str(c["id"]) for c in cases))
+    targets = PlanningTargets(
+        gt, np.ones((n, t), bool), boxes, cls, mask, np.ones(n, bool), tuple(drivable), tuple(str(c["id"]) for c in cases)
+    )
     return plan, targets
 
 

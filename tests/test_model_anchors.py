@@ -22,12 +22,16 @@ def test_kmeans_recovers_three_separated_clusters():
     d = np.linalg.norm(got[:, None] - centres[None], axis=-1)
     assert d.min(0).max() < 0.2
     for i in range(3):
-        assert len(set(labels[i * 40:(i + 1) * 40])) == 1
+        assert len(set(labels[i * 40 : (i + 1) * 40])) == 1
 
 
 def test_fit_anchors_recovers_per_command_manoeuvres():
     rng = np.random.default_rng(0)
-    truth = {Command.STRAIGHT: [_line(3, 0), _line(10, 0)], Command.LEFT: [_line(5, 6), _line(8, 12)], Command.RIGHT: [_line(5, -6), _line(8, -12)]}
+    truth = {
+        Command.STRAIGHT: [_line(3, 0), _line(10, 0)],
+        Command.LEFT: [_line(5, 6), _line(8, 12)],
+        Command.RIGHT: [_line(5, -6), _line(8, -12)],
+    }
     fut, cmd = [], []
     for c, trajs in truth.items():
         for tr in trajs:

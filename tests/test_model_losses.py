@@ -102,7 +102,7 @@ def test_plan_wta_regression_and_score():
     assert out["plan_reg"].item() == pytest.approx(0.0, abs=1e-6)
     # scores: all zero logits, target one-hot on mode 1 -> known focal value
     p = 0.5
-    pos, neg = -0.25 * (1 - p) ** 2 * torch.log(torch.tensor(p)), -0.75 * p ** 2 * torch.log(torch.tensor(1 - p))
+    pos, neg = -0.25 * (1 - p) ** 2 * torch.log(torch.tensor(p)), -0.75 * p**2 * torch.log(torch.tensor(1 - p))
     assert out["plan_cls"].item() == pytest.approx(CFG.plan_cls * (pos + 2 * neg).item(), rel=1e-5)
     # the winner is chosen for the GT command only: moving another command's modes changes nothing
     shifted = _plan(modes)
@@ -149,7 +149,10 @@ def test_boundary_constraint_known_value_and_confidence_mask():
     out = plan_loss(plan, _line_map(0.5, 2), _no_agents(), t, CFG)
     assert out["plan_boundary"].item() == pytest.approx(expect.item(), rel=1e-4) and expect > 0
     assert plan_loss(plan, _line_map(0.5, 2, score_logit=-5.0), _no_agents(), t, CFG)["plan_boundary"].item() == 0.0
-    assert plan_loss(plan, _line_map(0.5, 2), _no_agents(), t, CFG, map_mask=torch.zeros(1, 1, dtype=torch.bool))["plan_boundary"].item() == 0.0
+    assert (
+        plan_loss(plan, _line_map(0.5, 2), _no_agents(), t, CFG, map_mask=torch.zeros(1, 1, dtype=torch.bool))["plan_boundary"].item()
+        == 0.0
+    )
     assert plan_loss(plan, _line_map(0.5, 0), _no_agents(), t, CFG)["plan_boundary"].item() == 0.0  # a divider is no boundary
 
 

@@ -36,8 +36,10 @@ def tiny_cfg(**kw) -> MapHeadConfig:
 def features(b: int, d: int = 32, seed: int = 0) -> SceneFeatures:
     g = torch.Generator().manual_seed(seed)
     return SceneFeatures(
-        tokens=torch.randn(b, 120, d, generator=g), pos=torch.randn(b, 120, d, generator=g),
-        bev=torch.randn(b, d, 15, 8, generator=g), bev_extent=ROI,
+        tokens=torch.randn(b, 120, d, generator=g),
+        pos=torch.randn(b, 120, d, generator=g),
+        bev=torch.randn(b, d, 15, 8, generator=g),
+        bev_extent=ROI,
     )
 
 
@@ -49,12 +51,22 @@ def sample(elements: list[tuple[np.ndarray, MapClass]], i: int = 0) -> Sample:
     tf, m = 6, len(elements)
     pts = np.stack([e[0] for e in elements]) if m else np.zeros((0, P, 2), np.float32)
     targets = Targets(
-        ego_future=np.zeros((tf, 2), np.float32), ego_future_yaw=np.zeros(tf, np.float32), ego_future_mask=np.ones(tf, bool),
-        agent_boxes=np.zeros((0, 5), np.float32), agent_cls=np.zeros(0, np.int64), agent_vel=np.zeros((0, 2), np.float32),
-        agent_future=np.zeros((0, tf, 2), np.float32), agent_future_mask=np.zeros((0, tf), bool),
-        map_points=pts, map_cls=np.array([int(e[1]) for e in elements], np.int64), drivable=None,
-        gt_conflict=np.zeros(tf, bool), obstacle_boxes=np.zeros((tf, 0, 5), np.float32),
-        obstacle_cls=np.zeros((tf, 0), np.int64), obstacle_mask=np.zeros((tf, 0), bool), complete=True,
+        ego_future=np.zeros((tf, 2), np.float32),
+        ego_future_yaw=np.zeros(tf, np.float32),
+        ego_future_mask=np.ones(tf, bool),
+        agent_boxes=np.zeros((0, 5), np.float32),
+        agent_cls=np.zeros(0, np.int64),
+        agent_vel=np.zeros((0, 2), np.float32),
+        agent_future=np.zeros((0, tf, 2), np.float32),
+        agent_future_mask=np.zeros((0, tf), bool),
+        map_points=pts,
+        map_cls=np.array([int(e[1]) for e in elements], np.int64),
+        drivable=None,
+        gt_conflict=np.zeros(tf, bool),
+        obstacle_boxes=np.zeros((tf, 0, 5), np.float32),
+        obstacle_cls=np.zeros((tf, 0), np.int64),
+        obstacle_mask=np.zeros((tf, 0), bool),
+        complete=True,
     )
     inputs = Inputs(raster=np.zeros((8, 4, 4), np.float32), ego_history=np.zeros((2, 2), np.float32), command=2)
     return Sample(inputs, targets, SampleMeta(f"s{i}", "scene", "test", 0, 0.0))

@@ -189,7 +189,23 @@ def test_missing_image_or_map_skips_scenes_with_reasons(converted, tmp_path):
 
 def test_cli_and_bad_input(converted, tmp_path, capsys):
     root, _, _, _ = converted
-    assert main(["convert", "nuscenes", "--dataroot", str(root), "--version", mini.VERSION, "--out", str(tmp_path / "c"), "--scenes", "scene-0002"]) == 0
+    assert (
+        main(
+            [
+                "convert",
+                "nuscenes",
+                "--dataroot",
+                str(root),
+                "--version",
+                mini.VERSION,
+                "--out",
+                str(tmp_path / "c"),
+                "--scenes",
+                "scene-0002",
+            ]
+        )
+        == 0
+    )
     assert "converted 1 scenes into 7 samples" in capsys.readouterr().out
     assert main(["convert", "nuscenes", "--dataroot", str(tmp_path), "--version", mini.VERSION, "--out", str(tmp_path / "d")]) == 2
     err = capsys.readouterr().err

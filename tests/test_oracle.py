@@ -54,9 +54,13 @@ def _scene(samples, map_points=None, map_cls=None, boxes=None, future=None, futu
             repl.update(map_points=np.asarray(map_points, np.float32), map_cls=np.asarray(map_cls, np.int64))
         if boxes is not None:
             a = len(boxes)
-            repl.update(agent_boxes=np.asarray(boxes, np.float32).reshape(a, 5), agent_cls=np.full(a, int(AgentClass.VEHICLE), np.int64),
-                        agent_vel=np.zeros((a, 2), np.float32), agent_future=np.asarray(future, np.float32).reshape(a, T, 2),
-                        agent_future_mask=np.asarray(future_mask, bool).reshape(a, T))
+            repl.update(
+                agent_boxes=np.asarray(boxes, np.float32).reshape(a, 5),
+                agent_cls=np.full(a, int(AgentClass.VEHICLE), np.int64),
+                agent_vel=np.zeros((a, 2), np.float32),
+                agent_future=np.asarray(future, np.float32).reshape(a, T, 2),
+                agent_future_mask=np.asarray(future_mask, bool).reshape(a, T),
+            )
         out.append(dataclasses.replace(s, targets=dataclasses.replace(t, **repl)))
     return out
 
@@ -138,9 +142,12 @@ def _scripted(name: str, seen: list):
         seen.append(type(inputs))
         out = forward(inputs)
         m, a = out.map, out.agents
-        return dataclasses.replace(out, map=MapPrediction(m.points, torch.full_like(m.logits, -ORACLE_LOGIT), m.scale),
-                                   agents=dataclasses.replace(a, logits=torch.full_like(a.logits, -ORACLE_LOGIT)),
-                                   plan=_plan(inputs.batch_size, out.plan.traj.shape[2]))
+        return dataclasses.replace(
+            out,
+            map=MapPrediction(m.points, torch.full_like(m.logits, -ORACLE_LOGIT), m.scale),
+            agents=dataclasses.replace(a, logits=torch.full_like(a.logits, -ORACLE_LOGIT)),
+            plan=_plan(inputs.batch_size, out.plan.traj.shape[2]),
+        )
 
     planner.forward = scripted
     return planner

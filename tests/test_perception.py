@@ -87,8 +87,10 @@ def test_raster_never_shows_the_future():
     assert r[Channel.AGENTS_T0, i, j] == 0.0 and r[Channel.AGENTS_T05, i, j] == 1.0 and r[Channel.AGENTS_T10, i, j] == 1.0
     # Changing only the future changes nothing.
     moved = make_scene(agents=[parked(5.0, 0.0, valid=future_only), parked(20.0, -3.5, valid=past_only)], dividers_y=())
-    np.testing.assert_array_equal(render_raster(moved, FRAME, PerceptionConfig(preset="night"), np.random.default_rng(3)),
-                                  render_raster(scene, FRAME, PerceptionConfig(preset="night"), np.random.default_rng(3)))
+    np.testing.assert_array_equal(
+        render_raster(moved, FRAME, PerceptionConfig(preset="night"), np.random.default_rng(3)),
+        render_raster(scene, FRAME, PerceptionConfig(preset="night"), np.random.default_rng(3)),
+    )
 
 
 def test_deterministic_per_seed():
@@ -110,7 +112,10 @@ def test_presets_degrade_monotonically():
         cfg = PerceptionConfig(preset=preset)
         # A divider pixel counts as recovered when the degraded layer is > 0.5 within one pixel
         # (the simulated misalignment moves lines by a fraction of a pixel).
-        vals = [cv2.dilate(render_raster(scene, FRAME, cfg, np.random.default_rng(s))[Channel.DIVIDER], np.ones((3, 3)))[truth] for s in range(8)]
+        vals = [
+            cv2.dilate(render_raster(scene, FRAME, cfg, np.random.default_rng(s))[Channel.DIVIDER], np.ones((3, 3)))[truth]
+            for s in range(8)
+        ]
         recovered[preset] = float(np.mean([(v > 0.5).mean() for v in vals]))
     assert recovered["clear"] > recovered["rain"] > recovered["night"]
     assert recovered["clear"] > 0.8  # clear weather still shows most of the map

@@ -114,7 +114,9 @@ def test_moving_vehicles_rarely_overlap(batch):
         c = _footprint_centres(sc)
         for t in range(0, sc.num_frames, 5):
             idx = np.flatnonzero(moving & sc.agent_valid[:, t])
-            corners = box_corners(sc.agent_xy[idx, t, 0], sc.agent_xy[idx, t, 1], sc.agent_yaw[idx, t], sc.agent_size[idx, 0], sc.agent_size[idx, 1])
+            corners = box_corners(
+                sc.agent_xy[idx, t, 0], sc.agent_xy[idx, t, 1], sc.agent_yaw[idx, t], sc.agent_size[idx, 0], sc.agent_size[idx, 1]
+            )
             ego = box_corners(c[t, 0], c[t, 1], sc.ego_yaw[t], EGO_LENGTH, EGO_WIDTH)
             polys = shapely.polygons(np.concatenate([corners, ego[None]]))
             pairs = shapely.STRtree(polys).query(polys, predicate="intersects")
@@ -134,8 +136,12 @@ def test_traffic_does_not_run_into_pedestrians(batch):
             if not len(p):
                 continue
             m = moving[sc.agent_valid[moving, t]]
-            peds = shapely.polygons(box_corners(sc.agent_xy[p, t, 0], sc.agent_xy[p, t, 1], sc.agent_yaw[p, t], sc.agent_size[p, 0], sc.agent_size[p, 1]))
-            cars = shapely.polygons(box_corners(sc.agent_xy[m, t, 0], sc.agent_xy[m, t, 1], sc.agent_yaw[m, t], sc.agent_size[m, 0], sc.agent_size[m, 1]))
+            peds = shapely.polygons(
+                box_corners(sc.agent_xy[p, t, 0], sc.agent_xy[p, t, 1], sc.agent_yaw[p, t], sc.agent_size[p, 0], sc.agent_size[p, 1])
+            )
+            cars = shapely.polygons(
+                box_corners(sc.agent_xy[m, t, 0], sc.agent_xy[m, t, 1], sc.agent_yaw[m, t], sc.agent_size[m, 0], sc.agent_size[m, 1])
+            )
             ego = shapely.Polygon(box_corners(c[t, 0], c[t, 1], sc.ego_yaw[t], EGO_LENGTH, EGO_WIDTH))
             frames += 1
             hits += bool(len(shapely.STRtree(cars).query(peds, predicate="intersects")[0]))
@@ -180,7 +186,12 @@ def test_agents_appear_and_disappear(batch):
     assert appear > 0 and disappear > 0
     kinds = {i.split(":")[0] for sc in batch for i in sc.agent_ids}
     assert kinds == {"vehicle", "cyclist", "pedestrian", "parked"}
-    cls_of = {"vehicle": AgentClass.VEHICLE, "cyclist": AgentClass.CYCLIST, "pedestrian": AgentClass.PEDESTRIAN, "parked": AgentClass.VEHICLE}
+    cls_of = {
+        "vehicle": AgentClass.VEHICLE,
+        "cyclist": AgentClass.CYCLIST,
+        "pedestrian": AgentClass.PEDESTRIAN,
+        "parked": AgentClass.VEHICLE,
+    }
     for sc in batch:
         assert [cls_of[i.split(":")[0]] for i in sc.agent_ids] == sc.agent_cls.tolist()
 
@@ -202,7 +213,9 @@ def _ego_path_radii(sc: Scene, spacing: float = 1.0, span: int = 3) -> np.ndarra
 
 
 def test_sharp_curve_radius_is_what_the_ego_drives():
-    cfg = replace(CFG, layout_probs=(0, 1, 0, 0), sharp_curve_prob=1.0, sharp_radius=(8.0, 9.0), lanes_per_direction=(1, 1), duration=(16.0, 16.0))
+    cfg = replace(
+        CFG, layout_probs=(0, 1, 0, 0), sharp_curve_prob=1.0, sharp_radius=(8.0, 9.0), lanes_per_direction=(1, 1), duration=(16.0, 16.0)
+    )
     seen = 0
     for seed in range(6):
         sc = generate_scene(seed, cfg)
@@ -288,7 +301,21 @@ def _circle_scene(sign: float, radius: float = 12.0, speed: float = 5.0, frames:
         xy = np.stack([radius * np.sin(ang), sign * radius * (1 - np.cos(ang))], -1)
         yaw = sign * ang
     z = np.zeros((0, frames))
-    return Scene(t, xy, yaw, [], np.zeros(0, np.int64), np.zeros((0, frames, 2)), z, np.zeros((0, 2)), np.zeros((0, frames, 2)), z.astype(bool), [], None, SceneMetadata("test", "c", "test"))
+    return Scene(
+        t,
+        xy,
+        yaw,
+        [],
+        np.zeros(0, np.int64),
+        np.zeros((0, frames, 2)),
+        z,
+        np.zeros((0, 2)),
+        np.zeros((0, frames, 2)),
+        z.astype(bool),
+        [],
+        None,
+        SceneMetadata("test", "c", "test"),
+    )
 
 
 def test_command_histogram_on_hand_built_paths():
@@ -352,7 +379,9 @@ def _crossing_at(x: float, appear: float, speed: float):
     """A crosswalk across the hand-built lane at ``x`` and one pedestrian who reaches its kerb at
     ``appear`` s and walks across (1 m off the road each side) at ``speed`` m/s."""
     cw = Crosswalk(np.array([x, 0.0]), np.array([0.0, 1.0]), 3.0, 1.5)
-    plan = PedestrianPlan(np.array([0]), np.array([[x, -4.0]]), np.array([[0.0, 1.0]]), np.array([speed]), np.array([8.0]), np.array([appear]))
+    plan = PedestrianPlan(
+        np.array([0]), np.array([[x, -4.0]]), np.array([[0.0, 1.0]]), np.array([speed]), np.array([8.0]), np.array([appear])
+    )
     return cw, plan
 
 

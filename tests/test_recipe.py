@@ -35,10 +35,19 @@ def _scene(n_frames: int = 60) -> Scene:
     vel = np.stack([np.tile([8.0, 0.0], (n_frames, 1)), np.zeros((n_frames, 2))])
     lines = [MapElement(MapClass.BOUNDARY, np.array([[-50.0, y], [200.0, y]])) for y in (-2.0, 5.5)]
     return Scene(
-        timestamps=t, ego_xy=ego, ego_yaw=np.zeros(n_frames), agent_ids=["car", "ped"],
-        agent_cls=np.array([int(AgentClass.VEHICLE), int(AgentClass.PEDESTRIAN)]), agent_xy=xy, agent_yaw=np.zeros((2, n_frames)),
-        agent_size=np.array([[4.5, 1.9], [0.6, 0.6]]), agent_vel=vel, agent_valid=np.ones((2, n_frames), bool),
-        map_elements=lines, drivable=None, metadata=SceneMetadata(source="procedural", scene_id="hand", licence="test"),
+        timestamps=t,
+        ego_xy=ego,
+        ego_yaw=np.zeros(n_frames),
+        agent_ids=["car", "ped"],
+        agent_cls=np.array([int(AgentClass.VEHICLE), int(AgentClass.PEDESTRIAN)]),
+        agent_xy=xy,
+        agent_yaw=np.zeros((2, n_frames)),
+        agent_size=np.array([[4.5, 1.9], [0.6, 0.6]]),
+        agent_vel=vel,
+        agent_valid=np.ones((2, n_frames), bool),
+        map_elements=lines,
+        drivable=None,
+        metadata=SceneMetadata(source="procedural", scene_id="hand", licence="test"),
     )
 
 
@@ -105,7 +114,7 @@ def test_polyline_distance_uses_segments_not_points():
     line = torch.tensor([[[[0.0, 0.0], [10.0, 0.0]]]])  # one 2-point element, 10 m long
     centres = torch.tensor([[5.0, 0.3], [12.0, 0.0], [-1.0, 1.0]])
     d = _polyline_distance(centres, line)[0, :, 0]
-    assert torch.allclose(d, torch.tensor([0.3, 2.0, 2.0 ** 0.5]), atol=1e-5)
+    assert torch.allclose(d, torch.tensor([0.3, 2.0, 2.0**0.5]), atol=1e-5)
 
 
 @pytest.mark.parametrize("family", ["vad", "sparsedrive"])
@@ -221,8 +230,13 @@ def test_offset_field_target_points_to_the_nearest_line():
     y = centres[:, 1]
     nearest_y = torch.where((y - (-2.0)).abs() < (y - 5.5).abs(), -2.0, 5.5)
     truth[0, bd, :, 1] = nearest_y - y
-    dense = DenseMapOutput(logits=torch.zeros(1, 3, centres.shape[0]), points=torch.zeros(1, centres.shape[0], 20, 2), centres=centres,
-                           cell=(2.0, 2.0), field=truth)
+    dense = DenseMapOutput(
+        logits=torch.zeros(1, 3, centres.shape[0]),
+        points=torch.zeros(1, centres.shape[0], 20, 2),
+        centres=centres,
+        cell=(2.0, 2.0),
+        field=truth,
+    )
     cfg = MapLossConfig()
     assert float(_field_loss(dense, d, near, gcls, gmask, cfg)) < 0.05  # densified points: the nearest lies <= 0.4 m along x
     zero = DenseMapOutput(dense.logits, dense.points, centres, (2.0, 2.0), torch.zeros_like(truth))

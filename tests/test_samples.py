@@ -59,12 +59,12 @@ def make_scene(
     avel = np.gradient(axy, dt, axis=1) if frames > 1 else np.zeros_like(axy)
     axy[~valid] = 0.0
     avel[~valid] = 0.0
-    elements = [
-        MapElement(MapClass.DIVIDER, rot(np.array([[-200.0, y], [600.0, y]])), element_id=f"div{y}") for y in dividers_y
-    ]
+    elements = [MapElement(MapClass.DIVIDER, rot(np.array([[-200.0, y], [600.0, y]])), element_id=f"div{y}") for y in dividers_y]
     for k, poly in enumerate(crossings or []):
         elements.append(MapElement(MapClass.PED_CROSSING, rot(np.asarray(poly, float)), closed=True, element_id=f"cw{k}"))
-    road = shapely.Polygon(rot(np.array([[-200.0, -road_half_width], [600.0, -road_half_width], [600.0, road_half_width], [-200.0, road_half_width]])))
+    road = shapely.Polygon(
+        rot(np.array([[-200.0, -road_half_width], [600.0, -road_half_width], [600.0, road_half_width], [-200.0, road_half_width]]))
+    )
     return Scene(
         timestamps=t + 100.0,
         ego_xy=rot(xy),
@@ -284,6 +284,8 @@ def test_arc_length_resampling_matches_shapely_interpolation():
     lines.append(shapely.LineString([[0, 0], [0, 0], [1, 0], [1, 0], [3, 0]]))  # repeated points
     lines = np.array(lines, dtype=object)
     for closed, frac in ((False, np.linspace(0, 1, 20)), (True, np.linspace(0, 1, 21)[:-1])):
-        ref = shapely.get_coordinates(shapely.line_interpolate_point(lines[:, None], frac[None], normalized=True).ravel()).reshape(len(lines), 20, 2)
+        ref = shapely.get_coordinates(shapely.line_interpolate_point(lines[:, None], frac[None], normalized=True).ravel()).reshape(
+            len(lines), 20, 2
+        )
         np.testing.assert_allclose(_resample_lines(lines, 20, closed), ref, atol=1e-9)
     np.testing.assert_allclose(_resample_lines(lines[-1:], 4, False)[0], [[0, 0], [1, 0], [2, 0], [3, 0]], atol=1e-12)

@@ -170,7 +170,9 @@ def agents_of(boxes, futures, score=0.9):
     motion = torch.as_tensor(futures, dtype=torch.float64)[None, :, None]
     logits = torch.full(boxes.shape[:2] + (4,), NEG, dtype=torch.float64)
     logits[..., 0] = math.log(score / (1 - score))
-    return AgentPrediction(boxes=boxes, logits=logits, motion=motion, motion_logits=torch.zeros(boxes.shape[:2] + (1,), dtype=torch.float64))
+    return AgentPrediction(
+        boxes=boxes, logits=logits, motion=motion, motion_logits=torch.zeros(boxes.shape[:2] + (1,), dtype=torch.float64)
+    )
 
 
 AGENTS_ONLY = UCASConfig.vad(use_uncertainty=False, use_boundary=False)
@@ -229,12 +231,16 @@ def test_tight_ellipse_flags_and_wide_ellipse_cannot():
     traj = straight(2, lateral=-6.0)[None]  # candidate 0 on y = 0, candidate 1 on y = -6
     pts = line(0.0, 0.3, 20.0, 0.3)  # boundary points 0.3 m beside candidate 0
     # Tight: b = (0.5, 0.5) -> inside ellipse, NLL = 2 ln(1) + |dx|/0.5 + 0.3/0.5 < 2.5.
-    sel = select_trajectory(traj, torch.zeros(1, 2, dtype=torch.float64), map_of([pts], scale=[0.5, 0.5]), None, UCASConfig.vad(use_boundary=False))
+    sel = select_trajectory(
+        traj, torch.zeros(1, 2, dtype=torch.float64), map_of([pts], scale=[0.5, 0.5]), None, UCASConfig.vad(use_boundary=False)
+    )
     assert sel.unc_flag[0].tolist() == [True, False]
     assert sel.min_nll[0, 0] < 2.5 and math.isinf(sel.min_nll[0, 1])
     assert sel.kept[0].tolist() == [False, True] and int(sel.index) == 1
     # Wide: b_x * b_y = 2 * 1.6 = 3.2 m^2 >= e^2.5 / 4: the waypoints are inside, NLL >= 2.5.
-    sel = select_trajectory(traj, torch.zeros(1, 2, dtype=torch.float64), map_of([pts], scale=[2.0, 1.6]), None, UCASConfig.vad(use_boundary=False))
+    sel = select_trajectory(
+        traj, torch.zeros(1, 2, dtype=torch.float64), map_of([pts], scale=[2.0, 1.6]), None, UCASConfig.vad(use_boundary=False)
+    )
     assert torch.isfinite(sel.min_nll[0, 0]) and sel.min_nll[0, 0] >= math.log(4 * 3.2)
     assert not sel.unc_flag.any()
 
@@ -243,8 +249,12 @@ def test_ellipse_axes_follow_the_frame():
     """b_x scales the x offset: the same point is inside for b = (2, 0.1) and outside for (0.1, 2)."""
     traj = torch.tensor([[[[2.0, 0.0]] * 6]], dtype=torch.float64)  # static candidate at (2, 0)
     pts = torch.tensor([[3.0, 0.0], [3.0, 0.0]], dtype=torch.float64)  # 1 m ahead of it
-    inside = select_trajectory(traj, torch.zeros(1, 1, dtype=torch.float64), map_of([pts], scale=[2.0, 0.1]), None, UCASConfig.vad(use_boundary=False))
-    outside = select_trajectory(traj, torch.zeros(1, 1, dtype=torch.float64), map_of([pts], scale=[0.1, 2.0]), None, UCASConfig.vad(use_boundary=False))
+    inside = select_trajectory(
+        traj, torch.zeros(1, 1, dtype=torch.float64), map_of([pts], scale=[2.0, 0.1]), None, UCASConfig.vad(use_boundary=False)
+    )
+    outside = select_trajectory(
+        traj, torch.zeros(1, 1, dtype=torch.float64), map_of([pts], scale=[0.1, 2.0]), None, UCASConfig.vad(use_boundary=False)
+    )
     assert float(inside.min_nll) == pytest.approx(math.log(4.0) + math.log(0.2) + 0.5)
     assert math.isinf(float(outside.min_nll))
 
@@ -333,7 +343,9 @@ def test_selection_is_within_kept_even_for_huge_logit_spread():
 
 def test_inputs_unchanged_and_deterministic(cases):
     traj, logits, map_pred, agents, map_mask, agent_mask = reference_batch(cases[:40])
-    snapshot = [t.clone() for t in (traj, logits, map_pred.points, map_pred.scale, map_pred.logits, agents.boxes, agents.logits, agents.motion)]
+    snapshot = [
+        t.clone() for t in (traj, logits, map_pred.points, map_pred.scale, map_pred.logits, agents.boxes, agents.logits, agents.motion)
+    ]
     a = select_trajectory(traj, logits, map_pred, agents, UCASConfig.vad(), map_mask=map_mask, agent_mask=agent_mask)
     b = select_trajectory(traj, logits, map_pred, agents, UCASConfig.vad(), map_mask=map_mask, agent_mask=agent_mask)
     after = (traj, logits, map_pred.points, map_pred.scale, map_pred.logits, agents.boxes, agents.logits, agents.motion)
@@ -397,7 +409,10 @@ def oracle(traj, logits, pts, scale, map_logits, map_mask, boxes, agent_logits, 
 
     def corners(cx, cy, yaw, length, width):
         c, s = math.cos(yaw), math.sin(yaw)
-        return [(cx + c * u - s * v, cy + s * u + c * v) for u, v in ((length / 2, width / 2), (-length / 2, width / 2), (-length / 2, -width / 2), (length / 2, -width / 2))]
+        return [
+            (cx + c * u - s * v, cy + s * u + c * v)
+            for u, v in ((length / 2, width / 2), (-length / 2, width / 2), (-length / 2, -width / 2), (length / 2, -width / 2))
+        ]
 
     def inside(pt, cx, cy, yaw, length, width):
         dx, dy = pt[0] - cx, pt[1] - cy
@@ -453,7 +468,8 @@ def oracle(traj, logits, pts, scale, map_logits, map_mask, boxes, agent_logits, 
 
                 def touch(ax, ay, ayaw, al, aw, cx, cy, cyaw, length, width):
                     return any(inside(c, cx, cy, cyaw, length, width) for c in corners(ax, ay, ayaw, al, aw)) or any(
-                        inside(c, ax, ay, ayaw, al, aw) for c in corners(cx, cy, cyaw, length, width))
+                        inside(c, ax, ay, ayaw, al, aw) for c in corners(cx, cy, cyaw, length, width)
+                    )
 
                 for a_track, a_yaws, al, aw in valid_agents:
                     ax, ay = a_track[t]
@@ -482,24 +498,46 @@ def oracle(traj, logits, pts, scale, map_logits, map_mask, boxes, agent_logits, 
 
 def random_batch(gen, B, N=5, T=6, M=6, P=8, A=7):
     """Random scenes with padding, boundaries crossing the road, and agents on the candidates."""
-    traj = torch.cumsum(torch.rand(B, N, T, 2, generator=gen, dtype=torch.float64) * torch.tensor([3.0, 2.0], dtype=torch.float64) - torch.tensor([0.0, 1.0], dtype=torch.float64), 2)
+    traj = torch.cumsum(
+        torch.rand(B, N, T, 2, generator=gen, dtype=torch.float64) * torch.tensor([3.0, 2.0], dtype=torch.float64)
+        - torch.tensor([0.0, 1.0], dtype=torch.float64),
+        2,
+    )
     traj[:, 0] = traj[:, 0] * 0.02  # a (near-)static candidate in every frame
     logits = torch.randn(B, N, generator=gen, dtype=torch.float64)
     start = torch.rand(B, M, 1, 2, generator=gen, dtype=torch.float64) * 30 - torch.tensor([5.0, 15.0], dtype=torch.float64)
     step = torch.randn(B, M, 1, 2, generator=gen, dtype=torch.float64) * 2
-    pts = start + step * torch.arange(P, dtype=torch.float64).view(1, 1, P, 1) + torch.randn(B, M, P, 2, generator=gen, dtype=torch.float64) * 0.3
+    pts = (
+        start
+        + step * torch.arange(P, dtype=torch.float64).view(1, 1, P, 1)
+        + torch.randn(B, M, P, 2, generator=gen, dtype=torch.float64) * 0.3
+    )
     scale = torch.rand(B, M, P, 2, generator=gen, dtype=torch.float64) * 1.5 + 0.05
     map_logits = torch.randn(B, M, 3, generator=gen, dtype=torch.float64) * 2
     map_logits[..., int(MapClass.BOUNDARY)] += 1.5  # enough confident boundaries for SparseDrive
     map_mask = torch.rand(B, M, generator=gen) > 0.2
     pos = traj[torch.arange(B)[:, None], torch.randint(0, N, (B, A), generator=gen), torch.randint(0, T, (B, A), generator=gen)]
     pos = pos + torch.randn(B, A, 2, generator=gen, dtype=torch.float64) * 2
-    boxes = torch.cat([pos, torch.rand(B, A, 1, generator=gen, dtype=torch.float64) * 6 - 3, torch.rand(B, A, 2, generator=gen, dtype=torch.float64) * 3 + 0.5], -1)
+    boxes = torch.cat(
+        [
+            pos,
+            torch.rand(B, A, 1, generator=gen, dtype=torch.float64) * 6 - 3,
+            torch.rand(B, A, 2, generator=gen, dtype=torch.float64) * 3 + 0.5,
+        ],
+        -1,
+    )
     motion = pos[:, :, None, None] + torch.cumsum(torch.randn(B, A, 2, T + 2, 2, generator=gen, dtype=torch.float64) * 0.8, 3)
     agent_logits = torch.randn(B, A, 4, generator=gen, dtype=torch.float64)
     motion_logits = torch.randn(B, A, 2, generator=gen, dtype=torch.float64)
     agent_mask = torch.rand(B, A, generator=gen) > 0.2
-    return traj, logits, MapPrediction(pts, map_logits, scale), AgentPrediction(boxes, agent_logits, motion, motion_logits), map_mask, agent_mask
+    return (
+        traj,
+        logits,
+        MapPrediction(pts, map_logits, scale),
+        AgentPrediction(boxes, agent_logits, motion, motion_logits),
+        map_mask,
+        agent_mask,
+    )
 
 
 CONFIGS = {
@@ -521,8 +559,18 @@ def test_batched_equals_per_frame_oracle(name):
     n = lambda x: x.numpy()  # noqa: E731
     for i in range(traj.shape[0]):
         index, num_col, unc, min_nll, bd, agent_steps = oracle(
-            n(traj[i]), n(logits[i]), n(mp.points[i]), n(mp.scale[i]), n(mp.logits[i]), n(map_mask[i]),
-            n(ag.boxes[i]), n(ag.logits[i]), n(ag.motion[i]), n(ag.motion_logits[i]), n(agent_mask[i]), cfg,
+            n(traj[i]),
+            n(logits[i]),
+            n(mp.points[i]),
+            n(mp.scale[i]),
+            n(mp.logits[i]),
+            n(map_mask[i]),
+            n(ag.boxes[i]),
+            n(ag.logits[i]),
+            n(ag.motion[i]),
+            n(ag.motion_logits[i]),
+            n(agent_mask[i]),
+            cfg,
         )
         assert int(sel.index[i]) == index
         assert sel.num_col[i].tolist() == num_col
@@ -555,10 +603,13 @@ def test_batch_of_32_mixed_cases_equals_each_frame_alone(cases):
     assert traj.shape[0] == 32
     for i in range(32):
         one = select_trajectory(
-            traj[i : i + 1], logits[i : i + 1],
+            traj[i : i + 1],
+            logits[i : i + 1],
             MapPrediction(mp.points[i : i + 1], mp.logits[i : i + 1], mp.scale[i : i + 1]),
             AgentPrediction(ag.boxes[i : i + 1], ag.logits[i : i + 1], ag.motion[i : i + 1], ag.motion_logits[i : i + 1]),
-            UCASConfig.sparsedrive(), map_mask=map_mask[i : i + 1], agent_mask=agent_mask[i : i + 1],
+            UCASConfig.sparsedrive(),
+            map_mask=map_mask[i : i + 1],
+            agent_mask=agent_mask[i : i + 1],
         )
         for name in ("index", "num_col", "kept", "agent_hit_steps", "bd_steps", "unc_flag"):
             assert torch.equal(getattr(one, name)[0], getattr(sel, name)[i]), (i, name)
@@ -572,7 +623,9 @@ def test_cuda_gives_the_cpu_result(cases):
     traj, logits, mp, ag, map_mask, agent_mask = reference_batch([c for c in cases if c["vad_fixed"]["stable"]])
     cpu = select_trajectory(traj, logits, mp, ag, UCASConfig.vad(), map_mask=map_mask, agent_mask=agent_mask)
     dev = torch.device("cuda")
-    gpu = select_trajectory(traj.to(dev), logits.to(dev), mp.to(dev), ag.to(dev), UCASConfig.vad(), map_mask=map_mask.to(dev), agent_mask=agent_mask.to(dev))
+    gpu = select_trajectory(
+        traj.to(dev), logits.to(dev), mp.to(dev), ag.to(dev), UCASConfig.vad(), map_mask=map_mask.to(dev), agent_mask=agent_mask.to(dev)
+    )
     for name in ("index", "num_col", "kept", "agent_hit_steps", "bd_steps", "unc_flag"):
         assert torch.equal(getattr(gpu, name).cpu(), getattr(cpu, name)), name
 
@@ -589,8 +642,11 @@ def test_agents_behind_can_be_left_out_of_the_agent_check():
     rear_blind = replace(AGENTS_ONLY, ignore_agents_behind=-2.0)
     assert int(select_trajectory(slow, zero, None, chaser, rear_blind).agent_hits) == 0
     parked = agents_of([[3.0, 0.0, 0.0, 4.0, 2.0]], [[[3.0, 0.0]] * 6])
-    assert int(select_trajectory(slow, zero, None, parked, rear_blind).agent_hits) == int(
-        select_trajectory(slow, zero, None, parked, AGENTS_ONLY).agent_hits) > 0
+    assert (
+        int(select_trajectory(slow, zero, None, parked, rear_blind).agent_hits)
+        == int(select_trajectory(slow, zero, None, parked, AGENTS_ONLY).agent_hits)
+        > 0
+    )
 
 
 def test_planner_passes_ignore_agents_behind_to_its_selection():

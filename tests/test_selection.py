@@ -25,8 +25,16 @@ from uncad.eval import load_data, load_planner, predict
 from uncad.model.families import PlannerConfig
 from uncad.model.registry import create_model
 from uncad.select import UCASConfig
-from uncad.selection import (PLANNER_DEFAULTS, SelectionConfig, apply_selection, checkpoint_selection, load_selection,
-                             resolve_selection, selection_label, selection_record)
+from uncad.selection import (
+    PLANNER_DEFAULTS,
+    SelectionConfig,
+    apply_selection,
+    checkpoint_selection,
+    load_selection,
+    resolve_selection,
+    selection_label,
+    selection_record,
+)
 from uncad.train import TrainConfig
 
 SHIPPED = repo_root() / "checkpoints"
@@ -50,12 +58,20 @@ def test_the_section_has_every_ucas_field_and_nothing_is_declared_twice():
     assert "ignore_agents_behind" not in {f.name for f in dataclasses.fields(PlannerConfig)}  # a selection setting, not a model one
 
 
-@pytest.mark.parametrize("items, key", [
-    (["nll_threshold=-1"], "selection.nll_threshold"), (["nll_threshold=abc"], "selection.nll_threshold"),
-    (["use_agents=2"], "selection.use_agents"), (["rule=fastest"], "selection.rule"), (["clear_all_flagged=sometimes"], "selection.clear_all_flagged"),
-    (["ignore_agents_behind=.nan"], "selection.ignore_agents_behind"), (["penalty=5"], "selection.penalty"), (["nope=1"], "selection.nope"),
-    (["fastest"], "selection.rule"),
-])
+@pytest.mark.parametrize(
+    "items, key",
+    [
+        (["nll_threshold=-1"], "selection.nll_threshold"),
+        (["nll_threshold=abc"], "selection.nll_threshold"),
+        (["use_agents=2"], "selection.use_agents"),
+        (["rule=fastest"], "selection.rule"),
+        (["clear_all_flagged=sometimes"], "selection.clear_all_flagged"),
+        (["ignore_agents_behind=.nan"], "selection.ignore_agents_behind"),
+        (["penalty=5"], "selection.penalty"),
+        (["nope=1"], "selection.nope"),
+        (["fastest"], "selection.rule"),
+    ],
+)
 def test_a_bad_value_fails_in_one_line_naming_its_key(items, key):
     with pytest.raises(ConfigError) as info:
         load_selection("", items)
@@ -85,7 +101,9 @@ def test_file_then_flags_later_wins(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["vad_base_tiny", "vad_uncad_tiny", "sparsedrive_base_tiny", "sparsedrive_uncad_tiny"])
-@pytest.mark.parametrize("switches", [dict(), dict(cas=True, ucas=False), dict(cas=False, ucas=False), dict(ucas=True, cas=False, mue=True)])
+@pytest.mark.parametrize(
+    "switches", [dict(), dict(cas=True, ucas=False), dict(cas=False, ucas=False), dict(ucas=True, cas=False, mue=True)]
+)
 def test_own_selection_is_what_the_switches_always_gave(name, switches):
     model = create_model(name, **switches)
     c = model.config
@@ -95,7 +113,9 @@ def test_own_selection_is_what_the_switches_always_gave(name, switches):
 
 
 def test_rules_and_settings_resolve_on_the_family_thresholds():
-    assert resolve_selection("sparsedrive", "ucas", SelectionConfig(rule="cas")) == UCASConfig.cas(UCASConfig.sparsedrive(**PLANNER_DEFAULTS))
+    assert resolve_selection("sparsedrive", "ucas", SelectionConfig(rule="cas")) == UCASConfig.cas(
+        UCASConfig.sparsedrive(**PLANNER_DEFAULTS)
+    )
     # The authors' presets stay one setting away.
     assert resolve_selection("vad", "ucas", SelectionConfig(added_contact_only=False)) == UCASConfig.vad()
     top = resolve_selection("vad", "ucas", SelectionConfig(rule="top", nll_threshold=3.0))
@@ -112,7 +132,9 @@ def test_rules_and_settings_resolve_on_the_family_thresholds():
 
 def test_ucas_on_a_model_without_mue_fails_in_one_line():
     model = create_model("vad_base_tiny")
-    with pytest.raises(ConfigError, match=r"^selection.rule: the uncertain-area check \(UCAS\) needs the MUE Laplace scale b; vad_base_tiny has mue=False"):
+    with pytest.raises(
+        ConfigError, match=r"^selection.rule: the uncertain-area check \(UCAS\) needs the MUE Laplace scale b; vad_base_tiny has mue=False"
+    ):
         apply_selection(model, SelectionConfig(rule="ucas"))
     with pytest.raises(ConfigError, match=r"^selection.use_uncertainty:"):
         apply_selection(model, SelectionConfig(use_uncertainty=True))
@@ -140,7 +162,9 @@ def test_old_checkpoints_with_ignore_agents_behind_as_a_model_setting_still_load
 
 def test_a_checkpoint_runs_the_selection_its_run_config_names(tmp_path):
     torch.manual_seed(0)
-    folder = _save(create_model("vad_uncad_tiny"), tmp_path / "ck", config={"name": "r", "selection": {"rule": "top", "nll_threshold": 2.0}})
+    folder = _save(
+        create_model("vad_uncad_tiny"), tmp_path / "ck", config={"name": "r", "selection": {"rule": "top", "nll_threshold": 2.0}}
+    )
     model, _ = load_planner(folder)
     assert model.selection == SelectionConfig(rule="top", nll_threshold=2.0)
     assert checkpoint_selection({"config": {}, "model": {"overrides": {}}}) == SelectionConfig()
@@ -179,8 +203,27 @@ def test_eval_and_ablate_record_and_apply_the_selection(tmp_path):
     torch.manual_seed(0)
     folder = _save(create_model("vad_uncad_tiny"), tmp_path / "ck")
     out = tmp_path / "ev"
-    assert main(["eval", str(folder), "--data", "real-val", "--limit", "6", "--out", str(out), "--threads", "1",
-                 "--selection", "top", "--selection", "nll_threshold=3"]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                str(folder),
+                "--data",
+                "real-val",
+                "--limit",
+                "6",
+                "--out",
+                str(out),
+                "--threads",
+                "1",
+                "--selection",
+                "top",
+                "--selection",
+                "nll_threshold=3",
+            ]
+        )
+        == 0
+    )
     rep = json.loads((out / "report.json").read_text())
     assert rep["selection"]["rule"] == "top" and rep["selection"]["settings"] == {"nll_threshold": 3.0}
     assert rep["selection"]["changed_fraction"] == 0.0 and "(selection: top, nll_threshold=3.0)" in (out / "report.md").read_text()
@@ -189,8 +232,26 @@ def test_eval_and_ablate_record_and_apply_the_selection(tmp_path):
     _save(create_model("vad_tiny", mue=True), tmp_path / "abl" / "vad_mue", overrides={"mue": True})
     _save(create_model("vad_uncad_tiny"), tmp_path / "abl" / "vad_uncad")
     out = tmp_path / "ab"
-    assert main(["ablate", "--checkpoints", str(tmp_path / "abl"), "--data", "real-val", "--limit", "4", "--out", str(out), "--threads", "1",
-                 "--selection", "agent_score_min=0.9"]) == 0
+    assert (
+        main(
+            [
+                "ablate",
+                "--checkpoints",
+                str(tmp_path / "abl"),
+                "--data",
+                "real-val",
+                "--limit",
+                "4",
+                "--out",
+                str(out),
+                "--threads",
+                "1",
+                "--selection",
+                "agent_score_min=0.9",
+            ]
+        )
+        == 0
+    )
     rows = json.loads((out / "ablation.json").read_text())
     assert [rows[i]["selection"]["rule"] for i in rows] == ["top", "top", "top", "cas", "ucas"]
     assert all(r["selection"]["ucas"]["agent_score_min"] == 0.9 for r in rows.values())
@@ -199,8 +260,30 @@ def test_eval_and_ablate_record_and_apply_the_selection(tmp_path):
 
 def test_demo_applies_the_selection_to_every_model_and_keeps_the_old_flag(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--models", "vad_uncad", "sparsedrive_base", "--limit", "4", "--figures", "0", "--no-baselines", "--threads", "1",
-                 "--out", str(out), "--selection", "top", "--ignore-agents-behind", "-2"]) == 0
+    assert (
+        main(
+            [
+                "demo",
+                "--models",
+                "vad_uncad",
+                "sparsedrive_base",
+                "--limit",
+                "4",
+                "--figures",
+                "0",
+                "--no-baselines",
+                "--threads",
+                "1",
+                "--out",
+                str(out),
+                "--selection",
+                "top",
+                "--ignore-agents-behind",
+                "-2",
+            ]
+        )
+        == 0
+    )
     assert "--ignore-agents-behind X is deprecated" in capsys.readouterr().err
     summary = json.loads((out / "summary.json").read_text())
     for name in ("vad_uncad", "sparsedrive_base"):
@@ -212,9 +295,16 @@ def test_demo_applies_the_selection_to_every_model_and_keeps_the_old_flag(tmp_pa
 def test_training_runs_and_stores_its_selection_section(tmp_path):
     from uncad.train import DataSection, LogSection, ModelSection, ScheduleSection, train
 
-    cfg = TrainConfig(name="sel", out_dir=str(tmp_path), threads=1, model=ModelSection(name="vad_uncad_tiny"),
-                      data=DataSection(train=("procedural:2:0",), batch_size=2), schedule=ScheduleSection(max_steps=1),
-                      log=LogSection(progress=False, tensorboard=False), selection=SelectionConfig(rule="cas", agent_score_min=0.5))
+    cfg = TrainConfig(
+        name="sel",
+        out_dir=str(tmp_path),
+        threads=1,
+        model=ModelSection(name="vad_uncad_tiny"),
+        data=DataSection(train=("procedural:2:0",), batch_size=2),
+        schedule=ScheduleSection(max_steps=1),
+        log=LogSection(progress=False, tensorboard=False),
+        selection=SelectionConfig(rule="cas", agent_score_min=0.5),
+    )
     res = train(cfg)
     model, _ = load_planner(ck.find_latest(res.run_dir))
     assert model.selection == SelectionConfig(rule="cas", agent_score_min=0.5)

@@ -28,7 +28,17 @@ from uncad import checkpoint as ck
 from uncad.batch import require_inputs
 from uncad.predictions import AgentPrediction, MapPrediction, ModelOutput, PlanCandidates
 from uncad.scene import Inputs, Sample, SampleMeta, Targets
-from uncad.train import CheckpointSection, DataSection, LogSection, ModelSection, OptimSection, ScheduleSection, TrainConfig, lr_factor, train
+from uncad.train import (
+    CheckpointSection,
+    DataSection,
+    LogSection,
+    ModelSection,
+    OptimSection,
+    ScheduleSection,
+    TrainConfig,
+    lr_factor,
+    train,
+)
 
 TESTS = Path(__file__).resolve().parent
 T = 6
@@ -99,12 +109,22 @@ def tiny_samples(seed: int, n: int = 48) -> list[Sample]:
         fut = np.stack([speed * 0.5 * np.arange(1, T + 1), np.zeros(T)], 1).astype(np.float32)
         hist = np.stack([-speed * np.array([1.0, 0.5]), np.zeros(2)], 1).astype(np.float32)
         tg = Targets(
-            ego_future=fut, ego_future_yaw=np.zeros(T, np.float32), ego_future_mask=np.ones(T, bool),
-            agent_boxes=np.zeros((0, 5), np.float32), agent_cls=np.zeros(0, np.int64), agent_vel=np.zeros((0, 2), np.float32),
-            agent_future=np.zeros((0, T, 2), np.float32), agent_future_mask=np.zeros((0, T), bool),
-            map_points=np.zeros((0, 20, 2), np.float32), map_cls=np.zeros(0, np.int64), drivable=None,
-            gt_conflict=np.zeros(T, bool), obstacle_boxes=np.zeros((T, 0, 5), np.float32), obstacle_cls=np.zeros((T, 0), np.int64),
-            obstacle_mask=np.zeros((T, 0), bool), complete=True,
+            ego_future=fut,
+            ego_future_yaw=np.zeros(T, np.float32),
+            ego_future_mask=np.ones(T, bool),
+            agent_boxes=np.zeros((0, 5), np.float32),
+            agent_cls=np.zeros(0, np.int64),
+            agent_vel=np.zeros((0, 2), np.float32),
+            agent_future=np.zeros((0, T, 2), np.float32),
+            agent_future_mask=np.zeros((0, T), bool),
+            map_points=np.zeros((0, 20, 2), np.float32),
+            map_cls=np.zeros(0, np.int64),
+            drivable=None,
+            gt_conflict=np.zeros(T, bool),
+            obstacle_boxes=np.zeros((T, 0, 5), np.float32),
+            obstacle_cls=np.zeros((T, 0), np.int64),
+            obstacle_mask=np.zeros((T, 0), bool),
+            complete=True,
         )
         meta = SampleMeta(sample_id=f"tiny-{i}", scene_id="tiny", source="test", frame=i, timestamp=float(i))
         out.append(Sample(Inputs(raster=raster, ego_history=hist, command=2), tg, meta))
@@ -117,7 +137,11 @@ def tiny_val(seed: int) -> list[Sample]:
 
 def tiny_config(tmp_path: Path, name="run", **kw) -> TrainConfig:
     base = TrainConfig(
-        name=name, out_dir=str(tmp_path), seed=3, device="cpu", threads=1,
+        name=name,
+        out_dir=str(tmp_path),
+        seed=3,
+        device="cpu",
+        threads=1,
         model=ModelSection(name="test_train:make_tiny", overrides={"width": 8}, allow_custom=True),
         data=DataSection(train=("py:test_train:tiny_samples",), val="py:test_train:tiny_val", batch_size=8),
         optim=OptimSection(lr=1e-2, warmup_steps=3),
@@ -187,7 +211,13 @@ def test_stop_and_resume_gives_the_uninterrupted_loss_sequence(tmp_path):
 
 def _train_cli(cfg_path: Path, *extra: str) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]), OMP_NUM_THREADS="1")
-    return subprocess.Popen([sys.executable, "-m", "uncad.cli", "train", str(cfg_path), *extra], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "uncad.cli", "train", str(cfg_path), *extra],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def _write_cfg(tmp_path: Path, cfg: TrainConfig) -> Path:
@@ -199,8 +229,12 @@ def _write_cfg(tmp_path: Path, cfg: TrainConfig) -> Path:
 
 
 def test_kill_9_mid_epoch_then_resume_continues_from_last_complete_checkpoint(tmp_path):
-    ref = train(tiny_config(tmp_path, name="ref", schedule=ScheduleSection(epochs=6), checkpoint=CheckpointSection(every_steps=5, keep_last=50)))
-    cfg = tiny_config(tmp_path, name="killed", schedule=ScheduleSection(epochs=6), checkpoint=CheckpointSection(every_steps=5, keep_last=50))
+    ref = train(
+        tiny_config(tmp_path, name="ref", schedule=ScheduleSection(epochs=6), checkpoint=CheckpointSection(every_steps=5, keep_last=50))
+    )
+    cfg = tiny_config(
+        tmp_path, name="killed", schedule=ScheduleSection(epochs=6), checkpoint=CheckpointSection(every_steps=5, keep_last=50)
+    )
     path = _write_cfg(tmp_path, cfg)
     proc = _train_cli(path)
     run = cfg.run_dir

@@ -17,7 +17,9 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 def test_yaml_and_overrides_build_the_frozen_config(tmp_path):
     p = tmp_path / "c.yaml"
     p.write_text("name: x\nmodel:\n  name: vad_base_small\n  overrides: {mue: false}\noptim:\n  lr: 0.002\n  betas: [0.8, 0.9]\n")
-    cfg = load_config(p, TrainConfig, ["optim.lr=3e-4", "data.batch_size=4", "data.train=[real-train, procedural:100:1]", "model.overrides.ugpnp=false"])
+    cfg = load_config(
+        p, TrainConfig, ["optim.lr=3e-4", "data.batch_size=4", "data.train=[real-train, procedural:100:1]", "model.overrides.ugpnp=false"]
+    )
     assert cfg.optim.lr == 3e-4 and isinstance(cfg.optim.lr, float)
     assert cfg.optim.betas == (0.8, 0.9) and cfg.data.batch_size == 4
     assert cfg.data.train == ("real-train", "procedural:100:1")

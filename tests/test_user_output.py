@@ -69,14 +69,26 @@ def _targets(n: int, drivable: bool, complete_last: bool = True) -> PlanningTarg
         fut = np.stack([2.5 * np.arange(1, T + 1), np.zeros(T)], 1).astype(np.float32)
         mask = np.ones(T, bool)
         mask[-1] = complete_last or i < n - 1
-        out.append(Targets(
-            ego_future=fut, ego_future_yaw=np.zeros(T, np.float32), ego_future_mask=mask,
-            agent_boxes=np.zeros((0, 5), np.float32), agent_cls=np.zeros(0, np.int64), agent_vel=np.zeros((0, 2), np.float32),
-            agent_future=np.zeros((0, T, 2), np.float32), agent_future_mask=np.zeros((0, T), bool),
-            map_points=np.zeros((0, 20, 2), np.float32), map_cls=np.zeros(0, np.int64),
-            drivable=shapely.box(-50, -3, 50, 3) if drivable else None, gt_conflict=np.zeros(T, bool),
-            obstacle_boxes=np.zeros((T, 0, 5), np.float32), obstacle_cls=np.zeros((T, 0), np.int64), obstacle_mask=np.zeros((T, 0), bool),
-            complete=bool(mask.all())))
+        out.append(
+            Targets(
+                ego_future=fut,
+                ego_future_yaw=np.zeros(T, np.float32),
+                ego_future_mask=mask,
+                agent_boxes=np.zeros((0, 5), np.float32),
+                agent_cls=np.zeros(0, np.int64),
+                agent_vel=np.zeros((0, 2), np.float32),
+                agent_future=np.zeros((0, T, 2), np.float32),
+                agent_future_mask=np.zeros((0, T), bool),
+                map_points=np.zeros((0, 20, 2), np.float32),
+                map_cls=np.zeros(0, np.int64),
+                drivable=shapely.box(-50, -3, 50, 3) if drivable else None,
+                gt_conflict=np.zeros(T, bool),
+                obstacle_boxes=np.zeros((T, 0, 5), np.float32),
+                obstacle_cls=np.zeros((T, 0), np.int64),
+                obstacle_mask=np.zeros((T, 0), bool),
+                complete=bool(mask.all()),
+            )
+        )
     return PlanningTargets.from_targets(out, [f"log:{i}" for i in range(n)])
 
 
@@ -84,8 +96,13 @@ def _report(drivable: bool, n: int = 4) -> dict:
     targets = _targets(n, drivable, complete_last=False)
     plans = np.stack([2.5 * np.arange(1, T + 1), np.full(T, 1.0)], 1)[None].repeat(n, 0)
     results = planning_results(plans, targets)
-    return {"planning": planning_tables(results, np.full(n, 2), ["stp3"]), "num_samples": n, "num_turning": 0, "num_straight": n,
-            "selection": {"changed_fraction": 0.0, "flagged_share": {}}}
+    return {
+        "planning": planning_tables(results, np.full(n, 2), ["stp3"]),
+        "num_samples": n,
+        "num_turning": 0,
+        "num_straight": n,
+        "selection": {"changed_fraction": 0.0, "flagged_share": {}},
+    }
 
 
 def test_rates_are_stored_as_fractions_and_say_so():
@@ -110,8 +127,18 @@ def test_paired_table_names_the_rows_it_leaves_out_and_the_samples_each_row_lost
     res = planning_results(np.zeros((3, T, 2)), _targets(3, drivable=False, complete_last=False))
     assert excluded_samples(res["dacr"], NO_DRIVABLE) == {NO_DRIVABLE: 3}
     assert excluded_samples(res["l2"]) == {INCOMPLETE: 1}
-    kept = {"family": "vad", "metric": "l2", "base": 1.0, "other": 0.9, "diff": -0.1, "ci95": [-0.2, 0.0], "p_lower": 0.9,
-            "num_samples": 2, "num_blocks": 1, "excluded": {INCOMPLETE: 1}}
+    kept = {
+        "family": "vad",
+        "metric": "l2",
+        "base": 1.0,
+        "other": 0.9,
+        "diff": -0.1,
+        "ci95": [-0.2, 0.0],
+        "p_lower": 0.9,
+        "num_samples": 2,
+        "num_blocks": 1,
+        "excluded": {INCOMPLETE: 1},
+    }
     dropped = {"family": "vad", "metric": "dacr", "left_out": f"no sample both models score (3 of 3 samples: {NO_DRIVABLE})"}
     md = paired_table([kept, dropped], 10, 100)
     assert md.count("| vad |") == 1  # the dropped row is not a table row ...
@@ -128,8 +155,30 @@ def test_demo_on_a_source_without_drivable_area(tmp_path, monkeypatch, capsys):
     no_drivable = [dataclasses.replace(s, targets=dataclasses.replace(s.targets, drivable=None)) for s in real]
     monkeypatch.setattr(demo, "load_data", lambda *a, **k: no_drivable)
     out = tmp_path / "demo"
-    assert main(["demo", "--data", "my-logs", "--models", "vad_base", "vad_uncad", "--limit", "8", "--figures", "1", "--no-baselines",
-                 "--threads", "1", "--boot", "200", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "demo",
+                "--data",
+                "my-logs",
+                "--models",
+                "vad_base",
+                "vad_uncad",
+                "--limit",
+                "8",
+                "--figures",
+                "1",
+                "--no-baselines",
+                "--threads",
+                "1",
+                "--boot",
+                "200",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     md = (out / "summary.md").read_text()
     headings = [line for line in md.splitlines() if line.startswith("#")]
@@ -164,15 +213,33 @@ def test_calibration_prints_the_nominal_to_one_decimal_in_every_report(tmp_path)
 
 
 def test_perception_table_prints_percent_like_every_other_table():
-    rep = {"detection": {"recall_2m": 0.692, "recall_2m_all": 0.5, "precision_2m": 0.75, "mean_ap": 0.1234, "score_inclusive": False,
-                         "score_threshold": 0.4, "num_gt": 10, "num_gt_visible": 8, "unit": RATE},
-           "map_ap": {"mean_ap": 0.095, "ap_class": {"boundary": 0.113, "divider": 0.103}, "unit": RATE}}
+    rep = {
+        "detection": {
+            "recall_2m": 0.692,
+            "recall_2m_all": 0.5,
+            "precision_2m": 0.75,
+            "mean_ap": 0.1234,
+            "score_inclusive": False,
+            "score_threshold": 0.4,
+            "num_gt": 10,
+            "num_gt_visible": 8,
+            "unit": RATE,
+        },
+        "map_ap": {"mean_ap": 0.095, "ap_class": {"boundary": 0.113, "divider": 0.103}, "unit": RATE},
+    }
     md = perception_table({"m": rep})
     assert "| m | 69.2 | 50.0 | 75.0 | 12.3 | > 0.4 | 10 (8) | 9.5 | 11.3 | 10.3 |  |" in md and "recall@2m visible (%)" in md
 
 
-@pytest.mark.parametrize("name, safe", [("av2:7fab/x:12", "av2_7fab_x_12"), ('a<b>c"d|e?f*g\\h', "a_b_c_d_e_f_g_h"),
-                                        (".hidden", "_hidden"), ("scène-0655.png", "sc_ne-0655.png")])
+@pytest.mark.parametrize(
+    "name, safe",
+    [
+        ("av2:7fab/x:12", "av2_7fab_x_12"),
+        ('a<b>c"d|e?f*g\\h', "a_b_c_d_e_f_g_h"),
+        (".hidden", "_hidden"),
+        ("scène-0655.png", "sc_ne-0655.png"),
+    ],
+)
 def test_file_names_are_valid_on_every_system(name, safe):
     assert safe_filename(name) == safe
     assert not set(safe_filename(name)) & set('<>:"/\\|?*')

@@ -105,12 +105,23 @@ def baseline_predictions(baseline: EgoStatusBaseline, samples: Sequence):
     command = np.array([int(s.inputs.command) for s in samples], np.int64)
     traj = baseline.plan(hist, command)
     n = len(samples)
-    return Predictions(traj=traj, top=traj, command=command, selected=np.zeros(n, np.int64), changed=np.zeros(n, bool),
-                       map_points=None, map_scores=None, map_scale=None, flags={}, sample_ids=[s.meta.sample_id for s in samples])
+    return Predictions(
+        traj=traj,
+        top=traj,
+        command=command,
+        selected=np.zeros(n, np.int64),
+        changed=np.zeros(n, bool),
+        map_points=None,
+        map_scores=None,
+        map_scale=None,
+        flags={},
+        sample_ids=[s.meta.sample_id for s in samples],
+    )
 
 
-def load_baselines(names: Sequence[str] = BASELINES, mlp_checkpoint: str | Path | None = None,
-                   hold_radius: float = HOLD_RADIUS) -> list[EgoStatusBaseline]:
+def load_baselines(
+    names: Sequence[str] = BASELINES, mlp_checkpoint: str | Path | None = None, hold_radius: float = HOLD_RADIUS
+) -> list[EgoStatusBaseline]:
     """The named baselines; ``ego_mlp`` reads ``mlp_checkpoint`` (default the shipped
     ``checkpoints/ego_mlp``); ``hold_radius`` their hold deadband (metres, 0 = off)."""
     out: list[EgoStatusBaseline] = []
@@ -124,8 +135,15 @@ def load_baselines(names: Sequence[str] = BASELINES, mlp_checkpoint: str | Path 
     return out
 
 
-def score_baselines(samples: Sequence, cfg=None, targets=None, names: Sequence[str] = BASELINES, mlp_checkpoint=None,
-                    results_out: Optional[dict] = None, hold_radius: float = HOLD_RADIUS) -> dict[str, dict]:
+def score_baselines(
+    samples: Sequence,
+    cfg=None,
+    targets=None,
+    names: Sequence[str] = BASELINES,
+    mlp_checkpoint=None,
+    results_out: Optional[dict] = None,
+    hold_radius: float = HOLD_RADIUS,
+) -> dict[str, dict]:
     """``{name: report}`` of each baseline on ``samples`` (the report of :func:`uncad.eval.score`,
     with ``"baseline"`` = its table label); ``results_out[name]`` receives its per-sample results;
     ``hold_radius`` as :func:`load_baselines`."""
@@ -156,8 +174,12 @@ def score_map_reader(samples: Sequence, cfg=None) -> dict:
     cfg = cfg or EvalConfig()
     pts, scores = read_maps([s.inputs.raster for s in samples])
     rep = map_ap(pts, scores, [s.targets.map_points for s in samples], [s.targets.map_cls for s in samples], cfg.map_ap).to_dict()
-    return {"map_ap": rep, "baseline": MAP_READER_LABEL, "model": {"name": "map_reader", "family": "no_learning", "overrides": {}},
-            "not_scored": {"detection": "a map baseline (no detections)", "planning": "a map baseline (no plans)"}}
+    return {
+        "map_ap": rep,
+        "baseline": MAP_READER_LABEL,
+        "model": {"name": "map_reader", "family": "no_learning", "overrides": {}},
+        "not_scored": {"detection": "a map baseline (no detections)", "planning": "a map baseline (no plans)"},
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -184,8 +206,9 @@ def training_samples(config: str | Path, seed: int = 0) -> tuple[list, dict]:
     return samples, {"train": list(cfg.data.train), "mirror_prob": cfg.data.augment.get("mirror_prob", 0.0), "num_samples": len(samples)}
 
 
-def fit_ego_mlp(out: str | Path, config: str | Path, steps: int = 3000, seed: int = 0, batch_size: int = 256, lr: float = 1e-3,
-                hidden: int = 128) -> Path:
+def fit_ego_mlp(
+    out: str | Path, config: str | Path, steps: int = 3000, seed: int = 0, batch_size: int = 256, lr: float = 1e-3, hidden: int = 128
+) -> Path:
     """Train the ego-status MLP on the config's training mixture and write it as a checkpoint
     folder (``model.safetensors`` + ``state.json``, :func:`uncad.checkpoint.save_checkpoint`)."""
     from . import checkpoint as ck
@@ -197,13 +220,31 @@ def fit_ego_mlp(out: str | Path, config: str | Path, steps: int = 3000, seed: in
     model, losses = train_ego_mlp(hist, cmd, fut, mask, steps, batch_size, lr, seed, hidden)
     t_fit = time.perf_counter() - t0 - t_data
     ident = ck.ModelIdentity(name=MLP_NAME, family=MLP_FAMILY, overrides={})
-    cfg = {"data": {**mix, "config": str(config), "mirror_copies": bool(mix["mirror_prob"] > 0)}, "seed": seed, "steps": steps,
-           "batch_size": batch_size, "lr": lr, "hidden": hidden, "history_steps": int(hist.shape[1]), "future_steps": int(fut.shape[1]),
-           "scale": model.scale}
-    folder = ck.save_checkpoint(out, model, ident, step=steps, epoch=0, metrics={"train_l2": losses[-1]}, config=cfg,
-                                extra={"loss_every_100": losses, "data_seconds": round(t_data, 1), "fit_seconds": round(t_fit, 1)})
-    print(f"ego-status MLP: {len(hist)} training examples ({mix['num_samples']} samples{' + mirrored' if mix['mirror_prob'] > 0 else ''}), "
-          f"{steps} steps, final train L2 {losses[-1]:.3f} m; data {t_data:.0f} s, fit {t_fit:.0f} s; wrote {folder}")
+    cfg = {
+        "data": {**mix, "config": str(config), "mirror_copies": bool(mix["mirror_prob"] > 0)},
+        "seed": seed,
+        "steps": steps,
+        "batch_size": batch_size,
+        "lr": lr,
+        "hidden": hidden,
+        "history_steps": int(hist.shape[1]),
+        "future_steps": int(fut.shape[1]),
+        "scale": model.scale,
+    }
+    folder = ck.save_checkpoint(
+        out,
+        model,
+        ident,
+        step=steps,
+        epoch=0,
+        metrics={"train_l2": losses[-1]},
+        config=cfg,
+        extra={"loss_every_100": losses, "data_seconds": round(t_data, 1), "fit_seconds": round(t_fit, 1)},
+    )
+    print(
+        f"ego-status MLP: {len(hist)} training examples ({mix['num_samples']} samples{' + mirrored' if mix['mirror_prob'] > 0 else ''}), "
+        f"{steps} steps, final train L2 {losses[-1]:.3f} m; data {t_data:.0f} s, fit {t_fit:.0f} s; wrote {folder}"
+    )
     return folder
 
 
@@ -230,12 +271,16 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("fit-ego-mlp", help="train the ego-status MLP baseline (ego history + command -> plan) and save it",
-                       description="Train the ego-status-only MLP baseline (AD-MLP style: no sensor input) on the training mixture "
-                       "of a config's data section and write it as a checkpoint folder; `uncad eval --baselines` and `uncad demo` "
-                       "read checkpoints/ego_mlp.")
-    p.add_argument("--out", default=str(default_mlp_checkpoint()),
-                   help="checkpoint folder to write (default: the shipped checkpoints/ego_mlp)")
+    p = sub.add_parser(
+        "fit-ego-mlp",
+        help="train the ego-status MLP baseline (ego history + command -> plan) and save it",
+        description="Train the ego-status-only MLP baseline (AD-MLP style: no sensor input) on the training mixture "
+        "of a config's data section and write it as a checkpoint folder; `uncad eval --baselines` and `uncad demo` "
+        "read checkpoints/ego_mlp.",
+    )
+    p.add_argument(
+        "--out", default=str(default_mlp_checkpoint()), help="checkpoint folder to write (default: the shipped checkpoints/ego_mlp)"
+    )
     p.add_argument("--config", default=str(repo_root() / "configs" / "vad_base.yaml"), help="training config whose data section is used")
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch-size", type=int, default=256)
@@ -246,5 +291,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_fit)
 
 
-__all__ = ["EgoStatusBaseline", "ConstantVelocity", "EgoMLP", "EgoMLPBaseline", "baseline_predictions", "score_baselines", "load_baselines",
-           "train_ego_mlp", "fit_ego_mlp", "load_ego_mlp", "ego_status_arrays", "BASELINES", "LABELS"]
+__all__ = [
+    "EgoStatusBaseline",
+    "ConstantVelocity",
+    "EgoMLP",
+    "EgoMLPBaseline",
+    "baseline_predictions",
+    "score_baselines",
+    "load_baselines",
+    "train_ego_mlp",
+    "fit_ego_mlp",
+    "load_ego_mlp",
+    "ego_status_arrays",
+    "BASELINES",
+    "LABELS",
+]

@@ -47,17 +47,32 @@ def fit_checkpoint(folder: str | Path, data: str = "real-train", out: str | Path
     samples = load_data(data, perception=evaluation_perception("clear", [state]))  # the raster uncad eval scores it on
     pred = predict(model, samples, batch_size)
     cfg = EvalConfig().calibration
-    matched = match_points(pred.map_points, pred.map_scale, pred.map_scores, [s.targets.map_points for s in samples],
-                           [s.targets.map_cls for s in samples], cfg)
+    matched = match_points(
+        pred.map_points, pred.map_scale, pred.map_scores, [s.targets.map_points for s in samples], [s.targets.map_cls for s in samples], cfg
+    )
     scale = [min(4.0, max(0.25, round(v, 4))) for v in fit_scale(matched)]
     overrides = {**state["model"]["overrides"], "map_b_scale": scale}
     model.config = dataclasses.replace(model.config, map_b_scale=overrides["map_b_scale"])
     ident = ck.ModelIdentity(name=state["model"]["name"], family=state["model"]["family"], overrides=overrides)
     dest = Path(out) if out else folder
-    extra = {"b_calibration": {"data": data, "scale": overrides["map_b_scale"], "previous_scale": old,
-                               "matched_coordinates": int(matched.err.size)}}
-    ck.save_checkpoint(dest, model, ident, step=state["step"], epoch=state["epoch"], metrics=state.get("metrics", {}),
-                       config=state.get("config"), extra=extra)
+    extra = {
+        "b_calibration": {
+            "data": data,
+            "scale": overrides["map_b_scale"],
+            "previous_scale": old,
+            "matched_coordinates": int(matched.err.size),
+        }
+    }
+    ck.save_checkpoint(
+        dest,
+        model,
+        ident,
+        step=state["step"],
+        epoch=state["epoch"],
+        metrics=state.get("metrics", {}),
+        config=state.get("config"),
+        extra=extra,
+    )
     return overrides["map_b_scale"], dest
 
 
@@ -69,8 +84,11 @@ def _cmd(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("calibrate", help="fit the post-hoc scale of the MUE uncertainty b on training data",
-                       description=__doc__.split("\n\n")[0] + " Rewrites the checkpoint (or writes --out) with map_b_scale set.")
+    p = sub.add_parser(
+        "calibrate",
+        help="fit the post-hoc scale of the MUE uncertainty b on training data",
+        description=__doc__.split("\n\n")[0] + " Rewrites the checkpoint (or writes --out) with map_b_scale set.",
+    )
     p.add_argument("checkpoint", help="checkpoint folder of a model with the MUE head")
     p.add_argument("--data", default="real-train", help="training split to fit on (never the evaluation split)")
     p.add_argument("--out", default="", help="write the calibrated checkpoint here instead of in place")

@@ -51,10 +51,35 @@ _PICKLE_SUFFIXES = (".pt", ".pth", ".ckpt", ".pkl", ".pickle", ".bin")
 # state.json holds scalars and the run config; a few MB at most in any real run.
 MAX_STATE_BYTES = 32 * 1024 * 1024
 MAX_TENSOR_FILE_BYTES = 64 * 1024**3
-_DTYPE_BYTES = {"BOOL": 1, "U8": 1, "I8": 1, "F8_E5M2": 1, "F8_E4M3": 1, "I16": 2, "U16": 2, "F16": 2, "BF16": 2,
-                "I32": 4, "U32": 4, "F32": 4, "I64": 8, "U64": 8, "F64": 8}
-_TORCH_DTYPE = {torch.bool: "BOOL", torch.uint8: "U8", torch.int8: "I8", torch.int16: "I16", torch.float16: "F16",
-                torch.bfloat16: "BF16", torch.int32: "I32", torch.float32: "F32", torch.int64: "I64", torch.float64: "F64"}
+_DTYPE_BYTES = {
+    "BOOL": 1,
+    "U8": 1,
+    "I8": 1,
+    "F8_E5M2": 1,
+    "F8_E4M3": 1,
+    "I16": 2,
+    "U16": 2,
+    "F16": 2,
+    "BF16": 2,
+    "I32": 4,
+    "U32": 4,
+    "F32": 4,
+    "I64": 8,
+    "U64": 8,
+    "F64": 8,
+}
+_TORCH_DTYPE = {
+    torch.bool: "BOOL",
+    torch.uint8: "U8",
+    torch.int8: "I8",
+    torch.int16: "I16",
+    torch.float16: "F16",
+    torch.bfloat16: "BF16",
+    torch.int32: "I32",
+    torch.float32: "F32",
+    torch.int64: "I64",
+    torch.float64: "F64",
+}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -106,12 +131,19 @@ def read_header(path: str | Path) -> dict[str, tuple[str, tuple[int, ...]]]:
             continue
         off = v.get("data_offsets", [0, 0])
         if not (isinstance(off, list) and len(off) == 2 and all(type(x) is int and x >= 0 for x in off)):
-            raise CheckpointError(f"{p}: corrupt safetensors header ({str(k)[:40]}.data_offsets: expected [begin, end] byte offsets, got {str(off)[:40]})")
+            raise CheckpointError(
+                f"{p}: corrupt safetensors header ({str(k)[:40]}.data_offsets: expected [begin, end] byte offsets, got {str(off)[:40]})"
+            )
         shape, dtype = v.get("shape"), v.get("dtype")
-        if not (isinstance(shape, list) and len(shape) <= 16 and all(type(x) is int and 0 <= x < 2**48 for x in shape)) \
-                or not isinstance(dtype, str) or dtype not in _DTYPE_BYTES:
-            raise CheckpointError(f"{p}: corrupt safetensors header ({str(k)[:40]}: expected a known dtype and a shape, "
-                                  f"got {str(dtype)[:12]} {str(shape)[:40]})")
+        if (
+            not (isinstance(shape, list) and len(shape) <= 16 and all(type(x) is int and 0 <= x < 2**48 for x in shape))
+            or not isinstance(dtype, str)
+            or dtype not in _DTYPE_BYTES
+        ):
+            raise CheckpointError(
+                f"{p}: corrupt safetensors header ({str(k)[:40]}: expected a known dtype and a shape, "
+                f"got {str(dtype)[:12]} {str(shape)[:40]})"
+            )
         if off[1] - off[0] != math.prod(shape) * _DTYPE_BYTES[dtype]:
             raise CheckpointError(f"{p}: corrupt safetensors header ({str(k)[:40]}: {dtype} {shape} does not fill data_offsets {off})")
         ends.append(off[1])
@@ -368,12 +400,16 @@ def read_state(path: str | Path) -> dict:
         raise CheckpointError(f"{sp}: missing (every checkpoint folder has one)")
     state = _read_json(sp)
     if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise CheckpointError(f"{sp}: format: expected {FORMAT!r}, got {state.get('format') if isinstance(state, dict) else type(state).__name__!r}")
+        raise CheckpointError(
+            f"{sp}: format: expected {FORMAT!r}, got {state.get('format') if isinstance(state, dict) else type(state).__name__!r}"
+        )
     for key in ("step", "model"):
         if key not in state:
             raise CheckpointError(f"{sp}: {key}: missing")
     if type(state["step"]) is not int or state["step"] < 0 or not isinstance(state["model"], dict):
-        raise CheckpointError(f"{sp}: step/model: expected a step count >= 0 and a model mapping, got {str(state['step'])[:20]!r}, {type(state['model']).__name__}")
+        raise CheckpointError(
+            f"{sp}: step/model: expected a step count >= 0 and a model mapping, got {str(state['step'])[:20]!r}, {type(state['model']).__name__}"
+        )
     return state
 
 
@@ -427,8 +463,13 @@ def model_record(state: dict, where: str | Path) -> ModelIdentity:
     refused here, never imported. Raises one CheckpointError line naming ``where``.
     """
     rec = state.get("model")
-    if not isinstance(rec, dict) or set(rec) - {"name", "family", "overrides"} or not isinstance(rec.get("name"), str) \
-            or not isinstance(rec.get("family"), str) or not isinstance(rec.get("overrides", {}), dict):
+    if (
+        not isinstance(rec, dict)
+        or set(rec) - {"name", "family", "overrides"}
+        or not isinstance(rec.get("name"), str)
+        or not isinstance(rec.get("family"), str)
+        or not isinstance(rec.get("overrides", {}), dict)
+    ):
         got = sorted(map(str, rec))[:4] if isinstance(rec, dict) else type(rec).__name__
         raise CheckpointError(f"{where}: model: expected a record of a name, a family and an overrides mapping, got {str(got)[:80]}")
     name = rec["name"]
@@ -499,7 +540,9 @@ def load_training_state(path: str | Path, optimizer, scheduler=None, scaler=None
     try:
         optimizer.load_state_dict(_optimizer_from(state["optimizer"], tensors))
     except broken as exc:
-        raise CheckpointError(f"{folder / OPTIM_FILE}: optimizer state does not fit this model ({(str(exc).splitlines() or [type(exc).__name__])[0][:100]})") from None
+        raise CheckpointError(
+            f"{folder / OPTIM_FILE}: optimizer state does not fit this model ({(str(exc).splitlines() or [type(exc).__name__])[0][:100]})"
+        ) from None
     try:
         if scheduler is not None and state.get("scheduler") is not None:
             scheduler.load_state_dict(state["scheduler"])
@@ -508,7 +551,9 @@ def load_training_state(path: str | Path, optimizer, scheduler=None, scaler=None
         if restore_rng:
             _rng_from(state["rng"], tensors)
     except broken as exc:
-        raise CheckpointError(f"{folder / STATE_FILE}: scheduler/scaler/rng: expected the records uncad writes ({type(exc).__name__}: {str(exc)[:80]})") from None
+        raise CheckpointError(
+            f"{folder / STATE_FILE}: scheduler/scaler/rng: expected the records uncad writes ({type(exc).__name__}: {str(exc)[:80]})"
+        ) from None
     return state
 
 
@@ -527,7 +572,7 @@ def list_checkpoints(run_dir: str | Path) -> list[Path]:
     if not d.is_dir():
         return []
     found = [p for p in d.iterdir() if p.is_dir() and p.name.startswith(STEP_PREFIX) and _complete(p)]
-    return sorted(found, key=lambda p: int(p.name[len(STEP_PREFIX):]) if p.name[len(STEP_PREFIX):].isdigit() else -1)
+    return sorted(found, key=lambda p: int(p.name[len(STEP_PREFIX) :]) if p.name[len(STEP_PREFIX) :].isdigit() else -1)
 
 
 def find_latest(run_dir: str | Path) -> Optional[Path]:
@@ -589,7 +634,7 @@ def recover_run(run_dir: str | Path) -> list[str]:
     if not d.is_dir():
         return done
     for old in sorted(d.glob(".old-*")):
-        name, _, pid = old.name[len(".old-"):].rpartition("-")
+        name, _, pid = old.name[len(".old-") :].rpartition("-")
         if not name.startswith(STEP_PREFIX) or not pid.isdigit() or not old.is_dir():
             continue
         final, new = d / name, d / f".tmp-{name}-{pid}"
@@ -632,14 +677,18 @@ class RunLock:
             except BlockingIOError:
                 owner = os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "?"
                 os.close(fd)
-                raise CheckpointError(f"{self.run_dir}: another trainer (PID {owner}) is using this run folder; "
-                                      "wait for it to finish or train under another name") from None
+                raise CheckpointError(
+                    f"{self.run_dir}: another trainer (PID {owner}) is using this run folder; "
+                    "wait for it to finish or train under another name"
+                ) from None
             except OSError:  # a file system without flock: fall back to the PID in the file
                 owner = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
                 if owner.isdigit() and int(owner) != os.getpid() and _alive(int(owner)):
                     os.close(fd)
-                    raise CheckpointError(f"{self.run_dir}: another trainer (PID {owner}) is using this run folder; "
-                                          "wait for it to finish or train under another name") from None
+                    raise CheckpointError(
+                        f"{self.run_dir}: another trainer (PID {owner}) is using this run folder; "
+                        "wait for it to finish or train under another name"
+                    ) from None
             try:  # the file we locked is still the one at the path (not unlinked by a finishing owner)
                 same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
             except FileNotFoundError:
@@ -741,7 +790,7 @@ class CheckpointManager:
 
     def prune(self) -> None:
         cks = list_checkpoints(self.run_dir)
-        keep = set(cks[-self.keep_last:])
+        keep = set(cks[-self.keep_last :])
         scored = []
         for ck in cks:
             value = _metric(ck, self.metric)
@@ -765,6 +814,25 @@ def run_label(state: dict) -> str:
     return re.sub(r"_seed\d+$", "", run) or run
 
 
-__all__ = ["run_label", "CheckpointManager", "RunLock", "recover_run", "run_in_folder", "clear_run", "ModelIdentity", "model_identity",
-           "save_checkpoint", "load_weights", "load_registered_model", "model_record", "read_header", "load_training_state",
-           "read_state", "read_tensors", "resolve", "find_latest", "best_checkpoint", "list_checkpoints"]
+__all__ = [
+    "run_label",
+    "CheckpointManager",
+    "RunLock",
+    "recover_run",
+    "run_in_folder",
+    "clear_run",
+    "ModelIdentity",
+    "model_identity",
+    "save_checkpoint",
+    "load_weights",
+    "load_registered_model",
+    "model_record",
+    "read_header",
+    "load_training_state",
+    "read_state",
+    "read_tensors",
+    "resolve",
+    "find_latest",
+    "best_checkpoint",
+    "list_checkpoints",
+]

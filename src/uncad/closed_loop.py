@@ -42,7 +42,16 @@ from .scene import Scene
 from .selection import SelectionConfig, add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
 from .sim.agents import IDMParams, ReactiveConfig, idm_accel, idm_desired_gap
 from .sim.rollout import ClosedLoopConfig, LogReplayPolicy, PlannerPolicy, PlanStep, Policy, PolicyContext, Rollout, simulate, simulate_many
-from .sim.vehicle import ControllerConfig, VehicleConfig, actuate, bicycle_step, ego_footprint, forward_plan, tracking_command, world_to_local_batched
+from .sim.vehicle import (
+    ControllerConfig,
+    VehicleConfig,
+    actuate,
+    bicycle_step,
+    ego_footprint,
+    forward_plan,
+    tracking_command,
+    world_to_local_batched,
+)
 from .viz_closed_loop import rollout_figure
 
 # The old name of the closed-loop mean over scenes.
@@ -68,9 +77,20 @@ def evaluate_closed_loop(
         rows.append(row)
         sim_s += roll.seconds
         if figures is not None:
-            rollout_figure(scene, roll, Path(figures) / safe_filename(f"{scene.metadata.scene_id}.png"),
-                           title=f"{title} {scene.metadata.scene_id}".strip(), metrics=row)
-    return dict(scenes=rows, aggregate=aggregate_closed_loop(rows), config=json.loads(json.dumps(asdict(config), default=str)), sim_seconds=sim_s, wall_seconds=wall_s)
+            rollout_figure(
+                scene,
+                roll,
+                Path(figures) / safe_filename(f"{scene.metadata.scene_id}.png"),
+                title=f"{title} {scene.metadata.scene_id}".strip(),
+                metrics=row,
+            )
+    return dict(
+        scenes=rows,
+        aggregate=aggregate_closed_loop(rows),
+        config=json.loads(json.dumps(asdict(config), default=str)),
+        sim_seconds=sim_s,
+        wall_seconds=wall_s,
+    )
 
 
 def _override_rate(roll: Rollout) -> Optional[float]:
@@ -81,7 +101,19 @@ def _override_rate(roll: Rollout) -> Optional[float]:
 
 def report_markdown(report: dict, title: str) -> str:
     """The per-scene table and the aggregate row as markdown."""
-    cols = ("score", "no_at_fault_collision", "drivable_compliance", "progress", "ttc_ok", "comfort_ok", "at_fault_collisions", "offroad_seconds", "offroad_metres", "distance", "override_rate")
+    cols = (
+        "score",
+        "no_at_fault_collision",
+        "drivable_compliance",
+        "progress",
+        "ttc_ok",
+        "comfort_ok",
+        "at_fault_collisions",
+        "offroad_seconds",
+        "offroad_metres",
+        "distance",
+        "override_rate",
+    )
     heads = ("score", "NC", "DAC", "EP", "TTC", "C", "at-fault", "off-road s", "off-road m", "driven m", "overridden")
 
     def fmt(v):
@@ -93,7 +125,10 @@ def report_markdown(report: dict, title: str) -> str:
     agg = report["aggregate"]
     lines.append("| **mean** | " + " | ".join(fmt(agg[c]) for c in cols) + " |")
     rt = report["sim_seconds"] / max(report["wall_seconds"], 1e-9)
-    lines += ["", f"{agg['scenes']} scenes, {report['sim_seconds']:.1f} s simulated in {report['wall_seconds']:.1f} s ({rt:.1f}x real time)."]
+    lines += [
+        "",
+        f"{agg['scenes']} scenes, {report['sim_seconds']:.1f} s simulated in {report['wall_seconds']:.1f} s ({rt:.1f}x real time).",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -136,12 +171,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("checkpoint", help="checkpoint folder (or run folder), or 'log-replay' for the expert reference")
     p.add_argument("--data", required=True, help="scenes: real-train | real-val | procedural:N:SEED | procedural-sharp:N:SEED | a path")
-    p.add_argument("--reactive", action="store_true", help="vehicles behind the ego on their path keep distance (IDM) instead of replaying their logs")
+    p.add_argument(
+        "--reactive", action="store_true", help="vehicles behind the ego on their path keep distance (IDM) instead of replaying their logs"
+    )
     p.add_argument("--out", default="runs/closed_loop", help="output folder (default runs/closed_loop)")
     p.add_argument("--seconds", type=float, default=None, help="simulate at most this many seconds per scene (default: the whole log)")
     add_selection_arguments(p)  # e.g. --selection top: the same weights with the top-scored plan
-    add_perception_argument(p, "degradation preset of the raster rendered at the simulated pose, on the raster geometry the "
-                            "checkpoint was trained on (as uncad eval)")
+    add_perception_argument(
+        p,
+        "degradation preset of the raster rendered at the simulated pose, on the raster geometry the "
+        "checkpoint was trained on (as uncad eval)",
+    )
     p.add_argument("--seed", type=int, default=0, help="perception degradation seed")
     p.add_argument("--limit", type=int, default=0, help="only the first N scenes (0 = all)")
     # One thread: a batch of a few scenes is too small to split, and on a busy 2-core machine a
@@ -151,11 +191,35 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd)
 
 
-
 __all__ = [
-    "VehicleConfig", "ControllerConfig", "ReactiveConfig", "MetricConfig", "ClosedLoopConfig", "IDMParams",
-    "bicycle_step", "actuate", "forward_plan", "tracking_command", "world_to_local_batched", "idm_accel", "idm_desired_gap",
-    "PlanStep", "PolicyContext", "Policy", "PlannerPolicy", "LogReplayPolicy",
-    "Rollout", "simulate", "simulate_many", "scene_metrics", "aggregate", "aggregate_closed_loop", "ego_footprint", "rollout_figure",
-    "evaluate_closed_loop", "report_markdown", "METRIC_COLUMNS", "register",
+    "VehicleConfig",
+    "ControllerConfig",
+    "ReactiveConfig",
+    "MetricConfig",
+    "ClosedLoopConfig",
+    "IDMParams",
+    "bicycle_step",
+    "actuate",
+    "forward_plan",
+    "tracking_command",
+    "world_to_local_batched",
+    "idm_accel",
+    "idm_desired_gap",
+    "PlanStep",
+    "PolicyContext",
+    "Policy",
+    "PlannerPolicy",
+    "LogReplayPolicy",
+    "Rollout",
+    "simulate",
+    "simulate_many",
+    "scene_metrics",
+    "aggregate",
+    "aggregate_closed_loop",
+    "ego_footprint",
+    "rollout_figure",
+    "evaluate_closed_loop",
+    "report_markdown",
+    "METRIC_COLUMNS",
+    "register",
 ]

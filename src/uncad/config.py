@@ -120,7 +120,7 @@ def _build(cls: type, data: dict, where: str) -> Any:
     except ConfigError as exc:  # "PerceptionConfig.preset: ..." is named by its dotted key, "data.perception.preset: ..."
         msg = str(exc)
         if where and msg.startswith(cls.__name__ + "."):
-            raise ConfigError(where + msg[len(cls.__name__):]) from None
+            raise ConfigError(where + msg[len(cls.__name__) :]) from None
         raise
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{where or cls.__name__}: {exc}") from None

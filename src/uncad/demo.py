@@ -48,8 +48,19 @@ from . import checkpoint as ck
 from .batch import collate
 from .config import load_config, repo_root
 from .data.sources import add_perception_argument, evaluation_perception
-from .eval import (EvalConfig, calibration_table, checkpoint_states, comparison_table, load_data, load_planner, mean_spread, perception_table, predict,
-                   score, write_report)
+from .eval import (
+    EvalConfig,
+    calibration_table,
+    checkpoint_states,
+    comparison_table,
+    load_data,
+    load_planner,
+    mean_spread,
+    perception_table,
+    predict,
+    score,
+    write_report,
+)
 from .metrics.compare import PAIRED_METRICS, excluded_samples, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
 from .metrics.registry import get_metric
 from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
@@ -66,8 +77,16 @@ def export_checkpoint(run_checkpoint: Path, dest: Path) -> Path:
     """Copy a training checkpoint's weights as an inference checkpoint (no optimizer state)."""
     model, state = load_planner(run_checkpoint)
     ident = ck.ModelIdentity(**state["model"])
-    return ck.save_checkpoint(dest, model, ident, step=state["step"], epoch=state["epoch"], metrics=state["metrics"], config=state["config"],
-                              extra={"exported_from": str(run_checkpoint)})
+    return ck.save_checkpoint(
+        dest,
+        model,
+        ident,
+        step=state["step"],
+        epoch=state["epoch"],
+        metrics=state["metrics"],
+        config=state["config"],
+        extra={"exported_from": str(run_checkpoint)},
+    )
 
 
 def train_models(names: Sequence[str], seeds: Sequence[int], out_dir: Path, configs: Path, threads: int = 0) -> dict[str, list[Path]]:
@@ -134,8 +153,14 @@ def write_figures(models: dict, samples: Sequence, indices: Sequence[int], out: 
     return paths
 
 
-def paired_comparison(per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]], sample_ids: Sequence[str],
-                      block: int = 10, n_boot: int = 10000, seed: int = 0, excluded: dict[str, dict[str, int]] | None = None) -> list[dict]:
+def paired_comparison(
+    per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]],
+    sample_ids: Sequence[str],
+    block: int = 10,
+    n_boot: int = 10000,
+    seed: int = 0,
+    excluded: dict[str, dict[str, int]] | None = None,
+) -> list[dict]:
     """Paired block bootstrap (UncAD − baseline) per pair of :data:`FAMILY_PAIRS` present in
     ``per_sample`` (model -> metric -> one ``(values [N], mask [N])`` per seed) and metric of
     :data:`~uncad.metrics.compare.PAIRED_METRICS`. One dict per (family, metric); ``excluded``
@@ -153,19 +178,49 @@ def paired_comparison(per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.
             why = dict((excluded or {}).get(metric, {}))
             if not mask.any():
                 reasons = ", ".join(f"{n} of {len(mask)} samples: {k}" for k, n in why.items()) or "no sample scored by both models"
-                rows.append({"family": base.removesuffix("_base"), "baseline": base, "uncad": unc, "metric": metric,
-                             "left_out": f"no sample both models score ({reasons})", "excluded": why})
+                rows.append(
+                    {
+                        "family": base.removesuffix("_base"),
+                        "baseline": base,
+                        "uncad": unc,
+                        "metric": metric,
+                        "left_out": f"no sample both models score ({reasons})",
+                        "excluded": why,
+                    }
+                )
                 continue
             res = paired_bootstrap(np.stack([v for v, _ in b]), np.stack([v for v, _ in o]), mask, blocks, n_boot=n_boot, seed=seed)
-            rows.append({"family": base.removesuffix("_base"), "baseline": base, "uncad": unc, "metric": metric,
-                         "seeds": [len(b), len(o)], "block": block, **res, "excluded": why})
+            rows.append(
+                {
+                    "family": base.removesuffix("_base"),
+                    "baseline": base,
+                    "uncad": unc,
+                    "metric": metric,
+                    "seeds": [len(b), len(o)],
+                    "block": block,
+                    **res,
+                    "excluded": why,
+                }
+            )
     return rows
 
 
-def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: int = 6, threads: int = 2, limit: int = 0,
-             selection: SelectionConfig | None = None,
-             block: int = 10, n_boot: int = 10000, oracle: bool = False, oracle_scale: float = 0.5,
-             perception: str = "clear", with_baselines: bool = True, ego_mlp: str | Path | None = None) -> dict:
+def run_demo(
+    checkpoints: dict[str, list[Path]],
+    data: str,
+    out: Path,
+    figures: int = 6,
+    threads: int = 2,
+    limit: int = 0,
+    selection: SelectionConfig | None = None,
+    block: int = 10,
+    n_boot: int = 10000,
+    oracle: bool = False,
+    oracle_scale: float = 0.5,
+    perception: str = "clear",
+    with_baselines: bool = True,
+    ego_mlp: str | Path | None = None,
+) -> dict:
     """Evaluate each model's checkpoints (one per seed) on ``data``; write reports, tables and
     figures into ``out``. ``selection`` changes every model's plan selection on top of its
     checkpoint's (:func:`uncad.selection.apply_selection`, e.g. ``ignore_agents_behind``);
@@ -214,15 +269,21 @@ def run_demo(checkpoints: dict[str, list[Path]], data: str, out: Path, figures: 
     for subset in ("all", "turning", "straight"):
         tables.append(f"### {data}, {subset} samples\n\n" + comparison_table(rows, "stp3", subset))
     tables.append(f"### {data}, all samples, uniad protocol\n\n" + comparison_table(rows, "uniad", "all"))
-    tables.append(f"### {data}, perception: agent detection and map (seed 0 of each model unless several seeds: mean ± half-range)\n\n"
-                  + perception_table({**rows, MAP_READER_LABEL: reader} if reader else rows))
+    tables.append(
+        f"### {data}, perception: agent detection and map (seed 0 of each model unless several seeds: mean ± half-range)\n\n"
+        + perception_table({**rows, MAP_READER_LABEL: reader} if reader else rows)
+    )
     cal = calibration_table(rows)
     if cal:
         tables.append(f"### {data}, calibration of the Laplace scale b (MUE models)\n\n" + cal)
     if paired:
-        tables.append(f"### {data}, paired difference, UncAD − baseline (stp3 Avg, block bootstrap over {block}-sample segments)\n\n"
-                      + paired_table(paired, block, n_boot))
-    analyses = {name: oracle_selection(model, samples, oracle_scale, cfg.batch_size) for name, model in first_models.items()} if oracle else {}
+        tables.append(
+            f"### {data}, paired difference, UncAD − baseline (stp3 Avg, block bootstrap over {block}-sample segments)\n\n"
+            + paired_table(paired, block, n_boot)
+        )
+    analyses = (
+        {name: oracle_selection(model, samples, oracle_scale, cfg.batch_size) for name, model in first_models.items()} if oracle else {}
+    )
     if oracle:
         tables.append(oracle_markdown(analyses, data, level=3).rstrip())
     md = "\n\n".join(tables)
@@ -269,49 +330,102 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     else:
         roots = [Path(r) for r in args.checkpoints] or [root / "checkpoints"]
         checkpoints = {n: find_checkpoints(roots, n) for n in names}
-    run_demo(checkpoints, args.data, out, figures=args.figures, threads=args.threads, limit=args.limit, selection=selection,
-             block=args.block, n_boot=args.boot, oracle=args.oracle, oracle_scale=args.oracle_scale, perception=args.perception,
-             with_baselines=not args.no_baselines, ego_mlp=args.ego_mlp or None)
+    run_demo(
+        checkpoints,
+        args.data,
+        out,
+        figures=args.figures,
+        threads=args.threads,
+        limit=args.limit,
+        selection=selection,
+        block=args.block,
+        n_boot=args.boot,
+        oracle=args.oracle,
+        oracle_scale=args.oracle_scale,
+        perception=args.perception,
+        with_baselines=not args.no_baselines,
+        ego_mlp=args.ego_mlp or None,
+    )
     finish_out(out)
     print(f"demo finished in {time.perf_counter() - t0:.0f} s")
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="the main job: baseline vs UncAD (both families) on the shipped real data, with figures",
-                       description="Evaluate the shipped checkpoints on --data (default real-val; or retrain them first with "
-                       "--train), print the "
-                       "comparison tables (seed mean ± spread, and a paired UncAD − baseline difference per family with a block-bootstrap "
-                       "95 % interval) and write BEV figures into runs/demo/.")
-    p.add_argument("--train", action="store_true", help="retrain the models from configs/ first (about 20 CPU-minutes per model, one thread each)")
+    p = sub.add_parser(
+        "demo",
+        help="the main job: baseline vs UncAD (both families) on the shipped real data, with figures",
+        description="Evaluate the shipped checkpoints on --data (default real-val; or retrain them first with "
+        "--train), print the "
+        "comparison tables (seed mean ± spread, and a paired UncAD − baseline difference per family with a block-bootstrap "
+        "95 % interval) and write BEV figures into runs/demo/.",
+    )
+    p.add_argument(
+        "--train", action="store_true", help="retrain the models from configs/ first (about 20 CPU-minutes per model, one thread each)"
+    )
     p.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds with --train (mean ± spread over them)")
     p.add_argument("--export", default="", help="with --train: write each model's seed-0 weights here (e.g. checkpoints)")
     p.add_argument("--models", nargs="+", default=list(DEMO_MODELS))
-    p.add_argument("--checkpoints", nargs="*", default=[], help="folders holding NAME/ checkpoints or NAME_seed*/ runs; several "
-                   "folders = several seeds, reported as mean ± spread (default: the repository's checkpoints/)")
+    p.add_argument(
+        "--checkpoints",
+        nargs="*",
+        default=[],
+        help="folders holding NAME/ checkpoints or NAME_seed*/ runs; several "
+        "folders = several seeds, reported as mean ± spread (default: the repository's checkpoints/)",
+    )
     p.add_argument("--configs", default=str(repo_root() / "configs"))
-    p.add_argument("--data", default="real-val", help="split spec the models are scored on (default real-val; every heading and "
-                   "report names it), as for `uncad eval --data`")
+    p.add_argument(
+        "--data",
+        default="real-val",
+        help="split spec the models are scored on (default real-val; every heading and " "report names it), as for `uncad eval --data`",
+    )
     add_perception_argument(p, "degradation preset of the simulated sensor raster for the evaluation")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--figures", type=int, default=6, help="number of BEV figures")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--limit", type=int, default=0, help="evaluate only this many samples, evenly spaced (0 = all)")
-    p.add_argument("--block", type=int, default=10, help="paired UncAD − baseline comparison: bootstrap resamples segments of this many "
-                   "consecutive frames of a log (consecutive frames are correlated; 1 = per-sample bootstrap)")
+    p.add_argument(
+        "--block",
+        type=int,
+        default=10,
+        help="paired UncAD − baseline comparison: bootstrap resamples segments of this many "
+        "consecutive frames of a log (consecutive frames are correlated; 1 = per-sample bootstrap)",
+    )
     p.add_argument("--boot", type=int, default=10000, help="bootstrap draws of the paired comparison's 95 %% interval")
     add_selection_arguments(p)
     # deprecated spelling of --selection ignore_agents_behind=X
     p.add_argument("--ignore-agents-behind", type=float, default=None, help=argparse.SUPPRESS)
-    p.add_argument("--oracle", action="store_true", help="also re-select each model's candidates with ground-truth map/agents "
-                   "(analysis of the selection given perfect perception, not a model result; summary key \"oracle\")")
-    p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")
-    p.add_argument("--no-baselines", action="store_true", help="leave out the ego-status baseline rows (constant velocity and the "
-                   "ego-status MLP, which see only the ego history and the command; on by default)")
-    p.add_argument("--ego-mlp", default="", metavar="DIR",
-                   help="ego-status MLP checkpoint of the baseline row (default checkpoints/ego_mlp, "
-                   "written by `uncad fit-ego-mlp`)")
+    p.add_argument(
+        "--oracle",
+        action="store_true",
+        help="also re-select each model's candidates with ground-truth map/agents "
+        '(analysis of the selection given perfect perception, not a model result; summary key "oracle")',
+    )
+    p.add_argument(
+        "--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points"
+    )
+    p.add_argument(
+        "--no-baselines",
+        action="store_true",
+        help="leave out the ego-status baseline rows (constant velocity and the "
+        "ego-status MLP, which see only the ego history and the command; on by default)",
+    )
+    p.add_argument(
+        "--ego-mlp",
+        default="",
+        metavar="DIR",
+        help="ego-status MLP checkpoint of the baseline row (default checkpoints/ego_mlp, " "written by `uncad fit-ego-mlp`)",
+    )
     p.set_defaults(func=_cmd_demo)
 
 
-__all__ = ["run_demo", "paired_comparison", "train_models", "find_checkpoints", "export_checkpoint", "write_figures", "pick_figure_samples", "DEMO_MODELS"]
+__all__ = [
+    "run_demo",
+    "paired_comparison",
+    "train_models",
+    "find_checkpoints",
+    "export_checkpoint",
+    "write_figures",
+    "pick_figure_samples",
+    "DEMO_MODELS",
+]

@@ -114,8 +114,20 @@ class Predictions:
 def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, device: str | torch.device = "cpu") -> Predictions:
     """Run ``planner`` over ``samples`` in batches and select one trajectory per sample."""
     planner.eval()
-    keys = ("traj", "top", "command", "selected", "changed", "map_points", "map_scores", "map_scale", "candidates", "candidate_logits",
-            "agent_boxes", "agent_scores")
+    keys = (
+        "traj",
+        "top",
+        "command",
+        "selected",
+        "changed",
+        "map_points",
+        "map_scores",
+        "map_scale",
+        "candidates",
+        "candidate_logits",
+        "agent_boxes",
+        "agent_scores",
+    )
     parts: dict[str, list] = {k: [] for k in keys}
     flags: dict[str, list] = {"unc": [], "boundary": [], "agent": []}
     ids: list = []
@@ -147,13 +159,21 @@ def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, d
         ids.extend(s.meta.sample_id for s in samples[start : start + batch_size])
     arrays = {k: (np.concatenate(v) if v else None) for k, v in parts.items()}
     sel_cfg = planner.selection_config() if hasattr(planner, "selection_config") else None
-    thr = {} if sel_cfg is None else {"agent_score_threshold": float(sel_cfg.agent_score_min),
-                                      "agent_score_inclusive": bool(sel_cfg.agent_score_inclusive)}
+    thr = (
+        {}
+        if sel_cfg is None
+        else {"agent_score_threshold": float(sel_cfg.agent_score_min), "agent_score_inclusive": bool(sel_cfg.agent_score_inclusive)}
+    )
     return Predictions(**arrays, flags={k: np.concatenate(v) for k, v in flags.items() if v}, sample_ids=ids, **thr)
 
 
-def score(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig(), targets: Optional[PlanningTargets] = None,
-          results_out: Optional[dict] = None) -> dict:
+def score(
+    pred: Predictions,
+    samples: Sequence,
+    cfg: EvalConfig = EvalConfig(),
+    targets: Optional[PlanningTargets] = None,
+    results_out: Optional[dict] = None,
+) -> dict:
     """The report dict of predictions on ``samples`` (see the module docstring).
 
     ``targets``: the samples' :class:`PlanningTargets` when the caller already built them (several
@@ -216,11 +236,13 @@ def detection_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = Ev
     planner without detections."""
     if pred.agent_boxes is None:
         return {"not_scored": {"detection": "no agent detections (ego-status baseline)"}}
-    dcfg = dataclasses.replace(cfg.detection, score_threshold=float(pred.agent_score_threshold),
-                               score_inclusive=bool(pred.agent_score_inclusive))
+    dcfg = dataclasses.replace(
+        cfg.detection, score_threshold=float(pred.agent_score_threshold), score_inclusive=bool(pred.agent_score_inclusive)
+    )
     visible = gt_visibility(samples)
-    res = detection_metrics(pred.agent_boxes, pred.agent_scores, [s.targets.agent_boxes for s in samples],
-                            [s.targets.agent_cls for s in samples], visible, dcfg).to_dict()
+    res = detection_metrics(
+        pred.agent_boxes, pred.agent_scores, [s.targets.agent_boxes for s in samples], [s.targets.agent_cls for s in samples], visible, dcfg
+    ).to_dict()
     if visible is None:  # no raster to tell visible agents from hidden ones
         res["recall_2m"], res["num_gt_visible"] = None, None
     return {"detection": res}
@@ -283,7 +305,11 @@ def calibration_table(rows: dict[str, dict]) -> str:
     if not lines:
         return ""
     nominal = " | ".join(f"{100 * (1 - math.exp(-float(k))):.1f}" for k in ks)
-    head = ["| Method | divider 1·b | 2·b | 3·b | boundary 1·b | 2·b | 3·b |", "|---|" + "---:|" * 6, f"| nominal (Laplace) | {nominal} | {nominal} |"]
+    head = [
+        "| Method | divider 1·b | 2·b | 3·b | boundary 1·b | 2·b | 3·b |",
+        "|---|" + "---:|" * 6,
+        f"| nominal (Laplace) | {nominal} | {nominal} |",
+    ]
     return "\n".join(head + lines + ["", "Share (%) of matched GT point coordinates within k·b of the predicted mean (docs/metrics.md)."])
 
 
@@ -293,18 +319,32 @@ def report_markdown(report: dict, title: str) -> str:
     meta = {k: report[k] for k in ("checkpoint", "model", "data") if k in report}
     if meta:
         out += [f"- {k}: `{json.dumps(v) if isinstance(v, dict) else v}`" for k, v in meta.items()] + [""]
-    out.append(f"{report['num_samples']} samples ({report['num_turning']} turning, {report['num_straight']} straight); "
-               f"selection changed the top-scored plan on {100 * report['selection']['changed_fraction']:.1f}% of them.")
+    out.append(
+        f"{report['num_samples']} samples ({report['num_turning']} turning, {report['num_straight']} straight); "
+        f"selection changed the top-scored plan on {100 * report['selection']['changed_fraction']:.1f}% of them."
+    )
     top = report["selection"].get("top_plan_stp3")
     if top:
-        out.append("Top-scored plan before selection (stp3, all, Avg): " + ", ".join(
-            f"{PLANNING_METRICS[m][0]} {_fmt(top[m]['columns']['avg'], PLANNING_METRICS[m][1])}" for m in TABLE_METRICS)
-            + "; candidates flagged by selection (mean share): " + (", ".join(f"{k} {100 * v:.1f}%" for k, v in report["selection"]["flagged_share"].items()) or "none (no checks)") + ".")
+        out.append(
+            "Top-scored plan before selection (stp3, all, Avg): "
+            + ", ".join(f"{PLANNING_METRICS[m][0]} {_fmt(top[m]['columns']['avg'], PLANNING_METRICS[m][1])}" for m in TABLE_METRICS)
+            + "; candidates flagged by selection (mean share): "
+            + (", ".join(f"{k} {100 * v:.1f}%" for k, v in report["selection"]["flagged_share"].items()) or "none (no checks)")
+            + "."
+        )
     for subset in SUBSETS:
         aggs = [
-            Aggregate(a["metric"], Protocol(p), {k: (float("nan") if v is None else v) for k, v in a["columns"].items()},
-                      a["num_scored"], a["num_skipped_incomplete"], a["num_unscorable"], a["unit"])
-            for p, subs in report["planning"].items() for a in subs[subset].values()
+            Aggregate(
+                a["metric"],
+                Protocol(p),
+                {k: (float("nan") if v is None else v) for k, v in a["columns"].items()},
+                a["num_scored"],
+                a["num_skipped_incomplete"],
+                a["num_unscorable"],
+                a["unit"],
+            )
+            for p, subs in report["planning"].items()
+            for a in subs[subset].values()
         ]
         out += ["", f"## {subset} samples", "", format_table(aggs)]
     ap = report.get("map_ap")
@@ -313,15 +353,23 @@ def report_markdown(report: dict, title: str) -> str:
     det = report.get("detection")
     if det:
         pct = fmt_percent
-        out += ["", f"## Agent detection (centre distance; percent; counted at agent score "
-                f"{'≥' if det['score_inclusive'] else '>'} {det['score_threshold']:g})", "",
-                f"recall@2m over visible GT agents {pct(det['recall_2m'])} % ({det['num_gt_visible']} visible), "
-                "over all GT agents in the ROI "
-                f"{pct(det['recall_2m_all'])} % ({det['num_gt']}); precision@2m {pct(det['precision_2m'])} % ({det['num_tp']} of "
-                f"{det['num_pred_kept']} kept predictions); mAP {pct(det['mean_ap'])} %.", "",
-                "| class | AP (%) 0.5 m | 1 m | 2 m | 4 m | mean | GT agents |", "|---|---:|---:|---:|---:|---:|---:|"]
-        out += [f"| {c} | " + " | ".join(pct(v) for v in det["ap"][c].values()) + f" | {pct(v)} | {det['num_gt_class'][c]} |"
-                for c, v in det["ap_class"].items()]
+        out += [
+            "",
+            f"## Agent detection (centre distance; percent; counted at agent score "
+            f"{'≥' if det['score_inclusive'] else '>'} {det['score_threshold']:g})",
+            "",
+            f"recall@2m over visible GT agents {pct(det['recall_2m'])} % ({det['num_gt_visible']} visible), "
+            "over all GT agents in the ROI "
+            f"{pct(det['recall_2m_all'])} % ({det['num_gt']}); precision@2m {pct(det['precision_2m'])} % ({det['num_tp']} of "
+            f"{det['num_pred_kept']} kept predictions); mAP {pct(det['mean_ap'])} %.",
+            "",
+            "| class | AP (%) 0.5 m | 1 m | 2 m | 4 m | mean | GT agents |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        out += [
+            f"| {c} | " + " | ".join(pct(v) for v in det["ap"][c].values()) + f" | {pct(v)} | {det['num_gt_class'][c]} |"
+            for c, v in det["ap_class"].items()
+        ]
     for k, why in report.get("not_scored", {}).items():
         out += ["", f"{k}: not scored ({why})."]
     if report.get("baselines"):  # uncad eval --baselines: the ego-status rows beside this model's
@@ -417,8 +465,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     label = ck.run_label(state) + (f" ({selection_label(selection)})" if selection_label(selection) else "")
     from .data.sources import image_size_of
 
-    samples = load_data(args.data, args.seed, args.limit, image_size_of(state["model"]["name"], state["model"]["overrides"]),
-                        evaluation_perception(args.perception, [state]))
+    samples = load_data(
+        args.data,
+        args.seed,
+        args.limit,
+        image_size_of(state["model"]["name"], state["model"]["overrides"]),
+        evaluation_perception(args.perception, [state]),
+    )
     cfg = EvalConfig(batch_size=args.batch_size, seed=args.seed)
     t0 = time.perf_counter()
     pred = predict(model, samples, cfg.batch_size)
@@ -433,8 +486,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.baselines:
         from .baselines import score_baselines
 
-        report["baselines"] = score_baselines(samples, cfg, targets, mlp_checkpoint=args.ego_mlp or None,
-                                              hold_radius=getattr(getattr(model, "config", None), "plan_hold_radius", HOLD_RADIUS))
+        report["baselines"] = score_baselines(
+            samples,
+            cfg,
+            targets,
+            mlp_checkpoint=args.ego_mlp or None,
+            hold_radius=getattr(getattr(model, "config", None), "plan_hold_radius", HOLD_RADIUS),
+        )
         rows.update({rep["baseline"]: rep for rep in report["baselines"].values()})
     out = Path(args.out)
     write_report(report, out, label)
@@ -449,8 +507,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 # Table 3 rows for the VAD family: (ID, mue, ugpnp, cas, ucas).
-ABLATION_ROWS = ((1, False, False, False, False), (2, True, False, False, False), (3, True, True, False, False),
-                 (4, True, True, True, False), (5, True, True, False, True))
+ABLATION_ROWS = (
+    (1, False, False, False, False),
+    (2, True, False, False, False),
+    (3, True, True, False, False),
+    (4, True, True, True, False),
+    (5, True, True, False, True),
+)
 
 
 def ablation_checkpoints(root: Path) -> dict[int, Path]:
@@ -466,11 +529,15 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
     if selection.rule != "own":
         from .errors import ConfigError
 
-        raise ConfigError("selection.rule: each Table 3 row sets the rule (ID-1..3 top, ID-4 cas, ID-5 ucas); "
-                          f"expected thresholds only, got {selection.rule!r}")
+        raise ConfigError(
+            "selection.rule: each Table 3 row sets the rule (ID-1..3 top, ID-4 cas, ID-5 ucas); "
+            f"expected thresholds only, got {selection.rule!r}"
+        )
     prepare_out(args.out, "ablate")
     paths = ablation_checkpoints(Path(args.checkpoints))
-    samples = load_data(args.data, args.seed, args.limit, perception=evaluation_perception(args.perception, checkpoint_states(paths.values())))
+    samples = load_data(
+        args.data, args.seed, args.limit, perception=evaluation_perception(args.perception, checkpoint_states(paths.values()))
+    )
     rows, table = {}, []
     for i, mue, ugpnp, cas, ucas in ABLATION_ROWS:
         path = paths[i]
@@ -478,17 +545,29 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
         if (model.config.mue, model.config.ugpnp) != (mue, ugpnp):
             from .errors import CheckpointError
 
-            raise CheckpointError(f"{path}: model: expected mue={mue}, ugpnp={ugpnp} for Table 3 row ID-{i}, got mue={model.config.mue}, ugpnp={model.config.ugpnp}")
+            raise CheckpointError(
+                f"{path}: model: expected mue={mue}, ugpnp={ugpnp} for Table 3 row ID-{i}, got mue={model.config.mue}, ugpnp={model.config.ugpnp}"
+            )
         apply_selection(model, dataclasses.replace(selection, rule="ucas" if ucas else "cas" if cas else "top"))
         rep = evaluate(model, samples, EvalConfig(batch_size=args.batch_size, seed=args.seed))
         rep["selection"].update(selection_record(model))
         rows[f"ID-{i}"] = rep
         agg = rep["planning"]["stp3"]["all"]
         tick = lambda b: "✓" if b else ""  # noqa: E731
-        table.append(f"| {i} | {tick(mue)} | {tick(ugpnp)} | {tick(cas)} | {tick(ucas)} | {_fmt(agg['collision_grid']['columns']['avg'], 100)} | {_fmt(agg['dacr']['columns']['avg'], 100)} |")
-    md = "\n".join(["| ID | MUE | UGPnP | CAS | UCAS | CR (%) | DACR (%) |", "|---|---|---|---|---|---:|---:|", *table, "",
-                    f"{PROTOCOL_NOTES['stp3']}; Avg columns; data {args.data}, perception {args.perception}"
-                    + (f"; {selection_label(selection)} (every row)" if selection_label(selection) else "") + "."])
+        table.append(
+            f"| {i} | {tick(mue)} | {tick(ugpnp)} | {tick(cas)} | {tick(ucas)} | {_fmt(agg['collision_grid']['columns']['avg'], 100)} | {_fmt(agg['dacr']['columns']['avg'], 100)} |"
+        )
+    md = "\n".join(
+        [
+            "| ID | MUE | UGPnP | CAS | UCAS | CR (%) | DACR (%) |",
+            "|---|---|---|---|---|---:|---:|",
+            *table,
+            "",
+            f"{PROTOCOL_NOTES['stp3']}; Avg columns; data {args.data}, perception {args.perception}"
+            + (f"; {selection_label(selection)} (every row)" if selection_label(selection) else "")
+            + ".",
+        ]
+    )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "ablation.json").write_text(json.dumps(rows, indent=1))
@@ -498,36 +577,70 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("eval", help="score a checkpoint: Table 1 layout, turning/straight split, JSON + Markdown",
-                       description="Evaluate a checkpoint (folder, its model.safetensors, or a run folder = its best checkpoint).")
+    p = sub.add_parser(
+        "eval",
+        help="score a checkpoint: Table 1 layout, turning/straight split, JSON + Markdown",
+        description="Evaluate a checkpoint (folder, its model.safetensors, or a run folder = its best checkpoint).",
+    )
     p.add_argument("checkpoint")
-    p.add_argument("--data", default="real-val", help="split spec (real-val, real-train, procedural:N:SEED), a folder of raw logs, or a camera source nuscenes-converted:DIR[:SPLIT[:DATAROOT]]")
+    p.add_argument(
+        "--data",
+        default="real-val",
+        help="split spec (real-val, real-train, procedural:N:SEED), a folder of raw logs, or a camera source nuscenes-converted:DIR[:SPLIT[:DATAROOT]]",
+    )
     p.add_argument("--out", default="runs/eval", help="output folder for report.json / report.md")
     p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--hold-radius", type=_hold_radius, default=None, metavar="M",
-                   help="plan waypoints closer than M metres to the current pose are output exactly at it, for the model "
-                        "and --baselines alike (default: the checkpoint's, 0.05; 0 = the raw regression output, which the "
-                        "ST-P3 grid counts as a collision when a stopped ego moves 1 mm; docs/training_recipe.md)")
+    p.add_argument(
+        "--hold-radius",
+        type=_hold_radius,
+        default=None,
+        metavar="M",
+        help="plan waypoints closer than M metres to the current pose are output exactly at it, for the model "
+        "and --baselines alike (default: the checkpoint's, 0.05; 0 = the raw regression output, which the "
+        "ST-P3 grid counts as a collision when a stopped ego moves 1 mm; docs/training_recipe.md)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the perception degradations")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
-    add_perception_argument(p, "degradation preset of the simulated sensor raster, on the raster geometry the checkpoint was "
-                            "trained on (docs/data.md, 'Which raster an evaluation renders'): does the model's uncertainty react?")
-    p.add_argument("--oracle", action="store_true", help="also re-select the planner's candidates with ground-truth map/agents "
-                   "(an analysis of the selection, not a model result): report.json key \"oracle\" and a report.md section")
-    p.add_argument("--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points")
-    p.add_argument("--baselines", action="store_true", help="also score the ego-status baselines (constant velocity, ego-status MLP) "
-                   "on the same samples: rows of the printed tables, report.json key \"baselines\"")
-    p.add_argument("--ego-mlp", default="", metavar="DIR",
-                   help="with --baselines: the ego-status MLP checkpoint (default checkpoints/ego_mlp)")
-    p.add_argument("--save-predictions", default="", metavar="FILE", help="write every sample's selected plan, all candidates, map "
-                   "elements (points, b, class scores) and agent boxes with scores as an .npz that `uncad evaluate --predictions` scores "
-                   "(it reproduces this report's planning, map and detection numbers)")
+    add_perception_argument(
+        p,
+        "degradation preset of the simulated sensor raster, on the raster geometry the checkpoint was "
+        "trained on (docs/data.md, 'Which raster an evaluation renders'): does the model's uncertainty react?",
+    )
+    p.add_argument(
+        "--oracle",
+        action="store_true",
+        help="also re-select the planner's candidates with ground-truth map/agents "
+        '(an analysis of the selection, not a model result): report.json key "oracle" and a report.md section',
+    )
+    p.add_argument(
+        "--oracle-scale", type=float, default=0.5, metavar="B", help="with --oracle: Laplace scale b (m) of the ground-truth map points"
+    )
+    p.add_argument(
+        "--baselines",
+        action="store_true",
+        help="also score the ego-status baselines (constant velocity, ego-status MLP) "
+        'on the same samples: rows of the printed tables, report.json key "baselines"',
+    )
+    p.add_argument(
+        "--ego-mlp", default="", metavar="DIR", help="with --baselines: the ego-status MLP checkpoint (default checkpoints/ego_mlp)"
+    )
+    p.add_argument(
+        "--save-predictions",
+        default="",
+        metavar="FILE",
+        help="write every sample's selected plan, all candidates, map "
+        "elements (points, b, class scores) and agent boxes with scores as an .npz that `uncad evaluate --predictions` scores "
+        "(it reproduces this report's planning, map and detection numbers)",
+    )
     add_selection_arguments(p)
     p.set_defaults(func=_cmd_eval)
-    a = sub.add_parser("ablate", help="Table 3: the five ablation rows of the VAD family",
-                       description="Table 3 of the paper for the VAD family: checkpoints vad_base (ID-1), vad_mue (ID-2) and "
-                       "vad_uncad (ID-3, and with CAS / UCAS selection ID-4 / ID-5) under --checkpoints.")
+    a = sub.add_parser(
+        "ablate",
+        help="Table 3: the five ablation rows of the VAD family",
+        description="Table 3 of the paper for the VAD family: checkpoints vad_base (ID-1), vad_mue (ID-2) and "
+        "vad_uncad (ID-3, and with CAS / UCAS selection ID-4 / ID-5) under --checkpoints.",
+    )
     a.add_argument("--checkpoints", default="checkpoints")
     a.add_argument("--data", default="real-val")
     a.add_argument("--out", default="runs/ablate")
@@ -540,5 +653,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.set_defaults(func=_cmd_ablate)
 
 
-__all__ = ["EvalConfig", "Predictions", "predict", "evaluate", "planning_results", "planning_tables", "comparison_table", "report_markdown",
-           "mean_spread", "score", "load_planner", "load_data", "ABLATION_ROWS"]
+__all__ = [
+    "EvalConfig",
+    "Predictions",
+    "predict",
+    "evaluate",
+    "planning_results",
+    "planning_tables",
+    "comparison_table",
+    "report_markdown",
+    "mean_spread",
+    "score",
+    "load_planner",
+    "load_data",
+    "ABLATION_ROWS",
+]

@@ -102,8 +102,11 @@ def load_predictions(path: str | Path) -> PredictionFile:
     # zlib.error, EOFError), object arrays on their read (ValueError: no pickle allowed).
     unreadable = (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error)
     # sizes from the zip/npy headers, before anything is inflated
-    check_npz(path, lambda expected, got: DataError(path, "predictions", expected, got),
-              unreadable="an .npz written by numpy without pickled objects")
+    check_npz(
+        path,
+        lambda expected, got: DataError(path, "predictions", expected, got),
+        unreadable="an .npz written by numpy without pickled objects",
+    )
     try:
         data = np.load(path, allow_pickle=False)
     except unreadable as exc:
@@ -135,7 +138,9 @@ def load_predictions(path: str | Path) -> PredictionFile:
     except DataError:
         raise
     except unreadable as exc:
-        raise DataError(path, "predictions", "an .npz written by numpy without pickled objects", f"{type(exc).__name__}: {str(exc)[:60]}") from None
+        raise DataError(
+            path, "predictions", "an .npz written by numpy without pickled objects", f"{type(exc).__name__}: {str(exc)[:60]}"
+        ) from None
     if (mp is None) != (ms is None):
         raise DataError(path, "map_points/map_scores", "both or neither", "only one of them")
     if mp is not None and ms.shape[1] != mp.shape[1]:
@@ -166,10 +171,23 @@ def save_predictions(pred, path: str | Path) -> Path:
     plan, map, agents and every candidate, the arrays as the planner produced them (float32)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fields = {"sample_id": np.array([str(x) for x in pred.sample_ids]), "plan": pred.traj, "frame": np.array("ego"),
-              "command": pred.command, "selected": pred.selected, "top_plan": pred.top}
-    optional = {"map_points": pred.map_points, "map_scores": pred.map_scores, "map_scale": pred.map_scale, "candidates": pred.candidates,
-                "candidate_logits": pred.candidate_logits, "agent_boxes": pred.agent_boxes, "agent_scores": pred.agent_scores}
+    fields = {
+        "sample_id": np.array([str(x) for x in pred.sample_ids]),
+        "plan": pred.traj,
+        "frame": np.array("ego"),
+        "command": pred.command,
+        "selected": pred.selected,
+        "top_plan": pred.top,
+    }
+    optional = {
+        "map_points": pred.map_points,
+        "map_scores": pred.map_scores,
+        "map_scale": pred.map_scale,
+        "candidates": pred.candidates,
+        "candidate_logits": pred.candidate_logits,
+        "agent_boxes": pred.agent_boxes,
+        "agent_scores": pred.agent_scores,
+    }
     fields.update({k: v for k, v in optional.items() if v is not None})
     if pred.agent_boxes is not None:
         fields["agent_score_threshold"] = np.array(float(pred.agent_score_threshold))
@@ -210,7 +228,9 @@ def evaluate_predictions(
     missing = len(samples) - len(kept)
     if missing and not allow_missing:
         first = next(s.meta.sample_id for s in samples if s.meta.sample_id not in row)
-        raise DataError(pred.path, "sample_id", "a prediction for every sample of the split (or --allow-missing)", f"{missing} missing, e.g. {first!r}")
+        raise DataError(
+            pred.path, "sample_id", "a prediction for every sample of the split (or --allow-missing)", f"{missing} missing, e.g. {first!r}"
+        )
     if not kept:
         raise DataError(pred.path, "sample_id", "at least one sample of the split", "none")
     idx = np.array([row[s.meta.sample_id] for s in kept])
@@ -239,10 +259,17 @@ def evaluate_predictions(
             report["calibration"] = cal.to_dict()
     if pred.agent_boxes is not None:
         visible = gt_visibility(kept)
-        dcfg = DetectionConfig(score_threshold=pred.agent_score_threshold, score_inclusive=pred.agent_score_inclusive,
-                               num_classes=pred.agent_scores.shape[-1])
-        det = detection_metrics(pred.agent_boxes[idx], pred.agent_scores[idx], [s.targets.agent_boxes for s in kept],
-                                [s.targets.agent_cls for s in kept], visible, dcfg).to_dict()
+        dcfg = DetectionConfig(
+            score_threshold=pred.agent_score_threshold, score_inclusive=pred.agent_score_inclusive, num_classes=pred.agent_scores.shape[-1]
+        )
+        det = detection_metrics(
+            pred.agent_boxes[idx],
+            pred.agent_scores[idx],
+            [s.targets.agent_boxes for s in kept],
+            [s.targets.agent_cls for s in kept],
+            visible,
+            dcfg,
+        ).to_dict()
         if visible is None:
             det["recall_2m"], det["num_gt_visible"] = None, None
         report["detection"] = det
@@ -301,15 +328,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "evaluate",
         help="score a planner's saved trajectories against a data split",
-        description=__doc__.split("\n\n")[1] + " File format: see `python -c 'import uncad.evaluate; help(uncad.evaluate)'` or docs/metrics.md.",
+        description=__doc__.split("\n\n")[1]
+        + " File format: see `python -c 'import uncad.evaluate; help(uncad.evaluate)'` or docs/metrics.md.",
     )
-    p.add_argument("--predictions", required=True, help="prediction .npz (sample_id, plan [N, 6, 2], optional frame / map_* / agent_*), "
-                   "e.g. from `uncad eval --save-predictions`")
+    p.add_argument(
+        "--predictions",
+        required=True,
+        help="prediction .npz (sample_id, plan [N, 6, 2], optional frame / map_* / agent_*), " "e.g. from `uncad eval --save-predictions`",
+    )
     p.add_argument("--data", required=True, help="data split spec, as for `uncad train` (e.g. real-val, procedural:50:1)")
     p.add_argument("--out", required=True, help="folder for metrics.json and metrics.md")
-    p.add_argument("--protocol", nargs="+", choices=[x.value for x in Protocol], default=["stp3", "uniad"], help="aggregation protocols (default: both)")
+    p.add_argument(
+        "--protocol",
+        nargs="+",
+        choices=[x.value for x in Protocol],
+        default=["stp3", "uniad"],
+        help="aggregation protocols (default: both)",
+    )
     p.add_argument("--metrics", nargs="+", choices=metric_names(), default=None, help="planning metrics (default: all)")
     p.add_argument("--allow-missing", action="store_true", help="skip split samples without a prediction instead of failing")
-    add_perception_argument(p, "degradation preset of the split's simulated raster; it decides which GT agents count as "
-                            "visible for detection recall, so give the one `uncad eval --save-predictions` ran with")
+    add_perception_argument(
+        p,
+        "degradation preset of the split's simulated raster; it decides which GT agents count as "
+        "visible for detection recall, so give the one `uncad eval --save-predictions` ran with",
+    )
     p.set_defaults(func=run)

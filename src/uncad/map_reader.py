@@ -81,7 +81,7 @@ def _trace(pixels: np.ndarray) -> np.ndarray:
     if len(pixels) <= 2:
         return pixels
     d = np.abs(pixels[:, None] - pixels[None]).max(-1)  # Chebyshev: 8-neighbours at 1
-    deg = ((d == 1).sum(1))
+    deg = (d == 1).sum(1)
     start = int(np.argmin(deg))
     order, used = [start], np.zeros(len(pixels), bool)
     used[start] = True
@@ -101,8 +101,9 @@ def _score(channel: np.ndarray, pixels: np.ndarray, length: float) -> float:
     return mean * (1.0 - np.exp(-length / 5.0))
 
 
-def read_map(raster: np.ndarray, config: MapReaderConfig = MapReaderConfig(), perception: PerceptionConfig = PerceptionConfig()
-             ) -> tuple[np.ndarray, np.ndarray]:
+def read_map(
+    raster: np.ndarray, config: MapReaderConfig = MapReaderConfig(), perception: PerceptionConfig = PerceptionConfig()
+) -> tuple[np.ndarray, np.ndarray]:
     """Vectorised map of one raster ``[C, H, W]``: points ``[M, P, 2]`` (ego metres) and class scores ``[M, 3]``.
 
     ``M = config.max_elements``; unused slots have score 0 (and points at the origin).

@@ -90,8 +90,9 @@ def oracle_map(targets: TargetBatch, scale_m: float) -> tuple[MapPrediction, Ten
     """
     check_scale(scale_m)
     points = targets.map_points.float()
-    pred = MapPrediction(points=points, logits=_class_logits(targets.map_cls, len(MapClass)).to(points.device),
-                         scale=torch.full_like(points, float(scale_m)))
+    pred = MapPrediction(
+        points=points, logits=_class_logits(targets.map_cls, len(MapClass)).to(points.device), scale=torch.full_like(points, float(scale_m))
+    )
     return pred, targets.map_mask.bool()
 
 
@@ -113,8 +114,12 @@ def oracle_agents(targets: TargetBatch) -> tuple[AgentPrediction, Tensor]:
     park = boxes[..., :2] + PARK_DISTANCE * torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)  # [B, A, 2]
     motion = torch.where(targets.agent_future_mask.bool()[..., None], fut, park[:, :, None].expand_as(fut))
     B, A = boxes.shape[:2]
-    pred = AgentPrediction(boxes=boxes, logits=_class_logits(targets.agent_cls, len(AgentClass)).to(boxes.device),
-                           motion=motion[:, :, None], motion_logits=boxes.new_zeros((B, A, 1)))
+    pred = AgentPrediction(
+        boxes=boxes,
+        logits=_class_logits(targets.agent_cls, len(AgentClass)).to(boxes.device),
+        motion=motion[:, :, None],
+        motion_logits=boxes.new_zeros((B, A, 1)),
+    )
     return pred, targets.agent_mask.bool()
 
 
@@ -134,8 +139,14 @@ def not_applicable_reason(planner: torch.nn.Module, num_candidates: Optional[int
 
 
 @torch.no_grad()
-def oracle_selection(planner: torch.nn.Module, samples: Sequence, scale_m: float = 0.5, batch_size: int = 16,
-                     device: str | torch.device = "cpu", protocols: Sequence[str] = ("stp3",)) -> dict:
+def oracle_selection(
+    planner: torch.nn.Module,
+    samples: Sequence,
+    scale_m: float = 0.5,
+    batch_size: int = 16,
+    device: str | torch.device = "cpu",
+    protocols: Sequence[str] = ("stp3",),
+) -> dict:
     """Re-select the planner's candidates with ground-truth perception (module docstring).
 
     The planner runs once per batch on the :class:`~uncad.batch.InputBatch` only. Rows: the
@@ -158,8 +169,15 @@ def oracle_selection(planner: torch.nn.Module, samples: Sequence, scale_m: float
     base = planner.selection_config()
     full = dataclasses.replace(base, use_uncertainty=True, use_boundary=True, use_agents=True)
     reason = not_applicable_reason(planner)
-    out = {"applicable": reason is None, "reason": reason, "scale_m": float(scale_m), "num_samples": len(samples), "num_candidates": None,
-           "selection_config": dataclasses.asdict(full), "rows": {}}
+    out = {
+        "applicable": reason is None,
+        "reason": reason,
+        "scale_m": float(scale_m),
+        "num_samples": len(samples),
+        "num_candidates": None,
+        "selection_config": dataclasses.asdict(full),
+        "rows": {},
+    }
     if reason is not None or not len(samples):
         return out
     collate = collate_fn_of(samples)
@@ -190,11 +208,15 @@ def oracle_selection(planner: torch.nn.Module, samples: Sequence, scale_m: float
             if map_src == "predicted" and result.map.scale is None:
                 cfg = dataclasses.replace(cfg, use_uncertainty=False)
             checks[name] = _checks(cfg)
-            sel = select_plan(result.plan, inputs.command,
-                              gt_map if map_src == "oracle" else result.map,
-                              gt_agents if agent_src == "oracle" else result.agents, cfg,
-                              map_mask=gt_map_mask if map_src == "oracle" else None,
-                              agent_mask=gt_agent_mask if agent_src == "oracle" else None)
+            sel = select_plan(
+                result.plan,
+                inputs.command,
+                gt_map if map_src == "oracle" else result.map,
+                gt_agents if agent_src == "oracle" else result.agents,
+                cfg,
+                map_mask=gt_map_mask if map_src == "oracle" else None,
+                agent_mask=gt_agent_mask if agent_src == "oracle" else None,
+            )
             picked[name] = sel.index
         for name, idx in picked.items():
             traj[name].append(cand[rows, idx].float().cpu().numpy())
@@ -208,7 +230,10 @@ def oracle_selection(planner: torch.nn.Module, samples: Sequence, scale_m: float
         results = {m: results[m] for m in TABLE_METRICS}
         map_src, agent_src = _SOURCES[name]
         out["rows"][name] = {
-            "label": ROW_LABELS[name], "map": map_src, "agents": agent_src, "checks": checks[name],
+            "label": ROW_LABELS[name],
+            "map": map_src,
+            "agents": agent_src,
+            "checks": checks[name],
             "changed_fraction": float(np.concatenate(changed[name]).mean()),
             "changed_vs_planner_fraction": float(np.concatenate(moved[name]).mean()),
             "planning": planning_tables(results, command, list(protocols)),
@@ -222,25 +247,50 @@ def oracle_markdown(analyses: dict[str, dict], data: str = "", level: int = 2) -
     score and from the planner's own selection."""
     h = "#" * level
     cols = ("1s", "2s", "3s", "avg")
-    out = [f"{h} Selection with ground-truth perception (analysis)", "",
-           "The planner runs on its inputs only; its candidates are then re-selected by UCAS (the planner's thresholds, all three "
-           "checks) with the ground-truth map and/or agents in place of its predictions. An upper bound of what selection could gain "
-           "with perfect perception, **not a model result**: do not put these rows in a results table." + (f" Data: {data}." if data else "")]
+    out = [
+        f"{h} Selection with ground-truth perception (analysis)",
+        "",
+        "The planner runs on its inputs only; its candidates are then re-selected by UCAS (the planner's thresholds, all three "
+        "checks) with the ground-truth map and/or agents in place of its predictions. An upper bound of what selection could gain "
+        "with perfect perception, **not a model result**: do not put these rows in a results table." + (f" Data: {data}." if data else ""),
+    ]
     for model, res in analyses.items():
-        out += ["", f"**{model}**" + (f" (GT map scale b = {res['scale_m']:g} m, {res['num_candidates']} candidates per command)"
-                                       if res["applicable"] else "") + ":", ""]
+        out += [
+            "",
+            f"**{model}**"
+            + (f" (GT map scale b = {res['scale_m']:g} m, {res['num_candidates']} candidates per command)" if res["applicable"] else "")
+            + ":",
+            "",
+        ]
         if not res["applicable"]:
             out.append(f"oracle selection not applicable: {res['reason']}.")
             continue
-        head = "| Selection | checks | " + " | ".join(f"{PLANNING_METRICS[m][0]} {c}" for m in TABLE_METRICS for c in cols) + " | changed vs top (%) | vs own (%) |"
+        head = (
+            "| Selection | checks | "
+            + " | ".join(f"{PLANNING_METRICS[m][0]} {c}" for m in TABLE_METRICS for c in cols)
+            + " | changed vs top (%) | vs own (%) |"
+        )
         out += [head, "|---|---|" + "---:|" * (len(TABLE_METRICS) * len(cols) + 2)]
         for row in res["rows"].values():
             table = row["planning"]["stp3"]["all"]
             cells = [_fmt(table[m]["columns"][c], PLANNING_METRICS[m][1]) for m in TABLE_METRICS for c in cols]
-            out.append(f"| {row['label']} | {', '.join(row['checks']) or '–'} | " + " | ".join(cells) + f" | {100 * row['changed_fraction']:.1f} | {100 * row['changed_vs_planner_fraction']:.1f} |")
+            out.append(
+                f"| {row['label']} | {', '.join(row['checks']) or '–'} | "
+                + " | ".join(cells)
+                + f" | {100 * row['changed_fraction']:.1f} | {100 * row['changed_vs_planner_fraction']:.1f} |"
+            )
         n = next(iter(res["rows"].values()))["planning"]["stp3"]["all"]["l2"]["num_scored"]
         out += ["", f"{PROTOCOL_NOTES['stp3']}; all samples, {n} scored."]
     return "\n".join(out) + "\n"
 
 
-__all__ = ["oracle_map", "oracle_agents", "oracle_selection", "oracle_markdown", "not_applicable_reason", "check_scale", "ORACLE_ROWS", "PARK_DISTANCE"]
+__all__ = [
+    "oracle_map",
+    "oracle_agents",
+    "oracle_selection",
+    "oracle_markdown",
+    "not_applicable_reason",
+    "check_scale",
+    "ORACLE_ROWS",
+    "PARK_DISTANCE",
+]

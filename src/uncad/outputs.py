@@ -35,8 +35,10 @@ def prepare_out(out: str | Path, command: str, marker: bool = False) -> Path:
         raise ConfigError(f"--out {out}: expected at least {MIN_FREE_BYTES // 2**20} MB free on its disk, got {free // 2**20} MB")
     if marker:
         when = time.strftime("%Y-%m-%d %H:%M:%S")
-        (out / MARKER).write_text(f"uncad {command} (PID {os.getpid()}) started writing this folder at {when}; "
-                                  "until this file is gone its reports may be a mix of this run and an earlier one\n")
+        (out / MARKER).write_text(
+            f"uncad {command} (PID {os.getpid()}) started writing this folder at {when}; "
+            "until this file is gone its reports may be a mix of this run and an earlier one\n"
+        )
     return out
 
 

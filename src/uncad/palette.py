@@ -30,5 +30,19 @@ DRIVABLE_EDGE = "#bbbbbb"
 AT_FAULT = "#d62728"  # closed loop: an at-fault collision, an off-road frame
 NOT_AT_FAULT = "#ffbb78"  # closed loop: a collision the ego is not at fault for
 
-__all__ = ["MAP_COLORS", "AGENT_COLORS", "EGO", "CANDIDATE", "SELECTED", "GT", "HISTORY", "DETECTED", "GT_MAP", "GT_BOX",
-           "DRIVABLE", "DRIVABLE_EDGE", "AT_FAULT", "NOT_AT_FAULT"]
+__all__ = [
+    "MAP_COLORS",
+    "AGENT_COLORS",
+    "EGO",
+    "CANDIDATE",
+    "SELECTED",
+    "GT",
+    "HISTORY",
+    "DETECTED",
+    "GT_MAP",
+    "GT_BOX",
+    "DRIVABLE",
+    "DRIVABLE_EDGE",
+    "AT_FAULT",
+    "NOT_AT_FAULT",
+]

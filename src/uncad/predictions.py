@@ -24,10 +24,20 @@ def _shape_check(owner: str, name: str, t: torch.Tensor, ndim: int, last: Option
 
 class _Moveable:
     def to(self, device):
-        return type(self)(**{f.name: (getattr(self, f.name).to(device) if isinstance(getattr(self, f.name), torch.Tensor) else getattr(self, f.name)) for f in fields(self)})
+        return type(self)(
+            **{
+                f.name: (getattr(self, f.name).to(device) if isinstance(getattr(self, f.name), torch.Tensor) else getattr(self, f.name))
+                for f in fields(self)
+            }
+        )
 
     def detach(self):
-        return type(self)(**{f.name: (getattr(self, f.name).detach() if isinstance(getattr(self, f.name), torch.Tensor) else getattr(self, f.name)) for f in fields(self)})
+        return type(self)(
+            **{
+                f.name: (getattr(self, f.name).detach() if isinstance(getattr(self, f.name), torch.Tensor) else getattr(self, f.name))
+                for f in fields(self)
+            }
+        )
 
 
 @dataclass(frozen=True)

@@ -37,8 +37,13 @@ _RATIO_FREE_BYTES = 16 * 1024 * 1024
 
 
 def _kind(mode: int) -> str:
-    for test, name in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
-                       (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a folder")):
+    for test, name in (
+        (stat.S_ISFIFO, "a FIFO"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISSOCK, "a socket"),
+        (stat.S_ISDIR, "a folder"),
+    ):
         if test(mode):
             return name
     return "not a regular file"
@@ -85,8 +90,13 @@ def read_text(path: str | Path, error: Error, max_bytes: int = MAX_JSON_BYTES) -
         raise error("UTF-8 text", str(exc)[:60]) from None
 
 
-def check_npz(path: str | Path, error: Error, max_total: int = MAX_NPZ_BYTES, max_member: int = MAX_NPZ_MEMBER_BYTES,
-              unreadable: str = "a complete numpy .npz archive without pickled objects") -> None:
+def check_npz(
+    path: str | Path,
+    error: Error,
+    max_total: int = MAX_NPZ_BYTES,
+    max_member: int = MAX_NPZ_MEMBER_BYTES,
+    unreadable: str = "a complete numpy .npz archive without pickled objects",
+) -> None:
     """Refuse an ``.npz`` from its zip and ``.npy`` headers alone: too many members, members or
     archive that inflate beyond the limits, ``.npy`` headers whose shape claims more data than the
     member holds (a header claiming 10¹² rows), object arrays. Reads no array data."""
@@ -103,8 +113,10 @@ def check_npz(path: str | Path, error: Error, max_total: int = MAX_NPZ_BYTES, ma
                 if info.file_size > max_member:
                     raise error(f"arrays of at most {max_member} bytes uncompressed", f"{info.filename[:40]}: {info.file_size} bytes")
                 if info.file_size > _RATIO_FREE_BYTES and info.file_size > MAX_NPZ_RATIO * max(1, info.compress_size):
-                    raise error(f"members that inflate at most {MAX_NPZ_RATIO}:1 (a decompression bomb otherwise)",
-                                f"{info.filename[:40]}: {info.compress_size} -> {info.file_size} bytes")
+                    raise error(
+                        f"members that inflate at most {MAX_NPZ_RATIO}:1 (a decompression bomb otherwise)",
+                        f"{info.filename[:40]}: {info.compress_size} -> {info.file_size} bytes",
+                    )
                 if not info.filename.endswith(".npy"):
                     continue
                 with zf.open(info) as fh:
@@ -118,8 +130,11 @@ def check_npz(path: str | Path, error: Error, max_total: int = MAX_NPZ_BYTES, ma
                     raise error("arrays without pickled objects", f"{info.filename[:40]}: dtype {dtype}")
                 need = math.prod(int(x) for x in shape) * dtype.itemsize
                 if need > info.file_size - header_end:
-                    raise error("array headers that match their data", f"{info.filename[:40]}: shape {tuple(shape)} of {dtype} "
-                                f"needs {need} bytes, the member holds {info.file_size - header_end}")
+                    raise error(
+                        "array headers that match their data",
+                        f"{info.filename[:40]}: shape {tuple(shape)} of {dtype} "
+                        f"needs {need} bytes, the member holds {info.file_size - header_end}",
+                    )
     except UncadError:  # our own refusals above (a DataError is a ValueError too)
         raise
     except (zipfile.BadZipFile, zipfile.LargeZipFile, ValueError, OSError, EOFError, NotImplementedError) as exc:
@@ -152,5 +167,14 @@ def atomic_write(path: str | Path, write: Callable[[Path], object], tmp: str | P
             os.unlink(tmp)
 
 
-__all__ = ["atomic_write", "check_regular", "read_bytes", "read_text", "check_npz", "load_npz", "MAX_DATA_FILE_BYTES", "MAX_JSON_BYTES",
-           "MAX_NPZ_BYTES"]
+__all__ = [
+    "atomic_write",
+    "check_regular",
+    "read_bytes",
+    "read_text",
+    "check_npz",
+    "load_npz",
+    "MAX_DATA_FILE_BYTES",
+    "MAX_JSON_BYTES",
+    "MAX_NPZ_BYTES",
+]

@@ -175,13 +175,23 @@ class Scene:
         check_array(o, "agent_valid", self.agent_valid, (a, t), "bool")
         if a:
             _check(
-                bool(np.isin(self.agent_cls, [int(c) for c in AgentClass]).all()), o, "agent_cls", "AgentClass values", np.unique(self.agent_cls)
+                bool(np.isin(self.agent_cls, [int(c) for c in AgentClass]).all()),
+                o,
+                "agent_cls",
+                "AgentClass values",
+                np.unique(self.agent_cls),
             )
             _check(bool((self.agent_size > 0).all()), o, "agent_size", "positive sizes", self.agent_size.min())
         for i, el in enumerate(self.map_elements):
             _check(isinstance(el, MapElement), o, f"map_elements[{i}]", "MapElement", type(el).__name__)
         if self.drivable is not None:
-            _check(getattr(self.drivable, "geom_type", "") in ("Polygon", "MultiPolygon"), o, "drivable", "a shapely Polygon or MultiPolygon", type(self.drivable).__name__)
+            _check(
+                getattr(self.drivable, "geom_type", "") in ("Polygon", "MultiPolygon"),
+                o,
+                "drivable",
+                "a shapely Polygon or MultiPolygon",
+                type(self.drivable).__name__,
+            )
         _check(isinstance(self.metadata, SceneMetadata), o, "metadata", "SceneMetadata", type(self.metadata).__name__)
         _check(self.dt > 0, o, "dt", "positive seconds", self.dt)
 
@@ -289,7 +299,13 @@ class Targets:
         check_array(o, "obstacle_cls", self.obstacle_cls, (tf, k), np.int64)
         check_array(o, "obstacle_mask", self.obstacle_mask, (tf, k), "bool")
         if self.drivable is not None:
-            _check(getattr(self.drivable, "geom_type", "") in ("Polygon", "MultiPolygon"), o, "drivable", "a shapely Polygon or MultiPolygon", type(self.drivable).__name__)
+            _check(
+                getattr(self.drivable, "geom_type", "") in ("Polygon", "MultiPolygon"),
+                o,
+                "drivable",
+                "a shapely Polygon or MultiPolygon",
+                type(self.drivable).__name__,
+            )
         _check(isinstance(self.complete, (bool, np.bool_)), o, "complete", "bool", type(self.complete).__name__)
 
 

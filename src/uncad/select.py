@@ -234,7 +234,9 @@ def _corners(center: torch.Tensor, yaw: torch.Tensor, length: torch.Tensor, widt
     return torch.stack([c * lx - s * ly + center[..., :1], s * lx + c * ly + center[..., 1:]], -1)
 
 
-def _corners_inside(corners: torch.Tensor, center: torch.Tensor, yaw: torch.Tensor, length: torch.Tensor, width: torch.Tensor) -> torch.Tensor:
+def _corners_inside(
+    corners: torch.Tensor, center: torch.Tensor, yaw: torch.Tensor, length: torch.Tensor, width: torch.Tensor
+) -> torch.Tensor:
     """Whether any of ``corners [..., 4, 2]`` lies in the box (edges included) -> ``[...]``."""
     rel = corners - center.unsqueeze(-2)
     c, s = torch.cos(yaw).unsqueeze(-1), torch.sin(yaw).unsqueeze(-1)
@@ -246,7 +248,9 @@ def _corners_inside(corners: torch.Tensor, center: torch.Tensor, yaw: torch.Tens
 
 def _boxes_touch(c1, yaw1, len1, wid1, c2, yaw2, len2, wid2) -> torch.Tensor:
     """Oriented boxes overlap (a corner of either inside the other, edges included) -> ``[...]``."""
-    return _corners_inside(_corners(c1, yaw1, len1, wid1), c2, yaw2, len2, wid2) | _corners_inside(_corners(c2, yaw2, len2, wid2), c1, yaw1, len1, wid1)
+    return _corners_inside(_corners(c1, yaw1, len1, wid1), c2, yaw2, len2, wid2) | _corners_inside(
+        _corners(c2, yaw2, len2, wid2), c1, yaw1, len1, wid1
+    )
 
 
 def _segments_cross(a0: torch.Tensor, a1: torch.Tensor, b0: torch.Tensor, b1: torch.Tensor) -> torch.Tensor:
@@ -445,7 +449,9 @@ def select_trajectory(
     bd_min = torch.full((B, N), math.inf, dtype=dt, device=dev)
     if config.use_uncertainty or config.use_boundary:
         if map_pred is None:
-            raise ContractError("select_trajectory.map_pred: expected a MapPrediction when use_uncertainty or use_boundary is set, got None")
+            raise ContractError(
+                "select_trajectory.map_pred: expected a MapPrediction when use_uncertainty or use_boundary is set, got None"
+            )
         _check("map_pred.points", map_pred.points, (B, None, None, 2))
         if map_mask is not None:
             _check("map_mask", map_mask, tuple(map_pred.points.shape[:2]))
@@ -456,7 +462,9 @@ def select_trajectory(
             scale = None
             if config.use_uncertainty:
                 if map_pred.scale is None:
-                    raise ContractError("select_trajectory.map_pred.scale: expected Laplace scales for use_uncertainty=True, got None (use a config with use_uncertainty=False)")
+                    raise ContractError(
+                        "select_trajectory.map_pred.scale: expected Laplace scales for use_uncertainty=True, got None (use a config with use_uncertainty=False)"
+                    )
                 scale = map_pred.scale.to(dt)
                 if not (scale[keep] > 0).all() or not torch.isfinite(scale[keep]).all():
                     raise ContractError("select_trajectory.map_pred.scale: expected finite scales > 0 on kept boundary elements")

@@ -84,9 +84,13 @@ SelectionConfig = dataclasses.make_dataclass(
     [("rule", str, dataclasses.field(default="own"))]
     + [(name, Optional[tp], dataclasses.field(default=None)) for name, tp in _UCAS_TYPES.items()],
     frozen=True,
-    namespace={"__post_init__": _post_init, "changes": _changes, "merged": _merged,
-               "__doc__": "The ``selection`` section: ``rule`` (own | top | cas | ucas) and any UCASConfig field "
-                          "(None = keep the planner's value). See :mod:`uncad.selection`."},
+    namespace={
+        "__post_init__": _post_init,
+        "changes": _changes,
+        "merged": _merged,
+        "__doc__": "The ``selection`` section: ``rule`` (own | top | cas | ucas) and any UCASConfig field "
+        "(None = keep the planner's value). See :mod:`uncad.selection`.",
+    },
 )
 SelectionConfig.__module__ = __name__  # make_dataclass's ``module=`` needs Python 3.12
 
@@ -131,8 +135,10 @@ def apply_selection(planner: Any, selection: Optional[SelectionConfig]) -> Optio
     cfg = resolve_selection(planner.family, own_rule(planner.config), merged)
     if cfg.use_uncertainty and not getattr(planner.config, "mue", False):
         key = "rule" if merged.use_uncertainty is None else "use_uncertainty"
-        raise ConfigError(f"selection.{key}: the uncertain-area check (UCAS) needs the MUE Laplace scale b; "
-                          f"{getattr(planner, 'name', 'this model')} has mue=False (use rule=cas or rule=top)")
+        raise ConfigError(
+            f"selection.{key}: the uncertain-area check (UCAS) needs the MUE Laplace scale b; "
+            f"{getattr(planner, 'name', 'this model')} has mue=False (use rule=cas or rule=top)"
+        )
     planner.selection = merged
     return cfg
 
@@ -184,12 +190,20 @@ def load_selection(path: str = "", items: Sequence[str] = ()) -> SelectionConfig
 def add_selection_arguments(parser: argparse.ArgumentParser) -> None:
     """The flag form every evaluating command shares: ``--selection KEY=VALUE`` and ``--selection-config FILE``."""
     keys = ", ".join(_UCAS_TYPES)
-    parser.add_argument("--selection", action="append", default=[], metavar="KEY=VALUE",
-                        help="plan selection, repeatable: rule=own|top|cas|ucas (own = the checkpoint's; `--selection top` is short "
-                        f"for rule=top; ucas needs a MUE model) or any UCAS threshold ({keys}); docs/ucas.md")
-    parser.add_argument("--selection-config", default="", metavar="FILE",
-                        help="YAML with a `selection:` section (e.g. a training config) or a mapping of the same keys; "
-                        "--selection flags apply on top")
+    parser.add_argument(
+        "--selection",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="plan selection, repeatable: rule=own|top|cas|ucas (own = the checkpoint's; `--selection top` is short "
+        f"for rule=top; ucas needs a MUE model) or any UCAS threshold ({keys}); docs/ucas.md",
+    )
+    parser.add_argument(
+        "--selection-config",
+        default="",
+        metavar="FILE",
+        help="YAML with a `selection:` section (e.g. a training config) or a mapping of the same keys; " "--selection flags apply on top",
+    )
 
 
 def selection_from_args(args: argparse.Namespace) -> SelectionConfig:
@@ -197,6 +211,20 @@ def selection_from_args(args: argparse.Namespace) -> SelectionConfig:
     return load_selection(getattr(args, "selection_config", ""), getattr(args, "selection", ()) or ())
 
 
-__all__ = ["SELECTION_RULES", "CHECKS", "LEGACY_MODEL_KEYS", "PLANNER_DEFAULTS", "SelectionConfig", "own_rule", "resolve_selection", "effective_rule",
-           "apply_selection", "selection_record", "selection_label", "checkpoint_selection", "load_selection",
-           "add_selection_arguments", "selection_from_args"]
+__all__ = [
+    "SELECTION_RULES",
+    "CHECKS",
+    "LEGACY_MODEL_KEYS",
+    "PLANNER_DEFAULTS",
+    "SelectionConfig",
+    "own_rule",
+    "resolve_selection",
+    "effective_rule",
+    "apply_selection",
+    "selection_record",
+    "selection_label",
+    "checkpoint_selection",
+    "load_selection",
+    "add_selection_arguments",
+    "selection_from_args",
+]

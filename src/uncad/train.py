@@ -142,8 +142,12 @@ class TrainConfig:
             ("schedule.epochs", self.schedule.epochs, self.schedule.epochs >= 0, "an integer >= 0"),
             ("schedule.max_steps", self.schedule.max_steps, self.schedule.max_steps >= 0, "an integer >= 0 (0 = use epochs)"),
             ("checkpoint.every_steps", self.checkpoint.every_steps, self.checkpoint.every_steps >= 0, "an integer >= 0 (0 = each epoch)"),
-            ("checkpoint.keep_last", self.checkpoint.keep_last, self.checkpoint.keep_last >= 1,
-             "an integer >= 1 (the last checkpoint is always kept)"),
+            (
+                "checkpoint.keep_last",
+                self.checkpoint.keep_last,
+                self.checkpoint.keep_last >= 1,
+                "an integer >= 1 (the last checkpoint is always kept)",
+            ),
             ("checkpoint.keep_best", self.checkpoint.keep_best, self.checkpoint.keep_best >= 0, "an integer >= 0"),
             ("log.every_steps", self.log.every_steps, self.log.every_steps >= 1, "an integer >= 1"),
             ("threads", self.threads, self.threads >= 0, "an integer >= 0 (0 = torch's default)"),
@@ -189,7 +193,7 @@ class _SkipSampler(Sampler):
         self.inner, self.skip = inner, skip
 
     def __iter__(self) -> Iterator[int]:
-        return iter(list(self.inner)[self.skip:])
+        return iter(list(self.inner)[self.skip :])
 
     def __len__(self) -> int:
         return max(0, len(self.inner) - self.skip)
@@ -278,7 +282,9 @@ def _scalars(losses: dict) -> dict[str, float]:
 
 
 @torch.no_grad()
-def validate(model: torch.nn.Module, dataset: Dataset, batch_size: int, device: torch.device, info: DistInfo, amp_dtype=None) -> dict[str, float]:
+def validate(
+    model: torch.nn.Module, dataset: Dataset, batch_size: int, device: torch.device, info: DistInfo, amp_dtype=None
+) -> dict[str, float]:
     """Mean loss terms and the plan's L2 (metres, over valid steps of the selected trajectory)
     over ``dataset`` (sharded across ranks, reduced), keys prefixed ``val/``."""
     planner = model
@@ -386,16 +392,19 @@ def train(
             if held and overwrite:
                 ck.clear_run(cfg.run_dir)
             elif held and not resume:
-                raise ConfigError(f"{cfg.run_dir}: already holds a run ({held}); pass --resume to continue it or --overwrite "
-                                  "to replace it (or choose another name=...)")
+                raise ConfigError(
+                    f"{cfg.run_dir}: already holds a run ({held}); pass --resume to continue it or --overwrite "
+                    "to replace it (or choose another name=...)"
+                )
         return _train(cfg, resume=resume, train_set=train_set, val_set=val_set, stop_at_step=stop_at_step)
     finally:
         if lock is not None:
             lock.release()
 
 
-def _train(cfg: TrainConfig, *, resume: bool, train_set: Optional[Dataset], val_set: Optional[Dataset],
-           stop_at_step: Optional[int]) -> TrainResult:
+def _train(
+    cfg: TrainConfig, *, resume: bool, train_set: Optional[Dataset], val_set: Optional[Dataset], stop_at_step: Optional[int]
+) -> TrainResult:
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     info = setup_distributed(torch.device("cuda" if cfg.device != "cpu" and torch.cuda.is_available() else "cpu"))
@@ -426,7 +435,9 @@ def _train(cfg: TrainConfig, *, resume: bool, train_set: Optional[Dataset], val_
         raise ConfigError(f"data.batch_size: {cfg.data.batch_size} is larger than the {per_rank} training samples per process")
     total = cfg.schedule.max_steps if cfg.schedule.max_steps > 0 else cfg.schedule.epochs * steps_per_epoch
     if total < 1:
-        raise ConfigError(f"schedule: expected epochs >= 1 or max_steps >= 1, got epochs={cfg.schedule.epochs}, max_steps={cfg.schedule.max_steps}")
+        raise ConfigError(
+            f"schedule: expected epochs >= 1 or max_steps >= 1, got epochs={cfg.schedule.epochs}, max_steps={cfg.schedule.max_steps}"
+        )
 
     decay, no_decay = [], []
     for n_, p in model.named_parameters():
@@ -437,9 +448,7 @@ def _train(cfg: TrainConfig, *, resume: bool, train_set: Optional[Dataset], val_
         lr=cfg.optim.lr,
         betas=cfg.optim.betas,
     )
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: lr_factor(s, cfg.optim.warmup_steps, total, cfg.optim.min_lr_ratio)
-    )
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg.optim.warmup_steps, total, cfg.optim.min_lr_ratio))
     amp_dtype = None
     if cfg.amp and device.type == "cuda":
         amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
@@ -452,14 +461,18 @@ def _train(cfg: TrainConfig, *, resume: bool, train_set: Optional[Dataset], val_
         state = ck.load_training_state(latest, optimizer, scheduler, scaler)
         step = int(state["step"])
     else:
-        prior_info = _init_anchors(model, cfg.model.anchors, train_set, mirror=float(cfg.data.augment.get("mirror_prob", 0.0)) > 0, seed=cfg.seed)
+        prior_info = _init_anchors(
+            model, cfg.model.anchors, train_set, mirror=float(cfg.data.augment.get("mirror_prob", 0.0)) > 0, seed=cfg.seed
+        )
         if prior_info and info.main:
             print(f"plan priors: {json.dumps(prior_info)}", flush=True)
 
     manager = None
     logf = tb = None
     if info.main:
-        manager = ck.CheckpointManager(run_dir, cfg.checkpoint.keep_last, cfg.checkpoint.keep_best, cfg.checkpoint.metric, cfg.checkpoint.mode)
+        manager = ck.CheckpointManager(
+            run_dir, cfg.checkpoint.keep_last, cfg.checkpoint.keep_best, cfg.checkpoint.metric, cfg.checkpoint.mode
+        )
         dump_yaml(cfg, run_dir / "config.yaml")
         log_path = run_dir / "metrics.jsonl"
         if latest is not None:
@@ -472,7 +485,9 @@ def _train(cfg: TrainConfig, *, resume: bool, train_set: Optional[Dataset], val_
     if info.world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
 
-        net: torch.nn.Module = DDP(_LossStep(model), device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=cfg.ddp_find_unused)
+        net: torch.nn.Module = DDP(
+            _LossStep(model), device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=cfg.ddp_find_unused
+        )
     else:
         net = _LossStep(model)
     model.train()
@@ -519,7 +534,13 @@ def _train(cfg: TrainConfig, *, resume: bool, train_set: Optional[Dataset], val_
                 scal = _scalars(losses)
                 bar.update(1)
                 if step % cfg.log.every_steps == 0 or step == end:
-                    row = {"step": step, "epoch": epoch, "lr": scheduler.get_last_lr()[0], "grad_norm": float(gnorm), **{f"train/{k}": v for k, v in scal.items()}}
+                    row = {
+                        "step": step,
+                        "epoch": epoch,
+                        "lr": scheduler.get_last_lr()[0],
+                        "grad_norm": float(gnorm),
+                        **{f"train/{k}": v for k, v in scal.items()},
+                    }
                     row["samples_per_s"] = seen / max(1e-9, time.perf_counter() - t0)
                     logf.write(json.dumps(row) + "\n")
                     logf.flush()
@@ -529,7 +550,9 @@ def _train(cfg: TrainConfig, *, resume: bool, train_set: Optional[Dataset], val_
                             if k not in ("step", "epoch"):
                                 tb.add_scalar(k, v, step)
             if step % ckpt_every == 0 or step == total:
-                metrics = validate(model, val_set, cfg.data.batch_size, device, info, amp_dtype) if val_set is not None and len(val_set) else {}
+                metrics = (
+                    validate(model, val_set, cfg.data.batch_size, device, info, amp_dtype) if val_set is not None and len(val_set) else {}
+                )
                 if info.main:
                     if metrics:
                         logf.write(json.dumps({"step": step, **metrics}) + "\n")
@@ -538,8 +561,15 @@ def _train(cfg: TrainConfig, *, resume: bool, train_set: Optional[Dataset], val_
                             for k, v in metrics.items():
                                 tb.add_scalar(k, v, step)
                     last_ck = manager.save(
-                        model, identity, step=step, epoch=step // steps_per_epoch, metrics=metrics, config=resolved,
-                        optimizer=optimizer, scheduler=scheduler, scaler=scaler,
+                        model,
+                        identity,
+                        step=step,
+                        epoch=step // steps_per_epoch,
+                        metrics=metrics,
+                        config=resolved,
+                        optimizer=optimizer,
+                        scheduler=scheduler,
+                        scaler=scaler,
                     )
                 _barrier(info)
             if step >= end:
@@ -582,12 +612,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("config", help="YAML config (see configs/)")
     p.add_argument("overrides", nargs="*", help="key.sub=value overrides")
     p.add_argument("--resume", action="store_true", help="continue from the run's latest complete checkpoint")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace the run already in the run folder (its checkpoints, log and events are removed first)")
-    p.add_argument("--allow-custom-model", action="store_true",
-                   help="let model.name be your own package.module:factory (imported and called; off by default)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the run already in the run folder (its checkpoints, log and events are removed first)",
+    )
+    p.add_argument(
+        "--allow-custom-model",
+        action="store_true",
+        help="let model.name be your own package.module:factory (imported and called; off by default)",
+    )
     p.add_argument("--stop-at-step", type=int, default=None, help="stop after this global step (the schedule stays that of the full run)")
     p.set_defaults(func=_cmd_train)
 
 
-__all__ = ["TrainConfig", "ModelSection", "DataSection", "OptimSection", "ScheduleSection", "CheckpointSection", "LogSection", "train", "validate", "build_model", "lr_factor", "TrainResult"]
+__all__ = [
+    "TrainConfig",
+    "ModelSection",
+    "DataSection",
+    "OptimSection",
+    "ScheduleSection",
+    "CheckpointSection",
+    "LogSection",
+    "train",
+    "validate",
+    "build_model",
+    "lr_factor",
+    "TrainResult",
+]

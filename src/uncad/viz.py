@@ -17,7 +17,6 @@ from .palette import AGENT_COLORS, MAP_COLORS
 from .sim.perception import Channel, PerceptionConfig
 
 
-
 def _uv(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Ego (x, y) -> plot (horizontal, vertical) = (y, x); the horizontal axis is reversed."""
     p = np.asarray(xy, dtype=np.float64)
@@ -89,7 +88,16 @@ def draw_ego(ax, color: str = palette.EGO) -> None:
 
 def draw_raster_channel(ax, image: np.ndarray, x_range=ROI_X, y_range=ROI_Y, title: str | None = None, **kw) -> None:
     """One raster channel ``[H, W]`` (row 0 = front, column 0 = left) on BEV axes, aligned in metres."""
-    ax.imshow(image, extent=(y_range[1], y_range[0], x_range[0], x_range[1]), origin="upper", vmin=0.0, vmax=1.0, cmap=kw.pop("cmap", "gray"), interpolation="nearest", **kw)
+    ax.imshow(
+        image,
+        extent=(y_range[1], y_range[0], x_range[0], x_range[1]),
+        origin="upper",
+        vmin=0.0,
+        vmax=1.0,
+        cmap=kw.pop("cmap", "gray"),
+        interpolation="nearest",
+        **kw,
+    )
     setup_bev_axes(ax, x_range, y_range, title)
 
 

@@ -40,7 +40,9 @@ def rollout_figure(scene: Scene, rollout: Rollout, path: str | Path, title: str 
     """
     missing = [k for k in ROW_KEYS if k not in metrics]
     if missing:
-        raise ContractError(f"rollout_figure metrics: expected a scene_metrics row with {', '.join(ROW_KEYS)}, missing {', '.join(missing)}")
+        raise ContractError(
+            f"rollout_figure metrics: expected a scene_metrics row with {', '.join(ROW_KEYS)}, missing {', '.join(missing)}"
+        )
     if metrics["scene_id"] != rollout.scene_id:
         raise ContractError(f"rollout_figure metrics: expected the row of scene {rollout.scene_id!r}, got {metrics['scene_id']!r}")
     import matplotlib
@@ -50,7 +52,9 @@ def rollout_figure(scene: Scene, rollout: Rollout, path: str | Path, title: str 
     from matplotlib.patches import Ellipse
 
     snaps = rollout.snapshots
-    fig, axes = plt.subplots(1, 1 + len(snaps), figsize=(3.4 * (2 + len(snaps)), 5.6), squeeze=False, gridspec_kw=dict(width_ratios=[2.0] + [1.0] * len(snaps)))
+    fig, axes = plt.subplots(
+        1, 1 + len(snaps), figsize=(3.4 * (2 + len(snaps)), 5.6), squeeze=False, gridspec_kw=dict(width_ratios=[2.0] + [1.0] * len(snaps))
+    )
     ax = axes[0, 0]
     ego = rollout.ego
     lo, hi = ego[:, :2].min(0) - 25, ego[:, :2].max(0) + 25
@@ -65,8 +69,16 @@ def rollout_figure(scene: Scene, rollout: Rollout, path: str | Path, title: str 
                 continue
             rings = [np.asarray(poly.exterior.coords)] + [np.asarray(r.coords) for r in poly.interiors]
             codes = np.concatenate([[MPath.MOVETO] + [MPath.LINETO] * (len(r) - 2) + [MPath.CLOSEPOLY] for r in rings])
-            ax.add_patch(PathPatch(MPath(np.concatenate(rings)[:, :2], codes), facecolor=palette.DRIVABLE, edgecolor=palette.DRIVABLE_EDGE, lw=0.5, zorder=0))
-    ax.plot(*scene.ego_xy[rollout.frames[0]:].T, color=palette.GT, ls="--", lw=1.5, label="expert (log)", zorder=2)
+            ax.add_patch(
+                PathPatch(
+                    MPath(np.concatenate(rings)[:, :2], codes),
+                    facecolor=palette.DRIVABLE,
+                    edgecolor=palette.DRIVABLE_EDGE,
+                    lw=0.5,
+                    zorder=0,
+                )
+            )
+    ax.plot(*scene.ego_xy[rollout.frames[0] :].T, color=palette.GT, ls="--", lw=1.5, label="expert (log)", zorder=2)
     sc = ax.scatter(ego[:, 0], ego[:, 1], c=ego[:, 3], s=4, cmap="viridis", zorder=3, label="simulated")
     fig.colorbar(sc, ax=ax, fraction=0.04, label="speed (m/s)")
     m = metrics
@@ -88,7 +100,9 @@ def rollout_figure(scene: Scene, rollout: Rollout, path: str | Path, title: str 
         j = f - int(rollout.frames[0])
         pose = ego[j, :3]
         to_ego = lambda p: world_to_local(p, pose[:2], float(pose[2]))  # noqa: E731
-        setup_bev_axes(ax, title=f"t = {(f - rollout.frames[0]) * scene.dt:.1f} s, command {['RIGHT', 'LEFT', 'STRAIGHT'][int(rollout.commands[pi])]}")
+        setup_bev_axes(
+            ax, title=f"t = {(f - rollout.frames[0]) * scene.dt:.1f} s, command {['RIGHT', 'LEFT', 'STRAIGHT'][int(rollout.commands[pi])]}"
+        )
         if scene.drivable is not None:
             patch = shapely.Point(pose[:2]).buffer(45.0)
             draw_drivable(ax, shapely.transform(shapely.intersection(scene.drivable, patch), to_ego))
@@ -100,14 +114,20 @@ def rollout_figure(scene: Scene, rollout: Rollout, path: str | Path, title: str 
                 for mi in np.flatnonzero(keep & (cls != int(MapClass.PED_CROSSING))):
                     for (px, py), (bx, by) in zip(step.map_points[0, mi], step.map_scale[0, mi]):
                         # Plot axes are (y reversed, x): the ellipse's width is b_y, its height b_x.
-                        ax.add_patch(Ellipse((py, px), 2 * by, 2 * bx, fill=False, ec=MAP_COLORS[MapClass(int(cls[mi]))], lw=0.4, alpha=0.6))
+                        ax.add_patch(
+                            Ellipse((py, px), 2 * by, 2 * bx, fill=False, ec=MAP_COLORS[MapClass(int(cls[mi]))], lw=0.4, alpha=0.6)
+                        )
         if step.agent_boxes is not None:
             good = step.agent_scores[0] >= score_min
             draw_boxes(ax, step.agent_boxes[0][good], color=palette.DETECTED, fill_alpha=0.25)
         v = rollout.agent_valid[:, j]
         if v.any():
             local = to_ego(rollout.agent_xy[v, j])
-            draw_boxes(ax, np.concatenate([local, wrap_angle(rollout.agent_yaw[v, j] - pose[2])[:, None], scene.agent_size[v]], 1), scene.agent_cls[v])
+            draw_boxes(
+                ax,
+                np.concatenate([local, wrap_angle(rollout.agent_yaw[v, j] - pose[2])[:, None], scene.agent_size[v]], 1),
+                scene.agent_cls[v],
+            )
         if step.candidates is not None:
             for cand in step.candidates[0]:
                 draw_trajectory(ax, cand, color=palette.CANDIDATE, lw=0.7, alpha=0.6, markersize=1)

@@ -87,8 +87,18 @@ def draw_panel(ax, sample: Sample, panel: Panel, cfg: FigureConfig = FigureConfi
             u, v = _uv(pts)
             for j in range(len(pts)):
                 # semi-axes b_y (drawn horizontally) and b_x (vertically): the UCAS ellipse
-                ax.add_patch(Ellipse((u[j], v[j]), 2 * panel.map_scale[m, j, 1], 2 * panel.map_scale[m, j, 0],
-                                     fill=False, ec=MAP_COLORS[cls], lw=0.4, alpha=0.6, zorder=3))
+                ax.add_patch(
+                    Ellipse(
+                        (u[j], v[j]),
+                        2 * panel.map_scale[m, j, 1],
+                        2 * panel.map_scale[m, j, 0],
+                        fill=False,
+                        ec=MAP_COLORS[cls],
+                        lw=0.4,
+                        alpha=0.6,
+                        zorder=3,
+                    )
+                )
     for box, score in zip(panel.agent_boxes, panel.agent_scores):
         if score >= cfg.score_min:
             ax.plot(*_uv(_box_outline(box)), color=palette.DETECTED, lw=0.9, zorder=4)
@@ -109,7 +119,9 @@ def draw_panel(ax, sample: Sample, panel: Panel, cfg: FigureConfig = FigureConfi
     ax.set_title(panel.title, fontsize=8)
 
 
-def comparison_figure(sample: Sample, panels: Sequence[Panel], path: str | Path, cfg: FigureConfig = FigureConfig(), note: str = "") -> Path:
+def comparison_figure(
+    sample: Sample, panels: Sequence[Panel], path: str | Path, cfg: FigureConfig = FigureConfig(), note: str = ""
+) -> Path:
     """Save one sample drawn by several planners side by side as a PNG at ``path``."""
     import matplotlib
 
@@ -122,10 +134,19 @@ def comparison_figure(sample: Sample, panels: Sequence[Panel], path: str | Path,
         draw_panel(ax, sample, panel, cfg)
     from matplotlib.lines import Line2D
 
-    legend = [Line2D([], [], color=c, lw=lw, ls=ls, label=t) for c, lw, ls, t in (
-        (EGO_COLOR, 4, "-", "ego"), (CANDIDATE_COLOR, 1, "-", "candidates"), (SELECTED_COLOR, 2, "-", "selected"), (GT_COLOR, 2, "--", "GT"),
-        (MAP_COLORS[int(MapClass.BOUNDARY)], 1, "-", "boundary ± b"), (MAP_COLORS[int(MapClass.DIVIDER)], 1, "-", "divider ± b"),
-        (palette.GT_MAP, 2.5, "-", "GT map"), (palette.DETECTED, 1, "-", "agents"))]
+    legend = [
+        Line2D([], [], color=c, lw=lw, ls=ls, label=t)
+        for c, lw, ls, t in (
+            (EGO_COLOR, 4, "-", "ego"),
+            (CANDIDATE_COLOR, 1, "-", "candidates"),
+            (SELECTED_COLOR, 2, "-", "selected"),
+            (GT_COLOR, 2, "--", "GT"),
+            (MAP_COLORS[int(MapClass.BOUNDARY)], 1, "-", "boundary ± b"),
+            (MAP_COLORS[int(MapClass.DIVIDER)], 1, "-", "divider ± b"),
+            (palette.GT_MAP, 2.5, "-", "GT map"),
+            (palette.DETECTED, 1, "-", "agents"),
+        )
+    ]
     fig.legend(handles=legend, loc="lower center", ncol=4, fontsize=6, frameon=False)
     title = f"{sample.meta.sample_id}  command {Command(int(sample.inputs.command)).name}"
     fig.suptitle(title + (f"\n{note}" if note else ""), fontsize=8)

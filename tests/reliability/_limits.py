@@ -48,10 +48,13 @@ print(json.dumps({{"out": _out, "peak_mb": _peak, "seconds": _dt}}))
 
 def run_limited(body: str, setup: str = "", headroom: int = 1024**3, timeout: float = 300) -> dict:
     """Run ``body`` (after ``setup``) under ``RLIMIT_AS`` = setup's address space + ``headroom``."""
-    code = _HARNESS.format(setup=textwrap.dedent(setup), headroom=int(headroom),
-                           body=textwrap.indent(textwrap.dedent(body), " " * 8))
-    env = {"PYTHONPATH": f"{SRC}{os.pathsep}{TESTS}", "OMP_NUM_THREADS": "1", "PATH": os.environ.get("PATH", "/usr/bin:/bin"),
-           "OPENBLAS_NUM_THREADS": "1"}
+    code = _HARNESS.format(setup=textwrap.dedent(setup), headroom=int(headroom), body=textwrap.indent(textwrap.dedent(body), " " * 8))
+    env = {
+        "PYTHONPATH": f"{SRC}{os.pathsep}{TESTS}",
+        "OMP_NUM_THREADS": "1",
+        "PATH": os.environ.get("PATH", "/usr/bin:/bin"),
+        "OPENBLAS_NUM_THREADS": "1",
+    }
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout, env=env)
     lines = [x for x in proc.stdout.splitlines() if x.startswith("{")]
     if proc.returncode != 0 or not lines:

@@ -46,8 +46,11 @@ def pytest_sessionfinish(session, exitstatus) -> None:
         return
     path = _tally_path(session.config)
     path.parent.mkdir(parents=True, exist_ok=True)
-    doc = {"profile": os.environ.get("HYPOTHESIS_PROFILE", "ci"), "counts": dict(sorted(_TALLY.items())),
-           "bombs": dict(sorted(BOMBS.items()))}
+    doc = {
+        "profile": os.environ.get("HYPOTHESIS_PROFILE", "ci"),
+        "counts": dict(sorted(_TALLY.items())),
+        "bombs": dict(sorted(BOMBS.items())),
+    }
     path.write_text(json.dumps(doc, indent=1))
 
 

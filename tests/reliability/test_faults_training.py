@@ -69,7 +69,12 @@ sys.exit(main(sys.argv[1:]))
 
 def _config(root: Path, name: str) -> TrainConfig:
     return TrainConfig(
-        name=name, out_dir=str(root / "runs"), seed=5, device="cpu", amp=False, threads=1,
+        name=name,
+        out_dir=str(root / "runs"),
+        seed=5,
+        device="cpu",
+        amp=False,
+        threads=1,
         model=ModelSection(name=MODEL, anchors="fit"),
         data=DataSection(train=("procedural:1:0",), val="", batch_size=4, cache_dir=str(root / "cache")),
         optim=OptimSection(lr=2e-3, warmup_steps=2),
@@ -94,7 +99,7 @@ def _losses(run_dir: Path) -> dict[int, float]:
 
 
 def _steps(run_dir: Path) -> list[int]:
-    return [int(p.name[len(ck.STEP_PREFIX):]) for p in ck.list_checkpoints(run_dir)]
+    return [int(p.name[len(ck.STEP_PREFIX) :]) for p in ck.list_checkpoints(run_dir)]
 
 
 def _all_loadable(run_dir: Path, tally) -> None:
@@ -133,8 +138,19 @@ def _no_stray_trainers():
 
 
 def _start(cfg_path: Path, env_extra: dict | None = None) -> subprocess.Popen:
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join([str(REPO / "src"), os.environ.get("PYTHONPATH", "")]), **(env_extra or {}))
-    proc = subprocess.Popen([sys.executable, "-c", WORKER, "train", str(cfg_path), "--resume"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    env = dict(
+        os.environ,
+        OMP_NUM_THREADS="1",
+        PYTHONPATH=os.pathsep.join([str(REPO / "src"), os.environ.get("PYTHONPATH", "")]),
+        **(env_extra or {}),
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WORKER, "train", str(cfg_path), "--resume"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     _STARTED.append(proc)
     return proc
 

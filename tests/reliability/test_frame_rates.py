@@ -22,8 +22,11 @@ def _tests_importable(monkeypatch):
     monkeypatch.syspath_prepend(str(TESTS))
 
 
-@pytest.mark.parametrize("ts", [np.arange(4) * 0.5, np.arange(4) * 0.05, np.array([0.0, 0.1, 0.2, 0.9]), np.array([0.0, 0.1, 0.3, 0.4])],
-                         ids=["2 Hz", "20 Hz", "a 0.7 s gap", "one dropped frame"])
+@pytest.mark.parametrize(
+    "ts",
+    [np.arange(4) * 0.5, np.arange(4) * 0.05, np.array([0.0, 0.1, 0.2, 0.9]), np.array([0.0, 0.1, 0.3, 0.4])],
+    ids=["2 Hz", "20 Hz", "a 0.7 s gap", "one dropped frame"],
+)
 def test_scenarionet_timestamps_not_at_10_hz_are_refused(tmp_path, ts, tally):
     from test_importers import _description
 

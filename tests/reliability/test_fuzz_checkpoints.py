@@ -41,8 +41,16 @@ def saved(tmp_path_factory) -> tuple[Path, dict, dict]:
     net(torch.ones(2, 3)).sum().backward()
     opt.step()
     sched.step()
-    folder = ck.save_checkpoint(tmp_path_factory.mktemp("ck") / "run" / "step-00000007", net, ck.ModelIdentity("seq", "Sequential", {}), step=7, epoch=1,
-                                metrics={"val/l2": 1.5}, optimizer=opt, scheduler=sched)
+    folder = ck.save_checkpoint(
+        tmp_path_factory.mktemp("ck") / "run" / "step-00000007",
+        net,
+        ck.ModelIdentity("seq", "Sequential", {}),
+        step=7,
+        epoch=1,
+        metrics={"val/l2": 1.5},
+        optimizer=opt,
+        scheduler=sched,
+    )
     state = json.loads((folder / ck.STATE_FILE).read_text())
     return folder, state, {k: v.clone() for k, v in net.state_dict().items()}
 
@@ -108,7 +116,11 @@ def test_mutated_state_json_loads_or_refuses(saved, tmp_path_factory, data, tall
     ck.best_checkpoint(work)
 
 
-@given(cuts=st.lists(st.tuples(st.floats(0, 1), st.integers(0, 255)), min_size=1, max_size=6), cut=st.floats(0, 1), which=st.sampled_from([ck.MODEL_FILE, ck.OPTIM_FILE]))
+@given(
+    cuts=st.lists(st.tuples(st.floats(0, 1), st.integers(0, 255)), min_size=1, max_size=6),
+    cut=st.floats(0, 1),
+    which=st.sampled_from([ck.MODEL_FILE, ck.OPTIM_FILE]),
+)
 @fuzz()
 def test_bit_flipped_or_cut_safetensors_load_or_refuse(saved, tmp_path_factory, cuts, cut, which, tally):
     tally["fuzz/checkpoint-safetensors"] += 1

@@ -30,9 +30,26 @@ from ._fuzz import fuzz, polygon_rings, polylines
 N_T = 8
 # Values a broken converter or a hostile file could put where an array or a name belongs.
 HOSTILE_VALUES = [
-    None, "text", 3, -1.5, {}, [], [[1, 2], [3]], np.array([]), np.zeros((0, 2)), np.full((N_T, 2), np.nan),
-    np.full((N_T, 3), np.inf), np.zeros((N_T, 7)), np.zeros((2, 2)), np.array(["a", "b"]), np.full(N_T, 1e308),
-    np.zeros((N_T, 2, 2)), np.ones(N_T) * -1.0, True, b"bytes", np.zeros(N_T, dtype=complex),
+    None,
+    "text",
+    3,
+    -1.5,
+    {},
+    [],
+    [[1, 2], [3]],
+    np.array([]),
+    np.zeros((0, 2)),
+    np.full((N_T, 2), np.nan),
+    np.full((N_T, 3), np.inf),
+    np.zeros((N_T, 7)),
+    np.zeros((2, 2)),
+    np.array(["a", "b"]),
+    np.full(N_T, 1e308),
+    np.zeros((N_T, 2, 2)),
+    np.ones(N_T) * -1.0,
+    True,
+    b"bytes",
+    np.zeros(N_T, dtype=complex),
 ]
 
 
@@ -131,7 +148,9 @@ def test_scenario_description_gives_a_scene_or_data_error(sd, tally):
     features=st.dictionaries(
         st.sampled_from(["boundary_a", "boundary_b", "lane", "edge", "cw", "x"]),
         st.tuples(
-            st.sampled_from(["ROAD_LINE_SOLID_SINGLE_WHITE", "ROAD_LINE_BROKEN_SINGLE_WHITE", "ROAD_EDGE_BOUNDARY", "CROSSWALK", "LANE_SURFACE_STREET"]),
+            st.sampled_from(
+                ["ROAD_LINE_SOLID_SINGLE_WHITE", "ROAD_LINE_BROKEN_SINGLE_WHITE", "ROAD_EDGE_BOUNDARY", "CROSSWALK", "LANE_SURFACE_STREET"]
+            ),
             st.one_of(polylines(min_points=1, max_points=10), polygon_rings()),
         ),
         max_size=6,
@@ -151,7 +170,12 @@ def test_map_features_with_degenerate_geometry(features, tally):
         assert drivable.geom_type in ("Polygon", "MultiPolygon") and drivable.area > 0
 
 
-@given(sd=mutated_description(), protocol=st.integers(2, 5), cut=st.floats(0, 1), flips=st.lists(st.tuples(st.floats(0, 1), st.integers(0, 255)), max_size=4))
+@given(
+    sd=mutated_description(),
+    protocol=st.integers(2, 5),
+    cut=st.floats(0, 1),
+    flips=st.lists(st.tuples(st.floats(0, 1), st.integers(0, 255)), max_size=4),
+)
 @fuzz(1.5)
 def test_pickle_streams_load_or_refuse(sd, protocol, cut, flips, tally):
     """A mutated ScenarioDescription pickled, then truncated and bit-flipped: the allow-list
@@ -190,11 +214,15 @@ def av2_map_doc(draw):
         left, right = draw(polylines(min_points=1, max_points=6)), draw(polylines(min_points=1, max_points=6))
         same = draw(st.booleans())  # adjacent lanes share a boundary: deduplication
         lanes[str(i)] = {
-            "left_lane_boundary": _pts(left), "right_lane_boundary": _pts(left if same else right),
+            "left_lane_boundary": _pts(left),
+            "right_lane_boundary": _pts(left if same else right),
             "left_lane_mark_type": draw(st.sampled_from(["NONE", "SOLID_WHITE", "DASHED_YELLOW"])),
             "right_lane_mark_type": draw(st.sampled_from(["NONE", "SOLID_WHITE", 7])),
         }
-    crossings = {str(i): {"edge1": _pts(draw(polylines(min_points=1, max_points=4))), "edge2": _pts(draw(polylines(min_points=1, max_points=4)))} for i in range(draw(st.integers(0, 2)))}
+    crossings = {
+        str(i): {"edge1": _pts(draw(polylines(min_points=1, max_points=4))), "edge2": _pts(draw(polylines(min_points=1, max_points=4)))}
+        for i in range(draw(st.integers(0, 2)))
+    }
     areas = {str(i): {"area_boundary": _pts(draw(polygon_rings()))} for i in range(draw(st.integers(0, 3)))}
     doc = {"lane_segments": lanes, "pedestrian_crossings": crossings, "drivable_areas": areas}
     if draw(st.booleans()):  # a structural fault: a section of the wrong type, a point without y
@@ -229,17 +257,26 @@ def _av2_tables(n_pose: int, n_sweep: int) -> tuple[dict, dict]:
     t0 = 1_600_000_000_000_000_000
     pose = {
         "timestamp_ns": np.arange(n_pose, dtype=np.int64) * 5_000_000 + t0,
-        "qw": np.ones(n_pose), "qx": np.zeros(n_pose), "qy": np.zeros(n_pose), "qz": np.zeros(n_pose),
-        "tx_m": np.linspace(0, 10, n_pose), "ty_m": np.zeros(n_pose),
+        "qw": np.ones(n_pose),
+        "qx": np.zeros(n_pose),
+        "qy": np.zeros(n_pose),
+        "qz": np.zeros(n_pose),
+        "tx_m": np.linspace(0, 10, n_pose),
+        "ty_m": np.zeros(n_pose),
     }
     sweeps = t0 + np.arange(n_sweep, dtype=np.int64) * 100_000_000
     ann = {
         "timestamp_ns": np.repeat(sweeps, 2),
         "track_uuid": np.array(["ego", "car"] * n_sweep),
         "category": np.array(["EGO_VEHICLE", "REGULAR_VEHICLE"] * n_sweep),
-        "length_m": np.full(2 * n_sweep, 4.5), "width_m": np.full(2 * n_sweep, 1.9),
-        "qw": np.ones(2 * n_sweep), "qx": np.zeros(2 * n_sweep), "qy": np.zeros(2 * n_sweep), "qz": np.zeros(2 * n_sweep),
-        "tx_m": np.tile([0.0, 12.0], n_sweep), "ty_m": np.zeros(2 * n_sweep),
+        "length_m": np.full(2 * n_sweep, 4.5),
+        "width_m": np.full(2 * n_sweep, 1.9),
+        "qw": np.ones(2 * n_sweep),
+        "qx": np.zeros(2 * n_sweep),
+        "qy": np.zeros(2 * n_sweep),
+        "qz": np.zeros(2 * n_sweep),
+        "tx_m": np.tile([0.0, 12.0], n_sweep),
+        "ty_m": np.zeros(2 * n_sweep),
     }
     return pose, ann
 
@@ -249,7 +286,9 @@ COLUMN_FAULTS = ["nan", "inf", "strings", "negative", "duplicate-ts", "drop", "e
 
 @given(
     n_sweep=st.integers(1, 5),
-    faults=st.lists(st.tuples(st.sampled_from(["pose", "ann"]), st.sampled_from(av2.ANNOTATION_COLUMNS), st.sampled_from(COLUMN_FAULTS)), max_size=2),
+    faults=st.lists(
+        st.tuples(st.sampled_from(["pose", "ann"]), st.sampled_from(av2.ANNOTATION_COLUMNS), st.sampled_from(COLUMN_FAULTS)), max_size=2
+    ),
 )
 @fuzz(0.7)
 def test_av2_log_folder_gives_a_scene_or_data_error(n_sweep, faults, scratch, tally):
@@ -265,9 +304,11 @@ def test_av2_log_folder_gives_a_scene_or_data_error(n_sweep, faults, scratch, ta
         if not len(v):  # emptied by an earlier fault
             continue
         if fault == "nan" and v.dtype.kind == "f":
-            v = v.copy(); v[0] = np.nan  # noqa: E702
+            v = v.copy()
+            v[0] = np.nan  # noqa: E702
         elif fault == "inf" and v.dtype.kind == "f":
-            v = v.copy(); v[-1] = np.inf  # noqa: E702
+            v = v.copy()
+            v[-1] = np.inf  # noqa: E702
         elif fault == "strings":
             v = np.array(["x"] * len(v))
         elif fault == "negative" and v.dtype.kind in "fi":
@@ -290,7 +331,9 @@ def test_av2_log_folder_gives_a_scene_or_data_error(n_sweep, faults, scratch, ta
     (log / "map").mkdir(parents=True)
     feather.write_feather(pa.table(pose), log / av2.POSE_FILE)
     feather.write_feather(pa.table(ann), log / "annotations.feather")
-    (log / "map" / "log_map_archive_fuzz____PIT_city_1.json").write_text(json.dumps({"lane_segments": {}, "pedestrian_crossings": {}, "drivable_areas": {}}))
+    (log / "map" / "log_map_archive_fuzz____PIT_city_1.json").write_text(
+        json.dumps({"lane_segments": {}, "pedestrian_crossings": {}, "drivable_areas": {}})
+    )
     try:
         scene = av2.AV2Importer().load(log)
     except DataError as exc:
@@ -312,12 +355,33 @@ def project_scene(scratch) -> Path:
     return real.save_project_scene(scene, scratch / "base" / "scene.json")
 
 
-ARRAY_FAULTS = [np.zeros(0), np.zeros((3, 3)), np.full(5, np.nan), np.array(["a"]), np.zeros((N_T, 2), dtype=np.int8), np.arange(4)[::-1].copy(), np.ones((N_T, N_T, 2))]
+ARRAY_FAULTS = [
+    np.zeros(0),
+    np.zeros((3, 3)),
+    np.full(5, np.nan),
+    np.array(["a"]),
+    np.zeros((N_T, 2), dtype=np.int8),
+    np.arange(4)[::-1].copy(),
+    np.ones((N_T, N_T, 2)),
+]
 
 
 @given(
-    array_faults=st.lists(st.tuples(st.sampled_from(real.SCENE_ARRAYS + real.MAP_ARRAYS), st.sampled_from(range(len(ARRAY_FAULTS)))), max_size=2),
-    json_fault=st.sampled_from([None, ("dt", -1.0), ("dt", "x"), ("agent_ids", ["a"] * 9), ("map_ids", []), ("version", 99), ("metadata", {"source": 1}), ("arrays", "missing.npz")]),
+    array_faults=st.lists(
+        st.tuples(st.sampled_from(real.SCENE_ARRAYS + real.MAP_ARRAYS), st.sampled_from(range(len(ARRAY_FAULTS)))), max_size=2
+    ),
+    json_fault=st.sampled_from(
+        [
+            None,
+            ("dt", -1.0),
+            ("dt", "x"),
+            ("agent_ids", ["a"] * 9),
+            ("map_ids", []),
+            ("version", 99),
+            ("metadata", {"source": 1}),
+            ("arrays", "missing.npz"),
+        ]
+    ),
 )
 @fuzz(0.7)
 def test_project_scene_gives_a_scene_or_data_error(array_faults, json_fault, project_scene, scratch, tally):

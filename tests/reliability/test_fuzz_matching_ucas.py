@@ -115,16 +115,22 @@ def ucas_case(draw):
         logits[:] = 0.0  # all scores tie
     m = draw(st.integers(0, 4))
     pts = np.stack([np.stack([_element(draw) for _ in range(m)]) for _ in range(b)]) if m else np.zeros((b, 0, P, 2))
-    scale = np.array(draw(st.lists(st.sampled_from([1e-5 * 60, 0.05, 0.5, 3.0, 600.0]), min_size=b * m * P * 2, max_size=b * m * P * 2))).reshape(b, m, P, 2)
+    scale = np.array(
+        draw(st.lists(st.sampled_from([1e-5 * 60, 0.05, 0.5, 3.0, 600.0]), min_size=b * m * P * 2, max_size=b * m * P * 2))
+    ).reshape(b, m, P, 2)
     map_logits = np.array(draw(st.lists(st.floats(-10, 10), min_size=b * m * 3, max_size=b * m * 3))).reshape(b, m, 3)
     a = draw(st.integers(0, 3))
     boxes = np.zeros((b, a, 5))
     motion = np.zeros((b, a, 2, t, 2))
     if a:
         on_ego = draw(st.booleans())  # agents exactly on the ego (centre at the origin, same heading)
-        boxes[..., :2] = 0.0 if on_ego else np.array(draw(st.lists(st.floats(-20, 20), min_size=b * a * 2, max_size=b * a * 2))).reshape(b, a, 2)
+        boxes[..., :2] = (
+            0.0 if on_ego else np.array(draw(st.lists(st.floats(-20, 20), min_size=b * a * 2, max_size=b * a * 2))).reshape(b, a, 2)
+        )
         boxes[..., 2] = np.array(draw(st.lists(st.floats(-4, 4), min_size=b * a, max_size=b * a))).reshape(b, a)
-        boxes[..., 3:] = np.array(draw(st.lists(st.sampled_from([0.0, 0.3, 4.5, 12.0]), min_size=b * a * 2, max_size=b * a * 2))).reshape(b, a, 2)
+        boxes[..., 3:] = np.array(draw(st.lists(st.sampled_from([0.0, 0.3, 4.5, 12.0]), min_size=b * a * 2, max_size=b * a * 2))).reshape(
+            b, a, 2
+        )
         motion[:] = boxes[:, :, None, None, :2] + np.linspace(0, 1, t)[None, None, None, :, None] * draw(st.floats(-10, 10))
     agent_logits = np.array(draw(st.lists(st.floats(-5, 5), min_size=b * a * 4, max_size=b * a * 4))).reshape(b, a, 4)
     map_mask = np.array(draw(st.lists(st.booleans(), min_size=b * m, max_size=b * m)), dtype=bool).reshape(b, m)

@@ -36,7 +36,9 @@ def drivable(draw):
     if kind == "hole":
         r = draw(st.floats(3, 60))
         inner = draw(st.floats(0.5, 0.9)) * r
-        return shapely.Polygon([(-r, -r), (r, -r), (r, r), (-r, r)], holes=[[(-inner, -inner), (inner, -inner), (inner, inner), (-inner, inner)]])
+        return shapely.Polygon(
+            [(-r, -r), (r, -r), (r, r), (-r, r)], holes=[[(-inner, -inner), (inner, -inner), (inner, inner), (-inner, inner)]]
+        )
     if kind == "multi":
         parts = [shapely.Polygon(draw(polygon_rings())) for _ in range(draw(st.integers(1, 3)))]
         return shapely.MultiPolygon([p for p in parts if p.geom_type == "Polygon"])
@@ -65,10 +67,16 @@ def planning_case(draw):
     boxes = np.zeros((n, T, k, 5))
     if k:
         on_ego = draw(st.booleans())  # obstacles exactly on the ego's planned positions
-        centres = np.repeat(plans[:, :, None], k, 2) if on_ego else np.array(draw(st.lists(st.floats(-60, 60), min_size=n * T * k * 2, max_size=n * T * k * 2))).reshape(n, T, k, 2)
+        centres = (
+            np.repeat(plans[:, :, None], k, 2)
+            if on_ego
+            else np.array(draw(st.lists(st.floats(-60, 60), min_size=n * T * k * 2, max_size=n * T * k * 2))).reshape(n, T, k, 2)
+        )
         boxes[..., :2] = centres
         boxes[..., 2] = np.array(draw(st.lists(st.floats(-7, 7), min_size=n * T * k, max_size=n * T * k))).reshape(n, T, k)
-        boxes[..., 3:] = np.array(draw(st.lists(st.sampled_from([0.01, 0.5, 4.5, 20.0]), min_size=n * T * k * 2, max_size=n * T * k * 2))).reshape(n, T, k, 2)
+        boxes[..., 3:] = np.array(
+            draw(st.lists(st.sampled_from([0.01, 0.5, 4.5, 20.0]), min_size=n * T * k * 2, max_size=n * T * k * 2))
+        ).reshape(n, T, k, 2)
     cls = np.array(draw(st.lists(st.integers(0, 3), min_size=n * T * k, max_size=n * T * k)), dtype=np.int64).reshape(n, T, k)
     omask = np.array(draw(st.lists(st.booleans(), min_size=n * T * k, max_size=n * T * k)), dtype=bool).reshape(n, T, k)
     complete = np.array(draw(st.lists(st.booleans(), min_size=n, max_size=n)), dtype=bool)
@@ -117,11 +125,18 @@ def map_case(draw):
     b = draw(st.integers(1, 3))
     m = draw(st.integers(0, 5))
     p = 5
-    pts = np.stack([np.stack([_resampled(draw(polylines(min_points=1, max_points=6)), p) for _ in range(m)]) if m else np.zeros((0, p, 2)) for _ in range(b)])
+    pts = np.stack(
+        [
+            np.stack([_resampled(draw(polylines(min_points=1, max_points=6)), p) for _ in range(m)]) if m else np.zeros((0, p, 2))
+            for _ in range(b)
+        ]
+    )
     if m and draw(st.booleans()):
         pts[:] = pts[:, :1]  # every prediction identical
     scores = np.array(draw(st.lists(st.sampled_from([0.0, 0.2, 0.5, 0.9, 1.0]), min_size=b * m * 3, max_size=b * m * 3))).reshape(b, m, 3)
-    scale = np.array(draw(st.lists(st.sampled_from([6e-4, 0.1, 1.0, 600.0]), min_size=b * m * p * 2, max_size=b * m * p * 2))).reshape(b, m, p, 2)
+    scale = np.array(draw(st.lists(st.sampled_from([6e-4, 0.1, 1.0, 600.0]), min_size=b * m * p * 2, max_size=b * m * p * 2))).reshape(
+        b, m, p, 2
+    )
     gts, gcls = [], []
     for _ in range(b):
         g = draw(st.integers(0, 4))
@@ -143,7 +158,7 @@ def test_map_ap_and_calibration_are_bounded(case, tally):
     for c, n_gt in res.num_gt.items():
         v = res.ap_class[c]
         # AP is undefined (NaN, None in JSON) exactly where a class has no GT element
-        assert (np.isnan(v) if n_gt == 0 else 0.0 <= v <= 1.0), (c, n_gt, v)
+        assert np.isnan(v) if n_gt == 0 else 0.0 <= v <= 1.0, (c, n_gt, v)
     cal = calibration(match_points(pts, scale, scores, gts, gcls))
     for c, n in cal.num_points.items():
         assert np.isnan(cal.nll[c]) == (n == 0), c

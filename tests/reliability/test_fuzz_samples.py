@@ -71,16 +71,27 @@ def scenes(draw) -> Scene:
     if dkind == "ring":  # may be a bow-tie (invalid) or zero-area
         drivable = shapely.Polygon(origin + draw(polygon_rings()))
     elif dkind == "hole":
-        drivable = shapely.Polygon(origin + [(-60, -60), (60, -60), (60, 60), (-60, 60)], holes=[origin + [(-5, -5), (5, -5), (5, 5), (-5, 5)]])
+        drivable = shapely.Polygon(
+            origin + [(-60, -60), (60, -60), (60, 60), (-60, 60)], holes=[origin + [(-5, -5), (5, -5), (5, 5), (-5, 5)]]
+        )
     elif dkind == "multi":
         drivable = shapely.MultiPolygon([shapely.Polygon(origin + draw(polygon_rings())) for _ in range(2)])
     elif dkind == "empty":
         drivable = shapely.Polygon()
     return Scene(
-        timestamps=time, ego_xy=ego_xy, ego_yaw=ego_yaw, agent_ids=[f"a{i}" for i in range(a)],
+        timestamps=time,
+        ego_xy=ego_xy,
+        ego_yaw=ego_yaw,
+        agent_ids=[f"a{i}" for i in range(a)],
         agent_cls=np.array(draw(st.lists(st.sampled_from([int(c) for c in AgentClass]), min_size=a, max_size=a)), dtype=np.int64),
-        agent_xy=agent_xy, agent_yaw=np.zeros((a, t)), agent_size=size, agent_vel=np.zeros((a, t, 2)), agent_valid=agent_valid,
-        map_elements=elements, drivable=drivable, metadata=SceneMetadata("fuzz", "fuzz-scene", "test"),
+        agent_xy=agent_xy,
+        agent_yaw=np.zeros((a, t)),
+        agent_size=size,
+        agent_vel=np.zeros((a, t, 2)),
+        agent_valid=agent_valid,
+        map_elements=elements,
+        drivable=drivable,
+        metadata=SceneMetadata("fuzz", "fuzz-scene", "test"),
     )
 
 

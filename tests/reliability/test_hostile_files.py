@@ -148,7 +148,12 @@ def test_code_executing_pickles_are_refused_before_running(name, tmp_path, tally
 
 def test_allowed_content_still_loads(tmp_path):
     """The allow-list is not a deny-all: the data these pickles hold round-trips exactly."""
-    value = {"a": [1, 2.5, "x", b"\x00\xff", (True, None)], "arr": np.arange(6, dtype=np.float32).reshape(2, 3), "s": np.float64(3.5), "set": {1, 2}}
+    value = {
+        "a": [1, 2.5, "x", b"\x00\xff", (True, None)],
+        "arr": np.arange(6, dtype=np.float32).reshape(2, 3),
+        "s": np.float64(3.5),
+        "set": {1, 2},
+    }
     for proto in (0, 2, 4, 5):
         got = safe_loads(pickle.dumps(value, protocol=proto))
         assert got["a"] == value["a"] and got["set"] == value["set"] and got["s"] == 3.5
@@ -264,7 +269,9 @@ BOMBS = {
     "deep-array": "[" * 200_000 + "]" * 200_000,
     "deep-object": '{"a":' * 100_000 + "1" + "}" * 100_000,
     "huge-array-for-object": json.dumps({"lane_segments": [0] * 2_000_000, "pedestrian_crossings": {}, "drivable_areas": {}}),
-    "huge-point-list": json.dumps({"lane_segments": {}, "pedestrian_crossings": {}, "drivable_areas": {"0": {"area_boundary": [{"x": 1.0}] * 500_000}}}),
+    "huge-point-list": json.dumps(
+        {"lane_segments": {}, "pedestrian_crossings": {}, "drivable_areas": {"0": {"area_boundary": [{"x": 1.0}] * 500_000}}}
+    ),
 }
 
 
@@ -504,7 +511,9 @@ def test_yaml_config_bombs_are_refused(bomb, tmp_path, tally):
     from uncad.train import TrainConfig
 
     path = tmp_path / "config.yaml"
-    path.write_text({"billion-laughs": _laughs(9), "deep-nesting": "name: " + "[" * 20_000 + "]" * 20_000, "override-nesting": "name: run\n"}[bomb])
+    path.write_text(
+        {"billion-laughs": _laughs(9), "deep-nesting": "name: " + "[" * 20_000 + "]" * 20_000, "override-nesting": "name: run\n"}[bomb]
+    )
     overrides = ["name=" + "[" * 10_000] if bomb == "override-nesting" else []
     t0 = time.perf_counter()
     with pytest.raises(ConfigError):

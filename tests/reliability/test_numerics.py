@@ -38,10 +38,16 @@ def _empty_gt(sample):
     tf = len(t.ego_future)
     targets = dataclasses.replace(
         t,
-        agent_boxes=np.zeros((0, 5), np.float32), agent_cls=np.zeros(0, np.int64), agent_vel=np.zeros((0, 2), np.float32),
-        agent_future=np.zeros((0, tf, 2), np.float32), agent_future_mask=np.zeros((0, tf), bool),
-        map_points=np.zeros((0, t.map_points.shape[1], 2), np.float32), map_cls=np.zeros(0, np.int64),
-        obstacle_boxes=np.zeros((tf, 0, 5), np.float32), obstacle_cls=np.zeros((tf, 0), np.int64), obstacle_mask=np.zeros((tf, 0), bool),
+        agent_boxes=np.zeros((0, 5), np.float32),
+        agent_cls=np.zeros(0, np.int64),
+        agent_vel=np.zeros((0, 2), np.float32),
+        agent_future=np.zeros((0, tf, 2), np.float32),
+        agent_future_mask=np.zeros((0, tf), bool),
+        map_points=np.zeros((0, t.map_points.shape[1], 2), np.float32),
+        map_cls=np.zeros(0, np.int64),
+        obstacle_boxes=np.zeros((tf, 0, 5), np.float32),
+        obstacle_cls=np.zeros((tf, 0), np.int64),
+        obstacle_mask=np.zeros((tf, 0), bool),
     )
     return dataclasses.replace(sample, targets=targets)
 
@@ -82,7 +88,9 @@ def _assert_finite(model, result, what: str) -> None:
 
 
 @pytest.mark.parametrize("name", MODELS)
-@pytest.mark.parametrize("case", ["pinned-low", "pinned-high", "empty-gt", "empty-gt-pinned-low", "huge-errors", "bf16", "bf16-empty-gt-pinned-high"])
+@pytest.mark.parametrize(
+    "case", ["pinned-low", "pinned-high", "empty-gt", "empty-gt-pinned-low", "huge-errors", "bf16", "bf16-empty-gt-pinned-high"]
+)
 def test_training_step_stays_finite(name, case, samples, tally):
     torch.manual_seed(0)
     torch.set_num_threads(1)

@@ -51,8 +51,11 @@ class _Strided1(_Strided):
 
 def _scenario(position, heading, valid, tracks: int = 50) -> dict:
     state = {"position": position, "heading": heading, "velocity": position, "valid": valid, "length": heading, "width": heading}
-    return {"metadata": {"sdc_id": "ego"}, "map_features": {},
-            "tracks": {"ego": {"type": "VEHICLE", "state": state}, **{f"a{i}": {"type": "VEHICLE", "state": state} for i in range(tracks)}}}
+    return {
+        "metadata": {"sdc_id": "ego"},
+        "map_features": {},
+        "tracks": {"ego": {"type": "VEHICLE", "state": state}, **{f"a{i}": {"type": "VEHICLE", "state": state} for i in range(tracks)}},
+    }
 
 
 def _stride_pickle() -> bytes:
@@ -101,12 +104,16 @@ PICKLES = {
 def test_pickle_bombs_are_refused_under_a_memory_limit(tmp_path, name, tally):
     path = tmp_path / "scenario.pkl"
     path.write_bytes(PICKLES[name]())
-    res = run_limited(f"""
+    res = run_limited(
+        f"""
         try:
             ScenarioNetImporter().load(Path({str(path)!r}))
         except DataError as exc:
             print("REFUSED", exc)
-    """, setup=SETUP, headroom=GIB)
+    """,
+        setup=SETUP,
+        headroom=GIB,
+    )
     assert res["out"].startswith("REFUSED") and "\n" not in res["out"].strip(), res
     assert res["seconds"] < 10 and res["peak_mb"] < 300, res
     record_bomb(f"{name} ({path.stat().st_size} B)", res)
@@ -135,8 +142,12 @@ SPECIALS = [
     ("checkpoint path that is a FIFO", _fifo, "ck", "checkpoint.read_state(Path({p!r}))"),
     ("checkpoint path linked to /dev/zero", _zero_link, "ck", "checkpoint.read_state(Path({p!r}))"),
     ("state.json that is a FIFO", lambda d, n: _fifo(_ck_dir(d), "state.json").parent, "ck", "checkpoint.read_state(Path({p!r}))"),
-    ("model.safetensors linked to /dev/zero", lambda d, n: _zero_link(_ck_dir(d), "model.safetensors").parent, "ck",
-     "checkpoint.read_header(Path({p!r}) / 'model.safetensors')"),
+    (
+        "model.safetensors linked to /dev/zero",
+        lambda d, n: _zero_link(_ck_dir(d), "model.safetensors").parent,
+        "ck",
+        "checkpoint.read_header(Path({p!r}) / 'model.safetensors')",
+    ),
 ]
 
 
@@ -212,12 +223,16 @@ def _huge_header(path: Path) -> None:
 def test_npz_bombs_are_refused_from_their_headers(tmp_path, kind, tally):
     path = tmp_path / "pred.npz"
     (_deflate_bomb(path, 1.5) if kind.startswith("deflate") else _huge_header(path))
-    res = run_limited(f"""
+    res = run_limited(
+        f"""
         try:
             evaluate.load_predictions(Path({str(path)!r}))
         except DataError as exc:
             print("REFUSED", exc)
-    """, setup=SETUP, headroom=GIB)
+    """,
+        setup=SETUP,
+        headroom=GIB,
+    )
     want = "inflate at most" if kind.startswith("deflate") else "headers that match"
     assert res["out"].startswith("REFUSED") and want in res["out"], res
     assert res["seconds"] < 5 and res["peak_mb"] < 100, res
@@ -229,10 +244,19 @@ def test_genuine_files_still_load(tmp_path):
     """The limits leave real data alone: a ScenarioNet-shaped pickle (91 frames, 200 tracks) and
     a prediction file of 20 000 plans compressed."""
     t = 91
-    st = {"position": np.zeros((t, 3), np.float32) + np.arange(t)[:, None], "heading": np.zeros(t, np.float32),
-          "velocity": np.zeros((t, 2), np.float32), "valid": np.ones(t, bool), "length": np.full(t, 4.0), "width": np.full(t, 2.0)}
-    sd = {"metadata": {"sdc_id": "ego", "ts": np.arange(t) * 0.1}, "map_features": {},
-          "tracks": {"ego": {"type": "VEHICLE", "state": st}, **{f"a{i}": {"type": "VEHICLE", "state": st} for i in range(200)}}}
+    st = {
+        "position": np.zeros((t, 3), np.float32) + np.arange(t)[:, None],
+        "heading": np.zeros(t, np.float32),
+        "velocity": np.zeros((t, 2), np.float32),
+        "valid": np.ones(t, bool),
+        "length": np.full(t, 4.0),
+        "width": np.full(t, 2.0),
+    }
+    sd = {
+        "metadata": {"sdc_id": "ego", "ts": np.arange(t) * 0.1},
+        "map_features": {},
+        "tracks": {"ego": {"type": "VEHICLE", "state": st}, **{f"a{i}": {"type": "VEHICLE", "state": st} for i in range(200)}},
+    }
     p = tmp_path / "s.pkl"
     p.write_bytes(pickle.dumps(sd, protocol=4))
     from uncad.data.scenarionet import ScenarioNetImporter

@@ -118,7 +118,8 @@ def test_two_trainers_started_together_one_runs_one_is_refused(tmp_path, tally):
     """The issue's case: two ``uncad train`` processes on one folder both exited 0 and one run's
     checkpoints and log were gone. Now one trains, the other exits 2 with one line."""
     cfg = tmp_path / "c.yaml"
-    cfg.write_text(textwrap.dedent(f"""
+    cfg.write_text(
+        textwrap.dedent(f"""
         name: run
         out_dir: {tmp_path}
         seed: 3
@@ -129,10 +130,15 @@ def test_two_trainers_started_together_one_runs_one_is_refused(tmp_path, tally):
         schedule: {{epochs: 3}}
         checkpoint: {{every_steps: 4, keep_last: 2, keep_best: 1, metric: val/l2}}
         log: {{every_steps: 1, tensorboard: false, progress: false}}
-    """))
+    """)
+    )
     env = {**os.environ, "PYTHONPATH": f"{SRC}{os.pathsep}{TESTS}", "OMP_NUM_THREADS": "1"}
-    procs = [subprocess.Popen([sys.executable, "-m", "uncad.cli", "train", str(cfg)], env=env, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "uncad.cli", "train", str(cfg)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        for _ in range(2)
+    ]
     outs = [p.communicate(timeout=240) for p in procs]
     codes = sorted(p.returncode for p in procs)
     text = "".join(o + e for o, e in outs)
@@ -150,8 +156,15 @@ def _net() -> torch.nn.Module:
 IDENT = ck.ModelIdentity("lin", "Linear", {})
 
 
-ROTS = [b"\x00\xff garbage", b'{"format": "uncad-checkpoint/1", "metrics": [', b'{"metrics": {"val/l2": 1e999}}', b"[" * 100_000,
-        b'{"metrics": {"val/l2": 123456789012345678901234567890}}', b'{"metrics": "x"}', b""]
+ROTS = [
+    b"\x00\xff garbage",
+    b'{"format": "uncad-checkpoint/1", "metrics": [',
+    b'{"metrics": {"val/l2": 1e999}}',
+    b"[" * 100_000,
+    b'{"metrics": {"val/l2": 123456789012345678901234567890}}',
+    b'{"metrics": "x"}',
+    b"",
+]
 
 
 @pytest.mark.parametrize("rot", ROTS, ids=lambda r: r[:20].decode("latin1"))
@@ -188,8 +201,9 @@ def test_a_kill_between_the_renames_of_a_swap_is_recovered(tmp_path, tally):
     torch.manual_seed(0)
     ck.save_checkpoint(run / "step-00000004", _net(), IDENT, step=4, epoch=0, metrics={"v": 1.0})
     env = {**os.environ, "PYTHONPATH": str(SRC), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-c", _KILL_BETWEEN_RENAMES, str(run / "step-00000004")], env=env, capture_output=True,
-                          timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-c", _KILL_BETWEEN_RENAMES, str(run / "step-00000004")], env=env, capture_output=True, timeout=120
+    )
     assert proc.returncode == -9
     assert not (run / "step-00000004").exists() and list(run.glob(".old-step-00000004-*")) and list(run.glob(".tmp-step-00000004-*"))
     assert ck.find_latest(run) is None  # hidden, as the issue found

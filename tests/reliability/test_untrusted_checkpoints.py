@@ -69,18 +69,30 @@ def _run_cli(argv: list[str]) -> tuple[int, str]:
 def evil_module(tmp_path, monkeypatch) -> tuple[str, Path]:
     """An importable module whose import and whose factory each create a sentinel file."""
     sentinel = tmp_path / "PWNED"
-    (tmp_path / "evil_uncad_mod.py").write_text(textwrap.dedent(f"""
+    (tmp_path / "evil_uncad_mod.py").write_text(
+        textwrap.dedent(f"""
         open({str(sentinel)!r}, "w").write("imported")
         def boom(**kw):
             open({str(sentinel)!r}, "w").write("called")
-    """))
+    """)
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
     sys.modules.pop("evil_uncad_mod", None)
     return "evil_uncad_mod", sentinel
 
 
-NAMES = ["os:system", "builtins:exec", "subprocess:getoutput", "uncad.train:build_model", "evil_uncad_mod:boom", "evil_uncad_mod",
-         "vad_tiny:x", "VAD_TINY", "", "../vad_tiny"]
+NAMES = [
+    "os:system",
+    "builtins:exec",
+    "subprocess:getoutput",
+    "uncad.train:build_model",
+    "evil_uncad_mod:boom",
+    "evil_uncad_mod",
+    "vad_tiny:x",
+    "VAD_TINY",
+    "",
+    "../vad_tiny",
+]
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -95,9 +107,14 @@ def test_a_checkpoint_cannot_name_code(saved, tmp_path, evil_module, name, tally
     tally["hostile/checkpoint naming code"] += 1
 
 
-@pytest.mark.parametrize("command", [["eval", "{ck}", "--data", "procedural:1:0", "--out", "{out}"],
-                                     ["closed-loop", "{ck}", "--data", "procedural:1:0", "--out", "{out}", "--no-figures"],
-                                     ["ablate", "--checkpoints", "{root}", "--data", "procedural:1:0", "--limit", "1", "--out", "{out}"]])
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["eval", "{ck}", "--data", "procedural:1:0", "--out", "{out}"],
+        ["closed-loop", "{ck}", "--data", "procedural:1:0", "--out", "{out}", "--no-figures"],
+        ["ablate", "--checkpoints", "{root}", "--data", "procedural:1:0", "--limit", "1", "--out", "{out}"],
+    ],
+)
 def test_cli_loaders_refuse_a_checkpoint_naming_code(saved, tmp_path, evil_module, command, tally):
     mod, sentinel = evil_module
     root = tmp_path / "cks"
@@ -180,10 +197,31 @@ def test_a_field_added_later_is_bounded_too(monkeypatch):
         check_overrides({"new_queries": 401})
 
 
-WRONG = [{"dim": "64"}, {"dim": 64.0}, {"dim": None}, {"dim": True}, {"dim": [64]}, {"mue": "yes"}, {"mue": 1}, {"roi": "x"},
-         {"roi": [[-30, 30]]}, {"roi": [["a", 30], [-15, 15]]}, {"loss": 3}, {"loss": {"plan_reg": "x"}}, {"loss": {"nope": 1.0}},
-         {"camera": []}, {"camera": {"image_size": [1, 2, 3]}}, {"plan_modes": "six"}, {"family": 3}, {"family": "x" * 10_000},
-         {"nope": 1}, {"ignore_agents_behind": float("nan")}, {"ignore_agents_behind": float("inf")}, {"dim": -1}, {"dim": 10**400}]
+WRONG = [
+    {"dim": "64"},
+    {"dim": 64.0},
+    {"dim": None},
+    {"dim": True},
+    {"dim": [64]},
+    {"mue": "yes"},
+    {"mue": 1},
+    {"roi": "x"},
+    {"roi": [[-30, 30]]},
+    {"roi": [["a", 30], [-15, 15]]},
+    {"loss": 3},
+    {"loss": {"plan_reg": "x"}},
+    {"loss": {"nope": 1.0}},
+    {"camera": []},
+    {"camera": {"image_size": [1, 2, 3]}},
+    {"plan_modes": "six"},
+    {"family": 3},
+    {"family": "x" * 10_000},
+    {"nope": 1},
+    {"ignore_agents_behind": float("nan")},
+    {"ignore_agents_behind": float("inf")},
+    {"dim": -1},
+    {"dim": 10**400},
+]
 
 
 @pytest.mark.parametrize("overrides", WRONG, ids=lambda o: str(o)[:40])
@@ -205,12 +243,15 @@ def test_a_dim_of_65536_is_refused_under_a_memory_limit(saved, tmp_path, tally):
     """The issue's case (38 GB) with 1 GiB of address space to spare: refused, no MemoryError."""
     folder = _copy(saved, tmp_path)
     _edit_state(folder, overrides={"dim": 65536})
-    res = run_limited(f"""
+    res = run_limited(
+        f"""
         try:
             load_planner({str(folder)!r})
         except CheckpointError as exc:
             print("REFUSED", exc)
-    """, setup="from uncad.eval import load_planner\nfrom uncad.errors import CheckpointError")
+    """,
+        setup="from uncad.eval import load_planner\nfrom uncad.errors import CheckpointError",
+    )
     assert "REFUSED" in res["out"] and "dim: expected a value in [0, 1024]" in res["out"], res
     assert res["peak_mb"] < 200
     tally["hostile/checkpoint allocation bomb"] += 1
@@ -258,11 +299,19 @@ def test_weight_dtypes_are_checked(saved, tmp_path, tally):
         tally["hostile/weights of the wrong dtype or non-finite"] += 1
 
 
-RECORDS = [None, [], "vad_tiny", 3, {"name": 3, "family": "vad", "overrides": {}}, {"family": "vad", "overrides": {}},
-           {"name": "vad_tiny", "family": None, "overrides": {}}, {"name": "vad_tiny", "family": "vad", "overrides": []},
-           {"name": "vad_tiny", "family": "vad", "overrides": {}, "factory": "os:system"},
-           {"name": "vad_tiny", "family": "sparsedrive", "overrides": {}},
-           {"name": "vad_tiny", "family": "vad", "overrides": {"family": "sparsedrive"}}]
+RECORDS = [
+    None,
+    [],
+    "vad_tiny",
+    3,
+    {"name": 3, "family": "vad", "overrides": {}},
+    {"family": "vad", "overrides": {}},
+    {"name": "vad_tiny", "family": None, "overrides": {}},
+    {"name": "vad_tiny", "family": "vad", "overrides": []},
+    {"name": "vad_tiny", "family": "vad", "overrides": {}, "factory": "os:system"},
+    {"name": "vad_tiny", "family": "sparsedrive", "overrides": {}},
+    {"name": "vad_tiny", "family": "vad", "overrides": {"family": "sparsedrive"}},
+]
 
 
 @pytest.mark.parametrize("record", RECORDS, ids=lambda r: str(r)[:50])
@@ -304,17 +353,28 @@ from ._fuzz import fuzz  # noqa: E402
 
 _FIELDS = sorted(typing.get_type_hints(registry.PlannerConfig)) + ["command", "__class__", "", "x" * 300]
 _JSON = st.recursive(
-    st.one_of(st.none(), st.booleans(), st.integers(-(2**70), 2**70), st.sampled_from([0, 1, 2, 6, 32, 64, 65536, 10**9]),
-              st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=12), st.sampled_from(["vad", "camera", "raster", "dense"])),
-    lambda inner: st.one_of(st.lists(inner, max_size=4),
-                            st.dictionaries(st.sampled_from(_FIELDS + ["image_size", "depth_step", "weights_path"]), inner, max_size=4)),
+    st.one_of(
+        st.none(),
+        st.booleans(),
+        st.integers(-(2**70), 2**70),
+        st.sampled_from([0, 1, 2, 6, 32, 64, 65536, 10**9]),
+        st.floats(allow_nan=True, allow_infinity=True),
+        st.text(max_size=12),
+        st.sampled_from(["vad", "camera", "raster", "dense"]),
+    ),
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=4),
+        st.dictionaries(st.sampled_from(_FIELDS + ["image_size", "depth_step", "weights_path"]), inner, max_size=4),
+    ),
     max_leaves=12,
 )
 
 
-@given(overrides=st.dictionaries(st.sampled_from(_FIELDS), _JSON, max_size=4),
-       name=st.sampled_from([MODEL, "vad_uncad_tiny", "os:system", 3, None, "sparsedrive_tiny"]),
-       family=st.sampled_from(["vad", "sparsedrive", None, 7]))
+@given(
+    overrides=st.dictionaries(st.sampled_from(_FIELDS), _JSON, max_size=4),
+    name=st.sampled_from([MODEL, "vad_uncad_tiny", "os:system", 3, None, "sparsedrive_tiny"]),
+    family=st.sampled_from(["vad", "sparsedrive", None, 7]),
+)
 @fuzz()
 def test_fuzzed_model_records_load_or_refuse(saved, tmp_path_factory, overrides, name, family, tally):
     tally["fuzz/checkpoint-model-record"] += 1
@@ -330,16 +390,19 @@ def test_fuzzed_model_records_load_or_refuse(saved, tmp_path_factory, overrides,
     assert st_["model"]["name"] in registry.REGISTRY and sum(p.numel() for p in model.parameters()) > 0
 
 
-@given(edits=st.lists(st.tuples(st.sampled_from(["dtype", "shape", "data_offsets", "drop", "extra", "metadata"]), _JSON),
-                      min_size=1, max_size=3),
-       which=st.integers(0, 10_000))
+@given(
+    edits=st.lists(
+        st.tuples(st.sampled_from(["dtype", "shape", "data_offsets", "drop", "extra", "metadata"]), _JSON), min_size=1, max_size=3
+    ),
+    which=st.integers(0, 10_000),
+)
 @fuzz()
 def test_fuzzed_safetensors_headers_load_or_refuse(saved, tmp_path_factory, edits, which, tally):
     tally["fuzz/checkpoint-safetensors-header"] += 1
     folder = _copy(saved, tmp_path_factory.mktemp("fh"))
     raw = (folder / ck.MODEL_FILE).read_bytes()
     n = int.from_bytes(raw[:8], "little")
-    header = json.loads(raw[8:8 + n])
+    header = json.loads(raw[8 : 8 + n])
     names = sorted(k for k in header if k != "__metadata__")
     for kind, value in edits:
         key = names[which % len(names)]
@@ -352,7 +415,7 @@ def test_fuzzed_safetensors_headers_load_or_refuse(saved, tmp_path_factory, edit
         elif isinstance(header.get(key), dict):
             header[key][kind] = value
     blob = json.dumps(header).encode()
-    (folder / ck.MODEL_FILE).write_bytes(len(blob).to_bytes(8, "little") + blob + raw[8 + n:])
+    (folder / ck.MODEL_FILE).write_bytes(len(blob).to_bytes(8, "little") + blob + raw[8 + n :])
     try:
         load_planner(folder)
     except CheckpointError as exc:

@@ -52,7 +52,19 @@ POSE_FILE = "city_SE3_egovehicle.feather"
 ANNOTATION_FILES = ("annotations.feather", "annotations_with_ego.feather")
 MAP_GLOB = "log_map_archive_*.json"
 
-_VEHICLE = ("REGULAR_VEHICLE", "LARGE_VEHICLE", "BUS", "SCHOOL_BUS", "ARTICULATED_BUS", "BOX_TRUCK", "TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER", "RAILED_VEHICLE", "MESSAGE_BOARD_TRAILER")
+_VEHICLE = (
+    "REGULAR_VEHICLE",
+    "LARGE_VEHICLE",
+    "BUS",
+    "SCHOOL_BUS",
+    "ARTICULATED_BUS",
+    "BOX_TRUCK",
+    "TRUCK",
+    "TRUCK_CAB",
+    "VEHICULAR_TRAILER",
+    "RAILED_VEHICLE",
+    "MESSAGE_BOARD_TRAILER",
+)
 _PEDESTRIAN = ("PEDESTRIAN", "OFFICIAL_SIGNALER", "WHEELCHAIR")
 _CYCLIST = ("BICYCLIST", "MOTORCYCLIST", "WHEELED_RIDER", "BICYCLE", "MOTORCYCLE")
 CATEGORY_TO_CLASS: dict[str, AgentClass] = {
@@ -226,7 +238,9 @@ class AV2Importer:
         ann = {k: v[keep] for k, v in ann.items()}
         frame = np.searchsorted(sweeps, ann["timestamp_ns"].astype(np.int64))
         if sweeps[0] < pt[0] or sweeps[-1] > pt[-1]:
-            raise DataError(path / POSE_FILE, "timestamp_ns", f"poses covering the annotated sweeps {sweeps[0]}..{sweeps[-1]}", f"{pt[0]}..{pt[-1]}")
+            raise DataError(
+                path / POSE_FILE, "timestamp_ns", f"poses covering the annotated sweeps {sweeps[0]}..{sweeps[-1]}", f"{pt[0]}..{pt[-1]}"
+            )
         # Interpolate relative to the first pose so int64 nanoseconds keep their precision.
         rel = (sweeps - pt[0]).astype(np.float64)
         prel = (pt - pt[0]).astype(np.float64)

@@ -145,9 +145,13 @@ def check_frame_times(path: Path, field: str, t: np.ndarray, dt: float = FRAME_D
         return
     bad = np.abs(steps - dt) > FRAME_DT_TOLERANCE * dt
     if bad.any():
-        raise DataError(path, field, f"frames {dt:g} s apart ({1 / dt:g} Hz; uncad reads logs at that rate and does not resample)",
-                        f"{int(bad.sum())} of {len(steps)} steps off, median {float(np.median(steps)):.3g} s, "
-                        f"range {float(steps.min()):.3g}..{float(steps.max()):.3g} s")
+        raise DataError(
+            path,
+            field,
+            f"frames {dt:g} s apart ({1 / dt:g} Hz; uncad reads logs at that rate and does not resample)",
+            f"{int(bad.sum())} of {len(steps)} steps off, median {float(np.median(steps)):.3g} s, "
+            f"range {float(steps.min()):.3g}..{float(steps.max()):.3g} s",
+        )
 
 
 def read_json(path: Path, missing: str):

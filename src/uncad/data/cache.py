@@ -6,13 +6,15 @@ hex WKB strings, because WKT text does not round-trip every float64 exactly) and
 name and moved into place with ``os.replace``; the manifest is written last, so a crash leaves
 either a complete cache or none (temporary files are never read). The cache folder name is a
 hash of the spec, both configs, the seed, the (name, size, mtime) of the files the spec reads
-and the code that builds samples. :func:`uncad.data.splits.cached_samples` reads or builds it.
+and the code that builds samples (its syntax tree: reformatting or a comment keeps the cache). :func:`uncad.data.splits.cached_samples` reads or builds it.
 """
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +34,6 @@ CACHE_VERSION = 1
 SHARD_SIZE = 256  # samples per .npz shard
 
 
-
 _PACKAGE = Path(__file__).resolve().parents[1]  # src/uncad
 
 
@@ -46,17 +47,24 @@ def fingerprint_files() -> list[Path]:
     """The source files whose bytes name a cache: every importer, the procedural world, the
     sample builder and this serializer (``data/``, not its CLI), the perception simulator, the
     contract (``scene.py``) and ``geometry.py``."""
-    sources = [*(_PACKAGE / "data").rglob("*.py"), *(_PACKAGE / "sim" / m for m in _SAMPLE_SIM_MODULES), _PACKAGE / "scene.py",
-               _PACKAGE / "geometry.py"]
+    sources = [
+        *(_PACKAGE / "data").rglob("*.py"),
+        *(_PACKAGE / "sim" / m for m in _SAMPLE_SIM_MODULES),
+        _PACKAGE / "scene.py",
+        _PACKAGE / "geometry.py",
+    ]
     return sorted(p for p in sources if p.name != "cli.py" and p.exists())
 
 
 def _code_fingerprint() -> str:
-    """Hash of the code that makes samples (:func:`fingerprint_files`) and the package version."""
-    h = hashlib.sha256(__version__.encode())
+    """Hash of the code that makes samples (:func:`fingerprint_files`), the package version and
+    the Python minor version. A file enters as its syntax tree (``ast.dump``, no positions), so a
+    formatter or an edited comment keeps every cache, while any change to what runs (a
+    docstring included) names a new one; the tree's form differs between Python versions."""
+    h = hashlib.sha256(f"{__version__} py{sys.version_info[0]}.{sys.version_info[1]}".encode())
     for path in fingerprint_files():
         h.update(path.relative_to(_PACKAGE).as_posix().encode())
-        h.update(path.read_bytes())
+        h.update(ast.dump(ast.parse(path.read_bytes(), str(path))).encode())
     return h.hexdigest()
 
 

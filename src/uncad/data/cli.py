@@ -73,13 +73,20 @@ def cmd_inspect(args) -> int:
         if samples:
             totals["map"].update(MapClass(int(k)).name.lower() for k in np.concatenate([s.targets.map_cls for s in samples]))
         totals["command"].update(Command(int(s.inputs.command)).name for s in samples)
-        print(f"{scene.metadata.scene_id[:44]:<44} {scene.metadata.source[:22]:<22} {scene.num_frames:>6} {len(samples):>7} {c:>8} {r.total:>7}")
-    print(f"\n{len(scenes)} scenes, {frames} frames, {n} samples: {complete} complete, {n - complete} with a partial future (kept, flagged)")
+        print(
+            f"{scene.metadata.scene_id[:44]:<44} {scene.metadata.source[:22]:<22} {scene.num_frames:>6} {len(samples):>7} {c:>8} {r.total:>7}"
+        )
+    print(
+        f"\n{len(scenes)} scenes, {frames} frames, {n} samples: {complete} complete, {n - complete} with a partial future (kept, flagged)"
+    )
     fmt = lambda cnt, order: ", ".join(f"{k} {cnt.get(k, 0)}" for k in order)  # noqa: E731
     print("agent tracks by class:  " + fmt(totals["agents"], [c.name.lower() for c in AgentClass]))
     print("map elements in ROI:    " + fmt(totals["map"], [c.name.lower() for c in MapClass]))
     print("commands:               " + fmt(totals["command"], [c.name for c in Command]))
-    print(f"skipped samples:        {report.total}" + (" (" + ", ".join(f"{why}: {k}" for why, k in sorted(report.counts.items())) + ")" if report.total else ""))
+    print(
+        f"skipped samples:        {report.total}"
+        + (" (" + ", ".join(f"{why}: {k}" for why, k in sorted(report.counts.items())) + ")" if report.total else "")
+    )
     return 0
 
 

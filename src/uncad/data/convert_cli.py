@@ -10,7 +10,9 @@ def _cmd_nuscenes(args) -> int:
     from .nuscenes import convert_nuscenes
 
     start = time.perf_counter()
-    summary = convert_nuscenes(args.dataroot, args.version, args.out, workers=args.workers, scene_names=args.scenes or None, progress=not args.quiet)
+    summary = convert_nuscenes(
+        args.dataroot, args.version, args.out, workers=args.workers, scene_names=args.scenes or None, progress=not args.quiet
+    )
     for line in summary.lines():
         print(line)
     print(f"wrote {args.out} in {time.perf_counter() - start:.1f} s (manifest.json lists every scene and skip)")
@@ -18,8 +20,11 @@ def _cmd_nuscenes(args) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("convert", help="convert a raw dataset into uncad samples (nuScenes with cameras)",
-                       description="Convert a raw dataset into uncad's pickle-free scenes, sample cache and camera records.")
+    p = sub.add_parser(
+        "convert",
+        help="convert a raw dataset into uncad samples (nuScenes with cameras)",
+        description="Convert a raw dataset into uncad's pickle-free scenes, sample cache and camera records.",
+    )
     csub = p.add_subparsers(dest="convert_command", metavar="DATASET")
     csub.required = True
     n = csub.add_parser(

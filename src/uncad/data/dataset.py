@@ -29,7 +29,6 @@ from .cache import CACHE_FORMAT, CACHE_VERSION, SHARD_SIZE, cache_key, read_cach
 from .splits import cached_samples  # noqa: F401 (it lived here)
 
 
-
 # ----------------------------------------------------------------------------------------------
 # Augmentation
 # ----------------------------------------------------------------------------------------------

@@ -104,7 +104,9 @@ class NuScenesConfig:
         if self.map_radius_m <= 0:
             raise ConfigError(f"NuScenesConfig.map_radius_m: expected > 0 metres, got {self.map_radius_m}")
         if self.sample.frames_per_step != 1:
-            raise ConfigError(f"NuScenesConfig.sample: expected one 2 Hz keyframe per step (source_hz * step_seconds = 1), got {self.sample.frames_per_step}")
+            raise ConfigError(
+                f"NuScenesConfig.sample: expected one 2 Hz keyframe per step (source_hz * step_seconds = 1), got {self.sample.frames_per_step}"
+            )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -115,11 +117,13 @@ class NuScenesConfig:
 def quaternion_matrix(q) -> np.ndarray:
     """Rotation matrix ``[3, 3]`` of a unit quaternion ``[w, x, y, z]`` (normalised first)."""
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def quaternion_yaw(q) -> float:
@@ -199,8 +203,15 @@ class MapIndex:
         self.surface = np.array(rs_geom + ln_geom, dtype=object)
         da = [shapely.make_valid(nusc_map.extract_polygon(t)) for r in nusc_map.drivable_area for t in r["polygon_tokens"]]
         self.drivable = np.array(da, dtype=object)
-        self.trees = {name: shapely.STRtree(g) for name, g in
-                      (("dividers", self.dividers[1]), ("crossings", self.crossings[1]), ("surface", self.surface), ("drivable", self.drivable))}
+        self.trees = {
+            name: shapely.STRtree(g)
+            for name, g in (
+                ("dividers", self.dividers[1]),
+                ("crossings", self.crossings[1]),
+                ("surface", self.surface),
+                ("drivable", self.drivable),
+            )
+        }
 
     def elements(self, region) -> tuple[list[MapElement], object]:
         """Map elements (world frame) and the drivable area within ``region`` (a shapely polygon)."""
@@ -325,7 +336,12 @@ def convert_scene(nusc, maps: dict, scene_record: dict, config: NuScenesConfig =
                 raise SceneSkipped(SKIP_CAMERA, f"{scene_record['name']} keyframe {k} {ch}")
             sd = nusc.get("sample_data", sd_tok)
             if not _is_relative_inside(str(sd["filename"])):
-                raise DataError(Path(nusc.dataroot) / nusc.version / "sample_data.json", "filename", "a path inside the dataroot", str(sd["filename"])[:80])
+                raise DataError(
+                    Path(nusc.dataroot) / nusc.version / "sample_data.json",
+                    "filename",
+                    "a path inside the dataroot",
+                    str(sd["filename"])[:80],
+                )
             if cfg.check_images and not os.path.isfile(os.path.join(nusc.dataroot, sd["filename"])):
                 raise SceneSkipped(SKIP_IMAGE, sd["filename"])
             cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
@@ -348,20 +364,40 @@ def convert_scene(nusc, maps: dict, scene_record: dict, config: NuScenesConfig =
     size = np.maximum(size, 0.05)  # a few annotations have zero extents; Scene wants positive sizes
     path = LineString(ego_xy) if len(np.unique(ego_xy, axis=0)) > 1 else Point(ego_xy[0])
     elements, drivable = maps[location].elements(path.buffer(cfg.map_radius_m))
-    meta = SceneMetadata(source=SOURCE, scene_id=scene_record["name"], licence=LICENCE, city=location,
-                         extra={"scene_token": scene_record["token"], "log_token": log["token"], "split": _split_of(scene_record["name"], nusc.version)})
+    meta = SceneMetadata(
+        source=SOURCE,
+        scene_id=scene_record["name"],
+        licence=LICENCE,
+        city=location,
+        extra={"scene_token": scene_record["token"], "log_token": log["token"], "split": _split_of(scene_record["name"], nusc.version)},
+    )
     scene = Scene(
-        timestamps=ts, ego_xy=ego_xy, ego_yaw=ego_yaw, agent_ids=ids,
+        timestamps=ts,
+        ego_xy=ego_xy,
+        ego_yaw=ego_yaw,
+        agent_ids=ids,
         agent_cls=np.array([tracks[i]["cls"] for i in ids], dtype=np.int64),
-        agent_xy=axy, agent_yaw=ayaw, agent_size=size, agent_vel=finite_difference_velocity(axy, avalid, ts),
-        agent_valid=avalid, map_elements=elements, drivable=drivable, metadata=meta, dt=cfg.sample.step_seconds,
+        agent_xy=axy,
+        agent_yaw=ayaw,
+        agent_size=size,
+        agent_vel=finite_difference_velocity(axy, avalid, ts),
+        agent_valid=avalid,
+        map_elements=elements,
+        drivable=drivable,
+        metadata=meta,
+        dt=cfg.sample.step_seconds,
     )
     return scene, CameraTimeline(paths=paths.astype(str), intrinsics=intr, cam_to_ego=c2e)
 
 
 def strip_raster(sample: Sample) -> Sample:
     """``sample`` with an empty raster (camera samples carry images, not a simulated raster)."""
-    return replace(sample, inputs=Inputs(raster=np.zeros(EMPTY_RASTER_SHAPE, np.float32), ego_history=sample.inputs.ego_history, command=sample.inputs.command))
+    return replace(
+        sample,
+        inputs=Inputs(
+            raster=np.zeros(EMPTY_RASTER_SHAPE, np.float32), ego_history=sample.inputs.ego_history, command=sample.inputs.command
+        ),
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -384,7 +420,9 @@ def import_devkit() -> tuple:
             from nuscenes.map_expansion.map_api import NuScenesMap
             from nuscenes.nuscenes import NuScenes
     except ImportError as exc:
-        raise ConfigError(f"nuscenes-devkit: expected the optional devkit to be importable (README 'nuScenes with cameras'), got {exc}") from None
+        raise ConfigError(
+            f"nuscenes-devkit: expected the optional devkit to be importable (README 'nuScenes with cameras'), got {exc}"
+        ) from None
     return NuScenes, NuScenesMap
 
 
@@ -416,8 +454,13 @@ def _convert_one(scene_token: str):
     samples, report = build_samples(scene, cfg.sample, PerceptionConfig(), cfg.seed)
     frames = np.array([s.meta.frame for s in samples], dtype=np.int64)
     return {
-        "name": rec["name"], "split": scene.metadata.extra["split"], "samples": [strip_raster(s) for s in samples], "report": report,
-        "paths": cams.paths[frames], "intrinsics": cams.intrinsics[frames], "cam_to_ego": cams.cam_to_ego[frames],
+        "name": rec["name"],
+        "split": scene.metadata.extra["split"],
+        "samples": [strip_raster(s) for s in samples],
+        "report": report,
+        "paths": cams.paths[frames],
+        "intrinsics": cams.intrinsics[frames],
+        "cam_to_ego": cams.cam_to_ego[frames],
     }
 
 
@@ -432,7 +475,9 @@ class ConvertSummary:
     splits: dict = field(default_factory=dict)
 
     def lines(self) -> list[str]:
-        out = [f"converted {self.scenes} scenes into {self.samples} samples ({', '.join(f'{k}: {v}' for k, v in sorted(self.splits.items())) or 'no split'})"]
+        out = [
+            f"converted {self.scenes} scenes into {self.samples} samples ({', '.join(f'{k}: {v}' for k, v in sorted(self.splits.items())) or 'no split'})"
+        ]
         for reason, names in sorted(self.skipped_scenes.items()):
             out.append(f"skipped {len(names)} scenes: {reason} (e.g. {names[0]})")
         for reason, count in sorted(self.skipped_samples.items()):
@@ -440,8 +485,15 @@ class ConvertSummary:
         return out
 
 
-def convert_nuscenes(dataroot: str | Path, version: str, out: str | Path, workers: int = 1, config: NuScenesConfig = NuScenesConfig(),
-                     scene_names: list[str] | None = None, progress: bool = False) -> ConvertSummary:
+def convert_nuscenes(
+    dataroot: str | Path,
+    version: str,
+    out: str | Path,
+    workers: int = 1,
+    config: NuScenesConfig = NuScenesConfig(),
+    scene_names: list[str] | None = None,
+    progress: bool = False,
+) -> ConvertSummary:
     """Convert a nuScenes release at ``dataroot`` into ``out`` (module docstring), with ``workers`` processes.
 
     ``scene_names`` limits the conversion to those scenes (default: every scene of ``version``);
@@ -511,12 +563,21 @@ def convert_nuscenes(dataroot: str | Path, version: str, out: str | Path, worker
     write_cache(out / "samples", samples, report, {"source": SOURCE, "nuscenes_version": version})
     atomic_write(out / "cameras.npz", write_npz)
     manifest = {
-        "format": FORMAT_NAME, "format_version": FORMAT_VERSION, "nuscenes_version": version, "licence": LICENCE,
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "nuscenes_version": version,
+        "licence": LICENCE,
         # where the camera images are: camera data sources (uncad.data.sources) read them from here
         "dataroot": str(dataroot.resolve()),
-        "config": json.loads(json.dumps(asdict(config), default=list)), "scenes": scene_rows,
-        "summary": {"scenes": summary.scenes, "samples": summary.samples, "splits": summary.splits,
-                    "skipped_scenes": summary.skipped_scenes, "skipped_samples": summary.skipped_samples},
+        "config": json.loads(json.dumps(asdict(config), default=list)),
+        "scenes": scene_rows,
+        "summary": {
+            "scenes": summary.scenes,
+            "samples": summary.samples,
+            "splits": summary.splits,
+            "skipped_scenes": summary.skipped_scenes,
+            "skipped_samples": summary.skipped_samples,
+        },
     }
     atomic_write(out / "manifest.json", lambda tmp: tmp.write_text(json.dumps(manifest, indent=1)))
     return summary
@@ -562,7 +623,9 @@ def load_converted(out: str | Path) -> ConvertedNuScenes:
     if not isinstance(manifest, dict):
         raise DataError(mpath, "json", "an object with format/scenes", type(manifest).__name__)
     if manifest.get("format") != FORMAT_NAME or manifest.get("format_version") != FORMAT_VERSION:
-        raise DataError(mpath, "format", f"{FORMAT_NAME} version {FORMAT_VERSION}", f"{manifest.get('format')} {manifest.get('format_version')}")
+        raise DataError(
+            mpath, "format", f"{FORMAT_NAME} version {FORMAT_VERSION}", f"{manifest.get('format')} {manifest.get('format_version')}"
+        )
     samples, report = read_cache(out / "samples")
     check_npz(out / "cameras.npz", lambda expected, got: DataError(out / "cameras.npz", "npz", expected, got))
     try:
@@ -607,7 +670,9 @@ class CameraSampleDataset(torch.utils.data.Dataset):
     ``converted.indices("train")``).
     """
 
-    def __init__(self, converted: ConvertedNuScenes, dataroot: str | Path, image_size: tuple = (256, 704), indices: list | None = None) -> None:
+    def __init__(
+        self, converted: ConvertedNuScenes, dataroot: str | Path, image_size: tuple = (256, 704), indices: list | None = None
+    ) -> None:
         self.converted, self.dataroot, self.image_size = converted, Path(dataroot), tuple(image_size)
         self.indices = list(range(len(converted.samples))) if indices is None else list(indices)
 
@@ -629,8 +694,15 @@ def collate_camera_samples(items) -> tuple[InputBatch, TargetBatch]:
     return replace(inputs, cameras=cams), targets
 
 
-def camera_loader(dataset: CameraSampleDataset, batch_size: int, shuffle: bool = True, num_workers: int = 0, distributed: bool = False,
-                  seed: int = 0, drop_last: bool = False) -> torch.utils.data.DataLoader:
+def camera_loader(
+    dataset: CameraSampleDataset,
+    batch_size: int,
+    shuffle: bool = True,
+    num_workers: int = 0,
+    distributed: bool = False,
+    seed: int = 0,
+    drop_last: bool = False,
+) -> torch.utils.data.DataLoader:
     """A DataLoader of ``(InputBatch with cameras, TargetBatch)``; ``distributed`` shards it over the
     ranks of the initialised process group (call ``loader.sampler.set_epoch(e)`` every epoch)."""
     from torch.utils.data import DataLoader, DistributedSampler
@@ -638,13 +710,38 @@ def camera_loader(dataset: CameraSampleDataset, batch_size: int, shuffle: bool =
     if batch_size < 1:
         raise ConfigError(f"camera_loader.batch_size: expected >= 1, got {batch_size}")
     sampler = DistributedSampler(dataset, shuffle=shuffle, seed=seed, drop_last=drop_last) if distributed else None
-    return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle and sampler is None, sampler=sampler, num_workers=num_workers,
-                      collate_fn=collate_camera_samples, generator=torch.Generator().manual_seed(int(seed)), drop_last=drop_last)
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=shuffle and sampler is None,
+        sampler=sampler,
+        num_workers=num_workers,
+        collate_fn=collate_camera_samples,
+        generator=torch.Generator().manual_seed(int(seed)),
+        drop_last=drop_last,
+    )
 
 
 __all__ = [
     "camera_loader",
-    "CAMERA_CHANNELS", "NuScenesConfig", "import_devkit", "MapIndex", "CameraTimeline", "SceneSkipped", "convert_scene", "convert_nuscenes",
-    "ConvertSummary", "CameraFrame", "ConvertedNuScenes", "load_converted", "load_images", "CameraSampleDataset",
-    "collate_camera_samples", "agent_class", "quaternion_yaw", "quaternion_matrix", "pose_matrix", "finite_difference_velocity",
+    "CAMERA_CHANNELS",
+    "NuScenesConfig",
+    "import_devkit",
+    "MapIndex",
+    "CameraTimeline",
+    "SceneSkipped",
+    "convert_scene",
+    "convert_nuscenes",
+    "ConvertSummary",
+    "CameraFrame",
+    "ConvertedNuScenes",
+    "load_converted",
+    "load_images",
+    "CameraSampleDataset",
+    "collate_camera_samples",
+    "agent_class",
+    "quaternion_yaw",
+    "quaternion_matrix",
+    "pose_matrix",
+    "finite_difference_velocity",
 ]

@@ -207,7 +207,9 @@ def load_project_scene(path: str | Path) -> Scene:
     except DataError:
         raise
     except Exception as exc:  # zipfile.BadZipFile, EOFError, ValueError (pickled object refused)
-        raise DataError(npz_path, "npz", "a complete numpy .npz archive without pickled objects", f"{type(exc).__name__}: {str(exc)[:80]}") from None
+        raise DataError(
+            npz_path, "npz", "a complete numpy .npz archive without pickled objects", f"{type(exc).__name__}: {str(exc)[:80]}"
+        ) from None
     for k in SCENE_ARRAYS + ("map_points",):
         if arr[k].dtype.kind == "f" and not np.isfinite(arr[k]).all():
             raise DataError(npz_path, k, "finite values", "NaN or inf")
@@ -222,7 +224,10 @@ def load_project_scene(path: str | Path) -> Scene:
     ):
         raise DataError(npz_path, "map_offsets", f"M + 1 increasing offsets into map_points, M = {m} elements of >= 2 points", off.shape)
     try:
-        elements = [MapElement(int(c), pts[a:b].astype(np.float64), bool(cl), str(i)) for c, cl, a, b, i in zip(cls, closed, off[:-1], off[1:], doc["map_ids"])]
+        elements = [
+            MapElement(int(c), pts[a:b].astype(np.float64), bool(cl), str(i))
+            for c, cl, a, b, i in zip(cls, closed, off[:-1], off[1:], doc["map_ids"])
+        ]
         wkb = arr["drivable_wkb"].tobytes()
         drivable = shapely.from_wkb(wkb) if wkb else None
         return Scene(
@@ -230,7 +235,13 @@ def load_project_scene(path: str | Path) -> Scene:
             agent_ids=[str(a) for a in doc["agent_ids"]],
             map_elements=elements,
             drivable=drivable,
-            metadata=SceneMetadata(source=md["source"], scene_id=md["scene_id"], licence=md["licence"], city=str(md.get("city", "")), extra=dict(md.get("extra", {}))),
+            metadata=SceneMetadata(
+                source=md["source"],
+                scene_id=md["scene_id"],
+                licence=md["licence"],
+                city=str(md.get("city", "")),
+                extra=dict(md.get("extra", {})),
+            ),
             dt=float(doc["dt"]),
         )
     except DataError:
@@ -246,7 +257,12 @@ class ProjectImporter:
 
     def can_read(self, path: Path) -> bool:
         path = Path(path)
-        return path.is_file() and path.suffix in (".json", ".npz") and path.with_suffix(".json").is_file() and path.with_suffix(".npz").is_file()
+        return (
+            path.is_file()
+            and path.suffix in (".json", ".npz")
+            and path.with_suffix(".json").is_file()
+            and path.with_suffix(".npz").is_file()
+        )
 
     def discover(self, root: Path) -> list[Path]:
         root = Path(root)

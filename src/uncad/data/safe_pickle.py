@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import _compat_pickle
 import io
-import math
 import pickle
 import pickletools
 from pathlib import Path
@@ -88,8 +87,13 @@ class SafeUnpickler(pickle.Unpickler):
             return self._scalar
         return super().find_class(module, name)
 
-    _GUARDS = {("builtins", "bytes"): "_bytes", ("builtins", "bytearray"): "_bytearray", ("builtins", "int"): "_int",
-               ("builtins", "complex"): "_complex", ("numpy", "ndarray"): "_ndarray"}
+    _GUARDS = {
+        ("builtins", "bytes"): "_bytes",
+        ("builtins", "bytearray"): "_bytearray",
+        ("builtins", "int"): "_int",
+        ("builtins", "complex"): "_complex",
+        ("numpy", "ndarray"): "_ndarray",
+    }
 
     def _refuse(self, what: str, got: Any) -> DataError:
         return DataError(self._path, "pickle", what, got)
@@ -122,8 +126,12 @@ class SafeUnpickler(pickle.Unpickler):
         raise self._refuse("numpy arrays as numpy pickles them", "a direct numpy.ndarray(...) call")
 
     def _reconstruct(self, subtype: Any, shape: Any, dtype: Any) -> Any:
-        if getattr(subtype, "__func__", None) is not SafeUnpickler._ndarray or not isinstance(shape, tuple) or len(shape) > 32 \
-                or not all(type(x) is int and 0 <= x <= 1 for x in shape):
+        if (
+            getattr(subtype, "__func__", None) is not SafeUnpickler._ndarray
+            or not isinstance(shape, tuple)
+            or len(shape) > 32
+            or not all(type(x) is int and 0 <= x <= 1 for x in shape)
+        ):
             raise self._refuse("numpy's array reconstruction as numpy writes it", f"_reconstruct(..., {str(shape)[:30]})")
         return _RECONSTRUCT(np.ndarray, shape, dtype)
 
@@ -136,7 +144,9 @@ class SafeUnpickler(pickle.Unpickler):
         # Protocol-2 bytes are written as encode(text, "latin1"); any other codec (zlib, hex,
         # rot13, ...) would only serve to smuggle transformed data past the reader.
         if not isinstance(obj, str) or str(encoding).lower().replace("-", "") not in ("latin1", "iso88591"):
-            raise DataError(self._path, "pickle _codecs.encode", "text encoded as latin1 (protocol-2 bytes)", f"encoding {str(encoding)[:20]!r}")
+            raise DataError(
+                self._path, "pickle _codecs.encode", "text encoded as latin1 (protocol-2 bytes)", f"encoding {str(encoding)[:20]!r}"
+            )
         return obj.encode("latin1", errors)
 
     def persistent_load(self, pid: Any) -> Any:
@@ -210,7 +220,17 @@ def safe_loads(data: bytes, path: str | Path = "<bytes>") -> Any:
         raise
     # MemoryError/OverflowError: a corrupt length field claims more bytes than exist or fit.
     # SystemError: numpy/CPython internals tripping over an inconsistent stream.
-    except (EOFError, pickle.UnpicklingError, ValueError, TypeError, LookupError, AttributeError, MemoryError, OverflowError, SystemError) as exc:
+    except (
+        EOFError,
+        pickle.UnpicklingError,
+        ValueError,
+        TypeError,
+        LookupError,
+        AttributeError,
+        MemoryError,
+        OverflowError,
+        SystemError,
+    ) as exc:
         raise DataError(path, "pickle stream", "a complete, well-formed pickle", f"{type(exc).__name__}: {str(exc)[:80]}") from None
     _check_arrays(obj, path)
     return obj

@@ -92,7 +92,9 @@ class SampleConfig:
         object.__setattr__(self, "roi_x", tuple(float(v) for v in self.roi_x))
         object.__setattr__(self, "roi_y", tuple(float(v) for v in self.roi_y))
         if self.future_steps < 1 or self.history_steps < 0 or self.map_points < 2:
-            raise ConfigError(f"SampleConfig: expected future_steps >= 1, history_steps >= 0, map_points >= 2, got {self.future_steps}, {self.history_steps}, {self.map_points}")
+            raise ConfigError(
+                f"SampleConfig: expected future_steps >= 1, history_steps >= 0, map_points >= 2, got {self.future_steps}, {self.history_steps}, {self.map_points}"
+            )
         if not 0 <= self.start_offset < self.frames_per_step:
             raise ConfigError(f"SampleConfig.start_offset: expected 0 .. {self.frames_per_step - 1} frames, got {self.start_offset}")
         if not 0 <= self.min_future_steps <= self.future_steps:
@@ -102,7 +104,9 @@ class SampleConfig:
     def frames_per_step(self) -> int:
         n = int(round(self.step_seconds * self.source_hz))
         if n < 1 or abs(n - self.step_seconds * self.source_hz) > 1e-6:
-            raise ConfigError(f"SampleConfig.step_seconds: expected a whole number of {self.source_hz} Hz frames, got {self.step_seconds} s")
+            raise ConfigError(
+                f"SampleConfig.step_seconds: expected a whole number of {self.source_hz} Hz frames, got {self.step_seconds} s"
+            )
         return n
 
     def to_dict(self) -> dict:
@@ -183,8 +187,13 @@ def _prepare(scene: Scene) -> _SceneGeometry:
     lines_a = np.array(lines, dtype=object)
     polys_a = np.array(polys, dtype=object)
     return _SceneGeometry(
-        lines_a, np.array(line_cls, dtype=np.int64), shapely.STRtree(lines_a),
-        polys_a, shapely.STRtree(polys_a), drivable, SceneLayers.from_scene(scene),
+        lines_a,
+        np.array(line_cls, dtype=np.int64),
+        shapely.STRtree(lines_a),
+        polys_a,
+        shapely.STRtree(polys_a),
+        drivable,
+        SceneLayers.from_scene(scene),
     )
 
 
@@ -302,7 +311,9 @@ def build_samples(
     return out, report
 
 
-def _build_one(scene: Scene, geo: _SceneGeometry, f: int, fidx, fmask, hist_off, cfg: SampleConfig, pcfg: PerceptionConfig, seed: int) -> Sample:
+def _build_one(
+    scene: Scene, geo: _SceneGeometry, f: int, fidx, fmask, hist_off, cfg: SampleConfig, pcfg: PerceptionConfig, seed: int
+) -> Sample:
     o, yaw = scene.ego_xy[f], float(scene.ego_yaw[f])
     fi = np.minimum(fidx, scene.num_frames - 1)
     tf = len(fidx)
@@ -318,7 +329,13 @@ def _build_one(scene: Scene, geo: _SceneGeometry, f: int, fidx, fmask, hist_off,
     # Agents inside the ROI now, with their futures.
     valid_now = scene.agent_valid[:, f]
     xy_now = to_ego(scene.agent_xy[:, f])
-    in_roi = valid_now & (xy_now[:, 0] >= cfg.roi_x[0]) & (xy_now[:, 0] <= cfg.roi_x[1]) & (xy_now[:, 1] >= cfg.roi_y[0]) & (xy_now[:, 1] <= cfg.roi_y[1])
+    in_roi = (
+        valid_now
+        & (xy_now[:, 0] >= cfg.roi_x[0])
+        & (xy_now[:, 0] <= cfg.roi_x[1])
+        & (xy_now[:, 1] >= cfg.roi_y[0])
+        & (xy_now[:, 1] <= cfg.roi_y[1])
+    )
     a = np.flatnonzero(in_roi)
     vel = scene.agent_vel[a, f]
     boxes = np.concatenate([xy_now[a], wrap_angle(scene.agent_yaw[a, f] - yaw)[:, None], scene.agent_size[a]], 1).astype(np.float32)

@@ -97,7 +97,9 @@ def _array(path: Path, field: str, v: Any, n: int | None, cols: tuple[int, ...] 
         a = a[:, 0]  # sizes are stored as [T, 1] by some converter versions
     want_ndim = 1 if cols is None else 2
     if a.ndim != want_ndim or (n is not None and a.shape[0] != n) or (cols is not None and a.shape[1] not in cols):
-        raise DataError(path, field, f"shape [{n if n is not None else 'N'}{'' if cols is None else ', ' + '|'.join(map(str, cols))}]", a.shape)
+        raise DataError(
+            path, field, f"shape [{n if n is not None else 'N'}{'' if cols is None else ', ' + '|'.join(map(str, cols))}]", a.shape
+        )
     return require_finite(path, field, a)
 
 

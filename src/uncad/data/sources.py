@@ -52,12 +52,14 @@ def is_camera_spec(spec: str) -> bool:
 
 def parse_camera_spec(spec: str) -> tuple[Path, str, Optional[Path]]:
     """``nuscenes-converted:DIR[:SPLIT[:DATAROOT]]`` -> ``(DIR, SPLIT, DATAROOT or None)``."""
-    parts = str(spec)[len(CAMERA_PREFIX):].split(":", 2)
+    parts = str(spec)[len(CAMERA_PREFIX) :].split(":", 2)
     folder = parts[0]
     split = parts[1] if len(parts) > 1 and parts[1] else "all"
     dataroot = Path(parts[2]) if len(parts) > 2 and parts[2] else None
     if not folder:
-        raise ConfigError(f"data spec {spec!r}: expected {CAMERA_PREFIX}DIR[:SPLIT[:DATAROOT]] with the folder of `uncad convert nuscenes --out`")
+        raise ConfigError(
+            f"data spec {spec!r}: expected {CAMERA_PREFIX}DIR[:SPLIT[:DATAROOT]] with the folder of `uncad convert nuscenes --out`"
+        )
     if split not in CAMERA_SPLITS:
         raise ConfigError(f"data spec {spec!r}: expected SPLIT one of {', '.join(CAMERA_SPLITS)}, got {split!r}")
     return Path(folder), split, dataroot
@@ -116,7 +118,12 @@ def load_camera_samples(spec: str, image_size: tuple[int, int] = DEFAULT_IMAGE_S
     if dataroot is None:
         recorded = converted.manifest.get("dataroot")
         if not recorded:
-            raise DataError(folder / "manifest.json", "dataroot", f"a recorded nuScenes dataroot, or one given as {CAMERA_PREFIX}DIR:SPLIT:DATAROOT", "none recorded")
+            raise DataError(
+                folder / "manifest.json",
+                "dataroot",
+                f"a recorded nuScenes dataroot, or one given as {CAMERA_PREFIX}DIR:SPLIT:DATAROOT",
+                "none recorded",
+            )
         dataroot = Path(recorded)
     if not dataroot.is_dir():
         raise DataError(dataroot, "dataroot", "the nuScenes dataroot holding the converted samples' camera images", "no such folder")
@@ -128,7 +135,12 @@ def load_camera_samples(spec: str, image_size: tuple[int, int] = DEFAULT_IMAGE_S
             raise DataError(folder / "cameras.npz", "sample_id", "unique sample ids", f"{sid} twice")
         frames[sid] = converted.cameras[i]
     if not frames:
-        raise DataError(folder / "manifest.json", "scenes", f"samples in split {split!r}", f"none (splits present: {', '.join(sorted(set(converted.splits))) or 'none'})")
+        raise DataError(
+            folder / "manifest.json",
+            "scenes",
+            f"samples in split {split!r}",
+            f"none (splits present: {', '.join(sorted(set(converted.splits))) or 'none'})",
+        )
     return CameraSampleSet([converted.samples[i] for i in indices], frames, dataroot, image_size)
 
 
@@ -137,9 +149,13 @@ def _check_camera_data_section(data) -> None:
     options cannot apply to them, so asking for them is an error rather than silently ignored."""
     for key, given in (("sample", bool(data.sample)), ("perception", data.perception != PerceptionConfig())):
         if given:
-            raise ConfigError(f"data.{key}: camera sources ({CAMERA_PREFIX}...) use the samples built by `uncad convert nuscenes`; expected no overrides, got {getattr(data, key)!r}")
+            raise ConfigError(
+                f"data.{key}: camera sources ({CAMERA_PREFIX}...) use the samples built by `uncad convert nuscenes`; expected no overrides, got {getattr(data, key)!r}"
+            )
     if from_dict(AugmentConfig, data.augment, "data.augment").enabled:
-        raise ConfigError(f"data.augment: camera sources ({CAMERA_PREFIX}...) have no image-consistent augmentation; expected rotate_max_rad = mirror_prob = 0, got {data.augment!r}")
+        raise ConfigError(
+            f"data.augment: camera sources ({CAMERA_PREFIX}...) have no image-consistent augmentation; expected rotate_max_rad = mirror_prob = 0, got {data.augment!r}"
+        )
 
 
 def build_train_set(specs: Sequence[str], data, seed: int, model_name: str = "", model_overrides: Optional[dict] = None) -> Dataset:
@@ -241,8 +257,9 @@ class SampleList(Dataset):
         return self.samples[i]
 
 
-def load_data(spec: str, seed: int = 0, limit: int = 0, image_size: tuple[int, int] | None = None,
-              perception: Optional[PerceptionConfig] = None) -> list:
+def load_data(
+    spec: str, seed: int = 0, limit: int = 0, image_size: tuple[int, int] | None = None, perception: Optional[PerceptionConfig] = None
+) -> list:
     """Samples of a split spec or raw-log folder (as ``uncad train`` reads them); ``limit`` > 0
     keeps that many, evenly spaced over the split (a quick look that still spans every log).
     ``perception``: the simulated sensor raster (default ``PerceptionConfig()``, preset ``clear``;
@@ -280,8 +297,10 @@ def evaluation_perception(preset: str = "clear", trained: Sequence[dict] = ()) -
     if len(found) > 1:
         (a, na), (b, nb) = list(found.items())[:2]
         diff = [k for k in asdict(a) if getattr(a, k) != getattr(b, k)]
-        raise ConfigError(f"--perception: the checkpoints were trained on different rasters ({na} and {nb} differ in {', '.join(diff)}); "
-                          "expected one raster geometry: evaluate them separately")
+        raise ConfigError(
+            f"--perception: the checkpoints were trained on different rasters ({na} and {nb} differ in {', '.join(diff)}); "
+            "expected one raster geometry: evaluate them separately"
+        )
     return next(iter(found), PerceptionConfig(preset=preset))
 
 
@@ -297,8 +316,15 @@ class _PerceptionFlag(argparse.Action):
 def add_perception_argument(parser: argparse.ArgumentParser, help: str, aliases: Sequence[str] = ()) -> None:
     """The ``--perception`` flag of every command that renders the raster: a preset of
     :data:`uncad.sim.perception.PRESETS` (default clear); ``aliases``: deprecated spellings."""
-    parser.add_argument("--perception", *aliases, dest="perception", action=_PerceptionFlag, choices=PRESET_NAMES, default="clear",
-                        help=f"{help} ({', '.join(PRESET_NAMES)}; default clear)")
+    parser.add_argument(
+        "--perception",
+        *aliases,
+        dest="perception",
+        action=_PerceptionFlag,
+        choices=PRESET_NAMES,
+        default="clear",
+        help=f"{help} ({', '.join(PRESET_NAMES)}; default clear)",
+    )
 
 
 def collate_fn_of(dataset) -> Callable:
@@ -307,6 +333,23 @@ def collate_fn_of(dataset) -> Callable:
     return getattr(dataset, "collate_fn", None) or collate
 
 
-__all__ = ["CAMERA_PREFIX", "CAMERA_SPLITS", "DEFAULT_IMAGE_SIZE", "is_camera_spec", "parse_camera_spec", "image_size_of",
-           "CameraSampleSet", "load_camera_samples", "build_train_set", "build_eval_set", "collate_fn_of",
-           "DataSection", "load_split", "training_dataset", "SampleList", "load_data", "evaluation_perception", "add_perception_argument"]
+__all__ = [
+    "CAMERA_PREFIX",
+    "CAMERA_SPLITS",
+    "DEFAULT_IMAGE_SIZE",
+    "is_camera_spec",
+    "parse_camera_spec",
+    "image_size_of",
+    "CameraSampleSet",
+    "load_camera_samples",
+    "build_train_set",
+    "build_eval_set",
+    "collate_fn_of",
+    "DataSection",
+    "load_split",
+    "training_dataset",
+    "SampleList",
+    "load_data",
+    "evaluation_perception",
+    "add_perception_argument",
+]

@@ -50,7 +50,7 @@ def load_scenes(spec: str) -> list[Scene]:
     """The scenes named by ``spec`` (see the module docstring), in a deterministic order."""
     spec = str(spec)
     if spec.startswith("views:"):
-        inner = spec[len("views:"):]
+        inner = spec[len("views:") :]
         if not inner or inner.startswith("views:"):
             raise ConfigError(f"data spec {spec!r}: expected views:SPEC with SPEC one of {SPEC_HELP.replace(' | views:SPEC', '')}")
         return [v for scene in load_scenes(inner) for v in vehicle_views(scene)]
@@ -114,8 +114,12 @@ def cached_samples(
     except DataError:
         pass  # absent, partial or stale: rebuild
     samples, report = load_samples(spec, sample_config, perception_config, seed)
-    info = {"spec": str(spec), "seed": int(seed), "sample_config": sample_config.to_dict(),
-            "perception_config": perception_config.to_dict()}
+    info = {
+        "spec": str(spec),
+        "seed": int(seed),
+        "sample_config": sample_config.to_dict(),
+        "perception_config": perception_config.to_dict(),
+    }
     write_cache(folder, samples, report, info)
     return samples, report
 

@@ -81,8 +81,9 @@ def _view(scene: Scene, i: int, t0: int, t1: int) -> Scene:
         agent_size=np.concatenate([scene.agent_size[keep], [[EGO_LENGTH, EGO_WIDTH]]]),
         agent_vel=np.concatenate([scene.agent_vel[keep, sl], rec_vel[None]]),
         agent_valid=np.concatenate([scene.agent_valid[keep, sl], np.ones((1, t1 - t0), bool)]),
-        metadata=SceneMetadata(source=meta.source, scene_id=f"{meta.scene_id}~{scene.agent_ids[i]}", licence=meta.licence,
-                               city=meta.city, extra=extra),
+        metadata=SceneMetadata(
+            source=meta.source, scene_id=f"{meta.scene_id}~{scene.agent_ids[i]}", licence=meta.licence, city=meta.city, extra=extra
+        ),
     )
 
 

@@ -74,7 +74,12 @@ class MatchedPoints:
 
 
 def match_points(
-    pred_points: Any, pred_scale: Any, pred_scores: Any, gt_points: Sequence[np.ndarray], gt_cls: Sequence[np.ndarray], config: CalibrationConfig = CalibrationConfig()
+    pred_points: Any,
+    pred_scale: Any,
+    pred_scores: Any,
+    gt_points: Sequence[np.ndarray],
+    gt_cls: Sequence[np.ndarray],
+    config: CalibrationConfig = CalibrationConfig(),
 ) -> MatchedPoints:
     """Match predictions to GT (see module doc) and return point-wise errors and scales.
 
@@ -83,7 +88,9 @@ def match_points(
     """
     pts, scale, scores = (_np(x).astype(np.float64) for x in (pred_points, pred_scale, pred_scores))
     if pts.shape != scale.shape or pts.ndim != 4 or scores.shape[:2] != pts.shape[:2]:
-        raise ContractError(f"calibration: expected pred_points/pred_scale [B, M, P, 2] and pred_scores [B, M, C], got {pts.shape}, {scale.shape}, {scores.shape}")
+        raise ContractError(
+            f"calibration: expected pred_points/pred_scale [B, M, P, 2] and pred_scores [B, M, C], got {pts.shape}, {scale.shape}, {scores.shape}"
+        )
     if not (np.isfinite(pts).all() and np.isfinite(scale).all() and (scale > 0).all()):
         raise ContractError("calibration: pred_scale: expected finite positive Laplace scales b (metres), got NaN, inf or <= 0")
     errs, scs, cls_out = [], [], []
@@ -131,13 +138,20 @@ class CalibrationResult:
         return {
             "units": {"nll": "nats per coordinate", "coverage": RATE, "reliability": "m"},
             "nll": {c: f(v) for c, v in self.nll.items()},
-            "coverage": {c: {str(k): {"empirical": f(e), "nominal": float(n)} for k, (e, n) in d.items()} for c, d in self.coverage.items()},
-            "reliability": [dict(zip(("b_lo", "b_hi", "mean_b", "mean_abs_err", "count"), (float(a), float(b), float(m), float(e), int(n)))) for a, b, m, e, n in self.reliability],
+            "coverage": {
+                c: {str(k): {"empirical": f(e), "nominal": float(n)} for k, (e, n) in d.items()} for c, d in self.coverage.items()
+            },
+            "reliability": [
+                dict(zip(("b_lo", "b_hi", "mean_b", "mean_abs_err", "count"), (float(a), float(b), float(m), float(e), int(n))))
+                for a, b, m, e, n in self.reliability
+            ],
             "num_points": dict(self.num_points),
         }
 
 
-def calibration(matched: MatchedPoints, config: CalibrationConfig = CalibrationConfig(), num_classes: int = len(MapClass)) -> CalibrationResult:
+def calibration(
+    matched: MatchedPoints, config: CalibrationConfig = CalibrationConfig(), num_classes: int = len(MapClass)
+) -> CalibrationResult:
     """NLL, coverage and reliability of matched points (see module doc); "all" pools classes."""
     e, b = np.abs(matched.err), matched.scale
     nll, cov, counts = {}, {}, {}
@@ -188,8 +202,9 @@ def plot_reliability(result: CalibrationResult, path: str | Path) -> Path:
     return path
 
 
-def fit_scale(matched: MatchedPoints, classes: Sequence[int] = tuple(int(c) for c in MapClass),
-              target: float = 1.0 - math.exp(-1.0)) -> tuple[float, ...]:
+def fit_scale(
+    matched: MatchedPoints, classes: Sequence[int] = tuple(int(c) for c in MapClass), target: float = 1.0 - math.exp(-1.0)
+) -> tuple[float, ...]:
     """One factor per class of ``classes`` for the predicted scales: the ``target`` quantile of
     ``|err| / b`` over the matched coordinates of that (GT) class, so that ``|err| <= s b`` holds
     for a ``target`` share of them (63.2 %, the Laplace coverage at 1 b). Post-hoc temperature

@@ -38,9 +38,24 @@ from ..sim.vehicle import VehicleConfig, ego_footprint
 from .planning import _sat_overlap as sat_overlap
 
 METRIC_COLUMNS = (
-    "score", "no_at_fault_collision", "drivable_compliance", "progress", "ttc_ok", "comfort_ok",
-    "collisions", "at_fault_collisions", "offroad_seconds", "offroad_metres", "ttc_violation_seconds",
-    "max_lon_accel", "min_lon_accel", "max_abs_lon_jerk", "max_abs_yaw_rate", "max_abs_lat_accel", "distance", "seconds",
+    "score",
+    "no_at_fault_collision",
+    "drivable_compliance",
+    "progress",
+    "ttc_ok",
+    "comfort_ok",
+    "collisions",
+    "at_fault_collisions",
+    "offroad_seconds",
+    "offroad_metres",
+    "ttc_violation_seconds",
+    "max_lon_accel",
+    "min_lon_accel",
+    "max_abs_lon_jerk",
+    "max_abs_yaw_rate",
+    "max_abs_lat_accel",
+    "distance",
+    "seconds",
 )
 
 # The ego's rear bumper line, ego frame (m): agents behind it are not the ego's fault, nor a TTC case.
@@ -136,7 +151,9 @@ def ego_contacts(scene: Scene, rollout: RolloutArrays) -> EgoContacts:
     """:class:`EgoContacts` of ``rollout`` (agent sizes from ``scene``)."""
     corners = ego_footprint(rollout.ego)
     centre = corners.mean(1)
-    boxes = np.concatenate([rollout.agent_xy, rollout.agent_yaw[..., None], np.broadcast_to(scene.agent_size[:, None], rollout.agent_xy.shape)], -1)
+    boxes = np.concatenate(
+        [rollout.agent_xy, rollout.agent_yaw[..., None], np.broadcast_to(scene.agent_size[:, None], rollout.agent_xy.shape)], -1
+    )
     return EgoContacts(corners, centre, boxes, _overlaps(corners, centre, boxes, rollout.agent_valid))
 
 
@@ -199,7 +216,9 @@ class CollisionTerm:
         return len([e for e in self.events if e["at_fault"]])
 
 
-def no_collision(scene: Scene, rollout: RolloutArrays, cfg: MetricConfig = MetricConfig(), contacts: Optional[EgoContacts] = None) -> CollisionTerm:
+def no_collision(
+    scene: Scene, rollout: RolloutArrays, cfg: MetricConfig = MetricConfig(), contacts: Optional[EgoContacts] = None
+) -> CollisionTerm:
     """NC of one rollout. A contact is the ego's fault when it moves (speed >= ``stopped_speed``)
     and the agent's centre is not behind its rear bumper line; ``contacts`` reuses
     :func:`ego_contacts` when given."""
@@ -214,8 +233,15 @@ def no_collision(scene: Scene, rollout: RolloutArrays, cfg: MetricConfig = Metri
         rel = world_to_local(rollout.agent_xy[a, j], ego[j, :2], float(ego[j, 2]))
         rear = rel[0] < _REAR_X
         at_fault = bool(speed[j] >= cfg.stopped_speed and not rear)
-        events.append(dict(frame=int(rollout.frames[j]), agent=scene.agent_ids[a], cls=AgentClass(int(scene.agent_cls[a])).name,
-                           at_fault=at_fault, static=bool(static[a])))
+        events.append(
+            dict(
+                frame=int(rollout.frames[j]),
+                agent=scene.agent_ids[a],
+                cls=AgentClass(int(scene.agent_cls[a])).name,
+                at_fault=at_fault,
+                static=bool(static[a]),
+            )
+        )
     fault = [e for e in events if e["at_fault"]]
     if not fault:
         nc = 1.0
@@ -239,7 +265,9 @@ class DrivableTerm:
     offroad_metres: float
 
 
-def drivable_compliance(scene: Scene, rollout: RolloutArrays, cfg: MetricConfig = MetricConfig(), contacts: Optional[EgoContacts] = None) -> DrivableTerm:
+def drivable_compliance(
+    scene: Scene, rollout: RolloutArrays, cfg: MetricConfig = MetricConfig(), contacts: Optional[EgoContacts] = None
+) -> DrivableTerm:
     """DAC of one rollout: a frame is off-road when a footprint corner lies further than
     ``offroad_tolerance`` outside ``scene.drivable``."""
     ego = rollout.ego
@@ -276,7 +304,7 @@ class ProgressTerm:
 
 def ego_progress(scene: Scene, rollout: RolloutArrays, cfg: MetricConfig = MetricConfig()) -> ProgressTerm:
     """EP of one rollout; the expert route is the logged ego path from the start frame to the log end."""
-    route = shapely.LineString(scene.ego_xy[rollout.frames[0]:]) if scene.num_frames - rollout.frames[0] >= 2 else None
+    route = shapely.LineString(scene.ego_xy[rollout.frames[0] :]) if scene.num_frames - rollout.frames[0] >= 2 else None
     if route is None or not route.length > 0:
         return ProgressTerm(1.0)
     expert = float(route.project(shapely.Point(scene.ego_xy[rollout.frames[-1]])))
@@ -297,7 +325,10 @@ class TTCTerm:
 
 
 def time_to_collision(
-    scene: Scene, rollout: RolloutArrays, cfg: MetricConfig = MetricConfig(), vehicle: VehicleConfig = VehicleConfig(),
+    scene: Scene,
+    rollout: RolloutArrays,
+    cfg: MetricConfig = MetricConfig(),
+    vehicle: VehicleConfig = VehicleConfig(),
     contacts: Optional[EgoContacts] = None,
 ) -> TTCTerm:
     """TTC of one rollout: at every frame where the ego moves, ego and agents are extrapolated at
@@ -361,12 +392,20 @@ def comfort(scene: Scene, rollout: RolloutArrays, cfg: MetricConfig = MetricConf
     yaw_acc = _smooth_derivative(yaw, dt, 2, cfg.smooth_window)
     lat_acc = speed * yaw_rate
     ok = (
-        lon_acc.max(initial=0) <= cfg.max_lon_accel and lon_acc.min(initial=0) >= cfg.min_lon_accel and np.abs(lat_acc).max(initial=0) <= cfg.max_lat_accel
-        and np.abs(yaw_rate).max(initial=0) <= cfg.max_yaw_rate and np.abs(yaw_acc).max(initial=0) <= cfg.max_yaw_accel and np.abs(jerk).max(initial=0) <= cfg.max_lon_jerk
+        lon_acc.max(initial=0) <= cfg.max_lon_accel
+        and lon_acc.min(initial=0) >= cfg.min_lon_accel
+        and np.abs(lat_acc).max(initial=0) <= cfg.max_lat_accel
+        and np.abs(yaw_rate).max(initial=0) <= cfg.max_yaw_rate
+        and np.abs(yaw_acc).max(initial=0) <= cfg.max_yaw_accel
+        and np.abs(jerk).max(initial=0) <= cfg.max_lon_jerk
     )
     return ComfortTerm(
-        float(ok), max_lon_accel=float(lon_acc.max(initial=0)), min_lon_accel=float(lon_acc.min(initial=0)), max_abs_lon_jerk=float(np.abs(jerk).max(initial=0)),
-        max_abs_yaw_rate=float(np.abs(yaw_rate).max(initial=0)), max_abs_lat_accel=float(np.abs(lat_acc).max(initial=0)),
+        float(ok),
+        max_lon_accel=float(lon_acc.max(initial=0)),
+        min_lon_accel=float(lon_acc.min(initial=0)),
+        max_abs_lon_jerk=float(np.abs(jerk).max(initial=0)),
+        max_abs_yaw_rate=float(np.abs(yaw_rate).max(initial=0)),
+        max_abs_lat_accel=float(np.abs(lat_acc).max(initial=0)),
         max_abs_yaw_accel=float(np.abs(yaw_acc).max(initial=0)),
     )
 
@@ -384,7 +423,9 @@ def closed_loop_score(nc: float, dac: float, progress: float, ttc: float, comfor
 # ----------------------------------------------------------------------------------------------
 
 
-def scene_metrics(scene: Scene, rollout: RolloutArrays, cfg: MetricConfig = MetricConfig(), vehicle: VehicleConfig = VehicleConfig()) -> dict:
+def scene_metrics(
+    scene: Scene, rollout: RolloutArrays, cfg: MetricConfig = MetricConfig(), vehicle: VehicleConfig = VehicleConfig()
+) -> dict:
     """Closed-loop metrics of one rollout (``docs/metrics.md``, "Closed-loop"). Returns a dict
     with the :data:`METRIC_COLUMNS`, ``scene_id``, ``events`` (frame, agent, cls, at_fault, static)
     of each collision and the log frames that are off-road (``offroad_frames``) or violate TTC
@@ -397,12 +438,28 @@ def scene_metrics(scene: Scene, rollout: RolloutArrays, cfg: MetricConfig = Metr
     c = comfort(scene, rollout, cfg)
     score = closed_loop_score(nc.value, dac.value, ep.value, ttc.value, c.value, cfg)
     return dict(
-        scene_id=rollout.scene_id, score=score, no_at_fault_collision=nc.value, drivable_compliance=dac.value, progress=ep.value, ttc_ok=ttc.value,
-        comfort_ok=c.value, collisions=len(nc.events), at_fault_collisions=nc.at_fault, offroad_seconds=dac.offroad_seconds,
-        offroad_metres=dac.offroad_metres, ttc_violation_seconds=ttc.seconds, max_lon_accel=c.max_lon_accel, min_lon_accel=c.min_lon_accel,
-        max_abs_lon_jerk=c.max_abs_lon_jerk, max_abs_yaw_rate=c.max_abs_yaw_rate, max_abs_lat_accel=c.max_abs_lat_accel,
-        distance=float(_step_lengths(rollout.ego).sum()), seconds=rollout.seconds, events=nc.events,
-        offroad_frames=rollout.frames[dac.offroad].tolist(), ttc_frames=rollout.frames[ttc.violations].tolist(),
+        scene_id=rollout.scene_id,
+        score=score,
+        no_at_fault_collision=nc.value,
+        drivable_compliance=dac.value,
+        progress=ep.value,
+        ttc_ok=ttc.value,
+        comfort_ok=c.value,
+        collisions=len(nc.events),
+        at_fault_collisions=nc.at_fault,
+        offroad_seconds=dac.offroad_seconds,
+        offroad_metres=dac.offroad_metres,
+        ttc_violation_seconds=ttc.seconds,
+        max_lon_accel=c.max_lon_accel,
+        min_lon_accel=c.min_lon_accel,
+        max_abs_lon_jerk=c.max_abs_lon_jerk,
+        max_abs_yaw_rate=c.max_abs_yaw_rate,
+        max_abs_lat_accel=c.max_abs_lat_accel,
+        distance=float(_step_lengths(rollout.ego).sum()),
+        seconds=rollout.seconds,
+        events=nc.events,
+        offroad_frames=rollout.frames[dac.offroad].tolist(),
+        ttc_frames=rollout.frames[ttc.violations].tolist(),
     )
 
 
@@ -421,7 +478,22 @@ def aggregate_closed_loop(rows: Sequence[dict]) -> dict:
 
 
 __all__ = [
-    "METRIC_COLUMNS", "MetricConfig", "RolloutArrays", "EgoContacts", "ego_contacts",
-    "CollisionTerm", "no_collision", "DrivableTerm", "drivable_compliance", "ProgressTerm", "ego_progress",
-    "TTCTerm", "time_to_collision", "ComfortTerm", "comfort", "closed_loop_score", "scene_metrics", "aggregate_closed_loop",
+    "METRIC_COLUMNS",
+    "MetricConfig",
+    "RolloutArrays",
+    "EgoContacts",
+    "ego_contacts",
+    "CollisionTerm",
+    "no_collision",
+    "DrivableTerm",
+    "drivable_compliance",
+    "ProgressTerm",
+    "ego_progress",
+    "TTCTerm",
+    "time_to_collision",
+    "ComfortTerm",
+    "comfort",
+    "closed_loop_score",
+    "scene_metrics",
+    "aggregate_closed_loop",
 ]

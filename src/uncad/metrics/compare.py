@@ -52,8 +52,9 @@ def per_sample_stp3_avg(result: MetricResult, config: ProtocolConfig = ProtocolC
 INCOMPLETE = "incomplete future (stp3 skips it)"
 
 
-def excluded_samples(result: MetricResult, unscorable: str = "the metric cannot score it",
-                     config: ProtocolConfig = ProtocolConfig()) -> dict[str, int]:
+def excluded_samples(
+    result: MetricResult, unscorable: str = "the metric cannot score it", config: ProtocolConfig = ProtocolConfig()
+) -> dict[str, int]:
     """How many samples :func:`per_sample_stp3_avg` leaves out of ``result``, by reason:
     ``unscorable`` (``sample_valid`` False, e.g. no drivable polygon for DACR) and
     :data:`INCOMPLETE`; reasons with no sample are left out."""
@@ -118,8 +119,7 @@ def _as_seeds(name: str, a: np.ndarray) -> np.ndarray:
     return a
 
 
-def paired_bootstrap(base: np.ndarray, other: np.ndarray, mask: np.ndarray, blocks: np.ndarray, n_boot: int = 10000,
-                     seed: int = 0) -> dict:
+def paired_bootstrap(base: np.ndarray, other: np.ndarray, mask: np.ndarray, blocks: np.ndarray, n_boot: int = 10000, seed: int = 0) -> dict:
     """Paired block bootstrap of ``mean(other) − mean(base)`` over the samples in ``mask``.
 
     ``base`` ``[S1, N]`` and ``other`` ``[S2, N]`` are per-seed per-sample values (a ``[N]`` array is
@@ -135,8 +135,10 @@ def paired_bootstrap(base: np.ndarray, other: np.ndarray, mask: np.ndarray, bloc
     blocks = np.asarray(blocks)
     n = b.shape[1]
     if o.shape[1] != n or mask.shape != (n,) or blocks.shape != (n,):
-        raise ContractError(f"paired_bootstrap: expected base [S, N], other [S, N], mask [N], blocks [N] with one N, got base {b.shape}, "
-                            f"other {o.shape}, mask {mask.shape}, blocks {blocks.shape}")
+        raise ContractError(
+            f"paired_bootstrap: expected base [S, N], other [S, N], mask [N], blocks [N] with one N, got base {b.shape}, "
+            f"other {o.shape}, mask {mask.shape}, blocks {blocks.shape}"
+        )
     if mask.dtype != bool:
         raise ContractError(f"paired_bootstrap: mask: expected a bool array, got dtype {mask.dtype}")
     if int(n_boot) != n_boot or n_boot < 1:
@@ -184,16 +186,22 @@ def paired_table(rows: list[dict], block: int | None = None, n_boot: int | None 
     for r in rows:
         label, scale = PAIRED_METRICS[r["metric"]]
         lo, hi = r["ci95"]
-        lines.append(f"| {r['family']} | {label} | {r['base'] * scale:.2f} | {r['other'] * scale:.2f} | {r['diff'] * scale:+.2f} | "
-                     f"[{lo * scale:+.2f}, {hi * scale:+.2f}] | {r['p_lower']:.3f} |")
+        lines.append(
+            f"| {r['family']} | {label} | {r['base'] * scale:.2f} | {r['other'] * scale:.2f} | {r['diff'] * scale:+.2f} | "
+            f"[{lo * scale:+.2f}, {hi * scale:+.2f}] | {r['p_lower']:.3f} |"
+        )
     if rows:
         seg = f"{block}-sample segments" if block else "segments"
         boots = f"{n_boot} " if n_boot else ""
         counts = sorted({(r["num_samples"], r["num_blocks"]) for r in rows})
-        lines += ["", f"Paired over the samples both models score (stp3 Avg; each model averaged over its seeds first); 95 % CI = "
-                  f"percentile interval of {boots}bootstrap draws of {seg} of consecutive frames within a log; P(UncAD lower) = share "
-                  f"of draws with difference < 0 (lower is better for DE, CR, DACR); samples/segments: "
-                  + ", ".join(f"{n}/{k}" for n, k in counts) + "."]
+        lines += [
+            "",
+            f"Paired over the samples both models score (stp3 Avg; each model averaged over its seeds first); 95 % CI = "
+            f"percentile interval of {boots}bootstrap draws of {seg} of consecutive frames within a log; P(UncAD lower) = share "
+            f"of draws with difference < 0 (lower is better for DE, CR, DACR); samples/segments: "
+            + ", ".join(f"{n}/{k}" for n, k in counts)
+            + ".",
+        ]
     excluded = {}
     for r in rows:  # one line per (metric, reasons): the samples a row lost
         if r.get("excluded"):
@@ -206,5 +214,13 @@ def paired_table(rows: list[dict], block: int | None = None, n_boot: int | None 
     return "\n".join(lines)
 
 
-__all__ = ["PAIRED_METRICS", "INCOMPLETE", "excluded_samples", "per_sample_stp3_avg", "segment_ids", "log_time_segment_ids", "paired_bootstrap",
-           "paired_table"]
+__all__ = [
+    "PAIRED_METRICS",
+    "INCOMPLETE",
+    "excluded_samples",
+    "per_sample_stp3_avg",
+    "segment_ids",
+    "log_time_segment_ids",
+    "paired_bootstrap",
+    "paired_table",
+]

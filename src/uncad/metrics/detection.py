@@ -61,8 +61,9 @@ class DetectionConfig:
         if not (self.match_distance > 0 and all(t > 0 for t in self.ap_thresholds) and self.ap_thresholds):
             raise ContractError(f"DetectionConfig: expected positive distances, got {self.match_distance} and {self.ap_thresholds}")
         if not (0 <= self.min_recall < 1 and 0 <= self.min_precision < 1):
-            raise ContractError(f"DetectionConfig: expected min_recall/min_precision in [0, 1), "
-                                f"got {self.min_recall}, {self.min_precision}")
+            raise ContractError(
+                f"DetectionConfig: expected min_recall/min_precision in [0, 1), " f"got {self.min_recall}, {self.min_precision}"
+            )
 
     @classmethod
     def for_family(cls, family: str, **overrides) -> "DetectionConfig":
@@ -147,8 +148,14 @@ def visible_in_raster(raster: np.ndarray, boxes: np.ndarray, threshold: float = 
     return vis
 
 
-def greedy_match(pred_xy: np.ndarray, pred_score: np.ndarray, pred_valid: np.ndarray, gt_xy: np.ndarray, gt_valid: np.ndarray,
-                 thresholds: Sequence[float]) -> np.ndarray:
+def greedy_match(
+    pred_xy: np.ndarray,
+    pred_score: np.ndarray,
+    pred_valid: np.ndarray,
+    gt_xy: np.ndarray,
+    gt_valid: np.ndarray,
+    thresholds: Sequence[float],
+) -> np.ndarray:
     """Greedy-by-score centre matching per sample, for several thresholds at once.
 
     pred_xy [B, A, 2], pred_score [B, A], pred_valid [B, A] bool; gt_xy [B, G, 2], gt_valid [B, G]
@@ -197,14 +204,16 @@ def nuscenes_ap(tp: np.ndarray, num_gt: int, min_recall: float = 0.1, min_precis
     ctp, cfp = np.cumsum(tp), np.cumsum(1.0 - tp)
     rec, first = np.unique(ctp / num_gt, return_index=True)  # each recall reached, and when it was first reached
     prec = np.interp(np.linspace(0.0, 1.0, 101), rec, (ctp / (ctp + cfp))[first], right=0.0)
-    prec = prec[round(100 * min_recall) + 1:] - min_precision
+    prec = prec[round(100 * min_recall) + 1 :] - min_precision
     return float(np.clip(prec, 0.0, None).mean() / (1.0 - min_precision))
 
 
 def _pad_gt(gt_boxes: Sequence[np.ndarray], gt_cls: Sequence[np.ndarray], gt_visible: Optional[Sequence[np.ndarray]], b: int):
     if len(gt_boxes) != b or len(gt_cls) != b or (gt_visible is not None and len(gt_visible) != b):
-        raise ContractError(f"detection_metrics: expected {b} GT entries, got {len(gt_boxes)} boxes, {len(gt_cls)} classes"
-                            + ("" if gt_visible is None else f", {len(gt_visible)} visibility arrays"))
+        raise ContractError(
+            f"detection_metrics: expected {b} GT entries, got {len(gt_boxes)} boxes, {len(gt_cls)} classes"
+            + ("" if gt_visible is None else f", {len(gt_visible)} visibility arrays")
+        )
     g = max((len(x) for x in gt_boxes), default=0)
     xy = np.zeros((b, g, 2))
     cls = np.full((b, g), -1, np.int64)
@@ -239,8 +248,9 @@ def detection_metrics(
     boxes, scores = _np(pred_boxes).astype(np.float64), _np(pred_scores).astype(np.float64)
     nc = config.num_classes
     if boxes.ndim != 3 or boxes.shape[-1] != 5 or scores.shape != boxes.shape[:2] + (nc,):
-        raise ContractError(f"detection_metrics: expected pred_boxes [B, A, 5] and pred_scores [B, A, {nc}], "
-                            f"got {boxes.shape} and {scores.shape}")
+        raise ContractError(
+            f"detection_metrics: expected pred_boxes [B, A, 5] and pred_scores [B, A, {nc}], " f"got {boxes.shape} and {scores.shape}"
+        )
     if not (np.isfinite(boxes).all() and np.isfinite(scores).all()):
         raise ContractError("detection_metrics: pred_boxes/pred_scores: expected finite values, got NaN or inf")
     if scores.size and (scores.min() < 0 or scores.max() > 1):
@@ -277,12 +287,26 @@ def detection_metrics(
         num_gt_class[names[c]] = n_c
         match = greedy_match(p_xy, top, p_ok, g_xy, g_ok, config.ap_thresholds)  # [H, B, A]
         order = np.argsort(-top[p_ok], kind="stable")
-        ap[names[c]] = {t: nuscenes_ap((match[h][p_ok] >= 0)[order], n_c, config.min_recall, config.min_precision)
-                        for h, t in enumerate(config.ap_thresholds)}
+        ap[names[c]] = {
+            t: nuscenes_ap((match[h][p_ok] >= 0)[order], n_c, config.min_recall, config.min_precision)
+            for h, t in enumerate(config.ap_thresholds)
+        }
         ap_class[names[c]] = float(np.mean(list(ap[names[c]].values()))) if n_c else float("nan")
     finite = [v for v in ap_class.values() if np.isfinite(v)]
-    return DetectionResult(recall_vis, recall_all, precision, float(np.mean(finite)) if finite else float("nan"), ap, ap_class,
-                           n_gt, n_vis, num_gt_class, n_kept, n_tp, config)
+    return DetectionResult(
+        recall_vis,
+        recall_all,
+        precision,
+        float(np.mean(finite)) if finite else float("nan"),
+        ap,
+        ap_class,
+        n_gt,
+        n_vis,
+        num_gt_class,
+        n_kept,
+        n_tp,
+        config,
+    )
 
 
 def gt_visibility(samples: Sequence) -> Optional[list]:
@@ -298,5 +322,4 @@ def gt_visibility(samples: Sequence) -> Optional[list]:
     return out
 
 
-__all__ = ["DetectionConfig", "DetectionResult", "detection_metrics", "greedy_match", "nuscenes_ap", "visible_in_raster",
-           "gt_visibility"]
+__all__ = ["DetectionConfig", "DetectionResult", "detection_metrics", "greedy_match", "nuscenes_ap", "visible_in_raster", "gt_visibility"]

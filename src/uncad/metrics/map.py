@@ -173,7 +173,9 @@ def map_ap(
     box = lambda x: np.concatenate([x.min(1), x.max(1)], -1)  # noqa: E731 - [N, 4]
     near = _bbox_gap(box(d_pts)[pair_det], box(g_pts)[pair_gt]) <= max(config.thresholds)
     pair_det, pair_gt = pair_det[near], pair_gt[near]
-    cd = np.concatenate([chamfer(d_pts[pair_det[i : i + 512]], g_pts[pair_gt[i : i + 512]]) for i in range(0, len(pair_det), 512)] or [np.zeros(0)])
+    cd = np.concatenate(
+        [chamfer(d_pts[pair_det[i : i + 512]], g_pts[pair_gt[i : i + 512]]) for i in range(0, len(pair_det), 512)] or [np.zeros(0)]
+    )
 
     # Each detection's closest candidate GT (or none).
     best_cd = np.full(len(d_group), np.inf)

@@ -91,7 +91,9 @@ class PlanningTargets:
         omask = np.zeros((n, t, k), dtype=bool)
         for i, tg in enumerate(targets):
             if tg.ego_future.shape[0] != t:
-                raise ContractError(f"PlanningTargets.from_targets: targets[{i}].ego_future: expected {t} steps, got {tg.ego_future.shape[0]}")
+                raise ContractError(
+                    f"PlanningTargets.from_targets: targets[{i}].ego_future: expected {t} steps, got {tg.ego_future.shape[0]}"
+                )
             kk = tg.obstacle_boxes.shape[1]
             boxes[i, :, :kk] = tg.obstacle_boxes
             ocls[i, :, :kk] = tg.obstacle_cls
@@ -139,6 +141,7 @@ def check_plans(plans: Any, targets: PlanningTargets, who: str = "plans") -> np.
 # ----------------------------------------------------------------------------------------------
 # Configuration
 # ----------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class PlanningMetricConfig:
@@ -344,7 +347,13 @@ def collision_grid(
     hit, gt = np.moveaxis(_grid_collision(np.stack([p, targets.ego_future], 1), targets, variant, cfg), 1, 0)
     name = "collision_grid" if variant is GridVariant.VAD else "collision_grid_uniad"
     return MetricResult(
-        name, (hit & ~gt).astype(np.float64), targets.ego_future_mask.copy(), np.ones(len(p), bool), targets.complete.copy(), RATE, {"gt_collision": gt}
+        name,
+        (hit & ~gt).astype(np.float64),
+        targets.ego_future_mask.copy(),
+        np.ones(len(p), bool),
+        targets.complete.copy(),
+        RATE,
+        {"gt_collision": gt},
     )
 
 
@@ -431,7 +440,13 @@ def collision_box(plans: Any, targets: PlanningTargets, cfg: PlanningMetricConfi
     p = check_plans(plans, targets)
     hit, gt = np.moveaxis(_box_collision(np.stack([p, targets.ego_future], 1), targets, cfg), 1, 0)
     return MetricResult(
-        "collision_box", (hit & ~gt).astype(np.float64), targets.ego_future_mask.copy(), np.ones(len(p), bool), targets.complete.copy(), RATE, {"gt_collision": gt}
+        "collision_box",
+        (hit & ~gt).astype(np.float64),
+        targets.ego_future_mask.copy(),
+        np.ones(len(p), bool),
+        targets.complete.copy(),
+        RATE,
+        {"gt_collision": gt},
     )
 
 
@@ -472,4 +487,6 @@ def drivable_conflict(
     gt = _outside(_footprint_corners(targets.ego_future, heading_aligned, cfg), targets.drivable) & has[:, None]
     hit = _outside(_footprint_corners(p, heading_aligned, cfg), targets.drivable) & has[:, None]
     name = "dacr_heading" if heading_aligned else "dacr"
-    return MetricResult(name, (hit & ~gt).astype(np.float64), targets.ego_future_mask.copy(), has, targets.complete.copy(), RATE, {"gt_conflict": gt})
+    return MetricResult(
+        name, (hit & ~gt).astype(np.float64), targets.ego_future_mask.copy(), has, targets.complete.copy(), RATE, {"gt_conflict": gt}
+    )

@@ -73,7 +73,6 @@ NO_DRIVABLE = "the source has no drivable-area polygon for it"
 register_metric("dacr", "DACR (%) axis-aligned", "UncAD drivable-area conflict, axis-aligned footprint (the authors')", True, NO_DRIVABLE)(
     lambda p, t, c: P.drivable_conflict(p, t, c, heading_aligned=False)
 )
-register_metric("dacr_heading", "DACR (%) heading-aligned", "drivable-area conflict, footprint rotated with the heading", True,
-                NO_DRIVABLE)(
-    lambda p, t, c: P.drivable_conflict(p, t, c, heading_aligned=True)
-)
+register_metric(
+    "dacr_heading", "DACR (%) heading-aligned", "drivable-area conflict, footprint rotated with the heading", True, NO_DRIVABLE
+)(lambda p, t, c: P.drivable_conflict(p, t, c, heading_aligned=True))

@@ -19,8 +19,10 @@ from .planning import PlanningMetricConfig, PlanningTargets
 from .registry import compute_metrics, get_metric
 from .results import RATE, MetricResult, Protocol, aggregate
 
-UNITS = (f"rates (collision, DACR, AP, recall, precision, coverage) are stored as fractions 0-1 (unit {RATE!r}), distances in "
-         "metres, NLL in nats per coordinate; tables print rates in percent")
+UNITS = (
+    f"rates (collision, DACR, AP, recall, precision, coverage) are stored as fractions 0-1 (unit {RATE!r}), distances in "
+    "metres, NLL in nats per coordinate; tables print rates in percent"
+)
 
 # Registered planning metrics (uncad.metrics.registry) a report holds, with the paper's short
 # column names and display scale.
@@ -42,7 +44,7 @@ def fmt_scaled(v: Optional[float], scale: float) -> str:
 
 PROTOCOL_NOTES = {
     "stp3": "protocol stp3 (ST-P3/VAD/SparseDrive/UncAD): column k s = mean over steps 1..2k, "
-            "samples without a complete 6-step future skipped",
+    "samples without a complete 6-step future skipped",
     "uniad": "protocol uniad: value at exactly step 2k, masked steps count 0, every sample in the denominator",
 }
 
@@ -57,8 +59,12 @@ def fmt_percent(v: Optional[float], spread: Optional[float] = None, digits: int 
     return "–" if v is None else f"{100 * v:.{digits}f}" + (f" ± {100 * spread:.{digits}f}" if spread is not None else "")
 
 
-DETECTION_COLUMNS = (("recall_2m", "recall@2m visible"), ("recall_2m_all", "recall@2m all"), ("precision_2m", "precision@2m"),
-                     ("mean_ap", "mAP (0.5/1/2/4 m)"))
+DETECTION_COLUMNS = (
+    ("recall_2m", "recall@2m visible"),
+    ("recall_2m_all", "recall@2m all"),
+    ("precision_2m", "precision@2m"),
+    ("mean_ap", "mAP (0.5/1/2/4 m)"),
+)
 
 
 def perception_table(rows: dict[str, dict]) -> str:
@@ -76,19 +82,28 @@ def perception_table(rows: dict[str, dict]) -> str:
         note = "; ".join(f"{k}: {v}" for k, v in why.items())
         map_ap_cell = fmt_percent(ap["mean_ap"], ap.get("spread", {}).get("mean_ap")) if ap else "–"
         cls_cells = [fmt_percent(ap["ap_class"].get(c)) if ap and "ap_class" in ap else "–" for c in ("boundary", "divider")]
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {thr} | {counts} | {map_ap_cell} | "
-                     + " | ".join(cls_cells) + f" | {note} |")
-    lines += ["", "Percent (report.json: fractions 0-1). Detection: centre distance, greedy by score; recall/precision count the "
-              "predictions above the selection's agent score threshold; recall visible = GT agents with a pixel in the raster's current "
-              "occupancy channel; mAP: nuScenes-style centre-distance AP over 0.5/1/2/4 m, mean over classes with GT (docs/metrics.md)."]
+        lines.append(
+            f"| {label} | " + " | ".join(cells) + f" | {thr} | {counts} | {map_ap_cell} | " + " | ".join(cls_cells) + f" | {note} |"
+        )
+    lines += [
+        "",
+        "Percent (report.json: fractions 0-1). Detection: centre distance, greedy by score; recall/precision count the "
+        "predictions above the selection's agent score threshold; recall visible = GT agents with a pixel in the raster's current "
+        "occupancy channel; mAP: nuScenes-style centre-distance AP over 0.5/1/2/4 m, mean over classes with GT (docs/metrics.md).",
+    ]
     return "\n".join(lines)
 
 
 def map_ap_section(ap: dict, heading: str = "##") -> list[str]:
     """Markdown lines of a report's map AP (``MapAPResult.to_dict()``): AP per class in percent."""
     thresholds = ", ".join(next(iter(ap["ap"].values()), {}).keys())
-    lines = ["", f"{heading} Map AP (Chamfer distance, mean over thresholds {thresholds} m)", "",
-             "| class | AP (%) | GT elements |", "|---|---:|---:|"]
+    lines = [
+        "",
+        f"{heading} Map AP (Chamfer distance, mean over thresholds {thresholds} m)",
+        "",
+        "| class | AP (%) | GT elements |",
+        "|---|---:|---:|",
+    ]
     lines += [f"| {c} | {fmt_percent(v)} | {ap['num_gt'].get(c, 0)} |" for c, v in ap["ap_class"].items()]
     return lines + [f"| **mean** | {fmt_percent(ap['mean_ap'])} | |"]
 
@@ -99,14 +114,21 @@ def calibration_section(cal: dict, heading: str = "##") -> list[str]:
     of a calibrated Laplace (63.2 / 86.5 / 95.0 %)."""
     ks = list(next(iter(cal["coverage"].values()), {}).keys())
     nominal = next(({k: d[k]["nominal"] for k in ks} for d in cal["coverage"].values() if d), {})
-    lines = ["", f"{heading} Uncertainty calibration (matched GT point coordinates within k·b of the prediction, docs/metrics.md)", "",
-             "| class | points | NLL (nats/coord) | " + " | ".join(f"coverage {float(k):g}·b (%)" for k in ks) + " |",
-             "|---|---:|---:|" + "---:|" * len(ks),
-             "| nominal (Laplace 1 - exp(-k)) | | | " + " | ".join(fmt_percent(nominal.get(k)) for k in ks) + " |"]
+    lines = [
+        "",
+        f"{heading} Uncertainty calibration (matched GT point coordinates within k·b of the prediction, docs/metrics.md)",
+        "",
+        "| class | points | NLL (nats/coord) | " + " | ".join(f"coverage {float(k):g}·b (%)" for k in ks) + " |",
+        "|---|---:|---:|" + "---:|" * len(ks),
+        "| nominal (Laplace 1 - exp(-k)) | | | " + " | ".join(fmt_percent(nominal.get(k)) for k in ks) + " |",
+    ]
     for c, nll in cal["nll"].items():
         cov = cal["coverage"].get(c, {})
-        lines.append(f"| {c} | {cal['num_points'].get(c, 0)} | {fmt_scaled(nll, 1.0)} | "
-                     + " | ".join(fmt_percent(cov[k]["empirical"]) if k in cov else "–" for k in ks) + " |")
+        lines.append(
+            f"| {c} | {cal['num_points'].get(c, 0)} | {fmt_scaled(nll, 1.0)} | "
+            + " | ".join(fmt_percent(cov[k]["empirical"]) if k in cov else "–" for k in ks)
+            + " |"
+        )
     return lines
 
 
@@ -127,21 +149,31 @@ def unscorable_notes(rows: dict[str, dict], protocol: str, subset: str, metrics:
         counts = sorted({(u, n) for u, n, _ in hit.values()})
         where = "every row" if len(hit) == len(rows) else ", ".join(hit)
         none = [label for label, (_, _, s) in hit.items() if s == 0]
-        notes.append(f"{PLANNING_METRICS.get(m, (m,))[0]}: " + ", ".join(f"{u} of {n}" for u, n in counts)
-                     + f" samples not scored in {where} ({reason})" + ("; – = no sample left to score" if none else "") + ".")
+        notes.append(
+            f"{PLANNING_METRICS.get(m, (m,))[0]}: "
+            + ", ".join(f"{u} of {n}" for u, n in counts)
+            + f" samples not scored in {where} ({reason})"
+            + ("; – = no sample left to score" if none else "")
+            + "."
+        )
     return notes
 
 
 def subset_result(res: MetricResult, keep: np.ndarray) -> MetricResult:
     """``res`` restricted to the samples where ``keep`` is true."""
     return dataclasses.replace(
-        res, value=res.value[keep], valid=res.valid[keep], sample_valid=res.sample_valid[keep], complete=res.complete[keep],
+        res,
+        value=res.value[keep],
+        valid=res.valid[keep],
+        sample_valid=res.sample_valid[keep],
+        complete=res.complete[keep],
         extra={k: v[keep] for k, v in res.extra.items() if isinstance(v, np.ndarray) and len(v) == len(keep)},
     )
 
 
-def planning_results(traj: np.ndarray, targets: PlanningTargets,
-                     cfg: PlanningMetricConfig = PlanningMetricConfig()) -> dict[str, MetricResult]:
+def planning_results(
+    traj: np.ndarray, targets: PlanningTargets, cfg: PlanningMetricConfig = PlanningMetricConfig()
+) -> dict[str, MetricResult]:
     """Per-sample, per-step planning metrics of trajectories ``[N, T, 2]`` (PLANNING_METRICS)."""
     return compute_metrics(traj, targets, tuple(PLANNING_METRICS), cfg)
 
@@ -156,6 +188,21 @@ def planning_tables(results: dict[str, MetricResult], command: np.ndarray, proto
     }
 
 
-__all__ = ["UNITS", "fmt_percent", "map_ap_section", "calibration_section", "unscorable_notes",
-           "PLANNING_METRICS", "TABLE_METRICS", "SUBSETS", "PROTOCOL_NOTES", "fmt_scaled", "fmt_fraction", "subset_result",
-           "planning_results", "planning_tables", "DETECTION_COLUMNS", "perception_table"]
+__all__ = [
+    "UNITS",
+    "fmt_percent",
+    "map_ap_section",
+    "calibration_section",
+    "unscorable_notes",
+    "PLANNING_METRICS",
+    "TABLE_METRICS",
+    "SUBSETS",
+    "PROTOCOL_NOTES",
+    "fmt_scaled",
+    "fmt_fraction",
+    "subset_result",
+    "planning_results",
+    "planning_tables",
+    "DETECTION_COLUMNS",
+    "perception_table",
+]

@@ -11,7 +11,9 @@ from .registry import get_metric
 from .results import RATE, Aggregate, Protocol, ProtocolConfig, aggregate
 
 
-def aggregate_all(results: dict, protocols: Sequence[Protocol | str] = (Protocol.STP3, Protocol.UNIAD), config: ProtocolConfig = ProtocolConfig()) -> list[Aggregate]:
+def aggregate_all(
+    results: dict, protocols: Sequence[Protocol | str] = (Protocol.STP3, Protocol.UNIAD), config: ProtocolConfig = ProtocolConfig()
+) -> list[Aggregate]:
     """Aggregate every result under every protocol, protocol-major (all stp3 rows first)."""
     return [aggregate(r, p, config) for p in protocols for r in results.values()]
 
@@ -44,7 +46,16 @@ def format_table(aggregates: Iterable[Aggregate], labels: Sequence[str] = ("1s",
             percent = get_metric(a.metric).percent
         except ConfigError:
             percent = a.unit == RATE
-        rows.append([row_label(a), *(_fmt(a.columns[k], percent) for k in labels), _fmt(a.columns["avg"], percent), str(a.num_scored), str(a.num_skipped_incomplete), str(a.num_unscorable)])
+        rows.append(
+            [
+                row_label(a),
+                *(_fmt(a.columns[k], percent) for k in labels),
+                _fmt(a.columns["avg"], percent),
+                str(a.num_scored),
+                str(a.num_skipped_incomplete),
+                str(a.num_unscorable),
+            ]
+        )
     if markdown:
         lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" if i == 0 else "---:" for i in range(len(header))) + "|"]
         lines += ["| " + " | ".join(r) + " |" for r in rows]

@@ -23,8 +23,9 @@ from ..safe_io import check_npz
 NUM_COMMANDS = len(Command)
 
 
-def default_anchors(modes: int, steps: int = FUTURE_STEPS, dt: float = STEP_SECONDS,
-                    speed_range: tuple = (2.0, 12.0), turn_rate: float = 0.35) -> np.ndarray:
+def default_anchors(
+    modes: int, steps: int = FUTURE_STEPS, dt: float = STEP_SECONDS, speed_range: tuple = (2.0, 12.0), turn_rate: float = 0.35
+) -> np.ndarray:
     """Arcs ``[3, modes, steps, 2]`` (metres): speeds spread over ``speed_range`` (m/s), turn rate
     ``-turn_rate`` (RIGHT), ``+turn_rate`` (LEFT), 0 (STRAIGHT) rad/s. One mode -> mid speed."""
     speeds = np.linspace(*speed_range, modes) if modes > 1 else np.array([np.mean(speed_range)])
@@ -79,8 +80,9 @@ def kmeans(points: np.ndarray, k: int, iters: int = 100, seed: int = 0) -> tuple
     return c[order], remap[labels]
 
 
-def fit_anchors(futures: np.ndarray, commands: np.ndarray, modes: int, mask: np.ndarray | None = None,
-                iters: int = 100, seed: int = 0) -> np.ndarray:
+def fit_anchors(
+    futures: np.ndarray, commands: np.ndarray, modes: int, mask: np.ndarray | None = None, iters: int = 100, seed: int = 0
+) -> np.ndarray:
     """K-means anchors ``[3, modes, T, 2]`` (float32, metres) from GT ego futures.
 
     futures  [N, T, 2] metres, ego frame; commands [N] Command values; mask [N, T] valid steps

@@ -85,11 +85,15 @@ class CameraEncoderConfig:
         if not 1 <= self.stages <= 4:
             raise ConfigError(f"CameraEncoderConfig.stages: expected 1..4, got {self.stages}")
         if not 0 < self.depth_min < self.depth_max or self.depth_step <= 0:
-            raise ConfigError(f"CameraEncoderConfig.depth_*: expected 0 < depth_min < depth_max and depth_step > 0, got {self.depth_min}, {self.depth_max}, {self.depth_step}")
+            raise ConfigError(
+                f"CameraEncoderConfig.depth_*: expected 0 < depth_min < depth_max and depth_step > 0, got {self.depth_min}, {self.depth_max}, {self.depth_step}"
+            )
         if self.bev_stride < 1 or self.bev_stride & (self.bev_stride - 1):
             raise ConfigError(f"CameraEncoderConfig.bev_stride: expected a power of two >= 1, got {self.bev_stride}")
         if self.bev_cell <= 0 or self.context_dim < 1 or self.num_cameras < 1:
-            raise ConfigError(f"CameraEncoderConfig: expected bev_cell > 0, context_dim >= 1, num_cameras >= 1, got {self.bev_cell}, {self.context_dim}, {self.num_cameras}")
+            raise ConfigError(
+                f"CameraEncoderConfig: expected bev_cell > 0, context_dim >= 1, num_cameras >= 1, got {self.bev_cell}, {self.context_dim}, {self.num_cameras}"
+            )
 
     @property
     def depths(self) -> Tensor:
@@ -123,7 +127,9 @@ def resnet_trunk(cfg: CameraEncoderConfig) -> tuple[nn.Sequential, int]:
     try:
         import torchvision
     except ImportError as exc:
-        raise ConfigError(f"CameraEncoderConfig.backbone: expected torchvision to be installed (pip install 'uncad[camera]'), got {exc}") from None
+        raise ConfigError(
+            f"CameraEncoderConfig.backbone: expected torchvision to be installed (pip install 'uncad[camera]'), got {exc}"
+        ) from None
     net = getattr(torchvision.models, cfg.backbone)(weights=None)
     if cfg.weights_path:
         path = Path(cfg.weights_path)
@@ -131,10 +137,14 @@ def resnet_trunk(cfg: CameraEncoderConfig) -> tuple[nn.Sequential, int]:
         try:
             missing, unexpected = net.load_state_dict(state, strict=False)
         except RuntimeError as exc:  # shape mismatches
-            raise CheckpointError(f"{path}: weights_path: expected {cfg.backbone} weights, got {str(exc).splitlines()[-1].strip()[:100]}") from None
+            raise CheckpointError(
+                f"{path}: weights_path: expected {cfg.backbone} weights, got {str(exc).splitlines()[-1].strip()[:100]}"
+            ) from None
         wanted = [k for k in missing if not k.startswith("fc.")]
         if wanted or unexpected:
-            raise CheckpointError(f"{path}: weights_path: expected {cfg.backbone} weights, got {len(wanted)} missing / {len(unexpected)} unexpected keys (e.g. {(wanted + unexpected)[0]})")
+            raise CheckpointError(
+                f"{path}: weights_path: expected {cfg.backbone} weights, got {len(wanted)} missing / {len(unexpected)} unexpected keys (e.g. {(wanted + unexpected)[0]})"
+            )
     layers = [net.layer1, net.layer2, net.layer3, net.layer4][: cfg.stages]
     last = layers[-1][-1]
     channels = (last.conv3 if hasattr(last, "conv3") else last.conv2).out_channels
@@ -196,7 +206,9 @@ class CameraBEVEncoder(SceneEncoder):
                 raise ConfigError(f"CameraEncoderConfig.bev_cell: expected to divide the ROI {name} span {span} m, got {cfg.bev_cell}")
         groups = min(cfg.groups, max(1, cfg.context_dim // 4))
         if cfg.context_dim % groups or self.dim % groups:
-            raise ConfigError(f"CameraEncoderConfig.context_dim / dim: expected multiples of {groups} GroupNorm groups, got {cfg.context_dim}, {self.dim}")
+            raise ConfigError(
+                f"CameraEncoderConfig.context_dim / dim: expected multiples of {groups} GroupNorm groups, got {cfg.context_dim}, {self.dim}"
+            )
         self.trunk, channels = resnet_trunk(cfg)
         self.num_depths = len(cfg.depths)
         self.depth_net = nn.Conv2d(channels, self.num_depths + cfg.context_dim, 1)

@@ -25,9 +25,11 @@ def summary(name: str) -> str:
     with torch.device("meta"):
         model = create_model(name)
     c = model.config
-    lines = [f"{name}: family {c.family}, mue={c.mue} ugpnp={c.ugpnp} cas={c.cas} ucas={c.ucas}, "
-             f"D={c.dim}, {c.layers} layers, {c.heads} heads, {c.map_queries} map x {c.map_points} points, "
-             f"{c.agent_queries} agents, N_e={c.num_plan_modes}"]
+    lines = [
+        f"{name}: family {c.family}, mue={c.mue} ugpnp={c.ugpnp} cas={c.cas} ucas={c.ucas}, "
+        f"D={c.dim}, {c.layers} layers, {c.heads} heads, {c.map_queries} map x {c.map_points} points, "
+        f"{c.agent_queries} agents, N_e={c.num_plan_modes}"
+    ]
     total = count(model)
     for child, mod in model.named_children():
         lines.append(f"  {child:<12} {count(mod):>12,d}  {100 * count(mod) / total:5.1f}%")
@@ -36,7 +38,9 @@ def summary(name: str) -> str:
         lines.append(f"  {'(b-heads)':<12} {b_head:>12,d}  inside map_head")
     lines.append(f"  {'total':<12} {total:>12,d}")
     base, unc = count(_build(variant_of(c, "base"))), count(_build(variant_of(c, "uncad")))
-    lines.append(f"UncAD overhead over {c.family} base at this size: {unc - base:+,d} parameters ({100 * (unc - base) / base:+.2f}%; paper: +1.9%)")
+    lines.append(
+        f"UncAD overhead over {c.family} base at this size: {unc - base:+,d} parameters ({100 * (unc - base) / base:+.2f}%; paper: +1.9%)"
+    )
     return "\n".join(lines)
 
 

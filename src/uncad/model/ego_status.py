@@ -60,8 +60,13 @@ class EgoMLP(nn.Module):
     def __init__(self, history_steps: int = 2, steps: int = FUTURE_STEPS, hidden: int = 128, scale: float = 10.0) -> None:
         super().__init__()
         self.history_steps, self.steps, self.hidden, self.scale = int(history_steps), int(steps), int(hidden), float(scale)
-        self.net = nn.Sequential(nn.Linear(2 * self.history_steps + NUM_COMMANDS, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, 2 * self.steps))
+        self.net = nn.Sequential(
+            nn.Linear(2 * self.history_steps + NUM_COMMANDS, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, 2 * self.steps),
+        )
 
     def forward(self, history: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
         x = torch.cat([history.flatten(1) / self.scale, nn.functional.one_hot(command.long(), NUM_COMMANDS).to(history.dtype)], 1)
@@ -78,8 +83,12 @@ def mirror_examples(hist: np.ndarray, cmd: np.ndarray, fut: np.ndarray, mask: np
     """Append every example mirrored (y -> -y, LEFT <-> RIGHT), as ``mirror_prob`` augments."""
     flip = np.array([1.0, -1.0], np.float32)
     swap = np.array([int(Command.LEFT), int(Command.RIGHT), int(Command.STRAIGHT)])  # RIGHT(0)->LEFT, LEFT(1)->RIGHT
-    return (np.concatenate([hist, hist * flip]), np.concatenate([cmd, swap[cmd]]), np.concatenate([fut, fut * flip]),
-            np.concatenate([mask, mask]))
+    return (
+        np.concatenate([hist, hist * flip]),
+        np.concatenate([cmd, swap[cmd]]),
+        np.concatenate([fut, fut * flip]),
+        np.concatenate([mask, mask]),
+    )
 
 
 def ego_status_arrays(samples, mirror: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -93,8 +102,18 @@ def ego_status_arrays(samples, mirror: bool = False) -> tuple[np.ndarray, np.nda
     return mirror_examples(hist, cmd, fut, mask) if mirror else (hist, cmd, fut, mask)
 
 
-def train_ego_mlp(hist: np.ndarray, cmd: np.ndarray, fut: np.ndarray, mask: np.ndarray, steps: int = 3000, batch_size: int = 256,
-                  lr: float = 1e-3, seed: int = 0, hidden: int = 128, model: EgoMLP | None = None) -> tuple[EgoMLP, list[float]]:
+def train_ego_mlp(
+    hist: np.ndarray,
+    cmd: np.ndarray,
+    fut: np.ndarray,
+    mask: np.ndarray,
+    steps: int = 3000,
+    batch_size: int = 256,
+    lr: float = 1e-3,
+    seed: int = 0,
+    hidden: int = 128,
+    model: EgoMLP | None = None,
+) -> tuple[EgoMLP, list[float]]:
     """Fit an :class:`EgoMLP` by AdamW on the masked mean L2 distance per waypoint (the DE
     metric), cosine learning-rate decay; batches drawn by a seeded generator. ``model`` fits
     that network in place (its shape must match) instead of a new one. Returns the model and the
@@ -106,8 +125,10 @@ def train_ego_mlp(hist: np.ndarray, cmd: np.ndarray, fut: np.ndarray, mask: np.n
     if model is None:
         model = EgoMLP(hist.shape[1], fut.shape[1], hidden)
     elif (model.history_steps, model.steps) != (hist.shape[1], fut.shape[1]):
-        raise ConfigError(f"train_ego_mlp: model expects {model.history_steps} past / {model.steps} future steps, "
-                          f"got {hist.shape[1]} / {fut.shape[1]}")
+        raise ConfigError(
+            f"train_ego_mlp: model expects {model.history_steps} past / {model.steps} future steps, "
+            f"got {hist.shape[1]} / {fut.shape[1]}"
+        )
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=lr * 0.05)
     h, c, f, m = (torch.as_tensor(x) for x in (hist, cmd, fut, mask))

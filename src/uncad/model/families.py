@@ -151,12 +151,17 @@ class PlannerConfig:
         if self.cas and self.ucas:
             raise ConfigError("PlannerConfig.cas: expected at most one of cas / ucas, got both")
         sc = self.map_b_scale
-        if not (isinstance(sc, (tuple, list)) and len(sc) == 3
-                and all(isinstance(v, (int, float)) and not isinstance(v, bool) and 0.25 <= float(v) <= 4.0 for v in sc)):
+        if not (
+            isinstance(sc, (tuple, list))
+            and len(sc) == 3
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and 0.25 <= float(v) <= 4.0 for v in sc)
+        ):
             raise ConfigError(f"PlannerConfig.map_b_scale: expected 3 numbers in [0.25, 4] (divider, crossing, boundary), got {sc!r}")
         object.__setattr__(self, "map_b_scale", tuple(float(v) for v in sc))
         if self.map_offset_field and not (self.map_dense_aux or self.map_query_init == "dense"):
-            raise ConfigError("PlannerConfig.map_offset_field: expected map_dense_aux=True or map_query_init='dense' (the field is a dense-head output)")
+            raise ConfigError(
+                "PlannerConfig.map_offset_field: expected map_dense_aux=True or map_query_init='dense' (the field is a dense-head output)"
+            )
         if self.map_query_init == "reader" and self.encoder != "raster":
             raise ConfigError(f"PlannerConfig.map_query_init: 'reader' reads the raster; expected encoder='raster', got {self.encoder!r}")
         if self.map_head_mode not in (None, "global", "sampling"):
@@ -202,23 +207,58 @@ class Planner(nn.Module):
 
             self.encoder = CameraBEVEncoder(c.camera, dim=c.dim, roi=c.roi)
         else:
-            self.encoder = RasterBEVEncoder(RasterEncoderConfig(in_channels=c.in_channels, dim=c.dim, stages=c.encoder_stages, roi=c.roi,
-                                                                 groups=min(8, c.dim // 4)))
-        self.map_head = MapDecoder(MapHeadConfig(num_queries=c.map_queries, num_points=c.map_points, dim=c.dim, layers=c.layers, heads=c.heads,
-                                                 ffn=c.ffn, laplace=c.mue, mode=c.map_head_mode or mode, roi=c.roi,
-                                                 query_init=c.map_query_init, dense_aux=c.map_dense_aux,
-                                                 reader_queries=c.map_reader_queries,
-                                                 offset_field=c.map_offset_field))
+            self.encoder = RasterBEVEncoder(
+                RasterEncoderConfig(in_channels=c.in_channels, dim=c.dim, stages=c.encoder_stages, roi=c.roi, groups=min(8, c.dim // 4))
+            )
+        self.map_head = MapDecoder(
+            MapHeadConfig(
+                num_queries=c.map_queries,
+                num_points=c.map_points,
+                dim=c.dim,
+                layers=c.layers,
+                heads=c.heads,
+                ffn=c.ffn,
+                laplace=c.mue,
+                mode=c.map_head_mode or mode,
+                roi=c.roi,
+                query_init=c.map_query_init,
+                dense_aux=c.map_dense_aux,
+                reader_queries=c.map_reader_queries,
+                offset_field=c.map_offset_field,
+            )
+        )
         self.uncertainty = UncertaintyEncoder(UncertaintyConfig(dim=c.dim, hidden=c.unc_hidden)) if c.ugpnp else None
-        agent_cfg = AgentHeadConfig(num_queries=c.agent_queries, dim=c.dim, layers=c.layers, heads=c.heads, ffn=c.ffn, mode=mode, roi=c.roi,
-                                    motion_modes=c.motion_modes, motion_layers=c.motion_layers, steps=c.steps,
-                                    query_init=c.agent_query_init)
+        agent_cfg = AgentHeadConfig(
+            num_queries=c.agent_queries,
+            dim=c.dim,
+            layers=c.layers,
+            heads=c.heads,
+            ffn=c.ffn,
+            mode=mode,
+            roi=c.roi,
+            motion_modes=c.motion_modes,
+            motion_layers=c.motion_layers,
+            steps=c.steps,
+            query_init=c.agent_query_init,
+        )
         self.agent_head = AgentDecoder(agent_cfg)
         self.motion_head = MotionHead(agent_cfg)
-        self.plan_head = PlanHead(PlanHeadConfig(dim=c.dim, layers=c.plan_layers, heads=c.heads, ffn=c.ffn, modes=c.num_plan_modes,
-                                                 steps=c.steps, history_steps=c.history_steps, roi=c.roi, prior=c.plan_prior,
-                                                 ego_skip=c.plan_ego_skip, score_prior=c.plan_score_prior,
-                                                 hold_radius=c.plan_hold_radius))
+        self.plan_head = PlanHead(
+            PlanHeadConfig(
+                dim=c.dim,
+                layers=c.plan_layers,
+                heads=c.heads,
+                ffn=c.ffn,
+                modes=c.num_plan_modes,
+                steps=c.steps,
+                history_steps=c.history_steps,
+                roi=c.roi,
+                prior=c.plan_prior,
+                ego_skip=c.plan_ego_skip,
+                score_prior=c.plan_score_prior,
+                hold_radius=c.plan_hold_radius,
+            )
+        )
 
     def forward(self, inputs: InputBatch) -> ModelOutput:
         inputs = require_inputs(inputs, f"{type(self).__name__}.forward")
@@ -241,8 +281,12 @@ class Planner(nn.Module):
         motion, motion_logits, agent_q = self.motion_head(det.queries, boxes, map_q, map_pos)
         plan = self.plan_head(inputs.ego_history, agent_q, agent_pos(boxes, c.roi, c.dim), map_q, map_pos)
         agents = AgentPrediction(boxes=boxes, logits=logits, motion=motion, motion_logits=motion_logits)
-        return ModelOutput(map=map_pred, agents=agents, plan=plan, aux={"map_layers": maps.layers, "map_dense": maps.dense, "agent_layers": det.layers,
-                                                                        "agent_dense": det.dense})
+        return ModelOutput(
+            map=map_pred,
+            agents=agents,
+            plan=plan,
+            aux={"map_layers": maps.layers, "map_dense": maps.dense, "agent_layers": det.layers, "agent_dense": det.dense},
+        )
 
     def _reader_proposals(self, inputs: InputBatch) -> tuple[Tensor, Tensor]:
         """Map elements the no-learning reader traces in the input raster (never the GT map):
@@ -271,7 +315,17 @@ class Planner(nn.Module):
             total = total + terms["det_dense_cls"] + terms["det_dense_box"]
         terms.update(motion_loss(out.agents, match, targets, c.loss))
         terms.update(plan_loss(out.plan, out.map, out.agents, targets, c.loss))
-        for k in ("det_cls", "det_box", "motion_reg", "motion_cls", "plan_reg", "plan_cls", "plan_boundary", "plan_collision", "plan_direction"):
+        for k in (
+            "det_cls",
+            "det_box",
+            "motion_reg",
+            "motion_cls",
+            "plan_reg",
+            "plan_cls",
+            "plan_boundary",
+            "plan_collision",
+            "plan_direction",
+        ):
             total = total + terms[k]
         terms["total"] = total
         return terms

@@ -81,9 +81,7 @@ def metric_encoding(xy: Tensor, extent: Extent, dim: int) -> Tensor:
     return sine_encoding(normalise_xy(xy, extent), dim)
 
 
-def sigmoid_focal_loss(
-    logits: Tensor, targets: Tensor, alpha: float = 0.25, gamma: float = 2.0, weight: Optional[Tensor] = None
-) -> Tensor:
+def sigmoid_focal_loss(logits: Tensor, targets: Tensor, alpha: float = 0.25, gamma: float = 2.0, weight: Optional[Tensor] = None) -> Tensor:
     """Element-wise sigmoid focal loss (RetinaNet), same shape as ``logits``; sum it yourself.
 
     targets: same shape, 0/1 floats. ``alpha < 0`` disables the class-balance factor. ``weight``
@@ -153,9 +151,7 @@ class DecoderLayer(nn.Module):
     gathers its features itself); it must then be called with ``memory=None``.
     """
 
-    def __init__(
-        self, dim: int, heads: int, ffn: int, dropout: float = 0.0, self_attn: bool = True, cross_attn: bool = True
-    ) -> None:
+    def __init__(self, dim: int, heads: int, ffn: int, dropout: float = 0.0, self_attn: bool = True, cross_attn: bool = True) -> None:
         super().__init__()
         self.self_attn = Attention(dim, heads, dropout) if self_attn else None
         self.cross_attn = Attention(dim, heads, dropout) if cross_attn else None

@@ -217,8 +217,14 @@ def _nearest(query: Tensor, points: Tensor, valid: Tensor) -> tuple[Tensor, Tens
     return d.masked_fill(~valid[:, None, :], float("inf")).min(-1)
 
 
-def plan_loss(plan: PlanCandidates, map_pred: MapPrediction, agents: AgentPrediction, targets: TargetBatch,
-              cfg: LossConfig, map_mask: Tensor | None = None) -> dict:
+def plan_loss(
+    plan: PlanCandidates,
+    map_pred: MapPrediction,
+    agents: AgentPrediction,
+    targets: TargetBatch,
+    cfg: LossConfig,
+    map_mask: Tensor | None = None,
+) -> dict:
     """Planning losses on the GT command's modes (see module docstring). map_mask [B, M] for padded queries."""
     traj, logits = plan.for_command(targets.command)  # [B, N, T, 2], [B, N]
     b, n, t, _ = traj.shape

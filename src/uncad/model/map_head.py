@@ -185,9 +185,7 @@ class _PointHead(nn.Module):
         nn.init.zeros_(self.mean.bias)
         self.cls = nn.Linear(d, cfg.num_classes)
 
-    def forward(
-        self, queries: Tensor, point_embed: Tensor, sampled: Optional[Tensor]
-    ) -> tuple[Tensor, Optional[Tensor], Tensor]:
+    def forward(self, queries: Tensor, point_embed: Tensor, sampled: Optional[Tensor]) -> tuple[Tensor, Optional[Tensor], Tensor]:
         """queries [B, M, D], point_embed [P, D], sampled [B, M, P, D] or None ->
         (mean offsets [B, M, P, 2], scale pre-activations [B, M, P, 2] or None, logits [B, M, C])."""
         h = self.inst(queries).unsqueeze(2) + self.point(point_embed)
@@ -273,8 +271,9 @@ class MapDecoder(nn.Module):
         field = None
         if self.dense_field is not None:  # [B, C, L, 2] metres
             field = self.dense_field(bev).flatten(2).view(bsz, cfg.num_classes, 2, h * w).transpose(2, 3) * cfg.field_range
-        dense = DenseMapOutput(logits=logits, points=denormalise_xy(points_n, cfg.roi), centres=centres, cell=((x1 - x0) / h, (y1 - y0) / w),
-                               field=field)
+        dense = DenseMapOutput(
+            logits=logits, points=denormalise_xy(points_n, cfg.roi), centres=centres, cell=((x1 - x0) / h, (y1 - y0) / w), field=field
+        )
         return q, inverse_sigmoid(ref.clamp(0.0, 1.0), eps=1e-3), dense
 
     def _query_pos(self, ref_n: Tensor) -> Tensor:
@@ -300,8 +299,10 @@ class MapDecoder(nn.Module):
         points, scores = proposals
         r = min(cfg.reader_queries, points.shape[1])
         if points.shape[2:] != (cfg.num_points, 2) or scores.shape[-1] != cfg.num_classes or points.shape[0] != q.shape[0]:
-            raise ContractError(f"MapDecoder proposals: expected points [B, R, {cfg.num_points}, 2] and scores [B, R, {cfg.num_classes}], "
-                                f"got {tuple(points.shape)} and {tuple(scores.shape)}")
+            raise ContractError(
+                f"MapDecoder proposals: expected points [B, R, {cfg.num_points}, 2] and scores [B, R, {cfg.num_classes}], "
+                f"got {tuple(points.shape)} and {tuple(scores.shape)}"
+            )
         points, scores = points[:, :r].to(q.dtype), scores[:, :r].to(q.dtype)
         used = (scores.amax(-1) > 0)[..., None]  # [B, r, 1]
         prop_logit = inverse_sigmoid(normalise_xy(points, cfg.roi).clamp(0.01, 0.99), eps=1e-3)

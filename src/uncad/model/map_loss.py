@@ -126,7 +126,10 @@ def dense_map_loss(dense, targets: TargetBatch, cfg: MapLossConfig = MapLossConf
     b, c, n = logits.shape
     gt, gcls, gmask = targets.map_points, targets.map_cls.long(), targets.map_mask
     if gt.shape[1] == 0 or not bool(gmask.any()):
-        return {"cls": sigmoid_focal_loss(logits, torch.zeros_like(logits), cfg.focal_alpha, cfg.focal_gamma).sum(), "reg": logits.sum() * 0.0}
+        return {
+            "cls": sigmoid_focal_loss(logits, torch.zeros_like(logits), cfg.focal_alpha, cfg.focal_gamma).sum(),
+            "reg": logits.sum() * 0.0,
+        }
     radius = 0.5 * math.hypot(*dense.cell)
     field_loss = None
     if dense.field is not None:

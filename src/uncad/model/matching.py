@@ -131,7 +131,9 @@ def match_map(
         raise ContractError(f"TargetBatch.map_points: expected [{b}, G, {p}, 2], got {tuple(gt_points.shape)}")
     g = gt_points.shape[1]
     if g and gt_points.shape[2] != p:
-        raise ContractError(f"TargetBatch.map_points: expected {p} points per element (the map head's num_points), got {gt_points.shape[2]}")
+        raise ContractError(
+            f"TargetBatch.map_points: expected {p} points per element (the map head's num_points), got {gt_points.shape[2]}"
+        )
     empty = MapMatch(*(torch.zeros(0, dtype=torch.long, device=points.device),) * 3, points.new_zeros(0, p, 2))
     if g == 0 or not bool(gt_mask.any()):
         return empty

@@ -79,7 +79,18 @@ class AgentHeadConfig:
             raise ConfigError(f"AgentHeadConfig.heatmap_sigma: expected > 0 metres, got {self.heatmap_sigma}")
         if self.mode not in MODES:
             raise ConfigError(f"AgentHeadConfig.mode: expected one of {MODES}, got {self.mode!r}")
-        for name in ("num_queries", "dim", "layers", "heads", "ffn", "num_classes", "sample_points", "motion_modes", "motion_layers", "steps"):
+        for name in (
+            "num_queries",
+            "dim",
+            "layers",
+            "heads",
+            "ffn",
+            "num_classes",
+            "sample_points",
+            "motion_modes",
+            "motion_layers",
+            "steps",
+        ):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"AgentHeadConfig.{name}: expected >= 1, got {getattr(self, name)}")
         if self.dim % self.heads or self.dim % 4:
@@ -288,4 +299,14 @@ class MotionHead(nn.Module):
         return motion, self.score(mq).squeeze(-1), q
 
 
-__all__ = ["AgentHeadConfig", "AgentDecoder", "AgentDecoderOutput", "AgentLayerOutput", "DenseAgentOutput", "QUERY_INITS", "MotionHead", "map_query_pos", "MODES"]
+__all__ = [
+    "AgentHeadConfig",
+    "AgentDecoder",
+    "AgentDecoderOutput",
+    "AgentLayerOutput",
+    "DenseAgentOutput",
+    "QUERY_INITS",
+    "MotionHead",
+    "map_query_pos",
+    "MODES",
+]

@@ -181,8 +181,16 @@ class PlanHead(nn.Module):
         return ego_history.new_zeros(b, len(Command), cfg.steps, 2)
 
 
-def fit_plan_priors(head: PlanHead, hist: np.ndarray, cmd: np.ndarray, fut: np.ndarray, mask: np.ndarray, seed: int = 0,
-                    prior_steps: int = 3000, prior_examples: tuple | None = None) -> dict:
+def fit_plan_priors(
+    head: PlanHead,
+    hist: np.ndarray,
+    cmd: np.ndarray,
+    fut: np.ndarray,
+    mask: np.ndarray,
+    seed: int = 0,
+    prior_steps: int = 3000,
+    prior_examples: tuple | None = None,
+) -> dict:
     """Fit what the plan head takes from the training set before its first step, in place.
 
     hist [N, H, 2], cmd [N], fut [N, T, 2], mask [N, T]: the training samples' ego status, as the

@@ -39,14 +39,38 @@ SIZES = {
 }
 # Camera input: the same heads behind a lift-splat encoder. The toy one trains a batch-6 step in
 # ~0.5 s on one CPU thread (ResNet-18 stem + 2 stages, 64 x 32 images, 1 m cells -> 15 x 8 tokens).
-SIZES["cam_toy"] = dict(SIZES["tiny"], encoder="camera", camera=CameraEncoderConfig(
-    backbone="resnet18", stages=2, image_size=(32, 64), depth_min=1.0, depth_max=41.0, depth_step=4.0, context_dim=16,
-    bev_cell=1.0, bev_stride=4))
+SIZES["cam_toy"] = dict(
+    SIZES["tiny"],
+    encoder="camera",
+    camera=CameraEncoderConfig(
+        backbone="resnet18",
+        stages=2,
+        image_size=(32, 64),
+        depth_min=1.0,
+        depth_max=41.0,
+        depth_step=4.0,
+        context_dim=16,
+        bev_cell=1.0,
+        bev_stride=4,
+    ),
+)
 # The paper's setting (VAD / SparseDrive use ResNet-50 on the six nuScenes cameras): stride-16
 # features of 256 x 704 images, 59 depth bins of 1 m, a 0.5 m splat grid -> 60 x 30 = 1800 tokens.
-SIZES["cam_paper"] = dict(SIZES["paper"], encoder="camera", camera=CameraEncoderConfig(
-    backbone="resnet50", stages=3, image_size=(256, 704), depth_min=1.0, depth_max=60.0, depth_step=1.0, context_dim=64,
-    bev_cell=0.5, bev_stride=2))
+SIZES["cam_paper"] = dict(
+    SIZES["paper"],
+    encoder="camera",
+    camera=CameraEncoderConfig(
+        backbone="resnet50",
+        stages=3,
+        image_size=(256, 704),
+        depth_min=1.0,
+        depth_max=60.0,
+        depth_step=1.0,
+        context_dim=64,
+        bev_cell=0.5,
+        bev_stride=2,
+    ),
+)
 
 VARIANTS = {
     "vad": {
@@ -200,8 +224,13 @@ def check_overrides(overrides: Any, where: str = "model.overrides") -> dict:
 def _drop_paths(value: Any) -> Any:
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         changes = {f.name: None for f in dataclasses.fields(value) if f.name.endswith("_path") and getattr(value, f.name) is not None}
-        changes.update({f.name: _drop_paths(getattr(value, f.name)) for f in dataclasses.fields(value)
-                        if dataclasses.is_dataclass(getattr(value, f.name)) and f.name not in changes})
+        changes.update(
+            {
+                f.name: _drop_paths(getattr(value, f.name))
+                for f in dataclasses.fields(value)
+                if dataclasses.is_dataclass(getattr(value, f.name)) and f.name not in changes
+            }
+        )
         return dataclasses.replace(value, **changes) if changes else value
     return value
 
@@ -217,8 +246,10 @@ def build_model(name: str, overrides: Optional[dict] = None, *, allow_custom: bo
     overrides = dict(overrides or {})
     if ":" in name:
         if not allow_custom:
-            raise ConfigError(f"model.name: {name!r} names code to import; set model.allow_custom: true "
-                              "(uncad train --allow-custom-model) to run your own factory, or use a registered model")
+            raise ConfigError(
+                f"model.name: {name!r} names code to import; set model.allow_custom: true "
+                "(uncad train --allow-custom-model) to run your own factory, or use a registered model"
+            )
         mod, _, fn = name.partition(":")
         try:
             factory = getattr(importlib.import_module(mod), fn)
@@ -233,5 +264,15 @@ def variant_of(config: PlannerConfig, variant: str) -> PlannerConfig:
     return dataclasses.replace(config, **VARIANTS[config.family][variant])
 
 
-__all__ = ["SIZES", "VARIANTS", "REGISTRY", "MAX_SIZE_FACTOR", "list_models", "model_config", "check_overrides", "create_model",
-           "build_model", "variant_of"]
+__all__ = [
+    "SIZES",
+    "VARIANTS",
+    "REGISTRY",
+    "MAX_SIZE_FACTOR",
+    "list_models",
+    "model_config",
+    "check_overrides",
+    "create_model",
+    "build_model",
+    "variant_of",
+]

@@ -90,7 +90,12 @@ class ReactiveAgents:
         lat = -d[:, 0] * hy + d[:, 1] * hx
         ego_v_along = ego_state[3] * np.cos(wrap_angle(ego_state[2] - yaw))
         gap = lon - 0.5 * scene.agent_size[:, 0] - 0.5 * EGO_LENGTH
-        lead = (lon > 0) & (lon <= self.cfg.lookahead) & (np.abs(lat) <= self.cfg.lane_half_width) & (np.abs(wrap_angle(ego_state[2] - yaw)) <= self.cfg.max_heading_diff)
+        lead = (
+            (lon > 0)
+            & (lon <= self.cfg.lookahead)
+            & (np.abs(lat) <= self.cfg.lane_half_width)
+            & (np.abs(wrap_angle(ego_state[2] - yaw)) <= self.cfg.max_heading_diff)
+        )
         v_log = np.linalg.norm(scene.agent_vel[:, min(f + 1, scene.num_frames - 1)], axis=-1)
         dv = self.v - ego_v_along
         # An agent deviates from its log only while IDM's desired gap to the ego is violated;

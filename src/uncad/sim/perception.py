@@ -57,13 +57,49 @@ MAP_CHANNELS = (Channel.DIVIDER, Channel.PED_CROSSING, Channel.BOUNDARY, Channel
 # Degradation strength per preset; each value fills the PerceptionConfig field of the same name
 # when that field is left as None. Values grow clear -> rain -> night (tested).
 PRESETS: dict[str, dict[str, float]] = {
-    "clear": dict(shift_std_m=0.15, rot_std_rad=0.004, range_decay_m=150.0, dropout=0.02, blur_sigma_px=0.0, clutter_rate=1.0, noise_std=0.02, agent_miss_prob=0.0),
-    "rain": dict(shift_std_m=0.35, rot_std_rad=0.010, range_decay_m=80.0, dropout=0.12, blur_sigma_px=0.6, clutter_rate=6.0, noise_std=0.06, agent_miss_prob=0.05),
-    "night": dict(shift_std_m=0.5, rot_std_rad=0.015, range_decay_m=50.0, dropout=0.25, blur_sigma_px=0.8, clutter_rate=12.0, noise_std=0.10, agent_miss_prob=0.12),
+    "clear": dict(
+        shift_std_m=0.15,
+        rot_std_rad=0.004,
+        range_decay_m=150.0,
+        dropout=0.02,
+        blur_sigma_px=0.0,
+        clutter_rate=1.0,
+        noise_std=0.02,
+        agent_miss_prob=0.0,
+    ),
+    "rain": dict(
+        shift_std_m=0.35,
+        rot_std_rad=0.010,
+        range_decay_m=80.0,
+        dropout=0.12,
+        blur_sigma_px=0.6,
+        clutter_rate=6.0,
+        noise_std=0.06,
+        agent_miss_prob=0.05,
+    ),
+    "night": dict(
+        shift_std_m=0.5,
+        rot_std_rad=0.015,
+        range_decay_m=50.0,
+        dropout=0.25,
+        blur_sigma_px=0.8,
+        clutter_rate=12.0,
+        noise_std=0.10,
+        agent_miss_prob=0.12,
+    ),
 }
 PRESET_NAMES = tuple(PRESETS)  # the choices of every --perception flag
 DEGRADATION_FIELDS = tuple(PRESETS["clear"])  # the fields a preset fills; the others are the raster's geometry
-_IDEAL = dict(shift_std_m=0.0, rot_std_rad=0.0, range_decay_m=0.0, dropout=0.0, blur_sigma_px=0.0, clutter_rate=0.0, noise_std=0.0, agent_miss_prob=0.0)
+_IDEAL = dict(
+    shift_std_m=0.0,
+    rot_std_rad=0.0,
+    range_decay_m=0.0,
+    dropout=0.0,
+    blur_sigma_px=0.0,
+    clutter_rate=0.0,
+    noise_std=0.0,
+    agent_miss_prob=0.0,
+)
 
 
 @dataclass(frozen=True)
@@ -226,7 +262,11 @@ class SceneLayers:
 
 
 _PAD = 1  # drawing margin in pixels (see render_layers)
-_MAP_CHANNEL_OF_CLASS = {MapClass.DIVIDER: Channel.DIVIDER, MapClass.PED_CROSSING: Channel.PED_CROSSING, MapClass.BOUNDARY: Channel.BOUNDARY}
+_MAP_CHANNEL_OF_CLASS = {
+    MapClass.DIVIDER: Channel.DIVIDER,
+    MapClass.PED_CROSSING: Channel.PED_CROSSING,
+    MapClass.BOUNDARY: Channel.BOUNDARY,
+}
 _FILLED = (Channel.PED_CROSSING, Channel.DRIVABLE)
 
 
@@ -251,11 +291,13 @@ def _ego_to_fixed_point(config: PerceptionConfig, pad: int = 0) -> np.ndarray:
     """3x3 transform: ego metres -> OpenCV fixed-point (col, row) on a canvas padded by ``pad``
     pixels, the affine form of :func:`ego_to_raster`."""
     k = _SCALE / config.resolution
-    return np.array([
-        [0.0, -k, _SCALE * (config.roi_y[1] / config.resolution - 0.5 + pad)],
-        [-k, 0.0, _SCALE * (config.roi_x[1] / config.resolution - 0.5 + pad)],
-        [0.0, 0.0, 1.0],
-    ])
+    return np.array(
+        [
+            [0.0, -k, _SCALE * (config.roi_y[1] / config.resolution - 0.5 + pad)],
+            [-k, 0.0, _SCALE * (config.roi_x[1] / config.resolution - 0.5 + pad)],
+            [0.0, 0.0, 1.0],
+        ]
+    )
 
 
 def _apply(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -370,8 +412,10 @@ def render_layers(
     centre = _apply(to_ego, boxes[:, :2])
     margin = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
     near = (
-        (centre[:, 0] >= config.roi_x[0] - margin) & (centre[:, 0] <= config.roi_x[1] + margin)
-        & (centre[:, 1] >= config.roi_y[0] - margin) & (centre[:, 1] <= config.roi_y[1] + margin)
+        (centre[:, 0] >= config.roi_x[0] - margin)
+        & (centre[:, 0] <= config.roi_x[1] + margin)
+        & (centre[:, 1] >= config.roi_y[0] - margin)
+        & (centre[:, 1] <= config.roi_y[1] + margin)
     )
     boxes, frame_of, centre, margin = boxes[near], frame_of[near], centre[near], margin[near]
     corners = _apply(to_ego, box_corners(*boxes.T))  # [A, 4, 2] ego metres
@@ -433,7 +477,13 @@ def agent_boxes_at(scene: Scene, frame: int, seconds_ago: float) -> np.ndarray:
     return np.concatenate([scene.agent_xy[valid, f], scene.agent_yaw[valid, f, None], scene.agent_size[valid]], 1)
 
 
-def render_raster(scene: Scene, frame: int, config: PerceptionConfig = PerceptionConfig(), rng: np.random.Generator | None = None, layers: SceneLayers | None = None) -> np.ndarray:
+def render_raster(
+    scene: Scene,
+    frame: int,
+    config: PerceptionConfig = PerceptionConfig(),
+    rng: np.random.Generator | None = None,
+    layers: SceneLayers | None = None,
+) -> np.ndarray:
     """Render the BEV sensor raster ``[C, H, W]`` float32 of ``scene`` at ``frame`` (ego frame there).
 
     Uses the map, the ego pose at ``frame`` and agent boxes at ``frame``, ``frame - 0.5 s`` and

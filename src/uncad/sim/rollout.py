@@ -137,9 +137,13 @@ class PlannerPolicy:
         cand, logits = out.plan.for_command(inputs.command)
         np_ = lambda t: t.detach().float().cpu().numpy()  # noqa: E731
         return PlanStep(
-            traj=np_(sel.traj), candidates=np_(cand), map_points=np_(out.map.points),
-            map_scale=None if out.map.scale is None else np_(out.map.scale), map_scores=np_(out.map.scores),
-            agent_boxes=np_(out.agents.boxes), agent_scores=np_(out.agents.logits.sigmoid().amax(-1)),
+            traj=np_(sel.traj),
+            candidates=np_(cand),
+            map_points=np_(out.map.points),
+            map_scale=None if out.map.scale is None else np_(out.map.scale),
+            map_scores=np_(out.map.scores),
+            agent_boxes=np_(out.agents.boxes),
+            agent_scores=np_(out.agents.logits.sigmoid().amax(-1)),
             overridden=(sel.index != logits.argmax(-1)).cpu().numpy(),
         )
 
@@ -264,7 +268,9 @@ class _SceneSim:
         pose = self.ego[f, :3]
         traj_ego = np.asarray(traj_ego)
         if traj_ego.shape != (self.cfg.future_steps, 2) or not np.isfinite(traj_ego).all():
-            raise ContractError(f"PlanStep.traj: expected finite [{self.cfg.future_steps}, 2] metres per scene, got shape {traj_ego.shape} (or NaN)")
+            raise ContractError(
+                f"PlanStep.traj: expected finite [{self.cfg.future_steps}, 2] metres per scene, got shape {traj_ego.shape} (or NaN)"
+            )
         world = local_to_world(forward_plan(traj_ego, self.cfg.controller.reversal_cos), pose[:2], float(pose[2]))
         self.plan_world = np.concatenate([pose[None, :2], world], 0)
         self.plan_made = f
@@ -289,11 +295,22 @@ class _SceneSim:
             vel = sc.agent_vel
         picks = np.unique(np.linspace(0, len(self.steps) - 1, max(1, self.cfg.snapshots)).round().astype(int))
         return Rollout(
-            scene_id=sc.metadata.scene_id, frames=np.arange(f0, f1 + 1), ego=self.ego[sl].copy(), accel=self.accel[sl].copy(),
-            steer=self.steers[sl].copy(), agent_xy=self.axy[:, sl].copy(), agent_yaw=self.ayaw[:, sl].copy(), agent_vel=vel[:, sl].copy(),
-            agent_valid=self.avalid[:, sl].copy(), plan_frames=np.array(self.plan_frames, dtype=np.int64),
-            plans=np.array(self.plans).reshape(-1, self.cfg.future_steps, 2), commands=np.array(self.commands, dtype=np.int64),
-            steps=list(self.steps), snapshots=[(int(i), self.steps[i]) for i in picks], wall_seconds=self.wall, dt=float(sc.dt),
+            scene_id=sc.metadata.scene_id,
+            frames=np.arange(f0, f1 + 1),
+            ego=self.ego[sl].copy(),
+            accel=self.accel[sl].copy(),
+            steer=self.steers[sl].copy(),
+            agent_xy=self.axy[:, sl].copy(),
+            agent_yaw=self.ayaw[:, sl].copy(),
+            agent_vel=vel[:, sl].copy(),
+            agent_valid=self.avalid[:, sl].copy(),
+            plan_frames=np.array(self.plan_frames, dtype=np.int64),
+            plans=np.array(self.plans).reshape(-1, self.cfg.future_steps, 2),
+            commands=np.array(self.commands, dtype=np.int64),
+            steps=list(self.steps),
+            snapshots=[(int(i), self.steps[i]) for i in picks],
+            wall_seconds=self.wall,
+            dt=float(sc.dt),
         )
 
 
@@ -325,7 +342,8 @@ def simulate_many(scenes: Sequence[Scene], policy: Policy, config: ClosedLoopCon
         if (f - f0) % step_frames == 0:
             made = [s.inputs(f) for s in live]
             inputs = InputBatch(
-                raster=torch.from_numpy(np.stack([m[0] for m in made])), ego_history=torch.from_numpy(np.stack([m[1] for m in made])),
+                raster=torch.from_numpy(np.stack([m[0] for m in made])),
+                ego_history=torch.from_numpy(np.stack([m[1] for m in made])),
                 command=torch.tensor([m[2] for m in made], dtype=torch.int64),
             )
             contexts = [PolicyContext(s.scene, f, s.ego[f, :3].copy(), float(s.ego[f, 3])) for s in live]
@@ -334,8 +352,16 @@ def simulate_many(scenes: Sequence[Scene], policy: Policy, config: ClosedLoopCon
                 s.take_plan(f, step.traj[i], m[2], _batch_step(step, i))
         state = np.stack([s.ego[f] for s in live])
         elapsed = np.array([(f - s.plan_made) * dt for s in live])
-        accel, steer = tracking_command(state, np.stack([s.plan_world for s in live]), cfg.plan_interval, elapsed,
-                                        np.array([s.steer for s in live]), dt, cfg.vehicle, cfg.controller)
+        accel, steer = tracking_command(
+            state,
+            np.stack([s.plan_world for s in live]),
+            cfg.plan_interval,
+            elapsed,
+            np.array([s.steer for s in live]),
+            dt,
+            cfg.vehicle,
+            cfg.controller,
+        )
         accel = actuate(np.array([s.accel[f - 1] if f > f0 else 0.0 for s in live]), accel, dt, cfg.vehicle)
         nxt = bicycle_step(state, accel, steer, dt, cfg.vehicle)
         share = (time.perf_counter() - tick) / len(live)
@@ -354,5 +380,13 @@ def simulate(scene: Scene, policy: Policy, config: ClosedLoopConfig = ClosedLoop
 
 
 __all__ = [
-    "ClosedLoopConfig", "PlanStep", "PolicyContext", "Policy", "PlannerPolicy", "LogReplayPolicy", "Rollout", "simulate", "simulate_many",
+    "ClosedLoopConfig",
+    "PlanStep",
+    "PolicyContext",
+    "Policy",
+    "PlannerPolicy",
+    "LogReplayPolicy",
+    "Rollout",
+    "simulate",
+    "simulate_many",
 ]

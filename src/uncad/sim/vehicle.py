@@ -68,7 +68,9 @@ class ControllerConfig:
 
     def __post_init__(self) -> None:
         if not 0 < self.lookahead_min <= self.lookahead_max:
-            raise ConfigError(f"ControllerConfig.lookahead_min: expected 0 < lookahead_min <= lookahead_max, got {self.lookahead_min}, {self.lookahead_max}")
+            raise ConfigError(
+                f"ControllerConfig.lookahead_min: expected 0 < lookahead_min <= lookahead_max, got {self.lookahead_min}, {self.lookahead_max}"
+            )
 
 
 def bicycle_step(state: np.ndarray, accel: np.ndarray, steer: np.ndarray, dt: float, cfg: VehicleConfig = VehicleConfig()) -> np.ndarray:
@@ -211,4 +213,13 @@ def ego_footprint(ego: np.ndarray) -> np.ndarray:
     return box_corners(ego[:, 0] + EGO_CENTER_OFFSET * c, ego[:, 1] + EGO_CENTER_OFFSET * s, ego[:, 2], EGO_LENGTH, EGO_WIDTH)
 
 
-__all__ = ["VehicleConfig", "ControllerConfig", "bicycle_step", "actuate", "forward_plan", "tracking_command", "world_to_local_batched", "ego_footprint"]
+__all__ = [
+    "VehicleConfig",
+    "ControllerConfig",
+    "bicycle_step",
+    "actuate",
+    "forward_plan",
+    "tracking_command",
+    "world_to_local_batched",
+    "ego_footprint",
+]

@@ -60,7 +60,12 @@ def _road_user(rng: np.random.Generator, cfg: ProceduralConfig, car_length: floa
     """(class, length, width, desired speed) of one lane-following road user: a car, or with
     ``cyclist_prob`` a cyclist riding in the lane (slower, so traffic queues behind it)."""
     if rng.random() < cfg.cyclist_prob:
-        return AgentClass.CYCLIST, float(rng.uniform(*cfg.cyclist_length)), float(rng.uniform(*cfg.cyclist_width)), float(rng.uniform(*cfg.cyclist_speed))
+        return (
+            AgentClass.CYCLIST,
+            float(rng.uniform(*cfg.cyclist_length)),
+            float(rng.uniform(*cfg.cyclist_width)),
+            float(rng.uniform(*cfg.cyclist_speed)),
+        )
     return AgentClass.VEHICLE, car_length, float(rng.uniform(*cfg.vehicle_width)), float(rng.uniform(*cfg.vehicle_speed))
 
 
@@ -96,7 +101,11 @@ def _place_traffic(
             continue
         for t_spawn in np.sort(rng.uniform(0.0, duration, rng.poisson(cfg.spawn_rate * duration))):
             cls, length, width, v_des = _road_user(rng, cfg, float(rng.uniform(*cfg.vehicle_length)))
-            specs.append(VehicleSpec(_routes_from(net, root, rng), length / 2, 0.8 * v_des, v_des, length, width, idm, spawn_time=float(t_spawn), cls=cls))
+            specs.append(
+                VehicleSpec(
+                    _routes_from(net, root, rng), length / 2, 0.8 * v_des, v_des, length, width, idm, spawn_time=float(t_spawn), cls=cls
+                )
+            )
     if len(specs) > cfg.max_vehicles:
         keep = np.sort(rng.choice(len(specs), cfg.max_vehicles, replace=False))
         specs = [specs[i] for i in keep]
@@ -195,8 +204,15 @@ def generate_scene(seed: int, config: ProceduralConfig = ProceduralConfig()) -> 
     net = build_layout(rng, cfg, layout, ego_speed * times[-1])
 
     ego = VehicleSpec(
-        net.ego_route, net.ego_s0, ego_speed * float(rng.uniform(*cfg.ego_initial_speed_frac)), ego_speed,
-        EGO_LENGTH, EGO_WIDTH, cfg.ego_idm, center_offset=EGO_CENTER_OFFSET, persistent=True,
+        net.ego_route,
+        net.ego_s0,
+        ego_speed * float(rng.uniform(*cfg.ego_initial_speed_frac)),
+        ego_speed,
+        EGO_LENGTH,
+        EGO_WIDTH,
+        cfg.ego_idm,
+        center_offset=EGO_CENTER_OFFSET,
+        persistent=True,
     )
     vehicles = _place_traffic(rng, net, cfg, ego, times[-1])
     peds = _pedestrians(rng, net, cfg, times)
@@ -226,7 +242,7 @@ def _assemble(seed, cfg, rng, net, times, tracks: Tracks, vehicles, peds: Pedest
     v_size = np.array([(sp.length, sp.width) for sp in vehicles]).reshape(-1, 2)[keep]
     v_cls = np.array([sp.cls for sp in vehicles], dtype=np.int64)[keep]
     v_vel = v_speed[..., None] * np.stack([np.cos(v_yaw), np.sin(v_yaw)], -1)
-    n_v, n_p, n_k = len(v_xy), len(peds.xy), len(parked_xy)
+    n_p, n_k = len(peds.xy), len(parked_xy)
 
     agent_xy = np.concatenate([v_xy, peds.xy, np.repeat(parked_xy[:, None], t_n, 1)])
     agent_yaw = np.concatenate([v_yaw, np.repeat(peds.yaw[:, None], t_n, 1), np.repeat(parked_yaw[:, None], t_n, 1)])

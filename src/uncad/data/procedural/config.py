@@ -125,10 +125,30 @@ class ProceduralConfig:
             return ConfigError(f"ProceduralConfig.{name}: expected {expected}, got {got}")
 
         for name in (
-            "duration", "lane_width", "curve_radius", "sharp_radius", "curve_angle_deg", "bend_gap",
-            "corner_radius", "crosswalk_depth", "crosswalk_gap", "shoulder_width", "green_time",
-            "ego_green_start", "ego_speed", "ego_initial_speed_frac", "ego_start_distance",
-            "vehicle_speed", "vehicle_length", "vehicle_width", "cyclist_length", "cyclist_width", "cyclist_speed", "vehicle_gap", "parked_spacing", "ped_speed",
+            "duration",
+            "lane_width",
+            "curve_radius",
+            "sharp_radius",
+            "curve_angle_deg",
+            "bend_gap",
+            "corner_radius",
+            "crosswalk_depth",
+            "crosswalk_gap",
+            "shoulder_width",
+            "green_time",
+            "ego_green_start",
+            "ego_speed",
+            "ego_initial_speed_frac",
+            "ego_start_distance",
+            "vehicle_speed",
+            "vehicle_length",
+            "vehicle_width",
+            "cyclist_length",
+            "cyclist_width",
+            "cyclist_speed",
+            "vehicle_gap",
+            "parked_spacing",
+            "ped_speed",
         ):
             lo, hi = getattr(self, name)
             if not lo <= hi:
@@ -137,9 +157,7 @@ class ProceduralConfig:
             raise bad("duration", "at least 3.5 s (1 s history + 3 s future)", self.duration)
         if not 1 <= self.lanes_per_direction[0] <= self.lanes_per_direction[1] <= 4:
             raise bad("lanes_per_direction", "1 <= lo <= hi <= 4", self.lanes_per_direction)
-        if self.curve_radius[0] <= 0 or not (
-            self.curve_radius[0] <= self.sharp_radius[0] and self.sharp_radius[1] <= self.curve_radius[1]
-        ):
+        if self.curve_radius[0] <= 0 or not (self.curve_radius[0] <= self.sharp_radius[0] and self.sharp_radius[1] <= self.curve_radius[1]):
             raise bad("sharp_radius", f"a positive range inside curve_radius {self.curve_radius}", self.sharp_radius)
         if self.curve_radius[0] <= self.lane_width[1] / 2:
             raise bad("curve_radius", f"minimum above half the widest lane ({self.lane_width[1] / 2} m)", self.curve_radius)

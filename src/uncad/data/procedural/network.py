@@ -251,7 +251,9 @@ def straight_network(rng: np.random.Generator, cfg: ProceduralConfig, ego_reach:
     length = cfg.behind_margin + ego_reach + cfg.ahead_margin
     ref = densify(np.array([[0.0, 0.0], [length, 0.0]]), cfg.point_spacing)
     lanes, dividers, surfaces, parking = [], [], [], []
-    road = _two_way_road(lanes, dividers, surfaces, parking, ref, n_f, n_b, width, "road", shoulders=_shoulders(rng, cfg), spacing=cfg.point_spacing)
+    road = _two_way_road(
+        lanes, dividers, surfaces, parking, ref, n_f, n_b, width, "road", shoulders=_shoulders(rng, cfg), spacing=cfg.point_spacing
+    )
     crosswalks = []
     if rng.random() < cfg.midblock_crosswalk_prob:
         x = cfg.behind_margin + start_d + float(rng.uniform(0.0, 30.0))
@@ -259,8 +261,16 @@ def straight_network(rng: np.random.Generator, cfg: ProceduralConfig, ego_reach:
         crosswalks.append(Crosswalk(np.array([x, (n_b - n_f) * width / 2]), np.array([0.0, 1.0]), (n_f + n_b) * width / 2, depth / 2))
     ego_lane = road.forward[int(rng.integers(n_f))]
     return RoadNetwork(
-        lanes, {}, road.forward + road.backward, crosswalks, dividers, surfaces, parking,
-        (ego_lane,), cfg.behind_margin, info={"layout": "straight", "lanes": (n_f, n_b), "lane_width": width},
+        lanes,
+        {},
+        road.forward + road.backward,
+        crosswalks,
+        dividers,
+        surfaces,
+        parking,
+        (ego_lane,),
+        cfg.behind_margin,
+        info={"layout": "straight", "lanes": (n_f, n_b), "lane_width": width},
     )
 
 
@@ -272,7 +282,9 @@ def sample_curve_radius(rng: np.random.Generator, cfg: ProceduralConfig) -> floa
     return float(np.exp(rng.uniform(lo, hi)))
 
 
-def _bend(rng: np.random.Generator, cfg: ProceduralConfig, n_f: int, n_b: int, width: float, sign: float = 0.0, max_angle: float = np.inf) -> tuple[float, float, float]:
+def _bend(
+    rng: np.random.Generator, cfg: ProceduralConfig, n_f: int, n_b: int, width: float, sign: float = 0.0, max_angle: float = np.inf
+) -> tuple[float, float, float]:
     """(sign, reference-line radius, sweep in radians) of one bend; +1 turns left. ``sign`` 0
     draws the direction; the sweep is capped at ``max_angle`` radians.
 
@@ -329,14 +341,28 @@ def curve_network(rng: np.random.Generator, cfg: ProceduralConfig, ego_reach: fl
     road = _two_way_road(lanes, dividers, surfaces, parking, ref, n_f, n_b, width, "road", spacing=ds)
     ego_idx = int(rng.integers(n_f))
     # lane radii per bend: forward lanes lie right of the reference, backward lanes left
-    radii = np.array([[r + sign * (i + 0.5) * width for i in range(n_f)] + [r - sign * (i + 0.5) * width for i in range(n_b)] for sign, r, _ in bends])
+    radii = np.array(
+        [[r + sign * (i + 0.5) * width for i in range(n_f)] + [r - sign * (i + 0.5) * width for i in range(n_b)] for sign, r, _ in bends]
+    )
     return RoadNetwork(
-        lanes, {}, road.forward + road.backward, [], dividers, surfaces, parking, (road.forward[ego_idx],), cfg.behind_margin,
+        lanes,
+        {},
+        road.forward + road.backward,
+        [],
+        dividers,
+        surfaces,
+        parking,
+        (road.forward[ego_idx],),
+        cfg.behind_margin,
         info={
-            "layout": "curve", "lanes": (n_f, n_b), "lane_width": width,
+            "layout": "curve",
+            "lanes": (n_f, n_b),
+            "lane_width": width,
             "bends": [{"sign": int(sg), "ref_radius": float(r), "angle_deg": float(np.rad2deg(a))} for sg, r, a in bends],
-            "curve_radius_min": float(radii.min()), "curve_radius_max": float(radii.max()),
-            "ego_lane_radius": float(radii[:, ego_idx].min()), "curve_start": l_in,
+            "curve_radius_min": float(radii.min()),
+            "curve_radius_max": float(radii.max()),
+            "ego_lane_radius": float(radii[:, ego_idx].min()),
+            "curve_start": l_in,
         },
     )
 
@@ -379,8 +405,19 @@ def intersection_network(
             length = max(length, ego_reach + cfg.ahead_margin)
         ref = densify(np.stack([d[k] * u[k], (d[k] + length) * u[k]]), ds)
         roads[k] = _two_way_road(
-            lanes, dividers, surfaces, parking, ref, n[k], n[k], width, f"arm{k}", divider_from=stop_back,
-            shoulders=_shoulders(rng, cfg), shoulder_from=cfg.shoulder_clearance, spacing=ds,
+            lanes,
+            dividers,
+            surfaces,
+            parking,
+            ref,
+            n[k],
+            n[k],
+            width,
+            f"arm{k}",
+            divider_from=stop_back,
+            shoulders=_shoulders(rng, cfg),
+            shoulder_from=cfg.shoulder_clearance,
+            spacing=ds,
         )
         for lid in roads[k].backward:  # incoming lanes stop before the crosswalk
             lanes[lid].arm = k
@@ -427,11 +464,25 @@ def intersection_network(
     roots = [lid for r in roads.values() for lid in r.backward + r.forward]
     ego_s0 = lanes[ego_lane].stop_s - start_d
     return RoadNetwork(
-        lanes, successors, roots, crosswalks, dividers, surfaces, parking, ego_route, ego_s0,
-        num_arms=4, siblings=siblings, entries=[lid for r in roads.values() for lid in r.backward],
+        lanes,
+        successors,
+        roots,
+        crosswalks,
+        dividers,
+        surfaces,
+        parking,
+        ego_route,
+        ego_s0,
+        num_arms=4,
+        siblings=siblings,
+        entries=[lid for r in roads.values() for lid in r.backward],
         info={
-            "layout": "t_junction" if t_junction else "four_way", "lanes": tuple(n_axis), "lane_width": width,
-            "arms": [k for k in range(4) if present[k]], "corner_radius": corner, "ego_turn": turn,
+            "layout": "t_junction" if t_junction else "four_way",
+            "lanes": tuple(n_axis),
+            "lane_width": width,
+            "arms": [k for k in range(4) if present[k]],
+            "corner_radius": corner,
+            "ego_turn": turn,
             "box_half_extent": (d[0], d[1]),
         },
     )

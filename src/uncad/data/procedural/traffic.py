@@ -150,7 +150,7 @@ class _Routes:
                 self.lane_ids[i, k] = lid
                 self.lane_offset[i, lid] = start
                 start += net.lanes[lid].length
-            self.lane_ids[i, len(spec.route):] = spec.route[-1]
+            self.lane_ids[i, len(spec.route) :] = spec.route[-1]
             for k, lid in enumerate(spec.route):
                 for sib in net.siblings.get(lid, []):
                     if np.isnan(self.lane_offset[i, sib]):
