@@ -34,8 +34,9 @@ box edges lie on cell borders and a displacement of a millimetre in the wrong di
 whole row of cells. A stopped ego in a queue, whose neighbour is a cell away, then "collides"
 with a plan that moves it 1 mm. A regression output is never exactly 0; constant velocity is.
 On real-val this artefact was 16 of the 18 colliding samples of the round-2 VAD baseline. 5 cm
-(a tenth of a cell) is below the first 0.5 s of any start from rest above 0.4 m/s^2, so no real
-motion is held; on the training logs it changes no collision and no DE by more than 1 mm.
+(a tenth of a cell) is below the first 0.5 s of any start from rest above 0.4 m/s^2; chosen on
+training data (``scripts/hold_radius.py``): on the vehicle views of the training logs it halves
+the grid CR (0.99 -> 0.48 %) for +2 mm of DE.
 """
 
 
