@@ -11,6 +11,7 @@ agrees with the report it belongs to.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import shapely
@@ -26,6 +27,35 @@ from .viz import MAP_COLORS, draw_boxes, draw_drivable, draw_ego, draw_map, draw
 ROW_KEYS = ("scene_id", "score", "progress", "offroad_seconds", "events", "offroad_frames")
 
 
+def _check_row(rollout: Rollout, metrics: dict, where: str) -> None:
+    missing = [k for k in ROW_KEYS if k not in metrics]
+    if missing:
+        raise ContractError(f"{where} metrics: expected a scene_metrics row with {', '.join(ROW_KEYS)}, missing {', '.join(missing)}")
+    if metrics["scene_id"] != rollout.scene_id:
+        raise ContractError(f"{where} metrics: expected the row of scene {rollout.scene_id!r}, got {metrics['scene_id']!r}")
+
+
+def _strip_axes(rows: int, snaps: int):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(
+        rows, 1 + snaps, figsize=(3.4 * (2 + snaps), 5.6 * rows), squeeze=False, gridspec_kw=dict(width_ratios=[2.0] + [1.0] * snaps)
+    )
+    return plt, fig, axes
+
+
+def _save(plt, fig, path: str | Path) -> Path:
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 def rollout_figure(scene: Scene, rollout: Rollout, path: str | Path, title: str = "", score_min: float = 0.4, *, metrics: dict) -> Path:
     """A picture strip of one rollout: a world-frame overview (drivable area, expert route, the
     simulated path coloured by speed, collisions and off-road frames marked) and one ego-frame
@@ -38,26 +68,45 @@ def rollout_figure(scene: Scene, rollout: Rollout, path: str | Path, title: str 
     frames and the title's score, progress and off-road seconds are read from it, never
     recomputed. ``score_min``: predicted map elements and agents drawn (max class score).
     """
-    missing = [k for k in ROW_KEYS if k not in metrics]
-    if missing:
-        raise ContractError(
-            f"rollout_figure metrics: expected a scene_metrics row with {', '.join(ROW_KEYS)}, missing {', '.join(missing)}"
-        )
-    if metrics["scene_id"] != rollout.scene_id:
-        raise ContractError(f"rollout_figure metrics: expected the row of scene {rollout.scene_id!r}, got {metrics['scene_id']!r}")
-    import matplotlib
+    _check_row(rollout, metrics, "rollout_figure")
+    plt, fig, axes = _strip_axes(1, len(rollout.snapshots))
+    _draw_overview(fig, axes[0, 0], scene, rollout, title, metrics, _limits([rollout]))
+    _draw_snapshots(axes[0, 1:], scene, rollout, score_min)
+    return _save(plt, fig, path)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Ellipse
 
-    snaps = rollout.snapshots
-    fig, axes = plt.subplots(
-        1, 1 + len(snaps), figsize=(3.4 * (2 + len(snaps)), 5.6), squeeze=False, gridspec_kw=dict(width_ratios=[2.0] + [1.0] * len(snaps))
-    )
-    ax = axes[0, 0]
+def comparison_figure(
+    scene: Scene, runs: Sequence[tuple[str, Rollout, dict]], path: str | Path, title: str = "", score_min: float = 0.4
+) -> Path:
+    """Several planners' rollouts of one start, one :func:`rollout_figure` strip per row (same
+    overview extent, snapshots at the same plan steps when the rollouts have as many plans).
+    ``runs``: ``(label, rollout, its scene_metrics row)`` per planner, all from the same scene and
+    start (the same :attr:`Rollout.name`). Saved as PNG at ``path``."""
+    if not runs:
+        raise ContractError("comparison_figure runs: expected at least one (label, rollout, metrics row), got none")
+    names = {r.name for _, r, _ in runs}
+    if len(names) != 1:
+        raise ContractError(f"comparison_figure runs: expected rollouts of one start, got {', '.join(sorted(names))}")
+    for label, roll, row in runs:
+        _check_row(roll, row, f"comparison_figure[{label}]")
+    plt, fig, axes = _strip_axes(len(runs), max(len(r.snapshots) for _, r, _ in runs))
+    lims = _limits([r for _, r, _ in runs])
+    for i, (label, roll, row) in enumerate(runs):
+        _draw_overview(fig, axes[i, 0], scene, roll, f"{title}\n{label}".strip(), row, lims)
+        _draw_snapshots(axes[i, 1:], scene, roll, score_min)
+        for ax in axes[i, 1 + len(roll.snapshots) :]:
+            ax.axis("off")
+    return _save(plt, fig, path)
+
+
+def _limits(rollouts: Sequence[Rollout]) -> tuple[np.ndarray, np.ndarray]:
+    xy = np.concatenate([r.ego[:, :2] for r in rollouts])
+    return xy.min(0) - 25, xy.max(0) + 25
+
+
+def _draw_overview(fig, ax, scene: Scene, rollout: Rollout, title: str, m: dict, lims: tuple[np.ndarray, np.ndarray]) -> None:
     ego = rollout.ego
-    lo, hi = ego[:, :2].min(0) - 25, ego[:, :2].max(0) + 25
+    lo, hi = lims
     # The overview is in the world frame: (x, y) plotted directly, equal aspect.
     if scene.drivable is not None:
         from matplotlib.patches import PathPatch
@@ -81,7 +130,6 @@ def rollout_figure(scene: Scene, rollout: Rollout, path: str | Path, title: str 
     ax.plot(*scene.ego_xy[rollout.frames[0] :].T, color=palette.GT, ls="--", lw=1.5, label="expert (log)", zorder=2)
     sc = ax.scatter(ego[:, 0], ego[:, 1], c=ego[:, 3], s=4, cmap="viridis", zorder=3, label="simulated")
     fig.colorbar(sc, ax=ax, fraction=0.04, label="speed (m/s)")
-    m = metrics
     for e in m["events"]:
         j = int(e["frame"] - rollout.frames[0])
         ax.plot(*ego[j, :2], marker="x", color=palette.AT_FAULT if e["at_fault"] else palette.NOT_AT_FAULT, ms=9, mew=2, zorder=5)
@@ -95,7 +143,12 @@ def rollout_figure(scene: Scene, rollout: Rollout, path: str | Path, title: str 
     ax.set_title(f"{title}\nscore {m['score']:.2f} progress {m['progress']:.2f} off-road {m['offroad_seconds']:.1f}s", fontsize=7)
     ax.tick_params(labelsize=6)
 
-    for ax, (pi, step) in zip(axes[0, 1:], snaps):
+
+def _draw_snapshots(axes, scene: Scene, rollout: Rollout, score_min: float) -> None:
+    from matplotlib.patches import Ellipse
+
+    ego = rollout.ego
+    for ax, (pi, step) in zip(axes, rollout.snapshots):
         f = int(rollout.plan_frames[pi])
         j = f - int(rollout.frames[0])
         pose = ego[j, :3]
@@ -136,12 +189,6 @@ def rollout_figure(scene: Scene, rollout: Rollout, path: str | Path, title: str 
         draw_trajectory(ax, step.traj[0], color=palette.SELECTED, lw=1.6)
         draw_ego(ax, color=palette.EGO)
         ax.tick_params(labelsize=6)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
 
 
-__all__ = ["rollout_figure"]
+__all__ = ["rollout_figure", "comparison_figure"]

@@ -15,7 +15,9 @@ overstate the confidence.
   log (``views:`` specs): simultaneous views of one street share a block;
 * :func:`paired_bootstrap`: mean difference (other − base), its 95 % percentile interval and the
   bootstrap shares of negative / positive differences;
-* :func:`paired_table`: Markdown rows (family, metric).
+* :func:`paired_table`: Markdown rows (family, metric);
+* :func:`paired_closed_loop`: two closed-loop reports paired rollout by rollout (same starts),
+  blocked by log.
 """
 
 from __future__ import annotations
@@ -214,8 +216,93 @@ def paired_table(rows: list[dict], block: int | None = None, n_boot: int | None 
     return "\n".join(lines)
 
 
+# Closed-loop columns paired by default: the score (higher is better), off-road seconds and at-fault collisions (lower).
+CLOSED_LOOP_PAIRED = ("score", "offroad_seconds", "at_fault_collisions")
+
+
+def paired_closed_loop(
+    base: dict,
+    other: dict,
+    metrics: Sequence[str] = CLOSED_LOOP_PAIRED,
+    n_boot: int = 10000,
+    seed: int = 0,
+    block_seconds: float | None = None,
+) -> dict:
+    """``other − base`` of two ``uncad closed-loop`` reports (``report.json`` dicts), paired
+    rollout by rollout: a row's name is its ``rollout`` (a perturbed start,
+    :class:`uncad.sim.perturb.RolloutStart`) or else its ``scene_id``. Both reports must hold the
+    same rollouts of the same benchmark (``data``, ``benchmark`` spec, ``perception`` preset,
+    perception ``seed``, ``reactive`` agents, each rollout's ``seconds``); a
+    rollout either one cannot score (a NaN, e.g. DAC without a map) is left out of that metric.
+
+    The interval is :func:`paired_bootstrap` with one block per log (the part of the scene id
+    before ``~``): the perturbed starts of one log share its street and traffic, so they are not
+    independent draws. ``block_seconds`` blocks by (log, window of that many seconds of start
+    time) instead (:func:`log_time_segment_ids`). Returns ``{"metrics": {column: bootstrap
+    result}, "rollouts", "logs", "blocks"}``."""
+
+    def setting(report: dict, key: str):
+        if key == "benchmark":
+            return (report.get("benchmark") or {}).get("spec")
+        if key in ("seed", "reactive"):
+            return (report.get("config") or {}).get(key)
+        return report.get(key)
+
+    for key in ("data", "benchmark", "perception", "seed", "reactive"):
+        if setting(base, key) != setting(other, key):
+            raise ContractError(
+                f"paired_closed_loop: {key}: expected the same in both reports, got {setting(base, key)!r} and {setting(other, key)!r}"
+            )
+
+    def rows(report: dict, which: str) -> dict:
+        out = {}
+        for r in report.get("scenes", []):
+            name = r.get("rollout", r["scene_id"])
+            if name in out:
+                raise ContractError(f"paired_closed_loop: {which} report: rollout {name!r} appears twice")
+            out[name] = r
+        if not out:
+            raise ContractError(f"paired_closed_loop: {which} report: expected rollout rows under 'scenes', got none")
+        return out
+
+    a, b = rows(base, "base"), rows(other, "other")
+    if set(a) != set(b):
+        only = sorted(set(a) ^ set(b))
+        raise ContractError(
+            f"paired_closed_loop: expected the same rollouts in both reports, got {len(only)} in one only (e.g. {only[0]!r})"
+        )
+    names = sorted(a)
+    for n in names:
+        if abs(float(a[n]["seconds"]) - float(b[n]["seconds"])) > 1e-6:
+            raise ContractError(
+                f"paired_closed_loop: rollout {n!r}: expected the same simulated seconds, got {a[n]['seconds']} and {b[n]['seconds']}"
+            )
+    scene_ids = [a[n]["scene_id"] for n in names]
+    if block_seconds is None:
+        _, blocks = np.unique([s.split("~")[0] for s in scene_ids], return_inverse=True)
+        blocks = blocks.reshape(-1)
+    else:
+        blocks = log_time_segment_ids(scene_ids, [float(a[n].get("start_s", 0.0)) for n in names], block_seconds)
+    out = {}
+    for m in metrics:
+        if m not in a[names[0]]:
+            raise ContractError(f"paired_closed_loop: metric {m!r}: not a column of the reports")
+        va = np.array([np.nan if a[n][m] is None else a[n][m] for n in names], np.float64)
+        vb = np.array([np.nan if b[n][m] is None else b[n][m] for n in names], np.float64)
+        mask = np.isfinite(va) & np.isfinite(vb)
+        out[m] = paired_bootstrap(va, vb, mask, blocks, n_boot=n_boot, seed=seed) if mask.any() else {"left_out": "no rollout both score"}
+    return {
+        "metrics": out,
+        "rollouts": len(names),
+        "logs": len(set(s.split("~")[0] for s in scene_ids)),
+        "blocks": int(len(set(blocks.tolist()))),
+    }
+
+
 __all__ = [
     "PAIRED_METRICS",
+    "CLOSED_LOOP_PAIRED",
+    "paired_closed_loop",
     "INCOMPLETE",
     "excluded_samples",
     "per_sample_stp3_avg",

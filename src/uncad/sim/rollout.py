@@ -3,7 +3,8 @@ procedural) log (``docs/metrics.md``, "Closed-loop"; scored by :mod:`uncad.metri
 
 One rollout, at the scene's 10 Hz::
 
-    ego starts at the log's state at ``start_frame`` (1 s of logged history before it)
+    ego starts at the log's state at ``start_frame`` (1 s of logged history before it), or at a
+                   perturbed start (:mod:`uncad.sim.perturb`: lateral offset, heading, speed)
     every plan_interval (0.5 s):
         raster      <- the perception simulator rendered from the *simulated* ego pose, with the
                        (simulated) agent boxes of now, 0.5 s and 1.0 s ago
@@ -41,6 +42,7 @@ from ..metrics.closed_loop import MetricConfig
 from ..scene import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, Scene, command_from_future
 from .agents import ReactiveAgents, ReactiveConfig
 from .perception import AGENT_CHANNEL_SECONDS, PerceptionConfig, SceneLayers, render_layers
+from .perturb import PerturbationSpec, RolloutStart, perturb_start
 from .vehicle import ControllerConfig, VehicleConfig, actuate, bicycle_step, forward_plan, tracking_command
 
 
@@ -179,6 +181,7 @@ class Rollout:
     commands [P]; steps: the PlanStep (batch of one) of every plan; snapshots: (plan index,
     PlanStep) pairs drawn in the pictures
     wall_seconds: this scene's share of the rollout's wall-clock time; dt: seconds per frame
+    start: the perturbed start it ran from (None: the log's own start of the run config)
     """
 
     scene_id: str
@@ -197,11 +200,17 @@ class Rollout:
     snapshots: list = field(default_factory=list)
     wall_seconds: float = 0.0
     dt: float = 0.1
+    start: Optional[RolloutStart] = None
 
     @property
     def seconds(self) -> float:
         """Simulated time (s)."""
         return float(len(self.frames) - 1) * self.dt
+
+    @property
+    def name(self) -> str:
+        """The rollout's name across planners: its start's name, else the scene id."""
+        return self.scene_id if self.start is None else self.start.name
 
 
 def _frame_rng(seed: int, scene_id: str, frame: int) -> np.random.Generator:
@@ -223,8 +232,13 @@ def _expert_match(route: np.ndarray, point: np.ndarray, start: int) -> int:
 class _SceneSim:
     """The simulated state of one scene over its whole timeline (the log before the start frame)."""
 
-    def __init__(self, scene: Scene, cfg: ClosedLoopConfig, f0: int, step_frames: int) -> None:
+    def __init__(self, scene: Scene, cfg: ClosedLoopConfig, f0: int, step_frames: int, start: Optional[RolloutStart] = None) -> None:
         n = scene.num_frames
+        if start is not None:
+            if start.scene_id != scene.metadata.scene_id:
+                raise ContractError(f"simulate_many starts: expected a start of scene {scene.metadata.scene_id!r}, got {start.name!r}")
+            f0 = start.start_frame
+        self.start = start
         if f0 >= n - 1:
             raise DataError(scene.metadata.scene_id, "num_frames", f"more than start frame {f0} + 1 frames for a closed-loop rollout", n)
         self.scene, self.cfg, self.f0, self.step_frames = scene, cfg, f0, step_frames
@@ -240,6 +254,8 @@ class _SceneSim:
         yaw_rate = float(wrap_angle(scene.ego_yaw[f0 + 1] - scene.ego_yaw[f0]) / scene.dt)
         v = cfg.vehicle
         self.steer = float(np.clip(math.atan(v.wheelbase * yaw_rate / max(self.ego[f0, 3], 0.5)), -v.max_steer, v.max_steer))
+        if start is not None:  # the logged past moved with the start; the steering (curvature) stays the logged one
+            self.ego = perturb_start(self.ego, f0, start.perturbation)
         self.route, self.match = scene.ego_xy[f0:], 0
         self.plan_world, self.plan_made = None, f0
         self.plan_frames, self.plans, self.commands, self.steps = [], [], [], []
@@ -311,6 +327,7 @@ class _SceneSim:
             snapshots=[(int(i), self.steps[i]) for i in picks],
             wall_seconds=self.wall,
             dt=float(sc.dt),
+            start=self.start,
         )
 
 
@@ -319,14 +336,26 @@ def _batch_step(step: PlanStep, i: int) -> PlanStep:
     return PlanStep(**{k: (None if v is None else np.asarray(v)[i : i + 1]) for k, v in asdict(step).items()})
 
 
-def simulate_many(scenes: Sequence[Scene], policy: Policy, config: ClosedLoopConfig = ClosedLoopConfig()) -> list[Rollout]:
+def simulate_many(
+    scenes: Sequence[Scene],
+    policy: Policy,
+    config: ClosedLoopConfig = ClosedLoopConfig(),
+    starts: Optional[Sequence[Optional[RolloutStart]]] = None,
+) -> list[Rollout]:
     """Roll ``policy`` out through every scene in lockstep (see the module docstring): at each
     plan time the policy is called once on the batch of scenes still running, and the vehicle
     model and controller step all of them together. Deterministic for a given ``config.seed`` and
-    set of scenes (a scene's perception noise depends only on the seed, the scene and the frame)."""
+    set of scenes (a scene's perception noise depends only on the seed, the scene and the frame).
+
+    ``starts`` (one per scene, a scene may appear several times): each rollout's start frame and
+    perturbation (:class:`uncad.sim.perturb.RolloutStart`; None entries: the config's start); the
+    rollouts then run in lockstep by time since their own start."""
     cfg = config
     if not scenes:
         return []
+    starts = [None] * len(scenes) if starts is None else list(starts)
+    if len(starts) != len(scenes):
+        raise ContractError(f"simulate_many starts: expected one per scene ({len(scenes)}), got {len(starts)}")
     dts = {float(s.dt) for s in scenes}
     if len(dts) != 1:
         raise DataError(",".join(s.metadata.scene_id for s in scenes), "dt", "scenes of one frame rate in a batch", sorted(dts))
@@ -334,24 +363,25 @@ def simulate_many(scenes: Sequence[Scene], policy: Policy, config: ClosedLoopCon
     step_frames = int(round(cfg.plan_interval / dt))
     if step_frames < 1 or abs(step_frames * dt - cfg.plan_interval) > 1e-6:
         raise ConfigError(f"ClosedLoopConfig.plan_interval: expected a whole number of {dt:g} s frames, got {cfg.plan_interval}")
-    f0 = cfg.history_steps * step_frames if cfg.start_frame is None else cfg.start_frame
-    sims = [_SceneSim(s, cfg, f0, step_frames) for s in scenes]
-    for f in range(f0, max(s.f_end for s in sims)):
-        live = [s for s in sims if f < s.f_end]
+    f0 = default_start_frame(cfg, dt)
+    sims = [_SceneSim(s, cfg, f0, step_frames, st) for s, st in zip(scenes, starts)]
+    # Tick k is frame f0 + k of every rollout (its own f0).
+    for k in range(max(s.f_end - s.f0 for s in sims)):
+        live = [s for s in sims if s.f0 + k < s.f_end]
         tick = time.perf_counter()
-        if (f - f0) % step_frames == 0:
-            made = [s.inputs(f) for s in live]
+        if k % step_frames == 0:
+            made = [s.inputs(s.f0 + k) for s in live]
             inputs = InputBatch(
                 raster=torch.from_numpy(np.stack([m[0] for m in made])),
                 ego_history=torch.from_numpy(np.stack([m[1] for m in made])),
                 command=torch.tensor([m[2] for m in made], dtype=torch.int64),
             )
-            contexts = [PolicyContext(s.scene, f, s.ego[f, :3].copy(), float(s.ego[f, 3])) for s in live]
+            contexts = [PolicyContext(s.scene, s.f0 + k, s.ego[s.f0 + k, :3].copy(), float(s.ego[s.f0 + k, 3])) for s in live]
             step = policy(inputs, contexts)
             for i, (s, m) in enumerate(zip(live, made)):
-                s.take_plan(f, step.traj[i], m[2], _batch_step(step, i))
-        state = np.stack([s.ego[f] for s in live])
-        elapsed = np.array([(f - s.plan_made) * dt for s in live])
+                s.take_plan(s.f0 + k, step.traj[i], m[2], _batch_step(step, i))
+        state = np.stack([s.ego[s.f0 + k] for s in live])
+        elapsed = np.array([(s.f0 + k - s.plan_made) * dt for s in live])
         accel, steer = tracking_command(
             state,
             np.stack([s.plan_world for s in live]),
@@ -362,11 +392,12 @@ def simulate_many(scenes: Sequence[Scene], policy: Policy, config: ClosedLoopCon
             cfg.vehicle,
             cfg.controller,
         )
-        accel = actuate(np.array([s.accel[f - 1] if f > f0 else 0.0 for s in live]), accel, dt, cfg.vehicle)
+        accel = actuate(np.array([s.accel[s.f0 + k - 1] if k > 0 else 0.0 for s in live]), accel, dt, cfg.vehicle)
         nxt = bicycle_step(state, accel, steer, dt, cfg.vehicle)
         share = (time.perf_counter() - tick) / len(live)
         for i, s in enumerate(live):
             t1 = time.perf_counter()
+            f = s.f0 + k
             s.accel[f], s.steers[f], s.steer = accel[i], steer[i], float(steer[i])
             s.ego[f + 1] = nxt[i]
             s.advance_agents(f)
@@ -374,9 +405,33 @@ def simulate_many(scenes: Sequence[Scene], policy: Policy, config: ClosedLoopCon
     return [s.result() for s in sims]
 
 
-def simulate(scene: Scene, policy: Policy, config: ClosedLoopConfig = ClosedLoopConfig()) -> Rollout:
-    """Roll ``policy`` out through one scene (:func:`simulate_many` with a batch of one)."""
-    return simulate_many([scene], policy, config)[0]
+def default_start_frame(config: ClosedLoopConfig, dt: float) -> int:
+    """The first simulated frame without a :class:`RolloutStart`: ``config.start_frame``, else
+    the planner's history (``history_steps`` plan intervals, 1 s)."""
+    return config.history_steps * int(round(config.plan_interval / dt)) if config.start_frame is None else config.start_frame
+
+
+def benchmark_starts(
+    scenes: Sequence[Scene], spec: PerturbationSpec, config: ClosedLoopConfig = ClosedLoopConfig()
+) -> tuple[list[Scene], list[RolloutStart], list[str]]:
+    """The rollouts of a perturbed-start benchmark: every scene repeated once per start of
+    ``spec`` (:meth:`PerturbationSpec.starts_for`), the starts (for :func:`simulate_many`), and a
+    line per start left out (too little log left; a perturbed footprint that overlaps an agent or
+    leaves the road at the start). Depends on the scenes, the spec and ``config``'s default start
+    only, so every planner gets the same list."""
+    out_scenes, starts, left = [], [], []
+    for scene in scenes:
+        got, skipped = spec.starts_for(scene, default_start_frame(config, float(scene.dt)), config.metrics.offroad_tolerance)
+        out_scenes += [scene] * len(got)
+        starts += got
+        left += skipped
+    return out_scenes, starts, left
+
+
+def simulate(scene: Scene, policy: Policy, config: ClosedLoopConfig = ClosedLoopConfig(), start: Optional[RolloutStart] = None) -> Rollout:
+    """Roll ``policy`` out through one scene (:func:`simulate_many` with a batch of one), from
+    ``start`` (a perturbed start) when given."""
+    return simulate_many([scene], policy, config, [start])[0]
 
 
 __all__ = [
@@ -389,4 +444,6 @@ __all__ = [
     "Rollout",
     "simulate",
     "simulate_many",
+    "default_start_frame",
+    "benchmark_starts",
 ]
