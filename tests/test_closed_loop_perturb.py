@@ -145,6 +145,9 @@ def test_same_spec_and_seed_give_the_same_starts_for_two_planners():
     r2 = cl.evaluate_closed_loop(scenes, StraightPolicy(), cl.ClosedLoopConfig(seconds=3.0), perturb=spec)
     assert [(r["rollout"], r["perturbation"]) for r in r1["scenes"]] == [(r["rollout"], r["perturbation"]) for r in r2["scenes"]]
     assert r1["benchmark"] == r2["benchmark"] and r1["benchmark"]["rollouts"] == 8
+    # Driven in lockstep batches of 3 instead of one batch: the same rows.
+    r3 = cl.evaluate_closed_loop(scenes, LaneCentrePolicy(), cl.ClosedLoopConfig(seconds=3.0), perturb=spec, batch=3)
+    assert json.dumps(r3["scenes"]) == json.dumps(r1["scenes"])
     assert set(r1["by_scene"]) == {"s0", "s1"} and r1["by_perturbation"]["draws"]["scenes"] == 8
 
 

@@ -28,7 +28,7 @@ import argparse
 import json
 import math
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -82,6 +82,7 @@ def evaluate_closed_loop(
     title: str = "",
     perturb: Optional[PerturbationSpec] = None,
     keep: Optional[list] = None,
+    batch: int = 16,
 ) -> dict:
     """Roll ``policy`` out through every scene. Returns ``{"scenes": [per-rollout metrics],
     "aggregate": means, "config": the resolved config, "sim_seconds", "wall_seconds"}``; with
@@ -93,33 +94,39 @@ def evaluate_closed_loop(
     ``start_s``, ``draw`` and ``perturbation`` (lateral_m, heading_deg, speed_scale), and the
     report ``benchmark`` (the spec, the rollouts, the start times left out), ``by_scene`` and
     ``by_perturbation`` (means over the rollouts of each). ``keep``: a list the
-    :class:`Rollout` objects are appended to (for :func:`comparison_figure`)."""
+    :class:`Rollout` objects are appended to (for :func:`comparison_figure`; without their
+    ``steps``, the snapshots kept). ``batch``: rollouts driven in one lockstep batch (bounds the
+    memory; the rollouts depend on it only through the float rounding of a batched forward)."""
+    if int(batch) != batch or batch < 1:
+        raise ConfigError(f"--batch: expected a positive integer, got {batch!r}")
     rows, sim_s = [], 0.0
     starts, left_out = None, []
     if perturb is not None:
         scenes, starts, left_out = benchmark_starts(scenes, perturb, config)
         if not scenes:
             raise ConfigError(f"--perturb: expected at least one rollout, got none ({'; '.join(left_out) or 'no scenes'})")
-    t0 = time.perf_counter()
-    rolls = simulate_many(scenes, policy, config, starts)
-    wall_s = time.perf_counter() - t0
-    for scene, roll in zip(scenes, rolls):
-        row = scene_metrics(scene, roll, config.metrics, config.vehicle)
-        if roll.start is not None:
-            rec = roll.start.record()
-            row.update(rollout=rec.pop("rollout"), start_s=rec.pop("start_s"), draw=rec.pop("draw"))
-            row["perturbation"] = {k: rec[k] for k in ("lateral_m", "heading_deg", "speed_scale")}
-        row["plans"] = int(len(roll.plan_frames))
-        row["commands"] = np.bincount(roll.commands, minlength=3).tolist()
-        row["override_rate"] = _override_rate(roll)
-        rows.append(row)
-        sim_s += roll.seconds
-        if figures is not None:
-            rollout_figure(
-                scene, roll, Path(figures) / safe_filename(f"{roll.name}.png"), title=f"{title} {roll.name}".strip(), metrics=row
-            )
-        if keep is not None:
-            keep.append(roll)
+    wall_s = 0.0
+    for i in range(0, len(scenes), batch):
+        t0 = time.perf_counter()
+        chunk = simulate_many(scenes[i : i + batch], policy, config, None if starts is None else starts[i : i + batch])
+        wall_s += time.perf_counter() - t0
+        for scene, roll in zip(scenes[i : i + batch], chunk):
+            row = scene_metrics(scene, roll, config.metrics, config.vehicle)
+            if roll.start is not None:
+                rec = roll.start.record()
+                row.update(rollout=rec.pop("rollout"), start_s=rec.pop("start_s"), draw=rec.pop("draw"))
+                row["perturbation"] = {k: rec[k] for k in ("lateral_m", "heading_deg", "speed_scale")}
+            row["plans"] = int(len(roll.plan_frames))
+            row["commands"] = np.bincount(roll.commands, minlength=3).tolist()
+            row["override_rate"] = _override_rate(roll)
+            rows.append(row)
+            sim_s += roll.seconds
+            if figures is not None:
+                rollout_figure(
+                    scene, roll, Path(figures) / safe_filename(f"{roll.name}.png"), title=f"{title} {roll.name}".strip(), metrics=row
+                )
+            if keep is not None:  # the pictures need the snapshots only
+                keep.append(replace(roll, steps=[]))
     report = dict(
         scenes=rows,
         aggregate=aggregate_closed_loop(rows),
@@ -295,7 +302,9 @@ def _cmd(args: argparse.Namespace) -> int:
     ):
         keep: list = []
         figures = None if args.no_figures or versus else folder / "rollouts"
-        report = evaluate_closed_loop(scenes, pol, cfg, figures=figures, title=label, perturb=spec, keep=keep if versus else None)
+        report = evaluate_closed_loop(
+            scenes, pol, cfg, figures=figures, title=label, perturb=spec, keep=keep if versus else None, batch=args.batch
+        )
         report.update(checkpoint=str(ckpt), model=label, data=args.data, perception=args.perception, selection=sel)
         md = _write_report(folder, report, f"Closed loop: {label} on {args.data} ({agents} agents{bench})")
         runs.append((label, keep, report))
@@ -370,6 +379,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     # One thread: a batch of a few scenes is too small to split, and on a busy 2-core machine a
     # second thread spins more than it computes (benchmarks/RESULTS.md, "Closed loop").
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--batch", type=int, default=16, help="rollouts driven in one lockstep batch (default 16; bounds the memory)")
     p.add_argument("--no-figures", action="store_true", help="skip the rollout pictures")
     p.set_defaults(func=_cmd)
 
