@@ -200,20 +200,23 @@ def report_markdown(report: dict, title: str) -> str:
 def paired_markdown(paired: dict, base: str, other: str) -> str:
     """Markdown of :func:`uncad.metrics.compare.paired_closed_loop`: one row per metric."""
     lines = [
-        f"| metric | {base} | {other} | difference | 95 % CI | P(diff < 0) |",
-        "|---|---:|---:|---:|---:|---:|",
+        f"| metric | {base} | {other} | difference | 95 % CI | P(diff < 0) | P(diff > 0) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for m, r in paired["metrics"].items():
         if r.get("left_out"):
-            lines.append(f"| {m} | – | – | – | {r['left_out']} | – |")
+            lines.append(f"| {m} | – | – | – | {r['left_out']} | – | – |")
             continue
         lo, hi = r["ci95"]
-        lines.append(f"| {m} | {r['base']:.3f} | {r['other']:.3f} | {r['diff']:+.3f} | [{lo:+.3f}, {hi:+.3f}] | {r['p_lower']:.3f} |")
+        lines.append(
+            f"| {m} | {r['base']:.3f} | {r['other']:.3f} | {r['diff']:+.3f} | [{lo:+.3f}, {hi:+.3f}] | {r['p_lower']:.3f} | "
+            f"{r['p_higher']:.3f} |"
+        )
     lines += [
         "",
         f"Difference = {other} − {base}, paired over {paired['rollouts']} rollouts (the same starts) of {paired['logs']} logs; "
-        f"95 % CI = percentile interval of a block bootstrap with {paired['blocks']} blocks (one per log). Higher is better for "
-        "score, lower for off-road seconds and at-fault collisions.",
+        f"95 % CI = percentile interval of a block bootstrap with {paired['blocks']} blocks (one per log); P = share of the "
+        "draws. Higher is better for score, lower for off-road seconds and at-fault collisions.",
     ]
     return "\n".join(lines) + "\n"
 
