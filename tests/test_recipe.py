@@ -301,6 +301,29 @@ def test_ego_mlp_prior_is_fitted_then_frozen_and_anchors_are_the_residual():
     assert any(p.grad is not None for p in m.plan_head.traj.parameters())
 
 
+def test_every_planner_of_one_seed_gets_the_ego_mlp_baselines_prior():
+    """The prior's fit depends on the examples and the seed only: two planners of different
+    families, built after different amounts of randomness, end with bit-identical prior
+    networks, equal to the ego-status MLP baseline fitted on the same examples (so DE
+    differences between planners of one seed are not prior-fit noise, and model - MLP is what
+    the planner adds to ego status)."""
+    from uncad.model.ego_status import train_ego_mlp
+    from uncad.model.planning import fit_plan_priors
+
+    hist, cmd, fut, mask = _decelerating_examples(200)
+    torch.manual_seed(1)
+    a = create_model("vad_base_tiny", plan_prior="ego_mlp")
+    torch.randn(1000)  # other random draws before the second model is built
+    b = create_model("sparsedrive_base_tiny", plan_prior="ego_mlp")
+    for m in (a, b):
+        fit_plan_priors(m.plan_head, hist, cmd, fut, mask, seed=3, prior_steps=60)
+    baseline, _ = train_ego_mlp(hist, cmd, fut, mask, steps=60, seed=3)
+    for pa, pb, pc in zip(a.plan_head.prior_net.parameters(), b.plan_head.prior_net.parameters(), baseline.parameters()):
+        assert torch.equal(pa, pb) and torch.equal(pa, pc)
+    fit_plan_priors(a.plan_head, hist, cmd, fut, mask, seed=4, prior_steps=60)  # another seed: another prior
+    assert not torch.equal(a.plan_head.prior_net.net[0].weight, b.plan_head.prior_net.net[0].weight)
+
+
 def test_score_prior_prefers_the_commonest_winner_and_survives_a_checkpoint(tmp_path):
     """score_prior: logit_prior is the log-frequency of each anchor winning; an untrained head
     ranks modes by it; the prior and the fitted prior network round-trip through a checkpoint."""

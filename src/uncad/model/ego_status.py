@@ -117,19 +117,27 @@ def train_ego_mlp(
 ) -> tuple[EgoMLP, list[float]]:
     """Fit an :class:`EgoMLP` by AdamW on the masked mean L2 distance per waypoint (the DE
     metric), cosine learning-rate decay; batches drawn by a seeded generator. ``model`` fits
-    that network in place (its shape must match) instead of a new one. Returns the model and the
-    loss every 100 steps."""
+    that network in place (its shape must match) instead of a new one; it is first re-initialised
+    from ``seed`` exactly as a new network would be, so the fit depends on the examples and the
+    seed alone, never on the random state left by whatever built ``model`` (every planner of one
+    seed and training mixture gets the same prior). Returns the model and the loss every 100
+    steps."""
     if steps < 1 or batch_size < 1 or not len(hist):
         raise ConfigError(f"fit-ego-mlp: expected steps >= 1, batch_size >= 1 and samples, got {steps}, {batch_size}, {len(hist)}")
-    torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed)
-    if model is None:
-        model = EgoMLP(hist.shape[1], fut.shape[1], hidden)
-    elif (model.history_steps, model.steps) != (hist.shape[1], fut.shape[1]):
+    if model is not None and (model.history_steps, model.steps) != (hist.shape[1], fut.shape[1]):
         raise ConfigError(
             f"train_ego_mlp: model expects {model.history_steps} past / {model.steps} future steps, "
             f"got {hist.shape[1]} / {fut.shape[1]}"
         )
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    fresh = EgoMLP(hist.shape[1], fut.shape[1], hidden if model is None else model.hidden, 10.0 if model is None else model.scale)
+    if model is None:
+        model = fresh
+    else:
+        with torch.no_grad():
+            for dst, src in zip(model.parameters(), fresh.parameters()):
+                dst.copy_(src)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=lr * 0.05)
     h, c, f, m = (torch.as_tensor(x) for x in (hist, cmd, fut, mask))
