@@ -171,6 +171,24 @@ def test_paired_table_rows_and_scales():
     assert "10-sample segments" in md and "100 bootstrap draws" in md and "20/2" in md
 
 
+def test_bootstrap_blocks_switch_to_log_time_windows_once_a_sample_is_a_vehicle_view():
+    from uncad.metrics.compare import bootstrap_blocks
+    from uncad.scene import SampleMeta
+
+    def meta(scene, frame, t):
+        return SampleMeta(sample_id=f"{scene}:{frame:05d}", scene_id=scene, source="test", frame=frame, timestamp=t)
+
+    ego = [meta("log-a", f, f * 0.5) for f in range(0, 60, 5)] + [meta("log-b", f, f * 0.5) for f in range(0, 30, 5)]
+    ids, note = bootstrap_blocks(ego, 4)
+    assert "4-sample segments" in note and ids.tolist() == [0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3, 4, 4]
+    # with vehicle views, each car would otherwise be a "log" of its own: block by log x 5 s instead
+    views = [meta("log-a~car1", 0, 1.0), meta("log-a~car2", 0, 2.0), meta("log-a~car3", 0, 7.0), meta("log-b~car1", 0, 1.0)]
+    ids, note = bootstrap_blocks(ego[:2] + views, 4)
+    assert "5 s window" in note
+    assert ids[0] == ids[1] == ids[2] == ids[3]  # log-a 0-5 s: the ego and cars 1, 2
+    assert len({ids[0], ids[4], ids[5]}) == 3  # log-a 5-10 s and log-b 0-5 s are blocks of their own
+
+
 def test_log_time_segments_put_simultaneous_views_of_one_log_together():
     scenes = ["log-a", "log-a~car1", "log-a~car2", "log-a~car1", "log-b~car1", "log-b"]
     times = [0.0, 1.0, 4.9, 5.0, 1.0, 12.0]

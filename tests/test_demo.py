@@ -58,7 +58,8 @@ def test_demo_fast_path_end_to_end(tmp_path, capsys):
     assert len(figs) == 2 and all(f.stat().st_size > 10_000 for f in figs)
     md = (out / "summary.md").read_text()
     assert "turning samples" in md and "straight samples" in md and "protocol stp3" in md
-    assert "### real-val, paired difference, UncAD − baseline (stp3 Avg, block bootstrap over 10-sample segments)" in md
+    assert "### real-val, paired difference, UncAD − baseline (stp3 Avg, block bootstrap)" in md
+    assert "bootstrap draws of 10-sample segments of consecutive frames within a log" in md
     assert "| vad | CR (%) |" in md and "P(UncAD lower)" in printed
 
 

@@ -61,7 +61,15 @@ from .eval import (
     score,
     write_report,
 )
-from .metrics.compare import PAIRED_METRICS, excluded_samples, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
+from .metrics.compare import (
+    PAIRED_METRICS,
+    bootstrap_blocks,
+    excluded_samples,
+    paired_bootstrap,
+    paired_table,
+    per_sample_stp3_avg,
+    segment_ids,
+)
 from .metrics.registry import get_metric
 from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
 from .metrics.planning import PlanningTargets
@@ -155,7 +163,7 @@ def write_figures(models: dict, samples: Sequence, indices: Sequence[int], out: 
 
 def paired_comparison(
     per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]],
-    sample_ids: Sequence[str],
+    sample_ids: Sequence[str] | np.ndarray,
     block: int = 10,
     n_boot: int = 10000,
     seed: int = 0,
@@ -166,8 +174,13 @@ def paired_comparison(
     :data:`~uncad.metrics.compare.PAIRED_METRICS`. One dict per (family, metric); ``excluded``
     (metric -> reason -> samples, :func:`~uncad.metrics.compare.excluded_samples`) says why
     samples were not scored: each row carries it, and a (family, metric) without a commonly
-    scored sample is a row with ``left_out`` (the reason) and no statistics."""
-    blocks = segment_ids(sample_ids, block)
+    scored sample is a row with ``left_out`` (the reason) and no statistics. ``sample_ids``:
+    the samples' ids (blocked by :func:`~uncad.metrics.compare.segment_ids`), or the block id
+    per sample already (an int array, e.g. from :func:`~uncad.metrics.compare.bootstrap_blocks`)."""
+    if isinstance(sample_ids, np.ndarray) and np.issubdtype(sample_ids.dtype, np.integer):
+        blocks = sample_ids
+    else:
+        blocks = segment_ids(sample_ids, block)
     rows = []
     for base, unc in FAMILY_PAIRS:
         if base not in per_sample or unc not in per_sample:
@@ -261,7 +274,8 @@ def run_demo(
             if k == 0:
                 first_models[name], preds[name] = model, pred
         summary[name] = mean_spread(reports) if len(reports) > 1 else reports[0]
-    paired = paired_comparison(per_sample, sample_ids, block, n_boot, excluded=excluded)
+    blocks, block_note = bootstrap_blocks([s.meta for s in samples], block)
+    paired = paired_comparison(per_sample, blocks, block, n_boot, excluded=excluded)
     baselines = score_baselines(samples, cfg, targets, mlp_checkpoint=ego_mlp) if with_baselines else {}
     rows = {**summary, **{rep["baseline"]: rep for rep in baselines.values()}}  # the ego-status rows below the models
     reader = score_map_reader(samples, cfg) if with_baselines and all(s.inputs.raster.size for s in samples[:1]) else None
@@ -278,8 +292,8 @@ def run_demo(
         tables.append(f"### {data}, calibration of the Laplace scale b (MUE models)\n\n" + cal)
     if paired:
         tables.append(
-            f"### {data}, paired difference, UncAD − baseline (stp3 Avg, block bootstrap over {block}-sample segments)\n\n"
-            + paired_table(paired, block, n_boot)
+            f"### {data}, paired difference, UncAD − baseline (stp3 Avg, block bootstrap)\n\n"
+            + paired_table(paired, block, n_boot, block_note)
         )
     analyses = (
         {name: oracle_selection(model, samples, oracle_scale, cfg.batch_size) for name, model in first_models.items()} if oracle else {}

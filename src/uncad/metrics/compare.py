@@ -112,6 +112,24 @@ def log_time_segment_ids(scene_ids: Sequence[str], timestamps: Sequence[float], 
     return inv.reshape(-1).astype(np.int64)
 
 
+VIEW_WINDOW_SECONDS = 5.0
+
+
+def bootstrap_blocks(metas: Sequence, block: int, seconds: float = VIEW_WINDOW_SECONDS) -> tuple[np.ndarray, str]:
+    """Block id per sample for a paired bootstrap, and a phrase saying what a block is.
+
+    ``metas``: the samples' :class:`uncad.scene.SampleMeta`. Ego samples of logs are cut into runs
+    of ``block`` consecutive samples per log (:func:`segment_ids`). As soon as one sample is a
+    vehicle view (scene id ``"<scene>~<agent>"``, :mod:`uncad.data.views`), every sample is
+    blocked by (log, ``seconds`` window of log time) instead (:func:`log_time_segment_ids`):
+    the vehicles of one street at one moment are one draw, not many."""
+    scene_ids = [m.scene_id for m in metas]
+    if any("~" in str(s) for s in scene_ids):
+        ids = log_time_segment_ids(scene_ids, [m.timestamp for m in metas], seconds)
+        return ids, f"blocks of one log x {seconds:g} s window (every vehicle view in it)"
+    return segment_ids([m.sample_id for m in metas], block), f"{block}-sample segments of consecutive frames within a log"
+
+
 def _as_seeds(name: str, a: np.ndarray) -> np.ndarray:
     a = np.asarray(a, np.float64)
     if a.ndim == 1:
@@ -176,12 +194,13 @@ def paired_bootstrap(base: np.ndarray, other: np.ndarray, mask: np.ndarray, bloc
     }
 
 
-def paired_table(rows: list[dict], block: int | None = None, n_boot: int | None = None) -> str:
+def paired_table(rows: list[dict], block: int | None = None, n_boot: int | None = None, blocks_note: str | None = None) -> str:
     """Markdown: one row per (family, metric) of :func:`paired_bootstrap` results. Each row dict
     holds ``family``, ``metric`` (a key of :data:`PAIRED_METRICS`) and the bootstrap result keys;
     a row with ``left_out`` (no sample both models score) is named below the table with its
     reason instead, and ``excluded`` (reason -> samples) says which samples a row lost and why.
-    Rates are shown in %; a note says how the interval was drawn."""
+    Rates are shown in %; a note says how the interval was drawn (``blocks_note`` what one
+    bootstrap block is, e.g. from :func:`bootstrap_blocks`; default ``block``-sample segments)."""
     dropped = [r for r in rows if r.get("left_out")]
     rows = [r for r in rows if not r.get("left_out")]
     lines = ["| Family | Metric | baseline | UncAD | difference | 95 % CI | P(UncAD lower) |", "|---|---|---:|---:|---:|---:|---:|"]
@@ -193,13 +212,15 @@ def paired_table(rows: list[dict], block: int | None = None, n_boot: int | None 
             f"[{lo * scale:+.2f}, {hi * scale:+.2f}] | {r['p_lower']:.3f} |"
         )
     if rows:
-        seg = f"{block}-sample segments" if block else "segments"
+        seg = blocks_note or (
+            f"{block}-sample segments of consecutive frames within a log" if block else "segments of consecutive frames within a log"
+        )
         boots = f"{n_boot} " if n_boot else ""
         counts = sorted({(r["num_samples"], r["num_blocks"]) for r in rows})
         lines += [
             "",
             f"Paired over the samples both models score (stp3 Avg; each model averaged over its seeds first); 95 % CI = "
-            f"percentile interval of {boots}bootstrap draws of {seg} of consecutive frames within a log; P(UncAD lower) = share "
+            f"percentile interval of {boots}bootstrap draws of {seg}; P(UncAD lower) = share "
             f"of draws with difference < 0 (lower is better for DE, CR, DACR); samples/segments: "
             + ", ".join(f"{n}/{k}" for n, k in counts)
             + ".",
