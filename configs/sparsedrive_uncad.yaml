@@ -1,7 +1,6 @@
 # SparseDrive-style + UncAD: MUE, UGPnP, UCAS.
 # Small CPU size (D=64, 2 layers). Trained by `uncad demo --train` (or `uncad train configs/sparsedrive_uncad.yaml`);
-# NOTE: the shipped checkpoints/sparsedrive_uncad is still the round-1 model (this file at commit 6c50307, the
-# constant-velocity prior, 1,500 steps); its retraining with this round-2 recipe is under way (docs/training_recipe.md).
+# the shipped checkpoints/sparsedrive_uncad was trained with exactly this file, seed 0.
 name: sparsedrive_uncad
 out_dir: runs/train
 seed: 0

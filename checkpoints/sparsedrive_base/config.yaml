@@ -12,7 +12,11 @@ model:
     agent_query_init: dense
     map_dense_aux: true
     map_head_mode: sampling
-    plan_prior: cv
+    map_query_init: reader
+    plan_prior: ego_mlp
+    plan_score_prior: true
+    loss:
+      plan_cls_loss: ce
   anchors: fit
   allow_custom: false
 data:
@@ -27,7 +31,27 @@ data:
   batch_size: 16
   num_workers: 0
   sample: {}
-  perception: {}
+  perception:
+    resolution: 0.5
+    roi_x:
+    - -30.0
+    - 30.0
+    roi_y:
+    - -15.0
+    - 15.0
+    preset: clear
+    occlusion: true
+    occlusion_range_m: 50.0
+    line_width_px: 1
+    dropout_block_px: 4
+    shift_std_m: 0.15
+    rot_std_rad: 0.004
+    range_decay_m: 150.0
+    dropout: 0.02
+    blur_sigma_px: 0.0
+    clutter_rate: 1.0
+    noise_std: 0.02
+    agent_miss_prob: 0.0
   augment:
     mirror_prob: 0.5
   cache_dir: cache/samples
@@ -42,7 +66,7 @@ optim:
   grad_clip: 10.0
 schedule:
   epochs: 0
-  max_steps: 1500
+  max_steps: 1000
 checkpoint:
   every_steps: 100
   keep_last: 1
@@ -53,3 +77,23 @@ log:
   every_steps: 10
   tensorboard: true
   progress: false
+selection:
+  rule: own
+  use_uncertainty: null
+  use_boundary: null
+  use_agents: null
+  boundary_score_min: null
+  boundary_score_is_logit: null
+  boundary_top_class_only: null
+  nll_threshold: null
+  boundary_distance: null
+  agent_score_min: null
+  agent_score_inclusive: null
+  ignore_agents_behind: null
+  static_displacement: null
+  ego_length: null
+  ego_width: null
+  ego_scale: null
+  ego_forward_offset: null
+  clear_all_flagged: null
+  penalty: null
