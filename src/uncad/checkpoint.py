@@ -13,168 +13,40 @@ Folders are written under a hidden temporary name and renamed into place, so a r
 moment leaves either a complete checkpoint or none; ``find_latest`` ignores the rest. Files that
 are pickles (``torch.save`` zips, ``.pt``/``.pth``/``.ckpt``) are refused by their first bytes and are
 never unpickled. Every failure is one :class:`CheckpointError` line naming the file.
+
+This module saves and loads checkpoints (weights, training state, the model a checkpoint names)
+and keeps a run's checkpoints (:class:`CheckpointManager`). The safe reading and writing of the
+files is :mod:`uncad.checkpoint_io`, a run folder's checkpoints and lock :mod:`uncad.run_folder`;
+their public names are importable from here as well.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
 import random
 import re
 import shutil
-import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 
+# save_checkpoint calls _write_tensors by this module's name (the fault tests replace it here)
+from .checkpoint_io import _PICKLE_SUFFIXES, _TORCH_DTYPE, _file_kind, _fsync, _read_json, _refuse_pickle, _tensor_error, _write_tensors
+from .checkpoint_io import CONFIG_FILE, MAX_TENSOR_FILE_BYTES, MODEL_FILE, OPTIM_FILE, STATE_FILE, STEP_PREFIX, read_header, read_tensors
+from .checkpoint_io import MAX_STATE_BYTES  # noqa: F401 (re-exported: it lived here)
+from .config import to_dict
 from .errors import CheckpointError, ConfigError
 from .model.registry import REGISTRY, check_overrides, create_model, model_config
-from .safe_io import check_regular, read_text
-from .config import to_dict
+from .run_folder import RunLock, _metric, best_checkpoint, clear_run, find_latest, list_checkpoints, recover_run, run_in_folder
+from .run_folder import LOCK_FILE, RUN_FILES  # noqa: F401 (re-exported: they lived here)
+from .safe_io import check_regular
 from .selection import LEGACY_MODEL_KEYS, SelectionConfig, apply_selection, checkpoint_selection
 
 FORMAT = "uncad-checkpoint/1"
-MODEL_FILE = "model.safetensors"
-OPTIM_FILE = "optim.safetensors"
-STATE_FILE = "state.json"
-CONFIG_FILE = "config.yaml"
-STEP_PREFIX = "step-"
-# A safetensors header is JSON; anything far beyond this is garbage, not a header.
-_MAX_HEADER_BYTES = 100 * 1024 * 1024
-_PICKLE_SUFFIXES = (".pt", ".pth", ".ckpt", ".pkl", ".pickle", ".bin")
-# state.json holds scalars and the run config; a few MB at most in any real run.
-MAX_STATE_BYTES = 32 * 1024 * 1024
-MAX_TENSOR_FILE_BYTES = 64 * 1024**3
-_DTYPE_BYTES = {
-    "BOOL": 1,
-    "U8": 1,
-    "I8": 1,
-    "F8_E5M2": 1,
-    "F8_E4M3": 1,
-    "I16": 2,
-    "U16": 2,
-    "F16": 2,
-    "BF16": 2,
-    "I32": 4,
-    "U32": 4,
-    "F32": 4,
-    "I64": 8,
-    "U64": 8,
-    "F64": 8,
-}
-_TORCH_DTYPE = {
-    torch.bool: "BOOL",
-    torch.uint8: "U8",
-    torch.int8: "I8",
-    torch.int16: "I16",
-    torch.float16: "F16",
-    torch.bfloat16: "BF16",
-    torch.int32: "I32",
-    torch.float32: "F32",
-    torch.int64: "I64",
-    torch.float64: "F64",
-}
-
-
-# ----------------------------------------------------------------------------------------------
-# Safe reading of tensor files
-# ----------------------------------------------------------------------------------------------
-
-
-def _refuse_pickle(path: Path, head: bytes) -> None:
-    if head[:4] == b"PK\x03\x04":
-        raise CheckpointError(f"{path}: a torch.save/zip pickle archive; refused without unpickling (uncad reads only safetensors)")
-    # A pickle starts with PROTO (0x80); so does a safetensors file whose header length has 0x80
-    # as its low byte, but there the ninth byte opens the JSON header ('{', not a pickle opcode).
-    if (head[:1] == b"\x80" and head[8:9] != b"{") or path.suffix in _PICKLE_SUFFIXES:
-        raise CheckpointError(f"{path}: a pickle file; refused without unpickling (uncad reads only safetensors)")
-
-
-def _tensor_error(p: Path):
-    return lambda expected, got: CheckpointError(f"{p}: expected {expected}, got {got}")
-
-
-def read_header(path: str | Path) -> dict[str, tuple[str, tuple[int, ...]]]:
-    """``{name: (dtype, shape)}`` of a safetensors file from its header alone, after checking the
-    file is a regular, complete safetensors file (no pickle, no tensor data read)."""
-    p = Path(path)
-    if not p.exists():
-        raise CheckpointError(f"{p}: file not found")
-    size = check_regular(p, _tensor_error(p), MAX_TENSOR_FILE_BYTES)
-    with p.open("rb") as fh:
-        head = fh.read(9)
-        _refuse_pickle(p, head)
-        if len(head) < 8:
-            raise CheckpointError(f"{p}: truncated (expected a safetensors header, file has {size} bytes)")
-        (n,) = struct.unpack("<Q", head[:8])
-        if n > _MAX_HEADER_BYTES:
-            raise CheckpointError(f"{p}: not a safetensors file (header length {n} is not plausible)")
-        if size < 8 + n:
-            raise CheckpointError(f"{p}: truncated (header says {n} bytes, file has {size})")
-        fh.seek(8)
-        raw = fh.read(n)
-    try:
-        header = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):  # RecursionError: a nesting bomb
-        raise CheckpointError(f"{p}: corrupt safetensors header (not JSON)") from None
-    if not isinstance(header, dict):
-        raise CheckpointError(f"{p}: corrupt safetensors header (expected a mapping)")
-    ends, out = [], {}
-    for k, v in header.items():
-        if k == "__metadata__" or not isinstance(v, dict):
-            continue
-        off = v.get("data_offsets", [0, 0])
-        if not (isinstance(off, list) and len(off) == 2 and all(type(x) is int and x >= 0 for x in off)):
-            raise CheckpointError(
-                f"{p}: corrupt safetensors header ({str(k)[:40]}.data_offsets: expected [begin, end] byte offsets, got {str(off)[:40]})"
-            )
-        shape, dtype = v.get("shape"), v.get("dtype")
-        if (
-            not (isinstance(shape, list) and len(shape) <= 16 and all(type(x) is int and 0 <= x < 2**48 for x in shape))
-            or not isinstance(dtype, str)
-            or dtype not in _DTYPE_BYTES
-        ):
-            raise CheckpointError(
-                f"{p}: corrupt safetensors header ({str(k)[:40]}: expected a known dtype and a shape, "
-                f"got {str(dtype)[:12]} {str(shape)[:40]})"
-            )
-        if off[1] - off[0] != math.prod(shape) * _DTYPE_BYTES[dtype]:
-            raise CheckpointError(f"{p}: corrupt safetensors header ({str(k)[:40]}: {dtype} {shape} does not fill data_offsets {off})")
-        ends.append(off[1])
-        out[k] = (dtype, tuple(shape))
-    need = 8 + n + max(ends, default=0)
-    if size < need:
-        raise CheckpointError(f"{p}: truncated (expected {need} bytes, file has {size})")
-    return out
-
-
-def read_tensors(path: str | Path) -> dict[str, torch.Tensor]:
-    """Load a safetensors file after checking it is one and complete (never unpickles)."""
-    p = Path(path)
-    read_header(p)
-    try:
-        return load_file(str(p))
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise CheckpointError(f"{p}: corrupt safetensors data ({str(exc).splitlines()[0]})") from None
-
-
-def _write_tensors(tensors: dict[str, torch.Tensor], path: Path) -> None:
-    save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(path))
-    _fsync(path)
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(str(path), os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -332,17 +204,6 @@ def _plain(cfg: Any) -> Any:
     return json.loads(json.dumps(cfg, default=str))
 
 
-def _file_kind(p: Path) -> str:
-    import stat
-
-    mode = p.stat().st_mode
-    kinds = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
-    for test, name in kinds:
-        if test(mode):
-            return name
-    return "not a regular file"
-
-
 def resolve(path: str | Path) -> Path:
     """Checkpoint folder for ``path``: a checkpoint folder, its ``model.safetensors``, or a run
     folder (its best checkpoint by the tracked metric, else the latest)."""
@@ -367,29 +228,6 @@ def resolve(path: str | Path) -> Path:
     if found is None:
         raise CheckpointError(f"{p}: no checkpoint ({STATE_FILE} + {MODEL_FILE}) in this folder")
     return found
-
-
-def _read_json(sp: Path) -> Any:
-    """A checkpoint's JSON file: regular, at most MAX_STATE_BYTES, no nesting bomb, and numbers
-    uncad writes (an integer beyond int64 or ``1e999`` is refused, not turned into inf)."""
-    text = read_text(sp, lambda expected, got: CheckpointError(f"{sp}: expected {expected}, got {got}"), MAX_STATE_BYTES)
-
-    def finite(x: str) -> float:
-        v = float(x)
-        if not math.isfinite(v):
-            raise ValueError(f"number out of range: {x[:20]}")
-        return v
-
-    def small_int(x: str) -> int:
-        if len(x.lstrip("-")) > 19:  # beyond int64 (and float64 exactness): not a value uncad writes
-            raise ValueError(f"integer out of range: {x[:20]}...")
-        return int(x)
-
-    try:
-        return json.loads(text, parse_float=finite, parse_int=small_int)  # NaN/Infinity literals: metrics uncad wrote
-    except (json.JSONDecodeError, ValueError, RecursionError) as exc:  # RecursionError: a nesting bomb
-        why = f" ({str(exc)[:60]})" if not isinstance(exc, (json.JSONDecodeError, RecursionError)) else ""
-        raise CheckpointError(f"{sp}: corrupt or truncated JSON{why}") from None
 
 
 def read_state(path: str | Path) -> dict:
@@ -558,209 +396,8 @@ def load_training_state(path: str | Path, optimizer, scheduler=None, scaler=None
 
 
 # ----------------------------------------------------------------------------------------------
-# A run's checkpoint folders: keep-last / keep-best
+# A run's checkpoint folders: keep-last / keep-best (listing them and the run's lock: uncad.run_folder)
 # ----------------------------------------------------------------------------------------------
-
-
-def _complete(folder: Path) -> bool:
-    return (folder / STATE_FILE).is_file() and (folder / MODEL_FILE).is_file()
-
-
-def list_checkpoints(run_dir: str | Path) -> list[Path]:
-    """Complete checkpoint folders of a run, oldest step first (temporary folders ignored)."""
-    d = Path(run_dir)
-    if not d.is_dir():
-        return []
-    found = [p for p in d.iterdir() if p.is_dir() and p.name.startswith(STEP_PREFIX) and _complete(p)]
-    return sorted(found, key=lambda p: int(p.name[len(STEP_PREFIX) :]) if p.name[len(STEP_PREFIX) :].isdigit() else -1)
-
-
-def find_latest(run_dir: str | Path) -> Optional[Path]:
-    """The newest complete checkpoint of a run, or None."""
-    cks = list_checkpoints(run_dir)
-    return cks[-1] if cks else None
-
-
-def _tracked(run_dir: Path) -> dict:
-    p = run_dir / "best.json"
-    if p.exists():
-        try:
-            info = _read_json(p)
-        except CheckpointError:  # a broken best.json is ignored: best_checkpoint falls back to the latest
-            return {}
-        return info if isinstance(info, dict) else {}
-    return {}
-
-
-def best_checkpoint(run_dir: str | Path) -> Optional[Path]:
-    """The best complete checkpoint by the metric the run tracked (``best.json``), or None."""
-    d = Path(run_dir)
-    info = _tracked(d)
-    metric, mode = info.get("metric"), info.get("mode", "min")
-    scored = []
-    for ck in list_checkpoints(d):
-        value = _metric(ck, metric)
-        if value is not None:
-            scored.append((value if mode == "min" else -value, ck))
-    return min(scored, key=lambda x: x[0])[1] if scored else None
-
-
-def _metric(ck_folder: Path, metric: Any) -> Optional[float]:
-    """The tracked metric of a checkpoint, or None when its state.json is unreadable (bit rot,
-    a partial copy) or the value is not a finite number: such a checkpoint is never "best"."""
-    if not isinstance(metric, str):
-        return None
-    try:
-        metrics = _read_json(ck_folder / STATE_FILE).get("metrics", {})
-        value = metrics.get(metric) if isinstance(metrics, dict) else None
-    except (CheckpointError, AttributeError):
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        return None
-    return float(value)
-
-
-def recover_run(run_dir: str | Path) -> list[str]:
-    """Finish the checkpoint swaps a killed run left half done; returns what it did.
-
-    Re-saving a step renames ``step-N`` to ``.old-step-N-PID``, the new ``.tmp-step-N-PID``
-    (complete by then) to ``step-N``, and removes the old one. A kill between the renames leaves
-    no ``step-N``: the new folder is put in place if it is there, else the old one; an ``.old-``
-    folder beside a ``step-N`` is the finished swap's leftover and is removed. Call it only
-    while holding the run's lock (:class:`RunLock`).
-    """
-    d = Path(run_dir)
-    done: list[str] = []
-    if not d.is_dir():
-        return done
-    for old in sorted(d.glob(".old-*")):
-        name, _, pid = old.name[len(".old-") :].rpartition("-")
-        if not name.startswith(STEP_PREFIX) or not pid.isdigit() or not old.is_dir():
-            continue
-        final, new = d / name, d / f".tmp-{name}-{pid}"
-        if final.exists():
-            shutil.rmtree(old, ignore_errors=True)
-            done.append(f"removed {old.name}")
-        elif new.is_dir() and _complete(new):
-            new.rename(final)
-            shutil.rmtree(old, ignore_errors=True)
-            done.append(f"restored {name} from {new.name}")
-        elif _complete(old):
-            old.rename(final)
-            done.append(f"restored {name} from {old.name}")
-    if done:
-        _fsync(d)
-    return done
-
-
-LOCK_FILE = ".lock"
-
-
-class RunLock:
-    """One trainer per run folder: an exclusive ``flock`` on ``run_dir/.lock``, which holds the
-    owner's PID. The kernel drops the lock when its process dies, so a lock file left by a killed
-    run is taken over; a live owner makes :meth:`acquire` raise one CheckpointError line."""
-
-    def __init__(self, run_dir: str | Path):
-        self.run_dir = Path(run_dir)
-        self.path = self.run_dir / LOCK_FILE
-        self._fd: Optional[int] = None
-
-    def acquire(self) -> "RunLock":
-        import fcntl
-
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        while True:
-            fd = os.open(str(self.path), os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o644)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                owner = os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "?"
-                os.close(fd)
-                raise CheckpointError(
-                    f"{self.run_dir}: another trainer (PID {owner}) is using this run folder; "
-                    "wait for it to finish or train under another name"
-                ) from None
-            except OSError:  # a file system without flock: fall back to the PID in the file
-                owner = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
-                if owner.isdigit() and int(owner) != os.getpid() and _alive(int(owner)):
-                    os.close(fd)
-                    raise CheckpointError(
-                        f"{self.run_dir}: another trainer (PID {owner}) is using this run folder; "
-                        "wait for it to finish or train under another name"
-                    ) from None
-            try:  # the file we locked is still the one at the path (not unlinked by a finishing owner)
-                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                break
-            os.close(fd)
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        self._fd = fd
-        return self
-
-    def release(self) -> None:
-        if self._fd is None:
-            return
-        try:
-            self.path.unlink()
-        except FileNotFoundError:
-            pass
-        os.close(self._fd)
-        self._fd = None
-
-    def __enter__(self) -> "RunLock":
-        return self.acquire()
-
-    def __exit__(self, *exc) -> None:
-        self.release()
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-# What a training run writes into its folder; --overwrite removes exactly these.
-RUN_FILES = ("metrics.jsonl", "metrics.jsonl.tmp", "best.json", "config.yaml")
-
-
-def run_in_folder(run_dir: str | Path) -> Optional[str]:
-    """What says ``run_dir`` already holds a run (a checkpoint folder, complete or not, or a
-    non-empty training log), or None for a new or empty folder."""
-    d = Path(run_dir)
-    if not d.is_dir():
-        return None
-    steps = sorted(p.name for p in d.iterdir() if p.name.startswith((STEP_PREFIX, ".old-" + STEP_PREFIX)))
-    if steps:
-        return f"checkpoint {steps[-1]}"
-    log = d / "metrics.jsonl"
-    if log.is_file() and log.stat().st_size > 0:
-        return "a training log (metrics.jsonl)"
-    return None
-
-
-def clear_run(run_dir: str | Path) -> None:
-    """Remove a run's checkpoints, log, best.json, config copy and TensorBoard events (files the
-    user put there stay). Call it only while holding the run's lock."""
-    d = Path(run_dir)
-    if not d.is_dir():
-        return
-    for p in d.iterdir():
-        if p.name.startswith((STEP_PREFIX, ".tmp-", ".old-")) and p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p)
-        elif p.name == "tb" and p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p)
-        elif p.name in RUN_FILES and (p.is_file() or p.is_symlink()):
-            p.unlink()
-    _fsync(d)
 
 
 class CheckpointManager:
