@@ -20,11 +20,9 @@ What one conversion writes under ``out`` (no pickle anywhere, every file written
 * ``manifest.json`` (last): counts, the split of each scene (the devkit's official lists), the
   absolute dataroot the image paths are relative to, and a summary of what was skipped and why.
 
-Map layers (DESIGN.md §3): dividers = ``road_divider`` + ``lane_divider``; crossings =
-``ped_crossing``; boundary = outline of union(``road_segment``, ``lane``); drivable =
-``drivable_area``. Geometry comes from the devkit's ``extract_line`` / ``extract_polygon``; the
-records are found with our own STRtree because the devkit's ``get_records_in_patch`` misses a
-line none of whose *nodes* lies in the patch.
+Map layers (DESIGN.md §3) and how their records are found: :mod:`uncad.data.nuscenes_map`.
+Reading a conversion back: :mod:`uncad.data.nuscenes_reader` (its names are importable from
+here as well).
 
 Frames: nuScenes ego poses are global (x east, y north); the ego origin is the rear axle.
 Annotation sizes are ``[width, length, height]``; the Scene stores ``(length, width)``.
@@ -40,28 +38,25 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-import shapely
-import torch
 from shapely.geometry import LineString, Point
 
-from ..batch import CameraInputs, InputBatch, TargetBatch, collate
 from ..errors import ConfigError, DataError
 from ..geometry import quaternion_yaw as _yaw
 from ..safe_io import atomic_write
-from ..scene import AgentClass, Inputs, MapClass, MapElement, Sample, Scene, SceneMetadata
+from ..scene import AgentClass, Inputs, Sample, Scene, SceneMetadata
 from ..sim.perception import PerceptionConfig
-from .base import read_json
-from .cache import read_cache, write_cache
-from .real import _line_pieces, save_project_scene
+from .cache import write_cache
+from .nuscenes_map import MapIndex
+from .nuscenes_reader import FORMAT_NAME, FORMAT_VERSION, _is_relative_inside
+from .nuscenes_reader import CameraFrame, CameraSampleDataset, ConvertedNuScenes, camera_loader, collate_camera_samples, load_converted
+from .nuscenes_reader import load_images
+from .real import save_project_scene
 from .samples import SampleConfig, SkipReport, build_samples
-from ..safe_io import check_npz
 
 CAMERA_CHANNELS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 VERSIONS = ("v1.0-trainval", "v1.0-mini", "v1.0-test")
 SOURCE = "nuscenes"
 LICENCE = "nuScenes terms of use, CC BY-NC-SA 4.0 (non-commercial)"
-FORMAT_NAME = "uncad-nuscenes"
-FORMAT_VERSION = 1
 EMPTY_RASTER_SHAPE = (0, 1, 1)  # camera samples carry no simulated raster
 
 # Scene-level skip reasons (sample-level ones come from the sample builder).
@@ -172,87 +167,6 @@ def finite_difference_velocity(xy: np.ndarray, valid: np.ndarray, t: np.ndarray)
 
 
 # ----------------------------------------------------------------------------------------------
-# Map: one spatial index per map location, queried per scene
-# ----------------------------------------------------------------------------------------------
-
-
-class MapIndex:
-    """The layers of one ``NuScenesMap`` as shapely geometries with STRtrees (world frame)."""
-
-    def __init__(self, nusc_map) -> None:
-        def lines(layer):
-            recs = getattr(nusc_map, layer)
-            return [r["token"] for r in recs], [nusc_map.extract_line(r["line_token"]) for r in recs]
-
-        def polys(layer):
-            recs = getattr(nusc_map, layer)
-            return [r["token"] for r in recs], [shapely.make_valid(nusc_map.extract_polygon(r["polygon_token"])) for r in recs]
-
-        div_tok, div_geom, div_layer = [], [], []
-        for layer in ("road_divider", "lane_divider"):
-            tok, geom = lines(layer)
-            keep = [i for i, g in enumerate(geom) if not g.is_empty and g.length > 0]
-            div_tok += [tok[i] for i in keep]
-            div_geom += [geom[i] for i in keep]
-            div_layer += [layer] * len(keep)
-        self.dividers = (div_tok, np.array(div_geom, dtype=object), div_layer)
-        ped_tok, ped_geom = polys("ped_crossing")
-        self.crossings = (ped_tok, np.array(ped_geom, dtype=object))
-        rs_tok, rs_geom = polys("road_segment")
-        ln_tok, ln_geom = polys("lane")
-        self.surface = np.array(rs_geom + ln_geom, dtype=object)
-        da = [shapely.make_valid(nusc_map.extract_polygon(t)) for r in nusc_map.drivable_area for t in r["polygon_tokens"]]
-        self.drivable = np.array(da, dtype=object)
-        self.trees = {
-            name: shapely.STRtree(g)
-            for name, g in (
-                ("dividers", self.dividers[1]),
-                ("crossings", self.crossings[1]),
-                ("surface", self.surface),
-                ("drivable", self.drivable),
-            )
-        }
-
-    def elements(self, region) -> tuple[list[MapElement], object]:
-        """Map elements (world frame) and the drivable area within ``region`` (a shapely polygon)."""
-        out: list[MapElement] = []
-        tok, geom, layer = self.dividers
-        for i in self.trees["dividers"].query(region, predicate="intersects"):
-            for k, p in enumerate(_line_pieces(region.intersection(geom[i]))):
-                if len(p) >= 2:
-                    out.append(MapElement(MapClass.DIVIDER, p, element_id=f"{layer[i]}:{tok[i]}#{k}"))
-        tok, geom = self.crossings
-        for i in self.trees["crossings"].query(region, predicate="intersects"):
-            for k, poly in enumerate(shapely.get_parts(geom[i])):
-                if poly.geom_type == "Polygon" and not poly.is_empty:
-                    ring = np.asarray(poly.exterior.coords, dtype=np.float64)[:-1, :2]
-                    if len(ring) >= 3:
-                        out.append(MapElement(MapClass.PED_CROSSING, ring, closed=True, element_id=f"ped_crossing:{tok[i]}#{k}"))
-        # Boundary: outline of the union of whole surfaces, *then* clipped (clipping the union
-        # first would add the region's edge as a fake boundary).
-        idx = self.trees["surface"].query(region, predicate="intersects")
-        if len(idx):
-            surface = shapely.union_all(self.surface[idx])
-            for r, ring in enumerate(shapely.get_rings(shapely.get_parts(surface))):
-                pts = np.asarray(ring.coords, dtype=np.float64)[:, :2]
-                if region.contains(ring):
-                    out.append(MapElement(MapClass.BOUNDARY, pts[:-1], closed=True, element_id=f"boundary:{r}"))
-                    continue
-                for k, p in enumerate(_line_pieces(region.intersection(ring))):
-                    if len(p) >= 2:
-                        out.append(MapElement(MapClass.BOUNDARY, p, element_id=f"boundary:{r}#{k}"))
-        idx = self.trees["drivable"].query(region, predicate="intersects")
-        drivable = None
-        if len(idx):
-            clipped = shapely.union_all(self.drivable[idx]).intersection(region)
-            parts = [g for g in shapely.get_parts(clipped) if g.geom_type == "Polygon" and not g.is_empty]
-            drivable = shapely.union_all(parts) if parts else None
-            if drivable is not None and drivable.geom_type not in ("Polygon", "MultiPolygon"):
-                drivable = None
-        return out, drivable
-
-
-# ----------------------------------------------------------------------------------------------
 # One scene
 # ----------------------------------------------------------------------------------------------
 
@@ -277,12 +191,6 @@ class SceneSkipped(Exception):
     def __init__(self, reason: str, detail: str = "") -> None:
         super().__init__(reason)
         self.reason, self.detail = reason, detail
-
-
-def _is_relative_inside(rel: str) -> bool:
-    """Whether a path from the tables stays inside its root (no absolute path, no ``..``)."""
-    parts = Path(rel).parts
-    return bool(parts) and not Path(rel).is_absolute() and ".." not in parts
 
 
 def _split_of(name: str, version: str) -> str:
@@ -581,145 +489,6 @@ def convert_nuscenes(
     }
     atomic_write(out / "manifest.json", lambda tmp: tmp.write_text(json.dumps(manifest, indent=1)))
     return summary
-
-
-# ----------------------------------------------------------------------------------------------
-# Reading a conversion back, and camera batches
-# ----------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class CameraFrame:
-    """The cameras of one sample: ``paths`` (N, relative to the dataroot), ``intrinsics [N, 3, 3]``,
-    ``cam_to_ego [N, 4, 4]`` (see :class:`CameraTimeline`)."""
-
-    paths: tuple
-    intrinsics: np.ndarray
-    cam_to_ego: np.ndarray
-
-
-@dataclass(frozen=True)
-class ConvertedNuScenes:
-    """A conversion read back: ``samples[i]`` goes with ``cameras[i]`` and ``splits[i]``."""
-
-    samples: list
-    cameras: list
-    splits: list
-    report: SkipReport
-    manifest: dict
-
-    def indices(self, split: str) -> list[int]:
-        """Sample indices of one split (``train``, ``val``, ``test`` or ``unlisted``)."""
-        return [i for i, s in enumerate(self.splits) if s == split]
-
-
-def load_converted(out: str | Path) -> ConvertedNuScenes:
-    """Read what :func:`convert_nuscenes` wrote to ``out``; :class:`DataError` when incomplete."""
-    out = Path(out)
-    mpath = out / "manifest.json"
-    if not mpath.is_file():
-        raise DataError(mpath, "manifest", "a finished nuScenes conversion (manifest written last)", "missing")
-    manifest = read_json(mpath, "a finished nuScenes conversion (manifest written last)")
-    if not isinstance(manifest, dict):
-        raise DataError(mpath, "json", "an object with format/scenes", type(manifest).__name__)
-    if manifest.get("format") != FORMAT_NAME or manifest.get("format_version") != FORMAT_VERSION:
-        raise DataError(
-            mpath, "format", f"{FORMAT_NAME} version {FORMAT_VERSION}", f"{manifest.get('format')} {manifest.get('format_version')}"
-        )
-    samples, report = read_cache(out / "samples")
-    check_npz(out / "cameras.npz", lambda expected, got: DataError(out / "cameras.npz", "npz", expected, got))
-    try:
-        with np.load(out / "cameras.npz", allow_pickle=False) as z:
-            cam = {k: z[k] for k in ("sample_id", "paths", "intrinsics", "cam_to_ego")}
-    except (OSError, KeyError, ValueError) as exc:
-        raise DataError(out / "cameras.npz", "arrays", "sample_id, paths, intrinsics, cam_to_ego", str(exc)[:80]) from None
-    ids = [s.meta.sample_id for s in samples]
-    if list(cam["sample_id"]) != ids:
-        raise DataError(out / "cameras.npz", "sample_id", "the samples of samples/ in the same order", f"{len(cam['sample_id'])} ids")
-    cameras = [CameraFrame(tuple(str(p) for p in cam["paths"][i]), cam["intrinsics"][i], cam["cam_to_ego"][i]) for i in range(len(ids))]
-    split_of = {r["name"]: r.get("split", "unlisted") for r in manifest["scenes"]}
-    return ConvertedNuScenes(samples, cameras, [split_of.get(s.meta.scene_id, "unlisted") for s in samples], report, manifest)
-
-
-def load_images(dataroot: str | Path, frame: CameraFrame, image_size: tuple) -> tuple[np.ndarray, np.ndarray]:
-    """Images ``[N, 3, H, W]`` float32 RGB in [0, 1] resized to ``image_size = (H, W)``, and the
-    intrinsics ``[N, 3, 3]`` scaled to that size (``u' = u * W / W0``, ``v' = v * H / H0``)."""
-    import cv2
-
-    h, w = int(image_size[0]), int(image_size[1])
-    images, intr = np.empty((len(frame.paths), 3, h, w), np.float32), frame.intrinsics.copy()
-    for c, rel in enumerate(frame.paths):
-        if not _is_relative_inside(rel):
-            raise DataError(Path(dataroot) / str(rel), "image", "a camera image path inside the dataroot", str(rel)[:80])
-        path = Path(dataroot) / rel
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise DataError(path, "image", "a readable camera image", "missing or unreadable")
-        h0, w0 = img.shape[:2]
-        img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if w < w0 else cv2.INTER_LINEAR)
-        images[c] = img[:, :, ::-1].transpose(2, 0, 1) / np.float32(255.0)
-        intr[c, 0] *= w / w0
-        intr[c, 1] *= h / h0
-    return images, intr
-
-
-class CameraSampleDataset(torch.utils.data.Dataset):
-    """Items ``(Sample, CameraFrame-with-images)`` of a conversion; batch with :func:`collate_camera_samples`.
-
-    ``image_size`` (H, W) is the network input size; ``indices`` selects samples (e.g.
-    ``converted.indices("train")``).
-    """
-
-    def __init__(
-        self, converted: ConvertedNuScenes, dataroot: str | Path, image_size: tuple = (256, 704), indices: list | None = None
-    ) -> None:
-        self.converted, self.dataroot, self.image_size = converted, Path(dataroot), tuple(image_size)
-        self.indices = list(range(len(converted.samples))) if indices is None else list(indices)
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def __getitem__(self, i: int):
-        j = self.indices[i]
-        frame = self.converted.cameras[j]
-        images, intr = load_images(self.dataroot, frame, self.image_size)
-        return self.converted.samples[j], images, intr, frame.cam_to_ego
-
-
-def collate_camera_samples(items) -> tuple[InputBatch, TargetBatch]:
-    """``[(Sample, images [N,3,H,W], intrinsics [N,3,3], cam_to_ego [N,4,4])]`` -> batches with cameras."""
-    inputs, targets = collate([it[0] for it in items])
-    t = lambda k: torch.from_numpy(np.stack([it[k] for it in items]).astype(np.float32))  # noqa: E731
-    cams = CameraInputs(images=t(1), intrinsics=t(2), cam_to_ego=t(3))
-    return replace(inputs, cameras=cams), targets
-
-
-def camera_loader(
-    dataset: CameraSampleDataset,
-    batch_size: int,
-    shuffle: bool = True,
-    num_workers: int = 0,
-    distributed: bool = False,
-    seed: int = 0,
-    drop_last: bool = False,
-) -> torch.utils.data.DataLoader:
-    """A DataLoader of ``(InputBatch with cameras, TargetBatch)``; ``distributed`` shards it over the
-    ranks of the initialised process group (call ``loader.sampler.set_epoch(e)`` every epoch)."""
-    from torch.utils.data import DataLoader, DistributedSampler
-
-    if batch_size < 1:
-        raise ConfigError(f"camera_loader.batch_size: expected >= 1, got {batch_size}")
-    sampler = DistributedSampler(dataset, shuffle=shuffle, seed=seed, drop_last=drop_last) if distributed else None
-    return DataLoader(
-        dataset,
-        batch_size=batch_size,
-        shuffle=shuffle and sampler is None,
-        sampler=sampler,
-        num_workers=num_workers,
-        collate_fn=collate_camera_samples,
-        generator=torch.Generator().manual_seed(int(seed)),
-        drop_last=drop_last,
-    )
 
 
 __all__ = [

@@ -34,7 +34,7 @@ from ..config import from_dict
 from ..errors import ConfigError, DataError
 from ..sim.perception import PRESET_NAMES, PerceptionConfig
 from .dataset import AugmentConfig, PlanningDataset
-from .nuscenes import collate_camera_samples, load_converted, load_images
+from .nuscenes_reader import collate_camera_samples, load_converted, load_images
 from .samples import SampleConfig
 from .splits import load_samples
 
