@@ -147,7 +147,7 @@ def test_ablate_builds_table3_rows_from_three_models(tmp_path):
     import argparse
 
     from uncad.errors import CheckpointError
-    from uncad.eval import _cmd_ablate
+    from uncad.ablate import _cmd_ablate
 
     with pytest.raises(CheckpointError, match=r"vad_mue: model: expected mue=True, ugpnp=False for Table 3 row ID-2"):
         _cmd_ablate(

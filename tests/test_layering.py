@@ -20,10 +20,18 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "src" / "uncad"
 # The command layer: thin commands over the library (README "Architecture").
-COMMANDS = frozenset({"train", "eval", "demo", "oracle", "closed_loop", "evaluate", "cli", "baselines", "calibrate"})
+COMMANDS = frozenset({"train", "eval", "ablate", "demo", "oracle", "closed_loop", "evaluate", "cli", "baselines", "calibrate"})
 COMMAND_MODULES = frozenset(f"uncad.{c}" for c in COMMANDS)
-# Library modules that command modules were split into (issue 14): closed_loop -> these.
-SPLIT_FROM_COMMANDS = ("uncad.sim.vehicle", "uncad.sim.agents", "uncad.sim.rollout", "uncad.metrics.closed_loop", "uncad.viz_closed_loop")
+# Library modules that command modules were split into (issue 14): closed_loop -> the first five,
+# eval -> uncad.metrics.report (the tables over several reports).
+SPLIT_FROM_COMMANDS = (
+    "uncad.sim.vehicle",
+    "uncad.sim.agents",
+    "uncad.sim.rollout",
+    "uncad.metrics.closed_loop",
+    "uncad.viz_closed_loop",
+    "uncad.metrics.report",
+)
 MAX_LINES = 600
 # Files over MAX_LINES from before the rule; they may shrink, not grow, and leave this list when split.
 OVER_MAX_LINES = {"checkpoint.py": 773, "data/nuscenes.py": 650}

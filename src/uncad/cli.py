@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "uncad.data.convert_cli",
     "uncad.train",
     "uncad.eval",
+    "uncad.ablate",
     "uncad.demo",
     "uncad.baselines",
     "uncad.model.cli",

@@ -48,21 +48,10 @@ from . import checkpoint as ck
 from .batch import collate
 from .config import load_config, repo_root
 from .data.sources import add_perception_argument, evaluation_perception
-from .eval import (
-    EvalConfig,
-    calibration_table,
-    checkpoint_states,
-    comparison_table,
-    load_data,
-    load_planner,
-    mean_spread,
-    perception_table,
-    predict,
-    score,
-    write_report,
-)
+from .eval import EvalConfig, checkpoint_states, load_data, load_planner, predict, score, write_report
 from .metrics.compare import PAIRED_METRICS, excluded_samples, paired_bootstrap, paired_table, per_sample_stp3_avg, segment_ids
 from .metrics.registry import get_metric
+from .metrics.report import calibration_table, comparison_table, mean_spread, perception_table
 from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
 from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection

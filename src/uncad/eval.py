@@ -1,4 +1,4 @@
-"""``uncad eval`` and ``uncad ablate``: the paper's tables from a checkpoint and a data split.
+"""``uncad eval``: the paper's tables from a checkpoint and a data split.
 
 ``evaluate(planner, samples)`` runs the planner batched, selects one trajectory per sample
 (UCAS, CAS or the top score: the checkpoint's selection, changed by ``--selection``, see
@@ -17,6 +17,10 @@ thresholds that ran). ``--oracle`` adds
 ``report["oracle"]`` (:func:`uncad.oracle.oracle_selection`: the planner's candidates re-selected
 with ground-truth perception, an analysis of the selection, not a model result) and its own
 section of ``report.md``.
+
+The tables over several reports (:func:`comparison_table`, :func:`calibration_table`,
+:func:`mean_spread`) live in :mod:`uncad.metrics.report` and are importable from here as well;
+``uncad ablate`` (Table 3) is :mod:`uncad.ablate`.
 """
 
 from __future__ import annotations
@@ -24,7 +28,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,8 +44,9 @@ from .metrics.detection import DetectionConfig, detection_metrics, gt_visibility
 from .metrics.map import MapAPConfig, map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
 from .model.ego_status import HOLD_RADIUS
-from .metrics.report import DETECTION_COLUMNS, PLANNING_METRICS, PROTOCOL_NOTES, SUBSETS, TABLE_METRICS, perception_table
-from .metrics.report import UNITS, calibration_section, fmt_percent, map_ap_section, planning_results, planning_tables, unscorable_notes
+from .metrics.report import PLANNING_METRICS, SUBSETS, TABLE_METRICS, perception_table
+from .metrics.report import calibration_table, comparison_table, mean_spread
+from .metrics.report import UNITS, calibration_section, fmt_percent, map_ap_section, planning_results, planning_tables
 from .metrics.report import fmt_fraction as _frac, fmt_scaled as _fmt, subset_result as _subset  # noqa: F401 (they lived here)
 from .metrics.results import Aggregate, Protocol
 from .metrics.tables import format_table
@@ -258,59 +262,8 @@ def evaluate(planner: torch.nn.Module, samples: Sequence, cfg: EvalConfig = Eval
 
 
 # ----------------------------------------------------------------------------------------------
-# Tables
+# A single checkpoint's report (tables over several reports: uncad.metrics.report)
 # ----------------------------------------------------------------------------------------------
-
-
-def comparison_table(rows: dict[str, dict], protocol: str = "stp3", subset: str = "all", metrics: Sequence[str] = TABLE_METRICS) -> str:
-    """Markdown in the paper's Table 1 layout: one row per named report, DE/CR/DACR at 1/2/3 s
-    and Avg. ``rows`` maps a row label to a report (or to a mean/spread report of seeds)."""
-    cols = ["1s", "2s", "3s", "avg"]
-    head = "| Method | " + " | ".join(f"{PLANNING_METRICS[m][0]} {c}" for m in metrics for c in cols) + " |"
-    sep = "|---|" + "---:|" * (len(metrics) * len(cols))
-    lines = [head, sep]
-    for label, rep in rows.items():
-        table = rep["planning"][protocol][subset]
-        cells = []
-        for m in metrics:
-            agg, scale = table[m], PLANNING_METRICS[m][1]
-            spread = agg.get("spread")
-            for c in cols:
-                v = agg["columns"][c]
-                cells.append(_fmt(v, scale) + (f" ± {spread[c] * scale:.2f}" if spread and spread.get(c) is not None else ""))
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    n = next(iter(rows.values()))["planning"][protocol][subset][metrics[0]]["num_scored"] if rows else 0
-    lines.append("")
-    lines.append(f"{PROTOCOL_NOTES[protocol]}; subset {subset}, {n} scored samples; CR = grid variant, DACR = axis-aligned footprint.")
-    lines += unscorable_notes(rows, protocol, subset, metrics)
-    return "\n".join(lines)
-
-
-def calibration_table(rows: dict[str, dict]) -> str:
-    """Markdown: coverage of ``|error| <= k b`` for dividers and boundaries per model with a
-    Laplace map head, beside the nominal ``1 - exp(-k)`` (percent, one decimal); "" when no row
-    has a calibration section."""
-    ks = ("1.0", "2.0", "3.0")
-    lines = []
-    for label, rep in rows.items():
-        cov = (rep.get("calibration") or {}).get("coverage")
-        if not cov:
-            continue
-        cells = []
-        for cls in ("divider", "boundary"):
-            for k in ks:
-                v = cov.get(cls, {}).get(k, {}).get("empirical")
-                cells.append("–" if v is None else f"{100 * v:.1f}")
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    if not lines:
-        return ""
-    nominal = " | ".join(f"{100 * (1 - math.exp(-float(k))):.1f}" for k in ks)
-    head = [
-        "| Method | divider 1·b | 2·b | 3·b | boundary 1·b | 2·b | 3·b |",
-        "|---|" + "---:|" * 6,
-        f"| nominal (Laplace) | {nominal} | {nominal} |",
-    ]
-    return "\n".join(head + lines + ["", "Share (%) of matched GT point coordinates within k·b of the predicted mean (docs/metrics.md)."])
 
 
 def report_markdown(report: dict, title: str) -> str:
@@ -381,33 +334,6 @@ def report_markdown(report: dict, title: str) -> str:
     if "oracle" in report:  # uncad eval --oracle: an analysis section, not part of the model's tables
         out += ["", oracle_markdown({title: report["oracle"]}, str(report.get("data", ""))).rstrip()]
     return "\n".join(out) + "\n"
-
-
-def mean_spread(reports: Sequence[dict]) -> dict:
-    """Mean over seeds of every planning column, with ``spread`` = (max − min) / 2 per column;
-    likewise the detection scalars and map mAP (``report["detection"]["spread"]``, ...)."""
-    base = json.loads(json.dumps(reports[0]))
-    for p, subs in base["planning"].items():
-        for s, mets in subs.items():
-            for m, agg in mets.items():
-                spread = {}
-                for c in agg["columns"]:
-                    vals = [r["planning"][p][s][m]["columns"][c] for r in reports]
-                    vals = [v for v in vals if v is not None]
-                    agg["columns"][c] = float(np.mean(vals)) if vals else None
-                    spread[c] = float((max(vals) - min(vals)) / 2) if vals else None
-                agg["spread"] = spread
-    # Detection scalars and map mAP: mean over seeds, with their half-range under "spread".
-    for section, keys in (("detection", [k for k, _ in DETECTION_COLUMNS]), ("map_ap", ["mean_ap"])):
-        if all(r.get(section) for r in reports):
-            spread = {}
-            for k in keys:
-                vals = [r[section][k] for r in reports if r[section].get(k) is not None]
-                base[section][k] = float(np.mean(vals)) if vals else None
-                spread[k] = float((max(vals) - min(vals)) / 2) if vals else None
-            base[section]["spread"] = spread
-    base["num_seeds"] = len(reports)
-    return base
 
 
 # ----------------------------------------------------------------------------------------------
@@ -506,76 +432,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-# Table 3 rows for the VAD family: (ID, mue, ugpnp, cas, ucas).
-ABLATION_ROWS = (
-    (1, False, False, False, False),
-    (2, True, False, False, False),
-    (3, True, True, False, False),
-    (4, True, True, True, False),
-    (5, True, True, False, True),
-)
-
-
-def ablation_checkpoints(root: Path) -> dict[int, Path]:
-    """Checkpoint per Table 3 row under ``root``: ID-1 ``vad_base``, ID-2 ``vad_mue``; ID-3..5
-    share ``vad_uncad``'s weights, because CAS and UCAS change only the selection, not the model."""
-    return {1: root / "vad_base", 2: root / "vad_mue", 3: root / "vad_uncad", 4: root / "vad_uncad", 5: root / "vad_uncad"}
-
-
-def _cmd_ablate(args: argparse.Namespace) -> int:
-    torch.set_num_threads(max(1, args.threads))
-    EvalConfig(batch_size=args.batch_size)
-    selection = selection_from_args(args)
-    if selection.rule != "own":
-        from .errors import ConfigError
-
-        raise ConfigError(
-            "selection.rule: each Table 3 row sets the rule (ID-1..3 top, ID-4 cas, ID-5 ucas); "
-            f"expected thresholds only, got {selection.rule!r}"
-        )
-    prepare_out(args.out, "ablate")
-    paths = ablation_checkpoints(Path(args.checkpoints))
-    samples = load_data(
-        args.data, args.seed, args.limit, perception=evaluation_perception(args.perception, checkpoint_states(paths.values()))
-    )
-    rows, table = {}, []
-    for i, mue, ugpnp, cas, ucas in ABLATION_ROWS:
-        path = paths[i]
-        model, _ = load_planner(path)
-        if (model.config.mue, model.config.ugpnp) != (mue, ugpnp):
-            from .errors import CheckpointError
-
-            raise CheckpointError(
-                f"{path}: model: expected mue={mue}, ugpnp={ugpnp} for Table 3 row ID-{i}, got mue={model.config.mue}, ugpnp={model.config.ugpnp}"
-            )
-        apply_selection(model, dataclasses.replace(selection, rule="ucas" if ucas else "cas" if cas else "top"))
-        rep = evaluate(model, samples, EvalConfig(batch_size=args.batch_size, seed=args.seed))
-        rep["selection"].update(selection_record(model))
-        rows[f"ID-{i}"] = rep
-        agg = rep["planning"]["stp3"]["all"]
-        tick = lambda b: "✓" if b else ""  # noqa: E731
-        table.append(
-            f"| {i} | {tick(mue)} | {tick(ugpnp)} | {tick(cas)} | {tick(ucas)} | {_fmt(agg['collision_grid']['columns']['avg'], 100)} | {_fmt(agg['dacr']['columns']['avg'], 100)} |"
-        )
-    md = "\n".join(
-        [
-            "| ID | MUE | UGPnP | CAS | UCAS | CR (%) | DACR (%) |",
-            "|---|---|---|---|---|---:|---:|",
-            *table,
-            "",
-            f"{PROTOCOL_NOTES['stp3']}; Avg columns; data {args.data}, perception {args.perception}"
-            + (f"; {selection_label(selection)} (every row)" if selection_label(selection) else "")
-            + ".",
-        ]
-    )
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "ablation.json").write_text(json.dumps(rows, indent=1))
-    (out / "ablation.md").write_text(md + "\n")
-    print(md)
-    return 0
-
-
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "eval",
@@ -635,22 +491,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_selection_arguments(p)
     p.set_defaults(func=_cmd_eval)
-    a = sub.add_parser(
-        "ablate",
-        help="Table 3: the five ablation rows of the VAD family",
-        description="Table 3 of the paper for the VAD family: checkpoints vad_base (ID-1), vad_mue (ID-2) and "
-        "vad_uncad (ID-3, and with CAS / UCAS selection ID-4 / ID-5) under --checkpoints.",
-    )
-    a.add_argument("--checkpoints", default="checkpoints")
-    a.add_argument("--data", default="real-val")
-    a.add_argument("--out", default="runs/ablate")
-    a.add_argument("--batch-size", type=int, default=16)
-    a.add_argument("--seed", type=int, default=0)
-    a.add_argument("--threads", type=int, default=2)
-    a.add_argument("--limit", type=int, default=0, help="score only this many samples, evenly spaced (0 = all)")
-    add_perception_argument(a, "degradation preset of the simulated sensor raster")
-    add_selection_arguments(a)  # thresholds only: each row sets the rule
-    a.set_defaults(func=_cmd_ablate)
 
 
 __all__ = [
@@ -666,5 +506,5 @@ __all__ = [
     "score",
     "load_planner",
     "load_data",
-    "ABLATION_ROWS",
+    "calibration_table",
 ]

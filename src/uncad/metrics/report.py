@@ -1,7 +1,9 @@
 """The paper's planning tables, shared by every report (``uncad eval``, ``uncad demo``, the oracle):
 which registered metrics a report holds, their column names and scale, the protocol notes, the
-subsets (all / turning / straight), the per-protocol tables and the cell formatting, and the
-perception, map-AP and calibration sections every report prints the same way.
+subsets (all / turning / straight), the per-protocol tables and the cell formatting, the
+perception, map-AP and calibration sections every report prints the same way, and the tables over
+several reports: the Table 1 comparison, the calibration coverage beside the nominal, and the
+mean and spread of seeds.
 
 Units, everywhere: ``report.json`` stores every rate (collision, DACR, AP, recall, precision,
 coverage) as a fraction 0-1 and says so (``"unit": "fraction"``); every table prints rates in
@@ -10,6 +12,8 @@ percent and says so in its column names (:data:`UNITS`)."""
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 from typing import Optional, Sequence
 
 import numpy as np
@@ -188,8 +192,94 @@ def planning_tables(results: dict[str, MetricResult], command: np.ndarray, proto
     }
 
 
+# ----------------------------------------------------------------------------------------------
+# Tables over several reports: the Table 1 comparison, calibration coverage, mean over seeds
+# ----------------------------------------------------------------------------------------------
+
+
+def comparison_table(rows: dict[str, dict], protocol: str = "stp3", subset: str = "all", metrics: Sequence[str] = TABLE_METRICS) -> str:
+    """Markdown in the paper's Table 1 layout: one row per named report, DE/CR/DACR at 1/2/3 s
+    and Avg. ``rows`` maps a row label to a report (or to a mean/spread report of seeds)."""
+    cols = ["1s", "2s", "3s", "avg"]
+    head = "| Method | " + " | ".join(f"{PLANNING_METRICS[m][0]} {c}" for m in metrics for c in cols) + " |"
+    sep = "|---|" + "---:|" * (len(metrics) * len(cols))
+    lines = [head, sep]
+    for label, rep in rows.items():
+        table = rep["planning"][protocol][subset]
+        cells = []
+        for m in metrics:
+            agg, scale = table[m], PLANNING_METRICS[m][1]
+            spread = agg.get("spread")
+            for c in cols:
+                v = agg["columns"][c]
+                cells.append(fmt_scaled(v, scale) + (f" ± {spread[c] * scale:.2f}" if spread and spread.get(c) is not None else ""))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    n = next(iter(rows.values()))["planning"][protocol][subset][metrics[0]]["num_scored"] if rows else 0
+    lines.append("")
+    lines.append(f"{PROTOCOL_NOTES[protocol]}; subset {subset}, {n} scored samples; CR = grid variant, DACR = axis-aligned footprint.")
+    lines += unscorable_notes(rows, protocol, subset, metrics)
+    return "\n".join(lines)
+
+
+def calibration_table(rows: dict[str, dict]) -> str:
+    """Markdown: coverage of ``|error| <= k b`` for dividers and boundaries per model with a
+    Laplace map head, beside the nominal ``1 - exp(-k)`` (percent, one decimal); "" when no row
+    has a calibration section."""
+    ks = ("1.0", "2.0", "3.0")
+    lines = []
+    for label, rep in rows.items():
+        cov = (rep.get("calibration") or {}).get("coverage")
+        if not cov:
+            continue
+        cells = []
+        for cls in ("divider", "boundary"):
+            for k in ks:
+                v = cov.get(cls, {}).get(k, {}).get("empirical")
+                cells.append("–" if v is None else f"{100 * v:.1f}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    if not lines:
+        return ""
+    nominal = " | ".join(f"{100 * (1 - math.exp(-float(k))):.1f}" for k in ks)
+    head = [
+        "| Method | divider 1·b | 2·b | 3·b | boundary 1·b | 2·b | 3·b |",
+        "|---|" + "---:|" * 6,
+        f"| nominal (Laplace) | {nominal} | {nominal} |",
+    ]
+    return "\n".join(head + lines + ["", "Share (%) of matched GT point coordinates within k·b of the predicted mean (docs/metrics.md)."])
+
+
+def mean_spread(reports: Sequence[dict]) -> dict:
+    """Mean over seeds of every planning column, with ``spread`` = (max − min) / 2 per column;
+    likewise the detection scalars and map mAP (``report["detection"]["spread"]``, ...)."""
+    base = json.loads(json.dumps(reports[0]))
+    for p, subs in base["planning"].items():
+        for s, mets in subs.items():
+            for m, agg in mets.items():
+                spread = {}
+                for c in agg["columns"]:
+                    vals = [r["planning"][p][s][m]["columns"][c] for r in reports]
+                    vals = [v for v in vals if v is not None]
+                    agg["columns"][c] = float(np.mean(vals)) if vals else None
+                    spread[c] = float((max(vals) - min(vals)) / 2) if vals else None
+                agg["spread"] = spread
+    # Detection scalars and map mAP: mean over seeds, with their half-range under "spread".
+    for section, keys in (("detection", [k for k, _ in DETECTION_COLUMNS]), ("map_ap", ["mean_ap"])):
+        if all(r.get(section) for r in reports):
+            spread = {}
+            for k in keys:
+                vals = [r[section][k] for r in reports if r[section].get(k) is not None]
+                base[section][k] = float(np.mean(vals)) if vals else None
+                spread[k] = float((max(vals) - min(vals)) / 2) if vals else None
+            base[section]["spread"] = spread
+    base["num_seeds"] = len(reports)
+    return base
+
+
 __all__ = [
     "UNITS",
+    "comparison_table",
+    "calibration_table",
+    "mean_spread",
     "fmt_percent",
     "map_ap_section",
     "calibration_section",
