@@ -33,8 +33,6 @@ SPLIT_FROM_COMMANDS = (
     "uncad.metrics.report",
 )
 MAX_LINES = 600
-# Files over MAX_LINES from before the rule; they may shrink, not grow, and leave this list when split.
-OVER_MAX_LINES = {"checkpoint.py": 773, "data/nuscenes.py": 650}
 
 
 def _module_name(path: Path) -> str:
@@ -145,6 +143,6 @@ def test_no_source_file_over_600_lines():
     for p in sorted(PACKAGE.rglob("*.py")):
         rel = p.relative_to(PACKAGE).as_posix()
         n = len(p.read_text(encoding="utf-8").splitlines())
-        if n > OVER_MAX_LINES.get(rel, MAX_LINES):
+        if n > MAX_LINES:
             over[rel] = n
     assert not over, f"source files over {MAX_LINES} lines (split them): " + ", ".join(f"{k} ({v})" for k, v in over.items())

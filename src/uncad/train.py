@@ -8,6 +8,10 @@ Determinism and resume: the data order of epoch ``e`` is a permutation drawn fro
 ``seed + e`` (``DistributedSampler``), every checkpoint stores the step, the optimizer, the
 scheduler and all RNG states, and a resumed run skips the batches of the current epoch it has
 already taken. Stopping and resuming therefore gives the loss sequence of an uninterrupted run.
+
+This module sets a run up and runs its steps; the config sections are :mod:`uncad.train_config`
+(importable from here as well), the process group :mod:`uncad.distributed`, and rank 0's
+checkpoints and logs :mod:`uncad.train_log`.
 """
 
 from __future__ import annotations
@@ -16,150 +20,30 @@ import argparse
 import json
 import math
 import os
+import random
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Any, Iterator, Optional
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from . import checkpoint as ck
-from .config import dump_yaml, load_config, to_dict
+from .config import load_config, to_dict
 from .data.sources import DataSection, build_eval_set, build_train_set, collate_fn_of
 from .data.sources import SampleList, _data_configs, load_split, training_dataset  # noqa: F401 (re-exported: they lived here)
+from .distributed import DistInfo, all_reduce_sum, barrier, pick_device, setup_distributed
 from .errors import ConfigError
 from .model.anchors import fit_anchors
 from .model.ego_status import ego_status_arrays, mirror_examples
 from .model.planning import fit_plan_priors
 from .model.registry import build_model
-from .safe_io import atomic_write
-from .selection import SelectionConfig, apply_selection
-
-# ----------------------------------------------------------------------------------------------
-# Configuration
-# ----------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ModelSection:
-    """``name``: a registered model (``uncad.model.registry``) or ``package.module:factory``
-    for your own planner; ``overrides``: keyword arguments of the factory (e.g. ``mue: false``).
-    ``anchors`` (planners with ``set_anchors``): ``fit`` = K-means over the training GT futures,
-    ``default`` = the planner's built-in arcs, or a path to an ``uncad anchors`` ``.npz``.
-    ``allow_custom``: a ``package.module:factory`` name is imported and called only when this is
-    true (``uncad train --allow-custom-model``); checkpoints never build one (uncad eval and the
-    other loaders take registry names only)."""
-
-    name: str = "vad_uncad_small"
-    overrides: dict = field(default_factory=dict)
-    anchors: str = "fit"
-    allow_custom: bool = False
-
-
-@dataclass(frozen=True)
-class OptimSection:
-    """AdamW with linear warm-up then cosine decay to ``lr * min_lr_ratio``; ``grad_clip`` is the
-    max global gradient norm (0 = off)."""
-
-    lr: float = 1e-3
-    weight_decay: float = 0.01
-    betas: tuple[float, float] = (0.9, 0.999)
-    warmup_steps: int = 50
-    min_lr_ratio: float = 0.05
-    grad_clip: float = 10.0
-
-
-@dataclass(frozen=True)
-class ScheduleSection:
-    """Length of training: ``epochs`` over the training set, or ``max_steps`` if > 0."""
-
-    epochs: int = 10
-    max_steps: int = 0
-
-
-@dataclass(frozen=True)
-class CheckpointSection:
-    """Save every ``every_steps`` (0 = at each epoch end); keep the last ``keep_last`` and the
-    ``keep_best`` best by ``metric`` (a validation key such as ``val/total``) in ``mode``."""
-
-    every_steps: int = 0
-    keep_last: int = 2
-    keep_best: int = 1
-    metric: str = "val/total"
-    mode: str = "min"
-
-
-@dataclass(frozen=True)
-class LogSection:
-    """Log scalars every ``every_steps``; ``tensorboard`` writes event files if installed."""
-
-    every_steps: int = 10
-    tensorboard: bool = True
-    progress: bool = True
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """A whole training run. The run folder is ``out_dir/name``. ``device``: ``auto`` (CUDA if
-    present), ``cpu`` or ``cuda``. ``amp`` mixed precision, used only on CUDA. ``threads``: torch
-    CPU threads per process (0 = leave torch's default). ``selection``: the plan selection the
-    model runs (validation, and what its checkpoints' evaluation starts from; :mod:`uncad.selection`)."""
-
-    name: str = "run"
-    out_dir: str = "runs"
-    seed: int = 0
-    device: str = "auto"
-    amp: bool = True
-    threads: int = 0
-    ddp_find_unused: bool = True
-    model: ModelSection = field(default_factory=ModelSection)
-    data: DataSection = field(default_factory=DataSection)
-    optim: OptimSection = field(default_factory=OptimSection)
-    schedule: ScheduleSection = field(default_factory=ScheduleSection)
-    checkpoint: CheckpointSection = field(default_factory=CheckpointSection)
-    log: LogSection = field(default_factory=LogSection)
-    selection: SelectionConfig = field(default_factory=SelectionConfig)
-
-    def __post_init__(self) -> None:
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ConfigError(f"device: expected auto, cpu or cuda, got {self.device!r}")
-        if self.data.batch_size < 1:
-            raise ConfigError(f"data.batch_size: expected >= 1, got {self.data.batch_size}")
-        if self.checkpoint.mode not in ("min", "max"):
-            raise ConfigError(f"checkpoint.mode: expected min or max, got {self.checkpoint.mode!r}")
-        o = self.optim
-        checks = (
-            ("optim.lr", o.lr, math.isfinite(o.lr) and o.lr >= 0, "a finite number >= 0"),
-            ("optim.weight_decay", o.weight_decay, math.isfinite(o.weight_decay) and o.weight_decay >= 0, "a finite number >= 0"),
-            ("optim.betas", o.betas, all(0.0 <= b < 1.0 for b in o.betas), "two numbers in [0, 1)"),
-            ("optim.warmup_steps", o.warmup_steps, o.warmup_steps >= 0, "an integer >= 0"),
-            ("optim.min_lr_ratio", o.min_lr_ratio, 0.0 <= o.min_lr_ratio <= 1.0, "a number in [0, 1]"),
-            ("optim.grad_clip", o.grad_clip, o.grad_clip >= 0 and not math.isnan(o.grad_clip), "a number >= 0 (0 = off)"),
-            ("data.num_workers", self.data.num_workers, self.data.num_workers >= 0, "an integer >= 0"),
-            ("schedule.epochs", self.schedule.epochs, self.schedule.epochs >= 0, "an integer >= 0"),
-            ("schedule.max_steps", self.schedule.max_steps, self.schedule.max_steps >= 0, "an integer >= 0 (0 = use epochs)"),
-            ("checkpoint.every_steps", self.checkpoint.every_steps, self.checkpoint.every_steps >= 0, "an integer >= 0 (0 = each epoch)"),
-            (
-                "checkpoint.keep_last",
-                self.checkpoint.keep_last,
-                self.checkpoint.keep_last >= 1,
-                "an integer >= 1 (the last checkpoint is always kept)",
-            ),
-            ("checkpoint.keep_best", self.checkpoint.keep_best, self.checkpoint.keep_best >= 0, "an integer >= 0"),
-            ("log.every_steps", self.log.every_steps, self.log.every_steps >= 1, "an integer >= 1"),
-            ("threads", self.threads, self.threads >= 0, "an integer >= 0 (0 = torch's default)"),
-        )
-        for key, value, ok, want in checks:
-            if not ok:
-                raise ConfigError(f"{key}: expected {want}, got {value!r}")
-
-    @property
-    def run_dir(self) -> Path:
-        return Path(self.out_dir) / self.name
-
+from .selection import apply_selection
+from .train_log import RunLogs, open_logs
+from .train_config import CheckpointSection, LogSection, ModelSection, OptimSection, ScheduleSection, TrainConfig
 
 # ----------------------------------------------------------------------------------------------
 # Planning anchors (models come from uncad.model.registry.build_model, data from uncad.data.sources)
@@ -200,58 +84,7 @@ class _SkipSampler(Sampler):
 
 
 # ----------------------------------------------------------------------------------------------
-# Distributed helpers
-# ----------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class DistInfo:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def setup_distributed(device: torch.device) -> DistInfo:
-    """Join the process group torchrun describes (``WORLD_SIZE`` > 1); single process otherwise."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return DistInfo()
-    import torch.distributed as dist
-
-    if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-    return DistInfo(rank=dist.get_rank(), world=dist.get_world_size(), local_rank=int(os.environ.get("LOCAL_RANK", "0")))
-
-
-def _all_reduce_sum(values: torch.Tensor, info: DistInfo) -> torch.Tensor:
-    if info.world > 1:
-        import torch.distributed as dist
-
-        dist.all_reduce(values, op=dist.ReduceOp.SUM)
-    return values
-
-
-def _barrier(info: DistInfo) -> None:
-    if info.world > 1:
-        import torch.distributed as dist
-
-        dist.barrier()
-
-
-def pick_device(name: str, info: DistInfo) -> torch.device:
-    if name == "cpu" or (name == "auto" and not torch.cuda.is_available()):
-        return torch.device("cpu")
-    if not torch.cuda.is_available():
-        raise ConfigError("device: cuda requested but no CUDA device is available")
-    return torch.device("cuda", info.local_rank)
-
-
-# ----------------------------------------------------------------------------------------------
-# The loop
+# Learning rate, validation, the loss as one module, and train()
 # ----------------------------------------------------------------------------------------------
 
 
@@ -312,7 +145,7 @@ def validate(
         l2_count += mask.sum().double().cpu()
     keys = sorted(sums)
     packed = torch.tensor([sums[k] for k in keys] + [float(n), float(l2_sum), float(l2_count)], dtype=torch.float64)
-    packed = _all_reduce_sum(packed, info)
+    packed = all_reduce_sum(packed, info)
     total_n = max(1.0, float(packed[len(keys)]))
     result = {f"val/{k}": float(packed[i]) / total_n for i, k in enumerate(keys)}
     result["val/l2"] = float(packed[-2]) / max(1.0, float(packed[-1]))
@@ -330,33 +163,6 @@ class _LossStep(torch.nn.Module):
 
     def forward(self, inputs, targets) -> dict:
         return self.planner.loss(self.planner(inputs), targets)
-
-
-def _open_tensorboard(cfg: TrainConfig, run_dir: Path):
-    if not cfg.log.tensorboard:
-        return None
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:  # optional extra: uncad[tensorboard]
-        return None
-    return SummaryWriter(log_dir=str(run_dir / "tb"))
-
-
-def _trim_log(path: Path, last_step: int) -> None:
-    """Drop log lines past the checkpoint being resumed from (a killed run may have logged
-    steps it never saved); the resumed run writes them again."""
-    if not path.exists():
-        return
-    kept = []
-    for line in path.read_text().splitlines():
-        try:
-            if json.loads(line).get("step", 0) <= last_step:
-                kept.append(line)
-        except json.JSONDecodeError:  # a half-written last line of a killed run
-            continue
-    # Rewrite beside and swap: a kill during the rewrite must not cut the curve already logged.
-    text = "".join(x + "\n" for x in kept)
-    atomic_write(path, lambda tmp: tmp.write_text(text), path.with_name(path.name + ".tmp"))  # RUN_FILES names this tmp
 
 
 def train(
@@ -405,21 +211,46 @@ def train(
 def _train(
     cfg: TrainConfig, *, resume: bool, train_set: Optional[Dataset], val_set: Optional[Dataset], stop_at_step: Optional[int]
 ) -> TrainResult:
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
-    info = setup_distributed(torch.device("cuda" if cfg.device != "cpu" and torch.cuda.is_available() else "cpu"))
-    device = pick_device(cfg.device, info)
-    if device.type == "cuda":
-        torch.cuda.set_device(device)
-    run_dir = cfg.run_dir
+    return _run_steps(_prepare(cfg, resume, train_set, val_set), stop_at_step)
+
+
+# ----------------------------------------------------------------------------------------------
+# Setting a run up: process, seeds, data, model, optimizer, resume, logs
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Training:
+    """A run set up for its step loop: what :func:`_prepare` builds and :func:`_run_steps` advances
+    (``step``: global steps taken so far; ``latest``: the checkpoint resumed from; ``logs``: rank 0's)."""
+
+    cfg: TrainConfig
+    info: DistInfo
+    device: torch.device
+    resolved: dict
+    train_set: Dataset
+    val_set: Optional[Dataset]
+    model: torch.nn.Module
+    net: torch.nn.Module
+    identity: ck.ModelIdentity
+    optimizer: torch.optim.Optimizer
+    scheduler: Any
+    scaler: Any
+    amp_dtype: Optional[torch.dtype]
+    steps_per_epoch: int
+    total: int
+    step: int
+    latest: Optional[Path]
+    logs: Optional[RunLogs]
+
+
+def _prepare(cfg: TrainConfig, resume: bool, train_set: Optional[Dataset], val_set: Optional[Dataset]) -> _Training:
+    """Everything the step loop needs, built in a fixed order (the order the RNGs are drawn from, so
+    a run is reproducible from its seed): process and device, seeds, data, model, schedule,
+    optimizer, the checkpoint resumed from (or the fitted anchors), rank 0's logs, the loss module."""
+    info, device = _process_setup(cfg)
     resolved = to_dict(cfg)
-
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed % (2**32))
-    import random
-
-    random.seed(cfg.seed)
-
+    _seed_everything(cfg.seed)
     if train_set is None:
         train_set = build_train_set(cfg.data.train, cfg.data, cfg.seed, cfg.model.name, cfg.model.overrides)
     if val_set is None and cfg.data.val:
@@ -428,8 +259,54 @@ def _train(
     model = build_model(cfg.model.name, cfg.model.overrides, allow_custom=cfg.model.allow_custom).to(device)
     apply_selection(model, cfg.selection)
     identity = ck.model_identity(model, cfg.model.name, cfg.model.overrides)
+    steps_per_epoch, total = _schedule_length(cfg, len(train_set), info)
+    optimizer, scheduler, amp_dtype, scaler = _optimization(cfg, model, total, device)
+    step, latest = _resume_or_init(cfg, model, train_set, info, resume, optimizer, scheduler, scaler)
+    logs = open_logs(cfg, latest, step) if info.main else None
+    net = _loss_module(model, cfg, info, device)
+    model.train()
+    return _Training(
+        cfg=cfg,
+        info=info,
+        device=device,
+        resolved=resolved,
+        train_set=train_set,
+        val_set=val_set,
+        model=model,
+        net=net,
+        identity=identity,
+        optimizer=optimizer,
+        scheduler=scheduler,
+        scaler=scaler,
+        amp_dtype=amp_dtype,
+        steps_per_epoch=steps_per_epoch,
+        total=total,
+        step=step,
+        latest=latest,
+        logs=logs,
+    )
 
-    per_rank = len(train_set) // info.world
+
+def _process_setup(cfg: TrainConfig) -> tuple[DistInfo, torch.device]:
+    """Torch's CPU threads, the process group torchrun describes and this rank's device."""
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    info = setup_distributed(torch.device("cuda" if cfg.device != "cpu" and torch.cuda.is_available() else "cpu"))
+    device = pick_device(cfg.device, info)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    return info, device
+
+
+def _seed_everything(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % (2**32))
+    random.seed(seed)
+
+
+def _schedule_length(cfg: TrainConfig, num_train: int, info: DistInfo) -> tuple[int, int]:
+    """``(steps per epoch, total steps)`` of the run on ``num_train`` samples sharded over the ranks."""
+    per_rank = num_train // info.world
     steps_per_epoch = per_rank // cfg.data.batch_size
     if steps_per_epoch < 1:
         raise ConfigError(f"data.batch_size: {cfg.data.batch_size} is larger than the {per_rank} training samples per process")
@@ -438,7 +315,12 @@ def _train(
         raise ConfigError(
             f"schedule: expected epochs >= 1 or max_steps >= 1, got epochs={cfg.schedule.epochs}, max_steps={cfg.schedule.max_steps}"
         )
+    return steps_per_epoch, total
 
+
+def _optimization(cfg: TrainConfig, model: torch.nn.Module, total: int, device: torch.device) -> tuple:
+    """``(optimizer, scheduler, amp dtype or None, grad scaler)``: AdamW without weight decay on
+    biases and norms, the warm-up + cosine schedule of :func:`lr_factor`, mixed precision on CUDA."""
     decay, no_decay = [], []
     for n_, p in model.named_parameters():
         if p.requires_grad:
@@ -453,133 +335,148 @@ def _train(
     if cfg.amp and device.type == "cuda":
         amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
     scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
+    return optimizer, scheduler, amp_dtype, scaler
 
-    step = 0
-    latest = ck.find_latest(run_dir) if resume else None
+
+def _resume_or_init(
+    cfg: TrainConfig, model: torch.nn.Module, train_set: Dataset, info: DistInfo, resume: bool, optimizer, scheduler, scaler
+) -> tuple[int, Optional[Path]]:
+    """``(step, checkpoint)``: with ``resume``, the run's latest checkpoint restored (weights,
+    optimizer, scheduler, scaler, RNGs); otherwise step 0 and the planning anchors fitted."""
+    latest = ck.find_latest(cfg.run_dir) if resume else None
     if latest is not None:
         ck.load_weights(model, latest)
         state = ck.load_training_state(latest, optimizer, scheduler, scaler)
-        step = int(state["step"])
-    else:
-        prior_info = _init_anchors(
-            model, cfg.model.anchors, train_set, mirror=float(cfg.data.augment.get("mirror_prob", 0.0)) > 0, seed=cfg.seed
-        )
-        if prior_info and info.main:
-            print(f"plan priors: {json.dumps(prior_info)}", flush=True)
+        return int(state["step"]), latest
+    prior_info = _init_anchors(
+        model, cfg.model.anchors, train_set, mirror=float(cfg.data.augment.get("mirror_prob", 0.0)) > 0, seed=cfg.seed
+    )
+    if prior_info and info.main:
+        print(f"plan priors: {json.dumps(prior_info)}", flush=True)
+    return 0, None
 
-    manager = None
-    logf = tb = None
-    if info.main:
-        manager = ck.CheckpointManager(
-            run_dir, cfg.checkpoint.keep_last, cfg.checkpoint.keep_best, cfg.checkpoint.metric, cfg.checkpoint.mode
-        )
-        dump_yaml(cfg, run_dir / "config.yaml")
-        log_path = run_dir / "metrics.jsonl"
-        if latest is not None:
-            _trim_log(log_path, step)
-        elif log_path.exists():
-            log_path.unlink()
-        logf = log_path.open("a")
-        tb = _open_tensorboard(cfg, run_dir)
 
+def _loss_module(model: torch.nn.Module, cfg: TrainConfig, info: DistInfo, device: torch.device) -> torch.nn.Module:
+    """The model's loss as one module (:class:`_LossStep`), wrapped in DDP when there are several ranks."""
     if info.world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
 
-        net: torch.nn.Module = DDP(
+        return DDP(
             _LossStep(model), device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=cfg.ddp_find_unused
         )
-    else:
-        net = _LossStep(model)
-    model.train()
+    return _LossStep(model)
 
+
+# ----------------------------------------------------------------------------------------------
+# The step loop
+# ----------------------------------------------------------------------------------------------
+
+
+def _run_steps(t: _Training, stop_at_step: Optional[int]) -> TrainResult:
+    """Steps from ``t.step`` to the end of the schedule (or ``stop_at_step``): rank 0 logs every
+    ``log.every_steps`` and at the last step; validation and a checkpoint every
+    ``checkpoint.every_steps`` (each epoch when 0) and at the end of the schedule."""
     from tqdm import tqdm
 
-    bar = tqdm(total=total, initial=step, desc=cfg.name, disable=not (info.main and cfg.log.progress), dynamic_ncols=True, file=sys.stderr)
-    end = min(total, stop_at_step) if stop_at_step is not None else total
-    ckpt_every = cfg.checkpoint.every_steps if cfg.checkpoint.every_steps > 0 else steps_per_epoch
-    last_ck: Optional[Path] = latest
+    cfg, info = t.cfg, t.info
+    bar = tqdm(
+        total=t.total, initial=t.step, desc=cfg.name, disable=not (info.main and cfg.log.progress), dynamic_ncols=True, file=sys.stderr
+    )
+    end = min(t.total, stop_at_step) if stop_at_step is not None else t.total
+    ckpt_every = cfg.checkpoint.every_steps if cfg.checkpoint.every_steps > 0 else t.steps_per_epoch
+    last_ck: Optional[Path] = t.latest
     metrics: dict = {}
     t0, seen = time.perf_counter(), 0
-    while step < end:
-        epoch = step // steps_per_epoch
-        sampler = DistributedSampler(train_set, num_replicas=info.world, rank=info.rank, shuffle=True, seed=cfg.seed, drop_last=True)
-        sampler.set_epoch(epoch)
-        if hasattr(train_set, "set_epoch"):  # new augmentations each epoch
-            train_set.set_epoch(epoch)
-        skip = (step - epoch * steps_per_epoch) * cfg.data.batch_size
-        loader = DataLoader(
-            train_set,
-            batch_size=cfg.data.batch_size,
-            sampler=_SkipSampler(sampler, skip),
-            drop_last=True,
-            collate_fn=collate_fn_of(train_set),
-            num_workers=cfg.data.num_workers,
-            generator=torch.Generator().manual_seed(cfg.seed * 100003 + epoch),
-            persistent_workers=False,
-        )
-        for inputs, targets in loader:
-            inputs, targets = inputs.to(device), targets.to(device)
-            with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                losses = net(inputs, targets)
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(losses["total"]).backward()
-            scaler.unscale_(optimizer)
-            gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip if cfg.optim.grad_clip > 0 else float("inf"))
-            scaler.step(optimizer)
-            scaler.update()
-            scheduler.step()
-            step += 1
+    while t.step < end:
+        epoch = t.step // t.steps_per_epoch
+        for inputs, targets in _epoch_loader(t, epoch):
+            inputs, targets = inputs.to(t.device), targets.to(t.device)
+            losses, gnorm = _optimizer_step(t, inputs, targets)
+            t.step += 1
             seen += inputs.batch_size * info.world
             if info.main:
                 scal = _scalars(losses)
                 bar.update(1)
-                if step % cfg.log.every_steps == 0 or step == end:
+                if t.step % cfg.log.every_steps == 0 or t.step == end:
                     row = {
-                        "step": step,
+                        "step": t.step,
                         "epoch": epoch,
-                        "lr": scheduler.get_last_lr()[0],
+                        "lr": t.scheduler.get_last_lr()[0],
                         "grad_norm": float(gnorm),
                         **{f"train/{k}": v for k, v in scal.items()},
                     }
                     row["samples_per_s"] = seen / max(1e-9, time.perf_counter() - t0)
-                    logf.write(json.dumps(row) + "\n")
-                    logf.flush()
+                    t.logs.write(row, t.step, skip=("step", "epoch"))
                     bar.set_postfix({k: f"{v:.3g}" for k, v in scal.items()}, refresh=False)
-                    if tb is not None:
-                        for k, v in row.items():
-                            if k not in ("step", "epoch"):
-                                tb.add_scalar(k, v, step)
-            if step % ckpt_every == 0 or step == total:
-                metrics = (
-                    validate(model, val_set, cfg.data.batch_size, device, info, amp_dtype) if val_set is not None and len(val_set) else {}
-                )
-                if info.main:
-                    if metrics:
-                        logf.write(json.dumps({"step": step, **metrics}) + "\n")
-                        logf.flush()
-                        if tb is not None:
-                            for k, v in metrics.items():
-                                tb.add_scalar(k, v, step)
-                    last_ck = manager.save(
-                        model,
-                        identity,
-                        step=step,
-                        epoch=step // steps_per_epoch,
-                        metrics=metrics,
-                        config=resolved,
-                        optimizer=optimizer,
-                        scheduler=scheduler,
-                        scaler=scaler,
-                    )
-                _barrier(info)
-            if step >= end:
+            if t.step % ckpt_every == 0 or t.step == t.total:
+                metrics, last_ck = _validate_and_save(t, last_ck)
+            if t.step >= end:
                 break
     bar.close()
     if info.main:
-        logf.close()
-        if tb is not None:
-            tb.close()
-    return TrainResult(step=step, run_dir=run_dir, last_checkpoint=last_ck, metrics=metrics, model=model)
+        t.logs.close()
+    return TrainResult(step=t.step, run_dir=cfg.run_dir, last_checkpoint=last_ck, metrics=metrics, model=t.model)
+
+
+def _epoch_loader(t: _Training, epoch: int) -> DataLoader:
+    """The batches of ``epoch`` still to take: the epoch's permutation (seed + epoch, sharded over
+    the ranks) after the batches a resumed run took already; new augmentations each epoch."""
+    cfg, info = t.cfg, t.info
+    sampler = DistributedSampler(t.train_set, num_replicas=info.world, rank=info.rank, shuffle=True, seed=cfg.seed, drop_last=True)
+    sampler.set_epoch(epoch)
+    if hasattr(t.train_set, "set_epoch"):  # new augmentations each epoch
+        t.train_set.set_epoch(epoch)
+    skip = (t.step - epoch * t.steps_per_epoch) * cfg.data.batch_size
+    return DataLoader(
+        t.train_set,
+        batch_size=cfg.data.batch_size,
+        sampler=_SkipSampler(sampler, skip),
+        drop_last=True,
+        collate_fn=collate_fn_of(t.train_set),
+        num_workers=cfg.data.num_workers,
+        generator=torch.Generator().manual_seed(cfg.seed * 100003 + epoch),
+        persistent_workers=False,
+    )
+
+
+def _optimizer_step(t: _Training, inputs, targets) -> tuple[dict, torch.Tensor]:
+    """One optimizer step on a batch: ``(loss terms, gradient norm before clipping)``."""
+    with torch.autocast(t.device.type, dtype=t.amp_dtype, enabled=t.amp_dtype is not None):
+        losses = t.net(inputs, targets)
+    t.optimizer.zero_grad(set_to_none=True)
+    t.scaler.scale(losses["total"]).backward()
+    t.scaler.unscale_(t.optimizer)
+    clip = t.cfg.optim.grad_clip if t.cfg.optim.grad_clip > 0 else float("inf")
+    gnorm = torch.nn.utils.clip_grad_norm_(t.model.parameters(), clip)
+    t.scaler.step(t.optimizer)
+    t.scaler.update()
+    t.scheduler.step()
+    return losses, gnorm
+
+
+def _validate_and_save(t: _Training, last_ck: Optional[Path]) -> tuple[dict, Optional[Path]]:
+    """Validation metrics at ``t.step`` (every rank takes part) and, on rank 0, their log lines and a
+    checkpoint; returns the metrics and the newest checkpoint."""
+    cfg = t.cfg
+    metrics = (
+        validate(t.model, t.val_set, cfg.data.batch_size, t.device, t.info, t.amp_dtype) if t.val_set is not None and len(t.val_set) else {}
+    )
+    if t.info.main:
+        if metrics:
+            t.logs.write({"step": t.step, **metrics}, t.step, skip=("step",))
+        last_ck = t.logs.manager.save(
+            t.model,
+            t.identity,
+            step=t.step,
+            epoch=t.step // t.steps_per_epoch,
+            metrics=metrics,
+            config=t.resolved,
+            optimizer=t.optimizer,
+            scheduler=t.scheduler,
+            scaler=t.scaler,
+        )
+    barrier(t.info)
+    return metrics, last_ck
 
 
 # ----------------------------------------------------------------------------------------------
