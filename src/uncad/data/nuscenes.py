@@ -214,14 +214,7 @@ def convert_scene(nusc, maps: dict, scene_record: dict, config: NuScenesConfig =
     location = log["location"]
     if location not in maps:
         raise SceneSkipped(SKIP_MAP, location)
-    samples = []
-    tok = scene_record["first_sample_token"]
-    while tok:
-        s = nusc.get("sample", tok)
-        samples.append(s)
-        tok = s["next"]
-    if len(samples) < 2:
-        raise SceneSkipped(SKIP_SHORT, scene_record["name"])
+    samples = _keyframes(nusc, scene_record)
     t = len(samples)
     ts = np.empty(t)
     ego_xy, ego_yaw = np.empty((t, 2)), np.empty(t)
@@ -230,46 +223,19 @@ def convert_scene(nusc, maps: dict, scene_record: dict, config: NuScenesConfig =
     intr, c2e = np.empty((t, n, 3, 3)), np.empty((t, n, 4, 4))
     tracks: dict[str, dict] = {}
     for k, s in enumerate(samples):
+        where = f"{scene_record['name']} keyframe {k}"
         ref_tok = s["data"].get(cfg.reference_channel)
         if ref_tok is None:
-            raise SceneSkipped(SKIP_REFERENCE, f"{scene_record['name']} keyframe {k}")
+            raise SceneSkipped(SKIP_REFERENCE, where)
         ref_pose = nusc.get("ego_pose", nusc.get("sample_data", ref_tok)["ego_pose_token"])
         ts[k] = s["timestamp"] * 1e-6
         ego_xy[k] = ref_pose["translation"][:2]
         ego_yaw[k] = quaternion_yaw(ref_pose["rotation"])
         world_to_ref = np.linalg.inv(pose_matrix(ref_pose["translation"], ref_pose["rotation"]))
         for c, ch in enumerate(cfg.cameras):
-            sd_tok = s["data"].get(ch)
-            if sd_tok is None:
-                raise SceneSkipped(SKIP_CAMERA, f"{scene_record['name']} keyframe {k} {ch}")
-            sd = nusc.get("sample_data", sd_tok)
-            if not _is_relative_inside(str(sd["filename"])):
-                raise DataError(
-                    Path(nusc.dataroot) / nusc.version / "sample_data.json",
-                    "filename",
-                    "a path inside the dataroot",
-                    str(sd["filename"])[:80],
-                )
-            if cfg.check_images and not os.path.isfile(os.path.join(nusc.dataroot, sd["filename"])):
-                raise SceneSkipped(SKIP_IMAGE, sd["filename"])
-            cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-            pose = nusc.get("ego_pose", sd["ego_pose_token"])
-            paths[k, c] = sd["filename"]
-            intr[k, c] = np.asarray(cs["camera_intrinsic"], dtype=np.float64)
-            c2e[k, c] = world_to_ref @ pose_matrix(pose["translation"], pose["rotation"]) @ pose_matrix(cs["translation"], cs["rotation"])
-        for ann_tok in s["anns"]:
-            ann = nusc.get("sample_annotation", ann_tok)
-            tr = tracks.setdefault(ann["instance_token"], {"cls": int(agent_class(ann["category_name"])), "frames": {}, "size": None})
-            tr["frames"][k] = (ann["translation"][0], ann["translation"][1], quaternion_yaw(ann["rotation"]))
-            tr["size"] = (ann["size"][1], ann["size"][0])  # nuScenes [w, l, h] -> (length, width)
-    ids = list(tracks)
-    a = len(ids)
-    axy, ayaw, avalid = np.zeros((a, t, 2)), np.zeros((a, t)), np.zeros((a, t), bool)
-    for i, inst in enumerate(ids):
-        for k, (x, y, yaw) in tracks[inst]["frames"].items():
-            axy[i, k], ayaw[i, k], avalid[i, k] = (x, y), yaw, True
-    size = np.array([tracks[i]["size"] for i in ids], dtype=np.float64).reshape(a, 2)
-    size = np.maximum(size, 0.05)  # a few annotations have zero extents; Scene wants positive sizes
+            paths[k, c], intr[k, c], c2e[k, c] = _camera_record(nusc, s, ch, world_to_ref, cfg.check_images, where)
+        _add_annotations(nusc, s, k, tracks)
+    ids, cls, axy, ayaw, avalid, size = _agent_arrays(tracks, t)
     path = LineString(ego_xy) if len(np.unique(ego_xy, axis=0)) > 1 else Point(ego_xy[0])
     elements, drivable = maps[location].elements(path.buffer(cfg.map_radius_m))
     meta = SceneMetadata(
@@ -284,7 +250,7 @@ def convert_scene(nusc, maps: dict, scene_record: dict, config: NuScenesConfig =
         ego_xy=ego_xy,
         ego_yaw=ego_yaw,
         agent_ids=ids,
-        agent_cls=np.array([tracks[i]["cls"] for i in ids], dtype=np.int64),
+        agent_cls=cls,
         agent_xy=axy,
         agent_yaw=ayaw,
         agent_size=size,
@@ -296,6 +262,64 @@ def convert_scene(nusc, maps: dict, scene_record: dict, config: NuScenesConfig =
         dt=cfg.sample.step_seconds,
     )
     return scene, CameraTimeline(paths=paths.astype(str), intrinsics=intr, cam_to_ego=c2e)
+
+
+def _keyframes(nusc, scene_record: dict) -> list[dict]:
+    """The scene's keyframe (``sample``) records in time order; a scene of fewer than 2 is skipped."""
+    samples = []
+    tok = scene_record["first_sample_token"]
+    while tok:
+        s = nusc.get("sample", tok)
+        samples.append(s)
+        tok = s["next"]
+    if len(samples) < 2:
+        raise SceneSkipped(SKIP_SHORT, scene_record["name"])
+    return samples
+
+
+def _camera_record(nusc, sample: dict, channel: str, world_to_ref: np.ndarray, check_images: bool, where: str) -> tuple:
+    """``(image path, intrinsics [3, 3], cam_to_ego [4, 4])`` of one camera of a keyframe, its
+    exposure's ego pose compensated (``world_to_ref``: world -> the keyframe's reference ego frame)."""
+    sd_tok = sample["data"].get(channel)
+    if sd_tok is None:
+        raise SceneSkipped(SKIP_CAMERA, f"{where} {channel}")
+    sd = nusc.get("sample_data", sd_tok)
+    if not _is_relative_inside(str(sd["filename"])):
+        raise DataError(
+            Path(nusc.dataroot) / nusc.version / "sample_data.json",
+            "filename",
+            "a path inside the dataroot",
+            str(sd["filename"])[:80],
+        )
+    if check_images and not os.path.isfile(os.path.join(nusc.dataroot, sd["filename"])):
+        raise SceneSkipped(SKIP_IMAGE, sd["filename"])
+    cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    pose = nusc.get("ego_pose", sd["ego_pose_token"])
+    cam_to_ego = world_to_ref @ pose_matrix(pose["translation"], pose["rotation"]) @ pose_matrix(cs["translation"], cs["rotation"])
+    return sd["filename"], np.asarray(cs["camera_intrinsic"], dtype=np.float64), cam_to_ego
+
+
+def _add_annotations(nusc, sample: dict, k: int, tracks: dict) -> None:
+    """Add keyframe ``k``'s annotations to ``tracks`` (instance token -> class, poses per keyframe, size)."""
+    for ann_tok in sample["anns"]:
+        ann = nusc.get("sample_annotation", ann_tok)
+        tr = tracks.setdefault(ann["instance_token"], {"cls": int(agent_class(ann["category_name"])), "frames": {}, "size": None})
+        tr["frames"][k] = (ann["translation"][0], ann["translation"][1], quaternion_yaw(ann["rotation"]))
+        tr["size"] = (ann["size"][1], ann["size"][0])  # nuScenes [w, l, h] -> (length, width)
+
+
+def _agent_arrays(tracks: dict, t: int) -> tuple:
+    """``(ids, cls [A], xy [A, T, 2], yaw [A, T], valid [A, T], size [A, 2])`` of the tracks over ``t`` keyframes."""
+    ids = list(tracks)
+    a = len(ids)
+    axy, ayaw, avalid = np.zeros((a, t, 2)), np.zeros((a, t)), np.zeros((a, t), bool)
+    for i, inst in enumerate(ids):
+        for k, (x, y, yaw) in tracks[inst]["frames"].items():
+            axy[i, k], ayaw[i, k], avalid[i, k] = (x, y), yaw, True
+    size = np.array([tracks[i]["size"] for i in ids], dtype=np.float64).reshape(a, 2)
+    size = np.maximum(size, 0.05)  # a few annotations have zero extents; Scene wants positive sizes
+    cls = np.array([tracks[i]["cls"] for i in ids], dtype=np.int64)
+    return ids, cls, axy, ayaw, avalid, size
 
 
 def strip_raster(sample: Sample) -> Sample:
@@ -407,8 +431,6 @@ def convert_nuscenes(
     ``scene_names`` limits the conversion to those scenes (default: every scene of ``version``);
     ``progress`` shows a per-scene progress bar on stderr.
     """
-    from tqdm import tqdm
-
     if version not in VERSIONS:
         raise ConfigError(f"convert nuscenes --version: expected one of {', '.join(VERSIONS)}, got {version!r}")
     dataroot, out = Path(dataroot), Path(out)
@@ -417,6 +439,16 @@ def convert_nuscenes(
     if workers < 1:
         raise ConfigError(f"convert nuscenes --workers: expected >= 1, got {workers}")
     (out / "scenes").mkdir(parents=True, exist_ok=True)
+    results = _convert_scenes(dataroot, version, out, workers, config, scene_names, progress)
+    summary, scene_rows, samples, report, cams = _merge_results(results)
+    _write_conversion(out, dataroot, version, config, summary, scene_rows, samples, report, cams)
+    return summary
+
+
+def _convert_scenes(dataroot: Path, version: str, out: Path, workers: int, config: NuScenesConfig, scene_names, progress: bool) -> list:
+    """The result of :func:`_convert_one` for every scene (by name), in ``workers`` processes."""
+    from tqdm import tqdm
+
     _WORKER["nusc"], _WORKER["maps"] = _load_devkit(str(dataroot), version, None)
     nusc = _WORKER["nusc"]
     records = [s for s in nusc.scene if scene_names is None or s["name"] in scene_names]
@@ -429,14 +461,17 @@ def convert_nuscenes(
         bar = dict(total=len(tokens), desc="nuScenes scenes", unit="scene", disable=not progress)
         if workers == 1:
             _worker_init(str(dataroot), version, config, str(out))
-            results = [_convert_one(t) for t in tqdm(tokens, **bar)]
-        else:
-            # fork shares the loaded tables with the workers; spawn (no fork) loads them per worker.
-            ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-            with ctx.Pool(workers, initializer=_worker_init, initargs=(str(dataroot), version, config, str(out))) as pool:
-                results = list(tqdm(pool.imap(_convert_one, tokens, chunksize=1), **bar))  # imap keeps the scene order
+            return [_convert_one(t) for t in tqdm(tokens, **bar)]
+        # fork shares the loaded tables with the workers; spawn (no fork) loads them per worker.
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        with ctx.Pool(workers, initializer=_worker_init, initargs=(str(dataroot), version, config, str(out))) as pool:
+            return list(tqdm(pool.imap(_convert_one, tokens, chunksize=1), **bar))  # imap keeps the scene order
     finally:
         _WORKER.clear()
+
+
+def _merge_results(results: list) -> tuple:
+    """``(summary, manifest scene rows, samples, skip report, camera arrays per scene)`` of the scenes' results."""
     summary = ConvertSummary()
     samples, report = [], SkipReport()
     cams = {"paths": [], "intrinsics": [], "cam_to_ego": []}
@@ -455,6 +490,21 @@ def convert_nuscenes(
             cams[k].append(r[k])
     summary.samples = len(samples)
     summary.skipped_samples = dict(Counter(report.counts))
+    return summary, scene_rows, samples, report, cams
+
+
+def _write_conversion(
+    out: Path,
+    dataroot: Path,
+    version: str,
+    config: NuScenesConfig,
+    summary: ConvertSummary,
+    scene_rows: list,
+    samples: list,
+    report,
+    cams: dict,
+) -> None:
+    """``samples/``, ``cameras.npz`` and, last, ``manifest.json`` of a conversion (module docstring)."""
     n = len(config.cameras)
     arrays = {
         "channels": np.array(config.cameras),
@@ -488,7 +538,6 @@ def convert_nuscenes(
         },
     }
     atomic_write(out / "manifest.json", lambda tmp: tmp.write_text(json.dumps(manifest, indent=1)))
-    return summary
 
 
 __all__ = [
