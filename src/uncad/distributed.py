@@ -1,7 +1,8 @@
-"""Distributed helpers of the training loop, all of them plain no-ops in a single process.
+"""Distributed helpers of the training loop.
 
 The process group ``torchrun`` describes (``WORLD_SIZE``, ``LOCAL_RANK``; NCCL on GPU, gloo on
 CPU), this process's place in it (:class:`DistInfo`) and device, sums over the ranks and barriers.
+A plain single process is rank 0 of a world of 1: no process group, nothing to communicate.
 """
 
 from __future__ import annotations
