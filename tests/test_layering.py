@@ -20,13 +20,19 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "src" / "uncad"
 # The command layer: thin commands over the library (README "Architecture").
-COMMANDS = frozenset({"train", "eval", "demo", "oracle", "closed_loop", "evaluate", "cli", "baselines", "calibrate"})
+COMMANDS = frozenset({"train", "eval", "ablate", "demo", "oracle", "closed_loop", "evaluate", "cli", "baselines", "calibrate"})
 COMMAND_MODULES = frozenset(f"uncad.{c}" for c in COMMANDS)
-# Library modules that command modules were split into (issue 14): closed_loop -> these.
-SPLIT_FROM_COMMANDS = ("uncad.sim.vehicle", "uncad.sim.agents", "uncad.sim.rollout", "uncad.metrics.closed_loop", "uncad.viz_closed_loop")
+# Library modules that command modules were split into (issue 14): closed_loop -> the first five,
+# eval -> uncad.metrics.report (the tables over several reports).
+SPLIT_FROM_COMMANDS = (
+    "uncad.sim.vehicle",
+    "uncad.sim.agents",
+    "uncad.sim.rollout",
+    "uncad.metrics.closed_loop",
+    "uncad.viz_closed_loop",
+    "uncad.metrics.report",
+)
 MAX_LINES = 600
-# Files over MAX_LINES from before the rule; they may shrink, not grow, and leave this list when split.
-OVER_MAX_LINES = {"checkpoint.py": 773, "data/nuscenes.py": 650}
 
 
 def _module_name(path: Path) -> str:
@@ -137,6 +143,6 @@ def test_no_source_file_over_600_lines():
     for p in sorted(PACKAGE.rglob("*.py")):
         rel = p.relative_to(PACKAGE).as_posix()
         n = len(p.read_text(encoding="utf-8").splitlines())
-        if n > OVER_MAX_LINES.get(rel, MAX_LINES):
+        if n > MAX_LINES:
             over[rel] = n
     assert not over, f"source files over {MAX_LINES} lines (split them): " + ", ".join(f"{k} ({v})" for k, v in over.items())
