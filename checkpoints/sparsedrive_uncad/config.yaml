@@ -1,5 +1,5 @@
 name: sparsedrive_uncad
-out_dir: runs/train
+out_dir: runs/r3
 seed: 0
 device: auto
 amp: true
@@ -90,6 +90,7 @@ selection:
   agent_score_min: null
   agent_score_inclusive: null
   ignore_agents_behind: null
+  added_contact_only: null
   static_displacement: null
   ego_length: null
   ego_width: null

@@ -1,5 +1,5 @@
 name: vad_uncad
-out_dir: runs/train
+out_dir: runs/r3
 seed: 0
 device: auto
 amp: true
@@ -31,7 +31,27 @@ data:
   batch_size: 16
   num_workers: 0
   sample: {}
-  perception: {}
+  perception:
+    resolution: 0.5
+    roi_x:
+    - -30.0
+    - 30.0
+    roi_y:
+    - -15.0
+    - 15.0
+    preset: clear
+    occlusion: true
+    occlusion_range_m: 50.0
+    line_width_px: 1
+    dropout_block_px: 4
+    shift_std_m: 0.15
+    rot_std_rad: 0.004
+    range_decay_m: 150.0
+    dropout: 0.02
+    blur_sigma_px: 0.0
+    clutter_rate: 1.0
+    noise_std: 0.02
+    agent_miss_prob: 0.0
   augment:
     mirror_prob: 0.5
   cache_dir: cache/samples
@@ -57,3 +77,24 @@ log:
   every_steps: 10
   tensorboard: true
   progress: false
+selection:
+  rule: own
+  use_uncertainty: null
+  use_boundary: null
+  use_agents: null
+  boundary_score_min: null
+  boundary_score_is_logit: null
+  boundary_top_class_only: null
+  nll_threshold: null
+  boundary_distance: null
+  agent_score_min: null
+  agent_score_inclusive: null
+  ignore_agents_behind: null
+  added_contact_only: null
+  static_displacement: null
+  ego_length: null
+  ego_width: null
+  ego_scale: null
+  ego_forward_offset: null
+  clear_all_flagged: null
+  penalty: null
