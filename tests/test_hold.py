@@ -111,3 +111,26 @@ def test_shipped_planner_on_a_real_queue(name):
     assert (np.linalg.norm(held.traj[still_hit], axis=-1).max(-1) >= HOLD_RADIUS).all()
     moving = np.linalg.norm(raw.traj, axis=-1).min(1) >= HOLD_RADIUS
     np.testing.assert_array_equal(held.traj[moving], raw.traj[moving])
+
+
+def test_eval_hold_radius_flag_is_recorded_and_checked(tmp_path, capsys):
+    """``uncad eval --hold-radius``: the report says which deadband scored the plans (the
+    checkpoint's default, or the flag's, which the baselines get too); a bad value is one line."""
+    import json
+
+    from uncad.cli import main
+
+    folder = str(repo_root() / "checkpoints" / "vad_base")
+    reports = {}
+    for flag in ([], ["--hold-radius", "0"]):
+        out = tmp_path / ("raw" if flag else "default")
+        args = ["eval", folder, "--data", "real-val", "--limit", "4", "--threads", "1", "--baselines", "--out", str(out)]
+        assert main(args + flag) == 0
+        reports[out.name] = json.loads((out / "report.json").read_text())
+    assert reports["default"]["hold_radius"] == HOLD_RADIUS and reports["raw"]["hold_radius"] == 0.0
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as err:
+        main(["eval", folder, "--hold-radius", "2", "--out", str(tmp_path / "bad")])
+    assert err.value.code == 2
+    msg = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "--hold-radius" in msg and "[0, 0.5]" in msg and "'2'" in msg

@@ -56,7 +56,6 @@ from .metrics.compare import (
     paired_bootstrap,
     paired_table,
     per_sample_stp3_avg,
-    segment_ids,
 )
 from .metrics.registry import get_metric
 from .metrics.report import calibration_table, comparison_table, mean_spread, perception_table
@@ -152,7 +151,7 @@ def write_figures(models: dict, samples: Sequence, indices: Sequence[int], out: 
 
 def paired_comparison(
     per_sample: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]],
-    sample_ids: Sequence[str] | np.ndarray,
+    blocks: np.ndarray,
     block: int = 10,
     n_boot: int = 10000,
     seed: int = 0,
@@ -163,13 +162,9 @@ def paired_comparison(
     :data:`~uncad.metrics.compare.PAIRED_METRICS`. One dict per (family, metric); ``excluded``
     (metric -> reason -> samples, :func:`~uncad.metrics.compare.excluded_samples`) says why
     samples were not scored: each row carries it, and a (family, metric) without a commonly
-    scored sample is a row with ``left_out`` (the reason) and no statistics. ``sample_ids``:
-    the samples' ids (blocked by :func:`~uncad.metrics.compare.segment_ids`), or the block id
-    per sample already (an int array, e.g. from :func:`~uncad.metrics.compare.bootstrap_blocks`)."""
-    if isinstance(sample_ids, np.ndarray) and np.issubdtype(sample_ids.dtype, np.integer):
-        blocks = sample_ids
-    else:
-        blocks = segment_ids(sample_ids, block)
+    scored sample is a row with ``left_out`` (the reason) and no statistics. ``blocks [N]``: the
+    bootstrap block of each sample (:func:`~uncad.metrics.compare.bootstrap_blocks`); ``block``
+    the segment length recorded in each row."""
     rows = []
     for base, unc in FAMILY_PAIRS:
         if base not in per_sample or unc not in per_sample:

@@ -43,7 +43,7 @@ from .metrics.calibration import CalibrationConfig, calibration, match_points
 from .metrics.detection import DetectionConfig, detection_metrics, gt_visibility, visible_in_raster  # noqa: F401
 from .metrics.map import MapAPConfig, map_ap
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
-from .model.ego_status import HOLD_RADIUS
+from .model.ego_status import HOLD_RADIUS, MAX_HOLD_RADIUS
 from .metrics.report import PLANNING_METRICS, SUBSETS, TABLE_METRICS, perception_table
 from .metrics.report import calibration_table, comparison_table, mean_spread
 from .metrics.report import UNITS, calibration_section, fmt_percent, map_ap_section, planning_results, planning_tables
@@ -373,8 +373,8 @@ def _hold_radius(text: str) -> float:
         value = float(text)
     except ValueError:
         value = float("nan")
-    if not 0.0 <= value <= 0.5:
-        raise argparse.ArgumentTypeError(f"expected metres in [0, 0.5], got {text!r}")
+    if not 0.0 <= value <= MAX_HOLD_RADIUS:
+        raise argparse.ArgumentTypeError(f"expected metres in [0, {MAX_HOLD_RADIUS:g}], got {text!r}")
     return value
 
 
@@ -404,7 +404,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     targets = PlanningTargets.from_targets([s.targets for s in samples], [s.meta.sample_id for s in samples])
     report = score(pred, samples, cfg, targets=targets)
     report["inference_seconds"] = time.perf_counter() - t0
-    report.update(checkpoint=str(folder), model=state["model"], data=args.data, perception=args.perception)
+    hold = float(getattr(getattr(model, "config", None), "plan_hold_radius", HOLD_RADIUS))
+    report.update(checkpoint=str(folder), model=state["model"], data=args.data, perception=args.perception, hold_radius=hold)
     report["selection"].update(selection_record(model))
     if args.oracle:
         report["oracle"] = oracle_selection(model, samples, args.oracle_scale, args.batch_size)
@@ -417,7 +418,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             cfg,
             targets,
             mlp_checkpoint=args.ego_mlp or None,
-            hold_radius=getattr(getattr(model, "config", None), "plan_hold_radius", HOLD_RADIUS),
+            hold_radius=hold,
         )
         rows.update({rep["baseline"]: rep for rep in report["baselines"].values()})
     out = Path(args.out)

@@ -39,6 +39,8 @@ training data (``scripts/hold_radius.py``): on the vehicle views of the training
 the grid CR (0.99 -> 0.48 %) for +2 mm of DE.
 """
 
+MAX_HOLD_RADIUS = 0.5  # metres: a larger deadband would hold real starts from rest (one grid cell)
+
 
 def hold_still(traj, radius: float = HOLD_RADIUS):
     """``traj [..., 2]`` (torch or numpy, metres, ego frame) with every waypoint whose distance to
@@ -135,9 +137,7 @@ def train_ego_mlp(
     if model is None:
         model = fresh
     else:
-        with torch.no_grad():
-            for dst, src in zip(model.parameters(), fresh.parameters()):
-                dst.copy_(src)
+        model.load_state_dict(fresh.state_dict())
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=lr * 0.05)
     h, c, f, m = (torch.as_tensor(x) for x in (hist, cmd, fut, mask))
@@ -159,4 +159,13 @@ def train_ego_mlp(
     return model.eval(), losses
 
 
-__all__ = ["EgoMLP", "HOLD_RADIUS", "NUM_COMMANDS", "hold_still", "ego_status_arrays", "mirror_examples", "train_ego_mlp"]
+__all__ = [
+    "EgoMLP",
+    "HOLD_RADIUS",
+    "MAX_HOLD_RADIUS",
+    "NUM_COMMANDS",
+    "hold_still",
+    "ego_status_arrays",
+    "mirror_examples",
+    "train_ego_mlp",
+]

@@ -24,7 +24,7 @@ from ..errors import ConfigError, ContractError
 from ..predictions import PlanCandidates
 from ..scene import FUTURE_STEPS, HISTORY_STEPS, ROI_X, ROI_Y, Command
 from .anchors import default_anchors, fit_anchors
-from .ego_status import EgoMLP, hold_still, train_ego_mlp
+from .ego_status import MAX_HOLD_RADIUS, EgoMLP, hold_still, train_ego_mlp
 from .layers import MLP, Attention, Extent, FeedForward, metric_encoding
 
 
@@ -76,8 +76,9 @@ class PlanHeadConfig:
     hold_radius: float = 0.0
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.hold_radius, (int, float)) and not isinstance(self.hold_radius, bool) and 0.0 <= self.hold_radius <= 0.5):
-            raise ConfigError(f"PlanHeadConfig.hold_radius: expected metres in [0, 0.5], got {self.hold_radius!r}")
+        r = self.hold_radius
+        if not (isinstance(r, (int, float)) and not isinstance(r, bool) and 0.0 <= r <= MAX_HOLD_RADIUS):
+            raise ConfigError(f"PlanHeadConfig.hold_radius: expected metres in [0, {MAX_HOLD_RADIUS:g}], got {r!r}")
         if self.prior not in PLAN_PRIORS:
             raise ConfigError(f"PlanHeadConfig.prior: expected one of {PLAN_PRIORS}, got {self.prior!r}")
         for name in ("dim", "layers", "heads", "ffn", "modes", "steps", "history_steps"):
