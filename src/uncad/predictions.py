@@ -75,18 +75,26 @@ class AgentPrediction(_Moveable):
     logits        [B, A, 4] class logits (AgentClass order)
     motion        [B, A, K, T, 2] absolute future centre positions (ego frame)
     motion_logits [B, A, K] mode logits
+    velocity      [B, A, 2] estimated velocity (m/s, ego frame), or None for a head without one
     """
 
     boxes: torch.Tensor
     logits: torch.Tensor
     motion: torch.Tensor
     motion_logits: torch.Tensor
+    velocity: Optional[torch.Tensor] = None
 
     def __post_init__(self) -> None:
         _shape_check("AgentPrediction", "boxes", self.boxes, 3, 5)
         _shape_check("AgentPrediction", "logits", self.logits, 3)
         _shape_check("AgentPrediction", "motion", self.motion, 5, 2)
         _shape_check("AgentPrediction", "motion_logits", self.motion_logits, 3)
+        if self.velocity is not None:
+            _shape_check("AgentPrediction", "velocity", self.velocity, 3, 2)
+            if self.velocity.shape[:2] != self.boxes.shape[:2]:
+                raise ContractError(
+                    f"AgentPrediction.velocity: expected shape {tuple(self.boxes.shape[:2]) + (2,)}, got {tuple(self.velocity.shape)}"
+                )
 
 
 @dataclass(frozen=True)

@@ -76,6 +76,9 @@ class PlannerConfig:
                             to the nearest element point (``MapHeadConfig.offset_field``)
     agent_query_init        "learned" agent references or "dense" CenterNet-style proposals
                             (:class:`uncad.model.motion.AgentHeadConfig`)
+    agent_velocity          the detection head also estimates each agent's velocity, and the
+                            motion modes are offsets from its constant-velocity extrapolation
+                            (``AgentHeadConfig.velocity``; velocity losses ``LossConfig.det_vel``)
     encoder_stages          stride-2 stages of the raster encoder: 3 -> 15 x 8 tokens (4 m cells),
                             2 -> 30 x 15 tokens (2 m cells)
     plan_prior              "none" (anchors are absolute trajectories, the paper), "cv" (anchors
@@ -134,6 +137,7 @@ class PlannerConfig:
     map_b_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     plan_ego_skip: bool = False
     plan_score_prior: bool = False
+    agent_velocity: bool = False
     map_reader_queries: int = 25
     plan_hold_radius: float = HOLD_RADIUS
 
@@ -240,6 +244,7 @@ class Planner(nn.Module):
             motion_layers=c.motion_layers,
             steps=c.steps,
             query_init=c.agent_query_init,
+            velocity=c.agent_velocity,
         )
         self.agent_head = AgentDecoder(agent_cfg)
         self.motion_head = MotionHead(agent_cfg)
@@ -277,10 +282,10 @@ class Planner(nn.Module):
             map_pred = dataclasses.replace(map_pred, scale=map_pred.scale * factor[..., None, None])
         map_pos = map_query_pos(map_pred.points, c.roi, c.dim)
         det = self.agent_head(feats)
-        boxes, logits = det.final.boxes, det.final.logits
-        motion, motion_logits, agent_q = self.motion_head(det.queries, boxes, map_q, map_pos)
+        boxes, logits, velocity = det.final.boxes, det.final.logits, det.final.velocity
+        motion, motion_logits, agent_q = self.motion_head(det.queries, boxes, map_q, map_pos, velocity)
         plan = self.plan_head(inputs.ego_history, agent_q, agent_pos(boxes, c.roi, c.dim), map_q, map_pos)
-        agents = AgentPrediction(boxes=boxes, logits=logits, motion=motion, motion_logits=motion_logits)
+        agents = AgentPrediction(boxes=boxes, logits=logits, motion=motion, motion_logits=motion_logits, velocity=velocity)
         return ModelOutput(
             map=map_pred,
             agents=agents,
@@ -305,7 +310,7 @@ class Planner(nn.Module):
         total = terms["map_total"]
         match = None
         for layer in out.aux["agent_layers"]:
-            det, match = detection_loss(layer.boxes, layer.logits, targets, c.roi, c.loss)
+            det, match = detection_loss(layer.boxes, layer.logits, targets, c.roi, c.loss, layer.velocity)
             for k, v in det.items():
                 terms[k] = terms.get(k, 0.0) + v
         dense_det = out.aux.get("agent_dense")
@@ -313,6 +318,11 @@ class Planner(nn.Module):
             d = dense_agent_loss(dense_det, targets, c.roi, self.agent_head.cfg.heatmap_sigma)
             terms["det_dense_cls"], terms["det_dense_box"] = c.loss.dense_det_cls * d["cls"], c.loss.dense_det_box * d["box"]
             total = total + terms["det_dense_cls"] + terms["det_dense_box"]
+            if "vel" in d:
+                terms["det_dense_vel"] = c.loss.dense_det_vel * d["vel"]
+                total = total + terms["det_dense_vel"]
+        if "det_vel" in terms:
+            total = total + terms["det_vel"]
         terms.update(motion_loss(out.agents, match, targets, c.loss))
         terms.update(plan_loss(out.plan, out.map, out.agents, targets, c.loss))
         for k in (

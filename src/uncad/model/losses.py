@@ -40,7 +40,10 @@ class LossConfig:
     """Loss weights (VAD end-to-end values) and the constraint-loss geometry (metres).
 
     det_cls / det_box         detection focal classification / L1 box (per layer)
-    dense_det_cls / dense_det_box  CenterNet heatmap / box losses of the dense agent proposals
+    det_vel                   L1 of the velocity (m/s, both axes summed) of matched agents, per
+                              layer, for a head that estimates it (``AgentHeadConfig.velocity``)
+    dense_det_cls / dense_det_box / dense_det_vel  CenterNet heatmap / box / velocity losses of
+                              the dense agent proposals
     match_cls / match_box     Hungarian cost weights
     motion_reg / motion_cls   motion L1 / mode cross-entropy
     plan_reg / plan_cls       plan L1 1.0 / plan score focal 0.5
@@ -60,8 +63,10 @@ class LossConfig:
 
     det_cls: float = 2.0
     det_box: float = 0.25
+    det_vel: float = 0.2
     dense_det_cls: float = 1.0
     dense_det_box: float = 1.0
+    dense_det_vel: float = 0.2
     match_cls: float = 2.0
     match_box: float = 0.25
     motion_reg: float = 0.2
@@ -117,8 +122,20 @@ def hungarian(cost: Tensor, gt_mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return tuple(torch.as_tensor(np.concatenate(a), dtype=torch.long, device=cost.device) for a in (bi, pi, gi))
 
 
-def detection_loss(boxes: Tensor, logits: Tensor, targets: TargetBatch, roi: Extent, cfg: LossConfig) -> tuple[dict, tuple]:
-    """One decoder layer: boxes [B, A, 5], logits [B, A, C] -> ({"det_cls", "det_box"}, matches)."""
+def _velocity_l1(pred: Tensor, gt: Tensor) -> Tensor:
+    """Mean over rows of the L1 (both axes summed) of ``pred [N, 2]`` against ``gt [N, 2]`` m/s;
+    rows whose GT velocity is not finite are left out. 0 (with a gradient path) without rows."""
+    ok = torch.isfinite(gt).all(-1)
+    err = (pred - torch.where(ok[:, None], gt, torch.zeros_like(gt)).to(pred.dtype)).abs().sum(-1) * ok
+    return err.sum() / ok.sum().clamp_min(1)
+
+
+def detection_loss(
+    boxes: Tensor, logits: Tensor, targets: TargetBatch, roi: Extent, cfg: LossConfig, velocity: Tensor | None = None
+) -> tuple[dict, tuple]:
+    """One decoder layer: boxes [B, A, 5], logits [B, A, C], optional velocity [B, A, 2] m/s ->
+    ({"det_cls", "det_box"} and, with a velocity, "det_vel"; matches). The matching does not read
+    the velocity."""
     b, a, c = logits.shape
     gt_mask = targets.agent_mask
     pf, gf = box_features(boxes, roi), box_features(targets.agent_boxes, roi)
@@ -135,7 +152,10 @@ def detection_loss(boxes: Tensor, logits: Tensor, targets: TargetBatch, roi: Ext
     onehot[bi, pi, targets.agent_cls[bi, gi].long()] = 1.0
     cls = sigmoid_focal_loss(logits, onehot, cfg.focal_alpha, cfg.focal_gamma).sum() / num
     box = (pf[bi, pi] - gf[bi, gi]).abs().sum() / num
-    return {"det_cls": cfg.det_cls * cls, "det_box": cfg.det_box * box}, match
+    out = {"det_cls": cfg.det_cls * cls, "det_box": cfg.det_box * box}
+    if velocity is not None:
+        out["det_vel"] = cfg.det_vel * _velocity_l1(velocity[bi, pi], targets.agent_vel[bi, gi])
+    return out, match
 
 
 def dense_agent_loss(dense, targets: TargetBatch, roi: Extent, sigma: float = 1.0, alpha: float = 2.0, beta: float = 4.0) -> dict:
@@ -145,7 +165,8 @@ def dense_agent_loss(dense, targets: TargetBatch, roi: Extent, sigma: float = 1.
     the nearest GT centre of that class, 1 at the cell nearest to each GT centre (its peak).
     Penalty-reduced focal loss (``(1 - p)^alpha log p`` at peaks, ``(1 - y)^beta p^alpha log(1 - p)``
     elsewhere) divided by the number of peaks; L1 on :func:`box_features` of the peak cell's box,
-    averaged over GT agents inside the ROI. Returns unweighted ``{"cls", "box"}``.
+    averaged over GT agents inside the ROI; with a per-cell velocity (``dense.velocity``), the
+    L1 of the peak cell's velocity (m/s) too. Returns unweighted ``{"cls", "box"}`` (+ ``"vel"``).
     """
     logits = dense.logits.flatten(2)  # [B, C, L]
     b, c, n = logits.shape
@@ -156,7 +177,10 @@ def dense_agent_loss(dense, targets: TargetBatch, roi: Extent, sigma: float = 1.
     p = logits.sigmoid().clamp(1e-4, 1 - 1e-4)
     if gt.shape[1] == 0 or not bool(inside.any()):
         neg = -(p.pow(alpha) * (1 - p).log()).sum()
-        return {"cls": neg, "box": logits.sum() * 0.0}
+        out = {"cls": neg, "box": logits.sum() * 0.0}
+        if dense.velocity is not None:
+            out["vel"] = dense.velocity.sum() * 0.0
+        return out
     d2 = ((centres[None, :, None, :] - gt[:, None, :, :]) ** 2).sum(-1)  # [B, L, G]
     g = torch.exp(-d2 / (2 * sigma * sigma)) * inside[:, None, :]
     onehot = F.one_hot(gcls, c).to(logits.dtype) * inside[..., None]  # [B, G, C]
@@ -171,7 +195,10 @@ def dense_agent_loss(dense, targets: TargetBatch, roi: Extent, sigma: float = 1.
     cls = (pos.sum() + neg.sum()) / num
     pf = box_features(dense.boxes[bi, peak_cell[bi, gi]], roi)
     tf = box_features(targets.agent_boxes[bi, gi].to(pf.dtype), roi)
-    return {"cls": cls, "box": (pf - tf).abs().sum(-1).mean()}
+    out = {"cls": cls, "box": (pf - tf).abs().sum(-1).mean()}
+    if dense.velocity is not None:
+        out["vel"] = _velocity_l1(dense.velocity[bi, peak_cell[bi, gi]], targets.agent_vel[bi, gi])
+    return out
 
 
 def _last_valid(mask: Tensor) -> tuple[Tensor, Tensor]:

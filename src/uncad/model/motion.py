@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..errors import ConfigError, ContractError
-from ..scene import FUTURE_STEPS, ROI_X, ROI_Y, AgentClass
+from ..scene import FUTURE_STEPS, ROI_X, ROI_Y, STEP_SECONDS, AgentClass
 from .encoders import SceneFeatures
 from .layers import MLP, Attention, DecoderLayer, Extent, FeedForward, denormalise_xy, inverse_sigmoid, metric_encoding, normalise_xy
 
@@ -53,6 +53,12 @@ class AgentHeadConfig:
                    start the queries (two-stage selection as in Deformable DETR). Trained by
                    :func:`uncad.model.losses.dense_agent_loss`.
     heatmap_sigma  metres: spread of the Gaussian centre target of the dense head
+    velocity       every detection layer (and the dense head) also regresses the agent's
+                   velocity (m/s, ego frame), and the motion head predicts each mode as an
+                   offset from the constant-velocity extrapolation of that estimate: an
+                   untrained head starts at "every agent keeps its speed", and a mode only
+                   learns the deviation (braking, turning). False: modes are displacements from
+                   the detected centre alone, so motion must be read from the query features.
     """
 
     num_queries: int = 30
@@ -71,6 +77,7 @@ class AgentHeadConfig:
     steps: int = FUTURE_STEPS
     query_init: str = "learned"
     heatmap_sigma: float = 1.0
+    velocity: bool = False
 
     def __post_init__(self) -> None:
         if self.query_init not in QUERY_INITS:
@@ -99,10 +106,12 @@ class AgentHeadConfig:
 
 @dataclass(frozen=True)
 class AgentLayerOutput:
-    """One detection layer. boxes [B, A, 5] (x, y, yaw, length, width) metres/radians; logits [B, A, C]."""
+    """One detection layer. boxes [B, A, 5] (x, y, yaw, length, width) metres/radians; logits [B, A, C];
+    velocity [B, A, 2] m/s in the ego frame (``AgentHeadConfig.velocity``) or None."""
 
     boxes: Tensor
     logits: Tensor
+    velocity: Optional[Tensor] = None
 
 
 @dataclass(frozen=True)
@@ -112,11 +121,13 @@ class DenseAgentOutput:
     logits  [B, C, h, w] centre-heatmap logits per class
     boxes   [B, h*w, 5] box per cell (x, y, yaw, length, width), metres / radians, ego frame
     centres [h*w, 2] cell centres, metres
+    velocity [B, h*w, 2] velocity per cell (m/s, ego frame; ``AgentHeadConfig.velocity``) or None
     """
 
     logits: Tensor
     boxes: Tensor
     centres: Tensor
+    velocity: Optional[Tensor] = None
 
 
 @dataclass(frozen=True)
@@ -141,14 +152,16 @@ class _BoxHead(nn.Module):
         d = cfg.dim
         self.reg = MLP(d, d, 6, num_layers=2)  # d_cx, d_cy, sin, cos, d log l, d log w
         self.cls = nn.Linear(d, cfg.num_classes)
+        self.vel = MLP(d, d, 2, num_layers=2) if cfg.velocity else None  # absolute m/s per layer, not a refinement
         # Tiny (not zero, so every layer gets a gradient) initial corrections of the reference box.
         nn.init.normal_(self.reg.layers[-1].weight, std=1e-3)
         with torch.no_grad():
             self.reg.layers[-1].bias.copy_(torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0, 0.0]))
 
-    def forward(self, q: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def forward(self, q: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Optional[Tensor]]:
         r = self.reg(q)
-        return r[..., 0:2], torch.atan2(r[..., 2], r[..., 3]), r[..., 4:6], self.cls(q)
+        vel = self.vel(q) if self.vel is not None else None
+        return r[..., 0:2], torch.atan2(r[..., 2], r[..., 3]), r[..., 4:6], self.cls(q), vel
 
 
 class AgentDecoder(nn.Module):
@@ -177,6 +190,7 @@ class AgentDecoder(nn.Module):
             self.dense_cls = nn.Conv2d(d, cfg.num_classes, 1)
             self.dense_reg = nn.Conv2d(d, 6, 1)  # centre offset (metres), sin, cos, log l, log w
             self.dense_proj = nn.Linear(d, d)
+            self.dense_vel = nn.Conv2d(d, 2, 1) if cfg.velocity else None  # m/s per cell
             nn.init.constant_(self.dense_cls.bias, -math.log(99.0))  # focal prior p = 0.01
             with torch.no_grad():
                 self.dense_reg.weight.mul_(0.01)
@@ -207,7 +221,8 @@ class AgentDecoder(nn.Module):
         tok = feats.tokens.gather(1, idx.expand(bsz, a, feats.tokens.shape[-1]))
         q = self.query.weight.unsqueeze(0) + self.dense_proj(tok)
         ref_logit = inverse_sigmoid(normalise_xy(ref_xy, cfg.roi).clamp(0.0, 1.0), eps=1e-3)
-        return q, ref_logit, log_size, DenseAgentOutput(logits=logits, boxes=boxes, centres=centres)
+        vel = self.dense_vel(bev).flatten(2).transpose(1, 2) if self.dense_vel is not None else None  # [B, L, 2]
+        return q, ref_logit, log_size, DenseAgentOutput(logits=logits, boxes=boxes, centres=centres, velocity=vel)
 
     def _sample(self, feats: SceneFeatures, i: int, q: Tensor, centre: Tensor) -> Tensor:
         """Mean of BEV features ``[B, A, D]`` sampled at learned offsets around ``centre`` (metres)."""
@@ -241,11 +256,11 @@ class AgentDecoder(nn.Module):
                 q = self.sample_norm[i](q + self._sample(feats, i, q, centre))
                 q = self.ffn[i](q)
             qn = self.out_norm(q)
-            d_xy, yaw, d_size, logits = self.heads[i](qn)
+            d_xy, yaw, d_size, logits, vel = self.heads[i](qn)
             xy_logit = ref_logit + d_xy
             size = (log_size + d_size).exp()
             boxes = torch.cat([denormalise_xy(xy_logit.sigmoid(), cfg.roi), yaw.unsqueeze(-1), size], dim=-1)
-            layers.append(AgentLayerOutput(boxes=boxes, logits=logits))
+            layers.append(AgentLayerOutput(boxes=boxes, logits=logits, velocity=vel))
             # Refine from detached estimates (deformable-DETR style): each layer learns its own correction.
             ref_logit, log_size = xy_logit.detach(), (log_size + d_size).detach()
         return AgentDecoderOutput(layers=layers, queries=qn, dense=dense)
@@ -263,8 +278,12 @@ def map_query_pos(points: Tensor, extent: Extent, dim: int) -> Tensor:
 class MotionHead(nn.Module):
     """UGPnP motion prediction: agent self-attention, cross-attention to map queries, K modes.
 
-    forward(agent_q [B, A, D], boxes [B, A, 5], map_q [B, M, D], map_pos [B, M, D])
+    forward(agent_q [B, A, D], boxes [B, A, 5], map_q [B, M, D], map_pos [B, M, D], velocity [B, A, 2] or None)
     -> (motion [B, A, K, T, 2] absolute positions in metres, logits [B, A, K], Q_a'' [B, A, D])
+
+    With ``AgentHeadConfig.velocity`` the modes are offsets from ``centre + velocity * t`` (the
+    detected velocity, detached: the detection loss alone trains it), and the last trajectory
+    layer starts at a tenth of its default scale, so every mode starts near constant velocity.
     """
 
     def __init__(self, cfg: AgentHeadConfig = AgentHeadConfig()) -> None:
@@ -279,9 +298,17 @@ class MotionHead(nn.Module):
         # No bias on the last score layer: a bias shared by all modes cancels in the mode softmax.
         self.score = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 1, bias=False))
         self.norm = nn.LayerNorm(d)
+        if cfg.velocity:
+            with torch.no_grad():
+                self.traj.layers[-1].weight.mul_(0.1)
+                self.traj.layers[-1].bias.zero_()
 
-    def forward(self, agent_q: Tensor, boxes: Tensor, map_q: Tensor, map_pos: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(
+        self, agent_q: Tensor, boxes: Tensor, map_q: Tensor, map_pos: Tensor, velocity: Optional[Tensor] = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
         cfg = self.cfg
+        if cfg.velocity and velocity is None:
+            raise ContractError("MotionHead.forward: AgentHeadConfig.velocity is set, expected the detected velocity [B, A, 2], got None")
         centre = boxes[..., :2].detach()
         pos = metric_encoding(centre, cfg.roi, cfg.dim)
         q = agent_q
@@ -296,6 +323,9 @@ class MotionHead(nn.Module):
         # loss does not move the detection): positions stay absolute, as AgentPrediction wants.
         steps = self.traj(mq).view(b, a, cfg.motion_modes, cfg.steps, 2).cumsum(dim=3)
         motion = centre[:, :, None, None, :] + steps
+        if cfg.velocity:
+            t = STEP_SECONDS * torch.arange(1, cfg.steps + 1, device=q.device, dtype=q.dtype)
+            motion = motion + velocity.detach()[:, :, None, None, :] * t[:, None]
         return motion, self.score(mq).squeeze(-1), q
 
 
