@@ -174,7 +174,8 @@ def main() -> None:
     for name, res in rows:
         c = res["clear"]
         lines.append(
-            f"| {name} | {c[2]} | {c[0]:.0f} / {c[1]:.0f} /s | {res['rain'][0]:.0f} /s | {res['night'][0]:.0f} /s | {res['ideal'][0]:.0f} /s | {c[0] / TARGET:.2f}x |"
+            f"| {name} | {c[2]} | {c[0]:.0f} / {c[1]:.0f} /s | {res['rain'][0]:.0f} /s | "
+            f"{res['night'][0]:.0f} /s | {res['ideal'][0]:.0f} /s | {c[0] / TARGET:.2f}x |"
         )
     lines += [
         "",

@@ -167,7 +167,9 @@ def main() -> None:
         print(f"  {name:22s} {sec:6.3f} s wall {cpu:6.3f} s CPU   mean value {results[name].value.mean():.4f}")
     inputs_mb = sum(getattr(tg, f).nbytes for f in ("ego_future", "obstacle_boxes", "obstacle_cls", "obstacle_mask")) / 2**20
     print(
-        f"peak RSS {rss_before:.0f} MiB after building the scenes, {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB after the metrics (numeric inputs {inputs_mb:.0f} MiB; obstacles are processed {cfg.chunk_samples} samples at a time)"
+        f"peak RSS {rss_before:.0f} MiB after building the scenes, "
+        f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB after the metrics (numeric inputs {inputs_mb:.0f} MiB; "
+        f"obstacles are processed {cfg.chunk_samples} samples at a time)"
     )
 
     m = args.loop_samples
@@ -180,7 +182,8 @@ def main() -> None:
     loop_sec, loop_cpu = time.perf_counter() - s, time.process_time() - c
     scale = args.samples / m
     print(
-        f"per-sample loop on {m} samples: {loop_sec:.2f} s wall, {loop_cpu:.2f} s CPU -> extrapolated to {args.samples}: {loop_sec * scale:.1f} s wall, {loop_cpu * scale:.1f} s CPU"
+        f"per-sample loop on {m} samples: {loop_sec:.2f} s wall, {loop_cpu:.2f} s CPU -> "
+        f"extrapolated to {args.samples}: {loop_sec * scale:.1f} s wall, {loop_cpu * scale:.1f} s CPU"
     )
     print(f"speed-up: {loop_sec * scale / total:.1f}x wall, {loop_cpu * scale / total_cpu:.1f}x CPU")
     for name, v in loop.items():

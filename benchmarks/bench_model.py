@@ -113,7 +113,8 @@ def report(sizes: list, threads: int, rows: list[dict], ucas: dict, ucas_threads
         HEADING,
         "",
         f"Machine: 2-core CPU shared with other jobs (noisy; load average {os.getloadavg()[0]:.1f} at the end of the run); "
-        f"torch {torch.__version__}, {platform.machine()}. Configs {', '.join(f'`_{x}`' for x in sizes)}, random rasters, eval mode, calls interleaved "
+        f"torch {torch.__version__}, {platform.machine()}. Configs {', '.join(f'`_{x}`' for x in sizes)}, "
+        "random rasters, eval mode, calls interleaved "
         f"base/UncAD. Wall: {threads} threads, median (fastest call). CPU: 1 thread, median CPU time of the calling thread.",
         "",
         "| model | params | forward b=1 wall ms | b=16 wall samples/s | forward b=1 CPU ms | b=16 CPU samples/s | "

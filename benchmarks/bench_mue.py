@@ -153,7 +153,8 @@ def bench_decoder() -> None:
     n_mue = sum(p.numel() for p in unc.parameters()) + sum(p.numel() for h in dec.heads for p in h.scale.parameters())
     n_dec = sum(p.numel() for p in dec.parameters())
     print(
-        f"paper size: map decoder {n_dec / 1e6:.2f} M params, MUE parts (b-head + encoder) {n_mue / 1e3:.1f} k = {100 * n_mue / n_dec:.2f}% of the decoder alone"
+        f"paper size: map decoder {n_dec / 1e6:.2f} M params, "
+        f"MUE parts (b-head + encoder) {n_mue / 1e3:.1f} k = {100 * n_mue / n_dec:.2f}% of the decoder alone"
     )
 
 

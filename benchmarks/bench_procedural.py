@@ -55,10 +55,12 @@ def main() -> None:
 
     print(f"procedural scenes: {args.scenes}, one thread")
     print(
-        f"  full world      wall median {np.median(wall):6.1f} ms  p90 {np.quantile(wall, 0.9):6.1f} ms | cpu median {np.median(cpu):6.1f} ms  mean {cpu.mean():6.1f} ms"
+        f"  full world      wall median {np.median(wall):6.1f} ms  p90 {np.quantile(wall, 0.9):6.1f} ms | "
+        f"cpu median {np.median(cpu):6.1f} ms  mean {cpu.mean():6.1f} ms"
     )
     print(
-        f"  map + ego only  wall median {np.median(b_wall):6.1f} ms  p90 {np.quantile(b_wall, 0.9):6.1f} ms | cpu median {np.median(b_cpu):6.1f} ms  mean {b_cpu.mean():6.1f} ms"
+        f"  map + ego only  wall median {np.median(b_wall):6.1f} ms  p90 {np.quantile(b_wall, 0.9):6.1f} ms | "
+        f"cpu median {np.median(b_cpu):6.1f} ms  mean {b_cpu.mean():6.1f} ms"
     )
     print(f"  traffic cost ratio (full / map+ego, cpu mean): {cpu.mean() / b_cpu.mean():.2f}x")
     print(f"  target {TARGET_MS:.0f} ms: cpu mean is {TARGET_MS / cpu.mean():.2f}x faster than the target; {1e3 / cpu.mean():.0f} scenes/s")
@@ -67,7 +69,8 @@ def main() -> None:
         m = layouts == name
         if m.any():
             print(
-                f"  {name:10s} n={m.sum():4d}  cpu mean {cpu[m].mean():6.1f} ms  agents {np.mean([scenes[i].num_agents for i in np.flatnonzero(m)]):5.1f}"
+                f"  {name:10s} n={m.sum():4d}  cpu mean {cpu[m].mean():6.1f} ms  "
+                f"agents {np.mean([scenes[i].num_agents for i in np.flatnonzero(m)]):5.1f}"
             )
     hist = command_histogram(scenes)
     total = sum(hist.values())

@@ -109,7 +109,8 @@ def main() -> None:
         loop, loop_cpu = (x / F for x in timed(run_oracle, 1))
         print(
             f"{'worst' if worst else 'typical'} map, N={N:2d}: batched {batched * 1e3:6.3f} ms/frame wall, {batched_cpu * 1e3:6.3f} CPU | "
-            f"per-frame calls (B=1) {single * 1e3:6.3f} wall ({single / batched:4.1f}x), {single_cpu * 1e3:6.3f} CPU ({single_cpu / batched_cpu:4.1f}x) | "
+            f"per-frame calls (B=1) {single * 1e3:6.3f} wall ({single / batched:4.1f}x), "
+            f"{single_cpu * 1e3:6.3f} CPU ({single_cpu / batched_cpu:4.1f}x) | "
             f"Python loop oracle {loop_cpu * 1e3:7.1f} CPU ({loop_cpu / batched_cpu:5.0f}x) | "
             f"target <= 1 ms/frame (CPU): {'met' if batched_cpu <= 1e-3 else 'NOT met'}"
         )

@@ -70,7 +70,8 @@ def main() -> None:
     data = DataSection(augment={"mirror_prob": 0.5})
     dataset = training_dataset(load_split(args.data, data, 0), data, 0)
     print(
-        f"training throughput, {args.threads} threads, batch {args.batch}, {args.steps} timed steps, data {args.data} ({len(dataset)} samples)"
+        f"training throughput, {args.threads} threads, batch {args.batch}, {args.steps} timed steps, "
+        f"data {args.data} ({len(dataset)} samples)"
     )
     print(f"{'model':<20} {'params':>9} {'samples/s':>10} {'per CPU-s':>10} {'loader %':>9} {'vs baseline (CPU)':>18}")
     res = {}
@@ -79,7 +80,8 @@ def main() -> None:
         base = res.get(name.replace("_uncad", "_base"), r)
         ratio = r["samples_per_cpu_s"] / base["samples_per_cpu_s"]
         print(
-            f"{name:<20} {r['params']:>9,} {r['samples_per_s']:>10.1f} {r['samples_per_cpu_s']:>10.1f} {100 * r['loader_share']:>8.1f}% {ratio:>17.2f}x"
+            f"{name:<20} {r['params']:>9,} {r['samples_per_s']:>10.1f} "
+            f"{r['samples_per_cpu_s']:>10.1f} {100 * r['loader_share']:>8.1f}% {ratio:>17.2f}x"
         )
 
 

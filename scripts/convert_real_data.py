@@ -133,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
         size = out.stat().st_size + out.with_suffix(".npz").stat().st_size
         n_cls = np.bincount([int(e.cls) for e in scene.map_elements], minlength=3).tolist()
         print(
-            f"{out}: {scene.num_frames} frames, {scene.num_agents} agents, map (divider, crossing, boundary) = {n_cls}, {size / 1024:.0f} KiB"
+            f"{out}: {scene.num_frames} frames, {scene.num_agents} agents, "
+            f"map (divider, crossing, boundary) = {n_cls}, {size / 1024:.0f} KiB"
         )
     if args.excerpt:
         ex = args.out / "raw_excerpt"

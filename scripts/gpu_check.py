@@ -214,17 +214,20 @@ def main(argv=None) -> int:
     iters = args.iters if args.iters is not None else (10 if args.toy else 30)
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
     print(
-        f"device: {card} | torch {torch.__version__} | {'toy size' if args.toy else 'paper size'} | {steps} train steps, {iters} inference calls"
+        f"device: {card} | torch {torch.__version__} | {'toy size' if args.toy else 'paper size'} | "
+        f"{steps} train steps, {iters} inference calls"
     )
     print(
-        f"{'config':<38} {'model':<28} {'params':>8} {'batch':>5} {'step s':>7} {'train MB':>9} {'infer ms':>9} {'FPS':>7} {'infer MB':>9} {'CPU ms':>7}"
+        f"{'config':<38} {'model':<28} {'params':>8} {'batch':>5} {'step s':>7} {'train MB':>9} "
+        f"{'infer ms':>9} {'FPS':>7} {'infer MB':>9} {'CPU ms':>7}"
     )
     rows = []
     for path in configs:
         r = check(Path(path).resolve(), args.toy, steps, iters, args.batch, device, not args.no_amp)
         rows.append(r)
         print(
-            f"{r['config']:<38} {r['model']:<28} {r['params_m']:>7.1f}M {r['batch']:>5} {r['train_step_s']:>7.3f} {r['train_peak_mb']:>9.0f} "
+            f"{r['config']:<38} {r['model']:<28} {r['params_m']:>7.1f}M {r['batch']:>5} "
+            f"{r['train_step_s']:>7.3f} {r['train_peak_mb']:>9.0f} "
             f"{r['infer_ms']:>9.1f} {r['fps']:>7.1f} {r['infer_peak_mb']:>9.0f} {r['infer_cpu_ms']:>7.1f}"
         )
     print("published: " + ", ".join(f"{k} {v} FPS" for k, v in PUBLISHED_FPS.items()) + " (VAD: RTX 3090; SparseDrive: RTX 4090)")

@@ -274,7 +274,10 @@ def markdown(report: dict) -> str:
             out += [
                 f"#### {spec}, {fam} {lab}: subsampled segments (verification)",
                 "",
-                "| k' | mean bootstrap half-width | predicted 1.96·sd_seg/√k' | extrapolated to the full set: median [10 %, 90 %] | full set's own |",
+                (
+                    "| k' | mean bootstrap half-width | predicted 1.96·sd_seg/√k' | "
+                    "extrapolated to the full set: median [10 %, 90 %] | full set's own |"
+                ),
                 "|---:|---:|---:|---:|---:|",
             ]
             for r in rows:

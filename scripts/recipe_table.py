@@ -32,7 +32,8 @@ def main() -> None:
     a = ap.parse_args()
     runs = {p.stem: read_run(p) for p in a.runs}
     print(
-        "| run | CPU-min | steps | mAP (%) | boundary AP (%) | divider AP (%) | recall 2 m, all GT in ROI (%) | precision 2 m (%) | DE avg (m) | CR avg (%) |"
+        "| run | CPU-min | steps | mAP (%) | boundary AP (%) | divider AP (%) | "
+        "recall 2 m, all GT in ROI (%) | precision 2 m (%) | DE avg (m) | CR avg (%) |"
     )
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for name, (_, rows) in runs.items():

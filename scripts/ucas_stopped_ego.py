@@ -159,7 +159,8 @@ def main() -> None:
                 {"data": " + ".join(a.data), "checkpoint": path, "agents": agents, **compare(values, values.pop("blocks"), a.boot)}
             )
     print(
-        f"stp3 Avg; on − off with a 95 % block-bootstrap interval ({a.block}-sample segments; views: {a.block * 0.5:g} s windows of a log)\n"
+        "stp3 Avg; on − off with a 95 % block-bootstrap interval "
+        f"({a.block}-sample segments; views: {a.block * 0.5:g} s windows of a log)\n"
     )
     print(table(report["rows"]))
     if a.out:

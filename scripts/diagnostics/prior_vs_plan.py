@@ -15,6 +15,7 @@ for name in ("vad_base", "vad_mue", "vad_uncad", "sparsedrive_base", "sparsedriv
     d = np.linalg.norm(pr.top - prior, axis=-1)
     ep = lambda p: np.mean([np.linalg.norm(p - f, axis=-1)[comp][:, : 2 * k].mean() for k in (1, 2, 3)])
     print(
-        f"{name:18s} |top-prior| mean {d.mean():.3f} max {d.max():.2f}  DE top {ep(pr.top):.4f} prior {ep(prior):.4f} selected {ep(pr.traj):.4f}",
+        f"{name:18s} |top-prior| mean {d.mean():.3f} max {d.max():.2f}  "
+        f"DE top {ep(pr.top):.4f} prior {ep(prior):.4f} selected {ep(pr.traj):.4f}",
         flush=True,
     )

@@ -61,7 +61,8 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
             from .errors import CheckpointError
 
             raise CheckpointError(
-                f"{path}: model: expected mue={mue}, ugpnp={ugpnp} for Table 3 row ID-{i}, got mue={model.config.mue}, ugpnp={model.config.ugpnp}"
+                f"{path}: model: expected mue={mue}, ugpnp={ugpnp} for Table 3 row ID-{i}, "
+                f"got mue={model.config.mue}, ugpnp={model.config.ugpnp}"
             )
         apply_selection(model, dataclasses.replace(selection, rule="ucas" if ucas else "cas" if cas else "top"))
         rep = evaluate(model, samples, EvalConfig(batch_size=args.batch_size, seed=args.seed))
@@ -70,7 +71,8 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
         agg = rep["planning"]["stp3"]["all"]
         tick = lambda b: "✓" if b else ""  # noqa: E731
         table.append(
-            f"| {i} | {tick(mue)} | {tick(ugpnp)} | {tick(cas)} | {tick(ucas)} | {fmt_scaled(agg['collision_grid']['columns']['avg'], 100)} | {fmt_scaled(agg['dacr']['columns']['avg'], 100)} |"
+            f"| {i} | {tick(mue)} | {tick(ugpnp)} | {tick(cas)} | {tick(ucas)} | "
+            f"{fmt_scaled(agg['collision_grid']['columns']['avg'], 100)} | {fmt_scaled(agg['dacr']['columns']['avg'], 100)} |"
         )
     md = "\n".join(
         [

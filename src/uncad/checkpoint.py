@@ -246,7 +246,8 @@ def read_state(path: str | Path) -> dict:
             raise CheckpointError(f"{sp}: {key}: missing")
     if type(state["step"]) is not int or state["step"] < 0 or not isinstance(state["model"], dict):
         raise CheckpointError(
-            f"{sp}: step/model: expected a step count >= 0 and a model mapping, got {str(state['step'])[:20]!r}, {type(state['model']).__name__}"
+            f"{sp}: step/model: expected a step count >= 0 and a model mapping, "
+            f"got {str(state['step'])[:20]!r}, {type(state['model']).__name__}"
         )
     return state
 

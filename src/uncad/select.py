@@ -463,7 +463,8 @@ def select_trajectory(
             if config.use_uncertainty:
                 if map_pred.scale is None:
                     raise ContractError(
-                        "select_trajectory.map_pred.scale: expected Laplace scales for use_uncertainty=True, got None (use a config with use_uncertainty=False)"
+                        "select_trajectory.map_pred.scale: expected Laplace scales for use_uncertainty=True, "
+                        "got None (use a config with use_uncertainty=False)"
                     )
                 scale = map_pred.scale.to(dt)
                 if not (scale[keep] > 0).all() or not torch.isfinite(scale[keep]).all():

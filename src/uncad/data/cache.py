@@ -6,7 +6,8 @@ hex WKB strings, because WKT text does not round-trip every float64 exactly) and
 name and moved into place with ``os.replace``; the manifest is written last, so a crash leaves
 either a complete cache or none (temporary files are never read). The cache folder name is a
 hash of the spec, both configs, the seed, the (name, size, mtime) of the files the spec reads
-and the code that builds samples (its syntax tree: reformatting or a comment keeps the cache). :func:`uncad.data.splits.cached_samples` reads or builds it.
+and the code that builds samples (its syntax tree: reformatting or a comment keeps the cache). \
+:func:`uncad.data.splits.cached_samples` reads or builds it.
 """
 
 from __future__ import annotations

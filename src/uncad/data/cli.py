@@ -74,7 +74,8 @@ def cmd_inspect(args) -> int:
             totals["map"].update(MapClass(int(k)).name.lower() for k in np.concatenate([s.targets.map_cls for s in samples]))
         totals["command"].update(Command(int(s.inputs.command)).name for s in samples)
         print(
-            f"{scene.metadata.scene_id[:44]:<44} {scene.metadata.source[:22]:<22} {scene.num_frames:>6} {len(samples):>7} {c:>8} {r.total:>7}"
+            f"{scene.metadata.scene_id[:44]:<44} {scene.metadata.source[:22]:<22} {scene.num_frames:>6} "
+            f"{len(samples):>7} {c:>8} {r.total:>7}"
         )
     print(
         f"\n{len(scenes)} scenes, {frames} frames, {n} samples: {complete} complete, {n - complete} with a partial future (kept, flagged)"

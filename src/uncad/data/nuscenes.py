@@ -100,7 +100,8 @@ class NuScenesConfig:
             raise ConfigError(f"NuScenesConfig.map_radius_m: expected > 0 metres, got {self.map_radius_m}")
         if self.sample.frames_per_step != 1:
             raise ConfigError(
-                f"NuScenesConfig.sample: expected one 2 Hz keyframe per step (source_hz * step_seconds = 1), got {self.sample.frames_per_step}"
+                "NuScenesConfig.sample: expected one 2 Hz keyframe per step (source_hz * step_seconds = 1), "
+                f"got {self.sample.frames_per_step}"
             )
 
 
@@ -408,7 +409,8 @@ class ConvertSummary:
 
     def lines(self) -> list[str]:
         out = [
-            f"converted {self.scenes} scenes into {self.samples} samples ({', '.join(f'{k}: {v}' for k, v in sorted(self.splits.items())) or 'no split'})"
+            f"converted {self.scenes} scenes into {self.samples} samples "
+            f"({', '.join(f'{k}: {v}' for k, v in sorted(self.splits.items())) or 'no split'})"
         ]
         for reason, names in sorted(self.skipped_scenes.items()):
             out.append(f"skipped {len(names)} scenes: {reason} (e.g. {names[0]})")

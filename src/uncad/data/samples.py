@@ -93,7 +93,8 @@ class SampleConfig:
         object.__setattr__(self, "roi_y", tuple(float(v) for v in self.roi_y))
         if self.future_steps < 1 or self.history_steps < 0 or self.map_points < 2:
             raise ConfigError(
-                f"SampleConfig: expected future_steps >= 1, history_steps >= 0, map_points >= 2, got {self.future_steps}, {self.history_steps}, {self.map_points}"
+                "SampleConfig: expected future_steps >= 1, history_steps >= 0, map_points >= 2, "
+                f"got {self.future_steps}, {self.history_steps}, {self.map_points}"
             )
         if not 0 <= self.start_offset < self.frames_per_step:
             raise ConfigError(f"SampleConfig.start_offset: expected 0 .. {self.frames_per_step - 1} frames, got {self.start_offset}")

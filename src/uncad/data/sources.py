@@ -150,11 +150,13 @@ def _check_camera_data_section(data) -> None:
     for key, given in (("sample", bool(data.sample)), ("perception", data.perception != PerceptionConfig())):
         if given:
             raise ConfigError(
-                f"data.{key}: camera sources ({CAMERA_PREFIX}...) use the samples built by `uncad convert nuscenes`; expected no overrides, got {getattr(data, key)!r}"
+                f"data.{key}: camera sources ({CAMERA_PREFIX}...) use the samples built by `uncad convert nuscenes`; "
+                f"expected no overrides, got {getattr(data, key)!r}"
             )
     if from_dict(AugmentConfig, data.augment, "data.augment").enabled:
         raise ConfigError(
-            f"data.augment: camera sources ({CAMERA_PREFIX}...) have no image-consistent augmentation; expected rotate_max_rad = mirror_prob = 0, got {data.augment!r}"
+            f"data.augment: camera sources ({CAMERA_PREFIX}...) have no image-consistent augmentation; "
+            f"expected rotate_max_rad = mirror_prob = 0, got {data.augment!r}"
         )
 
 

@@ -89,7 +89,8 @@ def match_points(
     pts, scale, scores = (_np(x).astype(np.float64) for x in (pred_points, pred_scale, pred_scores))
     if pts.shape != scale.shape or pts.ndim != 4 or scores.shape[:2] != pts.shape[:2]:
         raise ContractError(
-            f"calibration: expected pred_points/pred_scale [B, M, P, 2] and pred_scores [B, M, C], got {pts.shape}, {scale.shape}, {scores.shape}"
+            "calibration: expected pred_points/pred_scale [B, M, P, 2] and pred_scores [B, M, C], "
+            f"got {pts.shape}, {scale.shape}, {scores.shape}"
         )
     if not (np.isfinite(pts).all() and np.isfinite(scale).all() and (scale > 0).all()):
         raise ContractError("calibration: pred_scale: expected finite positive Laplace scales b (metres), got NaN, inf or <= 0")

@@ -86,13 +86,15 @@ class CameraEncoderConfig:
             raise ConfigError(f"CameraEncoderConfig.stages: expected 1..4, got {self.stages}")
         if not 0 < self.depth_min < self.depth_max or self.depth_step <= 0:
             raise ConfigError(
-                f"CameraEncoderConfig.depth_*: expected 0 < depth_min < depth_max and depth_step > 0, got {self.depth_min}, {self.depth_max}, {self.depth_step}"
+                "CameraEncoderConfig.depth_*: expected 0 < depth_min < depth_max and depth_step > 0, "
+                f"got {self.depth_min}, {self.depth_max}, {self.depth_step}"
             )
         if self.bev_stride < 1 or self.bev_stride & (self.bev_stride - 1):
             raise ConfigError(f"CameraEncoderConfig.bev_stride: expected a power of two >= 1, got {self.bev_stride}")
         if self.bev_cell <= 0 or self.context_dim < 1 or self.num_cameras < 1:
             raise ConfigError(
-                f"CameraEncoderConfig: expected bev_cell > 0, context_dim >= 1, num_cameras >= 1, got {self.bev_cell}, {self.context_dim}, {self.num_cameras}"
+                "CameraEncoderConfig: expected bev_cell > 0, context_dim >= 1, num_cameras >= 1, "
+                f"got {self.bev_cell}, {self.context_dim}, {self.num_cameras}"
             )
 
     @property
@@ -143,7 +145,8 @@ def resnet_trunk(cfg: CameraEncoderConfig) -> tuple[nn.Sequential, int]:
         wanted = [k for k in missing if not k.startswith("fc.")]
         if wanted or unexpected:
             raise CheckpointError(
-                f"{path}: weights_path: expected {cfg.backbone} weights, got {len(wanted)} missing / {len(unexpected)} unexpected keys (e.g. {(wanted + unexpected)[0]})"
+                f"{path}: weights_path: expected {cfg.backbone} weights, "
+                f"got {len(wanted)} missing / {len(unexpected)} unexpected keys (e.g. {(wanted + unexpected)[0]})"
             )
     layers = [net.layer1, net.layer2, net.layer3, net.layer4][: cfg.stages]
     last = layers[-1][-1]

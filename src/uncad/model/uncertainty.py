@@ -5,8 +5,8 @@
 as the VAD variant of UncAD does, max-pooled over the P points of each element. The paper's
 equation writes ``MLP([Q_m, Q_unc])`` (concatenation); a linear layer on a concatenation is a
 sum of two linear maps, and the addition keeps that form with the map on ``Q_m`` fixed to the
-identity (the MLP that produces ``Q_unc`` already ends in a linear layer), at half the width. The scale is not detached: downstream prediction/planning losses
-train the b-head through Q_m'.
+identity (the MLP that produces ``Q_unc`` already ends in a linear layer), at half the width.
+The scale is not detached: downstream prediction/planning losses train the b-head through Q_m'.
 
 The std enters in metres (what :class:`~uncad.predictions.MapPrediction` carries), not in the
 normalised ROI units the authors feed: metres put typical values (0.1-5) in a range an MLP

@@ -245,7 +245,8 @@ class PerturbationSpec:
         for f in frames:
             if (scene.num_frames - 1 - f) * dt < MIN_ROLLOUT_SECONDS - 1e-9:
                 left.append(
-                    f"{sid} from {f * dt:.1f} s: {max(scene.num_frames - 1 - f, 0) * dt:.1f} s of log left, expected >= {MIN_ROLLOUT_SECONDS:g} s"
+                    f"{sid} from {f * dt:.1f} s: {max(scene.num_frames - 1 - f, 0) * dt:.1f} s of log left, "
+                    f"expected >= {MIN_ROLLOUT_SECONDS:g} s"
                 )
                 continue
             for d, p in self.perturbations(sid, f):

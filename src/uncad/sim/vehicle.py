@@ -69,7 +69,8 @@ class ControllerConfig:
     def __post_init__(self) -> None:
         if not 0 < self.lookahead_min <= self.lookahead_max:
             raise ConfigError(
-                f"ControllerConfig.lookahead_min: expected 0 < lookahead_min <= lookahead_max, got {self.lookahead_min}, {self.lookahead_max}"
+                "ControllerConfig.lookahead_min: expected 0 < lookahead_min <= lookahead_max, "
+                f"got {self.lookahead_min}, {self.lookahead_max}"
             )
 
 
