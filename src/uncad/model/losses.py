@@ -5,10 +5,13 @@
   (centre in normalised ROI units so metres do not swamp the angle and size terms);
 * motion (last layer's matches): winner-takes-all by final-step error (the last *valid* GT step),
   L1 on the winner's valid steps, cross-entropy on the mode logits;
+* detection velocity (``AgentHeadConfig.velocity``): L1 in m/s of the matched agents' velocity,
+  per layer and at the dense head's peak cells;
 * planning: the GT command's N_e modes, winner by final-step error, L1 on the winner, sigmoid
-  focal (or, with ``plan_cls_loss="ce"``, softmax cross-entropy) on the mode scores; VAD's constraint losses on every mode of the GT command against the
-  *detached* confident predictions: ego-boundary distance, ego-agent collision, heading vs the
-  nearest divider direction.
+  focal (or, with ``plan_cls_loss="ce"``, softmax cross-entropy) on the mode scores; VAD's
+  constraint losses on every mode of the GT command against the *detached* confident
+  predictions: ego-boundary distance, ego-agent collision, heading vs the nearest divider
+  direction.
 
 Every term is masked for padded agents/map elements and missing future steps, and normalised by
 a count clamped to >= 1 so an empty batch gives a finite zero.
