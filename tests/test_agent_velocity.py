@@ -15,7 +15,7 @@ import torch
 from uncad.batch import collate
 from uncad.data.samples import build_samples
 from uncad.errors import ContractError
-from uncad.model.losses import LossConfig, _velocity_l1, detection_loss
+from uncad.model.losses import LossConfig, velocity_loss, detection_loss
 from uncad.model.motion import AgentHeadConfig, MotionHead
 from uncad.model.registry import create_model
 from uncad.predictions import AgentPrediction
@@ -57,9 +57,11 @@ def test_motion_head_with_velocity_needs_one():
 
 def test_velocity_loss_is_zero_for_the_true_velocity_and_skips_missing_gt():
     gt = torch.tensor([[8.0, 0.0], [0.0, -2.0], [float("nan"), 0.0]])
-    assert _velocity_l1(gt.nan_to_num(), gt) == 0
-    assert _velocity_l1(torch.zeros(3, 2), gt) == pytest.approx((8.0 + 2.0) / 2)  # the NaN row is left out
-    assert _velocity_l1(torch.zeros(0, 2), torch.zeros(0, 2)) == 0
+    assert velocity_loss(gt.nan_to_num(), gt) == 0
+    # Huber, beta 1 m/s: linear beyond 1 m/s (8 - 0.5, 2 - 0.5), quadratic inside; the NaN row is left out.
+    assert velocity_loss(torch.zeros(3, 2), gt) == pytest.approx((7.5 + 1.5) / 2)
+    assert velocity_loss(torch.tensor([[0.5, 0.0]]), torch.zeros(1, 2)) == pytest.approx(0.5 * 0.5**2)
+    assert velocity_loss(torch.zeros(0, 2), torch.zeros(0, 2)) == 0
 
 
 def test_detection_loss_velocity_term_on_a_hand_built_scene():
@@ -76,9 +78,10 @@ def test_detection_loss_velocity_term_on_a_hand_built_scene():
     plain, _ = detection_loss(gt_boxes, logits, targets, roi, LossConfig())
     assert "det_vel" not in plain
     assert float(right["det_vel"]) == pytest.approx(0.0, abs=1e-6)
-    speeds = gt_vel[0, targets.agent_mask[0]].abs().sum(-1)
-    assert float(still["det_vel"]) == pytest.approx(LossConfig().det_vel * float(speeds.mean()), rel=1e-5)
-    assert speeds.max() == pytest.approx(8.0, abs=1e-4)
+    v = gt_vel[0, targets.agent_mask[0]]
+    huber = torch.where(v.abs() < 1.0, 0.5 * v**2, v.abs() - 0.5).sum(-1)
+    assert float(still["det_vel"]) == pytest.approx(LossConfig().det_vel * float(huber.mean()), rel=1e-5)
+    assert v.abs().sum(-1).max() == pytest.approx(8.0, abs=1e-4)
 
 
 @pytest.mark.parametrize("family", ["vad", "sparsedrive"])

@@ -315,7 +315,7 @@ class Planner(nn.Module):
                 terms[k] = terms.get(k, 0.0) + v
         dense_det = out.aux.get("agent_dense")
         if dense_det is not None:
-            d = dense_agent_loss(dense_det, targets, c.roi, self.agent_head.cfg.heatmap_sigma)
+            d = dense_agent_loss(dense_det, targets, c.roi, self.agent_head.cfg.heatmap_sigma, vel_beta=c.loss.vel_beta)
             terms["det_dense_cls"], terms["det_dense_box"] = c.loss.dense_det_cls * d["cls"], c.loss.dense_det_box * d["box"]
             total = total + terms["det_dense_cls"] + terms["det_dense_box"]
             if "vel" in d:

@@ -5,8 +5,8 @@
   (centre in normalised ROI units so metres do not swamp the angle and size terms);
 * motion (last layer's matches): winner-takes-all by final-step error (the last *valid* GT step),
   L1 on the winner's valid steps, cross-entropy on the mode logits;
-* detection velocity (``AgentHeadConfig.velocity``): L1 in m/s of the matched agents' velocity,
-  per layer and at the dense head's peak cells;
+* detection velocity (``AgentHeadConfig.velocity``): Huber loss in m/s of the matched agents'
+  velocity, per layer and at the dense head's peak cells (:func:`velocity_loss`);
 * planning: the GT command's N_e modes, winner by final-step error, L1 on the winner, sigmoid
   focal (or, with ``plan_cls_loss="ce"``, softmax cross-entropy) on the mode scores; VAD's
   constraint losses on every mode of the GT command against the *detached* confident
@@ -43,8 +43,10 @@ class LossConfig:
     """Loss weights (VAD end-to-end values) and the constraint-loss geometry (metres).
 
     det_cls / det_box         detection focal classification / L1 box (per layer)
-    det_vel                   L1 of the velocity (m/s, both axes summed) of matched agents, per
-                              layer, for a head that estimates it (``AgentHeadConfig.velocity``)
+    det_vel                   Huber loss of the velocity (m/s, both axes summed) of matched
+                              agents, per layer, for a head that estimates it
+                              (``AgentHeadConfig.velocity``; :func:`velocity_loss`)
+    vel_beta                  m/s where the velocity loss turns from quadratic to linear
     dense_det_cls / dense_det_box / dense_det_vel  CenterNet heatmap / box / velocity losses of
                               the dense agent proposals
     match_cls / match_box     Hungarian cost weights
@@ -66,10 +68,11 @@ class LossConfig:
 
     det_cls: float = 2.0
     det_box: float = 0.25
-    det_vel: float = 0.2
+    det_vel: float = 0.5
     dense_det_cls: float = 1.0
     dense_det_box: float = 1.0
-    dense_det_vel: float = 0.2
+    dense_det_vel: float = 2.0
+    vel_beta: float = 1.0
     match_cls: float = 2.0
     match_box: float = 0.25
     motion_reg: float = 0.2
@@ -125,11 +128,17 @@ def hungarian(cost: Tensor, gt_mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return tuple(torch.as_tensor(np.concatenate(a), dtype=torch.long, device=cost.device) for a in (bi, pi, gi))
 
 
-def _velocity_l1(pred: Tensor, gt: Tensor) -> Tensor:
-    """Mean over rows of the L1 (both axes summed) of ``pred [N, 2]`` against ``gt [N, 2]`` m/s;
-    rows whose GT velocity is not finite are left out. 0 (with a gradient path) without rows."""
+def velocity_loss(pred: Tensor, gt: Tensor, beta: float = 1.0) -> Tensor:
+    """Mean over rows of the Huber loss (smooth L1, ``beta`` m/s; both axes summed) of ``pred
+    [N, 2]`` against ``gt [N, 2]`` m/s; rows whose GT velocity is not finite are left out. 0 (with
+    a gradient path) without rows.
+
+    Not plain L1: most agents stand still, so L1's constant optimum is the median, 0, and an L1
+    head stays there (measured: a 1,000-step run predicted |v| = 0.01 m/s against 1.3 m/s). Near
+    0 the Huber gradient shrinks with the error, so the moving agents' errors drive the head."""
     ok = torch.isfinite(gt).all(-1)
-    err = (pred - torch.where(ok[:, None], gt, torch.zeros_like(gt)).to(pred.dtype)).abs().sum(-1) * ok
+    target = torch.where(ok[:, None], gt, torch.zeros_like(gt)).to(pred.dtype)
+    err = F.smooth_l1_loss(pred, target, reduction="none", beta=beta).sum(-1) * ok
     return err.sum() / ok.sum().clamp_min(1)
 
 
@@ -157,11 +166,13 @@ def detection_loss(
     box = (pf[bi, pi] - gf[bi, gi]).abs().sum() / num
     out = {"det_cls": cfg.det_cls * cls, "det_box": cfg.det_box * box}
     if velocity is not None:
-        out["det_vel"] = cfg.det_vel * _velocity_l1(velocity[bi, pi], targets.agent_vel[bi, gi])
+        out["det_vel"] = cfg.det_vel * velocity_loss(velocity[bi, pi], targets.agent_vel[bi, gi], cfg.vel_beta)
     return out, match
 
 
-def dense_agent_loss(dense, targets: TargetBatch, roi: Extent, sigma: float = 1.0, alpha: float = 2.0, beta: float = 4.0) -> dict:
+def dense_agent_loss(
+    dense, targets: TargetBatch, roi: Extent, sigma: float = 1.0, alpha: float = 2.0, beta: float = 4.0, vel_beta: float = 1.0
+) -> dict:
     """CenterNet loss of the dense agent proposal head (:class:`uncad.model.motion.DenseAgentOutput`).
 
     Heatmap target per class: ``exp(-d^2 / 2 sigma^2)`` of the distance from each cell centre to
@@ -169,7 +180,7 @@ def dense_agent_loss(dense, targets: TargetBatch, roi: Extent, sigma: float = 1.
     Penalty-reduced focal loss (``(1 - p)^alpha log p`` at peaks, ``(1 - y)^beta p^alpha log(1 - p)``
     elsewhere) divided by the number of peaks; L1 on :func:`box_features` of the peak cell's box,
     averaged over GT agents inside the ROI; with a per-cell velocity (``dense.velocity``), the
-    L1 of the peak cell's velocity (m/s) too. Returns unweighted ``{"cls", "box"}`` (+ ``"vel"``).
+    Huber loss of the peak cell's velocity (m/s, :func:`velocity_loss`) too. Returns unweighted ``{"cls", "box"}`` (+ ``"vel"``).
     """
     logits = dense.logits.flatten(2)  # [B, C, L]
     b, c, n = logits.shape
@@ -200,7 +211,7 @@ def dense_agent_loss(dense, targets: TargetBatch, roi: Extent, sigma: float = 1.
     tf = box_features(targets.agent_boxes[bi, gi].to(pf.dtype), roi)
     out = {"cls": cls, "box": (pf - tf).abs().sum(-1).mean()}
     if dense.velocity is not None:
-        out["vel"] = _velocity_l1(dense.velocity[bi, peak_cell[bi, gi]], targets.agent_vel[bi, gi])
+        out["vel"] = velocity_loss(dense.velocity[bi, peak_cell[bi, gi]], targets.agent_vel[bi, gi], vel_beta)
     return out
 
 
