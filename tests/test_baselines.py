@@ -72,6 +72,7 @@ def test_shipped_mlp_beats_a_zero_plan_and_is_near_constant_velocity_on_real_val
     assert reps["ego_mlp"]["not_scored"] == {
         "map": "no map output (ego-status baseline)",
         "detection": "no agent detections (ego-status baseline)",
+        "motion": "no agent detections (ego-status baseline)",
     }
     model = load_ego_mlp(default_mlp_checkpoint())
     assert isinstance(model, EgoMLP) and sum(p.numel() for p in model.parameters()) < 50_000

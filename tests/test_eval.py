@@ -171,10 +171,11 @@ def test_eval_reads_a_folder_of_raw_logs(tmp_path):
 
 
 def test_eval_save_predictions_is_reproduced_exactly_by_evaluate(tmp_path, capsys):
-    """`uncad eval --save-predictions` writes plan, candidates, map and agents; `uncad evaluate` on
-    that file gives the eval report's planning, map, calibration and detection numbers exactly."""
+    """`uncad eval --save-predictions` writes plan, candidates, map and agents (boxes, scores,
+    motion modes, velocity); `uncad evaluate` on that file gives the eval report's planning, map,
+    calibration, detection and motion numbers exactly."""
     torch.manual_seed(0)
-    folder = _save(create_model("sparsedrive_uncad_tiny"), tmp_path / "ck")
+    folder = _save(create_model("sparsedrive_uncad_tiny", agent_velocity=True), tmp_path / "ck", agent_velocity=True)
     npz = tmp_path / "pred.npz"
     args = [
         "eval",
@@ -197,13 +198,20 @@ def test_eval_save_predictions_is_reproduced_exactly_by_evaluate(tmp_path, capsy
     assert det["unit"] == "fraction" and (det["score_threshold"], det["score_inclusive"]) == (0.35, True)  # SparseDrive's UCAS threshold
     assert det["num_gt"] > det["num_gt_visible"] > 0 and all(0.0 <= det[k] <= 1.0 for k in ("recall_2m", "recall_2m_all", "precision_2m"))
     assert "recall@2m visible" in printed and "## Agent detection" in (tmp_path / "out" / "report.md").read_text()
+    mot = rep["motion"]
+    assert mot["unit"] == "m" and mot["has_velocity"] and mot["num_matched"] == det["num_tp"]
+    assert mot["all"]["num_agents"] == mot["num_scored"] and mot["num_scored"] > 0 and mot["all"]["velocity_error"] is not None
+    assert "## Agent motion" in (tmp_path / "out" / "report.md").read_text()
     with np.load(npz) as f:
         assert f["plan"].shape == (12, 6, 2) and f["candidates"].shape[:2] == (12, 3) and f["agent_scores"].shape[-1] == 4
         assert {"map_points", "map_scores", "map_scale", "agent_boxes", "candidate_logits", "selected", "top_plan"} <= set(f.files)
+        a = f["agent_boxes"].shape[1]
+        assert f["agent_motion"].shape[:2] == (12, a) and f["agent_motion"].shape[-2:] == (6, 2)
+        assert f["agent_motion_logits"].shape == f["agent_motion"].shape[:3] and f["agent_velocity"].shape == (12, a, 2)
     assert main(["evaluate", "--predictions", str(npz), "--data", "real-val", "--allow-missing", "--out", str(tmp_path / "ev")]) == 0
     ev = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert ev["num_evaluated"] == 12
-    for section in ("detection", "map_ap", "calibration"):
+    for section in ("detection", "motion", "map_ap", "calibration"):
         assert ev[section] == rep[section], section
     rows = [m for m in ev["metrics"] if m["metric"] in rep["planning"][m["protocol"]]["all"]]
     assert len(rows) == 10 and all(m == rep["planning"][m["protocol"]]["all"][m["metric"]] for m in rows)
@@ -218,7 +226,7 @@ def test_eval_baselines_adds_the_ego_status_rows(tmp_path, capsys):
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
     assert set(rep["baselines"]) == {"constant_velocity", "ego_mlp"}
     for b in rep["baselines"].values():
-        assert "detection" not in b and "map_ap" not in b and set(b["not_scored"]) == {"map", "detection"}
+        assert "detection" not in b and "map_ap" not in b and set(b["not_scored"]) == {"map", "detection", "motion"}
         assert b["planning"]["stp3"]["all"]["l2"]["num_scored"] == rep["planning"]["stp3"]["all"]["l2"]["num_scored"]
     assert "| Constant velocity (ego status) |" in printed and "| Ego-status MLP |" in printed and "no agent detections" in printed
     assert "Against the ego-status baselines" in (tmp_path / "out" / "report.md").read_text()

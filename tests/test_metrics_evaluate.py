@@ -159,6 +159,83 @@ def test_agent_fields_give_a_detection_section_in_either_frame(tmp_path):
         ev.load_predictions(write(tmp_path, "logits.npz", sample_id=ids, plan=plans()[:2], agent_boxes=boxes, agent_scores=scores * 5))
 
 
+def test_agent_motion_fields_give_a_motion_section_in_either_frame(tmp_path):
+    """Motion modes (and velocity) in the file: a motion section, identical for a lidar-frame file;
+    an older file with agents but no motion has none; bad motion fields are one-line errors."""
+    t = 0.5 * np.arange(1, T + 1)
+    gt = np.array([[8.0, 3.0, 0.0, 4.0, 1.8], [20.0, -2.0, 0.0, 4.0, 1.8]], np.float32)
+    fut = np.stack([gt[:, None, 0] + 2.0 * t, np.repeat(gt[:, None, 1], T, 1)], -1).astype(np.float32)  # 2 m/s along x
+    s0 = make_sample("s0")
+    sample = Sample(
+        s0.inputs,
+        replace(
+            s0.targets,
+            agent_boxes=gt,
+            agent_cls=np.zeros(2, np.int64),
+            agent_vel=np.array([[2.0, 0.0], [2.0, 0.0]], np.float32),
+            agent_future=fut,
+            agent_future_mask=np.ones((2, T), bool),
+        ),
+        s0.meta,
+    )
+    boxes = gt[None].astype(np.float64)
+    scores = np.zeros((1, 2, 4))
+    scores[0, :, 0] = 0.9
+    motion = np.stack([np.repeat(boxes[0, :, None, :2], T, 1), fut], 1)[None]  # [1, A, K=2, T, 2]: static, exact
+    logits = np.array([[[1.0, 0.0], [0.0, 1.0]]])  # agent 0's top mode stands still, agent 1's is exact
+    vel = np.array([[[2.0, 0.0], [1.0, 0.0]]])
+    agents = dict(agent_boxes=boxes, agent_scores=scores, agent_motion=motion, agent_motion_logits=logits, agent_velocity=vel)
+    ego = write(tmp_path, "ego.npz", sample_id=np.array(["s0"]), plan=plans()[:1], **agents)
+    from uncad.geometry import ego_yaw_to_lidar
+
+    lidar_agents = dict(
+        agents,
+        agent_boxes=np.concatenate([ego_to_lidar(boxes[..., :2]), ego_yaw_to_lidar(boxes[..., 2:3]), boxes[..., 3:]], -1),
+        agent_motion=ego_to_lidar(motion),
+        agent_velocity=ego_to_lidar(vel),
+    )
+    lidar = write(
+        tmp_path, "lidar.npz", sample_id=np.array(["s0"]), plan=ego_to_lidar(plans()[:1]), frame=np.array("lidar"), **lidar_agents
+    )
+    mots = [ev.evaluate_predictions(ev.load_predictions(p), [sample]).report["motion"] for p in (ego, lidar)]
+    a = mots[0]["all"]
+    assert a["num_agents"] == 2 and a["min_fde"] == 0.0 and a["top1_fde"] == pytest.approx(3.0) and a["static_fde"] == pytest.approx(6.0)
+    assert a["velocity_error"] == pytest.approx(0.5) and a["cv_gt_velocity_fde"] == pytest.approx(0.0, abs=1e-6)
+    for k, v in a.items():
+        assert mots[1]["all"][k] == pytest.approx(v, abs=1e-9), k
+    ev.write_report(ev.evaluate_predictions(ev.load_predictions(ego), [sample]), tmp_path / "o")
+    assert "## Agent motion" in (tmp_path / "o" / "metrics.md").read_text()
+    no_vel = write(
+        tmp_path, "novel.npz", sample_id=np.array(["s0"]), plan=plans()[:1], **{k: v for k, v in agents.items() if k != "agent_velocity"}
+    )
+    m = ev.evaluate_predictions(ev.load_predictions(no_vel), [sample]).report["motion"]
+    assert not m["has_velocity"] and m["all"]["velocity_error"] is None and m["all"]["top1_fde"] == a["top1_fde"]
+    short = write(tmp_path, "short.npz", sample_id=np.array(["s0"]), plan=plans()[:1], **dict(agents, agent_motion=motion[..., :4, :]))
+    with pytest.raises(DataError, match="agent_motion: expected at least 6 future steps like the split's samples, got 4"):
+        ev.evaluate_predictions(ev.load_predictions(short), [sample])
+    old = write(tmp_path, "old.npz", sample_id=np.array(["s0"]), plan=plans()[:1], agent_boxes=boxes, agent_scores=scores)
+    assert "motion" not in ev.evaluate_predictions(ev.load_predictions(old), [sample]).report
+    bad = {
+        "half": (dict(agents, agent_motion_logits=None), "agent_motion/agent_motion_logits: expected both or neither"),
+        "logits": (dict(agents, agent_motion_logits=logits[..., :1]), r"agent_motion_logits: expected \[1, 2, 2\] like agent_motion"),
+        "modes": (dict(agents, agent_motion=motion[..., 0]), "agent_motion: expected 5 dims ending in 2"),
+        "queries": (
+            dict(agents, agent_motion=motion[:, :1], agent_motion_logits=logits[:, :1]),
+            r"agent_motion: expected \[N, 2, K, T, 2\]",
+        ),
+        "vel": (dict(agents, agent_velocity=vel[:, :1]), r"agent_velocity: expected \[N, 2, 2\] like agent_boxes"),
+        "noboxes": (dict(agents, agent_boxes=None, agent_scores=None), "agent_motion: expected agent_boxes and agent_scores"),
+        "nan": (dict(agents, agent_motion=np.where(motion > 10, np.nan, motion)), "agent_motion: expected finite values"),
+    }
+    for name, (fields, msg) in bad.items():
+        path = write(
+            tmp_path, f"{name}.npz", sample_id=np.array(["s0"]), plan=plans()[:1], **{k: v for k, v in fields.items() if v is not None}
+        )
+        with pytest.raises(DataError, match=msg) as err:
+            ev.load_predictions(path)
+        assert str(path) in str(err.value) and "\n" not in str(err.value)
+
+
 def test_missing_unknown_and_malformed_predictions_are_one_line_errors(tmp_path, monkeypatch, capsys):
     part = write(tmp_path, sample_id=np.array(["s0", "s1"]), plan=plans()[:2])
     with pytest.raises(DataError, match="1 missing, e.g. 's2'"):

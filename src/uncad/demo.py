@@ -9,7 +9,9 @@ Below the models, every table has the ego-status baselines of :mod:`uncad.baseli
 (constant velocity and the shipped ego-status MLP ``checkpoints/ego_mlp``; ``--no-baselines``
 leaves them out; ``summary.json`` key ``"baselines"``), and a perception table gives each
 model's agent detection (recall / precision at 2 m, centre-distance mAP, :mod:`uncad.metrics.detection`)
-and map mAP; the baselines have neither ("–" with the reason).
+and map mAP; a motion table gives the final error of each model's top-1 agent motion mode
+beside the no-learning "every agent stands still" reference on the same agents, all and moving
+ones (:mod:`uncad.metrics.motion`). The baselines have neither ("–" with the reason).
 
 ``--train`` first retrains those models from scratch with the committed ``configs/*.yaml``
 (one run per model and seed, ``--seeds 0 1 2`` for mean ± spread) and evaluates what it trained
@@ -58,7 +60,7 @@ from .metrics.compare import (
     per_sample_stp3_avg,
 )
 from .metrics.registry import get_metric
-from .metrics.report import calibration_table, comparison_table, mean_spread, perception_table
+from .metrics.report import calibration_table, comparison_table, mean_spread, motion_table, perception_table
 from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
 from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection
@@ -270,6 +272,10 @@ def run_demo(
     tables.append(
         f"### {data}, perception: agent detection and map (seed 0 of each model unless several seeds: mean ± half-range)\n\n"
         + perception_table({**rows, MAP_READER_LABEL: reader} if reader else rows)
+    )
+    tables.append(
+        f"### {data}, agent motion: top-1 mode vs every agent standing still (seed 0 of each model unless several seeds: "
+        "mean ± half-range)\n\n" + motion_table(rows)
     )
     cal = calibration_table(rows)
     if cal:

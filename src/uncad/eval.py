@@ -9,7 +9,10 @@
   CR is the ``grid`` variant (ST-P3/VAD) and DACR the authors' axis-aligned footprint; the
   ``box`` collision and heading-aligned DACR are in the JSON too;
 * Table 2 / Fig. 3: each metric again over turning (command LEFT/RIGHT) and straight samples;
-* map AP and uncertainty calibration of the map head (where the metrics package has them).
+* map AP and uncertainty calibration of the map head (where the metrics package has them);
+* agent detection (:mod:`uncad.metrics.detection`) and the detected agents' motion
+  (:mod:`uncad.metrics.motion`: top-1 / min-of-K ADE and FDE beside the no-learning "every agent
+  stands still" reference on the same agents).
 
 Reports are plain dicts written as ``report.json`` + ``report.md`` (rates as fractions 0-1 with
 ``"unit": "fraction"``, tables in percent; ``report["selection"]`` records the rule and
@@ -42,11 +45,12 @@ from .evaluate import save_predictions
 from .metrics.calibration import CalibrationConfig, calibration, match_points
 from .metrics.detection import DetectionConfig, detection_metrics, gt_visibility, visible_in_raster  # noqa: F401
 from .metrics.map import MapAPConfig, map_ap
+from .metrics.motion import MotionConfig, gt_motion, motion_metrics
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
 from .model.ego_status import HOLD_RADIUS, MAX_HOLD_RADIUS
 from .metrics.report import PLANNING_METRICS, SUBSETS, TABLE_METRICS, perception_table
 from .metrics.report import calibration_table, comparison_table, mean_spread
-from .metrics.report import UNITS, calibration_section, fmt_percent, map_ap_section, planning_results, planning_tables
+from .metrics.report import UNITS, calibration_section, fmt_percent, map_ap_section, motion_section, planning_results, planning_tables
 from .metrics.report import fmt_fraction as _frac, fmt_scaled as _fmt, subset_result as _subset  # noqa: F401 (they lived here)
 from .metrics.results import Aggregate, Protocol
 from .metrics.tables import format_table
@@ -60,7 +64,8 @@ from .selection import add_selection_arguments, apply_selection, selection_from_
 class EvalConfig:
     """``batch_size`` of inference; ``protocols`` to aggregate under; ``seed`` of the data's
     perception degradations; thresholds of the planning metrics, map AP, calibration and
-    detection (its score threshold is replaced by the planner's, see :func:`detection_quality`)."""
+    detection (its score threshold is replaced by the planner's, see :func:`detection_quality`; the
+    motion metrics match agents the same way) and the motion split / miss thresholds."""
 
     batch_size: int = 16
     protocols: tuple[str, ...] = ("stp3", "uniad")
@@ -69,6 +74,7 @@ class EvalConfig:
     map_ap: MapAPConfig = MapAPConfig()
     calibration: CalibrationConfig = CalibrationConfig()
     detection: DetectionConfig = DetectionConfig()
+    motion: MotionConfig = MotionConfig()
 
     def __post_init__(self) -> None:
         if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int) or self.batch_size < 1:
@@ -91,8 +97,10 @@ class Predictions:
     All candidates and the detections (None for planners without them, e.g. the ego-status
     baselines of :mod:`uncad.baselines`): candidates [N, 3, K, T, 2] and candidate_logits
     [N, 3, K] (per command); agent_boxes [N, A, 5] (x, y, yaw, length, width) and agent_scores
-    [N, A, C] class probabilities; agent_score_threshold / agent_score_inclusive: the agent
-    score threshold of the planner's selection (what the detection metrics count at).
+    [N, A, C] class probabilities; agent_motion [N, A, K, T, 2] their motion modes (absolute
+    future centres) with agent_motion_logits [N, A, K]; agent_velocity [N, A, 2] m/s, None for a
+    head without velocity; agent_score_threshold / agent_score_inclusive: the agent score
+    threshold of the planner's selection (what the detection and motion metrics count at).
     map_points / map_scores None: no map output (no map metrics).
     """
 
@@ -110,6 +118,9 @@ class Predictions:
     candidate_logits: Optional[np.ndarray] = None
     agent_boxes: Optional[np.ndarray] = None
     agent_scores: Optional[np.ndarray] = None
+    agent_motion: Optional[np.ndarray] = None
+    agent_motion_logits: Optional[np.ndarray] = None
+    agent_velocity: Optional[np.ndarray] = None
     agent_score_threshold: float = 0.4
     agent_score_inclusive: bool = False
 
@@ -131,6 +142,9 @@ def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, d
         "candidate_logits",
         "agent_boxes",
         "agent_scores",
+        "agent_motion",
+        "agent_motion_logits",
+        "agent_velocity",
     )
     parts: dict[str, list] = {k: [] for k in keys}
     flags: dict[str, list] = {"unc": [], "boundary": [], "agent": []}
@@ -156,6 +170,10 @@ def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, d
         parts["candidate_logits"].append(out.plan.logits.float().cpu().numpy())
         parts["agent_boxes"].append(out.agents.boxes.float().cpu().numpy())
         parts["agent_scores"].append(out.agents.logits.float().sigmoid().cpu().numpy())
+        parts["agent_motion"].append(out.agents.motion.float().cpu().numpy())
+        parts["agent_motion_logits"].append(out.agents.motion_logits.float().cpu().numpy())
+        if getattr(out.agents, "velocity", None) is not None:
+            parts["agent_velocity"].append(out.agents.velocity.float().cpu().numpy())
         if hasattr(sel, "unc_flag"):  # a UCAS Selection carries its per-candidate terms
             flags["unc"].append(sel.unc_flag.float().mean(-1).cpu().numpy())
             flags["boundary"].append(sel.bd_steps.any(-1).float().mean(-1).cpu().numpy())
@@ -198,7 +216,7 @@ def score(
         "planning": planning_tables(results, pred.command, cfg.protocols),
         "selection": selection_effect(pred, targets, command_all=pred.command, cfg=cfg),
     }
-    for part in (map_quality(pred, samples, cfg), detection_quality(pred, samples, cfg)):
+    for part in (map_quality(pred, samples, cfg), detection_quality(pred, samples, cfg), motion_quality(pred, samples, cfg)):
         for k, v in part.items():
             if k == "not_scored":  # the reason of each section left out
                 report.setdefault(k, {}).update(v)
@@ -240,9 +258,7 @@ def detection_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = Ev
     planner without detections."""
     if pred.agent_boxes is None:
         return {"not_scored": {"detection": "no agent detections (ego-status baseline)"}}
-    dcfg = dataclasses.replace(
-        cfg.detection, score_threshold=float(pred.agent_score_threshold), score_inclusive=bool(pred.agent_score_inclusive)
-    )
+    dcfg = _planner_detection_config(pred, cfg)
     visible = gt_visibility(samples)
     res = detection_metrics(
         pred.agent_boxes, pred.agent_scores, [s.targets.agent_boxes for s in samples], [s.targets.agent_cls for s in samples], visible, dcfg
@@ -250,6 +266,34 @@ def detection_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = Ev
     if visible is None:  # no raster to tell visible agents from hidden ones
         res["recall_2m"], res["num_gt_visible"] = None, None
     return {"detection": res}
+
+
+def _planner_detection_config(pred: Predictions, cfg: EvalConfig) -> DetectionConfig:
+    """``cfg.detection`` at the planner's own agent score threshold."""
+    return dataclasses.replace(
+        cfg.detection, score_threshold=float(pred.agent_score_threshold), score_inclusive=bool(pred.agent_score_inclusive)
+    )
+
+
+def motion_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig()) -> dict:
+    """``{"motion": ...}``: ADE / FDE of the matched agents' motion modes beside the no-learning
+    references on the same agents (:mod:`uncad.metrics.motion`), matched as the detection section
+    (2 m, the planner's agent score threshold); ``{"not_scored": {"motion": reason}}`` for a planner
+    without agent motion."""
+    if pred.agent_boxes is None or pred.agent_motion is None:
+        why = "no agent detections (ego-status baseline)" if pred.agent_boxes is None else "no agent motion output"
+        return {"not_scored": {"motion": why}}
+    res = motion_metrics(
+        pred.agent_boxes,
+        pred.agent_scores,
+        pred.agent_motion,
+        pred.agent_motion_logits,
+        *gt_motion(samples),
+        pred_velocity=pred.agent_velocity,
+        detection=_planner_detection_config(pred, cfg),
+        config=cfg.motion,
+    )
+    return {"motion": res.to_dict()}
 
 
 def evaluate(planner: torch.nn.Module, samples: Sequence, cfg: EvalConfig = EvalConfig(), device: str = "cpu") -> dict:
@@ -323,6 +367,8 @@ def report_markdown(report: dict, title: str) -> str:
             f"| {c} | " + " | ".join(pct(v) for v in det["ap"][c].values()) + f" | {pct(v)} | {det['num_gt_class'][c]} |"
             for c, v in det["ap_class"].items()
         ]
+    if report.get("motion"):
+        out += motion_section(report["motion"])
     for k, why in report.get("not_scored", {}).items():
         out += ["", f"{k}: not scored ({why})."]
     if report.get("baselines"):  # uncad eval --baselines: the ego-status rows beside this model's
@@ -487,8 +533,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="",
         metavar="FILE",
         help="write every sample's selected plan, all candidates, map "
-        "elements (points, b, class scores) and agent boxes with scores as an .npz that `uncad evaluate --predictions` scores "
-        "(it reproduces this report's planning, map and detection numbers)",
+        "elements (points, b, class scores) and agent boxes with scores, motion modes and velocity as an .npz that "
+        "`uncad evaluate --predictions` scores (it reproduces this report's planning, map, detection and motion numbers)",
     )
     add_selection_arguments(p)
     p.set_defaults(func=_cmd_eval)

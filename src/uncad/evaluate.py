@@ -18,6 +18,10 @@ Prediction file (``.npz``, written e.g. with ``np.savez``)::
     agent_score_threshold () float, optional  detection score the recall/precision count at
                                               (default 0.4, VAD's UCAS threshold)
     agent_score_inclusive () bool, optional   score >= threshold (True) or > threshold (False, default)
+    agent_motion [N, A, K, T, 2] float, optional  their K motion modes: absolute future centres at
+                                              0.5 ... 3.0 s, same frame (needs agent_boxes)
+    agent_motion_logits [N, A, K] float, optional the modes' logits (top-1 = the highest; with agent_motion)
+    agent_velocity [N, A, 2] float, optional  their current velocity, m/s, same frame (needs agent_motion)
 
 Written by ``uncad eval --save-predictions`` (:func:`save_predictions`), which adds fields this
 command does not score: ``command`` [N], ``selected`` [N] candidate index, ``top_plan`` [N, T, 2]
@@ -25,7 +29,10 @@ command does not score: ``command`` [N], ``selected`` [N] candidate index, ``top
 [N, 3, K] (every plan candidate per command). With agents, the report gets a ``detection``
 section (:mod:`uncad.metrics.detection`; which GT agents are visible is read from the split's
 own rasters, so give the same ``--perception`` as the run that made the file). Files without
-the agent fields (the older format) are read as before.
+the agent fields (the older format) are read as before. With agent motion, the report gets a
+``motion`` section (:mod:`uncad.metrics.motion`: ADE / FDE of the matched agents beside the
+no-learning references; ``velocity_error`` with ``agent_velocity``); files without it are read
+as before.
 
 Every sample of the split must have a prediction unless ``--allow-missing`` is given (then the
 missing ones are skipped and counted); a prediction whose id is not in the split is an error.
@@ -49,9 +56,10 @@ from .metrics.calibration import CalibrationResult, calibration, match_points, p
 from .data.sources import add_perception_argument, evaluation_perception, load_data
 from .metrics.detection import DetectionConfig, detection_metrics, gt_visibility
 from .metrics.map import map_ap
+from .metrics.motion import gt_motion, motion_metrics
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
 from .metrics.registry import compute_metrics, metric_names
-from .metrics.report import UNITS, calibration_section, map_ap_section, perception_table
+from .metrics.report import UNITS, calibration_section, map_ap_section, motion_section, perception_table
 from .metrics.results import Protocol
 from .metrics.tables import aggregate_all, format_table
 from .outputs import prepare_out
@@ -76,6 +84,9 @@ class PredictionFile:
     agent_scores: Optional[np.ndarray] = None
     agent_score_threshold: float = 0.4
     agent_score_inclusive: bool = False
+    agent_motion: Optional[np.ndarray] = None
+    agent_motion_logits: Optional[np.ndarray] = None
+    agent_velocity: Optional[np.ndarray] = None
 
 
 def _field(data, path, name, ndim, last=None, n=None) -> np.ndarray:
@@ -135,6 +146,9 @@ def load_predictions(path: str | Path) -> PredictionFile:
             asc = _field(data, path, "agent_scores", 3, None, n) if "agent_scores" in data.files else None
             thr = float(_field(data, path, "agent_score_threshold", 0)) if "agent_score_threshold" in data.files else 0.4
             inclusive = bool(np.asarray(data["agent_score_inclusive"])) if "agent_score_inclusive" in data.files else False
+            am = _field(data, path, "agent_motion", 5, 2, n) if "agent_motion" in data.files else None
+            aml = _field(data, path, "agent_motion_logits", 3, None, n) if "agent_motion_logits" in data.files else None
+            av = _field(data, path, "agent_velocity", 3, 2, n) if "agent_velocity" in data.files else None
     except DataError:
         raise
     except unreadable as exc:
@@ -155,6 +169,20 @@ def load_predictions(path: str | Path) -> PredictionFile:
         raise DataError(path, "agent_scores", f"[N, {ab.shape[1]}, C] like agent_boxes", asc.shape)
     if asc is not None and asc.size and not ((asc >= 0) & (asc <= 1)).all():
         raise DataError(path, "agent_scores", "class probabilities in [0, 1]", "values outside")
+    if (am is None) != (aml is None):
+        raise DataError(path, "agent_motion/agent_motion_logits", "both or neither", "only one of them")
+    if am is not None and ab is None:
+        raise DataError(path, "agent_motion", "agent_boxes and agent_scores beside it (the agents it belongs to)", "no agent_boxes")
+    if am is not None and am.shape[1] != ab.shape[1]:
+        raise DataError(path, "agent_motion", f"[N, {ab.shape[1]}, K, T, 2] like agent_boxes", am.shape)
+    if am is not None and aml.shape != am.shape[:3]:
+        raise DataError(path, "agent_motion_logits", f"{list(am.shape[:3])} like agent_motion", aml.shape)
+    if am is not None and 0 in am.shape[2:4]:
+        raise DataError(path, "agent_motion", "at least one mode and one future step", am.shape)
+    if av is not None and am is None:
+        raise DataError(path, "agent_velocity", "agent_motion beside it (velocity is scored with the motion)", "no agent_motion")
+    if av is not None and av.shape[:2] != ab.shape[:2]:
+        raise DataError(path, "agent_velocity", f"[N, {ab.shape[1]}, 2] like agent_boxes", av.shape)
     if frame == "lidar":
         plan = lidar_to_ego(plan)
         if mp is not None:
@@ -163,12 +191,17 @@ def load_predictions(path: str | Path) -> PredictionFile:
             mb = mb[..., ::-1].copy()  # scales are magnitudes: the axes swap, the sign does not matter
         if ab is not None:
             ab = np.concatenate([lidar_to_ego(ab[..., :2]), lidar_yaw_to_ego(ab[..., 2:3]), ab[..., 3:]], -1)
-    return PredictionFile(str(path), ids, plan, mp, ms, mb, ab, asc, thr, inclusive)
+        if am is not None:
+            am = lidar_to_ego(am)
+        if av is not None:
+            av = lidar_to_ego(av)  # a rotation: velocities turn like positions
+    return PredictionFile(str(path), ids, plan, mp, ms, mb, ab, asc, thr, inclusive, am, aml, av)
 
 
 def save_predictions(pred, path: str | Path) -> Path:
     """Write :class:`uncad.eval.Predictions` as a prediction ``.npz`` (module doc; ego frame):
-    plan, map, agents and every candidate, the arrays as the planner produced them (float32)."""
+    plan, map, agents (boxes, scores, motion modes, velocity) and every candidate, the arrays as
+    the planner produced them (float32)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fields = {
@@ -187,6 +220,9 @@ def save_predictions(pred, path: str | Path) -> Path:
         "candidate_logits": pred.candidate_logits,
         "agent_boxes": pred.agent_boxes,
         "agent_scores": pred.agent_scores,
+        "agent_motion": getattr(pred, "agent_motion", None),
+        "agent_motion_logits": getattr(pred, "agent_motion_logits", None),
+        "agent_velocity": getattr(pred, "agent_velocity", None),
     }
     fields.update({k: v for k, v in optional.items() if v is not None})
     if pred.agent_boxes is not None:
@@ -273,6 +309,23 @@ def evaluate_predictions(
         if visible is None:
             det["recall_2m"], det["num_gt_visible"] = None, None
         report["detection"] = det
+        if pred.agent_motion is not None:
+            if pred.agent_motion.shape[3] < targets.num_steps:
+                raise DataError(
+                    pred.path,
+                    "agent_motion",
+                    f"at least {targets.num_steps} future steps like the split's samples",
+                    pred.agent_motion.shape[3],
+                )
+            report["motion"] = motion_metrics(
+                pred.agent_boxes[idx],
+                pred.agent_scores[idx],
+                pred.agent_motion[idx],
+                pred.agent_motion_logits[idx],
+                *gt_motion(kept),
+                pred_velocity=None if pred.agent_velocity is None else pred.agent_velocity[idx],
+                detection=dcfg,
+            ).to_dict()
     return Evaluation(report, aggs, results, cal)
 
 
@@ -301,6 +354,8 @@ def write_report(evaluation: Evaluation, out: str | Path) -> list[Path]:
         md += ["", "![reliability](reliability.png)"]
     if "detection" in report:
         md += ["", "## Agent detection", "", perception_table({Path(report["predictions"]).name: {"detection": report["detection"]}})]
+    if "motion" in report:
+        md += motion_section(report["motion"])
     (out / "metrics.md").write_text("\n".join(md) + "\n")
     written.append(out / "metrics.md")
     return written
@@ -334,7 +389,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--predictions",
         required=True,
-        help="prediction .npz (sample_id, plan [N, 6, 2], optional frame / map_* / agent_*), " "e.g. from `uncad eval --save-predictions`",
+        help="prediction .npz (sample_id, plan [N, 6, 2], optional frame / map_* / agent_* with agent_motion*), "
+        "e.g. from `uncad eval --save-predictions`",
     )
     p.add_argument("--data", required=True, help="data split spec, as for `uncad train` (e.g. real-val, procedural:50:1)")
     p.add_argument("--out", required=True, help="folder for metrics.json and metrics.md")

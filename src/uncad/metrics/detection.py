@@ -16,7 +16,8 @@ Definitions (``docs/metrics.md`` writes them out):
 * ``recall_2m`` / ``recall_2m_all`` / ``precision_2m``: class-agnostic matching at 2 m of the
   predictions whose detection score passes the selection's agent threshold (``> 0.4`` for VAD,
   ``>= 0.35`` for SparseDrive; :class:`uncad.select.UCASConfig`); recall = matched GT / GT
-  (visible GT only, or every GT in the ROI), precision = matched predictions / kept predictions;
+  (visible GT only, or every GT in the ROI), precision = matched predictions / kept predictions
+  (:func:`threshold_match`; the motion metrics of :mod:`uncad.metrics.motion` score the same matches);
 * ``mean_ap``: per class, every prediction labelled with its arg-max class and scored by that
   class's probability, matched to GT of the same class (greedy by score over all samples, as
   nuScenes); precision (at each distinct recall, the value when it was first reached) is
@@ -187,6 +188,19 @@ def greedy_match(
     return out
 
 
+def threshold_match(
+    pred_xy: np.ndarray, pred_scores: np.ndarray, pred_mask: np.ndarray, gt_xy: np.ndarray, gt_valid: np.ndarray, config: DetectionConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """The class-agnostic matching of ``recall_2m`` / ``precision_2m`` (and of the motion
+    metrics, :mod:`uncad.metrics.motion`): predictions whose detection score (best class
+    probability of ``pred_scores [B, A, C]``) passes ``config``'s score threshold are kept and
+    matched greedily by score to the valid GT centres at ``config.match_distance``
+    (:func:`greedy_match`). Returns ``(match [B, A]`` GT index or -1, ``kept [B, A]`` bool)."""
+    det = pred_scores.max(-1) if pred_scores.shape[-1] else np.zeros(pred_scores.shape[:2])
+    kept = pred_mask & (det >= config.score_threshold if config.score_inclusive else det > config.score_threshold)
+    return greedy_match(pred_xy, det, kept, gt_xy, gt_valid, [config.match_distance])[0], kept
+
+
 def nuscenes_ap(tp: np.ndarray, num_gt: int, min_recall: float = 0.1, min_precision: float = 0.1) -> float:
     """nuScenes ``calc_ap`` of detections sorted by descending score (``tp`` 0/1): precision
     interpolated linearly at 101 recall points 0, 0.01, ..., 1 (0 beyond the last recall reached),
@@ -263,9 +277,8 @@ def detection_metrics(
     p_xy = boxes[..., :2]
 
     # Recall / precision: class-agnostic, at the selection's score threshold.
+    m, kept = threshold_match(p_xy, scores, mask, g_xy, g_valid, config)  # [B, A]
     det = scores.max(-1) if nc else np.zeros(boxes.shape[:2])
-    kept = mask & (det >= config.score_threshold if config.score_inclusive else det > config.score_threshold)
-    m = greedy_match(p_xy, det, kept, g_xy, g_valid, [config.match_distance])[0]  # [B, A]
     matched_gt = np.zeros_like(g_valid)
     bb, aa = np.nonzero(m >= 0)
     matched_gt[bb, m[bb, aa]] = True
@@ -322,4 +335,13 @@ def gt_visibility(samples: Sequence) -> Optional[list]:
     return out
 
 
-__all__ = ["DetectionConfig", "DetectionResult", "detection_metrics", "greedy_match", "nuscenes_ap", "visible_in_raster", "gt_visibility"]
+__all__ = [
+    "DetectionConfig",
+    "DetectionResult",
+    "detection_metrics",
+    "greedy_match",
+    "threshold_match",
+    "nuscenes_ap",
+    "visible_in_raster",
+    "gt_visibility",
+]

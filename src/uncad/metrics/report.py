@@ -1,9 +1,10 @@
 """The paper's planning tables, shared by every report (``uncad eval``, ``uncad demo``, the oracle):
 which registered metrics a report holds, their column names and scale, the protocol notes, the
 subsets (all / turning / straight), the per-protocol tables and the cell formatting, the
-perception, map-AP and calibration sections every report prints the same way, and the tables over
-several reports: the Table 1 comparison, the calibration coverage beside the nominal, and the
-mean and spread of seeds.
+perception, map-AP, calibration and agent-motion sections every report prints the same way, and
+the tables over several reports: the Table 1 comparison, the calibration coverage beside the
+nominal, the agent motion (top-1 FDE beside the no-learning static reference), and the mean and
+spread of seeds.
 
 Units, everywhere: ``report.json`` stores every rate (collision, DACR, AP, recall, precision,
 coverage) as a fraction 0-1 and says so (``"unit": "fraction"``); every table prints rates in
@@ -24,8 +25,8 @@ from .registry import compute_metrics, get_metric
 from .results import RATE, MetricResult, Protocol, aggregate
 
 UNITS = (
-    f"rates (collision, DACR, AP, recall, precision, coverage) are stored as fractions 0-1 (unit {RATE!r}), distances in "
-    "metres, NLL in nats per coordinate; tables print rates in percent"
+    f"rates (collision, DACR, AP, recall, precision, coverage, motion miss rate) are stored as fractions 0-1 (unit {RATE!r}), "
+    "distances in metres, velocities in m/s, NLL in nats per coordinate; tables print rates in percent"
 )
 
 # Registered planning metrics (uncad.metrics.registry) a report holds, with the paper's short
@@ -94,6 +95,92 @@ def perception_table(rows: dict[str, dict]) -> str:
         "Percent (report.json: fractions 0-1). Detection: centre distance, greedy by score; recall/precision count the "
         "predictions above the selection's agent score threshold; recall visible = GT agents with a pixel in the raster's current "
         "occupancy channel; mAP: nuScenes-style centre-distance AP over 0.5/1/2/4 m, mean over classes with GT (docs/metrics.md).",
+    ]
+    return "\n".join(lines)
+
+
+MOTION_SPLITS = ("all", "moving")
+
+
+def _fmt_m(v: Optional[float], spread: Optional[float] = None) -> str:
+    return fmt_scaled(v, 1.0) + (f" ± {spread:.2f}" if spread is not None else "")
+
+
+def _motion_note(mot: dict) -> str:
+    """The sentence that names the splits where the top-1 mode loses to standing still."""
+    lose = [
+        s for s in MOTION_SPLITS if None not in (mot[s]["top1_fde"], mot[s]["static_fde"]) and mot[s]["top1_fde"] > mot[s]["static_fde"]
+    ]
+    return (
+        f"Top-1 FDE is worse than 'every agent stands still' on: {', '.join(lose)} agents." if lose else "Top-1 FDE beats standing still."
+    )
+
+
+def motion_section(mot: dict, heading: str = "##") -> list[str]:
+    """Markdown lines of a report's agent motion (``MotionResult.to_dict()``): per split (all /
+    moving) the top-1 mode beside the no-learning static reference, the best of K modes, the
+    miss rate (percent), the constant-velocity references and the velocity error."""
+    thr = f"{'≥' if mot['score_inclusive'] else '>'} {mot['score_threshold']:g}"
+    lines = [
+        "",
+        f"{heading} Agent motion (metres; displacement from each agent's own current centre; docs/metrics.md)",
+        "",
+        f"Matched as the detection (centre ≤ {mot['match_distance_m']:g} m, agent score {thr}) and GT future valid at all "
+        f"{mot['num_steps']} steps: {mot['num_scored']} of {mot['num_matched']} matched GT agents ({mot['num_gt']} GT); "
+        f"moving = GT displacement at the last step > {mot['moving_threshold_m']:g} m; K = {mot['num_modes']} modes.",
+        "",
+        "| agents | n | top-1 FDE | static FDE (no learning) | top-1 ADE | static ADE | min FDE | min ADE | "
+        f"miss rate {mot['miss_threshold_m']:g} m (%) | CV predicted-velocity FDE | CV GT-velocity FDE (oracle) | velocity error (m/s) |",
+        "|---|" + "---:|" * 11,
+    ]
+    for split in MOTION_SPLITS:
+        d = mot[split]
+        cells = [d["top1_fde"], d["static_fde"], d["top1_ade"], d["static_ade"], d["min_fde"], d["min_ade"]]
+        lines.append(
+            f"| {split} | {d['num_agents']} | "
+            + " | ".join(_fmt_m(v) for v in cells)
+            + f" | {fmt_percent(d['miss_rate_2m'])} | {_fmt_m(d['cv_pred_velocity_fde'])} | {_fmt_m(d['cv_gt_velocity_fde'])} | "
+            + f"{_fmt_m(d['velocity_error'])} |"
+        )
+    return lines + ["", _motion_note(mot) + ("" if mot["has_velocity"] else " No velocity head: – in the velocity columns.")]
+
+
+def motion_table(rows: dict[str, dict]) -> str:
+    """Markdown: one row per named report with its agents' top-1 FDE beside the static
+    reference's, all and moving agents (metres, mean ± half-range over seeds where given); "–"
+    plus the reason for a row without agent motion (the ego-status baselines)."""
+    lines = [
+        "| Method | agents | top-1 FDE (m) | static FDE (m) | min FDE (m) | miss rate (%) | moving agents | "
+        "top-1 FDE moving (m) | static FDE moving (m) | velocity error (m/s) | note |",
+        "|---|" + "---:|" * 9 + "---|",
+    ]
+    for label, rep in rows.items():
+        mot = rep.get("motion")
+        if not mot:
+            why = rep.get("not_scored", {}).get("motion", "no motion section")
+            lines.append(f"| {label} | " + " | ".join(["–"] * 9) + f" | {why} |")
+            continue
+        a, m = mot["all"], mot["moving"]
+        sa, sm = a.get("spread", {}), m.get("spread", {})
+        cells = [
+            str(a["num_agents"]),
+            _fmt_m(a["top1_fde"], sa.get("top1_fde")),
+            _fmt_m(a["static_fde"], sa.get("static_fde")),
+            _fmt_m(a["min_fde"], sa.get("min_fde")),
+            fmt_percent(a["miss_rate_2m"], sa.get("miss_rate_2m")),
+            str(m["num_agents"]),
+            _fmt_m(m["top1_fde"], sm.get("top1_fde")),
+            _fmt_m(m["static_fde"], sm.get("static_fde")),
+            _fmt_m(a["velocity_error"], sa.get("velocity_error")),
+        ]
+        note = "top-1 worse than static" if "worse" in _motion_note(mot) else ""
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {note} |")
+    lines += [
+        "",
+        "Motion of the agents matched as the detection (2 m, the selection's agent score threshold) whose GT future is valid at "
+        "every step; displacements from each agent's own current centre; FDE at 3 s; static = every agent stands still (no "
+        "learning); top-1 = the mode with the highest logit, as UCAS reads it; moving = GT displacement at 3 s > 3 m; miss = "
+        "min FDE > 2 m (docs/metrics.md).",
     ]
     return "\n".join(lines)
 
@@ -250,7 +337,8 @@ def calibration_table(rows: dict[str, dict]) -> str:
 
 def mean_spread(reports: Sequence[dict]) -> dict:
     """Mean over seeds of every planning column, with ``spread`` = (max − min) / 2 per column;
-    likewise the detection scalars and map mAP (``report["detection"]["spread"]``, ...)."""
+    likewise the detection scalars and map mAP (``report["detection"]["spread"]``, ...) and the
+    motion means of each split (``report["motion"]["all"]["spread"]``, ...; counts of seed 0)."""
     base = json.loads(json.dumps(reports[0]))
     for p, subs in base["planning"].items():
         for s, mets in subs.items():
@@ -271,6 +359,17 @@ def mean_spread(reports: Sequence[dict]) -> dict:
                 base[section][k] = float(np.mean(vals)) if vals else None
                 spread[k] = float((max(vals) - min(vals)) / 2) if vals else None
             base[section]["spread"] = spread
+    # Motion: every split's means over seeds, their half-range under the split's "spread".
+    if all(r.get("motion") for r in reports):
+        for split in MOTION_SPLITS:
+            spread = {}
+            for k in base["motion"][split]:
+                if k == "num_agents":
+                    continue
+                vals = [r["motion"][split][k] for r in reports if r["motion"][split].get(k) is not None]
+                base["motion"][split][k] = float(np.mean(vals)) if vals else None
+                spread[k] = float((max(vals) - min(vals)) / 2) if vals else None
+            base["motion"][split]["spread"] = spread
     base["num_seeds"] = len(reports)
     return base
 
@@ -295,4 +394,7 @@ __all__ = [
     "planning_tables",
     "DETECTION_COLUMNS",
     "perception_table",
+    "motion_section",
+    "motion_table",
+    "MOTION_SPLITS",
 ]
