@@ -489,7 +489,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--data",
         default="real-val",
-        help="split spec (real-val, real-train, procedural:N:SEED), a folder of raw logs, or a camera source nuscenes-converted:DIR[:SPLIT[:DATAROOT]]",
+        help="split spec (real-val, real-train, procedural:N:SEED), a folder of raw logs, "
+        "or a camera source nuscenes-converted:DIR[:SPLIT[:DATAROOT]]",
     )
     p.add_argument("--out", default="runs/eval", help="output folder for report.json / report.md")
     p.add_argument("--batch-size", type=int, default=16)
