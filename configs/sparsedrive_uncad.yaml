@@ -16,6 +16,9 @@ model:
     # mode's winner log-frequency.
     encoder_stages: 2
     agent_query_init: dense
+    # agents' velocity estimated beside their boxes; motion modes are offsets from its constant-velocity
+    # extrapolation (docs/training_recipe.md, "Agent velocity")
+    agent_velocity: true
     map_dense_aux: true
     map_head_mode: sampling
     map_query_init: reader

@@ -15,6 +15,9 @@ model:
     # frozen ego-status MLP fitted on the training set.
     encoder_stages: 2
     agent_query_init: dense
+    # agents' velocity estimated beside their boxes; motion modes are offsets from its constant-velocity
+    # extrapolation (docs/training_recipe.md, "Agent velocity")
+    agent_velocity: true
     map_dense_aux: true
     map_head_mode: sampling
     map_query_init: reader

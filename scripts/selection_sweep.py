@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 
 from uncad.data.sources import collate_fn_of
 from uncad.eval import load_data, load_planner
@@ -131,6 +132,12 @@ def main() -> None:
     p.add_argument("checkpoint")
     p.add_argument("--data", nargs="+", default=["real-train"], help="specs; with several, a pooled row too")
     p.add_argument("--variant", action="append", default=[], help="NAME:KEY=VALUE[,KEY=VALUE...] on top of the planner's own selection")
+    p.add_argument(
+        "--override",
+        action="append",
+        default=[],
+        help="KEY=VALUE model switch that leaves the weights alone (e.g. agent_free_space_gate=true), for every row",
+    )
     p.add_argument("--limit", type=int, default=0)
     p.add_argument("--block", type=int, default=10)
     p.add_argument("--boot", type=int, default=5000)
@@ -138,7 +145,8 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args()
     torch.set_num_threads(a.threads)
-    planner, _ = load_planner(a.checkpoint)
+    overrides = {k: yaml.safe_load(v) for k, _, v in (o.partition("=") for o in a.override)}
+    planner, _ = load_planner(a.checkpoint, **overrides)
     own = planner.selection_config()
 
     def resolved(sel: SelectionConfig) -> UCASConfig:
@@ -146,7 +154,7 @@ def main() -> None:
 
     configs = {"own": own, "top": resolved(SelectionConfig(rule="top"))}
     configs.update((name, resolved(sel)) for name, sel in map(parse_variant, a.variant))
-    report = {"checkpoint": a.checkpoint, "own": dataclasses.asdict(own), "variants": a.variant, "rows": []}
+    report = {"checkpoint": a.checkpoint, "overrides": overrides, "own": dataclasses.asdict(own), "variants": a.variant, "rows": []}
     pooled: dict[str, dict[str, list]] = {}
     pooled_blocks, offset = [], 0
     for spec in a.data:

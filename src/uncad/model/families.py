@@ -40,6 +40,7 @@ from .map_head import MapDecoder, MapHeadConfig
 from .map_loss import MapLossConfig, map_loss
 from .motion import AgentDecoder, AgentHeadConfig, MotionHead, map_query_pos
 from .planning import PlanHead, PlanHeadConfig, agent_pos
+from .sensor_gate import suppress_contradicted
 from .uncertainty import UncertaintyConfig, UncertaintyEncoder
 
 FAMILIES = ("vad", "sparsedrive")
@@ -76,6 +77,9 @@ class PlannerConfig:
                             to the nearest element point (``MapHeadConfig.offset_field``)
     agent_query_init        "learned" agent references or "dense" CenterNet-style proposals
                             (:class:`uncad.model.motion.AgentHeadConfig`)
+    agent_free_space_gate   in eval mode, detections that stand on visible, unoccupied pixels of the
+                            input raster get their logits lowered by 20 (:mod:`uncad.model.sensor_gate`;
+                            raster encoder only): a claim the sensor contradicts reaches no consumer
     agent_velocity          the detection head also estimates each agent's velocity, and the
                             motion modes are offsets from its constant-velocity extrapolation
                             (``AgentHeadConfig.velocity``; velocity losses ``LossConfig.det_vel``)
@@ -138,6 +142,7 @@ class PlannerConfig:
     plan_ego_skip: bool = False
     plan_score_prior: bool = False
     agent_velocity: bool = False
+    agent_free_space_gate: bool = False
     map_reader_queries: int = 25
     plan_hold_radius: float = HOLD_RADIUS
 
@@ -166,6 +171,8 @@ class PlannerConfig:
             raise ConfigError(
                 "PlannerConfig.map_offset_field: expected map_dense_aux=True or map_query_init='dense' (the field is a dense-head output)"
             )
+        if self.agent_free_space_gate and self.encoder != "raster":
+            raise ConfigError(f"PlannerConfig.agent_free_space_gate: reads the raster; expected encoder='raster', got {self.encoder!r}")
         if self.map_query_init == "reader" and self.encoder != "raster":
             raise ConfigError(f"PlannerConfig.map_query_init: 'reader' reads the raster; expected encoder='raster', got {self.encoder!r}")
         if self.map_head_mode not in (None, "global", "sampling"):
@@ -283,6 +290,8 @@ class Planner(nn.Module):
         map_pos = map_query_pos(map_pred.points, c.roi, c.dim)
         det = self.agent_head(feats)
         boxes, logits, velocity = det.final.boxes, det.final.logits, det.final.velocity
+        if c.agent_free_space_gate and not self.training:
+            logits = suppress_contradicted(logits, inputs.raster, boxes)
         motion, motion_logits, agent_q = self.motion_head(det.queries, boxes, map_q, map_pos, velocity)
         plan = self.plan_head(inputs.ego_history, agent_q, agent_pos(boxes, c.roi, c.dim), map_q, map_pos)
         agents = AgentPrediction(boxes=boxes, logits=logits, motion=motion, motion_logits=motion_logits, velocity=velocity)

@@ -1,0 +1,103 @@
+"""The free-space gate (``agent_free_space_gate``): detections on visible, unoccupied raster pixels
+are suppressed; real agents, agents in occlusion shadows and agents seen only in a past frame
+are not. Hand-built rasters, and every GT agent of the shipped real data."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from uncad.batch import collate
+from uncad.data.samples import build_samples
+from uncad.errors import ConfigError, ContractError
+from uncad.eval import load_data
+from uncad.data.sources import collate_fn_of
+from uncad.model.families import PlannerConfig
+from uncad.model.registry import create_model
+from uncad.model.sensor_gate import SUPPRESS, contradicted, suppress_contradicted
+from uncad.sim.perception import Channel, PerceptionConfig, ego_to_raster
+
+from test_recipe import _scene
+
+
+def _pixel(x: float, y: float) -> tuple[int, int]:
+    r, c = ego_to_raster(torch.tensor([x, y]).numpy(), PerceptionConfig())
+    return int(round(r)), int(round(c))
+
+
+def _raster() -> torch.Tensor:
+    """All visible, nothing occupied, except: a car now at (10, 0); a car seen only 1 s ago at
+    (20, -5); an occlusion shadow over x in [-10, -5]."""
+    r = torch.zeros(1, *PerceptionConfig().shape)
+    r[0, int(Channel.VISIBILITY)] = 1.0
+    i, j = _pixel(10.0, 0.0)
+    r[0, int(Channel.AGENTS_T0), i - 4 : i + 5, j - 2 : j + 3] = 1.0
+    r[0, int(Channel.VISIBILITY), i - 4 : i + 5, j - 2 : j + 3] = 0.0  # an occupant casts its own shadow
+    i, j = _pixel(20.0, -5.0)
+    r[0, int(Channel.AGENTS_T10), i - 4 : i + 5, j - 2 : j + 3] = 1.0
+    i0, _ = _pixel(-5.0, 0.0)
+    i1, _ = _pixel(-10.0, 0.0)
+    r[0, int(Channel.VISIBILITY), i0:i1] = 0.0
+    return r
+
+
+def _boxes(*xy: tuple[float, float]) -> torch.Tensor:
+    b = torch.zeros(1, len(xy), 5)
+    b[0, :, :2] = torch.tensor(xy)
+    b[0, :, 3:] = torch.tensor([4.0, 1.8])
+    return b
+
+
+def test_only_claims_on_visible_free_space_are_contradicted():
+    boxes = _boxes((10.0, 0.0), (10.6, 0.4), (20.0, -5.0), (-7.5, 3.0), (0.0, 8.0), (45.0, 0.0), (12.8, 0.0))
+    got = contradicted(_raster(), boxes)[0].tolist()
+    # the car; 0.7 m off it; seen 1 s ago; in the shadow; visible free space; outside the raster;
+    # 2.8 m ahead of the car's centre, 0.8 m past its occupied pixels: within the 1 m window
+    assert got == [False, False, False, False, True, False, False]
+    assert contradicted(_raster(), _boxes((14.0, 0.0)))[0].tolist() == [True]  # 2 m past the car's pixels
+    assert contradicted(_raster(), _boxes((12.8, 0.0)), radius=0.0)[0].tolist() == [True]
+
+
+def test_suppressed_logits_drop_by_the_constant_for_contradicted_detections_only():
+    boxes = _boxes((10.0, 0.0), (0.0, 8.0))
+    logits = torch.zeros(1, 2, 4)
+    out = suppress_contradicted(logits, _raster(), boxes)
+    assert torch.equal(out[0, 0], logits[0, 0]) and torch.equal(out[0, 1], logits[0, 1] - SUPPRESS)
+
+
+def test_bad_shapes_name_the_argument():
+    with pytest.raises(ContractError, match="contradicted.raster"):
+        contradicted(torch.zeros(1, 3, 120, 60), _boxes((0.0, 0.0)))
+    with pytest.raises(ContractError, match="contradicted.boxes"):
+        contradicted(_raster(), torch.zeros(2, 1, 5))
+
+
+def test_no_gt_agent_of_the_real_data_is_contradicted():
+    """Every GT agent of real-val stands on occupancy or in a shadow (measured on real-train too:
+    0 of 5,608), so the gate never removes an agent detected at its true place."""
+    samples = load_data("real-val")
+    n = 0
+    for start in range(0, len(samples), 32):
+        inputs, targets = collate_fn_of(samples)(samples[start : start + 32])
+        gate = contradicted(inputs.raster, targets.agent_boxes.float())
+        assert not (gate & targets.agent_mask.bool()).any()
+        n += int(targets.agent_mask.sum())
+    assert n > 1000
+
+
+def test_gate_acts_in_eval_mode_only_and_needs_the_raster():
+    torch.manual_seed(0)
+    m = create_model("sparsedrive_base_tiny", agent_free_space_gate=True)
+    s, _ = build_samples(_scene())
+    inputs, _ = collate(s[3:5])
+    m.train()
+    raw = m(inputs).agents.logits
+    m.eval()
+    with torch.no_grad():
+        gated = m(inputs).agents.logits
+        gate = contradicted(inputs.raster, m(inputs).agents.boxes)
+    assert gate.any()  # an untrained head's queries stand in the scene's free space
+    assert torch.allclose(gated, raw.detach() - SUPPRESS * gate[..., None].float(), atol=1e-4)
+    assert PlannerConfig().agent_free_space_gate is False
+    with pytest.raises(ConfigError, match="agent_free_space_gate"):
+        PlannerConfig(agent_free_space_gate=True, encoder="camera", camera=object())
