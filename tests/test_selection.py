@@ -44,7 +44,7 @@ def _old_rule(family: str, cas: bool, ucas: bool, ignore_behind=None) -> UCASCon
     """What ``Planner.selection_config`` returned before the selection section (the formula, written
     out), with the planners' departures from the authors' presets (``PLANNER_DEFAULTS``)."""
     base = UCASConfig.vad() if family == "vad" else UCASConfig.sparsedrive()
-    base = dataclasses.replace(base, ignore_agents_behind=ignore_behind, **PLANNER_DEFAULTS)
+    base = dataclasses.replace(base, ignore_agents_behind=ignore_behind, **PLANNER_DEFAULTS[family])
     if ucas:
         return base
     if cas:
@@ -114,10 +114,11 @@ def test_own_selection_is_what_the_switches_always_gave(name, switches):
 
 def test_rules_and_settings_resolve_on_the_family_thresholds():
     assert resolve_selection("sparsedrive", "ucas", SelectionConfig(rule="cas")) == UCASConfig.cas(
-        UCASConfig.sparsedrive(**PLANNER_DEFAULTS)
+        UCASConfig.sparsedrive(**PLANNER_DEFAULTS["sparsedrive"])
     )
     # The authors' presets stay one setting away.
-    assert resolve_selection("vad", "ucas", SelectionConfig(added_contact_only=False)) == UCASConfig.vad()
+    assert resolve_selection("vad", "ucas", SelectionConfig(added_contact_only=False, boundary_distance=1.65)) == UCASConfig.vad()
+    assert resolve_selection("vad", "ucas").boundary_distance == 0.5 and resolve_selection("sparsedrive", "ucas").boundary_distance == 1.4
     top = resolve_selection("vad", "ucas", SelectionConfig(rule="top", nll_threshold=3.0))
     assert not (top.use_uncertainty or top.use_boundary or top.use_agents) and top.nll_threshold == 3.0
     boundary_only = resolve_selection("vad", "top", SelectionConfig(use_boundary=True))  # a use_* key wins over the rule
@@ -308,7 +309,7 @@ def test_training_runs_and_stores_its_selection_section(tmp_path):
     res = train(cfg)
     model, _ = load_planner(ck.find_latest(res.run_dir))
     assert model.selection == SelectionConfig(rule="cas", agent_score_min=0.5)
-    assert model.selection_config() == dataclasses.replace(UCASConfig.cas(UCASConfig.vad(**PLANNER_DEFAULTS)), agent_score_min=0.5)
+    assert model.selection_config() == dataclasses.replace(UCASConfig.cas(UCASConfig.vad(**PLANNER_DEFAULTS["vad"])), agent_score_min=0.5)
 
 
 def test_every_shipped_config_has_a_valid_selection_section():

@@ -10,8 +10,9 @@ neither -> the top-scored plan) with its family's thresholds (:meth:`UCASConfig.
               keeps the planner's value
 
 The family's thresholds are the authors' presets with :data:`PLANNER_DEFAULTS` on top
-(``added_contact_only=True``: the stopped-ego fix of docs/ucas.md; ``added_contact_only=false``
-gives the authors' agent check back).
+(``added_contact_only=True``: the stopped-ego fix of docs/ucas.md, and VAD's
+``boundary_distance=0.5``; ``added_contact_only=false`` and ``boundary_distance=1.65`` give the
+authors' VAD rule back).
 
 The fields are derived from ``UCASConfig``, so a threshold is declared once, in
 :mod:`uncad.select`. Values are typed and checked when the section is built: a bad value fails
@@ -43,12 +44,20 @@ CHECKS = ("use_uncertainty", "use_boundary", "use_agents")
 LEGACY_MODEL_KEYS = ("ignore_agents_behind",)
 _UCAS_TYPES = typing.get_type_hints(UCASConfig)
 # Where the planners' selection departs from the authors' settings (the UCASConfig presets, on
-# which the reference vectors run). added_contact_only: a candidate is charged only for the agent
-# contact its own motion adds to standing still, so a stopped ego is not vetoed by the neighbours
-# it already has inside the enlarged box. Chosen on training data (real-train + views:real-train):
-# lower CR and DE for every shipped model with a selection (docs/ucas.md, "Stopped ego";
-# scripts/ucas_stopped_ego.py). `--selection added_contact_only=false` is the authors' rule.
-PLANNER_DEFAULTS = {"added_contact_only": True}
+# which the reference vectors run), per family. Each was chosen on training data (real-train +
+# views:real-train; scripts/selection_sweep.py, scripts/ucas_stopped_ego.py; docs/ucas.md):
+# - added_contact_only: a candidate is charged only for the agent contact its own motion adds to
+#   standing still, so a stopped ego is not vetoed by the neighbours it already has inside the
+#   enlarged box (lower CR and DE for every shipped model with a selection);
+# - VAD's boundary_distance 0.5 m instead of 1.65 m: with the predicted boundaries (AP 12-16 %)
+#   the 1.65 m test flags plans that keep their lane and moves them to worse modes; on the
+#   round-4 VAD+UncAD it cost DE +0.12 m for CR -0.07 points against the top plan, 0.5 m costs
+#   DE +0.03 m for CR -0.17 points (a crossing still counts at any distance).
+# `--selection added_contact_only=false,boundary_distance=1.65` is the authors' VAD rule.
+PLANNER_DEFAULTS = {
+    "vad": {"added_contact_only": True, "boundary_distance": 0.5},
+    "sparsedrive": {"added_contact_only": True},
+}
 
 
 def _post_init(self) -> None:
@@ -107,7 +116,7 @@ def resolve_selection(family: str, rule: str, selection: Optional[SelectionConfi
     selection = selection or SelectionConfig()
     rule = rule if selection.rule == "own" else selection.rule
     base = UCASConfig.vad() if family == "vad" else UCASConfig.sparsedrive()
-    base = dataclasses.replace(base, **PLANNER_DEFAULTS)
+    base = dataclasses.replace(base, **PLANNER_DEFAULTS[family])
     if rule == "cas":
         base = UCASConfig.cas(base)
     elif rule == "top":
