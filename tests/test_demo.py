@@ -23,6 +23,12 @@ def test_shipped_checkpoints_are_small_safe_and_match_their_configs():
         state = ck.read_state(folder)
         cfg = yaml.safe_load((repo_root() / "configs" / f"{name}.yaml").read_text())
         assert state["config"]["model"]["name"] == cfg["model"]["name"] and state["config"]["seed"] == 0
+        # trained with exactly the file's recipe (the switches; the resolved config adds defaults)
+        assert state["config"]["model"]["overrides"] == cfg["model"]["overrides"], name
+        assert (
+            state["config"]["data"]["train"] == cfg["data"]["train"]
+            and state["config"]["schedule"]["max_steps"] == cfg["schedule"]["max_steps"]
+        )
         assert {p.name for p in folder.iterdir()} <= {ck.MODEL_FILE, ck.STATE_FILE, ck.CONFIG_FILE}
         total += sum(p.stat().st_size for p in folder.iterdir())
     assert total <= 20 * 2**20

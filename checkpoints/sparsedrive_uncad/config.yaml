@@ -1,5 +1,5 @@
 name: sparsedrive_uncad
-out_dir: runs/r3
+out_dir: runs/r4
 seed: 0
 device: auto
 amp: true
@@ -17,6 +17,7 @@ model:
     plan_score_prior: true
     loss:
       plan_cls_loss: ce
+    agent_velocity: true
   anchors: fit
   allow_custom: false
 data:

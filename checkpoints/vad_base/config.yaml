@@ -1,5 +1,5 @@
 name: vad_base
-out_dir: runs/r3
+out_dir: runs/r4
 seed: 0
 device: auto
 amp: true
@@ -14,6 +14,7 @@ model:
     map_head_mode: sampling
     map_query_init: reader
     plan_prior: ego_mlp
+    agent_velocity: true
   anchors: fit
   allow_custom: false
 data:

@@ -1,5 +1,5 @@
 name: vad_mue
-out_dir: runs/r3
+out_dir: runs/r4
 seed: 0
 device: auto
 amp: true
@@ -15,6 +15,7 @@ model:
     map_head_mode: sampling
     map_query_init: reader
     plan_prior: ego_mlp
+    agent_velocity: true
   anchors: fit
   allow_custom: false
 data:
