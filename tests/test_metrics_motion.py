@@ -201,7 +201,8 @@ def test_ground_truth_as_prediction_on_real_val_scores_zero():
 def test_eval_of_a_shipped_checkpoint_reports_motion_beside_the_static_reference(tmp_path):
     """``uncad eval checkpoints/sparsedrive_base`` on 4 real samples: a motion section matched as the
     detection (its matched count = detection's true positives), top-1 FDE beside the static one in
-    report.md; the shipped model has no velocity head."""
+    report.md; the shipped model estimates velocities, and on real data its top-1 mode beats
+    "every agent stands still" (real-val, all 105 samples: top-1 FDE 1.67 m against 3.59 m)."""
     from uncad.cli import main
     from uncad.demo import repo_root
 
@@ -214,7 +215,8 @@ def test_eval_of_a_shipped_checkpoint_reports_motion_beside_the_static_reference
     assert mot["num_matched"] == det["num_tp"] and 0 < mot["num_scored"] <= mot["num_matched"] and mot["num_gt"] == det["num_gt"]
     a = mot["all"]
     assert a["num_agents"] == mot["num_scored"] and a["min_fde"] <= a["top1_fde"] and a["min_ade"] <= a["top1_ade"]
-    assert a["static_fde"] > 0 and not mot["has_velocity"] and a["velocity_error"] is None
+    assert a["static_fde"] > 0 and mot["has_velocity"] and a["velocity_error"] is not None and a["cv_pred_velocity_fde"] is not None
+    assert a["top1_fde"] < a["static_fde"]
     md = (out / "report.md").read_text()
     assert "## Agent motion" in md and "| agents | n | top-1 FDE | static FDE (no learning) |" in md
     assert f"| all | {a['num_agents']} | {a['top1_fde']:.2f} | {a['static_fde']:.2f} |" in md
