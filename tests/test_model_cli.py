@@ -33,9 +33,9 @@ def _output(n_agents_hit: bool):
     pos = torch.tensor([6.0, 0.0]) if n_agents_hit else torch.tensor([-25.0, -12.0])
     boxes = torch.cat([pos, torch.tensor([0.0, 4.5, 1.9])])[None, None]
     agents = AgentPrediction(boxes, torch.full((1, 1, 4), 5.0), pos.expand(1, 1, 1, 6, 2).clone(), torch.zeros(1, 1, 1))
-    # a confident boundary along y = -1.0 with a tiny b: candidate 0 passes through its uncertain area
+    # a confident boundary along y = -0.4: candidate 0 runs within VAD's planner boundary distance (0.5 m)
     s = torch.linspace(-30, 30, 20)
-    pts = torch.stack([s, torch.full_like(s, -1.0)], -1)[None, None]
+    pts = torch.stack([s, torch.full_like(s, -0.4)], -1)[None, None]
     logits_map = torch.tensor([[[-5.0, -5.0, 5.0]]])
     mp = MapPrediction(points=pts, logits=logits_map, scale=torch.full_like(pts, 2.0))
     return ModelOutput(map=mp, agents=agents, plan=PlanCandidates(traj, logits), aux={})
