@@ -141,7 +141,7 @@ def test_bad_camera_specs_are_one_line_errors(converted, tmp_path):
     with pytest.raises(ConfigError, match="data.augment"):
         sources.build_train_set([f"nuscenes-converted:{out}"], DataSection(augment={"mirror_prob": 0.5}), 0)
     with pytest.raises(ConfigError, match="data.sample"):
-        sources.build_eval_set(f"nuscenes-converted:{out}", DataSection(sample={"history_steps": 2}), 0)
+        sources.build_eval_set(f"nuscenes-converted:{out}", DataSection(sample={"history_steps": 3}), 0)
     # a conversion from before the dataroot was recorded needs it in the spec
     old = tmp_path / "old"
     shutil.copytree(out, old)

@@ -89,3 +89,26 @@ def test_shipped_configs_load():
     for f in files:
         cfg = load_config(f, TrainConfig)
         assert cfg.name == f.stem
+
+
+def test_data_sample_and_augment_are_typed_and_checked_at_load(tmp_path):
+    """``data.sample`` / ``data.augment`` are a SampleConfig / AugmentConfig from the moment the
+    config is read (issue 14): a bad key or value fails at load, naming it; a mapping given in
+    code is converted the same way; the resolved config round-trips."""
+    from uncad.data.dataset import AugmentConfig
+    from uncad.data.samples import SampleConfig
+    from uncad.data.sources import DataSection
+
+    p = tmp_path / "c.yaml"
+    p.write_text("data:\n  augment: {mirror_prob: 0.5}\n  sample: {history_steps: 3}\n")
+    cfg = load_config(p, TrainConfig)
+    assert isinstance(cfg.data.sample, SampleConfig) and cfg.data.sample.history_steps == 3
+    assert isinstance(cfg.data.augment, AugmentConfig) and cfg.data.augment.mirror_prob == 0.5
+    assert from_dict(TrainConfig, to_dict(cfg)) == cfg
+    with pytest.raises(ConfigError, match=r"data\.augment.*mirror_prb"):
+        load_config(p, TrainConfig, ["data.augment.mirror_prb=0.5"])
+    with pytest.raises(ConfigError, match=r"data\.sample\.history_steps"):
+        load_config(p, TrainConfig, ["data.sample.history_steps=two"])
+    assert DataSection(augment={"mirror_prob": 0.5}).augment == AugmentConfig(mirror_prob=0.5)
+    with pytest.raises(ConfigError, match=r"data\.augment"):
+        DataSection(augment=0.5)

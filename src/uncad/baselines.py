@@ -203,7 +203,7 @@ def training_samples(config: str | Path, seed: int = 0) -> tuple[list, dict]:
         if spec not in cache:
             cache[spec] = load_split(spec, cfg.data, seed)
         samples += cache[spec]
-    return samples, {"train": list(cfg.data.train), "mirror_prob": cfg.data.augment.get("mirror_prob", 0.0), "num_samples": len(samples)}
+    return samples, {"train": list(cfg.data.train), "mirror_prob": cfg.data.augment.mirror_prob, "num_samples": len(samples)}
 
 
 def fit_ego_mlp(

@@ -348,9 +348,7 @@ def _resume_or_init(
         ck.load_weights(model, latest)
         state = ck.load_training_state(latest, optimizer, scheduler, scaler)
         return int(state["step"]), latest
-    prior_info = _init_anchors(
-        model, cfg.model.anchors, train_set, mirror=float(cfg.data.augment.get("mirror_prob", 0.0)) > 0, seed=cfg.seed
-    )
+    prior_info = _init_anchors(model, cfg.model.anchors, train_set, mirror=cfg.data.augment.mirror_prob > 0, seed=cfg.seed)
     if prior_info and info.main:
         print(f"plan priors: {json.dumps(prior_info)}", flush=True)
     return 0, None

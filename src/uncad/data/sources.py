@@ -147,13 +147,13 @@ def load_camera_samples(spec: str, image_size: tuple[int, int] = DEFAULT_IMAGE_S
 def _check_camera_data_section(data) -> None:
     """Camera samples are built at conversion time, with no simulated raster: the raster-side
     options cannot apply to them, so asking for them is an error rather than silently ignored."""
-    for key, given in (("sample", bool(data.sample)), ("perception", data.perception != PerceptionConfig())):
+    for key, given in (("sample", data.sample != SampleConfig()), ("perception", data.perception != PerceptionConfig())):
         if given:
             raise ConfigError(
                 f"data.{key}: camera sources ({CAMERA_PREFIX}...) use the samples built by `uncad convert nuscenes`; "
                 f"expected no overrides, got {getattr(data, key)!r}"
             )
-    if from_dict(AugmentConfig, data.augment, "data.augment").enabled:
+    if data.augment.enabled:
         raise ConfigError(
             f"data.augment: camera sources ({CAMERA_PREFIX}...) have no image-consistent augmentation; "
             f"expected rotate_max_rad = mirror_prob = 0, got {data.augment!r}"
@@ -202,19 +202,29 @@ class DataSection:
     """``train``: split specs concatenated for training (``real-train``, ``procedural:N:SEED``,
     a folder of raw logs, or camera sources ``nuscenes-converted:DIR[:SPLIT[:DATAROOT]]`` of
     :mod:`uncad.data.sources`); ``val``: the split scored for keep-best (empty: no validation).
-    ``sample``/``augment``: fields of the data package's SampleConfig and AugmentConfig
-    (training-time mirror/rotation); ``perception``: the sensor raster (a PerceptionConfig, checked
-    when the config is read: a bad preset fails at load); ``cache_dir``: built
-    samples are cached there (keyed by spec, configs, seed and code version; empty = no cache)."""
+    ``sample``: how samples are cut from a scene (a :class:`~uncad.data.samples.SampleConfig`);
+    ``augment``: training-time mirror/rotation (an :class:`~uncad.data.dataset.AugmentConfig`);
+    ``perception``: the sensor raster (a PerceptionConfig). All three are typed and checked when
+    the config is read, so a bad value fails at load naming ``data.<section>.<key>``; a mapping
+    given in code is converted the same way. ``cache_dir``: built samples are cached there
+    (keyed by spec, configs, seed and code version; empty = no cache)."""
 
     train: tuple[str, ...] = ("real-train",)
     val: str = ""
     batch_size: int = 32
     num_workers: int = 0
-    sample: dict = field(default_factory=dict)
+    sample: SampleConfig = field(default_factory=SampleConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
-    augment: dict = field(default_factory=dict)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
     cache_dir: str = ""
+
+    def __post_init__(self) -> None:
+        for name, cls in (("sample", SampleConfig), ("perception", PerceptionConfig), ("augment", AugmentConfig)):
+            value = getattr(self, name)
+            if isinstance(value, dict):
+                object.__setattr__(self, name, from_dict(cls, value, f"data.{name}"))
+            elif not isinstance(value, cls):
+                raise ConfigError(f"data.{name}: expected a mapping or a {cls.__name__}, got {type(value).__name__}")
 
 
 def load_split(spec: str, data: DataSection, seed: int) -> list:
@@ -236,14 +246,14 @@ def load_split(spec: str, data: DataSection, seed: int) -> list:
 
 
 def _data_configs(data: DataSection):
-    return from_dict(SampleConfig, data.sample, "data.sample"), data.perception
+    return data.sample, data.perception
 
 
 def training_dataset(samples: Sequence, data: DataSection, seed: int) -> Dataset:
     """The training samples with the configured augmentation (deterministic per seed, epoch and
     index, so a resumed run sees the same augmented samples)."""
     _, perception_cfg = _data_configs(data)
-    return PlanningDataset(list(samples), from_dict(AugmentConfig, data.augment, "data.augment"), seed, perception_cfg)
+    return PlanningDataset(list(samples), data.augment, seed, perception_cfg)
 
 
 class SampleList(Dataset):
