@@ -41,7 +41,7 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -240,6 +240,39 @@ def run_demo(
     cfg = EvalConfig()
     sample_ids = [s.meta.sample_id for s in samples]
     targets = PlanningTargets.from_targets([s.targets for s in samples], sample_ids)
+    summary, first_models, preds, per_sample, excluded = _evaluate_models(checkpoints, samples, targets, cfg, selection, data, out)
+    blocks, block_note = bootstrap_blocks([s.meta for s in samples], block)
+    paired = paired_comparison(per_sample, blocks, block, n_boot, excluded=excluded)
+    baselines = score_baselines(samples, cfg, targets, mlp_checkpoint=ego_mlp) if with_baselines else {}
+    rows = {**summary, **{rep["baseline"]: rep for rep in baselines.values()}}  # the ego-status rows below the models
+    reader = score_map_reader(samples, cfg) if with_baselines and all(s.inputs.raster.size for s in samples[:1]) else None
+    analyses = (
+        {name: oracle_selection(model, samples, oracle_scale, cfg.batch_size) for name, model in first_models.items()} if oracle else {}
+    )
+    md = _summary_markdown(data, rows, reader, paired, (block, n_boot, block_note), analyses if oracle else None)
+    seeds = {n: len(p) for n, p in checkpoints.items()}
+    sel = f"; {selection_label(selection)} (every model)" if selection and selection_label(selection) else ""
+    md = f"# uncad demo: baseline vs UncAD on {data}\n\nseeds per model: {seeds}; perception: {perception}{sel}\n\n" + md + "\n"
+    (out / "summary.md").write_text(md)
+    if baselines:
+        summary["baselines"] = baselines
+    if reader:
+        summary["map_reader"] = reader
+    summary["paired"] = paired
+    if oracle:
+        summary["oracle"] = analyses
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    figs = write_figures(first_models, samples, pick_figure_samples(preds, samples, figures), out) if figures else []
+    print(md)
+    print(f"wrote {out / 'summary.md'}, {len(figs)} figures in {out}")
+    return summary
+
+
+def _evaluate_models(checkpoints: dict[str, list[Path]], samples: Sequence, targets, cfg: EvalConfig, selection, data: str, out: Path):
+    """Every seed of every model on ``samples``: each report written under ``out/<name>[/seedK]``.
+    Returns (summary: name -> report or mean ± spread over seeds, seed-0 models, seed-0
+    predictions, per-sample stp3 Avg values per metric for the paired bootstrap, the samples each
+    paired metric leaves out)."""
     summary, first_models, preds, per_sample, excluded = {}, {}, {}, {}, {}
     for name, paths in checkpoints.items():
         reports = []
@@ -260,11 +293,14 @@ def run_demo(
             if k == 0:
                 first_models[name], preds[name] = model, pred
         summary[name] = mean_spread(reports) if len(reports) > 1 else reports[0]
-    blocks, block_note = bootstrap_blocks([s.meta for s in samples], block)
-    paired = paired_comparison(per_sample, blocks, block, n_boot, excluded=excluded)
-    baselines = score_baselines(samples, cfg, targets, mlp_checkpoint=ego_mlp) if with_baselines else {}
-    rows = {**summary, **{rep["baseline"]: rep for rep in baselines.values()}}  # the ego-status rows below the models
-    reader = score_map_reader(samples, cfg) if with_baselines and all(s.inputs.raster.size for s in samples[:1]) else None
+    return summary, first_models, preds, per_sample, excluded
+
+
+def _summary_markdown(data: str, rows: dict, reader: Optional[dict], paired: list, bootstrap: tuple, analyses: Optional[dict]) -> str:
+    """The demo's tables: planning per subset and protocol, perception, motion, calibration, the
+    paired difference (``bootstrap`` = block, draws, blocks note) and, given ``analyses``, the
+    ground-truth-perception selection."""
+    block, n_boot, block_note = bootstrap
     tables = []
     for subset in ("all", "turning", "straight"):
         tables.append(f"### {data}, {subset} samples\n\n" + comparison_table(rows, "stp3", subset))
@@ -285,28 +321,9 @@ def run_demo(
             f"### {data}, paired difference, UncAD − baseline (stp3 Avg, block bootstrap)\n\n"
             + paired_table(paired, block, n_boot, block_note)
         )
-    analyses = (
-        {name: oracle_selection(model, samples, oracle_scale, cfg.batch_size) for name, model in first_models.items()} if oracle else {}
-    )
-    if oracle:
+    if analyses is not None:
         tables.append(oracle_markdown(analyses, data, level=3).rstrip())
-    md = "\n\n".join(tables)
-    seeds = {n: len(p) for n, p in checkpoints.items()}
-    sel = f"; {selection_label(selection)} (every model)" if selection and selection_label(selection) else ""
-    md = f"# uncad demo: baseline vs UncAD on {data}\n\nseeds per model: {seeds}; perception: {perception}{sel}\n\n" + md + "\n"
-    (out / "summary.md").write_text(md)
-    if baselines:
-        summary["baselines"] = baselines
-    if reader:
-        summary["map_reader"] = reader
-    summary["paired"] = paired
-    if oracle:
-        summary["oracle"] = analyses
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    figs = write_figures(first_models, samples, pick_figure_samples(preds, samples, figures), out) if figures else []
-    print(md)
-    print(f"wrote {out / 'summary.md'}, {len(figs)} figures in {out}")
-    return summary
+    return "\n\n".join(tables)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
