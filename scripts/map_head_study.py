@@ -37,7 +37,7 @@ from torch.utils.data import DataLoader, RandomSampler
 from uncad.batch import collate
 from uncad.config import load_config
 from uncad.data.sources import build_train_set, collate_fn_of
-from uncad.eval import evaluate, load_data, map_quality, predict
+from uncad.eval import evaluate_planner, load_data, map_quality, predict
 from uncad.model.anchors import kmeans
 from uncad.model.layers import inverse_sigmoid
 from uncad.model.registry import create_model
@@ -76,7 +76,7 @@ def kmeans_query_anchors(model, samples) -> None:
 
 def _report(model, val, step: int, t0: float) -> dict:
     model.eval()
-    rep = evaluate(model, val)
+    rep = evaluate_planner(model, val)
     out = {
         "step": step,
         "minutes": round((time.time() - t0) / 60, 2),

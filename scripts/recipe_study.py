@@ -29,7 +29,7 @@ from torch.utils.data import DataLoader, RandomSampler
 
 from uncad.config import load_config
 from uncad.data.sources import build_train_set, collate_fn_of
-from uncad.eval import evaluate, load_data
+from uncad.eval import evaluate_planner, load_data
 from uncad.model.registry import create_model
 from uncad.train import TrainConfig, _init_anchors, lr_factor
 
@@ -66,7 +66,7 @@ def detection_at_2m(model, samples, score_min: float, bs: int = 32) -> dict:
 
 def report(model, val, step: int, cpu_min: float) -> dict:
     model.eval()
-    rep = evaluate(model, val)
+    rep = evaluate_planner(model, val)
     sel = model.selection_config()
     out = {"step": step, "cpu_minutes": round(cpu_min, 2), "map_ap": rep["map_ap"]["mean_ap"], "ap_class": rep["map_ap"]["ap_class"]}
     if rep.get("calibration"):

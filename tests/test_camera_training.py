@@ -107,7 +107,7 @@ def test_train_writes_a_checkpoint_and_eval_reports_on_it(converted, tmp_path, m
 
 
 def test_eval_reads_the_images_and_an_explicit_dataroot_overrides_the_recorded_one(converted, tmp_path, one_thread):
-    from uncad.eval import evaluate, predict
+    from uncad.eval import evaluate_planner, predict
 
     root, out = converted
     planner = build_model("vad_uncad_cam_toy").eval()
@@ -120,7 +120,7 @@ def test_eval_reads_the_images_and_an_explicit_dataroot_overrides_the_recorded_o
     assert dark.dataroot == dark_root and len(dark) == len(real) == NUM_SAMPLES
     a, b = predict(planner, real.subset(range(4))), predict(planner, dark.subset(range(4)))
     assert not np.allclose(a.map_points, b.map_points)  # the encoder saw different pictures
-    assert evaluate(planner, real.subset(range(4)))["num_samples"] == 4
+    assert evaluate_planner(planner, real.subset(range(4)))["num_samples"] == 4
 
 
 def test_bad_camera_specs_are_one_line_errors(converted, tmp_path):

@@ -203,7 +203,7 @@ def test_agent_motion_fields_give_a_motion_section_in_either_frame(tmp_path):
     assert a["velocity_error"] == pytest.approx(0.5) and a["cv_gt_velocity_fde"] == pytest.approx(0.0, abs=1e-6)
     for k, v in a.items():
         assert mots[1]["all"][k] == pytest.approx(v, abs=1e-9), k
-    ev.write_report(ev.evaluate_predictions(ev.load_predictions(ego), [sample]), tmp_path / "o")
+    ev.write_evaluation(ev.evaluate_predictions(ev.load_predictions(ego), [sample]), tmp_path / "o")
     assert "## Agent motion" in (tmp_path / "o" / "metrics.md").read_text()
     no_vel = write(
         tmp_path, "novel.npz", sample_id=np.array(["s0"]), plan=plans()[:1], **{k: v for k, v in agents.items() if k != "agent_velocity"}

@@ -1,7 +1,7 @@
 """``uncad.oracle``: selection with ground-truth perception. Hand-built scenes with known answers
 (a GT boundary or agent on candidate 0's path, masked-out elements, future steps without GT),
 the planner only ever seeing its InputBatch, and the shipped ``vad_uncad`` on a few real-val
-samples against ``uncad.eval.evaluate``."""
+samples against ``uncad.eval.evaluate_planner``."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from uncad.batch import InputBatch, collate
 from uncad.cli import main
 from uncad.demo import repo_root
 from uncad.errors import ConfigError
-from uncad.eval import TABLE_METRICS, EvalConfig, evaluate, load_data, load_planner
+from uncad.eval import TABLE_METRICS, EvalConfig, evaluate_planner, load_data, load_planner
 from uncad.model.registry import create_model
 from uncad.oracle import ORACLE_LOGIT, PARK_DISTANCE, oracle_agents, oracle_map, oracle_markdown, oracle_selection
 from uncad.predictions import MapPrediction, PlanCandidates
@@ -197,7 +197,7 @@ def test_a_deterministic_map_head_runs_the_predicted_map_row_without_the_uncerta
 def test_shipped_vad_uncad_on_real_val_matches_evaluate(real_samples):
     model, _ = load_planner(repo_root() / "checkpoints" / "vad_uncad")
     res = oracle_selection(model, real_samples, batch_size=4)
-    rep = evaluate(model, real_samples, EvalConfig(batch_size=4))  # same batches: bit-identical forward passes
+    rep = evaluate_planner(model, real_samples, EvalConfig(batch_size=4))  # same batches: bit-identical forward passes
     assert res["applicable"] and res["num_samples"] == 8
     assert json.loads(json.dumps(res)) == res  # plain JSON
     for subset in ("all", "turning", "straight"):

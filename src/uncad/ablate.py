@@ -2,7 +2,7 @@
 
 Each row (:data:`ABLATION_ROWS`) is a checkpoint under ``--checkpoints`` (:func:`ablation_checkpoints`:
 ``vad_base``, ``vad_mue``, ``vad_uncad``) with the selection rule the row names (top score, CAS or
-UCAS), scored by :func:`uncad.eval.evaluate` on the same samples; ``ablation.json`` holds every
+UCAS), scored by :func:`uncad.eval.evaluate_planner` on the same samples; ``ablation.json`` holds every
 row's report and ``ablation.md`` the table of CR and DACR (stp3, Avg).
 """
 
@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from .data.sources import add_perception_argument, evaluation_perception, load_data
-from .eval import EvalConfig, checkpoint_states, evaluate, load_planner
+from .eval import EvalConfig, checkpoint_states, evaluate_planner, load_planner
 from .metrics.report import PROTOCOL_NOTES, fmt_scaled
 from .outputs import prepare_out
 from .selection import add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
@@ -65,7 +65,7 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
                 f"got mue={model.config.mue}, ugpnp={model.config.ugpnp}"
             )
         apply_selection(model, dataclasses.replace(selection, rule="ucas" if ucas else "cas" if cas else "top"))
-        rep = evaluate(model, samples, EvalConfig(batch_size=args.batch_size, seed=args.seed))
+        rep = evaluate_planner(model, samples, EvalConfig(batch_size=args.batch_size, seed=args.seed))
         rep["selection"].update(selection_record(model))
         rows[f"ID-{i}"] = rep
         agg = rep["planning"]["stp3"]["all"]

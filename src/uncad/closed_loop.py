@@ -16,7 +16,7 @@ over the library:
     uncad.viz_closed_loop    rollout_figure (draws the metrics row it is given), comparison_figure
 
 This module keeps :func:`evaluate_closed_loop` (a split's rollouts, metrics rows and figures),
-:func:`report_markdown` and the CLI, and re-exports the names above so that
+:func:`closed_loop_markdown` and the CLI, and re-exports the names above so that
 ``from uncad.closed_loop import simulate, scene_metrics, ...`` keeps working; ``aggregate`` is
 :func:`uncad.metrics.closed_loop.aggregate_closed_loop` under its old name (not to be confused
 with :func:`uncad.metrics.aggregate`, the open-loop protocols).
@@ -179,7 +179,7 @@ def _md_table(first: str, rows: Sequence[tuple[str, dict]]) -> list[str]:
     return lines + [f"| {name} | " + " | ".join(_fmt(r.get(c)) for c in _MD_COLS) + " |" for name, r in rows]
 
 
-def report_markdown(report: dict, title: str) -> str:
+def closed_loop_markdown(report: dict, title: str) -> str:
     """The per-scene (per-rollout, with a perturbed-start benchmark) table and the aggregate row
     as markdown; with a benchmark also the means per perturbation and per scene."""
     bench = report.get("benchmark")
@@ -236,7 +236,7 @@ def _policy(checkpoint: str, selection: SelectionConfig) -> tuple[Policy, Option
 def _write_report(out: Path, report: dict, title: str) -> str:
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(report, indent=1, default=str))
-    md = report_markdown(report, title)
+    md = closed_loop_markdown(report, title)
     (out / "report.md").write_text(md)
     return md
 
@@ -422,7 +422,7 @@ __all__ = [
     "benchmark_starts",
     "paired_closed_loop",
     "evaluate_closed_loop",
-    "report_markdown",
+    "closed_loop_markdown",
     "paired_markdown",
     "METRIC_COLUMNS",
     "register",

@@ -1,6 +1,6 @@
 """``uncad eval``: the paper's tables from a checkpoint and a data split.
 
-``evaluate(planner, samples)`` runs the planner batched, selects one trajectory per sample
+``evaluate_planner(planner, samples)`` runs the planner batched, selects one trajectory per sample
 (UCAS, CAS or the top score: the checkpoint's selection, changed by ``--selection``, see
 :mod:`uncad.selection`) and scores it:
 
@@ -296,7 +296,7 @@ def motion_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalC
     return {"motion": res.to_dict()}
 
 
-def evaluate(planner: torch.nn.Module, samples: Sequence, cfg: EvalConfig = EvalConfig(), device: str = "cpu") -> dict:
+def evaluate_planner(planner: torch.nn.Module, samples: Sequence, cfg: EvalConfig = EvalConfig(), device: str = "cpu") -> dict:
     """Run ``planner`` on ``samples`` and score it: the report dict (module docstring)."""
     t0 = time.perf_counter()
     pred = predict(planner, samples, cfg.batch_size, device)
@@ -545,7 +545,7 @@ __all__ = [
     "EvalConfig",
     "Predictions",
     "predict",
-    "evaluate",
+    "evaluate_planner",
     "planning_results",
     "planning_tables",
     "comparison_table",

@@ -329,7 +329,7 @@ def evaluate_predictions(
     return Evaluation(report, aggs, results, cal)
 
 
-def write_report(evaluation: Evaluation, out: str | Path) -> list[Path]:
+def write_evaluation(evaluation: Evaluation, out: str | Path) -> list[Path]:
     """Write ``metrics.json`` and ``metrics.md`` (and ``reliability.png`` with calibration)."""
     report = evaluation.report
     out = Path(out)
@@ -373,7 +373,7 @@ def run(args: argparse.Namespace, loader: Callable[[str], list] | None = None) -
     perception = evaluation_perception(getattr(args, "perception", "clear"))  # no checkpoint here: the default geometry
     samples = (loader or _load_samples)(args.data, **({"perception": perception} if perception != PerceptionConfig() else {}))
     evaluation = evaluate_predictions(pred, samples, args.protocol, args.metrics, args.allow_missing)
-    written = write_report(evaluation, args.out)
+    written = write_evaluation(evaluation, args.out)
     print(format_table(evaluation.aggregates, markdown=False))
     print("wrote " + ", ".join(str(p) for p in written))
     return 0

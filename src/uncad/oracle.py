@@ -3,7 +3,7 @@
 UCAS (:mod:`uncad.select`) picks one of the planner's candidate trajectories using the
 planner's own predicted map and agents. When it fails to beat the top-scored plan, two causes
 are possible: the selection rule itself, or the perception it is fed. This module separates
-them: the planner runs exactly as in :func:`uncad.eval.evaluate` (it only ever receives the
+them: the planner runs exactly as in :func:`uncad.eval.evaluate_planner` (it only ever receives the
 :class:`~uncad.batch.InputBatch`; ``require_inputs`` refuses anything else, so ground truth
 cannot enter it), and *afterwards* the same candidates are selected again by UCAS with the
 ground-truth map and/or agents of :class:`~uncad.batch.TargetBatch` in place of the
