@@ -4,6 +4,7 @@ are not. Hand-built rasters, and every GT agent of the shipped real data."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -21,7 +22,7 @@ from test_recipe import _scene
 
 
 def _pixel(x: float, y: float) -> tuple[int, int]:
-    r, c = ego_to_raster(torch.tensor([x, y]).numpy(), PerceptionConfig())
+    r, c = ego_to_raster(np.array([x, y]), PerceptionConfig())
     return int(round(r)), int(round(c))
 
 
@@ -94,8 +95,9 @@ def test_gate_acts_in_eval_mode_only_and_needs_the_raster():
     raw = m(inputs).agents.logits
     m.eval()
     with torch.no_grad():
-        gated = m(inputs).agents.logits
-        gate = contradicted(inputs.raster, m(inputs).agents.boxes)
+        out = m(inputs)
+    gated = out.agents.logits
+    gate = contradicted(inputs.raster, out.agents.boxes)
     assert gate.any()  # an untrained head's queries stand in the scene's free space
     assert torch.allclose(gated, raw.detach() - SUPPRESS * gate[..., None].float(), atol=1e-4)
     assert PlannerConfig().agent_free_space_gate is False

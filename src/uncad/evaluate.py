@@ -220,9 +220,9 @@ def save_predictions(pred, path: str | Path) -> Path:
         "candidate_logits": pred.candidate_logits,
         "agent_boxes": pred.agent_boxes,
         "agent_scores": pred.agent_scores,
-        "agent_motion": getattr(pred, "agent_motion", None),
-        "agent_motion_logits": getattr(pred, "agent_motion_logits", None),
-        "agent_velocity": getattr(pred, "agent_velocity", None),
+        "agent_motion": pred.agent_motion,
+        "agent_motion_logits": pred.agent_motion_logits,
+        "agent_velocity": pred.agent_velocity,
     }
     fields.update({k: v for k, v in optional.items() if v is not None})
     if pred.agent_boxes is not None:

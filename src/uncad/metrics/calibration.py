@@ -27,7 +27,7 @@ from scipy.optimize import linear_sum_assignment
 
 from ..errors import ContractError
 from ..scene import MapClass
-from .results import RATE
+from .results import RATE, json_float
 
 
 @dataclass(frozen=True)
@@ -135,12 +135,11 @@ class CalibrationResult:
     num_points: dict
 
     def to_dict(self) -> dict:
-        f = lambda v: None if not np.isfinite(v) else float(v)  # noqa: E731 - JSON has no NaN
         return {
             "units": {"nll": "nats per coordinate", "coverage": RATE, "reliability": "m"},
-            "nll": {c: f(v) for c, v in self.nll.items()},
+            "nll": {c: json_float(v) for c, v in self.nll.items()},
             "coverage": {
-                c: {str(k): {"empirical": f(e), "nominal": float(n)} for k, (e, n) in d.items()} for c, d in self.coverage.items()
+                c: {str(k): {"empirical": json_float(e), "nominal": float(n)} for k, (e, n) in d.items()} for c, d in self.coverage.items()
             },
             "reliability": [
                 dict(zip(("b_lo", "b_hi", "mean_b", "mean_abs_err", "count"), (float(a), float(b), float(m), float(e), int(n))))

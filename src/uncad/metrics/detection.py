@@ -40,7 +40,7 @@ import numpy as np
 from ..errors import ContractError
 from ..scene import AgentClass
 from ..sim.perception import Channel, PerceptionConfig, ego_to_raster, raster_to_ego
-from .results import RATE
+from .results import RATE, json_float
 
 
 @dataclass(frozen=True)
@@ -93,16 +93,15 @@ class DetectionResult:
     config: DetectionConfig
 
     def to_dict(self) -> dict:
-        f = lambda v: None if v is None or not np.isfinite(v) else float(v)  # noqa: E731 - JSON has no NaN
         c = self.config
         return {
             "unit": RATE,
-            "recall_2m": f(self.recall_2m),
-            "recall_2m_all": f(self.recall_2m_all),
-            "precision_2m": f(self.precision_2m),
-            "mean_ap": f(self.mean_ap),
-            "ap_class": {k: f(v) for k, v in self.ap_class.items()},
-            "ap": {k: {str(t): f(v) for t, v in d.items()} for k, d in self.ap.items()},
+            "recall_2m": json_float(self.recall_2m),
+            "recall_2m_all": json_float(self.recall_2m_all),
+            "precision_2m": json_float(self.precision_2m),
+            "mean_ap": json_float(self.mean_ap),
+            "ap_class": {k: json_float(v) for k, v in self.ap_class.items()},
+            "ap": {k: {str(t): json_float(v) for t, v in d.items()} for k, d in self.ap.items()},
             "num_gt": self.num_gt,
             "num_gt_visible": self.num_gt_visible,
             "num_gt_class": dict(self.num_gt_class),

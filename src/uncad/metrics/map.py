@@ -24,7 +24,7 @@ import numpy as np
 
 from ..errors import ContractError
 from ..scene import MapClass
-from .results import RATE
+from .results import RATE, json_float
 
 
 @dataclass(frozen=True)
@@ -95,12 +95,11 @@ class MapAPResult:
     num_gt: dict
 
     def to_dict(self) -> dict:
-        f = lambda v: None if not np.isfinite(v) else float(v)  # noqa: E731 - JSON has no NaN
         return {
             "unit": RATE,  # every AP is a fraction (0-1)
-            "ap": {c: {str(t): f(v) for t, v in d.items()} for c, d in self.ap.items()},
-            "ap_class": {c: f(v) for c, v in self.ap_class.items()},
-            "mean_ap": f(self.mean_ap),
+            "ap": {c: {str(t): json_float(v) for t, v in d.items()} for c, d in self.ap.items()},
+            "ap_class": {c: json_float(v) for c, v in self.ap_class.items()},
+            "mean_ap": json_float(self.mean_ap),
             "num_gt": dict(self.num_gt),
         }
 

@@ -59,7 +59,7 @@ import numpy as np
 from ..errors import ContractError
 from ..scene import STEP_SECONDS
 from .detection import DetectionConfig, threshold_match
-from .results import RATE
+from .results import RATE, json_float
 
 REFERENCES = {
     "static": "every agent stands still (zero displacement)",
@@ -106,8 +106,7 @@ class MotionSplit:
     velocity_error: float
 
     def to_dict(self) -> dict:
-        f = lambda v: None if v is None or not np.isfinite(v) else float(v)  # noqa: E731 - JSON has no NaN
-        return {k.name: (self.num_agents if k.name == "num_agents" else f(getattr(self, k.name))) for k in fields(self)}
+        return {k.name: (self.num_agents if k.name == "num_agents" else json_float(getattr(self, k.name))) for k in fields(self)}
 
 
 @dataclass(frozen=True)

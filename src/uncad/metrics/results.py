@@ -27,6 +27,12 @@ from ..scene import check_array
 RATE = "fraction"
 
 
+def json_float(v) -> float | None:
+    """``v`` as a JSON number: a float, or None where it is None, NaN or infinite (JSON has no NaN).
+    The one rule every metrics ``to_dict`` writes its values with."""
+    return None if v is None or not np.isfinite(v) else float(v)
+
+
 class Protocol(str, Enum):
     """How per-step values become table columns."""
 
