@@ -85,7 +85,7 @@ class LaneCentrePolicy:
         for c in contexts:
             x = c.pose[0] + self.speed * 0.5 * np.arange(1, 7)
             out.append(world_to_local(np.stack([x, np.full(6, LANE_Y)], -1), c.pose[:2], float(c.pose[2])))
-        return cl.PlanStep(traj=np.stack(out).astype(np.float32))
+        return cl.PlannerOutput(traj=np.stack(out).astype(np.float32))
 
 
 class StraightPolicy:
@@ -100,7 +100,7 @@ class StraightPolicy:
             v = c.speed if self.speed is None else self.speed
             s = v * 0.5 * np.arange(1, 7)
             out.append(np.stack([s, self.lateral * (np.arange(1, 7) / 6) ** 2], -1))
-        return cl.PlanStep(traj=np.stack(out).astype(np.float32))
+        return cl.PlannerOutput(traj=np.stack(out).astype(np.float32))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -188,7 +188,9 @@ def test_plans_that_turn_back_are_cut_and_the_car_stops_instead_of_reversing():
 
     class Backwards:  # a stopped expert the ego overshoots: the plan points behind it
         def __call__(self, inputs, contexts):
-            return cl.PlanStep(traj=np.tile(np.linspace(-0.5, -3.0, 6)[:, None] * [1.0, 0.0], (len(contexts), 1, 1)).astype(np.float32))
+            return cl.PlannerOutput(
+                traj=np.tile(np.linspace(-0.5, -3.0, 6)[:, None] * [1.0, 0.0], (len(contexts), 1, 1)).astype(np.float32)
+            )
 
     roll = cl.simulate(road_scene(frames=60), Backwards())
     assert roll.ego[-1, 3] == 0.0 and roll.ego[:, 3].max() <= 10.0 + 1e-9  # it brakes, never speeds up

@@ -40,7 +40,7 @@ class DriftPolicy:
     def __call__(self, inputs, contexts):
         traj = self.base(inputs, contexts).traj.copy()
         traj[..., 1] += self.lateral * np.arange(1, traj.shape[-2] + 1, dtype=np.float32) / traj.shape[-2]
-        return cl.PlanStep(traj=traj)
+        return cl.PlannerOutput(traj=traj)
 
 
 # name -> (policy, config): together they reach every term (TTC violations, an at-fault

@@ -97,24 +97,20 @@ class EgoMLPBaseline(EgoStatusBaseline):
 
 
 def baseline_predictions(baseline: EgoStatusBaseline, samples: Sequence):
-    """:class:`uncad.eval.Predictions` of ``baseline`` on ``samples``: the plan is both the
-    selected and the top-scored one; no map, no detections, no selection flags."""
-    from .eval import Predictions
+    """:class:`uncad.planner_output.PlannerOutput` of ``baseline`` on ``samples``: the plan is
+    both the selected and the top-scored one; no map, no detections, no selection flags."""
+    from .planner_output import PlannerOutput
 
     hist = np.stack([np.asarray(s.inputs.ego_history) for s in samples])
     command = np.array([int(s.inputs.command) for s in samples], np.int64)
     traj = baseline.plan(hist, command)
     n = len(samples)
-    return Predictions(
+    return PlannerOutput(
         traj=traj,
         top=traj,
         command=command,
         selected=np.zeros(n, np.int64),
         changed=np.zeros(n, bool),
-        map_points=None,
-        map_scores=None,
-        map_scale=None,
-        flags={},
         sample_ids=[s.meta.sample_id for s in samples],
     )
 

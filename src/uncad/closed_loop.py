@@ -5,7 +5,7 @@ over the library:
     uncad.sim.vehicle        VehicleConfig, ControllerConfig, bicycle_step, actuate, forward_plan,
                              tracking_command, ego_footprint: the ego car and its controller
     uncad.sim.agents         ReactiveConfig, ReactiveAgents, idm_desired_gap, idm_accel: the other road users
-    uncad.sim.rollout        ClosedLoopConfig, PlanStep, PolicyContext, Policy, PlannerPolicy,
+    uncad.sim.rollout        ClosedLoopConfig, PlannerOutput, PolicyContext, Policy, PlannerPolicy,
                              LogReplayPolicy, Rollout, simulate, simulate_many: the rollout
     uncad.metrics.closed_loop  MetricConfig, METRIC_COLUMNS, one function per term (no_collision,
                              drivable_compliance, ego_progress, time_to_collision, comfort),
@@ -50,7 +50,7 @@ from .sim.rollout import (
     ClosedLoopConfig,
     LogReplayPolicy,
     PlannerPolicy,
-    PlanStep,
+    PlannerOutput,
     Policy,
     PolicyContext,
     Rollout,
@@ -150,7 +150,7 @@ def _group(rows: Sequence[dict], key) -> dict:
 
 def _override_rate(roll: Rollout) -> Optional[float]:
     """Share of plan steps where the selection overrode the top-scored plan (None: no record)."""
-    flags = [bool(st.overridden[0]) for st in roll.steps if st.overridden is not None]
+    flags = [bool(st.changed[0]) for st in roll.steps if st.changed is not None]
     return float(np.mean(flags)) if flags else None
 
 
@@ -401,7 +401,7 @@ __all__ = [
     "world_to_local_batched",
     "idm_accel",
     "idm_desired_gap",
-    "PlanStep",
+    "PlannerOutput",
     "PolicyContext",
     "Policy",
     "PlannerPolicy",

@@ -65,6 +65,7 @@ from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
 from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import finish_out, prepare_out, safe_filename
+from .planner_output import planner_output
 from .selection import SelectionConfig, add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
 
 DEMO_MODELS = ("vad_base", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
@@ -136,17 +137,14 @@ def pick_figure_samples(preds: dict, samples: Sequence, count: int) -> list[int]
 @torch.no_grad()
 def write_figures(models: dict, samples: Sequence, indices: Sequence[int], out: Path) -> list[Path]:
     """One PNG per picked sample: every model's panel side by side (Fig. 4-5 style)."""
-    from .viz_figures import comparison_figure, panels_from_output
+    from .viz_figures import comparison_figure
 
     chosen = [samples[i] for i in indices]
     inputs, _ = collate(chosen)
-    per_model = {}
-    for name, model in models.items():
-        out_ = model(inputs)
-        per_model[name] = panels_from_output(name, out_, model.select(out_, inputs.command), inputs.command)
+    per_model = {name: planner_output(model, inputs) for name, model in models.items()}
     paths = []
     for j, s in enumerate(chosen):
-        panels = [per_model[name][j] for name in models]
+        panels = [(name, per_model[name].take([j])) for name in models]
         paths.append(comparison_figure(s, panels, out / safe_filename(f"fig_{j:02d}_{s.meta.sample_id}.png")))
     return paths
 

@@ -56,6 +56,7 @@ from .metrics.results import Aggregate, Protocol
 from .metrics.tables import format_table
 from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import prepare_out
+from .planner_output import PlannerOutput, planner_output
 from .scene import Command
 from .selection import add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
 
@@ -83,114 +84,20 @@ class EvalConfig:
             raise ConfigError(f"--batch-size: expected an integer >= 1, got {self.batch_size!r}")
 
 
-@dataclass(frozen=True)
-class Predictions:
-    """What a planner produced on N samples (numpy, metres, ego frame).
-
-    traj [N, T, 2] selected plan; top [N, T, 2] the top-scored plan of the command (before any
-    rescoring); command [N]; selected [N] candidate index; changed [N] bool: selection differs
-    from the top score; map_points [N, M, P, 2], map_scores [N, M, 3], map_scale [N, M, P, 2]
-    or None (deterministic map head); flags: per-sample share of candidates that selection
-    flagged as uncertain (``unc``), near/crossing a boundary (``boundary``) or hitting an agent
-    (``agent``), each [N]; sample_ids list of N.
-
-    All candidates and the detections (None for planners without them, e.g. the ego-status
-    baselines of :mod:`uncad.baselines`): candidates [N, 3, K, T, 2] and candidate_logits
-    [N, 3, K] (per command); agent_boxes [N, A, 5] (x, y, yaw, length, width) and agent_scores
-    [N, A, C] class probabilities; agent_motion [N, A, K, T, 2] their motion modes (absolute
-    future centres) with agent_motion_logits [N, A, K]; agent_velocity [N, A, 2] m/s, None for a
-    head without velocity; agent_score_threshold / agent_score_inclusive: the agent score
-    threshold of the planner's selection (what the detection and motion metrics count at).
-    map_points / map_scores None: no map output (no map metrics).
-    """
-
-    traj: np.ndarray
-    top: np.ndarray
-    command: np.ndarray
-    selected: np.ndarray
-    changed: np.ndarray
-    map_points: Optional[np.ndarray]
-    map_scores: Optional[np.ndarray]
-    map_scale: Optional[np.ndarray]
-    flags: dict
-    sample_ids: list
-    candidates: Optional[np.ndarray] = None
-    candidate_logits: Optional[np.ndarray] = None
-    agent_boxes: Optional[np.ndarray] = None
-    agent_scores: Optional[np.ndarray] = None
-    agent_motion: Optional[np.ndarray] = None
-    agent_motion_logits: Optional[np.ndarray] = None
-    agent_velocity: Optional[np.ndarray] = None
-    agent_score_threshold: float = 0.4
-    agent_score_inclusive: bool = False
-
-
 @torch.no_grad()
-def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, device: str | torch.device = "cpu") -> Predictions:
+def predict(planner: torch.nn.Module, samples: Sequence, batch_size: int = 16, device: str | torch.device = "cpu") -> PlannerOutput:
     """Run ``planner`` over ``samples`` in batches and select one trajectory per sample."""
     planner.eval()
-    keys = (
-        "traj",
-        "top",
-        "command",
-        "selected",
-        "changed",
-        "map_points",
-        "map_scores",
-        "map_scale",
-        "candidates",
-        "candidate_logits",
-        "agent_boxes",
-        "agent_scores",
-        "agent_motion",
-        "agent_motion_logits",
-        "agent_velocity",
-    )
-    parts: dict[str, list] = {k: [] for k in keys}
-    flags: dict[str, list] = {"unc": [], "boundary": [], "agent": []}
-    ids: list = []
+    parts = []
     for start in range(0, len(samples), batch_size):
-        inputs, _ = collate_fn_of(samples)(samples[start : start + batch_size])
-        inputs = inputs.to(device)
-        out = planner(inputs)
-        sel = planner.select(out, inputs.command)
-        cand, logits = out.plan.for_command(inputs.command)
-        top_idx = logits.argmax(-1)
-        top = cand[torch.arange(len(top_idx)), top_idx]
-        parts["traj"].append(sel.traj.float().cpu().numpy())
-        parts["top"].append(top.float().cpu().numpy())
-        parts["command"].append(inputs.command.cpu().numpy())
-        parts["selected"].append(sel.index.cpu().numpy())
-        parts["changed"].append((sel.index != top_idx).cpu().numpy())
-        parts["map_points"].append(out.map.points.float().cpu().numpy())
-        parts["map_scores"].append(out.map.scores.float().cpu().numpy())
-        if out.map.scale is not None:
-            parts["map_scale"].append(out.map.scale.float().cpu().numpy())
-        parts["candidates"].append(out.plan.traj.float().cpu().numpy())
-        parts["candidate_logits"].append(out.plan.logits.float().cpu().numpy())
-        parts["agent_boxes"].append(out.agents.boxes.float().cpu().numpy())
-        parts["agent_scores"].append(out.agents.logits.float().sigmoid().cpu().numpy())
-        parts["agent_motion"].append(out.agents.motion.float().cpu().numpy())
-        parts["agent_motion_logits"].append(out.agents.motion_logits.float().cpu().numpy())
-        if getattr(out.agents, "velocity", None) is not None:
-            parts["agent_velocity"].append(out.agents.velocity.float().cpu().numpy())
-        if hasattr(sel, "unc_flag"):  # a UCAS Selection carries its per-candidate terms
-            flags["unc"].append(sel.unc_flag.float().mean(-1).cpu().numpy())
-            flags["boundary"].append(sel.bd_steps.any(-1).float().mean(-1).cpu().numpy())
-            flags["agent"].append((sel.agent_hits > 0).float().mean(-1).cpu().numpy())
-        ids.extend(s.meta.sample_id for s in samples[start : start + batch_size])
-    arrays = {k: (np.concatenate(v) if v else None) for k, v in parts.items()}
-    sel_cfg = planner.selection_config() if hasattr(planner, "selection_config") else None
-    thr = (
-        {}
-        if sel_cfg is None
-        else {"agent_score_threshold": float(sel_cfg.agent_score_min), "agent_score_inclusive": bool(sel_cfg.agent_score_inclusive)}
-    )
-    return Predictions(**arrays, flags={k: np.concatenate(v) for k, v in flags.items() if v}, sample_ids=ids, **thr)
+        chunk = samples[start : start + batch_size]
+        inputs, _ = collate_fn_of(samples)(chunk)
+        parts.append(planner_output(planner, inputs.to(device), [s.meta.sample_id for s in chunk]))
+    return PlannerOutput.concat(parts)
 
 
 def score(
-    pred: Predictions,
+    pred: PlannerOutput,
     samples: Sequence,
     cfg: EvalConfig = EvalConfig(),
     targets: Optional[PlanningTargets] = None,
@@ -225,7 +132,7 @@ def score(
     return report
 
 
-def selection_effect(pred: Predictions, targets: PlanningTargets, command_all: np.ndarray, cfg: EvalConfig = EvalConfig()) -> dict:
+def selection_effect(pred: PlannerOutput, targets: PlanningTargets, command_all: np.ndarray, cfg: EvalConfig = EvalConfig()) -> dict:
     """How selection changed the outcome: share of samples whose plan it changed, the stp3
     Table 1 metrics of the top-scored plan (no rescoring) to compare with the selected one, and
     the mean share of candidates each check flagged."""
@@ -237,7 +144,7 @@ def selection_effect(pred: Predictions, targets: PlanningTargets, command_all: n
     }
 
 
-def map_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig()) -> dict:
+def map_quality(pred: PlannerOutput, samples: Sequence, cfg: EvalConfig = EvalConfig()) -> dict:
     """Chamfer map AP of the predicted map and, for a Laplace head, the calibration of b
     (``{"not_scored": {"map": reason}}`` for a planner without a map output)."""
     if pred.map_points is None:
@@ -251,7 +158,7 @@ def map_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConf
     return out
 
 
-def detection_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig()) -> dict:
+def detection_quality(pred: PlannerOutput, samples: Sequence, cfg: EvalConfig = EvalConfig()) -> dict:
     """``{"detection": ...}``: recall / precision at 2 m and centre-distance mAP of the planner's
     agent detections (:mod:`uncad.metrics.detection`), counted at the planner's own agent score
     threshold (``pred.agent_score_threshold``); ``{"not_scored": {"detection": reason}}`` for a
@@ -268,14 +175,14 @@ def detection_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = Ev
     return {"detection": res}
 
 
-def _planner_detection_config(pred: Predictions, cfg: EvalConfig) -> DetectionConfig:
+def _planner_detection_config(pred: PlannerOutput, cfg: EvalConfig) -> DetectionConfig:
     """``cfg.detection`` at the planner's own agent score threshold."""
     return dataclasses.replace(
         cfg.detection, score_threshold=float(pred.agent_score_threshold), score_inclusive=bool(pred.agent_score_inclusive)
     )
 
 
-def motion_quality(pred: Predictions, samples: Sequence, cfg: EvalConfig = EvalConfig()) -> dict:
+def motion_quality(pred: PlannerOutput, samples: Sequence, cfg: EvalConfig = EvalConfig()) -> dict:
     """``{"motion": ...}``: ADE / FDE of the matched agents' motion modes beside the no-learning
     references on the same agents (:mod:`uncad.metrics.motion`), matched as the detection section
     (2 m, the planner's agent score threshold); ``{"not_scored": {"motion": reason}}`` for a planner
@@ -543,7 +450,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 __all__ = [
     "EvalConfig",
-    "Predictions",
+    "PlannerOutput",
     "predict",
     "evaluate_planner",
     "planning_results",

@@ -199,7 +199,7 @@ def load_predictions(path: str | Path) -> PredictionFile:
 
 
 def save_predictions(pred, path: str | Path) -> Path:
-    """Write :class:`uncad.eval.Predictions` as a prediction ``.npz`` (module doc; ego frame):
+    """Write :class:`uncad.planner_output.PlannerOutput` as a prediction ``.npz`` (module doc; ego frame):
     plan, map, agents (boxes, scores, motion modes, velocity) and every candidate, the arrays as
     the planner produced them (float32)."""
     path = Path(path)

@@ -171,7 +171,7 @@ def _draw_snapshots(axes, scene: Scene, rollout: Rollout, score_min: float) -> N
                             Ellipse((py, px), 2 * by, 2 * bx, fill=False, ec=MAP_COLORS[MapClass(int(cls[mi]))], lw=0.4, alpha=0.6)
                         )
         if step.agent_boxes is not None:
-            good = step.agent_scores[0] >= score_min
+            good = step.agent_max_scores()[0] >= score_min
             draw_boxes(ax, step.agent_boxes[0][good], color=palette.DETECTED, fill_alpha=0.25)
         v = rollout.agent_valid[:, j]
         if v.any():
@@ -182,7 +182,7 @@ def _draw_snapshots(axes, scene: Scene, rollout: Rollout, score_min: float) -> N
                 scene.agent_cls[v],
             )
         if step.candidates is not None:
-            for cand in step.candidates[0]:
+            for cand in step.command_candidates()[0]:
                 draw_trajectory(ax, cand, color=palette.CANDIDATE, lw=0.7, alpha=0.6, markersize=1)
         draw_trajectory(ax, to_ego(scene.ego_xy[f : f + 31]), color=palette.GT, ls="--", marker=None, lw=1.5)
         draw_trajectory(ax, to_ego(ego[j : j + 31, :2]), color=palette.EGO, marker=None, lw=2.0)

@@ -11,13 +11,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Sequence
 
 import numpy as np
 
-from .geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH
 from . import palette
+from .errors import ContractError
+from .geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH
 from .palette import MAP_COLORS
+from .planner_output import PlannerOutput
 from .scene import ROI_X, ROI_Y, Command, MapClass, Sample
 
 # The shared palette (uncad.palette), under the names this module always had.
@@ -38,25 +40,6 @@ class FigureConfig:
     panel_size: tuple = (3.2, 5.6)
 
 
-@dataclass(frozen=True)
-class Panel:
-    """One planner's view of one sample (numpy, metres, ego frame).
-
-    title; map_points [M, P, 2]; map_scores [M, 3]; map_scale [M, P, 2] or None (baseline);
-    candidates [N, T, 2] of the sample's command; selected [T, 2]; agent_boxes [A, 5] predicted
-    boxes with agent_scores [A] (max class score).
-    """
-
-    title: str
-    map_points: np.ndarray
-    map_scores: np.ndarray
-    map_scale: Optional[np.ndarray]
-    candidates: np.ndarray
-    selected: np.ndarray
-    agent_boxes: np.ndarray
-    agent_scores: np.ndarray
-
-
 def _uv(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Ego (x fwd, y left) -> plot (u right, v up): u = -y, v = x."""
     return -xy[..., 1], xy[..., 0]
@@ -69,29 +52,36 @@ def _box_outline(box: np.ndarray) -> np.ndarray:
     return local @ np.array([[c, s], [-s, c]]) + [x, y]
 
 
-def draw_panel(ax, sample: Sample, panel: Panel, cfg: FigureConfig = FigureConfig()) -> None:
-    """Draw one panel: GT map faint, predicted map with ellipses, agents, plans, ego car."""
+def draw_panel(ax, sample: Sample, output: PlannerOutput, title: str, cfg: FigureConfig = FigureConfig()) -> None:
+    """Draw one planner's view of ``sample`` (``output`` a batch of one, e.g.
+    ``PlannerOutput.take([i])``): GT map faint, predicted map with ellipses, agents, the
+    candidates of the sample's command, the selected plan, the ego car."""
     from matplotlib.patches import Ellipse, Polygon
+
+    if len(output) != 1:
+        raise ContractError(f"draw_panel: expected the PlannerOutput of one sample, got {len(output)}")
 
     tg = sample.targets
     for pts in tg.map_points:
         ax.plot(*_uv(pts), color=palette.GT_MAP, lw=2.5, zorder=1)
     for box in tg.agent_boxes:
         ax.plot(*_uv(_box_outline(box)), color=palette.GT_BOX, lw=0.8, zorder=2)
-    keep = panel.map_scores.max(-1) >= cfg.score_min
+    map_scores = output.map_scores[0] if output.map_scores is not None else np.zeros((0, 3))
+    map_scale = None if output.map_scale is None else output.map_scale[0]
+    keep = map_scores.max(-1) >= cfg.score_min
     for m in np.flatnonzero(keep):
-        cls = int(panel.map_scores[m].argmax())
-        pts = panel.map_points[m]
+        cls = int(map_scores[m].argmax())
+        pts = output.map_points[0, m]
         ax.plot(*_uv(pts), color=MAP_COLORS[cls], lw=1.0, zorder=3)
-        if panel.map_scale is not None and cls in cfg.ellipse_classes:
+        if map_scale is not None and cls in cfg.ellipse_classes:
             u, v = _uv(pts)
             for j in range(len(pts)):
                 # semi-axes b_y (drawn horizontally) and b_x (vertically): the UCAS ellipse
                 ax.add_patch(
                     Ellipse(
                         (u[j], v[j]),
-                        2 * panel.map_scale[m, j, 1],
-                        2 * panel.map_scale[m, j, 0],
+                        2 * map_scale[m, j, 1],
+                        2 * map_scale[m, j, 0],
                         fill=False,
                         ec=MAP_COLORS[cls],
                         lw=0.4,
@@ -99,15 +89,17 @@ def draw_panel(ax, sample: Sample, panel: Panel, cfg: FigureConfig = FigureConfi
                         zorder=3,
                     )
                 )
-    for box, score in zip(panel.agent_boxes, panel.agent_scores):
-        if score >= cfg.score_min:
-            ax.plot(*_uv(_box_outline(box)), color=palette.DETECTED, lw=0.9, zorder=4)
+    if output.agent_boxes is not None:
+        for box, score in zip(output.agent_boxes[0], output.agent_max_scores()[0]):
+            if score >= cfg.score_min:
+                ax.plot(*_uv(_box_outline(box)), color=palette.DETECTED, lw=0.9, zorder=4)
     origin = np.zeros((1, 2))
-    for cand in panel.candidates:
+    candidates = output.command_candidates()
+    for cand in candidates[0] if candidates is not None else ():
         ax.plot(*_uv(np.concatenate([origin, cand])), color=CANDIDATE_COLOR, lw=0.9, alpha=0.7, zorder=5)
     fut = tg.ego_future[tg.ego_future_mask]
     ax.plot(*_uv(np.concatenate([origin, fut])), color=GT_COLOR, lw=2.0, ls="--", zorder=6)
-    ax.plot(*_uv(np.concatenate([origin, panel.selected])), color=SELECTED_COLOR, lw=1.8, marker="o", ms=2, zorder=7)
+    ax.plot(*_uv(np.concatenate([origin, output.traj[0]])), color=SELECTED_COLOR, lw=1.8, marker="o", ms=2, zorder=7)
     ego = np.array([EGO_CENTER_OFFSET, 0.0, 0.0, EGO_LENGTH, EGO_WIDTH])
     ax.add_patch(Polygon(np.stack(_uv(_box_outline(ego)[:4]), -1), closed=True, fc=EGO_COLOR, ec="k", lw=0.5, zorder=8))
     (x0, x1), (y0, y1) = cfg.extent
@@ -116,13 +108,14 @@ def draw_panel(ax, sample: Sample, panel: Panel, cfg: FigureConfig = FigureConfi
     ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
-    ax.set_title(panel.title, fontsize=8)
+    ax.set_title(title, fontsize=8)
 
 
 def comparison_figure(
-    sample: Sample, panels: Sequence[Panel], path: str | Path, cfg: FigureConfig = FigureConfig(), note: str = ""
+    sample: Sample, panels: Sequence[tuple[str, PlannerOutput]], path: str | Path, cfg: FigureConfig = FigureConfig(), note: str = ""
 ) -> Path:
-    """Save one sample drawn by several planners side by side as a PNG at ``path``."""
+    """Save one sample drawn by several planners side by side as a PNG at ``path``: ``panels``
+    are (title, that planner's PlannerOutput of this sample, a batch of one)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -130,8 +123,8 @@ def comparison_figure(
 
     w, h = cfg.panel_size
     fig, axes = plt.subplots(1, len(panels), figsize=(w * len(panels), h), squeeze=False)
-    for ax, panel in zip(axes[0], panels):
-        draw_panel(ax, sample, panel, cfg)
+    for ax, (title, output) in zip(axes[0], panels):
+        draw_panel(ax, sample, output, title, cfg)
     from matplotlib.lines import Line2D
 
     legend = [
@@ -158,20 +151,4 @@ def comparison_figure(
     return path
 
 
-def panels_from_output(title: str, out, selection, command) -> list[Panel]:
-    """One :class:`Panel` per sample of a batched ``ModelOutput`` and its ``Selection``."""
-    cand, _ = out.plan.for_command(command)
-    scale = out.map.scale
-    n = out.plan.traj.shape[0]
-
-    def np_(t):
-        return t.detach().float().cpu().numpy()
-
-    pts, scores = np_(out.map.points), np_(out.map.scores)
-    sc = np_(scale) if scale is not None else None
-    boxes, ascore = np_(out.agents.boxes), np_(out.agents.logits.sigmoid().amax(-1))
-    cand, sel = np_(cand), np_(selection.traj)
-    return [Panel(title, pts[i], scores[i], None if sc is None else sc[i], cand[i], sel[i], boxes[i], ascore[i]) for i in range(n)]
-
-
-__all__ = ["FigureConfig", "Panel", "draw_panel", "comparison_figure", "panels_from_output"]
+__all__ = ["FigureConfig", "draw_panel", "comparison_figure"]

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import time
 import zlib
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Optional, Protocol, Sequence
 
 import numpy as np
@@ -39,6 +39,7 @@ from ..batch import InputBatch
 from ..errors import ConfigError, ContractError, DataError
 from ..geometry import local_to_world, world_to_local, wrap_angle
 from ..metrics.closed_loop import MetricConfig
+from ..planner_output import PlannerOutput, planner_output
 from ..scene import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, Scene, command_from_future
 from .agents import ReactiveAgents, ReactiveConfig
 from .perception import AGENT_CHANNEL_SECONDS, PerceptionConfig, SceneLayers, render_layers
@@ -81,28 +82,6 @@ class ClosedLoopConfig:
 
 
 @dataclass(frozen=True)
-class PlanStep:
-    """One policy decision for a batch of B (ego frame at the plan time, metres).
-
-    traj        [B, T, 2] the selected plan
-    candidates  [B, N, T, 2] the candidates of the command (None for scripted policies)
-    map_points / map_scale / map_scores  [B, M, P, 2] / [B, M, P, 2] or None / [B, M, 3]: the
-                planner's map (None for scripted policies), drawn in the rollout pictures
-    agent_boxes [B, A, 5] and agent_scores [B, A]: detected agents (None for scripted policies)
-    overridden  [B] bool: the selection (UCAS / CAS) chose another plan than the top-scored one
-    """
-
-    traj: np.ndarray
-    candidates: Optional[np.ndarray] = None
-    map_points: Optional[np.ndarray] = None
-    map_scale: Optional[np.ndarray] = None
-    map_scores: Optional[np.ndarray] = None
-    agent_boxes: Optional[np.ndarray] = None
-    agent_scores: Optional[np.ndarray] = None
-    overridden: Optional[np.ndarray] = None
-
-
-@dataclass(frozen=True)
 class PolicyContext:
     """What the simulator knows at a plan step. Learned planners must not use it; scripted
     reference policies (log replay, lane keeping in tests) read the world from it.
@@ -117,9 +96,11 @@ class PolicyContext:
 
 
 class Policy(Protocol):
-    """``policy(inputs, contexts) -> PlanStep``: a batch of B inputs and B contexts (one per scene)."""
+    """``policy(inputs, contexts) -> PlannerOutput``: a batch of B inputs and B contexts (one per
+    scene) in, one decision per scene out (ego frame at the plan time). Scripted policies fill
+    ``traj`` only; :class:`PlannerPolicy` fills every field."""
 
-    def __call__(self, inputs: InputBatch, contexts: Sequence[PolicyContext]) -> PlanStep: ...
+    def __call__(self, inputs: InputBatch, contexts: Sequence[PolicyContext]) -> PlannerOutput: ...
 
 
 class PlannerPolicy:
@@ -131,23 +112,8 @@ class PlannerPolicy:
         self.planner = planner.eval().to(device)
         self.device = torch.device(device)
 
-    @torch.no_grad()
-    def __call__(self, inputs: InputBatch, contexts: Sequence[PolicyContext]) -> PlanStep:
-        inputs = inputs.to(self.device)
-        out = self.planner(inputs)
-        sel = self.planner.select(out, inputs.command)
-        cand, logits = out.plan.for_command(inputs.command)
-        np_ = lambda t: t.detach().float().cpu().numpy()  # noqa: E731
-        return PlanStep(
-            traj=np_(sel.traj),
-            candidates=np_(cand),
-            map_points=np_(out.map.points),
-            map_scale=None if out.map.scale is None else np_(out.map.scale),
-            map_scores=np_(out.map.scores),
-            agent_boxes=np_(out.agents.boxes),
-            agent_scores=np_(out.agents.logits.sigmoid().amax(-1)),
-            overridden=(sel.index != logits.argmax(-1)).cpu().numpy(),
-        )
+    def __call__(self, inputs: InputBatch, contexts: Sequence[PolicyContext]) -> PlannerOutput:
+        return planner_output(self.planner, inputs.to(self.device))
 
 
 class LogReplayPolicy:
@@ -157,7 +123,7 @@ class LogReplayPolicy:
     def __init__(self, steps: int = FUTURE_STEPS, step_frames: int = 5) -> None:
         self.steps, self.step_frames = steps, step_frames
 
-    def __call__(self, inputs: InputBatch, contexts: Sequence[PolicyContext]) -> PlanStep:
+    def __call__(self, inputs: InputBatch, contexts: Sequence[PolicyContext]) -> PlannerOutput:
         futs = []
         for c in contexts:
             xy, n = c.scene.ego_xy, c.scene.num_frames
@@ -166,7 +132,7 @@ class LogReplayPolicy:
             last_v = (xy[-1] - xy[-2]) if n >= 2 else np.zeros(2)
             pts = xy[np.minimum(idx, n - 1)] + np.maximum(idx - (n - 1), 0)[:, None] * last_v
             futs.append(world_to_local(pts, c.pose[:2], float(c.pose[2])))
-        return PlanStep(traj=np.stack(futs).astype(np.float32))
+        return PlannerOutput(traj=np.stack(futs).astype(np.float32))
 
 
 @dataclass(frozen=True)
@@ -178,8 +144,8 @@ class Rollout:
     agent_xy [A, K, 2], agent_yaw [A, K], agent_vel [A, K, 2], agent_valid [A, K]: agents as
                 simulated (their logs when non-reactive)
     plan_frames [P] log frames of the plans; plans [P, T, 2] selected plans, world frame;
-    commands [P]; steps: the PlanStep (batch of one) of every plan; snapshots: (plan index,
-    PlanStep) pairs drawn in the pictures
+    commands [P]; steps: the PlannerOutput (batch of one) of every plan; snapshots: (plan index,
+    PlannerOutput) pairs drawn in the pictures
     wall_seconds: this scene's share of the rollout's wall-clock time; dt: seconds per frame
     start: the perturbed start it ran from (None: the log's own start of the run config)
     """
@@ -280,12 +246,12 @@ class _SceneSim:
         fmask = (fi < len(self.route)) & (fut[:, 0] > 0.0)
         return raster, history, int(command_from_future(fut, fmask))
 
-    def take_plan(self, f: int, traj_ego: np.ndarray, command: int, step: PlanStep) -> None:
+    def take_plan(self, f: int, traj_ego: np.ndarray, command: int, step: PlannerOutput) -> None:
         pose = self.ego[f, :3]
         traj_ego = np.asarray(traj_ego)
         if traj_ego.shape != (self.cfg.future_steps, 2) or not np.isfinite(traj_ego).all():
             raise ContractError(
-                f"PlanStep.traj: expected finite [{self.cfg.future_steps}, 2] metres per scene, got shape {traj_ego.shape} (or NaN)"
+                f"PlannerOutput.traj: expected finite [{self.cfg.future_steps}, 2] metres per scene, got shape {traj_ego.shape} (or NaN)"
             )
         world = local_to_world(forward_plan(traj_ego, self.cfg.controller.reversal_cos), pose[:2], float(pose[2]))
         self.plan_world = np.concatenate([pose[None, :2], world], 0)
@@ -331,9 +297,9 @@ class _SceneSim:
         )
 
 
-def _batch_step(step: PlanStep, i: int) -> PlanStep:
-    """Entry ``i`` of a batched PlanStep, kept as a batch of one."""
-    return PlanStep(**{k: (None if v is None else np.asarray(v)[i : i + 1]) for k, v in asdict(step).items()})
+def _batch_step(step: PlannerOutput, i: int) -> PlannerOutput:
+    """Entry ``i`` of a batched decision, kept as a batch of one."""
+    return step.take([i])
 
 
 def simulate_many(
@@ -436,7 +402,7 @@ def simulate(scene: Scene, policy: Policy, config: ClosedLoopConfig = ClosedLoop
 
 __all__ = [
     "ClosedLoopConfig",
-    "PlanStep",
+    "PlannerOutput",
     "PolicyContext",
     "Policy",
     "PlannerPolicy",
