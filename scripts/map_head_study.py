@@ -40,7 +40,7 @@ from uncad.data.sources import build_train_set, collate_fn_of
 from uncad.eval import evaluate_planner, load_data, map_quality, predict
 from uncad.model.anchors import kmeans
 from uncad.model.layers import inverse_sigmoid
-from uncad.model.registry import create_model
+from uncad.model.registry import create_model, image_size_of
 from uncad.train import TrainConfig, _init_anchors, lr_factor
 
 
@@ -102,7 +102,7 @@ def curve(a: argparse.Namespace) -> None:
     cfg = load_config(f"configs/{a.model}.yaml", TrainConfig)
     torch.manual_seed(a.seed)
     np.random.seed(a.seed)
-    train_set = build_train_set(cfg.data.train, cfg.data, a.seed, cfg.model.name, cfg.model.overrides)
+    train_set = build_train_set(cfg.data.train, cfg.data, a.seed, image_size_of(cfg.model.name, cfg.model.overrides))
     model = create_model(a.model, **json.loads(a.ov))
     _init_anchors(model, "fit", train_set)
     if a.kmeans:

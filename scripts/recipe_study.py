@@ -30,7 +30,7 @@ from torch.utils.data import DataLoader, RandomSampler
 from uncad.config import load_config
 from uncad.data.sources import build_train_set, collate_fn_of
 from uncad.eval import evaluate_planner, load_data
-from uncad.model.registry import create_model
+from uncad.model.registry import create_model, image_size_of
 from uncad.train import TrainConfig, _init_anchors, lr_factor
 
 
@@ -108,7 +108,7 @@ def main() -> None:
     np.random.seed(a.seed)
     ov = {**cfg.model.overrides, **json.loads(a.ov)}
     specs = json.loads(a.data) if a.data else list(cfg.data.train)
-    train_set = build_train_set(specs, cfg.data, a.seed, cfg.model.name, ov)
+    train_set = build_train_set(specs, cfg.data, a.seed, image_size_of(cfg.model.name, ov))
     model = create_model(cfg.model.name, **ov)
     t_prior = time.process_time()
     prior_info = _init_anchors(model, cfg.model.anchors, train_set, mirror=float(cfg.data.augment.get("mirror_prob", 0.0)) > 0, seed=a.seed)

@@ -25,7 +25,8 @@ from uncad.cli import main  # noqa: E402
 from uncad.data import nuscenes as nu  # noqa: E402
 from uncad.data import sources  # noqa: E402
 from uncad.errors import ConfigError, ContractError, DataError  # noqa: E402
-from uncad.train import DataSection, build_model  # noqa: E402
+from uncad.data.sources import DataSection  # noqa: E402
+from uncad.model.registry import build_model, image_size_of  # noqa: E402
 
 try:
     nu.import_devkit()
@@ -55,7 +56,7 @@ def one_thread():
 def test_camera_source_batches_carry_the_six_cameras_at_the_models_input_size(converted):
     root, out = converted
     spec = f"nuscenes-converted:{out}:unlisted"
-    ds = sources.build_train_set([spec], DataSection(), 0, "vad_uncad_cam_toy")
+    ds = sources.build_train_set([spec], DataSection(), 0, image_size_of("vad_uncad_cam_toy"))
     assert len(ds) == NUM_SAMPLES and ds.dataroot == root.resolve()  # the dataroot the manifest recorded
     inputs, targets = sources.collate_fn_of(ds)([ds[i] for i in range(3)])
     cams = inputs.cameras

@@ -342,7 +342,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     model, state = load_planner(folder, **({} if args.hold_radius is None else {"plan_hold_radius": args.hold_radius}))
     apply_selection(model, selection)
     label = ck.run_label(state) + (f" ({selection_label(selection)})" if selection_label(selection) else "")
-    from .data.sources import image_size_of
+    from .model.registry import image_size_of
 
     samples = load_data(
         args.data,

@@ -40,7 +40,7 @@ from .errors import ConfigError
 from .model.anchors import fit_anchors
 from .model.ego_status import ego_status_arrays, mirror_examples
 from .model.planning import fit_plan_priors
-from .model.registry import build_model
+from .model.registry import build_model, image_size_of
 from .selection import apply_selection
 from .train_log import RunLogs, open_logs
 from .train_config import CheckpointSection, LogSection, ModelSection, OptimSection, ScheduleSection, TrainConfig
@@ -251,10 +251,11 @@ def _prepare(cfg: TrainConfig, resume: bool, train_set: Optional[Dataset], val_s
     info, device = _process_setup(cfg)
     resolved = to_dict(cfg)
     _seed_everything(cfg.seed)
+    image_size = image_size_of(cfg.model.name, cfg.model.overrides)  # of camera sources: the model's input
     if train_set is None:
-        train_set = build_train_set(cfg.data.train, cfg.data, cfg.seed, cfg.model.name, cfg.model.overrides)
+        train_set = build_train_set(cfg.data.train, cfg.data, cfg.seed, image_size)
     if val_set is None and cfg.data.val:
-        val_set = build_eval_set(cfg.data.val, cfg.data, cfg.seed, cfg.model.name, cfg.model.overrides)
+        val_set = build_eval_set(cfg.data.val, cfg.data, cfg.seed, image_size)
 
     model = build_model(cfg.model.name, cfg.model.overrides, allow_custom=cfg.model.allow_custom).to(device)
     apply_selection(model, cfg.selection)

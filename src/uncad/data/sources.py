@@ -65,17 +65,6 @@ def parse_camera_spec(spec: str) -> tuple[Path, str, Optional[Path]]:
     return Path(folder), split, dataroot
 
 
-def image_size_of(model_name: str, overrides: Optional[dict] = None) -> tuple[int, int]:
-    """The camera input size ``(H, W)`` pixels of a registered model (its ``camera.image_size``);
-    :data:`DEFAULT_IMAGE_SIZE` for a model without a camera setting or a user factory."""
-    if ":" in model_name:  # package.module:factory — its config is not known before it is built
-        return DEFAULT_IMAGE_SIZE
-    from ..model.registry import model_config
-
-    camera = getattr(model_config(model_name, **dict(overrides or {})), "camera", None)
-    return tuple(camera.image_size) if camera is not None else DEFAULT_IMAGE_SIZE
-
-
 class CameraSampleSet(list):
     """The samples of a camera source: a list of plain :class:`~uncad.scene.Sample` (targets and
     metadata, no images) whose :meth:`collate_fn` reads each sample's six images.
@@ -160,19 +149,19 @@ def _check_camera_data_section(data) -> None:
         )
 
 
-def build_train_set(specs: Sequence[str], data, seed: int, model_name: str = "", model_overrides: Optional[dict] = None) -> Dataset:
+def build_train_set(specs: Sequence[str], data, seed: int, image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE) -> Dataset:
     """The training dataset of ``data.train`` specs: the concatenated raster samples with the
     configured augmentation, or one camera source (camera and raster specs do not mix: a batch
-    either carries images or it does not)."""
+    either carries images or it does not). ``image_size``: ``(H, W)`` pixels of the camera
+    images, the model's (:func:`uncad.model.registry.image_size_of`)."""
     camera = [s for s in specs if is_camera_spec(s)]
     if not camera:
         return training_dataset([s for spec in specs for s in load_split(spec, data, seed)], data, seed)
     if len(camera) != len(specs):
         raise ConfigError(f"data.train: expected only camera sources or only raster sources, got {list(specs)!r}")
     _check_camera_data_section(data)
-    size = image_size_of(model_name, model_overrides) if model_name else DEFAULT_IMAGE_SIZE
-    sets = [load_camera_samples(s, size) for s in camera]
-    merged = CameraSampleSet([x for st in sets for x in st], {}, sets[0].dataroot, size)
+    sets = [load_camera_samples(s, image_size) for s in camera]
+    merged = CameraSampleSet([x for st in sets for x in st], {}, sets[0].dataroot, image_size)
     for st in sets:
         if st.dataroot != merged.dataroot:
             raise ConfigError(f"data.train: expected camera sources with one dataroot, got {merged.dataroot} and {st.dataroot}")
@@ -183,12 +172,12 @@ def build_train_set(specs: Sequence[str], data, seed: int, model_name: str = "",
     return merged
 
 
-def build_eval_set(spec: str, data, seed: int, model_name: str = "", model_overrides: Optional[dict] = None) -> Dataset:
-    """The validation dataset of one spec (no augmentation): a camera source, or the raster
-    samples as the training loop's ``SampleList``."""
+def build_eval_set(spec: str, data, seed: int, image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE) -> Dataset:
+    """The validation dataset of one spec (no augmentation): a camera source (``image_size`` as
+    :func:`build_train_set`), or the raster samples as the training loop's ``SampleList``."""
     if is_camera_spec(spec):
         _check_camera_data_section(data)
-        return load_camera_samples(spec, image_size_of(model_name, model_overrides) if model_name else DEFAULT_IMAGE_SIZE)
+        return load_camera_samples(spec, image_size)
     return SampleList(load_split(spec, data, seed))
 
 
@@ -351,7 +340,6 @@ __all__ = [
     "DEFAULT_IMAGE_SIZE",
     "is_camera_spec",
     "parse_camera_spec",
-    "image_size_of",
     "CameraSampleSet",
     "load_camera_samples",
     "build_train_set",

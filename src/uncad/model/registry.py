@@ -118,6 +118,20 @@ def model_config(name: str, **overrides) -> PlannerConfig:
     return PlannerConfig(**{**REGISTRY[name], **typed})
 
 
+# The camera encoder's default input size ``(H, W)`` (the paper's 256 x 704): what a model without a
+# camera setting of its own gets (the same as :data:`uncad.data.sources.DEFAULT_IMAGE_SIZE`).
+DEFAULT_IMAGE_SIZE = tuple(CameraEncoderConfig().image_size)
+
+
+def image_size_of(model_name: str, overrides: Optional[dict] = None) -> tuple[int, int]:
+    """The camera input size ``(H, W)`` pixels of a registered model (its ``camera.image_size``);
+    :data:`DEFAULT_IMAGE_SIZE` for a model without a camera setting, a user factory or no name."""
+    if not model_name or ":" in model_name:  # package.module:factory — its config is not known before it is built
+        return DEFAULT_IMAGE_SIZE
+    camera = getattr(model_config(model_name, **dict(overrides or {})), "camera", None)
+    return tuple(camera.image_size) if camera is not None else DEFAULT_IMAGE_SIZE
+
+
 # ----------------------------------------------------------------------------------------------
 # Overrides read from a file (a checkpoint's state.json): checked before anything is built
 # ----------------------------------------------------------------------------------------------
@@ -275,4 +289,6 @@ __all__ = [
     "create_model",
     "build_model",
     "variant_of",
+    "image_size_of",
+    "DEFAULT_IMAGE_SIZE",
 ]
