@@ -20,8 +20,7 @@ COMMAND_MODULES = [
     "uncad.ablate",
     "uncad.demo",
     "uncad.baselines",
-    "uncad.model.cli",
-    "uncad.model.anchors",
+    "uncad.model.cli",  # `uncad model` and `uncad anchors`
     "uncad.evaluate",
     "uncad.calibrate",
     "uncad.closed_loop",

@@ -3,7 +3,7 @@
 UGPnP encodes these clusters into its mode queries (paper §3C, following SparseDrive), so the
 planner's ``N_e`` modes per command start from typical manoeuvres. ``fit_anchors`` clusters
 training futures ``[N, T, 2]`` into ``[3, N_e, T, 2]`` (metres, ego frame, command order
-RIGHT, LEFT, STRAIGHT); ``uncad anchors`` runs it on a data spec and writes an ``.npz`` file
+RIGHT, LEFT, STRAIGHT); ``uncad anchors`` (:mod:`uncad.model.cli`) runs it on a data spec and writes an ``.npz`` file
 that :meth:`uncad.model.families.Planner.set_anchors` loads. ``default_anchors`` gives
 constant-speed, constant-turn-rate arcs used until a model is given fitted anchors.
 """
@@ -126,38 +126,4 @@ def load_anchors(path: str | Path) -> np.ndarray:
     return a.astype(np.float32)
 
 
-def _run(args) -> int:
-    from ..data.splits import load_samples
-
-    samples, _ = load_samples(args.data, seed=args.seed)
-    if not samples:
-        raise DataError(args.data, "samples", "at least one sample", 0)
-    fut = np.stack([s.targets.ego_future for s in samples])
-    mask = np.stack([s.targets.ego_future_mask for s in samples])
-    cmds = np.array([int(s.inputs.command) for s in samples])
-    anchors = fit_anchors(fut, cmds, args.modes, mask=mask, seed=args.seed)
-    save_anchors(args.out, anchors)
-    counts = [int(((cmds == c) & mask.all(1)).sum()) for c in range(NUM_COMMANDS)]
-    names = ", ".join(f"{Command(c).name} {counts[c]}" for c in range(NUM_COMMANDS))
-    print(f"anchors {tuple(anchors.shape)} from {len(samples)} samples (complete futures per command: {names}) -> {args.out}")
-    return 0
-
-
-def register(subparsers) -> None:
-    """Add ``uncad anchors``."""
-    p = subparsers.add_parser(
-        "anchors",
-        help="fit K-means planning anchors [3, N_e, T_f, 2] on ground-truth ego futures",
-        description="Cluster the complete GT ego futures of each driving command (RIGHT, LEFT, STRAIGHT) "
-        "with K-means and write the centres to an .npz file for Planner.set_anchors.",
-    )
-    from ..data.splits import SPEC_HELP
-
-    p.add_argument("--data", required=True, help=f"training data: {SPEC_HELP}")
-    p.add_argument("--out", required=True, help="output .npz file")
-    p.add_argument("--modes", type=int, default=6, help="anchors per command, N_e (default 6)")
-    p.add_argument("--seed", type=int, default=0, help="k-means++ and sample-building seed (default 0)")
-    p.set_defaults(func=_run)
-
-
-__all__ = ["default_anchors", "kmeans", "fit_anchors", "save_anchors", "load_anchors", "register"]
+__all__ = ["default_anchors", "kmeans", "fit_anchors", "save_anchors", "load_anchors"]
