@@ -17,7 +17,8 @@ import dataclasses
 import torch
 
 from uncad.baselines import ConstantVelocity, EgoMLPBaseline, default_mlp_checkpoint, load_ego_mlp
-from uncad.eval import load_data, load_planner, predict, score
+from uncad.data.sources import load_data
+from uncad.scoring import load_planner, predict, score
 from uncad.model.ego_status import ego_status_arrays, hold_still
 
 

@@ -36,8 +36,8 @@ from torch.utils.data import DataLoader, RandomSampler
 
 from uncad.batch import collate
 from uncad.config import load_config
-from uncad.data.sources import build_train_set, collate_fn_of
-from uncad.eval import evaluate_planner, load_data, map_quality, predict
+from uncad.data.sources import build_train_set, collate_fn_of, load_data
+from uncad.scoring import evaluate_planner, map_quality, predict
 from uncad.model.anchors import kmeans
 from uncad.model.layers import inverse_sigmoid
 from uncad.model.registry import create_model, image_size_of
@@ -208,7 +208,7 @@ def _platt(model, samples, cls: int = 2, thr: float = 1.0) -> tuple[float, float
 
 
 def _selection_row(model, samples, ab) -> dict:
-    from uncad.eval import planning_results, planning_tables
+    from uncad.metrics.report import planning_results, planning_tables
     from uncad.metrics.planning import PlanningTargets
     from uncad.predictions import MapPrediction
     from uncad.select import select_plan
@@ -231,7 +231,7 @@ def _selection_row(model, samples, ab) -> dict:
 
 
 def calibrate(a: argparse.Namespace) -> None:
-    from uncad.eval import load_planner
+    from uncad.scoring import load_planner
 
     model, _ = load_planner(a.checkpoint)
     model.eval()

@@ -42,7 +42,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from uncad.eval import load_data, load_planner, predict
+from uncad.data.sources import load_data
+from uncad.scoring import load_planner, predict
 from uncad.metrics.compare import log_time_segment_ids, paired_bootstrap, per_sample_stp3_avg, segment_ids
 from uncad.metrics.planning import PlanningMetricConfig, PlanningTargets
 from uncad.metrics.report import planning_results

@@ -28,8 +28,8 @@ import torch
 from torch.utils.data import DataLoader, RandomSampler
 
 from uncad.config import load_config
-from uncad.data.sources import build_train_set, collate_fn_of
-from uncad.eval import evaluate_planner, load_data
+from uncad.data.sources import build_train_set, collate_fn_of, load_data
+from uncad.scoring import evaluate_planner
 from uncad.model.registry import create_model, image_size_of
 from uncad.train import TrainConfig, _init_anchors, lr_factor
 

@@ -34,8 +34,8 @@ import numpy as np
 import torch
 import yaml
 
-from uncad.data.sources import collate_fn_of
-from uncad.eval import load_data, load_planner
+from uncad.data.sources import collate_fn_of, load_data
+from uncad.scoring import load_planner
 from uncad.metrics.compare import bootstrap_blocks, paired_bootstrap, per_sample_stp3_avg
 from uncad.metrics.planning import PlanningMetricConfig, PlanningTargets
 from uncad.metrics.report import planning_results

@@ -49,7 +49,7 @@ def test_mlp_training_is_deterministic_and_learns_a_simple_rule():
 
 
 def test_mirroring_swaps_left_and_right():
-    from uncad.eval import load_data
+    from uncad.data.sources import load_data
 
     samples = load_data("real-val", limit=5)
     hist, cmd, fut, mask = ego_status_arrays(samples, mirror=True)
@@ -58,7 +58,8 @@ def test_mirroring_swaps_left_and_right():
 
 
 def test_shipped_mlp_beats_a_zero_plan_and_is_near_constant_velocity_on_real_val():
-    from uncad.eval import load_data, score
+    from uncad.data.sources import load_data
+    from uncad.scoring import score
 
     samples = load_data("real-val")
     reps = score_baselines(samples)

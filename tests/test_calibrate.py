@@ -31,7 +31,7 @@ def test_fit_scale_recovers_a_known_width_error():
 
 
 def test_scale_applies_in_eval_only_and_by_top_class():
-    from uncad.eval import load_data
+    from uncad.data.sources import load_data
 
     torch.manual_seed(0)
     m = create_model("vad_uncad_tiny", map_b_scale=(0.5, 1.0, 2.0))

@@ -108,7 +108,7 @@ def test_train_writes_a_checkpoint_and_eval_reports_on_it(converted, tmp_path, m
 
 
 def test_eval_reads_the_images_and_an_explicit_dataroot_overrides_the_recorded_one(converted, tmp_path, one_thread):
-    from uncad.eval import evaluate_planner, predict
+    from uncad.scoring import evaluate_planner, predict
 
     root, out = converted
     planner = build_model("vad_uncad_cam_toy").eval()

@@ -49,7 +49,8 @@ def test_per_sample_stp3_avg_leaves_out_incomplete_unscorable_and_invalid_steps(
 
 
 def test_per_sample_stp3_avg_on_real_data_matches_aggregate():
-    from uncad.eval import load_data, planning_results
+    from uncad.data.sources import load_data
+    from uncad.metrics.report import planning_results
     from uncad.metrics.planning import PlanningTargets
 
     torch.set_num_threads(1)
@@ -80,7 +81,7 @@ def test_segment_ids_group_by_log_and_order_by_frame():
 
 
 def test_segment_ids_on_real_val_make_blocks_of_consecutive_frames():
-    from uncad.eval import load_data
+    from uncad.data.sources import load_data
 
     ids = [s.meta.sample_id for s in load_data("real-val")]
     blocks = segment_ids(ids, 10)

@@ -12,7 +12,7 @@ import torch
 
 from uncad import checkpoint as ck
 from uncad.cli import main
-from uncad.eval import comparison_table, mean_spread, planning_results, planning_tables
+from uncad.metrics.report import calibration_table, comparison_table, mean_spread, planning_results, planning_tables
 from uncad.metrics.planning import PlanningTargets
 from uncad.model.registry import create_model
 from uncad.scene import AgentClass, Command, Targets
@@ -233,8 +233,6 @@ def test_eval_baselines_adds_the_ego_status_rows(tmp_path, capsys):
 
 
 def test_calibration_table_prints_coverage_beside_the_nominal():
-    from uncad.eval import calibration_table
-
     cov = {
         "divider": {"1.0": {"empirical": 0.6}, "2.0": {"empirical": 0.9}, "3.0": {"empirical": 0.99}},
         "boundary": {"1.0": {"empirical": None}},
@@ -243,3 +241,11 @@ def test_calibration_table_prints_coverage_beside_the_nominal():
     assert "| nominal (Laplace) | 63.2 | 86.5 | 95.0 |" in md
     assert "| m | 60.0 | 90.0 | 99.0 | – | – | – |" in md and "baseline" not in md
     assert calibration_table({"baseline": {}}) == ""
+
+
+def test_eval_still_exports_the_names_that_moved_to_the_library():
+    """uncad.eval re-exports what lived there before uncad.scoring (scripts import them from it)."""
+    from uncad import eval as ev, scoring
+
+    for name in ("EvalConfig", "predict", "score", "evaluate_planner", "map_quality", "report_markdown", "write_report", "load_planner"):
+        assert getattr(ev, name) is getattr(scoring, name), name

@@ -9,9 +9,8 @@ import yaml
 
 from uncad.cli import main
 from uncad.config import load_config
-from uncad.data.sources import DataSection, evaluation_perception
+from uncad.data.sources import DataSection, evaluation_perception, load_data
 from uncad.errors import ConfigError
-from uncad.eval import load_data
 from uncad.sim.perception import DEGRADATION_FIELDS, PRESET_NAMES, PRESETS, PerceptionConfig
 from uncad.train import TrainConfig
 

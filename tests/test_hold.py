@@ -16,7 +16,8 @@ import torch
 
 from uncad.baselines import ConstantVelocity, EgoMLPBaseline
 from uncad.config import repo_root
-from uncad.eval import load_data, load_planner, predict
+from uncad.data.sources import load_data
+from uncad.scoring import load_planner, predict
 from uncad.metrics.planning import PlanningTargets, collision_grid
 from uncad.model.ego_status import HOLD_RADIUS, EgoMLP, ego_status_arrays, hold_still
 from uncad.model.planning import PlanHead, PlanHeadConfig

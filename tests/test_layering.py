@@ -1,12 +1,15 @@
 """The layering rule of issue 14: the library (``data/``, ``model/``, ``sim/``, ``metrics/``, ``viz*``
-and the shared top-level modules) never imports the command layer, and the library's modules
-import one another without circles.
+and the shared top-level modules) never imports the command layer, inside the command layer only
+``demo`` (which composes train, eval and the rest) and ``cli`` (which dispatches) use other
+commands, and no modules import one another in a circle.
 
-Two checks: importing every library module in a fresh interpreter leaves no command module in
-``sys.modules`` (what really happens at import time), and no import statement of a library file,
-function-local ones included, names a command module (what could happen when a function runs).
-Beside them, two rules of the same issue's target layout: the library modules a command was split
-into stay in the library, and no source file grows past 600 lines.
+Two checks of the library: importing every library module in a fresh interpreter leaves no
+command module in ``sys.modules`` (what really happens at import time), and no import statement of
+a library file, function-local ones included, names a command module (what could happen when a
+function runs). Every rule on imports reads function-local imports too: they must not be the way
+a circle or a command-to-command import is hidden. Beside them, rules of the same issue's target
+layout: the library modules a command was split into stay in the library, the command set is the
+one ``uncad.cli`` dispatches to and no source file grows past 600 lines.
 """
 
 from __future__ import annotations
@@ -19,11 +22,16 @@ import sys
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "src" / "uncad"
-# The command layer: thin commands over the library (README "Architecture").
-COMMANDS = frozenset({"train", "eval", "ablate", "demo", "oracle", "closed_loop", "evaluate", "cli", "baselines", "calibrate"})
+# The command layer: thin commands over the library (README "Architecture"), the top-level modules
+# uncad.cli dispatches to, and cli itself.
+COMMANDS = frozenset({"train", "eval", "ablate", "demo", "closed_loop", "evaluate_file", "fit_ego_mlp", "cli", "calibrate"})
 COMMAND_MODULES = frozenset(f"uncad.{c}" for c in COMMANDS)
+# The command modules that may import other command modules: demo composes them, cli dispatches.
+COMPOSERS = frozenset({"uncad.demo", "uncad.cli"})
 # Library modules that command modules were split into (issue 14): closed_loop -> the first five,
-# eval -> uncad.metrics.report (the tables over several reports).
+# eval -> uncad.metrics.report (the tables over several reports) and uncad.scoring (the report of
+# one planner), evaluate -> uncad.prediction_file; uncad.baselines kept the baselines when
+# `uncad fit-ego-mlp` moved to uncad.fit_ego_mlp, and uncad.oracle (no sub-command) is library.
 SPLIT_FROM_COMMANDS = (
     "uncad.sim.vehicle",
     "uncad.sim.agents",
@@ -31,6 +39,10 @@ SPLIT_FROM_COMMANDS = (
     "uncad.metrics.closed_loop",
     "uncad.viz_closed_loop",
     "uncad.metrics.report",
+    "uncad.scoring",
+    "uncad.prediction_file",
+    "uncad.baselines",
+    "uncad.oracle",
 )
 MAX_LINES = 600
 
@@ -110,10 +122,33 @@ def test_importing_the_library_loads_no_command_module():
     assert not pulled, "importing these library modules loaded command modules: " + ", ".join(f"{m} -> {c}" for c, m in pulled.items())
 
 
-def test_library_has_no_import_circles():
-    """Module-level imports between library modules form no cycle (a function-local import must
-    not be the way a circle is hidden either: those count too)."""
-    files = {_module_name(p): p for p in library_files()}
+def test_command_modules_import_no_other_command_module():
+    """Only demo (the composition) and cli (the dispatch) import other command modules; every
+    other command reaches shared code through the library."""
+    found = sorted(
+        {
+            f"{p.relative_to(PACKAGE.parent)}:{line} imports {_command_of(name)}"
+            for p in sorted(PACKAGE.rglob("*.py"))
+            if _module_name(p) in COMMAND_MODULES - COMPOSERS
+            for name, line, _ in _imports(p)
+            if _command_of(name) not in (None, _module_name(p))
+        }
+    )
+    assert not found, "a command module imports another command (move the shared code to the library):\n" + "\n".join(found)
+
+
+def test_the_command_set_is_what_the_cli_dispatches_to():
+    """COMMANDS above is the real command layer: the top-level modules uncad.cli registers, plus cli."""
+    from uncad.cli import COMMAND_MODULES as DISPATCHED
+
+    top = {m for m in DISPATCHED if m.count(".") == 1}
+    assert top | {"uncad.cli"} == COMMAND_MODULES
+
+
+def test_no_import_circles():
+    """Imports between any two uncad modules, command or library, form no cycle (a function-local
+    import must not be the way a circle is hidden either: those count too)."""
+    files = {_module_name(p): p for p in sorted(PACKAGE.rglob("*.py"))}
     graph = {m: sorted({n for n, _, _ in _imports(p) if n in files and n != m and not m.startswith(n + ".")}) for m, p in files.items()}
     cycles, state = [], {}
 
@@ -129,7 +164,7 @@ def test_library_has_no_import_circles():
     for m in graph:
         if not state.get(m):
             visit(m, [m])
-    assert not cycles, "import circles in the library:\n" + "\n".join(" -> ".join(c) for c in cycles)
+    assert not cycles, "import circles:\n" + "\n".join(" -> ".join(c) for c in cycles)
 
 
 def test_modules_split_from_commands_are_library_modules():

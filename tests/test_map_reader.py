@@ -53,7 +53,7 @@ def test_clutter_below_the_minimum_length_is_dropped():
 
 
 def test_on_real_val_it_reads_most_dividers():
-    from uncad.eval import load_data
+    from uncad.data.sources import load_data
     from uncad.map_reader import read_maps
     from uncad.metrics.map import map_ap
 

@@ -137,7 +137,8 @@ def test_bad_inputs_are_one_line_errors():
 
 
 def test_ground_truth_as_predictions_on_real_val_is_perfect():
-    from uncad.eval import gt_visibility, load_data
+    from uncad.data.sources import load_data
+    from uncad.metrics.detection import gt_visibility
 
     samples = load_data("real-val", limit=20)
     gts = [s.targets.agent_boxes for s in samples]

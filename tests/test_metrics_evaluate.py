@@ -10,7 +10,8 @@ import pytest
 import shapely
 
 from uncad import cli
-from uncad import evaluate as ev
+from uncad import evaluate_file
+from uncad import prediction_file as ev
 from uncad.errors import DataError
 from uncad.geometry import ego_to_lidar
 from uncad.scene import Inputs, Sample, SampleMeta, Targets
@@ -65,7 +66,7 @@ def write(tmp_path, name="pred.npz", **fields):
 
 
 def run_cli(args, monkeypatch):
-    monkeypatch.setattr(ev, "_load_samples", lambda spec: SAMPLES)
+    monkeypatch.setattr(evaluate_file, "_load_samples", lambda spec: SAMPLES)
     return cli.main(args)
 
 

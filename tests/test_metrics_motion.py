@@ -176,7 +176,7 @@ def test_ground_truth_as_prediction_on_real_val_scores_zero():
     """Every GT agent predicted exactly (GT boxes, GT future as the only mode, GT velocity): every
     error is 0, every agent with a full future is scored, and static / CV-oracle errors are those of
     the GT itself."""
-    from uncad.eval import load_data
+    from uncad.data.sources import load_data
 
     samples = load_data("real-val", limit=12)
     g_boxes, g_fut, g_mask, g_vel = gt_motion(samples)

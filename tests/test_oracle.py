@@ -16,7 +16,9 @@ from uncad.batch import InputBatch, collate
 from uncad.cli import main
 from uncad.demo import repo_root
 from uncad.errors import ConfigError
-from uncad.eval import TABLE_METRICS, EvalConfig, evaluate_planner, load_data, load_planner
+from uncad.data.sources import load_data
+from uncad.metrics.report import TABLE_METRICS
+from uncad.scoring import EvalConfig, evaluate_planner, load_planner
 from uncad.model.registry import create_model
 from uncad.oracle import ORACLE_LOGIT, PARK_DISTANCE, oracle_agents, oracle_map, oracle_markdown, oracle_selection
 from uncad.predictions import MapPrediction, PlanCandidates

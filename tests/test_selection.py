@@ -21,7 +21,8 @@ from uncad.cli import build_parser, main
 from uncad.config import load_config
 from uncad.demo import repo_root
 from uncad.errors import CheckpointError, ConfigError
-from uncad.eval import load_data, load_planner, predict
+from uncad.data.sources import load_data
+from uncad.scoring import load_planner, predict
 from uncad.model.families import PlannerConfig
 from uncad.model.registry import create_model
 from uncad.select import UCASConfig

@@ -11,8 +11,7 @@ import torch
 from uncad.batch import collate
 from uncad.data.samples import build_samples
 from uncad.errors import ConfigError, ContractError
-from uncad.eval import load_data
-from uncad.data.sources import collate_fn_of
+from uncad.data.sources import collate_fn_of, load_data
 from uncad.model.families import PlannerConfig
 from uncad.model.registry import create_model
 from uncad.model.sensor_gate import SUPPRESS, contradicted, suppress_contradicted

@@ -25,7 +25,8 @@ import pytest
 import torch
 
 from uncad.demo import repo_root
-from uncad.eval import EvalConfig, load_data, load_planner, predict, score
+from uncad.data.sources import load_data
+from uncad.scoring import EvalConfig, load_planner, predict, score
 
 DATA = Path(__file__).parent / "data" / "shipped_pinned.json"
 MODELS = ("vad_base", "vad_mue", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")

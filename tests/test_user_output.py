@@ -17,12 +17,13 @@ import numpy as np
 import pytest
 
 from uncad.cli import main
-from uncad.eval import comparison_table, load_data, report_markdown
+from uncad.data.sources import load_data
+from uncad.metrics.report import UNITS, calibration_section, comparison_table, perception_table, planning_results, planning_tables
+from uncad.scoring import report_markdown
 from uncad.metrics.calibration import calibration, match_points
 from uncad.metrics.compare import INCOMPLETE, excluded_samples, paired_table
 from uncad.metrics.planning import PlanningTargets
 from uncad.metrics.registry import NO_DRIVABLE, get_metric
-from uncad.metrics.report import UNITS, calibration_section, perception_table, planning_results, planning_tables
 from uncad.metrics.results import RATE
 from uncad.outputs import safe_filename
 

@@ -29,8 +29,8 @@ import dataclasses
 import numpy as np
 import torch
 
-from uncad.data.sources import collate_fn_of
-from uncad.eval import load_data, load_planner
+from uncad.data.sources import collate_fn_of, load_data
+from uncad.scoring import load_planner
 from uncad.metrics.compare import per_sample_stp3_avg
 from uncad.metrics.planning import PlanningMetricConfig, PlanningTargets
 from uncad.metrics.report import planning_results

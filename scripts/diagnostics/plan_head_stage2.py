@@ -7,7 +7,7 @@ from torch.utils.data import DataLoader
 from uncad.train import TrainConfig
 from uncad.config import load_config
 from uncad.data.sources import build_train_set, collate_fn_of, load_data
-from uncad.eval import load_planner, predict, score
+from uncad.scoring import load_planner, predict, score
 from uncad.model.losses import plan_loss
 
 ckpt, cfgfile, epochs_list, lr = sys.argv[1], sys.argv[2], [int(x) for x in sys.argv[3].split(",")], float(sys.argv[4])

@@ -1,7 +1,8 @@
 import numpy as np, torch
 
 torch.set_num_threads(1)
-from uncad.eval import load_planner, load_data, predict
+from uncad.data.sources import load_data
+from uncad.scoring import load_planner, predict
 from uncad.model.ego_status import ego_status_arrays
 
 val = load_data("real-val")

@@ -2,7 +2,7 @@
 
 Each row (:data:`ABLATION_ROWS`) is a checkpoint under ``--checkpoints`` (:func:`ablation_checkpoints`:
 ``vad_base``, ``vad_mue``, ``vad_uncad``) with the selection rule the row names (top score, CAS or
-UCAS), scored by :func:`uncad.eval.evaluate_planner` on the same samples; ``ablation.json`` holds every
+UCAS), scored by :func:`uncad.scoring.evaluate_planner` on the same samples; ``ablation.json`` holds every
 row's report and ``ablation.md`` the table of CR and DACR (stp3, Avg).
 """
 
@@ -16,9 +16,9 @@ from pathlib import Path
 import torch
 
 from .data.sources import add_perception_argument, evaluation_perception, load_data
-from .eval import EvalConfig, checkpoint_states, evaluate_planner, load_planner
 from .metrics.report import PROTOCOL_NOTES, fmt_scaled
 from .outputs import prepare_out
+from .scoring import EvalConfig, checkpoint_states, evaluate_planner, load_planner
 from .selection import add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
 
 # Table 3 rows for the VAD family: (ID, mue, ugpnp, cas, ucas).

@@ -4,7 +4,7 @@ They keep the learned planners honest (AD-MLP; Li et al., "Is Ego Status All You
 Open-Loop End-to-End Autonomous Driving?", CVPR 2024): a learned planner that does not beat
 them on DE has learned nothing from its perception. Two of them, with one interface
 (:class:`EgoStatusBaseline`: ``plan(ego_history [B, H, 2], command [B]) -> [B, T, 2]``), scored
-by the same :func:`uncad.eval.score` path as the learned planners (:func:`baseline_predictions`):
+by the same :func:`uncad.scoring.score` path as the learned planners (:func:`baseline_predictions`):
 
 * :class:`ConstantVelocity`: the last 0.5 s displacement of the ego history, repeated for the
   six future steps (``p_k = -k * h[-1]``, the ego at the origin; ``Inputs.ego_history`` holds the
@@ -12,8 +12,8 @@ by the same :func:`uncad.eval.score` path as the learned planners (:func:`baseli
 * :class:`EgoMLP`: a 2-hidden-layer MLP from the history (positions at -1.0 s and -0.5 s) and
   the one-hot command to the six future points, trained by :func:`fit_ego_mlp` on the training
   mixture of the shipped models (``configs/vad_base.yaml`` data section, mirror augmentation as
-  every mirrored copy). ``uncad fit-ego-mlp --out checkpoints/ego_mlp`` wrote the shipped weights
-  (deterministic: seed 0, one thread).
+  every mirrored copy). ``uncad fit-ego-mlp --out checkpoints/ego_mlp`` (:mod:`uncad.fit_ego_mlp`) wrote the
+  shipped weights (deterministic: seed 0, one thread).
 
 Both hold exactly still where the plan stays within :data:`uncad.model.ego_status.HOLD_RADIUS`
 of the current pose, as the learned planners do (``hold_radius``; the same output rule for every
@@ -23,7 +23,6 @@ says so under ``"not_scored"``.
 
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 from typing import Optional, Sequence
@@ -31,10 +30,16 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
+from . import checkpoint as ck
 from .config import load_config, repo_root
 from .data.sources import load_split
 from .errors import CheckpointError, ConfigError
+from .map_reader import read_maps
+from .metrics.map import map_ap
 from .model.ego_status import HOLD_RADIUS, EgoMLP, ego_status_arrays, hold_still, train_ego_mlp
+from .planner_output import PlannerOutput
+from .scoring import EvalConfig, score
+from .train_config import TrainConfig
 
 FUTURE_STEPS = 6
 BASELINES = ("constant_velocity", "ego_mlp")
@@ -92,15 +97,13 @@ class EgoMLPBaseline(EgoStatusBaseline):
 
 
 # ----------------------------------------------------------------------------------------------
-# Scoring through uncad.eval
+# Scoring through uncad.scoring
 # ----------------------------------------------------------------------------------------------
 
 
 def baseline_predictions(baseline: EgoStatusBaseline, samples: Sequence):
     """:class:`uncad.planner_output.PlannerOutput` of ``baseline`` on ``samples``: the plan is
     both the selected and the top-scored one; no map, no detections, no selection flags."""
-    from .planner_output import PlannerOutput
-
     hist = np.stack([np.asarray(s.inputs.ego_history) for s in samples])
     command = np.array([int(s.inputs.command) for s in samples], np.int64)
     traj = baseline.plan(hist, command)
@@ -140,11 +143,9 @@ def score_baselines(
     results_out: Optional[dict] = None,
     hold_radius: float = HOLD_RADIUS,
 ) -> dict[str, dict]:
-    """``{name: report}`` of each baseline on ``samples`` (the report of :func:`uncad.eval.score`,
+    """``{name: report}`` of each baseline on ``samples`` (the report of :func:`uncad.scoring.score`,
     with ``"baseline"`` = its table label); ``results_out[name]`` receives its per-sample results;
     ``hold_radius`` as :func:`load_baselines`."""
-    from .eval import EvalConfig, score
-
     cfg = cfg or EvalConfig()
     reports = {}
     for b in load_baselines(names, mlp_checkpoint, hold_radius):
@@ -163,10 +164,6 @@ MAP_READER_LABEL = "Raster map reader (no learning)"
 def score_map_reader(samples: Sequence, cfg=None) -> dict:
     """Report of :mod:`uncad.map_reader` (the raster's own map channels vectorised, no learning)
     on ``samples``: ``map_ap`` only, with ``not_scored`` saying why nothing else is there."""
-    from .eval import EvalConfig
-    from .map_reader import read_maps
-    from .metrics.map import map_ap
-
     cfg = cfg or EvalConfig()
     pts, scores = read_maps([s.inputs.raster for s in samples])
     rep = map_ap(pts, scores, [s.targets.map_points for s in samples], [s.targets.map_cls for s in samples], cfg.map_ap).to_dict()
@@ -190,8 +187,6 @@ def default_mlp_checkpoint() -> Path:
 def training_samples(config: str | Path, seed: int = 0) -> tuple[list, dict]:
     """The training samples the config's data section lists (each spec loaded once, repeated as
     listed) and a summary of that mixture."""
-    from .train import TrainConfig
-
     cfg = load_config(config, TrainConfig)
     cache: dict[str, list] = {}
     samples: list = []
@@ -207,8 +202,6 @@ def fit_ego_mlp(
 ) -> Path:
     """Train the ego-status MLP on the config's training mixture and write it as a checkpoint
     folder (``model.safetensors`` + ``state.json``, :func:`uncad.checkpoint.save_checkpoint`)."""
-    from . import checkpoint as ck
-
     t0 = time.perf_counter()
     samples, mix = training_samples(config, seed)
     hist, cmd, fut, mask = ego_status_arrays(samples, mirror=mix["mirror_prob"] > 0)
@@ -246,8 +239,6 @@ def fit_ego_mlp(
 
 def load_ego_mlp(path: str | Path) -> EgoMLP:
     """The :class:`EgoMLP` of a checkpoint folder written by :func:`fit_ego_mlp` (checked, no pickle)."""
-    from . import checkpoint as ck
-
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"{path}: no ego-status MLP checkpoint (write one with `uncad fit-ego-mlp --out {path}`)")
@@ -258,33 +249,6 @@ def load_ego_mlp(path: str | Path) -> EgoMLP:
     model = EgoMLP(int(c["history_steps"]), int(c["future_steps"]), int(c["hidden"]), float(c["scale"]))
     ck.load_weights(model, path)
     return model.eval()
-
-
-def _cmd_fit(args: argparse.Namespace) -> int:
-    torch.set_num_threads(max(1, args.threads))
-    fit_ego_mlp(args.out, args.config, args.steps, args.seed, args.batch_size, args.lr, args.hidden)
-    return 0
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "fit-ego-mlp",
-        help="train the ego-status MLP baseline (ego history + command -> plan) and save it",
-        description="Train the ego-status-only MLP baseline (AD-MLP style: no sensor input) on the training mixture "
-        "of a config's data section and write it as a checkpoint folder; `uncad eval --baselines` and `uncad demo` "
-        "read checkpoints/ego_mlp.",
-    )
-    p.add_argument(
-        "--out", default=str(default_mlp_checkpoint()), help="checkpoint folder to write (default: the shipped checkpoints/ego_mlp)"
-    )
-    p.add_argument("--config", default=str(repo_root() / "configs" / "vad_base.yaml"), help="training config whose data section is used")
-    p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--hidden", type=int, default=128)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1)
-    p.set_defaults(func=_cmd_fit)
 
 
 __all__ = [

@@ -26,8 +26,8 @@ import torch
 from . import checkpoint as ck
 from .data.sources import evaluation_perception, load_data
 from .errors import ConfigError
-from .eval import EvalConfig, predict
 from .metrics.calibration import fit_scale, match_points
+from .scoring import EvalConfig, predict
 
 VALIDATION_SPECS = ("real-val", "real-all")
 

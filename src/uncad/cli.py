@@ -19,9 +19,9 @@ COMMAND_MODULES = [
     "uncad.eval",
     "uncad.ablate",
     "uncad.demo",
-    "uncad.baselines",
+    "uncad.fit_ego_mlp",
     "uncad.model.cli",  # `uncad model` and `uncad anchors`
-    "uncad.evaluate",
+    "uncad.evaluate_file",
     "uncad.calibrate",
     "uncad.closed_loop",
 ]

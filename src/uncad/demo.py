@@ -49,8 +49,7 @@ import torch
 from . import checkpoint as ck
 from .batch import collate
 from .config import load_config, repo_root
-from .data.sources import add_perception_argument, evaluation_perception
-from .eval import EvalConfig, checkpoint_states, load_data, load_planner, predict, score, write_report
+from .data.sources import add_perception_argument, evaluation_perception, load_data
 from .metrics.compare import (
     PAIRED_METRICS,
     bootstrap_blocks,
@@ -66,6 +65,7 @@ from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import finish_out, prepare_out, safe_filename
 from .planner_output import planner_output
+from .scoring import EvalConfig, checkpoint_states, load_planner, predict, score, write_report
 from .selection import SelectionConfig, add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
 
 DEMO_MODELS = ("vad_base", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")

@@ -3,7 +3,7 @@
 UCAS (:mod:`uncad.select`) picks one of the planner's candidate trajectories using the
 planner's own predicted map and agents. When it fails to beat the top-scored plan, two causes
 are possible: the selection rule itself, or the perception it is fed. This module separates
-them: the planner runs exactly as in :func:`uncad.eval.evaluate_planner` (it only ever receives the
+them: the planner runs exactly as in :func:`uncad.scoring.evaluate_planner` (it only ever receives the
 :class:`~uncad.batch.InputBatch`; ``require_inputs`` refuses anything else, so ground truth
 cannot enter it), and *afterwards* the same candidates are selected again by UCAS with the
 ground-truth map and/or agents of :class:`~uncad.batch.TargetBatch` in place of the
@@ -15,7 +15,7 @@ predictions:
   motion mode;
 * :func:`oracle_selection`: the planner's own selection, the top-scored plan and UCAS with
   {oracle map, predicted agents}, {predicted map, oracle agents}, {oracle map, oracle agents},
-  each scored with the stp3 Table 1 metrics of :mod:`uncad.eval`, plus the share of samples
+  each scored with the stp3 Table 1 metrics of :mod:`uncad.metrics.report`, plus the share of samples
   whose plan differs from the top score.
 
 The oracle rows are an upper bound of what the selection could gain with perfect perception.
@@ -138,6 +138,7 @@ def not_applicable_reason(planner: torch.nn.Module, num_candidates: Optional[int
     return None
 
 
+# long: the planner runs once per batch and its candidates are re-selected five ways in that loop; the rows share its state
 @torch.no_grad()
 def oracle_selection(
     planner: torch.nn.Module,

@@ -13,7 +13,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from uncad.errors import DataError
-from uncad.evaluate import MAX_ABS_VALUE, load_predictions
+from uncad.prediction_file import MAX_ABS_VALUE, load_predictions
 
 from ._fuzz import fuzz
 

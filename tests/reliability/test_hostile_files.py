@@ -436,7 +436,7 @@ def test_truncated_and_garbage_raw_files_are_refused(tmp_path, tally):
 
 
 def test_prediction_files_with_pickles_or_garbage_are_refused(tmp_path, tally):
-    from uncad.evaluate import load_predictions
+    from uncad.prediction_file import load_predictions
 
     sentinel = tmp_path / "pwned"
     np.savez(tmp_path / "ok.npz", sample_id=np.array(["a"]), plan=np.zeros((1, 6, 2)))

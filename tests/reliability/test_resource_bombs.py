@@ -30,7 +30,7 @@ from uncad.errors import DataError, CheckpointError
 from uncad.data.scenarionet import ScenarioNetImporter
 from uncad.data.safe_pickle import safe_loads
 from uncad.data import av2
-from uncad import evaluate, checkpoint
+from uncad import prediction_file, checkpoint
 """
 
 
@@ -137,8 +137,8 @@ SPECIALS = [
     ("AV2 map JSON linked to /dev/zero", _zero_link, "log_map_archive_x.json", "av2.load_map(Path({p!r}))"),
     ("ScenarioNet pickle that is a FIFO", _fifo, "s.pkl", "ScenarioNetImporter().load(Path({p!r}))"),
     ("ScenarioNet pickle linked to /dev/zero", _zero_link, "s.pkl", "ScenarioNetImporter().load(Path({p!r}))"),
-    ("prediction .npz that is a FIFO", _fifo, "p.npz", "evaluate.load_predictions(Path({p!r}))"),
-    ("prediction .npz linked to /dev/zero", _zero_link, "p.npz", "evaluate.load_predictions(Path({p!r}))"),
+    ("prediction .npz that is a FIFO", _fifo, "p.npz", "prediction_file.load_predictions(Path({p!r}))"),
+    ("prediction .npz linked to /dev/zero", _zero_link, "p.npz", "prediction_file.load_predictions(Path({p!r}))"),
     ("checkpoint path that is a FIFO", _fifo, "ck", "checkpoint.read_state(Path({p!r}))"),
     ("checkpoint path linked to /dev/zero", _zero_link, "ck", "checkpoint.read_state(Path({p!r}))"),
     ("state.json that is a FIFO", lambda d, n: _fifo(_ck_dir(d), "state.json").parent, "ck", "checkpoint.read_state(Path({p!r}))"),
@@ -161,7 +161,7 @@ def _ck_dir(tmp_path: Path) -> Path:
 def test_fifos_and_devices_are_refused_without_blocking(tmp_path, case, tally):
     """In process (nothing to allocate): a reader that blocked on the FIFO is freed after 20 s by
     a writer that opens and closes it, so the test fails instead of hanging."""
-    from uncad import checkpoint, evaluate  # noqa: F401  (names used by the calls)
+    from uncad import checkpoint, prediction_file  # noqa: F401  (names used by the calls)
     from uncad.data import av2  # noqa: F401
     from uncad.data.scenarionet import ScenarioNetImporter  # noqa: F401
     from uncad.errors import CheckpointError, DataError
@@ -226,7 +226,7 @@ def test_npz_bombs_are_refused_from_their_headers(tmp_path, kind, tally):
     res = run_limited(
         f"""
         try:
-            evaluate.load_predictions(Path({str(path)!r}))
+            prediction_file.load_predictions(Path({str(path)!r}))
         except DataError as exc:
             print("REFUSED", exc)
     """,
@@ -262,7 +262,7 @@ def test_genuine_files_still_load(tmp_path):
     from uncad.data.scenarionet import ScenarioNetImporter
 
     assert ScenarioNetImporter().load(p).num_agents == 200
-    from uncad.evaluate import load_predictions
+    from uncad.prediction_file import load_predictions
 
     rng = np.random.default_rng(0)
     np.savez_compressed(tmp_path / "p.npz", sample_id=np.array([f"s{i}" for i in range(20_000)]), plan=rng.normal(0, 5, (20_000, 6, 2)))

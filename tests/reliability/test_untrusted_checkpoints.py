@@ -27,7 +27,7 @@ from safetensors.torch import load_file, save_file
 from uncad import checkpoint as ck
 from uncad.cli import main
 from uncad.errors import CheckpointError, ConfigError
-from uncad.eval import load_planner
+from uncad.scoring import load_planner
 from uncad.model import registry
 from uncad.model.registry import check_overrides, create_model
 
@@ -250,7 +250,7 @@ def test_a_dim_of_65536_is_refused_under_a_memory_limit(saved, tmp_path, tally):
         except CheckpointError as exc:
             print("REFUSED", exc)
     """,
-        setup="from uncad.eval import load_planner\nfrom uncad.errors import CheckpointError",
+        setup="from uncad.scoring import load_planner\nfrom uncad.errors import CheckpointError",
     )
     assert "REFUSED" in res["out"] and "dim: expected a value in [0, 1024]" in res["out"], res
     assert res["peak_mb"] < 200

@@ -1,8 +1,8 @@
-"""``uncad evaluate``: score any planner's saved outputs against the samples of a data split.
+"""The prediction file: any planner's saved outputs, read, written and scored against a data split.
 
-Researchers run their own model, save its trajectories in the documented file format below, and
-get uncad's planning metrics (and map AP / calibration when map predictions are included) as
-JSON and Markdown, under both protocols.
+``uncad evaluate`` (:mod:`uncad.evaluate_file`) is the command over :func:`load_predictions`,
+:func:`evaluate_predictions` and :func:`write_evaluation`; ``uncad eval --save-predictions``
+writes the file with :func:`save_predictions`.
 
 Prediction file (``.npz``, written e.g. with ``np.savez``)::
 
@@ -23,8 +23,8 @@ Prediction file (``.npz``, written e.g. with ``np.savez``)::
     agent_motion_logits [N, A, K] float, optional the modes' logits (top-1 = the highest; with agent_motion)
     agent_velocity [N, A, 2] float, optional  their current velocity, m/s, same frame (needs agent_motion)
 
-Written by ``uncad eval --save-predictions`` (:func:`save_predictions`), which adds fields this
-command does not score: ``command`` [N], ``selected`` [N] candidate index, ``top_plan`` [N, T, 2]
+Written by ``uncad eval --save-predictions`` (:func:`save_predictions`), which adds fields ``uncad
+evaluate`` does not score: ``command`` [N], ``selected`` [N] candidate index, ``top_plan`` [N, T, 2]
 (the top-scored plan before selection), ``candidates`` [N, 3, K, T, 2] and ``candidate_logits``
 [N, 3, K] (every plan candidate per command). With agents, the report gets a ``detection``
 section (:mod:`uncad.metrics.detection`; which GT agents are visible is read from the split's
@@ -34,37 +34,33 @@ the agent fields (the older format) are read as before. With agent motion, the r
 no-learning references; ``velocity_error`` with ``agent_velocity``); files without it are read
 as before.
 
-Every sample of the split must have a prediction unless ``--allow-missing`` is given (then the
+Every sample of the split must have a prediction unless ``allow_missing`` (``--allow-missing``) is given (then the
 missing ones are skipped and counted); a prediction whose id is not in the split is an error.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 
 from .errors import DataError
 from .geometry import lidar_to_ego, lidar_yaw_to_ego
 from .metrics.calibration import CalibrationResult, calibration, match_points, plot_reliability
-from .data.sources import add_perception_argument, evaluation_perception, load_data
 from .metrics.detection import DetectionConfig, detection_metrics, gt_visibility
 from .metrics.map import map_ap
 from .metrics.motion import gt_motion, motion_metrics
 from .metrics.planning import PlanningMetricConfig, PlanningTargets
-from .metrics.registry import compute_metrics, metric_names
+from .metrics.registry import compute_metrics
 from .metrics.report import UNITS, calibration_section, map_ap_section, motion_section, perception_table
 from .metrics.results import Protocol
 from .metrics.tables import aggregate_all, format_table
-from .outputs import prepare_out
 from .safe_io import check_npz
-from .sim.perception import PerceptionConfig
 
 FRAMES = ("ego", "lidar")
 MAX_ABS_VALUE = 1e4  # no plan point, map point or scale is 10 km away
@@ -104,6 +100,7 @@ def _field(data, path, name, ndim, last=None, n=None) -> np.ndarray:
     return a
 
 
+# long: the checks of every field and of the fields against each other, in the order the module doc lists them
 def load_predictions(path: str | Path) -> PredictionFile:
     """Read and validate a prediction ``.npz`` (module doc); lidar-frame files become ego frame."""
     path = Path(path)
@@ -245,6 +242,7 @@ class Evaluation:
     calibration: Optional[CalibrationResult] = None
 
 
+# long: one section per optional field group (plan, map, calibration, agents, motion), each a few lines of matching rows
 def evaluate_predictions(
     pred: PredictionFile,
     samples: Sequence,
@@ -361,51 +359,13 @@ def write_evaluation(evaluation: Evaluation, out: str | Path) -> list[Path]:
     return written
 
 
-def _load_samples(spec: str, perception: Optional[PerceptionConfig] = None):
-    """The split's samples, as ``uncad eval`` reads them (indirection so tests can inject
-    hand-built samples); ``perception``: the raster (default: preset clear)."""
-    return load_data(spec, perception=perception)
-
-
-def run(args: argparse.Namespace, loader: Callable[[str], list] | None = None) -> int:
-    prepare_out(args.out, "evaluate")  # a read-only or full --out: one line before the work
-    pred = load_predictions(args.predictions)
-    perception = evaluation_perception(getattr(args, "perception", "clear"))  # no checkpoint here: the default geometry
-    samples = (loader or _load_samples)(args.data, **({"perception": perception} if perception != PerceptionConfig() else {}))
-    evaluation = evaluate_predictions(pred, samples, args.protocol, args.metrics, args.allow_missing)
-    written = write_evaluation(evaluation, args.out)
-    print(format_table(evaluation.aggregates, markdown=False))
-    print("wrote " + ", ".join(str(p) for p in written))
-    return 0
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "evaluate",
-        help="score a planner's saved trajectories against a data split",
-        description=__doc__.split("\n\n")[1]
-        + " File format: see `python -c 'import uncad.evaluate; help(uncad.evaluate)'` or docs/metrics.md.",
-    )
-    p.add_argument(
-        "--predictions",
-        required=True,
-        help="prediction .npz (sample_id, plan [N, 6, 2], optional frame / map_* / agent_* with agent_motion*), "
-        "e.g. from `uncad eval --save-predictions`",
-    )
-    p.add_argument("--data", required=True, help="data split spec, as for `uncad train` (e.g. real-val, procedural:50:1)")
-    p.add_argument("--out", required=True, help="folder for metrics.json and metrics.md")
-    p.add_argument(
-        "--protocol",
-        nargs="+",
-        choices=[x.value for x in Protocol],
-        default=["stp3", "uniad"],
-        help="aggregation protocols (default: both)",
-    )
-    p.add_argument("--metrics", nargs="+", choices=metric_names(), default=None, help="planning metrics (default: all)")
-    p.add_argument("--allow-missing", action="store_true", help="skip split samples without a prediction instead of failing")
-    add_perception_argument(
-        p,
-        "degradation preset of the split's simulated raster; it decides which GT agents count as "
-        "visible for detection recall, so give the one `uncad eval --save-predictions` ran with",
-    )
-    p.set_defaults(func=run)
+__all__ = [
+    "FRAMES",
+    "MAX_ABS_VALUE",
+    "PredictionFile",
+    "load_predictions",
+    "save_predictions",
+    "Evaluation",
+    "evaluate_predictions",
+    "write_evaluation",
+]
