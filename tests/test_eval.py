@@ -119,7 +119,13 @@ def test_eval_cli_writes_json_and_markdown(tmp_path, capsys):
     assert rep["planning"]["stp3"]["all"]["l2"]["num_scored"] > 0
     md = (tmp_path / "out" / "report.md").read_text()
     assert "L2 (m) [stp3]" in md and "[uniad]" in md and "## turning samples" in md
-    assert "protocol stp3" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "protocol stp3" in printed
+    # an MUE (Laplace) map head: the calibration summary is printed beside the tables, as in the report
+    assert rep["calibration"]["coverage"] and "Calibration of the map uncertainty b (Laplace head):" in printed
+    row = calibration_table({"m": rep}).splitlines()[3]  # "| m | divider 1·b | ... |": this model's coverage row
+    assert "| nominal (Laplace) | 63.2 | 86.5 | 95.0 |" in printed and row[len("| m ") :] in printed
+    assert printed.index("Calibration of the map uncertainty") < printed.index("wrote ")
 
 
 def test_eval_cli_refuses_pickles_in_one_line(tmp_path, capsys):
@@ -229,6 +235,7 @@ def test_eval_baselines_adds_the_ego_status_rows(tmp_path, capsys):
         assert "detection" not in b and "map_ap" not in b and set(b["not_scored"]) == {"map", "detection", "motion"}
         assert b["planning"]["stp3"]["all"]["l2"]["num_scored"] == rep["planning"]["stp3"]["all"]["l2"]["num_scored"]
     assert "| Constant velocity (ego status) |" in printed and "| Ego-status MLP |" in printed and "no agent detections" in printed
+    assert "calibration" not in rep and "Calibration of the map uncertainty" not in printed  # no Laplace head, no summary
     assert "Against the ego-status baselines" in (tmp_path / "out" / "report.md").read_text()
 
 

@@ -3,7 +3,7 @@
 A thin command over :mod:`uncad.scoring` (the report: Table 1 layout per protocol, the
 turning/straight split of Table 2, map AP and calibration, agent detection and motion, the
 selection's effect), written as ``report.json`` + ``report.md``; it prints the comparison and
-perception tables.
+perception tables and, for a model with a Laplace map head, the calibration of its scale b.
 ``--oracle`` adds ``report["oracle"]`` (:func:`uncad.oracle.oracle_selection`: the planner's
 candidates re-selected with ground-truth perception, an analysis of the selection, not a model
 result), ``--baselines`` the ego-status rows (:mod:`uncad.baselines`), ``--save-predictions``
@@ -26,7 +26,7 @@ from . import checkpoint as ck
 from .baselines import score_baselines
 from .data.sources import add_perception_argument, evaluation_perception, load_data
 from .metrics.planning import PlanningTargets
-from .metrics.report import comparison_table, perception_table
+from .metrics.report import calibration_table, comparison_table, perception_table
 from .model.ego_status import HOLD_RADIUS, MAX_HOLD_RADIUS
 from .model.registry import image_size_of
 from .oracle import check_scale, oracle_selection
@@ -37,7 +37,6 @@ from .selection import add_selection_arguments, apply_selection, selection_from_
 
 # Re-exported: these lived here before uncad.scoring, uncad.data.sources and uncad.metrics.report.
 from .metrics.detection import gt_visibility  # noqa: F401
-from .metrics.report import calibration_table  # noqa: F401
 from .metrics.report import PLANNING_METRICS, SUBSETS, TABLE_METRICS, mean_spread, planning_results, planning_tables  # noqa: F401
 from .metrics.report import fmt_fraction as _frac, fmt_scaled as _fmt, subset_result as _subset  # noqa: F401
 from .planner_output import PlannerOutput  # noqa: F401
@@ -99,6 +98,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     print(comparison_table(rows))
     print()
     print(perception_table(rows))
+    cal = calibration_table(rows)
+    if cal:  # a Laplace map head: the coverage of its scale b beside the nominal
+        print()
+        print("Calibration of the map uncertainty b (Laplace head):")
+        print(cal)
     written = [out / "report.json", out / "report.md"]
     if args.save_predictions:
         written.append(save_predictions(pred, args.save_predictions))
