@@ -9,7 +9,8 @@ a library file, function-local ones included, names a command module (what could
 function runs). Every rule on imports reads function-local imports too: they must not be the way
 a circle or a command-to-command import is hidden. Beside them, rules of the same issue's target
 layout: the library modules a command was split into stay in the library, the command set is the
-one ``uncad.cli`` dispatches to and no source file grows past 600 lines.
+one ``uncad.cli`` dispatches to, no source file grows past 600 lines and no function past 80
+without its reason written above it.
 """
 
 from __future__ import annotations
@@ -45,6 +46,10 @@ SPLIT_FROM_COMMANDS = (
     "uncad.oracle",
 )
 MAX_LINES = 600
+# A function longer than this needs a comment ``# long: <reason>`` on the line above its ``def``
+# (above its first decorator, if it has any).
+MAX_FUNCTION_LINES = 80
+LONG_MARK = "# long:"
 
 
 def _module_name(path: Path) -> str:
@@ -181,3 +186,46 @@ def test_no_source_file_over_600_lines():
         if n > MAX_LINES:
             over[rel] = n
     assert not over, f"source files over {MAX_LINES} lines (split them): " + ", ".join(f"{k} ({v})" for k, v in over.items())
+
+
+def long_functions_without_reason(root: Path = PACKAGE) -> list[str]:
+    """``path:line name (N lines)`` of every function (methods and nested ones too) under ``root``
+    longer than :data:`MAX_FUNCTION_LINES`, from its ``def`` to its last line, whose line above
+    the ``def`` (or its first decorator) is not a ``# long: <reason>`` comment."""
+    found = []
+    for p in sorted(root.rglob("*.py")):
+        text = p.read_text(encoding="utf-8")
+        lines = text.splitlines()
+        for node in ast.walk(ast.parse(text)):
+            if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            length = node.end_lineno - node.lineno + 1
+            if length <= MAX_FUNCTION_LINES:
+                continue
+            first = min([node.lineno] + [d.lineno for d in node.decorator_list])
+            above = lines[first - 2].strip() if first >= 2 else ""
+            if not (above.startswith(LONG_MARK) and above[len(LONG_MARK) :].strip()):
+                found.append(f"{p.relative_to(root.parent).as_posix()}:{node.lineno} {node.name} ({length} lines)")
+    return found
+
+
+def test_no_long_function_without_its_reason():
+    found = long_functions_without_reason()
+    assert not found, (
+        f"functions over {MAX_FUNCTION_LINES} lines without a `{LONG_MARK} <reason>` comment above the def (split them, or say why not):\n"
+        + "\n".join(found)
+    )
+
+
+def test_the_long_function_rule_reads_the_comment_above_the_def_or_decorator(tmp_path):
+    body = "".join(f"    x = {i}\n" for i in range(MAX_FUNCTION_LINES))
+    pkg = tmp_path / "uncad"
+    pkg.mkdir()
+    (pkg / "a.py").write_text(f"def short():\n    pass\n\n\ndef bare():\n{body}")
+    (pkg / "b.py").write_text(f"# long: a reason\ndef kept():\n{body}\n\n# long: another\n@staticmethod\ndef decorated():\n{body}")
+    (pkg / "c.py").write_text(f"# long:\ndef empty_reason():\n{body}\n\n# long: a blank line away\n\ndef detached():\n{body}")
+    assert long_functions_without_reason(pkg) == [
+        "uncad/a.py:5 bare (81 lines)",
+        "uncad/c.py:2 empty_reason (81 lines)",
+        "uncad/c.py:87 detached (81 lines)",
+    ]

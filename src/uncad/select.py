@@ -407,6 +407,7 @@ def _agent_terms(traj, agents, agent_mask, config):
     return steps, valid.any(-1)
 
 
+# long: a 17-line docstring of the shapes, then the input checks of each UCAS term (map, agents) beside the term they guard
 def select_trajectory(
     traj: torch.Tensor,
     logits: torch.Tensor,

@@ -209,6 +209,7 @@ class AV2Importer:
             return [root]
         return sorted(p.parent for p in root.rglob(POSE_FILE))
 
+    # long: one log read in order (poses, sweep times, boxes into [A, T], Scene), every step checked against its file
     def load(self, path: Path) -> Scene:
         path = Path(path)
         if not path.is_dir():

@@ -182,6 +182,7 @@ class ScenarioNetImporter:
         return scene_from_description(path, safe_load(path), self.map_types)
 
 
+# long: a ScenarioDescription read field by field (ego, tracks, map, metadata), each checked where it is read
 def scene_from_description(path: Path, sd: Any, types: ScenarioNetMapTypes = ScenarioNetMapTypes()) -> Scene:
     """Build a :class:`Scene` from an already loaded ScenarioDescription dict (``path`` names
     the file in errors)."""

@@ -111,6 +111,7 @@ def _bbox_gap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.hypot(gx, gy)
 
 
+# long: the vectorised matching (detections, GT groups, candidate pairs, closest GT) and the AP per class and threshold share its arrays
 def map_ap(
     pred_points: Any,
     pred_scores: Any,

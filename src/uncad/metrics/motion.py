@@ -186,6 +186,7 @@ def _split(keep: np.ndarray, per_agent: dict) -> MotionSplit:
     return MotionSplit(n, **{k: mean(v) for k, v in per_agent.items()})
 
 
+# long: the shape and value checks of the inputs (half the body), then the matching and the errors over the matched agents
 def motion_metrics(
     pred_boxes: Any,
     pred_scores: Any,

@@ -367,6 +367,7 @@ def curve_network(rng: np.random.Generator, cfg: ProceduralConfig, ego_reach: fl
     )
 
 
+# long: the arms, their lanes, the junction box and every movement through it share the arm geometry built at the top
 def intersection_network(
     rng: np.random.Generator, cfg: ProceduralConfig, ego_reach: float, width: float, t_junction: bool, turn: str
 ) -> RoadNetwork:

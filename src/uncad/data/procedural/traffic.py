@@ -230,6 +230,7 @@ def _crosswalk_crossings(net: RoadNetwork, routes: _Routes, stop_margin: float):
     return s_stop, s_exit, centre
 
 
+# long: one frame loop (leaders, stop lines, pedestrians, IDM) over state every part reads and writes; split, each would take a dozen arrays
 def simulate(
     net: RoadNetwork,
     specs: list[VehicleSpec],
