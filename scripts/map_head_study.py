@@ -36,11 +36,11 @@ from torch.utils.data import DataLoader, RandomSampler
 
 from uncad.batch import collate
 from uncad.config import load_config
-from uncad.data.sources import build_train_set, collate_fn_of
-from uncad.eval import evaluate_planner, load_data, map_quality, predict
+from uncad.data.sources import build_train_set, collate_fn_of, load_data
+from uncad.scoring import evaluate_planner, map_quality, predict
 from uncad.model.anchors import kmeans
 from uncad.model.layers import inverse_sigmoid
-from uncad.model.registry import create_model
+from uncad.model.registry import create_model, image_size_of
 from uncad.train import TrainConfig, _init_anchors, lr_factor
 
 
@@ -102,7 +102,7 @@ def curve(a: argparse.Namespace) -> None:
     cfg = load_config(f"configs/{a.model}.yaml", TrainConfig)
     torch.manual_seed(a.seed)
     np.random.seed(a.seed)
-    train_set = build_train_set(cfg.data.train, cfg.data, a.seed, cfg.model.name, cfg.model.overrides)
+    train_set = build_train_set(cfg.data.train, cfg.data, a.seed, image_size_of(cfg.model.name, cfg.model.overrides))
     model = create_model(a.model, **json.loads(a.ov))
     _init_anchors(model, "fit", train_set)
     if a.kmeans:
@@ -208,7 +208,7 @@ def _platt(model, samples, cls: int = 2, thr: float = 1.0) -> tuple[float, float
 
 
 def _selection_row(model, samples, ab) -> dict:
-    from uncad.eval import planning_results, planning_tables
+    from uncad.metrics.report import planning_results, planning_tables
     from uncad.metrics.planning import PlanningTargets
     from uncad.predictions import MapPrediction
     from uncad.select import select_plan
@@ -231,7 +231,7 @@ def _selection_row(model, samples, ab) -> dict:
 
 
 def calibrate(a: argparse.Namespace) -> None:
-    from uncad.eval import load_planner
+    from uncad.scoring import load_planner
 
     model, _ = load_planner(a.checkpoint)
     model.eval()

@@ -12,7 +12,7 @@ import torch
 
 from uncad import checkpoint as ck
 from uncad.cli import main
-from uncad.eval import comparison_table, mean_spread, planning_results, planning_tables
+from uncad.metrics.report import calibration_table, comparison_table, mean_spread, planning_results, planning_tables
 from uncad.metrics.planning import PlanningTargets
 from uncad.model.registry import create_model
 from uncad.scene import AgentClass, Command, Targets
@@ -119,7 +119,13 @@ def test_eval_cli_writes_json_and_markdown(tmp_path, capsys):
     assert rep["planning"]["stp3"]["all"]["l2"]["num_scored"] > 0
     md = (tmp_path / "out" / "report.md").read_text()
     assert "L2 (m) [stp3]" in md and "[uniad]" in md and "## turning samples" in md
-    assert "protocol stp3" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "protocol stp3" in printed
+    # an MUE (Laplace) map head: the calibration summary is printed beside the tables, as in the report
+    assert rep["calibration"]["coverage"] and "Calibration of the map uncertainty b (Laplace head):" in printed
+    row = calibration_table({"m": rep}).splitlines()[3]  # "| m | divider 1·b | ... |": this model's coverage row
+    assert "| nominal (Laplace) | 63.2 | 86.5 | 95.0 |" in printed and row[len("| m ") :] in printed
+    assert printed.index("Calibration of the map uncertainty") < printed.index("wrote ")
 
 
 def test_eval_cli_refuses_pickles_in_one_line(tmp_path, capsys):
@@ -229,12 +235,11 @@ def test_eval_baselines_adds_the_ego_status_rows(tmp_path, capsys):
         assert "detection" not in b and "map_ap" not in b and set(b["not_scored"]) == {"map", "detection", "motion"}
         assert b["planning"]["stp3"]["all"]["l2"]["num_scored"] == rep["planning"]["stp3"]["all"]["l2"]["num_scored"]
     assert "| Constant velocity (ego status) |" in printed and "| Ego-status MLP |" in printed and "no agent detections" in printed
+    assert "calibration" not in rep and "Calibration of the map uncertainty" not in printed  # no Laplace head, no summary
     assert "Against the ego-status baselines" in (tmp_path / "out" / "report.md").read_text()
 
 
 def test_calibration_table_prints_coverage_beside_the_nominal():
-    from uncad.eval import calibration_table
-
     cov = {
         "divider": {"1.0": {"empirical": 0.6}, "2.0": {"empirical": 0.9}, "3.0": {"empirical": 0.99}},
         "boundary": {"1.0": {"empirical": None}},
@@ -243,3 +248,11 @@ def test_calibration_table_prints_coverage_beside_the_nominal():
     assert "| nominal (Laplace) | 63.2 | 86.5 | 95.0 |" in md
     assert "| m | 60.0 | 90.0 | 99.0 | – | – | – |" in md and "baseline" not in md
     assert calibration_table({"baseline": {}}) == ""
+
+
+def test_eval_still_exports_the_names_that_moved_to_the_library():
+    """uncad.eval re-exports what lived there before uncad.scoring (scripts import them from it)."""
+    from uncad import eval as ev, scoring
+
+    for name in ("EvalConfig", "predict", "score", "evaluate_planner", "map_quality", "report_markdown", "write_report", "load_planner"):
+        assert getattr(ev, name) is getattr(scoring, name), name

@@ -1,12 +1,16 @@
 """The layering rule of issue 14: the library (``data/``, ``model/``, ``sim/``, ``metrics/``, ``viz*``
-and the shared top-level modules) never imports the command layer, and the library's modules
-import one another without circles.
+and the shared top-level modules) never imports the command layer, inside the command layer only
+``demo`` (which composes train, eval and the rest) and ``cli`` (which dispatches) use other
+commands, and no modules import one another in a circle.
 
-Two checks: importing every library module in a fresh interpreter leaves no command module in
-``sys.modules`` (what really happens at import time), and no import statement of a library file,
-function-local ones included, names a command module (what could happen when a function runs).
-Beside them, two rules of the same issue's target layout: the library modules a command was split
-into stay in the library, and no source file grows past 600 lines.
+Two checks of the library: importing every library module in a fresh interpreter leaves no
+command module in ``sys.modules`` (what really happens at import time), and no import statement of
+a library file, function-local ones included, names a command module (what could happen when a
+function runs). Every rule on imports reads function-local imports too: they must not be the way
+a circle or a command-to-command import is hidden. Beside them, rules of the same issue's target
+layout: the library modules a command was split into stay in the library, the command set is the
+one ``uncad.cli`` dispatches to, no source file grows past 600 lines and no function past 80
+without its reason written above it.
 """
 
 from __future__ import annotations
@@ -19,11 +23,16 @@ import sys
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "src" / "uncad"
-# The command layer: thin commands over the library (README "Architecture").
-COMMANDS = frozenset({"train", "eval", "ablate", "demo", "oracle", "closed_loop", "evaluate", "cli", "baselines", "calibrate"})
+# The command layer: thin commands over the library (README "Architecture"), the top-level modules
+# uncad.cli dispatches to, and cli itself.
+COMMANDS = frozenset({"train", "eval", "ablate", "demo", "closed_loop", "evaluate_file", "fit_ego_mlp", "cli", "calibrate"})
 COMMAND_MODULES = frozenset(f"uncad.{c}" for c in COMMANDS)
+# The command modules that may import other command modules: demo composes them, cli dispatches.
+COMPOSERS = frozenset({"uncad.demo", "uncad.cli"})
 # Library modules that command modules were split into (issue 14): closed_loop -> the first five,
-# eval -> uncad.metrics.report (the tables over several reports).
+# eval -> uncad.metrics.report (the tables over several reports) and uncad.scoring (the report of
+# one planner), evaluate -> uncad.prediction_file; uncad.baselines kept the baselines when
+# `uncad fit-ego-mlp` moved to uncad.fit_ego_mlp, and uncad.oracle (no sub-command) is library.
 SPLIT_FROM_COMMANDS = (
     "uncad.sim.vehicle",
     "uncad.sim.agents",
@@ -31,8 +40,16 @@ SPLIT_FROM_COMMANDS = (
     "uncad.metrics.closed_loop",
     "uncad.viz_closed_loop",
     "uncad.metrics.report",
+    "uncad.scoring",
+    "uncad.prediction_file",
+    "uncad.baselines",
+    "uncad.oracle",
 )
 MAX_LINES = 600
+# A function longer than this needs a comment ``# long: <reason>`` on the line above its ``def``
+# (above its first decorator, if it has any).
+MAX_FUNCTION_LINES = 80
+LONG_MARK = "# long:"
 
 
 def _module_name(path: Path) -> str:
@@ -110,10 +127,33 @@ def test_importing_the_library_loads_no_command_module():
     assert not pulled, "importing these library modules loaded command modules: " + ", ".join(f"{m} -> {c}" for c, m in pulled.items())
 
 
-def test_library_has_no_import_circles():
-    """Module-level imports between library modules form no cycle (a function-local import must
-    not be the way a circle is hidden either: those count too)."""
-    files = {_module_name(p): p for p in library_files()}
+def test_command_modules_import_no_other_command_module():
+    """Only demo (the composition) and cli (the dispatch) import other command modules; every
+    other command reaches shared code through the library."""
+    found = sorted(
+        {
+            f"{p.relative_to(PACKAGE.parent)}:{line} imports {_command_of(name)}"
+            for p in sorted(PACKAGE.rglob("*.py"))
+            if _module_name(p) in COMMAND_MODULES - COMPOSERS
+            for name, line, _ in _imports(p)
+            if _command_of(name) not in (None, _module_name(p))
+        }
+    )
+    assert not found, "a command module imports another command (move the shared code to the library):\n" + "\n".join(found)
+
+
+def test_the_command_set_is_what_the_cli_dispatches_to():
+    """COMMANDS above is the real command layer: the top-level modules uncad.cli registers, plus cli."""
+    from uncad.cli import COMMAND_MODULES as DISPATCHED
+
+    top = {m for m in DISPATCHED if m.count(".") == 1}
+    assert top | {"uncad.cli"} == COMMAND_MODULES
+
+
+def test_no_import_circles():
+    """Imports between any two uncad modules, command or library, form no cycle (a function-local
+    import must not be the way a circle is hidden either: those count too)."""
+    files = {_module_name(p): p for p in sorted(PACKAGE.rglob("*.py"))}
     graph = {m: sorted({n for n, _, _ in _imports(p) if n in files and n != m and not m.startswith(n + ".")}) for m, p in files.items()}
     cycles, state = [], {}
 
@@ -129,7 +169,7 @@ def test_library_has_no_import_circles():
     for m in graph:
         if not state.get(m):
             visit(m, [m])
-    assert not cycles, "import circles in the library:\n" + "\n".join(" -> ".join(c) for c in cycles)
+    assert not cycles, "import circles:\n" + "\n".join(" -> ".join(c) for c in cycles)
 
 
 def test_modules_split_from_commands_are_library_modules():
@@ -146,3 +186,46 @@ def test_no_source_file_over_600_lines():
         if n > MAX_LINES:
             over[rel] = n
     assert not over, f"source files over {MAX_LINES} lines (split them): " + ", ".join(f"{k} ({v})" for k, v in over.items())
+
+
+def long_functions_without_reason(root: Path = PACKAGE) -> list[str]:
+    """``path:line name (N lines)`` of every function (methods and nested ones too) under ``root``
+    longer than :data:`MAX_FUNCTION_LINES`, from its ``def`` to its last line, whose line above
+    the ``def`` (or its first decorator) is not a ``# long: <reason>`` comment."""
+    found = []
+    for p in sorted(root.rglob("*.py")):
+        text = p.read_text(encoding="utf-8")
+        lines = text.splitlines()
+        for node in ast.walk(ast.parse(text)):
+            if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            length = node.end_lineno - node.lineno + 1
+            if length <= MAX_FUNCTION_LINES:
+                continue
+            first = min([node.lineno] + [d.lineno for d in node.decorator_list])
+            above = lines[first - 2].strip() if first >= 2 else ""
+            if not (above.startswith(LONG_MARK) and above[len(LONG_MARK) :].strip()):
+                found.append(f"{p.relative_to(root.parent).as_posix()}:{node.lineno} {node.name} ({length} lines)")
+    return found
+
+
+def test_no_long_function_without_its_reason():
+    found = long_functions_without_reason()
+    assert not found, (
+        f"functions over {MAX_FUNCTION_LINES} lines without a `{LONG_MARK} <reason>` comment above the def (split them, or say why not):\n"
+        + "\n".join(found)
+    )
+
+
+def test_the_long_function_rule_reads_the_comment_above_the_def_or_decorator(tmp_path):
+    body = "".join(f"    x = {i}\n" for i in range(MAX_FUNCTION_LINES))
+    pkg = tmp_path / "uncad"
+    pkg.mkdir()
+    (pkg / "a.py").write_text(f"def short():\n    pass\n\n\ndef bare():\n{body}")
+    (pkg / "b.py").write_text(f"# long: a reason\ndef kept():\n{body}\n\n# long: another\n@staticmethod\ndef decorated():\n{body}")
+    (pkg / "c.py").write_text(f"# long:\ndef empty_reason():\n{body}\n\n# long: a blank line away\n\ndef detached():\n{body}")
+    assert long_functions_without_reason(pkg) == [
+        "uncad/a.py:5 bare (81 lines)",
+        "uncad/c.py:2 empty_reason (81 lines)",
+        "uncad/c.py:87 detached (81 lines)",
+    ]

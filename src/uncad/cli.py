@@ -19,10 +19,9 @@ COMMAND_MODULES = [
     "uncad.eval",
     "uncad.ablate",
     "uncad.demo",
-    "uncad.baselines",
-    "uncad.model.cli",
-    "uncad.model.anchors",
-    "uncad.evaluate",
+    "uncad.fit_ego_mlp",
+    "uncad.model.cli",  # `uncad model` and `uncad anchors`
+    "uncad.evaluate_file",
     "uncad.calibrate",
     "uncad.closed_loop",
 ]
