@@ -359,6 +359,7 @@ def _occluded(points: np.ndarray, c_min: np.ndarray, c_max: np.ndarray) -> np.nd
     return in_wedge & beyond
 
 
+# long: every layer drawn in order on one padded canvas (map, agents and their shadows, degradations), all sharing its pixel transform
 def render_layers(
     layers: SceneLayers,
     origin_xy: np.ndarray,
