@@ -84,11 +84,11 @@ def test_override_parsing():
 
 
 def test_shipped_configs_load():
-    files = sorted(CONFIGS.glob("*.yaml"))
-    assert len(files) >= 4
+    files = sorted(CONFIGS.rglob("*.yaml"))  # configs/nuscenes/ too: their overrides are checked at load
+    assert len(files) >= 9
     for f in files:
         cfg = load_config(f, TrainConfig)
-        assert cfg.name == f.stem
+        assert cfg.name == (f.stem if f.parent == CONFIGS else f"{f.parent.name}_{f.stem}")
 
 
 def test_data_sample_and_augment_are_typed_and_checked_at_load(tmp_path):
@@ -112,3 +112,40 @@ def test_data_sample_and_augment_are_typed_and_checked_at_load(tmp_path):
     assert DataSection(augment={"mirror_prob": 0.5}).augment == AugmentConfig(mirror_prob=0.5)
     with pytest.raises(ConfigError, match=r"data\.augment"):
         DataSection(augment=0.5)
+
+
+@pytest.mark.parametrize(
+    "override, expect",
+    [
+        (
+            "model.overrides.nonsense_key=1",
+            "model.overrides.nonsense_key: unknown PlannerConfig field; expected one of agent_free_space_gate",
+        ),
+        ("model.overrides.mue=notabool", "model.overrides.mue: expected true or false, got 'notabool'"),
+        ("model.overrides.dim=many", "model.overrides.dim: expected an integer, got 'many'"),
+        ("model.overrides.loss={plan_rg: 1.0}", "model.overrides.loss.plan_rg: unknown key; valid keys of LossConfig"),
+        ("model.overrides.ugpnp=true", "model.overrides.ugpnp: expected mue=True"),  # PlannerConfig's own check, vad_base has mue off
+        ("model.overrides.dim=100000", "model.overrides.dim: expected a value in [0, 1024]"),  # a checkpoint no loader would read
+        ("model.overrides=3", "model.overrides: expected a mapping"),
+        ("model.name=vad_hyper", "model.name: expected a registered model (sparsedrive_base,"),
+    ],
+)
+def test_model_overrides_are_checked_at_load(tmp_path, override, expect):
+    """A bad ``model.overrides`` key or value fails in ``load_config`` (issue 14), in one line
+    naming the file, the dotted key and what was expected, not later when the model is built."""
+    p = tmp_path / "c.yaml"
+    p.write_text("name: x\nmodel:\n  name: vad_base\n  overrides: {encoder_stages: 2}\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(p, TrainConfig, [override])
+    msg = str(err.value)
+    assert msg.startswith(f"{p}: {expect}") and "\n" not in msg
+
+
+def test_model_overrides_stay_as_written():
+    """Checking does not rewrite the mapping: ``config.yaml`` and the checkpoint record what the
+    user wrote (a nested ``loss`` stays a mapping; a custom factory's keywords are its own)."""
+    from uncad.train import ModelSection
+
+    ov = {"mue": True, "loss": {"plan_cls_loss": "ce"}}
+    assert ModelSection(name="vad_small", overrides=ov).overrides == ov
+    assert ModelSection(name="my.module:factory", overrides={"width": 8}).overrides == {"width": 8}

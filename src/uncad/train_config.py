@@ -17,6 +17,7 @@ from pathlib import Path
 
 from .data.sources import DataSection
 from .errors import ConfigError
+from .model.registry import REGISTRY, check_overrides, list_models, model_config
 from .selection import SelectionConfig
 
 
@@ -28,12 +29,36 @@ class ModelSection:
     ``default`` = the planner's built-in arcs, or a path to an ``uncad anchors`` ``.npz``.
     ``allow_custom``: a ``package.module:factory`` name is imported and called only when this is
     true (``uncad train --allow-custom-model``); checkpoints never build one (uncad eval and the
-    other loaders take registry names only)."""
+    other loaders take registry names only).
+
+    For a registered ``name`` the overrides are checked when the section is built (so a bad one
+    fails in ``load_config``, not when training starts): every key is a ``PlannerConfig`` field,
+    every value has its type and the bounds a checkpoint's overrides must keep
+    (:func:`uncad.model.registry.check_overrides`; a run outside them would save a checkpoint
+    no loader reads), and the resolved ``PlannerConfig`` is built (its own checks, e.g. ``ugpnp``
+    needs ``mue``) without building the network. ``overrides`` itself stays the mapping as
+    written (it is what ``config.yaml`` and the checkpoint record). A ``package.module:factory``
+    name's overrides are its own keyword arguments, checked when it is called."""
 
     name: str = "vad_uncad_small"
     overrides: dict = field(default_factory=dict)
     anchors: str = "fit"
     allow_custom: bool = False
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.overrides, dict):
+            raise ConfigError(f"model.overrides: expected a mapping of PlannerConfig fields, got {type(self.overrides).__name__}")
+        if ":" in self.name:
+            return
+        if self.name not in REGISTRY:
+            raise ConfigError(
+                f"model.name: expected a registered model ({', '.join(list_models())}) or package.module:factory, got {self.name!r}"
+            )
+        try:
+            model_config(self.name, **check_overrides(self.overrides, "model.overrides"))
+        except ConfigError as exc:  # "PlannerConfig.ugpnp: ..." is the override "model.overrides.ugpnp"
+            msg = str(exc)
+            raise ConfigError("model.overrides." + msg[len("PlannerConfig.") :] if msg.startswith("PlannerConfig.") else msg) from None
 
 
 @dataclass(frozen=True)
