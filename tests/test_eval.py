@@ -118,7 +118,7 @@ def test_eval_cli_writes_json_and_markdown(tmp_path, capsys):
     assert set(rep["planning"]) == {"stp3", "uniad"} and set(rep["planning"]["stp3"]) == {"all", "turning", "straight"}
     assert rep["planning"]["stp3"]["all"]["l2"]["num_scored"] > 0
     md = (tmp_path / "out" / "report.md").read_text()
-    assert "L2 (m) [stp3]" in md and "[uniad]" in md and "## turning samples" in md
+    assert "DE (m) [stp3]" in md and "[uniad]" in md and "## turning samples" in md
     assert "protocol stp3" in capsys.readouterr().out
 
 

@@ -94,7 +94,7 @@ def test_cli_scores_a_prediction_file_and_writes_json_and_markdown(tmp_path, mon
     assert report["map_ap"]["mean_ap"] is not None and report["map_ap"]["ap"]["divider"]["0.5"] == 1.0
     assert report["calibration"]["num_points"]["all"] == 3 * 2 * 20
     md = (tmp_path / "out" / "metrics.md").read_text()
-    assert "L2 (m) [stp3]" in md and "Collision (%) box [uniad]" in md and "Map AP" in md
+    assert "DE (m) [stp3]" in md and "CR box (%) [uniad]" in md and "Map AP" in md
     assert (tmp_path / "out" / "reliability.png").exists()
     assert "[stp3]" in capsys.readouterr().out
 

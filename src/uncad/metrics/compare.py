@@ -27,10 +27,12 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import ContractError
+from .registry import get_metric
 from .results import MetricResult, ProtocolConfig
 
-# Metric -> (column label, display scale) of the paired table (the paper's Table 1 columns).
-PAIRED_METRICS = {"l2": ("DE (m)", 1.0), "collision_grid": ("CR (%)", 100.0), "dacr": ("DACR (%)", 100.0)}
+# Metric -> (column label, display scale) of the paired table (the paper's Table 1 columns), from
+# the registry's labels.
+PAIRED_METRICS = {m: get_metric(m).column for m in ("l2", "collision_grid", "dacr")}
 
 
 def per_sample_stp3_avg(result: MetricResult, config: ProtocolConfig = ProtocolConfig()) -> tuple[np.ndarray, np.ndarray]:

@@ -1,8 +1,10 @@
 """Planning metrics by name, so tables, the CLI and training code ask for them the same way.
 
 Each entry maps a name to a function ``(plans [N, T, 2], PlanningTargets, PlanningMetricConfig)
--> MetricResult`` plus the label its table row carries. Register new metrics with
-:func:`register_metric`.
+-> MetricResult`` plus the label its column or row carries in every table (the paper's short
+names: "DE (m)", "CR (%)", "DACR (%)"; this is the one label table, the reports'
+``PLANNING_METRICS`` and the paired table's ``PAIRED_METRICS`` are read from it). Register new
+metrics with :func:`register_metric`.
 """
 
 from __future__ import annotations
@@ -17,8 +19,9 @@ from .results import MetricResult
 
 @dataclass(frozen=True)
 class MetricSpec:
-    """A registered metric: ``fn`` computes it, ``label`` names it in tables (with its unit);
-    ``unscorable`` says why a sample may be left out of it (``MetricResult.sample_valid`` False)."""
+    """A registered metric: ``fn`` computes it, ``label`` names it in tables (with its unit, as
+    printed: "%" for a rate); ``unscorable`` says why a sample may be left out of it
+    (``MetricResult.sample_valid`` False)."""
 
     name: str
     fn: Callable[..., MetricResult]
@@ -26,6 +29,16 @@ class MetricSpec:
     description: str
     percent: bool  # rates are printed as percentages
     unscorable: str = ""
+
+    @property
+    def scale(self) -> float:
+        """Stored value -> printed value: rates are stored as fractions and printed in percent."""
+        return 100.0 if self.percent else 1.0
+
+    @property
+    def column(self) -> tuple[str, float]:
+        """``(label, scale)``: a table column's name and the factor its values are printed at."""
+        return self.label, self.scale
 
 
 _REGISTRY: dict[str, MetricSpec] = {}
@@ -61,18 +74,22 @@ def compute_metrics(
     return {n: get_metric(n).fn(plans, targets, cfg) for n in (metric_names() if names is None else list(names))}
 
 
-register_metric("l2", "L2 (m)", "Euclidean distance to the GT waypoint")(lambda p, t, c: P.l2_error(p, t))
-register_metric("collision_grid", "Collision (%) grid/VAD", "ST-P3/VAD occupancy-grid collision, vehicles + pedestrians", True)(
+# Labels as every table prints them (README and reports: DE, CR, DACR); the description says
+# which variant the short name is (CR = the ST-P3/VAD grid, DACR = the authors' axis-aligned footprint).
+register_metric("l2", "DE (m)", "displacement error: Euclidean distance to the GT waypoint (often called L2)")(
+    lambda p, t, c: P.l2_error(p, t)
+)
+register_metric("collision_grid", "CR (%)", "ST-P3/VAD occupancy-grid collision, vehicles + pedestrians", True)(
     lambda p, t, c: P.collision_grid(p, t, c, P.GridVariant.VAD)
 )
-register_metric("collision_grid_uniad", "Collision (%) grid/UniAD", "UniAD's occupancy-grid collision, vehicles only", True)(
+register_metric("collision_grid_uniad", "CR grid/UniAD (%)", "UniAD's occupancy-grid collision, vehicles only", True)(
     lambda p, t, c: P.collision_grid(p, t, c, P.GridVariant.UNIAD)
 )
-register_metric("collision_box", "Collision (%) box", "SparseDrive oriented-box collision, all annotated boxes", True)(P.collision_box)
+register_metric("collision_box", "CR box (%)", "SparseDrive oriented-box collision, all annotated boxes", True)(P.collision_box)
 NO_DRIVABLE = "the source has no drivable-area polygon for it"
-register_metric("dacr", "DACR (%) axis-aligned", "UncAD drivable-area conflict, axis-aligned footprint (the authors')", True, NO_DRIVABLE)(
+register_metric("dacr", "DACR (%)", "UncAD drivable-area conflict, axis-aligned footprint (the authors')", True, NO_DRIVABLE)(
     lambda p, t, c: P.drivable_conflict(p, t, c, heading_aligned=False)
 )
-register_metric(
-    "dacr_heading", "DACR (%) heading-aligned", "drivable-area conflict, footprint rotated with the heading", True, NO_DRIVABLE
-)(lambda p, t, c: P.drivable_conflict(p, t, c, heading_aligned=True))
+register_metric("dacr_heading", "DACR heading (%)", "drivable-area conflict, footprint rotated with the heading", True, NO_DRIVABLE)(
+    lambda p, t, c: P.drivable_conflict(p, t, c, heading_aligned=True)
+)

@@ -29,15 +29,9 @@ UNITS = (
     "distances in metres, velocities in m/s, NLL in nats per coordinate; tables print rates in percent"
 )
 
-# Registered planning metrics (uncad.metrics.registry) a report holds, with the paper's short
-# column names and display scale.
-PLANNING_METRICS = {
-    "l2": ("DE (m)", 1.0),
-    "collision_grid": ("CR (%)", 100.0),
-    "collision_box": ("CR box (%)", 100.0),
-    "dacr": ("DACR (%)", 100.0),
-    "dacr_heading": ("DACR heading (%)", 100.0),
-}
+# Registered planning metrics (uncad.metrics.registry) a report holds -> (column label, display
+# scale), both read from the registry (its labels are the one label table).
+PLANNING_METRICS = {m: get_metric(m).column for m in ("l2", "collision_grid", "collision_box", "dacr", "dacr_heading")}
 TABLE_METRICS = ("l2", "collision_grid", "dacr")  # the paper's Table 1 columns
 SUBSETS = ("all", "turning", "straight")
 

@@ -1,4 +1,4 @@
-"""Tables whose every row says which protocol produced it ("L2 (m) [stp3]")."""
+"""Tables whose every row says which protocol produced it ("DE (m) [stp3]")."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ def aggregate_all(
 
 
 def row_label(agg: Aggregate) -> str:
-    """The metric's table label with its protocol, e.g. ``"L2 (m) [stp3]"``."""
+    """The metric's table label with its protocol, e.g. ``"DE (m) [stp3]"``."""
     try:
         label = get_metric(agg.metric).label
     except ConfigError:  # a result that is not in the registry keeps its own name
