@@ -76,6 +76,17 @@ def test_left_circle_gives_left_command_and_arc_future(converted):
     assert s.inputs.command == Command.LEFT
 
 
+def test_agent_velocities_follow_the_importers_rule(converted):
+    """One velocity-from-a-track helper (issue 14): the converter's agent velocities are
+    ``uncad.data.base.track_velocities`` of its tracks (time-weighted central differences), as
+    for the AV2 / ScenarioNet importers."""
+    from uncad.data.base import track_velocities
+
+    s = load_project_scene(converted[1] / "scenes" / "scene-0001.json")
+    assert s.agent_valid.any() and np.abs(s.agent_vel).max() > 1.0
+    np.testing.assert_allclose(s.agent_vel, track_velocities(s.agent_xy, s.agent_valid, s.timestamps), atol=1e-6)
+
+
 def test_map_dividers_boundaries_and_crossing_in_the_ego_frame(converted):
     s, _ = _sample(converted[3], "scene-0001:00004")  # ego at (100, 210) heading north
     pts, cls = s.targets.map_points, s.targets.map_cls

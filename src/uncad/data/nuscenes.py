@@ -45,6 +45,7 @@ from ..geometry import quaternion_yaw as _yaw
 from ..safe_io import atomic_write
 from ..scene import AgentClass, Inputs, Sample, Scene, SceneMetadata
 from ..sim.perception import PerceptionConfig
+from .base import track_velocities
 from .cache import write_cache
 from .nuscenes_map import MapIndex
 from .nuscenes_reader import FORMAT_NAME, FORMAT_VERSION, _is_relative_inside
@@ -148,25 +149,6 @@ def agent_class(category: str) -> AgentClass:
     return AgentClass.OTHER
 
 
-def finite_difference_velocity(xy: np.ndarray, valid: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Velocities ``[A, T, 2]`` (m/s) of tracks ``xy [A, T, 2]`` sampled at times ``t [T]``.
-
-    Central difference where both neighbours are valid, one-sided at track ends, 0 for a track
-    seen once.
-    """
-    dt = np.diff(t)[None, :, None]
-    step = np.diff(xy, axis=1) / dt  # [A, T-1, 2] between frames t and t+1
-    ok = valid[:, 1:] & valid[:, :-1]
-    fwd = np.zeros_like(xy)
-    bwd = np.zeros_like(xy)
-    fok = np.zeros(valid.shape, bool)
-    bok = np.zeros(valid.shape, bool)
-    fwd[:, :-1], fok[:, :-1] = np.where(ok[..., None], step, 0.0), ok
-    bwd[:, 1:], bok[:, 1:] = np.where(ok[..., None], step, 0.0), ok
-    n = (fok.astype(float) + bok.astype(float))[..., None]
-    return np.where(n > 0, (fwd + bwd) / np.maximum(n, 1.0), 0.0) * valid[..., None]
-
-
 # ----------------------------------------------------------------------------------------------
 # One scene
 # ----------------------------------------------------------------------------------------------
@@ -255,7 +237,7 @@ def convert_scene(nusc, maps: dict, scene_record: dict, config: NuScenesConfig =
         agent_xy=axy,
         agent_yaw=ayaw,
         agent_size=size,
-        agent_vel=finite_difference_velocity(axy, avalid, ts),
+        agent_vel=track_velocities(axy, avalid, ts),
         agent_valid=avalid,
         map_elements=elements,
         drivable=drivable,
@@ -563,5 +545,4 @@ __all__ = [
     "quaternion_yaw",
     "quaternion_matrix",
     "pose_matrix",
-    "finite_difference_velocity",
 ]
