@@ -25,7 +25,9 @@ try:
     nu.import_devkit()  # under rc_context: the devkit's global matplotlib style stays out of other tests
 except ConfigError as exc:  # installed but not importable (a missing dependency of the extra)
     pytest.skip(str(exc), allow_module_level=True)
+from uncad.data.dataset import make_loader  # noqa: E402
 from uncad.data.real import load_project_scene  # noqa: E402
+from uncad.data.sources import load_camera_samples  # noqa: E402
 from uncad.errors import DataError  # noqa: E402
 from uncad.scene import AgentClass, Command, MapClass  # noqa: E402
 
@@ -163,15 +165,17 @@ def test_scene_files_and_camera_batches(converted):
     scene = load_project_scene(out / "scenes" / "scene-0001.json")
     assert scene.num_frames == 12 and scene.num_agents == 2 and scene.dt == 0.5
     assert any(e.element_id.startswith("lane_divider:ld0") for e in scene.map_elements)
-    ds = nu.CameraSampleDataset(conv, root, image_size=(18, 32), indices=[0, 1])
-    inputs, targets = nu.collate_camera_samples([ds[0], ds[1]])
+    # the production path: the camera source uncad train / eval read, batched by make_loader
+    ds = load_camera_samples(f"nuscenes-converted:{out}:unlisted:{root}", (18, 32))
+    inputs, targets = ds.collate_fn([ds[0], ds[1]])
     cams = inputs.cameras
     assert cams.images.shape == (2, 6, 3, 18, 32) and 0.0 <= float(cams.images.min()) and float(cams.images.max()) <= 1.0
     np.testing.assert_allclose(cams.intrinsics[0, 0].numpy(), [[20, 0, 16], [0, 20, 9], [0, 0, 1]])  # halved image
     assert targets.ego_future.shape == (2, 6, 2) and inputs.raster.shape[1] == 0
-    batches = list(nu.camera_loader(nu.CameraSampleDataset(conv, root, (18, 32), conv.indices("unlisted")), batch_size=4, shuffle=False))
+    batches = list(make_loader(ds, batch_size=4, shuffle=False))
     assert [b[0].cameras.images.shape[0] for b in batches] == [4, 4, 4, 4]  # all 16 samples (the fixture's scenes are unlisted)
     assert [m.sample_id for m in batches[0][1].meta] == [s.meta.sample_id for s in conv.samples[:4]]
+    np.testing.assert_array_equal(batches[0][0].cameras.images[:2].numpy(), cams.images.numpy())
 
 
 def test_parallel_workers_give_the_same_samples(converted, tmp_path):

@@ -188,6 +188,9 @@ def make_loader(
 ) -> DataLoader:
     """A DataLoader yielding ``(InputBatch, TargetBatch)``.
 
+    Batches are collated by the dataset's own ``collate_fn`` when it has one (a
+    :class:`~uncad.data.sources.CameraSampleSet` reads each sample's images there; the rule of
+    :func:`uncad.data.sources.collate_fn_of`), else by :func:`uncad.batch.collate`.
     ``distributed=True`` shards the data across the ranks of the initialised process group with
     a :class:`DistributedSampler` (shuffled with ``seed``). Call :func:`set_epoch` every epoch.
     """
@@ -201,7 +204,7 @@ def make_loader(
         shuffle=shuffle and sampler is None,
         sampler=sampler,
         num_workers=num_workers,
-        collate_fn=collate,
+        collate_fn=getattr(dataset, "collate_fn", None) or collate,
         worker_init_fn=worker_init_fn,
         generator=generator,
         drop_last=drop_last,

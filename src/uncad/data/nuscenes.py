@@ -49,7 +49,7 @@ from .base import track_velocities
 from .cache import write_cache
 from .nuscenes_map import MapIndex
 from .nuscenes_reader import FORMAT_NAME, FORMAT_VERSION, _is_relative_inside
-from .nuscenes_reader import CameraFrame, CameraSampleDataset, ConvertedNuScenes, camera_loader, collate_camera_samples, load_converted
+from .nuscenes_reader import CameraFrame, ConvertedNuScenes, collate_camera_samples, load_converted
 from .nuscenes_reader import load_images
 from .real import save_project_scene
 from .samples import SampleConfig, SkipReport, build_samples
@@ -525,7 +525,6 @@ def _write_conversion(
 
 
 __all__ = [
-    "camera_loader",
     "CAMERA_CHANNELS",
     "NuScenesConfig",
     "import_devkit",
@@ -539,7 +538,6 @@ __all__ = [
     "ConvertedNuScenes",
     "load_converted",
     "load_images",
-    "CameraSampleDataset",
     "collate_camera_samples",
     "agent_class",
     "quaternion_yaw",

@@ -3,8 +3,10 @@
 What :func:`uncad.data.nuscenes.convert_nuscenes` wrote (``manifest.json``, ``samples/``,
 ``cameras.npz``) read without the devkit: :func:`load_converted` checks the manifest's format and
 pairs every sample with its :class:`CameraFrame` and split, :func:`load_images` reads and resizes
-one sample's camera images (intrinsics scaled to match), and :class:`CameraSampleDataset`,
-:func:`collate_camera_samples` and :func:`camera_loader` turn them into batches with cameras.
+one sample's camera images (intrinsics scaled to match), and :func:`collate_camera_samples`
+turns them into batches with cameras. Training and evaluation read a conversion as a
+:class:`uncad.data.sources.CameraSampleSet` (spec ``nuscenes-converted:DIR``), whose
+``collate_fn`` calls these two; :func:`uncad.data.dataset.make_loader` batches it.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import numpy as np
 import torch
 
 from ..batch import CameraInputs, InputBatch, TargetBatch, collate
-from ..errors import ConfigError, DataError
+from ..errors import DataError
 from ..safe_io import check_npz
 from .base import read_json
 from .cache import read_cache
@@ -112,29 +114,6 @@ def load_images(dataroot: str | Path, frame: CameraFrame, image_size: tuple) -> 
     return images, intr
 
 
-class CameraSampleDataset(torch.utils.data.Dataset):
-    """Items ``(Sample, CameraFrame-with-images)`` of a conversion; batch with :func:`collate_camera_samples`.
-
-    ``image_size`` (H, W) is the network input size; ``indices`` selects samples (e.g.
-    ``converted.indices("train")``).
-    """
-
-    def __init__(
-        self, converted: ConvertedNuScenes, dataroot: str | Path, image_size: tuple = (256, 704), indices: list | None = None
-    ) -> None:
-        self.converted, self.dataroot, self.image_size = converted, Path(dataroot), tuple(image_size)
-        self.indices = list(range(len(converted.samples))) if indices is None else list(indices)
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def __getitem__(self, i: int):
-        j = self.indices[i]
-        frame = self.converted.cameras[j]
-        images, intr = load_images(self.dataroot, frame, self.image_size)
-        return self.converted.samples[j], images, intr, frame.cam_to_ego
-
-
 def collate_camera_samples(items) -> tuple[InputBatch, TargetBatch]:
     """``[(Sample, images [N,3,H,W], intrinsics [N,3,3], cam_to_ego [N,4,4])]`` -> batches with cameras."""
     inputs, targets = collate([it[0] for it in items])
@@ -143,40 +122,10 @@ def collate_camera_samples(items) -> tuple[InputBatch, TargetBatch]:
     return replace(inputs, cameras=cams), targets
 
 
-def camera_loader(
-    dataset: CameraSampleDataset,
-    batch_size: int,
-    shuffle: bool = True,
-    num_workers: int = 0,
-    distributed: bool = False,
-    seed: int = 0,
-    drop_last: bool = False,
-) -> torch.utils.data.DataLoader:
-    """A DataLoader of ``(InputBatch with cameras, TargetBatch)``; ``distributed`` shards it over the
-    ranks of the initialised process group (call ``loader.sampler.set_epoch(e)`` every epoch)."""
-    from torch.utils.data import DataLoader, DistributedSampler
-
-    if batch_size < 1:
-        raise ConfigError(f"camera_loader.batch_size: expected >= 1, got {batch_size}")
-    sampler = DistributedSampler(dataset, shuffle=shuffle, seed=seed, drop_last=drop_last) if distributed else None
-    return DataLoader(
-        dataset,
-        batch_size=batch_size,
-        shuffle=shuffle and sampler is None,
-        sampler=sampler,
-        num_workers=num_workers,
-        collate_fn=collate_camera_samples,
-        generator=torch.Generator().manual_seed(int(seed)),
-        drop_last=drop_last,
-    )
-
-
 __all__ = [
     "CameraFrame",
     "ConvertedNuScenes",
     "load_converted",
     "load_images",
-    "CameraSampleDataset",
     "collate_camera_samples",
-    "camera_loader",
 ]
