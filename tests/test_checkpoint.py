@@ -189,3 +189,23 @@ def test_run_label_names_checkpoints_with_overrides_by_their_run():
     assert run_label({"model": {"name": "vad_base", "overrides": {}}, "config": {"name": "vad_base_seed3"}}) == "vad_base"
     assert run_label({"model": {"name": "vad_small", "overrides": {"mue": True}}}) == "vad_small"  # no run name recorded
     assert run_label({"model": {"name": "vad_small", "overrides": {"mue": True}}, "config": {"name": "my_run"}}) == "my_run"
+
+
+def test_state_json_records_the_model_once_and_old_files_with_model_config_still_load(tmp_path):
+    """The model identity is the ``model`` record (and the run's ``config.model``); the unread
+    ``model_config`` copy is no longer written, and files that have it (the shipped checkpoints)
+    still load (issue 14)."""
+    import json
+
+    from uncad.model.registry import create_model
+
+    torch.manual_seed(0)
+    m = create_model("vad_base_tiny")
+    folder = ck.save_checkpoint(tmp_path / "new", m, ck.model_identity(m, "vad_base_tiny", {"mue": False}), step=0, epoch=0)
+    state = json.loads((folder / ck.STATE_FILE).read_text())
+    assert "model_config" not in state and state["model"] == {"name": "vad_base_tiny", "family": "vad", "overrides": {"mue": False}}
+    state["model_config"] = {"family": "vad", "dim": 32, "anything": "ignored"}  # as files written before
+    (folder / ck.STATE_FILE).write_text(json.dumps(state))
+    loaded, st = ck.load_registered_model(folder)
+    assert st["model"]["name"] == "vad_base_tiny"
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), m.state_dict().values()))

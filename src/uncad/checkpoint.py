@@ -149,8 +149,9 @@ def save_checkpoint(
         "step": int(step),
         "epoch": int(epoch),
         "metrics": {k: float(v) for k, v in (metrics or {}).items()},
+        # the one model record (checked by model_record); files from before issue 14 also hold
+        # an unread "model_config" copy, which readers ignore
         "model": {"name": identity.name, "family": identity.family, "overrides": identity.overrides},
-        "model_config": _plain(getattr(model, "config", None)),
         "config": config or {},
         "extra": extra or {},
     }
@@ -192,16 +193,6 @@ def _json_value(v: Any) -> Any:
     if isinstance(v, (list, tuple)):
         return [_json_value(x) for x in v]
     return v
-
-
-def _plain(cfg: Any) -> Any:
-    import dataclasses
-
-    if cfg is None:
-        return None
-    if dataclasses.is_dataclass(cfg):
-        return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
-    return json.loads(json.dumps(cfg, default=str))
 
 
 def resolve(path: str | Path) -> Path:
