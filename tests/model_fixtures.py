@@ -1,9 +1,40 @@
-"""Hand-built samples for the model tests (random rasters, known geometry)."""
+"""Hand-built samples for the tests (random rasters, known geometry), and :func:`ego_only_targets`,
+the targets of an ego future with nothing around it that many tests start from. Test files
+import them as ``from model_fixtures import ...`` (pytest puts ``tests/`` on the path)."""
 
 import numpy as np
 
 from uncad.batch import collate
 from uncad.scene import Inputs, Sample, SampleMeta, Targets, command_from_future
+
+
+def ego_only_targets(ego_future, **fields) -> Targets:
+    """:class:`Targets` of an ego future ``[T, 2]`` and nothing else: zero yaw, every step
+    valid, no agents, no map, no obstacles, no drivable area, no GT conflict. ``fields`` replace
+    any Targets field (e.g. ``drivable=``, ``map_points=`` with ``map_cls=``, the three
+    ``obstacle_*``); ``complete`` defaults to whether every future step is valid."""
+    fut = np.asarray(ego_future, np.float32)
+    t = len(fut)
+    values = dict(
+        ego_future=fut,
+        ego_future_yaw=np.zeros(t, np.float32),
+        ego_future_mask=np.ones(t, bool),
+        agent_boxes=np.zeros((0, 5), np.float32),
+        agent_cls=np.zeros(0, np.int64),
+        agent_vel=np.zeros((0, 2), np.float32),
+        agent_future=np.zeros((0, t, 2), np.float32),
+        agent_future_mask=np.zeros((0, t), bool),
+        map_points=np.zeros((0, 20, 2), np.float32),
+        map_cls=np.zeros(0, np.int64),
+        drivable=None,
+        gt_conflict=np.zeros(t, bool),
+        obstacle_boxes=np.zeros((t, 0, 5), np.float32),
+        obstacle_cls=np.zeros((t, 0), np.int64),
+        obstacle_mask=np.zeros((t, 0), bool),
+    )
+    values.update(fields)
+    values.setdefault("complete", bool(np.all(values["ego_future_mask"])))
+    return Targets(**values)
 
 
 def make_sample(i: int, agents: int, elements: int, complete: bool = True, seed: int = 0) -> Sample:

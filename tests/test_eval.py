@@ -10,6 +10,8 @@ import pytest
 import shapely
 import torch
 
+from model_fixtures import ego_only_targets
+
 from uncad import checkpoint as ck
 from uncad.cli import main
 from uncad.eval import comparison_table, mean_spread, planning_results, planning_tables
@@ -32,23 +34,13 @@ def _targets(drivable, obstacle=None, complete=True) -> Targets:
         mask[step - 1, 0] = True
     fmask = np.ones(T, bool)
     fmask[-1] = complete
-    return Targets(
-        ego_future=GT.astype(np.float32),
-        ego_future_yaw=np.zeros(T, np.float32),
+    return ego_only_targets(
+        GT,
         ego_future_mask=fmask,
-        agent_boxes=np.zeros((0, 5), np.float32),
-        agent_cls=np.zeros(0, np.int64),
-        agent_vel=np.zeros((0, 2), np.float32),
-        agent_future=np.zeros((0, T, 2), np.float32),
-        agent_future_mask=np.zeros((0, T), bool),
-        map_points=np.zeros((0, 20, 2), np.float32),
-        map_cls=np.zeros(0, np.int64),
         drivable=drivable,
-        gt_conflict=np.zeros(T, bool),
         obstacle_boxes=boxes,
         obstacle_cls=np.full((T, k), int(AgentClass.VEHICLE), np.int64),
         obstacle_mask=mask,
-        complete=complete,
     )
 
 

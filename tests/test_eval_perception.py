@@ -120,22 +120,7 @@ def test_closed_loop_renders_the_asked_preset_not_the_training_one(tmp_path, mon
             "scenes": [],
             "aggregate": {
                 "scenes": 0,
-                **{
-                    c: None
-                    for c in (
-                        "score",
-                        "no_at_fault_collision",
-                        "drivable_compliance",
-                        "progress",
-                        "ttc_ok",
-                        "comfort_ok",
-                        "at_fault_collisions",
-                        "offroad_seconds",
-                        "offroad_metres",
-                        "distance",
-                        "override_rate",
-                    )
-                },
+                **{c: None for c in closed_loop._MD_COLS},  # every column the report's table reads
             },
             "sim_seconds": 0.0,
             "wall_seconds": 1.0,

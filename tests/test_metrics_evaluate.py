@@ -9,11 +9,13 @@ import numpy as np
 import pytest
 import shapely
 
+from model_fixtures import ego_only_targets
+
 from uncad import cli
 from uncad import evaluate as ev
 from uncad.errors import DataError
 from uncad.geometry import ego_to_lidar
-from uncad.scene import Inputs, Sample, SampleMeta, Targets
+from uncad.scene import Inputs, Sample, SampleMeta
 
 T = 6
 GT = np.stack([np.arange(1, T + 1) * 2.0, np.zeros(T)], -1).astype(np.float32)
@@ -26,23 +28,15 @@ def make_sample(sid: str, obstacle_x: float | None = None, complete: bool = True
         boxes[:, 0] = [obstacle_x, 3.0, 0.0, 4.0, 1.8]  # a parked car 3 m to the left
     mask = np.ones(T, bool) if complete else np.array([1, 1, 1, 1, 0, 0], bool)
     map_points = np.stack([np.stack([np.linspace(-10, 20, 20), np.full(20, y)], -1) for y in (-5.0, 5.0)]).astype(np.float32)
-    targets = Targets(
-        ego_future=GT.copy(),
-        ego_future_yaw=np.zeros(T, np.float32),
+    targets = ego_only_targets(
+        GT.copy(),
         ego_future_mask=mask,
-        agent_boxes=np.zeros((0, 5), np.float32),
-        agent_cls=np.zeros(0, np.int64),
-        agent_vel=np.zeros((0, 2), np.float32),
-        agent_future=np.zeros((0, T, 2), np.float32),
-        agent_future_mask=np.zeros((0, T), bool),
         map_points=map_points,
         map_cls=np.array([0, 2], np.int64),
         drivable=shapely.box(-51.2, -4.0, 51.2, 51.2),
-        gt_conflict=np.zeros(T, bool),
         obstacle_boxes=boxes,
         obstacle_cls=np.zeros((T, k), np.int64),
         obstacle_mask=np.ones((T, k), bool),
-        complete=complete,
     )
     inputs = Inputs(raster=np.zeros((1, 4, 4), np.float32), ego_history=np.zeros((2, 2), np.float32), command=2)
     return Sample(inputs, targets, SampleMeta(sid, "scene-a", "hand", 0, 0.0))

@@ -9,6 +9,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from model_fixtures import ego_only_targets
+
 from uncad.batch import collate
 from uncad.errors import ConfigError, ContractError
 from uncad.geometry import resample_polyline
@@ -20,7 +22,7 @@ from uncad.model.map_loss import MapLossConfig, map_loss
 from uncad.model.matching import match_map
 from uncad.model.uncertainty import UncertaintyConfig, UncertaintyEncoder
 from uncad.predictions import MapPrediction
-from uncad.scene import Inputs, MapClass, Sample, SampleMeta, Targets
+from uncad.scene import Inputs, MapClass, Sample, SampleMeta
 
 torch.set_num_threads(1)
 ROI = ((-30.0, 30.0), (-15.0, 15.0))
@@ -50,24 +52,7 @@ def line(x0, y0, x1, y1) -> np.ndarray:
 def sample(elements: list[tuple[np.ndarray, MapClass]], i: int = 0) -> Sample:
     tf, m = 6, len(elements)
     pts = np.stack([e[0] for e in elements]) if m else np.zeros((0, P, 2), np.float32)
-    targets = Targets(
-        ego_future=np.zeros((tf, 2), np.float32),
-        ego_future_yaw=np.zeros(tf, np.float32),
-        ego_future_mask=np.ones(tf, bool),
-        agent_boxes=np.zeros((0, 5), np.float32),
-        agent_cls=np.zeros(0, np.int64),
-        agent_vel=np.zeros((0, 2), np.float32),
-        agent_future=np.zeros((0, tf, 2), np.float32),
-        agent_future_mask=np.zeros((0, tf), bool),
-        map_points=pts,
-        map_cls=np.array([int(e[1]) for e in elements], np.int64),
-        drivable=None,
-        gt_conflict=np.zeros(tf, bool),
-        obstacle_boxes=np.zeros((tf, 0, 5), np.float32),
-        obstacle_cls=np.zeros((tf, 0), np.int64),
-        obstacle_mask=np.zeros((tf, 0), bool),
-        complete=True,
-    )
+    targets = ego_only_targets(np.zeros((tf, 2)), map_points=pts, map_cls=np.array([int(e[1]) for e in elements], np.int64))
     inputs = Inputs(raster=np.zeros((8, 4, 4), np.float32), ego_history=np.zeros((2, 2), np.float32), command=2)
     return Sample(inputs, targets, SampleMeta(f"s{i}", "scene", "test", 0, 0.0))
 

@@ -24,10 +24,12 @@ import torch
 import yaml
 from torch import nn
 
+from model_fixtures import ego_only_targets
+
 from uncad import checkpoint as ck
 from uncad.batch import require_inputs
 from uncad.predictions import AgentPrediction, MapPrediction, ModelOutput, PlanCandidates
-from uncad.scene import Inputs, Sample, SampleMeta, Targets
+from uncad.scene import Inputs, Sample, SampleMeta
 from uncad.train import (
     CheckpointSection,
     DataSection,
@@ -108,24 +110,7 @@ def tiny_samples(seed: int, n: int = 48) -> list[Sample]:
         speed = 2.0 + 8.0 * level
         fut = np.stack([speed * 0.5 * np.arange(1, T + 1), np.zeros(T)], 1).astype(np.float32)
         hist = np.stack([-speed * np.array([1.0, 0.5]), np.zeros(2)], 1).astype(np.float32)
-        tg = Targets(
-            ego_future=fut,
-            ego_future_yaw=np.zeros(T, np.float32),
-            ego_future_mask=np.ones(T, bool),
-            agent_boxes=np.zeros((0, 5), np.float32),
-            agent_cls=np.zeros(0, np.int64),
-            agent_vel=np.zeros((0, 2), np.float32),
-            agent_future=np.zeros((0, T, 2), np.float32),
-            agent_future_mask=np.zeros((0, T), bool),
-            map_points=np.zeros((0, 20, 2), np.float32),
-            map_cls=np.zeros(0, np.int64),
-            drivable=None,
-            gt_conflict=np.zeros(T, bool),
-            obstacle_boxes=np.zeros((T, 0, 5), np.float32),
-            obstacle_cls=np.zeros((T, 0), np.int64),
-            obstacle_mask=np.zeros((T, 0), bool),
-            complete=True,
-        )
+        tg = ego_only_targets(fut)
         meta = SampleMeta(sample_id=f"tiny-{i}", scene_id="tiny", source="test", frame=i, timestamp=float(i))
         out.append(Sample(Inputs(raster=raster, ego_history=hist, command=2), tg, meta))
     return out

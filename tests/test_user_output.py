@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from model_fixtures import ego_only_targets
+
 from uncad.cli import main
 from uncad.eval import comparison_table, load_data, report_markdown
 from uncad.metrics.calibration import calibration, match_points
@@ -61,34 +63,14 @@ def _fractions_agree_with_units(node, where="report"):
 
 
 def _targets(n: int, drivable: bool, complete_last: bool = True) -> PlanningTargets:
-    from uncad.scene import Targets
     import shapely
 
     out = []
     for i in range(n):
-        fut = np.stack([2.5 * np.arange(1, T + 1), np.zeros(T)], 1).astype(np.float32)
+        fut = np.stack([2.5 * np.arange(1, T + 1), np.zeros(T)], 1)
         mask = np.ones(T, bool)
         mask[-1] = complete_last or i < n - 1
-        out.append(
-            Targets(
-                ego_future=fut,
-                ego_future_yaw=np.zeros(T, np.float32),
-                ego_future_mask=mask,
-                agent_boxes=np.zeros((0, 5), np.float32),
-                agent_cls=np.zeros(0, np.int64),
-                agent_vel=np.zeros((0, 2), np.float32),
-                agent_future=np.zeros((0, T, 2), np.float32),
-                agent_future_mask=np.zeros((0, T), bool),
-                map_points=np.zeros((0, 20, 2), np.float32),
-                map_cls=np.zeros(0, np.int64),
-                drivable=shapely.box(-50, -3, 50, 3) if drivable else None,
-                gt_conflict=np.zeros(T, bool),
-                obstacle_boxes=np.zeros((T, 0, 5), np.float32),
-                obstacle_cls=np.zeros((T, 0), np.int64),
-                obstacle_mask=np.zeros((T, 0), bool),
-                complete=bool(mask.all()),
-            )
-        )
+        out.append(ego_only_targets(fut, ego_future_mask=mask, drivable=shapely.box(-50, -3, 50, 3) if drivable else None))
     return PlanningTargets.from_targets(out, [f"log:{i}" for i in range(n)])
 
 
