@@ -31,6 +31,7 @@ import torch  # noqa: E402
 from uncad.data.samples import SampleConfig, build_samples  # noqa: E402
 from uncad.data.splits import load_scenes  # noqa: E402
 from uncad.geometry import box_corners, world_to_local  # noqa: E402
+from uncad.safe_io import atomic_write  # noqa: E402
 from uncad.scene import MapClass  # noqa: E402
 from uncad.sim.perception import Channel, PerceptionConfig, SceneLayers, raster_to_ego, render_raster  # noqa: E402
 
@@ -106,9 +107,7 @@ def write_results(text: str, path: Path) -> None:
         new = head + text + tail
     else:
         new = old.rstrip("\n") + "\n\n" + text
-    tmp = path.with_suffix(".md.tmp")
-    tmp.write_text(new)
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: tmp.write_text(new))
 
 
 def main() -> None:
