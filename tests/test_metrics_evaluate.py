@@ -9,12 +9,14 @@ import numpy as np
 import pytest
 import shapely
 
+from model_fixtures import ego_only_targets
+
 from uncad import cli
 from uncad import evaluate_file
 from uncad import prediction_file as ev
 from uncad.errors import DataError
 from uncad.geometry import ego_to_lidar
-from uncad.scene import Inputs, Sample, SampleMeta, Targets
+from uncad.scene import Inputs, Sample, SampleMeta
 
 T = 6
 GT = np.stack([np.arange(1, T + 1) * 2.0, np.zeros(T)], -1).astype(np.float32)
@@ -27,23 +29,15 @@ def make_sample(sid: str, obstacle_x: float | None = None, complete: bool = True
         boxes[:, 0] = [obstacle_x, 3.0, 0.0, 4.0, 1.8]  # a parked car 3 m to the left
     mask = np.ones(T, bool) if complete else np.array([1, 1, 1, 1, 0, 0], bool)
     map_points = np.stack([np.stack([np.linspace(-10, 20, 20), np.full(20, y)], -1) for y in (-5.0, 5.0)]).astype(np.float32)
-    targets = Targets(
-        ego_future=GT.copy(),
-        ego_future_yaw=np.zeros(T, np.float32),
+    targets = ego_only_targets(
+        GT.copy(),
         ego_future_mask=mask,
-        agent_boxes=np.zeros((0, 5), np.float32),
-        agent_cls=np.zeros(0, np.int64),
-        agent_vel=np.zeros((0, 2), np.float32),
-        agent_future=np.zeros((0, T, 2), np.float32),
-        agent_future_mask=np.zeros((0, T), bool),
         map_points=map_points,
         map_cls=np.array([0, 2], np.int64),
         drivable=shapely.box(-51.2, -4.0, 51.2, 51.2),
-        gt_conflict=np.zeros(T, bool),
         obstacle_boxes=boxes,
         obstacle_cls=np.zeros((T, k), np.int64),
         obstacle_mask=np.ones((T, k), bool),
-        complete=complete,
     )
     inputs = Inputs(raster=np.zeros((1, 4, 4), np.float32), ego_history=np.zeros((2, 2), np.float32), command=2)
     return Sample(inputs, targets, SampleMeta(sid, "scene-a", "hand", 0, 0.0))
@@ -95,7 +89,7 @@ def test_cli_scores_a_prediction_file_and_writes_json_and_markdown(tmp_path, mon
     assert report["map_ap"]["mean_ap"] is not None and report["map_ap"]["ap"]["divider"]["0.5"] == 1.0
     assert report["calibration"]["num_points"]["all"] == 3 * 2 * 20
     md = (tmp_path / "out" / "metrics.md").read_text()
-    assert "L2 (m) [stp3]" in md and "Collision (%) box [uniad]" in md and "Map AP" in md
+    assert "DE (m) [stp3]" in md and "CR box (%) [uniad]" in md and "Map AP" in md
     assert (tmp_path / "out" / "reliability.png").exists()
     assert "[stp3]" in capsys.readouterr().out
 

@@ -339,8 +339,8 @@ def write_evaluation(evaluation: Evaluation, out: str | Path) -> list[Path]:
         f"# uncad evaluate: {Path(report['predictions']).name}",
         "",
         f"Samples scored: {report['num_evaluated']} of {report['num_samples_in_split']} in the split "
-        f"({report['num_missing_predictions']} without a prediction). Frame: ego. Collision `grid` = ST-P3/VAD occupancy grid, "
-        "`box` = SparseDrive oriented boxes; DACR axis-aligned = the UncAD authors' footprint. See docs/metrics.md.",
+        f"({report['num_missing_predictions']} without a prediction). Frame: ego. CR = ST-P3/VAD occupancy grid, "
+        "CR box = SparseDrive oriented boxes; DACR = the UncAD authors' axis-aligned footprint. See docs/metrics.md.",
         "",
         format_table(evaluation.aggregates),
     ]
