@@ -15,7 +15,7 @@ from uncad import closed_loop as cl
 from uncad.errors import ContractError, DataError
 from uncad.geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH, world_to_local
 from uncad.scene import AgentClass, MapClass, MapElement, Scene, SceneMetadata
-from uncad.sim.perception import Channel, PerceptionConfig, ego_to_raster
+from uncad.sim.perception import Channel, PerceptionConfig, ego_to_raster, render_raster
 
 DT = 0.1
 LANE_Y = -1.75  # right-lane centre of a 7 m two-lane road along +x
@@ -394,6 +394,27 @@ def test_rasters_are_rendered_from_the_simulated_pose(tiny_policy):
         # The newest history point is the simulated pose of the previous plan, 0.5 s ago.
         np.testing.assert_allclose(history[0, -1], world_to_local(prev[:2], pose[:2], float(pose[2])), atol=1e-4)
     assert seen[-1][2][1] > LANE_Y + 1.0  # the policy steered left: the poses are the simulated ones
+
+
+def test_memory_rasters_come_from_the_simulated_past():
+    # With temporal memory (PerceptionConfig.memory_seconds) the first plan's raster, whose past is
+    # the log, is the raster a sample of that frame gets; later ones fuse the simulated poses' views.
+    t = np.arange(60) * DT
+    car = (AgentClass.VEHICLE, np.stack([25.0 + 10.0 * t, np.full(60, 1.75)], -1), np.zeros(60), (4.5, 1.9))
+    scene = road_scene(frames=60, agents=[car])
+    cfg = PerceptionConfig.ideal(occlusion=True, memory_seconds=(1.0, 2.0))
+    seen = []
+
+    class Spy:
+        def __call__(self, inputs, contexts):
+            seen.append((contexts[0].frame, inputs.raster.numpy()[0].copy()))
+            return StraightPolicy(lateral=2.0)(inputs, contexts)
+
+    cl.simulate(scene, Spy(), cl.ClosedLoopConfig(perception=cfg, start_frame=20))
+    f0, first = seen[0]
+    np.testing.assert_array_equal(first, render_raster(scene, f0, cfg))
+    f, later = seen[3]
+    assert not np.array_equal(later, render_raster(scene, f, cfg))  # the simulated ego left the log's path
 
 
 def test_log_replay_on_real_data_stays_on_road(tiny_policy):

@@ -51,7 +51,7 @@ from ..scene import (
     Targets,
     command_from_future,
 )
-from ..sim.perception import AGENT_CHANNEL_SECONDS, PerceptionConfig, SceneLayers, agent_boxes_at, render_layers
+from ..sim.perception import AGENT_CHANNEL_SECONDS, PerceptionConfig, SceneLayers, agent_boxes_at, memory_views, render_with_memory
 
 # Skip reasons counted by SkipReport.
 SKIP_HISTORY = "not enough history"
@@ -312,6 +312,7 @@ def build_samples(
     return out, report
 
 
+# long: one sample's every target from one frame, in the order the Targets fields are listed; splitting it scatters the shared ego-frame transform
 def _build_one(
     scene: Scene, geo: _SceneGeometry, f: int, fidx, fmask, hist_off, cfg: SampleConfig, pcfg: PerceptionConfig, seed: int
 ) -> Sample:
@@ -373,7 +374,7 @@ def _build_one(
 
     rng = _sample_rng(seed, scene.metadata.scene_id, f)
     past_boxes = [agent_boxes_at(scene, f, sec) for _, sec in AGENT_CHANNEL_SECONDS]
-    raster = render_layers(geo.layers, o, yaw, past_boxes, pcfg, rng)
+    raster = render_with_memory(geo.layers, o, yaw, past_boxes, pcfg, rng, memory_views(scene, f, pcfg))
 
     meta = scene.metadata
     return Sample(

@@ -24,6 +24,7 @@ import dataclasses
 from dataclasses import asdict, dataclass
 from enum import IntEnum
 from functools import lru_cache
+from typing import Sequence
 
 import cv2
 import numpy as np
@@ -123,6 +124,11 @@ class PerceptionConfig:
     clutter_rate     mean number (Poisson) of spurious blobs on divider/boundary layers
     noise_std        additive Gaussian noise on the map layers
     agent_miss_prob  probability that an agent is missed in a frame's occupancy channel
+    memory_seconds   temporal memory: the sensor's own views this many seconds ago (each rendered
+                     at the ego pose of then, with the agents of then casting its shadows and its
+                     own degradations) are warped into the current frame and fused into the map
+                     channels by a pixel-wise maximum; () = the current view only. Never a map the
+                     sensor did not see, never a future frame (:func:`render_with_memory`)
     """
 
     resolution: float = 0.5
@@ -141,8 +147,16 @@ class PerceptionConfig:
     clutter_rate: float | None = None
     noise_std: float | None = None
     agent_miss_prob: float | None = None
+    memory_seconds: tuple = ()
 
     def __post_init__(self) -> None:
+        try:
+            mem = tuple(float(v) for v in self.memory_seconds)
+        except (TypeError, ValueError):
+            raise ConfigError(f"PerceptionConfig.memory_seconds: expected a list of seconds > 0, got {self.memory_seconds!r}") from None
+        if any(not (v > 0 and np.isfinite(v)) for v in mem) or len(set(mem)) != len(mem):
+            raise ConfigError(f"PerceptionConfig.memory_seconds: expected distinct seconds > 0, got {self.memory_seconds!r}")
+        object.__setattr__(self, "memory_seconds", tuple(sorted(mem)))
         if self.preset not in PRESETS:
             raise ConfigError(f"PerceptionConfig.preset: expected one of {sorted(PRESETS)}, got {self.preset!r}")
         for name, value in PRESETS[self.preset].items():
@@ -359,6 +373,7 @@ def _occluded(points: np.ndarray, c_min: np.ndarray, c_max: np.ndarray) -> np.nd
     return in_wedge & beyond
 
 
+# long: the sensor model in the order it acts (map, agents, shadows, degradations) on one padded canvas; its parts share that canvas and the rng's draw order
 def render_layers(
     layers: SceneLayers,
     origin_xy: np.ndarray,
@@ -468,6 +483,48 @@ def render_layers(
     return out
 
 
+def _pixel_affine(config: PerceptionConfig) -> np.ndarray:
+    """3x3 transform: ego metres -> continuous (col, row) pixel coordinates (no padding)."""
+    k = 1.0 / config.resolution
+    return np.array([[0.0, -k, config.roi_y[1] * k - 0.5], [-k, 0.0, config.roi_x[1] * k - 0.5], [0.0, 0.0, 1.0]])
+
+
+def render_with_memory(
+    layers: SceneLayers,
+    origin_xy: np.ndarray,
+    origin_yaw: float,
+    agent_boxes: list[np.ndarray],
+    config: PerceptionConfig,
+    rng: np.random.Generator,
+    past_views: Sequence[tuple[np.ndarray, float, np.ndarray]] = (),
+) -> np.ndarray:
+    """:func:`render_layers` at the current pose, with the sensor's past views fused into the map
+    channels (``config.memory_seconds``).
+
+    past_views: per memory time that lies inside the log, ``(ego xy, ego yaw, [A, 5] world boxes
+    of the agents then)``. Each is rendered as the sensor saw it then (its occlusion shadows, its
+    degradations), warped into the current ego frame (bilinear) and fused by a pixel-wise maximum
+    into the divider, crossing, boundary and drivable channels; agent and visibility channels stay
+    those of now. The current view is rendered first, so with no past views the raster is exactly
+    :func:`render_layers`'."""
+    now = render_layers(layers, origin_xy, origin_yaw, agent_boxes, config, rng)
+    if not past_views:
+        return now
+    _, h, w = config.shape
+    pix = _pixel_affine(config)
+    ego_now_to_world = _se2(float(origin_yaw), np.asarray(origin_xy, dtype=np.float64))
+    maps = now[: len(MAP_CHANNELS)]
+    empty = np.zeros((0, 5))
+    for xy, yaw, boxes in past_views:
+        then = render_layers(layers, xy, float(yaw), [boxes] + [empty] * (len(AGENT_CHANNEL_SECONDS) - 1), config, rng)
+        # current pixel -> current ego metres -> world -> past ego metres -> past pixel
+        m = pix @ _world_to_ego(xy, float(yaw)) @ ego_now_to_world @ np.linalg.inv(pix)
+        for c in range(len(MAP_CHANNELS)):
+            warped = cv2.warpAffine(then[c], m[:2], (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=0.0)
+            np.maximum(maps[c], warped, out=maps[c])
+    return now
+
+
 def agent_boxes_at(scene: Scene, frame: int, seconds_ago: float) -> np.ndarray:
     """World boxes ``[A_t, 5]`` of agents valid ``seconds_ago`` before ``frame`` (empty before the log)."""
     f = frame - int(round(seconds_ago / scene.dt))
@@ -495,7 +552,20 @@ def render_raster(
     rng = np.random.default_rng(0) if rng is None else rng
     layers = SceneLayers.from_scene(scene) if layers is None else layers
     boxes = [agent_boxes_at(scene, frame, s) for _, s in AGENT_CHANNEL_SECONDS]
-    return render_layers(layers, scene.ego_xy[frame], float(scene.ego_yaw[frame]), boxes, config, rng)
+    return render_with_memory(
+        layers, scene.ego_xy[frame], float(scene.ego_yaw[frame]), boxes, config, rng, memory_views(scene, frame, config)
+    )
+
+
+def memory_views(scene: Scene, frame: int, config: PerceptionConfig) -> list:
+    """The past views of ``config.memory_seconds`` before ``frame`` that lie inside the log:
+    ``(ego xy, ego yaw, agent boxes)`` of each (the argument of :func:`render_with_memory`)."""
+    out = []
+    for sec in config.memory_seconds:
+        g = frame - int(round(sec / scene.dt))
+        if g >= 0:
+            out.append((scene.ego_xy[g], float(scene.ego_yaw[g]), agent_boxes_at(scene, g, 0.0)))
+    return out
 
 
 __all__ = [
@@ -509,6 +579,8 @@ __all__ = [
     "ego_to_raster",
     "raster_to_ego",
     "render_layers",
+    "render_with_memory",
+    "memory_views",
     "render_raster",
     "agent_boxes_at",
 ]

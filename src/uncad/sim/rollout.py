@@ -42,7 +42,7 @@ from ..metrics.closed_loop import MetricConfig
 from ..planner_output import PlannerOutput, planner_output
 from ..scene import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, Scene, command_from_future
 from .agents import ReactiveAgents, ReactiveConfig
-from .perception import AGENT_CHANNEL_SECONDS, PerceptionConfig, SceneLayers, render_layers
+from .perception import AGENT_CHANNEL_SECONDS, PerceptionConfig, SceneLayers, render_with_memory
 from .perturb import PerturbationSpec, RolloutStart, perturb_start
 from .vehicle import ControllerConfig, VehicleConfig, actuate, bicycle_step, forward_plan, tracking_command
 
@@ -227,15 +227,24 @@ class _SceneSim:
         self.plan_frames, self.plans, self.commands, self.steps = [], [], [], []
         self.wall = 0.0
 
+    def _agent_boxes(self, g: int) -> np.ndarray:
+        """World boxes ``[A, 5]`` of the agents as simulated at frame ``g`` (none before the log)."""
+        sc = self.scene
+        v = self.avalid[:, g] if g >= 0 else np.zeros(sc.num_agents, bool)
+        return np.concatenate([self.axy[v, g], self.ayaw[v, g, None], sc.agent_size[v]], 1)
+
     def inputs(self, f: int) -> tuple[np.ndarray, np.ndarray, int]:
         """Raster ``[C, H, W]``, ego history ``[H, 2]`` and command at frame ``f``, from the simulated state."""
         sc, cfg, pose = self.scene, self.cfg, self.ego[f, :3]
-        boxes = []
-        for _, sec in AGENT_CHANNEL_SECONDS:
-            g = f - int(round(sec / sc.dt))
-            v = self.avalid[:, g] if g >= 0 else np.zeros(sc.num_agents, bool)
-            boxes.append(np.concatenate([self.axy[v, g], self.ayaw[v, g, None], sc.agent_size[v]], 1))
-        raster = render_layers(self.layers, pose[:2], float(pose[2]), boxes, cfg.perception, _frame_rng(cfg.seed, sc.metadata.scene_id, f))
+        boxes = [self._agent_boxes(f - int(round(sec / sc.dt))) for _, sec in AGENT_CHANNEL_SECONDS]
+        # Temporal memory (PerceptionConfig.memory_seconds): the simulated ego's own past views.
+        past = [
+            (self.ego[g, :2], float(self.ego[g, 2]), self._agent_boxes(g))
+            for g in (f - int(round(s / sc.dt)) for s in cfg.perception.memory_seconds)
+            if g >= 0
+        ]
+        rng = _frame_rng(cfg.seed, sc.metadata.scene_id, f)
+        raster = render_with_memory(self.layers, pose[:2], float(pose[2]), boxes, cfg.perception, rng, past)
         hist_idx = np.maximum(f - self.step_frames * np.arange(cfg.history_steps, 0, -1), 0)
         history = world_to_local(self.ego[hist_idx, :2], pose[:2], float(pose[2])).astype(np.float32)
         self.match = _expert_match(self.route, pose[:2], self.match)
