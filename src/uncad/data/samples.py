@@ -312,7 +312,7 @@ def build_samples(
     return out, report
 
 
-# long: one sample's every target from one frame, in the order the Targets fields are listed; splitting it scatters the shared ego-frame transform
+# long: one sample in build order (ego, agents in the ROI and their futures, obstacles, GT conflict), all in the frame's ego transform
 def _build_one(
     scene: Scene, geo: _SceneGeometry, f: int, fidx, fmask, hist_off, cfg: SampleConfig, pcfg: PerceptionConfig, seed: int
 ) -> Sample:

@@ -373,7 +373,7 @@ def _occluded(points: np.ndarray, c_min: np.ndarray, c_max: np.ndarray) -> np.nd
     return in_wedge & beyond
 
 
-# long: the sensor model in the order it acts (map, agents, shadows, degradations) on one padded canvas; its parts share that canvas and the rng's draw order
+# long: every layer drawn in order on one padded canvas (map, agents and their shadows, degradations), all sharing its pixel transform
 def render_layers(
     layers: SceneLayers,
     origin_xy: np.ndarray,
