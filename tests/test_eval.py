@@ -95,6 +95,18 @@ def test_mean_spread_over_seeds():
     assert agg["spread"]["1s"] == 1.0 and agg["spread"]["2s"] == 2.0 and out["num_seeds"] == 3
 
 
+def test_mean_spread_averages_the_map_ap_per_class_the_table_prints():
+    from uncad.metrics.report import perception_table
+
+    def rep(mean, boundary, divider):
+        return {"planning": {}, "map_ap": {"mean_ap": mean, "ap_class": {"boundary": boundary, "divider": divider, "ped_crossing": 0.1}}}
+
+    out = mean_spread([rep(0.2, 0.10, 0.50), rep(0.3, 0.20, 0.60), rep(0.25, 0.15, 0.40)])
+    assert out["map_ap"]["ap_class"]["boundary"] == pytest.approx(0.15) and out["map_ap"]["spread_class"]["divider"] == pytest.approx(0.1)
+    row = perception_table({"m": out}).splitlines()[2]
+    assert "| 25.0 ± 5.0 | 15.0 ± 5.0 | 50.0 ± 10.0 |" in row
+
+
 def _save(model, folder, **overrides):
     ident = ck.model_identity(model, model.name, overrides)
     return ck.save_checkpoint(folder, model, ident, step=0, epoch=0)

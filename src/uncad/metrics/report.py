@@ -80,7 +80,10 @@ def perception_table(rows: dict[str, dict]) -> str:
         counts = f"{det['num_gt']} ({'–' if det['num_gt_visible'] is None else det['num_gt_visible']})" if det else "–"
         note = "; ".join(f"{k}: {v}" for k, v in why.items())
         map_ap_cell = fmt_percent(ap["mean_ap"], ap.get("spread", {}).get("mean_ap")) if ap else "–"
-        cls_cells = [fmt_percent(ap["ap_class"].get(c)) if ap and "ap_class" in ap else "–" for c in ("boundary", "divider")]
+        cls_cells = [
+            fmt_percent(ap["ap_class"].get(c), ap.get("spread_class", {}).get(c)) if ap and "ap_class" in ap else "–"
+            for c in ("boundary", "divider")
+        ]
         lines.append(
             f"| {label} | " + " | ".join(cells) + f" | {thr} | {counts} | {map_ap_cell} | " + " | ".join(cls_cells) + f" | {note} |"
         )
@@ -331,7 +334,8 @@ def calibration_table(rows: dict[str, dict]) -> str:
 
 def mean_spread(reports: Sequence[dict]) -> dict:
     """Mean over seeds of every planning column, with ``spread`` = (max − min) / 2 per column;
-    likewise the detection scalars and map mAP (``report["detection"]["spread"]``, ...) and the
+    likewise the detection scalars, map mAP (``report["detection"]["spread"]``, ...) and the per-class
+    map AP (``report["map_ap"]["spread_class"]``), and the
     motion means of each split (``report["motion"]["all"]["spread"]``, ...; counts of seed 0)."""
     base = json.loads(json.dumps(reports[0]))
     for p, subs in base["planning"].items():
@@ -353,6 +357,14 @@ def mean_spread(reports: Sequence[dict]) -> dict:
                 base[section][k] = float(np.mean(vals)) if vals else None
                 spread[k] = float((max(vals) - min(vals)) / 2) if vals else None
             base[section]["spread"] = spread
+    # Map AP per class (the boundary / divider columns): mean over seeds, half-range under "spread_class".
+    if all((r.get("map_ap") or {}).get("ap_class") for r in reports):
+        spread = {}
+        for c in base["map_ap"]["ap_class"]:
+            vals = [r["map_ap"]["ap_class"][c] for r in reports if r["map_ap"]["ap_class"].get(c) is not None]
+            base["map_ap"]["ap_class"][c] = float(np.mean(vals)) if vals else None
+            spread[c] = float((max(vals) - min(vals)) / 2) if vals else None
+        base["map_ap"]["spread_class"] = spread
     # Motion: every split's means over seeds, their half-range under the split's "spread".
     if all(r.get("motion") for r in reports):
         for split in MOTION_SPLITS:
