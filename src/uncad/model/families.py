@@ -40,6 +40,7 @@ from .map_head import MapDecoder, MapHeadConfig
 from .map_loss import MapLossConfig, map_loss
 from .motion import AgentDecoder, AgentHeadConfig, MotionHead, map_query_pos
 from .planning import PlanHead, PlanHeadConfig, agent_pos
+from .raster_velocity import refine_velocity
 from .sensor_gate import suppress_contradicted
 from .uncertainty import UncertaintyConfig, UncertaintyEncoder
 
@@ -80,6 +81,10 @@ class PlannerConfig:
     agent_free_space_gate   in eval mode, detections that stand on visible, unoccupied pixels of the
                             input raster get their logits lowered by 20 (:mod:`uncad.model.sensor_gate`;
                             raster encoder only): a claim the sensor contradicts reaches no consumer
+    agent_velocity_from_raster  in eval mode (with ``agent_velocity``), each detection's velocity is
+                            re-read from the input raster's occupancy now and 1.0 s ago by a template
+                            match around the head's estimate (:mod:`uncad.model.raster_velocity`;
+                            raster encoder only); the motion modes start from it
     agent_velocity          the detection head also estimates each agent's velocity, and the
                             motion modes are offsets from its constant-velocity extrapolation
                             (``AgentHeadConfig.velocity``; velocity losses ``LossConfig.det_vel``)
@@ -143,6 +148,7 @@ class PlannerConfig:
     plan_score_prior: bool = False
     agent_velocity: bool = False
     agent_free_space_gate: bool = False
+    agent_velocity_from_raster: bool = False
     map_reader_queries: int = 25
     plan_hold_radius: float = HOLD_RADIUS
 
@@ -173,6 +179,11 @@ class PlannerConfig:
             )
         if self.agent_free_space_gate and self.encoder != "raster":
             raise ConfigError(f"PlannerConfig.agent_free_space_gate: reads the raster; expected encoder='raster', got {self.encoder!r}")
+        if self.agent_velocity_from_raster and (self.encoder != "raster" or not self.agent_velocity):
+            raise ConfigError(
+                "PlannerConfig.agent_velocity_from_raster: refines the velocity head from the raster; "
+                f"expected encoder='raster' and agent_velocity=True, got {self.encoder!r} and {self.agent_velocity}"
+            )
         if self.map_query_init == "reader" and self.encoder != "raster":
             raise ConfigError(f"PlannerConfig.map_query_init: 'reader' reads the raster; expected encoder='raster', got {self.encoder!r}")
         if self.map_head_mode not in (None, "global", "sampling"):
@@ -292,6 +303,8 @@ class Planner(nn.Module):
         boxes, logits, velocity = det.final.boxes, det.final.logits, det.final.velocity
         if c.agent_free_space_gate and not self.training:
             logits = suppress_contradicted(logits, inputs.raster, boxes)
+        if c.agent_velocity_from_raster and not self.training and velocity is not None:
+            velocity, _ = refine_velocity(inputs.raster, boxes, velocity)
         motion, motion_logits, agent_q = self.motion_head(det.queries, boxes, map_q, map_pos, velocity)
         plan = self.plan_head(inputs.ego_history, agent_q, agent_pos(boxes, c.roi, c.dim), map_q, map_pos)
         agents = AgentPrediction(boxes=boxes, logits=logits, motion=motion, motion_logits=motion_logits, velocity=velocity)
