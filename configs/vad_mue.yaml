@@ -19,6 +19,9 @@ model:
     # agents' velocity estimated beside their boxes; motion modes are offsets from its constant-velocity
     # extrapolation (docs/training_recipe.md, "Agent velocity")
     agent_velocity: true
+    # eval only (training is identical with or without it): each detection's velocity re-read from the
+    # raster's occupancy now and 1 s ago around the head's estimate (docs/training_recipe.md, "Velocity from the raster")
+    agent_velocity_from_raster: true
     map_dense_aux: true
     map_head_mode: sampling
     map_query_init: reader

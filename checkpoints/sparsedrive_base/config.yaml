@@ -18,6 +18,7 @@ model:
     loss:
       plan_cls_loss: ce
     agent_velocity: true
+    agent_velocity_from_raster: true
   anchors: fit
   allow_custom: false
 data:

@@ -16,6 +16,7 @@ model:
     map_query_init: reader
     plan_prior: ego_mlp
     agent_velocity: true
+    agent_velocity_from_raster: true
   anchors: fit
   allow_custom: false
 data:
