@@ -110,6 +110,8 @@ class RasterEncoderConfig:
     groups: int = 8
 
     def __post_init__(self) -> None:
+        if self.groups < 1 or self.dim < 2 * self.groups:
+            raise ConfigError(f"RasterEncoderConfig.dim: expected >= 2*groups with groups >= 1, got dim {self.dim}, groups {self.groups}")
         if self.dim % self.groups or (self.dim // 2) % self.groups:
             raise ConfigError(f"RasterEncoderConfig.dim: expected a multiple of 2*groups = {2 * self.groups}, got {self.dim}")
         if self.stages < 1:
