@@ -24,11 +24,9 @@ import torch
 
 from uncad.data.sources import load_data
 from uncad.metrics.compare import bootstrap_blocks, paired_bootstrap, per_sample_stp3_avg
-from uncad.metrics.detection import DetectionConfig
-from uncad.metrics.motion import gt_motion, motion_metrics
 from uncad.metrics.planning import PlanningMetricConfig, PlanningTargets
 from uncad.metrics.report import planning_results
-from uncad.scoring import load_planner, predict
+from uncad.scoring import load_planner, motion_quality, predict
 
 METRICS = {"l2": ("DE (m)", 1.0), "collision_grid": ("CR (%)", 100.0)}
 
@@ -38,20 +36,9 @@ def run(path: Path, flag: bool, samples, targets) -> dict:
     pred = predict(planner, samples)
     res = planning_results(pred.traj, targets, PlanningMetricConfig())
     out = {m: per_sample_stp3_avg(res[m]) for m in METRICS}
-    det = DetectionConfig(
-        score_threshold=pred.agent_score_threshold, score_inclusive=pred.agent_score_inclusive, num_classes=pred.agent_scores.shape[-1]
-    )
-    mot = motion_metrics(
-        pred.agent_boxes,
-        pred.agent_scores,
-        pred.agent_motion,
-        pred.agent_motion_logits,
-        *gt_motion(samples),
-        pred_velocity=pred.agent_velocity,
-        detection=det,
-    )
+    mot = motion_quality(pred, samples)["motion"]  # matched as `uncad eval` matches them
     out["motion"] = {
-        split: {k: float(getattr(getattr(mot, split), k)) for k in ("velocity_error", "cv_pred_velocity_fde", "top1_fde", "min_fde")}
+        split: {k: float(mot[split][k]) for k in ("velocity_error", "cv_pred_velocity_fde", "top1_fde", "min_fde")}
         for split in ("all", "moving")
     }
     out["changed"] = float(pred.changed.mean())
