@@ -209,3 +209,28 @@ def test_state_json_records_the_model_once_and_old_files_with_model_config_still
     loaded, st = ck.load_registered_model(folder)
     assert st["model"]["name"] == "vad_base_tiny"
     assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), m.state_dict().values()))
+
+
+def test_set_eval_switch_rewrites_the_record_and_leaves_the_weights():
+    import json
+    import tempfile
+
+    from uncad.errors import ConfigError
+    from uncad.model.registry import create_model
+
+    with tempfile.TemporaryDirectory() as tmp:
+        m = create_model("sparsedrive_base_tiny", agent_velocity=True)
+        ident = ck.model_identity(m, m.name, {"agent_velocity": True})
+        folder = ck.save_checkpoint(Path(tmp) / "c", m, ident, step=2, epoch=0, config={"model": {"overrides": {"agent_velocity": True}}})
+        weights = (folder / ck.MODEL_FILE).read_bytes()
+        ck.set_eval_switch(folder, "agent_velocity_from_raster", True)
+        state = json.loads((folder / ck.STATE_FILE).read_text())
+        assert state["model"]["overrides"] == {"agent_velocity": True, "agent_velocity_from_raster": True}
+        assert state["config"]["model"]["overrides"] == {"agent_velocity": True, "agent_velocity_from_raster": True}
+        assert state["step"] == 2 and (folder / ck.MODEL_FILE).read_bytes() == weights
+        model, _ = ck.load_registered_model(folder)
+        assert model.config.agent_velocity_from_raster is True
+        for key, value in (("mue", True), ("agent_velocity_from_raster", "yes")):  # not eval-only / not a bool
+            with pytest.raises(ConfigError, match=key):
+                ck.set_eval_switch(folder, key, value)
+        assert json.loads((folder / ck.STATE_FILE).read_text()) == state  # a refused switch writes nothing

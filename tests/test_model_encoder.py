@@ -1,5 +1,6 @@
 """Scene encoder: the SceneFeatures convention (bev rows <-> x, columns <-> y) and the raster CNN."""
 
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -59,3 +60,12 @@ def test_raster_flip_matches_the_perception_pixel_mapping():
     flipped = np.stack([119 - rc[:, 0], 59 - rc[:, 1]], -1)
     np.testing.assert_allclose(centres[flipped[:, 0], flipped[:, 1]], raster_to_ego(rc), atol=1e-5)
     np.testing.assert_allclose(centres[flipped[:, 0], flipped[:, 1]], xy, atol=0.25 + 1e-6)
+
+
+def test_a_width_below_two_groupnorm_groups_is_refused_in_one_line():
+    from uncad.errors import ConfigError
+    from uncad.model.registry import create_model
+
+    for dim in (0, 1, 3):  # GroupNorm groups = min(8, dim // 4) = 0
+        with pytest.raises(ConfigError, match="RasterEncoderConfig.dim"):
+            create_model("vad_tiny", dim=dim)

@@ -40,6 +40,7 @@ from .checkpoint_io import CONFIG_FILE, MAX_TENSOR_FILE_BYTES, MODEL_FILE, OPTIM
 from .checkpoint_io import MAX_STATE_BYTES  # noqa: F401 (re-exported: it lived here)
 from .config import to_dict
 from .errors import CheckpointError, ConfigError
+from .model.families import EVAL_ONLY_SWITCHES
 from .model.registry import REGISTRY, check_overrides, create_model, model_config
 from .run_folder import RunLock, _metric, best_checkpoint, clear_run, find_latest, list_checkpoints, recover_run, run_in_folder
 from .run_folder import LOCK_FILE, RUN_FILES  # noqa: F401 (re-exported: they lived here)
@@ -443,6 +444,28 @@ def run_label(state: dict) -> str:
     return re.sub(r"_seed\d+$", "", run) or run
 
 
+def set_eval_switch(path: str | Path, key: str, value: bool) -> Path:
+    """Turn an eval-only planner switch (:data:`uncad.model.families.EVAL_ONLY_SWITCHES`) on or
+    off in a checkpoint, weights untouched: its model record and its run config's
+    ``model.overrides`` get ``key: value`` (so it still matches a config file that lists it), and
+    the folder is rewritten as every checkpoint is. Any other key is a ConfigError."""
+    if key not in EVAL_ONLY_SWITCHES or not isinstance(value, bool):
+        raise ConfigError(f"{key}={value!r}: expected an eval-only switch ({', '.join(EVAL_ONLY_SWITCHES)}) set to true or false")
+    folder = resolve(path)
+    model, state = load_registered_model(folder, **{key: value})
+    config = json.loads(json.dumps(state.get("config") or {}))
+    if config.get("model") is not None:
+        config["model"]["overrides"] = {**(config["model"].get("overrides") or {}), key: value}
+    ident = ModelIdentity(
+        name=state["model"]["name"], family=state["model"]["family"], overrides={**state["model"]["overrides"], key: value}
+    )
+    extra = dict(state.get("extra") or {})
+    save_checkpoint(
+        folder, model, ident, step=state["step"], epoch=state["epoch"], metrics=state.get("metrics", {}), config=config, extra=extra
+    )
+    return folder
+
+
 __all__ = [
     "run_label",
     "CheckpointManager",
@@ -455,6 +478,7 @@ __all__ = [
     "save_checkpoint",
     "load_weights",
     "load_registered_model",
+    "set_eval_switch",
     "model_record",
     "read_header",
     "load_training_state",

@@ -48,6 +48,11 @@ FAMILIES = ("vad", "sparsedrive")
 ENCODERS = ("raster", "camera")
 
 
+# Switches read only in eval mode (post-processing of what the network outputs, never read while
+# training): a checkpoint trained without one is the checkpoint trained with it.
+EVAL_ONLY_SWITCHES = ("agent_free_space_gate", "agent_velocity_from_raster")
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     """Everything that defines a planner; serialisable with ``dataclasses.asdict``.
@@ -386,4 +391,4 @@ class Planner(nn.Module):
         self.plan_head.set_anchors(anchors)
 
 
-__all__ = ["FAMILIES", "ENCODERS", "PlannerConfig", "Planner"]
+__all__ = ["FAMILIES", "ENCODERS", "EVAL_ONLY_SWITCHES", "PlannerConfig", "Planner"]

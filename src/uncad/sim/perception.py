@@ -484,9 +484,9 @@ def render_layers(
 
 
 def _pixel_affine(config: PerceptionConfig) -> np.ndarray:
-    """3x3 transform: ego metres -> continuous (col, row) pixel coordinates (no padding)."""
-    k = 1.0 / config.resolution
-    return np.array([[0.0, -k, config.roi_y[1] * k - 0.5], [-k, 0.0, config.roi_x[1] * k - 0.5], [0.0, 0.0, 1.0]])
+    """3x3 transform: ego metres -> continuous (col, row) pixel coordinates (no padding): the
+    fixed-point transform of the drawing without its sub-pixel scale."""
+    return np.diag([1.0 / _SCALE, 1.0 / _SCALE, 1.0]) @ _ego_to_fixed_point(config)
 
 
 def render_with_memory(
