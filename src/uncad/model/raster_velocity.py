@@ -70,14 +70,25 @@ def _box_grid(boxes: torch.Tensor, nu: int, nv: int, extent: float = 0.35, margi
     return torch.stack([x[..., None] + c * lu - s * wv, y[..., None] + s * lu + c * wv], -1)
 
 
+def _to_grid(pts: torch.Tensor, cfg: PerceptionConfig, h: int, w: int, offset: bool = True) -> torch.Tensor:
+    """``grid_sample`` coordinates (column, row in [-1, 1]) of ego-frame points ``[..., 2]``; with
+    ``offset=False`` the linear part only, for displacements. Pixel centres at +0.5 (perception's frame)."""
+    sx, sy = -2.0 / (cfg.resolution * h), -2.0 / (cfg.resolution * w)
+    gx, gy = pts[..., 1] * sy, pts[..., 0] * sx
+    if offset:
+        gx, gy = gx + cfg.roi_y[1] * 2.0 / (cfg.resolution * w) - 1.0, gy + cfg.roi_x[1] * 2.0 / (cfg.resolution * h) - 1.0
+    return torch.stack([gx, gy], -1)
+
+
+def _sample_grid(channel: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """Bilinear values of ``channel [B, H, W]`` at ``grid [B, ..., 2]`` (``_to_grid``; 0 outside)."""
+    out = F.grid_sample(channel[:, None], grid.reshape(grid.shape[0], -1, 1, 2).to(channel.dtype), align_corners=False)
+    return out.reshape(grid.shape[:-1])
+
+
 def _sample(channel: torch.Tensor, pts: torch.Tensor, cfg: PerceptionConfig) -> torch.Tensor:
     """Bilinear values of ``channel [B, H, W]`` at ego-frame points ``pts [B, ..., 2]`` (0 outside)."""
-    b, h, w = channel.shape
-    col = (cfg.roi_y[1] - pts[..., 1]) / cfg.resolution  # continuous pixel coordinates, centres at +0.5
-    row = (cfg.roi_x[1] - pts[..., 0]) / cfg.resolution
-    grid = torch.stack([col / w * 2 - 1, row / h * 2 - 1], -1).reshape(b, -1, 1, 2)
-    out = F.grid_sample(channel[:, None], grid.to(channel.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
-    return out.reshape(pts.shape[:-1])
+    return _sample_grid(channel, _to_grid(pts, cfg, *channel.shape[1:]))
 
 
 def _offsets(radius: float, step: float, like: torch.Tensor) -> torch.Tensor:
@@ -92,15 +103,23 @@ def _best(score: torch.Tensor, shifts: torch.Tensor) -> tuple[torch.Tensor, torc
     return torch.gather(shifts, 2, i[..., None, None].expand(-1, -1, 1, 2))[:, :, 0], score.max(-1).values
 
 
+def _shifted(channel: torch.Tensor, pts: torch.Tensor, shifts: torch.Tensor, cfg: PerceptionConfig) -> torch.Tensor:
+    """``[B, A, D, P]`` values of ``channel`` at every point ``pts [B, A, P, 2]`` moved by every
+    shift ``[B, A, D, 2]``. The transform to grid coordinates is affine, so points and shifts are
+    transformed apart and the ``D x P`` grid is built by one broadcast add (the cost of the match)."""
+    h, w = channel.shape[1:]
+    grid = _to_grid(pts, cfg, h, w)[:, :, None] + _to_grid(shifts, cfg, h, w, offset=False)[:, :, :, None]
+    return _sample_grid(channel, grid)
+
+
 def _cover(now: torch.Tensor, pts: torch.Tensor, centre: torch.Tensor, radius: float, step: float, cfg: PerceptionConfig):
     shifts = centre[:, :, None] + _offsets(radius, step, pts)[None, None]  # [B, A, D, 2]
-    score = _sample(now, pts[:, :, None] + shifts[:, :, :, None], cfg).mean(-1)
-    return _best(score, shifts)
+    return _best(_shifted(now, pts, shifts, cfg).mean(-1), shifts)
 
 
 def _match(past, tmpl, pts, centre, guess, radius, step, weight, cfg):
     shifts = centre[:, :, None] + _offsets(radius, step, pts)[None, None]
-    diff = (_sample(past, pts[:, :, None] + shifts[:, :, :, None], cfg) - tmpl[:, :, None]).abs().mean(-1)
+    diff = (_shifted(past, pts, shifts, cfg) - tmpl[:, :, None]).abs_().mean(-1)
     return _best(-diff - weight * (shifts - guess[:, :, None]).norm(dim=-1), shifts)
 
 
@@ -127,14 +146,18 @@ def refine_velocity(
     zero = torch.zeros_like(boxes[..., :2])
     d0, _ = _cover(now, inner, zero, c.centre_search_m, c.centre_search_m / 4, cfg)
     d0, overlap = _cover(now, inner, d0, c.centre_search_m / 4, c.centre_search_m / 16, cfg)
-    moved = torch.cat([boxes[..., :2] + d0, boxes[..., 2:]], -1)
-    patch = _box_grid(moved, 17, 11, extent=0.5, margin=c.patch_margin_m)
-    tmpl = _sample(now, patch, cfg)
-    guess = -v0 * PAST_SECONDS
-    d, _ = _match(past, tmpl, patch, guess, guess, c.search_m, c.coarse_step_m, c.prior_weight, cfg)
-    d, _ = _match(past, tmpl, patch, d, guess, c.coarse_step_m, c.fine_step_m, c.prior_weight, cfg)
     matched = overlap >= c.min_overlap
-    out = torch.where(matched[..., None], -d / PAST_SECONDS, v0)
+    out = v0.clone()
+    if matched.any():  # only matched detections are searched (the rest keep the head's velocity)
+        bi, ai = matched.nonzero(as_tuple=True)
+        now_m, past_m, sel = now[bi], past[bi], boxes[bi, ai][:, None]  # each matched detection its own batch row
+        moved = torch.cat([sel[..., :2] + d0[bi, ai][:, None], sel[..., 2:]], -1)
+        patch = _box_grid(moved, 17, 11, extent=0.5, margin=c.patch_margin_m)
+        tmpl = _sample(now_m, patch, cfg)
+        guess = -v0[bi, ai][:, None] * PAST_SECONDS
+        d, _ = _match(past_m, tmpl, patch, guess, guess, c.search_m, c.coarse_step_m, c.prior_weight, cfg)
+        d, _ = _match(past_m, tmpl, patch, d, guess, c.coarse_step_m, c.fine_step_m, c.prior_weight, cfg)
+        out[bi, ai] = -d[:, 0] / PAST_SECONDS
     return out.to(velocity.dtype), matched
 
 
