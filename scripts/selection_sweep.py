@@ -4,17 +4,17 @@ The planner runs once per batch; its candidates are then selected by every varia
 selection with ``--variant NAME:KEY=VALUE,...`` changes on top, the same keys as ``uncad eval
 --selection``), and always by ``own`` (the shipped setting) and ``top`` (the top-scored plan, no
 selection). Each variant's selected plans are scored with the stp3 Avg metrics (DE = L2 in
-metres, CR = grid collision rate) and compared with ``top`` per sample by the demo's paired block
+metres, CR = grid collision rate, DACR = drivable-area conflict rate) and compared with ``top`` per sample by the demo's paired block
 bootstrap (segments of ``--block`` consecutive samples of one log; for ``views:`` specs one block
 per log and ``--block`` · 0.5 s window).
 
 Beside the metrics, each row says what the selection did: ``changed`` (share of samples whose
 plan is not the top-scored one), ``flagged`` (share of the command's candidates with a nonzero
-collision count) and, for the agent check, ``veto precision``: of the samples whose top plan was
-vetoed by a predicted agent, the share whose top plan is also vetoed by the *ground-truth*
-agents (their logged futures, :func:`uncad.oracle.oracle_agents`) under the same rule. A low
-precision means the vetoes come from ghost detections or wrong predicted motion; a high one
-means the agents are right and the cost lies in the candidate chosen instead.
+collision count; then the shares flagged by the uncertain-area term and by any boundary step)
+and, for the agent check, ``veto precision``: of the samples whose top plan was vetoed by a
+predicted agent, the share whose top plan is also vetoed by the *ground-truth* agents (their
+logged futures, :func:`uncad.oracle.oracle_agents`) under the same rule. A low precision means the vetoes come from ghost
+detections or wrong predicted motion; a high one means the agents are right and the cost lies in the candidate chosen instead.
 
     python scripts/selection_sweep.py checkpoints/sparsedrive_base --data real-train views:real-train \\
         --variant s50:agent_score_min=0.5 --variant s70:agent_score_min=0.7 --out /tmp/sweep.json
@@ -43,7 +43,7 @@ from uncad.oracle import oracle_agents
 from uncad.select import UCASConfig, select_plan
 from uncad.selection import SelectionConfig, load_selection, own_rule, resolve_selection
 
-METRICS = {"l2": ("DE (m)", 1.0), "collision_grid": ("CR (%)", 100.0)}
+METRICS = {"l2": ("DE (m)", 1.0), "collision_grid": ("CR (%)", 100.0), "dacr": ("DACR (%)", 100.0)}
 
 
 def parse_variant(text: str) -> tuple[str, SelectionConfig]:
@@ -59,7 +59,9 @@ def run_variants(planner, samples, configs: dict[str, UCASConfig], batch_size: i
     """Per variant: selected plans ``[N, T, 2]``, changed ``[N]``, flagged share ``[N]``, and the
     top plan's agent veto by predicted / GT agents ``[N]`` (bool)."""
     planner.eval()
-    out: dict[str, dict[str, list]] = {k: {"traj": [], "changed": [], "flagged": [], "veto": [], "veto_gt": []} for k in configs}
+    out: dict[str, dict[str, list]] = {
+        k: {"traj": [], "changed": [], "flagged": [], "unc": [], "bd": [], "veto": [], "veto_gt": []} for k in configs
+    }
     collate = collate_fn_of(samples)
     for start in range(0, len(samples), batch_size):
         inputs, targets = collate(samples[start : start + batch_size])
@@ -74,6 +76,8 @@ def run_variants(planner, samples, configs: dict[str, UCASConfig], batch_size: i
             o["traj"].append(sel.traj.float().numpy())
             o["changed"].append((sel.index != top).numpy())
             o["flagged"].append((sel.num_col > 0).float().mean(-1).numpy())
+            o["unc"].append(sel.unc_flag.float().mean(-1).numpy())
+            o["bd"].append(sel.bd_steps.any(-1).float().mean(-1).numpy())
             o["veto"].append((sel.agent_hits[rows, top] > 0).numpy())
             if cfg.use_agents:
                 gt = select_plan(pred.plan, inputs.command, pred.map, gt_agents, cfg, agent_mask=gt_mask)
@@ -97,6 +101,8 @@ def summarise(values: dict, blocks: np.ndarray, n_boot: int) -> list[dict]:
             "variant": name,
             "changed": float(v["changed"].mean()),
             "flagged": float(v["flagged"].mean()),
+            "flagged_uncertain": float(v["unc"].mean()),
+            "flagged_boundary": float(v["bd"].mean()),
             "vetoes": int(v["veto"].sum()),
             "veto_precision": float((v["veto"] & v["veto_gt"]).sum() / max(int(v["veto"].sum()), 1)),
             "gt_vetoes": int(v["veto_gt"].sum()),
@@ -110,7 +116,7 @@ def summarise(values: dict, blocks: np.ndarray, n_boot: int) -> list[dict]:
 
 
 def table(rows: list[dict]) -> str:
-    head = "| data | variant | changed | flagged | top vetoed (pred / GT) | veto precision | " + " | ".join(
+    head = "| data | variant | changed | flagged (all / unc / bd) | top vetoed (pred / GT) | veto precision | " + " | ".join(
         f"{lab} | vs top [95 % CI]" for lab, _ in METRICS.values()
     )
     lines = [head + " |", "|---|---|---:|---:|---:|---:|" + "---:|---:|" * len(METRICS)]
@@ -121,7 +127,8 @@ def table(rows: list[dict]) -> str:
             lo, hi = d["ci95"]
             cells += [f"{d['other'] * s:.3f}", f"{d['diff'] * s:+.3f} [{lo * s:+.3f}, {hi * s:+.3f}]"]
         lines.append(
-            f"| {r['data']} | {r['variant']} | {r['changed']:.3f} | {r['flagged']:.3f} | {r['vetoes']} / {r['gt_vetoes']} | "
+            f"| {r['data']} | {r['variant']} | {r['changed']:.3f} | "
+            f"{r['flagged']:.3f} / {r['flagged_uncertain']:.3f} / {r['flagged_boundary']:.3f} | {r['vetoes']} / {r['gt_vetoes']} | "
             f"{r['veto_precision']:.2f} | " + " | ".join(cells) + " |"
         )
     return "\n".join(lines)
