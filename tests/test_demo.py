@@ -44,7 +44,7 @@ def test_demo_fast_path_end_to_end(tmp_path, capsys):
     assert set(summary["baselines"]) == {"constant_velocity", "ego_mlp"}  # ego-status rows, scored on the same samples
     for name in DEMO_MODELS:  # detection beside planning, at the family's UCAS agent threshold
         det = summary[name]["detection"]
-        assert det["unit"] == "fraction" and det["score_threshold"] == (0.35 if name.startswith("sparsedrive") else 0.4)
+        assert det["unit"] == "fraction" and det["score_threshold"] == (0.5 if name.startswith("sparsedrive") else 0.4)
         mot = summary[name]["motion"]  # motion beside detection, matched the same way
         assert mot["unit"] == "m" and mot["num_matched"] == det["num_tp"] and mot["score_threshold"] == det["score_threshold"]
     assert "agent motion: top-1 mode vs every agent standing still" in printed and "| static FDE (m) |" in printed

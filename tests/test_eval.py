@@ -205,7 +205,10 @@ def test_eval_save_predictions_is_reproduced_exactly_by_evaluate(tmp_path, capsy
     printed = capsys.readouterr().out
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
     det = rep["detection"]
-    assert det["unit"] == "fraction" and (det["score_threshold"], det["score_inclusive"]) == (0.35, True)  # SparseDrive's UCAS threshold
+    assert det["unit"] == "fraction" and (det["score_threshold"], det["score_inclusive"]) == (
+        0.5,
+        True,
+    )  # the SparseDrive planners' agent threshold
     assert det["num_gt"] > det["num_gt_visible"] > 0 and all(0.0 <= det[k] <= 1.0 for k in ("recall_2m", "recall_2m_all", "precision_2m"))
     assert "recall@2m visible" in printed and "## Agent detection" in (tmp_path / "out" / "report.md").read_text()
     mot = rep["motion"]

@@ -763,8 +763,13 @@ def test_planners_select_with_added_contact_by_default_and_the_reference_stays_r
         cfg = model.selection_config()
         assert cfg.added_contact_only and cfg.use_agents
         assert load_selection("", ["added_contact_only=false"]) == SelectionConfig(added_contact_only=False)  # the flag form
-        # the authors' rule: the agent check as released and, for VAD, its 1.65 m boundary distance
-        apply_selection(model, SelectionConfig(added_contact_only=False, boundary_distance=1.65 if name.startswith("vad") else None))
+        # the authors' rule: the agent check as released and, for VAD, its 1.65 m boundary distance,
+        # for SparseDrive its agent score threshold of 0.35
+        vad = name.startswith("vad")
+        apply_selection(
+            model,
+            SelectionConfig(added_contact_only=False, boundary_distance=1.65 if vad else None, agent_score_min=None if vad else 0.35),
+        )
         ref = model.selection_config()
         family = UCASConfig.vad() if name.startswith("vad") else UCASConfig.sparsedrive()
         # The reference setting is exactly the preset (with CAS's map checks off for the baseline).

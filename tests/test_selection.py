@@ -120,6 +120,12 @@ def test_rules_and_settings_resolve_on_the_family_thresholds():
     # The authors' presets stay one setting away.
     assert resolve_selection("vad", "ucas", SelectionConfig(added_contact_only=False, boundary_distance=1.65)) == UCASConfig.vad()
     assert resolve_selection("vad", "ucas").boundary_distance == 0.5 and resolve_selection("sparsedrive", "ucas").boundary_distance == 1.4
+    # SparseDrive's planners keep agents at score >= 0.5 (docs/ucas.md), the authors' 0.35 one setting away.
+    assert resolve_selection("sparsedrive", "cas").agent_score_min == 0.5 and UCASConfig.sparsedrive().agent_score_min == 0.35
+    assert (
+        resolve_selection("sparsedrive", "ucas", SelectionConfig(added_contact_only=False, agent_score_min=0.35))
+        == UCASConfig.sparsedrive()
+    )
     top = resolve_selection("vad", "ucas", SelectionConfig(rule="top", nll_threshold=3.0))
     assert not (top.use_uncertainty or top.use_boundary or top.use_agents) and top.nll_threshold == 3.0
     boundary_only = resolve_selection("vad", "top", SelectionConfig(use_boundary=True))  # a use_* key wins over the rule

@@ -53,10 +53,17 @@ _UCAS_TYPES = typing.get_type_hints(UCASConfig)
 #   the 1.65 m test flags plans that keep their lane and moves them to worse modes; on the
 #   round-4 VAD+UncAD it cost DE +0.12 m for CR -0.07 points against the top plan, 0.5 m costs
 #   DE +0.03 m for CR -0.17 points (a crossing still counts at any distance).
-# `--selection added_contact_only=false,boundary_distance=1.65` is the authors' VAD rule.
+# - SparseDrive's agent_score_min 0.5 instead of 0.35 (round 6): over 3 seeds of both
+#   SparseDrive models (6 model-seeds, real-train + views:real-train, scripts/selection_sweep.py)
+#   the selection's DE cost against the top plan falls from +0.012 to +0.005 m on average while
+#   its CR gain stays (-0.155 -> -0.147 points); the share of vetoes that ground-truth agents
+#   confirm rises from 0.25-0.28 to 0.32-0.36 and barely grows above 0.5 (0.34-0.38 at 0.7, where
+#   a third of the CR gain is lost).
+# `--selection added_contact_only=false,boundary_distance=1.65` is the authors' VAD rule,
+# `--selection added_contact_only=false,agent_score_min=0.35` SparseDrive's.
 PLANNER_DEFAULTS = {
     "vad": {"added_contact_only": True, "boundary_distance": 0.5},
-    "sparsedrive": {"added_contact_only": True},
+    "sparsedrive": {"added_contact_only": True, "agent_score_min": 0.5},
 }
 
 
