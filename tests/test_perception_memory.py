@@ -12,7 +12,7 @@ import pytest
 from test_samples import make_scene, parked
 from uncad.errors import ConfigError
 from uncad.sim.perception import Channel, PerceptionConfig, ego_to_raster, memory_views, render_layers, render_raster
-from uncad.sim.perception import SceneLayers, agent_boxes_at, AGENT_CHANNEL_SECONDS
+from uncad.sim.perception import SceneLayers, agent_boxes_at, AGENT_CHANNEL_SECONDS, MAP_CHANNELS, MEMORY_CHANNELS, NUM_CHANNELS
 
 FRAME = 30  # ego at world x = 15 (5 m/s from x = 0), yaw 0; 2 s ago at x = 5
 
@@ -91,3 +91,34 @@ def test_memory_never_adds_what_was_never_seen_or_the_future():
 def test_bad_memory_seconds(bad):
     with pytest.raises(ConfigError, match="memory_seconds"):
         PerceptionConfig(memory_seconds=bad)
+
+
+def test_memory_channels_keep_now_and_then_apart():
+    # memory_channels: the current channels are exactly the plain raster's; the divider hidden
+    # now but seen 2 s ago appears in the divider's memory channel, and nowhere else.
+    agents = [parked(22.0, 2.0, valid=np.arange(61) >= 25)]
+    scene = make_scene(agents=agents, dividers_y=(3.5,))
+    occ = PerceptionConfig.ideal(occlusion=True)
+    cfg = PerceptionConfig.ideal(occlusion=True, memory_seconds=(2.0,), memory_channels=True)
+    assert cfg.shape == (NUM_CHANNELS + len(MEMORY_CHANNELS),) + occ.shape[1:]
+    now = render_raster(scene, FRAME, occ)
+    fused = render_raster(scene, FRAME, PerceptionConfig.ideal(occlusion=True, memory_seconds=(2.0,)))
+    apart = render_raster(scene, FRAME, cfg)
+    assert apart.shape == cfg.shape
+    np.testing.assert_array_equal(apart[:NUM_CHANNELS], now)
+    # what the fused raster adds to the divider is in the divider's memory channel
+    mem_div = apart[MEMORY_CHANNELS[list(MAP_CHANNELS).index(Channel.DIVIDER)]]
+    col = int(np.floor(ego_to_raster(np.array([0.0, 3.5]))[1]))
+    r0, r1 = np.round(ego_to_raster(np.array([[20.0, 0.0], [12.0, 0.0]]))[:, 0]).astype(int)
+    assert now[Channel.DIVIDER, r0:r1, col : col + 2].max() == 0.0 and mem_div[r0:r1, col : col + 2].max(1).min() > 0.5
+    np.testing.assert_allclose(np.maximum(now[Channel.DIVIDER], mem_div), fused[Channel.DIVIDER], atol=1e-6)
+    # before the log holds a past view the memory channels are empty (and still there)
+    early = render_raster(scene, 5, cfg)
+    assert early.shape == cfg.shape and not early[NUM_CHANNELS:].any()
+
+
+def test_memory_channels_need_memory_and_a_bool():
+    with pytest.raises(ConfigError, match="memory_channels: needs memory_seconds"):
+        PerceptionConfig(memory_channels=True)
+    with pytest.raises(ConfigError, match="memory_channels: expected true or false"):
+        PerceptionConfig(memory_seconds=(1.0,), memory_channels="yes")

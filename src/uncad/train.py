@@ -244,6 +244,19 @@ class _Training:
     logs: Optional[RunLogs]
 
 
+def _check_raster_channels(model, cfg: TrainConfig) -> None:
+    """A raster model must read as many channels as ``data.perception`` renders (memory channels add some)."""
+    pc = getattr(model, "config", None)
+    if getattr(pc, "encoder", None) != "raster":
+        return
+    want = cfg.data.perception.shape[0]
+    if pc.in_channels != want:
+        raise ConfigError(
+            f"model.overrides.in_channels: the model reads {pc.in_channels} raster channels but data.perception renders {want} "
+            f"(memory_channels: {cfg.data.perception.memory_channels}); set model.overrides.in_channels: {want}"
+        )
+
+
 def _prepare(cfg: TrainConfig, resume: bool, train_set: Optional[Dataset], val_set: Optional[Dataset]) -> _Training:
     """Everything the step loop needs, built in a fixed order (the order the RNGs are drawn from, so
     a run is reproducible from its seed): process and device, seeds, data, model, schedule,
@@ -258,6 +271,7 @@ def _prepare(cfg: TrainConfig, resume: bool, train_set: Optional[Dataset], val_s
         val_set = build_eval_set(cfg.data.val, cfg.data, cfg.seed, image_size)
 
     model = build_model(cfg.model.name, cfg.model.overrides, allow_custom=cfg.model.allow_custom).to(device)
+    _check_raster_channels(model, cfg)
     apply_selection(model, cfg.selection)
     identity = ck.model_identity(model, cfg.model.name, cfg.model.overrides)
     steps_per_epoch, total = _schedule_length(cfg, len(train_set), info)

@@ -54,6 +54,8 @@ class Channel(IntEnum):
 NUM_CHANNELS = len(Channel)
 AGENT_CHANNEL_SECONDS = ((Channel.AGENTS_T0, 0.0), (Channel.AGENTS_T05, 0.5), (Channel.AGENTS_T10, 1.0))
 MAP_CHANNELS = (Channel.DIVIDER, Channel.PED_CROSSING, Channel.BOUNDARY, Channel.DRIVABLE)
+# With PerceptionConfig.memory_channels the memory of each map channel follows VISIBILITY, in this order.
+MEMORY_CHANNELS = tuple(range(NUM_CHANNELS, NUM_CHANNELS + len(MAP_CHANNELS)))
 
 # Degradation strength per preset; each value fills the PerceptionConfig field of the same name
 # when that field is left as None. Values grow clear -> rain -> night (tested).
@@ -129,6 +131,10 @@ class PerceptionConfig:
                      own degradations) are warped into the current frame and fused into the map
                      channels by a pixel-wise maximum; () = the current view only. Never a map the
                      sensor did not see, never a future frame (:func:`render_with_memory`)
+    memory_channels  keep the memory apart: instead of fusing it into the current map channels,
+                     append :data:`MEMORY_CHANNELS` (the pixel-wise maximum over the past views of
+                     divider, crossing, boundary, drivable; zero where no past view lies in the
+                     log), so the model sees now and then side by side. Needs ``memory_seconds``
     """
 
     resolution: float = 0.5
@@ -148,8 +154,11 @@ class PerceptionConfig:
     noise_std: float | None = None
     agent_miss_prob: float | None = None
     memory_seconds: tuple = ()
+    memory_channels: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.memory_channels, bool):
+            raise ConfigError(f"PerceptionConfig.memory_channels: expected true or false, got {self.memory_channels!r}")
         try:
             mem = tuple(float(v) for v in self.memory_seconds)
         except (TypeError, ValueError):
@@ -157,6 +166,8 @@ class PerceptionConfig:
         if any(not (v > 0 and np.isfinite(v)) for v in mem) or len(set(mem)) != len(mem):
             raise ConfigError(f"PerceptionConfig.memory_seconds: expected distinct seconds > 0, got {self.memory_seconds!r}")
         object.__setattr__(self, "memory_seconds", tuple(sorted(mem)))
+        if self.memory_channels and not mem:
+            raise ConfigError("PerceptionConfig.memory_channels: needs memory_seconds (the channels would always be empty)")
         if self.preset not in PRESETS:
             raise ConfigError(f"PerceptionConfig.preset: expected one of {sorted(PRESETS)}, got {self.preset!r}")
         for name, value in PRESETS[self.preset].items():
@@ -193,7 +204,7 @@ class PerceptionConfig:
         """``(C, H, W)`` of the raster."""
         h = int(round((self.roi_x[1] - self.roi_x[0]) / self.resolution))
         w = int(round((self.roi_y[1] - self.roi_y[0]) / self.resolution))
-        return NUM_CHANNELS, h, w
+        return NUM_CHANNELS + (len(MEMORY_CHANNELS) if self.memory_channels else 0), h, w
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -506,14 +517,16 @@ def render_with_memory(
     degradations), warped into the current ego frame (bilinear) and fused by a pixel-wise maximum
     into the divider, crossing, boundary and drivable channels; agent and visibility channels stay
     those of now. The current view is rendered first, so with no past views the raster is exactly
-    :func:`render_layers`'."""
+    :func:`render_layers`'. With ``config.memory_channels`` the current channels stay exactly
+    those of :func:`render_layers` and the fused past goes to :data:`MEMORY_CHANNELS` instead."""
     now = render_layers(layers, origin_xy, origin_yaw, agent_boxes, config, rng)
     if not past_views:
         return now
     _, h, w = config.shape
     pix = _pixel_affine(config)
     ego_now_to_world = _se2(float(origin_yaw), np.asarray(origin_xy, dtype=np.float64))
-    maps = now[: len(MAP_CHANNELS)]
+    # (render_layers leaves the MEMORY_CHANNELS of config.shape at zero)
+    maps = now[NUM_CHANNELS:] if config.memory_channels else now[: len(MAP_CHANNELS)]
     empty = np.zeros((0, 5))
     for xy, yaw, boxes in past_views:
         then = render_layers(layers, xy, float(yaw), [boxes] + [empty] * (len(AGENT_CHANNEL_SECONDS) - 1), config, rng)
@@ -571,6 +584,7 @@ def memory_views(scene: Scene, frame: int, config: PerceptionConfig) -> list:
 __all__ = [
     "Channel",
     "NUM_CHANNELS",
+    "MEMORY_CHANNELS",
     "PRESETS",
     "PRESET_NAMES",
     "DEGRADATION_FIELDS",
