@@ -36,7 +36,10 @@ def fit_checkpoint(folder: str | Path, data: str = "real-train", out: str | Path
     """Fit ``map_b_scale`` (one factor per map class) of the checkpoint ``folder`` on ``data`` and
     write the checkpoint to ``out`` (default: in place). Returns ``(factors, written folder)``;
     they replace any factors the checkpoint had (the fit always starts from the raw b)."""
-    if data in VALIDATION_SPECS or data.startswith("views:real-val"):
+    base = data
+    while base.startswith(("views:", "recover:")):  # derived views of a split stay in that split
+        base = base.split(":", 1)[1]
+    if base in VALIDATION_SPECS:
         raise ConfigError(f"--data: expected training data (e.g. real-train), got the evaluation split {data!r}")
     folder = ck.resolve(folder)
     model, state = ck.load_registered_model(folder)

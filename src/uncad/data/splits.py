@@ -7,6 +7,8 @@ Specs:
     procedural-sharp:N:SEED  N procedural scenes that are all sharp curves (radius 8-30 m)
     views:SPEC               every tracked vehicle of SPEC's scenes as the ego (:mod:`.views`),
                              e.g. views:real-train; the recording ego's own samples are not in it
+    recover:SPEC             SPEC's scenes with the ego displaced sideways and driving back to its
+                             logged path (:mod:`.recovery`), e.g. recover:views:real-train
     PATH                     a raw log (AV2 log folder, ScenarioNet .pkl), a project-format
                              scene (.json/.npz), or a folder holding any number of those
 """
@@ -25,9 +27,10 @@ from .cache import cache_key, read_cache, write_cache
 from .real import REAL_SPECS
 from .real import load_split as load_real_split
 from .samples import SampleConfig, SkipReport, build_samples
+from .recovery import recovery_views
 from .views import vehicle_views
 
-SPEC_HELP = "real-train | real-val | real-all | procedural:N:SEED | procedural-sharp:N:SEED | views:SPEC | a path to logs"
+SPEC_HELP = "real-train | real-val | real-all | procedural:N:SEED | procedural-sharp:N:SEED | views:SPEC | recover:SPEC | a path to logs"
 
 
 def _procedural(spec: str) -> list[Scene]:
@@ -54,6 +57,11 @@ def load_scenes(spec: str) -> list[Scene]:
         if not inner or inner.startswith("views:"):
             raise ConfigError(f"data spec {spec!r}: expected views:SPEC with SPEC one of {SPEC_HELP.replace(' | views:SPEC', '')}")
         return [v for scene in load_scenes(inner) for v in vehicle_views(scene)]
+    if spec.startswith("recover:"):
+        inner = spec[len("recover:") :]
+        if not inner or inner.startswith("recover:"):
+            raise ConfigError(f"data spec {spec!r}: expected recover:SPEC with SPEC one of {SPEC_HELP.replace(' | recover:SPEC', '')}")
+        return [v for scene in load_scenes(inner) for v in recovery_views(scene)]
     if spec in REAL_SPECS:
         if spec == "real-all":
             return load_real_split("real-train") + load_real_split("real-val")

@@ -1,0 +1,130 @@
+"""Recovery views: the ego displaced sideways off its logged path, and its future driving back.
+
+A planner trained only on logged driving never sees itself off its lane, so in closed loop a
+small drift is never corrected (docs/findings.md, point 14). The sensor raster renders from any
+pose, so a log can also show the ego where it was *not*: :func:`recovery_views` cuts windows of
+a scene and moves the ego ``offset`` metres along its left normal, for the whole past of the
+window (it drove parallel to its path) and for the current frame; over the future the offset
+fades to 0 with a smoothstep over ``recover_seconds``, so the future rejoins the logged path.
+The heading follows the displaced path. Everything else (map, agents, drivable area) stays as
+logged; the displaced ego is the only thing that changes.
+
+What it teaches: the ego history of a displaced window looks like plain driving (a parallel
+path), so only the raster (the ego off the lane centre, kerbs and dividers closer on one side)
+says which way to steer back. No ground truth reaches the inputs: the future is the target, as
+in every sample.
+
+Each window is its own scene (``"<scene_id>~rec<k>"``, ``metadata.extra`` records
+``recovery_of``, ``recovery_frame`` and ``recovery_offset``), trimmed to the history, the current
+frame and the future, so its samples are the displaced frame and the frames of the recovery that
+follow. Windows are skipped where the ego moves less than ``min_travel`` metres over the future
+(a standing car does not steer back) or where the displaced footprint would touch an agent.
+Offsets are drawn from a generator seeded by the scene id, so the views do not depend on order.
+Views of a whole-log split stay in that split (``recover:real-train`` holds training logs only).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH
+from ..scene import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, Scene, SceneMetadata
+
+
+@dataclass(frozen=True)
+class RecoveryConfig:
+    """offset_min/max: |lateral offset| range, metres (sign drawn at random); every_seconds:
+    spacing of the displaced frames; recover_seconds: time to rejoin the logged path; min_travel:
+    metres the ego must drive over the future."""
+
+    offset_min: float = 0.5
+    offset_max: float = 1.5
+    every_seconds: float = 2.0
+    recover_seconds: float = 3.0
+    min_travel: float = 3.0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.offset_min <= self.offset_max:
+            raise ConfigError(f"RecoveryConfig: expected 0 < offset_min <= offset_max, got {self.offset_min}, {self.offset_max}")
+        for name in ("every_seconds", "recover_seconds"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"RecoveryConfig.{name}: expected > 0 seconds, got {getattr(self, name)}")
+
+
+def _smoothstep(u: np.ndarray) -> np.ndarray:
+    u = np.clip(u, 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+def _rng(scene_id: str) -> np.random.Generator:
+    return np.random.default_rng(int.from_bytes(hashlib.sha256(scene_id.encode()).digest()[:8], "little"))
+
+
+def _touches_agent(scene: Scene, xy: np.ndarray, yaw: np.ndarray, frames: np.ndarray) -> bool:
+    """Whether the ego footprint at ``xy [F, 2]``, ``yaw [F]`` (scene frames ``frames``) overlaps
+    any valid agent's box (the agent's centre inside the footprint grown by half its size)."""
+    if scene.num_agents == 0:
+        return False
+    c, s = np.cos(yaw)[None], np.sin(yaw)[None]
+    centre = xy + EGO_CENTER_OFFSET * np.stack([np.cos(yaw), np.sin(yaw)], -1)  # the footprint's centre
+    d = scene.agent_xy[:, frames] - centre[None]  # [A, F, 2]
+    lon, lat = d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c
+    half = scene.agent_size[:, None, :] / 2.0
+    hit = (np.abs(lon) < EGO_LENGTH / 2 + half[..., 0]) & (np.abs(lat) < EGO_WIDTH / 2 + half[..., 1])
+    return bool((hit & scene.agent_valid[:, frames]).any())
+
+
+def recovery_views(scene: Scene, config: RecoveryConfig = RecoveryConfig()) -> list[Scene]:
+    """The recovery windows of ``scene`` (module docstring), in time order."""
+    fps = int(round(STEP_SECONDS / scene.dt))
+    hist, fut = HISTORY_STEPS * fps, FUTURE_STEPS * fps
+    every = max(1, int(round(config.every_seconds / scene.dt)))
+    rng = _rng(scene.metadata.scene_id)
+    out = []
+    for k, t0 in enumerate(range(hist, scene.num_frames - fut, every)):
+        a = float(rng.uniform(config.offset_min, config.offset_max)) * (1.0 if rng.random() < 0.5 else -1.0)
+        lo, hi = t0 - hist, t0 + fut + 1
+        xy, yaw = scene.ego_xy[lo:hi], scene.ego_yaw[lo:hi].astype(np.float64)
+        if np.linalg.norm(xy[-1] - xy[hist]) < config.min_travel:
+            continue
+        t = (np.arange(lo, hi) - t0) * scene.dt
+        w = a * (1.0 - _smoothstep(t / config.recover_seconds))  # offset per frame: a up to t0, then fading
+        normal = np.stack([-np.sin(yaw), np.cos(yaw)], -1)
+        new_xy = xy + w[:, None] * normal
+        # The displaced path is a parallel curve of the log plus the fading offset: its heading is
+        # the logged one turned by atan(w' / speed), w' the offset's time derivative (0 up to t0).
+        u = np.clip(t / config.recover_seconds, 0.0, 1.0)
+        w_dot = -a * 6.0 * u * (1.0 - u) / config.recover_seconds
+        speed = np.linalg.norm(np.gradient(xy, scene.dt, axis=0), axis=1)
+        new_yaw = yaw + np.where(speed > 0.5, np.arctan2(w_dot, np.maximum(speed, 1e-6)), 0.0)
+        if _touches_agent(scene, new_xy, new_yaw, np.arange(lo, hi)):
+            continue
+        out.append(_window(scene, k, lo, hi, t0, a, new_xy, new_yaw))
+    return out
+
+
+def _window(scene: Scene, k: int, lo: int, hi: int, t0: int, offset: float, xy: np.ndarray, yaw: np.ndarray) -> Scene:
+    sl = slice(lo, hi)
+    meta = scene.metadata
+    extra = dict(meta.extra)
+    extra.setdefault("log", str(meta.extra.get("log", meta.scene_id)))
+    extra.update(recovery_of=meta.scene_id, recovery_frame=int(t0), recovery_offset=float(offset))
+    return dataclasses.replace(
+        scene,
+        timestamps=scene.timestamps[sl].copy(),
+        ego_xy=xy,
+        ego_yaw=yaw,
+        agent_xy=scene.agent_xy[:, sl].copy(),
+        agent_yaw=scene.agent_yaw[:, sl].copy(),
+        agent_vel=scene.agent_vel[:, sl].copy(),
+        agent_valid=scene.agent_valid[:, sl].copy(),
+        metadata=SceneMetadata(source=meta.source, scene_id=f"{meta.scene_id}~rec{k}", licence=meta.licence, city=meta.city, extra=extra),
+    )
+
+
+__all__ = ["RecoveryConfig", "recovery_views"]

@@ -1,0 +1,79 @@
+"""Recovery views (uncad.data.recovery): the ego displaced sideways for its past and the current
+frame, its future fading back to the logged path. Hand-built straight drives give the answer by
+construction: a parallel history, a future that rejoins the log (half-way at 1.5 s, on it at 3 s);
+windows that would put the ego into an agent, or that stand still, are skipped; the spec keeps
+validation logs out of training tools."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from test_samples import IDEAL, make_scene, parked
+from uncad.calibrate import fit_checkpoint
+from uncad.data.recovery import RecoveryConfig, recovery_views
+from uncad.data.samples import SampleConfig, build_samples
+from uncad.data.splits import load_scenes
+from uncad.errors import ConfigError
+
+
+def _first_samples(scene):
+    out = []
+    for view in recovery_views(scene):
+        samples, _ = build_samples(view, SampleConfig(), IDEAL)
+        out.append((view, samples[0]))  # the displaced frame itself
+    return out
+
+
+def test_history_is_parallel_and_the_future_rejoins_the_log():
+    scene = make_scene(frames=101, speed=6.0, heading=0.7, start=(50.0, -20.0))
+    pairs = _first_samples(scene)
+    assert len(pairs) >= 3
+    offsets = [v.metadata.extra["recovery_offset"] for v, _ in pairs]
+    assert all(0.5 <= abs(a) <= 1.5 for a in offsets) and len({np.sign(a) for a in offsets}) == 2
+    for view, s in pairs:
+        a = view.metadata.extra["recovery_offset"]
+        assert s.meta.frame == 10  # 1 s of history into the window
+        np.testing.assert_allclose(s.inputs.ego_history[:, 1], 0.0, atol=1e-6)  # drove parallel to its path
+        np.testing.assert_allclose(s.inputs.ego_history[:, 0], [-6.0, -3.0], atol=1e-6)
+        fut = s.targets.ego_future
+        assert s.targets.complete
+        np.testing.assert_allclose(fut[-1, 1], -a, atol=1e-6)  # back on the logged path at 3 s
+        np.testing.assert_allclose(fut[2, 1], -a / 2, atol=0.02)  # smoothstep half-way at 1.5 s
+        np.testing.assert_allclose(fut[-1, 0], 18.0, atol=0.05)
+        assert s.inputs.command == 2  # a lane-width correction is still STRAIGHT
+
+
+def test_windows_into_agents_or_standing_are_skipped_and_ids_are_stable():
+    # Long parked trucks 2.2 m either side of the path: any displacement of >= 0.5 m touches one.
+    walls = [parked(40.0, y, frames=101, size=(100.0, 2.0)) for y in (2.2, -2.2)]
+    assert recovery_views(make_scene(frames=101, agents=walls)) == []
+    assert recovery_views(make_scene(frames=101, speed=0.5)) == []  # 1.5 m in 3 s: below min_travel
+    a = recovery_views(make_scene(frames=101, scene_id="s1"))
+    b = recovery_views(make_scene(frames=101, scene_id="s1"))
+    assert [v.metadata.scene_id for v in a] == [f"s1~rec{k}" for k in range(len(a))] and len(a) > 0
+    assert [v.metadata.extra["recovery_offset"] for v in a] == [v.metadata.extra["recovery_offset"] for v in b]
+    # the map and the other agents stay as logged, cut to the window
+    base = make_scene(frames=101, scene_id="s2", agents=[parked(60.0, 5.5, frames=101)])
+    view = recovery_views(base)[0]
+    lo = view.metadata.extra["recovery_frame"] - 10
+    assert len(view.map_elements) == len(base.map_elements) and view.drivable.equals(base.drivable)
+    np.testing.assert_array_equal(view.agent_xy, base.agent_xy[:, lo : lo + view.num_frames])
+    np.testing.assert_array_equal(view.timestamps, base.timestamps[lo : lo + view.num_frames])
+
+
+def test_spec_and_config_errors():
+    with pytest.raises(ConfigError, match="recover:SPEC"):
+        load_scenes("recover:")
+    with pytest.raises(ConfigError, match="recover:SPEC"):
+        load_scenes("recover:recover:real-train")
+    with pytest.raises(ConfigError, match="evaluation split"):
+        fit_checkpoint("checkpoints/vad_uncad", data="recover:views:real-val")
+    with pytest.raises(ConfigError, match="offset_min"):
+        RecoveryConfig(offset_min=2.0, offset_max=1.0)
+
+
+def test_real_train_recovery_views_stay_in_the_training_logs():
+    train = {s.metadata.extra.get("log", s.metadata.scene_id) for s in load_scenes("real-train")}
+    views = load_scenes("recover:real-train")
+    assert views and {v.metadata.extra["log"] for v in views} <= train
