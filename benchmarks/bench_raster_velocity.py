@@ -17,8 +17,8 @@ import time
 
 import torch
 
-from uncad.data.sources import collate_fn_of, load_data
-from uncad.scoring import load_planner
+from uncad.data.sources import collate_fn_of
+from uncad.scoring import load_data_for, load_planner
 
 
 def main() -> None:
@@ -27,7 +27,7 @@ def main() -> None:
     ap.add_argument("--calls", type=int, default=8)
     a = ap.parse_args()
     torch.set_num_threads(1)
-    samples = load_data("real-val", limit=16)
+    samples = load_data_for([a.checkpoint], "real-val", limit=16)
     inputs, _ = collate_fn_of(samples)(samples)
     planners = {flag: load_planner(a.checkpoint, agent_velocity_from_raster=flag)[0].eval() for flag in (False, True)}
     times = {flag: [] for flag in planners}

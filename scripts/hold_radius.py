@@ -17,8 +17,7 @@ import dataclasses
 import torch
 
 from uncad.baselines import ConstantVelocity, EgoMLPBaseline, default_mlp_checkpoint, load_ego_mlp
-from uncad.data.sources import load_data
-from uncad.scoring import load_planner, predict, score
+from uncad.scoring import load_data_for, load_planner, predict, score
 from uncad.model.ego_status import ego_status_arrays, hold_still
 
 
@@ -30,7 +29,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     for spec in args.data:
-        samples = load_data(spec)
+        samples = load_data_for(args.checkpoints, spec)
         hist, cmd, _, _ = ego_status_arrays(samples)
         rows = {}
         for path in args.checkpoints:

@@ -107,7 +107,7 @@ def curve(a: argparse.Namespace) -> None:
     _init_anchors(model, "fit", train_set)
     if a.kmeans:
         kmeans_query_anchors(model, train_set.samples)
-    val = load_data("real-val")
+    val = load_data("real-val", perception=cfg.data.perception)
     decay = [p for n, p in model.named_parameters() if p.ndim > 1 and not n.endswith(".bias")]
     rest = [p for n, p in model.named_parameters() if not (p.ndim > 1 and not n.endswith(".bias"))]
     opt = torch.optim.AdamW(
@@ -231,11 +231,11 @@ def _selection_row(model, samples, ab) -> dict:
 
 
 def calibrate(a: argparse.Namespace) -> None:
-    from uncad.scoring import load_planner
+    from uncad.scoring import load_data_for, load_planner
 
     model, _ = load_planner(a.checkpoint)
     model.eval()
-    slope, bias, hit_rate = _platt(model, load_data("real-train") + load_data("procedural:20:1"))
+    slope, bias, hit_rate = _platt(model, load_data_for([a.checkpoint], "real-train") + load_data_for([a.checkpoint], "procedural:20:1"))
     cfg = model.selection_config()
     raw = cfg.boundary_score_min if cfg.boundary_score_is_logit else float(np.log(cfg.boundary_score_min / (1 - cfg.boundary_score_min)))
     cal = 1 / (1 + np.exp(-(slope * raw + bias)))
@@ -253,7 +253,7 @@ def calibrate(a: argparse.Namespace) -> None:
         flush=True,
     )
     for spec in ("real-val", "procedural-sharp:12:4242"):
-        samples = load_data(spec)
+        samples = load_data_for([a.checkpoint], spec)
         print(
             json.dumps(
                 {"data": spec, "raw": _selection_row(model, samples, None), "calibrated": _selection_row(model, samples, (slope, bias))}

@@ -42,8 +42,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from uncad.data.sources import load_data
-from uncad.scoring import load_planner, predict
+from uncad.scoring import load_data_for, load_planner, predict
 from uncad.metrics.compare import log_time_segment_ids, paired_bootstrap, per_sample_stp3_avg, segment_ids
 from uncad.metrics.planning import PlanningMetricConfig, PlanningTargets
 from uncad.metrics.report import planning_results
@@ -68,7 +67,7 @@ def measure(spec: str, checkpoint: str, cache: Path, limit: int, samples_cache: 
         z = np.load(path, allow_pickle=False)
         return {k: z[k] for k in z.files}
     if spec not in samples_cache:
-        samples_cache[spec] = load_data(spec, limit=limit)
+        samples_cache[spec] = load_data_for([checkpoint], spec, limit=limit)
     samples = samples_cache[spec]
     t0 = time.perf_counter()
     planner, _ = load_planner(checkpoint)

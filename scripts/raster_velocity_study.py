@@ -22,11 +22,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from uncad.data.sources import load_data
 from uncad.metrics.compare import bootstrap_blocks, paired_bootstrap, per_sample_stp3_avg
 from uncad.metrics.planning import PlanningMetricConfig, PlanningTargets
 from uncad.metrics.report import planning_results
-from uncad.scoring import load_planner, motion_quality, predict
+from uncad.scoring import load_data_for, load_planner, motion_quality, predict
 
 METRICS = {"l2": ("DE (m)", 1.0), "collision_grid": ("CR (%)", 100.0)}
 
@@ -58,7 +57,7 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     samples, blocks, offset = [], [], 0
     for spec in a.data:
-        s = load_data(spec, limit=a.limit)
+        s = load_data_for([c / n for c in a.checkpoints for n in a.models], spec, limit=a.limit)
         b, _ = bootstrap_blocks([x.meta for x in s], 10)
         samples += s
         blocks.append(b + offset)

@@ -34,8 +34,8 @@ import numpy as np
 import torch
 import yaml
 
-from uncad.data.sources import collate_fn_of, load_data
-from uncad.scoring import load_planner
+from uncad.data.sources import collate_fn_of
+from uncad.scoring import load_data_for, load_planner
 from uncad.metrics.compare import bootstrap_blocks, paired_bootstrap, per_sample_stp3_avg
 from uncad.metrics.planning import PlanningMetricConfig, PlanningTargets
 from uncad.metrics.report import planning_results
@@ -166,7 +166,7 @@ def main() -> None:
     pooled_blocks, offset = [], 0
     for spec in a.data:
         t0 = time.perf_counter()
-        samples = load_data(spec, limit=a.limit)
+        samples = load_data_for([a.checkpoint], spec, limit=a.limit)
         targets = PlanningTargets.from_targets([s.targets for s in samples], [s.meta.sample_id for s in samples])
         blocks, _ = bootstrap_blocks([s.meta for s in samples], a.block)
         raw = run_variants(planner, samples, configs)

@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from uncad.data.sources import collate_fn_of, load_data
-from uncad.scoring import load_planner
+from uncad.data.sources import collate_fn_of
+from uncad.scoring import load_data_for, load_planner
 from uncad.metrics.compare import log_time_segment_ids, paired_bootstrap, per_sample_stp3_avg, segment_ids
 from uncad.metrics.planning import PlanningMetricConfig, PlanningTargets
 from uncad.metrics.report import planning_results
@@ -133,7 +133,7 @@ def main() -> None:
     pooled: dict = {}
     offset = 0
     for spec in a.data:
-        samples = load_data(spec, limit=a.limit)
+        samples = load_data_for(a.checkpoints, spec, limit=a.limit)
         ids = [s.meta.sample_id for s in samples]
         targets = PlanningTargets.from_targets([s.targets for s in samples], ids)
         blocks = segments(samples, a.block)

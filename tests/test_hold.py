@@ -16,8 +16,7 @@ import torch
 
 from uncad.baselines import ConstantVelocity, EgoMLPBaseline
 from uncad.config import repo_root
-from uncad.data.sources import load_data
-from uncad.scoring import load_planner, predict
+from uncad.scoring import load_data_for, load_planner, predict
 from uncad.metrics.planning import PlanningTargets, collision_grid
 from uncad.model.ego_status import HOLD_RADIUS, EgoMLP, ego_status_arrays, hold_still
 from uncad.model.planning import PlanHead, PlanHeadConfig
@@ -91,12 +90,12 @@ def test_shipped_planner_on_a_real_queue(name):
     """Real data: the stopped-queue log of real-val (nuScenes scene-0757). The raw output of the
     shipped planner collides on the grid in stopped samples; with its default hold only plans
     that really move (beyond the radius) still do, and no moving sample's plan changes."""
-    samples = [s for s in load_data("real-val") if s.meta.sample_id.startswith("scene-0757")]
+    folder = repo_root() / "checkpoints" / name
+    samples = [s for s in load_data_for([folder], "real-val") if s.meta.sample_id.startswith("scene-0757")]
     hist, _, _, _ = ego_status_arrays(samples)
     stopped = np.linalg.norm(hist[:, -1], axis=-1) < 0.05 * 0.5  # under 5 cm/s
     assert stopped.sum() >= 10
     tg = PlanningTargets.from_targets([s.targets for s in samples], [s.meta.sample_id for s in samples])
-    folder = repo_root() / "checkpoints" / name
     held = predict(load_planner(folder)[0], samples)
     raw = predict(load_planner(folder, plan_hold_radius=0.0)[0], samples)
     assert load_planner(folder)[0].config.plan_hold_radius == HOLD_RADIUS

@@ -16,9 +16,8 @@ from uncad.batch import InputBatch, collate
 from uncad.cli import main
 from uncad.demo import repo_root
 from uncad.errors import ConfigError
-from uncad.data.sources import load_data
 from uncad.metrics.report import TABLE_METRICS
-from uncad.scoring import EvalConfig, evaluate_planner, load_planner
+from uncad.scoring import EvalConfig, evaluate_planner, load_data_for, load_planner
 from uncad.model.registry import create_model
 from uncad.oracle import ORACLE_LOGIT, PARK_DISTANCE, oracle_agents, oracle_map, oracle_markdown, oracle_selection
 from uncad.predictions import MapPrediction, PlanCandidates
@@ -36,7 +35,7 @@ WALL = np.stack([np.full(20, 4.5), np.linspace(-3, 3, 20)], -1).astype(np.float3
 
 @pytest.fixture(scope="module")
 def real_samples():
-    return load_data("real-val", limit=8)
+    return load_data_for([repo_root() / "checkpoints" / "vad_uncad"], "real-val", limit=8)  # the raster the shipped model reads
 
 
 def _plan(batch: int, n: int = 2) -> PlanCandidates:

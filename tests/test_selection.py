@@ -21,8 +21,7 @@ from uncad.cli import build_parser, main
 from uncad.config import load_config
 from uncad.demo import repo_root
 from uncad.errors import CheckpointError, ConfigError
-from uncad.data.sources import load_data
-from uncad.scoring import load_planner, predict
+from uncad.scoring import load_data_for, load_planner, predict
 from uncad.model.families import PlannerConfig
 from uncad.model.registry import create_model
 from uncad.select import UCASConfig
@@ -182,7 +181,7 @@ def test_a_checkpoint_runs_the_selection_its_run_config_names(tmp_path):
 
 
 def test_shipped_checkpoints_select_exactly_as_before():
-    samples = load_data("real-val", limit=12)
+    samples = load_data_for([SHIPPED / "vad_base"], "real-val", limit=12)
     for name in ("vad_base", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad", "vad_mue"):
         model, _ = load_planner(SHIPPED / name)
         c = model.config

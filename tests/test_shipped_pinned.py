@@ -25,8 +25,7 @@ import pytest
 import torch
 
 from uncad.demo import repo_root
-from uncad.data.sources import load_data
-from uncad.scoring import EvalConfig, load_planner, predict, score
+from uncad.scoring import EvalConfig, load_data_for, load_planner, predict, score
 
 DATA = Path(__file__).parent / "data" / "shipped_pinned.json"
 MODELS = ("vad_base", "vad_mue", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
@@ -56,7 +55,7 @@ def fingerprint(name: str, samples) -> dict:
 
 
 def _samples():
-    return load_data("real-val", limit=LIMIT)
+    return load_data_for([repo_root() / "checkpoints" / "vad_base"], "real-val", limit=LIMIT)  # the raster the checkpoints read
 
 
 def _close(a, b, where: str) -> None:

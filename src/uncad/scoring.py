@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from . import checkpoint as ck
-from .data.sources import collate_fn_of
+from .data.sources import collate_fn_of, evaluation_perception, load_data
 from .errors import ConfigError
 from .metrics.calibration import CalibrationConfig, calibration, match_points
 from .metrics.detection import DetectionConfig, detection_metrics, gt_visibility
@@ -313,7 +313,15 @@ def checkpoint_states(paths: Sequence[str | Path]) -> list[dict]:
     return states
 
 
+def load_data_for(paths: Sequence[str | Path], spec: str, limit: int = 0, preset: str = "clear") -> list:
+    """Samples of ``spec`` as the checkpoints at ``paths`` are evaluated on them: the raster their
+    training used (geometry, temporal memory; :func:`uncad.data.sources.evaluation_perception`)
+    with the degradations of ``preset``. What a script needs beside :func:`load_planner`."""
+    return load_data(spec, limit=limit, perception=evaluation_perception(preset, checkpoint_states(paths)))
+
+
 __all__ = [
+    "load_data_for",
     "EvalConfig",
     "predict",
     "score",
