@@ -39,7 +39,7 @@ def test_demo_fast_path_end_to_end(tmp_path, capsys):
     assert main(["demo", "--out", str(out), "--limit", "16", "--figures", "2", "--threads", "1"]) == 0
     printed = capsys.readouterr().out
     summary = json.loads((out / "summary.json").read_text())
-    assert list(summary) == [*DEMO_MODELS, "baselines", "map_reader", "paired"]
+    assert list(summary) == [*DEMO_MODELS, "baselines", "map_reader", "paired", "versus_baselines"]
     assert 0 < summary["map_reader"]["map_ap"]["mean_ap"] <= 1  # the no-learning map reference, same samples
     assert set(summary["baselines"]) == {"constant_velocity", "ego_mlp"}  # ego-status rows, scored on the same samples
     for name in DEMO_MODELS:  # detection beside planning, at the family's UCAS agent threshold
@@ -57,6 +57,14 @@ def test_demo_fast_path_end_to_end(tmp_path, capsys):
         assert r["ci95"][0] <= r["diff"] <= r["ci95"][1] and r["n_boot"] == 10000 and r["block"] == 10
         assert r["base"] == pytest.approx(summary[r["baseline"]]["planning"]["stp3"]["all"][r["metric"]]["columns"]["avg"])
         assert r["num_samples"] == summary[r["uncad"]]["planning"]["stp3"]["all"][r["metric"]]["num_scored"]
+    versus = summary["versus_baselines"]  # every model against each ego-status baseline, DE and CR
+    assert sorted((r["model"], r["baseline"], r["metric"]) for r in versus) == sorted(
+        (n, b, m) for n in DEMO_MODELS for b in ("constant_velocity", "ego_mlp") for m in ("l2", "collision_grid")
+    )
+    for r in versus:  # model − baseline, the means those of the tables
+        assert r["ci95"][0] <= r["diff"] <= r["ci95"][1] and r["diff"] == pytest.approx(r["other"] - r["base"])
+        assert r["other"] == pytest.approx(summary[r["model"]]["planning"]["stp3"]["all"][r["metric"]]["columns"]["avg"])
+        assert r["base"] == pytest.approx(summary["baselines"][r["baseline"]]["planning"]["stp3"]["all"][r["metric"]]["columns"]["avg"])
     for name in DEMO_MODELS:
         rep = json.loads((out / name / "report.json").read_text())
         assert rep["num_samples"] == 16 and rep["data"] == "real-val"
@@ -70,6 +78,7 @@ def test_demo_fast_path_end_to_end(tmp_path, capsys):
     assert "### real-val, paired difference, UncAD − baseline (stp3 Avg, block bootstrap)" in md
     assert "bootstrap draws of 10-sample segments of consecutive frames within a log" in md
     assert "| vad | CR (%) |" in md and "P(UncAD lower)" in printed
+    assert "paired difference, model − ego-status baseline" in md and "| vad_uncad | ego_mlp | DE (m) |" in md
 
 
 def test_demo_train_path_retrains_exports_and_evaluates(tmp_path):

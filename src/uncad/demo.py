@@ -202,6 +202,41 @@ def paired_comparison(
     return rows
 
 
+VERSUS_METRICS = ("l2", "collision_grid")
+
+
+def versus_baselines(per_sample: dict, base_results: dict, blocks: np.ndarray, n_boot: int = 10000, seed: int = 0) -> list[dict]:
+    """Paired block bootstrap of every model (its seeds averaged) against each ego-status baseline
+    (``base_results``: baseline name -> per-sample results of :func:`uncad.baselines.score_baselines`),
+    for DE and CR: ``diff`` = model − baseline, so a negative DE interval says the model's plans
+    are closer to the log than a planner that sees no sensor. One dict per (model, baseline, metric)."""
+    rows = []
+    for base, res in base_results.items():
+        for metric in VERSUS_METRICS:
+            bv, bm = per_sample_stp3_avg(res[metric])
+            for name, metrics in per_sample.items():
+                seeds = metrics[metric]
+                mask = np.logical_and.reduce([bm] + [m for _, m in seeds])
+                if not mask.any():
+                    continue
+                stat = paired_bootstrap(bv[None], np.stack([v for v, _ in seeds]), mask, blocks, n_boot=n_boot, seed=seed)
+                rows.append({"model": name, "baseline": base, "metric": metric, "seeds": len(seeds), **stat})
+    return rows
+
+
+def versus_table(rows: list[dict]) -> str:
+    """Markdown of :func:`versus_baselines`: one line per (model, baseline, metric)."""
+    lines = ["| model | vs | metric | model | baseline | difference | 95 % CI | P(model lower) |", "|---|---|---|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        label, scale = PAIRED_METRICS[r["metric"]]
+        lo, hi = r["ci95"]
+        lines.append(
+            f"| {r['model']} | {r['baseline']} | {label} | {r['other'] * scale:.3f} | {r['base'] * scale:.3f} | "
+            f"{r['diff'] * scale:+.3f} | [{lo * scale:+.3f}, {hi * scale:+.3f}] | {r['p_lower']:.3f} |"
+        )
+    return "\n".join(lines) + "\n\nSame samples, blocks and draws as the UncAD − baseline rows; each model averaged over its seeds.\n"
+
+
 def run_demo(
     checkpoints: dict[str, list[Path]],
     data: str,
@@ -241,13 +276,17 @@ def run_demo(
     summary, first_models, preds, per_sample, excluded = _evaluate_models(checkpoints, samples, targets, cfg, selection, data, out)
     blocks, block_note = bootstrap_blocks([s.meta for s in samples], block)
     paired = paired_comparison(per_sample, blocks, block, n_boot, excluded=excluded)
-    baselines = score_baselines(samples, cfg, targets, mlp_checkpoint=ego_mlp) if with_baselines else {}
+    base_results: dict = {}
+    baselines = score_baselines(samples, cfg, targets, mlp_checkpoint=ego_mlp, results_out=base_results) if with_baselines else {}
+    versus = versus_baselines(per_sample, base_results, blocks, n_boot)
     rows = {**summary, **{rep["baseline"]: rep for rep in baselines.values()}}  # the ego-status rows below the models
     reader = score_map_reader(samples, cfg) if with_baselines and all(s.inputs.raster.size for s in samples[:1]) else None
     analyses = (
         {name: oracle_selection(model, samples, oracle_scale, cfg.batch_size) for name, model in first_models.items()} if oracle else {}
     )
     md = _summary_markdown(data, rows, reader, paired, (block, n_boot, block_note), analyses if oracle else None)
+    if versus:
+        md += f"\n### {data}, paired difference, model − ego-status baseline (stp3 Avg, block bootstrap)\n\n" + versus_table(versus)
     seeds = {n: len(p) for n, p in checkpoints.items()}
     sel = f"; {selection_label(selection)} (every model)" if selection and selection_label(selection) else ""
     md = f"# uncad demo: baseline vs UncAD on {data}\n\nseeds per model: {seeds}; perception: {perception}{sel}\n\n" + md + "\n"
@@ -257,6 +296,8 @@ def run_demo(
     if reader:
         summary["map_reader"] = reader
     summary["paired"] = paired
+    if versus:
+        summary["versus_baselines"] = versus
     if oracle:
         summary["oracle"] = analyses
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -441,6 +482,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 __all__ = [
     "run_demo",
     "paired_comparison",
+    "versus_baselines",
     "train_models",
     "find_checkpoints",
     "export_checkpoint",
