@@ -57,7 +57,7 @@ _UCAS_TYPES = typing.get_type_hints(UCASConfig)
 #   SparseDrive models (6 model-seeds, real-train + views:real-train, scripts/selection_sweep.py)
 #   the selection's DE cost against the top plan falls from +0.012 to +0.005 m on average while
 #   its CR gain stays (-0.155 -> -0.147 points); the share of vetoes that ground-truth agents
-#   confirm rises from 0.25-0.28 to 0.32-0.36 and barely grows above 0.5 (0.34-0.38 at 0.7, where
+#   confirm rises from 0.24-0.28 to 0.29-0.36 and barely grows above 0.5 (0.30-0.38 at 0.7, where
 #   a third of the CR gain is lost).
 # `--selection added_contact_only=false,boundary_distance=1.65` is the authors' VAD rule,
 # `--selection added_contact_only=false,agent_score_min=0.35` SparseDrive's.

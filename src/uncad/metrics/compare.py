@@ -128,7 +128,7 @@ def bootstrap_blocks(metas: Sequence, block: int, seconds: float = VIEW_WINDOW_S
     scene_ids = [m.scene_id for m in metas]
     if any("~" in str(s) for s in scene_ids):
         ids = log_time_segment_ids(scene_ids, [m.timestamp for m in metas], seconds)
-        return ids, f"blocks of one log x {seconds:g} s window (every vehicle view in it)"
+        return ids, f"blocks of one log x {seconds:g} s window (every vehicle or recovery view in it)"
     return segment_ids([m.sample_id for m in metas], block), f"{block}-sample segments of consecutive frames within a log"
 
 

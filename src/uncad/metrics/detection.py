@@ -14,8 +14,9 @@ Definitions (``docs/metrics.md`` writes them out):
 * **matching** (greedy by score): per sample, predictions in descending score order each take
   the closest still-unmatched GT centre; a match needs centre distance ``<= threshold``;
 * ``recall_2m`` / ``recall_2m_all`` / ``precision_2m``: class-agnostic matching at 2 m of the
-  predictions whose detection score passes the selection's agent threshold (``> 0.4`` for VAD,
-  ``>= 0.35`` for SparseDrive; :class:`uncad.select.UCASConfig`); recall = matched GT / GT
+  predictions whose detection score passes the planner's own selection agent threshold (``> 0.4``
+  for VAD, ``>= 0.5`` for the SparseDrive planners, whose authors' preset is ``>= 0.35``;
+  :mod:`uncad.selection`); recall = matched GT / GT
   (visible GT only, or every GT in the ROI), precision = matched predictions / kept predictions
   (:func:`threshold_match`; the motion metrics of :mod:`uncad.metrics.motion` score the same matches);
 * ``mean_ap``: per class, every prediction labelled with its arg-max class and scored by that
@@ -68,7 +69,9 @@ class DetectionConfig:
 
     @classmethod
     def for_family(cls, family: str, **overrides) -> "DetectionConfig":
-        """The agent score threshold of the family's UCAS setting (VAD ``> 0.4``, SparseDrive ``>= 0.35``)."""
+        """The agent score threshold of the family's *reference* UCAS preset (VAD ``> 0.4``,
+        SparseDrive ``>= 0.35``). The evaluating commands score at the planner's own selection
+        threshold instead (:func:`uncad.scoring.score`; SparseDrive planners ``>= 0.5``)."""
         from ..select import UCASConfig
 
         u = UCASConfig.sparsedrive() if family == "sparsedrive" else UCASConfig.vad()
