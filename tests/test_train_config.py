@@ -154,11 +154,10 @@ def test_model_overrides_stay_as_written():
 def test_memory_channels_need_a_model_that_reads_them():
     # data.perception.memory_channels adds 4 raster channels; a model still reading 8 is refused
     # before any step, naming the key to set. With in_channels: 12 it is accepted.
-    from uncad.model.registry import build_model
     from uncad.train import _check_raster_channels
 
     mem = ["data.perception.memory_seconds=[1.0,2.0]", "data.perception.memory_channels=true"]
     cfg = from_dict(TrainConfig, apply_overrides({"model": {"name": "vad_base"}}, mem))
     with pytest.raises(ConfigError, match=r"model.overrides.in_channels: .* 8 raster channels .* renders 12"):
-        _check_raster_channels(build_model("vad_base", {}), cfg)
-    _check_raster_channels(build_model("vad_base", {"in_channels": 12}), cfg)
+        _check_raster_channels(cfg)
+    _check_raster_channels(from_dict(TrainConfig, apply_overrides({"model": {"name": "vad_base", "overrides": {"in_channels": 12}}}, mem)))

@@ -40,7 +40,7 @@ from .errors import ConfigError
 from .model.anchors import fit_anchors
 from .model.ego_status import ego_status_arrays, mirror_examples
 from .model.planning import fit_plan_priors
-from .model.registry import build_model, image_size_of
+from .model.registry import build_model, image_size_of, model_config
 from .selection import apply_selection
 from .train_log import RunLogs, open_logs
 from .train_config import CheckpointSection, LogSection, ModelSection, OptimSection, ScheduleSection, TrainConfig
@@ -244,9 +244,12 @@ class _Training:
     logs: Optional[RunLogs]
 
 
-def _check_raster_channels(model, cfg: TrainConfig) -> None:
-    """A raster model must read as many channels as ``data.perception`` renders (memory channels add some)."""
-    pc = getattr(model, "config", None)
+def _check_raster_channels(cfg: TrainConfig) -> None:
+    """A raster model must read as many channels as ``data.perception`` renders (memory channels
+    add some): checked from the configs alone, before any data is built."""
+    if not cfg.model.name or ":" in cfg.model.name:  # a user factory: its config is not known before it is built
+        return
+    pc = model_config(cfg.model.name, **dict(cfg.model.overrides or {}))
     if getattr(pc, "encoder", None) != "raster":
         return
     want = cfg.data.perception.shape[0]
@@ -265,13 +268,13 @@ def _prepare(cfg: TrainConfig, resume: bool, train_set: Optional[Dataset], val_s
     resolved = to_dict(cfg)
     _seed_everything(cfg.seed)
     image_size = image_size_of(cfg.model.name, cfg.model.overrides)  # of camera sources: the model's input
+    _check_raster_channels(cfg)
     if train_set is None:
         train_set = build_train_set(cfg.data.train, cfg.data, cfg.seed, image_size)
     if val_set is None and cfg.data.val:
         val_set = build_eval_set(cfg.data.val, cfg.data, cfg.seed, image_size)
 
     model = build_model(cfg.model.name, cfg.model.overrides, allow_custom=cfg.model.allow_custom).to(device)
-    _check_raster_channels(model, cfg)
     apply_selection(model, cfg.selection)
     identity = ck.model_identity(model, cfg.model.name, cfg.model.overrides)
     steps_per_epoch, total = _schedule_length(cfg, len(train_set), info)
