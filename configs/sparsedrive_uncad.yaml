@@ -8,6 +8,8 @@ threads: 1
 model:
   name: sparsedrive_uncad
   overrides:
+    # the raster with temporal memory in channels of its own (data.perception below): 8 + 4 channels
+    in_channels: 12
     # The CPU training recipe (docs/training_recipe.md): 2 encoder stages (30 x 15 BEV cells of
     # 2 m), CenterNet-style dense agent proposals, a dense map segmentation
     # auxiliary loss, map features sampled at the element points; the first 25 map queries start
@@ -31,10 +33,16 @@ model:
     loss: {plan_cls_loss: ce}
   anchors: fit
 data:
+  # Temporal memory (docs/data.md): the sensor's own views of 1 s and 2 s ago, warped into the current
+  # frame, in four channels of their own beside the current view (docs/training_recipe.md, round 6)
+  perception: {memory_seconds: [1.0, 2.0], memory_channels: true}
   # Real driving first: the 263 real-train samples listed four times, every tracked vehicle of
   # the training logs as an ego (views:real-train, ~9,000 samples from the same logs), and
   # procedural scenes for volume (~4,200). real-val is never trained on.
-  train: [real-train, real-train, real-train, real-train, "views:real-train", "procedural:150:1"]
+  # Recovery views (round 6, docs/data.md): the ego displaced 0.5-1.5 m off its logged path, its
+  # future driving back, on the training logs and their vehicle views (~3,000 samples)
+  train: [real-train, real-train, real-train, real-train, "views:real-train", "procedural:150:1",
+          "recover:real-train", "recover:real-train", "recover:views:real-train"]
   val: ""
   batch_size: 16
   augment: {mirror_prob: 0.5}

@@ -154,7 +154,8 @@ def test_demo_oracle_adds_the_ground_truth_perception_analysis(tmp_path):
     assert main(args) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert (
-        list(summary) == ["vad_base", "vad_uncad", "sparsedrive_base", "baselines", "map_reader", "paired", "oracle"] and summary["paired"]
+        list(summary) == ["vad_base", "vad_uncad", "sparsedrive_base", "baselines", "map_reader", "paired", "versus_baselines", "oracle"]
+        and summary["paired"]
     )
     oracle = summary["oracle"]
     assert not oracle["vad_base"]["applicable"] and oracle["vad_base"]["rows"] == {}

@@ -17,6 +17,7 @@ from uncad.cli import main
 from uncad.demo import repo_root
 from uncad.errors import ConfigError
 from uncad.metrics.report import TABLE_METRICS
+from uncad.data.sources import load_data
 from uncad.scoring import EvalConfig, evaluate_planner, load_data_for, load_planner
 from uncad.model.registry import create_model
 from uncad.oracle import ORACLE_LOGIT, PARK_DISTANCE, oracle_agents, oracle_map, oracle_markdown, oracle_selection
@@ -35,6 +36,11 @@ WALL = np.stack([np.full(20, 4.5), np.linspace(-3, 3, 20)], -1).astype(np.float3
 
 @pytest.fixture(scope="module")
 def real_samples():
+    return load_data("real-val", limit=8)  # the default raster, as the tiny test models read it
+
+
+@pytest.fixture(scope="module")
+def shipped_samples():
     return load_data_for([repo_root() / "checkpoints" / "vad_uncad"], "real-val", limit=8)  # the raster the shipped model reads
 
 
@@ -195,10 +201,10 @@ def test_a_deterministic_map_head_runs_the_predicted_map_row_without_the_uncerta
     assert res["rows"]["oracle_map_agents"]["checks"] == ["uncertainty", "boundary", "agents"]
 
 
-def test_shipped_vad_uncad_on_real_val_matches_evaluate(real_samples):
+def test_shipped_vad_uncad_on_real_val_matches_evaluate(shipped_samples):
     model, _ = load_planner(repo_root() / "checkpoints" / "vad_uncad")
-    res = oracle_selection(model, real_samples, batch_size=4)
-    rep = evaluate_planner(model, real_samples, EvalConfig(batch_size=4))  # same batches: bit-identical forward passes
+    res = oracle_selection(model, shipped_samples, batch_size=4)
+    rep = evaluate_planner(model, shipped_samples, EvalConfig(batch_size=4))  # same batches: bit-identical forward passes
     assert res["applicable"] and res["num_samples"] == 8
     assert json.loads(json.dumps(res)) == res  # plain JSON
     for subset in ("all", "turning", "straight"):

@@ -19,9 +19,9 @@ import pytest
 from model_fixtures import ego_only_targets
 
 from uncad.cli import main
-from uncad.data.sources import load_data
 from uncad.metrics.report import UNITS, calibration_section, comparison_table, perception_table, planning_results, planning_tables
-from uncad.scoring import report_markdown
+from uncad.config import repo_root
+from uncad.scoring import load_data_for, report_markdown
 from uncad.metrics.calibration import calibration, match_points
 from uncad.metrics.compare import INCOMPLETE, excluded_samples, paired_table
 from uncad.metrics.planning import PlanningTargets
@@ -134,7 +134,7 @@ def test_demo_on_a_source_without_drivable_area(tmp_path, monkeypatch, capsys):
     paired table names the rows it could not compute; figure file names carry no ':'."""
     from uncad import demo
 
-    real = load_data("real-val", limit=8)
+    real = load_data_for([repo_root() / "checkpoints" / "vad_uncad"], "real-val", limit=8)  # the shipped models' raster
     no_drivable = [dataclasses.replace(s, targets=dataclasses.replace(s.targets, drivable=None)) for s in real]
     monkeypatch.setattr(demo, "load_data", lambda *a, **k: no_drivable)
     out = tmp_path / "demo"

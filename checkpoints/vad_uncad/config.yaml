@@ -1,5 +1,5 @@
 name: vad_uncad
-out_dir: runs/r4
+out_dir: runs/r6/train
 seed: 0
 device: auto
 amp: true
@@ -8,8 +8,11 @@ ddp_find_unused: true
 model:
   name: vad_uncad
   overrides:
+    in_channels: 12
     encoder_stages: 2
     agent_query_init: dense
+    agent_velocity: true
+    agent_velocity_from_raster: true
     map_dense_aux: true
     map_head_mode: sampling
     map_query_init: reader
@@ -17,8 +20,6 @@ model:
     plan_score_prior: true
     loss:
       plan_cls_loss: ce
-    agent_velocity: true
-    agent_velocity_from_raster: true
   anchors: fit
   allow_custom: false
 data:
@@ -29,10 +30,30 @@ data:
   - real-train
   - views:real-train
   - procedural:150:1
+  - recover:real-train
+  - recover:real-train
+  - recover:views:real-train
   val: ''
   batch_size: 16
   num_workers: 0
-  sample: {}
+  sample:
+    future_steps: 6
+    history_steps: 2
+    step_seconds: 0.5
+    source_hz: 10.0
+    start_offset: 0
+    roi_x:
+    - -30.0
+    - 30.0
+    roi_y:
+    - -15.0
+    - 15.0
+    map_points: 20
+    drivable_half_extent: 51.2
+    obstacle_half_extent: 51.2
+    min_element_length: 1.0
+    min_crossing_area: 1.0
+    min_future_steps: 1
   perception:
     resolution: 0.5
     roi_x:
@@ -54,7 +75,12 @@ data:
     clutter_rate: 1.0
     noise_std: 0.02
     agent_miss_prob: 0.0
+    memory_seconds:
+    - 1.0
+    - 2.0
+    memory_channels: true
   augment:
+    rotate_max_rad: 0.0
     mirror_prob: 0.5
   cache_dir: cache/samples
 optim:
