@@ -417,8 +417,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="the main job: baseline vs UncAD (both families) on the shipped real data, with figures",
         description="Evaluate the shipped checkpoints on --data (default real-val; or retrain them first with "
         "--train), print the "
-        "comparison tables (seed mean ± spread, and a paired UncAD − baseline difference per family with a block-bootstrap "
-        "95 % interval) and write BEV figures into runs/demo/.",
+        "comparison tables (seed mean ± spread, a paired UncAD − baseline difference per family and each model − "
+        "ego-status baseline, with block-bootstrap 95 % intervals) and write BEV figures into runs/demo/.",
     )
     p.add_argument(
         "--train", action="store_true", help="retrain the models from configs/ first (about 20 CPU-minutes per model, one thread each)"
