@@ -396,3 +396,65 @@ def test_reader_init_values_are_checked():
         create_model("vad_uncad_tiny", map_query_init="reader", map_reader_queries=0)
     with pytest.raises(ConfigError, match="map_query_init"):
         PlannerConfig(map_query_init="reader", encoder="camera", camera=CameraEncoderConfig())
+
+
+def _two_peak_heatmap():
+    """A 5 x 5 heatmap with a strong cell (2, 2) and a weaker neighbour (2, 3)."""
+    score = torch.full((1, 1, 5, 5), -5.0)
+    score[0, 0, 2, 2], score[0, 0, 2, 3] = 3.0, 2.0
+    return score
+
+
+def test_centre_suppression_keeps_neighbours_that_point_at_two_agents():
+    """Two agents 3 m apart fall in neighbouring 2 m cells: the 3x3 maximum proposes one, the
+    centre-aware suppression proposes both; two cells pointing at one agent stay one proposal."""
+    from uncad.model.motion import proposal_peaks
+
+    score = _two_peak_heatmap()
+    centre = torch.zeros(1, 25, 2)
+    centre[0, 2 * 5 + 2], centre[0, 2 * 5 + 3] = torch.tensor([0.0, 0.0]), torch.tensor([0.0, 3.0])
+    cell = proposal_peaks(score, centre, "cell")
+    both = proposal_peaks(score, centre, "centre", radius=1.0)
+    assert bool(cell[0, 0, 2, 2]) and not bool(cell[0, 0, 2, 3])
+    assert bool(both[0, 0, 2, 2]) and bool(both[0, 0, 2, 3])
+    centre[0, 2 * 5 + 3] = torch.tensor([0.0, 0.4])  # the weaker cell points at the same agent
+    one = proposal_peaks(score, centre, "centre", radius=1.0)
+    assert bool(one[0, 0, 2, 2]) and not bool(one[0, 0, 2, 3])
+    # away from the peaks every cell is its own proposal candidate under both rules
+    assert bool(cell[0, 0, 0, 0]) and bool(both[0, 0, 0, 0])
+
+
+def test_dense_box_radius_regresses_the_cells_near_an_agent():
+    """With boxes right only at the GT peak cells, the box loss is 0 for the peak-only rule and
+    positive once the neighbouring cells (within the radius) must regress the agent too."""
+    s, _ = build_samples(_scene())
+    _, targets = collate(s[3:4])
+    h, w = 30, 15
+    roi = ((-30.0, 30.0), (-15.0, 15.0))
+    from uncad.model.encoders import cell_centers
+
+    centres = cell_centers(h, w, roi).reshape(-1, 2)
+    gt = targets.agent_boxes[0, targets.agent_mask[0]]
+    boxes = torch.zeros(1, h * w, 5)
+    boxes[..., 3:] = 1.0
+    for g in gt:
+        boxes[0, ((centres - g[:2]) ** 2).sum(-1).argmin()] = g
+    dense = DenseAgentOutput(torch.full((1, 4, h, w), -6.0), boxes, centres)
+    peak_only = dense_agent_loss(dense, targets, roi)
+    near = dense_agent_loss(dense, targets, roi, box_radius=2.5)
+    assert peak_only["box"] < 1e-5 and near["box"] > 0.1
+    # every cell regressing its nearest GT's box: 0 again
+    d2 = ((centres[:, None] - gt[None, :, :2]) ** 2).sum(-1)
+    boxes_all = gt[d2.argmin(1)].unsqueeze(0)
+    assert dense_agent_loss(DenseAgentOutput(dense.logits, boxes_all, centres), targets, roi, box_radius=2.5)["box"] < 1e-5
+
+
+def test_bad_proposal_settings_name_the_key():
+    with pytest.raises(ConfigError, match="AgentHeadConfig.proposal_nms"):
+        create_model("vad_base_tiny", agent_query_init="dense", agent_proposal_nms="soft")
+    with pytest.raises(ConfigError, match="AgentHeadConfig.proposal_radius"):
+        create_model("vad_base_tiny", agent_proposal_radius=0.0)
+    from uncad.model.losses import LossConfig
+
+    with pytest.raises(ConfigError, match="LossConfig.dense_box_radius"):
+        LossConfig(dense_box_radius=-1.0)

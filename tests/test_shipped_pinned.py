@@ -7,7 +7,11 @@ candidate index and whether selection changed the plan, per sample; sums of the 
 map points and detection boxes; and the stp3 Avg DE / CR, detection and motion summaries of
 ``uncad eval``'s report. Indices must match exactly; floats to 1e-5 relative (one CPU build of
 torch reproduces them bit for bit; another may differ in the last bits, a behaviour change moves
-them by far more).
+them by far more). The file records the torch version that wrote it. Under another version the
+motion summary is compared to 5e-3 relative: the raster velocity match
+(:mod:`uncad.model.raster_velocity`) picks the best of a grid of shifts, and two shifts whose
+scores differ in the last bits can swap (torch 2.16 against the recording: one agent, 0.1 %
+of the FDE); a behaviour change of the motion moves it by 1 % and more.
 
 The recorded values are in ``tests/data/shipped_pinned.json``. When the shipped checkpoints are
 retrained, or a change of behaviour is intended, rewrite them with
@@ -31,6 +35,7 @@ DATA = Path(__file__).parent / "data" / "shipped_pinned.json"
 MODELS = ("vad_base", "vad_mue", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
 LIMIT = 24
 REL = 1e-5
+REL_MOTION_OTHER_TORCH = 5e-3
 
 
 def fingerprint(name: str, samples) -> dict:
@@ -58,15 +63,15 @@ def _samples():
     return load_data_for([repo_root() / "checkpoints" / "vad_base"], "real-val", limit=LIMIT)  # the raster the checkpoints read
 
 
-def _close(a, b, where: str) -> None:
+def _close(a, b, where: str, rel: float = REL) -> None:
     if isinstance(a, dict):
         assert set(a) == set(b), where
         for k in a:
-            _close(a[k], b[k], f"{where}.{k}")
+            _close(a[k], b[k], f"{where}.{k}", rel)
     elif isinstance(a, list):
         assert a == b, f"{where}: {b} != pinned {a}"
     elif isinstance(a, float) or isinstance(b, float):
-        assert b == pytest.approx(a, rel=REL, abs=1e-9), f"{where}: {b} != pinned {a}"
+        assert b == pytest.approx(a, rel=rel, abs=1e-9), f"{where}: {b} != pinned {a}"
     else:
         assert a == b, f"{where}: {b} != pinned {a}"
 
@@ -75,7 +80,10 @@ def _close(a, b, where: str) -> None:
 def test_shipped_checkpoint_outputs_are_pinned(name):
     pinned = json.loads(DATA.read_text())
     got = fingerprint(name, _samples())
-    _close(pinned[name], got, name)
+    same_build = pinned.get("_torch") == torch.__version__
+    motion = got.pop("motion_top1_fde"), pinned[name]["motion_top1_fde"]
+    _close({k: v for k, v in pinned[name].items() if k != "motion_top1_fde"}, got, name)
+    _close(motion[1], motion[0], f"{name}.motion_top1_fde", REL if same_build else REL_MOTION_OTHER_TORCH)
 
 
 if __name__ == "__main__":
@@ -83,5 +91,5 @@ if __name__ == "__main__":
         raise SystemExit("usage: python tests/test_shipped_pinned.py --write")
     torch.set_num_threads(1)
     s = _samples()
-    DATA.write_text(json.dumps({m: fingerprint(m, s) for m in MODELS}, indent=1) + "\n")
+    DATA.write_text(json.dumps({"_torch": torch.__version__, **{m: fingerprint(m, s) for m in MODELS}}, indent=1) + "\n")
     print(f"wrote {DATA}")

@@ -83,6 +83,10 @@ class PlannerConfig:
                             to the nearest element point (``MapHeadConfig.offset_field``)
     agent_query_init        "learned" agent references or "dense" CenterNet-style proposals
                             (:class:`uncad.model.motion.AgentHeadConfig`)
+    agent_proposal_nms / agent_proposal_radius  how dense proposals are suppressed: "cell" (3x3
+                            heatmap maximum) or "centre" (only by a stronger neighbour whose
+                            regressed centre is within the radius, metres;
+                            ``AgentHeadConfig.proposal_nms``)
     agent_free_space_gate   in eval mode, detections that stand on visible, unoccupied pixels of the
                             input raster get their logits lowered by 20 (:mod:`uncad.model.sensor_gate`;
                             raster encoder only): a claim the sensor contradicts reaches no consumer
@@ -145,6 +149,8 @@ class PlannerConfig:
     map_dense_aux: bool = False
     map_offset_field: bool = False
     agent_query_init: str = "learned"
+    agent_proposal_nms: str = "cell"
+    agent_proposal_radius: float = 1.0
     encoder_stages: int = 3
     plan_prior: str = "none"
     map_head_mode: Optional[str] = None
@@ -268,6 +274,8 @@ class Planner(nn.Module):
             steps=c.steps,
             query_init=c.agent_query_init,
             velocity=c.agent_velocity,
+            proposal_nms=c.agent_proposal_nms,
+            proposal_radius=c.agent_proposal_radius,
         )
         self.agent_head = AgentDecoder(agent_cfg)
         self.motion_head = MotionHead(agent_cfg)
@@ -342,7 +350,9 @@ class Planner(nn.Module):
                 terms[k] = terms.get(k, 0.0) + v
         dense_det = out.aux.get("agent_dense")
         if dense_det is not None:
-            d = dense_agent_loss(dense_det, targets, c.roi, self.agent_head.cfg.heatmap_sigma, vel_beta=c.loss.vel_beta)
+            d = dense_agent_loss(
+                dense_det, targets, c.roi, self.agent_head.cfg.heatmap_sigma, vel_beta=c.loss.vel_beta, box_radius=c.loss.dense_box_radius
+            )
             terms["det_dense_cls"], terms["det_dense_box"] = c.loss.dense_det_cls * d["cls"], c.loss.dense_det_box * d["box"]
             total = total + terms["det_dense_cls"] + terms["det_dense_box"]
             if "vel" in d:

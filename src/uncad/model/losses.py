@@ -49,6 +49,11 @@ class LossConfig:
     vel_beta                  m/s where the velocity loss turns from quadratic to linear
     dense_det_cls / dense_det_box / dense_det_vel  CenterNet heatmap / box / velocity losses of
                               the dense agent proposals
+    dense_box_radius          metres: besides each GT agent's peak cell, every cell whose centre is
+                              this close to a GT centre regresses the box of its nearest such GT
+                              (0 = the peak cell only, CenterNet), so that the regressed centres
+                              of neighbouring cells agree and ``proposal_nms="centre"`` can tell
+                              one agent from two
     match_cls / match_box     Hungarian cost weights
     motion_reg / motion_cls   motion L1 / mode cross-entropy
     plan_reg / plan_cls       plan L1 1.0 / plan score focal 0.5
@@ -72,6 +77,7 @@ class LossConfig:
     dense_det_cls: float = 1.0
     dense_det_box: float = 1.0
     dense_det_vel: float = 2.0
+    dense_box_radius: float = 0.0
     vel_beta: float = 1.0
     match_cls: float = 2.0
     match_box: float = 0.25
@@ -96,6 +102,8 @@ class LossConfig:
     def __post_init__(self) -> None:
         if self.plan_cls_loss not in PLAN_CLS_LOSSES:
             raise ConfigError(f"LossConfig.plan_cls_loss: expected one of {PLAN_CLS_LOSSES}, got {self.plan_cls_loss!r}")
+        if not (isinstance(self.dense_box_radius, (int, float)) and 0 <= self.dense_box_radius <= 10):
+            raise ConfigError(f"LossConfig.dense_box_radius: expected metres in [0, 10], got {self.dense_box_radius!r}")
 
 
 def box_features(boxes: Tensor, roi: Extent) -> Tensor:
@@ -171,7 +179,14 @@ def detection_loss(
 
 
 def dense_agent_loss(
-    dense, targets: TargetBatch, roi: Extent, sigma: float = 1.0, alpha: float = 2.0, beta: float = 4.0, vel_beta: float = 1.0
+    dense,
+    targets: TargetBatch,
+    roi: Extent,
+    sigma: float = 1.0,
+    alpha: float = 2.0,
+    beta: float = 4.0,
+    vel_beta: float = 1.0,
+    box_radius: float = 0.0,
 ) -> dict:
     """CenterNet loss of the dense agent proposal head (:class:`uncad.model.motion.DenseAgentOutput`).
 
@@ -179,7 +194,9 @@ def dense_agent_loss(
     the nearest GT centre of that class, 1 at the cell nearest to each GT centre (its peak).
     Penalty-reduced focal loss (``(1 - p)^alpha log p`` at peaks, ``(1 - y)^beta p^alpha log(1 - p)``
     elsewhere) divided by the number of peaks; L1 on :func:`box_features` of the peak cell's box,
-    averaged over GT agents inside the ROI; with a per-cell velocity (``dense.velocity``), the
+    averaged over GT agents inside the ROI (with ``box_radius > 0``, also of every other cell
+    within ``box_radius`` metres of a GT centre, against its nearest GT; averaged over all
+    regressed cells); with a per-cell velocity (``dense.velocity``), the
     Huber loss of the peak cell's velocity (m/s, :func:`velocity_loss`) too. Returns unweighted ``{"cls", "box"}`` (+ ``"vel"``).
     """
     logits = dense.logits.flatten(2)  # [B, C, L]
@@ -207,8 +224,15 @@ def dense_agent_loss(
     pos = -((1 - p).pow(alpha) * p.log()) * peaks
     neg = -((1 - heat).pow(beta) * p.pow(alpha) * (1 - p).log()) * ~peaks
     cls = (pos.sum() + neg.sum()) / num
-    pf = box_features(dense.boxes[bi, peak_cell[bi, gi]], roi)
-    tf = box_features(targets.agent_boxes[bi, gi].to(pf.dtype), roi)
+    rb, rc, rg = bi, peak_cell[bi, gi], gi  # regressed (sample, cell, GT)
+    if box_radius > 0:
+        d2in = torch.where(inside[:, None, :], d2, torch.full_like(d2, float("inf")))
+        dmin, near_g = d2in.min(-1)  # [B, L]
+        extra = (dmin < box_radius * box_radius) & ~peaks.any(1)
+        eb, ec = extra.nonzero(as_tuple=True)
+        rb, rc, rg = torch.cat([rb, eb]), torch.cat([rc, ec]), torch.cat([rg, near_g[eb, ec]])
+    pf = box_features(dense.boxes[rb, rc], roi)
+    tf = box_features(targets.agent_boxes[rb, rg].to(pf.dtype), roi)
     out = {"cls": cls, "box": (pf - tf).abs().sum(-1).mean()}
     if dense.velocity is not None:
         out["vel"] = velocity_loss(dense.velocity[bi, peak_cell[bi, gi]], targets.agent_vel[bi, gi], vel_beta)

@@ -30,6 +30,7 @@ from .layers import MLP, Attention, DecoderLayer, Extent, FeedForward, denormali
 
 MODES = ("global", "sampling")
 QUERY_INITS = ("learned", "dense")
+PROPOSAL_NMS = ("cell", "centre")
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,13 @@ class AgentHeadConfig:
                    start the queries (two-stage selection as in Deformable DETR). Trained by
                    :func:`uncad.model.losses.dense_agent_loss`.
     heatmap_sigma  metres: spread of the Gaussian centre target of the dense head
+    proposal_nms   which dense cells may propose (``query_init="dense"``): "cell" = the 3x3
+                   maximum of the heatmap (CenterNet), so of two agents in neighbouring cells
+                   (2-4 m apart on the 2 m grid) only the stronger one is proposed; "centre" =
+                   a cell is suppressed only by a stronger 3x3 neighbour whose regressed centre
+                   lies within ``proposal_radius`` metres of its own (the two cells point at the
+                   same agent)
+    proposal_radius  metres, for ``proposal_nms="centre"``
     velocity       every detection layer (and the dense head) also regresses the agent's
                    velocity (m/s, ego frame), and the motion head predicts each mode as an
                    offset from the constant-velocity extrapolation of that estimate: an
@@ -78,10 +86,16 @@ class AgentHeadConfig:
     query_init: str = "learned"
     heatmap_sigma: float = 1.0
     velocity: bool = False
+    proposal_nms: str = "cell"
+    proposal_radius: float = 1.0
 
     def __post_init__(self) -> None:
         if self.query_init not in QUERY_INITS:
             raise ConfigError(f"AgentHeadConfig.query_init: expected one of {QUERY_INITS}, got {self.query_init!r}")
+        if self.proposal_nms not in PROPOSAL_NMS:
+            raise ConfigError(f"AgentHeadConfig.proposal_nms: expected one of {PROPOSAL_NMS}, got {self.proposal_nms!r}")
+        if not self.proposal_radius > 0:
+            raise ConfigError(f"AgentHeadConfig.proposal_radius: expected > 0 metres, got {self.proposal_radius}")
         if not self.heatmap_sigma > 0:
             raise ConfigError(f"AgentHeadConfig.heatmap_sigma: expected > 0 metres, got {self.heatmap_sigma}")
         if self.mode not in MODES:
@@ -164,6 +178,25 @@ class _BoxHead(nn.Module):
         return r[..., 0:2], torch.atan2(r[..., 2], r[..., 3]), r[..., 4:6], self.cls(q), vel
 
 
+def proposal_peaks(score: Tensor, centre: Tensor, nms: str = "cell", radius: float = 1.0) -> Tensor:
+    """Which dense cells may propose an agent: ``[B, 1, h, w]`` bool.
+
+    score [B, 1, h, w] heatmap (any monotone scale); centre [B, h*w, 2] each cell's regressed
+    agent centre (metres). "cell": the 3x3 maximum (CenterNet peak suppression); "centre": a
+    cell is suppressed only by a 3x3 neighbour with a higher score whose regressed centre is
+    within ``radius`` metres of its own, so neighbouring cells that point at two different
+    agents both propose (ties: both kept, as with "cell")."""
+    if nms == "cell":
+        return score == F.max_pool2d(score, 3, 1, 1)
+    b, _, h, w = score.shape
+    nb_score = F.unfold(F.pad(score, (1, 1, 1, 1), value=float("-inf")), 3).view(b, 9, h * w)
+    c = centre.transpose(1, 2).reshape(b, 2, h, w)
+    nb_centre = F.unfold(F.pad(c, (1, 1, 1, 1), value=1e6), 3).view(b, 2, 9, h * w)  # padding: far away
+    near = (nb_centre - c.flatten(2).unsqueeze(2)).norm(dim=1) < radius  # [B, 9, L]
+    stronger = nb_score > score.flatten(2)
+    return ~(near & stronger).any(1).view(b, 1, h, w)
+
+
 class AgentDecoder(nn.Module):
     """``SceneFeatures -> AgentDecoderOutput``: A queries refine their boxes layer by layer."""
 
@@ -210,9 +243,8 @@ class AgentDecoder(nn.Module):
         xy = centres.unsqueeze(0) + reg[..., 0:2]
         yaw = torch.atan2(reg[..., 2], reg[..., 3])
         boxes = torch.cat([xy, yaw.unsqueeze(-1), reg[..., 4:6].exp()], dim=-1)
-        # Peak suppression (CenterNet): a cell proposes only where it is the 3x3 maximum.
-        score = logits.detach().amax(1, keepdim=True)
-        peak = score == F.max_pool2d(score, 3, 1, 1)
+        score = logits.detach().amax(1, keepdim=True)  # [B, 1, h, w]
+        peak = proposal_peaks(score, xy.detach(), cfg.proposal_nms, cfg.proposal_radius)
         score = torch.where(peak, score, score - 1e4).flatten(1)
         top = score.topk(a, dim=1).indices  # [B, A]
         idx = top.unsqueeze(-1)
