@@ -458,3 +458,36 @@ def test_bad_proposal_settings_name_the_key():
 
     with pytest.raises(ConfigError, match="LossConfig.dense_box_radius"):
         LossConfig(dense_box_radius=-1.0)
+
+
+def test_fine_dense_head_proposes_agents_three_metres_apart():
+    """With agent_dense_fine the heatmap has 1 m cells (60 x 30): two heatmap peaks 3 m apart are
+    both proposed (on the 2 m grid they are neighbours and the 3x3 maximum keeps one), and the
+    losses train the fused first-stage features."""
+    torch.manual_seed(0)
+    m = create_model("vad_uncad_tiny", **RECIPE, agent_velocity=True, agent_dense_fine=True)
+    s, _ = build_samples(_scene())
+    inputs, targets = collate(s[3:5])
+    out = m(inputs)
+    dense = out.aux["agent_dense"]
+    assert dense.logits.shape[-2:] == (60, 30) and dense.centres.shape == (1800, 2)
+    assert torch.allclose(dense.centres[0], torch.tensor([-29.5, -14.5]))
+    losses = m.loss(out, targets)
+    losses["total"].backward()
+    assert m.agent_head.dense_fuse[0].weight.grad.abs().sum() > 0
+    assert m.encoder.backbone[1][0].weight.grad.abs().sum() > 0
+    feats = m.encoder(inputs)
+    hooked = torch.full((2, 4, 60, 30), -5.0)
+    hooked[:, 0, 40, 10], hooked[:, 0, 43, 10] = 5.0, 4.0  # cells 3 m apart along x
+    m.agent_head.dense_cls.forward = lambda x: hooked  # type: ignore[method-assign]
+    _, ref_logit, _, dense = m.agent_head._dense_init(feats)
+    first_two = (torch.sigmoid(ref_logit[0, :2, 0]) * 60 - 30).sort().values
+    expect = torch.stack([dense.boxes[0, 40 * 30 + 10, 0], dense.boxes[0, 43 * 30 + 10, 0]]).sort().values
+    assert torch.allclose(first_two, expect, atol=0.05)
+
+
+def test_fine_dense_head_needs_the_raster_first_stage():
+    with pytest.raises(ConfigError, match="agent_dense_fine"):
+        PlannerConfig(agent_dense_fine=True, agent_query_init="dense", encoder_stages=1)
+    with pytest.raises(ConfigError, match="agent_dense_fine"):
+        PlannerConfig(agent_dense_fine=True, encoder_stages=2)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 from torch import nn
@@ -33,6 +34,9 @@ class SceneFeatures:
                cell ``(i, j)``.
     pos        [B, L, D] positional embedding of each token's metric cell centre.
     bev_extent ``((xmin, xmax), (ymin, ymax))`` metres covered by ``bev``.
+    fine       optional ``[B, D_f, 2h, 2w]`` map at half the cell size over the same extent (the
+               raster encoder's first-stage features), for heads that need finer cells
+               (``AgentHeadConfig.dense_fine``); None where the encoder has none.
 
     :meth:`cell_centers` gives the metric centre of each cell and :meth:`grid_coords` maps
     metric points to the normalised coordinates ``F.grid_sample(bev, grid, align_corners=False)``
@@ -43,6 +47,7 @@ class SceneFeatures:
     pos: torch.Tensor
     bev: torch.Tensor
     bev_extent: tuple
+    fine: Optional[torch.Tensor] = None
 
     def cell_centers(self) -> torch.Tensor:
         """Metric centres ``[h, w, 2]`` (x, y) of the BEV cells, metres, ego frame."""
@@ -150,13 +155,19 @@ class RasterBEVEncoder(SceneEncoder):
         flips = [d for d, f in ((2, self.cfg.raster_x_descending), (3, self.cfg.raster_y_descending)) if f]
         if flips:
             raster = raster.flip(flips)
-        x = self.proj(self.backbone(raster))
+        fine = None
+        x = raster
+        for i, block in enumerate(self.backbone):
+            x = block(x)
+            if i == 1 and self.cfg.stages >= 2:
+                fine = x  # first stage: [B, D/2, 2h, 2w]
+        x = self.proj(x)
         b, d, h, w = x.shape
         tokens = self.norm(x.flatten(2).transpose(1, 2))
         bev = tokens.transpose(1, 2).reshape(b, d, h, w)
         centres = cell_centers(h, w, self.extent, device=x.device, dtype=x.dtype).reshape(1, h * w, 2)
         pos = metric_encoding(centres, self.extent, d).expand(b, -1, -1)
-        return SceneFeatures(tokens=tokens, pos=pos, bev=bev, bev_extent=self.extent)
+        return SceneFeatures(tokens=tokens, pos=pos, bev=bev, bev_extent=self.extent, fine=fine)
 
 
 __all__ = ["SceneFeatures", "SceneEncoder", "RasterEncoderConfig", "RasterBEVEncoder", "cell_centers"]

@@ -87,6 +87,10 @@ class PlannerConfig:
                             heatmap maximum) or "centre" (only by a stronger neighbour whose
                             regressed centre is within the radius, metres;
                             ``AgentHeadConfig.proposal_nms``)
+    agent_dense_fine        the dense agent proposals come from a map of half the BEV cell size
+                            (the final map upsampled and fused with the raster encoder's first
+                            stage; ``AgentHeadConfig.dense_fine``): with 2 encoder stages, 1 m
+                            cells, so agents 2-4 m apart are proposed apart
     agent_free_space_gate   in eval mode, detections that stand on visible, unoccupied pixels of the
                             input raster get their logits lowered by 20 (:mod:`uncad.model.sensor_gate`;
                             raster encoder only): a claim the sensor contradicts reaches no consumer
@@ -151,6 +155,7 @@ class PlannerConfig:
     agent_query_init: str = "learned"
     agent_proposal_nms: str = "cell"
     agent_proposal_radius: float = 1.0
+    agent_dense_fine: bool = False
     encoder_stages: int = 3
     plan_prior: str = "none"
     map_head_mode: Optional[str] = None
@@ -194,6 +199,11 @@ class PlannerConfig:
             raise ConfigError(
                 "PlannerConfig.agent_velocity_from_raster: refines the velocity head from the raster; "
                 f"expected encoder='raster' and agent_velocity=True, got {self.encoder!r} and {self.agent_velocity}"
+            )
+        if self.agent_dense_fine and (self.encoder != "raster" or self.encoder_stages < 2 or self.agent_query_init != "dense"):
+            raise ConfigError(
+                "PlannerConfig.agent_dense_fine: reads the raster encoder's first stage; expected encoder='raster', "
+                f"encoder_stages >= 2 and agent_query_init='dense', got {self.encoder!r}, {self.encoder_stages}, {self.agent_query_init!r}"
             )
         if self.map_query_init == "reader" and self.encoder != "raster":
             raise ConfigError(f"PlannerConfig.map_query_init: 'reader' reads the raster; expected encoder='raster', got {self.encoder!r}")
@@ -276,6 +286,8 @@ class Planner(nn.Module):
             velocity=c.agent_velocity,
             proposal_nms=c.agent_proposal_nms,
             proposal_radius=c.agent_proposal_radius,
+            dense_fine=c.agent_dense_fine,
+            fine_dim=c.dim // 2,
         )
         self.agent_head = AgentDecoder(agent_cfg)
         self.motion_head = MotionHead(agent_cfg)

@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 from ..errors import ConfigError, ContractError
 from ..scene import FUTURE_STEPS, ROI_X, ROI_Y, STEP_SECONDS, AgentClass
-from .encoders import SceneFeatures
+from .encoders import SceneFeatures, cell_centers
 from .layers import MLP, Attention, DecoderLayer, Extent, FeedForward, denormalise_xy, inverse_sigmoid, metric_encoding, normalise_xy
 
 MODES = ("global", "sampling")
@@ -61,6 +61,12 @@ class AgentHeadConfig:
                    lies within ``proposal_radius`` metres of its own (the two cells point at the
                    same agent)
     proposal_radius  metres, for ``proposal_nms="centre"``
+    dense_fine     the dense head runs at half the BEV cell size (1 m cells with 2 encoder
+                   stages): the final BEV map, upsampled, fused with the encoder's first-stage
+                   features (``SceneFeatures.fine``, ``fine_dim`` channels) by a 1x1 conv, so the
+                   3x3 peak suppression spans 3 m instead of 6 m and agents 2-4 m apart get
+                   cells of their own
+    fine_dim       channels of ``SceneFeatures.fine`` (the raster encoder's: ``dim // 2``)
     velocity       every detection layer (and the dense head) also regresses the agent's
                    velocity (m/s, ego frame), and the motion head predicts each mode as an
                    offset from the constant-velocity extrapolation of that estimate: an
@@ -88,6 +94,8 @@ class AgentHeadConfig:
     velocity: bool = False
     proposal_nms: str = "cell"
     proposal_radius: float = 1.0
+    dense_fine: bool = False
+    fine_dim: int = 32
 
     def __post_init__(self) -> None:
         if self.query_init not in QUERY_INITS:
@@ -224,6 +232,8 @@ class AgentDecoder(nn.Module):
             self.dense_reg = nn.Conv2d(d, 6, 1)  # centre offset (metres), sin, cos, log l, log w
             self.dense_proj = nn.Linear(d, d)
             self.dense_vel = nn.Conv2d(d, 2, 1) if cfg.velocity else None  # m/s per cell
+            if cfg.dense_fine:
+                self.dense_fuse = nn.Sequential(nn.Conv2d(d + cfg.fine_dim, d, 1), nn.GroupNorm(min(8, d // 4), d), nn.ReLU(inplace=True))
             nn.init.constant_(self.dense_cls.bias, -math.log(99.0))  # focal prior p = 0.01
             with torch.no_grad():
                 self.dense_reg.weight.mul_(0.01)
@@ -232,14 +242,21 @@ class AgentDecoder(nn.Module):
     def _dense_init(self, feats: SceneFeatures) -> tuple[Tensor, Tensor, Tensor, DenseAgentOutput]:
         """Two-stage proposals: (queries [B, A, D], centre logits [B, A, 2], log size [B, A, 2], dense output)."""
         cfg = self.cfg
-        bev = feats.bev
+        bev, tokens = feats.bev, feats.tokens
+        if cfg.dense_fine:
+            if feats.fine is None or feats.fine.shape[1] != cfg.fine_dim:
+                got = None if feats.fine is None else tuple(feats.fine.shape)
+                raise ContractError(f"SceneFeatures.fine: dense_fine needs first-stage features [B, {cfg.fine_dim}, H, W], got {got}")
+            up = F.interpolate(bev, size=feats.fine.shape[-2:], mode="bilinear", align_corners=False)
+            bev = self.dense_fuse(torch.cat([up, feats.fine], 1))
+            tokens = bev.flatten(2).transpose(1, 2)
         bsz, _, h, w = bev.shape
         a = cfg.num_queries
         if h * w < a:
             raise ContractError(f"SceneFeatures.bev: query_init='dense' needs at least num_queries={a} cells, got {h}x{w}")
         logits = self.dense_cls(bev)  # [B, C, h, w]
         reg = self.dense_reg(bev).flatten(2).transpose(1, 2)  # [B, L, 6]
-        centres = feats.cell_centers().reshape(h * w, 2)
+        centres = cell_centers(h, w, feats.bev_extent, device=bev.device, dtype=bev.dtype).reshape(h * w, 2)
         xy = centres.unsqueeze(0) + reg[..., 0:2]
         yaw = torch.atan2(reg[..., 2], reg[..., 3])
         boxes = torch.cat([xy, yaw.unsqueeze(-1), reg[..., 4:6].exp()], dim=-1)
@@ -250,7 +267,7 @@ class AgentDecoder(nn.Module):
         idx = top.unsqueeze(-1)
         ref_xy = xy.detach().gather(1, idx.expand(bsz, a, 2))
         log_size = reg[..., 4:6].detach().gather(1, idx.expand(bsz, a, 2))
-        tok = feats.tokens.gather(1, idx.expand(bsz, a, feats.tokens.shape[-1]))
+        tok = tokens.gather(1, idx.expand(bsz, a, tokens.shape[-1]))
         q = self.query.weight.unsqueeze(0) + self.dense_proj(tok)
         ref_logit = inverse_sigmoid(normalise_xy(ref_xy, cfg.roi).clamp(0.0, 1.0), eps=1e-3)
         vel = self.dense_vel(bev).flatten(2).transpose(1, 2) if self.dense_vel is not None else None  # [B, L, 2]
