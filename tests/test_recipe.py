@@ -491,3 +491,43 @@ def test_fine_dense_head_needs_the_raster_first_stage():
         PlannerConfig(agent_dense_fine=True, agent_query_init="dense", encoder_stages=1)
     with pytest.raises(ConfigError, match="agent_dense_fine"):
         PlannerConfig(agent_dense_fine=True, encoder_stages=2)
+
+
+def test_score_fusion_folds_in_the_heatmap_score():
+    """Known by construction: p_dec 0.2 and p_heat 0.8 give 0.8 under "max" and 0.4 under
+    "geomean"; the arg-max class never changes; "decoder" is the identity."""
+    from uncad.model.motion import fuse_scores
+
+    logit = lambda p: float(np.log(p / (1 - p)))  # noqa: E731
+    logits = torch.tensor([[[logit(0.2), logit(0.1), logit(0.05), logit(0.05)]]])
+    heat = torch.tensor([[logit(0.8)]])
+    assert torch.equal(fuse_scores(logits, heat, "decoder"), logits)
+    mx = fuse_scores(logits, heat, "max").sigmoid()[0, 0]
+    assert torch.allclose(mx, torch.tensor([0.8, 0.1, 0.05, 0.05]), atol=1e-6)
+    gm = fuse_scores(logits, heat, "geomean").sigmoid()[0, 0]
+    assert torch.allclose(gm, torch.tensor([0.4, 0.8**0.5 * 0.1**0.5, 0.2, 0.2]), atol=1e-5)
+    assert int(gm.argmax()) == int(mx.argmax()) == 0
+    low = fuse_scores(logits, torch.tensor([[-1e4]]), "max")  # a suppressed proposal adds nothing
+    assert torch.allclose(low, logits)
+
+
+def test_score_fusion_is_eval_only_and_reads_the_proposals():
+    torch.manual_seed(0)
+    m = create_model("vad_uncad_tiny", **RECIPE, agent_score_fusion="max")
+    s, _ = build_samples(_scene())
+    inputs, _ = collate(s[3:5])
+    m.eval()
+    with torch.no_grad():
+        out = m(inputs)
+        dense = out.aux["agent_dense"]
+        raw = m.agent_head(m.encoder(inputs)).final.logits
+    assert dense.proposal_logits.shape == raw.shape[:2]
+    assert torch.allclose(
+        out.agents.logits.sigmoid().amax(-1), torch.maximum(raw.sigmoid().amax(-1), dense.proposal_logits.sigmoid()), atol=1e-6
+    )
+    m.train()
+    assert torch.allclose(m(inputs).agents.logits, m.agent_head(m.encoder(inputs)).final.logits)
+    with pytest.raises(ConfigError, match="agent_score_fusion"):
+        PlannerConfig(agent_score_fusion="max")  # learned agent queries have no proposals
+    with pytest.raises(ConfigError, match="agent_score_fusion"):
+        PlannerConfig(agent_score_fusion="mean", agent_query_init="dense")

@@ -38,7 +38,7 @@ from .layers import Extent
 from .losses import LossConfig, dense_agent_loss, detection_loss, motion_loss, plan_loss
 from .map_head import MapDecoder, MapHeadConfig
 from .map_loss import MapLossConfig, map_loss
-from .motion import AgentDecoder, AgentHeadConfig, MotionHead, map_query_pos
+from .motion import SCORE_FUSIONS, AgentDecoder, AgentHeadConfig, MotionHead, fuse_scores, map_query_pos
 from .planning import PlanHead, PlanHeadConfig, agent_pos
 from .raster_velocity import refine_velocity
 from .sensor_gate import suppress_contradicted
@@ -50,7 +50,7 @@ ENCODERS = ("raster", "camera")
 
 # Switches read only in eval mode (post-processing of what the network outputs, never read while
 # training): a checkpoint trained without one is the checkpoint trained with it.
-EVAL_ONLY_SWITCHES = ("agent_free_space_gate", "agent_velocity_from_raster")
+EVAL_ONLY_SWITCHES = ("agent_free_space_gate", "agent_velocity_from_raster", "agent_score_fusion")
 
 
 @dataclass(frozen=True)
@@ -91,6 +91,9 @@ class PlannerConfig:
                             (the final map upsampled and fused with the raster encoder's first
                             stage; ``AgentHeadConfig.dense_fine``): with 2 encoder stages, 1 m
                             cells, so agents 2-4 m apart are proposed apart
+    agent_score_fusion      in eval mode, how each detection's class scores fold in its dense
+                            proposal's heatmap score: "decoder" (unchanged), "max" or "geomean"
+                            (:func:`uncad.model.motion.fuse_scores`; needs agent_query_init="dense")
     agent_free_space_gate   in eval mode, detections that stand on visible, unoccupied pixels of the
                             input raster get their logits lowered by 20 (:mod:`uncad.model.sensor_gate`;
                             raster encoder only): a claim the sensor contradicts reaches no consumer
@@ -164,6 +167,7 @@ class PlannerConfig:
     plan_score_prior: bool = False
     agent_velocity: bool = False
     agent_free_space_gate: bool = False
+    agent_score_fusion: str = "decoder"
     agent_velocity_from_raster: bool = False
     map_reader_queries: int = 25
     plan_hold_radius: float = HOLD_RADIUS
@@ -192,6 +196,13 @@ class PlannerConfig:
         if self.map_offset_field and not (self.map_dense_aux or self.map_query_init == "dense"):
             raise ConfigError(
                 "PlannerConfig.map_offset_field: expected map_dense_aux=True or map_query_init='dense' (the field is a dense-head output)"
+            )
+        if self.agent_score_fusion not in SCORE_FUSIONS:
+            raise ConfigError(f"PlannerConfig.agent_score_fusion: expected one of {SCORE_FUSIONS}, got {self.agent_score_fusion!r}")
+        if self.agent_score_fusion != "decoder" and self.agent_query_init != "dense":
+            raise ConfigError(
+                f"PlannerConfig.agent_score_fusion: {self.agent_score_fusion!r} reads the dense proposals; "
+                f"expected agent_query_init='dense', got {self.agent_query_init!r}"
             )
         if self.agent_free_space_gate and self.encoder != "raster":
             raise ConfigError(f"PlannerConfig.agent_free_space_gate: reads the raster; expected encoder='raster', got {self.encoder!r}")
@@ -326,6 +337,8 @@ class Planner(nn.Module):
         map_pos = map_query_pos(map_pred.points, c.roi, c.dim)
         det = self.agent_head(feats)
         boxes, logits, velocity = det.final.boxes, det.final.logits, det.final.velocity
+        if c.agent_score_fusion != "decoder" and not self.training and det.dense is not None:
+            logits = fuse_scores(logits, det.dense.proposal_logits, c.agent_score_fusion)
         if c.agent_free_space_gate and not self.training:
             logits = suppress_contradicted(logits, inputs.raster, boxes)
         if c.agent_velocity_from_raster and not self.training and velocity is not None:

@@ -144,12 +144,15 @@ class DenseAgentOutput:
     boxes   [B, h*w, 5] box per cell (x, y, yaw, length, width), metres / radians, ego frame
     centres [h*w, 2] cell centres, metres
     velocity [B, h*w, 2] velocity per cell (m/s, ego frame; ``AgentHeadConfig.velocity``) or None
+    proposal_logits [B, A] the heatmap logit (best class) of the cell each query was proposed from,
+            in query order (what :func:`fuse_scores` combines with the decoder's score)
     """
 
     logits: Tensor
     boxes: Tensor
     centres: Tensor
     velocity: Optional[Tensor] = None
+    proposal_logits: Optional[Tensor] = None
 
 
 @dataclass(frozen=True)
@@ -184,6 +187,31 @@ class _BoxHead(nn.Module):
         r = self.reg(q)
         vel = self.vel(q) if self.vel is not None else None
         return r[..., 0:2], torch.atan2(r[..., 2], r[..., 3]), r[..., 4:6], self.cls(q), vel
+
+
+SCORE_FUSIONS = ("decoder", "max", "geomean")
+
+
+def fuse_scores(logits: Tensor, proposal_logits: Tensor, rule: str = "decoder") -> Tensor:
+    """Detection class logits ``[B, A, C]`` with the dense proposal's heatmap score folded in.
+
+    ``proposal_logits [B, A]``: each query's proposal heatmap logit (best class). "decoder": the
+    decoder's logits as they are; "max": the top class's probability becomes the larger of the
+    decoder's and the heatmap's (a detection counts when either stage is confident; the other
+    classes keep theirs); "geomean": every class probability becomes ``sqrt(p_c * p_heat)``, the
+    two-stage score of CenterPoint. The arg-max class never changes. A proposal suppressed by the
+    peak test (logit lowered by 1e4) adds nothing under "max"."""
+    if rule == "decoder":
+        return logits
+    if rule not in SCORE_FUSIONS:
+        raise ConfigError(f"fuse_scores.rule: expected one of {SCORE_FUSIONS}, got {rule!r}")
+    heat = proposal_logits.to(logits.dtype).unsqueeze(-1)  # [B, A, 1]
+    if rule == "max":
+        top = logits.argmax(-1, keepdim=True)
+        best = torch.maximum(logits.gather(-1, top), heat)
+        return logits.scatter(-1, top, best)
+    log_p = 0.5 * (F.logsigmoid(logits) + F.logsigmoid(heat))  # log of the geometric mean
+    return log_p - torch.log1p(-log_p.exp().clamp(max=1 - 1e-6))  # back to logits
 
 
 def proposal_peaks(score: Tensor, centre: Tensor, nms: str = "cell", radius: float = 1.0) -> Tensor:
@@ -263,7 +291,7 @@ class AgentDecoder(nn.Module):
         score = logits.detach().amax(1, keepdim=True)  # [B, 1, h, w]
         peak = proposal_peaks(score, xy.detach(), cfg.proposal_nms, cfg.proposal_radius)
         score = torch.where(peak, score, score - 1e4).flatten(1)
-        top = score.topk(a, dim=1).indices  # [B, A]
+        top_score, top = score.topk(a, dim=1)  # [B, A]
         idx = top.unsqueeze(-1)
         ref_xy = xy.detach().gather(1, idx.expand(bsz, a, 2))
         log_size = reg[..., 4:6].detach().gather(1, idx.expand(bsz, a, 2))
@@ -271,7 +299,8 @@ class AgentDecoder(nn.Module):
         q = self.query.weight.unsqueeze(0) + self.dense_proj(tok)
         ref_logit = inverse_sigmoid(normalise_xy(ref_xy, cfg.roi).clamp(0.0, 1.0), eps=1e-3)
         vel = self.dense_vel(bev).flatten(2).transpose(1, 2) if self.dense_vel is not None else None  # [B, L, 2]
-        return q, ref_logit, log_size, DenseAgentOutput(logits=logits, boxes=boxes, centres=centres, velocity=vel)
+        dense = DenseAgentOutput(logits=logits, boxes=boxes, centres=centres, velocity=vel, proposal_logits=top_score)
+        return q, ref_logit, log_size, dense
 
     def _sample(self, feats: SceneFeatures, i: int, q: Tensor, centre: Tensor) -> Tensor:
         """Mean of BEV features ``[B, A, D]`` sampled at learned offsets around ``centre`` (metres)."""
