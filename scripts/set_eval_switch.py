@@ -8,6 +8,7 @@ model record and its run config's ``model.overrides`` with the switch
 lists it:
 
     python scripts/set_eval_switch.py checkpoints/vad_uncad checkpoints/vad_base agent_velocity_from_raster=true
+    python scripts/set_eval_switch.py checkpoints/vad_uncad agent_score_fusion=geomean
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ def main() -> None:
     *folders, item = a.items
     key, _, raw = item.partition("=")
     if not folders:
-        raise SystemExit("expected one or more checkpoint folders and KEY=true|false last")
+        raise SystemExit("expected one or more checkpoint folders and KEY=VALUE last (true|false, or a rule name)")
     for f in folders:
         ck.set_eval_switch(f, key, yaml.safe_load(raw))
         print(f"{f}: {key}={raw}")

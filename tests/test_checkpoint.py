@@ -230,7 +230,8 @@ def test_set_eval_switch_rewrites_the_record_and_leaves_the_weights():
         assert state["step"] == 2 and (folder / ck.MODEL_FILE).read_bytes() == weights
         model, _ = ck.load_registered_model(folder)
         assert model.config.agent_velocity_from_raster is True
-        for key, value in (("mue", True), ("agent_velocity_from_raster", "yes")):  # not eval-only / not a bool
+        bad = (("mue", True), ("agent_velocity_from_raster", "yes"), ("agent_score_fusion", True), ("agent_score_fusion", "mean"))
+        for key, value in bad:  # not eval-only / not a bool / not a rule name / an unknown rule
             with pytest.raises(ConfigError, match=key):
                 ck.set_eval_switch(folder, key, value)
         assert json.loads((folder / ck.STATE_FILE).read_text()) == state  # a refused switch writes nothing

@@ -444,13 +444,23 @@ def run_label(state: dict) -> str:
     return re.sub(r"_seed\d+$", "", run) or run
 
 
-def set_eval_switch(path: str | Path, key: str, value: bool) -> Path:
-    """Turn an eval-only planner switch (:data:`uncad.model.families.EVAL_ONLY_SWITCHES`) on or
-    off in a checkpoint, weights untouched: its model record and its run config's
-    ``model.overrides`` get ``key: value`` (so it still matches a config file that lists it), and
-    the folder is rewritten as every checkpoint is. Any other key is a ConfigError."""
-    if key not in EVAL_ONLY_SWITCHES or not isinstance(value, bool):
-        raise ConfigError(f"{key}={value!r}: expected an eval-only switch ({', '.join(EVAL_ONLY_SWITCHES)}) set to true or false")
+def set_eval_switch(path: str | Path, key: str, value: bool | str) -> Path:
+    """Set an eval-only planner switch (:data:`uncad.model.families.EVAL_ONLY_SWITCHES`) in a
+    checkpoint, weights untouched: its model record and its run config's ``model.overrides`` get
+    ``key: value`` (so it still matches a config file that lists it), and the folder is rewritten
+    as every checkpoint is. ``value`` has the type of the switch's default (true/false, or one of
+    ``agent_score_fusion``'s rules, checked by PlannerConfig). Any other key is a ConfigError."""
+    from .model.families import PlannerConfig
+
+    default = getattr(PlannerConfig(), key, None) if key in EVAL_ONLY_SWITCHES else None
+    if default is None or type(value) is not type(default):
+        kind = "true or false" if isinstance(default, bool) else "a string" if isinstance(default, str) else "its type"
+        raise ConfigError(f"{key}={value!r}: expected an eval-only switch ({', '.join(EVAL_ONLY_SWITCHES)}) set to {kind}")
+    if key == "agent_score_fusion":
+        from .model.motion import SCORE_FUSIONS
+
+        if value not in SCORE_FUSIONS:
+            raise ConfigError(f"{key}={value!r}: expected one of {', '.join(SCORE_FUSIONS)}")
     folder = resolve(path)
     model, state = load_registered_model(folder, **{key: value})
     config = json.loads(json.dumps(state.get("config") or {}))
