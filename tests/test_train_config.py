@@ -119,7 +119,7 @@ def test_data_sample_and_augment_are_typed_and_checked_at_load(tmp_path):
     [
         (
             "model.overrides.nonsense_key=1",
-            "model.overrides.nonsense_key: unknown PlannerConfig field; expected one of agent_free_space_gate",
+            "model.overrides.nonsense_key: unknown PlannerConfig field; expected one of agent_dense_fine, agent_free_space_gate",
         ),
         ("model.overrides.mue=notabool", "model.overrides.mue: expected true or false, got 'notabool'"),
         ("model.overrides.dim=many", "model.overrides.dim: expected an integer, got 'many'"),
