@@ -18,29 +18,26 @@ import numpy as np
 import torch
 
 from uncad import scoring
-from uncad.metrics.detection import threshold_match, visible_in_raster
+from uncad.metrics.detection import _pad_gt, gt_visibility, threshold_match
 from uncad.scene import AgentClass
 
 
 def miss_table(planner, samples) -> np.ndarray:
     """Rows ``[class, range m, nearest other GT m, matched]`` per visible GT agent."""
     pred = scoring.predict(planner, samples)
-    dcfg = scoring._planner_detection_config(pred, scoring.EvalConfig())
     boxes, scores = np.asarray(pred.agent_boxes, np.float64), np.asarray(pred.agent_scores, np.float64)
-    rows = []
-    for i, s in enumerate(samples):
-        gb, gc = s.targets.agent_boxes, s.targets.agent_cls
-        if not len(gb):
-            continue
-        vis = visible_in_raster(s.inputs.raster, gb)
-        valid = np.ones((1, boxes.shape[1]), bool)
-        m, _ = threshold_match(boxes[i : i + 1, :, :2], scores[i : i + 1], valid, gb[None, :, :2], np.ones((1, len(gb)), bool), dcfg)
-        matched = np.zeros(len(gb), bool)
-        matched[m[0][m[0] >= 0]] = True
-        d = np.linalg.norm(gb[:, None, :2] - gb[None, :, :2], axis=-1) + np.eye(len(gb)) * 1e9
-        rng = np.hypot(gb[:, 0], gb[:, 1])
-        rows += [(int(gc[g]), rng[g], d[g].min(), matched[g]) for g in np.flatnonzero(vis)]
-    return np.asarray(rows, np.float64).reshape(-1, 4)
+    gt_xy, gt_cls, gt_valid, gt_vis = _pad_gt(
+        [s.targets.agent_boxes for s in samples], [s.targets.agent_cls for s in samples], gt_visibility(samples), len(samples)
+    )
+    dcfg = scoring._planner_detection_config(pred, scoring.EvalConfig())
+    m, _ = threshold_match(boxes[..., :2], scores, np.ones(boxes.shape[:2], bool), gt_xy, gt_valid, dcfg)  # [B, A]
+    matched = np.zeros_like(gt_valid)
+    bb, aa = np.nonzero(m >= 0)
+    matched[bb, m[bb, aa]] = True
+    d = np.linalg.norm(gt_xy[:, :, None] - gt_xy[:, None], axis=-1)  # [B, G, G]
+    d = np.where(gt_valid[:, None, :] & ~np.eye(gt_xy.shape[1], dtype=bool), d, np.inf).min(-1)
+    keep = gt_valid & gt_vis
+    return np.stack([gt_cls[keep], np.hypot(gt_xy[..., 0], gt_xy[..., 1])[keep], d[keep], matched[keep]], -1).astype(np.float64)
 
 
 def main() -> None:

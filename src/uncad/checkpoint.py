@@ -448,19 +448,14 @@ def set_eval_switch(path: str | Path, key: str, value: bool | str) -> Path:
     """Set an eval-only planner switch (:data:`uncad.model.families.EVAL_ONLY_SWITCHES`) in a
     checkpoint, weights untouched: its model record and its run config's ``model.overrides`` get
     ``key: value`` (so it still matches a config file that lists it), and the folder is rewritten
-    as every checkpoint is. ``value`` has the type of the switch's default (true/false, or one of
-    ``agent_score_fusion``'s rules, checked by PlannerConfig). Any other key is a ConfigError."""
-    from .model.families import PlannerConfig
-
-    default = getattr(PlannerConfig(), key, None) if key in EVAL_ONLY_SWITCHES else None
-    if default is None or type(value) is not type(default):
-        kind = "true or false" if isinstance(default, bool) else "a string" if isinstance(default, str) else "its type"
-        raise ConfigError(f"{key}={value!r}: expected an eval-only switch ({', '.join(EVAL_ONLY_SWITCHES)}) set to {kind}")
-    if key == "agent_score_fusion":
-        from .model.motion import SCORE_FUSIONS
-
-        if value not in SCORE_FUSIONS:
-            raise ConfigError(f"{key}={value!r}: expected one of {', '.join(SCORE_FUSIONS)}")
+    as every checkpoint is. ``value`` must be one the switch takes (``EVAL_ONLY_SWITCHES[key]``:
+    true/false, or one of ``agent_score_fusion``'s rules), of that exact type. Any other key or
+    value is a ConfigError."""
+    allowed = EVAL_ONLY_SWITCHES.get(key, ())
+    if not any(type(value) is type(v) and value == v for v in allowed):
+        if not allowed:
+            raise ConfigError(f"{key}={value!r}: expected an eval-only switch ({', '.join(EVAL_ONLY_SWITCHES)})")
+        raise ConfigError(f"{key}={value!r}: expected one of {', '.join(str(v).lower() for v in allowed)}")
     folder = resolve(path)
     model, state = load_registered_model(folder, **{key: value})
     config = json.loads(json.dumps(state.get("config") or {}))

@@ -49,8 +49,13 @@ ENCODERS = ("raster", "camera")
 
 
 # Switches read only in eval mode (post-processing of what the network outputs, never read while
-# training): a checkpoint trained without one is the checkpoint trained with it.
-EVAL_ONLY_SWITCHES = ("agent_free_space_gate", "agent_velocity_from_raster", "agent_score_fusion")
+# training): a checkpoint trained without one is the checkpoint trained with it. Each with the
+# values it takes (what `uncad.checkpoint.set_eval_switch` accepts).
+EVAL_ONLY_SWITCHES = {
+    "agent_free_space_gate": (False, True),
+    "agent_velocity_from_raster": (False, True),
+    "agent_score_fusion": SCORE_FUSIONS,
+}
 
 
 @dataclass(frozen=True)
