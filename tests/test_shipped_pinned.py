@@ -41,7 +41,12 @@ REL_MOTION_OTHER_TORCH = 5e-3
 def fingerprint(name: str, samples) -> dict:
     torch.manual_seed(0)
     planner, _ = load_planner(repo_root() / "checkpoints" / name)
-    pred = predict(planner, samples, batch_size=8)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the file was written: the thread count changes float sums, and so near-ties
+    try:
+        pred = predict(planner, samples, batch_size=8)
+    finally:
+        torch.set_num_threads(threads)
     report = score(pred, samples, EvalConfig())
     stp3 = report["planning"]["stp3"]["all"]
     out = {
