@@ -325,3 +325,19 @@ def test_cache_key_follows_the_files_a_path_spec_reads(tmp_path):
     assert before == cache_key(str(tmp_path), SampleConfig(), PerceptionConfig(), 0)
     os.utime(copy, ns=(copy.stat().st_atime_ns, copy.stat().st_mtime_ns + 10**9))  # the log was re-written
     assert cache_key(str(tmp_path), SampleConfig(), PerceptionConfig(), 0) != before
+
+
+def test_derived_specs_follow_the_files_of_the_spec_they_derive_from(tmp_path):
+    """views:PATH and recover:views:PATH read PATH's logs: re-converting a log must miss their
+    caches too, not only the plain spec's."""
+    from uncad.data.cache import _data_fingerprint
+
+    log = tmp_path / "logs" / "a.json"
+    log.parent.mkdir()
+    log.write_text("{}")
+    root = str(log.parent)
+    assert _data_fingerprint(f"views:{root}") == _data_fingerprint(f"recover:views:{root}") == _data_fingerprint(root) != []
+    assert _data_fingerprint("recover:views:real-train") == _data_fingerprint("real-train") != []
+    keys = {spec: cache_key(spec, SampleConfig(), PerceptionConfig(), 0) for spec in (f"views:{root}", f"recover:views:{root}")}
+    log.write_text('{"edited": true}')
+    assert all(cache_key(spec, SampleConfig(), PerceptionConfig(), 0) != k for spec, k in keys.items())

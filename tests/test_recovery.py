@@ -62,6 +62,31 @@ def test_windows_into_agents_or_standing_are_skipped_and_ids_are_stable():
     np.testing.assert_array_equal(view.timestamps, base.timestamps[lo : lo + view.num_frames])
 
 
+def test_agent_check_uses_each_box_orientation():
+    """A 10 x 2 m truck parked across the road (yaw 90 deg), its centre 7 m to the left: it reaches
+    2 m from the path. An ego displaced 1.5 m left (left edge 2.45 m) touches it, one 0.5 m left
+    (1.45 m) does not; turned to 90 deg itself, the ego's 4.1 m length reaches it from 0.5 m. A
+    check that sized the truck along the ego's axes would see 6 m of clearance in every case."""
+    from uncad.data.recovery import _touches_agent
+    from uncad.geometry import EGO_CENTER_OFFSET, EGO_LENGTH, EGO_WIDTH
+
+    truck = parked(20.0, 7.0, frames=101, size=(10.0, 2.0), yaw=np.full(101, np.pi / 2))
+    scene = make_scene(frames=101, agents=[truck], heading=0.6, start=(30.0, -5.0))
+    c, s = np.cos(0.6), np.sin(0.6)
+
+    def touches(lat: float, yaw: float = 0.0) -> bool:
+        along = 20.0 - EGO_CENTER_OFFSET * np.cos(yaw)  # footprint centre level with the truck
+        p = np.array([[30.0 + c * along - s * lat, -5.0 + s * along + c * lat]])
+        return _touches_agent(scene, p, np.array([0.6 + yaw]), np.array([0]))
+
+    assert EGO_WIDTH / 2 + 1.5 > 2.0 > EGO_WIDTH / 2 + 0.5 and EGO_LENGTH / 2 + 0.5 > 2.0
+    assert touches(1.5) and not touches(0.5) and not touches(-1.5)
+    assert touches(0.5, yaw=np.pi / 2)
+    assert not _touches_agent(
+        make_scene(frames=101, agents=[dict(truck, valid=np.zeros(101, bool))]), np.array([[20.0, 1.5]]), np.zeros(1), np.array([0])
+    )
+
+
 def test_spec_and_config_errors():
     with pytest.raises(ConfigError, match="recover:SPEC"):
         load_scenes("recover:")

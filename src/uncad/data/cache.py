@@ -69,11 +69,18 @@ def _code_fingerprint() -> str:
     return h.hexdigest()
 
 
+_DERIVED_PREFIXES = ("views:", "recover:")  # specs made from another spec's scenes (uncad.data.splits)
+
+
 def _data_fingerprint(spec: str) -> list:
     """(name, size, mtime) of the files a spec reads, so re-converted or edited logs miss the cache.
 
-    Procedural specs read no files (the generator's code is in the code fingerprint).
+    Procedural specs read no files (the generator's code is in the code fingerprint). A derived
+    spec (``views:SPEC``, ``recover:SPEC``) reads the files of the spec it derives from.
     """
+    for prefix in _DERIVED_PREFIXES:
+        if spec.startswith(prefix):
+            return _data_fingerprint(spec[len(prefix) :])
     if spec in REAL_SPECS:
         root = data_dir()
     elif Path(spec).exists():

@@ -67,16 +67,28 @@ def _rng(scene_id: str) -> np.random.Generator:
 
 def _touches_agent(scene: Scene, xy: np.ndarray, yaw: np.ndarray, frames: np.ndarray) -> bool:
     """Whether the ego footprint at ``xy [F, 2]``, ``yaw [F]`` (scene frames ``frames``) overlaps
-    any valid agent's box (the agent's centre inside the footprint grown by half its size)."""
+    any valid agent's oriented box at the same frame (separating-axis test on the four box axes)."""
     if scene.num_agents == 0:
         return False
-    c, s = np.cos(yaw)[None], np.sin(yaw)[None]
-    centre = xy + EGO_CENTER_OFFSET * np.stack([np.cos(yaw), np.sin(yaw)], -1)  # the footprint's centre
+    e_dir = np.stack([np.cos(yaw), np.sin(yaw)], -1)[None]  # [1, F, 2] ego heading
+    centre = xy + EGO_CENTER_OFFSET * e_dir[0]  # the footprint's centre
+    a_yaw = scene.agent_yaw[:, frames]
+    a_dir = np.stack([np.cos(a_yaw), np.sin(a_yaw)], -1)  # [A, F, 2]
     d = scene.agent_xy[:, frames] - centre[None]  # [A, F, 2]
-    lon, lat = d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c
-    half = scene.agent_size[:, None, :] / 2.0
-    hit = (np.abs(lon) < EGO_LENGTH / 2 + half[..., 0]) & (np.abs(lat) < EGO_WIDTH / 2 + half[..., 1])
-    return bool((hit & scene.agent_valid[:, frames]).any())
+
+    def normal(u: np.ndarray) -> np.ndarray:
+        return np.stack([-u[..., 1], u[..., 0]], -1)
+
+    e_axes = (np.broadcast_to(e_dir, a_dir.shape), np.broadcast_to(normal(e_dir), a_dir.shape))
+    a_axes = (a_dir, normal(a_dir))
+    e_half = (EGO_LENGTH / 2.0, EGO_WIDTH / 2.0)
+    a_half = (scene.agent_size[:, None, 0] / 2.0, scene.agent_size[:, None, 1] / 2.0)
+    overlap = np.ones(d.shape[:2], bool)
+    for n in (*e_axes, *a_axes):
+        reach = sum(h * np.abs((u * n).sum(-1)) for h, u in zip(e_half, e_axes))
+        reach = reach + sum(h * np.abs((u * n).sum(-1)) for h, u in zip(a_half, a_axes))
+        overlap &= np.abs((d * n).sum(-1)) < reach
+    return bool((overlap & scene.agent_valid[:, frames]).any())
 
 
 def recovery_views(scene: Scene, config: RecoveryConfig = RecoveryConfig()) -> list[Scene]:
