@@ -99,3 +99,18 @@ def test_fit_ego_mlp_cli_writes_a_loadable_checkpoint(tmp_path):
     assert main(["fit-ego-mlp", "--out", str(tmp_path / "mlp"), "--config", str(cfg), "--steps", "30"]) == 0
     model = load_ego_mlp(tmp_path / "mlp")
     assert model(torch.zeros(1, 2, 2), torch.tensor([2])).shape == (1, 6, 2)
+
+
+def test_shipped_mlp_was_fitted_on_the_shipped_configs_mixture():
+    """The ego-status row is only a fair reference when it saw the same examples as the
+    planners' frozen prior: checkpoints/ego_mlp records the training mixture it was fitted on,
+    and it must be the one configs/vad_base.yaml trains the shipped planners on."""
+    import json
+
+    from uncad.config import load_config
+    from uncad.demo import repo_root
+    from uncad.train import TrainConfig
+
+    recorded = json.loads((default_mlp_checkpoint() / "state.json").read_text())["config"]["data"]
+    cfg = load_config(repo_root() / "configs" / "vad_base.yaml", TrainConfig)
+    assert recorded["train"] == list(cfg.data.train) and recorded["mirror_prob"] == cfg.data.augment.mirror_prob

@@ -12,7 +12,7 @@ import torch
 from uncad.batch import collate
 from uncad.data.samples import build_samples
 from uncad.data.views import RECORDING_EGO_ID, vehicle_views
-from uncad.errors import ConfigError
+from uncad.errors import ConfigError, ContractError
 from uncad.geometry import EGO_CENTER_OFFSET
 from uncad.model.families import PlannerConfig
 from uncad.model.losses import dense_agent_loss
@@ -531,3 +531,99 @@ def test_score_fusion_is_eval_only_and_reads_the_proposals():
         PlannerConfig(agent_score_fusion="max")  # learned agent queries have no proposals
     with pytest.raises(ConfigError, match="agent_score_fusion"):
         PlannerConfig(agent_score_fusion="mean", agent_query_init="dense")
+
+
+def _plan_head_on_straight_and_left_paths(**kw):
+    """A PlanHead with no prior whose modes are hand-set anchors: command 0 drives 2 m per step
+    straight ahead, command 1 drives 2 m per step to the left (+y), command 2 stands still."""
+    from uncad.model.planning import PlanHead, PlanHeadConfig
+
+    head = PlanHead(PlanHeadConfig(modes=1, bev_sample=True, **kw))
+    k = torch.arange(1, 7, dtype=torch.float32)[:, None] * 2.0
+    anchors = torch.stack([torch.cat([k, torch.zeros_like(k)], 1), torch.cat([torch.zeros_like(k), k], 1), torch.zeros(6, 2)])
+    head.set_anchors(anchors[:, None])
+    return head
+
+
+def test_plan_bev_sample_points_follow_each_path_and_its_left_normal():
+    head = _plan_head_on_straight_and_left_paths(bev_sample_lateral=(-1.0, 0.0, 1.5))
+    pts = head.path_points(torch.zeros(1, 2, 2))[0, :, 0]  # [3, T + 1, L, 2]
+    assert pts.shape == (3, 7, 3, 2)
+    torch.testing.assert_close(pts[0, 3], torch.tensor([[6.0, -1.0], [6.0, 0.0], [6.0, 1.5]]))  # straight: left = +y
+    torch.testing.assert_close(pts[1, 3], torch.tensor([[1.0, 6.0], [0.0, 6.0], [-1.5, 6.0]]))  # heading +y: left = -x
+    torch.testing.assert_close(pts[1, 0], torch.tensor([[1.0, 0.0], [0.0, 0.0], [-1.5, 0.0]]))  # the pose takes the first step's heading
+    torch.testing.assert_close(pts[2, 4], torch.tensor([[0.0, -1.0], [0.0, 0.0], [0.0, 1.5]]))  # standing: x ahead
+
+
+def test_plan_bev_sample_reads_the_features_on_its_path_only():
+    from uncad.model.encoders import SceneFeatures
+
+    torch.manual_seed(0)
+    head = _plan_head_on_straight_and_left_paths(bev_sample_lateral=(0.0,)).eval()
+    h, w, d = 30, 15, head.cfg.dim
+    extent = ((-30.0, 30.0), (-15.0, 15.0))
+    hist = torch.zeros(1, 2, 2)
+    none = torch.zeros(1, 0, d)
+    args = (hist, none, none, torch.zeros(1, 1, d), torch.zeros(1, 1, d))
+
+    def lit(x: float, y: float) -> SceneFeatures:
+        """BEV features that are 0 except the cell holding metric point (x, y)."""
+        bev = torch.zeros(1, d, h, w)
+        bev[0, :, int((x + 30.0) // 2.0), int((y + 15.0) // 2.0)] = 5.0
+        return SceneFeatures(torch.zeros(1, h * w, d), torch.zeros(1, h * w, d), bev, extent)
+
+    def reads(x: float, y: float) -> list:
+        """Which commands' path features see the lit cell."""
+        return (head.path_features(lit(x, y), hist)[0].abs().amax(1) > 0).tolist()
+
+    assert reads(9.0, 0.0) == [True, False, False]  # 9 m ahead: on the straight path only
+    assert reads(0.5, 9.0) == [False, True, False]  # 9 m to the left: the left turn only
+    assert reads(0.5, 0.0) == [True, True, True]  # the current pose: every path starts there
+    assert reads(-20.0, -12.0) == [False, False, False]  # behind and right of every path
+    with torch.no_grad():  # and what a path reads reaches the plans
+        assert not torch.allclose(head(*args, bev=lit(9.0, 0.0)).traj, head(*args, bev=lit(-20.0, -12.0)).traj)
+    with pytest.raises(ContractError, match="bev"):
+        head(*args)
+
+
+def test_plan_bev_sample_is_off_by_default_and_checked():
+    from uncad.model.planning import PlanHeadConfig
+
+    assert not hasattr(create_model("vad_base_tiny").plan_head, "bev_in")
+    assert hasattr(create_model("vad_base_tiny", plan_bev_sample=True).plan_head, "bev_in")
+    for bad in ((), (0.0, 30.0), ("1",)):
+        with pytest.raises(ConfigError, match="PlanHeadConfig.bev_sample_lateral"):
+            PlanHeadConfig(bev_sample_lateral=bad)
+    with pytest.raises(ConfigError, match="plan_bev_sample"):
+        create_model("vad_base_tiny", plan_bev_sample="yes")
+
+
+def test_plan_map_geometry_measures_the_predicted_lines_beside_each_path():
+    """Predicted dividers 1.5 m left and 2.0 m right of the x axis and a boundary 5 m left, all
+    along x; a score-0.1 divider 0.5 m left that must not count. The straight path reads 1.5 /
+    2.0 m to the dividers and 5 m / none (the cap) to the boundaries at every point; the path
+    that turns left crosses the 5 m boundary (read at 4 and 6 m, beside it within the window)
+    and from 8 m on has no line within 2 m along it: the cap."""
+    from uncad.model.planning import MAP_GEOMETRY_CAP
+    from uncad.predictions import MapPrediction
+
+    head = _plan_head_on_straight_and_left_paths()
+    x = torch.linspace(-10.0, 30.0, 20)
+    line = lambda y: torch.stack([x, torch.full_like(x, y)], -1)  # noqa: E731
+    pts = torch.stack([line(1.5), line(-2.0), line(5.0), line(0.5)])[None]  # [1, 4, 20, 2]
+    logit = lambda p: torch.logit(torch.tensor(p))  # noqa: E731
+    logits = torch.full((1, 4, 3), -9.0)
+    logits[0, 0, 0] = logits[0, 1, 0] = logit(0.9)  # dividers
+    logits[0, 2, 2] = logit(0.8)  # boundary
+    logits[0, 3, 0] = logit(0.1)  # a divider the head is not sure of
+    g = head.path_geometry(MapPrediction(points=pts, logits=logits), torch.zeros(1, 2, 2))[0, :, 0]  # [3, T + 1, 4]
+    torch.testing.assert_close(g[0], torch.tensor([1.5, 2.0, 5.0, MAP_GEOMETRY_CAP]).expand(7, 4), atol=1e-5, rtol=0)
+    torch.testing.assert_close(g[2], torch.tensor([1.5, 2.0, 5.0, MAP_GEOMETRY_CAP]).expand(7, 4), atol=1e-5, rtol=0)  # standing
+    assert (g[1, 2:4, 2] < 2.0).all() and (g[1, 4:] == MAP_GEOMETRY_CAP).all()
+    from uncad.model.planning import PlanHead, PlanHeadConfig
+
+    d = head.cfg.dim
+    with pytest.raises(ContractError, match="map_pred"):
+        PlanHead(PlanHeadConfig(modes=1, map_geometry=True))(
+            torch.zeros(1, 2, 2), torch.zeros(1, 0, d), torch.zeros(1, 0, d), torch.zeros(1, 1, d), torch.zeros(1, 1, d)
+        )

@@ -6,8 +6,11 @@ data:
   - real-train
   - views:real-train
   - procedural:150:1
+  - recover:real-train
+  - recover:real-train
+  - recover:views:real-train
   mirror_prob: 0.5
-  num_samples: 12732
+  num_samples: 15708
   config: /work/main/configs/vad_base.yaml
   mirror_copies: true
 seed: 0

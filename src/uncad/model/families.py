@@ -123,6 +123,15 @@ class PlannerConfig:
     plan_hold_radius        metres; in eval mode plan waypoints closer than this to the current pose
                             are output exactly at it (``PlanHeadConfig.hold_radius``,
                             :data:`uncad.model.ego_status.HOLD_RADIUS` the default; 0 = off)
+    plan_activation         "relu" or "gelu": the plan head's trajectory and score MLPs
+                            (``PlanHeadConfig.activation``; with ReLU the trajectory MLP of every
+                            model up to round 7 died, docs/findings.md point 17)
+    plan_bev_sample         each plan query also reads the BEV features along its mode's path and
+                            beside it (``PlanHeadConfig.bev_sample``): the plans see the lane and
+                            the traffic directly, not only through the map and agent queries
+    plan_map_geometry       each plan query also reads the lateral distances from its path to the
+                            nearest predicted divider and boundary on either side
+                            (``PlanHeadConfig.map_geometry``; the predicted map, never the GT)
     plan_ego_skip           the ego history (and command) also reach the plan head's output MLPs
                             directly (:class:`uncad.model.planning.PlanHeadConfig` ``ego_skip``)
     map_b_scale             post-hoc temperature of the Laplace scale per map class (divider,
@@ -169,6 +178,9 @@ class PlannerConfig:
     map_head_mode: Optional[str] = None
     map_b_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     plan_ego_skip: bool = False
+    plan_bev_sample: bool = False
+    plan_map_geometry: bool = False
+    plan_activation: str = "relu"
     plan_score_prior: bool = False
     agent_velocity: bool = False
     agent_free_space_gate: bool = False
@@ -223,6 +235,8 @@ class PlannerConfig:
             )
         if self.map_query_init == "reader" and self.encoder != "raster":
             raise ConfigError(f"PlannerConfig.map_query_init: 'reader' reads the raster; expected encoder='raster', got {self.encoder!r}")
+        if self.plan_activation not in ("relu", "gelu"):
+            raise ConfigError(f"PlannerConfig.plan_activation: expected 'relu' or 'gelu', got {self.plan_activation!r}")
         if self.map_head_mode not in (None, "global", "sampling"):
             raise ConfigError(f"PlannerConfig.map_head_mode: expected None, 'global' or 'sampling', got {self.map_head_mode!r}")
         if self.encoder_stages not in (1, 2, 3, 4):
@@ -320,6 +334,9 @@ class Planner(nn.Module):
                 prior=c.plan_prior,
                 ego_skip=c.plan_ego_skip,
                 score_prior=c.plan_score_prior,
+                bev_sample=c.plan_bev_sample,
+                activation=c.plan_activation,
+                map_geometry=c.plan_map_geometry,
                 hold_radius=c.plan_hold_radius,
             )
         )
@@ -349,7 +366,7 @@ class Planner(nn.Module):
         if c.agent_velocity_from_raster and not self.training and velocity is not None:
             velocity, _ = refine_velocity(inputs.raster, boxes, velocity)
         motion, motion_logits, agent_q = self.motion_head(det.queries, boxes, map_q, map_pos, velocity)
-        plan = self.plan_head(inputs.ego_history, agent_q, agent_pos(boxes, c.roi, c.dim), map_q, map_pos)
+        plan = self.plan_head(inputs.ego_history, agent_q, agent_pos(boxes, c.roi, c.dim), map_q, map_pos, bev=feats, map_pred=map_pred)
         agents = AgentPrediction(boxes=boxes, logits=logits, motion=motion, motion_logits=motion_logits, velocity=velocity)
         return ModelOutput(
             map=map_pred,

@@ -17,24 +17,31 @@ from torch import Tensor, nn
 Extent = tuple[tuple[float, float], tuple[float, float]]
 
 
+ACTIVATIONS = {"relu": F.relu, "gelu": F.gelu}
+
+
 class MLP(nn.Module):
-    """``num_layers`` Linear layers with ReLU between them (none after the last).
+    """``num_layers`` Linear layers with ``activation`` (ReLU or GELU) between them (none after
+    the last).
 
     ``[..., in_dim] -> [..., out_dim]``.
     """
 
-    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int, num_layers: int = 2) -> None:
+    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int, num_layers: int = 2, activation: str = "relu") -> None:
         super().__init__()
         if num_layers < 1:
             raise ValueError(f"MLP.num_layers: expected >= 1, got {num_layers}")
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"MLP.activation: expected one of {tuple(ACTIVATIONS)}, got {activation!r}")
         dims = [in_dim] + [hidden_dim] * (num_layers - 1) + [out_dim]
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.act = ACTIVATIONS[activation]
 
     def forward(self, x: Tensor) -> Tensor:
         for i, layer in enumerate(self.layers):
             x = layer(x)
             if i < len(self.layers) - 1:
-                x = F.relu(x)
+                x = self.act(x)
         return x
 
 
