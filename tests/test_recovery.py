@@ -1,10 +1,13 @@
 """Recovery views (uncad.data.recovery): the ego displaced sideways for its past and the current
 frame, its future fading back to the logged path. Hand-built straight drives give the answer by
-construction: a parallel history, a future that rejoins the log (half-way at 1.5 s, on it at 3 s);
-windows that would put the ego into an agent, or that stand still, are skipped; the spec keeps
-validation logs out of training tools."""
+construction: a parallel history (2 s of it, for the raster memory), a future that rejoins the log
+(half-way at 1.5 s, on it at 3 s); the displaced frame and every frame of the fade are samples with
+their full future; windows that would put the ego into an agent, that stand still or that stop
+during the fade are skipped; the spec keeps validation logs out of training tools."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -26,14 +29,14 @@ def _first_samples(scene):
 
 
 def test_history_is_parallel_and_the_future_rejoins_the_log():
-    scene = make_scene(frames=101, speed=6.0, heading=0.7, start=(50.0, -20.0))
+    scene = make_scene(frames=141, speed=6.0, heading=0.7, start=(50.0, -20.0))
     pairs = _first_samples(scene)
     assert len(pairs) >= 3
     offsets = [v.metadata.extra["recovery_offset"] for v, _ in pairs]
     assert all(0.5 <= abs(a) <= 1.5 for a in offsets) and len({np.sign(a) for a in offsets}) == 2
     for view, s in pairs:
         a = view.metadata.extra["recovery_offset"]
-        assert s.meta.frame == 10  # 1 s of history into the window
+        assert s.meta.frame == 20  # 2 s of displaced past into the window
         np.testing.assert_allclose(s.inputs.ego_history[:, 1], 0.0, atol=1e-6)  # drove parallel to its path
         np.testing.assert_allclose(s.inputs.ego_history[:, 0], [-6.0, -3.0], atol=1e-6)
         fut = s.targets.ego_future
@@ -42,6 +45,34 @@ def test_history_is_parallel_and_the_future_rejoins_the_log():
         np.testing.assert_allclose(fut[2, 1], -a / 2, atol=0.02)  # smoothstep half-way at 1.5 s
         np.testing.assert_allclose(fut[-1, 0], 18.0, atol=0.05)
         assert s.inputs.command == 2  # a lane-width correction is still STRAIGHT
+
+
+def test_the_displaced_frame_and_the_fade_are_the_samples_each_with_its_full_future():
+    scene = make_scene(frames=121, speed=6.0)
+    view = recovery_views(scene)[0]
+    a, t0 = view.metadata.extra["recovery_offset"], view.metadata.extra["recovery_frame"]
+    assert view.num_frames == 20 + 30 + 30 + 1  # 2 s lead, 3 s fade, 3 s future of its last frame
+    samples, _ = build_samples(view, SampleConfig(), IDEAL)
+    assert [s.meta.frame for s in samples] == list(range(20, 51, 5))  # the displaced frame, then every 0.5 s of the fade
+    assert all(s.targets.complete for s in samples)
+    lo = t0 - 20
+    for s in samples:  # each sample's future ends 3 s later, where the fade has brought the ego back onto the log
+        end = s.meta.frame + 30
+        np.testing.assert_allclose(view.ego_xy[end], scene.ego_xy[lo + end], atol=1e-9)
+        np.testing.assert_allclose(
+            np.linalg.norm(s.targets.ego_future[-1]), np.linalg.norm(view.ego_xy[end] - view.ego_xy[s.meta.frame]), atol=1e-3
+        )
+    np.testing.assert_allclose(view.ego_xy[:21, 1] - scene.ego_xy[t0 - 20 : t0 + 1, 1], a, atol=1e-9)  # 2 s parallel
+
+
+def test_a_car_that_stops_during_the_fade_is_skipped():
+    scene = make_scene(frames=121, speed=6.0)
+    v = np.clip(6.0 - np.maximum(np.arange(121) - 40, 0) * 0.1, 0.0, None)  # brakes at 1 m/s^2 from frame 40
+    x = np.concatenate([[0.0], np.cumsum(v[:-1] * 0.1)])
+    stopping = dataclasses.replace(scene, ego_xy=np.stack([x, np.zeros(121)], -1))
+    frames = lambda **kw: [w.metadata.extra["recovery_frame"] for w in recovery_views(stopping, RecoveryConfig(min_travel=0.0, **kw))]  # noqa: E731
+    assert frames() == [20, 40, 60]  # the fade of frame 80 runs down to a standstill (below 1 m/s after frame 90)
+    assert frames(min_speed=0.0) == [20, 40, 60, 80]
 
 
 def test_windows_into_agents_or_standing_are_skipped_and_ids_are_stable():
@@ -56,7 +87,7 @@ def test_windows_into_agents_or_standing_are_skipped_and_ids_are_stable():
     # the map and the other agents stay as logged, cut to the window
     base = make_scene(frames=101, scene_id="s2", agents=[parked(60.0, 5.5, frames=101)])
     view = recovery_views(base)[0]
-    lo = view.metadata.extra["recovery_frame"] - 10
+    lo = view.metadata.extra["recovery_frame"] - 20
     assert len(view.map_elements) == len(base.map_elements) and view.drivable.equals(base.drivable)
     np.testing.assert_array_equal(view.agent_xy, base.agent_xy[:, lo : lo + view.num_frames])
     np.testing.assert_array_equal(view.timestamps, base.timestamps[lo : lo + view.num_frames])
@@ -96,9 +127,23 @@ def test_spec_and_config_errors():
         fit_checkpoint("checkpoints/vad_uncad", data="recover:views:real-val")
     with pytest.raises(ConfigError, match="offset_min"):
         RecoveryConfig(offset_min=2.0, offset_max=1.0)
+    with pytest.raises(ConfigError, match="min_speed"):
+        RecoveryConfig(min_speed=-1.0)
 
 
 def test_real_train_recovery_views_stay_in_the_training_logs():
     train = {s.metadata.extra.get("log", s.metadata.scene_id) for s in load_scenes("real-train")}
     views = load_scenes("recover:real-train")
     assert views and {v.metadata.extra["log"] for v in views} <= train
+
+
+def test_a_bad_sample_window_is_one_line_naming_the_field():
+    from uncad.errors import DataError
+    from uncad.scene import SceneMetadata
+
+    scene = make_scene(frames=61)
+    bad = dataclasses.replace(
+        scene, metadata=SceneMetadata(source="toy", scene_id="toy", licence="generated", extra={"sample_frames": "all"})
+    )
+    with pytest.raises(DataError, match="sample_frames"):
+        build_samples(bad, SampleConfig(), IDEAL)

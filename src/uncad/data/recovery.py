@@ -15,10 +15,15 @@ says which way to steer back. No ground truth reaches the inputs: the future is 
 in every sample.
 
 Each window is its own scene (``"<scene_id>~rec<k>"``, ``metadata.extra`` records
-``recovery_of``, ``recovery_frame`` and ``recovery_offset``), trimmed to the history, the current
-frame and the future, so its samples are the displaced frame and the frames of the recovery that
-follow. Windows are skipped where the ego moves less than ``min_travel`` metres over the future
-(a standing car does not steer back) or where the displaced footprint would touch an agent.
+``recovery_of``, ``recovery_frame``, ``recovery_offset`` and ``sample_frames``). It starts
+``lead_seconds`` before the displaced frame (at least the history), so a raster memory of up to
+that long sees the displaced past too, and it runs on to the end of the fade plus the future, so
+the displaced frame and every frame of the fade keep their full future where the log has one.
+Its samples are those frames only (``sample_frames``, honoured by
+:func:`uncad.data.samples.build_samples`). Windows are skipped where the ego moves less than
+``min_travel`` metres over the future (a standing car does not steer back), where the logged ego
+drops below ``min_speed`` during the fade (a stopping car would slide sideways on the spot), or
+where the displaced footprint would touch an agent's oriented box.
 Offsets are drawn from a generator seeded by the scene id, so the views do not depend on order.
 Views of a whole-log split stay in that split (``recover:real-train`` holds training logs only).
 """
@@ -40,13 +45,16 @@ from ..scene import FUTURE_STEPS, HISTORY_STEPS, STEP_SECONDS, Scene, SceneMetad
 class RecoveryConfig:
     """offset_min/max: |lateral offset| range, metres (sign drawn at random); every_seconds:
     spacing of the displaced frames; recover_seconds: time to rejoin the logged path; min_travel:
-    metres the ego must drive over the future."""
+    metres the ego must drive over the future; min_speed: m/s the logged ego keeps over the
+    fade; lead_seconds: displaced past before the displaced frame (raised to the history)."""
 
     offset_min: float = 0.5
     offset_max: float = 1.5
     every_seconds: float = 2.0
     recover_seconds: float = 3.0
     min_travel: float = 3.0
+    min_speed: float = 1.0
+    lead_seconds: float = 2.0
 
     def __post_init__(self) -> None:
         if not 0 < self.offset_min <= self.offset_max:
@@ -54,6 +62,9 @@ class RecoveryConfig:
         for name in ("every_seconds", "recover_seconds"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"RecoveryConfig.{name}: expected > 0 seconds, got {getattr(self, name)}")
+        for name in ("min_travel", "min_speed", "lead_seconds"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"RecoveryConfig.{name}: expected >= 0, got {getattr(self, name)}")
 
 
 def _smoothstep(u: np.ndarray) -> np.ndarray:
@@ -95,14 +106,19 @@ def recovery_views(scene: Scene, config: RecoveryConfig = RecoveryConfig()) -> l
     """The recovery windows of ``scene`` (module docstring), in time order."""
     fps = int(round(STEP_SECONDS / scene.dt))
     hist, fut = HISTORY_STEPS * fps, FUTURE_STEPS * fps
+    lead = max(hist, int(round(config.lead_seconds / scene.dt)))
+    fade = int(round(config.recover_seconds / scene.dt))
     every = max(1, int(round(config.every_seconds / scene.dt)))
     rng = _rng(scene.metadata.scene_id)
+    speed = np.linalg.norm(np.gradient(scene.ego_xy, scene.dt, axis=0), axis=1) if scene.num_frames > 1 else np.zeros(scene.num_frames)
     out = []
-    for k, t0 in enumerate(range(hist, scene.num_frames - fut, every)):
+    for k, t0 in enumerate(range(lead, scene.num_frames - fut, every)):
         a = float(rng.uniform(config.offset_min, config.offset_max)) * (1.0 if rng.random() < 0.5 else -1.0)
-        lo, hi = t0 - hist, t0 + fut + 1
+        lo, hi = t0 - lead, min(scene.num_frames, t0 + fade + fut + 1)
         xy, yaw = scene.ego_xy[lo:hi], scene.ego_yaw[lo:hi].astype(np.float64)
-        if np.linalg.norm(xy[-1] - xy[hist]) < config.min_travel:
+        if np.linalg.norm(scene.ego_xy[t0 + fut] - scene.ego_xy[t0]) < config.min_travel:
+            continue
+        if speed[t0 : min(hi, t0 + fade + 1)].min() < config.min_speed:
             continue
         t = (np.arange(lo, hi) - t0) * scene.dt
         w = a * (1.0 - _smoothstep(t / config.recover_seconds))  # offset per frame: a up to t0, then fading
@@ -112,20 +128,27 @@ def recovery_views(scene: Scene, config: RecoveryConfig = RecoveryConfig()) -> l
         # the logged one turned by atan(w' / speed), w' the offset's time derivative (0 up to t0).
         u = np.clip(t / config.recover_seconds, 0.0, 1.0)
         w_dot = -a * 6.0 * u * (1.0 - u) / config.recover_seconds
-        speed = np.linalg.norm(np.gradient(xy, scene.dt, axis=0), axis=1)
-        new_yaw = yaw + np.where(speed > 0.5, np.arctan2(w_dot, np.maximum(speed, 1e-6)), 0.0)
+        v = speed[lo:hi]
+        new_yaw = yaw + np.where(v > 0.5, np.arctan2(w_dot, np.maximum(v, 1e-6)), 0.0)
         if _touches_agent(scene, new_xy, new_yaw, np.arange(lo, hi)):
             continue
-        out.append(_window(scene, k, lo, hi, t0, a, new_xy, new_yaw))
+        out.append(_window(scene, k, lo, hi, t0, a, new_xy, new_yaw, sample_frames=(t0 - lo, min(hi - 1, t0 + fade) - lo)))
     return out
 
 
-def _window(scene: Scene, k: int, lo: int, hi: int, t0: int, offset: float, xy: np.ndarray, yaw: np.ndarray) -> Scene:
+def _window(
+    scene: Scene, k: int, lo: int, hi: int, t0: int, offset: float, xy: np.ndarray, yaw: np.ndarray, sample_frames: tuple[int, int]
+) -> Scene:
     sl = slice(lo, hi)
     meta = scene.metadata
     extra = dict(meta.extra)
     extra.setdefault("log", str(meta.extra.get("log", meta.scene_id)))
-    extra.update(recovery_of=meta.scene_id, recovery_frame=int(t0), recovery_offset=float(offset))
+    extra.update(
+        recovery_of=meta.scene_id,
+        recovery_frame=int(t0),
+        recovery_offset=float(offset),
+        sample_frames=[int(sample_frames[0]), int(sample_frames[1])],
+    )
     return dataclasses.replace(
         scene,
         timestamps=scene.timestamps[sl].copy(),

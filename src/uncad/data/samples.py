@@ -294,6 +294,13 @@ def build_samples(
     n = scene.num_frames
     report = SkipReport()
     frames = np.arange(cfg.start_offset, n, s)
+    window = scene.metadata.extra.get("sample_frames")
+    if window is not None:  # a derived view that is a sample only at some of its frames (uncad.data.recovery)
+        if not (
+            isinstance(window, (list, tuple)) and len(window) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in window)
+        ):
+            raise DataError(sid, "metadata.extra.sample_frames", "[first, last] frame indices", repr(window))
+        frames = np.arange(window[0], min(n - 1, window[1]) + 1, s)
     geo = _prepare(scene)
     tf = cfg.future_steps
     fut_off = s * np.arange(1, tf + 1)
