@@ -10,7 +10,7 @@ data:
   - recover:real-train
   - recover:views:real-train
   mirror_prob: 0.5
-  num_samples: 15708
+  num_samples: 15556
   config: /work/main/configs/vad_base.yaml
   mirror_copies: true
 seed: 0
