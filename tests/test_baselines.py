@@ -102,9 +102,10 @@ def test_fit_ego_mlp_cli_writes_a_loadable_checkpoint(tmp_path):
 
 
 def test_shipped_mlp_was_fitted_on_the_shipped_configs_mixture():
-    """The ego-status row is only a fair reference when it saw the same examples as the
-    planners' frozen prior: checkpoints/ego_mlp records the training mixture it was fitted on,
-    and it must be the one configs/vad_base.yaml trains the shipped planners on."""
+    """The ego-status row is a fair reference only when it was fitted on the training mixture the
+    planners' frozen prior is fitted on: checkpoints/ego_mlp records its data specs, and they must
+    be the ones configs/vad_base.yaml trains the shipped planners on. (The specs, not the samples:
+    a change to the sample code changes both, and docs/findings.md point 17 measures how much.)"""
     import json
 
     from uncad.config import load_config

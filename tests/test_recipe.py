@@ -563,8 +563,8 @@ def test_plan_bev_sample_reads_the_features_on_its_path_only():
     h, w, d = 30, 15, head.cfg.dim
     extent = ((-30.0, 30.0), (-15.0, 15.0))
     hist = torch.zeros(1, 2, 2)
-    none = torch.zeros(1, 0, d)
-    args = (hist, none, none, torch.zeros(1, 1, d), torch.zeros(1, 1, d))
+    one = torch.zeros(1, 1, d)  # one zero agent and map query (attention over no keys is undefined)
+    args = (hist, one, one, one, one)
 
     def lit(x: float, y: float) -> SceneFeatures:
         """BEV features that are 0 except the cell holding metric point (x, y)."""
@@ -581,7 +581,8 @@ def test_plan_bev_sample_reads_the_features_on_its_path_only():
     assert reads(0.5, 0.0) == [True, True, True]  # the current pose: every path starts there
     assert reads(-20.0, -12.0) == [False, False, False]  # behind and right of every path
     with torch.no_grad():  # and what a path reads reaches the plans
-        assert not torch.allclose(head(*args, bev=lit(9.0, 0.0)).traj, head(*args, bev=lit(-20.0, -12.0)).traj)
+        on, off = head(*args, bev=lit(9.0, 0.0)).traj, head(*args, bev=lit(-20.0, -12.0)).traj
+        assert torch.isfinite(on).all() and torch.isfinite(off).all() and not torch.allclose(on, off)
     with pytest.raises(ContractError, match="bev"):
         head(*args)
 
@@ -627,3 +628,19 @@ def test_plan_map_geometry_measures_the_predicted_lines_beside_each_path():
         PlanHead(PlanHeadConfig(modes=1, map_geometry=True))(
             torch.zeros(1, 2, 2), torch.zeros(1, 0, d), torch.zeros(1, 0, d), torch.zeros(1, 1, d), torch.zeros(1, 1, d)
         )
+
+
+def test_plan_head_switches_reach_a_full_planner_forward():
+    """All three plan-head trial switches on in one tiny planner: it runs end to end, its plans
+    are finite, the GELU reaches the head's MLPs and the loss reaches the new layers."""
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    m = create_model("vad_base_tiny", plan_activation="gelu", plan_bev_sample=True, plan_map_geometry=True)
+    assert m.plan_head.traj.act is F.gelu and m.plan_head.score.act is F.gelu
+    s, _ = build_samples(_scene())
+    inputs, targets = collate(s[3:5])
+    out = m(inputs)
+    assert torch.isfinite(out.plan.traj).all()
+    m.loss(out, targets)["plan_reg"].backward()
+    assert m.plan_head.bev_in[0].weight.grad.abs().sum() > 0 and m.plan_head.geometry_in.layers[0].weight.grad.abs().sum() > 0

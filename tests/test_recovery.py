@@ -79,7 +79,7 @@ def test_windows_into_agents_or_standing_are_skipped_and_ids_are_stable():
     # Long parked trucks 2.2 m either side of the path: any displacement of >= 0.5 m touches one.
     walls = [parked(40.0, y, frames=101, size=(100.0, 2.0)) for y in (2.2, -2.2)]
     assert recovery_views(make_scene(frames=101, agents=walls)) == []
-    assert recovery_views(make_scene(frames=101, speed=0.5)) == []  # 1.5 m in 3 s: below min_travel
+    assert recovery_views(make_scene(frames=101, speed=0.5), RecoveryConfig(min_speed=0.0)) == []  # 1.5 m in 3 s: below min_travel
     a = recovery_views(make_scene(frames=101, scene_id="s1"))
     b = recovery_views(make_scene(frames=101, scene_id="s1"))
     assert [v.metadata.scene_id for v in a] == [f"s1~rec{k}" for k in range(len(a))] and len(a) > 0
@@ -113,9 +113,24 @@ def test_agent_check_uses_each_box_orientation():
     assert EGO_WIDTH / 2 + 1.5 > 2.0 > EGO_WIDTH / 2 + 0.5 and EGO_LENGTH / 2 + 0.5 > 2.0
     assert touches(1.5) and not touches(0.5) and not touches(-1.5)
     assert touches(0.5, yaw=np.pi / 2)
-    assert not _touches_agent(
-        make_scene(frames=101, agents=[dict(truck, valid=np.zeros(101, bool))]), np.array([[20.0, 1.5]]), np.zeros(1), np.array([0])
-    )
+    # the same truck marked invalid at that frame (its box is still where it was) touches nothing
+    gone = dataclasses.replace(scene, agent_valid=np.zeros_like(scene.agent_valid))
+    assert not _touches_agent(gone, *_pose(scene, c, s, 1.5))
+    # A 2 x 2 m box turned 45 deg off the ego's front-left corner: both of the ego's axes see the
+    # two boxes overlap, but the box's own diagonal axis separates them (1.8 / sqrt 2 = 1.27 m > 1 m).
+    corner = np.array([EGO_LENGTH / 2 + 0.9, EGO_WIDTH / 2 + 0.9])
+    for gap, hit in ((0.0, False), (-0.6, True)):  # pulled 0.6 m closer on both axes, the corner is inside
+        diamond = parked(*(corner + gap), frames=101, size=(2.0, 2.0), yaw=np.full(101, np.pi / 4))
+        d_scene = make_scene(frames=101, agents=[diamond])
+        assert _touches_agent(d_scene, np.array([[-EGO_CENTER_OFFSET, 0.0]]), np.zeros(1), np.array([0])) is hit
+
+
+def _pose(scene, c, s, lat):
+    """Arguments of _touches_agent for an ego 20 m along the rotated road of the truck test, ``lat`` to its left."""
+    from uncad.geometry import EGO_CENTER_OFFSET
+
+    along = 20.0 - EGO_CENTER_OFFSET
+    return np.array([[30.0 + c * along - s * lat, -5.0 + s * along + c * lat]]), np.array([0.6]), np.array([0])
 
 
 def test_spec_and_config_errors():

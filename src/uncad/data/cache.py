@@ -80,7 +80,8 @@ def _data_fingerprint(spec: str) -> list:
     """
     for prefix in _DERIVED_PREFIXES:
         if spec.startswith(prefix):
-            return _data_fingerprint(spec[len(prefix) :])
+            inner = spec[len(prefix) :]
+            return _data_fingerprint(inner) if inner else []  # "views:" alone is refused by load_scenes
     if spec in REAL_SPECS:
         root = data_dir()
     elif Path(spec).exists():

@@ -18,8 +18,8 @@ Each window is its own scene (``"<scene_id>~rec<k>"``, ``metadata.extra`` record
 ``recovery_of``, ``recovery_frame``, ``recovery_offset`` and ``sample_frames``). It starts
 ``lead_seconds`` before the displaced frame (at least the history), so a raster memory of up to
 that long sees the displaced past too, and it runs on to the end of the fade plus the future, so
-the displaced frame and every frame of the fade keep their full future where the log has one.
-Its samples are those frames only (``sample_frames``, honoured by
+the displaced frame and the samples of the fade (every 0.5 s) keep their full future where the
+log has one (for the default 3 s horizon). Its samples are those frames only (``sample_frames``, honoured by
 :func:`uncad.data.samples.build_samples`). Windows are skipped where the ego moves less than
 ``min_travel`` metres over the future (a standing car does not steer back), where the logged ego
 drops below ``min_speed`` during the fade (a stopping car would slide sideways on the spot), or
@@ -130,7 +130,8 @@ def recovery_views(scene: Scene, config: RecoveryConfig = RecoveryConfig()) -> l
         w_dot = -a * 6.0 * u * (1.0 - u) / config.recover_seconds
         v = speed[lo:hi]
         new_yaw = yaw + np.where(v > 0.5, np.arctan2(w_dot, np.maximum(v, 1e-6)), 0.0)
-        if _touches_agent(scene, new_xy, new_yaw, np.arange(lo, hi)):
+        shifted = min(hi, t0 + fade + 1) - lo  # after the fade the ego is back on its logged pose
+        if _touches_agent(scene, new_xy[:shifted], new_yaw[:shifted], np.arange(lo, lo + shifted)):
             continue
         out.append(_window(scene, k, lo, hi, t0, a, new_xy, new_yaw, sample_frames=(t0 - lo, min(hi - 1, t0 + fade) - lo)))
     return out

@@ -295,7 +295,7 @@ def build_samples(
     report = SkipReport()
     frames = np.arange(cfg.start_offset, n, s)
     window = scene.metadata.extra.get("sample_frames")
-    if window is not None:  # a derived view that is a sample only at some of its frames (uncad.data.recovery)
+    if window is not None:  # a derived view that is a sample only at some of its frames (uncad.data.recovery); start_offset does not apply
         if not (
             isinstance(window, (list, tuple)) and len(window) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in window)
         ):

@@ -67,6 +67,7 @@ def _view(scene: Scene, i: int, t0: int, t1: int) -> Scene:
     keep = np.array([k for k in range(scene.num_agents) if k != i], dtype=np.int64)
     meta = scene.metadata
     extra = dict(meta.extra)
+    extra.pop("sample_frames", None)  # a recovery window's sample frames are about its ego, not this one
     extra.setdefault("log", str(meta.extra.get("log", meta.scene_id)))
     extra.update(view_of=str(scene.agent_ids[i]), base_scene=meta.scene_id, frame_offset=t0)
     return dataclasses.replace(
