@@ -338,6 +338,7 @@ def test_derived_specs_follow_the_files_of_the_spec_they_derive_from(tmp_path):
     root = str(log.parent)
     assert _data_fingerprint(f"views:{root}") == _data_fingerprint(f"recover:views:{root}") == _data_fingerprint(root) != []
     assert _data_fingerprint("recover:views:real-train") == _data_fingerprint("real-train") != []
+    assert _data_fingerprint("views:") == [] and _data_fingerprint("recover:") == []  # not the working directory
     keys = {spec: cache_key(spec, SampleConfig(), PerceptionConfig(), 0) for spec in (f"views:{root}", f"recover:views:{root}")}
     log.write_text('{"edited": true}')
     assert all(cache_key(spec, SampleConfig(), PerceptionConfig(), 0) != k for spec, k in keys.items())

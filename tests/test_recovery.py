@@ -162,3 +162,20 @@ def test_a_bad_sample_window_is_one_line_naming_the_field():
     )
     with pytest.raises(DataError, match="sample_frames"):
         build_samples(bad, SampleConfig(), IDEAL)
+
+
+def test_a_vehicle_view_of_a_recovery_window_samples_its_own_frames():
+    """sample_frames name frames of the displaced ego's window; a vehicle view of that window
+    (views:recover:SPEC) starts at another frame, so it must not inherit them."""
+    from uncad.data.views import vehicle_views
+
+    window = recovery_views(
+        make_scene(
+            frames=121,
+            speed=6.0,
+            agents=[dict(xy=np.stack([np.arange(121) * 0.6 + 10.0, np.full(121, 3.5)], -1), valid=np.ones(121, bool))],
+        )
+    )[0]
+    assert "sample_frames" in window.metadata.extra
+    views = vehicle_views(window)
+    assert views and all("sample_frames" not in v.metadata.extra for v in views)

@@ -34,7 +34,7 @@ from ..selection import SelectionConfig, own_rule, resolve_selection
 from .camera import CameraEncoderConfig
 from .ego_status import HOLD_RADIUS
 from .encoders import RasterBEVEncoder, RasterEncoderConfig
-from .layers import Extent
+from .layers import ACTIVATIONS, Extent
 from .losses import LossConfig, dense_agent_loss, detection_loss, motion_loss, plan_loss
 from .map_head import MapDecoder, MapHeadConfig
 from .map_loss import MapLossConfig, map_loss
@@ -235,8 +235,8 @@ class PlannerConfig:
             )
         if self.map_query_init == "reader" and self.encoder != "raster":
             raise ConfigError(f"PlannerConfig.map_query_init: 'reader' reads the raster; expected encoder='raster', got {self.encoder!r}")
-        if self.plan_activation not in ("relu", "gelu"):
-            raise ConfigError(f"PlannerConfig.plan_activation: expected 'relu' or 'gelu', got {self.plan_activation!r}")
+        if self.plan_activation not in ACTIVATIONS:
+            raise ConfigError(f"PlannerConfig.plan_activation: expected one of {tuple(ACTIVATIONS)}, got {self.plan_activation!r}")
         if self.map_head_mode not in (None, "global", "sampling"):
             raise ConfigError(f"PlannerConfig.map_head_mode: expected None, 'global' or 'sampling', got {self.map_head_mode!r}")
         if self.encoder_stages not in (1, 2, 3, 4):

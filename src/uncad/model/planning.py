@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from ..errors import ConfigError, ContractError
 from ..predictions import PlanCandidates
-from ..scene import FUTURE_STEPS, HISTORY_STEPS, ROI_X, ROI_Y, Command
+from ..scene import FUTURE_STEPS, HISTORY_STEPS, ROI_X, ROI_Y, Command, MapClass
 from .anchors import default_anchors, fit_anchors
 from .ego_status import MAX_HOLD_RADIUS, EgoMLP, hold_still, train_ego_mlp
 from .layers import ACTIVATIONS, MLP, Attention, Extent, FeedForward, metric_encoding
@@ -229,18 +229,24 @@ class PlanHead(nn.Module):
             logits = logits + self.logit_prior
         return PlanCandidates(traj=traj, logits=logits)
 
-    def path_points(self, ego_history: Tensor) -> Tensor:
-        """Where each mode's path is sampled: ``[B, 3, N, T + 1, L, 2]`` metres, the current pose and
-        the T waypoints of ``origin + anchor``, each moved ``bev_sample_lateral`` metres along the
-        path's left normal (the heading of the step into a point; x ahead where the path stands)."""
+    def path_frame(self, ego_history: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Each mode's path before the residual and its local frame, ``[B, 3, N, T + 1, 2]`` each:
+        the current pose and the T waypoints of ``origin + anchor``, the unit heading of the step
+        into each point (the first point takes the first step's; x ahead where the path stands),
+        and its left normal."""
         path = self.anchors[None] + self.origin(ego_history)[:, :, None]  # [B, 3, N, T, 2]
         path = torch.cat([path.new_zeros(*path.shape[:3], 1, 2), path], 3)  # the current pose first
         step = torch.diff(path, dim=3)
-        step = torch.cat([step[:, :, :, :1], step], 3)  # the first point takes the first step's heading
+        step = torch.cat([step[:, :, :, :1], step], 3)
         length = torch.linalg.vector_norm(step, dim=-1, keepdim=True)
         ahead = torch.tensor([1.0, 0.0], device=path.device, dtype=path.dtype)
         u = torch.where(length > 0.05, step / length.clamp_min(1e-6), ahead)
-        normal = torch.stack([-u[..., 1], u[..., 0]], -1)
+        return path, u, torch.stack([-u[..., 1], u[..., 0]], -1)
+
+    def path_points(self, ego_history: Tensor) -> Tensor:
+        """Where each mode's path is sampled: ``[B, 3, N, T + 1, L, 2]`` metres, the points of
+        :meth:`path_frame` each moved ``bev_sample_lateral`` metres along the path's left normal."""
+        path, _, normal = self.path_frame(ego_history)
         return path[..., None, :] + self.bev_lateral[:, None] * normal[..., None, :]
 
     def path_features(self, bev, ego_history: Tensor) -> Tensor:
@@ -255,13 +261,7 @@ class PlanHead(nn.Module):
         """``[B, 3, N, T + 1, 4]`` metres: from the current pose and each waypoint of every mode's
         path, the lateral distance to the nearest predicted divider on the left, on the right, and
         the same for boundaries (``map_geometry``); ``MAP_GEOMETRY_CAP`` where there is none."""
-        path = self.anchors[None] + self.origin(ego_history)[:, :, None]  # [B, 3, N, T, 2]
-        path = torch.cat([path.new_zeros(*path.shape[:3], 1, 2), path], 3)
-        step = torch.diff(path, dim=3)
-        step = torch.cat([step[:, :, :, :1], step], 3)
-        length = torch.linalg.vector_norm(step, dim=-1, keepdim=True)
-        u = torch.where(length > 0.05, step / length.clamp_min(1e-6), torch.tensor([1.0, 0.0], device=path.device, dtype=path.dtype))
-        nrm = torch.stack([-u[..., 1], u[..., 0]], -1)
+        path, u, nrm = self.path_frame(ego_history)
         pts, score = map_pred.points.detach(), map_pred.logits.detach().sigmoid()  # [B, M, P, 2], [B, M, 3]
         b = pts.shape[0]
         rel = pts.reshape(b, 1, 1, 1, -1, 2) - path[..., None, :]  # [B, 3, N, T+1, M*P, 2]
@@ -269,7 +269,7 @@ class PlanHead(nn.Module):
         across = (rel * nrm[..., None, :]).sum(-1)
         near = along.abs() <= MAP_GEOMETRY_WINDOW
         out = []
-        for cls in (0, 2):  # MapClass.DIVIDER, MapClass.BOUNDARY
+        for cls in (MapClass.DIVIDER, MapClass.BOUNDARY):
             keep = (score[..., cls] >= self.cfg.map_geometry_score)[:, :, None].expand(-1, -1, pts.shape[2]).reshape(b, 1, 1, 1, -1)
             ok = near & keep
             cap = across.new_tensor(MAP_GEOMETRY_CAP)
