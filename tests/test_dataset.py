@@ -131,6 +131,45 @@ def test_loader_batches_and_workers(toy_samples):
         torch.testing.assert_close(x, y, rtol=0, atol=0)
 
 
+# Run in a child process: a stall here must fail this test, not hang the suite.
+_OPENCV_THEN_WORKERS = """
+import time, cv2, numpy as np, sys
+sys.path.insert(0, {tests!r})
+cv2.GaussianBlur(np.random.rand(2000, 2000).astype(np.float32), (31, 31), 0)  # starts OpenCV's pool
+time.sleep(0.5)  # its threads go idle
+from test_samples import make_scene
+from uncad.data.dataset import PlanningDataset, AugmentConfig, make_loader
+from uncad.data.samples import SampleConfig, build_samples
+from uncad.sim.perception import PerceptionConfig
+samples = build_samples(make_scene(speed=8.0), SampleConfig(), PerceptionConfig(), seed=1)[0][:6]
+loader = make_loader(PlanningDataset(samples, AugmentConfig(rotate_max_rad=0.05)), 3, shuffle=False, num_workers=2)
+print(sum(len(t.meta) for _, t in loader))
+"""
+
+
+def test_workers_start_after_opencv_ran_in_the_parent():
+    """Forked loader workers must start after the parent used OpenCV's thread pool (every test
+    process that rendered a raster has). Resizing that pool in a worker (``cv2.setNumThreads``
+    in ``worker_init_fn``, as the loader once did) waited forever at 0 % CPU."""
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = _OPENCV_THEN_WORKERS.format(tests=str(Path(__file__).parent))
+    child = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        out, err = child.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        os.killpg(child.pid, signal.SIGKILL)  # the child and its stuck workers
+        child.communicate()
+        pytest.fail("two loader workers did not deliver 6 samples within 240 s after OpenCV ran in the parent (a stall)")
+    assert child.returncode == 0, err[-2000:]
+    assert out.split()[-1] == "6"
+
+
 def test_distributed_loader_shards(toy_samples, tmp_path):
     import torch.distributed as dist
 

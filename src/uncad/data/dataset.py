@@ -166,15 +166,19 @@ class PlanningDataset(Dataset):
 
 
 def worker_init_fn(worker_id: int) -> None:
-    """Seed NumPy's and Python's global generators from the worker's torch seed; one OpenCV thread.
+    """Seed NumPy's and Python's global generators from the worker's torch seed.
 
     Without it every worker would start from the same global NumPy state. (The dataset's own
     augmentation does not use global state; this protects any code that does.)
+
+    No ``cv2.setNumThreads`` here: a forked worker inherits the parent's OpenCV thread pool
+    without its threads, and resizing that pool waits forever in ``pthread_cond_destroy`` for
+    the parent's idle pool threads: a stall at 0 % CPU once the parent has run any parallel
+    OpenCV call (tests/test_dataset.py, ``test_workers_start_after_opencv_ran_in_the_parent``).
     """
     seed = torch.initial_seed() % 2**32
     np.random.seed(seed)
     random.seed(seed)
-    cv2.setNumThreads(1)  # one thread per worker: the workers already use the cores
 
 
 def make_loader(
