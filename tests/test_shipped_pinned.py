@@ -7,11 +7,13 @@ candidate index and whether selection changed the plan, per sample; sums of the 
 map points and detection boxes; and the stp3 Avg DE / CR, detection and motion summaries of
 ``uncad eval``'s report. Indices must match exactly; floats to 1e-5 relative (one CPU build of
 torch reproduces them bit for bit; another may differ in the last bits, a behaviour change moves
-them by far more). The file records the torch version that wrote it. Under another version the
-motion summary is compared to 5e-3 relative: the raster velocity match
+them by far more). The motion summary is compared to 5e-3 relative: the raster velocity match
 (:mod:`uncad.model.raster_velocity`) picks the best of a grid of shifts, and two shifts whose
-scores differ in the last bits can swap (torch 2.16 against the recording: one agent, 0.1 %
-of the FDE); a behaviour change of the motion moves it by 1 % and more.
+scores differ in the last bits can swap. That happens under another torch version (torch 2.16
+against the recording: one agent, 0.1 % of the FDE) and on another CPU with the same torch build
+(an AMD EPYC machine against the recording's: sparsedrive_uncad 2.2058 against 2.2037 m, 0.09 %).
+A behaviour change of the motion moves it by 1 % and more. The file records the torch version
+that wrote it.
 
 The recorded values are in ``tests/data/shipped_pinned.json``. When the shipped checkpoints are
 retrained, or a change of behaviour is intended, rewrite them with
@@ -35,7 +37,7 @@ DATA = Path(__file__).parent / "data" / "shipped_pinned.json"
 MODELS = ("vad_base", "vad_mue", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad")
 LIMIT = 24
 REL = 1e-5
-REL_MOTION_OTHER_TORCH = 5e-3
+REL_MOTION = 5e-3  # near-tie shifts of the raster velocity match (module docstring)
 
 
 def fingerprint(name: str, samples) -> dict:
@@ -85,10 +87,9 @@ def _close(a, b, where: str, rel: float = REL) -> None:
 def test_shipped_checkpoint_outputs_are_pinned(name):
     pinned = json.loads(DATA.read_text())
     got = fingerprint(name, _samples())
-    same_build = pinned.get("_torch") == torch.__version__
     motion = got.pop("motion_top1_fde"), pinned[name]["motion_top1_fde"]
     _close({k: v for k, v in pinned[name].items() if k != "motion_top1_fde"}, got, name)
-    _close(motion[1], motion[0], f"{name}.motion_top1_fde", REL if same_build else REL_MOTION_OTHER_TORCH)
+    _close(motion[1], motion[0], f"{name}.motion_top1_fde", REL_MOTION)
 
 
 if __name__ == "__main__":
