@@ -6,6 +6,8 @@ element has one dominant class, about a third are boundaries and most of those a
 and "worst" (all 50 elements are confident boundaries).
 Baselines: the same function called one frame at a time (B = 1, as the authors' code runs) and
 the plain-Python per-frame oracle of ``tests/test_select.py`` (on a few frames: it is slow).
+Beside them, the batched call with lane keeping on (``lane_keep=1.0``: every candidate moved
+into its predicted lane first), as a ratio to the batched call without it.
 
 Run: ``python benchmarks/bench_select.py`` (prints ms per frame and the speed-up ratios).
 """
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -84,6 +87,8 @@ def main() -> None:
                 )
 
         single, single_cpu = (x / B for x in timed(per_frame, max(1, args.repeat // 4)))
+        keep_cfg = replace(cfg, lane_keep=1.0)
+        _, keep_cpu = (x / B for x in timed(lambda: select_trajectory(traj, logits, mp, ag, keep_cfg), args.repeat))
         F = args.oracle_frames
         d = lambda x: x.double().numpy()  # noqa: E731
         ones = torch.ones(mp.points.shape[1], dtype=torch.bool).numpy()
@@ -112,6 +117,7 @@ def main() -> None:
             f"per-frame calls (B=1) {single * 1e3:6.3f} wall ({single / batched:4.1f}x), "
             f"{single_cpu * 1e3:6.3f} CPU ({single_cpu / batched_cpu:4.1f}x) | "
             f"Python loop oracle {loop_cpu * 1e3:7.1f} CPU ({loop_cpu / batched_cpu:5.0f}x) | "
+            f"with lane_keep {keep_cpu * 1e3:6.3f} CPU ({keep_cpu / batched_cpu:4.2f}x) | "
             f"target <= 1 ms/frame (CPU): {'met' if batched_cpu <= 1e-3 else 'NOT met'}"
         )
 

@@ -200,7 +200,9 @@ def oracle_selection(
                 return {**out, "applicable": False, "reason": reason}
         top = logits.argmax(-1)
         rows = torch.arange(len(top), device=top.device)
-        picked = {"planner": planner.select(result, inputs.command).index, "top": top}
+        own = planner.select(result, inputs.command)
+        picked = {"planner": own.index, "top": top}
+        chosen = {"planner": own.traj, "top": cand[rows, top]}  # a selection may move its pick (lane_keep)
         targets = targets.to(device)
         gt_map, gt_map_mask = oracle_map(targets, scale_m)
         gt_agents, gt_agent_mask = oracle_agents(targets)
@@ -218,9 +220,9 @@ def oracle_selection(
                 map_mask=gt_map_mask if map_src == "oracle" else None,
                 agent_mask=gt_agent_mask if agent_src == "oracle" else None,
             )
-            picked[name] = sel.index
+            picked[name], chosen[name] = sel.index, sel.traj
         for name, idx in picked.items():
-            traj[name].append(cand[rows, idx].float().cpu().numpy())
+            traj[name].append(chosen[name].float().cpu().numpy())
             changed[name].append((idx != top).cpu().numpy())
             moved[name].append((idx != picked["planner"]).cpu().numpy())
         commands.append(inputs.command.cpu().numpy())

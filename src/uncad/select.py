@@ -41,6 +41,10 @@ given up: a candidate is no longer rewarded for moving out of the way of an agen
 drive into the standing ego (a car closing from behind); such predictions are mostly false
 detections (docs/findings.md, point 4), and the collision would not be the ego's doing.
 
+Lane keeping (``lane_keep``, off in the reference settings): before the three terms, every
+candidate is moved towards the centre of the lane the predicted dividers and boundaries give
+(:mod:`uncad.lane_keep`); the terms then score the moved candidates.
+
 Everything is batched over samples and candidates; nothing assumes ``B == 1`` and no input
 tensor is modified. All positions are metres in the ego frame (x forward, y left).
 """
@@ -54,6 +58,7 @@ from typing import Optional
 import torch
 
 from .errors import ConfigError, ContractError
+from .lane_keep import lane_keep
 from .predictions import AgentPrediction, MapPrediction, PlanCandidates
 from .scene import MapClass
 
@@ -107,16 +112,28 @@ class UCASConfig:
     # at least one kept agent ("if_agents"); SparseDrive never does ("never").
     clear_all_flagged: str = "if_agents"
     penalty: float = -999.0
+    # Lane keeping (uncad.lane_keep, docs/ucas.md "Lane keeping"; not in the authors' code, off
+    # in the presets): before any check, every candidate's waypoints move towards the centre of
+    # the lane the predicted dividers and boundaries give, by at most ``lane_keep`` metres (0 =
+    # off), the move growing to full over ``lane_keep_ramp`` seconds. ``lane_keep_max_b``: with a
+    # MUE head, map points whose Laplace scale b exceeds it (metres) are no lane side; None = all.
+    lane_keep: float = 0.0
+    lane_keep_ramp: float = 3.0
+    lane_keep_max_b: Optional[float] = None
 
     def __post_init__(self) -> None:
         if self.clear_all_flagged not in _CLEAR_RULES:
             raise ConfigError(f"UCASConfig.clear_all_flagged: expected one of {_CLEAR_RULES}, got {self.clear_all_flagged!r}")
-        for name in ("nll_threshold", "boundary_distance", "ego_length", "ego_width", "ego_scale", "static_displacement"):
+        for name in ("nll_threshold", "boundary_distance", "ego_length", "ego_width", "ego_scale", "static_displacement", "lane_keep"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"UCASConfig.{name}: expected a finite number >= 0, got {v!r}")
         if not isinstance(self.added_contact_only, bool):
             raise ConfigError(f"UCASConfig.added_contact_only: expected True or False, got {self.added_contact_only!r}")
+        for name in ("lane_keep_ramp",) + (() if self.lane_keep_max_b is None else ("lane_keep_max_b",)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"UCASConfig.{name}: expected a finite number > 0, got {v!r}")
         if not self.penalty < 0:
             raise ConfigError(f"UCASConfig.penalty: expected a negative number, got {self.penalty!r}")
 
@@ -155,7 +172,8 @@ class Selection:
     """Result of :func:`select_trajectory`. B samples, N candidates, T steps.
 
     index            [B] long     selected candidate
-    traj             [B, T, 2]    selected trajectory (metres, ego frame)
+    traj             [B, T, 2]    selected trajectory (metres, ego frame; moved into its lane
+                                  when ``lane_keep`` is on)
     unc_flag         [B, N] bool  uncertain-area flag as counted (after the clear-all rule)
     unc_flag_raw     [B, N] bool  flag before the clear-all rule
     unc_cleared      [B] bool     the clear-all rule fired
@@ -431,8 +449,10 @@ def select_trajectory(
     map_mask   [B, M] bool, False for padded map elements
     agent_mask [B, A] bool, False for padded agents
 
-    Among the candidates with the smallest count the highest logit wins; equal logits go to the
-    lowest index. Returns a :class:`Selection` with every per-candidate term.
+    With ``config.lane_keep > 0`` the candidates are first moved into their predicted lane
+    (:func:`uncad.lane_keep.lane_keep`) and every check scores the moved ones. Among the
+    candidates with the smallest count the highest logit wins; equal logits go to the lowest
+    index. Returns a :class:`Selection` with every per-candidate term.
     """
     _check("traj", traj, (None, None, None, 2))
     B, N, T, _ = traj.shape
@@ -442,6 +462,21 @@ def select_trajectory(
     _finite("traj", traj)
     _finite("logits", logits)
     dev, dt = traj.device, traj.dtype
+    if config.lane_keep > 0:
+        if map_pred is None:
+            raise ContractError("select_trajectory.map_pred: expected a MapPrediction for lane_keep > 0, got None")
+        _check("map_pred.points", map_pred.points, (B, None, None, 2))
+        _check("map_pred.logits", map_pred.logits, tuple(map_pred.points.shape[:2]) + (3,))
+        if map_mask is not None:
+            _check("map_mask", map_mask, tuple(map_pred.points.shape[:2]))
+        if config.lane_keep_max_b is not None:
+            if map_pred.scale is None:
+                raise ContractError(
+                    "select_trajectory.map_pred.scale: expected Laplace scales for lane_keep_max_b, got None (a head without MUE)"
+                )
+            _check("map_pred.scale", map_pred.scale, tuple(map_pred.points.shape))
+        _finite("map_pred.points", map_pred.points)
+        traj = lane_keep(traj, map_pred, config.lane_keep, config.lane_keep_ramp, map_mask, config.lane_keep_max_b)
 
     unc_raw = torch.zeros((B, N), dtype=torch.bool, device=dev)
     min_nll = torch.full((B, N), math.inf, dtype=dt, device=dev)
