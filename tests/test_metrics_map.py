@@ -117,6 +117,11 @@ def test_calibration_ignores_low_scores_and_far_matches(tmp_path):
     far = match_points(pred[:, 1:], scale[:, 1:], np.array([[[0.9, 0, 0]]]), gt, [np.array([0])], CalibrationConfig(max_match_distance=1.0))
     assert len(far.err) == 0
     assert plot_reliability(calibration(m), tmp_path / "rel.png").stat().st_size > 1000
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nothing matched: an empty plot, without matplotlib's empty-legend warning
+        assert plot_reliability(calibration(far), tmp_path / "empty.png").stat().st_size > 1000
     with pytest.raises(ContractError, match="positive Laplace scales"):
         match_points(pred, -scale, scores, gt, [np.array([0])])
 

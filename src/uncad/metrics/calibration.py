@@ -192,10 +192,12 @@ def plot_reliability(result: CalibrationResult, path: str | Path) -> Path:
         top = max(max(mb), max(me)) * 1.1
         ax.plot([0, top], [0, top], "k--", lw=1, label="calibrated (E|e| = b)")
         ax.plot(mb, me, "o-", label="uncad map head")
+        ax.legend(loc="upper left", fontsize=8)
+    else:  # no matched point: an empty plot that says so, not an empty legend
+        ax.text(0.5, 0.5, "no matched map points", ha="center", va="center", transform=ax.transAxes)
     ax.set_xlabel("predicted Laplace scale b (m)")
     ax.set_ylabel("mean |error| (m)")
     ax.set_title("Map uncertainty reliability")
-    ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
