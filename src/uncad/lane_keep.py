@@ -55,14 +55,19 @@ def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
+def _steps(traj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The step into each waypoint ``[B, N, T, 2]`` (from the origin for the first) and its length."""
+    full = torch.cat([torch.zeros_like(traj[..., :1, :]), traj], -2)
+    step = full[..., 1:, :] - full[..., :-1, :]
+    return step, torch.linalg.vector_norm(step, dim=-1)
+
+
 def path_normals(traj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Unit tangent and left normal ``[B, N, T, 2]`` of each waypoint: the direction of the step
     into it (from the origin for the first). A step shorter than 5 cm takes the direction of the
     last longer step before it (a path that turns, then stops, keeps its last heading), or +x
     (the ego's heading) when there is none."""
-    full = torch.cat([torch.zeros_like(traj[..., :1, :]), traj], -2)
-    step = full[..., 1:, :] - full[..., :-1, :]
-    length = torch.linalg.vector_norm(step, dim=-1)
+    step, length = _steps(traj)
     valid = length > 0.05
     idx = torch.arange(step.shape[-2], device=traj.device).expand(valid.shape)
     last = torch.where(valid, idx, torch.full_like(idx, -1)).cummax(-1).values  # last valid step up to each
@@ -128,7 +133,7 @@ def lane_offset(left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
     width = left - right
     lane = has_l & has_r & (width >= MIN_WIDTH) & (width <= MAX_WIDTH)
     zero = torch.zeros_like(left)
-    offset = torch.where(lane, (torch.where(has_l, left, zero) + torch.where(has_r, right, zero)) / 2, zero)
+    offset = torch.where(lane, (left + right) / 2, zero)  # (inf - inf only where not a lane, not taken)
     offset = torch.where(has_l & ~has_r & (left < HALF_LANE), left - HALF_LANE, offset)
     return torch.where(has_r & ~has_l & (right > -HALF_LANE), right + HALF_LANE, offset)
 
@@ -156,8 +161,7 @@ def lane_keep(
     shift = shift * (t / ramp).clamp(max=1.0)
     # a car moves sideways only as it drives: at most LATERAL_PER_METRE of the path driven so
     # far (a standing candidate stays where it stands)
-    full = torch.cat([torch.zeros_like(traj[..., :1, :]), traj], -2)
-    driven = torch.linalg.vector_norm(full[..., 1:, :] - full[..., :-1, :], dim=-1).cumsum(-1)
+    driven = _steps(traj)[1].cumsum(-1)
     shift = torch.maximum(torch.minimum(shift, LATERAL_PER_METRE * driven), -LATERAL_PER_METRE * driven)
     return traj + shift[..., None] * normal
 

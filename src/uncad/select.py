@@ -287,6 +287,16 @@ def _segments_cross(a0: torch.Tensor, a1: torch.Tensor, b0: torch.Tensor, b1: to
     return ok & (t1 >= 0) & (t1 <= 1) & (t2 >= 0) & (t2 <= 1)
 
 
+def _check_map(map_pred: MapPrediction, map_mask: Optional[torch.Tensor], B: int) -> None:
+    """The map inputs every map-side step reads: points ``[B, M, P, 2]`` (finite), logits
+    ``[B, M, 3]`` and the mask ``[B, M]``."""
+    _check("map_pred.points", map_pred.points, (B, None, None, 2))
+    _check("map_pred.logits", map_pred.logits, tuple(map_pred.points.shape[:2]) + (3,))
+    if map_mask is not None:
+        _check("map_mask", map_mask, tuple(map_pred.points.shape[:2]))
+    _finite("map_pred.points", map_pred.points)
+
+
 def _boundary_keep(map_pred: MapPrediction, map_mask: Optional[torch.Tensor], config: UCASConfig) -> torch.Tensor:
     """Which map elements are confident boundaries ``[B, M]`` bool."""
     logit = map_pred.logits[..., int(MapClass.BOUNDARY)]
@@ -465,17 +475,13 @@ def select_trajectory(
     if config.lane_keep > 0:
         if map_pred is None:
             raise ContractError("select_trajectory.map_pred: expected a MapPrediction for lane_keep > 0, got None")
-        _check("map_pred.points", map_pred.points, (B, None, None, 2))
-        _check("map_pred.logits", map_pred.logits, tuple(map_pred.points.shape[:2]) + (3,))
-        if map_mask is not None:
-            _check("map_mask", map_mask, tuple(map_pred.points.shape[:2]))
+        _check_map(map_pred, map_mask, B)
         if config.lane_keep_max_b is not None:
             if map_pred.scale is None:
                 raise ContractError(
                     "select_trajectory.map_pred.scale: expected Laplace scales for lane_keep_max_b, got None (a head without MUE)"
                 )
             _check("map_pred.scale", map_pred.scale, tuple(map_pred.points.shape))
-        _finite("map_pred.points", map_pred.points)
         traj = lane_keep(traj, map_pred, config.lane_keep, config.lane_keep_ramp, map_mask, config.lane_keep_max_b)
 
     unc_raw = torch.zeros((B, N), dtype=torch.bool, device=dev)
@@ -488,12 +494,9 @@ def select_trajectory(
             raise ContractError(
                 "select_trajectory.map_pred: expected a MapPrediction when use_uncertainty or use_boundary is set, got None"
             )
-        _check("map_pred.points", map_pred.points, (B, None, None, 2))
-        if map_mask is not None:
-            _check("map_mask", map_mask, tuple(map_pred.points.shape[:2]))
+        _check_map(map_pred, map_mask, B)
         M, P = map_pred.points.shape[1:3]
         if M > 0 and P > 0:
-            _finite("map_pred.points", map_pred.points)
             keep = _boundary_keep(map_pred, map_mask, config)
             scale = None
             if config.use_uncertainty:
