@@ -424,6 +424,69 @@ def test_centre_suppression_keeps_neighbours_that_point_at_two_agents():
     assert bool(cell[0, 0, 0, 0]) and bool(both[0, 0, 0, 0])
 
 
+def test_class_suppression_uses_the_stronger_cells_class_radius():
+    """Per-class radii (vehicle 1.5 m, cone 0.5 m): two cones 1 m apart in neighbouring cells
+    both propose; two cells on one car 1 m apart do not; a cone beside a car both propose, and
+    a weaker car cell 2.5 m beside a stronger car cell proposes too (a parked row)."""
+    from uncad.model.motion import proposal_peaks
+
+    score = _two_peak_heatmap()
+    centre = torch.zeros(1, 25, 2)
+    weak = 2 * 5 + 3  # the weaker cell (2, 3); the stronger is (2, 2)
+    centre[0, weak] = torch.tensor([0.0, 1.0])
+
+    def peaks(cls_strong: int, cls_weak: int) -> tuple[bool, bool]:
+        radius = torch.full((1, 1, 5, 5), 0.5)
+        radii = {0: 1.5, 3: 0.5}
+        radius[0, 0, 2, 2], radius[0, 0, 2, 3] = radii[cls_strong], radii[cls_weak]
+        p = proposal_peaks(score, centre, "class", radius)
+        return bool(p[0, 0, 2, 2]), bool(p[0, 0, 2, 3])
+
+    assert peaks(3, 3) == (True, True)  # cones 1 m apart: two proposals
+    assert peaks(0, 0) == (True, False)  # one car seen by two cells: one
+    assert peaks(3, 0) == (True, True)  # a car 1 m beside a stronger cone: the cone's radius decides
+    assert peaks(0, 3) == (True, False)  # a cone within a stronger car's 1.5 m: suppressed
+    centre[0, weak] = torch.tensor([0.0, 2.5])
+    assert peaks(0, 0) == (True, True)  # two cars parked side by side: two
+    with pytest.raises(ContractError, match="nms='class' needs radius"):
+        proposal_peaks(score, centre, "class", 1.0)
+
+
+def test_class_suppression_proposes_a_row_of_cones_the_cell_maximum_does_not():
+    """The decoder's dense proposals on a BEV map whose heatmap shows a row of five cones, one per
+    2 m cell, and a car two cells beside them: the 3x3 maximum proposes one cone (each cone's
+    cell has a stronger neighbour) and the car; the per-class rule proposes all five and the car."""
+    from uncad.model.encoders import SceneFeatures
+    from uncad.model.motion import AgentDecoder, AgentHeadConfig
+
+    roi = ((-30.0, 30.0), (-15.0, 15.0))
+    h, w, d = 30, 15, 16
+    cones, car = [(r, 7) for r in range(10, 15)], (12, 10)
+    bev = torch.zeros(1, d, h, w)
+    for k, (r, c) in enumerate(cones):
+        bev[0, 0, r, c] = 3.0 - 0.1 * k
+    bev[0, 1, car[0], car[1]] = 3.0
+    found = {}
+    for nms in ("cell", "class"):
+        cfg = AgentHeadConfig(dim=d, heads=2, ffn=32, layers=1, num_queries=8, query_init="dense", roi=roi, proposal_nms=nms)
+        dec = AgentDecoder(cfg)
+        with torch.no_grad():
+            dec.dense_cls.weight.zero_()
+            dec.dense_cls.bias.fill_(-6.0)
+            dec.dense_cls.weight[int(AgentClass.OTHER), 0] = 1.0
+            dec.dense_cls.weight[int(AgentClass.VEHICLE), 1] = 1.0
+            dec.dense_reg.weight.zero_()  # every cell regresses its own centre
+        tokens = bev.flatten(2).transpose(1, 2)
+        _, ref_logit, _, _ = dec._dense_init(SceneFeatures(tokens=tokens, pos=torch.zeros_like(tokens), bev=bev, bev_extent=roi))
+        from uncad.model.layers import denormalise_xy
+
+        xy = denormalise_xy(ref_logit.sigmoid(), roi)[0]  # [A, 2] proposed centres, metres
+        centres = SceneFeatures(tokens=tokens, pos=tokens, bev=bev, bev_extent=roi).cell_centers()
+        found[nms] = [float((xy - centres[r, c]).norm(dim=-1).min()) < 0.1 for r, c in cones + [car]]
+    assert sum(found["cell"][:5]) == 1 and found["cell"][5]
+    assert all(found["class"])
+
+
 def test_dense_box_radius_regresses_the_cells_near_an_agent():
     """With boxes right only at the GT peak cells, the box loss is 0 for the peak-only rule and
     positive once the neighbouring cells (within the radius) must regress the agent too."""
@@ -454,6 +517,10 @@ def test_bad_proposal_settings_name_the_key():
         create_model("vad_base_tiny", agent_query_init="dense", agent_proposal_nms="soft")
     with pytest.raises(ConfigError, match="AgentHeadConfig.proposal_radius"):
         create_model("vad_base_tiny", agent_proposal_radius=0.0)
+    with pytest.raises(ConfigError, match="AgentHeadConfig.proposal_radii"):
+        create_model("vad_base_tiny", agent_proposal_radii=[1.5, 0.5, 1.5])
+    with pytest.raises(ConfigError, match="AgentHeadConfig.proposal_radii"):
+        create_model("vad_base_tiny", agent_proposal_radii=[1.5, 0.5, 1.5, -1.0])
     from uncad.model.losses import LossConfig
 
     with pytest.raises(ConfigError, match="LossConfig.dense_box_radius"):

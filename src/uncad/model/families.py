@@ -88,10 +88,11 @@ class PlannerConfig:
                             to the nearest element point (``MapHeadConfig.offset_field``)
     agent_query_init        "learned" agent references or "dense" CenterNet-style proposals
                             (:class:`uncad.model.motion.AgentHeadConfig`)
-    agent_proposal_nms / agent_proposal_radius  how dense proposals are suppressed: "cell" (3x3
-                            heatmap maximum) or "centre" (only by a stronger neighbour whose
-                            regressed centre is within the radius, metres;
-                            ``AgentHeadConfig.proposal_nms``)
+    agent_proposal_nms / agent_proposal_radius / agent_proposal_radii  how dense proposals are
+                            suppressed: "cell" (3x3 heatmap maximum), "centre" (only by a stronger
+                            neighbour whose regressed centre is within the radius, metres) or
+                            "class" (the same with a radius per class of the stronger cell:
+                            vehicle, pedestrian, cyclist, other; ``AgentHeadConfig.proposal_nms``)
     agent_dense_fine        the dense agent proposals come from a map of half the BEV cell size
                             (the final map upsampled and fused with the raster encoder's first
                             stage; ``AgentHeadConfig.dense_fine``): with 2 encoder stages, 1 m
@@ -172,6 +173,7 @@ class PlannerConfig:
     agent_query_init: str = "learned"
     agent_proposal_nms: str = "cell"
     agent_proposal_radius: float = 1.0
+    agent_proposal_radii: tuple = (1.5, 0.5, 1.5, 0.5)
     agent_dense_fine: bool = False
     encoder_stages: int = 3
     plan_prior: str = "none"
@@ -316,6 +318,7 @@ class Planner(nn.Module):
             velocity=c.agent_velocity,
             proposal_nms=c.agent_proposal_nms,
             proposal_radius=c.agent_proposal_radius,
+            proposal_radii=tuple(c.agent_proposal_radii),
             dense_fine=c.agent_dense_fine,
             fine_dim=c.dim // 2,
         )

@@ -30,7 +30,7 @@ from .layers import MLP, Attention, DecoderLayer, Extent, FeedForward, denormali
 
 MODES = ("global", "sampling")
 QUERY_INITS = ("learned", "dense")
-PROPOSAL_NMS = ("cell", "centre")
+PROPOSAL_NMS = ("cell", "centre", "class")
 
 
 @dataclass(frozen=True)
@@ -59,8 +59,12 @@ class AgentHeadConfig:
                    (2-4 m apart on the 2 m grid) only the stronger one is proposed; "centre" =
                    a cell is suppressed only by a stronger 3x3 neighbour whose regressed centre
                    lies within ``proposal_radius`` metres of its own (the two cells point at the
-                   same agent)
+                   same agent); "class" = "centre" with the radius ``proposal_radii`` of the
+                   stronger cell's best class (CenterPoint's per-class suppression radius): a
+                   row of cones or a group of pedestrians, each on its own cell, all propose, and
+                   so do two cars parked side by side, while two cells on one car do not
     proposal_radius  metres, for ``proposal_nms="centre"``
+    proposal_radii   metres per class (vehicle, pedestrian, cyclist, other), for ``"class"``
     dense_fine     the dense head runs at half the BEV cell size (1 m cells with 2 encoder
                    stages): the final BEV map, upsampled, fused with the encoder's first-stage
                    features (``SceneFeatures.fine``, ``fine_dim`` channels) by a 1x1 conv, so the
@@ -94,6 +98,7 @@ class AgentHeadConfig:
     velocity: bool = False
     proposal_nms: str = "cell"
     proposal_radius: float = 1.0
+    proposal_radii: tuple = (1.5, 0.5, 1.5, 0.5)
     dense_fine: bool = False
     fine_dim: int = 32
 
@@ -104,6 +109,12 @@ class AgentHeadConfig:
             raise ConfigError(f"AgentHeadConfig.proposal_nms: expected one of {PROPOSAL_NMS}, got {self.proposal_nms!r}")
         if not self.proposal_radius > 0:
             raise ConfigError(f"AgentHeadConfig.proposal_radius: expected > 0 metres, got {self.proposal_radius}")
+        radii = tuple(self.proposal_radii)
+        if len(radii) != self.num_classes or not all(isinstance(r, (int, float)) and not isinstance(r, bool) and r > 0 for r in radii):
+            raise ConfigError(
+                f"AgentHeadConfig.proposal_radii: expected {self.num_classes} metres > 0 (one per class), got {self.proposal_radii!r}"
+            )
+        object.__setattr__(self, "proposal_radii", tuple(float(r) for r in radii))
         if not self.heatmap_sigma > 0:
             raise ConfigError(f"AgentHeadConfig.heatmap_sigma: expected > 0 metres, got {self.heatmap_sigma}")
         if self.mode not in MODES:
@@ -214,23 +225,30 @@ def fuse_scores(logits: Tensor, proposal_logits: Tensor, rule: str = "decoder") 
     return log_p - torch.log1p(-log_p.exp().clamp(max=1 - 1e-6))  # back to logits
 
 
-def proposal_peaks(score: Tensor, centre: Tensor, nms: str = "cell", radius: float = 1.0) -> Tensor:
+def proposal_peaks(score: Tensor, centre: Tensor, nms: str = "cell", radius: float | Tensor = 1.0) -> Tensor:
     """Which dense cells may propose an agent: ``[B, 1, h, w]`` bool.
 
     score [B, 1, h, w] heatmap (any monotone scale); centre [B, h*w, 2] each cell's regressed
     agent centre (metres). "cell": the 3x3 maximum (CenterNet peak suppression); "centre": a
     cell is suppressed only by a 3x3 neighbour with a higher score whose regressed centre is
     within ``radius`` metres of its own, so neighbouring cells that point at two different
-    agents both propose (ties: both kept, as with "cell")."""
+    agents both propose (ties: both kept, as with "cell"); "class": as "centre" with the
+    radius of the stronger neighbour's class (``radius [B, 1, h, w]``, metres per cell), as
+    CenterPoint suppresses within a radius per class."""
     if nms == "cell":
         return score == F.max_pool2d(score, 3, 1, 1)
     b, _, h, w = score.shape
     nb_score = F.unfold(F.pad(score, (1, 1, 1, 1), value=float("-inf")), 3).view(b, 9, h * w)
     c = centre.transpose(1, 2).reshape(b, 2, h, w)
     nb_centre = F.unfold(F.pad(c, (1, 1, 1, 1), value=1e6), 3).view(b, 2, 9, h * w)  # padding: far away
-    near = (nb_centre - c.flatten(2).unsqueeze(2)).norm(dim=1) < radius  # [B, 9, L]
+    dist = (nb_centre - c.flatten(2).unsqueeze(2)).norm(dim=1)  # [B, 9, L]
+    if nms == "class":
+        if not isinstance(radius, Tensor) or radius.shape != score.shape:
+            got = tuple(radius.shape) if isinstance(radius, Tensor) else radius
+            raise ContractError(f"proposal_peaks: nms='class' needs radius [B, 1, h, w] = {tuple(score.shape)} metres, got {got}")
+        radius = F.unfold(F.pad(radius.to(score.dtype), (1, 1, 1, 1), value=0.0), 3).view(b, 9, h * w)
     stronger = nb_score > score.flatten(2)
-    return ~(near & stronger).any(1).view(b, 1, h, w)
+    return ~((dist < radius) & stronger).any(1).view(b, 1, h, w)
 
 
 class AgentDecoder(nn.Module):
@@ -288,8 +306,9 @@ class AgentDecoder(nn.Module):
         xy = centres.unsqueeze(0) + reg[..., 0:2]
         yaw = torch.atan2(reg[..., 2], reg[..., 3])
         boxes = torch.cat([xy, yaw.unsqueeze(-1), reg[..., 4:6].exp()], dim=-1)
-        score = logits.detach().amax(1, keepdim=True)  # [B, 1, h, w]
-        peak = proposal_peaks(score, xy.detach(), cfg.proposal_nms, cfg.proposal_radius)
+        score, best = logits.detach().max(1, keepdim=True)  # [B, 1, h, w] each: the best class's logit and index
+        radius = score.new_tensor(cfg.proposal_radii)[best] if cfg.proposal_nms == "class" else cfg.proposal_radius
+        peak = proposal_peaks(score, xy.detach(), cfg.proposal_nms, radius)
         score = torch.where(peak, score, score - 1e4).flatten(1)
         top_score, top = score.topk(a, dim=1)  # [B, A]
         idx = top.unsqueeze(-1)
