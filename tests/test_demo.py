@@ -41,6 +41,8 @@ def test_demo_fast_path_end_to_end(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary) == [*DEMO_MODELS, "baselines", "map_reader", "paired", "versus_baselines"]
     assert 0 < summary["map_reader"]["map_ap"]["mean_ap"] <= 1  # the no-learning map reference, same samples
+    assert 0 < summary["map_reader"]["detection"]["recall_2m"] <= 1  # and the no-learning detection reference
+    assert "| Raster readers (no learning) |" in printed
     assert set(summary["baselines"]) == {"constant_velocity", "ego_mlp"}  # ego-status rows, scored on the same samples
     for name in DEMO_MODELS:  # detection beside planning, at the family's UCAS agent threshold
         det = summary[name]["detection"]

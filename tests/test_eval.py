@@ -244,6 +244,9 @@ def test_eval_baselines_adds_the_ego_status_rows(tmp_path, capsys):
     assert "| Constant velocity (ego status) |" in printed and "| Ego-status MLP |" in printed and "no agent detections" in printed
     assert "calibration" not in rep and "Calibration of the map uncertainty" not in printed  # no Laplace head, no summary
     assert "Against the ego-status baselines" in (tmp_path / "out" / "report.md").read_text()
+    readers = rep["raster_readers"]  # the no-learning perception references, on the same samples
+    assert readers["detection"]["num_gt"] == rep["detection"]["num_gt"] and 0 < readers["detection"]["recall_2m"] <= 1
+    assert 0 < readers["map_ap"]["mean_ap"] <= 1 and "| Raster readers (no learning) |" in printed
 
 
 def test_calibration_table_prints_coverage_beside_the_nominal():

@@ -34,7 +34,9 @@ from . import checkpoint as ck
 from .config import load_config, repo_root
 from .data.sources import load_split
 from .errors import CheckpointError, ConfigError
+from .agent_reader import read_agents_batch
 from .map_reader import read_maps
+from .metrics.detection import detection_metrics, gt_visibility
 from .metrics.map import map_ap
 from .model.ego_status import HOLD_RADIUS, EgoMLP, ego_status_arrays, hold_still, train_ego_mlp
 from .planner_output import PlannerOutput
@@ -158,20 +160,40 @@ def score_baselines(
     return reports
 
 
-MAP_READER_LABEL = "Raster map reader (no learning)"
+MAP_READER_LABEL = "Raster readers (no learning)"
 
 
 def score_map_reader(samples: Sequence, cfg=None) -> dict:
-    """Report of :mod:`uncad.map_reader` (the raster's own map channels vectorised, no learning)
-    on ``samples``: ``map_ap`` only, with ``not_scored`` saying why nothing else is there."""
+    """Report of the no-learning raster readers on ``samples``: ``map_ap`` of
+    :mod:`uncad.map_reader` (the raster's own map channels vectorised) and ``detection`` of
+    :mod:`uncad.agent_reader` (one agent per blob of the current occupancy, at its centroid,
+    class-agnostic: recall and precision at 2 m, no class AP), with ``not_scored`` saying why
+    nothing else is there."""
     cfg = cfg or EvalConfig()
-    pts, scores = read_maps([s.inputs.raster for s in samples])
+    rasters = [s.inputs.raster for s in samples]
+    pts, scores = read_maps(rasters)
     rep = map_ap(pts, scores, [s.targets.map_points for s in samples], [s.targets.map_cls for s in samples], cfg.map_ap).to_dict()
+    xy, _, valid = read_agents_batch(rasters)
+    boxes = np.zeros(xy.shape[:2] + (5,))
+    boxes[..., :2], boxes[..., 3:] = xy, 1.0
+    agent_scores = np.zeros(xy.shape[:2] + (cfg.detection.num_classes,))
+    agent_scores[..., 0] = 1.0  # every blob passes any threshold; its class is unknown
+    det = detection_metrics(
+        boxes,
+        agent_scores,
+        [s.targets.agent_boxes for s in samples],
+        [s.targets.agent_cls for s in samples],
+        gt_visibility(samples),
+        cfg.detection,
+        valid,
+    ).to_dict()
+    det["mean_ap"], det["ap_class"] = None, {}  # class-agnostic blobs: no class AP
     return {
         "map_ap": rep,
+        "detection": det,
         "baseline": MAP_READER_LABEL,
-        "model": {"name": "map_reader", "family": "no_learning", "overrides": {}},
-        "not_scored": {"detection": "a map baseline (no detections)", "planning": "a map baseline (no plans)"},
+        "model": {"name": "raster_readers", "family": "no_learning", "overrides": {}},
+        "not_scored": {"detection mAP": "blobs carry no class", "planning": "perception baselines (no plans)"},
     }
 
 

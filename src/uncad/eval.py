@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 
 from . import checkpoint as ck
-from .baselines import score_baselines
+from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
 from .data.sources import add_perception_argument, evaluation_perception, load_data
 from .metrics.planning import PlanningTargets
 from .metrics.report import calibration_table, comparison_table, perception_table
@@ -93,11 +93,15 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             hold_radius=hold,
         )
         rows.update({rep["baseline"]: rep for rep in report["baselines"].values()})
+    readers = {}
+    if args.baselines and samples and getattr(samples[0].inputs, "raster", None) is not None and samples[0].inputs.raster.size:
+        report["raster_readers"] = score_map_reader(samples, cfg)  # the no-learning map and detection references
+        readers = {MAP_READER_LABEL: report["raster_readers"]}
     out = Path(args.out)
     write_report(report, out, label)
     print(comparison_table(rows))
     print()
-    print(perception_table(rows))
+    print(perception_table({**rows, **readers}))
     cal = calibration_table(rows)
     if cal:  # a Laplace map head: the coverage of its scale b beside the nominal
         print()
@@ -155,7 +159,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--baselines",
         action="store_true",
         help="also score the ego-status baselines (constant velocity, ego-status MLP) "
-        'on the same samples: rows of the printed tables, report.json key "baselines"',
+        'on the same samples: rows of the printed tables, report.json key "baselines"; and the no-learning raster '
+        'readers (map elements and agent blobs read off the input raster): a row of the perception table, key "raster_readers"',
     )
     p.add_argument(
         "--ego-mlp", default="", metavar="DIR", help="with --baselines: the ego-status MLP checkpoint (default checkpoints/ego_mlp)"

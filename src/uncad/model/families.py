@@ -26,6 +26,7 @@ from torch import Tensor, nn
 
 from ..batch import InputBatch, TargetBatch, require_inputs
 from ..errors import ConfigError
+from ..agent_reader import AgentReaderConfig, read_agents_batch
 from ..map_reader import MapReaderConfig, read_maps
 from ..predictions import AgentPrediction, ModelOutput
 from ..scene import FUTURE_STEPS, HISTORY_STEPS, MAP_POINTS, ROI_X, ROI_Y
@@ -93,6 +94,10 @@ class PlannerConfig:
                             neighbour whose regressed centre is within the radius, metres) or
                             "class" (the same with a radius per class of the stronger cell:
                             vehicle, pedestrian, cyclist, other; ``AgentHeadConfig.proposal_nms``)
+    agent_reader_proposals  the first agent queries start on the blobs a no-learning reader finds
+                            in the input raster's current occupancy (:mod:`uncad.agent_reader`,
+                            never a GT box), each with the features of its cell; the dense peaks
+                            that lie on no blob fill the other slots (needs agent_query_init="dense")
     agent_dense_fine        the dense agent proposals come from a map of half the BEV cell size
                             (the final map upsampled and fused with the raster encoder's first
                             stage; ``AgentHeadConfig.dense_fine``): with 2 encoder stages, 1 m
@@ -174,6 +179,7 @@ class PlannerConfig:
     agent_proposal_nms: str = "cell"
     agent_proposal_radius: float = 1.0
     agent_proposal_radii: tuple = (1.5, 0.5, 1.5, 0.5)
+    agent_reader_proposals: bool = False
     agent_dense_fine: bool = False
     encoder_stages: int = 3
     plan_prior: str = "none"
@@ -229,6 +235,11 @@ class PlannerConfig:
             raise ConfigError(
                 "PlannerConfig.agent_velocity_from_raster: refines the velocity head from the raster; "
                 f"expected encoder='raster' and agent_velocity=True, got {self.encoder!r} and {self.agent_velocity}"
+            )
+        if self.agent_reader_proposals and (self.agent_query_init != "dense" or self.encoder != "raster"):
+            raise ConfigError(
+                "PlannerConfig.agent_reader_proposals: reads the raster's occupancy into the dense proposals; expected "
+                f"agent_query_init='dense' and encoder='raster', got {self.agent_query_init!r} and {self.encoder!r}"
             )
         if self.agent_dense_fine and (self.encoder != "raster" or self.encoder_stages < 2 or self.agent_query_init != "dense"):
             raise ConfigError(
@@ -360,7 +371,7 @@ class Planner(nn.Module):
             factor = map_pred.scale.new_tensor(c.map_b_scale)[map_pred.logits.argmax(-1)]  # [B, M]
             map_pred = dataclasses.replace(map_pred, scale=map_pred.scale * factor[..., None, None])
         map_pos = map_query_pos(map_pred.points, c.roi, c.dim)
-        det = self.agent_head(feats)
+        det = self.agent_head(feats, self._agent_reader_proposals(inputs) if c.agent_reader_proposals else None)
         boxes, logits, velocity = det.final.boxes, det.final.logits, det.final.velocity
         if c.agent_score_fusion != "decoder" and not self.training and det.dense is not None:
             logits = fuse_scores(logits, det.dense.proposal_logits, c.agent_score_fusion)
@@ -385,6 +396,15 @@ class Planner(nn.Module):
         pts, scores = read_maps(inputs.raster.detach().float().cpu().numpy(), cfg)
         dev = inputs.raster.device
         return torch.from_numpy(pts).to(dev), torch.from_numpy(scores).to(dev)
+
+    def _agent_reader_proposals(self, inputs: InputBatch) -> tuple[Tensor, Tensor]:
+        """Agents the no-learning reader finds in the input raster's occupancy (never the GT
+        boxes): centres [B, A, 2] metres and valid [B, A], largest first."""
+        xy, _, valid = read_agents_batch(
+            inputs.raster.detach().float().cpu().numpy(), AgentReaderConfig(max_agents=self.agent_head.cfg.num_queries)
+        )
+        dev = inputs.raster.device
+        return torch.from_numpy(xy).to(dev), torch.from_numpy(valid).to(dev)
 
     def loss(self, out: ModelOutput, targets: TargetBatch) -> dict[str, Tensor]:
         """All loss terms (weighted scalars) and their sum ``"total"``."""

@@ -65,6 +65,8 @@ class AgentHeadConfig:
                    so do two cars parked side by side, while two cells on one car do not
     proposal_radius  metres, for ``proposal_nms="centre"``
     proposal_radii   metres per class (vehicle, pedestrian, cyclist, other), for ``"class"``
+    reader_radius    metres: with reader proposals (:meth:`AgentDecoder.forward`), a dense peak
+                     whose regressed centre lies this close to a reader centre is the same agent
     dense_fine     the dense head runs at half the BEV cell size (1 m cells with 2 encoder
                    stages): the final BEV map, upsampled, fused with the encoder's first-stage
                    features (``SceneFeatures.fine``, ``fine_dim`` channels) by a 1x1 conv, so the
@@ -99,6 +101,7 @@ class AgentHeadConfig:
     proposal_nms: str = "cell"
     proposal_radius: float = 1.0
     proposal_radii: tuple = (1.5, 0.5, 1.5, 0.5)
+    reader_radius: float = 1.0
     dense_fine: bool = False
     fine_dim: int = 32
 
@@ -115,6 +118,8 @@ class AgentHeadConfig:
                 f"AgentHeadConfig.proposal_radii: expected {self.num_classes} metres > 0 (one per class), got {self.proposal_radii!r}"
             )
         object.__setattr__(self, "proposal_radii", tuple(float(r) for r in radii))
+        if not (isinstance(self.reader_radius, (int, float)) and self.reader_radius > 0):
+            raise ConfigError(f"AgentHeadConfig.reader_radius: expected > 0 metres, got {self.reader_radius!r}")
         if not self.heatmap_sigma > 0:
             raise ConfigError(f"AgentHeadConfig.heatmap_sigma: expected > 0 metres, got {self.heatmap_sigma}")
         if self.mode not in MODES:
@@ -285,8 +290,14 @@ class AgentDecoder(nn.Module):
                 self.dense_reg.weight.mul_(0.01)
                 self.dense_reg.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 1.0, *(math.log(v) for v in cfg.size_init)]))
 
-    def _dense_init(self, feats: SceneFeatures) -> tuple[Tensor, Tensor, Tensor, DenseAgentOutput]:
-        """Two-stage proposals: (queries [B, A, D], centre logits [B, A, 2], log size [B, A, 2], dense output)."""
+    def _dense_init(
+        self, feats: SceneFeatures, reader: Optional[tuple[Tensor, Tensor]] = None
+    ) -> tuple[Tensor, Tensor, Tensor, DenseAgentOutput]:
+        """Two-stage proposals: (queries [B, A, D], centre logits [B, A, 2], log size [B, A, 2], dense output).
+
+        With ``reader`` the valid reader centres come first (each with the token and size of the
+        cell it falls in, its centre its own), then the best dense peaks whose regressed centre is
+        farther than ``reader_radius`` from every reader centre."""
         cfg = self.cfg
         bev, tokens = feats.bev, feats.tokens
         if cfg.dense_fine:
@@ -309,10 +320,14 @@ class AgentDecoder(nn.Module):
         score, best = logits.detach().max(1, keepdim=True)  # [B, 1, h, w] each: the best class's logit and index
         radius = score.new_tensor(cfg.proposal_radii)[best] if cfg.proposal_nms == "class" else cfg.proposal_radius
         peak = proposal_peaks(score, xy.detach(), cfg.proposal_nms, radius)
+        raw = score.flatten(1)
         score = torch.where(peak, score, score - 1e4).flatten(1)
         top_score, top = score.topk(a, dim=1)  # [B, A]
         idx = top.unsqueeze(-1)
         ref_xy = xy.detach().gather(1, idx.expand(bsz, a, 2))
+        if reader is not None:
+            ref_xy, top, top_score = self._with_reader(reader, ref_xy, top, top_score, raw, feats.bev_extent, h, w)
+            idx = top.unsqueeze(-1)
         log_size = reg[..., 4:6].detach().gather(1, idx.expand(bsz, a, 2))
         tok = tokens.gather(1, idx.expand(bsz, a, tokens.shape[-1]))
         q = self.query.weight.unsqueeze(0) + self.dense_proj(tok)
@@ -320,6 +335,41 @@ class AgentDecoder(nn.Module):
         vel = self.dense_vel(bev).flatten(2).transpose(1, 2) if self.dense_vel is not None else None  # [B, L, 2]
         dense = DenseAgentOutput(logits=logits, boxes=boxes, centres=centres, velocity=vel, proposal_logits=top_score)
         return q, ref_logit, log_size, dense
+
+    def _with_reader(
+        self, reader: tuple[Tensor, Tensor], dense_xy: Tensor, dense_top: Tensor, dense_score: Tensor, raw: Tensor, extent, h: int, w: int
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Merge reader centres (first) and dense peaks: ``(centres [B, A, 2], cell index [B, A],
+        proposal logit [B, A])``; a reader proposal's logit is the heatmap's at its cell."""
+        centres, valid = reader
+        bsz, a = dense_top.shape
+        if centres.ndim != 3 or centres.shape[0] != bsz or centres.shape[-1] != 2 or valid.shape != centres.shape[:2]:
+            raise ContractError(
+                f"AgentDecoder.reader: expected centres [{bsz}, K, 2] and valid [{bsz}, K], "
+                f"got {tuple(centres.shape)}, {tuple(valid.shape)}"
+            )
+        centres = centres.to(dense_xy.dtype)
+        (x0, x1), (y0, y1) = extent
+        row = ((centres[..., 0] - x0) / (x1 - x0) * h).floor().clamp(0, h - 1).long()
+        col = ((centres[..., 1] - y0) / (y1 - y0) * w).floor().clamp(0, w - 1).long()
+        cell = row * w + col  # [B, K]
+        k = centres.shape[1]
+        near = (torch.cdist(dense_xy, centres) < self.cfg.reader_radius) & valid[:, None, :]  # [B, A, K]
+        prio = torch.cat(
+            [
+                torch.where(
+                    valid, 2e4 - torch.arange(k, device=valid.device, dtype=dense_xy.dtype), torch.full_like(centres[..., 0], -3e4)
+                ),
+                torch.where(near.any(-1), dense_score - 2e4, dense_score),
+            ],
+            1,
+        )  # [B, K + A]: reader first (in order), then dense peaks not on a reader centre, then the rest
+        order = prio.topk(a, dim=1).indices  # [B, A]
+        all_xy = torch.cat([centres, dense_xy], 1)
+        all_cell = torch.cat([cell, dense_top], 1)
+        all_score = torch.cat([raw.gather(1, cell), dense_score], 1)
+        pick = order.unsqueeze(-1)
+        return all_xy.gather(1, pick.expand(bsz, a, 2)), all_cell.gather(1, order), all_score.gather(1, order)
 
     def _sample(self, feats: SceneFeatures, i: int, q: Tensor, centre: Tensor) -> Tensor:
         """Mean of BEV features ``[B, A, D]`` sampled at learned offsets around ``centre`` (metres)."""
@@ -329,15 +379,21 @@ class AgentDecoder(nn.Module):
         s = F.grid_sample(feats.bev, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         return self.sample_proj[i](s.mean(-1).transpose(1, 2))
 
-    def forward(self, feats: SceneFeatures) -> AgentDecoderOutput:
-        """feats: tokens [B, L, D], bev [B, D, h, w] -> boxes per layer (metres) and Q_a [B, A, D]."""
+    def forward(self, feats: SceneFeatures, reader: Optional[tuple[Tensor, Tensor]] = None) -> AgentDecoderOutput:
+        """feats: tokens [B, L, D], bev [B, D, h, w] -> boxes per layer (metres) and Q_a [B, A, D].
+
+        reader: optional ``(centres [B, K, 2] metres, valid [B, K] bool)`` of agents a no-learning
+        reader found in the input raster (:mod:`uncad.agent_reader`), best first; with
+        ``query_init="dense"`` they take the first query slots and the dense peaks fill the rest."""
         cfg = self.cfg
         if feats.tokens.shape[-1] != cfg.dim:
             raise ContractError(f"SceneFeatures.tokens: expected width {cfg.dim} (AgentHeadConfig.dim), got {feats.tokens.shape[-1]}")
         bsz = feats.tokens.shape[0]
         dense = None
+        if reader is not None and cfg.query_init != "dense":
+            raise ContractError("AgentDecoder.reader: reader proposals need query_init='dense'")
         if cfg.query_init == "dense":
-            q, ref_logit, log_size, dense = self._dense_init(feats)
+            q, ref_logit, log_size, dense = self._dense_init(feats, reader)
         else:
             q = self.query.weight.unsqueeze(0).expand(bsz, -1, -1)
             ref_logit = self.ref.unsqueeze(0).expand(bsz, -1, -1)
