@@ -132,12 +132,12 @@ def test_on_real_val_the_reader_is_a_strong_no_learning_detector():
     too, where they do not touch), and the shipped detector started from them finds more than
     it does alone."""
     from uncad import checkpoint as ck, scoring
-    from uncad.baselines import score_map_reader
+    from uncad.baselines import score_raster_readers
     from uncad.data.sources import evaluation_perception, load_data
 
     model, state = ck.load_registered_model("checkpoints/vad_uncad")
     samples = load_data("real-val", limit=30, perception=evaluation_perception("clear", [state]))
-    det = score_map_reader(samples)["detection"]
+    det = score_raster_readers(samples)["detection"]
     assert det["recall_2m"] > 0.7 and det["precision_2m"] > 0.8
     found = {}
     for on in (False, True):  # the same weights with and without the blobs as proposals
@@ -145,3 +145,13 @@ def test_on_real_val_the_reader_is_a_strong_no_learning_detector():
         found[on] = scoring.detection_quality(scoring.predict(model, samples), samples)["detection"]
     assert found[True]["recall_2m"] > found[False]["recall_2m"] + 0.03
     assert found[True]["precision_2m"] > 0.7
+
+
+def test_raster_readers_are_not_scored_without_a_raster():
+    """Camera sources carry no sensor raster: no readers row instead of a crash."""
+    from types import SimpleNamespace
+
+    from uncad.baselines import score_raster_readers
+
+    assert score_raster_readers([SimpleNamespace(inputs=SimpleNamespace(raster=None))]) is None
+    assert score_raster_readers([]) is None

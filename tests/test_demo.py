@@ -39,9 +39,9 @@ def test_demo_fast_path_end_to_end(tmp_path, capsys):
     assert main(["demo", "--out", str(out), "--limit", "16", "--figures", "2", "--threads", "1"]) == 0
     printed = capsys.readouterr().out
     summary = json.loads((out / "summary.json").read_text())
-    assert list(summary) == [*DEMO_MODELS, "baselines", "map_reader", "paired", "versus_baselines"]
-    assert 0 < summary["map_reader"]["map_ap"]["mean_ap"] <= 1  # the no-learning map reference, same samples
-    assert 0 < summary["map_reader"]["detection"]["recall_2m"] <= 1  # and the no-learning detection reference
+    assert list(summary) == [*DEMO_MODELS, "baselines", "raster_readers", "paired", "versus_baselines"]
+    assert 0 < summary["raster_readers"]["map_ap"]["mean_ap"] <= 1  # the no-learning map reference, same samples
+    assert 0 < summary["raster_readers"]["detection"]["recall_2m"] <= 1  # and the no-learning detection reference
     assert "| Raster readers (no learning) |" in printed
     assert set(summary["baselines"]) == {"constant_velocity", "ego_mlp"}  # ego-status rows, scored on the same samples
     for name in DEMO_MODELS:  # detection beside planning, at the family's UCAS agent threshold
@@ -156,7 +156,8 @@ def test_demo_oracle_adds_the_ground_truth_perception_analysis(tmp_path):
     assert main(args) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert (
-        list(summary) == ["vad_base", "vad_uncad", "sparsedrive_base", "baselines", "map_reader", "paired", "versus_baselines", "oracle"]
+        list(summary)
+        == ["vad_base", "vad_uncad", "sparsedrive_base", "baselines", "raster_readers", "paired", "versus_baselines", "oracle"]
         and summary["paired"]
     )
     oracle = summary["oracle"]

@@ -521,6 +521,10 @@ def test_bad_proposal_settings_name_the_key():
         create_model("vad_base_tiny", agent_proposal_radii=[1.5, 0.5, 1.5])
     with pytest.raises(ConfigError, match="AgentHeadConfig.proposal_radii"):
         create_model("vad_base_tiny", agent_proposal_radii=[1.5, 0.5, 1.5, -1.0])
+    from uncad.model.motion import AgentHeadConfig
+
+    with pytest.raises(ConfigError, match="AgentHeadConfig.reader_radius"):
+        AgentHeadConfig(reader_radius=0.0)
     from uncad.model.losses import LossConfig
 
     with pytest.raises(ConfigError, match="LossConfig.dense_box_radius"):

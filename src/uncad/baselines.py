@@ -160,17 +160,19 @@ def score_baselines(
     return reports
 
 
-MAP_READER_LABEL = "Raster readers (no learning)"
+RASTER_READERS_LABEL = "Raster readers (no learning)"
 
 
-def score_map_reader(samples: Sequence, cfg=None) -> dict:
+def score_raster_readers(samples: Sequence, cfg=None) -> Optional[dict]:
     """Report of the no-learning raster readers on ``samples``: ``map_ap`` of
     :mod:`uncad.map_reader` (the raster's own map channels vectorised) and ``detection`` of
     :mod:`uncad.agent_reader` (one agent per blob of the current occupancy, at its centroid,
     class-agnostic: recall and precision at 2 m, no class AP), with ``not_scored`` saying why
-    nothing else is there."""
+    nothing else is there. None when the samples carry no sensor raster (camera sources)."""
     cfg = cfg or EvalConfig()
-    rasters = [s.inputs.raster for s in samples]
+    rasters = [getattr(s.inputs, "raster", None) for s in samples]
+    if not rasters or any(r is None or not np.size(r) for r in rasters):
+        return None
     pts, scores = read_maps(rasters)
     rep = map_ap(pts, scores, [s.targets.map_points for s in samples], [s.targets.map_cls for s in samples], cfg.map_ap).to_dict()
     xy, _, valid = read_agents_batch(rasters)
@@ -191,7 +193,7 @@ def score_map_reader(samples: Sequence, cfg=None) -> dict:
     return {
         "map_ap": rep,
         "detection": det,
-        "baseline": MAP_READER_LABEL,
+        "baseline": RASTER_READERS_LABEL,
         "model": {"name": "raster_readers", "family": "no_learning", "overrides": {}},
         "not_scored": {"detection mAP": "blobs carry no class", "planning": "perception baselines (no plans)"},
     }

@@ -60,7 +60,7 @@ from .metrics.compare import (
 )
 from .metrics.registry import get_metric
 from .metrics.report import calibration_table, comparison_table, mean_spread, motion_table, perception_table
-from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
+from .baselines import RASTER_READERS_LABEL, score_baselines, score_raster_readers
 from .metrics.planning import PlanningTargets
 from .oracle import check_scale, oracle_markdown, oracle_selection
 from .outputs import finish_out, prepare_out, safe_filename
@@ -280,7 +280,7 @@ def run_demo(
     baselines = score_baselines(samples, cfg, targets, mlp_checkpoint=ego_mlp, results_out=base_results) if with_baselines else {}
     versus = versus_baselines(per_sample, base_results, blocks, n_boot)
     rows = {**summary, **{rep["baseline"]: rep for rep in baselines.values()}}  # the ego-status rows below the models
-    reader = score_map_reader(samples, cfg) if with_baselines and all(s.inputs.raster.size for s in samples[:1]) else None
+    reader = score_raster_readers(samples, cfg) if with_baselines else None
     analyses = (
         {name: oracle_selection(model, samples, oracle_scale, cfg.batch_size) for name, model in first_models.items()} if oracle else {}
     )
@@ -294,7 +294,7 @@ def run_demo(
     if baselines:
         summary["baselines"] = baselines
     if reader:
-        summary["map_reader"] = reader
+        summary["raster_readers"] = reader
     summary["paired"] = paired
     if versus:
         summary["versus_baselines"] = versus
@@ -346,7 +346,7 @@ def _summary_markdown(data: str, rows: dict, reader: Optional[dict], paired: lis
     tables.append(f"### {data}, all samples, uniad protocol\n\n" + comparison_table(rows, "uniad", "all"))
     tables.append(
         f"### {data}, perception: agent detection and map (seed 0 of each model unless several seeds: mean ± half-range)\n\n"
-        + perception_table({**rows, MAP_READER_LABEL: reader} if reader else rows)
+        + perception_table({**rows, RASTER_READERS_LABEL: reader} if reader else rows)
     )
     tables.append(
         f"### {data}, agent motion: top-1 mode vs every agent standing still (seed 0 of each model unless several seeds: "

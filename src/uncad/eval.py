@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 
 from . import checkpoint as ck
-from .baselines import MAP_READER_LABEL, score_baselines, score_map_reader
+from .baselines import RASTER_READERS_LABEL, score_baselines, score_raster_readers
 from .data.sources import add_perception_argument, evaluation_perception, load_data
 from .metrics.planning import PlanningTargets
 from .metrics.report import calibration_table, comparison_table, perception_table
@@ -94,9 +94,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         )
         rows.update({rep["baseline"]: rep for rep in report["baselines"].values()})
     readers = {}
-    if args.baselines and samples and getattr(samples[0].inputs, "raster", None) is not None and samples[0].inputs.raster.size:
-        report["raster_readers"] = score_map_reader(samples, cfg)  # the no-learning map and detection references
-        readers = {MAP_READER_LABEL: report["raster_readers"]}
+    reader = score_raster_readers(samples, cfg) if args.baselines else None  # the no-learning map and detection references
+    if reader is not None:
+        report["raster_readers"] = reader
+        readers = {RASTER_READERS_LABEL: reader}
     out = Path(args.out)
     write_report(report, out, label)
     print(comparison_table(rows))
