@@ -9,6 +9,10 @@ lists it:
 
     python scripts/set_eval_switch.py checkpoints/vad_uncad checkpoints/vad_base agent_velocity_from_raster=true
     python scripts/set_eval_switch.py checkpoints/vad_uncad agent_score_fusion=geomean
+    python scripts/set_eval_switch.py checkpoints/vad_uncad agent_reader_proposals_eval=true
+
+Which switches the shipped checkpoints carry was measured on training data with
+``scripts/eval_switch_study.py``.
 """
 
 from __future__ import annotations

@@ -604,6 +604,32 @@ def test_score_fusion_is_eval_only_and_reads_the_proposals():
         PlannerConfig(agent_score_fusion="mean", agent_query_init="dense")
 
 
+def test_reader_proposals_eval_start_the_queries_on_the_blobs_in_eval_mode_only():
+    """The eval-only variant: the same queries as agent_reader_proposals in eval mode (the car
+    and the pedestrian are blobs of the raster), the dense peaks alone while training, so the
+    switch can be set on a checkpoint trained without it (EVAL_ONLY_SWITCHES)."""
+    from uncad.model.families import EVAL_ONLY_SWITCHES
+
+    torch.manual_seed(0)
+    m = create_model("vad_uncad_tiny", **RECIPE, agent_reader_proposals_eval=True)
+    s, _ = build_samples(_scene())
+    inputs, _ = collate(s[3:5])
+    reader = m._agent_reader_proposals(inputs)
+    assert reader[1].sum(-1).tolist() == [2, 2]  # two blobs per sample
+    m.eval()
+    with torch.no_grad():
+        feats = m.encoder(inputs)
+        out = m(inputs)
+        with_reader, plain = m.agent_head(feats, reader).final.boxes, m.agent_head(feats).final.boxes
+    assert torch.allclose(out.agents.boxes, with_reader) and not torch.allclose(with_reader, plain)
+    m.train()
+    assert torch.allclose(m(inputs).agents.boxes, m.agent_head(m.encoder(inputs)).final.boxes)
+    assert EVAL_ONLY_SWITCHES["agent_reader_proposals_eval"] == (False, True)
+    assert "agent_reader_proposals" not in EVAL_ONLY_SWITCHES  # it changes what training sees
+    with pytest.raises(ConfigError, match="agent_reader_proposals_eval"):
+        PlannerConfig(agent_reader_proposals_eval=True)  # learned agent queries have no dense proposals
+
+
 def _plan_head_on_straight_and_left_paths(**kw):
     """A PlanHead with no prior whose modes are hand-set anchors: command 0 drives 2 m per step
     straight ahead, command 1 drives 2 m per step to the left (+y), command 2 stands still."""

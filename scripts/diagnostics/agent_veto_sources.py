@@ -10,6 +10,7 @@ thing at a time:
     matched+gt     those, each moved along its matched GT agent's logged future
     matched+cv     those, each moved at its matched GT agent's current velocity
     pred+cv        every prediction; matched ones at the GT velocity, ghosts as predicted
+    pred+own-cv    every prediction moved at its own predicted velocity (no GT; velocity heads only)
     gt             the GT agents and their logged futures (:func:`uncad.oracle.oracle_agents`)
 
 Each row gives the number of samples whose top plan the agent check vetoes and the stp3 Avg DE
@@ -29,8 +30,8 @@ import dataclasses
 import numpy as np
 import torch
 
-from uncad.data.sources import collate_fn_of, load_data
-from uncad.scoring import load_planner
+from uncad.data.sources import collate_fn_of
+from uncad.scoring import load_data_for, load_planner
 from uncad.metrics.compare import per_sample_stp3_avg
 from uncad.metrics.planning import PlanningMetricConfig, PlanningTargets
 from uncad.metrics.report import planning_results
@@ -62,9 +63,9 @@ def main() -> None:
     planner, _ = load_planner(a.checkpoint)
     planner.eval()
     cfg = planner.selection_config()
-    samples = load_data(a.data, limit=a.limit)
+    samples = load_data_for([a.checkpoint], a.data, limit=a.limit)
     collate = collate_fn_of(samples)
-    names = ("top", "pred", "matched", "matched+gt", "matched+cv", "pred+cv", "gt")
+    names = ("top", "pred", "matched", "matched+gt", "matched+cv", "pred+cv", "pred+own-cv", "gt")
     plans = {k: [] for k in names}
     vetoes = dict.fromkeys(names, 0)
     fde = []  # per matched GT agent: gt displacement, top-1 FDE, min FDE, static FDE, CV(GT velocity) FDE
@@ -94,6 +95,11 @@ def main() -> None:
             "pred+cv": (_with_top1(ag, matched, centre + g_vel[:, :, None] * t[:, None]), None),
             "gt": (gt_agents, gt_agent_mask),
         }
+        if ag.velocity is not None:
+            everyone = torch.ones_like(matched)
+            hybrids["pred+own-cv"] = (_with_top1(ag, everyone, centre + ag.velocity[:, :, None] * t[:, None]), None)
+        else:
+            hybrids["pred+own-cv"] = (ag, None)
         plans["top"].append(traj[rows, top].numpy())
         for name, (agents, mask) in hybrids.items():
             sel = select_plan(pred.plan, inputs.command, pred.map, agents, cfg, agent_mask=mask)

@@ -56,6 +56,7 @@ EVAL_ONLY_SWITCHES = {
     "agent_free_space_gate": (False, True),
     "agent_velocity_from_raster": (False, True),
     "agent_score_fusion": SCORE_FUSIONS,
+    "agent_reader_proposals_eval": (False, True),
 }
 
 
@@ -98,6 +99,8 @@ class PlannerConfig:
                             in the input raster's current occupancy (:mod:`uncad.agent_reader`,
                             never a GT box), each with the features of its cell; the dense peaks
                             that lie on no blob fill the other slots (needs agent_query_init="dense")
+    agent_reader_proposals_eval  the same, in eval mode only: training keeps the dense peaks, so a
+                            checkpoint trained without it is the checkpoint trained with it
     agent_dense_fine        the dense agent proposals come from a map of half the BEV cell size
                             (the final map upsampled and fused with the raster encoder's first
                             stage; ``AgentHeadConfig.dense_fine``): with 2 encoder stages, 1 m
@@ -180,6 +183,7 @@ class PlannerConfig:
     agent_proposal_radius: float = 1.0
     agent_proposal_radii: tuple = (1.5, 0.5, 1.5, 0.5)
     agent_reader_proposals: bool = False
+    agent_reader_proposals_eval: bool = False
     agent_dense_fine: bool = False
     encoder_stages: int = 3
     plan_prior: str = "none"
@@ -236,11 +240,12 @@ class PlannerConfig:
                 "PlannerConfig.agent_velocity_from_raster: refines the velocity head from the raster; "
                 f"expected encoder='raster' and agent_velocity=True, got {self.encoder!r} and {self.agent_velocity}"
             )
-        if self.agent_reader_proposals and (self.agent_query_init != "dense" or self.encoder != "raster"):
-            raise ConfigError(
-                "PlannerConfig.agent_reader_proposals: reads the raster's occupancy into the dense proposals; expected "
-                f"agent_query_init='dense' and encoder='raster', got {self.agent_query_init!r} and {self.encoder!r}"
-            )
+        for key in ("agent_reader_proposals", "agent_reader_proposals_eval"):
+            if getattr(self, key) and (self.agent_query_init != "dense" or self.encoder != "raster"):
+                raise ConfigError(
+                    f"PlannerConfig.{key}: reads the raster's occupancy into the dense proposals; expected "
+                    f"agent_query_init='dense' and encoder='raster', got {self.agent_query_init!r} and {self.encoder!r}"
+                )
         if self.agent_dense_fine and (self.encoder != "raster" or self.encoder_stages < 2 or self.agent_query_init != "dense"):
             raise ConfigError(
                 "PlannerConfig.agent_dense_fine: reads the raster encoder's first stage; expected encoder='raster', "
@@ -371,7 +376,8 @@ class Planner(nn.Module):
             factor = map_pred.scale.new_tensor(c.map_b_scale)[map_pred.logits.argmax(-1)]  # [B, M]
             map_pred = dataclasses.replace(map_pred, scale=map_pred.scale * factor[..., None, None])
         map_pos = map_query_pos(map_pred.points, c.roi, c.dim)
-        det = self.agent_head(feats, self._agent_reader_proposals(inputs) if c.agent_reader_proposals else None)
+        use_reader = c.agent_reader_proposals or (c.agent_reader_proposals_eval and not self.training)
+        det = self.agent_head(feats, self._agent_reader_proposals(inputs) if use_reader else None)
         boxes, logits, velocity = det.final.boxes, det.final.logits, det.final.velocity
         if c.agent_score_fusion != "decoder" and not self.training and det.dense is not None:
             logits = fuse_scores(logits, det.dense.proposal_logits, c.agent_score_fusion)
