@@ -24,6 +24,12 @@ model:
     # eval only (training is identical with or without it): each detection's velocity re-read from the
     # raster's occupancy now and 1 s ago around the head's estimate (docs/training_recipe.md, "Velocity from the raster")
     agent_velocity_from_raster: true
+    # eval only, chosen on real-train (docs/training_recipe.md, "Detection at eval time"): the agent queries
+    # start on the no-learning reader's blobs of the input occupancy, detections on visible free space are
+    # suppressed, and each detection's score is the geometric mean of the decoder's and its proposal's
+    agent_reader_proposals_eval: true
+    agent_free_space_gate: true
+    agent_score_fusion: geomean
     map_dense_aux: true
     map_head_mode: sampling
     map_query_init: reader

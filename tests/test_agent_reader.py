@@ -139,9 +139,10 @@ def test_on_real_val_the_reader_is_a_strong_no_learning_detector():
     samples = load_data("real-val", limit=30, perception=evaluation_perception("clear", [state]))
     det = score_raster_readers(samples)["detection"]
     assert det["recall_2m"] > 0.7 and det["precision_2m"] > 0.8
+    assert model.config.agent_reader_proposals_eval  # the shipped checkpoints start on the blobs
     found = {}
     for on in (False, True):  # the same weights with and without the blobs as proposals
-        model.config = dataclasses.replace(model.config, agent_reader_proposals=on)
+        model.config = dataclasses.replace(model.config, agent_reader_proposals_eval=on)
         found[on] = scoring.detection_quality(scoring.predict(model, samples), samples)["detection"]
     assert found[True]["recall_2m"] > found[False]["recall_2m"] + 0.03
     assert found[True]["precision_2m"] > 0.7

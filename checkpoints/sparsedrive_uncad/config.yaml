@@ -20,6 +20,9 @@ model:
     plan_score_prior: true
     loss:
       plan_cls_loss: ce
+    agent_reader_proposals_eval: true
+    agent_free_space_gate: true
+    agent_score_fusion: geomean
   anchors: fit
   allow_custom: false
 data:

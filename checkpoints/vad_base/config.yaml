@@ -17,6 +17,9 @@ model:
     map_head_mode: sampling
     map_query_init: reader
     plan_prior: ego_mlp
+    agent_reader_proposals_eval: true
+    agent_free_space_gate: true
+    agent_score_fusion: geomean
   anchors: fit
   allow_custom: false
 data:
