@@ -236,7 +236,13 @@ def test_section_table_and_seed_mean_put_top1_beside_static():
     assert "| all | 2 | 6.00 | 3.00 | 3.50 | 1.75 |" in md and "| moving | 1 | 3.00 | 6.00 |" in md
     assert "worse than 'every agent stands still' on: all agents." in md and "No velocity head" in md
     table = motion_table({"m": {"motion": mot}, "Constant velocity": {"not_scored": {"motion": "no agent detections"}}})
-    assert "| m | 2 | 6.00 | 3.00 | 6.00 | 100.0 | 1 | 3.00 | 6.00 | – | top-1 worse than static |" in table
+    assert "| m | 2 | 6.00 | 3.00 | – | 6.00 | 100.0 | 1 | 3.00 | 6.00 | – | – | top-1 worse than static |" in table
+    own = json.loads(json.dumps(mot))  # a velocity head whose own constant velocity beats the top-1 mode
+    own["all"]["cv_pred_velocity_fde"], own["moving"]["cv_pred_velocity_fde"] = 2.0, 1.5
+    assert (
+        "| m | 2 | 6.00 | 3.00 | 2.00 | 6.00 | 100.0 | 1 | 3.00 | 6.00 | 1.50 | – | top-1 worse than static and its own velocity's CV |"
+        in (motion_table({"m": {"motion": own}}))
+    )
     assert "| Constant velocity | – |" in table and "no agent detections |" in table
     other = json.loads(json.dumps(mot))
     other["all"]["top1_fde"] = 4.0

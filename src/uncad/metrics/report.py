@@ -147,15 +147,15 @@ def motion_table(rows: dict[str, dict]) -> str:
     reference's, all and moving agents (metres, mean ± half-range over seeds where given); "–"
     plus the reason for a row without agent motion (the ego-status baselines)."""
     lines = [
-        "| Method | agents | top-1 FDE (m) | static FDE (m) | min FDE (m) | miss rate (%) | moving agents | "
-        "top-1 FDE moving (m) | static FDE moving (m) | velocity error (m/s) | note |",
-        "|---|" + "---:|" * 9 + "---|",
+        "| Method | agents | top-1 FDE (m) | static FDE (m) | own-velocity CV FDE (m) | min FDE (m) | miss rate (%) | moving agents | "
+        "top-1 FDE moving (m) | static FDE moving (m) | own-velocity CV FDE moving (m) | velocity error (m/s) | note |",
+        "|---|" + "---:|" * 11 + "---|",
     ]
     for label, rep in rows.items():
         mot = rep.get("motion")
         if not mot:
             why = rep.get("not_scored", {}).get("motion", "no motion section")
-            lines.append(f"| {label} | " + " | ".join(["–"] * 9) + f" | {why} |")
+            lines.append(f"| {label} | " + " | ".join(["–"] * 11) + f" | {why} |")
             continue
         a, m = mot["all"], mot["moving"]
         sa, sm = a.get("spread", {}), m.get("spread", {})
@@ -163,21 +163,27 @@ def motion_table(rows: dict[str, dict]) -> str:
             str(a["num_agents"]),
             _fmt_m(a["top1_fde"], sa.get("top1_fde")),
             _fmt_m(a["static_fde"], sa.get("static_fde")),
+            _fmt_m(a["cv_pred_velocity_fde"], sa.get("cv_pred_velocity_fde")),
             _fmt_m(a["min_fde"], sa.get("min_fde")),
             fmt_percent(a["miss_rate_2m"], sa.get("miss_rate_2m")),
             str(m["num_agents"]),
             _fmt_m(m["top1_fde"], sm.get("top1_fde")),
             _fmt_m(m["static_fde"], sm.get("static_fde")),
+            _fmt_m(m["cv_pred_velocity_fde"], sm.get("cv_pred_velocity_fde")),
             _fmt_m(a["velocity_error"], sa.get("velocity_error")),
         ]
-        note = "top-1 worse than static" if "worse" in _motion_note(mot) else ""
+        worse = ["static"] if "worse" in _motion_note(mot) else []
+        if None not in (a["top1_fde"], a["cv_pred_velocity_fde"]) and a["top1_fde"] > a["cv_pred_velocity_fde"]:
+            worse.append("its own velocity's CV")
+        note = f"top-1 worse than {' and '.join(worse)}" if worse else ""
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {note} |")
     lines += [
         "",
         "Motion of the agents matched as the detection (2 m, the selection's agent score threshold) whose GT future is valid at "
         "every step; displacements from each agent's own current centre; FDE at 3 s; static = every agent stands still (no "
-        "learning); top-1 = the mode with the highest logit, as UCAS reads it; moving = GT displacement at 3 s > 3 m; miss = "
-        "min FDE > 2 m (docs/metrics.md).",
+        "learning); own-velocity CV = each agent moved at the velocity the model itself estimates (no learning beyond it; "
+        "velocity heads only); top-1 = the mode with the highest logit, as UCAS reads it; moving = GT displacement at 3 s > 3 m; "
+        "miss = min FDE > 2 m (docs/metrics.md).",
     ]
     return "\n".join(lines)
 
