@@ -127,6 +127,11 @@ def test_demo_train_path_retrains_exports_and_evaluates(tmp_path):
     assert summary["vad_uncad"]["num_seeds"] == 2 and "spread" in summary["vad_uncad"]["planning"]["stp3"]["all"]["l2"]
     assert all(r["family"] == "vad" and r["seeds"] == [2, 2] for r in summary["paired"])
     assert ck.read_state(tmp_path / "exported" / "vad_uncad")["model"]["name"] == "vad_uncad_tiny"
+    # the recipe's post-step: the MUE model's b calibrated on real-train, the baseline not
+    from uncad.run_folder import find_latest
+
+    assert "b_calibration" in ck.read_state(find_latest(out / "train" / "vad_uncad_seed0"))["extra"]
+    assert "b_calibration" not in (ck.read_state(find_latest(out / "train" / "vad_base_seed0")).get("extra") or {})
     assert not (tmp_path / "exported" / "vad_uncad" / ck.OPTIM_FILE).exists()  # inference-only export
     assert (out / "train" / "vad_base_seed1" / "config.yaml").exists()
     with pytest.raises(CheckpointError, match="inference-only"):

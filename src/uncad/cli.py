@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "uncad.model.cli",  # `uncad model` and `uncad anchors`
     "uncad.evaluate_file",
     "uncad.calibrate",
+    "uncad.motion_refit",
     "uncad.closed_loop",
 ]
 

@@ -14,9 +14,11 @@ beside the no-learning "every agent stands still" reference on the same agents, 
 ones (:mod:`uncad.metrics.motion`). The baselines have neither ("–" with the reason).
 
 ``--train`` first retrains those models from scratch with the committed ``configs/*.yaml``
-(one run per model and seed, ``--seeds 0 1 2`` for mean ± spread) and evaluates what it trained
-instead of the shipped weights; ``--export DIR`` also writes the seed-0 weights as inference
-checkpoints (how ``checkpoints/`` was made).
+(one run per model and seed, ``--seeds 0 1 2`` for mean ± spread), runs the recipe's
+post-steps on real-train (:func:`finish_recipe`: ``uncad calibrate`` for MUE models, ``uncad
+refit-motion`` for velocity heads) and evaluates what it trained instead of the shipped weights;
+``--export DIR`` also writes the seed-0 weights as inference checkpoints (how ``checkpoints/``
+was made).
 
 Seed tables (mean ± half-range) cannot say whether a difference is real when the spreads
 overlap, so the summary also holds a paired statistic per family (``summary.md`` section
@@ -101,8 +103,32 @@ def train_models(names: Sequence[str], seeds: Sequence[int], out_dir: Path, conf
             t0 = time.perf_counter()
             res = train(cfg, overwrite=True)  # demo --train trains afresh: a re-run replaces its runs
             print(f"trained {name} seed {seed}: {res.step} steps in {time.perf_counter() - t0:.0f} s")
-            runs.setdefault(name, []).append(ck.find_latest(res.run_dir))
+            latest = ck.find_latest(res.run_dir)
+            finish_recipe(latest)
+            runs.setdefault(name, []).append(latest)
     return runs
+
+
+def finish_recipe(checkpoint: Path, data: str = "real-train") -> list[str]:
+    """The post-steps of the shipped recipe on a trained checkpoint, in place, both fitted on the
+    training split: ``uncad calibrate`` for a MUE map head (the scale of b) and ``uncad
+    refit-motion`` for a velocity head (the zero-offset motion mode and its scores). Returns what
+    it ran."""
+    from .calibrate import fit_checkpoint
+    from .motion_refit import refit_checkpoint
+
+    state = ck.read_state(checkpoint)
+    model, _ = ck.load_registered_model(checkpoint)
+    done = []
+    if getattr(model.config, "mue", False):
+        fit_checkpoint(checkpoint, data)
+        done.append("calibrate")
+    if getattr(model.config, "agent_velocity", False) and not state["model"]["overrides"].get("motion_zero_mode"):
+        refit_checkpoint(checkpoint, data)
+        done.append("refit-motion")
+    if done:
+        print(f"{checkpoint}: {' + '.join(done)} on {data}")
+    return done
 
 
 def find_checkpoints(roots: Sequence[Path], name: str) -> list[Path]:
@@ -421,7 +447,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "ego-status baseline, with block-bootstrap 95 % intervals) and write BEV figures into runs/demo/.",
     )
     p.add_argument(
-        "--train", action="store_true", help="retrain the models from configs/ first (about 20 CPU-minutes per model, one thread each)"
+        "--train",
+        action="store_true",
+        help="retrain the models from configs/ first (about 20 CPU-minutes per model, one thread each), then calibrate b (MUE models) and refit the motion scores (velocity heads) on real-train",
     )
     p.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds with --train (mean ± spread over them)")
     p.add_argument("--export", default="", help="with --train: write each model's seed-0 weights here (e.g. checkpoints)")
@@ -484,6 +512,7 @@ __all__ = [
     "paired_comparison",
     "versus_baselines",
     "train_models",
+    "finish_recipe",
     "find_checkpoints",
     "export_checkpoint",
     "write_figures",

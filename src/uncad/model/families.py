@@ -101,6 +101,9 @@ class PlannerConfig:
                             that lie on no blob fill the other slots (needs agent_query_init="dense")
     agent_reader_proposals_eval  the same, in eval mode only: training keeps the dense peaks, so a
                             checkpoint trained without it is the checkpoint trained with it
+    motion_zero_mode        motion mode 0 is the constant-velocity extrapolation itself, with no learned
+                            offset (``AgentHeadConfig.zero_mode``); ``uncad refit-motion`` turns it on
+                            in a trained checkpoint and refits the mode scores alone
     agent_dense_fine        the dense agent proposals come from a map of half the BEV cell size
                             (the final map upsampled and fused with the raster encoder's first
                             stage; ``AgentHeadConfig.dense_fine``): with 2 encoder stages, 1 m
@@ -184,6 +187,7 @@ class PlannerConfig:
     agent_proposal_radii: tuple = (1.5, 0.5, 1.5, 0.5)
     agent_reader_proposals: bool = False
     agent_reader_proposals_eval: bool = False
+    motion_zero_mode: bool = False
     agent_dense_fine: bool = False
     encoder_stages: int = 3
     plan_prior: str = "none"
@@ -337,6 +341,7 @@ class Planner(nn.Module):
             proposal_radii=tuple(c.agent_proposal_radii),
             dense_fine=c.agent_dense_fine,
             fine_dim=c.dim // 2,
+            zero_mode=c.motion_zero_mode,
         )
         self.agent_head = AgentDecoder(agent_cfg)
         self.motion_head = MotionHead(agent_cfg)

@@ -79,6 +79,11 @@ class AgentHeadConfig:
                    untrained head starts at "every agent keeps its speed", and a mode only
                    learns the deviation (braking, turning). False: modes are displacements from
                    the detected centre alone, so motion must be read from the query features.
+    zero_mode      motion mode 0 has no learned offset: it is exactly the constant-velocity
+                   extrapolation of the detected velocity (with ``velocity``) or the agent standing
+                   still (without). Winner-takes-all then assigns it every agent the extrapolation
+                   already fits, and the mode score learns when it does; the other modes learn
+                   the deviations (docs/findings.md, point 20)
     """
 
     num_queries: int = 30
@@ -104,6 +109,7 @@ class AgentHeadConfig:
     reader_radius: float = 1.0
     dense_fine: bool = False
     fine_dim: int = 32
+    zero_mode: bool = False
 
     def __post_init__(self) -> None:
         if self.query_init not in QUERY_INITS:
@@ -120,6 +126,8 @@ class AgentHeadConfig:
         object.__setattr__(self, "proposal_radii", tuple(float(r) for r in radii))
         if not (isinstance(self.reader_radius, (int, float)) and self.reader_radius > 0):
             raise ConfigError(f"AgentHeadConfig.reader_radius: expected > 0 metres, got {self.reader_radius!r}")
+        if self.zero_mode and self.motion_modes < 2:
+            raise ConfigError(f"AgentHeadConfig.zero_mode: expected motion_modes >= 2 (mode 0 plus learned ones), got {self.motion_modes}")
         if not self.heatmap_sigma > 0:
             raise ConfigError(f"AgentHeadConfig.heatmap_sigma: expected > 0 metres, got {self.heatmap_sigma}")
         if self.mode not in MODES:
@@ -475,6 +483,8 @@ class MotionHead(nn.Module):
         # Per-step displacements, accumulated from the detected centre (detached so the motion
         # loss does not move the detection): positions stay absolute, as AgentPrediction wants.
         steps = self.traj(mq).view(b, a, cfg.motion_modes, cfg.steps, 2).cumsum(dim=3)
+        if cfg.zero_mode:  # mode 0: no offset (the extrapolation, or standing still)
+            steps = torch.cat([torch.zeros_like(steps[:, :, :1]), steps[:, :, 1:]], dim=2)
         motion = centre[:, :, None, None, :] + steps
         if cfg.velocity:
             t = STEP_SECONDS * torch.arange(1, cfg.steps + 1, device=q.device, dtype=q.dtype)
