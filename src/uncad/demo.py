@@ -449,7 +449,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--train",
         action="store_true",
-        help="retrain the models from configs/ first (about 20 CPU-minutes per model, one thread each), then calibrate b (MUE models) and refit the motion scores (velocity heads) on real-train",
+        help=(
+            "retrain the models from configs/ first (about 20 CPU-minutes per model, one thread each), then calibrate b "
+            "(MUE models) and refit the motion scores (velocity heads) on real-train"
+        ),
     )
     p.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds with --train (mean ± spread over them)")
     p.add_argument("--export", default="", help="with --train: write each model's seed-0 weights here (e.g. checkpoints)")
