@@ -25,7 +25,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "src" / "uncad"
 # The command layer: thin commands over the library (README "Architecture"), the top-level modules
 # uncad.cli dispatches to, and cli itself.
-COMMANDS = frozenset({"train", "eval", "ablate", "demo", "closed_loop", "evaluate_file", "fit_ego_mlp", "cli", "calibrate"})
+COMMANDS = frozenset({"train", "eval", "ablate", "demo", "closed_loop", "evaluate_file", "fit_ego_mlp", "cli", "calibrate", "motion_refit"})
 COMMAND_MODULES = frozenset(f"uncad.{c}" for c in COMMANDS)
 # The command modules that may import other command modules: demo composes them, cli dispatches.
 COMPOSERS = frozenset({"uncad.demo", "uncad.cli"})

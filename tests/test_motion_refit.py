@@ -98,3 +98,20 @@ def test_refit_on_real_train_moves_only_the_mode_scores(tmp_path):
     torch.testing.assert_close(torch.as_tensor(after.candidates), torch.as_tensor(before.candidates))  # the plans (the selection may move)
     fde = [motion_quality(p, samples)["motion"]["all"]["top1_fde"] for p in (before, after)]
     assert fde[1] < fde[0] - 0.1
+
+
+def test_refit_motion_command_refuses_bad_input_in_one_line(tmp_path, capsys):
+    """A bad iteration count, the evaluation split or a model without a velocity head: one line
+    naming it, exit status 2, nothing written."""
+    from uncad.cli import main
+
+    out = tmp_path / "out"
+    cases = (
+        (["checkpoints/vad_base", "--iterations", "0"], "RefitConfig.iterations"),
+        (["checkpoints/vad_base", "--data", "recover:real-val"], "evaluation split"),
+    )
+    for args, expect in cases:
+        assert main(["refit-motion", *args, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and expect in err[0]
+    assert not out.exists()

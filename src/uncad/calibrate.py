@@ -25,22 +25,17 @@ import torch
 
 from . import checkpoint as ck
 from .data.sources import evaluation_perception, load_data
+from .data.splits import check_training_spec
 from .errors import ConfigError
 from .metrics.calibration import fit_scale, match_points
 from .scoring import EvalConfig, predict
-
-VALIDATION_SPECS = ("real-val", "real-all")
 
 
 def fit_checkpoint(folder: str | Path, data: str = "real-train", out: str | Path | None = None, batch_size: int = 16) -> tuple[list, Path]:
     """Fit ``map_b_scale`` (one factor per map class) of the checkpoint ``folder`` on ``data`` and
     write the checkpoint to ``out`` (default: in place). Returns ``(factors, written folder)``;
     they replace any factors the checkpoint had (the fit always starts from the raw b)."""
-    base = data
-    while base.startswith(("views:", "recover:")):  # derived views of a split stay in that split
-        base = base.split(":", 1)[1]
-    if base in VALIDATION_SPECS:
-        raise ConfigError(f"--data: expected training data (e.g. real-train), got the evaluation split {data!r}")
+    check_training_spec(data)
     folder = ck.resolve(folder)
     model, state = ck.load_registered_model(folder)
     if not getattr(model.config, "mue", False):
@@ -99,4 +94,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd)
 
 
-__all__ = ["fit_checkpoint", "VALIDATION_SPECS"]
+__all__ = ["fit_checkpoint"]

@@ -29,8 +29,8 @@ import torch
 import torch.nn.functional as F
 
 from . import checkpoint as ck
-from .calibrate import VALIDATION_SPECS
 from .data.sources import collate_fn_of, evaluation_perception, load_data
+from .data.splits import check_training_spec
 from .errors import ConfigError
 from .model.losses import _wta
 
@@ -55,14 +55,6 @@ class RefitConfig:
                 raise ConfigError(f"RefitConfig.{key}: expected a finite number >= 0, got {v!r}")
         if not self.lr > 0:
             raise ConfigError(f"RefitConfig.lr: expected > 0, got {self.lr!r}")
-
-
-def _check_training_spec(data: str) -> None:
-    base = data
-    while base.startswith(("views:", "recover:")):  # derived views of a split stay in that split
-        base = base.split(":", 1)[1]
-    if base in VALIDATION_SPECS:
-        raise ConfigError(f"--data: expected training data (e.g. real-train), got the evaluation split {data!r}")
 
 
 @torch.no_grad()
@@ -119,7 +111,7 @@ def refit_checkpoint(
     """Turn on ``motion_zero_mode`` in the checkpoint ``folder`` and refit its mode scores on
     ``data`` (``limit`` evenly spaced samples of it, 0 = all); write it to ``out`` (default: in
     place). Returns ``(stats, written folder)``."""
-    _check_training_spec(data)
+    check_training_spec(data)
     folder = ck.resolve(folder)
     model, state = ck.load_registered_model(folder, motion_zero_mode=True)
     if not getattr(model.config, "agent_velocity", False):

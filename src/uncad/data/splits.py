@@ -85,6 +85,20 @@ def load_scenes(spec: str) -> list[Scene]:
     return [load_scene(p) for p in logs]
 
 
+EVALUATION_SPECS = ("real-val", "real-all")  # specs that hold the validation logs
+
+
+def check_training_spec(spec: str, key: str = "--data") -> None:
+    """ConfigError unless ``spec`` is training data: a post-hoc fit (``uncad calibrate``, ``uncad
+    refit-motion``) on the split a model is evaluated on would be tuning on the test set.
+    ``views:`` / ``recover:`` of a split stay in that split."""
+    base = spec
+    while base.startswith(("views:", "recover:")):
+        base = base.split(":", 1)[1]
+    if base in EVALUATION_SPECS:
+        raise ConfigError(f"{key}: expected training data (e.g. real-train), got the evaluation split {spec!r}")
+
+
 def load_samples(
     spec: str,
     sample_config: SampleConfig = SampleConfig(),
@@ -132,4 +146,4 @@ def cached_samples(
     return samples, report
 
 
-__all__ = ["load_scenes", "load_samples", "cached_samples", "REAL_SPECS", "SPEC_HELP"]
+__all__ = ["load_scenes", "load_samples", "cached_samples", "check_training_spec", "EVALUATION_SPECS", "REAL_SPECS", "SPEC_HELP"]
