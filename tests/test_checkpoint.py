@@ -211,6 +211,31 @@ def test_state_json_records_the_model_once_and_old_files_with_model_config_still
     assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), m.state_dict().values()))
 
 
+def test_rewrite_checkpoint_merges_the_records_of_earlier_fits():
+    """A post-hoc fit (calibrate, refit-motion) rewrites a checkpoint through one helper: its
+    overrides and extra record join those already there (a later fit keeps an earlier fit's
+    record), step, config and weights stay, and --out leaves the source as it was."""
+    import tempfile
+
+    from uncad.model.registry import create_model
+
+    with tempfile.TemporaryDirectory() as tmp:
+        m = create_model("vad_uncad_tiny")
+        ident = ck.model_identity(m, m.name, {})
+        src = ck.save_checkpoint(Path(tmp) / "c", m, ident, step=5, epoch=1, config={"seed": 3}, extra={"b_calibration": {"scale": 1}})
+        model, state = ck.load_registered_model(src)
+        before = ck.read_state(src)
+        dest = ck.rewrite_checkpoint(
+            src, model, state, dest=Path(tmp) / "d", overrides={"motion_zero_mode": True}, extra={"motion_refit": {"n": 2}}
+        )
+        after = ck.read_state(dest)
+        assert after["extra"] == {"b_calibration": {"scale": 1}, "motion_refit": {"n": 2}}
+        assert after["model"]["overrides"] == {**before["model"]["overrides"], "motion_zero_mode": True}
+        assert after["step"] == 5 and after["epoch"] == 1 and after["config"] == {"seed": 3}
+        assert (dest / ck.MODEL_FILE).read_bytes() == (src / ck.MODEL_FILE).read_bytes()
+        assert ck.read_state(src) == before
+
+
 def test_set_eval_switch_rewrites_the_record_and_leaves_the_weights():
     import json
     import tempfile

@@ -49,29 +49,10 @@ def fit_checkpoint(folder: str | Path, data: str = "real-train", out: str | Path
         pred.map_points, pred.map_scale, pred.map_scores, [s.targets.map_points for s in samples], [s.targets.map_cls for s in samples], cfg
     )
     scale = [min(4.0, max(0.25, round(v, 4))) for v in fit_scale(matched)]
-    overrides = {**state["model"]["overrides"], "map_b_scale": scale}
-    model.config = dataclasses.replace(model.config, map_b_scale=overrides["map_b_scale"])
-    ident = ck.ModelIdentity(name=state["model"]["name"], family=state["model"]["family"], overrides=overrides)
-    dest = Path(out) if out else folder
-    extra = {
-        "b_calibration": {
-            "data": data,
-            "scale": overrides["map_b_scale"],
-            "previous_scale": old,
-            "matched_coordinates": int(matched.err.size),
-        }
-    }
-    ck.save_checkpoint(
-        dest,
-        model,
-        ident,
-        step=state["step"],
-        epoch=state["epoch"],
-        metrics=state.get("metrics", {}),
-        config=state.get("config"),
-        extra=extra,
-    )
-    return overrides["map_b_scale"], dest
+    model.config = dataclasses.replace(model.config, map_b_scale=scale)
+    record = {"data": data, "scale": scale, "previous_scale": old, "matched_coordinates": int(matched.err.size)}
+    dest = ck.rewrite_checkpoint(folder, model, state, dest=out, overrides={"map_b_scale": scale}, extra={"b_calibration": record})
+    return scale, dest
 
 
 def _cmd(args: argparse.Namespace) -> int:

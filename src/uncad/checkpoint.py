@@ -444,6 +444,37 @@ def run_label(state: dict) -> str:
     return re.sub(r"_seed\d+$", "", run) or run
 
 
+def rewrite_checkpoint(
+    folder: Path,
+    model: torch.nn.Module,
+    state: dict,
+    *,
+    dest: str | Path | None = None,
+    overrides: Optional[dict] = None,
+    extra: Optional[dict] = None,
+    config: Optional[dict] = None,
+) -> Path:
+    """Write a post-hoc change of the checkpoint ``folder`` (loaded as ``model, state``) to
+    ``dest`` (default: in place), as every checkpoint is written: the model record's overrides
+    updated by ``overrides``, ``extra`` merged into the records already there (an earlier fit's
+    record survives a later one), step, epoch and metrics kept, and the run config kept unless
+    ``config`` replaces it. What ``uncad calibrate``, ``uncad refit-motion`` and
+    :func:`set_eval_switch` share."""
+    ident = ModelIdentity(
+        name=state["model"]["name"], family=state["model"]["family"], overrides={**state["model"]["overrides"], **(overrides or {})}
+    )
+    return save_checkpoint(
+        Path(dest) if dest else folder,
+        model,
+        ident,
+        step=state["step"],
+        epoch=state["epoch"],
+        metrics=state.get("metrics", {}),
+        config=state.get("config") if config is None else config,
+        extra={**(state.get("extra") or {}), **(extra or {})},
+    )
+
+
 def set_eval_switch(path: str | Path, key: str, value: bool | str) -> Path:
     """Set an eval-only planner switch (:data:`uncad.model.families.EVAL_ONLY_SWITCHES`) in a
     checkpoint, weights untouched: its model record and its run config's ``model.overrides`` get
@@ -461,14 +492,7 @@ def set_eval_switch(path: str | Path, key: str, value: bool | str) -> Path:
     config = json.loads(json.dumps(state.get("config") or {}))
     if config.get("model") is not None:
         config["model"]["overrides"] = {**(config["model"].get("overrides") or {}), key: value}
-    ident = ModelIdentity(
-        name=state["model"]["name"], family=state["model"]["family"], overrides={**state["model"]["overrides"], key: value}
-    )
-    extra = dict(state.get("extra") or {})
-    save_checkpoint(
-        folder, model, ident, step=state["step"], epoch=state["epoch"], metrics=state.get("metrics", {}), config=config, extra=extra
-    )
-    return folder
+    return rewrite_checkpoint(folder, model, state, overrides={key: value}, config=config)
 
 
 __all__ = [
@@ -484,6 +508,7 @@ __all__ = [
     "load_weights",
     "load_registered_model",
     "set_eval_switch",
+    "rewrite_checkpoint",
     "model_record",
     "read_header",
     "load_training_state",

@@ -13,8 +13,10 @@ which mode is top-1 (what UCAS's agent check reads) moves::
     uncad refit-motion checkpoints/vad_uncad --data real-train
 
 The planner runs in eval mode with the checkpoint's own eval-time switches (the agents it is
-evaluated with). Matching: every GT agent with a full future takes the nearest kept detection
-(the planner's agent score threshold) within 2 m, as the motion metrics do. The score MLP's
+evaluated with). Every GT agent with a full future takes its nearest detection within 2 m
+that passes the planner's agent score threshold (the threshold and distance of the motion
+metrics; unlike their one-to-one greedy matching, one detection may serve two GT agents, a
+winner for each). The score MLP's
 inputs are computed once (a forward hook) and the MLP is fitted on them full-batch. Refused on
 the evaluation split.
 """
@@ -32,9 +34,8 @@ from . import checkpoint as ck
 from .data.sources import collate_fn_of, evaluation_perception, load_data
 from .data.splits import check_training_spec
 from .errors import ConfigError
+from .metrics.detection import DetectionConfig
 from .model.losses import _wta
-
-MATCH_DISTANCE = 2.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +63,8 @@ def mode_features(model: torch.nn.Module, samples: list, batch_size: int = 16) -
     """Score-MLP inputs ``[N, K, D]`` of the matched agents of ``samples``, their winner-takes-all
     mode ``[N]`` and their top-1 mode under the current scores ``[N]`` (model in eval mode)."""
     model.eval()
-    thr = model.selection_config().agent_score_min
+    sel = model.selection_config()
+    det_cfg = DetectionConfig(score_threshold=float(sel.agent_score_min), score_inclusive=bool(sel.agent_score_inclusive))
     seen: list[torch.Tensor] = []
     hook = model.motion_head.score.register_forward_hook(lambda _m, args, _out: seen.append(args[0]))
     feats, winners, tops = [], [], []
@@ -73,11 +75,12 @@ def mode_features(model: torch.nn.Module, samples: list, batch_size: int = 16) -
             inputs, tg = collate(samples[start : start + batch_size])
             ag = model(inputs).agents
             mq = seen[-1]  # [B, A, K, D]
-            kept = ag.logits.sigmoid().amax(-1) > thr
+            score = ag.logits.sigmoid().amax(-1)
+            kept = score >= det_cfg.score_threshold if det_cfg.score_inclusive else score > det_cfg.score_threshold
             gt = tg.agent_boxes[..., :2].float()
             d = torch.cdist(gt, ag.boxes[..., :2].float()).masked_fill(~kept[:, None, :], float("inf"))
-            dist, k = d.min(-1)  # nearest kept detection of each GT agent
-            ok = tg.agent_mask.bool() & (dist <= MATCH_DISTANCE) & tg.agent_future_mask.bool().all(-1)
+            dist, k = d.min(-1)  # each GT agent's nearest kept detection
+            ok = tg.agent_mask.bool() & (dist <= det_cfg.match_distance) & tg.agent_future_mask.bool().all(-1)
             b, g = ok.nonzero(as_tuple=True)
             q = k[b, g]
             winner, _, _ = _wta(ag.motion[b, q].float(), tg.agent_future[b, g].float(), tg.agent_future_mask[b, g].bool())
@@ -141,14 +144,7 @@ def refit_checkpoint(
     }
     # The model record gets the switch; the run config stays the one it was trained with (the
     # refit is a post-step, recorded under extra, as `uncad calibrate` records map_b_scale).
-    overrides = {**state["model"]["overrides"], "motion_zero_mode": True}
-    config = state.get("config")
-    ident = ck.ModelIdentity(name=state["model"]["name"], family=state["model"]["family"], overrides=overrides)
-    dest = Path(out) if out else folder
-    extra = {**(state.get("extra") or {}), "motion_refit": stats}
-    ck.save_checkpoint(
-        dest, model, ident, step=state["step"], epoch=state["epoch"], metrics=state.get("metrics", {}), config=config, extra=extra
-    )
+    dest = ck.rewrite_checkpoint(folder, model, state, dest=out, overrides={"motion_zero_mode": True}, extra={"motion_refit": stats})
     return stats, dest
 
 
