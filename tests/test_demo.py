@@ -86,13 +86,14 @@ def test_demo_fast_path_end_to_end(tmp_path, capsys):
 def test_demo_train_path_retrains_exports_and_evaluates(tmp_path):
     configs = tmp_path / "configs"
     configs.mkdir()
-    for name, model in (("vad_base", "vad_base_tiny"), ("vad_uncad", "vad_uncad_tiny")):
+    # the baseline with a velocity head, so the motion refit runs too
+    for name, model, over in (("vad_base", "vad_base_tiny", {"agent_velocity": True}), ("vad_uncad", "vad_uncad_tiny", {})):
         (configs / f"{name}.yaml").write_text(
             yaml.safe_dump(
                 {
                     "name": name,
                     "threads": 1,
-                    "model": {"name": model},
+                    "model": {"name": model, "overrides": over},
                     "data": {"train": ["real-train"], "batch_size": 4},
                     "schedule": {"max_steps": 2},
                     "log": {"progress": False, "tensorboard": False},
@@ -131,7 +132,11 @@ def test_demo_train_path_retrains_exports_and_evaluates(tmp_path):
     from uncad.run_folder import find_latest
 
     assert "b_calibration" in ck.read_state(find_latest(out / "train" / "vad_uncad_seed0"))["extra"]
-    assert "b_calibration" not in (ck.read_state(find_latest(out / "train" / "vad_base_seed0")).get("extra") or {})
+    base = ck.read_state(find_latest(out / "train" / "vad_base_seed0"))
+    assert "b_calibration" not in (base.get("extra") or {})
+    # and the velocity head's zero-offset motion mode, its scores refitted on real-train
+    assert base["extra"]["motion_refit"]["data"] == "real-train" and base["model"]["overrides"]["motion_zero_mode"] is True
+    assert "motion_refit" not in ck.read_state(find_latest(out / "train" / "vad_uncad_seed0"))["extra"]
     assert not (tmp_path / "exported" / "vad_uncad" / ck.OPTIM_FILE).exists()  # inference-only export
     assert (out / "train" / "vad_base_seed1" / "config.yaml").exists()
     with pytest.raises(CheckpointError, match="inference-only"):
