@@ -28,6 +28,9 @@ model:
     # start on the no-learning reader's blobs of the input occupancy, detections on visible free space are
     # suppressed, and each detection's score is the geometric mean of the decoder's and its proposal's
     agent_reader_proposals_eval: true
+    agent_reader_split: true
+    agent_reader_keep: true
+    agent_reader_dedup: true
     agent_free_space_gate: true
     agent_score_fusion: geomean
     map_dense_aux: true

@@ -50,18 +50,112 @@ def test_separate_boxes_are_read_back_at_their_centres_largest_first():
     assert not valid[3:].any() and (xy[3:] == 0).all()
 
 
+PLAIN = AgentReaderConfig(split=False)
+
+
 def test_touching_boxes_are_one_blob_and_separate_pixels_are_separate_agents():
+    """The plain blob reader (split off): one detection per 8-connected component."""
     touching = np.array([[10.0, 0.0, 0.0, 4.0, 1.9], [10.0, 1.9, 0.0, 4.0, 1.9]])  # side by side, no gap
-    xy, _, valid = read_agents(_raster(touching))
+    xy, _, valid = read_agents(_raster(touching), PLAIN)
     assert valid.sum() == 1 and abs(xy[0, 1] - 0.95) < 0.3  # one detection between the two cars
     # a row of cones 1 m apart, each on a pixel of its own: three blobs
     cones = np.array([[5.25, y, 0.0, 0.4, 0.4] for y in (0.25, 1.25, 2.25)])
-    xy, _, valid = read_agents(_raster(cones))
+    xy, _, valid = read_agents(_raster(cones), PLAIN)
     assert valid.sum() == 3
     assert np.allclose(np.sort(xy[valid, 1]), [0.25, 1.25, 2.25], atol=0.3)
     # the same row shifted onto pixel edges lights two pixels per cone, and neighbours touch
-    xy, _, valid = read_agents(_raster(cones - [0.25, 0.25, 0.0, 0.0, 0.0]))
+    xy, _, valid = read_agents(_raster(cones - [0.25, 0.25, 0.0, 0.0, 0.0]), PLAIN)
     assert valid.sum() == 1
+
+
+def _read_split(boxes) -> tuple[np.ndarray, np.ndarray]:
+    """Centres read by the splitting reader (the default) and by the plain one."""
+    raster = _raster(np.asarray(boxes, float))
+    xy, _, valid = read_agents(raster)
+    plain, _, plain_valid = read_agents(raster, PLAIN)
+    return xy[valid], plain[plain_valid]
+
+
+def _each_box_found(found: np.ndarray, boxes, tol: float) -> bool:
+    """One centre per box, each within ``tol`` metres of its box's centre."""
+    centres = np.asarray(boxes, float)[:, :2]
+    d = np.linalg.norm(centres[:, None] - found[None], axis=-1)
+    return len(found) == len(centres) and bool((d.min(1) < tol).all()) and len(set(d.argmin(1).tolist())) == len(centres)
+
+
+def test_boxes_joined_at_a_neck_are_read_apart_at_their_centres():
+    """Two 2.5 m squares joined by a 1 m bar, and two 2 m squares overlapping at a corner: one
+    component each, two distance-transform peaks each; the split reader finds every square
+    within a pixel of its centre, the plain reader one blob."""
+    for boxes in (
+        [[5.0, 0.0, 0.0, 2.5, 2.5], [5.0, 3.5, 0.0, 2.5, 2.5], [5.0, 1.75, 0.0, 0.5, 1.5]],
+        [[5.0, 0.0, 0.0, 2.0, 2.0], [6.75, 1.75, 0.0, 2.0, 2.0]],
+    ):
+        found, plain = _read_split(boxes)
+        assert len(plain) == 1
+        assert _each_box_found(found, boxes[:2], 0.5), found
+
+
+def test_a_row_of_cars_parked_bumper_to_bumper_is_cut_into_cars():
+    """Two and three 4.5 x 1.9 m cars touching end to end draw one rectangle with no neck; the
+    row rule cuts it across its long axis into one piece per car."""
+    for n in (2, 3):
+        boxes = [[5.0 + 4.5 * k, 0.0, 0.0, 4.5, 1.9] for k in range(n)]
+        found, plain = _read_split(boxes)
+        assert len(plain) == 1
+        assert _each_box_found(found, boxes, 0.6), found
+
+
+def test_single_objects_are_not_cut():
+    """A car, a 7 m van, a 12 x 2.55 m bus (straight and turned), a pedestrian: one detection
+    each, at its centre. Side-by-side cars (a wide rectangle, no neck) stay one blob: the
+    reader's known limit."""
+    for box in (
+        [0.0, 8.0, 0.0, 4.5, 1.9],
+        [0.0, 8.0, 0.0, 7.0, 2.3],
+        [0.0, 8.0, 0.0, 12.0, 2.55],
+        [0.0, 8.0, 0.3, 12.0, 2.55],
+        [0.0, 8.0, 0.0, 0.6, 0.6],
+    ):
+        found, _ = _read_split([box])
+        assert _each_box_found(found, [box], 0.5), (box, found)
+    found, _ = _read_split([[10.0, 0.0, 0.0, 4.0, 1.9], [10.0, 1.9, 0.0, 4.0, 1.9]])
+    assert len(found) == 1
+    for config in (AgentReaderConfig(), PLAIN):  # an empty road: no detection, nothing undefined
+        xy, area, valid = read_agents(_raster(np.zeros((0, 5))), config)
+        assert not valid.any() and np.isfinite(xy).all() and (area == 0).all()
+
+
+def test_split_options_are_validated_by_name():
+    for kw, name in (
+        (dict(split="yes"), "split"),
+        (dict(split_height_px=0.0), "split_height_px"),
+        (dict(split_length_m=float("nan")), "split_length_m"),
+        (dict(split_width_m=-1.0), "split_width_m"),
+        (dict(piece_length_m=9.0), "piece_length_m"),
+    ):
+        with pytest.raises(ConfigError, match=f"AgentReaderConfig.{name}"):
+            AgentReaderConfig(**kw)
+
+
+def test_the_split_reader_is_used_for_proposals_in_eval_mode_only():
+    """agent_reader_split cuts the blobs the queries start on in eval mode; training keeps the
+    plain blobs (an eval-only switch), and it needs reader proposals to act on."""
+    from types import SimpleNamespace
+
+    from uncad.model.families import EVAL_ONLY_SWITCHES, PlannerConfig
+    from uncad.model.registry import create_model
+
+    row = [[5.0 + 4.5 * k, 0.0, 0.0, 4.5, 1.9] for k in range(3)]
+    inputs = SimpleNamespace(raster=torch.from_numpy(_raster(np.array(row)))[None])
+    m = create_model("vad_base_tiny", agent_query_init="dense", agent_reader_proposals_eval=True, agent_reader_split=True)
+    assert m.training and int(m._agent_reader_proposals(inputs)[1].sum()) == 1
+    m.eval()
+    xy, valid = m._agent_reader_proposals(inputs)
+    assert int(valid.sum()) == 3 and _each_box_found(xy[0][valid[0]].numpy(), row, 0.6)
+    assert EVAL_ONLY_SWITCHES["agent_reader_split"] == (False, True)
+    with pytest.raises(ConfigError, match="PlannerConfig.agent_reader_split"):
+        PlannerConfig(agent_query_init="dense", agent_reader_split=True)
 
 
 def test_max_agents_keeps_the_largest_and_bad_input_names_the_field():
@@ -129,23 +223,35 @@ def test_reader_proposals_need_the_dense_head_and_the_raster():
 
 def test_on_real_val_the_reader_is_a_strong_no_learning_detector():
     """On real-val the blobs of the occupancy channel find most visible agents (cones in rows
-    too, where they do not touch), and the shipped detector started from them finds more than
-    it does alone."""
+    too, where they do not touch), cutting touching boxes apart finds more at nearly the same
+    precision, and the shipped detector started from the blobs (keeping the ones they confirm,
+    dropping their duplicates) finds more than it does alone, at a precision above 80 %."""
     from uncad import checkpoint as ck, scoring
     from uncad.baselines import score_raster_readers
     from uncad.data.sources import evaluation_perception, load_data
+    from uncad.metrics.detection import detection_metrics, gt_visibility
 
     model, state = ck.load_registered_model("checkpoints/vad_uncad")
     samples = load_data("real-val", limit=30, perception=evaluation_perception("clear", [state]))
     det = score_raster_readers(samples)["detection"]
-    assert det["recall_2m"] > 0.7 and det["precision_2m"] > 0.8
-    assert model.config.agent_reader_proposals_eval  # the shipped checkpoints start on the blobs
+    assert det["recall_2m"] > 0.75 and det["precision_2m"] > 0.8
+    xy, _, valid = read_agents_batch([s.inputs.raster for s in samples], PLAIN)  # the plain blobs, scored the same way
+    boxes = np.concatenate([xy, np.zeros(xy.shape[:2] + (1,)), np.ones(xy.shape[:2] + (2,))], -1)
+    scores = np.zeros(xy.shape[:2] + (4,))
+    scores[..., 0] = 1.0
+    gt = [s.targets.agent_boxes for s in samples], [s.targets.agent_cls for s in samples]
+    plain = detection_metrics(boxes, scores, *gt, gt_visibility(samples), scoring.EvalConfig().detection, valid).to_dict()
+    assert det["recall_2m"] > plain["recall_2m"] + 0.02 and det["precision_2m"] > plain["precision_2m"] - 0.03
+    c = model.config
+    assert c.agent_reader_proposals_eval and c.agent_reader_split and c.agent_reader_keep and c.agent_reader_dedup  # as shipped
     found = {}
     for on in (False, True):  # the same weights with and without the blobs as proposals
-        model.config = dataclasses.replace(model.config, agent_reader_proposals_eval=on)
+        model.config = dataclasses.replace(
+            model.config, agent_reader_proposals_eval=on, agent_reader_split=on, agent_reader_keep=on, agent_reader_dedup=on
+        )
         found[on] = scoring.detection_quality(scoring.predict(model, samples), samples)["detection"]
     assert found[True]["recall_2m"] > found[False]["recall_2m"] + 0.03
-    assert found[True]["precision_2m"] > 0.7
+    assert found[True]["precision_2m"] > 0.8
 
 
 def test_raster_readers_are_not_scored_without_a_raster():

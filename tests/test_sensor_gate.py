@@ -4,6 +4,8 @@ are not. Hand-built rasters, and every GT agent of the shipped real data."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -14,7 +16,16 @@ from uncad.errors import ConfigError, ContractError
 from uncad.data.sources import collate_fn_of, load_data
 from uncad.model.families import PlannerConfig
 from uncad.model.registry import create_model
-from uncad.model.sensor_gate import SUPPRESS, contradicted, suppress_contradicted
+from uncad.model.sensor_gate import (
+    DEDUP_RADIUS,
+    KEEP_FLOOR,
+    SUPPRESS,
+    confirmed,
+    contradicted,
+    keep_confirmed,
+    suppress_contradicted,
+    suppress_duplicates,
+)
 from uncad.sim.perception import Channel, PerceptionConfig, ego_to_raster
 
 from test_recipe import _scene
@@ -102,3 +113,78 @@ def test_gate_acts_in_eval_mode_only_and_needs_the_raster():
     assert PlannerConfig().agent_free_space_gate is False
     with pytest.raises(ConfigError, match="agent_free_space_gate"):
         PlannerConfig(agent_free_space_gate=True, encoder="camera", camera=object())
+
+
+def test_confirmed_detections_are_raised_to_the_floor_and_nothing_else_moves():
+    """Queries 0 and 1 started on reader blobs 0 and 1; query 0 stayed on its blob (raised to
+    the floor), query 1 drifted 2 m away (unchanged), query 2 is a dense peak (unchanged), and
+    query 3 is confirmed but already above the floor (unchanged). The arg-max class and the other
+    classes never change."""
+    logits = torch.tensor([[[-3.0, -1.0, -4.0, -5.0], [-2.0, -3.0, -3.0, -3.0], [-2.5, -6.0, -6.0, -6.0], [-6.0, -6.0, 2.0, -6.0]]])
+    boxes = torch.zeros(1, 4, 5)
+    boxes[0, :, :2] = torch.tensor([[10.0, 0.0], [7.0, 5.0], [0.0, 3.0], [-4.0, -4.0]])
+    reader_xy = torch.tensor([[[10.3, 0.2], [5.0, 5.0], [0.0, 0.0], [-4.2, -4.0]]])
+    reader_valid = torch.tensor([[True, True, False, True]])
+    out = keep_confirmed(logits, boxes, reader_xy, reader_valid)
+    p = out.sigmoid()
+    assert float(p[0, 0, 1]) == pytest.approx(KEEP_FLOOR, abs=1e-5)  # raised, its best class only
+    assert torch.equal(out[0, 0, [0, 2, 3]], logits[0, 0, [0, 2, 3]])
+    assert torch.equal(out[0, 1:], logits[0, 1:])
+    assert torch.equal(out.argmax(-1), logits.argmax(-1))
+    with pytest.raises(ContractError, match="keep_confirmed"):
+        keep_confirmed(logits[0], boxes, reader_xy, reader_valid)
+
+
+def test_keep_acts_in_eval_mode_only_and_needs_reader_proposals():
+    """With every class scored low (biases at -6), the eval-mode output is keep_confirmed applied
+    to the plain output, and some detections on the scene's blobs are raised; in train mode the
+    switch changes nothing."""
+    torch.manual_seed(0)
+    m = create_model("vad_base_tiny", agent_query_init="dense", agent_reader_proposals_eval=True, agent_reader_keep=True)
+    with torch.no_grad():
+        for mod in m.agent_head.modules():
+            if hasattr(mod, "cls") and isinstance(mod.cls, torch.nn.Linear):
+                mod.cls.bias.fill_(-6.0)
+    s, _ = build_samples(_scene())
+    inputs, _ = collate(s[3:5])
+    m.eval()
+    with torch.no_grad():
+        out = m(inputs)
+        m.config = dataclasses.replace(m.config, agent_reader_keep=False)
+        plain = m(inputs).agents.logits
+        expected = keep_confirmed(plain, out.agents.boxes, *m._agent_reader_proposals(inputs))
+    assert torch.allclose(out.agents.logits, expected)
+    assert bool((out.agents.logits.sigmoid().amax(-1) >= KEEP_FLOOR - 1e-6).any()) and not torch.equal(out.agents.logits, plain)
+    m.config = dataclasses.replace(m.config, agent_reader_keep=True, agent_reader_dedup=True)  # the duplicate rule comes after the keep
+    with torch.no_grad():
+        both = m(inputs).agents.logits
+    assert torch.allclose(both, suppress_duplicates(expected, out.agents.boxes, *m._agent_reader_proposals(inputs)))
+    m.train()
+    outs = []
+    for keep in (True, False):
+        m.config = dataclasses.replace(m.config, agent_reader_keep=keep, agent_reader_dedup=keep)
+        torch.manual_seed(1)
+        with torch.no_grad():
+            outs.append(m(inputs).agents.logits)
+    assert torch.equal(*outs)
+    with pytest.raises(ConfigError, match="PlannerConfig.agent_reader_keep"):
+        PlannerConfig(agent_query_init="dense", agent_reader_keep=True)
+
+
+def test_duplicates_of_confirmed_detections_are_suppressed_and_nothing_else():
+    """Query 0 is confirmed by its blob; query 2 (a dense peak) stands 1.5 m from it: a
+    duplicate, suppressed. Query 3 (a dense peak) stands 5 m away: kept. Query 1 started on a
+    blob but drifted 3 m off it (unconfirmed) and stands 2.5 m from query 0: kept."""
+    logits = torch.zeros(1, 4, 4)
+    boxes = torch.zeros(1, 4, 5)
+    boxes[0, :, :2] = torch.tensor([[10.0, 0.0], [10.0, 2.5], [11.5, 0.0], [15.0, 0.0]])
+    reader_xy = torch.tensor([[[10.2, 0.0], [10.0, 5.5]]])
+    reader_valid = torch.tensor([[True, True]])
+    assert confirmed(boxes, reader_xy, reader_valid).tolist() == [[True, False, False, False]]
+    out = suppress_duplicates(logits, boxes, reader_xy, reader_valid)
+    assert torch.equal(out[0, 2], logits[0, 2] - SUPPRESS) and torch.equal(out[0, [0, 1, 3]], logits[0, [0, 1, 3]])
+    assert DEDUP_RADIUS == 2.0
+    with pytest.raises(ContractError, match="suppress_duplicates"):
+        suppress_duplicates(logits[0], boxes, reader_xy, reader_valid)
+    with pytest.raises(ConfigError, match="PlannerConfig.agent_reader_dedup"):
+        PlannerConfig(agent_query_init="dense", agent_reader_dedup=True)

@@ -23,6 +23,9 @@ model:
     agent_reader_proposals_eval: true
     agent_free_space_gate: true
     agent_score_fusion: geomean
+    agent_reader_split: true
+    agent_reader_keep: true
+    agent_reader_dedup: true
   anchors: fit
   allow_custom: false
 data:

@@ -166,8 +166,8 @@ RASTER_READERS_LABEL = "Raster readers (no learning)"
 def score_raster_readers(samples: Sequence, cfg=None) -> Optional[dict]:
     """Report of the no-learning raster readers on ``samples``: ``map_ap`` of
     :mod:`uncad.map_reader` (the raster's own map channels vectorised) and ``detection`` of
-    :mod:`uncad.agent_reader` (one agent per blob of the current occupancy, at its centroid,
-    class-agnostic: recall and precision at 2 m, no class AP), with ``not_scored`` saying why
+    :mod:`uncad.agent_reader` (one agent per blob of the current occupancy, touching boxes cut
+    apart, at its centroid, class-agnostic: recall and precision at 2 m, no class AP), with ``not_scored`` saying why
     nothing else is there. None when the samples carry no sensor raster (camera sources)."""
     cfg = cfg or EvalConfig()
     rasters = [getattr(s.inputs, "raster", None) for s in samples]

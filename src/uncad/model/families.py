@@ -42,7 +42,7 @@ from .map_loss import MapLossConfig, map_loss
 from .motion import SCORE_FUSIONS, AgentDecoder, AgentHeadConfig, MotionHead, fuse_scores, map_query_pos
 from .planning import PlanHead, PlanHeadConfig, agent_pos
 from .raster_velocity import refine_velocity
-from .sensor_gate import suppress_contradicted
+from .sensor_gate import keep_confirmed, suppress_contradicted, suppress_duplicates
 from .uncertainty import UncertaintyConfig, UncertaintyEncoder
 
 FAMILIES = ("vad", "sparsedrive")
@@ -57,6 +57,9 @@ EVAL_ONLY_SWITCHES = {
     "agent_velocity_from_raster": (False, True),
     "agent_score_fusion": SCORE_FUSIONS,
     "agent_reader_proposals_eval": (False, True),
+    "agent_reader_split": (False, True),
+    "agent_reader_keep": (False, True),
+    "agent_reader_dedup": (False, True),
 }
 
 
@@ -101,6 +104,14 @@ class PlannerConfig:
                             that lie on no blob fill the other slots (needs agent_query_init="dense")
     agent_reader_proposals_eval  the same, in eval mode only: training keeps the dense peaks, so a
                             checkpoint trained without it is the checkpoint trained with it
+    agent_reader_split      in eval mode, the reader cuts touching boxes apart (at necks and along
+                            rows; ``AgentReaderConfig.split``); training keeps the plain blobs
+    agent_reader_keep       in eval mode, a detection whose query started on a reader blob and whose
+                            centre stayed within 1 m of it is kept: its best class probability is
+                            raised to at least 0.55 (:func:`uncad.model.sensor_gate.keep_confirmed`)
+    agent_reader_dedup      in eval mode, a detection that no blob confirms but stands within 2 m of
+                            one that a blob confirms is suppressed as its duplicate
+                            (:func:`uncad.model.sensor_gate.suppress_duplicates`)
     motion_zero_mode        motion mode 0 is the constant-velocity extrapolation itself, with no learned
                             offset (``AgentHeadConfig.zero_mode``); ``uncad refit-motion`` turns it on
                             in a trained checkpoint and refits the mode scores alone
@@ -187,6 +198,9 @@ class PlannerConfig:
     agent_proposal_radii: tuple = (1.5, 0.5, 1.5, 0.5)
     agent_reader_proposals: bool = False
     agent_reader_proposals_eval: bool = False
+    agent_reader_split: bool = False
+    agent_reader_keep: bool = False
+    agent_reader_dedup: bool = False
     motion_zero_mode: bool = False
     agent_dense_fine: bool = False
     encoder_stages: int = 3
@@ -249,6 +263,12 @@ class PlannerConfig:
                 raise ConfigError(
                     f"PlannerConfig.{key}: reads the raster's occupancy into the dense proposals; expected "
                     f"agent_query_init='dense' and encoder='raster', got {self.agent_query_init!r} and {self.encoder!r}"
+                )
+        for key in ("agent_reader_split", "agent_reader_keep", "agent_reader_dedup"):
+            if getattr(self, key) and not (self.agent_reader_proposals or self.agent_reader_proposals_eval):
+                raise ConfigError(
+                    f"PlannerConfig.{key}: acts on the reader's blobs; expected agent_reader_proposals or "
+                    "agent_reader_proposals_eval to be true"
                 )
         if self.agent_dense_fine and (self.encoder != "raster" or self.encoder_stages < 2 or self.agent_query_init != "dense"):
             raise ConfigError(
@@ -382,10 +402,15 @@ class Planner(nn.Module):
             map_pred = dataclasses.replace(map_pred, scale=map_pred.scale * factor[..., None, None])
         map_pos = map_query_pos(map_pred.points, c.roi, c.dim)
         use_reader = c.agent_reader_proposals or (c.agent_reader_proposals_eval and not self.training)
-        det = self.agent_head(feats, self._agent_reader_proposals(inputs) if use_reader else None)
+        reader = self._agent_reader_proposals(inputs) if use_reader else None
+        det = self.agent_head(feats, reader)
         boxes, logits, velocity = det.final.boxes, det.final.logits, det.final.velocity
         if c.agent_score_fusion != "decoder" and not self.training and det.dense is not None:
             logits = fuse_scores(logits, det.dense.proposal_logits, c.agent_score_fusion)
+        if c.agent_reader_keep and not self.training and reader is not None:
+            logits = keep_confirmed(logits, boxes, *reader)
+        if c.agent_reader_dedup and not self.training and reader is not None:
+            logits = suppress_duplicates(logits, boxes, *reader)
         if c.agent_free_space_gate and not self.training:
             logits = suppress_contradicted(logits, inputs.raster, boxes)
         if c.agent_velocity_from_raster and not self.training and velocity is not None:
@@ -410,9 +435,11 @@ class Planner(nn.Module):
 
     def _agent_reader_proposals(self, inputs: InputBatch) -> tuple[Tensor, Tensor]:
         """Agents the no-learning reader finds in the input raster's occupancy (never the GT
-        boxes): centres [B, A, 2] metres and valid [B, A], largest first."""
+        boxes): centres [B, A, 2] metres and valid [B, A], largest first; touching boxes cut
+        apart in eval mode with ``agent_reader_split``, plain blobs otherwise."""
+        split = self.config.agent_reader_split and not self.training
         xy, _, valid = read_agents_batch(
-            inputs.raster.detach().float().cpu().numpy(), AgentReaderConfig(max_agents=self.agent_head.cfg.num_queries)
+            inputs.raster.detach().float().cpu().numpy(), AgentReaderConfig(max_agents=self.agent_head.cfg.num_queries, split=split)
         )
         dev = inputs.raster.device
         return torch.from_numpy(xy).to(dev), torch.from_numpy(valid).to(dev)

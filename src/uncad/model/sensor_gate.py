@@ -14,6 +14,17 @@ own input (the raster the encoder saw), never ground truth. It is a post-process
 detector, like non-maximum suppression; it lowers the logits of contradicted detections by
 ``SUPPRESS`` so every consumer (UCAS's agent check, the detection metrics, the figures) sees
 the same set.
+
+Its counterpart, :func:`keep_confirmed` (``PlannerConfig.agent_reader_keep``, eval only): a
+detection whose query started on a blob of the no-learning agent reader
+(:mod:`uncad.agent_reader`) and whose decoded centre stayed within ``radius`` of that blob is
+one the sensor confirms, and it is kept: its best class probability is raised to at least
+``KEEP_FLOOR`` (above both families' agent score thresholds). Why (docs/findings.md point 21):
+on real-val the shipped decoders dropped 105 visible agents the reader found (77 of them
+"other" objects such as cones) while finding 45 it missed. And :func:`suppress_duplicates`
+(``PlannerConfig.agent_reader_dedup``, eval only): an unconfirmed detection within
+``DEDUP_RADIUS`` of a confirmed one is suppressed as its duplicate (on real-train F1 +0.003 to
++0.017 in the five checkpoints, precision +3.5 to +6.3 points, recall −1.3 to −2.2).
 """
 
 from __future__ import annotations
@@ -25,6 +36,8 @@ from ..errors import ContractError
 from ..sim.perception import AGENT_CHANNEL_SECONDS, Channel, PerceptionConfig
 
 SUPPRESS = 20.0  # logit units subtracted from every class of a contradicted detection
+KEEP_FLOOR = 0.55  # best class probability of a confirmed detection: above > 0.4 (VAD) and >= 0.5 (SparseDrive)
+DEDUP_RADIUS = 2.0  # metres: an unconfirmed detection this close to a confirmed one is its duplicate
 
 
 def contradicted(raster: torch.Tensor, boxes: torch.Tensor, radius: float = 1.0, occupancy: float = 0.5) -> torch.Tensor:
@@ -59,4 +72,69 @@ def suppress_contradicted(logits: torch.Tensor, raster: torch.Tensor, boxes: tor
     return logits - SUPPRESS * gate.unsqueeze(-1).to(logits.dtype)
 
 
-__all__ = ["SUPPRESS", "contradicted", "suppress_contradicted"]
+def confirmed(boxes: torch.Tensor, reader_xy: torch.Tensor, reader_valid: torch.Tensor, radius: float = 1.0) -> torch.Tensor:
+    """``[B, A]`` bool: detections the reader confirms. Query ``i`` started on reader blob ``i``
+    when ``reader_valid [B, K]`` holds (the decoder puts the valid blobs first, in order;
+    :meth:`uncad.model.motion.AgentDecoder.forward`); it is confirmed when its decoded centre
+    ``boxes [B, A, :2]`` is within ``radius`` metres of ``reader_xy [B, K, 2]``."""
+    if boxes.ndim != 3 or reader_xy.ndim != 3 or reader_xy.shape[:2] != reader_valid.shape or reader_xy.shape[0] != boxes.shape[0]:
+        raise ContractError(
+            f"confirmed: expected boxes [B, A, 5], reader [B, K, 2] and [B, K]; got "
+            f"{tuple(boxes.shape)}, {tuple(reader_xy.shape)}, {tuple(reader_valid.shape)}"
+        )
+    n = min(boxes.shape[1], reader_xy.shape[1])
+    out = torch.zeros(boxes.shape[:2], dtype=torch.bool, device=boxes.device)
+    near = (boxes[:, :n, :2] - reader_xy[:, :n].to(boxes.dtype)).norm(dim=-1) <= radius
+    out[:, :n] = reader_valid[:, :n] & near
+    return out
+
+
+def keep_confirmed(
+    logits: torch.Tensor,
+    boxes: torch.Tensor,
+    reader_xy: torch.Tensor,
+    reader_valid: torch.Tensor,
+    radius: float = 1.0,
+    floor: float = KEEP_FLOOR,
+) -> torch.Tensor:
+    """Class logits ``[B, A, C]`` with every :func:`confirmed` detection's best class raised to
+    at least probability ``floor`` (the other classes and the arg-max unchanged)."""
+    if logits.ndim != 3 or boxes.shape[:2] != logits.shape[:2]:
+        raise ContractError(
+            f"keep_confirmed: expected logits [B, A, C] and boxes [B, A, 5]; got {tuple(logits.shape)}, {tuple(boxes.shape)}"
+        )
+    if not 0.0 < floor < 1.0:
+        raise ContractError(f"keep_confirmed.floor: expected a probability in (0, 1), got {floor!r}")
+    conf = confirmed(boxes, reader_xy, reader_valid, radius)
+    top = logits.argmax(-1, keepdim=True)
+    best = logits.gather(-1, top)
+    raised = torch.where(conf.unsqueeze(-1), best.clamp(min=float(torch.logit(torch.tensor(floor)))), best)
+    return logits.scatter(-1, top, raised)
+
+
+def suppress_duplicates(
+    logits: torch.Tensor, boxes: torch.Tensor, reader_xy: torch.Tensor, reader_valid: torch.Tensor, radius: float = DEDUP_RADIUS
+) -> torch.Tensor:
+    """Class logits ``[B, A, C]`` with every detection that is not :func:`confirmed` but stands
+    within ``radius`` metres of one that is lowered by ``SUPPRESS``: the blob already accounts
+    for the object there."""
+    if logits.ndim != 3 or boxes.shape[:2] != logits.shape[:2]:
+        raise ContractError(
+            f"suppress_duplicates: expected logits [B, A, C] and boxes [B, A, 5]; got {tuple(logits.shape)}, {tuple(boxes.shape)}"
+        )
+    conf = confirmed(boxes, reader_xy, reader_valid)
+    d = torch.cdist(boxes[..., :2], boxes[..., :2])  # [B, A, A]
+    dup = ~conf & ((d < radius) & conf[:, None, :]).any(-1)
+    return logits - SUPPRESS * dup.unsqueeze(-1).to(logits.dtype)
+
+
+__all__ = [
+    "DEDUP_RADIUS",
+    "KEEP_FLOOR",
+    "SUPPRESS",
+    "confirmed",
+    "contradicted",
+    "keep_confirmed",
+    "suppress_contradicted",
+    "suppress_duplicates",
+]
