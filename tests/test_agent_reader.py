@@ -96,6 +96,20 @@ def test_boxes_joined_at_a_neck_are_read_apart_at_their_centres():
         assert _each_box_found(found, boxes[:2], 0.5), found
 
 
+def test_a_small_box_at_a_narrow_neck_comes_apart_even_when_it_barely_rises_above_it():
+    """A 1.5 m square touching a 4 m square at a corner: its distance-transform top (2 px) rises
+    only 0.6 px above the neck (1.4 px), but the neck lies 3.6 px below the large square's top,
+    so it comes apart at every neck height up to 2.5 px. Pressed flat against a bus's side, a
+    0.8 m box has no top of its own and stays in the bus's blob."""
+    boxes = [[5.0, 0.0, 0.0, 4.0, 4.0], [7.6, 2.6, 0.0, 1.5, 1.5]]
+    raster = _raster(np.asarray(boxes))
+    for h in (0.9, 2.5):
+        xy, _, valid = read_agents(raster, AgentReaderConfig(split_height_px=h))
+        assert _each_box_found(xy[valid], boxes, 0.5), (h, xy[valid])
+    found, _ = _read_split([[10.0, 0.0, 0.0, 10.0, 2.5], [10.0, 1.6, 0.0, 0.8, 0.8]])
+    assert len(found) == 1
+
+
 def test_a_row_of_cars_parked_bumper_to_bumper_is_cut_into_cars():
     """Two and three 4.5 x 1.9 m cars touching end to end draw one rectangle with no neck; the
     row rule cuts it across its long axis into one piece per car."""
@@ -107,16 +121,17 @@ def test_a_row_of_cars_parked_bumper_to_bumper_is_cut_into_cars():
 
 
 def test_single_objects_are_not_cut():
-    """A car, a 7 m van, a 12 x 2.55 m bus (straight and turned), a pedestrian: one detection
-    each, at its centre. Side-by-side cars (a wide rectangle, no neck) stay one blob: the
+    """A car (straight and turned five ways), a 7 m van, a 12 x 2.55 m bus (straight and
+    turned), a pedestrian: one detection each, at its centre. Side-by-side cars (a wide rectangle, no neck) stay one blob: the
     reader's known limit."""
-    for box in (
+    cars = [[8.0, 3.0, yaw, 4.5, 1.9] for yaw in (0.2, 0.4, 0.7, 1.0, 1.3)]  # turned: ripples along the spine
+    for box in [
         [0.0, 8.0, 0.0, 4.5, 1.9],
         [0.0, 8.0, 0.0, 7.0, 2.3],
         [0.0, 8.0, 0.0, 12.0, 2.55],
         [0.0, 8.0, 0.3, 12.0, 2.55],
         [0.0, 8.0, 0.0, 0.6, 0.6],
-    ):
+    ] + cars:
         found, _ = _read_split([box])
         assert _each_box_found(found, [box], 0.5), (box, found)
     found, _ = _read_split([[10.0, 0.0, 0.0, 4.0, 1.9], [10.0, 1.9, 0.0, 4.0, 1.9]])

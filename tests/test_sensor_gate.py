@@ -159,6 +159,14 @@ def test_keep_acts_in_eval_mode_only_and_needs_reader_proposals():
     with torch.no_grad():
         both = m(inputs).agents.logits
     assert torch.allclose(both, suppress_duplicates(expected, out.agents.boxes, *m._agent_reader_proposals(inputs)))
+    # in training the reader proposals run only with agent_reader_proposals; the rules must not act there
+    m = create_model(
+        "vad_base_tiny", agent_query_init="dense", agent_reader_proposals=True, agent_reader_keep=True, agent_reader_dedup=True
+    )
+    with torch.no_grad():
+        for mod in m.agent_head.modules():
+            if hasattr(mod, "cls") and isinstance(mod.cls, torch.nn.Linear):
+                mod.cls.bias.fill_(-6.0)
     m.train()
     outs = []
     for keep in (True, False):
@@ -188,3 +196,5 @@ def test_duplicates_of_confirmed_detections_are_suppressed_and_nothing_else():
         suppress_duplicates(logits[0], boxes, reader_xy, reader_valid)
     with pytest.raises(ConfigError, match="PlannerConfig.agent_reader_dedup"):
         PlannerConfig(agent_query_init="dense", agent_reader_dedup=True)
+    with pytest.raises(ConfigError, match="PlannerConfig.agent_reader_dedup.*agent_reader_keep"):
+        PlannerConfig(agent_query_init="dense", agent_reader_proposals_eval=True, agent_reader_dedup=True)  # a confirmed one must be kept

@@ -9,13 +9,22 @@ ranked by area (largest first). It cannot tell a class; a learned detector has t
 Touching boxes draw one component. With ``AgentReaderConfig.split`` (the default) the reader
 splits a component two ways, both classical image processing, no learning:
 
-- **at a neck**: the distance transform of the occupancy has one peak per box; peaks that rise
-  at least ``split_height_px`` above the saddle to a higher one are kept (h-maxima, by
-  morphological reconstruction), and the component's pixels flood down from them (watershed by
-  priority flood);
+- **at a neck**: the distance transform ``d`` of the occupancy (each pixel's distance to free
+  space) peaks once per box. Lower it by ``h = split_height_px`` and rebuild it by
+  morphological reconstruction under ``d``; the pixels where ``d`` stands above the rebuilt
+  surface form the seeds, one per connected group. A part gets a seed of its own when it
+  rises above the neck that joins it to the rest and that neck is either more than ``h``
+  below the top of the wider part or at least ``h`` below its own top. So a small box that
+  touches a large one through a narrow neck comes apart even when it rises little above the
+  neck (the neck lies far below the large box's top); a small box pressed flat against a large
+  one's side has no top of its own and does not; the shallow ripples along one box's spine stay
+  within ``h`` of its top and never split it (all tested). This is not the textbook h-maxima
+  rule, which keeps a part only if it rises ``h`` above its own neck (measured in
+  docs/findings.md point 21). The component's pixels then flood down ``d`` from the seeds
+  (watershed by priority flood);
 - **along a row**: a piece longer than ``split_length_m`` and at most ``split_width_m`` wide
-  (its principal axes) is cut across its long axis into ``round(length / piece_length_m)``
-  equal parts (boxes parked bumper to bumper draw a rectangle with no neck).
+  (its principal axes) is cut across its long axis into ``max(2, round(length /
+  piece_length_m))`` equal parts (boxes parked bumper to bumper draw a rectangle with no neck).
 
 A long vehicle drawn no wider than ``split_width_m`` is cut too (a 12 x 2.55 m bus draws wider
 and stays whole; tested); the parameters were chosen on the training logs (docs/findings.md
@@ -108,13 +117,16 @@ def _flood(dist: np.ndarray, mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
 
 def _neck_labels(occ: np.ndarray, height: float) -> tuple[np.ndarray, int]:
     """Pieces of the occupancy ``occ [H, W]`` bool cut at necks: labels ``[H, W]`` (0 off, 1..n)
-    and n. One piece per h-maximum of the distance transform; a component with several floods
-    down the distance transform from them (:func:`_flood`, on the components that need it)."""
+    and n. One piece per seed (the connected groups of pixels where the distance transform
+    stands above its reconstruction from itself lowered by ``height``; module docstring); a
+    component with several floods down the distance transform from them (:func:`_flood`, on
+    the components that need it). Every component holds a seed: its top stands ``height``
+    above the reconstruction."""
     comp, n_comp = ndi.label(occ, structure=_EIGHT)
     if n_comp == 0:
         return comp, 0
     dist = ndi.distance_transform_edt(occ)
-    # h-maxima: reconstruct (dist - h) by dilation under dist; the peaks stand above what is rebuilt
+    # reconstruct (dist - h) by dilation under dist; the seeds stand above what is rebuilt
     rec = np.maximum(dist - height, 0.0)
     while True:
         nxt = np.minimum(ndi.grey_dilation(rec, footprint=_EIGHT), dist)
@@ -127,8 +139,9 @@ def _neck_labels(occ: np.ndarray, height: float) -> tuple[np.ndarray, int]:
     peak_comp = ndi.maximum(comp, peaks, np.arange(1, n_peaks + 1)).astype(int)  # the component of each peak
     several = np.bincount(peak_comp, minlength=n_comp + 1) > 1
     out = np.where(occ & ~several[comp], n_peaks + comp, 0)  # one-peak components: whole
+    boxes = ndi.find_objects(comp)
     for k in np.nonzero(several)[0]:
-        sl = ndi.find_objects((comp == k).astype(int))[0]
+        sl = boxes[k - 1]
         mask = comp[sl] == k
         out[sl] = np.where(mask, _flood(dist[sl], mask, np.where(mask, peaks[sl], 0)), out[sl])
     ids = np.unique(out[out > 0])  # peaks of flooded components, then the whole components: 1..n

@@ -111,7 +111,7 @@ class PlannerConfig:
                             raised to at least 0.55 (:func:`uncad.model.sensor_gate.keep_confirmed`)
     agent_reader_dedup      in eval mode, a detection that no blob confirms but stands within 2 m of
                             one that a blob confirms is suppressed as its duplicate
-                            (:func:`uncad.model.sensor_gate.suppress_duplicates`)
+                            (:func:`uncad.model.sensor_gate.suppress_duplicates`; needs agent_reader_keep)
     motion_zero_mode        motion mode 0 is the constant-velocity extrapolation itself, with no learned
                             offset (``AgentHeadConfig.zero_mode``); ``uncad refit-motion`` turns it on
                             in a trained checkpoint and refits the mode scores alone
@@ -270,6 +270,11 @@ class PlannerConfig:
                     f"PlannerConfig.{key}: acts on the reader's blobs; expected agent_reader_proposals or "
                     "agent_reader_proposals_eval to be true"
                 )
+        if self.agent_reader_dedup and not self.agent_reader_keep:
+            raise ConfigError(
+                "PlannerConfig.agent_reader_dedup: a confirmed detection suppresses its neighbours, so it must be kept "
+                "itself; expected agent_reader_keep to be true"
+            )
         if self.agent_dense_fine and (self.encoder != "raster" or self.encoder_stages < 2 or self.agent_query_init != "dense"):
             raise ConfigError(
                 "PlannerConfig.agent_dense_fine: reads the raster encoder's first stage; expected encoder='raster', "

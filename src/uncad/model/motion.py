@@ -363,12 +363,16 @@ class AgentDecoder(nn.Module):
         cell = row * w + col  # [B, K]
         k = centres.shape[1]
         near = (torch.cdist(dense_xy, centres) < self.cfg.reader_radius) & valid[:, None, :]  # [B, A, K]
+        # float32 whatever the autocast dtype: in bf16 the 2e4 - i steps would tie, and the reader's
+        # blobs must keep their order (slot i is blob i; uncad.model.sensor_gate relies on it)
         prio = torch.cat(
             [
                 torch.where(
-                    valid, 2e4 - torch.arange(k, device=valid.device, dtype=dense_xy.dtype), torch.full_like(centres[..., 0], -3e4)
+                    valid,
+                    2e4 - torch.arange(k, device=valid.device, dtype=torch.float32),
+                    torch.full(valid.shape, -3e4, device=valid.device),
                 ),
-                torch.where(near.any(-1), dense_score - 2e4, dense_score),
+                torch.where(near.any(-1), dense_score.float() - 2e4, dense_score.float()),
             ],
             1,
         )  # [B, K + A]: reader first (in order), then dense peaks not on a reader centre, then the rest
