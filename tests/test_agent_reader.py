@@ -227,6 +227,24 @@ def test_reader_proposals_take_the_first_query_slots_and_dense_peaks_on_them_are
         dec._dense_init(feats, (reader_xy[0], valid))
 
 
+def test_reader_proposals_keep_their_order_in_bfloat16():
+    """Under bf16 autocast the priorities 2e4 - i would round to ties; the merge ranks in float32,
+    so slot i is still reader blob i for all 30 blobs (sensor_gate.confirmed relies on it)."""
+    from uncad.model.motion import AgentDecoder, AgentHeadConfig
+
+    roi = ((-30.0, 30.0), (-15.0, 15.0))
+    a, h, w = 30, 30, 15
+    dec = AgentDecoder(AgentHeadConfig(dim=16, heads=2, ffn=32, layers=1, num_queries=a, query_init="dense", roi=roi))
+    reader_xy = torch.stack([torch.linspace(-25.0, 25.0, a), torch.linspace(-10.0, 10.0, a)], -1)[None]
+    valid = torch.ones(1, a, dtype=torch.bool)
+    dense_xy = torch.full((1, a, 2), 29.0, dtype=torch.bfloat16)  # dense peaks far from every blob
+    dense_top = torch.arange(a)[None]
+    dense_score = torch.zeros(1, a, dtype=torch.bfloat16)
+    raw = torch.zeros(1, h * w, dtype=torch.bfloat16)
+    xy, _, _ = dec._with_reader((reader_xy, valid), dense_xy, dense_top, dense_score, raw, roi, h, w)
+    assert torch.allclose(xy[0].float(), reader_xy[0].to(torch.bfloat16).float())
+
+
 def test_reader_proposals_need_the_dense_head_and_the_raster():
     from uncad.model.registry import create_model
 

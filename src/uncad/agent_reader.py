@@ -56,7 +56,8 @@ _EIGHT = np.ones((3, 3), bool)
 class AgentReaderConfig:
     """threshold: occupancy counted as drawn; max_agents: detections per sample (largest pieces
     first; the rest dropped); split: cut touching boxes apart (module docstring) with
-    split_height_px (distance-transform pixels a peak must rise above its saddle),
+    split_height_px (h, in distance-transform pixels: a part is seeded when its neck lies more
+    than h below the larger part's top or at least h below its own),
     split_length_m / split_width_m (a piece longer than this and at most that wide is a row)
     and piece_length_m (the length of one box of a row)."""
 
