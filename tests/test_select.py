@@ -764,12 +764,16 @@ def test_planners_select_with_added_contact_by_default_and_the_reference_stays_r
         assert cfg.added_contact_only and cfg.use_agents
         assert load_selection("", ["added_contact_only=false"]) == SelectionConfig(added_contact_only=False)  # the flag form
         # the authors' rule: the agent check as released and, for VAD, its 1.65 m boundary distance,
-        # for SparseDrive its agent score threshold of 0.35
+        # for SparseDrive its agent score threshold of 0.35 and its boundary test (raw logit >= 0.5, 1.4 m)
         vad = name.startswith("vad")
-        apply_selection(
-            model,
-            SelectionConfig(added_contact_only=False, boundary_distance=1.65 if vad else None, agent_score_min=None if vad else 0.35),
+        authors = (
+            SelectionConfig(added_contact_only=False, boundary_distance=1.65)
+            if vad
+            else SelectionConfig(
+                added_contact_only=False, agent_score_min=0.35, boundary_score_is_logit=True, boundary_score_min=0.5, boundary_distance=1.4
+            )
         )
+        apply_selection(model, authors)
         ref = model.selection_config()
         family = UCASConfig.vad() if name.startswith("vad") else UCASConfig.sparsedrive()
         # The reference setting is exactly the preset (with CAS's map checks off for the baseline).

@@ -91,6 +91,22 @@ def test_a_bad_value_in_a_training_config_fails_at_load(tmp_path):
     assert load_config(path, TrainConfig).selection == SelectionConfig(rule="cas", agent_score_min=0.5)
 
 
+def test_one_flag_may_hold_several_items_separated_by_commas():
+    # The form docs/ucas.md gives for the authors' rules.
+    assert load_selection("", ["added_contact_only=false,boundary_distance=1.65"]) == load_selection(
+        "", ["added_contact_only=false", "boundary_distance=1.65"]
+    )
+    assert load_selection("", ["cas", "agent_score_min=0.4,nll_threshold=3"]) == SelectionConfig(
+        rule="cas", agent_score_min=0.4, nll_threshold=3.0
+    )
+    for bad in ("agent_score_min=0.4,top", "agent_score_min=0.4,"):
+        with pytest.raises(ConfigError) as info:
+            load_selection("", [bad])
+        assert str(info.value).startswith(f"--selection {bad!r}: expected KEY=VALUE items") and "\n" not in str(info.value)
+    with pytest.raises(ConfigError, match=r"^selection.boundary_distance: "):  # each item keeps its own check
+        load_selection("", ["agent_score_min=0.4,boundary_distance=-1"])
+
+
 def test_file_then_flags_later_wins(tmp_path):
     path = tmp_path / "sel.yaml"
     path.write_text(yaml.safe_dump({"name": "run", "selection": {"rule": "cas", "nll_threshold": 3.0, "agent_score_min": 0.5}}))
@@ -122,13 +138,16 @@ def test_rules_and_settings_resolve_on_the_family_thresholds():
     )
     # The authors' presets stay one setting away.
     assert resolve_selection("vad", "ucas", SelectionConfig(added_contact_only=False, boundary_distance=1.65)) == UCASConfig.vad()
-    assert resolve_selection("vad", "ucas").boundary_distance == 0.5 and resolve_selection("sparsedrive", "ucas").boundary_distance == 1.4
+    assert resolve_selection("vad", "ucas").boundary_distance == 0.5 and resolve_selection("sparsedrive", "ucas").boundary_distance == 0.5
     # SparseDrive's planners keep agents at score >= 0.5 (docs/ucas.md), the authors' 0.35 one setting away.
     assert resolve_selection("sparsedrive", "cas").agent_score_min == 0.5 and UCASConfig.sparsedrive().agent_score_min == 0.35
-    assert (
-        resolve_selection("sparsedrive", "ucas", SelectionConfig(added_contact_only=False, agent_score_min=0.35))
-        == UCASConfig.sparsedrive()
+    # Their map terms read the boundary probability (>= 0.4, 0.5 m), not the authors' raw logit >= 0.5 at 1.4 m.
+    sd = resolve_selection("sparsedrive", "ucas")
+    assert (sd.boundary_score_is_logit, sd.boundary_score_min, sd.boundary_top_class_only) == (False, 0.4, True)
+    authors = SelectionConfig(
+        added_contact_only=False, agent_score_min=0.35, boundary_score_is_logit=True, boundary_score_min=0.5, boundary_distance=1.4
     )
+    assert resolve_selection("sparsedrive", "ucas", authors) == UCASConfig.sparsedrive()
     top = resolve_selection("vad", "ucas", SelectionConfig(rule="top", nll_threshold=3.0))
     assert not (top.use_uncertainty or top.use_boundary or top.use_agents) and top.nll_threshold == 3.0
     boundary_only = resolve_selection("vad", "top", SelectionConfig(use_boundary=True))  # a use_* key wins over the rule
@@ -328,3 +347,27 @@ def test_every_shipped_config_has_a_valid_selection_section():
     for path in paths:
         assert "selection" in yaml.safe_load(path.read_text()), path
         assert load_config(path, TrainConfig).selection == SelectionConfig(), path
+
+
+def test_sparsedrive_uncad_map_terms_fire_on_the_probability_rule_and_not_on_the_authors_logit():
+    """The shipped SparseDrive+UncAD on real training samples: under the authors' SparseDrive
+    boundary test (raw logit >= 0.5, 1.4 m) no candidate is flagged by a map term, so UCAS would
+    be CAS; under the planners' rule (probability >= 0.4, 0.5 m) some are (docs/ucas.md,
+    "SparseDrive's map terms")."""
+    from uncad.batch import collate
+    from uncad.select import select_plan
+
+    model, _ = load_planner(SHIPPED / "sparsedrive_uncad")
+    samples = load_data_for([SHIPPED / "sparsedrive_uncad"], "real-train", limit=64)
+    own = model.selection_config()
+    authors = dataclasses.replace(own, boundary_score_is_logit=True, boundary_score_min=0.5, boundary_distance=1.4)
+    flagged = {}
+    with torch.no_grad():
+        inputs, _ = collate(samples)
+        out = model(inputs)
+        for name, cfg in (("own", own), ("authors", authors)):
+            maps_only = dataclasses.replace(cfg, use_agents=False)  # the map terms' own count
+            sel = select_plan(out.plan, inputs.command, out.map, out.agents, maps_only)
+            flagged[name] = int((sel.num_col > 0).sum())
+    assert flagged["authors"] == 0
+    assert flagged["own"] > 0, flagged

@@ -10,9 +10,10 @@ neither -> the top-scored plan) with its family's thresholds (:meth:`UCASConfig.
               keeps the planner's value
 
 The family's thresholds are the authors' presets with :data:`PLANNER_DEFAULTS` on top
-(``added_contact_only=True``: the stopped-ego fix of docs/ucas.md, and VAD's
-``boundary_distance=0.5``; ``added_contact_only=false`` and ``boundary_distance=1.65`` give the
-authors' VAD rule back).
+(``added_contact_only=True``: the stopped-ego fix of docs/ucas.md; VAD's
+``boundary_distance=0.5``; SparseDrive's ``agent_score_min=0.5`` and its map terms on the
+probability, ``boundary_score_min=0.4`` with ``boundary_distance=0.5``; the comment above
+:data:`PLANNER_DEFAULTS` gives the items that bring the authors' rules back).
 
 The fields are derived from ``UCASConfig``, so a threshold is declared once, in
 :mod:`uncad.select`. Values are typed and checked when the section is built: a bad value fails
@@ -59,11 +60,26 @@ _UCAS_TYPES = typing.get_type_hints(UCASConfig)
 #   its CR gain stays (-0.155 -> -0.147 points); the share of vetoes that ground-truth agents
 #   confirm rises from 0.24-0.28 to 0.29-0.36 and barely grows above 0.5 (0.30-0.38 at 0.7, where
 #   a third of the CR gain is lost).
+# - SparseDrive's map terms on the probability: boundary_score_min 0.4 on sigmoid(logit) and
+#   boundary_distance 0.5 m, VAD's planner rule, instead of a raw logit >= 0.5 and 1.4 m (round
+#   13). uncad's two families share one map head, and at the authors' logit threshold no
+#   predicted boundary of the shipped SparseDrive+UncAD passed on any training sample, so its
+#   UCAS acted as CAS. Over its 3 seeds (real-train + views:real-train, 1,763 samples each,
+#   scripts/selection_sweep.py) DACR against the top plan moves by -0.10 points on average
+#   (-0.20 / -0.17 / +0.08 per seed) at DE +0.006 m and CR +0.004 points; a logit of 0 with 0.5 m
+#   moves it by -0.02 (docs/ucas.md, "SparseDrive's map terms").
 # `--selection added_contact_only=false,boundary_distance=1.65` is the authors' VAD rule,
-# `--selection added_contact_only=false,agent_score_min=0.35` SparseDrive's.
+# `--selection added_contact_only=false,agent_score_min=0.35,boundary_score_is_logit=true,boundary_score_min=0.5,boundary_distance=1.4`
+# SparseDrive's.
 PLANNER_DEFAULTS = {
     "vad": {"added_contact_only": True, "boundary_distance": 0.5},
-    "sparsedrive": {"added_contact_only": True, "agent_score_min": 0.5},
+    "sparsedrive": {
+        "added_contact_only": True,
+        "agent_score_min": 0.5,
+        "boundary_score_is_logit": False,
+        "boundary_score_min": 0.4,
+        "boundary_distance": 0.5,
+    },
 }
 
 
@@ -186,14 +202,23 @@ def checkpoint_selection(state: dict) -> SelectionConfig:
 
 def load_selection(path: str = "", items: Sequence[str] = ()) -> SelectionConfig:
     """``--selection-config FILE`` (its ``selection:`` section, or the whole mapping) then each
-    ``--selection KEY=VALUE`` (a bare rule name means ``rule=NAME``)."""
+    ``--selection KEY=VALUE`` (a bare rule name means ``rule=NAME``); one item may hold several,
+    ``KEY=VALUE,KEY=VALUE`` (no selection value contains a comma)."""
     data: dict = {}
     if path:
         raw = read_yaml(path)
         data = raw["selection"] if "selection" in raw else raw
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: selection: expected a mapping, got {type(data).__name__}")
-    texts = [t if "=" in t else f"rule={t}" for t in items]
+    texts = []
+    for t in items:
+        if "=" not in t:
+            texts.append(f"rule={t}")
+            continue
+        for piece in t.split(","):
+            if "=" not in piece:
+                raise ConfigError(f"--selection {t!r}: expected KEY=VALUE items separated by commas, got {piece!r}")
+            texts.append(piece)
     for t in texts:
         if "." in t.partition("=")[0]:
             raise ConfigError(f"--selection {t!r}: expected KEY=VALUE with KEY a selection key (rule or a UCASConfig field)")
@@ -211,7 +236,8 @@ def add_selection_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="plan selection, repeatable: rule=own|top|cas|ucas (own = the checkpoint's; `--selection top` is short "
+        help="plan selection, repeatable, several KEY=VALUE items may share one flag separated by commas: "
+        "rule=own|top|cas|ucas (own = the checkpoint's; `--selection top` is short "
         f"for rule=top; ucas needs a MUE model) or any UCAS threshold ({keys}); docs/ucas.md",
     )
     parser.add_argument(
