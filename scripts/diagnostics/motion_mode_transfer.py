@@ -1,8 +1,8 @@
 """Does the motion head's mode choice transfer to logs it was not fitted on? (round 13)
 
 ``uncad refit-motion`` fits the mode-score MLP on every matched agent of the training logs. This
-diagnostic refits it leaving one training log out at a time (a fresh, seeded MLP on the other
-logs, the refit's full-batch recipe) and scores the held-out log's agents by the final
+diagnostic refits it leaving one training log out at a time (a log, not a scene: scene-0103 is
+cut into three; a fresh, seeded MLP on the other logs, the refit's full-batch recipe) and scores the held-out log's agents by the final
 displacement error (3 s) of the top-1 mode, with a bias ``beta`` added to mode 0's logit (mode 0
 = the agent's own constant-velocity extrapolation, ``motion_zero_mode``). beta = 0 is the learned
 choice; a large beta always takes the extrapolation. Pooled over the held-out logs:
@@ -28,12 +28,19 @@ import torch.nn.functional as F
 from torch import nn
 
 from uncad import checkpoint as ck
+from uncad.data.real import load_split, scene_log
 from uncad.data.sources import collate_fn_of, evaluation_perception, load_data
 from uncad.data.splits import check_training_spec
 from uncad.model.losses import _wta
 from uncad.motion_refit import RefitConfig
 
 BETAS = (0.0, 0.5, 1.0, 2.0, 3.0, 5.0, 100.0)
+
+
+def log_of_scene() -> dict:
+    """Scene id -> the log it was cut from, for every real scene (a log may hold several scenes:
+    scene-0103 is cut into three windows); a view's scene id is ``<scene id>~<vehicle>``."""
+    return {s.metadata.scene_id: scene_log(s) for split in ("real-train", "real-val") for s in load_split(split)}
 
 
 @torch.no_grad()
@@ -47,6 +54,7 @@ def matched_modes(model, samples, batch_size: int = 16) -> dict:
     seen: list = []
     hook = model.motion_head.score.register_forward_hook(lambda _m, args, _o: seen.append(args[0]))
     logs: dict = {}
+    log_of = log_of_scene()
     out: dict = {"feats": [], "fde": [], "winner": [], "log": [], "ego": []}
     collate = collate_fn_of(samples)
     try:
@@ -68,11 +76,14 @@ def matched_modes(model, samples, batch_size: int = 16) -> dict:
             out["fde"].append((motion[:, :, -1] - gt[:, None, -1]).norm(dim=-1))
             out["winner"].append(winner)
             ids = [chunk[i].meta.scene_id for i in b.tolist()]  # a view's scene id is "<log>~<vehicle>"
-            out["log"].append(torch.tensor([logs.setdefault(x.split("~")[0], len(logs)) for x in ids], dtype=torch.long))
+            names = [log_of.get(x.split("~")[0], x.split("~")[0]) for x in ids]
+            out["log"].append(torch.tensor([logs.setdefault(name, len(logs)) for name in names], dtype=torch.long))
             out["ego"].append(torch.tensor(["~" not in x for x in ids], dtype=torch.bool))
     finally:
         hook.remove()
-    return {key: torch.cat(v) for key, v in out.items()}
+    res = {key: torch.cat(v) for key, v in out.items()}
+    res["log_names"] = sorted(logs, key=logs.get)
+    return res
 
 
 def leave_one_log_out(m: dict, cfg: RefitConfig = RefitConfig(), betas=BETAS) -> dict:
@@ -83,6 +94,8 @@ def leave_one_log_out(m: dict, cfg: RefitConfig = RefitConfig(), betas=BETAS) ->
     per_log = []
     for hold in log.unique().tolist():
         train, test = log != hold, (log == hold) & ego
+        if not test.any():  # a log with no matched agent of an ego sample scores nothing
+            continue
         torch.manual_seed(0)
         score = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, 1, bias=False))
         opt = torch.optim.AdamW(score.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -94,7 +107,7 @@ def leave_one_log_out(m: dict, cfg: RefitConfig = RefitConfig(), betas=BETAS) ->
         with torch.no_grad():
             logits = score(feats[test]).squeeze(-1)
         rows = torch.arange(int(test.sum()))
-        row = {"log": hold, "agents": int(test.sum()), "cv": float(fde[test, 0].mean())}
+        row = {"log": m["log_names"][hold], "agents": int(test.sum()), "fitted_on": int(train.sum()), "cv": float(fde[test, 0].mean())}
         for b in betas:
             biased = logits.clone()
             biased[:, 0] += b
@@ -105,7 +118,7 @@ def leave_one_log_out(m: dict, cfg: RefitConfig = RefitConfig(), betas=BETAS) ->
     n = int(ego.sum())
     return {
         "agents": n,
-        "fitted_on": len(log),
+        "matched": len(log),
         "logs": len(per_log),
         "cv": float(fde[ego, 0].mean()),
         "pooled": {f"beta={b:g}": total[b] / n for b in betas},
@@ -127,7 +140,8 @@ def main() -> None:
     samples = [s for spec in args.data for s in load_data(spec, limit=args.limit, perception=evaluation_perception("clear", [state]))]
     res = leave_one_log_out(matched_modes(model, samples))
     print(
-        f"{args.checkpoint}: fitted on {res['fitted_on']} matched agents of {' + '.join(args.data)}, scored on the {res['agents']} "
+        f"{args.checkpoint}: {res['matched']} matched agents of {' + '.join(args.data)}; each log held out in turn (fitted on the "
+        f"other logs' agents), scored on the {res['agents']} "
         f"of the ego samples of {res['logs']} held-out logs; top-1 FDE (m)"
     )
     print("| beta on mode 0 | " + " | ".join(res["pooled"]) + " | own-velocity CV |")
