@@ -431,6 +431,17 @@ def test_log_replay_on_real_data_stays_on_road(tiny_policy):
     assert set(cl.METRIC_COLUMNS) <= set(row) and 0.0 <= row["score"] <= 1.0
 
 
+def test_report_rows_name_the_log_of_a_windowed_scene():
+    # real-train cuts nuScenes scene-0103 into three scenes: each row says its log, so a paired
+    # bootstrap blocks them as one (uncad.metrics.compare.paired_closed_loop).
+    from uncad.data.splits import load_scenes
+
+    scenes = [s for s in load_scenes("real-train") if s.metadata.scene_id.startswith("scene-0103")]
+    assert len(scenes) == 3
+    rows = [cl.scene_metrics(s, cl.simulate(s, cl.LogReplayPolicy(), cl.ClosedLoopConfig(seconds=2.0))) for s in scenes]
+    assert len({r["scene_id"] for r in rows}) == 3 and {r["log"] for r in rows} == {"scene-0103"}
+
+
 def test_too_short_scene_is_a_one_line_data_error():
     with pytest.raises(DataError, match="num_frames"):
         cl.simulate(road_scene(frames=11), StraightPolicy())

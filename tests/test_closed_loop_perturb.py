@@ -230,6 +230,27 @@ def test_paired_closed_loop_pairs_by_name_and_blocks_by_log():
         paired_closed_loop(_report(base), _report(base, spec="design=grid lateral=0,2 heading=0 speed=1"))
 
 
+def test_paired_closed_loop_blocks_the_scenes_of_one_log_together():
+    # real-train cuts nuScenes scene-0103 into three scenes of one log: with the rows' log field
+    # they are one block, not three (a report without it falls back to the scene id).
+    names = [f"{sc}@t1.0_{p}" for sc in ("scene-0103", "scene-0103_w1", "scene-0103_w2", "scene-0061") for p in ("a", "b")]
+    base = {n: 0.5 for n in names}
+    other = {n: 0.6 if n.startswith("scene-0103") else 0.4 for n in names}
+
+    def with_log(report):
+        for r in report["scenes"]:
+            r["log"] = "scene-0103" if r["scene_id"].startswith("scene-0103") else r["scene_id"]
+        return report
+
+    out = paired_closed_loop(with_log(_report(base)), with_log(_report(other)))
+    assert (out["rollouts"], out["logs"], out["blocks"]) == (8, 2, 2)
+    old = paired_closed_loop(_report(base), _report(other))
+    assert (old["logs"], old["blocks"]) == (4, 4)
+    # Two blocks, +0.1 and -0.1: every draw of the log-blocked bootstrap is a mix of whole logs.
+    assert out["metrics"]["score"]["diff"] == pytest.approx(0.05)
+    assert out["metrics"]["score"]["ci95"][0] == pytest.approx(-0.1) and out["metrics"]["score"]["ci95"][1] == pytest.approx(0.1)
+
+
 def test_cli_versus_pairs_two_runs_on_the_same_starts_and_draws_strips(tmp_path, capsys):
     from uncad.cli import main
     from uncad.data.real import save_project_scene

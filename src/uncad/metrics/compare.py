@@ -258,9 +258,11 @@ def paired_closed_loop(
     perception ``seed``, ``reactive`` agents, each rollout's ``seconds``); a
     rollout either one cannot score (a NaN, e.g. DAC without a map) is left out of that metric.
 
-    The interval is :func:`paired_bootstrap` with one block per log (the part of the scene id
-    before ``~``): the perturbed starts of one log share its street and traffic, so they are not
-    independent draws. ``block_seconds`` blocks by (log, window of that many seconds of start
+    The interval is :func:`paired_bootstrap` with one block per log (the row's ``log``, which
+    :func:`uncad.metrics.closed_loop.scene_metrics` records: real-train cuts nuScenes scene-0103
+    into three scenes of one log; in a report without it, the part of the scene id before ``~``):
+    the perturbed starts of one log share its street and traffic, so they are not independent
+    draws. ``block_seconds`` blocks by (log, window of that many seconds of start
     time) instead (:func:`log_time_segment_ids`). Returns ``{"metrics": {column: bootstrap
     result}, "rollouts", "logs", "blocks"}``."""
 
@@ -301,11 +303,14 @@ def paired_closed_loop(
                 f"paired_closed_loop: rollout {n!r}: expected the same simulated seconds, got {a[n]['seconds']} and {b[n]['seconds']}"
             )
     scene_ids = [a[n]["scene_id"] for n in names]
+    # the row's log where the report records it (a log cut into several scenes is one block),
+    # else the scene id before "~" (a vehicle view of a scene; older reports)
+    logs = [str(a[n].get("log") or s.split("~")[0]) for n, s in zip(names, scene_ids)]
     if block_seconds is None:
-        _, blocks = np.unique([s.split("~")[0] for s in scene_ids], return_inverse=True)
+        _, blocks = np.unique(logs, return_inverse=True)
         blocks = blocks.reshape(-1)
     else:
-        blocks = log_time_segment_ids(scene_ids, [float(a[n].get("start_s", 0.0)) for n in names], block_seconds)
+        blocks = log_time_segment_ids(logs, [float(a[n].get("start_s", 0.0)) for n in names], block_seconds)
     out = {}
     for m in metrics:
         if m not in a[names[0]]:
@@ -317,7 +322,7 @@ def paired_closed_loop(
     return {
         "metrics": out,
         "rollouts": len(names),
-        "logs": len(set(s.split("~")[0] for s in scene_ids)),
+        "logs": len(set(logs)),
         "blocks": int(len(set(blocks.tolist()))),
     }
 
