@@ -258,13 +258,12 @@ def paired_closed_loop(
     perception ``seed``, ``reactive`` agents, each rollout's ``seconds``); a
     rollout either one cannot score (a NaN, e.g. DAC without a map) is left out of that metric.
 
-    The interval is :func:`paired_bootstrap` with one block per log (the row's ``log``, which
-    :func:`uncad.metrics.closed_loop.scene_metrics` records: real-train cuts nuScenes scene-0103
-    into three scenes of one log; in a report without it, the part of the scene id before ``~``):
-    the perturbed starts of one log share its street and traffic, so they are not independent
-    draws. ``block_seconds`` blocks by (log, window of that many seconds of start
-    time) instead (:func:`log_time_segment_ids`). Returns ``{"metrics": {column: bootstrap
-    result}, "rollouts", "logs", "blocks"}``."""
+    The interval is :func:`paired_bootstrap` with one block per log (the row's ``log``: real-train
+    cuts scene-0103 into three scenes of one log; without it, the scene id before ``~``): the
+    perturbed starts of one log share its street and traffic, so they are not independent draws.
+    ``block_seconds`` blocks by (log, window of that many seconds of start time) instead
+    (:func:`log_time_segment_ids`). Returns ``{"metrics": {column: bootstrap result},
+    "rollouts", "logs", "blocks"}``."""
 
     def setting(report: dict, key: str):
         if key == "benchmark":
@@ -303,9 +302,7 @@ def paired_closed_loop(
                 f"paired_closed_loop: rollout {n!r}: expected the same simulated seconds, got {a[n]['seconds']} and {b[n]['seconds']}"
             )
     scene_ids = [a[n]["scene_id"] for n in names]
-    # the row's log where the report records it (a log cut into several scenes is one block),
-    # else the scene id before "~" (a vehicle view of a scene; older reports)
-    logs = [str(a[n].get("log") or s.split("~")[0]) for n, s in zip(names, scene_ids)]
+    logs = [str(a[n].get("log") or s.split("~")[0]) for n, s in zip(names, scene_ids)]  # docstring
     if block_seconds is None:
         _, blocks = np.unique(logs, return_inverse=True)
         blocks = blocks.reshape(-1)
