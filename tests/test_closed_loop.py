@@ -471,6 +471,35 @@ def test_cli_writes_report_and_pictures(tmp_path, tiny_policy):
     assert top_report["model"] == "vad_uncad_tiny (selection: top)" and top_report["selection"]["rule"] == "top"
     assert report["selection"]["rule"] == "ucas" and report["selection"]["settings"] == {}
     assert top_report["aggregate"]["override_rate"] == 0.0  # the top score is never overridden
+    # --versus drives the second checkpoint with the same --selection settings (each its own rule).
+    pair = tmp_path / "pair"
+    argv = ["closed-loop", str(folder), "--versus", str(folder), "--data", str(tmp_path / "data"), "--out", str(pair), "--no-figures"]
+    assert main(argv + ["--selection", "lane_keep=1.0", "--seconds", "3"]) == 0
+    for rep in (pair / "report.json", pair / "versus" / "report.json"):
+        sel = json.loads(rep.read_text())["selection"]
+        assert sel["rule"] == "ucas" and sel["settings"] == {"lane_keep": 1.0}, rep
+    # --versus-selection changes it for the second one alone: the same weights with and without.
+    assert (
+        main(argv + ["--selection", "lane_keep=1.0", "--versus-selection", "lane_keep=0", "--seconds", "3", "--out", str(tmp_path / "p2")])
+        == 0
+    )
+    assert json.loads((tmp_path / "p2" / "report.json").read_text())["selection"]["settings"] == {"lane_keep": 1.0}
+    assert json.loads((tmp_path / "p2" / "versus" / "report.json").read_text())["selection"]["settings"] == {"lane_keep": 0.0}
+    assert (
+        main(
+            [
+                "closed-loop",
+                str(folder),
+                "--data",
+                str(tmp_path / "data"),
+                "--versus-selection",
+                "lane_keep=0",
+                "--out",
+                str(tmp_path / "p3"),
+            ]
+        )
+        == 2
+    )
 
 
 def _figure_titles(monkeypatch) -> list:

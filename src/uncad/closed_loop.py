@@ -43,7 +43,15 @@ from .metrics.compare import CLOSED_LOOP_PAIRED, paired_closed_loop
 from .errors import ConfigError
 from .outputs import safe_filename
 from .scene import Scene
-from .selection import SelectionConfig, add_selection_arguments, apply_selection, selection_from_args, selection_label, selection_record
+from .selection import (
+    SelectionConfig,
+    add_selection_arguments,
+    apply_selection,
+    load_selection,
+    selection_from_args,
+    selection_label,
+    selection_record,
+)
 from .sim.agents import IDMParams, ReactiveConfig, idm_accel, idm_desired_gap
 from .sim.perturb import PRESETS, PerturbationSpec, RolloutStart, StartPerturbation, parse_perturbation
 from .sim.rollout import (
@@ -287,7 +295,14 @@ def _cmd(args: argparse.Namespace) -> int:
     other = _read_report(args.compare) if args.compare else None
     selection = selection_from_args(args)
     policy, state, name, selection_info = _policy(args.checkpoint, selection)
-    versus = _policy(args.versus, SelectionConfig()) if args.versus else None
+    # the same --selection settings for both planners (each keeps its own rule unless one is set), as
+    # `uncad demo` applies them to every model; --versus-selection items go on top for the second
+    versus_selection = load_selection(getattr(args, "selection_config", ""), list(args.selection or ()) + list(args.versus_selection))
+    if args.versus_selection and not args.versus:
+        raise ConfigError("--versus-selection: expected --versus CHECKPOINT with it")
+    if args.versus == "log-replay":
+        versus_selection = SelectionConfig()
+    versus = _policy(args.versus, versus_selection) if args.versus else None
     states = [st for st in (state, versus[1] if versus else None) if st is not None]
     cfg = ClosedLoopConfig(
         reactive=args.reactive, seconds=seconds, seed=args.seed, perception=evaluation_perception(args.perception, states)
@@ -359,8 +374,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--versus",
         default="",
         metavar="CHECKPOINT",
-        help="also drive this checkpoint (its own selection rule) on the same starts: OUT/versus/report.*, OUT/paired.md "
+        help="also drive this checkpoint on the same starts, with the same --selection settings (its own rule unless "
+        "--selection sets one; --versus-selection changes them for it alone): OUT/versus/report.*, OUT/paired.md "
         "(difference versus - checkpoint, 95 %% CI blocked by log), comparison strips OUT/strips/",
+    )
+    p.add_argument(
+        "--versus-selection",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="with --versus: selection items for the --versus checkpoint alone, on top of --selection "
+        "(e.g. --selection lane_keep=1.0 --versus CKPT --versus-selection lane_keep=0: the same weights with and without)",
     )
     p.add_argument(
         "--compare", default="", metavar="REPORT", help="pair this run with an earlier report.json of the same benchmark (OUT/paired.md)"
