@@ -115,3 +115,23 @@ def test_refit_motion_command_refuses_bad_input_in_one_line(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and expect in err[0]
     assert not out.exists()
+
+
+def test_matched_agents_errors_agree_with_the_winner_and_name_their_samples():
+    """On real training samples: each matched agent's winner-takes-all mode is its mode of least
+    final error, and its sample index points at a sample holding a GT agent that a kept detection
+    lies within 2 m of (what the refit and scripts/diagnostics/motion_mode_transfer.py read)."""
+    from uncad.motion_refit import matched_agents, mode_features
+    from uncad.scoring import load_data_for, load_planner
+
+    model, _ = load_planner("checkpoints/sparsedrive_base")
+    samples = load_data_for(["checkpoints/sparsedrive_base"], "real-train", limit=24)
+    m = matched_agents(model, samples, batch_size=7)  # batches that do not divide the samples
+    n = len(m["winner"])
+    assert n > 100 and m["feats"].shape[:2] == m["fde"].shape == (n, model.motion_head.cfg.motion_modes)
+    torch.testing.assert_close(m["fde"].gather(1, m["winner"][:, None]).squeeze(1), m["fde"].min(1).values)
+    assert m["sample"].min() >= 0 and m["sample"].max() < len(samples) and len(m["sample"].unique()) > 12
+    assert (m["sample"].diff() >= 0).all()  # in sample order, across batches
+    feats, winner, top = mode_features(model, samples, batch_size=7)
+    torch.testing.assert_close(feats, m["feats"])
+    assert torch.equal(winner, m["winner"]) and torch.equal(top, m["top"])

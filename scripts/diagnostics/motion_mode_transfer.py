@@ -15,24 +15,23 @@ a log is held out with all its views, and the held-out score is over its ego sam
 only, so the rows compare on the same agents.
 
 The features are the score MLP's inputs of the checkpoint (its trajectory offsets unchanged), as
-``uncad.motion_refit.mode_features`` computes them, so only the choice among the modes is tested.
+``uncad.motion_refit.matched_agents`` collects them for the refit, so only the choice among the
+modes is tested.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 
 import torch
-import torch.nn.functional as F
-from torch import nn
 
 from uncad import checkpoint as ck
 from uncad.data.real import load_split, scene_log
-from uncad.data.sources import collate_fn_of, evaluation_perception, load_data
+from uncad.data.sources import evaluation_perception, load_data
 from uncad.data.splits import check_training_spec
-from uncad.model.losses import _wta
-from uncad.motion_refit import RefitConfig
+from uncad.motion_refit import RefitConfig, matched_agents, refit_scores
 
 BETAS = (0.0, 0.5, 1.0, 2.0, 3.0, 5.0, 100.0)
 
@@ -43,71 +42,34 @@ def log_of_scene() -> dict:
     return {s.metadata.scene_id: scene_log(s) for split in ("real-train", "real-val") for s in load_split(split)}
 
 
-@torch.no_grad()
-def matched_modes(model, samples, batch_size: int = 16) -> dict:
-    """Score-MLP inputs [N, K, D], per-mode final errors [N, K], WTA winner [N] and log index [N]
-    of every GT agent with a full future and a kept detection within 2 m (the refit's matching),
-    and whether its sample is a log's own ego sample (not a vehicle view) [N]."""
-    model.eval()
-    sel = model.selection_config()
-    thr = float(sel.agent_score_min)
-    seen: list = []
-    hook = model.motion_head.score.register_forward_hook(lambda _m, args, _o: seen.append(args[0]))
-    logs: dict = {}
+def leave_one_log_out(model, samples, cfg: RefitConfig = RefitConfig(), betas=BETAS) -> dict:
+    """Pooled held-out top-1 FDE per beta, and the extrapolation's (``cv``), over every log: the
+    matched agents of :func:`uncad.motion_refit.matched_agents`, each log's scored on its ego
+    samples (not its vehicle views) with the score MLP re-initialised (seeded) and fitted by
+    :func:`uncad.motion_refit.refit_scores` on the other logs' agents."""
+    m = matched_agents(model, samples)
+    feats, fde, winner = m["feats"], m["fde"], m["winner"]
     log_of = log_of_scene()
-    out: dict = {"feats": [], "fde": [], "winner": [], "log": [], "ego": []}
-    collate = collate_fn_of(samples)
-    try:
-        for start in range(0, len(samples), batch_size):
-            seen.clear()
-            chunk = samples[start : start + batch_size]
-            inputs, tg = collate(chunk)
-            ag = model(inputs).agents
-            score = ag.logits.sigmoid().amax(-1)
-            kept = score >= thr if sel.agent_score_inclusive else score > thr
-            d = torch.cdist(tg.agent_boxes[..., :2].float(), ag.boxes[..., :2].float()).masked_fill(~kept[:, None, :], float("inf"))
-            dist, k = d.min(-1)
-            ok = tg.agent_mask.bool() & (dist <= 2.0) & tg.agent_future_mask.bool().all(-1)
-            b, g = ok.nonzero(as_tuple=True)
-            q = k[b, g]
-            motion, gt = ag.motion[b, q].float(), tg.agent_future[b, g].float()
-            winner, _, _ = _wta(motion, gt, tg.agent_future_mask[b, g].bool())
-            out["feats"].append(seen[-1][b, q].float())
-            out["fde"].append((motion[:, :, -1] - gt[:, None, -1]).norm(dim=-1))
-            out["winner"].append(winner)
-            ids = [chunk[i].meta.scene_id for i in b.tolist()]  # a view's scene id is "<log>~<vehicle>"
-            names = [log_of.get(x.split("~")[0], x.split("~")[0]) for x in ids]
-            out["log"].append(torch.tensor([logs.setdefault(name, len(logs)) for name in names], dtype=torch.long))
-            out["ego"].append(torch.tensor(["~" not in x for x in ids], dtype=torch.bool))
-    finally:
-        hook.remove()
-    res = {key: torch.cat(v) for key, v in out.items()}
-    res["log_names"] = sorted(logs, key=logs.get)
-    return res
-
-
-def leave_one_log_out(m: dict, cfg: RefitConfig = RefitConfig(), betas=BETAS) -> dict:
-    """Pooled held-out top-1 FDE per beta, and the extrapolation's (``cv``), over every log."""
-    feats, fde, winner, log, ego = m["feats"], m["fde"], m["winner"], m["log"], m["ego"]
-    dim = feats.shape[-1]
+    ids = [samples[i].meta.scene_id for i in m["sample"].tolist()]  # a view's scene id is "<scene id>~<vehicle>"
+    names = sorted({log_of.get(x.split("~")[0], x.split("~")[0]) for x in ids})
+    log = torch.tensor([names.index(log_of.get(x.split("~")[0], x.split("~")[0])) for x in ids], dtype=torch.long)
+    ego = torch.tensor(["~" not in x for x in ids], dtype=torch.bool)
     total = {b: 0.0 for b in betas}
     per_log = []
-    for hold in log.unique().tolist():
+    for hold, name in enumerate(names):
         train, test = log != hold, (log == hold) & ego
         if not test.any():  # a log with no matched agent of an ego sample scores nothing
             continue
+        score = copy.deepcopy(model.motion_head.score)
         torch.manual_seed(0)
-        score = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, 1, bias=False))
-        opt = torch.optim.AdamW(score.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        for _ in range(cfg.iterations):
-            loss = F.cross_entropy(score(feats[train]).squeeze(-1), winner[train])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+        for layer in score:
+            if hasattr(layer, "reset_parameters"):
+                layer.reset_parameters()
+        refit_scores(score, feats[train], winner[train], cfg)
         with torch.no_grad():
             logits = score(feats[test]).squeeze(-1)
         rows = torch.arange(int(test.sum()))
-        row = {"log": m["log_names"][hold], "agents": int(test.sum()), "fitted_on": int(train.sum()), "cv": float(fde[test, 0].mean())}
+        row = {"log": name, "agents": int(test.sum()), "fitted_on": int(train.sum()), "cv": float(fde[test, 0].mean())}
         for b in betas:
             biased = logits.clone()
             biased[:, 0] += b
@@ -138,7 +100,7 @@ def main() -> None:
         check_training_spec(spec)
     model, state = ck.load_registered_model(ck.resolve(args.checkpoint), motion_zero_mode=True)
     samples = [s for spec in args.data for s in load_data(spec, limit=args.limit, perception=evaluation_perception("clear", [state]))]
-    res = leave_one_log_out(matched_modes(model, samples))
+    res = leave_one_log_out(model, samples)
     print(
         f"{args.checkpoint}: {res['matched']} matched agents of {' + '.join(args.data)}; each log held out in turn (fitted on the "
         f"other logs' agents), scored on the {res['agents']} "

@@ -47,7 +47,6 @@ from .selection import (
     SelectionConfig,
     add_selection_arguments,
     apply_selection,
-    load_selection,
     selection_from_args,
     selection_label,
     selection_record,
@@ -295,11 +294,11 @@ def _cmd(args: argparse.Namespace) -> int:
     other = _read_report(args.compare) if args.compare else None
     selection = selection_from_args(args)
     policy, state, name, selection_info = _policy(args.checkpoint, selection)
-    # the same --selection settings for both planners (each keeps its own rule unless one is set), as
-    # `uncad demo` applies them to every model; --versus-selection items go on top for the second
-    versus_selection = load_selection(getattr(args, "selection_config", ""), list(args.selection or ()) + list(args.versus_selection))
     if args.versus_selection and not args.versus:
         raise ConfigError("--versus-selection: expected --versus CHECKPOINT with it")
+    # both planners get the --selection settings (each its own rule unless one is set), as `uncad
+    # demo` gives every model; --versus-selection items go on top for the second alone
+    versus_selection = selection_from_args(args, extra=args.versus_selection) if args.versus_selection else selection
     if args.versus == "log-replay":
         versus_selection = SelectionConfig()
     versus = _policy(args.versus, versus_selection) if args.versus else None

@@ -59,15 +59,17 @@ class RefitConfig:
 
 
 @torch.no_grad()
-def mode_features(model: torch.nn.Module, samples: list, batch_size: int = 16) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Score-MLP inputs ``[N, K, D]`` of the matched agents of ``samples``, their winner-takes-all
-    mode ``[N]`` and their top-1 mode under the current scores ``[N]`` (model in eval mode)."""
+def matched_agents(model: torch.nn.Module, samples: list, batch_size: int = 16) -> dict[str, torch.Tensor]:
+    """The matched agents of ``samples`` (model in eval mode): ``feats`` the score-MLP inputs
+    ``[N, K, D]``, ``winner`` their winner-takes-all mode ``[N]``, ``top`` their top-1 mode under
+    the current scores ``[N]``, ``fde`` each mode's final-step error ``[N, K]`` (metres) and
+    ``sample`` the index into ``samples`` of the sample each comes from ``[N]``."""
     model.eval()
     sel = model.selection_config()
     det_cfg = DetectionConfig(score_threshold=float(sel.agent_score_min), score_inclusive=bool(sel.agent_score_inclusive))
     seen: list[torch.Tensor] = []
     hook = model.motion_head.score.register_forward_hook(lambda _m, args, _out: seen.append(args[0]))
-    feats, winners, tops = [], [], []
+    out: dict[str, list] = {"feats": [], "winner": [], "top": [], "fde": [], "sample": []}
     collate = collate_fn_of(samples)
     try:
         for start in range(0, len(samples), batch_size):
@@ -83,13 +85,23 @@ def mode_features(model: torch.nn.Module, samples: list, batch_size: int = 16) -
             ok = tg.agent_mask.bool() & (dist <= det_cfg.match_distance) & tg.agent_future_mask.bool().all(-1)
             b, g = ok.nonzero(as_tuple=True)
             q = k[b, g]
-            winner, _, _ = _wta(ag.motion[b, q].float(), tg.agent_future[b, g].float(), tg.agent_future_mask[b, g].bool())
-            feats.append(mq[b, q].float())
-            winners.append(winner)
-            tops.append(ag.motion_logits[b, q].argmax(-1))
+            motion, future = ag.motion[b, q].float(), tg.agent_future[b, g].float()
+            winner, _, _ = _wta(motion, future, tg.agent_future_mask[b, g].bool())
+            out["feats"].append(mq[b, q].float())
+            out["winner"].append(winner)
+            out["top"].append(ag.motion_logits[b, q].argmax(-1))
+            out["fde"].append((motion[:, :, -1] - future[:, None, -1]).norm(dim=-1))
+            out["sample"].append(b + start)
     finally:
         hook.remove()
-    return torch.cat(feats), torch.cat(winners), torch.cat(tops)
+    return {key: torch.cat(v) for key, v in out.items()}
+
+
+def mode_features(model: torch.nn.Module, samples: list, batch_size: int = 16) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Score-MLP inputs ``[N, K, D]`` of the matched agents of ``samples``, their winner-takes-all
+    mode ``[N]`` and their top-1 mode under the current scores ``[N]`` (:func:`matched_agents`)."""
+    m = matched_agents(model, samples, batch_size)
+    return m["feats"], m["winner"], m["top"]
 
 
 def refit_scores(score: torch.nn.Module, feats: torch.Tensor, winners: torch.Tensor, cfg: RefitConfig = RefitConfig()) -> list[float]:
@@ -173,4 +185,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd)
 
 
-__all__ = ["RefitConfig", "mode_features", "refit_scores", "refit_checkpoint"]
+__all__ = ["RefitConfig", "matched_agents", "mode_features", "refit_scores", "refit_checkpoint"]

@@ -123,6 +123,12 @@ class SceneMetadata:
     city: str = ""
     extra: dict = field(default_factory=dict)
 
+    @property
+    def log(self) -> str:
+        """The log the scene was cut from (``extra["log"]``, set by the importers: a nuScenes log
+        may be cut into several windows), else the scene itself; splits are made of whole logs."""
+        return str(self.extra.get("log", self.scene_id))
+
 
 @dataclass(frozen=True)
 class Scene:

@@ -65,9 +65,9 @@ _UCAS_TYPES = typing.get_type_hints(UCASConfig)
 #   13). uncad's two families share one map head, and at the authors' logit threshold no
 #   predicted boundary of the shipped SparseDrive+UncAD passed on any training sample, so its
 #   UCAS acted as CAS. Over its 3 seeds (real-train + views:real-train, 1,763 samples each,
-#   scripts/selection_sweep.py) DACR against the top plan moves by -0.10 points on average
-#   (-0.20 / -0.17 / +0.08 per seed) at DE +0.006 m and CR +0.004 points; a logit of 0 with 0.5 m
-#   moves it by -0.02 (docs/ucas.md, "SparseDrive's map terms").
+#   scripts/selection_sweep.py) the selected plans' DACR falls by 0.10 points on average against
+#   the authors' rule (-0.20 / -0.17 / +0.08 per seed) for DE +0.006 m and CR +0.004 points; a
+#   logit of 0 with 0.5 m gives -0.02 (docs/ucas.md, "SparseDrive's map terms").
 # `--selection added_contact_only=false,boundary_distance=1.65` is the authors' VAD rule,
 # `--selection added_contact_only=false,agent_score_min=0.35,boundary_score_is_logit=true,boundary_score_min=0.5,boundary_distance=1.4`
 # SparseDrive's.
@@ -248,9 +248,10 @@ def add_selection_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def selection_from_args(args: argparse.Namespace) -> SelectionConfig:
-    """The :class:`SelectionConfig` of the flags :func:`add_selection_arguments` added."""
-    return load_selection(getattr(args, "selection_config", ""), getattr(args, "selection", ()) or ())
+def selection_from_args(args: argparse.Namespace, extra: Sequence[str] = ()) -> SelectionConfig:
+    """The :class:`SelectionConfig` of the flags :func:`add_selection_arguments` added, with the
+    ``extra`` items on top (``uncad closed-loop --versus-selection``)."""
+    return load_selection(getattr(args, "selection_config", ""), [*(getattr(args, "selection", ()) or ()), *extra])
 
 
 __all__ = [

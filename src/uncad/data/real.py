@@ -291,8 +291,8 @@ def list_real_scenes(root: str | Path | None = None) -> list[Path]:
 
 
 def scene_log(scene: Scene) -> str:
-    """The log a scene was cut from (splits are made of whole logs)."""
-    return str(scene.metadata.extra.get("log", scene.metadata.scene_id))
+    """The log a scene was cut from (splits are made of whole logs): :attr:`SceneMetadata.log`."""
+    return scene.metadata.log
 
 
 def load_split(name: str, root: str | Path | None = None) -> list[Scene]:

@@ -439,9 +439,7 @@ def scene_metrics(
     score = closed_loop_score(nc.value, dac.value, ep.value, ttc.value, c.value, cfg)
     return dict(
         scene_id=rollout.scene_id,
-        # the log the scene was cut from (a nuScenes log may be cut into several windows), so a
-        # bootstrap over rollouts can block by log (uncad.metrics.compare.paired_closed_loop)
-        log=str(scene.metadata.extra.get("log", scene.metadata.scene_id)),
+        log=scene.metadata.log,  # a paired bootstrap over rollouts blocks by it (paired_closed_loop)
         score=score,
         no_at_fault_collision=nc.value,
         drivable_compliance=dac.value,

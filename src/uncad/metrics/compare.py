@@ -302,7 +302,7 @@ def paired_closed_loop(
                 f"paired_closed_loop: rollout {n!r}: expected the same simulated seconds, got {a[n]['seconds']} and {b[n]['seconds']}"
             )
     scene_ids = [a[n]["scene_id"] for n in names]
-    logs = [str(a[n].get("log") or s.split("~")[0]) for n, s in zip(names, scene_ids)]  # docstring
+    logs = [str(a[n].get("log") or s.split("~")[0]) for n, s in zip(names, scene_ids)]  # older reports: no "log"
     if block_seconds is None:
         _, blocks = np.unique(logs, return_inverse=True)
         blocks = blocks.reshape(-1)
