@@ -9,6 +9,7 @@ from uncad.model.anchors import load_anchors
 from uncad.model.cli import count, summary
 from uncad.model.registry import create_model
 from uncad.predictions import AgentPrediction, MapPrediction, ModelOutput, PlanCandidates
+from uncad.selection import SelectionConfig, apply_selection
 
 
 @pytest.mark.parametrize("family", ["vad", "sparsedrive"])
@@ -53,8 +54,17 @@ def test_selection_follows_the_switches():
     # no agent in the way: CAS keeps the top plan, UCAS still leaves the uncertain boundary area
     free = _output(False)
     assert create_model("sparsedrive_base_tiny").select(free, cmd).index.item() == 0
-    sel = create_model("vad_uncad_tiny").select(free, cmd)
+    model = create_model("vad_uncad_tiny")
+    apply_selection(model, SelectionConfig(lane_keep=0.0))
+    sel = model.select(free, cmd)
     assert sel.index.item() == 1 and bool(sel.unc_flag_raw[0, 0] | sel.bd_steps[0, 0].any())
+    # With the planners' lane keeping (on by default), candidate 0 first moves away from the
+    # boundary it runs 0.4 m beside (one side only: towards 1.7 m from it, at most 1 m, growing
+    # over 3 s), leaves the 0.5 m band and is kept.
+    sel = create_model("vad_uncad_tiny").select(free, cmd)
+    assert sel.index.item() == 0 and not bool(sel.bd_steps[0, 0].any())
+    t = torch.arange(1, 7, dtype=torch.float32) * 0.5
+    torch.testing.assert_close(sel.traj[0], torch.stack([t * 3.0, (t / 3.0).clamp(max=1.0)], -1))
 
 
 def test_model_summary_and_list(capsys):

@@ -169,8 +169,16 @@ def test_real_samples_run_through_forward_loss_and_selection(name):
     losses["total"].backward()
     sel = model.select(out, inputs.command)
     assert sel.traj.shape == (inputs.batch_size, 6, 2) and torch.isfinite(sel.traj).all()
+    # the selected plan is the selected candidate as the checks scored it: the head's candidate
+    # moved into its predicted lane (the planners' lane keeping), by at most lane_keep metres
+    rows = torch.arange(inputs.batch_size)
+    torch.testing.assert_close(sel.traj, sel.candidates[rows, sel.index])
     cand, _ = out.plan.for_command(inputs.command)
-    torch.testing.assert_close(sel.traj, cand[torch.arange(inputs.batch_size), sel.index])
+    assert (sel.candidates - cand).norm(dim=-1).max() <= model.selection_config().lane_keep + 1e-5
+    from uncad.lane_keep import lane_keep
+
+    cfg = model.selection_config()
+    torch.testing.assert_close(sel.candidates, lane_keep(cand, out.map, cfg.lane_keep, cfg.lane_keep_ramp))
 
 
 def test_batch_without_any_agent_or_map_element_gives_finite_losses():

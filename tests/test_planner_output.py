@@ -12,6 +12,7 @@ from uncad.batch import collate
 from uncad.errors import ContractError
 from uncad.model.registry import create_model
 from uncad.planner_output import PlannerOutput, planner_output
+from uncad.selection import SelectionConfig, apply_selection
 
 from model_fixtures import make_sample
 
@@ -90,10 +91,18 @@ def test_planner_output_keeps_what_the_planner_produced(name):
     np.testing.assert_array_equal(po.selected, sel.index.numpy())
     np.testing.assert_array_equal(po.candidates, out.plan.traj.numpy())
     np.testing.assert_array_equal(po.map_points, out.map.points.numpy())
-    # the selected plan is the selected candidate of the command
+    # the selected and the top plan are the command's candidates as the selection scored them
+    # (moved into their lane by the planners' lane keeping); the candidates are the head's own
+    top_idx = po.candidate_logits[np.arange(3), po.command].argmax(-1)
+    scored = sel.candidates.numpy()
+    np.testing.assert_array_equal(scored[np.arange(3), po.selected], po.traj)
+    np.testing.assert_array_equal(po.top, scored[np.arange(3), top_idx])
+    assert np.abs(scored - po.command_candidates()).max() <= planner.selection_config().lane_keep + 1e-5
+    # without lane keeping they are the head's candidates themselves
+    apply_selection(planner, SelectionConfig(lane_keep=0.0))
+    po = planner_output(planner, inputs, [s.meta.sample_id for s in samples[:3]])
     np.testing.assert_array_equal(po.command_candidates()[np.arange(3), po.selected], po.traj)
-    top = po.command_candidates()[np.arange(3), po.candidate_logits[np.arange(3), po.command].argmax(-1)]
-    np.testing.assert_array_equal(po.top, top)
+    np.testing.assert_array_equal(po.top, po.command_candidates()[np.arange(3), top_idx])
     np.testing.assert_array_equal(po.changed, po.selected != po.candidate_logits[np.arange(3), po.command].argmax(-1))
     assert po.agent_scores.shape[:2] == po.agent_boxes.shape[:2]
     # UCAS and CAS both report their per-candidate checks as shares of the candidates

@@ -764,13 +764,20 @@ def test_planners_select_with_added_contact_by_default_and_the_reference_stays_r
         assert cfg.added_contact_only and cfg.use_agents
         assert load_selection("", ["added_contact_only=false"]) == SelectionConfig(added_contact_only=False)  # the flag form
         # the authors' rule: the agent check as released and, for VAD, its 1.65 m boundary distance,
-        # for SparseDrive its agent score threshold of 0.35 and its boundary test (raw logit >= 0.5, 1.4 m)
+        # for SparseDrive its agent score threshold of 0.35 and its boundary test (raw logit >= 0.5, 1.4 m);
+        # no lane keeping in either
         vad = name.startswith("vad")
+        assert cfg.lane_keep == 1.0
         authors = (
-            SelectionConfig(added_contact_only=False, boundary_distance=1.65)
+            SelectionConfig(added_contact_only=False, boundary_distance=1.65, lane_keep=0.0)
             if vad
             else SelectionConfig(
-                added_contact_only=False, agent_score_min=0.35, boundary_score_is_logit=True, boundary_score_min=0.5, boundary_distance=1.4
+                added_contact_only=False,
+                agent_score_min=0.35,
+                boundary_score_is_logit=True,
+                boundary_score_min=0.5,
+                boundary_distance=1.4,
+                lane_keep=0.0,
             )
         )
         apply_selection(model, authors)

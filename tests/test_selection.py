@@ -137,7 +137,13 @@ def test_rules_and_settings_resolve_on_the_family_thresholds():
         UCASConfig.sparsedrive(**PLANNER_DEFAULTS["sparsedrive"])
     )
     # The authors' presets stay one setting away.
-    assert resolve_selection("vad", "ucas", SelectionConfig(added_contact_only=False, boundary_distance=1.65)) == UCASConfig.vad()
+    assert (
+        resolve_selection("vad", "ucas", SelectionConfig(added_contact_only=False, boundary_distance=1.65, lane_keep=0)) == UCASConfig.vad()
+    )
+    # Lane keeping is on in every rule of both families, the top-scored plan included (the authors' presets: off).
+    for fam in ("vad", "sparsedrive"):
+        assert all(resolve_selection(fam, rule).lane_keep == 1.0 for rule in ("ucas", "cas", "top"))
+    assert UCASConfig.vad().lane_keep == 0 and UCASConfig.sparsedrive().lane_keep == 0
     assert resolve_selection("vad", "ucas").boundary_distance == 0.5 and resolve_selection("sparsedrive", "ucas").boundary_distance == 0.5
     # SparseDrive's planners keep agents at score >= 0.5 (docs/ucas.md), the authors' 0.35 one setting away.
     assert resolve_selection("sparsedrive", "cas").agent_score_min == 0.5 and UCASConfig.sparsedrive().agent_score_min == 0.35
@@ -145,7 +151,12 @@ def test_rules_and_settings_resolve_on_the_family_thresholds():
     sd = resolve_selection("sparsedrive", "ucas")
     assert (sd.boundary_score_is_logit, sd.boundary_score_min, sd.boundary_top_class_only) == (False, 0.4, True)
     authors = SelectionConfig(
-        added_contact_only=False, agent_score_min=0.35, boundary_score_is_logit=True, boundary_score_min=0.5, boundary_distance=1.4
+        added_contact_only=False,
+        agent_score_min=0.35,
+        boundary_score_is_logit=True,
+        boundary_score_min=0.5,
+        boundary_distance=1.4,
+        lane_keep=0.0,
     )
     assert resolve_selection("sparsedrive", "ucas", authors) == UCASConfig.sparsedrive()
     top = resolve_selection("vad", "ucas", SelectionConfig(rule="top", nll_threshold=3.0))

@@ -5,6 +5,7 @@ import numpy as np, torch
 torch.set_num_threads(1)
 from uncad.config import load_config
 from uncad.train import TrainConfig
+from uncad.data.real import load_split as load_real_split
 from uncad.data.sources import load_split
 from uncad.model.ego_status import ego_status_arrays, train_ego_mlp
 
@@ -14,9 +15,17 @@ views = load_split("views:real-train", tc.data, 0)
 proc = load_split("procedural:150:1", tc.data, 0)
 
 
+# A sample's log: its scene id (before "~<agent>" of a vehicle view and ":<frame>") mapped to the
+# scene's log, so the windows cut from one log (real-train cuts nuScenes scene-0103 into three
+# scenes) are held out together: folds over logs, not scenes.
+LOG = {sc.metadata.scene_id: sc.metadata.log for sc in load_real_split("real-train")}
+
+
 def log_of(s):
-    sid = s.meta.sample_id
-    return sid.split("~")[0].split(":")[0]
+    scene = s.meta.sample_id.rpartition(":")[0].split("~")[0]
+    if scene not in LOG:
+        raise SystemExit(f"prior_mixture_cv: sample {s.meta.sample_id!r}: scene {scene!r} is no real-train scene")
+    return LOG[scene]
 
 
 logs = sorted({log_of(s) for s in real})

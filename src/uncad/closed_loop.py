@@ -383,7 +383,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=[],
         metavar="KEY=VALUE",
         help="with --versus: selection items for the --versus checkpoint alone, on top of --selection "
-        "(e.g. --selection lane_keep=1.0 --versus CKPT --versus-selection lane_keep=0: the same weights with and without)",
+        "(e.g. --versus CKPT --versus-selection lane_keep=0: the same weights with and without lane keeping)",
     )
     p.add_argument(
         "--compare", default="", metavar="REPORT", help="pair this run with an earlier report.json of the same benchmark (OUT/paired.md)"

@@ -18,6 +18,10 @@ predictions:
   each scored with the stp3 Table 1 metrics of :mod:`uncad.metrics.report`, plus the share of samples
   whose plan differs from the top score.
 
+With the planners' lane keeping (``UCASConfig.lane_keep``), each row moves the candidates into
+the lane of the map it selects with: the GT map in the oracle-map rows, the prediction in the
+others; the ``top`` row is the top-scored candidate as the planner's own selection moved it.
+
 The oracle rows are an upper bound of what the selection could gain with perfect perception.
 They use ground truth at test time and are **never** a result to put in a results table as if
 they were a model. ``uncad eval --oracle`` and ``uncad demo --oracle`` write them in a section
@@ -202,7 +206,8 @@ def oracle_selection(
         rows = torch.arange(len(top), device=top.device)
         own = planner.select(result, inputs.command)
         picked = {"planner": own.index, "top": top}
-        chosen = {"planner": own.traj, "top": cand[rows, top]}  # a selection may move its pick (lane_keep)
+        # the top-scored candidate as the planner's selection scored it (moved into its lane with lane_keep)
+        chosen = {"planner": own.traj, "top": own.candidates[rows, top]}
         targets = targets.to(device)
         gt_map, gt_map_mask = oracle_map(targets, scale_m)
         gt_agents, gt_agent_mask = oracle_agents(targets)

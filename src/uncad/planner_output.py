@@ -44,12 +44,15 @@ class PlannerOutput:
     """N planning decisions (numpy, metres, ego frame).
 
     traj [N, T, 2] the selected plan; top [N, T, 2] the top-scored plan of the command (before
-    any rescoring); command [N]; selected [N] candidate index; changed [N] bool: the selection
+    any rescoring; as the selection scored it, so moved into its lane like ``traj`` when the
+    selection's ``lane_keep`` is on); command [N]; selected [N] candidate index; changed [N] bool: the selection
     (UCAS / CAS) differs from the top score; sample_ids list of N (empty where the caller has
     none, e.g. a closed-loop step).
 
     All candidates and the perception (None for planners without them): candidates
-    [N, 3, K, T, 2] and candidate_logits [N, 3, K] per command; map_points [N, M, P, 2],
+    [N, 3, K, T, 2] and candidate_logits [N, 3, K] per command, as the plan head gave them
+    (before the selection's lane keeping: with ``lane_keep`` on, ``traj`` is the selected
+    candidate moved into its lane); map_points [N, M, P, 2],
     map_scores [N, M, 3] class probabilities, map_scale [N, M, P, 2] Laplace b or None
     (deterministic map head); agent_boxes [N, A, 5] (x, y, yaw, length, width) and agent_scores
     [N, A, C] class probabilities; agent_motion [N, A, K, T, 2] motion modes (absolute future
@@ -148,8 +151,13 @@ def planner_output(planner: torch.nn.Module, inputs, sample_ids: Sequence = ()) 
     produced: forward, then the planner's own selection (UCAS, CAS or the top score)."""
     out = planner(inputs)
     sel = planner.select(out, inputs.command)
-    cand, logits = out.plan.for_command(inputs.command)
+    _, logits = out.plan.for_command(inputs.command)
     top_idx = logits.argmax(-1)
+    # the command's candidates as the selection scored them (moved into their lane with lane_keep);
+    # a planner whose select() returns no candidates (a custom model) gives its head's
+    cand = getattr(sel, "candidates", None)
+    if cand is None:
+        cand = out.plan.for_command(inputs.command)[0]
     flags = {}
     if hasattr(sel, "unc_flag"):  # a UCAS Selection carries its per-candidate terms
         flags = {

@@ -113,10 +113,11 @@ class UCASConfig:
     clear_all_flagged: str = "if_agents"
     penalty: float = -999.0
     # Lane keeping (uncad.lane_keep, docs/ucas.md "Lane keeping"; not in the authors' code, off
-    # in the presets): before any check, every candidate's waypoints move towards the centre of
-    # the lane the predicted dividers and boundaries give, by at most ``lane_keep`` metres (0 =
-    # off), the move growing to full over ``lane_keep_ramp`` seconds. ``lane_keep_max_b``: with a
-    # MUE head, map points whose Laplace scale b exceeds it (metres) are no lane side; None = all.
+    # in the presets, on in the planners' selection, uncad.selection.PLANNER_DEFAULTS): before
+    # any check, every candidate's waypoints move towards the centre of the lane the predicted
+    # dividers and boundaries give, by at most ``lane_keep`` metres (0 = off), the move growing to
+    # full over ``lane_keep_ramp`` seconds. ``lane_keep_max_b``: with a MUE head, map points whose
+    # Laplace scale b exceeds it (metres) are no lane side; None = all.
     lane_keep: float = 0.0
     lane_keep_ramp: float = 3.0
     lane_keep_max_b: Optional[float] = None
@@ -174,6 +175,9 @@ class Selection:
     index            [B] long     selected candidate
     traj             [B, T, 2]    selected trajectory (metres, ego frame; moved into its lane
                                   when ``lane_keep`` is on)
+    candidates       [B, N, T, 2] the candidates as the checks scored them (moved into their
+                                  lane when ``lane_keep`` is on, else the input ``traj``);
+                                  ``traj == candidates[b, index[b]]``
     unc_flag         [B, N] bool  uncertain-area flag as counted (after the clear-all rule)
     unc_flag_raw     [B, N] bool  flag before the clear-all rule
     unc_cleared      [B] bool     the clear-all rule fired
@@ -193,6 +197,7 @@ class Selection:
 
     index: torch.Tensor
     traj: torch.Tensor
+    candidates: torch.Tensor
     unc_flag: torch.Tensor
     unc_flag_raw: torch.Tensor
     unc_cleared: torch.Tensor
@@ -548,6 +553,7 @@ def select_trajectory(
     return Selection(
         index=index,
         traj=chosen,
+        candidates=traj,
         unc_flag=unc,
         unc_flag_raw=unc_raw,
         unc_cleared=cleared,

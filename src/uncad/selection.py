@@ -12,7 +12,8 @@ neither -> the top-scored plan) with its family's thresholds (:meth:`UCASConfig.
 The family's thresholds are the authors' presets with :data:`PLANNER_DEFAULTS` on top
 (``added_contact_only=True``: the stopped-ego fix of docs/ucas.md; VAD's
 ``boundary_distance=0.5``; SparseDrive's ``agent_score_min=0.5`` and its map terms on the
-probability, ``boundary_score_min=0.4`` with ``boundary_distance=0.5``; the comment above
+probability, ``boundary_score_min=0.4`` with ``boundary_distance=0.5``; lane keeping,
+``lane_keep=1.0``, for both; the comment above
 :data:`PLANNER_DEFAULTS` gives the items that bring the authors' rules back).
 
 The fields are derived from ``UCASConfig``, so a threshold is declared once, in
@@ -68,13 +69,20 @@ _UCAS_TYPES = typing.get_type_hints(UCASConfig)
 #   scripts/selection_sweep.py) the selected plans' DACR falls by 0.10 points on average against
 #   the authors' rule (-0.20 / -0.17 / +0.08 per seed) for DE +0.006 m and CR +0.004 points; a
 #   logit of 0 with 0.5 m gives -0.02 (docs/ucas.md, "SparseDrive's map terms").
-# `--selection added_contact_only=false,boundary_distance=1.65` is the authors' VAD rule,
-# `--selection added_contact_only=false,agent_score_min=0.35,boundary_score_is_logit=true,boundary_score_min=0.5,boundary_distance=1.4`
-# SparseDrive's.
+# - lane_keep 1.0 m for both families (round 14; uncad.lane_keep, docs/ucas.md "Lane keeping";
+#   not in the authors' code): every candidate is moved into the lane of the model's own
+#   predicted map before the checks. Chosen on the training logs in closed loop (round 9,
+#   real-train --perturb standard: VAD+UncAD 0.735 -> 0.804, SparseDrive 0.743 -> 0.775) and
+#   checked open loop there with the round-13 weights and rules: CR -0.04 to -0.09 points in all
+#   four planners, DE +0.00 to +0.02 m (docs/results.md, "Round 13 check").
+# `--selection added_contact_only=false,boundary_distance=1.65,lane_keep=0` is the authors' VAD rule,
+# `--selection added_contact_only=false,agent_score_min=0.35,boundary_score_is_logit=true,boundary_score_min=0.5,`
+# `boundary_distance=1.4,lane_keep=0` (one flag) SparseDrive's.
 PLANNER_DEFAULTS = {
-    "vad": {"added_contact_only": True, "boundary_distance": 0.5},
+    "vad": {"added_contact_only": True, "boundary_distance": 0.5, "lane_keep": 1.0},
     "sparsedrive": {
         "added_contact_only": True,
+        "lane_keep": 1.0,
         "agent_score_min": 0.5,
         "boundary_score_is_logit": False,
         "boundary_score_min": 0.4,
