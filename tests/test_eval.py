@@ -218,6 +218,10 @@ def test_eval_save_predictions_is_reproduced_exactly_by_evaluate(tmp_path, capsy
     with np.load(npz) as f:
         assert f["plan"].shape == (12, 6, 2) and f["candidates"].shape[:2] == (12, 3) and f["agent_scores"].shape[-1] == 4
         assert {"map_points", "map_scores", "map_scale", "agent_boxes", "candidate_logits", "selected", "top_plan"} <= set(f.files)
+        # the plan is the selected one of the candidates as the selection scored them (lane keeping moved them)
+        scored, rows = f["scored_candidates"], np.arange(12)
+        assert scored.shape == f["candidates"].shape[:1] + f["candidates"].shape[2:]
+        np.testing.assert_array_equal(scored[rows, f["selected"]], f["plan"])
         a = f["agent_boxes"].shape[1]
         assert f["agent_motion"].shape[:2] == (12, a) and f["agent_motion"].shape[-2:] == (6, 2)
         assert f["agent_motion_logits"].shape == f["agent_motion"].shape[:3] and f["agent_velocity"].shape == (12, a, 2)

@@ -95,6 +95,8 @@ def test_planner_output_keeps_what_the_planner_produced(name):
     # (moved into their lane by the planners' lane keeping); the candidates are the head's own
     top_idx = po.candidate_logits[np.arange(3), po.command].argmax(-1)
     scored = sel.candidates.numpy()
+    np.testing.assert_array_equal(po.scored_candidates, scored)
+    np.testing.assert_array_equal(po.selection_candidates(), scored)
     np.testing.assert_array_equal(scored[np.arange(3), po.selected], po.traj)
     np.testing.assert_array_equal(po.top, scored[np.arange(3), top_idx])
     assert np.abs(scored - po.command_candidates()).max() <= planner.selection_config().lane_keep + 1e-5

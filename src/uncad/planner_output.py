@@ -31,6 +31,7 @@ _ARRAYS = (
     "map_scale",
     "candidates",
     "candidate_logits",
+    "scored_candidates",
     "agent_boxes",
     "agent_scores",
     "agent_motion",
@@ -50,9 +51,10 @@ class PlannerOutput:
     none, e.g. a closed-loop step).
 
     All candidates and the perception (None for planners without them): candidates
-    [N, 3, K, T, 2] and candidate_logits [N, 3, K] per command, as the plan head gave them
-    (before the selection's lane keeping: with ``lane_keep`` on, ``traj`` is the selected
-    candidate moved into its lane); map_points [N, M, P, 2],
+    [N, 3, K, T, 2] and candidate_logits [N, 3, K] per command, as the plan head gave them;
+    scored_candidates [N, K, T, 2] the command's candidates as the selection scored them (moved
+    into their lane when the selection's ``lane_keep`` is on, else the command's ``candidates``):
+    ``traj`` is ``scored_candidates[i, selected[i]]`` and ``top`` the top-scored one of them; map_points [N, M, P, 2],
     map_scores [N, M, 3] class probabilities, map_scale [N, M, P, 2] Laplace b or None
     (deterministic map head); agent_boxes [N, A, 5] (x, y, yaw, length, width) and agent_scores
     [N, A, C] class probabilities; agent_motion [N, A, K, T, 2] motion modes (absolute future
@@ -77,6 +79,7 @@ class PlannerOutput:
     sample_ids: list = field(default_factory=list)
     candidates: Optional[np.ndarray] = None
     candidate_logits: Optional[np.ndarray] = None
+    scored_candidates: Optional[np.ndarray] = None
     agent_boxes: Optional[np.ndarray] = None
     agent_scores: Optional[np.ndarray] = None
     agent_motion: Optional[np.ndarray] = None
@@ -110,6 +113,11 @@ class PlannerOutput:
         if self.command is None:
             raise ContractError("PlannerOutput.command: needed to pick the candidates of the command, got None")
         return self.candidates[np.arange(len(self)), np.asarray(self.command)]
+
+    def selection_candidates(self) -> Optional[np.ndarray]:
+        """[N, K, T, 2]: the candidates the selection chose from (``scored_candidates``; the
+        command's ``candidates`` where the planner did not report them; None without candidates)."""
+        return self.scored_candidates if self.scored_candidates is not None else self.command_candidates()
 
     def agent_max_scores(self) -> Optional[np.ndarray]:
         """[N, A]: each detected agent's highest class probability (None without detections)."""
@@ -185,6 +193,7 @@ def planner_output(planner: torch.nn.Module, inputs, sample_ids: Sequence = ()) 
         sample_ids=list(sample_ids),
         candidates=_np(out.plan.traj),
         candidate_logits=_np(out.plan.logits),
+        scored_candidates=_np(cand),
         agent_boxes=_np(out.agents.boxes),
         agent_scores=_np(out.agents.logits.float().sigmoid()),
         agent_motion=_np(out.agents.motion),

@@ -25,8 +25,11 @@ Prediction file (``.npz``, written e.g. with ``np.savez``)::
 
 Written by ``uncad eval --save-predictions`` (:func:`save_predictions`), which adds fields ``uncad
 evaluate`` does not score: ``command`` [N], ``selected`` [N] candidate index, ``top_plan`` [N, T, 2]
-(the top-scored plan before selection), ``candidates`` [N, 3, K, T, 2] and ``candidate_logits``
-[N, 3, K] (every plan candidate per command). With agents, the report gets a ``detection``
+(the top-scored candidate, not rescored by the selection's checks), ``candidates`` [N, 3, K, T, 2] and ``candidate_logits``
+[N, 3, K] (every plan candidate per command, as the plan head gave them) and ``scored_candidates``
+[N, K, T, 2] (the command's candidates as the selection scored them: moved into their lane with
+the planners' lane keeping; ``plan`` is ``scored_candidates[i, selected[i]]``, ``top_plan`` one
+of them too). With agents, the report gets a ``detection``
 section (:mod:`uncad.metrics.detection`; which GT agents are visible is read from the split's
 own rasters, so give the same ``--perception`` as the run that made the file). Files without
 the agent fields (the older format) are read as before. With agent motion, the report gets a
@@ -215,6 +218,7 @@ def save_predictions(pred, path: str | Path) -> Path:
         "map_scale": pred.map_scale,
         "candidates": pred.candidates,
         "candidate_logits": pred.candidate_logits,
+        "scored_candidates": pred.scored_candidates,
         "agent_boxes": pred.agent_boxes,
         "agent_scores": pred.agent_scores,
         "agent_motion": pred.agent_motion,

@@ -182,7 +182,7 @@ def _draw_snapshots(axes, scene: Scene, rollout: Rollout, score_min: float) -> N
                 scene.agent_cls[v],
             )
         if step.candidates is not None:
-            for cand in step.command_candidates()[0]:
+            for cand in step.selection_candidates()[0]:
                 draw_trajectory(ax, cand, color=palette.CANDIDATE, lw=0.7, alpha=0.6, markersize=1)
         draw_trajectory(ax, to_ego(scene.ego_xy[f : f + 31]), color=palette.GT, ls="--", marker=None, lw=1.5)
         draw_trajectory(ax, to_ego(ego[j : j + 31, :2]), color=palette.EGO, marker=None, lw=2.0)

@@ -94,7 +94,7 @@ def draw_panel(ax, sample: Sample, output: PlannerOutput, title: str, cfg: Figur
             if score >= cfg.score_min:
                 ax.plot(*_uv(_box_outline(box)), color=palette.DETECTED, lw=0.9, zorder=4)
     origin = np.zeros((1, 2))
-    candidates = output.command_candidates()
+    candidates = output.selection_candidates()  # as the selection scored them (moved into their lane)
     for cand in candidates[0] if candidates is not None else ():
         ax.plot(*_uv(np.concatenate([origin, cand])), color=CANDIDATE_COLOR, lw=0.9, alpha=0.7, zorder=5)
     fut = tg.ego_future[tg.ego_future_mask]
