@@ -100,10 +100,11 @@ def main() -> None:
             hybrids["pred+own-cv"] = (_with_top1(ag, everyone, centre + ag.velocity[:, :, None] * t[:, None]), None)
         else:
             hybrids["pred+own-cv"] = (ag, None)
-        plans["top"].append(traj[rows, top].numpy())
         for name, (agents, mask) in hybrids.items():
             sel = select_plan(pred.plan, inputs.command, pred.map, agents, cfg, agent_mask=mask)
             plans[name].append(sel.traj.numpy())
+            if name == "pred":  # the top candidate as the selection scored it (moved into its lane by lane keeping)
+                plans["top"].append(sel.candidates[rows, top].numpy())
             vetoes[name] += int((sel.agent_hits[rows, top] > 0).sum())
         # Motion of matched GT agents (nearest confident prediction within 2 m, full future).
         score = ag.logits.sigmoid().amax(-1)

@@ -19,6 +19,9 @@ t0 = time.process_time()
 ds = build_train_set(specs, tc.data, 0)
 print("train samples", len(ds), flush=True)
 model, state = load_planner(ckpt)
+from uncad.selection import SelectionConfig, apply_selection
+
+apply_selection(model, SelectionConfig(lane_keep=0.0))  # the plan head's own top candidate, not moved into its lane
 model.eval()
 import os
 

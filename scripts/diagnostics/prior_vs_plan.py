@@ -3,6 +3,7 @@ import numpy as np, torch
 torch.set_num_threads(1)
 from uncad.data.sources import load_data
 from uncad.scoring import load_planner, predict
+from uncad.selection import SelectionConfig, apply_selection
 from uncad.model.ego_status import ego_status_arrays
 
 val = load_data("real-val")
@@ -10,6 +11,7 @@ h, c, f, m = ego_status_arrays(val)
 comp = m.all(1)
 for name in ("vad_base", "vad_mue", "vad_uncad", "sparsedrive_base", "sparsedrive_uncad"):
     pl, _ = load_planner(f"checkpoints/{name}", plan_hold_radius=0.0)
+    apply_selection(pl, SelectionConfig(lane_keep=0.0))  # the plan head's own top candidate, not moved into its lane
     pr = predict(pl, val)
     with torch.no_grad():
         prior = pl.plan_head.origin(torch.from_numpy(h))[np.arange(len(c)), c].numpy()

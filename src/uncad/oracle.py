@@ -62,7 +62,7 @@ ORACLE_ROWS = {
 }
 ROW_LABELS = {
     "planner": "planner's own selection",
-    "top": "top-scored plan (no selection)",
+    "top": "top-scored plan (no rescoring; moved into its lane when the selection keeps lanes)",
     "oracle_map": "UCAS, GT map + predicted agents",
     "oracle_agents": "UCAS, predicted map + GT agents",
     "oracle_map_agents": "UCAS, GT map + GT agents",
@@ -164,8 +164,10 @@ def oracle_selection(
 
     Returns ``{"applicable": bool, "reason": str | None, "scale_m", "num_samples",
     "num_candidates", "rows": {name: {"label", "map", "agents", "checks", "changed_fraction" (share of
-    samples whose plan differs from the top score), "changed_vs_planner_fraction" (from the
-    planner's own selection), "planning": {protocol: {subset: {metric: Aggregate.to_dict()}}}}}}`` with metrics DE, CR
+    samples whose selected candidate index differs from the top score's), "changed_vs_planner_fraction"
+    (from the planner's own selection's; with lane keeping a row of the GT map also moves the
+    candidate it keeps, by the GT lanes, which neither share counts),
+    "planning": {protocol: {subset: {metric: Aggregate.to_dict()}}}}}}`` with metrics DE, CR
     (grid) and DACR (``uncad.metrics.report.TABLE_METRICS``). Where oracle selection does not apply
     (:func:`not_applicable_reason`) ``rows`` is empty and no ground truth is used.
     """
@@ -207,7 +209,8 @@ def oracle_selection(
         own = planner.select(result, inputs.command)
         picked = {"planner": own.index, "top": top}
         # the top-scored candidate as the planner's selection scored it (moved into its lane with lane_keep)
-        chosen = {"planner": own.traj, "top": own.candidates[rows, top]}
+        scored = getattr(own, "candidates", None)  # a custom selection may not report its candidates
+        chosen = {"planner": own.traj, "top": (cand if scored is None else scored)[rows, top]}
         targets = targets.to(device)
         gt_map, gt_map_mask = oracle_map(targets, scale_m)
         gt_agents, gt_agent_mask = oracle_agents(targets)
@@ -237,6 +240,8 @@ def oracle_selection(
         results = planning_results(np.concatenate(traj[name]), plan_targets)
         results = {m: results[m] for m in TABLE_METRICS}
         map_src, agent_src = _SOURCES[name]
+        if name == "top" and base.lane_keep > 0:
+            map_src = "predicted"  # lane keeping moved it by the predicted map
         out["rows"][name] = {
             "label": ROW_LABELS[name],
             "map": map_src,

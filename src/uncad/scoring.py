@@ -222,7 +222,7 @@ def report_markdown(report: dict, title: str) -> str:
     top = report["selection"].get("top_plan_stp3")
     if top:
         out.append(
-            "Top-scored plan before selection (stp3, all, Avg): "
+            "Top-scored plan, not rescored (moved into its lane with lane keeping; stp3, all, Avg): "
             + ", ".join(f"{PLANNING_METRICS[m][0]} {_fmt(top[m]['columns']['avg'], PLANNING_METRICS[m][1])}" for m in TABLE_METRICS)
             + "; candidates flagged by selection (mean share): "
             + (", ".join(f"{k} {100 * v:.1f}%" for k, v in report["selection"]["flagged_share"].items()) or "none (no checks)")
