@@ -785,3 +785,73 @@ def test_planners_select_with_added_contact_by_default_and_the_reference_stays_r
         family = UCASConfig.vad() if name.startswith("vad") else UCASConfig.sparsedrive()
         # The reference setting is exactly the preset (with CAS's map checks off for the baseline).
         assert replace(ref, use_uncertainty=family.use_uncertainty, use_boundary=family.use_boundary) == family
+
+
+def _boundary_map(*lines) -> MapPrediction:
+    """Confident boundaries, each a straight polyline of 20 points from (x0, y0) to (x1, y1)."""
+    pts = torch.stack([torch.stack([torch.linspace(x0, x1, 20), torch.linspace(y0, y1, 20)], -1) for x0, y0, x1, y1 in lines])[None]
+    logits = torch.tensor([[-5.0, -5.0, 5.0]]).expand(1, len(lines), 3).clone()
+    return MapPrediction(points=pts, logits=logits, scale=torch.full_like(pts, 0.3))
+
+
+def _straight(*lateral) -> torch.Tensor:
+    """[1, N, 6, 2] candidates at 3 m/s, each along y = lateral."""
+    x = torch.arange(1, 7, dtype=torch.float32) * 1.5
+    return torch.stack([torch.stack([x, torch.full_like(x, y)], -1) for y in lateral])[None]
+
+
+def test_footprint_boundary_test_flags_a_kerb_inside_the_car_not_one_beside_it():
+    cfg = UCASConfig.vad(use_uncertainty=False, use_agents=False, boundary_footprint=True)
+    logits = torch.tensor([[1.0, 0.0]])
+    # A kerb along y = -2.0 from x = 3 m on: candidate 0 (y = 0) keeps its footprint (half width
+    # 0.925 m) clear of it; candidate 1 (y = -1.5) puts the kerb inside its footprint once it
+    # reaches it (the box, centre 0.4 m ahead, spans x +- 2.04 m).
+    traj = _straight(0.0, -1.5)
+    sel = select_trajectory(traj, logits, _boundary_map((3.0, -2.0, 40.0, -2.0)), None, cfg)
+    assert not sel.bd_dist_steps[0, 0].any() and not sel.bd_cross_steps.any()
+    # waypoints at x = 1.5, 3, 4.5, ...: the box reaches x = 3 from the first one on
+    assert sel.bd_dist_steps[0, 1].tolist() == [True] * 6
+    assert sel.index.item() == 0
+    # The reference's distance test at 0.5 m misses a kerb 0.8 m beside the waypoints that the
+    # footprint holds; the footprint test flags it.
+    traj = _straight(0.0)
+    kerb = _boundary_map((3.0, -0.8, 40.0, -0.8))
+    assert not select_trajectory(
+        traj, logits[:, :1], kerb, None, replace(cfg, boundary_footprint=False, boundary_distance=0.5)
+    ).bd_steps.any()
+    assert select_trajectory(traj, logits[:, :1], kerb, None, cfg).bd_dist_steps[0, 0].all()
+    # A kerb 1.2 m beside: outside the footprint (no flag), inside the authors' 1.65 m (flags).
+    kerb = _boundary_map((3.0, -1.2, 40.0, -1.2))
+    assert not select_trajectory(traj, logits[:, :1], kerb, None, cfg).bd_steps.any()
+    far = select_trajectory(traj, logits[:, :1], kerb, None, replace(cfg, boundary_footprint=False, boundary_distance=1.65))
+    assert far.bd_steps[0, 0, 1:].all()  # from x = 3 m on (the first waypoint is 1.9 m from the kerb's start)
+
+
+def test_footprint_boundary_test_ignores_the_kerb_the_standing_car_already_touches():
+    cfg = UCASConfig.vad(use_uncertainty=False, use_agents=False, boundary_footprint=True)
+    # A kerb inside the standing car's footprint (x from -1.5 to 2.4 m at y = -0.8): no plan can
+    # leave it, so neither standing still nor driving ahead is flagged for it ...
+    kerb = (-1.5, -0.8, 2.4, -0.8)
+    traj = torch.cat([torch.zeros(1, 1, 6, 2), _straight(0.0)], 1)
+    sel = select_trajectory(traj, torch.tensor([[0.0, 1.0]]), _boundary_map(kerb), None, cfg)
+    assert not sel.bd_steps.any() and sel.index.item() == 1
+    # ... while the same kerb continued ahead (x = 3 ... 40 m) flags the candidate driving along it.
+    sel = select_trajectory(traj, torch.tensor([[0.0, 1.0]]), _boundary_map(kerb, (3.0, -0.8, 40.0, -0.8)), None, cfg)
+    assert not sel.bd_steps[0, 0].any() and sel.bd_steps[0, 1].all() and sel.index.item() == 0
+    # Batched equals one by one, and masked elements are no boundary.
+    m2 = _boundary_map((3.0, -0.8, 40.0, -0.8), (3.0, 5.0, 40.0, 5.0))
+    both = select_trajectory(
+        traj.expand(2, -1, -1, -1),
+        torch.zeros(2, 2),
+        MapPrediction(m2.points.expand(2, -1, -1, -1), m2.logits.expand(2, -1, -1), m2.scale.expand(2, -1, -1, -1)),
+        None,
+        cfg,
+        map_mask=torch.tensor([[True, True], [False, True]]),
+    )
+    assert both.bd_steps[0, 1].all() and not both.bd_steps[1].any()
+
+
+def test_boundary_footprint_is_validated_and_off_in_the_presets():
+    assert not UCASConfig.vad().boundary_footprint and not UCASConfig.sparsedrive().boundary_footprint
+    with pytest.raises(ConfigError, match=r"^UCASConfig.boundary_footprint: expected True or False, got 'yes'$"):
+        UCASConfig(boundary_footprint="yes")

@@ -41,6 +41,10 @@ given up: a candidate is no longer rewarded for moving out of the way of an agen
 drive into the standing ego (a car closing from behind); such predictions are mostly false
 detections (docs/findings.md, point 4), and the collision would not be the ego's doing.
 
+Footprint boundary test (``boundary_footprint``, off in the presets; :mod:`uncad.footprint`): a
+kept boundary inside the ego footprint at a waypoint, instead of the distance and crossing tests
+(``bd_dist_steps`` holds it, ``bd_cross_steps`` is all False).
+
 Lane keeping (``lane_keep``, off in the reference settings): before the three terms, every
 candidate is moved towards the centre of the lane the predicted dividers and boundaries give
 (:mod:`uncad.lane_keep`); the terms then score the moved candidates.
@@ -58,6 +62,7 @@ from typing import Optional
 import torch
 
 from .errors import ConfigError, ContractError
+from .footprint import footprint_boundary_steps
 from .lane_keep import lane_keep
 from .predictions import AgentPrediction, MapPrediction, PlanCandidates
 from .scene import MapClass
@@ -102,6 +107,9 @@ class UCASConfig:
     # a moving one is still vetoed by anything it drives into. False (the reference) counts every
     # overlap of the enlarged box.
     added_contact_only: bool = False
+    # The boundary term as a footprint test (uncad.footprint; not in the authors' code). False
+    # (the reference): waypoint-to-point distance against ``boundary_distance`` and crossings.
+    boundary_footprint: bool = False
     # A track whose last position is closer than this to its start keeps its start heading.
     static_displacement: float = 0.6
     ego_length: float = 4.084
@@ -129,8 +137,9 @@ class UCASConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"UCASConfig.{name}: expected a finite number >= 0, got {v!r}")
-        if not isinstance(self.added_contact_only, bool):
-            raise ConfigError(f"UCASConfig.added_contact_only: expected True or False, got {self.added_contact_only!r}")
+        for name in ("added_contact_only", "boundary_footprint"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"UCASConfig.{name}: expected True or False, got {getattr(self, name)!r}")
         for name in ("lane_keep_ramp",) + (() if self.lane_keep_max_b is None else ("lane_keep_max_b",)):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
@@ -369,7 +378,13 @@ def _map_terms(traj, points, scale, keep, config):
     bd_dist = torch.zeros((B, N, T), dtype=torch.bool, device=traj.device)
     bd_cross = torch.zeros_like(bd_dist)
     bd_min = traj.new_full((B, N), inf)
-    if config.use_boundary and P > 1:
+    if config.use_boundary and P > 1 and config.boundary_footprint:
+        near_d = elem_d.view(B, N, T, M).amin(-1)
+        e_track = torch.cat([torch.zeros_like(traj[:, :, :1]), traj], 2)
+        yaw = track_yaw(e_track, traj.new_zeros((B, N)), config.static_displacement)  # as the agent term
+        bd_dist = footprint_boundary_steps(traj, yaw, points, keep, config.ego_length, config.ego_width, config.ego_forward_offset)
+        bd_min = torch.where(any_kept.view(B, 1), near_d.amin(-1), inf)
+    elif config.use_boundary and P > 1:
         near_d, near = elem_d.view(B, N, T, M).min(-1)  # nearest element, first index on ties
         bd_dist = (near_d <= config.boundary_distance) & any_kept.view(B, 1, 1)
         # Crossing is tested against the nearest kept element only (the reference's rule).
