@@ -756,33 +756,20 @@ def test_added_contact_only_is_validated():
 
 def test_planners_select_with_added_contact_by_default_and_the_reference_stays_reachable():
     from uncad.model.registry import create_model
-    from uncad.selection import SelectionConfig, apply_selection, load_selection
+    from uncad.selection import PLANNER_DEFAULTS, SelectionConfig, apply_selection, load_selection
 
     for name in ("vad_uncad_tiny", "sparsedrive_uncad_tiny", "sparsedrive_base_tiny"):
         model = create_model(name)
         cfg = model.selection_config()
         assert cfg.added_contact_only and cfg.use_agents
         assert load_selection("", ["added_contact_only=false"]) == SelectionConfig(added_contact_only=False)  # the flag form
-        # the authors' rule: the agent check as released and, for VAD, its 1.65 m boundary distance,
-        # for SparseDrive its agent score threshold of 0.35 and its boundary test (raw logit >= 0.5, 1.4 m);
-        # no lane keeping in either
-        vad = name.startswith("vad")
         assert cfg.lane_keep == 1.0
-        authors = (
-            SelectionConfig(added_contact_only=False, boundary_distance=1.65, lane_keep=0.0)
-            if vad
-            else SelectionConfig(
-                added_contact_only=False,
-                agent_score_min=0.35,
-                boundary_score_is_logit=True,
-                boundary_score_min=0.5,
-                boundary_distance=1.4,
-                lane_keep=0.0,
-            )
-        )
-        apply_selection(model, authors)
+        # the authors' rule: every planner default set back to the preset's value (the items
+        # docs/ucas.md spells out are checked in tests/test_selection.py)
+        fam = "vad" if name.startswith("vad") else "sparsedrive"
+        family = UCASConfig.vad() if fam == "vad" else UCASConfig.sparsedrive()
+        apply_selection(model, SelectionConfig(**{k: getattr(family, k) for k in PLANNER_DEFAULTS[fam]}))
         ref = model.selection_config()
-        family = UCASConfig.vad() if name.startswith("vad") else UCASConfig.sparsedrive()
         # The reference setting is exactly the preset (with CAS's map checks off for the baseline).
         assert replace(ref, use_uncertainty=family.use_uncertainty, use_boundary=family.use_boundary) == family
 
@@ -840,6 +827,15 @@ def test_footprint_boundary_test_ignores_the_kerb_the_standing_car_already_touch
     assert not sel.bd_steps[0, 0].any() and sel.bd_steps[0, 1].all() and sel.index.item() == 0
     # Batched equals one by one, and masked elements are no boundary.
     m2 = _boundary_map((3.0, -0.8, 40.0, -0.8), (3.0, 5.0, 40.0, 5.0))
+    # The study parameters of uncad.footprint: without ignoring the standing car's kerb it flags
+    # both candidates from the first step; a footprint shrunk by 0.3 m misses the kerb 0.8 m beside.
+    from uncad.footprint import footprint_boundary_steps
+
+    k = _boundary_map(kerb)
+    yaw = torch.zeros(1, 2, 6)
+    raw = footprint_boundary_steps(traj, yaw, k.points, torch.ones(1, 1, dtype=torch.bool), 4.084, 1.85, 0.4, ignore_standing=False)
+    assert raw[0, 0].all() and raw[0, 1, 0]
+    assert not footprint_boundary_steps(traj, yaw, k.points, torch.ones(1, 1, dtype=torch.bool), 4.084, 1.85, 0.4, -0.3, False).any()
     both = select_trajectory(
         traj.expand(2, -1, -1, -1),
         torch.zeros(2, 2),

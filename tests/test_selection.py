@@ -136,10 +136,6 @@ def test_rules_and_settings_resolve_on_the_family_thresholds():
     assert resolve_selection("sparsedrive", "ucas", SelectionConfig(rule="cas")) == UCASConfig.cas(
         UCASConfig.sparsedrive(**PLANNER_DEFAULTS["sparsedrive"])
     )
-    # The authors' presets stay one setting away.
-    assert (
-        resolve_selection("vad", "ucas", SelectionConfig(added_contact_only=False, boundary_distance=1.65, lane_keep=0)) == UCASConfig.vad()
-    )
     # Lane keeping is on in every rule of both families, the top-scored plan included (the authors' presets: off).
     for fam in ("vad", "sparsedrive"):
         assert all(resolve_selection(fam, rule).lane_keep == 1.0 for rule in ("ucas", "cas", "top"))
@@ -150,14 +146,17 @@ def test_rules_and_settings_resolve_on_the_family_thresholds():
     # Their map terms read the boundary probability (>= 0.4, 0.5 m), not the authors' raw logit >= 0.5 at 1.4 m.
     sd = resolve_selection("sparsedrive", "ucas")
     assert (sd.boundary_score_is_logit, sd.boundary_score_min, sd.boundary_top_class_only) == (False, 0.4, True)
-    authors = SelectionConfig(
-        added_contact_only=False,
-        agent_score_min=0.35,
-        boundary_score_is_logit=True,
-        boundary_score_min=0.5,
-        boundary_distance=1.4,
-        lane_keep=0.0,
+    # The authors' rules in the one-flag form docs/ucas.md gives: every planner default undone.
+    vad_authors = load_selection("", ["added_contact_only=false,boundary_distance=1.65,lane_keep=0"])
+    authors = load_selection(
+        "",
+        [
+            "added_contact_only=false,agent_score_min=0.35,boundary_score_is_logit=true,"
+            "boundary_score_min=0.5,boundary_distance=1.4,lane_keep=0"
+        ],
     )
+    assert set(vad_authors.changes()) == set(PLANNER_DEFAULTS["vad"]) and set(authors.changes()) == set(PLANNER_DEFAULTS["sparsedrive"])
+    assert resolve_selection("vad", "ucas", vad_authors) == UCASConfig.vad()
     assert resolve_selection("sparsedrive", "ucas", authors) == UCASConfig.sparsedrive()
     top = resolve_selection("vad", "ucas", SelectionConfig(rule="top", nll_threshold=3.0))
     assert not (top.use_uncertainty or top.use_boundary or top.use_agents) and top.nll_threshold == 3.0

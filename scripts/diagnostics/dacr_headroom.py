@@ -9,12 +9,12 @@ DACR of:
   drivable area (an oracle choice, DACR only: what the candidates allow, not a selection);
 - the point-distance boundary test (UCAS's, ``boundary_distance`` d) with the predicted map and
   with the GT map (``uncad.oracle.oracle_map``; no uncertain-area term there);
-- a footprint test (a prototype, not in uncad.select): a waypoint is flagged when a confident
-  boundary point, the polylines resampled every 0.25 m, lies inside the ego box (UCAS's ego size
-  and forward offset, heading along the candidate) grown by ``margin``; ``added`` ignores the
-  points already inside the standing ego's box (as ``added_contact_only`` does for agents). It
-  replaces the boundary term in UCAS's count; the agent and uncertain-area terms and the ranking
-  stay UCAS's.
+- the footprint test of :mod:`uncad.footprint` (``UCASConfig.boundary_footprint`` is its
+  ``+0.0 m added`` row, with the planner's own boundary threshold): a waypoint is flagged when a
+  confident boundary point (top class here), the polylines resampled every 0.25 m, lies inside
+  the ego box grown by ``margin``; ``added`` ignores the points already inside the standing
+  ego's box (as ``added_contact_only`` does for agents). It replaces the boundary term in UCAS's
+  count; the agent and uncertain-area terms and the ranking stay UCAS's.
 
     python scripts/diagnostics/dacr_headroom.py checkpoints/vad_uncad views:real-train 4
 
@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from uncad.batch import collate
+from uncad.footprint import footprint_boundary_steps
 from uncad.metrics.compare import per_sample_stp3_avg
 from uncad.metrics.planning import PlanningTargets
 from uncad.metrics.report import planning_results
@@ -36,40 +37,23 @@ from uncad.scene import MapClass
 from uncad.scoring import load_data_for, load_planner
 from uncad.select import select_plan, track_yaw
 
-RESAMPLE = 0.25  # metres between the footprint test's boundary points
 DISTANCES = (0.5, 0.9, 1.2, 1.65)
 MARGINS = (-0.3, 0.0)
 
 
-def resample(points: torch.Tensor, step: float = RESAMPLE) -> torch.Tensor:
-    """[B, M, P, 2] polylines -> [B, M, Q, 2] with at most ``step`` metres between points."""
-    seg = points[:, :, 1:] - points[:, :, :-1]
-    k = int(max(1, np.ceil(float(seg.norm(dim=-1).max()) / step))) if seg.numel() else 1
-    t = torch.arange(k, dtype=points.dtype) / k
-    inner = (points[:, :, :-1, None] + seg[:, :, :, None] * t[:, None]).flatten(2, 3)
-    return torch.cat([inner, points[:, :, -1:]], 2)
-
-
 def footprint_flags(traj, map_pred, map_mask, cfg, margin: float, added: bool) -> torch.Tensor:
-    """[B, N, T] bool: a confident boundary point inside the ego box (+ ``margin``) at a waypoint."""
-    B, N, T, _ = traj.shape
+    """[B, N, T] bool: uncad.footprint's test with a confident boundary (top class, probability >=
+    the selection's threshold), the footprint grown by ``margin``, the standing ego's kerb ignored
+    with ``added``."""
+    B, N, _, _ = traj.shape
     logits = map_pred.logits
     keep = (logits[..., int(MapClass.BOUNDARY)].sigmoid() >= cfg.boundary_score_min) & (logits.argmax(-1) == int(MapClass.BOUNDARY))
     if map_mask is not None:
         keep = keep & map_mask
-    pts = resample(map_pred.points.float())
-    valid = keep[:, :, None].expand(pts.shape[:3]).flatten(1)  # [B, MQ]
-    pts = pts.flatten(1, 2)  # [B, MQ, 2]
-    half_l, half_w = cfg.ego_length / 2 + margin, cfg.ego_width / 2 + margin
-    if added:  # already inside the standing ego's box: no plan can avoid it
-        valid = valid & ~(((pts[..., 0] - cfg.ego_forward_offset).abs() <= half_l) & (pts[..., 1].abs() <= half_w))
     yaw = track_yaw(torch.cat([torch.zeros_like(traj[:, :, :1]), traj], 2), traj.new_zeros((B, N)), cfg.static_displacement)
-    c, s = torch.cos(yaw), torch.sin(yaw)
-    centre = traj + cfg.ego_forward_offset * torch.stack([c, s], -1)
-    rel = pts[:, None, None] - centre[:, :, :, None]  # [B, N, T, MQ, 2]
-    lon = rel[..., 0] * c[..., None] + rel[..., 1] * s[..., None]
-    lat = rel[..., 1] * c[..., None] - rel[..., 0] * s[..., None]
-    return ((lon.abs() <= half_l) & (lat.abs() <= half_w) & valid[:, None, None]).any(-1)
+    return footprint_boundary_steps(
+        traj, yaw, map_pred.points.float(), keep, cfg.ego_length, cfg.ego_width, cfg.ego_forward_offset, margin, added
+    )
 
 
 def rank(sel, bd_steps: torch.Tensor, logits: torch.Tensor, use_unc: bool) -> torch.Tensor:

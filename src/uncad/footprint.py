@@ -49,19 +49,23 @@ def footprint_boundary_steps(
     ego_length: float,
     ego_width: float,
     forward_offset: float,
+    margin: float = 0.0,
+    ignore_standing: bool = True,
 ) -> torch.Tensor:
     """``[B, N, T]`` bool: a kept boundary point inside the ego footprint at the waypoint.
 
     traj ``[B, N, T, 2]`` waypoints; yaw ``[B, N, T]`` their headings (radians); points
-    ``[B, M, P, 2]`` boundary polylines; keep ``[B, M]`` which of them count. Points inside the
-    standing ego's footprint (origin, heading 0) are ignored (module docstring)."""
+    ``[B, M, P, 2]`` boundary polylines; keep ``[B, M]`` which of them count. ``margin`` metres
+    grow (or, negative, shrink) the footprint on every side; with ``ignore_standing`` (UCAS's
+    rule) points inside the standing ego's footprint (origin, heading 0) are ignored (module
+    docstring). The two parameters are there for the study of docs/findings.md, point 23."""
     B = traj.shape[0]
     pts = resample_polylines(points)  # [B, M, Q, 2]
     valid = keep[:, :, None].expand(pts.shape[:3]).reshape(B, -1)  # [B, MQ]
     pts = pts.reshape(B, -1, 2)
-    half_l, half_w = ego_length / 2, ego_width / 2
-    standing = ((pts[..., 0] - forward_offset).abs() <= half_l) & (pts[..., 1].abs() <= half_w)
-    valid = valid & ~standing
+    half_l, half_w = ego_length / 2 + margin, ego_width / 2 + margin
+    if ignore_standing:
+        valid = valid & ~(((pts[..., 0] - forward_offset).abs() <= half_l) & (pts[..., 1].abs() <= half_w))
     c, s = torch.cos(yaw), torch.sin(yaw)
     centre = traj + forward_offset * torch.stack([c, s], -1)
     rel = pts[:, None, None] - centre[:, :, :, None]  # [B, N, T, MQ, 2]

@@ -159,13 +159,12 @@ def planner_output(planner: torch.nn.Module, inputs, sample_ids: Sequence = ()) 
     produced: forward, then the planner's own selection (UCAS, CAS or the top score)."""
     out = planner(inputs)
     sel = planner.select(out, inputs.command)
-    _, logits = out.plan.for_command(inputs.command)
+    head_cand, logits = out.plan.for_command(inputs.command)
     top_idx = logits.argmax(-1)
     # the command's candidates as the selection scored them (moved into their lane with lane_keep);
     # a planner whose select() returns no candidates (a custom model) gives its head's
     cand = getattr(sel, "candidates", None)
-    if cand is None:
-        cand = out.plan.for_command(inputs.command)[0]
+    cand = head_cand if cand is None else cand
     flags = {}
     if hasattr(sel, "unc_flag"):  # a UCAS Selection carries its per-candidate terms
         flags = {
