@@ -75,6 +75,9 @@ _UCAS_TYPES = typing.get_type_hints(UCASConfig)
 #   real-train --perturb standard: VAD+UncAD 0.735 -> 0.804, SparseDrive 0.743 -> 0.775) and
 #   checked open loop there with the round-13 weights and rules: CR -0.04 to -0.09 points in all
 #   four planners, DE +0.00 to +0.02 m (docs/results.md, "Round 13 check").
+# boundary_footprint stays False (the presets'): open loop on training data it lowers DACR by
+# 0.026 points over six model-seeds, but in closed loop on the training logs it raises off-road
+# time and at-fault contacts slightly (round 15; docs/ucas.md "Footprint boundary test").
 # `--selection added_contact_only=false,boundary_distance=1.65,lane_keep=0` is the authors' VAD rule,
 # `--selection added_contact_only=false,agent_score_min=0.35,boundary_score_is_logit=true,boundary_score_min=0.5,`
 # `boundary_distance=1.4,lane_keep=0` (one flag) SparseDrive's.
