@@ -89,7 +89,8 @@ def main() -> None:
 
     dacr = per(own, "dacr")
     with np.errstate(all="ignore"):
-        floor = np.nanmin(np.stack([per(cands[:, k], "dacr") for k in range(cands.shape[1])], 1), 1)
+        cand_dacr = np.stack([per(cands[:, k], "dacr") for k in range(cands.shape[1])], 1)  # [N, K]
+        floor = np.nanmin(cand_dacr, 1)
     yaw = np.array([abs(float(np.angle(np.exp(1j * x.targets.ego_future_yaw[-1])))) for x in samples])
     scored = ~np.isnan(dacr)
     groups = {f"command {c.name}": cmd == int(c) for c in Command}
@@ -110,6 +111,20 @@ def main() -> None:
     print(
         f"final-waypoint error, median: conflicting {np.median(ends[conflict]):.2f} m, others {np.median(ends[scored & ~conflict]):.2f} m"
     )
+    # in the conflicting samples: the selected plan's ADE to the logged path against the nearest
+    # conflict-free candidate's (is the way out of the conflict also nearer the log?)
+    gt = np.stack([x.targets.ego_future[:, :2] for x in samples])
+    ade_own = np.linalg.norm(own - gt, axis=-1).mean(-1)
+    ade_c = np.linalg.norm(cands - gt[:, None], axis=-1).mean(-1)
+    conflict_free = cand_dacr == 0  # NaN (unscored) is not conflict-free
+    free = np.where(conflict_free, ade_c, np.inf)
+    for name, g in (("turn commands", cmd != int(Command.STRAIGHT)), ("STRAIGHT", cmd == int(Command.STRAIGHT))):
+        s = conflict & g & conflict_free.any(1)
+        if s.any():
+            print(
+                f"conflicting, {name}, with a conflict-free candidate: {int(s.sum())};",
+                f"ADE median selected {np.median(ade_own[s]):.2f} m, nearest conflict-free candidate {np.median(free[s].min(1)):.2f} m",
+            )
     de, cr = (np.nanmean(per(own, m)) for m in ("l2", "collision_grid"))
     print(
         f"all: DE {de:.4f} CR {100 * cr:.3f} DACR {100 * np.nanmean(dacr):.3f},",
