@@ -87,7 +87,8 @@ def main() -> None:
     def per(traj: np.ndarray, metric: str) -> np.ndarray:
         return per_sample_stp3_avg(planning_results(traj.astype(np.float32), targets)[metric])[0]
 
-    dacr = per(own, "dacr")
+    own_res = planning_results(own.astype(np.float32), targets)  # scored once, every metric read from it
+    dacr, de, cr = (per_sample_stp3_avg(own_res[m])[0] for m in ("dacr", "l2", "collision_grid"))
     with np.errstate(all="ignore"):
         cand_dacr = np.stack([per(cands[:, k], "dacr") for k in range(cands.shape[1])], 1)  # [N, K]
         floor = np.nanmin(cand_dacr, 1)
@@ -106,14 +107,14 @@ def main() -> None:
             print(
                 f"{name:34s} {int(s.sum()):7d} {100 * dacr[s].mean():7.2f} {int((dacr[s] > 0).sum()):9d} {100 * np.nanmean(floor[s]):8.2f}"
             )
-    ends = np.linalg.norm(own[:, -1] - np.stack([x.targets.ego_future[-1, :2] for x in samples]), axis=-1)
+    gt = np.stack([x.targets.ego_future[:, :2] for x in samples])
+    ends = np.linalg.norm(own[:, -1] - gt[:, -1], axis=-1)
     conflict = scored & (dacr > 0)
     print(
         f"final-waypoint error, median: conflicting {np.median(ends[conflict]):.2f} m, others {np.median(ends[scored & ~conflict]):.2f} m"
     )
     # in the conflicting samples: the selected plan's ADE to the logged path against the nearest
     # conflict-free candidate's (is the way out of the conflict also nearer the log?)
-    gt = np.stack([x.targets.ego_future[:, :2] for x in samples])
     ade_own = np.linalg.norm(own - gt, axis=-1).mean(-1)
     ade_c = np.linalg.norm(cands - gt[:, None], axis=-1).mean(-1)
     conflict_free = cand_dacr == 0  # NaN (unscored) is not conflict-free
@@ -125,9 +126,8 @@ def main() -> None:
                 f"conflicting, {name}, with a conflict-free candidate: {int(s.sum())};",
                 f"ADE median selected {np.median(ade_own[s]):.2f} m, nearest conflict-free candidate {np.median(free[s].min(1)):.2f} m",
             )
-    de, cr = (np.nanmean(per(own, m)) for m in ("l2", "collision_grid"))
     print(
-        f"all: DE {de:.4f} CR {100 * cr:.3f} DACR {100 * np.nanmean(dacr):.3f},",
+        f"all: DE {np.nanmean(de):.4f} CR {100 * np.nanmean(cr):.3f} DACR {100 * np.nanmean(dacr):.3f},",
         f"conflicts {int(conflict.sum())}, floor {100 * np.nanmean(floor):.3f}",
     )
 
