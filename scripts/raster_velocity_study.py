@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from uncad.metrics.compare import bootstrap_blocks, paired_bootstrap, per_sample_stp3_avg
-from uncad.metrics.planning import PlanningMetricConfig, PlanningTargets
-from uncad.metrics.report import planning_results
+from uncad.metrics.compare import bootstrap_blocks, paired_bootstrap
+from uncad.metrics.planning import PlanningTargets
+from uncad.metrics.report import per_sample_planning
 from uncad.scoring import load_data_for, load_planner, motion_quality, predict
 
 METRICS = {"l2": ("DE (m)", 1.0), "collision_grid": ("CR (%)", 100.0)}
@@ -33,8 +33,7 @@ METRICS = {"l2": ("DE (m)", 1.0), "collision_grid": ("CR (%)", 100.0)}
 def run(path: Path, flag: bool, samples, targets) -> dict:
     planner, _ = load_planner(path, agent_velocity_from_raster=flag)
     pred = predict(planner, samples)
-    res = planning_results(pred.traj, targets, PlanningMetricConfig())
-    out = {m: per_sample_stp3_avg(res[m]) for m in METRICS}
+    out = per_sample_planning(pred.traj, targets, tuple(METRICS))
     mot = motion_quality(pred, samples)["motion"]  # matched as `uncad eval` matches them
     out["motion"] = {
         split: {k: float(mot[split][k]) for k in ("velocity_error", "cv_pred_velocity_fde", "top1_fde", "min_fde")}

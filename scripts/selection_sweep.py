@@ -36,9 +36,9 @@ import yaml
 
 from uncad.data.sources import collate_fn_of
 from uncad.scoring import load_data_for, load_planner
-from uncad.metrics.compare import bootstrap_blocks, paired_bootstrap, per_sample_stp3_avg
-from uncad.metrics.planning import PlanningMetricConfig, PlanningTargets
-from uncad.metrics.report import planning_results
+from uncad.metrics.compare import bootstrap_blocks, paired_bootstrap
+from uncad.metrics.planning import PlanningTargets
+from uncad.metrics.report import per_sample_planning
 from uncad.oracle import oracle_agents
 from uncad.select import UCASConfig, select_plan
 from uncad.selection import SelectionConfig, load_selection, own_rule, resolve_selection
@@ -88,8 +88,7 @@ def run_variants(planner, samples, configs: dict[str, UCASConfig], batch_size: i
 
 
 def scores(traj: np.ndarray, targets: PlanningTargets) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    res = planning_results(traj, targets, PlanningMetricConfig())
-    return {m: per_sample_stp3_avg(res[m]) for m in METRICS}
+    return per_sample_planning(traj, targets, tuple(METRICS))
 
 
 def summarise(values: dict, blocks: np.ndarray, n_boot: int) -> list[dict]:

@@ -64,6 +64,17 @@ def test_per_sample_stp3_avg_on_real_data_matches_aggregate():
         agg = aggregate(results[name], "stp3")
         assert int(mask.sum()) == agg.num_scored > 0 and agg.columns["avg"] > 0
         assert values[mask].mean() == pytest.approx(agg.columns["avg"], abs=1e-12)
+    # the scripts' one-call helper gives the same per-sample values and masks
+    from uncad.metrics.report import per_sample_planning
+
+    per = per_sample_planning(traj, targets)
+    assert sorted(per) == ["collision_grid", "dacr", "l2"]
+    for name, (values, mask) in per.items():
+        ref_values, ref_mask = per_sample_stp3_avg(results[name])
+        assert np.array_equal(mask, ref_mask) and np.allclose(values[mask], ref_values[mask], rtol=0, atol=1e-12)
+    assert list(per_sample_planning(traj, targets, ("l2",))) == ["l2"]
+    with pytest.raises(ContractError, match="per_sample_planning.metrics: expected names of .*got \\['speed'\\]"):
+        per_sample_planning(traj, targets, ("l2", "speed"))
 
 
 def test_segment_ids_group_by_log_and_order_by_frame():

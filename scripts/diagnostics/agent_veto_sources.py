@@ -32,9 +32,8 @@ import torch
 
 from uncad.data.sources import collate_fn_of
 from uncad.scoring import load_data_for, load_planner
-from uncad.metrics.compare import per_sample_stp3_avg
-from uncad.metrics.planning import PlanningMetricConfig, PlanningTargets
-from uncad.metrics.report import planning_results
+from uncad.metrics.planning import PlanningTargets
+from uncad.metrics.report import per_sample_planning
 from uncad.oracle import oracle_agents
 from uncad.scene import STEP_SECONDS
 from uncad.select import select_plan
@@ -123,9 +122,8 @@ def main() -> None:
     print(f"{a.checkpoint} on {a.data}: {len(samples)} samples\n")
     print("| agents | top plans vetoed | DE (m) | CR (%) |\n|---|---:|---:|---:|")
     for name in names:
-        res = planning_results(np.concatenate(plans[name]), targets, PlanningMetricConfig())
-        de, _ = per_sample_stp3_avg(res["l2"])
-        cr, _ = per_sample_stp3_avg(res["collision_grid"])
+        res = per_sample_planning(np.concatenate(plans[name]), targets, ("l2", "collision_grid"))
+        de, cr = res["l2"][0], res["collision_grid"][0]
         print(f"| {name} | {vetoes[name]} | {np.nanmean(de):.3f} | {100 * np.nanmean(cr):.3f} |")
     f = np.array(fde, float).reshape(-1, 5)
     print("\n| matched GT agents | n | top-1 FDE | min FDE | stands still | constant GT velocity |\n|---|---:|---:|---:|---:|---:|")

@@ -25,9 +25,8 @@ import torch
 import uncad.lane_keep as lk
 import uncad.select as select_module
 from uncad.batch import collate
-from uncad.metrics.compare import per_sample_stp3_avg
 from uncad.metrics.planning import PlanningTargets
-from uncad.metrics.report import planning_results
+from uncad.metrics.report import per_sample_planning
 from uncad.scene import Command
 from uncad.scoring import load_data_for, load_planner
 from uncad.select import select_plan
@@ -85,10 +84,10 @@ def main() -> None:
     targets = PlanningTargets.from_targets([x.targets for x in samples], [x.meta.sample_id for x in samples])
 
     def per(traj: np.ndarray, metric: str) -> np.ndarray:
-        return per_sample_stp3_avg(planning_results(traj.astype(np.float32), targets)[metric])[0]
+        return per_sample_planning(traj, targets, (metric,))[metric][0]
 
-    own_res = planning_results(own.astype(np.float32), targets)  # scored once, every metric read from it
-    dacr, de, cr = (per_sample_stp3_avg(own_res[m])[0] for m in ("dacr", "l2", "collision_grid"))
+    own_res = per_sample_planning(own, targets)  # scored once, every metric read from it
+    dacr, de, cr = (own_res[m][0] for m in ("dacr", "l2", "collision_grid"))
     with np.errstate(all="ignore"):
         cand_dacr = np.stack([per(cands[:, k], "dacr") for k in range(cands.shape[1])], 1)  # [N, K]
         floor = np.nanmin(cand_dacr, 1)

@@ -29,9 +29,8 @@ import torch
 
 from uncad.batch import collate
 from uncad.footprint import footprint_boundary_steps
-from uncad.metrics.compare import per_sample_stp3_avg
 from uncad.metrics.planning import PlanningTargets
-from uncad.metrics.report import planning_results
+from uncad.metrics.report import per_sample_planning
 from uncad.oracle import oracle_map
 from uncad.scene import MapClass
 from uncad.scoring import load_data_for, load_planner
@@ -102,7 +101,7 @@ def main(ckpt: str, spec: str, stride: int) -> None:
     targets = PlanningTargets.from_targets([x.targets for x in samples], ids)
 
     def per(traj: np.ndarray, metric: str) -> np.ndarray:
-        return per_sample_stp3_avg(planning_results(traj.astype(np.float32), targets)[metric])[0]
+        return per_sample_planning(traj, targets, (metric,))[metric][0]
 
     cands = np.concatenate(cands)
     with np.errstate(all="ignore"):

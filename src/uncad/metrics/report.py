@@ -19,7 +19,9 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from ..errors import ContractError
 from ..scene import Command
+from .compare import per_sample_stp3_avg
 from .planning import PlanningMetricConfig, PlanningTargets
 from .registry import compute_metrics, get_metric
 from .results import RATE, MetricResult, Protocol, aggregate
@@ -272,6 +274,23 @@ def planning_results(
     return compute_metrics(traj, targets, tuple(PLANNING_METRICS), cfg)
 
 
+def per_sample_planning(
+    traj: np.ndarray,
+    targets: PlanningTargets,
+    metrics: Sequence[str] = ("l2", "collision_grid", "dacr"),
+    cfg: PlanningMetricConfig = PlanningMetricConfig(),
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Each sample's ``stp3`` Avg value of every metric in ``metrics`` (PLANNING_METRICS names)
+    for trajectories ``[N, T, 2]``, with the mask of the samples ``stp3`` scores (NaN outside
+    it): :func:`planning_results` once, then :func:`~uncad.metrics.compare.per_sample_stp3_avg`
+    per metric, so ``values[mask].mean()`` is the table's Avg column."""
+    unknown = [m for m in metrics if m not in PLANNING_METRICS]
+    if unknown:
+        raise ContractError(f"per_sample_planning.metrics: expected names of {sorted(PLANNING_METRICS)}, got {unknown}")
+    res = planning_results(np.asarray(traj, np.float32), targets, cfg)
+    return {m: per_sample_stp3_avg(res[m]) for m in metrics}
+
+
 def planning_tables(results: dict[str, MetricResult], command: np.ndarray, protocols: Sequence[str]) -> dict:
     """``{protocol: {subset: {metric: Aggregate.to_dict()}}}`` for subsets all/turning/straight."""
     turning = np.isin(command, [int(Command.LEFT), int(Command.RIGHT)])
@@ -403,6 +422,7 @@ __all__ = [
     "fmt_fraction",
     "subset_result",
     "planning_results",
+    "per_sample_planning",
     "planning_tables",
     "DETECTION_COLUMNS",
     "perception_table",
