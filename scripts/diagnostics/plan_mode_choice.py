@@ -13,11 +13,13 @@ selection, lane keeping included; the candidates are the ones the selection's ch
    features, added to the checkpoint's own log-softmax, fitted full-batch (AdamW) to minimise
    the expected displacement (softmax-weighted ADE) on the other training logs (a log with all
    its vehicle views; :func:`uncad.data.real.scene_log`), scored on the held-out one with the
-   selection's own checks (a candidate they reject stays rejected). Feature sets: ``map`` reads
-   the predicted map (for boundaries and dividers, class score >= 0.4: the step segments that
-   cross one, the least and mean distance from the waypoints to one, waypoints within 0.5 m,
-   how far the path's heading is from the nearest element's, the share of waypoints with an
-   element within 3 m and the mean b there) and the candidate's end point and heading;
+   selection's own checks (a candidate they reject stays rejected); the score also reads the
+   command (one-hot). Feature sets: ``map`` reads the predicted map (for boundaries and
+   dividers, class score >= 0.4: the step segments that cross one, the share of the path after
+   the first crossing, the least and mean distance from the waypoints to one, waypoints within
+   0.5 m, how far the path's heading is from the nearest element's, the share of waypoints with
+   an element within 3 m and the mean b there: 8 per class) and the candidate's end point and
+   heading (3), 19 in all;
    ``map+queries`` adds the plan head's mode queries (the score MLP's input); ``gt-map`` is
    ``map`` on the ground-truth map, a bound (no model sees it).
 3. **On the validation split** (``--val``): ``map`` fitted on every training log.
@@ -216,13 +218,16 @@ def shipped_choice(d: dict) -> None:
         gt = d["gt"][g]
         tang = torch.diff(torch.cat([gt.new_zeros(len(gt), 1, 2), gt], 1), dim=1)
         tang = tang / torch.linalg.vector_norm(tang, dim=-1, keepdim=True).clamp_min(1e-6)
-        err = sel - gt
-        along = (err[:, -1] * tang[:, -1]).sum(-1).abs().mean()
-        across = _cross(tang[:, -1], err[:, -1]).abs().mean()
+        err, gap = sel - gt, d["cand"][r, win][g] - sel  # the selected plan's error; the winner's offset from it
+
+        def split(v: torch.Tensor) -> str:  # mean |.| at 3 s along and across the logged path
+            along, across = (v[:, -1] * tang[:, -1]).sum(-1).abs().mean(), _cross(tang[:, -1], v[:, -1]).abs().mean()
+            return f"along {float(along):.2f} m, across {float(across):.2f} m"
+
         print(
             f"{name:8s} {int(g.sum()):5d} samples; top mode histogram {hist}; top = winner {float((top[g] == win[g]).float().mean()):.3f};",
             f"DE selected {np.nanmean(d['de'][r, d['index']][g].numpy()):.3f} winner {np.nanmean(d['de'][r, win][g].numpy()):.3f};",
-            f"final error along {float(along):.2f} m, across {float(across):.2f} m",
+            f"final error {split(err)}; winner - selected {split(gap)}",
         )
 
 
@@ -301,7 +306,7 @@ def main() -> None:
     d = collect(a.checkpoint, a.train, a.stride, queries=True)
     if d["cand"].shape[1] < 2:
         raise SystemExit(f"{a.checkpoint}: one plan mode per command, nothing to choose (expected a multi-mode planner)")
-    print(f"{a.checkpoint} on {a.train}, every {a.stride}th sample ({len(d['index'])})")
+    print(f"{a.checkpoint} on {a.train}, stride {a.stride} ({len(d['index'])} samples)")
     shipped_choice(d)
     held_out(d, features(d), "map")
     held_out(d, features(d, queries=True), "map+queries")
