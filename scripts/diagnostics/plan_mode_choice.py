@@ -47,7 +47,8 @@ from uncad.metrics.planning import PlanningTargets
 from uncad.metrics.report import per_sample_planning
 from uncad.scene import Command, MapClass
 from uncad.scoring import load_data_for, load_planner
-from uncad.select import select_plan
+from uncad.lane_keep import _cross
+from uncad.select import _segments_cross, select_plan
 
 SCORE_MIN = 0.4  # class probability an element needs to count (the selection's boundary threshold)
 NEAR = 3.0  # metres: an element this close to a waypoint gives its heading and b
@@ -108,23 +109,13 @@ def gt_map(d: dict) -> dict:
     return {**d, "pts": pts, "prob": prob, "scale": torch.ones(pts.shape[:3])}
 
 
-def _cross(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-
-
 def _class_features(cand, path, heading, pts, prob, scale, cls) -> torch.Tensor:  # long: one feature block, kept together
     """``[n, K, 8]`` features of candidates ``[n, K, T, 2]`` against the map elements of ``cls``."""
     n, k, t, _ = cand.shape
     keep = prob[..., cls] >= SCORE_MIN  # [n, M]
     a0, a1 = pts[:, :, :-1].reshape(n, 1, 1, -1, 2), pts[:, :, 1:].reshape(n, 1, 1, -1, 2)
     seg_ok = keep[:, :, None].expand(-1, -1, pts.shape[2] - 1).reshape(n, 1, 1, -1)
-    p0, p1 = path[:, :, :-1, None], path[:, :, 1:, None]
-    d1, d2, w = p1 - p0, a1 - a0, a0 - p0
-    den = _cross(d1, d2)
-    ok = den.abs() > 1e-9
-    den = torch.where(ok, den, torch.ones_like(den))
-    s, u = _cross(w, d2) / den, _cross(w, d1) / den
-    crossing = (ok & seg_ok & (s >= 0) & (s <= 1) & (u >= 0) & (u <= 1)).any(-1)  # [n, K, T]
+    crossing = (_segments_cross(path[:, :, :-1, None], path[:, :, 1:, None], a0, a1) & seg_ok).any(-1)  # [n, K, T], UCAS's test
     pt_ok = keep[:, :, None].expand(-1, -1, pts.shape[2]).reshape(n, 1, 1, -1)
     dist = torch.linalg.vector_norm(cand[:, :, :, None] - pts.reshape(n, 1, 1, -1, 2), dim=-1)
     dmin, arg = torch.where(pt_ok, dist, torch.full_like(dist, 1e3)).min(-1)  # [n, K, T]
@@ -142,7 +133,7 @@ def _class_features(cand, path, heading, pts, prob, scale, cls) -> torch.Tensor:
     return torch.stack(feats + [misalign.mean(-1), near.float().mean(-1), b_mean], -1)
 
 
-def features(d: dict, queries: bool = False, chunk: int = 128) -> torch.Tensor:
+def features(d: dict, chunk: int = 128) -> torch.Tensor:
     """``[N, K, F]``: own log-softmax first (the offset), then map and kinematic features."""
     cand = d["cand"]
     n, k, t, _ = cand.shape
@@ -159,10 +150,7 @@ def features(d: dict, queries: bool = False, chunk: int = 128) -> torch.Tensor:
         blocks.append(torch.cat(per, -1))
     yaw = torch.atan2(step[:, :, -1, 1], step[:, :, -1, 0])
     kin = torch.stack([cand[:, :, -1, 0] / 10, cand[:, :, -1, 1] / 5, yaw], -1)
-    parts = [F.log_softmax(d["logits"], -1)[..., None], torch.cat(blocks), kin]
-    if queries:
-        parts.append(d["q"])
-    return torch.cat(parts, -1)
+    return torch.cat([F.log_softmax(d["logits"], -1)[..., None], torch.cat(blocks), kin], -1)
 
 
 def ade_to_log(d: dict) -> torch.Tensor:
@@ -308,14 +296,15 @@ def main() -> None:
         raise SystemExit(f"{a.checkpoint}: one plan mode per command, nothing to choose (expected a multi-mode planner)")
     print(f"{a.checkpoint} on {a.train}, stride {a.stride} ({len(d['index'])} samples)")
     shipped_choice(d)
-    held_out(d, features(d), "map")
-    held_out(d, features(d, queries=True), "map+queries")
+    f_map = features(d)
+    held_out(d, f_map, "map")
+    held_out(d, torch.cat([f_map, d["q"]], -1), "map+queries")
     held_out(d, features(gt_map(d)), "gt-map")
     if a.warp:
         warp_bound(d)
     if a.val:
         v = collect(a.checkpoint, a.val, 1, queries=False)
-        score = fit(features(d), d["cmd"], ade_to_log(d))
+        score = fit(f_map, d["cmd"], ade_to_log(d))
         logits = score(features(v), v["cmd"])
         print(f"{a.val} ({len(v['index'])} samples), re-scorer map fitted on every training log:")
         shipped_choice(v)
