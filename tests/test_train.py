@@ -194,6 +194,51 @@ def test_stop_and_resume_gives_the_uninterrupted_loss_sequence(tmp_path):
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
+def test_weight_average_follows_the_closed_form_and_keeps_integer_buffers():
+    from uncad.ema import WeightAverage
+
+    net = torch.nn.Linear(1, 1, bias=False)
+    net.register_buffer("count", torch.tensor(0))
+    with torch.no_grad():
+        net.weight.fill_(0.0)
+    avg = WeightAverage(net, decay=0.5)
+    expect = 0.0
+    for step in range(1, 6):  # the online weight is 1, 2, 3, ...; the average keeps min(0.5, (1 + s) / (10 + s))
+        with torch.no_grad():
+            net.weight.fill_(float(step))
+        net.count.fill_(step)
+        avg.update(net, step)
+        d = min(0.5, (1 + step) / (10 + step))
+        expect = d * expect + (1 - d) * step
+        assert avg.shadow["weight"].item() == pytest.approx(expect)
+        assert avg.shadow["count"].item() == step  # copied, not averaged
+    with avg.applied(net) as online:
+        assert net.weight.item() == pytest.approx(expect) and online["weight"].item() == 5.0
+    assert net.weight.item() == 5.0  # the online weights are back
+    with pytest.raises(ValueError, match="decay: expected a number in"):
+        WeightAverage(net, decay=1.0)
+
+
+def test_weight_average_is_what_is_saved_and_resume_is_exact(tmp_path):
+    cfg = lambda name: tiny_config(tmp_path, name=name, optim=OptimSection(lr=1e-2, warmup_steps=3, ema_decay=0.8))  # noqa: E731
+    full = train(cfg("full"))
+    plain = train(tiny_config(tmp_path, name="plain"))
+    assert losses(full.run_dir) == losses(plain.run_dir)  # the average does not touch what the optimiser steps
+    last = ck.find_latest(full.run_dir)
+    saved = ck.read_tensors(last / ck.MODEL_FILE)
+    online = ck.read_online_weights(last)
+    assert online is not None and ck.read_online_weights(ck.find_latest(plain.run_dir)) is None
+    assert all(torch.equal(online[k], v) for k, v in full.model.state_dict().items())  # the run ends on its online weights
+    assert all(torch.equal(online[k], ck.read_tensors(ck.find_latest(plain.run_dir) / ck.MODEL_FILE)[k]) for k in online)
+    assert any(not torch.equal(saved[k], online[k]) for k in saved if saved[k].is_floating_point())  # the checkpoint holds the average
+    part = cfg("part")
+    train(part, stop_at_step=10)
+    second = train(part, resume=True)
+    assert losses(second.run_dir) == losses(full.run_dir)
+    resumed = ck.read_tensors(ck.find_latest(second.run_dir) / ck.MODEL_FILE)
+    assert all(torch.equal(saved[k], resumed[k]) for k in saved)  # the average resumes exactly too
+
+
 def _train_cli(cfg_path: Path, *extra: str) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]), OMP_NUM_THREADS="1")
     return subprocess.Popen(

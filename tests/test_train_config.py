@@ -51,6 +51,8 @@ def test_unknown_keys_list_the_valid_ones(tmp_path):
         ("optim.betas=[0.9]", "optim.betas: expected a list of 2 items"),
         ("log.tensorboard=maybe", "log.tensorboard: expected true or false"),
         ("device=tpu", "device: expected auto, cpu or cuda"),
+        ("optim.ema_decay=1.0", "optim.ema_decay: expected a number in [0, 1. .0 = off., got 1.0"),
+        ("optim.ema_decay=-0.5", "optim.ema_decay: expected a number in [0, 1. .0 = off., got -0.5"),
         ("optim=3", "optim: expected a mapping for OptimSection"),
         ("no-equals-sign", "expected key.sub=value"),
     ],

@@ -131,8 +131,11 @@ def save_checkpoint(
     scheduler: Any = None,
     scaler: Any = None,
     extra: Optional[dict] = None,
+    training_tensors: Optional[dict] = None,
 ) -> Path:
     """Write a checkpoint folder atomically; with ``optimizer`` it can resume training exactly.
+    ``training_tensors`` (with ``optimizer``) are written beside the optimizer state, e.g. the
+    online weights of a run that saves its weight average (:mod:`uncad.ema`).
 
     ``config`` is the resolved run config (plain dict), written as JSON and YAML beside the
     weights. Returns the folder.
@@ -164,6 +167,7 @@ def save_checkpoint(
             state["scheduler"] = scheduler.state_dict() if scheduler is not None else None
             state["scaler"] = scaler.state_dict() if scaler is not None and scaler.is_enabled() else None
             state["rng"] = _rng_to(tensors)
+            tensors.update(training_tensors or {})
             _write_tensors(tensors, tmp / OPTIM_FILE)
         (tmp / STATE_FILE).write_text(json.dumps(state, indent=1))
         _fsync(tmp / STATE_FILE)
@@ -388,6 +392,17 @@ def load_training_state(path: str | Path, optimizer, scheduler=None, scaler=None
     return state
 
 
+def read_online_weights(path: str | Path) -> Optional[dict[str, torch.Tensor]]:
+    """The online weights a run with a weight average (``optim.ema_decay``) keeps in its training
+    state, or None when it holds none (:mod:`uncad.ema`)."""
+    from .ema import online_from
+
+    folder = resolve(path)
+    if not (folder / OPTIM_FILE).is_file():
+        return None
+    return online_from(read_tensors(folder / OPTIM_FILE))
+
+
 # ----------------------------------------------------------------------------------------------
 # A run's checkpoint folders: keep-last / keep-best (listing them and the run's lock: uncad.run_folder)
 # ----------------------------------------------------------------------------------------------
@@ -512,6 +527,7 @@ __all__ = [
     "model_record",
     "read_header",
     "load_training_state",
+    "read_online_weights",
     "read_state",
     "read_tensors",
     "resolve",

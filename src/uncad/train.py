@@ -36,6 +36,7 @@ from .config import load_config, to_dict
 from .data.sources import DataSection, build_eval_set, build_train_set, collate_fn_of
 from .data.sources import SampleList, _data_configs, load_split, training_dataset  # noqa: F401 (re-exported: they lived here)
 from .distributed import DistInfo, all_reduce_sum, barrier, pick_device, setup_distributed
+from .ema import WeightAverage, online_tensors
 from .errors import ConfigError
 from .model.anchors import fit_anchors
 from .model.ego_status import ego_status_arrays, mirror_examples
@@ -242,6 +243,7 @@ class _Training:
     step: int
     latest: Optional[Path]
     logs: Optional[RunLogs]
+    average: Optional[WeightAverage] = None
 
 
 def _check_raster_channels(cfg: TrainConfig) -> None:
@@ -280,6 +282,7 @@ def _prepare(cfg: TrainConfig, resume: bool, train_set: Optional[Dataset], val_s
     steps_per_epoch, total = _schedule_length(cfg, len(train_set), info)
     optimizer, scheduler, amp_dtype, scaler = _optimization(cfg, model, total, device)
     step, latest = _resume_or_init(cfg, model, train_set, info, resume, optimizer, scheduler, scaler)
+    average = _weight_average(cfg, model, latest)
     logs = open_logs(cfg, latest, step) if info.main else None
     net = _loss_module(model, cfg, info, device)
     model.train()
@@ -302,6 +305,7 @@ def _prepare(cfg: TrainConfig, resume: bool, train_set: Optional[Dataset], val_s
         step=step,
         latest=latest,
         logs=logs,
+        average=average,
     )
 
 
@@ -372,6 +376,23 @@ def _resume_or_init(
     return 0, None
 
 
+def _weight_average(cfg: TrainConfig, model: torch.nn.Module, latest: Optional[Path]) -> Optional[WeightAverage]:
+    """With ``optim.ema_decay`` > 0, the weight average (:mod:`uncad.ema`): started from the model
+    as initialised, or, on resume, from the checkpoint's saved weights (the average), the online
+    weights restored from its training state (a checkpoint saved without an average has none: then
+    both start from its weights)."""
+    if cfg.optim.ema_decay <= 0:
+        return None
+    average = WeightAverage(model, cfg.optim.ema_decay)
+    online = ck.read_online_weights(latest) if latest is not None else None
+    if online is not None:
+        try:
+            model.load_state_dict(online)
+        except RuntimeError as exc:
+            raise ck.CheckpointError(f"{latest}: the online weights do not fit this model ({str(exc).splitlines()[0][:100]})") from None
+    return average
+
+
 def _loss_module(model: torch.nn.Module, cfg: TrainConfig, info: DistInfo, device: torch.device) -> torch.nn.Module:
     """The model's loss as one module (:class:`_LossStep`), wrapped in DDP when there are several ranks."""
     if info.world > 1:
@@ -409,6 +430,8 @@ def _run_steps(t: _Training, stop_at_step: Optional[int]) -> TrainResult:
             inputs, targets = inputs.to(t.device), targets.to(t.device)
             losses, gnorm = _optimizer_step(t, inputs, targets)
             t.step += 1
+            if t.average is not None:
+                t.average.update(t.model, t.step)
             seen += inputs.batch_size * info.world
             if info.main:
                 scal = _scalars(losses)
@@ -472,7 +495,15 @@ def _optimizer_step(t: _Training, inputs, targets) -> tuple[dict, torch.Tensor]:
 
 def _validate_and_save(t: _Training, last_ck: Optional[Path]) -> tuple[dict, Optional[Path]]:
     """Validation metrics at ``t.step`` (every rank takes part) and, on rank 0, their log lines and a
-    checkpoint; returns the metrics and the newest checkpoint."""
+    checkpoint; returns the metrics and the newest checkpoint. With a weight average both see the
+    average, and the online weights go into the checkpoint's training state."""
+    if t.average is None:
+        return _validate_and_save_weights(t, last_ck, None)
+    with t.average.applied(t.model) as online:
+        return _validate_and_save_weights(t, last_ck, online_tensors(online))
+
+
+def _validate_and_save_weights(t: _Training, last_ck: Optional[Path], training_tensors: Optional[dict]) -> tuple[dict, Optional[Path]]:
     cfg = t.cfg
     metrics = (
         validate(t.model, t.val_set, cfg.data.batch_size, t.device, t.info, t.amp_dtype) if t.val_set is not None and len(t.val_set) else {}
@@ -490,6 +521,7 @@ def _validate_and_save(t: _Training, last_ck: Optional[Path]) -> tuple[dict, Opt
             optimizer=t.optimizer,
             scheduler=t.scheduler,
             scaler=t.scaler,
+            training_tensors=training_tensors,
         )
     barrier(t.info)
     return metrics, last_ck

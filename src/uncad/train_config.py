@@ -64,7 +64,8 @@ class ModelSection:
 @dataclass(frozen=True)
 class OptimSection:
     """AdamW with linear warm-up then cosine decay to ``lr * min_lr_ratio``; ``grad_clip`` is the
-    max global gradient norm (0 = off)."""
+    max global gradient norm (0 = off); ``ema_decay`` > 0 validates and saves an exponential moving
+    average of the weights with that decay (:mod:`uncad.ema`; 0 = off, the weights as stepped)."""
 
     lr: float = 1e-3
     weight_decay: float = 0.01
@@ -72,6 +73,7 @@ class OptimSection:
     warmup_steps: int = 50
     min_lr_ratio: float = 0.05
     grad_clip: float = 10.0
+    ema_decay: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -140,6 +142,7 @@ class TrainConfig:
             ("optim.warmup_steps", o.warmup_steps, o.warmup_steps >= 0, "an integer >= 0"),
             ("optim.min_lr_ratio", o.min_lr_ratio, 0.0 <= o.min_lr_ratio <= 1.0, "a number in [0, 1]"),
             ("optim.grad_clip", o.grad_clip, o.grad_clip >= 0 and not math.isnan(o.grad_clip), "a number >= 0 (0 = off)"),
+            ("optim.ema_decay", o.ema_decay, 0.0 <= o.ema_decay < 1.0, "a number in [0, 1) (0 = off)"),
             ("data.num_workers", self.data.num_workers, self.data.num_workers >= 0, "an integer >= 0"),
             ("schedule.epochs", self.schedule.epochs, self.schedule.epochs >= 0, "an integer >= 0"),
             ("schedule.max_steps", self.schedule.max_steps, self.schedule.max_steps >= 0, "an integer >= 0 (0 = use epochs)"),
