@@ -33,6 +33,9 @@ model:
     agent_reader_dedup: true
     agent_free_space_gate: true
     agent_score_fusion: geomean
+    # eval only, chosen on real-train (docs/training_recipe.md, "Map points snapped to the raster"): each
+    # reported divider / boundary point moves to the centroid of its class's lit raster pixels within 2 m
+    map_snap_radius: 2.0
     map_dense_aux: true
     map_head_mode: sampling
     map_query_init: reader

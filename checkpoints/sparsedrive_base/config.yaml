@@ -26,6 +26,7 @@ model:
     agent_reader_split: true
     agent_reader_keep: true
     agent_reader_dedup: true
+    map_snap_radius: 2.0
   anchors: fit
   allow_custom: false
 data:

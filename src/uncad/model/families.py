@@ -34,6 +34,7 @@ from ..select import UCASConfig
 from ..selection import SelectionConfig, own_rule, resolve_selection
 from .camera import CameraEncoderConfig
 from .ego_status import HOLD_RADIUS
+from .map_snap import snap_to_raster
 from .encoders import RasterBEVEncoder, RasterEncoderConfig
 from .layers import ACTIVATIONS, Extent
 from .losses import LossConfig, dense_agent_loss, detection_loss, motion_loss, plan_loss
@@ -60,6 +61,7 @@ EVAL_ONLY_SWITCHES = {
     "agent_reader_split": (False, True),
     "agent_reader_keep": (False, True),
     "agent_reader_dedup": (False, True),
+    "map_snap_radius": (0.0, 1.0, 1.5, 2.0),
 }
 
 
@@ -217,6 +219,7 @@ class PlannerConfig:
     agent_score_fusion: str = "decoder"
     agent_velocity_from_raster: bool = False
     map_reader_queries: int = 25
+    map_snap_radius: float = 0.0
     plan_hold_radius: float = HOLD_RADIUS
 
     def __post_init__(self) -> None:
@@ -251,6 +254,12 @@ class PlannerConfig:
                 f"PlannerConfig.agent_score_fusion: {self.agent_score_fusion!r} reads the dense proposals; "
                 f"expected agent_query_init='dense', got {self.agent_query_init!r}"
             )
+        r = self.map_snap_radius
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not (r == 0 or 0.5 <= r <= 4.0):
+            raise ConfigError(f"PlannerConfig.map_snap_radius: expected 0 (off) or metres in [0.5, 4], got {r!r}")
+        object.__setattr__(self, "map_snap_radius", float(r))
+        if self.map_snap_radius and self.encoder != "raster":
+            raise ConfigError(f"PlannerConfig.map_snap_radius: reads the raster; expected encoder='raster', got {self.encoder!r}")
         if self.agent_free_space_gate and self.encoder != "raster":
             raise ConfigError(f"PlannerConfig.agent_free_space_gate: reads the raster; expected encoder='raster', got {self.encoder!r}")
         if self.agent_velocity_from_raster and (self.encoder != "raster" or not self.agent_velocity):
@@ -406,6 +415,10 @@ class Planner(nn.Module):
             factor = map_pred.scale.new_tensor(c.map_b_scale)[map_pred.logits.argmax(-1)]  # [B, M]
             map_pred = dataclasses.replace(map_pred, scale=map_pred.scale * factor[..., None, None])
         map_pos = map_query_pos(map_pred.points, c.roi, c.dim)
+        head_map = map_pred  # what the plan head reads: the points it was trained on
+        if c.map_snap_radius and not self.training:
+            snapped = snap_to_raster(map_pred.points, map_pred.logits.argmax(-1), inputs.raster, c.map_snap_radius)
+            map_pred = dataclasses.replace(map_pred, points=snapped)
         use_reader = c.agent_reader_proposals or (c.agent_reader_proposals_eval and not self.training)
         reader = self._agent_reader_proposals(inputs) if use_reader else None
         det = self.agent_head(feats, reader)
@@ -421,7 +434,7 @@ class Planner(nn.Module):
         if c.agent_velocity_from_raster and not self.training and velocity is not None:
             velocity, _ = refine_velocity(inputs.raster, boxes, velocity)
         motion, motion_logits, agent_q = self.motion_head(det.queries, boxes, map_q, map_pos, velocity)
-        plan = self.plan_head(inputs.ego_history, agent_q, agent_pos(boxes, c.roi, c.dim), map_q, map_pos, bev=feats, map_pred=map_pred)
+        plan = self.plan_head(inputs.ego_history, agent_q, agent_pos(boxes, c.roi, c.dim), map_q, map_pos, bev=feats, map_pred=head_map)
         agents = AgentPrediction(boxes=boxes, logits=logits, motion=motion, motion_logits=motion_logits, velocity=velocity)
         return ModelOutput(
             map=map_pred,

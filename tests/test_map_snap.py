@@ -1,0 +1,116 @@
+"""Map points snapped onto the sensor's drawn lines (uncad.model.map_snap, ``map_snap_radius``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from uncad import checkpoint as ck
+from uncad.batch import collate
+from uncad.data.samples import build_samples
+from uncad.data.sources import load_data
+from uncad.errors import ConfigError, ContractError
+from uncad.metrics.map import map_ap
+from uncad.model.families import PlannerConfig
+from uncad.model.map_snap import snap_to_raster
+from uncad.model.registry import create_model
+from uncad.scene import MapClass
+from uncad.sim.perception import MEMORY_CHANNELS, Channel, PerceptionConfig
+
+from test_recipe import _scene
+
+CFG = PerceptionConfig()
+H, W = CFG.shape[1:]
+
+
+def _line_raster(channel: int, y: float, channels: int = 8) -> torch.Tensor:
+    """A raster [1, C, H, W] with one straight line of ``channel`` along x at lateral offset ``y`` metres."""
+    r = torch.zeros(1, channels, H, W)
+    col = int(np.floor((CFG.roi_y[1] - y) / CFG.resolution))
+    r[0, channel, :, col] = 1.0
+    return r
+
+
+def _element(y: float, n: int = 20) -> torch.Tensor:
+    x = torch.linspace(-10.0, 10.0, n)
+    return torch.stack([x, torch.full_like(x, y)], -1)  # [P, 2]
+
+
+def test_points_near_a_drawn_line_move_onto_it_and_nothing_else_moves():
+    line_y = 3.0
+    col_centre = CFG.roi_y[1] - (np.floor((CFG.roi_y[1] - line_y) / CFG.resolution) + 0.5) * CFG.resolution
+    raster = _line_raster(int(Channel.BOUNDARY), line_y)
+    pts = torch.stack([_element(3.8), _element(6.0), _element(3.6), _element(3.7)])[None]  # [1, 4, P, 2]
+    cls = torch.tensor([[int(MapClass.BOUNDARY), int(MapClass.BOUNDARY), int(MapClass.DIVIDER), int(MapClass.PED_CROSSING)]])
+    out = snap_to_raster(pts, cls, raster, radius=2.0)
+    assert torch.allclose(out[0, 0, :, 1], torch.full((20,), col_centre))  # 0.8 m off: onto the drawn line
+    # along the line the centroid is the centre of the point's own pixel row
+    assert (out[0, 0, :, 0] - pts[0, 0, :, 0]).abs().max() <= CFG.resolution / 2 + 1e-6
+    assert torch.equal(out[0, 1], pts[0, 1])  # 3 m away: beyond the radius
+    assert torch.equal(out[0, 2], pts[0, 2])  # a divider does not read the boundary channel
+    assert torch.equal(out[0, 3], pts[0, 3])  # crossings are never snapped
+    assert torch.equal(snap_to_raster(pts, cls, raster, radius=0.0), pts)
+    far = pts.clone()
+    far[0, 0, :, 0] += 100.0  # outside the raster: untouched
+    assert torch.equal(snap_to_raster(far, cls, raster, radius=2.0)[0, 0], far[0, 0])
+
+
+def test_memory_channels_count_as_drawn_and_a_divider_reads_its_own_channel():
+    memory = MEMORY_CHANNELS[0]  # the divider's memory channel (MAP_CHANNELS order)
+    raster = _line_raster(memory, -2.0, channels=12)
+    pts = _element(-2.9)[None, None]
+    out = snap_to_raster(pts, torch.tensor([[int(MapClass.DIVIDER)]]), raster, radius=1.5)
+    assert (out[0, 0, :, 1] - (-2.0)).abs().max() <= CFG.resolution / 2 + 1e-6
+    # the same line in an 8-channel raster's slot 8 does not exist: nothing is drawn, nothing moves
+    assert torch.equal(snap_to_raster(pts, torch.tensor([[int(MapClass.DIVIDER)]]), raster[:, :8], radius=1.5), pts)
+
+
+def test_bad_shapes_and_values_are_one_line_errors():
+    raster = _line_raster(int(Channel.BOUNDARY), 0.0)
+    with pytest.raises(ContractError, match="snap_to_raster: expected points"):
+        snap_to_raster(torch.zeros(1, 2, 20), torch.zeros(1, 2, dtype=torch.long), raster, 1.0)
+    with pytest.raises(ContractError, match="snap_to_raster.raster"):
+        snap_to_raster(torch.zeros(1, 2, 20, 2), torch.zeros(1, 2, dtype=torch.long), raster[..., :10], 1.0)
+    with pytest.raises(ConfigError, match="map_snap_radius: expected 0 .off. or metres in .0.5, 4., got 0.2"):
+        PlannerConfig(map_snap_radius=0.2)
+    with pytest.raises(ConfigError, match="map_snap_radius: reads the raster"):
+        PlannerConfig(map_snap_radius=1.0, encoder="camera", camera=object())
+
+
+def test_the_switch_acts_in_eval_mode_on_the_reported_map_only():
+    torch.manual_seed(0)
+    m = create_model("vad_uncad_tiny", map_snap_radius=2.0)
+    plain = create_model("vad_uncad_tiny")
+    plain.load_state_dict(m.state_dict())
+    s, _ = build_samples(_scene())
+    inputs, _ = collate(s[3:6])
+    m.eval(), plain.eval()
+    with torch.no_grad():
+        out, ref = m(inputs), plain(inputs)
+    assert not torch.equal(out.map.points, ref.map.points)  # some points lie near drawn lines
+    assert torch.equal(out.plan.traj, ref.plan.traj)  # the heads read the map they were trained on
+    assert torch.equal(out.map.scale, ref.map.scale) and torch.equal(out.map.logits, ref.map.logits)
+    m.train(), plain.train()
+    assert torch.equal(m(inputs).map.points, plain(inputs).map.points)
+
+
+def test_snapping_raises_the_shipped_models_map_ap_on_real_training_samples():
+    """The choice of the shipped radius, in small: on real-train (never real-val) the shipped
+    VAD+UncAD's map mAP and boundary AP rise with 2 m snapping."""
+    samples = load_data("real-train", perception=PerceptionConfig(memory_seconds=(1.0, 2.0), memory_channels=True))[::4]
+    gp = [s.targets.map_points for s in samples]
+    gc = [s.targets.map_cls for s in samples]
+    res = {}
+    for r in (0.0, 2.0):
+        model, _ = ck.load_registered_model("checkpoints/vad_uncad", map_snap_radius=r)
+        model.eval()
+        pts, scores = [], []
+        with torch.no_grad():
+            for k in range(0, len(samples), 32):
+                inputs, _ = collate(samples[k : k + 32])
+                m = model(inputs).map
+                pts.append(m.points), scores.append(m.logits.sigmoid())
+        res[r] = map_ap(torch.cat(pts), torch.cat(scores), gp, gc)
+    assert res[2.0].mean_ap > res[0.0].mean_ap + 0.005
+    assert res[2.0].ap_class["boundary"] > res[0.0].ap_class["boundary"] + 0.01
