@@ -10,9 +10,11 @@ lists it:
     python scripts/set_eval_switch.py checkpoints/vad_uncad checkpoints/vad_base agent_velocity_from_raster=true
     python scripts/set_eval_switch.py checkpoints/vad_uncad agent_score_fusion=geomean
     python scripts/set_eval_switch.py checkpoints/vad_uncad agent_reader_proposals_eval=true
+    python scripts/set_eval_switch.py checkpoints/vad_uncad map_snap_radius=2.0   # then uncad calibrate (b)
 
 Which switches the shipped checkpoints carry was measured on training data with
-``scripts/eval_switch_study.py``.
+``scripts/eval_switch_study.py`` (the map snapping: docs/training_recipe.md, "Map points snapped
+to the raster").
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ def main() -> None:
     *folders, item = a.items
     key, _, raw = item.partition("=")
     if not folders:
-        raise SystemExit("expected one or more checkpoint folders and KEY=VALUE last (true|false, or a rule name)")
+        raise SystemExit("expected one or more checkpoint folders and KEY=VALUE last (true|false, a rule name, or a radius such as 2.0)")
     for f in folders:
         ck.set_eval_switch(f, key, yaml.safe_load(raw))
         print(f"{f}: {key}={raw}")

@@ -495,8 +495,8 @@ def set_eval_switch(path: str | Path, key: str, value: bool | str) -> Path:
     checkpoint, weights untouched: its model record and its run config's ``model.overrides`` get
     ``key: value`` (so it still matches a config file that lists it), and the folder is rewritten
     as every checkpoint is. ``value`` must be one the switch takes (``EVAL_ONLY_SWITCHES[key]``:
-    true/false, or one of ``agent_score_fusion``'s rules), of that exact type. Any other key or
-    value is a ConfigError."""
+    true/false, one of ``agent_score_fusion``'s rules, or one of ``map_snap_radius``'s radii), of
+    that exact type. Any other key or value is a ConfigError."""
     allowed = EVAL_ONLY_SWITCHES.get(key, ())
     if not any(type(value) is type(v) and value == v for v in allowed):
         if not allowed:
