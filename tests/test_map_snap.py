@@ -16,7 +16,7 @@ from uncad.model.families import PlannerConfig
 from uncad.model.map_snap import snap_to_raster
 from uncad.model.registry import create_model
 from uncad.scene import MapClass
-from uncad.sim.perception import MEMORY_CHANNELS, Channel, PerceptionConfig
+from uncad.sim.perception import MAP_CHANNELS, MEMORY_CHANNELS, Channel, PerceptionConfig
 
 from test_recipe import _scene
 
@@ -56,14 +56,26 @@ def test_points_near_a_drawn_line_move_onto_it_and_nothing_else_moves():
     assert torch.equal(snap_to_raster(far, cls, raster, radius=2.0)[0, 0], far[0, 0])
 
 
-def test_memory_channels_count_as_drawn_and_a_divider_reads_its_own_channel():
-    memory = MEMORY_CHANNELS[0]  # the divider's memory channel (MAP_CHANNELS order)
-    raster = _line_raster(memory, -2.0, channels=12)
-    pts = _element(-2.9)[None, None]
-    out = snap_to_raster(pts, torch.tensor([[int(MapClass.DIVIDER)]]), raster, radius=1.5)
-    assert (out[0, 0, :, 1] - (-2.0)).abs().max() <= CFG.resolution / 2 + 1e-6
-    # the same line in an 8-channel raster's slot 8 does not exist: nothing is drawn, nothing moves
-    assert torch.equal(snap_to_raster(pts, torch.tensor([[int(MapClass.DIVIDER)]]), raster[:, :8], radius=1.5), pts)
+def test_memory_channels_count_as_drawn_each_for_its_own_class():
+    div_memory = MEMORY_CHANNELS[MAP_CHANNELS.index(Channel.DIVIDER)]
+    bnd_memory = MEMORY_CHANNELS[MAP_CHANNELS.index(Channel.BOUNDARY)]
+    raster = _line_raster(div_memory, -2.0, channels=12) + _line_raster(bnd_memory, 6.0, channels=12)
+    pts = torch.stack([_element(-2.9), _element(6.8), _element(-2.7)])[None]
+    cls = torch.tensor([[int(MapClass.DIVIDER), int(MapClass.BOUNDARY), int(MapClass.BOUNDARY)]])
+    out = snap_to_raster(pts, cls, raster, radius=1.5)
+    assert (out[0, 0, :, 1] - (-2.0)).abs().max() <= CFG.resolution / 2 + 1e-6  # the divider onto the divider memory
+    assert (out[0, 1, :, 1] - 6.0).abs().max() <= CFG.resolution / 2 + 1e-6  # the boundary onto the boundary memory
+    assert torch.equal(out[0, 2], pts[0, 2])  # a boundary next to a drawn divider stays
+
+
+def test_under_mixed_precision_the_sums_stay_in_full_precision():
+    raster = _line_raster(int(Channel.BOUNDARY), 13.3)
+    pts = _element(12.6)[None, None]
+    cls = torch.tensor([[int(MapClass.BOUNDARY)]])
+    ref = snap_to_raster(pts, cls, raster, radius=2.0)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        low = snap_to_raster(pts, cls, raster, radius=2.0)
+    assert low.dtype == pts.dtype and torch.allclose(low, ref, atol=1e-5)
 
 
 def test_bad_shapes_and_values_are_one_line_errors():
@@ -90,6 +102,7 @@ def test_the_switch_acts_in_eval_mode_on_the_reported_map_only():
         out, ref = m(inputs), plain(inputs)
     assert not torch.equal(out.map.points, ref.map.points)  # some points lie near drawn lines
     assert torch.equal(out.plan.traj, ref.plan.traj)  # the heads read the map they were trained on
+    assert torch.equal(out.agents.motion, ref.agents.motion)
     assert torch.equal(out.map.scale, ref.map.scale) and torch.equal(out.map.logits, ref.map.logits)
     m.train(), plain.train()
     assert torch.equal(m(inputs).map.points, plain(inputs).map.points)

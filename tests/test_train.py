@@ -201,14 +201,14 @@ def test_weight_average_follows_the_closed_form_and_keeps_integer_buffers():
     net.register_buffer("count", torch.tensor(0))
     with torch.no_grad():
         net.weight.fill_(0.0)
-    avg = WeightAverage(net, decay=0.5)
+    avg = WeightAverage(net, decay=0.2)
     expect = 0.0
-    for step in range(1, 6):  # the online weight is 1, 2, 3, ...; the average keeps min(0.5, (1 + s) / (10 + s))
+    for step in range(1, 6):  # the online weight is 1, 2, 3, ...; the average keeps min(0.2, (1 + s) / (10 + s)): capped from step 2
         with torch.no_grad():
             net.weight.fill_(float(step))
         net.count.fill_(step)
         avg.update(net, step)
-        d = min(0.5, (1 + step) / (10 + step))
+        d = 0.18181818181818182 if step == 1 else 0.2  # 2/11, then the cap
         expect = d * expect + (1 - d) * step
         assert avg.shadow["weight"].item() == pytest.approx(expect)
         assert avg.shadow["count"].item() == step  # copied, not averaged
@@ -237,6 +237,11 @@ def test_weight_average_is_what_is_saved_and_resume_is_exact(tmp_path):
     assert losses(second.run_dir) == losses(full.run_dir)
     resumed = ck.read_tensors(ck.find_latest(second.run_dir) / ck.MODEL_FILE)
     assert all(torch.equal(saved[k], resumed[k]) for k in saved)  # the average resumes exactly too
+    # resumed with the average switched off, the optimiser still continues from its online weights
+    off = tiny_config(tmp_path, name="part")
+    train(cfg("part"), stop_at_step=10, overwrite=True)
+    third = train(off, resume=True)
+    assert losses(third.run_dir) == losses(plain.run_dir)
 
 
 def _train_cli(cfg_path: Path, *extra: str) -> subprocess.Popen:

@@ -102,7 +102,8 @@ def lr_factor(step: int, warmup: int, total: int, min_ratio: float) -> float:
 @dataclass
 class TrainResult:
     """What a run did: the final step, the run folder, the last checkpoint, the last
-    validation metrics and the trained model (unwrapped from DDP)."""
+    validation metrics and the trained model (unwrapped from DDP; with ``optim.ema_decay`` its
+    online weights, while the checkpoints hold the average)."""
 
     step: int
     run_dir: Path
@@ -377,13 +378,12 @@ def _resume_or_init(
 
 
 def _weight_average(cfg: TrainConfig, model: torch.nn.Module, latest: Optional[Path]) -> Optional[WeightAverage]:
-    """With ``optim.ema_decay`` > 0, the weight average (:mod:`uncad.ema`): started from the model
-    as initialised, or, on resume, from the checkpoint's saved weights (the average), the online
-    weights restored from its training state (a checkpoint saved without an average has none: then
-    both start from its weights)."""
-    if cfg.optim.ema_decay <= 0:
-        return None
-    average = WeightAverage(model, cfg.optim.ema_decay)
+    """With ``optim.ema_decay`` > 0, the weight average (:mod:`uncad.ema`), started from the
+    model's weights (as initialised, or on resume the checkpoint's saved weights: the average).
+    On resume the online weights the checkpoint keeps in its training state go back into the
+    model, with or without an average now: the optimiser continues from what it stepped (a
+    checkpoint saved without an average has none; then both start from its weights)."""
+    average = WeightAverage(model, cfg.optim.ema_decay) if cfg.optim.ema_decay > 0 else None
     online = ck.read_online_weights(latest) if latest is not None else None
     if online is not None:
         try:

@@ -164,6 +164,12 @@ class PlannerConfig:
                             multiplied by the factor of its top class (training, the NLL and the
                             uncertainty encoder's input are unchanged); ``uncad calibrate`` fits it
                             on training data
+    map_snap_radius         in eval mode, each reported divider / boundary point (its element's top
+                            class) moves to the centroid of its class's lit raster pixels within
+                            this many metres (:mod:`uncad.model.map_snap`), after Q_m' and the
+                            heads' map inputs are computed: only the reported map, UCAS, lane
+                            keeping and the validation losses see it (as with every eval-only
+                            switch); 0 = off
     """
 
     family: str = "vad"

@@ -1,6 +1,6 @@
 """Map points snapped onto what the sensor draws (``map_snap_radius``, eval only).
 
-The learned map head places its boundaries about a metre off: on real-train only 15 % of the GT
+The learned map head places its boundaries about a metre off: on real-train only 16 % of the GT
 boundaries have a prediction within a Chamfer distance of 0.5 m, though 66 % have one within
 1.5 m (docs/training_recipe.md, "Map points snapped to the raster"). Where the sensor raster
 draws the element's class near a predicted point, the drawn pixels say where the line is to a
@@ -41,11 +41,18 @@ def snap_to_raster(points: torch.Tensor, cls: torch.Tensor, raster: torch.Tensor
     cfg = PerceptionConfig()
     b, c, h, w = raster.shape
     if (h, w) != cfg.shape[1:] or c <= int(Channel.VISIBILITY) or raster.shape[0] != points.shape[0]:
-        raise ContractError(
-            f"snap_to_raster.raster: expected [B={points.shape[0]}, C >= 8, {h}, {w}] of the simulated sensor, got {tuple(raster.shape)}"
-        )
+        want = f"[B={points.shape[0]}, C >= {int(Channel.VISIBILITY) + 1}, {cfg.shape[1]}, {cfg.shape[2]}]"
+        raise ContractError(f"snap_to_raster.raster: expected {want} of the simulated sensor, got {tuple(raster.shape)}")
     if radius <= 0:
         return points
+    with torch.autocast(raster.device.type, enabled=False):  # metre sums in full precision under mixed precision
+        return _snap(points.float(), cls, raster.float(), radius, cfg).to(points.dtype)
+
+
+def _snap(points: torch.Tensor, cls: torch.Tensor, raster: torch.Tensor, radius: float, cfg: PerceptionConfig) -> torch.Tensor:
+    """:func:`snap_to_raster` on float32 inputs: one disc convolution per snapped class gives the
+    count and the summed pixel centres of the lit pixels around every pixel."""
+    b, c, h, w = raster.shape
     res = cfg.resolution
     memory = c >= MEMORY_CHANNELS[-1] + 1
     # pixel centres in ego metres
@@ -68,5 +75,5 @@ def snap_to_raster(points: torch.Tensor, cls: torch.Tensor, raster: torch.Tensor
         at = sums.gather(2, flat[:, None].expand(b, 3, flat.shape[1])).reshape(b, 3, *points.shape[1:3])  # [B, 3, M, P]
         hit = inside & (at[:, 0] > 0.5) & (cls == k)[..., None]
         centroid = torch.stack([at[:, 1], at[:, 2]], -1) / at[:, 0].clamp_min(1.0)[..., None]
-        out = torch.where(hit[..., None], centroid.to(points.dtype), out)
+        out = torch.where(hit[..., None], centroid, out)
     return out
