@@ -137,12 +137,13 @@ def report(sizes: list, threads: int, rows: list[dict], ucas: dict, ucas_threads
     return "\n".join(lines)
 
 
-def write_section(text: str, path: Path) -> None:
-    """Replace (or append) this benchmark's section of RESULTS.md, leaving other sections alone."""
+def write_section(text: str, path: Path, heading: str = HEADING) -> None:
+    """Replace (or append) the section ``heading`` of RESULTS.md (this benchmark's by default),
+    leaving other sections alone."""
     old = path.read_text() if path.exists() else "# Benchmark results\n\n"
-    if HEADING in old:
-        start = old.index(HEADING)
-        nxt = old.find("\n## ", start + len(HEADING))
+    if heading in old:
+        start = old.index(heading)
+        nxt = old.find("\n## ", start + len(heading))
         old = old[:start] + (old[nxt + 1 :] if nxt >= 0 else "")
     path.write_text(old.rstrip("\n") + "\n\n" + text)
 

@@ -41,13 +41,12 @@ def export_arms(run: Path, out: Path) -> dict[str, Path]:
     arms = {}
     for arm in ("average", "online"):
         dest = out / f"{run.name}_{arm}"
-        if not (dest / ck.STATE_FILE).is_file():  # exported and post-stepped by an earlier call: reused
+        if not dest.is_dir():  # exported and post-stepped by an earlier call: reused
             tmp = out / f".tmp-{run.name}_{arm}"
             shutil.rmtree(tmp, ignore_errors=True)
-            shutil.copytree(last, tmp, ignore=shutil.ignore_patterns(OPTIM_FILE, ck.STATE_FILE))
+            shutil.copytree(last, tmp, ignore=shutil.ignore_patterns(OPTIM_FILE))
             if arm == "online":
                 _write_tensors(online, tmp / MODEL_FILE)
-            shutil.copy2(last / ck.STATE_FILE, tmp / ck.STATE_FILE)
             finish_recipe(tmp)
             tmp.rename(dest)
         arms[arm] = dest

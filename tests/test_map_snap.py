@@ -6,15 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from uncad import checkpoint as ck
 from uncad.batch import collate
 from uncad.data.samples import build_samples
-from uncad.data.sources import load_data
+from uncad.demo import repo_root
 from uncad.errors import ConfigError, ContractError
-from uncad.metrics.map import map_ap
 from uncad.model.families import PlannerConfig
 from uncad.model.map_snap import snap_to_raster
 from uncad.model.registry import create_model
+from uncad.scoring import load_data_for, load_planner, map_quality, predict
 from uncad.scene import MapClass
 from uncad.sim.perception import MAP_CHANNELS, MEMORY_CHANNELS, Channel, PerceptionConfig
 
@@ -111,19 +110,8 @@ def test_the_switch_acts_in_eval_mode_on_the_reported_map_only():
 def test_snapping_raises_the_shipped_models_map_ap_on_real_training_samples():
     """The choice of the shipped radius, in small: on real-train (never real-val) the shipped
     VAD+UncAD's map mAP and boundary AP rise with 2 m snapping."""
-    samples = load_data("real-train", perception=PerceptionConfig(memory_seconds=(1.0, 2.0), memory_channels=True))[::4]
-    gp = [s.targets.map_points for s in samples]
-    gc = [s.targets.map_cls for s in samples]
-    res = {}
-    for r in (0.0, 2.0):
-        model, _ = ck.load_registered_model("checkpoints/vad_uncad", map_snap_radius=r)
-        model.eval()
-        pts, scores = [], []
-        with torch.no_grad():
-            for k in range(0, len(samples), 32):
-                inputs, _ = collate(samples[k : k + 32])
-                m = model(inputs).map
-                pts.append(m.points), scores.append(m.logits.sigmoid())
-        res[r] = map_ap(torch.cat(pts), torch.cat(scores), gp, gc)
-    assert res[2.0].mean_ap > res[0.0].mean_ap + 0.005
-    assert res[2.0].ap_class["boundary"] > res[0.0].ap_class["boundary"] + 0.01
+    ckpt = repo_root() / "checkpoints" / "vad_uncad"
+    samples = load_data_for([ckpt], "real-train")[::4]  # the raster the checkpoint reads (memory channels)
+    res = {r: map_quality(predict(load_planner(ckpt, map_snap_radius=r)[0], samples), samples)["map_ap"] for r in (0.0, 2.0)}
+    assert res[2.0]["mean_ap"] > res[0.0]["mean_ap"] + 0.005
+    assert res[2.0]["ap_class"]["boundary"] > res[0.0]["ap_class"]["boundary"] + 0.01
