@@ -31,6 +31,9 @@ model:
     agent_reader_split: true
     agent_reader_keep: true
     agent_reader_dedup: true
+    # eval only, chosen on real-train (docs/training_recipe.md, "Restored blobs"): a query that left its blob
+    # while no other detection stands there goes back onto it
+    agent_reader_restore: true
     agent_free_space_gate: true
     agent_score_fusion: geomean
     # eval only, chosen on real-train (docs/training_recipe.md, "Map points snapped to the raster"): each

@@ -8,7 +8,7 @@ model record and its run config's ``model.overrides`` with the switch
 lists it:
 
     python scripts/set_eval_switch.py checkpoints/vad_uncad checkpoints/vad_base agent_velocity_from_raster=true
-    python scripts/set_eval_switch.py checkpoints/vad_uncad agent_score_fusion=geomean
+    python scripts/set_eval_switch.py checkpoints/vad_uncad agent_score_fusion=geomean agent_free_space_gate=true
     python scripts/set_eval_switch.py checkpoints/vad_uncad agent_reader_proposals_eval=true
     python scripts/set_eval_switch.py checkpoints/vad_uncad map_snap_radius=2.0   # then uncad calibrate (b)
 
@@ -28,15 +28,18 @@ from uncad import checkpoint as ck
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("items", nargs="+", help="checkpoint folders, then KEY=VALUE")
+    p.add_argument("items", nargs="+", help="checkpoint folders, then one or more KEY=VALUE")
     a = p.parse_args()
-    *folders, item = a.items
-    key, _, raw = item.partition("=")
-    if not folders:
-        raise SystemExit("expected one or more checkpoint folders and KEY=VALUE last (true|false, a rule name, or a radius such as 2.0)")
+    folders = [i for i in a.items if "=" not in i]
+    switches = [i.partition("=") for i in a.items if "=" in i]
+    if not folders or not switches or a.items[: len(folders)] != folders:
+        raise SystemExit(
+            "expected one or more checkpoint folders, then one or more KEY=VALUE (true|false, a rule name, or a radius such as 2.0)"
+        )
     for f in folders:
-        ck.set_eval_switch(f, key, yaml.safe_load(raw))
-        print(f"{f}: {key}={raw}")
+        for key, _, raw in switches:
+            ck.set_eval_switch(f, key, yaml.safe_load(raw))
+            print(f"{f}: {key}={raw}")
 
 
 if __name__ == "__main__":

@@ -258,7 +258,8 @@ def test_on_real_val_the_reader_is_a_strong_no_learning_detector():
     """On real-val the blobs of the occupancy channel find most visible agents (cones in rows
     too, where they do not touch), cutting touching boxes apart finds more at nearly the same
     precision, and the shipped detector started from the blobs (keeping the ones they confirm,
-    dropping their duplicates) finds more than it does alone, at a precision above 80 %."""
+    dropping their duplicates, moving drifted queries back onto their blobs) finds more than it
+    does alone, at a precision above 80 %."""
     from uncad import checkpoint as ck, scoring
     from uncad.baselines import score_raster_readers
     from uncad.data.sources import evaluation_perception, load_data
@@ -277,14 +278,22 @@ def test_on_real_val_the_reader_is_a_strong_no_learning_detector():
     assert det["recall_2m"] > plain["recall_2m"] + 0.02 and det["precision_2m"] > plain["precision_2m"] - 0.03
     c = model.config
     assert c.agent_reader_proposals_eval and c.agent_reader_split and c.agent_reader_keep and c.agent_reader_dedup  # as shipped
+    assert c.agent_reader_restore
     found = {}
-    for on in (False, True):  # the same weights with and without the blobs as proposals
+    for on, restore in ((False, False), (True, False), (True, True)):  # the same weights with and without the blobs
         model.config = dataclasses.replace(
-            model.config, agent_reader_proposals_eval=on, agent_reader_split=on, agent_reader_keep=on, agent_reader_dedup=on
+            model.config,
+            agent_reader_proposals_eval=on,
+            agent_reader_split=on,
+            agent_reader_keep=on,
+            agent_reader_dedup=on,
+            agent_reader_restore=restore,
         )
-        found[on] = scoring.detection_quality(scoring.predict(model, samples), samples)["detection"]
-    assert found[True]["recall_2m"] > found[False]["recall_2m"] + 0.03
-    assert found[True]["precision_2m"] > 0.8
+        found[on, restore] = scoring.detection_quality(scoring.predict(model, samples), samples)["detection"]
+    assert found[True, False]["recall_2m"] > found[False, False]["recall_2m"] + 0.03
+    assert found[True, False]["precision_2m"] > 0.8
+    # the drifted queries moved back onto their blobs find more agents at a precision still above 80 %
+    assert found[True, True]["recall_2m"] > found[True, False]["recall_2m"] and found[True, True]["precision_2m"] > 0.8
 
 
 def test_raster_readers_are_not_scored_without_a_raster():

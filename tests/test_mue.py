@@ -322,6 +322,28 @@ def test_uncertainty_branch_receives_gradients_through_q_prime():
     assert b_head.weight.grad.abs().sum() > 0 and b_head.bias.grad.abs().sum() > 0
 
 
+def test_detached_scale_keeps_q_prime_from_training_the_b_head():
+    """With detach_scale, the same loss on Q_m' trains the encoder and the point queries but
+    leaves the b-head without a gradient; Q_m' itself is the same value."""
+    torch.manual_seed(0)
+    dec = MapDecoder(tiny_cfg())
+    attached, detached = (
+        UncertaintyEncoder(UncertaintyConfig(dim=32, hidden=8)),
+        UncertaintyEncoder(UncertaintyConfig(dim=32, hidden=8, detach_scale=True)),
+    )
+    detached.load_state_dict(attached.state_dict())
+    out = dec(features(2))
+    q_prime = detached(out.point_queries, out.final)
+    assert torch.allclose(q_prime, attached(out.point_queries, out.final))
+    (q_prime * torch.randn_like(q_prime)).sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in detached.parameters())
+    b_head = dec.heads[-1].scale
+    assert b_head.weight.grad is None or float(b_head.weight.grad.abs().sum()) == 0.0
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for n, p in dec.named_parameters() if "scale" not in n)
+    with pytest.raises(ConfigError, match="UncertaintyConfig.detach_scale"):
+        UncertaintyConfig(detach_scale="yes")
+
+
 def test_uncertainty_encoder_output_depends_on_scale_and_accepts_instance_queries():
     torch.manual_seed(0)
     unc = UncertaintyEncoder(UncertaintyConfig(dim=32, hidden=8))

@@ -17,12 +17,14 @@ from uncad.data.sources import collate_fn_of, load_data
 from uncad.model.families import PlannerConfig
 from uncad.model.registry import create_model
 from uncad.model.sensor_gate import (
+    CLAIM_SCORE,
     DEDUP_RADIUS,
     KEEP_FLOOR,
     SUPPRESS,
     confirmed,
     contradicted,
     keep_confirmed,
+    restore_unclaimed,
     suppress_contradicted,
     suppress_duplicates,
 )
@@ -198,3 +200,76 @@ def test_duplicates_of_confirmed_detections_are_suppressed_and_nothing_else():
         PlannerConfig(agent_query_init="dense", agent_reader_dedup=True)
     with pytest.raises(ConfigError, match="PlannerConfig.agent_reader_dedup.*agent_reader_keep"):
         PlannerConfig(agent_query_init="dense", agent_reader_proposals_eval=True, agent_reader_dedup=True)  # a confirmed one must be kept
+
+
+def test_restore_moves_a_drifted_query_back_onto_its_unclaimed_blob_only():
+    """Four queries started on four blobs. Query 0 stayed on its blob (confirmed: unchanged).
+    Query 1 drifted 3 m off its blob and nothing else stands there: moved back, its yaw and size
+    as decoded. Query 2 drifted off, but query 4 (a dense peak, probability 0.6) stands on its
+    blob: left alone. Query 3 drifted off and only a weak detection (query 5, probability 0.1)
+    stands on its blob: moved back. Invalid blob slots and the dense peaks never move."""
+    boxes = torch.zeros(1, 6, 5)
+    boxes[0, :, :2] = torch.tensor([[10.0, 0.0], [13.0, 5.0], [0.0, 9.0], [-5.0, 3.0], [0.2, 6.1], [-8.0, 0.1]])
+    boxes[0, :, 2:] = torch.tensor([0.3, 4.5, 1.9])
+    logit = float(torch.logit(torch.tensor(0.6)))
+    logits = torch.full((1, 6, 4), -6.0)
+    logits[0, 4, 0] = logit
+    logits[0, 5, 3] = float(torch.logit(torch.tensor(0.1)))
+    reader_xy = torch.tensor([[[10.2, 0.0], [10.0, 5.0], [0.0, 6.0], [-8.0, 0.0], [0.0, 0.0]]])
+    reader_valid = torch.tensor([[True, True, True, True, False]])
+    out = restore_unclaimed(boxes, logits, reader_xy, reader_valid)
+    assert torch.equal(out[0, 1, :2], reader_xy[0, 1]) and torch.equal(out[0, 3, :2], reader_xy[0, 3])
+    assert torch.equal(out[0, [0, 2, 4, 5]], boxes[0, [0, 2, 4, 5]])
+    assert torch.equal(out[..., 2:], boxes[..., 2:])
+    assert confirmed(out, reader_xy, reader_valid).tolist() == [[True, True, False, True, False, False]]
+    # the claim reads the probability: at 0.4 query 4 still claims blob 2, below it no longer
+    assert CLAIM_SCORE == 0.4
+    weak = logits.clone()
+    weak[0, 4, 0] = float(torch.logit(torch.tensor(0.39)))
+    assert torch.equal(restore_unclaimed(boxes, weak, reader_xy, reader_valid)[0, 2, :2], reader_xy[0, 2])
+    with pytest.raises(ContractError, match="restore_unclaimed"):
+        restore_unclaimed(boxes[0], logits, reader_xy, reader_valid)
+    with pytest.raises(ContractError, match="restore_unclaimed.claim"):
+        restore_unclaimed(boxes, logits, reader_xy, reader_valid, claim=1.0)
+
+
+def test_restore_acts_in_eval_mode_before_the_keep_and_needs_it():
+    """In eval mode the boxes are restore_unclaimed of the plain boxes (and the keep then sees
+    the restored queries as confirmed); the motion modes follow the moved boxes; in train mode
+    the switch changes nothing; without agent_reader_keep it is refused."""
+    torch.manual_seed(0)
+    kw = dict(agent_query_init="dense", agent_reader_proposals_eval=True, agent_reader_keep=True, agent_reader_dedup=True)
+    m = create_model("vad_base_tiny", agent_reader_restore=True, **kw)
+    with torch.no_grad():  # every class scored low (biases at -6), so no detection claims a blob it did not start on,
+        for mod in m.agent_head.modules():  # and every layer's centre correction pushes the queries off their blobs
+            if hasattr(mod, "cls") and isinstance(mod.cls, torch.nn.Linear):
+                mod.cls.bias.fill_(-6.0)
+                mod.reg.layers[-1].bias[0] = 0.5
+    s, _ = build_samples(_scene())
+    inputs, _ = collate(s[3:5])
+    m.eval()
+    with torch.no_grad():
+        out = m(inputs)
+        m.config = dataclasses.replace(m.config, agent_reader_restore=False)
+        plain = m(inputs)
+        reader = m._agent_reader_proposals(inputs)
+    expected = restore_unclaimed(plain.agents.boxes, plain.agents.logits, *reader)
+    assert not torch.equal(expected, plain.agents.boxes)  # an untrained decoder drifts off some blobs
+    assert torch.allclose(out.agents.boxes, expected)
+    moved = (out.agents.boxes[..., :2] - plain.agents.boxes[..., :2]).norm(dim=-1) > 0  # [B, A]
+    assert bool(confirmed(out.agents.boxes, *reader)[moved].all())
+    assert bool((out.agents.logits.sigmoid().amax(-1)[moved] >= KEEP_FLOOR - 1e-6).all())
+    assert not torch.allclose(out.agents.motion[moved], plain.agents.motion[moved])
+    m = create_model("vad_base_tiny", agent_reader_restore=True, **{**kw, "agent_reader_proposals": True})
+    m.train()
+    outs = []
+    for on in (True, False):
+        m.config = dataclasses.replace(m.config, agent_reader_restore=on)
+        torch.manual_seed(1)
+        with torch.no_grad():
+            outs.append(m(inputs).agents.boxes)
+    assert torch.equal(*outs)
+    with pytest.raises(ConfigError, match="PlannerConfig.agent_reader_restore.*agent_reader_keep"):
+        PlannerConfig(agent_query_init="dense", agent_reader_proposals_eval=True, agent_reader_restore=True)
+    with pytest.raises(ConfigError, match="PlannerConfig.agent_reader_restore"):
+        PlannerConfig(agent_query_init="dense", agent_reader_restore=True)

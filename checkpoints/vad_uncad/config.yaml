@@ -27,6 +27,7 @@ model:
     agent_reader_keep: true
     agent_reader_dedup: true
     map_snap_radius: 2.0
+    agent_reader_restore: true
   anchors: fit
   allow_custom: false
 data:

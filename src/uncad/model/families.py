@@ -43,7 +43,7 @@ from .map_loss import MapLossConfig, map_loss
 from .motion import SCORE_FUSIONS, AgentDecoder, AgentHeadConfig, MotionHead, fuse_scores, map_query_pos
 from .planning import PlanHead, PlanHeadConfig, agent_pos
 from .raster_velocity import refine_velocity
-from .sensor_gate import keep_confirmed, suppress_contradicted, suppress_duplicates
+from .sensor_gate import keep_confirmed, restore_unclaimed, suppress_contradicted, suppress_duplicates
 from .uncertainty import UncertaintyConfig, UncertaintyEncoder
 
 FAMILIES = ("vad", "sparsedrive")
@@ -61,6 +61,7 @@ EVAL_ONLY_SWITCHES = {
     "agent_reader_split": (False, True),
     "agent_reader_keep": (False, True),
     "agent_reader_dedup": (False, True),
+    "agent_reader_restore": (False, True),
     "map_snap_radius": (0.0, 1.0, 1.5, 2.0),
 }
 
@@ -80,6 +81,9 @@ class PlannerConfig:
     motion_layers / plan_layers  attention rounds of the motion / planning heads
     in_channels             raster channels
     unc_hidden              width of the uncertainty encoder's std MLP
+    unc_detach_scale        the uncertainty encoder reads b detached, so the motion and plan losses
+                            do not train the b-head through Q_m' (the authors' code does not
+                            detach; off = the paper; ``UncertaintyConfig.detach_scale``)
     roi                     metres covered by the map/agent heads and the raster
     loss / map_loss         loss weights
     encoder                 "raster" (simulated BEV raster, the CPU path) or "camera" (multi-view
@@ -114,6 +118,10 @@ class PlannerConfig:
     agent_reader_dedup      in eval mode, a detection that no blob confirms but stands within 2 m of
                             one that a blob confirms is suppressed as its duplicate
                             (:func:`uncad.model.sensor_gate.suppress_duplicates`; needs agent_reader_keep)
+    agent_reader_restore    in eval mode, a query that started on a reader blob and left it (> 1 m),
+                            while no other detection of probability >= 0.4 stands within 1 m of
+                            the blob, is moved back onto the blob, where agent_reader_keep keeps it
+                            (:func:`uncad.model.sensor_gate.restore_unclaimed`; needs agent_reader_keep)
     motion_zero_mode        motion mode 0 is the constant-velocity extrapolation itself, with no learned
                             offset (``AgentHeadConfig.zero_mode``); ``uncad refit-motion`` turns it on
                             in a trained checkpoint and refits the mode scores alone
@@ -192,6 +200,7 @@ class PlannerConfig:
     history_steps: int = HISTORY_STEPS
     in_channels: int = 8
     unc_hidden: int = 64
+    unc_detach_scale: bool = False
     roi: Extent = (ROI_X, ROI_Y)
     loss: LossConfig = field(default_factory=LossConfig)
     map_loss: MapLossConfig = field(default_factory=MapLossConfig)
@@ -209,6 +218,7 @@ class PlannerConfig:
     agent_reader_split: bool = False
     agent_reader_keep: bool = False
     agent_reader_dedup: bool = False
+    agent_reader_restore: bool = False
     motion_zero_mode: bool = False
     agent_dense_fine: bool = False
     encoder_stages: int = 3
@@ -279,17 +289,18 @@ class PlannerConfig:
                     f"PlannerConfig.{key}: reads the raster's occupancy into the dense proposals; expected "
                     f"agent_query_init='dense' and encoder='raster', got {self.agent_query_init!r} and {self.encoder!r}"
                 )
-        for key in ("agent_reader_split", "agent_reader_keep", "agent_reader_dedup"):
+        for key in ("agent_reader_split", "agent_reader_keep", "agent_reader_dedup", "agent_reader_restore"):
             if getattr(self, key) and not (self.agent_reader_proposals or self.agent_reader_proposals_eval):
                 raise ConfigError(
                     f"PlannerConfig.{key}: acts on the reader's blobs; expected agent_reader_proposals or "
                     "agent_reader_proposals_eval to be true"
                 )
-        if self.agent_reader_dedup and not self.agent_reader_keep:
-            raise ConfigError(
-                "PlannerConfig.agent_reader_dedup: a confirmed detection suppresses its neighbours, so it must be kept "
-                "itself; expected agent_reader_keep to be true"
-            )
+        for key in ("agent_reader_dedup", "agent_reader_restore"):
+            if getattr(self, key) and not self.agent_reader_keep:
+                raise ConfigError(
+                    f"PlannerConfig.{key}: acts on the detections a blob confirms, which must be kept themselves; "
+                    "expected agent_reader_keep to be true"
+                )
         if self.agent_dense_fine and (self.encoder != "raster" or self.encoder_stages < 2 or self.agent_query_init != "dense"):
             raise ConfigError(
                 "PlannerConfig.agent_dense_fine: reads the raster encoder's first stage; expected encoder='raster', "
@@ -362,7 +373,9 @@ class Planner(nn.Module):
                 offset_field=c.map_offset_field,
             )
         )
-        self.uncertainty = UncertaintyEncoder(UncertaintyConfig(dim=c.dim, hidden=c.unc_hidden)) if c.ugpnp else None
+        self.uncertainty = (
+            UncertaintyEncoder(UncertaintyConfig(dim=c.dim, hidden=c.unc_hidden, detach_scale=c.unc_detach_scale)) if c.ugpnp else None
+        )
         agent_cfg = AgentHeadConfig(
             num_queries=c.agent_queries,
             dim=c.dim,
@@ -431,6 +444,8 @@ class Planner(nn.Module):
         boxes, logits, velocity = det.final.boxes, det.final.logits, det.final.velocity
         if c.agent_score_fusion != "decoder" and not self.training and det.dense is not None:
             logits = fuse_scores(logits, det.dense.proposal_logits, c.agent_score_fusion)
+        if c.agent_reader_restore and not self.training and reader is not None:
+            boxes = restore_unclaimed(boxes, logits, *reader)
         if c.agent_reader_keep and not self.training and reader is not None:
             logits = keep_confirmed(logits, boxes, *reader)
         if c.agent_reader_dedup and not self.training and reader is not None:

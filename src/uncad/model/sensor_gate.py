@@ -25,6 +25,12 @@ on real-val the shipped decoders dropped 105 visible agents the reader found (77
 (``PlannerConfig.agent_reader_dedup``, eval only): an unconfirmed detection within
 ``DEDUP_RADIUS`` of a confirmed one is suppressed as its duplicate (on real-train F1 +0.003 to
 +0.017 in the five checkpoints, precision +3.5 to +6.3 points, recall −1.3 to −2.2).
+And :func:`restore_unclaimed` (``PlannerConfig.agent_reader_restore``, eval only): a query that
+started on a blob and whose decoded centre left it, while no other detection of probability
+``>= CLAIM_SCORE`` stands within ``radius`` of the blob, goes back onto the blob (its centre
+only; yaw, size and class as decoded), so the blob keeps a detection (docs/findings.md point
+26: most visible agents the decoders missed on real-train were small objects the reader had
+found, the query's centre drifted to a neighbour and was suppressed as its duplicate).
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ from ..sim.perception import AGENT_CHANNEL_SECONDS, Channel, PerceptionConfig
 SUPPRESS = 20.0  # logit units subtracted from every class of a contradicted detection
 KEEP_FLOOR = 0.55  # best class probability of a confirmed detection: above > 0.4 (VAD) and >= 0.5 (SparseDrive)
 DEDUP_RADIUS = 2.0  # metres: an unconfirmed detection this close to a confirmed one is its duplicate
+CLAIM_SCORE = 0.4  # best class probability of a detection that accounts for a blob it stands on (the lower family threshold)
 
 
 def contradicted(raster: torch.Tensor, boxes: torch.Tensor, radius: float = 1.0, occupancy: float = 0.5) -> torch.Tensor:
@@ -112,6 +119,38 @@ def keep_confirmed(
     return logits.scatter(-1, top, raised)
 
 
+def restore_unclaimed(
+    boxes: torch.Tensor,
+    logits: torch.Tensor,
+    reader_xy: torch.Tensor,
+    reader_valid: torch.Tensor,
+    radius: float = 1.0,
+    claim: float = CLAIM_SCORE,
+) -> torch.Tensor:
+    """``boxes [B, A, 5]`` with every query that started on a valid reader blob (query ``i`` on
+    blob ``i``, as in :func:`confirmed`), is not confirmed, and whose blob no *other* detection of
+    best class probability ``>= claim`` (``sigmoid(logits [B, A, C])``) stands within ``radius``
+    metres of, moved back onto its blob: its centre becomes the blob's centroid; yaw, length and
+    width stay as decoded. A blob some other detection already accounts for is left alone."""
+    if logits.ndim != 3 or boxes.ndim != 3 or boxes.shape[:2] != logits.shape[:2] or boxes.shape[-1] != 5:
+        raise ContractError(
+            f"restore_unclaimed: expected boxes [B, A, 5] and logits [B, A, C]; got {tuple(boxes.shape)}, {tuple(logits.shape)}"
+        )
+    if not 0.0 < claim < 1.0:
+        raise ContractError(f"restore_unclaimed.claim: expected a probability in (0, 1), got {claim!r}")
+    conf = confirmed(boxes, reader_xy, reader_valid, radius)  # [B, A] (and the reader's shapes checked)
+    n = min(boxes.shape[1], reader_xy.shape[1])
+    blob = reader_xy[:, :n].to(boxes.dtype)  # [B, n, 2]
+    strong = torch.sigmoid(logits.float()).amax(-1) >= claim  # [B, A]
+    near = torch.cdist(blob, boxes[..., :2]) <= radius  # [B, n, A]: detection j stands on blob i
+    own = torch.eye(n, boxes.shape[1], dtype=torch.bool, device=boxes.device)
+    claimed = (near & strong[:, None, :] & ~own).any(-1)  # [B, n]
+    move = reader_valid[:, :n] & ~conf[:, :n] & ~claimed  # [B, n]
+    out = boxes.clone()
+    out[:, :n, :2] = torch.where(move.unsqueeze(-1), blob, boxes[:, :n, :2])
+    return out
+
+
 def suppress_duplicates(
     logits: torch.Tensor, boxes: torch.Tensor, reader_xy: torch.Tensor, reader_valid: torch.Tensor, radius: float = DEDUP_RADIUS
 ) -> torch.Tensor:
@@ -129,12 +168,14 @@ def suppress_duplicates(
 
 
 __all__ = [
+    "CLAIM_SCORE",
     "DEDUP_RADIUS",
     "KEEP_FLOOR",
     "SUPPRESS",
     "confirmed",
     "contradicted",
     "keep_confirmed",
+    "restore_unclaimed",
     "suppress_contradicted",
     "suppress_duplicates",
 ]

@@ -6,7 +6,9 @@ as the VAD variant of UncAD does, max-pooled over the P points of each element. 
 equation writes ``MLP([Q_m, Q_unc])`` (concatenation); a linear layer on a concatenation is a
 sum of two linear maps, and the addition keeps that form with the map on ``Q_m`` fixed to the
 identity (the MLP that produces ``Q_unc`` already ends in a linear layer), at half the width.
-The scale is not detached: downstream prediction/planning losses train the b-head through Q_m'.
+The scale is not detached by default, as in the authors' code: downstream prediction/planning
+losses train the b-head through Q_m'. ``detach_scale`` cuts that path, so b is trained by the
+Laplace NLL alone.
 
 The std enters in metres (what :class:`~uncad.predictions.MapPrediction` carries), not in the
 normalised ROI units the authors feed: metres put typical values (0.1-5) in a range an MLP
@@ -28,14 +30,17 @@ from .layers import MLP
 @dataclass(frozen=True)
 class UncertaintyConfig:
     """dim: query width D; hidden: width of the per-point std MLP (small: MUE must stay <= 2%
-    of the planner's parameters)."""
+    of the planner's parameters); detach_scale: read b without its gradient (module docstring)."""
 
     dim: int = 256
     hidden: int = 64
+    detach_scale: bool = False
 
     def __post_init__(self) -> None:
         if self.dim < 1 or self.hidden < 1:
             raise ConfigError(f"UncertaintyConfig: expected dim, hidden >= 1, got {self.dim}, {self.hidden}")
+        if not isinstance(self.detach_scale, bool):
+            raise ConfigError(f"UncertaintyConfig.detach_scale: expected true or false, got {self.detach_scale!r}")
 
 
 class UncertaintyEncoder(nn.Module):
@@ -62,7 +67,8 @@ class UncertaintyEncoder(nn.Module):
             queries = queries.unsqueeze(2)
         if queries.shape[:2] != (b, m) or queries.shape[2] not in (1, p) or queries.shape[-1] != self.cfg.dim:
             raise ContractError(f"UncertaintyEncoder.queries: expected [{b}, {m}, {p} or none, {self.cfg.dim}], got {tuple(queries.shape)}")
-        q_unc = self.std_mlp(math.sqrt(2.0) * map_pred.scale)  # [B, M, P, D]
+        scale = map_pred.scale.detach() if self.cfg.detach_scale else map_pred.scale
+        q_unc = self.std_mlp(math.sqrt(2.0) * scale)  # [B, M, P, D]
         fused = self.norm_out(self.fuse(self.norm_in(queries + q_unc).relu()))
         return fused.max(dim=2).values
 
