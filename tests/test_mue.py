@@ -342,6 +342,15 @@ def test_detached_scale_keeps_q_prime_from_training_the_b_head():
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for n, p in dec.named_parameters() if "scale" not in n)
     with pytest.raises(ConfigError, match="UncertaintyConfig.detach_scale"):
         UncertaintyConfig(detach_scale="yes")
+    # detaching the point queries as well: the loss on Q_m' reaches no map-decoder parameter at all
+    dec.zero_grad(set_to_none=True)
+    both = UncertaintyEncoder(UncertaintyConfig(dim=32, hidden=8, detach_scale=True, detach_queries=True))
+    out = dec(features(2))
+    (both(out.point_queries, out.final) * torch.randn(2, 8, 32)).sum().backward()
+    assert all(p.grad is None for p in dec.parameters())
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in both.parameters())
+    with pytest.raises(ConfigError, match="UncertaintyConfig.detach_queries"):
+        UncertaintyConfig(detach_queries=1)
 
 
 def test_uncertainty_encoder_output_depends_on_scale_and_accepts_instance_queries():

@@ -260,6 +260,10 @@ def test_restore_acts_in_eval_mode_before_the_keep_and_needs_it():
     assert bool(confirmed(out.agents.boxes, *reader)[moved].all())
     assert bool((out.agents.logits.sigmoid().amax(-1)[moved] >= KEEP_FLOOR - 1e-6).all())
     assert not torch.allclose(out.agents.motion[moved], plain.agents.motion[moved])
+    m.config = dataclasses.replace(m.config, agent_reader_restore=True)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):  # bf16 boxes under autocast
+        low = m(inputs).agents.boxes
+    assert torch.isfinite(low.float()).all() and bool(confirmed(low.float(), *reader)[moved].all())
     m = create_model("vad_base_tiny", agent_reader_restore=True, **{**kw, "agent_reader_proposals": True})
     m.train()
     outs = []

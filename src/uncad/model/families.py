@@ -84,6 +84,8 @@ class PlannerConfig:
     unc_detach_scale        the uncertainty encoder reads b detached, so the motion and plan losses
                             do not train the b-head through Q_m' (the authors' code does not
                             detach; off = the paper; ``UncertaintyConfig.detach_scale``)
+    unc_detach_queries      the same for the map point queries: no motion or plan loss reaches the map
+                            decoder through Q_m' (off = the paper; ``UncertaintyConfig.detach_queries``)
     roi                     metres covered by the map/agent heads and the raster
     loss / map_loss         loss weights
     encoder                 "raster" (simulated BEV raster, the CPU path) or "camera" (multi-view
@@ -201,6 +203,7 @@ class PlannerConfig:
     in_channels: int = 8
     unc_hidden: int = 64
     unc_detach_scale: bool = False
+    unc_detach_queries: bool = False
     roi: Extent = (ROI_X, ROI_Y)
     loss: LossConfig = field(default_factory=LossConfig)
     map_loss: MapLossConfig = field(default_factory=MapLossConfig)
@@ -374,7 +377,11 @@ class Planner(nn.Module):
             )
         )
         self.uncertainty = (
-            UncertaintyEncoder(UncertaintyConfig(dim=c.dim, hidden=c.unc_hidden, detach_scale=c.unc_detach_scale)) if c.ugpnp else None
+            UncertaintyEncoder(
+                UncertaintyConfig(dim=c.dim, hidden=c.unc_hidden, detach_scale=c.unc_detach_scale, detach_queries=c.unc_detach_queries)
+            )
+            if c.ugpnp
+            else None
         )
         agent_cfg = AgentHeadConfig(
             num_queries=c.agent_queries,

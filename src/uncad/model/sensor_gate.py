@@ -142,7 +142,7 @@ def restore_unclaimed(
     n = min(boxes.shape[1], reader_xy.shape[1])
     blob = reader_xy[:, :n].to(boxes.dtype)  # [B, n, 2]
     strong = torch.sigmoid(logits.float()).amax(-1) >= claim  # [B, A]
-    near = torch.cdist(blob, boxes[..., :2]) <= radius  # [B, n, A]: detection j stands on blob i
+    near = torch.cdist(blob.float(), boxes[..., :2].float()) <= radius  # [B, n, A]: detection j stands on blob i (fp32: no bf16 cdist)
     own = torch.eye(n, boxes.shape[1], dtype=torch.bool, device=boxes.device)
     claimed = (near & strong[:, None, :] & ~own).any(-1)  # [B, n]
     move = reader_valid[:, :n] & ~conf[:, :n] & ~claimed  # [B, n]

@@ -8,7 +8,8 @@ sum of two linear maps, and the addition keeps that form with the map on ``Q_m``
 identity (the MLP that produces ``Q_unc`` already ends in a linear layer), at half the width.
 The scale is not detached by default, as in the authors' code: downstream prediction/planning
 losses train the b-head through Q_m'. ``detach_scale`` cuts that path, so b is trained by the
-Laplace NLL alone.
+Laplace NLL alone; ``detach_queries`` cuts the path into the map decoder's point queries, so
+no downstream loss reaches the map decoder through Q_m' (the encoder itself still learns).
 
 The std enters in metres (what :class:`~uncad.predictions.MapPrediction` carries), not in the
 normalised ROI units the authors feed: metres put typical values (0.1-5) in a range an MLP
@@ -30,17 +31,20 @@ from .layers import MLP
 @dataclass(frozen=True)
 class UncertaintyConfig:
     """dim: query width D; hidden: width of the per-point std MLP (small: MUE must stay <= 2%
-    of the planner's parameters); detach_scale: read b without its gradient (module docstring)."""
+    of the planner's parameters); detach_scale / detach_queries: read b / the point queries
+    without their gradient (module docstring)."""
 
     dim: int = 256
     hidden: int = 64
     detach_scale: bool = False
+    detach_queries: bool = False
 
     def __post_init__(self) -> None:
         if self.dim < 1 or self.hidden < 1:
             raise ConfigError(f"UncertaintyConfig: expected dim, hidden >= 1, got {self.dim}, {self.hidden}")
-        if not isinstance(self.detach_scale, bool):
-            raise ConfigError(f"UncertaintyConfig.detach_scale: expected true or false, got {self.detach_scale!r}")
+        for name in ("detach_scale", "detach_queries"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"UncertaintyConfig.{name}: expected true or false, got {getattr(self, name)!r}")
 
 
 class UncertaintyEncoder(nn.Module):
@@ -68,6 +72,7 @@ class UncertaintyEncoder(nn.Module):
         if queries.shape[:2] != (b, m) or queries.shape[2] not in (1, p) or queries.shape[-1] != self.cfg.dim:
             raise ContractError(f"UncertaintyEncoder.queries: expected [{b}, {m}, {p} or none, {self.cfg.dim}], got {tuple(queries.shape)}")
         scale = map_pred.scale.detach() if self.cfg.detach_scale else map_pred.scale
+        queries = queries.detach() if self.cfg.detach_queries else queries
         q_unc = self.std_mlp(math.sqrt(2.0) * scale)  # [B, M, P, D]
         fused = self.norm_out(self.fuse(self.norm_in(queries + q_unc).relu()))
         return fused.max(dim=2).values
