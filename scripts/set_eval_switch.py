@@ -36,10 +36,12 @@ def main() -> None:
         raise SystemExit(
             "expected one or more checkpoint folders, then one or more KEY=VALUE (true|false, a rule name, or a radius such as 2.0)"
         )
+    values = {key: yaml.safe_load(raw) for key, _, raw in switches}
+    for key, value in values.items():  # every switch checked before any folder is written
+        ck.check_eval_switch(key, value)
     for f in folders:
-        for key, _, raw in switches:
-            ck.set_eval_switch(f, key, yaml.safe_load(raw))
-            print(f"{f}: {key}={raw}")
+        ck.set_eval_switches(f, values)  # applied together: their order does not matter
+        print(f"{f}: " + ", ".join(f"{key}={raw}" for key, _, raw in switches))
 
 
 if __name__ == "__main__":

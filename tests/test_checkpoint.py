@@ -260,3 +260,30 @@ def test_set_eval_switch_rewrites_the_record_and_leaves_the_weights():
             with pytest.raises(ConfigError, match=key):
                 ck.set_eval_switch(folder, key, value)
         assert json.loads((folder / ck.STATE_FILE).read_text()) == state  # a refused switch writes nothing
+
+
+def test_several_eval_switches_are_set_together_in_any_order_or_not_at_all():
+    """``set_eval_switches`` checks every switch before writing and applies them together, so a
+    switch that needs another (the restore needs the keep) may come first; a bad value anywhere
+    leaves the folder as it was."""
+    import json
+    import tempfile
+
+    from uncad.errors import ConfigError
+    from uncad.model.registry import create_model
+
+    kw = {"agent_query_init": "dense", "agent_reader_proposals_eval": True}
+    with tempfile.TemporaryDirectory() as tmp:
+        m = create_model("vad_base_tiny", **kw)
+        folder = ck.save_checkpoint(
+            Path(tmp) / "c", m, ck.model_identity(m, m.name, kw), step=1, epoch=0, config={"model": {"overrides": kw}}
+        )
+        before = (folder / ck.STATE_FILE).read_text()
+        with pytest.raises(ConfigError, match="agent_reader_dedup"):
+            ck.set_eval_switches(folder, {"agent_reader_restore": True, "agent_reader_keep": True, "agent_reader_dedup": "yes"})
+        assert (folder / ck.STATE_FILE).read_text() == before
+        ck.set_eval_switches(folder, {"agent_reader_restore": True, "agent_reader_keep": True})
+        state = json.loads((folder / ck.STATE_FILE).read_text())
+        assert state["model"]["overrides"] == {**kw, "agent_reader_restore": True, "agent_reader_keep": True}
+        model, _ = ck.load_registered_model(folder)
+        assert model.config.agent_reader_restore and model.config.agent_reader_keep

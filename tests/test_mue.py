@@ -351,6 +351,11 @@ def test_detached_scale_keeps_q_prime_from_training_the_b_head():
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in both.parameters())
     with pytest.raises(ConfigError, match="UncertaintyConfig.detach_queries"):
         UncertaintyConfig(detach_queries=1)
+    from uncad.model.families import PlannerConfig
+
+    for key in ("unc_detach_scale", "unc_detach_queries"):  # nothing to detach without the UGPnP encoder
+        with pytest.raises(ConfigError, match=f"PlannerConfig.{key}.*ugpnp"):
+            PlannerConfig(mue=True, **{key: True})
 
 
 def test_uncertainty_encoder_output_depends_on_scale_and_accepts_instance_queries():

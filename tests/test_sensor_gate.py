@@ -222,15 +222,40 @@ def test_restore_moves_a_drifted_query_back_onto_its_unclaimed_blob_only():
     assert torch.equal(out[0, [0, 2, 4, 5]], boxes[0, [0, 2, 4, 5]])
     assert torch.equal(out[..., 2:], boxes[..., 2:])
     assert confirmed(out, reader_xy, reader_valid).tolist() == [[True, True, False, True, False, False]]
-    # the claim reads the probability: at 0.4 query 4 still claims blob 2, below it no longer
+    # the claim reads the probability: just above 0.4 query 4 still claims blob 2, just below it no longer
     assert CLAIM_SCORE == 0.4
-    weak = logits.clone()
-    weak[0, 4, 0] = float(torch.logit(torch.tensor(0.39)))
-    assert torch.equal(restore_unclaimed(boxes, weak, reader_xy, reader_valid)[0, 2, :2], reader_xy[0, 2])
+    for p_claim, kept in ((0.41, True), (0.39, False)):
+        other = logits.clone()
+        other[0, 4, 0] = float(torch.logit(torch.tensor(p_claim)))
+        moved = restore_unclaimed(boxes, other, reader_xy, reader_valid)[0, 2, :2]
+        assert torch.equal(moved, boxes[0, 2, :2] if kept else reader_xy[0, 2])
+
+
+def test_only_detections_that_stay_put_claim_a_blob():
+    """Two blobs 3 m apart. Query 0 drifted off blob 0; query 1 (strong) drifted off blob 1 onto
+    blob 0. Query 1 may itself go back, so it claims nothing: both return to their own blobs. A
+    strong query its own blob confirms does claim a neighbouring blob within 1 m: then the
+    drifted query of that blob stays where it is."""
+    boxes = torch.zeros(1, 2, 5)
+    boxes[0, :, :2] = torch.tensor([[0.0, 5.0], [0.2, 0.0]])
+    logits = torch.full((1, 2, 4), -6.0)
+    logits[0, 1, 0] = 3.0
+    reader_xy = torch.tensor([[[0.0, 0.0], [3.0, 0.0]]])
+    valid = torch.tensor([[True, True]])
+    out = restore_unclaimed(boxes, logits, reader_xy, valid)
+    assert torch.equal(out[0, :, :2], reader_xy[0])
+    assert confirmed(out, reader_xy, valid).all()
+    # query 1 confirmed on its blob at (0.8, 0), within 1 m of blob 0: it accounts for blob 0
+    near_xy = torch.tensor([[[0.0, 0.0], [0.8, 0.0]]])
+    boxes[0, 1, :2] = torch.tensor([0.7, 0.0])
+    out = restore_unclaimed(boxes, logits, near_xy, valid)
+    assert torch.equal(out, boxes)
+    logits[0, 1, 0] = -6.0  # a weak confirmed neighbour does not account for it
+    assert torch.equal(restore_unclaimed(boxes, logits, near_xy, valid)[0, 0, :2], near_xy[0, 0])
     with pytest.raises(ContractError, match="restore_unclaimed"):
-        restore_unclaimed(boxes[0], logits, reader_xy, reader_valid)
+        restore_unclaimed(boxes[0], logits, reader_xy, valid)
     with pytest.raises(ContractError, match="restore_unclaimed.claim"):
-        restore_unclaimed(boxes, logits, reader_xy, reader_valid, claim=1.0)
+        restore_unclaimed(boxes, logits, reader_xy, valid, claim=1.0)
 
 
 def test_restore_acts_in_eval_mode_before_the_keep_and_needs_it():
@@ -252,8 +277,12 @@ def test_restore_acts_in_eval_mode_before_the_keep_and_needs_it():
         out = m(inputs)
         m.config = dataclasses.replace(m.config, agent_reader_restore=False)
         plain = m(inputs)
+        # the restore reads the logits before the keep and the dedup (no score fusion in this model)
+        m.config = dataclasses.replace(m.config, agent_reader_keep=False, agent_reader_dedup=False)
+        raw_logits = m(inputs).agents.logits
+        m.config = dataclasses.replace(m.config, agent_reader_keep=True, agent_reader_dedup=True)
         reader = m._agent_reader_proposals(inputs)
-    expected = restore_unclaimed(plain.agents.boxes, plain.agents.logits, *reader)
+    expected = restore_unclaimed(plain.agents.boxes, raw_logits, *reader)
     assert not torch.equal(expected, plain.agents.boxes)  # an untrained decoder drifts off some blobs
     assert torch.allclose(out.agents.boxes, expected)
     moved = (out.agents.boxes[..., :2] - plain.agents.boxes[..., :2]).norm(dim=-1) > 0  # [B, A]

@@ -490,24 +490,40 @@ def rewrite_checkpoint(
     )
 
 
-def set_eval_switch(path: str | Path, key: str, value: bool | str) -> Path:
-    """Set an eval-only planner switch (:data:`uncad.model.families.EVAL_ONLY_SWITCHES`) in a
-    checkpoint, weights untouched: its model record and its run config's ``model.overrides`` get
-    ``key: value`` (so it still matches a config file that lists it), and the folder is rewritten
-    as every checkpoint is. ``value`` must be one the switch takes (``EVAL_ONLY_SWITCHES[key]``:
-    true/false, one of ``agent_score_fusion``'s rules, or one of ``map_snap_radius``'s radii), of
-    that exact type. Any other key or value is a ConfigError."""
+def check_eval_switch(key: str, value: bool | str | float) -> None:
+    """ConfigError unless ``key`` is an eval-only planner switch
+    (:data:`uncad.model.families.EVAL_ONLY_SWITCHES`) and ``value`` one it takes, of that exact type."""
     allowed = EVAL_ONLY_SWITCHES.get(key, ())
     if not any(type(value) is type(v) and value == v for v in allowed):
         if not allowed:
             raise ConfigError(f"{key}={value!r}: expected an eval-only switch ({', '.join(EVAL_ONLY_SWITCHES)})")
         raise ConfigError(f"{key}={value!r}: expected one of {', '.join(str(v).lower() for v in allowed)}")
+
+
+def set_eval_switches(path: str | Path, switches: dict) -> Path:
+    """Set eval-only planner switches (:data:`uncad.model.families.EVAL_ONLY_SWITCHES`) in a
+    checkpoint, weights untouched: its model record and its run config's ``model.overrides`` get
+    every ``key: value`` (so it still matches a config file that lists them), and the folder is
+    rewritten once, as every checkpoint is. Each value must be one its switch takes
+    (:func:`check_eval_switch`: true/false, one of ``agent_score_fusion``'s rules, or one of
+    ``map_snap_radius``'s radii), of that exact type; all are checked, and the switches applied
+    together (so their order does not matter), before anything is written. Any other key or
+    value is a ConfigError."""
+    if not isinstance(switches, dict) or not switches:
+        raise ConfigError(f"set_eval_switches: expected a non-empty mapping of switches, got {switches!r}")
+    for key, value in switches.items():
+        check_eval_switch(key, value)
     folder = resolve(path)
-    model, state = load_registered_model(folder, **{key: value})
+    model, state = load_registered_model(folder, **switches)
     config = json.loads(json.dumps(state.get("config") or {}))
     if config.get("model") is not None:
-        config["model"]["overrides"] = {**(config["model"].get("overrides") or {}), key: value}
-    return rewrite_checkpoint(folder, model, state, overrides={key: value}, config=config)
+        config["model"]["overrides"] = {**(config["model"].get("overrides") or {}), **switches}
+    return rewrite_checkpoint(folder, model, state, overrides=dict(switches), config=config)
+
+
+def set_eval_switch(path: str | Path, key: str, value: bool | str) -> Path:
+    """:func:`set_eval_switches` with one switch."""
+    return set_eval_switches(path, {key: value})
 
 
 __all__ = [
@@ -523,6 +539,8 @@ __all__ = [
     "load_weights",
     "load_registered_model",
     "set_eval_switch",
+    "set_eval_switches",
+    "check_eval_switch",
     "rewrite_checkpoint",
     "model_record",
     "read_header",

@@ -121,8 +121,9 @@ class PlannerConfig:
                             one that a blob confirms is suppressed as its duplicate
                             (:func:`uncad.model.sensor_gate.suppress_duplicates`; needs agent_reader_keep)
     agent_reader_restore    in eval mode, a query that started on a reader blob and left it (> 1 m),
-                            while no other detection of probability >= 0.4 stands within 1 m of
-                            the blob, is moved back onto the blob, where agent_reader_keep keeps it
+                            while no detection of probability >= 0.4 that stays put (confirmed on
+                            its own blob, or a dense peak) stands within 1 m of the blob, is moved
+                            back onto the blob, where agent_reader_keep keeps it
                             (:func:`uncad.model.sensor_gate.restore_unclaimed`; needs agent_reader_keep)
     motion_zero_mode        motion mode 0 is the constant-velocity extrapolation itself, with no learned
                             offset (``AgentHeadConfig.zero_mode``); ``uncad refit-motion`` turns it on
@@ -248,6 +249,9 @@ class PlannerConfig:
             raise ConfigError("PlannerConfig.camera: expected a CameraEncoderConfig for encoder='camera', got None")
         if self.family not in FAMILIES:
             raise ConfigError(f"PlannerConfig.family: expected one of {FAMILIES}, got {self.family!r}")
+        for key in ("unc_detach_scale", "unc_detach_queries"):
+            if getattr(self, key) and not self.ugpnp:
+                raise ConfigError(f"PlannerConfig.{key}: acts on the uncertainty encoder of UGPnP; expected ugpnp=True, got ugpnp=False")
         if self.ugpnp and not self.mue:
             raise ConfigError("PlannerConfig.ugpnp: expected mue=True (UGPnP is guided by the MUE uncertainty), got mue=False")
         if self.ucas and not self.mue:
@@ -286,6 +290,27 @@ class PlannerConfig:
                 "PlannerConfig.agent_velocity_from_raster: refines the velocity head from the raster; "
                 f"expected encoder='raster' and agent_velocity=True, got {self.encoder!r} and {self.agent_velocity}"
             )
+        self._check_agent_reader()
+        if self.agent_dense_fine and (self.encoder != "raster" or self.encoder_stages < 2 or self.agent_query_init != "dense"):
+            raise ConfigError(
+                "PlannerConfig.agent_dense_fine: reads the raster encoder's first stage; expected encoder='raster', "
+                f"encoder_stages >= 2 and agent_query_init='dense', got {self.encoder!r}, {self.encoder_stages}, {self.agent_query_init!r}"
+            )
+        if self.map_query_init == "reader" and self.encoder != "raster":
+            raise ConfigError(f"PlannerConfig.map_query_init: 'reader' reads the raster; expected encoder='raster', got {self.encoder!r}")
+        if self.plan_activation not in ACTIVATIONS:
+            raise ConfigError(f"PlannerConfig.plan_activation: expected one of {tuple(ACTIVATIONS)}, got {self.plan_activation!r}")
+        if self.map_head_mode not in (None, "global", "sampling"):
+            raise ConfigError(f"PlannerConfig.map_head_mode: expected None, 'global' or 'sampling', got {self.map_head_mode!r}")
+        if self.encoder_stages not in (1, 2, 3, 4):
+            raise ConfigError(f"PlannerConfig.encoder_stages: expected 1 .. 4, got {self.encoder_stages!r}")
+        if self.plan_modes is not None and self.plan_modes < 1:
+            raise ConfigError(f"PlannerConfig.plan_modes: expected None or >= 1, got {self.plan_modes}")
+        if tuple(map(tuple, self.map_loss.roi)) != tuple(map(tuple, self.roi)):
+            raise ConfigError(f"PlannerConfig.map_loss.roi: expected the planner roi {self.roi}, got {self.map_loss.roi}")
+
+    def _check_agent_reader(self) -> None:
+        """The switches acting on the agent reader's blobs need the reader and each other."""
         for key in ("agent_reader_proposals", "agent_reader_proposals_eval"):
             if getattr(self, key) and (self.agent_query_init != "dense" or self.encoder != "raster"):
                 raise ConfigError(
@@ -304,23 +329,6 @@ class PlannerConfig:
                     f"PlannerConfig.{key}: acts on the detections a blob confirms, which must be kept themselves; "
                     "expected agent_reader_keep to be true"
                 )
-        if self.agent_dense_fine and (self.encoder != "raster" or self.encoder_stages < 2 or self.agent_query_init != "dense"):
-            raise ConfigError(
-                "PlannerConfig.agent_dense_fine: reads the raster encoder's first stage; expected encoder='raster', "
-                f"encoder_stages >= 2 and agent_query_init='dense', got {self.encoder!r}, {self.encoder_stages}, {self.agent_query_init!r}"
-            )
-        if self.map_query_init == "reader" and self.encoder != "raster":
-            raise ConfigError(f"PlannerConfig.map_query_init: 'reader' reads the raster; expected encoder='raster', got {self.encoder!r}")
-        if self.plan_activation not in ACTIVATIONS:
-            raise ConfigError(f"PlannerConfig.plan_activation: expected one of {tuple(ACTIVATIONS)}, got {self.plan_activation!r}")
-        if self.map_head_mode not in (None, "global", "sampling"):
-            raise ConfigError(f"PlannerConfig.map_head_mode: expected None, 'global' or 'sampling', got {self.map_head_mode!r}")
-        if self.encoder_stages not in (1, 2, 3, 4):
-            raise ConfigError(f"PlannerConfig.encoder_stages: expected 1 .. 4, got {self.encoder_stages!r}")
-        if self.plan_modes is not None and self.plan_modes < 1:
-            raise ConfigError(f"PlannerConfig.plan_modes: expected None or >= 1, got {self.plan_modes}")
-        if tuple(map(tuple, self.map_loss.roi)) != tuple(map(tuple, self.roi)):
-            raise ConfigError(f"PlannerConfig.map_loss.roi: expected the planner roi {self.roi}, got {self.map_loss.roi}")
 
     @property
     def num_plan_modes(self) -> int:

@@ -26,11 +26,13 @@ on real-val the shipped decoders dropped 105 visible agents the reader found (77
 ``DEDUP_RADIUS`` of a confirmed one is suppressed as its duplicate (on real-train F1 +0.003 to
 +0.017 in the five checkpoints, precision +3.5 to +6.3 points, recall −1.3 to −2.2).
 And :func:`restore_unclaimed` (``PlannerConfig.agent_reader_restore``, eval only): a query that
-started on a blob and whose decoded centre left it, while no other detection of probability
-``>= CLAIM_SCORE`` stands within ``radius`` of the blob, goes back onto the blob (its centre
-only; yaw, size and class as decoded), so the blob keeps a detection (docs/findings.md point
-26: most visible agents the decoders missed on real-train were small objects the reader had
-found, the query's centre drifted to a neighbour and was suppressed as its duplicate).
+started on a blob and whose decoded centre left it, while no detection of probability
+``>= CLAIM_SCORE`` that stays put (confirmed on its own blob, or a dense peak) stands within
+``radius`` of the blob, goes back onto the blob (its centre only; yaw, size and class as
+decoded), so the blob keeps a detection (docs/findings.md point 26: many visible agents the
+decoders missed on real-train were small objects drawn whole in the raster with no detection
+within 2 m, consistent with a query that drifted onto a neighbour and was suppressed as its
+duplicate).
 """
 
 from __future__ import annotations
@@ -128,10 +130,13 @@ def restore_unclaimed(
     claim: float = CLAIM_SCORE,
 ) -> torch.Tensor:
     """``boxes [B, A, 5]`` with every query that started on a valid reader blob (query ``i`` on
-    blob ``i``, as in :func:`confirmed`), is not confirmed, and whose blob no *other* detection of
-    best class probability ``>= claim`` (``sigmoid(logits [B, A, C])``) stands within ``radius``
-    metres of, moved back onto its blob: its centre becomes the blob's centroid; yaw, length and
-    width stay as decoded. A blob some other detection already accounts for is left alone."""
+    blob ``i``, as in :func:`confirmed`), is not confirmed, and whose blob no claimant stands
+    within ``radius`` metres of, moved back onto its blob: its centre becomes the blob's
+    centroid; yaw, length and width stay as decoded. A claimant is a detection of best class
+    probability ``>= claim`` (``sigmoid(logits [B, A, C])``) that stays where it is: one its own
+    blob confirms, or one that started on no blob (a dense peak). A query that drifted off its
+    own blob claims nothing, since it may itself go back, so a blob it drifted onto keeps its own
+    query."""
     if logits.ndim != 3 or boxes.ndim != 3 or boxes.shape[:2] != logits.shape[:2] or boxes.shape[-1] != 5:
         raise ContractError(
             f"restore_unclaimed: expected boxes [B, A, 5] and logits [B, A, C]; got {tuple(boxes.shape)}, {tuple(logits.shape)}"
@@ -140,12 +145,13 @@ def restore_unclaimed(
         raise ContractError(f"restore_unclaimed.claim: expected a probability in (0, 1), got {claim!r}")
     conf = confirmed(boxes, reader_xy, reader_valid, radius)  # [B, A] (and the reader's shapes checked)
     n = min(boxes.shape[1], reader_xy.shape[1])
+    on_blob = torch.zeros(boxes.shape[:2], dtype=torch.bool, device=boxes.device)
+    on_blob[:, :n] = reader_valid[:, :n]  # the queries that started on a blob
+    claimant = (torch.sigmoid(logits.float()).amax(-1) >= claim) & (conf | ~on_blob)  # [B, A]
     blob = reader_xy[:, :n].to(boxes.dtype)  # [B, n, 2]
-    strong = torch.sigmoid(logits.float()).amax(-1) >= claim  # [B, A]
-    near = torch.cdist(blob.float(), boxes[..., :2].float()) <= radius  # [B, n, A]: detection j stands on blob i (fp32: no bf16 cdist)
-    own = torch.eye(n, boxes.shape[1], dtype=torch.bool, device=boxes.device)
-    claimed = (near & strong[:, None, :] & ~own).any(-1)  # [B, n]
-    move = reader_valid[:, :n] & ~conf[:, :n] & ~claimed  # [B, n]
+    near = torch.cdist(blob.float(), boxes[..., :2].float()) <= radius  # [B, n, A] (fp32: no bf16 cdist)
+    claimed = (near & claimant[:, None, :]).any(-1)  # [B, n]
+    move = on_blob[:, :n] & ~conf[:, :n] & ~claimed  # [B, n]
     out = boxes.clone()
     out[:, :n, :2] = torch.where(move.unsqueeze(-1), blob, boxes[:, :n, :2])
     return out
