@@ -15,6 +15,7 @@ from uncad.batch import collate
 from uncad.errors import ConfigError, ContractError
 from uncad.geometry import resample_polyline
 from uncad.model.encoders import SceneFeatures
+from uncad.model.families import PlannerConfig
 from uncad.model.laplace import inverse_softplus, laplace_nll, laplace_scale
 from uncad.model.layers import DecoderLayer, denormalise_xy, inverse_sigmoid, metric_encoding, normalise_xy, sigmoid_focal_loss
 from uncad.model.map_head import MapDecoder, MapHeadConfig
@@ -351,8 +352,6 @@ def test_detached_scale_keeps_q_prime_from_training_the_b_head():
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in both.parameters())
     with pytest.raises(ConfigError, match="UncertaintyConfig.detach_queries"):
         UncertaintyConfig(detach_queries=1)
-    from uncad.model.families import PlannerConfig
-
     for key in ("unc_detach_scale", "unc_detach_queries"):  # nothing to detach without the UGPnP encoder
         with pytest.raises(ConfigError, match=f"PlannerConfig.{key}.*ugpnp"):
             PlannerConfig(mue=True, **{key: True})

@@ -54,6 +54,17 @@ def _raster() -> torch.Tensor:
     return r
 
 
+def _score_low(model, centre_push: float = 0.0) -> None:
+    """Every class of every agent-decoder layer scored low (class biases at -6); with
+    ``centre_push`` each layer's centre correction also moves the queries (logit units)."""
+    with torch.no_grad():
+        for mod in model.agent_head.modules():
+            if hasattr(mod, "cls") and isinstance(mod.cls, torch.nn.Linear):
+                mod.cls.bias.fill_(-6.0)
+                if centre_push:
+                    mod.reg.layers[-1].bias[0] = centre_push
+
+
 def _boxes(*xy: tuple[float, float]) -> torch.Tensor:
     b = torch.zeros(1, len(xy), 5)
     b[0, :, :2] = torch.tensor(xy)
@@ -143,10 +154,7 @@ def test_keep_acts_in_eval_mode_only_and_needs_reader_proposals():
     switch changes nothing."""
     torch.manual_seed(0)
     m = create_model("vad_base_tiny", agent_query_init="dense", agent_reader_proposals_eval=True, agent_reader_keep=True)
-    with torch.no_grad():
-        for mod in m.agent_head.modules():
-            if hasattr(mod, "cls") and isinstance(mod.cls, torch.nn.Linear):
-                mod.cls.bias.fill_(-6.0)
+    _score_low(m)
     s, _ = build_samples(_scene())
     inputs, _ = collate(s[3:5])
     m.eval()
@@ -165,10 +173,7 @@ def test_keep_acts_in_eval_mode_only_and_needs_reader_proposals():
     m = create_model(
         "vad_base_tiny", agent_query_init="dense", agent_reader_proposals=True, agent_reader_keep=True, agent_reader_dedup=True
     )
-    with torch.no_grad():
-        for mod in m.agent_head.modules():
-            if hasattr(mod, "cls") and isinstance(mod.cls, torch.nn.Linear):
-                mod.cls.bias.fill_(-6.0)
+    _score_low(m)
     m.train()
     outs = []
     for keep in (True, False):
@@ -265,11 +270,7 @@ def test_restore_acts_in_eval_mode_before_the_keep_and_needs_it():
     torch.manual_seed(0)
     kw = dict(agent_query_init="dense", agent_reader_proposals_eval=True, agent_reader_keep=True, agent_reader_dedup=True)
     m = create_model("vad_base_tiny", agent_reader_restore=True, **kw)
-    with torch.no_grad():  # every class scored low (biases at -6), so no detection claims a blob it did not start on,
-        for mod in m.agent_head.modules():  # and every layer's centre correction pushes the queries off their blobs
-            if hasattr(mod, "cls") and isinstance(mod.cls, torch.nn.Linear):
-                mod.cls.bias.fill_(-6.0)
-                mod.reg.layers[-1].bias[0] = 0.5
+    _score_low(m, centre_push=0.5)  # no detection claims a blob it did not start on, and the queries leave their blobs
     s, _ = build_samples(_scene())
     inputs, _ = collate(s[3:5])
     m.eval()

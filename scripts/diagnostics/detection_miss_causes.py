@@ -40,11 +40,16 @@ def _match(pb: np.ndarray, ps: np.ndarray, keep: np.ndarray, gb: np.ndarray) -> 
     return taken
 
 
-def _drawn(raster: np.ndarray, box: np.ndarray, cfg: PerceptionConfig) -> tuple[float, float]:
-    """Share of the box's pixels drawn in the current occupancy, and the drawn pixels' centroid offset (m)."""
+def _pixel_centres(cfg: PerceptionConfig) -> np.ndarray:
+    """[H*W, 2] ego-frame centres of the raster's pixels, row-major."""
+    _, h, w = cfg.shape
+    return raster_to_ego(np.stack(np.meshgrid(np.arange(h), np.arange(w), indexing="ij"), -1), cfg).reshape(-1, 2)
+
+
+def _drawn(raster: np.ndarray, box: np.ndarray, cen: np.ndarray) -> tuple[float, float]:
+    """Share of the box's pixels drawn in the current occupancy, and the drawn pixels' centroid
+    offset (m); ``cen`` from :func:`_pixel_centres`."""
     occ = raster[int(Channel.AGENTS_T0)] > 0.5
-    h, w = occ.shape
-    cen = raster_to_ego(np.stack(np.meshgrid(np.arange(h), np.arange(w), indexing="ij"), -1), cfg).reshape(-1, 2)
     x, y, yaw, length, width = box
     d = cen - [x, y]
     along, across = d[:, 0] * np.cos(yaw) + d[:, 1] * np.sin(yaw), -d[:, 0] * np.sin(yaw) + d[:, 1] * np.cos(yaw)
@@ -65,7 +70,7 @@ def main() -> None:  # long: one pass over the samples that fills every counter 
     by_id = {s.meta.sample_id: s for s in load_data(a.spec)}
     samples = [by_id[i] for i in pred.sample_id]
     vis = gt_visibility(samples)
-    cfg = PerceptionConfig()
+    cen = _pixel_centres(PerceptionConfig())
     thr, inclusive = pred.agent_score_threshold, pred.agent_score_inclusive
     cause, miss_cls, all_cls, far = Counter(), Counter(), Counter(), []
     for b, s in enumerate(samples):
@@ -90,7 +95,7 @@ def main() -> None:  # long: one pass over the samples that fills every counter 
                 cause["detection within 2 m below the threshold"] += 1
             elif nearest <= 4.0:
                 cause["nearest detection 2-4 m away"] += 1
-                far.append((name, gb[j, 3], *_drawn(np.asarray(s.inputs.raster), gb[j], cfg)))
+                far.append((name, gb[j, 3], *_drawn(np.asarray(s.inputs.raster), gb[j], cen)))
             else:
                 cause["nothing within 4 m"] += 1
     n_vis = sum(all_cls.values())
