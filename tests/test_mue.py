@@ -12,6 +12,7 @@ import torch.nn.functional as F
 from model_fixtures import ego_only_targets
 
 from uncad.batch import collate
+from uncad.config import from_dict
 from uncad.errors import ConfigError, ContractError
 from uncad.geometry import resample_polyline
 from uncad.model.encoders import SceneFeatures
@@ -240,6 +241,52 @@ def test_l1_and_nll_values_by_construction():
     # Per layer the terms add up.
     two = map_loss([_prediction(pred_pts, [0], b)] * 2, tg, cfg)["map_nll"]
     assert two.item() == pytest.approx(2 * expected, rel=1e-5)
+
+
+def _beta_grads(beta: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A divider predicted with b = 0.3 m and a boundary with b = 3 m, both 1 m forward of their GT:
+    (the NLL, d NLL / d mu and d NLL / d b) under ``nll_beta = beta``."""
+    pts = torch.stack([torch.from_numpy(DIVIDER[0]), torch.from_numpy(BOUNDARY[0])]) + torch.tensor([1.0, 0.0])
+    pts = pts.unsqueeze(0).requires_grad_(True)
+    b = torch.ones(1, 2, P, 2)
+    b[:, 0] *= 0.3
+    b[:, 1] *= 3.0
+    b.requires_grad_(True)
+    _, tg = collate([sample([DIVIDER, BOUNDARY])])
+    cfg = MapLossConfig(cls_weight=0.0, dir_weight=0.0, nll_weight=1.0, nll_beta=beta)
+    nll = map_loss([_prediction(pts, [0, 2], b)], tg, cfg)["map_nll"]
+    g_mu, g_b = torch.autograd.grad(nll, [pts, b])
+    return nll.detach(), g_mu, g_b
+
+
+def test_nll_beta_gives_every_point_the_same_pull_and_keeps_b_optimum():
+    nll0, g_mu0, _ = _beta_grads(0.0)
+    nll1, g_mu1, g_b1 = _beta_grads(1.0)
+    # The paper's NLL: the confident divider's mean is pulled 10 times harder than the boundary's.
+    assert float(g_mu0[0, 0, :, 0].abs().mean() / g_mu0[0, 1, :, 0].abs().mean()) == pytest.approx(10.0, rel=1e-4)
+    # beta = 1: both means get the same pull, towards their GT (the prediction is 1 m forward: +x).
+    assert torch.allclose(g_mu1[0, 0, :, 0], g_mu1[0, 1, :, 0], rtol=1e-5)
+    assert bool((g_mu1[..., 0] > 0).all())
+    # The weight carries no gradient, so the b optimum is |x - mu| for each coordinate: at the
+    # boundary's b = 3 m > 1 m error the NLL wants b smaller, at the divider's 0.3 m larger;
+    # the y coordinates (no error) want b smaller everywhere.
+    assert bool((g_b1[0, 1, :, 0] > 0).all()) and bool((g_b1[0, 0, :, 0] < 0).all()) and bool((g_b1[..., 1] > 0).all())
+    assert nll1.item() != pytest.approx(nll0.item())
+    # With one b everywhere the weights are all 1 and the loss is the paper's.
+    gt = torch.from_numpy(DIVIDER[0])
+    pred = (gt + torch.tensor([1.0, 0.0])).unsqueeze(0).unsqueeze(0)
+    _, tg = collate([sample([DIVIDER])])
+    b = torch.tensor([0.6, 0.3]).expand(1, 1, P, 2)  # 1 % of the ROI along each axis
+    plain, weighted = (map_loss([_prediction(pred, [0], b)], tg, MapLossConfig(nll_beta=beta))["map_nll"].item() for beta in (0.0, 1.0))
+    assert weighted == pytest.approx(plain, rel=1e-6)
+
+
+@pytest.mark.parametrize("bad", [-0.1, 1.5, True, "one"])
+def test_bad_nll_beta_is_refused_naming_the_key(bad):
+    with pytest.raises(ConfigError, match="MapLossConfig.nll_beta"):
+        MapLossConfig(nll_beta=bad)
+    with pytest.raises(ConfigError, match="nll_beta"):
+        from_dict(PlannerConfig, {"mue": True, "map_loss": {"nll_beta": bad}}, source="model.overrides")
 
 
 def test_real_sample_loss_is_zero_for_reordered_copy_and_grows_by_construction():

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..batch import TargetBatch
-from ..errors import ContractError
+from ..errors import ConfigError, ContractError
 from ..predictions import MapPrediction
 from ..scene import ROI_X, ROI_Y
 from .laplace import laplace_nll
@@ -34,6 +34,12 @@ class MapLossConfig:
     cls_weight          focal classification loss
     l1_weight           baseline (deterministic head) L1 on points
     nll_weight          Laplace NLL on points (laplace head)
+    nll_beta            0 = the paper's NLL. beta > 0: each coordinate's NLL weighted by its own b**beta
+                        (no gradient through the weight), divided by the weights' mean over the matched
+                        points, as beta-NLL (Seitzer et al., ICLR 2022) does for the Gaussian: the NLL's
+                        1/b no longer lets the confident points outweigh the hidden ones in the mean's
+                        gradient (beta = 1: every coordinate's mean gets the same pull, as under L1),
+                        and the optimum of b for a given mean is unchanged
     dir_weight          1 - cosine between predicted and GT segment directions
     dense_cls_weight    per-cell focal loss of the dense query-selection head (query_init="dense")
     dense_reg_weight    its per-cell polyline L1 (normalised units, the better of both directions)
@@ -47,6 +53,7 @@ class MapLossConfig:
     cls_weight: float = 0.8
     l1_weight: float = 1.0
     nll_weight: float = 0.25
+    nll_beta: float = 0.0
     dir_weight: float = 0.005
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
@@ -55,6 +62,11 @@ class MapLossConfig:
     dense_reg_weight: float = 1.0
     dense_field_weight: float = 1.0
     field_range: float = 6.0
+
+    def __post_init__(self) -> None:
+        beta = self.nll_beta
+        if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not (0.0 <= beta <= 1.0):
+            raise ConfigError(f"MapLossConfig.nll_beta: expected a number in [0, 1] (0 = the paper's NLL), got {beta!r}")
 
 
 def _roi_size(ref: Tensor, roi: Extent) -> Tensor:
@@ -79,7 +91,11 @@ def layer_map_loss(pred: MapPrediction, targets: TargetBatch, cfg: MapLossConfig
     mu_n, gt_n = normalise_xy(pts, cfg.roi), normalise_xy(match.target, cfg.roi)
     if pred.scale is not None:
         b_n = pred.scale[match.batch, match.pred] / size
-        reg = laplace_nll(gt_n, mu_n, b_n).sum() / num
+        nll = laplace_nll(gt_n, mu_n, b_n)
+        if cfg.nll_beta > 0:
+            w = b_n.detach().float() ** cfg.nll_beta
+            nll = nll * (w / w.mean().clamp_min(1e-12)).to(nll.dtype)
+        reg = nll.sum() / num
     else:
         reg = (mu_n - gt_n).abs().sum() / num
     # Directions in metres: the normalised frame stretches x and y differently.
