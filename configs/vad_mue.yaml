@@ -42,6 +42,10 @@ model:
     map_dense_aux: true
     map_head_mode: sampling
     map_query_init: reader
+    # MUE's Laplace NLL with every coordinate weighted by its own b (no gradient through the weight;
+    # docs/training_recipe.md, "The same pull on every point"): the hidden, uncertain points get
+    # the pull the confident ones get, and b keeps its optimum (round 19, chosen on training data)
+    map_loss: {nll_beta: 1.0}
     plan_prior: ego_mlp
   anchors: fit
 data:

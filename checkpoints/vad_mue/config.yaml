@@ -1,5 +1,5 @@
 name: vad_mue
-out_dir: runs/r6/train_b
+out_dir: runs/r19/ship
 seed: 0
 device: auto
 amp: true
@@ -14,18 +14,20 @@ model:
     agent_query_init: dense
     agent_velocity: true
     agent_velocity_from_raster: true
-    map_dense_aux: true
-    map_head_mode: sampling
-    map_query_init: reader
-    plan_prior: ego_mlp
     agent_reader_proposals_eval: true
-    agent_free_space_gate: true
-    agent_score_fusion: geomean
     agent_reader_split: true
     agent_reader_keep: true
     agent_reader_dedup: true
-    map_snap_radius: 2.0
     agent_reader_restore: true
+    agent_free_space_gate: true
+    agent_score_fusion: geomean
+    map_snap_radius: 2.0
+    map_dense_aux: true
+    map_head_mode: sampling
+    map_query_init: reader
+    map_loss:
+      nll_beta: 1.0
+    plan_prior: ego_mlp
   anchors: fit
   allow_custom: false
 data:
@@ -98,6 +100,7 @@ optim:
   warmup_steps: 50
   min_lr_ratio: 0.05
   grad_clip: 10.0
+  ema_decay: 0.0
 schedule:
   epochs: 0
   max_steps: 1000
@@ -125,6 +128,7 @@ selection:
   agent_score_inclusive: null
   ignore_agents_behind: null
   added_contact_only: null
+  boundary_footprint: null
   static_displacement: null
   ego_length: null
   ego_width: null
@@ -132,3 +136,6 @@ selection:
   ego_forward_offset: null
   clear_all_flagged: null
   penalty: null
+  lane_keep: null
+  lane_keep_ramp: null
+  lane_keep_max_b: null
