@@ -52,12 +52,12 @@ def gradient_norms(config: str, weights: str | None, batches: int) -> tuple[list
             modules["uncertainty"] = model.uncertainty
         sums = {g: [0.0] * (len(modules) + 1) for g in GROUPS}
         for inputs, targets in itertools.islice(T._epoch_loader(t, 0), batches):
+            losses = t.net(inputs, targets)  # one forward pass; each group back-propagated through its graph
             for group, keys in GROUPS.items():
-                losses = t.net(inputs, targets)
                 terms = [losses[k] for k in keys if torch.is_tensor(losses.get(k)) and losses[k].requires_grad]
                 model.zero_grad(set_to_none=True)
                 if terms:
-                    sum(terms).backward()
+                    sum(terms).backward(retain_graph=True)
                 norms = [_norm(m.parameters()) for m in modules.values()] + [_norm(model.parameters())]
                 sums[group] = [a + b / batches for a, b in zip(sums[group], norms)]
     return list(modules) + ["all"], sums

@@ -37,7 +37,7 @@ class MapLossConfig:
     nll_beta            0 = the paper's NLL. beta > 0: each coordinate's NLL weighted by its own b**beta
                         (no gradient through the weight), divided by the weights' mean over the matched
                         points, as beta-NLL (Seitzer et al., ICLR 2022) does for the Gaussian: the NLL's
-                        1/b no longer lets the confident points outweigh the hidden ones in the mean's
+                        1/b no longer lets the confident points outweigh the uncertain ones in the mean's
                         gradient (beta = 1: every coordinate's mean gets the same pull, as under L1),
                         and the optimum of b for a given mean is unchanged
     dir_weight          1 - cosine between predicted and GT segment directions
